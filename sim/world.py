@@ -1,0 +1,159 @@
+"""The batched world: B environments of n agents stepped at once, arrays shaped (B, n, ...)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from sim import layout
+from sim.assignment import match, slots
+from sim.observation import Obs, observe
+from sim.spec import ScenarioSpec
+from sim.state import ACTION_VECTORS, N_ACTIONS, State, solids
+
+@dataclass
+class Step:
+    """What one step returns. On auto-reset the finished rows of `obs` already show the new
+    episode; `final_state` holds the state each row reached before any reset."""
+
+    obs: Obs
+    reward: np.ndarray  # (B, n) float32
+    terminated: np.ndarray  # (B,) success
+    truncated: np.ndarray  # (B,) episode cap reached without success
+    collided: np.ndarray  # (B, n) bool
+    distance: np.ndarray  # (B, n) matched distance d_i
+    final_state: State
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.terminated | self.truncated
+
+
+def new_episodes(spec: ScenarioSpec, rng: np.random.Generator, obs_xy: np.ndarray, count: int) -> State:
+    lm = layout.landmarks(spec, rng, obs_xy, count)
+    obstacles = np.broadcast_to(obs_xy, (count, *obs_xy.shape)).copy()
+    solid = np.concatenate([obstacles, lm], axis=1) if spec.embodied_landmarks else obstacles
+    pos = layout.agents(spec, rng, solid, count)
+    return State(
+        pos=pos,
+        landmarks=lm,
+        obstacles=obstacles,
+        t=np.zeros(count, dtype=np.int32),
+        last_action=np.zeros((count, spec.n_agents), dtype=np.int8),
+    )
+
+
+def move(spec: ScenarioSpec, state: State, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First-order update; walls clip, solids push back to their surface.
+
+    Returns (new positions, touching a solid (B, n)).
+    """
+    step = ACTION_VECTORS[actions] * (spec.speed * spec.dt)
+    lim = spec.map_size / 2 - spec.agent_radius
+    pos = np.clip(state.pos + step, -lim, lim)
+    disks = solids(spec, state)
+    touching = np.zeros(pos.shape[:2], dtype=bool)
+    if disks.shape[1]:
+        reach = spec.obstacle_radius + spec.agent_radius
+        rel = pos[:, :, None, :] - disks[:, None, :, :]  # (B, n, S, 2)
+        dist = np.sqrt(np.einsum("bnsd,bnsd->bns", rel, rel))
+        inside = dist < reach
+        safe = np.maximum(dist, 1e-9)[..., None]
+        push = np.where(inside[..., None], rel / safe * (reach - dist)[..., None], 0.0)
+        pos = np.clip(pos + push.sum(axis=2), -lim, lim)
+        # Touching: inside before the push, or resting on the surface.
+        touching = (dist < reach + 1e-6).any(axis=2)
+    return pos, touching
+
+
+def agent_contacts(spec: ScenarioSpec, pos: np.ndarray) -> np.ndarray:
+    """(B, n) agents closer than two radii to another agent."""
+    rel = pos[:, :, None, :] - pos[:, None, :, :]
+    d2 = np.einsum("bijd,bijd->bij", rel, rel)
+    n = pos.shape[1]
+    d2[:, np.arange(n), np.arange(n)] = np.inf
+    return (d2 < (2 * spec.agent_radius) ** 2).any(axis=2)
+
+
+class World:
+    """B environments of one scenario. Deterministic for a seed, bit for bit."""
+
+    def __init__(self, spec: ScenarioSpec, batch_size: int, seed: int, auto_reset: bool = True) -> None:
+        layout.check_feasible(spec)
+        self.spec = spec
+        self.batch_size = batch_size
+        self.auto_reset = auto_reset
+        self.rng = np.random.default_rng(seed)
+        self.obstacles = layout.obstacles(spec)
+        self.state = new_episodes(spec, self.rng, self.obstacles, batch_size)
+        self._slots = slots(spec, self.state.pos, self.state.landmarks)
+
+    def reset(self, seeds: Sequence[int] | None = None) -> Obs:
+        """Start new episodes; with `seeds`, episode b is drawn from its own seed alone."""
+        if seeds is None:
+            self.state = new_episodes(self.spec, self.rng, self.obstacles, self.batch_size)
+        else:
+            if len(seeds) != self.batch_size:
+                raise ValueError(f"need {self.batch_size} seeds, got {len(seeds)}")
+            # One generator per episode so that an episode does not depend on its batch.
+            parts = [
+                new_episodes(self.spec, np.random.default_rng([int(s), 0xE915]), self.obstacles, 1)
+                for s in seeds
+            ]
+            self.state = State.concat(parts)
+        self._slots = slots(self.spec, self.state.pos, self.state.landmarks)
+        return self.observe()
+
+    def observe(self) -> Obs:
+        return observe(self.spec, self.state, self._slots)
+
+    def snapshot(self) -> dict:
+        """Everything needed to continue bit for bit: the state and the generator's position."""
+        return {"state": tuple(a.copy() for a in self.state), "rng": self.rng.bit_generator.state}
+
+    def restore(self, snap: dict) -> None:
+        self.state = State(*snap["state"])
+        self.rng.bit_generator.state = snap["rng"]
+        self._slots = slots(self.spec, self.state.pos, self.state.landmarks)
+
+    def step(self, actions: np.ndarray) -> Step:
+        spec, state = self.spec, self.state
+        actions = np.asarray(actions)
+        if actions.shape != (self.batch_size, spec.n_agents):
+            raise ValueError(f"actions must be shaped {(self.batch_size, spec.n_agents)}, got {actions.shape}")
+        if actions.min(initial=0) < 0 or actions.max(initial=0) >= N_ACTIONS:
+            raise ValueError(f"actions must lie in 0..{N_ACTIONS - 1}")
+        pos, touching = move(spec, state, actions)
+        collided = touching | agent_contacts(spec, pos)
+        slot_pos = slots(spec, pos, state.landmarks)
+        dist, _ = match(pos, slot_pos)
+        shared = -np.minimum(dist, spec.distance_clip).mean(axis=1, keepdims=True)
+        reward = (shared - spec.collision_penalty * collided).astype(np.float32)
+        success = (dist < spec.success_threshold).all(axis=1) & ~collided.any(axis=1)
+        t = state.t + 1
+        truncated = ~success & (t >= spec.max_steps)
+        final = State(pos, state.landmarks, state.obstacles, t, actions.astype(np.int8))
+        self.state, self._slots = final, slot_pos
+        done = success | truncated
+        if self.auto_reset and done.any():
+            self._reset_rows(np.flatnonzero(done))
+        return Step(
+            obs=self.observe(),
+            reward=reward,
+            terminated=success,
+            truncated=truncated,
+            collided=collided,
+            distance=dist,
+            final_state=final,
+        )
+
+    def _reset_rows(self, rows: np.ndarray) -> None:
+        fresh = new_episodes(self.spec, self.rng, self.obstacles, len(rows))
+        merged = [a.copy() for a in self.state]
+        for a, f in zip(merged, fresh):
+            a[rows] = f
+        self.state = State(*merged)
+        self._slots = self._slots.copy()
+        self._slots[rows] = slots(self.spec, fresh.pos, fresh.landmarks)
