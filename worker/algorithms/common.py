@@ -1,0 +1,154 @@
+"""What every trainer shares: progress, checkpoints, seeding, tensors and the policy file format."""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+import torch
+
+from sim.evaluation import evaluate, validation_seeds
+from sim.observation import Obs
+from sim.spec import ScenarioSpec
+
+POLICY_FORMAT = "cogrl-policy/1"
+CHECKPOINT_FORMAT = "cogrl-checkpoint/1"
+CURVE_EPISODES = 10  # validation episodes per learning-curve point
+
+
+class Cancelled(Exception):
+    """Raised by a progress callback to stop training cleanly."""
+
+
+@dataclass
+class Progress:
+    env_steps: int
+    budget: int
+    updates: int
+    metrics: dict[str, float] = field(default_factory=dict)
+    evaluation: dict[str, float] | None = None  # the latest learning-curve point, when new
+
+
+ProgressFn = Callable[[Progress], None]
+
+
+class Checkpoint(Protocol):
+    """Where a trainer keeps its resumable state (the worker backs it with the run's row)."""
+
+    def load(self) -> bytes | None: ...
+
+    def save(self, blob: bytes) -> None: ...
+
+
+class MemoryCheckpoint:
+    """A checkpoint kept in memory: for tests and benchmarks."""
+
+    def __init__(self, blob: bytes | None = None) -> None:
+        self.blob = blob
+        self.saves = 0
+
+    def load(self) -> bytes | None:
+        return self.blob
+
+    def save(self, blob: bytes) -> None:
+        self.blob = blob
+        self.saves += 1
+
+
+@dataclass
+class TrainOutcome:
+    policy_blob: bytes
+    env_steps: int
+    updates: int
+    wall_s: float
+    curve: list[dict[str, float]]
+    resumed_from: int = 0  # env steps restored from a checkpoint
+
+
+def dumps(obj: Any) -> bytes:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def loads(blob: bytes) -> Any:
+    # Our own files only (written by our workers into our database); never user uploads.
+    return torch.load(io.BytesIO(blob), map_location="cpu", weights_only=False)
+
+
+def seed_everything(seed: int) -> np.random.Generator:
+    """One explicit seeding block: torch for weights and sampling, a NumPy generator for the rest."""
+    torch.manual_seed(seed)
+    return np.random.default_rng([seed, 0x7EA1])
+
+
+def obs_tensors(obs: Obs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return torch.from_numpy(obs.grid), torch.from_numpy(obs.vec), torch.from_numpy(obs.adj)
+
+
+def linear_schedule(start: float, end: float, fraction: float, progress: float) -> float:
+    return end + (start - end) * max(0.0, 1.0 - progress / max(fraction, 1e-9))
+
+
+def checkpoint_interval(budget: int, n_envs: int, pieces: int = 10) -> int:
+    """Env steps between checkpoints: a deterministic cadence, so a resumed run replays exactly."""
+    return max(n_envs, (budget // pieces) // n_envs * n_envs)
+
+
+class Curve:
+    """Learning-curve points on validation seeds at a fixed cadence of env steps."""
+
+    def __init__(self, spec: ScenarioSpec, budget: int, n_envs: int, points: int = 10) -> None:
+        self.spec = spec
+        self.every = max(n_envs, budget // points)
+        self.next_at = self.every
+        self.points: list[dict[str, float]] = []
+
+    def due(self, env_steps: int) -> bool:
+        return env_steps >= self.next_at
+
+    def add(self, policy: Any, env_steps: int, updates: int, wall_s: float) -> dict[str, float]:
+        result, _ = evaluate(policy, self.spec, CURVE_EPISODES, validation_seeds(CURVE_EPISODES))
+        point = {"env_steps": env_steps, "updates": updates, "wall_s": round(wall_s, 2), **result.summary()}
+        self.points.append(point)
+        while self.next_at <= env_steps:
+            self.next_at += self.every
+        return point
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"next_at": self.next_at, "points": self.points}
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        self.next_at, self.points = d["next_at"], list(d["points"])
+
+
+class Clock:
+    """Wall time that survives a resume (the checkpoint carries what was spent before)."""
+
+    def __init__(self, spent: float = 0.0) -> None:
+        self.start = time.perf_counter() - spent
+
+    def __call__(self) -> float:
+        return time.perf_counter() - self.start
+
+
+def check_finite(loss: torch.Tensor, what: str) -> None:
+    """NaN guard on the data path: a diverged update stops the run with a clear reason."""
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"{what} became {loss.item()}; lower lr or grad_clip")
+
+
+def policy_blob(algorithm: str, hyperparameters: dict[str, Any], spec: ScenarioSpec, state_dict: dict[str, Any]) -> bytes:
+    return dumps(
+        {
+            "format": POLICY_FORMAT,
+            "algorithm": algorithm,
+            "hyperparameters": hyperparameters,
+            "trained_on": spec.to_dict(),
+            "state_dict": state_dict,
+        }
+    )
+

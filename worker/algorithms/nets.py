@@ -1,0 +1,118 @@
+"""Network blocks shared by the learners: CBAM, the grid encoder and graph attention.
+
+CBAM follows Woo et al. 2018 (official code Jongchan/attention-module, MODELS/cbam.py): channel
+attention from average- and max-pooled descriptors through one shared MLP, then spatial attention
+from a k x k convolution over the channel-wise max and mean. Graph attention follows DGN (Jiang et
+al. 2020): multi-head dot-product attention over the neighbours, masked, scaled by 1/sqrt(d).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+class ChannelAttention(nn.Module):
+    def __init__(self, channels: int, reduction: int) -> None:
+        super().__init__()
+        hidden = max(channels // reduction, 1)  # at least one hidden unit (CBAM reference)
+        self.mlp = nn.Sequential(nn.Linear(channels, hidden), nn.ReLU(), nn.Linear(hidden, channels))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        avg = self.mlp(x.mean(dim=(2, 3)))
+        mx = self.mlp(x.amax(dim=(2, 3)))
+        return torch.sigmoid(avg + mx)[:, :, None, None]
+
+
+class SpatialAttention(nn.Module):
+    def __init__(self, kernel: int = 7, batchnorm: bool = False) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(2, 1, kernel, padding=kernel // 2, bias=False)
+        self.bn = nn.BatchNorm2d(1) if batchnorm else nn.Identity()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        pooled = torch.cat([x.amax(dim=1, keepdim=True), x.mean(dim=1, keepdim=True)], dim=1)
+        return torch.sigmoid(self.bn(self.conv(pooled)))
+
+
+class CBAM(nn.Module):
+    """Channel attention, then spatial attention (the order Woo et al. found best)."""
+
+    def __init__(self, channels: int, reduction: int, kernel: int = 7, batchnorm: bool = False) -> None:
+        super().__init__()
+        self.channel = ChannelAttention(channels, reduction)
+        self.spatial = SpatialAttention(kernel, batchnorm)
+        self.last_spatial: torch.Tensor | None = None  # (N, 1, H, W), kept for the dashboard
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x * self.channel(x)
+        s = self.spatial(x)
+        self.last_spatial = s.detach()
+        return x * s
+
+
+class GridEncoder(nn.Module):
+    """Per-agent embedding from the C x G x G grid and the small vector part."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        grid: int,
+        n_vector: int,
+        channels: int,
+        hidden: int,
+        use_cbam: bool,
+        reduction: int,
+        spatial_kernel: int = 7,
+        cbam_batchnorm: bool = False,
+    ) -> None:
+        super().__init__()
+        self.conv = nn.Sequential(
+            nn.Conv2d(in_channels, channels, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(),
+        )
+        self.cbam = CBAM(channels, reduction, spatial_kernel, cbam_batchnorm) if use_cbam else None
+        self.down = nn.Sequential(nn.Conv2d(channels, channels, 3, stride=2, padding=1), nn.ReLU())
+        side = (grid + 1) // 2
+        self.vec = nn.Sequential(nn.Linear(n_vector, hidden // 2), nn.ReLU())
+        self.out = nn.Sequential(nn.Linear(channels * side * side + hidden // 2, hidden), nn.ReLU())
+
+    def forward(self, grid: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
+        lead = grid.shape[:-3]
+        x = self.conv(grid.reshape(-1, *grid.shape[-3:]))
+        if self.cbam is not None:
+            x = self.cbam(x)
+        x = self.down(x).flatten(1)
+        v = self.vec(vec.reshape(-1, vec.shape[-1]))
+        return self.out(torch.cat([x, v], dim=1)).reshape(*lead, -1)
+
+    def spatial_attention(self) -> torch.Tensor | None:
+        return None if self.cbam is None else self.cbam.last_spatial
+
+
+class GraphAttention(nn.Module):
+    """One DGN relation layer: masked multi-head attention over neighbours, then a dense layer."""
+
+    def __init__(self, dim: int, heads: int, head_dim: int) -> None:
+        super().__init__()
+        self.heads, self.head_dim = heads, head_dim
+        self.qkv = nn.Linear(dim, 3 * heads * head_dim, bias=False)
+        self.out = nn.Sequential(nn.Linear(heads * head_dim, dim), nn.ReLU())
+
+    def forward(self, h: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        """h (B, n, D); adj (B, n, n) bool with self-loops; returns (B, n, D)."""
+        b, n, _ = h.shape
+        q, k, v = self.qkv(h).view(b, n, 3, self.heads, self.head_dim).unbind(dim=2)
+        q, k, v = (t.transpose(1, 2) for t in (q, k, v))  # (B, H, n, d)
+        scores = q @ k.transpose(-1, -2) / math.sqrt(self.head_dim)
+        scores = scores.masked_fill(~adj[:, None], float("-inf"))
+        att = torch.softmax(scores, dim=-1)
+        mixed = (att @ v).transpose(1, 2).reshape(b, n, self.heads * self.head_dim)
+        return self.out(mixed)
+
+
+def huber(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    return F.smooth_l1_loss(pred, target)

@@ -1,0 +1,73 @@
+"""Experience replay that keeps simulator states, not observations.
+
+An observation of 15 agents is ~8.5k floats; the state that produces it is ~40. Storing states
+and rebuilding observations with `sim.observe` when a minibatch is drawn keeps a 200k buffer in a
+few tens of MB and makes the buffer part of a small, exact checkpoint.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from sim.spec import ScenarioSpec
+from sim.state import State
+
+
+class Replay:
+    def __init__(self, spec: ScenarioSpec, capacity: int, rng: np.random.Generator) -> None:
+        n, m, o = spec.n_agents, spec.n_landmarks, spec.n_obstacles
+        self.capacity, self.rng = capacity, rng
+        self.size = self.cursor = 0
+
+        def states() -> dict[str, np.ndarray]:
+            return {
+                "pos": np.zeros((capacity, n, 2)),
+                "landmarks": np.zeros((capacity, m, 2)),
+                "obstacles": np.zeros((capacity, o, 2)),
+                "t": np.zeros(capacity, dtype=np.int32),
+                "last_action": np.zeros((capacity, n), dtype=np.int8),
+            }
+
+        self.now, self.next = states(), states()
+        self.actions = np.zeros((capacity, n), dtype=np.int64)
+        self.reward = np.zeros((capacity, n), dtype=np.float32)
+        self.terminated = np.zeros(capacity, dtype=bool)
+
+    def add(self, state: State, actions: np.ndarray, reward: np.ndarray, terminated: np.ndarray, next_state: State) -> None:
+        rows = (self.cursor + np.arange(len(actions))) % self.capacity
+        for store, s in ((self.now, state), (self.next, next_state)):
+            for name, value in s._asdict().items():
+                store[name][rows] = value
+        self.actions[rows], self.reward[rows], self.terminated[rows] = actions, reward, terminated
+        self.cursor = int((self.cursor + len(actions)) % self.capacity)
+        self.size = min(self.size + len(actions), self.capacity)
+
+    def sample(self, batch: int) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, State]:
+        idx = self.rng.integers(0, self.size, size=batch)
+        now = State(**{k: v[idx] for k, v in self.now.items()})
+        nxt = State(**{k: v[idx] for k, v in self.next.items()})
+        return now, self.actions[idx], self.reward[idx], self.terminated[idx], nxt
+
+    def state_dict(self) -> dict[str, Any]:
+        keep = slice(0, self.size)
+        return {
+            "size": self.size,
+            "cursor": self.cursor,
+            "rng": self.rng.bit_generator.state,
+            "now": {k: v[keep].copy() for k, v in self.now.items()},
+            "next": {k: v[keep].copy() for k, v in self.next.items()},
+            "actions": self.actions[keep].copy(),
+            "reward": self.reward[keep].copy(),
+            "terminated": self.terminated[keep].copy(),
+        }
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        self.size, self.cursor = d["size"], d["cursor"]
+        self.rng.bit_generator.state = d["rng"]
+        keep = slice(0, self.size)
+        for store, saved in ((self.now, d["now"]), (self.next, d["next"])):
+            for k, v in saved.items():
+                store[k][keep] = v
+        self.actions[keep], self.reward[keep], self.terminated[keep] = d["actions"], d["reward"], d["terminated"]
