@@ -1,0 +1,1 @@
+"""cogrl: the FastAPI service and the cognitive framework (feature extraction, control, evaluation)."""

@@ -1,0 +1,243 @@
+"""`cogrl`: run the service's processes and talk to its API from a terminal."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import httpx
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from app.settings import get_settings
+
+cli = typer.Typer(help="cogrl: learns how to learn multi-agent cooperation.", no_args_is_help=True)
+console = Console()
+ROOT = Path(__file__).resolve().parent.parent
+
+ApiOpt = Annotated[str, typer.Option(envvar="COGRL_API", help="base URL of the API")]
+KeyOpt = Annotated[Optional[str], typer.Option(envvar="COGRL_API_KEY", help="API key (Bearer)")]
+
+
+def _client(api: str, key: str | None) -> httpx.Client:
+    headers = {"Authorization": f"Bearer {key}"} if key else {}
+    return httpx.Client(base_url=api, headers=headers, timeout=30)
+
+
+def _check(resp: httpx.Response) -> Any:
+    if resp.status_code >= 400:
+        try:
+            body = resp.json()
+            msg = body.get("message") or body.get("detail")
+        except ValueError:
+            msg = resp.text
+        console.print(f"[red]{resp.status_code}[/red] {msg}")
+        raise typer.Exit(1)
+    return resp.json()
+
+
+def migrate_database(url: str | None = None) -> None:
+    """alembic upgrade head, then mirror the algorithm registry into its table."""
+    from alembic import command
+    from alembic.config import Config
+
+    cfg = Config(str(ROOT / "alembic.ini"))
+    cfg.set_main_option("script_location", str(ROOT / "migrations"))
+    if url:
+        cfg.attributes["url"] = url
+    command.upgrade(cfg, "head")
+    from app.db import engine_for
+    from app.registry_sync import sync_algorithms
+
+    sync_algorithms(engine_for(url or get_settings().database_url))
+
+
+@cli.command()
+def migrate() -> None:
+    """Apply the database migrations (creates the SQLite file on the embedded default)."""
+    settings = get_settings()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    migrate_database()
+    console.print(f"database at head: {settings.database_url}")
+
+
+@cli.command()
+def serve(host: Annotated[Optional[str], typer.Option()] = None, port: Annotated[Optional[int], typer.Option()] = None) -> None:
+    """Run the API (uvicorn app.main:app)."""
+    import uvicorn
+
+    settings = get_settings()
+    uvicorn.run("app.main:app", host=host or settings.host, port=port or settings.port, log_level="info")
+
+
+def _celery(*args: str) -> list[str]:
+    return [sys.executable, "-m", "celery", "-A", "worker.celery_app", *args]
+
+
+def worker_argv(concurrency: int | None = None) -> list[str]:
+    settings = get_settings()
+    argv = ["worker", "-Q", settings.queue, "-c", str(concurrency or settings.worker_concurrency),
+            "--loglevel", "INFO", "--without-mingle", "--without-gossip", "-n", f"cogrl-%h-{os.getpid()}"]
+    return _celery(*argv)
+
+
+def beat_argv() -> list[str]:
+    settings = get_settings()
+    schedule = settings.data_dir.resolve() / "celerybeat-schedule"
+    return _celery("beat", "--loglevel", "INFO", "-s", str(schedule))
+
+
+@cli.command()
+def worker(concurrency: Annotated[Optional[int], typer.Option("-c")] = None) -> None:
+    """Run a Celery worker on the job queue."""
+    os.execv(sys.executable, worker_argv(concurrency))
+
+
+@cli.command()
+def beat() -> None:
+    """Run Celery beat (the reaper and the self-learning schedule). Run exactly one."""
+    os.execv(sys.executable, beat_argv())
+
+
+@cli.command()
+def up() -> None:
+    """Migrate, then run the API, one worker and beat together; Ctrl-C stops all three."""
+    settings = get_settings()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    migrate_database()
+    procs = {
+        "api": subprocess.Popen([sys.executable, "-m", "uvicorn", "app.main:app", "--host", settings.host,
+                                 "--port", str(settings.port)]),
+        "worker": subprocess.Popen(worker_argv()),
+        "beat": subprocess.Popen(beat_argv()),
+    }
+    url = f"http://{settings.host}:{settings.port}"
+    console.print(f"[bold]cogrl[/bold] is starting: API {url}  (docs {url}/docs, dashboard {url}/)")
+    console.print(f"data in {settings.data_dir.resolve()}  database {settings.database_url}  broker {settings.broker_url}")
+    console.print("Ctrl-C stops the API, the worker and beat.")
+    stopping = False
+
+    def stop(*_: object) -> None:
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        while not stopping:
+            for name, p in procs.items():
+                if p.poll() is not None:
+                    console.print(f"[red]{name} exited with {p.returncode}; stopping the rest[/red]")
+                    stopping = True
+            time.sleep(0.5)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 20
+        for p in procs.values():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+        console.print("stopped.")
+
+
+@cli.command()
+def submit(
+    preset: Annotated[Optional[str], typer.Option(help="a preset such as formation-5")] = None,
+    spec_file: Annotated[Optional[Path], typer.Option("--file", help="a JSON job body")] = None,
+    algorithm: Annotated[str, typer.Option()] = "auto",
+    env_steps: Annotated[int, typer.Option(help="budget per restart")] = 20000,
+    restarts: Annotated[int, typer.Option()] = 1,
+    wait: Annotated[bool, typer.Option(help="wait with a progress bar")] = True,
+    api: ApiOpt = "http://127.0.0.1:8000",
+    key: KeyOpt = None,
+) -> None:
+    """Submit a job and (by default) wait for it with a progress bar."""
+    if spec_file:
+        body = json.loads(spec_file.read_text())
+    elif preset:
+        body = {"preset": preset, "algorithm": algorithm, "budget": {"env_steps": env_steps}, "restarts": restarts}
+    else:
+        console.print("give --preset or --file")
+        raise typer.Exit(2)
+    with _client(api, key) as client:
+        job = _check(client.post("/v1/jobs", json=body))
+        sel = job["selection"]
+        console.print(f"job {job['id']} queued: {sel['algorithm']} ({sel['source']}: {sel['reason']})")
+        if not wait:
+            return
+        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+                      TimeElapsedColumn(), console=console) as bar:
+            task = bar.add_task(job["status"], total=1.0)
+            while job["status"] not in ("succeeded", "failed", "cancelled"):
+                time.sleep(1.0)
+                job = _check(client.get(f"/v1/jobs/{job['id']}"))
+                ev = job["progress"].get("latest_evaluation") or {}
+                desc = f"{job['status']}  success {ev.get('success_rate', 0):.0f}%" if ev else job["status"]
+                bar.update(task, completed=job["progress"]["fraction"], description=desc)
+        _print_result(job)
+        if job["status"] != "succeeded":
+            raise typer.Exit(1)
+
+
+def _print_result(job: dict[str, Any]) -> None:
+    console.print(f"job {job['id']}: [bold]{job['status']}[/bold]" + (f" ({job['error']})" if job.get("error") else ""))
+    result = job.get("result")
+    if not result:
+        return
+    t = Table("restart", "success %", "steps", "reward/step", "collisions", "policy")
+    for r in result["restarts"]:
+        t.add_row(str(r["restart"]), f"{r['success_rate']:.1f}", f"{r['mean_steps']:.1f}", f"{r['mean_reward']:.3f}",
+                  f"{r['collisions']:.1f}", r.get("policy_id") or "")
+    console.print(t)
+    case = result.get("case") or {}
+    console.print(f"case {case.get('id')}: {case.get('outcome')} ({case.get('reason')})")
+
+
+@cli.command("jobs")
+def list_jobs(limit: int = 20, api: ApiOpt = "http://127.0.0.1:8000", key: KeyOpt = None) -> None:
+    """List jobs, newest first."""
+    with _client(api, key) as client:
+        page = _check(client.get("/v1/jobs", params={"limit": limit}))
+    t = Table("id", "status", "algorithm", "scenario", "progress", "success %")
+    for j in page["items"]:
+        b = j["spec"]["body"]
+        agg = ((j.get("result") or {}).get("aggregate") or {}).get("success_rate", {})
+        t.add_row(j["id"], j["status"], j["algorithm"], f"{b['kind']} n={b['n_agents']} m={b['n_landmarks']} L={b['map_size']}",
+                  f"{100 * j['progress']['fraction']:.0f}%", f"{agg['mean']:.1f}" if agg else "")
+    console.print(t)
+    console.print(f"{page['total']} job(s)")
+
+
+@cli.command("cases")
+def list_cases(limit: int = 50, api: ApiOpt = "http://127.0.0.1:8000", key: KeyOpt = None) -> None:
+    """List the case library."""
+    with _client(api, key) as client:
+        page = _check(client.get("/v1/cases", params={"limit": limit}))
+    t = Table("id", "scenario", "algorithm", "score", "success %", "restarts", "origin", "status")
+    for c in page["items"]:
+        b = c["spec"]["body"]
+        sr = (c["metrics"].get("success_rate") or {}).get("mean")
+        t.add_row(c["id"], f"{b['kind']} n={b['n_agents']} m={b['n_landmarks']} L={b['map_size']}", c["algorithm"],
+                  f"{c['score']:.3f}±{c['score_std']:.3f}", f"{sr:.1f}" if sr is not None else "", str(c["restarts"]),
+                  c["origin"], c["status"])
+    console.print(t)
+    console.print(f"{page['total']} case(s)")
+
+
+def main() -> None:
+    cli()
+
+
+if __name__ == "__main__":
+    main()

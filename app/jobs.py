@@ -1,0 +1,279 @@
+"""Jobs and their runs: the state machine the database owns.
+
+Every transition is a conditional UPDATE (`... WHERE status = 'queued'`), so a message delivered
+twice, or two workers racing for one run, has one effect. The API creates and cancels; workers
+claim runs, report progress and finish them; the last run to finish finalises the job.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import socket
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session
+
+from app import specs
+from app.cognition.control import select_configuration
+from app.cognition.evaluation import aggregate, score
+from app.cognition.library import file_result
+from app.db import utcnow
+from app.errors import field_error
+from app.models import TERMINAL, Artifact, Job, Policy, Run
+from app.schemas import JobIn
+from app.settings import get_settings
+from sim.evaluation import TRAIN_SEED_LIMIT
+
+
+def run_seed(job_seed: int, restart: int) -> int:
+    """Training seed of a restart: spread out, reproducible, always below the validation range."""
+    digest = hashlib.sha256(f"cogrl:{job_seed}:{restart}".encode()).digest()
+    return int.from_bytes(digest[:8], "big") % TRAIN_SEED_LIMIT
+
+
+def create_job(session: Session, body: JobIn, owner: str | None = None, purpose: str = "online") -> Job:
+    """Steps 1 to 3 of the online process (perceive, extract, select), then the job's rows."""
+    settings = get_settings()
+    if body.budget.env_steps > settings.max_env_steps:
+        raise field_error(("body", "budget", "env_steps"), f"must be at most {settings.max_env_steps} (COGRL_MAX_ENV_STEPS)")
+    if body.restarts > settings.max_restarts:
+        raise field_error(("body", "restarts"), f"must be at most {settings.max_restarts} (COGRL_MAX_RESTARTS)")
+    spec = specs.build(body)
+    row = specs.store(session, spec)
+    selection = select_configuration(session, spec, body.algorithm, body.hyperparameters)
+    job = Job(
+        spec_id=row.id, spec=row, status="queued", purpose=purpose, algorithm=selection.algorithm,
+        hyperparameters=selection.hyperparameters, selection=selection.model_dump(mode="json"),
+        budget_env_steps=body.budget.env_steps, restarts=body.restarts, seed=body.seed,
+        eval_episodes=body.eval_episodes or settings.eval_episodes, owner=owner,
+    )
+    session.add(job)
+    session.flush()
+    for r in range(body.restarts):
+        session.add(Run(job_id=job.id, restart=r, seed=run_seed(body.seed, r)))
+    session.flush()
+    session.refresh(job)
+    return job
+
+
+def mark_dispatched(session: Session, run_ids: list[str]) -> None:
+    session.execute(update(Run).where(Run.id.in_(run_ids)).values(dispatched_at=utcnow()))
+
+
+def job_view(job: Job) -> dict[str, Any]:
+    """The API's view of a job, with live progress summed over its runs."""
+    runs = sorted(job.runs, key=lambda r: r.restart)
+    done = sum(min(r.env_steps, job.budget_env_steps) for r in runs)
+    total = job.budget_env_steps * job.restarts
+    latest = None
+    for r in runs:
+        point = (r.progress or {}).get("evaluation")
+        if point and (latest is None or point.get("env_steps", 0) >= latest.get("env_steps", 0)):
+            latest = point
+    return {
+        "id": job.id, "status": job.status, "purpose": job.purpose, "created_at": job.created_at,
+        "started_at": job.started_at, "finished_at": job.finished_at,
+        "spec": {"id": job.spec.id, "hash": job.spec.hash, "kind": job.spec.kind, "body": job.spec.body},
+        "algorithm": job.algorithm, "hyperparameters": job.hyperparameters, "selection": job.selection,
+        "budget": {"env_steps": job.budget_env_steps}, "restarts": job.restarts, "seed": job.seed,
+        "progress": {
+            "env_steps": done, "total_env_steps": total, "fraction": round(done / total, 4) if total else 0.0,
+            "latest_evaluation": latest,
+            "runs": [
+                {
+                    "restart": r.restart, "seed": r.seed, "status": r.status, "env_steps": r.env_steps,
+                    "updates": r.updates, "attempts": r.attempts, "metrics": r.metrics, "error": r.error,
+                    "latest_evaluation": (r.progress or {}).get("evaluation"),
+                }
+                for r in runs
+            ],
+        },
+        "result": job.result, "error": job.error, "cancel_requested": job.cancel_requested,
+    }
+
+
+def list_jobs(session: Session, limit: int, offset: int, owner: str | None = None, status: str | None = None) -> tuple[list[Job], int]:
+    q = select(Job)
+    if owner is not None:
+        q = q.where(Job.owner == owner)
+    if status is not None:
+        q = q.where(Job.status == status)
+    total = session.scalar(select(func.count()).select_from(q.subquery())) or 0
+    rows = session.scalars(q.order_by(Job.created_at.desc(), Job.id.desc()).limit(limit).offset(offset)).all()
+    return list(rows), total
+
+
+def cancel_job(session: Session, job: Job) -> Job:
+    """Queued jobs stop at once; running ones at their next progress report."""
+    if job.status in TERMINAL:
+        return job
+    job.cancel_requested = True
+    session.execute(
+        update(Run).where(Run.job_id == job.id, Run.status == "queued").values(status="cancelled", finished_at=utcnow())
+    )
+    session.flush()
+    finalize_job(session, job.id)
+    session.flush()
+    return job
+
+
+# --- the worker's side ---------------------------------------------------------------------
+
+
+def worker_name() -> str:
+    return socket.gethostname()
+
+
+def claim_run(session: Session, run_id: str, worker: str) -> Run | None:
+    """Take a queued run, or one whose worker stopped beating; None if it is not ours to run."""
+    settings = get_settings()
+    now = utcnow()
+    stale = now - timedelta(seconds=settings.heartbeat_timeout_s)
+    claimed = session.execute(
+        update(Run)
+        .where(Run.id == run_id)
+        .where((Run.status == "queued") | ((Run.status == "running") & (Run.heartbeat_at < stale)))
+        .values(status="running", attempts=Run.attempts + 1, heartbeat_at=now, worker=worker,
+                started_at=func.coalesce(Run.started_at, now), error=None)
+        .execution_options(synchronize_session=False)
+    ).rowcount
+    if not claimed:
+        return None
+    run = session.get(Run, run_id, populate_existing=True)
+    assert run is not None
+    session.execute(
+        update(Job).where(Job.id == run.job_id, Job.status == "queued").values(status="running", started_at=now)
+    )
+    return run
+
+
+def record_progress(session: Session, run_id: str, env_steps: int, updates: int, progress: dict[str, Any]) -> bool:
+    """Store progress and beat the heart; True when the job was asked to stop."""
+    session.execute(
+        update(Run)
+        .where(Run.id == run_id, Run.status == "running")
+        .values(env_steps=env_steps, updates=updates, progress=progress, heartbeat_at=utcnow())
+    )
+    job_id = select(Run.job_id).where(Run.id == run_id).scalar_subquery()
+    return bool(session.scalar(select(Job.cancel_requested).where(Job.id == job_id)))
+
+
+def save_artifact(session: Session, *, kind: str, content: bytes, filename: str, media_type: str,
+                  job_id: str | None, run_id: str | None, artifact_id: str | None = None) -> Artifact:
+    """Create an artifact, or overwrite one in place (a run's rolling checkpoint)."""
+    digest = hashlib.sha256(content).hexdigest()
+    art = session.get(Artifact, artifact_id) if artifact_id else None
+    if art is None:
+        art = Artifact(kind=kind, filename=filename, media_type=media_type, job_id=job_id, run_id=run_id,
+                       content=content, size=len(content), sha256=digest)
+        session.add(art)
+    else:
+        art.content, art.size, art.sha256, art.created_at = content, len(content), digest, utcnow()
+    session.flush()
+    return art
+
+
+def finish_run(session: Session, run: Run, status: str, *, metrics: dict[str, Any] | None = None,
+               curve: list[dict[str, Any]] | None = None, policy_blob: bytes | None = None,
+               wall_s: float | None = None, error: str | None = None, env_steps: int | None = None) -> None:
+    """Close a run (only if it is still ours and running), then try to finalise its job."""
+    closed = session.execute(
+        update(Run).where(Run.id == run.id, Run.status == "running")
+        .values(status=status, finished_at=utcnow(), error=error)
+        .execution_options(synchronize_session=False)
+    ).rowcount
+    if not closed:
+        return
+    session.refresh(run)
+    if metrics is not None:
+        run.metrics = metrics
+    if curve is not None:
+        run.curve = curve
+    if wall_s is not None:
+        run.wall_s = wall_s
+    if env_steps is not None:
+        run.env_steps = env_steps
+    if policy_blob is not None:
+        job = session.get(Job, run.job_id)
+        assert job is not None
+        art = save_artifact(session, kind="policy", content=policy_blob, filename=f"policy-{run.id}.pt",
+                            media_type="application/octet-stream", job_id=job.id, run_id=run.id)
+        session.add(Policy(run_id=run.id, job_id=job.id, spec_id=job.spec_id, algorithm=job.algorithm,
+                           hyperparameters=job.hyperparameters, metrics=metrics or {}, artifact_id=art.id))
+    if status in ("succeeded", "cancelled") and run.checkpoint_id:
+        ckpt = session.get(Artifact, run.checkpoint_id)
+        run.checkpoint_id = None
+        session.flush()
+        if ckpt is not None:
+            session.delete(ckpt)
+    session.flush()
+    finalize_job(session, run.job_id)
+
+
+def requeue_run(session: Session, run: Run, error: str) -> bool:
+    """Give a failed attempt back to the queue while attempts remain; False when they are spent."""
+    if run.attempts >= get_settings().max_attempts:
+        return False
+    return bool(session.execute(
+        update(Run).where(Run.id == run.id, Run.status == "running")
+        .values(status="queued", error=error, dispatched_at=None)
+    ).rowcount)
+
+
+def finalize_job(session: Session, job_id: str) -> None:
+    """When every run is over: aggregate, score, file the case, close the job. Runs once."""
+    job = session.scalar(
+        select(Job).where(Job.id == job_id).with_for_update(of=Job).execution_options(populate_existing=True)
+    )
+    if job is None or job.status in TERMINAL:
+        return
+    runs = session.scalars(
+        select(Run).where(Run.job_id == job_id).order_by(Run.restart).execution_options(populate_existing=True)
+    ).all()
+    if any(r.status not in TERMINAL for r in runs):
+        return
+    now = utcnow()
+    ok = [r for r in runs if r.status == "succeeded" and r.metrics]
+    if job.cancel_requested and len(ok) < len(runs):
+        job.status, job.finished_at = "cancelled", now
+        job.error = "cancelled by request"
+        return
+    if not ok:
+        job.status, job.finished_at = "failed", now
+        job.error = "; ".join(f"restart {r.restart}: {r.error or r.status}" for r in runs)
+        return
+    policies = {p.run_id: p.id for p in session.scalars(select(Policy).where(Policy.job_id == job_id))}
+    per_restart = [
+        {"restart": r.restart, "seed": r.seed, "env_steps": r.env_steps, "wall_s": r.wall_s,
+         "policy_id": policies.get(r.id), **r.metrics}
+        for r in ok
+    ]
+    max_steps = int(job.spec.body["max_steps"])
+    s = score(per_restart, max_steps)
+    best = max(per_restart, key=lambda m: (m["success_rate"], -m["mean_steps"], m["mean_reward"]))
+    metrics = aggregate(per_restart)
+    filed = file_result(session, job, s, metrics, origin=job.purpose if job.purpose != "online" else "online")
+    job.result = {
+        "restarts": per_restart,
+        "failed_restarts": [{"restart": r.restart, "error": r.error} for r in runs if r not in ok],
+        "aggregate": metrics,
+        "score": s.to_dict(),
+        "policy_id": best["policy_id"],
+        "evaluation": {"episodes": job.eval_episodes, "seeds": "validation"},
+        "case": {"id": filed.case_id, "outcome": filed.outcome, "reason": filed.reason},
+    }
+    job.status, job.finished_at = "succeeded", now
+
+
+def stale_runs(session: Session, now: datetime | None = None) -> list[Run]:
+    now = now or utcnow()
+    stale = now - timedelta(seconds=get_settings().heartbeat_timeout_s)
+    return list(session.scalars(select(Run).where(Run.status == "running", Run.heartbeat_at < stale)))
+
+
+def undispatched_runs(session: Session, older_than_s: float = 5.0) -> list[Run]:
+    cutoff = utcnow() - timedelta(seconds=older_than_s)
+    q = select(Run).join(Job).where(Run.status == "queued", Run.dispatched_at.is_(None), Job.created_at < cutoff)
+    return list(session.scalars(q))

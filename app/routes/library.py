@@ -1,0 +1,81 @@
+"""The memory module read-only: the case library, the algorithm registry, the presets."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query
+from sqlalchemy import func, select
+
+from app import registry, specs
+from app.cognition.control import select_configuration
+from app.deps import Limit, Offset, SessionDep
+from app.errors import not_found
+from app.models import Case
+from app.schemas import CaseOut, Page, RecommendationIn, Selection
+from sim.spec import PRESETS
+
+router = APIRouter(prefix="/v1", tags=["library"])
+
+SortKey = Literal["updated", "score", "n_agents", "created"]
+
+
+def case_view(case: Case) -> dict:
+    return {
+        "id": case.id,
+        "spec": {"id": case.spec.id, "hash": case.spec.hash, "kind": case.spec.kind, "body": case.spec.body},
+        "feature_version": case.feature_version, "features": case.features, "algorithm": case.algorithm,
+        "hyperparameters": case.hyperparameters, "score": case.score, "score_std": case.score_std,
+        "metrics": case.metrics, "restarts": case.restarts, "origin": case.origin, "status": case.status,
+        "created_at": case.created_at, "updated_at": case.updated_at, "improved_at": case.improved_at,
+    }
+
+
+@router.get("/cases", response_model=Page, operation_id="list_cases")
+def list_cases(
+    session: SessionDep,
+    limit: Limit = 50,
+    offset: Offset = 0,
+    status: Annotated[Literal["active", "quarantined"] | None, Query()] = None,
+) -> dict:
+    """The case library: features, chosen algorithm and hyperparameters, outcome, last update."""
+    q = select(Case)
+    if status is not None:
+        q = q.where(Case.status == status)
+    total = session.scalar(select(func.count()).select_from(q.subquery())) or 0
+    rows = session.scalars(q.order_by(Case.updated_at.desc(), Case.id).limit(limit).offset(offset)).all()
+    return {"items": [case_view(c) for c in rows], "total": total, "limit": limit, "offset": offset}
+
+
+@router.get("/cases/{case_id}", response_model=CaseOut, operation_id="get_case")
+def get_case(case_id: str, session: SessionDep) -> dict:
+    case = session.get(Case, case_id) if len(case_id) <= 64 else None
+    if case is None:
+        raise not_found("case", case_id)
+    return case_view(case)
+
+
+@router.post("/recommendations", response_model=Selection, operation_id="recommend")
+def recommend(body: RecommendationIn, session: SessionDep) -> Selection:
+    """Steps 1 to 3 of the online process without running anything."""
+    spec = specs.build(body)
+    specs.store(session, spec)
+    return select_configuration(session, spec, body.algorithm, body.hyperparameters)
+
+
+@router.get("/algorithms", operation_id="list_algorithms")
+def list_algorithms() -> dict:
+    """The algorithm registry (A, Lambda): each hyperparameter space and its defaults."""
+    return {
+        "items": [
+            {"name": e.name, "title": e.title, "version": e.version, "description": e.description,
+             "transfers_across_n": e.transfers_across_n, "defaults": e.defaults(), "space": e.space()}
+            for e in registry.ALGORITHMS.values()
+        ]
+    }
+
+
+@router.get("/presets", operation_id="list_presets")
+def list_presets() -> dict:
+    """The paper's scenarios, each on the 3 m map and the 6 m map of the robustness experiment."""
+    return {"items": [{"name": name, **fields} for name, fields in PRESETS.items()]}

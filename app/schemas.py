@@ -1,0 +1,191 @@
+"""Request and response bodies. Numeric bounds come from sim.spec.LIMITS, so they live once."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from sim.spec import LIMITS, PRESETS
+
+
+def _bounded(name: str, default: Any = None) -> Any:
+    low, high = LIMITS[name]
+    return Field(default, ge=low, le=high, allow_inf_nan=False)
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class TaskIn(Strict):
+    kind: Literal["formation", "containment"]
+    n_agents: int = _bounded("n_agents")
+    n_landmarks: int = _bounded("n_landmarks", 1)
+    max_steps: int | None = _bounded("max_steps")
+    success_threshold: float | None = _bounded("success_threshold")
+    collision_penalty: float | None = _bounded("collision_penalty")
+    distance_clip: float | None = _bounded("distance_clip")
+    min_ring_radius: float | None = _bounded("min_ring_radius")
+
+
+class EnvironmentIn(Strict):
+    map_size: float | None = _bounded("map_size")
+    n_obstacles: int | None = _bounded("n_obstacles")
+    seed: int | None = _bounded("seed")
+    agent_radius: float | None = _bounded("agent_radius")
+    obstacle_radius: float | None = _bounded("obstacle_radius")
+    detection_radius: float | None = _bounded("detection_radius")
+    communication_radius: float | None = _bounded("communication_radius")
+    speed: float | None = _bounded("speed")
+    dt: float | None = _bounded("dt")
+
+
+class TaskPatch(TaskIn):
+    """Overrides on top of a preset: every field optional."""
+
+    kind: Literal["formation", "containment"] | None = None  # type: ignore[assignment]
+    n_agents: int | None = _bounded("n_agents")  # type: ignore[assignment]
+    n_landmarks: int | None = _bounded("n_landmarks")  # type: ignore[assignment]
+
+
+class BudgetIn(Strict):
+    env_steps: int = Field(ge=100, description="environment steps per restart (agent-steps = env_steps x n_agents); capped by COGRL_MAX_ENV_STEPS")
+
+
+PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
+
+
+class ScenarioIn(Strict):
+    """A task and its environment, or a preset standing for both (fields given override it)."""
+
+    preset: PresetName | None = None
+    task: TaskPatch | None = None
+    environment: EnvironmentIn | None = None
+
+    @model_validator(mode="after")
+    def _need_task(self) -> ScenarioIn:
+        if self.preset is None:
+            if self.task is None:
+                raise ValueError("give either 'preset' or 'task'")
+            missing = [f for f in ("kind", "n_agents") if getattr(self.task, f) is None]
+            if missing:
+                raise ValueError(f"task.{missing[0]} is required without a preset")
+        return self
+
+    def spec_fields(self) -> dict[str, Any]:
+        """The ScenarioSpec arguments: preset first, then the given fields."""
+        fields: dict[str, Any] = dict(PRESETS[self.preset]) if self.preset else {}
+        for part in (self.task, self.environment):
+            if part is not None:
+                fields.update({k: v for k, v in part.model_dump().items() if v is not None})
+        return fields
+
+
+class JobIn(ScenarioIn):
+    algorithm: str = Field("auto", max_length=32, description="'auto' lets cognitive control choose")
+    hyperparameters: dict[str, Any] | None = Field(None, description="overrides; any given are kept as the user's choice")
+    budget: BudgetIn
+    restarts: int = Field(1, ge=1, description="independent restarts with their own seeds; capped by COGRL_MAX_RESTARTS")
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="base seed; restart r trains with a seed derived from it")
+    eval_episodes: int | None = Field(None, ge=1, le=1000, description="validation episodes per restart (default 30)")
+
+
+class RecommendationIn(ScenarioIn):
+    algorithm: str = Field("auto", max_length=32)
+    hyperparameters: dict[str, Any] | None = None
+
+
+class Neighbour(BaseModel):
+    case_id: str
+    distance: float
+    algorithm: str
+    score: float
+    success_rate: float | None = None
+    features: dict[str, float] = {}
+
+
+class Selection(BaseModel):
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    source: Literal["case", "default", "user"]
+    reason: str
+    confidence: float
+    feature_version: int
+    features: dict[str, float]
+    neighbours: list[Neighbour] = []
+    weights: dict[str, float] = {}  # how much each feature weighed in the nearest match
+    user_overrides: list[str] = []
+
+
+class SpecOut(BaseModel):
+    id: str
+    hash: str
+    kind: str
+    body: dict[str, Any]
+
+
+class RunOut(BaseModel):
+    restart: int
+    seed: int
+    status: str
+    env_steps: int
+    updates: int
+    attempts: int
+    latest_evaluation: dict[str, Any] | None = None
+    metrics: dict[str, Any] | None = None
+    error: str | None = None
+
+
+class ProgressOut(BaseModel):
+    env_steps: int
+    total_env_steps: int
+    fraction: float
+    latest_evaluation: dict[str, Any] | None = None
+    runs: list[RunOut]
+
+
+class JobOut(BaseModel):
+    id: str
+    status: str
+    purpose: str
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    spec: SpecOut
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    selection: dict[str, Any]
+    budget: dict[str, int]
+    restarts: int
+    seed: int
+    progress: ProgressOut
+    result: dict[str, Any] | None
+    error: str | None
+    cancel_requested: bool
+
+
+class Page(BaseModel):
+    items: list[Any]
+    total: int
+    limit: int
+    offset: int
+
+
+class CaseOut(BaseModel):
+    id: str
+    spec: SpecOut
+    feature_version: int
+    features: dict[str, float]
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    score: float
+    score_std: float
+    metrics: dict[str, Any]
+    restarts: int
+    origin: str
+    status: str
+    created_at: datetime
+    updated_at: datetime
+    improved_at: datetime

@@ -1,0 +1,85 @@
+"""One Settings object, read from the environment (documented in README.md)."""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import AliasChoices, Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_SECRET = "dev-only-not-secret"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="COGRL_", extra="ignore")
+
+    profile: Literal["development", "test", "production"] = "development"
+    data_dir: Path = Path("data")
+    database_url: str = Field("", validation_alias=AliasChoices("DATABASE_URL", "COGRL_DATABASE_URL"))
+    broker_url: str = Field("", validation_alias=AliasChoices("BROKER_URL", "COGRL_BROKER_URL"))
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=1, le=65535, validation_alias=AliasChoices("PORT", "COGRL_PORT"))
+    secret_key: SecretStr = SecretStr(DEFAULT_SECRET)
+    cors_origins: list[str] = []
+    queue: str = "cogrl"
+
+    # Limits on what a request may ask for.
+    max_body_bytes: int = 64 * 1024
+    max_env_steps: int = 5_000_000
+    max_restarts: int = 16
+    eval_episodes: int = Field(30, ge=1, le=1000)
+
+    # Worker behaviour.
+    worker_concurrency: int = 1
+    torch_threads: int = Field(0, description="0: one per core of the worker's machine")
+    job_time_limit_s: int = 6 * 3600
+    heartbeat_timeout_s: int = 180
+    max_attempts: int = 3
+    reaper_interval_s: float = 30.0
+
+    # Cognitive control: beyond this scaled distance a case is not a neighbour.
+    match_radius: float = 0.35
+
+    @model_validator(mode="after")
+    def _defaults(self) -> Settings:
+        if not self.database_url:
+            self.database_url = f"sqlite:///{self.data_dir.resolve() / 'cogrl.sqlite3'}"
+        if not self.broker_url:
+            self.broker_url = "filesystem://"
+        if self.profile == "production":
+            problems = []
+            if self.secret_key.get_secret_value() == DEFAULT_SECRET:
+                problems.append("COGRL_SECRET_KEY still has its default value")
+            if "*" in self.cors_origins:
+                problems.append("COGRL_CORS_ORIGINS may not be '*'")
+            if self.database_url.startswith("sqlite"):
+                problems.append("DATABASE_URL must name a server database, not SQLite")
+            if self.broker_url.startswith("filesystem"):
+                problems.append("BROKER_URL must name a broker server, not the filesystem transport")
+            if problems:
+                raise ValueError("production profile refuses to start: " + "; ".join(problems))
+        return self
+
+    @property
+    def broker_dir(self) -> Path:
+        return self.data_dir.resolve() / "broker"
+
+    @property
+    def embedded(self) -> bool:
+        return self.database_url.startswith("sqlite") or self.broker_url.startswith("filesystem")
+
+    @property
+    def visibility_timeout_s(self) -> int:
+        # Longer than the longest job, or Redis redelivers a running task (Celery docs).
+        return self.job_time_limit_s + 3600
+
+    def cores(self) -> int:
+        return self.torch_threads or len(os.sched_getaffinity(0))
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,61 @@
+"""Perceive: turn a request into a validated ScenarioSpec and store it once in the data base D."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import fields
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.errors import field_error
+from app.models import Spec
+from app.schemas import ScenarioIn, TaskIn
+from sim import layout
+from sim.spec import ScenarioSpec, SpecError
+
+_TASK_FIELDS = set(TaskIn.model_fields)
+
+
+def canonical(spec: ScenarioSpec) -> dict[str, Any]:
+    """Field values with their declared types, so 3 and 3.0 hash alike."""
+    out: dict[str, Any] = {}
+    for f in fields(spec):
+        v = getattr(spec, f.name)
+        if isinstance(v, float) or f.type in ("float", float):
+            v = round(float(v), 9)
+        out[f.name] = v
+    return out
+
+
+def spec_hash(spec: ScenarioSpec) -> str:
+    return hashlib.sha256(json.dumps(canonical(spec), sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def build(body: ScenarioIn) -> ScenarioSpec:
+    """The scenario a request describes; a broken rule becomes a 422 naming the field."""
+    try:
+        spec = ScenarioSpec.from_dict(body.spec_fields())
+        layout.check_feasible(spec)
+    except SpecError as exc:
+        part = "task" if exc.field in _TASK_FIELDS else ("body" if exc.field == "preset" else "environment")
+        loc = ("body", exc.field) if part == "body" else ("body", part, exc.field)
+        raise field_error(loc, exc.message) from exc
+    return spec
+
+
+def store(session: Session, spec: ScenarioSpec) -> Spec:
+    """The spec's row, created on first sight (deduplicated by its canonical hash)."""
+    digest = spec_hash(spec)
+    row = session.scalar(select(Spec).where(Spec.hash == digest))
+    if row is None:
+        row = Spec(hash=digest, kind=spec.kind, body=canonical(spec))
+        session.add(row)
+        session.flush()
+    return row
+
+
+def load(row: Spec) -> ScenarioSpec:
+    return ScenarioSpec.from_dict(row.body)

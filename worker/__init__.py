@@ -1,0 +1,1 @@
+"""Celery workers: the tasks (train, reap) and the learning algorithms they run."""
