@@ -1,0 +1,43 @@
+# cogrl: `make run` starts everything on the embedded default; `make test` runs the whole suite.
+PY ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | cksum | cut -d' ' -f1)
+
+.PHONY: install run test test-fast bench bench-sim bench-learn bench-cognition bench-api clean
+
+$(STAMP): requirements.lock pyproject.toml
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	@rm -f $(VENV)/.installed-*
+	$(BIN)/pip install --quiet --disable-pip-version-check -r requirements.lock
+	$(BIN)/pip install --quiet --disable-pip-version-check --no-deps -e .
+	@touch $@
+
+install: $(STAMP)
+
+# API on http://127.0.0.1:$${PORT:-8000}, one worker and beat, data under $${COGRL_DATA_DIR:-./data}.
+run: $(STAMP)
+	$(BIN)/cogrl up
+
+test: $(STAMP)
+	$(BIN)/pytest
+
+test-fast: $(STAMP)
+	$(BIN)/pytest -m "not e2e and not slow"
+
+bench: bench-sim bench-learn bench-cognition bench-api
+
+bench-sim: $(STAMP)
+	$(BIN)/python -m bench.sim
+
+bench-learn: $(STAMP)
+	$(BIN)/python -m bench.learn
+
+bench-cognition: $(STAMP)
+	$(BIN)/python -m bench.cognition
+
+bench-api: $(STAMP)
+	$(BIN)/python -m bench.api
+
+clean:
+	rm -rf $(VENV) data .pytest_cache

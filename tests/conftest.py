@@ -1,0 +1,206 @@
+"""Fixtures against the real things: a fresh PostgreSQL database built by `alembic upgrade head`,
+a transaction rolled back per test, Redis as the broker, and real API and worker processes.
+
+Every test session gets its own database and queue names, so sessions can run side by side.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SESSION_ID = uuid.uuid4().hex[:10]
+PG_SERVER = os.environ.get("COGRL_TEST_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
+REDIS_URL = os.environ.get("COGRL_TEST_REDIS", "redis://127.0.0.1:6379/0")
+TEST_DB = f"cogrl_test_{SESSION_ID}"
+DATA_DIR = Path(tempfile.mkdtemp(prefix="cogrl-test-"))
+
+# Settings are read once per process: fix them before anything imports the app.
+os.environ.update(
+    COGRL_PROFILE="test",
+    DATABASE_URL=f"{PG_SERVER}/{TEST_DB}",
+    BROKER_URL=REDIS_URL,
+    COGRL_QUEUE=f"cogrl-test-{SESSION_ID}",
+    COGRL_DATA_DIR=str(DATA_DIR),
+    COGRL_TORCH_THREADS="1",
+)
+
+# Tiny but real training: a few hundred env steps of the true learner.
+TINY_HP: dict[str, Any] = {"n_envs": 4, "learning_starts": 100, "batch_size": 8, "channels": 8, "hidden": 32,
+                           "heads": 2, "head_dim": 8, "buffer_size": 2000}
+
+
+def create_database(name: str) -> str:
+    import psycopg
+
+    with psycopg.connect(PG_SERVER.replace("+psycopg", "") + "/postgres", autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    return f"{PG_SERVER}/{name}"
+
+
+def drop_database(name: str) -> None:
+    import psycopg
+
+    with psycopg.connect(PG_SERVER.replace("+psycopg", "") + "/postgres", autocommit=True) as conn:
+        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def delete_queue(queue: str) -> None:
+    import redis
+
+    r = redis.Redis.from_url(REDIS_URL)
+    for key in r.scan_iter(match=f"*{queue}*"):
+        r.delete(key)
+
+
+@pytest.fixture(scope="session")
+def database() -> Iterator[str]:
+    url = create_database(TEST_DB)
+    from app.cli import migrate_database
+
+    migrate_database(url)
+    yield url
+    from app.db import engine_for
+
+    engine_for(url).dispose()
+    drop_database(TEST_DB)
+    delete_queue(os.environ["COGRL_QUEUE"])
+
+
+@pytest.fixture
+def db(database: str) -> Iterator[Any]:
+    """A session inside a transaction that is rolled back after the test (commits become savepoints)."""
+    from sqlalchemy.orm import Session
+
+    from app.db import engine_for
+
+    conn = engine_for(database).connect()
+    outer = conn.begin()
+    session = Session(bind=conn, join_transaction_mode="create_savepoint", expire_on_commit=False)
+    yield session
+    session.close()
+    outer.rollback()
+    conn.close()
+
+
+@pytest.fixture
+def client(db: Any) -> Iterator[Any]:
+    """The ASGI app in process, its requests on the test's rolled-back transaction."""
+    from fastapi.testclient import TestClient
+
+    from app.db import get_session
+    from app.main import create_app
+
+    app = create_app()
+
+    def session_override() -> Iterator[Any]:
+        yield db
+
+    app.dependency_overrides[get_session] = session_override
+    with TestClient(app) as c:
+        yield c
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(check: Callable[[], Any], timeout: float = 60.0, every: float = 0.3, what: str = "condition") -> Any:
+    deadline = time.monotonic() + timeout
+    last: Any = None
+    while time.monotonic() < deadline:
+        try:
+            last = check()
+            if last:
+                return last
+        except Exception as exc:  # the thing may not be up yet
+            last = exc
+        time.sleep(every)
+    raise AssertionError(f"timed out after {timeout:.0f}s waiting for {what}; last: {last!r}")
+
+
+class Stack:
+    """Real processes: uvicorn with the API and Celery workers, sharing one database and queue."""
+
+    def __init__(self, env: dict[str, str], logdir: Path) -> None:
+        self.env, self.logdir = env, logdir
+        self.port = int(env["PORT"])
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
+        log = open(self.logdir / f"{name}.log", "ab")
+        proc = subprocess.Popen(argv, cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.procs[name] = proc
+        return proc
+
+    def start_api(self) -> None:
+        self.start("api", [sys.executable, "-m", "uvicorn", "app.main:app", "--host", "127.0.0.1", "--port", str(self.port)])
+        import httpx
+
+        wait_for(lambda: httpx.get(self.url + "/healthz", timeout=1).status_code == 200, 60, what="the API")
+
+    def start_worker(self, name: str = "worker", concurrency: int = 1) -> subprocess.Popen[bytes]:
+        argv = [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", self.env["COGRL_QUEUE"],
+                "-c", str(concurrency), "--loglevel", "INFO", "--without-mingle", "--without-gossip", "-n", f"{name}@%h"]
+        proc = self.start(name, argv)
+        wait_for(lambda: b"ready." in (self.logdir / f"{name}.log").read_bytes(), 90, what=f"{name} to be ready")
+        return proc
+
+    def log(self, name: str) -> str:
+        path = self.logdir / f"{name}.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def stop(self, name: str, sig: int = 15, timeout: float = 30) -> None:
+        proc = self.procs.pop(name, None)
+        if proc is None or proc.poll() is not None:
+            return
+        os.killpg(proc.pid, sig)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, 9)
+            proc.wait(10)
+
+    def stop_all(self) -> None:
+        for name in list(self.procs):
+            self.stop(name)
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """API + one worker on PostgreSQL and Redis, with its own database and queue for the module."""
+    ident = uuid.uuid4().hex[:10]
+    name = f"cogrl_e2e_{ident}"
+    url = create_database(name)
+    from app.cli import migrate_database
+
+    migrate_database(url)
+    logdir = tmp_path_factory.mktemp("stack")
+    env = dict(os.environ, DATABASE_URL=url, BROKER_URL=REDIS_URL, COGRL_QUEUE=f"cogrl-e2e-{ident}",
+               COGRL_DATA_DIR=str(logdir), PORT=str(free_port()), COGRL_TORCH_THREADS="1", PYTHONUNBUFFERED="1")
+    s = Stack(env, logdir)
+    try:
+        s.start_api()
+        s.start_worker()
+        yield s
+    finally:
+        s.stop_all()
+        from app.db import engine_for
+
+        engine_for(url).dispose()
+        drop_database(name)
+        delete_queue(env["COGRL_QUEUE"])

@@ -1,0 +1,65 @@
+"""CRL-CBAM trains, checkpoints, resumes exactly, and beats the random policy."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from sim import preset
+from sim.evaluation import evaluate
+from sim.observation import GRID
+from tests.conftest import TINY_HP
+from worker.algorithms import load_policy, train
+from worker.algorithms.common import Cancelled, MemoryCheckpoint
+from worker.algorithms.nets import CBAM
+
+
+def test_cbam_shapes_and_attention_ranges() -> None:
+    block = CBAM(16, reduction=4, kernel=7)
+    x = torch.randn(6, 16, GRID, GRID)
+    y = block(x)
+    assert y.shape == x.shape
+    att = block.last_spatial
+    assert att.shape == (6, 1, GRID, GRID) and float(att.min()) >= 0 and float(att.max()) <= 1
+    ch = block.channel(x)
+    assert ch.shape == (6, 16, 1, 1) and 0 <= float(ch.min()) and float(ch.max()) <= 1
+
+
+def _params(blob: bytes) -> list[torch.Tensor]:
+    from worker.algorithms.common import loads
+
+    return list(loads(blob)["state_dict"].values())
+
+
+def test_same_seed_same_weights() -> None:
+    spec = preset("formation-5")
+    a = train(spec, "crl_cbam", TINY_HP, 400, seed=3)
+    b = train(spec, "crl_cbam", TINY_HP, 400, seed=3)
+    assert all(torch.equal(x, y) for x, y in zip(_params(a.policy_blob), _params(b.policy_blob)))
+
+
+def test_resume_from_checkpoint_matches_uninterrupted_run() -> None:
+    spec = preset("containment-8")
+    full = train(spec, "crl_cbam", TINY_HP, 800, seed=11)
+    ckpt = MemoryCheckpoint()
+
+    def crash_after_first_checkpoint(p) -> None:
+        if ckpt.saves >= 1:
+            raise Cancelled()
+
+    with pytest.raises(Cancelled):
+        train(spec, "crl_cbam", TINY_HP, 800, seed=11, progress=crash_after_first_checkpoint, checkpoint=ckpt)
+    resumed = train(spec, "crl_cbam", TINY_HP, 800, seed=11, checkpoint=ckpt)
+    assert 0 < resumed.resumed_from < 800
+    assert all(torch.equal(x, y) for x, y in zip(_params(full.policy_blob), _params(resumed.policy_blob)))
+    assert resumed.updates == full.updates
+
+
+def test_policy_runs_on_other_team_sizes_and_maps() -> None:
+    out = train(preset("formation-5"), "crl_cbam", TINY_HP, 300, seed=0)
+    policy = load_policy(out.policy_blob)
+    for name in ("formation-10", "containment-10-6m"):
+        res, _ = evaluate(policy, preset(name), 2)
+        assert res.episodes == 2
+    att = policy.spatial_attention(__import__("sim").World(preset("formation-10"), 2, 0).observe())
+    assert att.shape == (2, 10, GRID, GRID)

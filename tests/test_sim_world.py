@@ -1,0 +1,102 @@
+"""The batched world by its properties: shapes, determinism, invariants of moves and rewards."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim import PRESETS, World, preset
+from sim.observation import GRID, N_CHANNELS, N_VECTOR
+from sim.spec import ScenarioSpec, SpecError
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_steps_with_fixed_observation_shapes(name: str) -> None:
+    spec = preset(name)
+    world = World(spec, 3, seed=1)
+    obs = world.observe()
+    n = spec.n_agents
+    assert obs.grid.shape == (3, n, N_CHANNELS, GRID, GRID) and obs.grid.dtype == np.float32
+    assert obs.vec.shape == (3, n, N_VECTOR) and obs.adj.shape == (3, n, n)
+    assert obs.adj[:, np.arange(n), np.arange(n)].all()
+    assert 0.0 <= obs.grid.min() and obs.grid.max() <= 1.0
+    out = world.step(np.random.default_rng(0).integers(0, 5, (3, n)))
+    assert out.reward.shape == (3, n) and np.isfinite(out.reward).all()
+
+
+def test_same_seed_same_trajectory_bit_for_bit() -> None:
+    spec = preset("containment-8")
+    runs = []
+    for _ in range(2):
+        world = World(spec, 4, seed=7)
+        rng = np.random.default_rng(3)
+        trace = []
+        for _ in range(200):  # crosses episode ends, so auto-reset is covered
+            out = world.step(rng.integers(0, 5, (4, spec.n_agents)))
+            trace.append((world.state.pos.copy(), out.reward.copy(), out.done.copy()))
+        runs.append(trace)
+    for (p1, r1, d1), (p2, r2, d2) in zip(*runs):
+        assert np.array_equal(p1, p2) and np.array_equal(r1, r2) and np.array_equal(d1, d2)
+
+
+def test_moves_are_first_order_and_walls_clip() -> None:
+    spec = preset("formation-5", n_obstacles=0)
+    world = World(spec, 1, seed=0)
+    start = world.state.pos.copy()
+    world.step(np.full((1, 5), 1))
+    assert np.allclose(world.state.pos[..., 0] - start[..., 0], np.minimum(0.1, 1.4 - start[..., 0]))
+    for _ in range(40):
+        world.step(np.full((1, 5), 1))
+    assert np.allclose(world.state.pos[..., 0], spec.map_size / 2 - spec.agent_radius)
+
+
+def test_obstacles_are_impenetrable() -> None:
+    spec = preset("formation-15")
+    world = World(spec, 8, seed=2)
+    rng = np.random.default_rng(0)
+    reach = spec.obstacle_radius + spec.agent_radius
+    for _ in range(150):
+        world.step(rng.integers(0, 5, (8, spec.n_agents)))
+        d = np.linalg.norm(world.state.pos[:, :, None] - world.state.obstacles[:, None], axis=-1)
+        assert (d >= reach - 1e-9).all()
+
+
+def test_reward_is_shared_part_minus_own_collision() -> None:
+    spec = preset("containment-14")
+    world = World(spec, 16, seed=5)
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        out = world.step(rng.integers(0, 5, (16, spec.n_agents)))
+        shared = -np.minimum(out.distance, spec.distance_clip).mean(axis=1, keepdims=True)
+        assert np.allclose(out.reward, shared - spec.collision_penalty * out.collided, atol=1e-6)
+        assert (out.reward >= -spec.distance_clip - spec.collision_penalty - 1e-6).all()
+
+
+def test_success_when_every_agent_sits_on_its_slot() -> None:
+    from sim.assignment import slots
+
+    spec = preset("formation-5", n_obstacles=0)
+    world = World(spec, 1, seed=0, auto_reset=False)
+    s = slots(spec, world.state.pos, world.state.landmarks)
+    world.state = world.state._replace(pos=s.copy())
+    out = world.step(np.zeros((1, 5), dtype=int))
+    assert out.terminated.all() and not out.truncated.any()
+    assert out.distance.max() < 1e-9
+
+
+def test_episode_cap_truncates() -> None:
+    spec = preset("formation-5", max_steps=5)
+    world = World(spec, 2, seed=0)
+    for t in range(5):
+        out = world.step(np.zeros((2, 5), dtype=int))
+    assert out.truncated.all() and (world.state.t == 0).all()  # reset after the cap
+    assert (out.final_state.t == 5).all()
+
+
+def test_spec_limits() -> None:
+    with pytest.raises(SpecError, match="whole number"):
+        ScenarioSpec(kind="containment", n_agents=9, n_landmarks=2)
+    with pytest.raises(SpecError, match="map_size"):
+        ScenarioSpec(map_size=0.5)
+    with pytest.raises(SpecError, match="finite"):
+        ScenarioSpec(dt=float("nan"))
