@@ -45,6 +45,7 @@ class CrlCbamParams(DQNCommon):
     """CRL-CBAM: shared Q-network, CNN with CBAM on the grid, DGN-style graph attention."""
 
     channels: int = _p(32, 4, 64, doc="convolution channels of the grid encoder")
+    conv_layers: int = _p(1, 1, 3, doc="full-resolution 3x3 convolutions before CBAM")
     hidden: int = _p(128, 16, 512, log=True, doc="width of the agent embedding")
     reduction: int = _p(8, 1, 32, doc="CBAM channel-attention reduction ratio r (Woo et al.: 16)")
     spatial_kernel: Literal[3, 5, 7] = Field(7, description="CBAM spatial-attention kernel (Woo et al.: 7)")

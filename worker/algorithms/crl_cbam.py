@@ -49,7 +49,7 @@ class QNetwork(nn.Module):
         super().__init__()
         self.encoder = GridEncoder(
             N_CHANNELS, GRID, N_VECTOR, hp.channels, hp.hidden, hp.use_cbam, hp.reduction,
-            hp.spatial_kernel, hp.cbam_batchnorm,
+            hp.spatial_kernel, hp.cbam_batchnorm, hp.conv_layers,
         )
         layers = hp.relation_layers if hp.use_comm else 0
         self.relations = nn.ModuleList(GraphAttention(hp.hidden, hp.heads, hp.head_dim) for _ in range(layers))

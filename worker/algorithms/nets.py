@@ -68,12 +68,13 @@ class GridEncoder(nn.Module):
         reduction: int,
         spatial_kernel: int = 7,
         cbam_batchnorm: bool = False,
+        conv_layers: int = 1,
     ) -> None:
         super().__init__()
-        self.conv = nn.Sequential(
-            nn.Conv2d(in_channels, channels, 3, padding=1), nn.ReLU(),
-            nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(),
-        )
+        layers: list[nn.Module] = []
+        for i in range(conv_layers):
+            layers += [nn.Conv2d(in_channels if i == 0 else channels, channels, 3, padding=1), nn.ReLU()]
+        self.conv = nn.Sequential(*layers)
         self.cbam = CBAM(channels, reduction, spatial_kernel, cbam_batchnorm) if use_cbam else None
         self.down = nn.Sequential(nn.Conv2d(channels, channels, 3, stride=2, padding=1), nn.ReLU())
         side = (grid + 1) // 2
