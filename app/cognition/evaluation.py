@@ -3,8 +3,10 @@
 Per restart, success rate comes first, then steps, then reward, folded into one number whose
 terms cannot outrank the term before them: one more successful episode in 1000 outweighs any
 gain in steps, and steps outweigh reward. Across restarts the score is a mean with a standard
-error; a challenger replaces an incumbent only when its lower bound clears the incumbent's
-mean, so a single lucky seed never wins.
+error (shrunk towards a cautious prior); a challenger replaces an incumbent only when it has at
+least MIN_RESTARTS restarts and its lower bound clears the incumbent's mean, so a single lucky
+seed never wins. An incumbent that was lucky is caught by re-testing it: its new restarts are
+pooled with the old ones (`Score.pooled`), which lowers its mean for challengers to clear.
 """
 
 from __future__ import annotations
@@ -13,9 +15,16 @@ import math
 from dataclasses import dataclass
 from typing import Any, Sequence
 
-# Standard error assumed for one restart, whose spread cannot be measured (score units).
-PRIOR_STD = 0.1
+# The spread assumed for a configuration before it is measured, as PRIOR_WEIGHT pseudo-restarts
+# mixed into the measured variance. Success rates of one configuration over seeds routinely span
+# most of [0, 1] in RL, so 0.25 (half the largest possible std) is a cautious prior; it keeps two
+# restarts that happen to agree from claiming a near-zero uncertainty.
+PRIOR_STD = 0.25
+PRIOR_WEIGHT = 1.0
 CONFIDENCE_Z = 1.0
+# A challenger with fewer restarts never replaces an incumbent, however high it scored: one lucky
+# seed never wins.
+MIN_RESTARTS = 2
 
 
 def restart_score(metrics: dict[str, Any], max_steps: int) -> float:
@@ -33,12 +42,26 @@ class Score:
 
     @property
     def sem(self) -> float:
-        spread = self.std if self.restarts > 1 else PRIOR_STD
-        return max(spread, 1e-6) / math.sqrt(self.restarts)
+        """Standard error of the mean, the measured variance shrunk towards the prior."""
+        n = self.restarts
+        if n < 1:
+            return math.inf
+        var = ((n - 1) * self.std**2 + PRIOR_WEIGHT * PRIOR_STD**2) / (n - 1 + PRIOR_WEIGHT)
+        return math.sqrt(var / n)
 
     @property
     def lower(self) -> float:
         return self.mean - CONFIDENCE_Z * self.sem
+
+    def pooled(self, other: Score) -> Score:
+        """The evidence of both, as if every restart had been one sample (exact for mean and std)."""
+        n = self.restarts + other.restarts
+        if not self.restarts or not other.restarts:
+            return other if not self.restarts else self
+        mean = (self.restarts * self.mean + other.restarts * other.mean) / n
+        ss = ((self.restarts - 1) * self.std**2 + (other.restarts - 1) * other.std**2
+              + self.restarts * other.restarts / n * (self.mean - other.mean) ** 2)
+        return Score(mean, math.sqrt(ss / (n - 1)), n)
 
     def to_dict(self) -> dict[str, float]:
         return {"mean": self.mean, "std": self.std, "restarts": self.restarts, "lower": self.lower}
@@ -55,17 +78,17 @@ def score(per_restart: Sequence[dict[str, Any]], max_steps: int) -> Score:
 
 def beats(challenger: Score, incumbent: Score) -> tuple[bool, str]:
     """Whether the challenger should replace the incumbent, and why (recorded with the case)."""
+    said = f"challenger {challenger.mean:.4f} (lower bound {challenger.lower:.4f}, {challenger.restarts} restart(s))"
+    if challenger.mean <= incumbent.mean:
+        return False, f"{said} does not beat the incumbent's mean {incumbent.mean:.4f}"
+    if challenger.restarts < MIN_RESTARTS:
+        return False, f"{said} is higher than the incumbent's {incumbent.mean:.4f} but rests on fewer than {MIN_RESTARTS} restarts"
     if challenger.lower > incumbent.mean:
-        return True, (
-            f"challenger's lower bound {challenger.lower:.4f} (mean {challenger.mean:.4f} over "
-            f"{challenger.restarts} restart(s)) clears the incumbent's mean {incumbent.mean:.4f}"
-        )
-    if challenger.mean > incumbent.mean:
-        return False, (
-            f"challenger's mean {challenger.mean:.4f} is higher than {incumbent.mean:.4f} but its "
-            f"lower bound {challenger.lower:.4f} is not: not enough evidence over {challenger.restarts} restart(s)"
-        )
-    return False, f"challenger's mean {challenger.mean:.4f} does not beat the incumbent's {incumbent.mean:.4f}"
+        return True, f"{said} clears the incumbent's mean {incumbent.mean:.4f} with its lower bound"
+    return False, (
+        f"{said} is higher than the incumbent's {incumbent.mean:.4f} but its lower bound is not: "
+        "not enough evidence yet"
+    )
 
 
 def aggregate(per_restart: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
