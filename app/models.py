@@ -3,7 +3,9 @@
 - specs: the data base D of submitted environment/task specs, deduplicated by a canonical hash
 - algorithms: the algorithm and hyperparameter base (A, Lambda), mirrored from app.registry
 - cases, case_results: the cognitive case base [f(e, x), (a*, lambda*)] with outcome Y, and every
-  result that ever competed for a case with the reason it was kept or not
+  result that ever competed for a case with the reason it was kept or not; case_events is the
+  curation audit trail; library_state is the version the in-process matchers refresh on
+- cycles, cycle_candidates: the offline self-learning process, one row per cycle and per candidate
 - jobs, runs (one per restart), policies and artifacts: the online process and what it produced
 """
 
@@ -17,11 +19,13 @@ from sqlalchemy import (
     Boolean,
     Float,
     ForeignKey,
+    Index,
     Integer,
     LargeBinary,
     String,
     Text,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
@@ -68,6 +72,8 @@ class Case(Base):
     hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSONType)
     score: Mapped[float] = mapped_column(Float)
     score_std: Mapped[float] = mapped_column(Float, default=0.0)
+    # Score.lower of the incumbent: what cognitive control ranks neighbours by and cycles sample on.
+    score_lower: Mapped[float] = mapped_column(Float, default=0.0)
     metrics: Mapped[dict[str, Any]] = mapped_column(JSONType)  # aggregated outcome Y
     restarts: Mapped[int] = mapped_column(Integer)
     origin: Mapped[str] = mapped_column(String(16), default="online")  # online|self_learning|seeded|imported
@@ -76,6 +82,7 @@ class Case(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, onupdate=utcnow)
     improved_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    revisited_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # last self-learning cycle
 
     spec: Mapped[Spec] = relationship(lazy="joined")
 
@@ -93,8 +100,11 @@ class CaseResult(Base):
     restarts: Mapped[int] = mapped_column(Integer)
     budget_env_steps: Mapped[int] = mapped_column(Integer)
     metrics: Mapped[dict[str, Any]] = mapped_column(JSONType)
-    outcome: Mapped[str] = mapped_column(String(16))  # first|replaced|kept_incumbent
+    outcome: Mapped[str] = mapped_column(String(16))  # first|replaced|kept_incumbent|retested|imported
     reason: Mapped[str] = mapped_column(Text)
+    # What produced it: the job's purpose, its selection (source, reason, neighbours), the cycle
+    # and proposal for a self-learning candidate, the origin deployment for an imported one.
+    provenance: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
@@ -184,3 +194,83 @@ class Policy(Base):
     metrics: Mapped[dict[str, Any]] = mapped_column(JSONType)
     artifact_id: Mapped[str] = mapped_column(ForeignKey("artifacts.id"))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class CaseEvent(Base):
+    """The curation audit trail: who quarantined, restored or imported a case, when and why."""
+
+    __tablename__ = "case_events"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    case_id: Mapped[str] = mapped_column(ForeignKey("cases.id", ondelete="CASCADE"), index=True)
+    action: Mapped[str] = mapped_column(String(16))  # quarantine|restore|import
+    actor: Mapped[str] = mapped_column(String(64))
+    reason: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class LibraryState(Base):
+    """One row: changes whenever a case does, so every process knows when to refresh its matcher.
+
+    `token` is random per change (not only a counter): a rolled-back change restores an older
+    token that no matcher can mistake for the state it loaded inside that transaction.
+    """
+
+    __tablename__ = "library_state"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    version: Mapped[int] = mapped_column(Integer)
+    token: Mapped[str] = mapped_column(String(32))
+    changed_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+CYCLE_STATUSES = ("running", "succeeded", "failed", "cancelled")
+
+
+class Cycle(Base):
+    """One offline self-learning cycle: what it sampled, tried, kept and why."""
+
+    __tablename__ = "cycles"
+    # At most one running cycle, whatever the number of beat and worker processes: the database
+    # refuses a second one (on SQLite as on PostgreSQL); app.cognition.self_learning also takes an
+    # advisory lock on PostgreSQL so two starters do not both do the sampling work.
+    __table_args__ = (
+        Index("uq_cycles_running", "status", unique=True,
+              postgresql_where=text("status = 'running'"), sqlite_where=text("status = 'running'")),
+    )
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    status: Mapped[str] = mapped_column(String(16), default="running")
+    trigger: Mapped[str] = mapped_column(String(16))  # beat|api
+    actor: Mapped[str] = mapped_column(String(64))
+    plan: Mapped[dict[str, Any]] = mapped_column(JSONType)  # budget, restarts, env steps, fixed hyperparameters
+    budget_env_steps: Mapped[int] = mapped_column(Integer)
+    spent_env_steps: Mapped[int] = mapped_column(Integer, default=0)
+    sampled: Mapped[list[dict[str, Any]]] = mapped_column(JSONType, default=list)
+    kept: Mapped[list[dict[str, Any]]] = mapped_column(JSONType, default=list)
+    summary: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, index=True)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+    candidates: Mapped[list[CycleCandidate]] = relationship(
+        back_populates="cycle", order_by="CycleCandidate.position", lazy="selectin")
+
+
+class CycleCandidate(Base):
+    """One (a, lambda) a cycle proposed for one case, trained as a job of its own."""
+
+    __tablename__ = "cycle_candidates"
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    cycle_id: Mapped[str] = mapped_column(ForeignKey("cycles.id", ondelete="CASCADE"), index=True)
+    position: Mapped[int] = mapped_column(Integer)
+    case_id: Mapped[str] = mapped_column(ForeignKey("cases.id", ondelete="CASCADE"), index=True)
+    job_id: Mapped[str | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True, unique=True)
+    source: Mapped[str] = mapped_column(String(16))  # retest|neighbour|algorithm|tpe
+    algorithm: Mapped[str] = mapped_column(String(32))
+    hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSONType)
+    why: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    cycle: Mapped[Cycle] = relationship(back_populates="candidates")
