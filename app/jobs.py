@@ -21,8 +21,8 @@ from app.cognition.evaluation import aggregate, score
 from app.cognition.library import file_result
 from app.db import utcnow
 from app.errors import field_error
-from app.models import TERMINAL, Artifact, Job, Policy, Run
-from app.schemas import JobIn
+from app.models import TERMINAL, Artifact, Job, Policy, Run, Spec
+from app.schemas import JobIn, Selection
 from app.settings import get_settings
 from sim.evaluation import TRAIN_SEED_LIMIT
 
@@ -43,16 +43,23 @@ def create_job(session: Session, body: JobIn, owner: str | None = None, purpose:
     spec = specs.build(body)
     row = specs.store(session, spec)
     selection = select_configuration(session, spec, body.algorithm, body.hyperparameters)
+    return insert_job(session, spec_row=row, selection=selection, budget_env_steps=body.budget.env_steps,
+                      restarts=body.restarts, seed=body.seed, eval_episodes=body.eval_episodes or settings.eval_episodes,
+                      purpose=purpose, owner=owner)
+
+
+def insert_job(session: Session, *, spec_row: Spec, selection: Selection, budget_env_steps: int, restarts: int,
+               seed: int, eval_episodes: int, purpose: str, owner: str | None = None) -> Job:
+    """The job's row and one queued run per restart (also used by self-learning cycles and seeding)."""
     job = Job(
-        spec_id=row.id, spec=row, status="queued", purpose=purpose, algorithm=selection.algorithm,
+        spec_id=spec_row.id, spec=spec_row, status="queued", purpose=purpose, algorithm=selection.algorithm,
         hyperparameters=selection.hyperparameters, selection=selection.model_dump(mode="json"),
-        budget_env_steps=body.budget.env_steps, restarts=body.restarts, seed=body.seed,
-        eval_episodes=body.eval_episodes or settings.eval_episodes, owner=owner,
+        budget_env_steps=budget_env_steps, restarts=restarts, seed=seed, eval_episodes=eval_episodes, owner=owner,
     )
     session.add(job)
     session.flush()
-    for r in range(body.restarts):
-        session.add(Run(job_id=job.id, restart=r, seed=run_seed(body.seed, r)))
+    for r in range(restarts):
+        session.add(Run(job_id=job.id, restart=r, seed=run_seed(seed, r)))
     session.flush()
     session.refresh(job)
     return job
@@ -254,7 +261,7 @@ def finalize_job(session: Session, job_id: str) -> None:
     s = score(per_restart, max_steps)
     best = max(per_restart, key=lambda m: (m["success_rate"], -m["mean_steps"], m["mean_reward"]))
     metrics = aggregate(per_restart)
-    filed = file_result(session, job, s, metrics, origin=job.purpose if job.purpose != "online" else "online")
+    filed = file_result(session, job, s, metrics)
     job.result = {
         "restarts": per_restart,
         "failed_restarts": [{"restart": r.restart, "error": r.error} for r in runs if r not in ok],

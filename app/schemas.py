@@ -101,22 +101,39 @@ class Neighbour(BaseModel):
     case_id: str
     distance: float
     algorithm: str
+    hyperparameters: dict[str, Any] = {}
     score: float
+    score_lower: float | None = None
+    restarts: int | None = None
     success_rate: float | None = None
     features: dict[str, float] = {}
+
+
+class PortfolioEntry(BaseModel):
+    """One (a, lambda) worth trying, best first; the job runs the first, cycles try the rest."""
+
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    source: Literal["case", "default"]
+    case_id: str | None = None
+    why: str
 
 
 class Selection(BaseModel):
     algorithm: str
     hyperparameters: dict[str, Any]
-    source: Literal["case", "default", "user"]
+    source: Literal["case", "default", "user", "self_learning"]
     reason: str
     confidence: float
     feature_version: int
     features: dict[str, float]
     neighbours: list[Neighbour] = []
-    weights: dict[str, float] = {}  # how much each feature weighed in the nearest match
+    weights: dict[str, float] = {}  # the features that weighed most in the distance to the chosen case
     user_overrides: list[str] = []
+    portfolio: list[PortfolioEntry] = []
+    match_radius: float | None = None
+    library_size: int | None = None  # active cases the matcher searched
+    proposal: dict[str, Any] | None = None  # a self-learning candidate: cycle, case, source, why
 
 
 class SpecOut(BaseModel):
@@ -182,6 +199,8 @@ class CaseOut(BaseModel):
     hyperparameters: dict[str, Any]
     score: float
     score_std: float
+    score_lower: float
+    best_result_id: str | None = None
     metrics: dict[str, Any]
     restarts: int
     origin: str
@@ -189,3 +208,21 @@ class CaseOut(BaseModel):
     created_at: datetime
     updated_at: datetime
     improved_at: datetime
+    revisited_at: datetime | None = None
+
+
+class CycleIn(Strict):
+    """A self-learning cycle's plan; every field defaults to the COGRL_SELF_LEARNING_* settings."""
+
+    budget: BudgetIn | None = Field(None, description="training compute of the whole cycle, env steps over every candidate restart")
+    candidate_env_steps: int | None = Field(None, ge=100, description="env steps per candidate restart; default: the budget the case's incumbent was trained with")
+    restarts: int | None = Field(None, ge=1, description="restarts per candidate; capped by COGRL_MAX_RESTARTS")
+    cases: int | None = Field(None, ge=1, le=100, description="cases to sample")
+    candidates_per_case: int | None = Field(None, ge=1, le=20)
+    case_ids: list[str] | None = Field(None, max_length=100, description="revisit these cases instead of sampling")
+    fixed_hyperparameters: dict[str, Any] | None = Field(None, description="applied to every candidate that has them (not to re-tests); TPE searches the rest")
+    eval_episodes: int | None = Field(None, ge=1, le=1000)
+
+
+class QuarantineIn(Strict):
+    reason: str = Field(min_length=1, max_length=2000, description="why, kept in the case's audit trail")

@@ -1,8 +1,11 @@
 """Cognitive control: match the features of a new problem to the case library and pick
 (a*, lambda*) with its provenance, or fall back to the registry's defaults and say so.
 
-Distance follows auto-sklearn's meta-learning warm start (kND): min-max scale each feature over
-the library plus the query, then a weighted L1 distance, here averaged so it lies in [0, 1].
+The nearest cases (app.cognition.matcher) within COGRL_MATCH_RADIUS are the neighbours; the one
+whose incumbent has the best lower bound wins (evidence counts, not only the mean), ties going
+to the nearer. The neighbours' distinct configurations, best first, then the registry's defaults,
+form the portfolio: the job runs its first entry, self-learning cycles try the others. A user's
+explicit algorithm or hyperparameters override the choice and are recorded as such.
 """
 
 from __future__ import annotations
@@ -14,18 +17,19 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app import registry
-from app.cognition.features import FEATURE_VERSION, FEATURES, extract
+from app.cognition import matcher
+from app.cognition.features import FEATURE_VERSION, extract
 from app.errors import field_error, from_pydantic
 from app.models import Case
-from app.schemas import Neighbour, Selection
+from app.schemas import Neighbour, PortfolioEntry, Selection
 from app.settings import get_settings
 from sim.spec import ScenarioSpec
 
-# The portfolio used when no case is near: the paper's method first.
+# The paper's method leads the default portfolio.
 DEFAULT_ALGORITHM = "crl_cbam"
 NEIGHBOURS = 5
-# Task type and team structure matter more than map details.
-WEIGHTS: dict[str, float] = {name: 1.0 for name in FEATURES} | {"containment": 4.0, "n_agents": 2.0, "k": 2.0}
+# Restarts behind an incumbent at which its evidence counts fully towards the confidence.
+CONFIDENT_RESTARTS = 3
 
 
 def parse_choice(algorithm: str, hyperparameters: dict[str, Any] | None) -> dict[str, Any]:
@@ -39,21 +43,21 @@ def parse_choice(algorithm: str, hyperparameters: dict[str, Any] | None) -> dict
         raise from_pydantic(exc, ("body", "hyperparameters")) from exc
 
 
-def distances(query: dict[str, float], library: list[dict[str, float]]) -> tuple[list[float], list[dict[str, float]]]:
-    """Scaled weighted L1 distance of each library entry to the query, with per-feature parts."""
-    names = list(FEATURES)
-    lo = {n: min([query[n]] + [f[n] for f in library]) for n in names}
-    hi = {n: max([query[n]] + [f[n] for f in library]) for n in names}
-    total_w = sum(WEIGHTS[n] for n in names)
-    out, parts = [], []
-    for f in library:
-        part = {}
-        for n in names:
-            span = hi[n] - lo[n]
-            part[n] = WEIGHTS[n] * (abs(f[n] - query[n]) / span if span > 0 else 0.0) / total_w
-        out.append(sum(part.values()))
-        parts.append(part)
-    return out, parts
+def compatible_algorithms(hyperparameters: dict[str, Any] | None) -> list[str]:
+    """Algorithms that have every hyperparameter the user set, the paper's method first."""
+    keys = set(hyperparameters or {})
+    names = [a for a, e in registry.ALGORITHMS.items() if keys <= set(e.params.model_fields)]
+    if not names:
+        known = set().union(*(e.params.model_fields for e in registry.ALGORITHMS.values()))
+        unknown = sorted(keys - known) or sorted(keys)
+        raise field_error(("body", "hyperparameters", unknown[0]),
+                          "no registered algorithm has all of the hyperparameters given: " + ", ".join(sorted(keys)))
+    return sorted(names, key=lambda a: a != DEFAULT_ALGORITHM)
+
+
+def default_portfolio(algorithms: list[str]) -> list[PortfolioEntry]:
+    return [PortfolioEntry(algorithm=a, hyperparameters=registry.get(a).defaults(), source="default",
+                           why=f"registry defaults of {a}") for a in algorithms]
 
 
 def select_configuration(
@@ -65,6 +69,7 @@ def select_configuration(
     """Steps 2 and 3 of the online process: extract features, select (a*, lambda*)."""
     features = extract(spec)
     overrides = sorted((hyperparameters or {}).keys())
+    said = f"; the user set {', '.join(overrides)}" if overrides else ""
     if algorithm != "auto":
         hp = parse_choice(algorithm, hyperparameters)
         return Selection(
@@ -72,40 +77,53 @@ def select_configuration(
             reason=f"the user chose {algorithm}" + (f" and set {', '.join(overrides)}" if overrides else ""),
             feature_version=FEATURE_VERSION, features=features, user_overrides=overrides,
         )
-    cases = session.scalars(
-        select(Case).where(Case.status == "active", Case.feature_version == FEATURE_VERSION)
-    ).all()
+    allowed = compatible_algorithms(hyperparameters)
     radius = get_settings().match_radius
-    neighbours: list[tuple[float, Case, dict[str, float]]] = []
-    if cases:
-        dist, parts = distances(features, [c.features for c in cases])
-        ranked = sorted(zip(dist, cases, parts), key=lambda t: t[0])
-        neighbours = [t for t in ranked[:NEIGHBOURS] if t[0] <= radius]
-    if not neighbours:
-        near = f"; the nearest case is {min(dist):.2f} away, beyond {radius:.2f}" if cases else "; the library is empty"
-        chosen, hp, source = DEFAULT_ALGORITHM, registry.get(DEFAULT_ALGORITHM).defaults(), "default"
-        reason, confidence, weights, shown = "registry defaults" + near, 0.0, {}, []
-    else:
-        # The best outcome among the near cases wins; its lower bound, so evidence counts.
-        best_d, best, best_parts = max(neighbours, key=lambda t: (t[1].score - t[1].score_std, -t[0]))
-        chosen, hp, source = best.algorithm, dict(best.hyperparameters), "case"
-        closeness = 1.0 - best_d / radius
-        confidence = round(max(0.0, closeness) * min(1.0, best.restarts / 3.0), 3)
+    snap = matcher.snapshot(session)
+    found = matcher.nearest(snap, features, NEIGHBOURS, algorithms=allowed)
+    near = [m for m in found if m.distance <= radius]
+    cases = {c.id: c for c in session.scalars(select(Case).where(Case.id.in_([m.case_id for m in found])))}
+    if near:
+        ranked = sorted(near, key=lambda m: (-cases[m.case_id].score_lower, m.distance, m.case_id))
+        best, case = ranked[0], cases[ranked[0].case_id]
+        portfolio = _portfolio([cases[m.case_id] for m in ranked], allowed)
+        confidence = round(max(0.0, 1.0 - best.distance / radius) * min(1.0, case.restarts / CONFIDENT_RESTARTS), 3)
         reason = (
-            f"best outcome among {len(neighbours)} case(s) within {radius:.2f}: case {best.id} at "
-            f"distance {best_d:.3f} scored {best.score:.3f} with {best.algorithm}"
+            f"best lower bound among {len(near)} case(s) within {radius:.2f}: case {case.id} at distance "
+            f"{best.distance:.3f} scored {case.score:.3f} (lower bound {case.score_lower:.3f}, "
+            f"{case.restarts} restart(s)) with {case.algorithm}"
         )
-        weights = dict(sorted(best_parts.items(), key=lambda kv: -kv[1])[:4])
-        shown = neighbours
+        weights = {n: round(v, 4) for n, v in sorted(best.parts.items(), key=lambda kv: -kv[1])[:4] if v > 0}
+        shown, source = near, "case"
+    else:
+        portfolio, confidence, weights, shown, source = default_portfolio(allowed), 0.0, {}, found, "default"
+        reason = "registry defaults (a portfolio of " + ", ".join(p.algorithm for p in portfolio) + ")"
+        reason += (f": the nearest case {found[0].case_id} is {found[0].distance:.2f} away, beyond {radius:.2f}"
+                   if found else ": the library has no active case to match")
     if hyperparameters:
-        hp = parse_choice(chosen, {**hp, **hyperparameters})
-        reason += f"; the user set {', '.join(overrides)}"
+        for entry in portfolio:
+            entry.hyperparameters = parse_choice(entry.algorithm, {**entry.hyperparameters, **hyperparameters})
     return Selection(
-        algorithm=chosen, hyperparameters=hp, source=source, reason=reason, confidence=confidence,
-        feature_version=FEATURE_VERSION, features=features, weights=weights, user_overrides=overrides,
-        neighbours=[
-            Neighbour(case_id=c.id, distance=round(d, 4), algorithm=c.algorithm, score=c.score,
-                      success_rate=(c.metrics.get("success_rate") or {}).get("mean"), features=c.features)
-            for d, c, _ in shown
-        ],
+        algorithm=portfolio[0].algorithm, hyperparameters=portfolio[0].hyperparameters, source=source,
+        reason=reason + said, confidence=confidence, feature_version=FEATURE_VERSION, features=features,
+        weights=weights, user_overrides=overrides, portfolio=portfolio, match_radius=radius, library_size=len(snap),
+        neighbours=[_neighbour(m, cases[m.case_id]) for m in shown],
     )
+
+
+def _portfolio(ranked: list[Case], allowed: list[str]) -> list[PortfolioEntry]:
+    """Each neighbour's configuration once, best first (kND), then the defaults of the other algorithms."""
+    out: list[PortfolioEntry] = []
+    for c in ranked:
+        if all((p.algorithm, p.hyperparameters) != (c.algorithm, c.hyperparameters) for p in out):
+            out.append(PortfolioEntry(algorithm=c.algorithm, hyperparameters=dict(c.hyperparameters), source="case",
+                                      case_id=c.id, why=f"incumbent of case {c.id} (lower bound {c.score_lower:.3f})"))
+    chosen = {p.algorithm for p in out}
+    return out + [p for p in default_portfolio(allowed) if p.algorithm not in chosen]
+
+
+def _neighbour(m: matcher.Match, c: Case) -> Neighbour:
+    return Neighbour(case_id=c.id, distance=round(m.distance, 4), algorithm=c.algorithm,
+                     hyperparameters=c.hyperparameters, score=c.score, score_lower=c.score_lower,
+                     restarts=c.restarts, success_rate=(c.metrics.get("success_rate") or {}).get("mean"),
+                     features=c.features)

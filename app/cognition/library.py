@@ -1,60 +1,160 @@
-"""Produce: file an evaluated result into the case library, keeping every competitor."""
+"""Produce: file evaluated results into the case library, keeping every competitor and why.
+
+A configuration is (algorithm, hyperparameters, budget): results of the same configuration for
+the same case pool their restarts (`Score.pooled`). A result of the incumbent's own configuration
+is a re-test: it updates the incumbent's evidence, and when that lowers it (the incumbent had been
+lucky) the best other configuration in the case's history is recalled and replaces it if it now
+clears the rule. Any other result challenges the incumbent by `evaluation.beats`.
+
+Every write to a case goes through this module or app.cognition.curation, and each one calls
+`bump`, so the matchers of every process refresh (app.cognition.matcher).
+"""
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from app.cognition.evaluation import Score, beats
 from app.cognition.features import FEATURE_VERSION, extract
 from app.db import utcnow
-from app.models import Case, CaseResult, Job
+from app.models import Case, CaseResult, Job, LibraryState, new_id
 from app.specs import load
 
+ORIGIN_OF_PURPOSE = {"online": "online", "self_learning": "self_learning", "seed": "seeded"}
 
-def file_result(
-    session: Session,
-    job: Job,
-    score: Score,
-    metrics: dict[str, Any],
-    origin: str = "online",
-) -> CaseResult:
+
+def bump(session: Session) -> None:
+    """The library changed: every matcher reloads on its next selection."""
+    session.execute(
+        update(LibraryState).where(LibraryState.id == 1)
+        .values(version=LibraryState.version + 1, token=new_id(), changed_at=utcnow())
+    )
+
+
+def state_token(session: Session) -> str:
+    return session.scalar(select(LibraryState.token).where(LibraryState.id == 1)) or "none"
+
+
+def config_key(algorithm: str, hyperparameters: dict[str, Any], budget_env_steps: int) -> str:
+    return json.dumps([algorithm, hyperparameters, budget_env_steps], sort_keys=True)
+
+
+def result_key(r: CaseResult) -> str:
+    return config_key(r.algorithm, r.hyperparameters, r.budget_env_steps)
+
+
+def result_score(r: CaseResult) -> Score:
+    return Score(r.score, r.score_std, r.restarts)
+
+
+def history(session: Session, case_id: str) -> list[CaseResult]:
+    """Every result that competed for the case, oldest first."""
+    return list(session.scalars(select(CaseResult).where(CaseResult.case_id == case_id)
+                                .order_by(CaseResult.created_at, CaseResult.id)))
+
+
+def evidence(results: list[CaseResult]) -> dict[str, tuple[Score, CaseResult]]:
+    """Pooled score of each configuration, with its latest result."""
+    out: dict[str, tuple[Score, CaseResult]] = {}
+    for r in results:
+        key = result_key(r)
+        pooled = out[key][0].pooled(result_score(r)) if key in out else result_score(r)
+        out[key] = (pooled, r)
+    return out
+
+
+def incumbent_key(session: Session, case: Case) -> str:
+    best = session.get(CaseResult, case.best_result_id) if case.best_result_id else None
+    budget = best.budget_env_steps if best is not None else 0
+    return config_key(case.algorithm, case.hyperparameters, budget)
+
+
+def set_score(case: Case, score: Score) -> None:
+    case.score, case.score_std, case.restarts, case.score_lower = score.mean, score.std, score.restarts, score.lower
+
+
+def set_choice(case: Case, result: CaseResult, score: Score, metrics: dict[str, Any]) -> None:
+    """The case's (a*, lambda*) becomes the result's configuration, with its pooled score."""
+    case.algorithm, case.hyperparameters = result.algorithm, result.hyperparameters
+    set_score(case, score)
+    case.metrics, case.best_result_id, case.improved_at = metrics, result.id, utcnow()
+
+
+def job_provenance(job: Job) -> dict[str, Any]:
+    sel = job.selection or {}
+    return {
+        "purpose": job.purpose, "job_id": job.id,
+        "selection": {
+            "source": sel.get("source"), "reason": sel.get("reason"), "confidence": sel.get("confidence"),
+            "user_overrides": sel.get("user_overrides", []),
+            "neighbours": [{"case_id": n["case_id"], "distance": n["distance"]} for n in sel.get("neighbours", [])],
+        },
+        **({"proposal": sel["proposal"]} if sel.get("proposal") else {}),
+    }
+
+
+def file_result(session: Session, job: Job, score: Score, metrics: dict[str, Any]) -> CaseResult:
     """Record the job's result for its spec's case; replace the case's choice only if it is better."""
     existing = session.scalar(select(CaseResult).where(CaseResult.job_id == job.id))
     if existing is not None:  # a second delivery of the same job: one effect
         return existing
-    spec = load(job.spec)
+    origin = ORIGIN_OF_PURPOSE.get(job.purpose, "online")
     case = session.scalar(select(Case).where(Case.spec_id == job.spec_id).with_for_update(of=Case))
     result = CaseResult(
-        job_id=job.id, algorithm=job.algorithm, hyperparameters=job.hyperparameters,
-        score=score.mean, score_std=score.std, restarts=score.restarts,
-        budget_env_steps=job.budget_env_steps, metrics=metrics, outcome="", reason="",
+        id=new_id(), job_id=job.id, algorithm=job.algorithm, hyperparameters=job.hyperparameters,
+        score=score.mean, score_std=score.std, restarts=score.restarts, budget_env_steps=job.budget_env_steps,
+        metrics=metrics, outcome="", reason="", provenance=job_provenance(job),
     )
     if case is None:
-        case = Case(
-            spec_id=job.spec_id, feature_version=FEATURE_VERSION, features=extract(spec),
-            algorithm=job.algorithm, hyperparameters=job.hyperparameters, score=score.mean,
-            score_std=score.std, metrics=metrics, restarts=score.restarts, origin=origin,
-        )
+        case = Case(spec_id=job.spec_id, feature_version=FEATURE_VERSION, features=extract(load(job.spec)),
+                    origin=origin, algorithm=job.algorithm, hyperparameters=job.hyperparameters, score=0.0,
+                    score_std=0.0, restarts=0, metrics={})
         session.add(case)
         session.flush()
-        result.outcome, result.reason = "first", "first result for this scenario"
-        replace = True
+        result.case_id, result.outcome, result.reason = case.id, "first", "first result for this scenario"
+        session.add(result)
+        session.flush()
+        set_choice(case, result, score, metrics)
     else:
-        incumbent = Score(case.score, case.score_std, case.restarts)
-        replace, result.reason = beats(score, incumbent)
-        result.outcome = "replaced" if replace else "kept_incumbent"
-    result.case_id = case.id
-    session.add(result)
-    session.flush()
-    if replace:
-        case.algorithm, case.hyperparameters = job.algorithm, job.hyperparameters
-        case.score, case.score_std, case.restarts, case.metrics = score.mean, score.std, score.restarts, metrics
-        case.best_result_id = result.id
-        case.improved_at = utcnow()
-        if case.origin != origin and result.outcome == "replaced":
-            case.origin = origin
+        past = evidence(history(session, case.id))
+        inc_key, new_key = incumbent_key(session, case), result_key(result)
+        pooled = past[new_key][0].pooled(score) if new_key in past else score
+        earlier = f" (pooled with {pooled.restarts - score.restarts} earlier restart(s))" if new_key in past else ""
+        result.case_id = case.id
+        session.add(result)
+        session.flush()
+        if new_key == inc_key:
+            result.outcome = "retested"
+            result.reason = (f"re-test of the incumbent: {score.restarts} more restart(s), its mean goes from "
+                             f"{case.score:.4f} to {pooled.mean:.4f} over {pooled.restarts}")
+            set_score(case, pooled)
+            result.reason += recall(session, case, {k: v for k, v in past.items() if k != inc_key}, pooled)
+        else:
+            incumbent = Score(case.score, case.score_std, case.restarts)
+            replace, why = beats(pooled, incumbent)
+            result.outcome, result.reason = ("replaced" if replace else "kept_incumbent"), why + earlier
+            if replace:
+                set_choice(case, result, pooled, metrics)
+                if origin != "online":
+                    case.origin = origin
+        case.features, case.feature_version = extract(load(job.spec)), FEATURE_VERSION
     case.updated_at = utcnow()
+    bump(session)
+    session.flush()
     return result
+
+
+def recall(session: Session, case: Case, others: dict[str, tuple[Score, CaseResult]], incumbent: Score) -> str:
+    """After a re-test: the historical results of the case compete again with the updated incumbent."""
+    if not others:
+        return ""
+    key, (best, latest) = max(others.items(), key=lambda kv: kv[1][0].lower)
+    replace, why = beats(best, incumbent)
+    if not replace:
+        return f"; the best other configuration in the case's history (result {latest.id}) still does not win: {why}"
+    set_choice(case, latest, best, latest.metrics)
+    return f"; recalled from the history, the configuration of result {latest.id} replaces it: {why}"
