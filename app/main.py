@@ -12,7 +12,7 @@ from fastapi.middleware.cors import CORSMiddleware
 
 from app.errors import validation_handler
 from app.middleware import BodyLimit
-from app.routes import health, jobs, library, policies
+from app.routes import health, jobs, library, policies, self_learning
 from app.settings import Settings, get_settings
 
 log = logging.getLogger("cogrl")
@@ -38,7 +38,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
                            allow_headers=["Authorization", "Content-Type"])
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
-    for module in (health, jobs, library, policies):
+    for module in (health, jobs, library, policies, self_learning):
         app.include_router(module.router)
     return app
 

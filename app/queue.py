@@ -16,6 +16,8 @@ from app.settings import Settings, get_settings
 
 TRAIN_RUN = "cogrl.train_run"
 REAP = "cogrl.reap"
+SELF_LEARNING_START = "cogrl.self_learning_start"
+SELF_LEARNING_ADVANCE = "cogrl.self_learning_advance"
 
 
 def make_celery(settings: Settings) -> Celery:
@@ -50,9 +52,20 @@ def make_celery(settings: Settings) -> Celery:
         timezone="UTC",
         beat_schedule={
             "reap": {"task": REAP, "schedule": timedelta(seconds=settings.reaper_interval_s)},
+            **self_learning_schedule(settings),
         },
     )
     return app
+
+
+def self_learning_schedule(settings: Settings) -> dict:
+    """Start a cycle every interval (when on); close finished cycles as often as the reaper runs."""
+    out: dict = {"self-learning-advance": {"task": SELF_LEARNING_ADVANCE,
+                                           "schedule": timedelta(seconds=settings.reaper_interval_s)}}
+    if settings.self_learning_interval_s:
+        out["self-learning"] = {"task": SELF_LEARNING_START,
+                                "schedule": timedelta(seconds=settings.self_learning_interval_s)}
+    return out
 
 
 @lru_cache

@@ -41,7 +41,17 @@ class Settings(BaseSettings):
     reaper_interval_s: float = 30.0
 
     # Cognitive control: beyond this scaled distance a case is not a neighbour.
-    match_radius: float = 0.35
+    match_radius: float = Field(0.35, gt=0, le=1)
+
+    # Offline self-learning (docs/cognition.md). Interval between cycles started by beat; 0 is
+    # off. Unset, it is 3600 s, and 0 under the test profile (a test that wants it sets it).
+    self_learning_interval_s: float | None = Field(None, ge=0)
+    self_learning_budget_env_steps: int = Field(400_000, ge=100, description="training compute per cycle, env steps over every candidate restart")
+    self_learning_restarts: int = Field(3, ge=1, description="restarts per candidate")
+    self_learning_cases: int = Field(4, ge=1, description="cases sampled per cycle")
+    self_learning_candidates: int = Field(3, ge=1, description="candidates proposed per sampled case")
+    self_learning_stale_s: float = Field(7 * 86400, gt=0, description="age at which a case counts as fully due for a revisit")
+    self_learning_timeout_s: float = Field(24 * 3600, gt=0, description="a cycle still open after this is closed, its jobs cancelled")
 
     @model_validator(mode="after")
     def _defaults(self) -> Settings:
@@ -49,6 +59,8 @@ class Settings(BaseSettings):
             self.database_url = f"sqlite:///{self.data_dir.resolve() / 'cogrl.sqlite3'}"
         if not self.broker_url:
             self.broker_url = "filesystem://"
+        if self.self_learning_interval_s is None:
+            self.self_learning_interval_s = 0.0 if self.profile == "test" else 3600.0
         if self.profile == "production":
             problems = []
             if self.secret_key.get_secret_value() == DEFAULT_SECRET:

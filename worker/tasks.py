@@ -5,8 +5,9 @@ from __future__ import annotations
 import logging
 
 from app import jobs
+from app.cognition import self_learning
 from app.db import session_factory
-from app.queue import REAP, TRAIN_RUN, celery_app, dispatch
+from app.queue import REAP, SELF_LEARNING_ADVANCE, SELF_LEARNING_START, TRAIN_RUN, celery_app, dispatch
 from worker.runner import run_training
 
 log = logging.getLogger("cogrl.worker")
@@ -16,7 +17,44 @@ app = celery_app()
 @app.task(name=TRAIN_RUN, acks_late=True, reject_on_worker_lost=True, ignore_result=True)
 def train_run(run_id: str) -> str:
     """Train and evaluate one restart; idempotent by run id."""
-    return run_training(run_id)
+    outcome = run_training(run_id)
+    close_cycle_after(run_id)
+    return outcome
+
+
+def close_cycle_after(run_id: str) -> None:
+    """A self-learning candidate's last run closes its cycle here, so no process waits for it."""
+    try:
+        with session_factory()() as session, session.begin():
+            closed = self_learning.after_run(session, run_id)
+        if closed:
+            log.info("self-learning cycle(s) closed: %s", ", ".join(closed))
+    except Exception:  # the beat's advance task closes it later
+        log.exception("closing the cycle after run %s failed", run_id)
+
+
+@app.task(name=SELF_LEARNING_START, ignore_result=True)
+def self_learning_start() -> str | None:
+    """Beat: start a self-learning cycle with the settings' plan, unless one is under way."""
+    with session_factory()() as session:
+        try:
+            cycle, run_ids = self_learning.start_cycle(session, plan=self_learning.make_plan(), trigger="beat",
+                                                       actor="beat")
+        except self_learning.CycleBusy as exc:
+            session.rollback()
+            log.info("self-learning: not starting a cycle: %s", exc)
+            return None
+        session.commit()
+        self_learning.send_runs(session, run_ids)
+        log.info("self-learning cycle %s started with %d candidate(s)", cycle.id, len(cycle.candidates))
+        return cycle.id
+
+
+@app.task(name=SELF_LEARNING_ADVANCE, ignore_result=True)
+def self_learning_advance() -> list[str]:
+    """Beat: close the cycles whose candidate jobs are all over (or that ran past their timeout)."""
+    with session_factory()() as session, session.begin():
+        return self_learning.advance(session)
 
 
 @app.task(name=REAP, ignore_result=True)

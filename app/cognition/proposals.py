@@ -1,0 +1,157 @@
+"""Proposals for a case a self-learning cycle revisits: other (a, lambda) worth training.
+
+Four sources, interleaved so that a small budget still tries each kind:
+- retest: the incumbent itself while it rests on few restarts (a lucky incumbent gets caught);
+- neighbour: the incumbents of the nearest other cases (what worked on similar problems);
+- algorithm: the registry's defaults of every other algorithm type;
+- tpe: Optuna's TPE sampler over the incumbent algorithm's space, seeded with every result the
+  case has ever had (ask-and-tell: past results are added as finished trials, then asked).
+Configurations the case has already been trained with at this budget are not proposed again,
+except the re-test.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app import registry
+from app.cognition import matcher
+from app.cognition.features import extract
+from app.cognition.library import config_key, history
+from app.models import Case, CaseResult
+from app.settings import get_settings
+from app.specs import load
+
+# An incumbent resting on fewer restarts than this is re-tested first.
+RETEST_BELOW = 4
+# TPE samples from its prior until a case has this many past results of the algorithm.
+TPE_STARTUP = 2
+
+
+@dataclass(frozen=True)
+class Proposal:
+    source: str  # retest|neighbour|algorithm|tpe
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    why: str
+
+
+def with_fixed(algorithm: str, hyperparameters: dict[str, Any], fixed: dict[str, Any]) -> dict[str, Any]:
+    """The full hyperparameters with the cycle's fixed ones applied where the algorithm has them."""
+    known = registry.get(algorithm).params.model_fields
+    return registry.parse(algorithm, {**hyperparameters, **{k: v for k, v in fixed.items() if k in known}}).model_dump()
+
+
+def propose(session: Session, case: Case, *, count: int, budget_env_steps: int, fixed: dict[str, Any],
+            seed: int) -> list[Proposal]:
+    """Up to `count` proposals for the case, in the order they should be tried."""
+    past = history(session, case.id)
+    seen = {config_key(r.algorithm, r.hyperparameters, r.budget_env_steps) for r in past}
+    out: list[Proposal] = []
+
+    def add(p: Proposal) -> bool:
+        key = config_key(p.algorithm, p.hyperparameters, budget_env_steps)
+        if len(out) >= count or (key in seen and p.source != "retest"):
+            return False
+        seen.add(key)
+        out.append(p)
+        return True
+
+    if case.restarts < RETEST_BELOW and case.algorithm in registry.ALGORITHMS:
+        add(Proposal("retest", case.algorithm, dict(case.hyperparameters),
+                     f"the incumbent rests on {case.restarts} restart(s) (< {RETEST_BELOW}): re-test it"))
+    streams = [_neighbours(session, case, fixed), _tpe(case, past, fixed, seed), _algorithms(case, fixed)]
+    while len(out) < count and streams:
+        for stream in list(streams):
+            # Each stream gives its next proposal that is new to the case; an exhausted one drops out.
+            while True:
+                p = next(stream, None)
+                if p is None:
+                    streams.remove(stream)
+                    break
+                if add(p):
+                    break
+            if len(out) >= count:
+                break
+    return out
+
+
+def _neighbours(session: Session, case: Case, fixed: dict[str, Any]):  # type: ignore[no-untyped-def]
+    snap = matcher.snapshot(session)
+    found = matcher.nearest(snap, extract(load(case.spec)), 5, exclude=[case.id], algorithms=list(registry.ALGORITHMS))
+    found = [m for m in found if m.distance <= get_settings().match_radius]
+    rows = {c.id: c for c in session.scalars(select(Case).where(Case.id.in_([m.case_id for m in found])))}
+    for m in found:
+        other = rows[m.case_id]
+        yield Proposal("neighbour", other.algorithm, with_fixed(other.algorithm, other.hyperparameters, fixed),
+                       f"incumbent of neighbour case {other.id} at distance {m.distance:.3f} "
+                       f"(lower bound {other.score_lower:.3f})")
+
+
+def _algorithms(case: Case, fixed: dict[str, Any]):  # type: ignore[no-untyped-def]
+    for name, entry in registry.ALGORITHMS.items():
+        if name != case.algorithm:
+            yield Proposal("algorithm", name, with_fixed(name, entry.defaults(), fixed),
+                           f"another algorithm type: {entry.title} with its registry defaults")
+
+
+def distributions(algorithm: str, fixed: dict[str, Any]) -> dict[str, Any]:
+    """Optuna distributions of the algorithm's registry space, less the fixed hyperparameters."""
+    from optuna.distributions import CategoricalDistribution, FloatDistribution, IntDistribution
+
+    out: dict[str, Any] = {}
+    for p in registry.get(algorithm).space():
+        if p["name"] in fixed:
+            continue
+        if p["type"] in ("bool", "categorical"):
+            out[p["name"]] = CategoricalDistribution(p["choices"])
+        elif p["low"] is not None and p["high"] is not None:
+            cls = IntDistribution if p["type"] == "int" else FloatDistribution
+            out[p["name"]] = cls(p["low"], p["high"], log=p["log"])
+    return out
+
+
+def tpe_study(algorithm: str, past: list[CaseResult], fixed: dict[str, Any], seed: int) -> tuple[Any, dict[str, Any], int]:
+    """A TPE study over the algorithm's space with every past result of it told as a finished trial."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    dists = distributions(algorithm, fixed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # optuna's experimental-feature warnings
+        study = optuna.create_study(direction="maximize",
+                                    sampler=optuna.samplers.TPESampler(n_startup_trials=TPE_STARTUP, seed=seed))
+    told = 0
+    for r in past:
+        if r.algorithm != algorithm:
+            continue
+        params = {k: r.hyperparameters[k] for k in dists if k in r.hyperparameters}
+        try:
+            study.add_trial(optuna.trial.create_trial(params=params, distributions={k: dists[k] for k in params},
+                                                      value=r.score))
+            told += 1
+        except ValueError:  # a value outside today's space (the registry narrowed since): not evidence here
+            continue
+    return study, dists, told
+
+
+def _tpe(case: Case, past: list[CaseResult], fixed: dict[str, Any], seed: int):  # type: ignore[no-untyped-def]
+    if case.algorithm not in registry.ALGORITHMS:
+        return
+    study, dists, told = tpe_study(case.algorithm, past, fixed, seed)
+    how = f"TPE seeded with {told} past result(s)" if told >= TPE_STARTUP else f"TPE prior sample ({told} past result(s))"
+    for _ in range(8):  # enough asks to find a configuration new to the case
+        trial = study.ask(fixed_distributions=dists)
+        base = {k: v for k, v in case.hyperparameters.items() if k not in dists}
+        yield Proposal("tpe", case.algorithm, with_fixed(case.algorithm, {**base, **trial.params}, fixed),
+                       f"{how} of {case.algorithm} on this case")
+
+
+def seed_for(*parts: str) -> int:
+    return int.from_bytes(hashlib.sha256(":".join(parts).encode()).digest()[:4], "big") % 2**31
