@@ -235,6 +235,11 @@ def list_cases(limit: int = 50, api: ApiOpt = "http://127.0.0.1:8000", key: KeyO
     console.print(f"{page['total']} case(s)")
 
 
+from app.cli_library import library as _library  # noqa: E402  (the `cogrl library` sub-commands)
+
+cli.add_typer(_library, name="library")
+
+
 def main() -> None:
     cli()
 

@@ -1,4 +1,4 @@
-"""The memory module read-only: the case library, the algorithm registry, the presets."""
+"""The memory module: the case library (read, and curated by admins), the algorithm registry, the presets."""
 
 from __future__ import annotations
 
@@ -8,11 +8,14 @@ from fastapi import APIRouter, Query
 from sqlalchemy import func, select
 
 from app import registry, specs
+from app.auth import Admin
+from app.cognition import curation
 from app.cognition.control import select_configuration
+from app.cognition.library import history
 from app.deps import Limit, Offset, SessionDep
 from app.errors import not_found
 from app.models import Case
-from app.schemas import CaseOut, Page, RecommendationIn, Selection
+from app.schemas import CaseOut, Page, QuarantineIn, RecommendationIn, Selection
 from sim.spec import PRESETS
 
 router = APIRouter(prefix="/v1", tags=["library"])
@@ -26,8 +29,9 @@ def case_view(case: Case) -> dict:
         "spec": {"id": case.spec.id, "hash": case.spec.hash, "kind": case.spec.kind, "body": case.spec.body},
         "feature_version": case.feature_version, "features": case.features, "algorithm": case.algorithm,
         "hyperparameters": case.hyperparameters, "score": case.score, "score_std": case.score_std,
-        "metrics": case.metrics, "restarts": case.restarts, "origin": case.origin, "status": case.status,
+        "score_lower": case.score_lower, "best_result_id": case.best_result_id, "metrics": case.metrics, "restarts": case.restarts, "origin": case.origin, "status": case.status,
         "created_at": case.created_at, "updated_at": case.updated_at, "improved_at": case.improved_at,
+        "revisited_at": case.revisited_at,
     }
 
 
@@ -47,11 +51,54 @@ def list_cases(
     return {"items": [case_view(c) for c in rows], "total": total, "limit": limit, "offset": offset}
 
 
-@router.get("/cases/{case_id}", response_model=CaseOut, operation_id="get_case")
-def get_case(case_id: str, session: SessionDep) -> dict:
+def _case(session: SessionDep, case_id: str) -> Case:
     case = session.get(Case, case_id) if len(case_id) <= 64 else None
     if case is None:
         raise not_found("case", case_id)
+    return case
+
+
+@router.get("/cases/{case_id}", response_model=CaseOut, operation_id="get_case")
+def get_case(case_id: str, session: SessionDep) -> dict:
+    """One case: its features, chosen (a*, lambda*) and outcome."""
+    return case_view(_case(session, case_id))
+
+
+@router.get("/cases/{case_id}/results", operation_id="list_case_results")
+def list_case_results(case_id: str, session: SessionDep) -> dict:
+    """Every result that competed for the case, oldest first, with its outcome, the reason and its provenance."""
+    rows = history(session, _case(session, case_id).id)
+    return {"items": [
+        {"id": r.id, "job_id": r.job_id, "algorithm": r.algorithm, "hyperparameters": r.hyperparameters,
+         "score": r.score, "score_std": r.score_std, "restarts": r.restarts, "budget_env_steps": r.budget_env_steps,
+         "metrics": r.metrics, "outcome": r.outcome, "reason": r.reason, "provenance": r.provenance,
+         "created_at": r.created_at}
+        for r in rows]}
+
+
+@router.get("/cases/{case_id}/events", operation_id="list_case_events")
+def list_case_events(case_id: str, session: SessionDep) -> dict:
+    """The case's audit trail: who quarantined, restored or imported it, when and why."""
+    rows = curation.events(session, _case(session, case_id).id)
+    return {"items": [{"id": e.id, "action": e.action, "actor": e.actor, "reason": e.reason,
+                       "created_at": e.created_at} for e in rows]}
+
+
+@router.post("/cases/{case_id}/quarantine", response_model=CaseOut, operation_id="quarantine_case")
+def quarantine_case(case_id: str, body: QuarantineIn, session: SessionDep, principal: Admin) -> dict:
+    """Take a bad case out of selection and self-learning (admin); the reason joins its audit trail."""
+    case = _case(session, case_id)
+    curation.set_status(session, case, status="quarantined", actor=principal.key_id or "local", reason=body.reason)
+    session.commit()
+    return case_view(case)
+
+
+@router.post("/cases/{case_id}/restore", response_model=CaseOut, operation_id="restore_case")
+def restore_case(case_id: str, body: QuarantineIn, session: SessionDep, principal: Admin) -> dict:
+    """Put a quarantined case back into selection (admin); the reason joins its audit trail."""
+    case = _case(session, case_id)
+    curation.set_status(session, case, status="active", actor=principal.key_id or "local", reason=body.reason)
+    session.commit()
     return case_view(case)
 
 
