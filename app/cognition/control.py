@@ -14,7 +14,7 @@ from typing import Any
 
 from pydantic import ValidationError
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, lazyload
 
 from app import registry
 from app.cognition import matcher
@@ -82,7 +82,8 @@ def select_configuration(
     snap = matcher.snapshot(session)
     found = matcher.nearest(snap, features, NEIGHBOURS, algorithms=allowed)
     near = [m for m in found if m.distance <= radius]
-    cases = {c.id: c for c in session.scalars(select(Case).where(Case.id.in_([m.case_id for m in found])))}
+    cases = {c.id: c for c in session.scalars(select(Case).options(lazyload(Case.spec))
+                                              .where(Case.id.in_([m.case_id for m in found])))}
     if near:
         ranked = sorted(near, key=lambda m: (-cases[m.case_id].score_lower, m.distance, m.case_id))
         best, case = ranked[0], cases[ranked[0].case_id]

@@ -35,7 +35,8 @@ _W = np.array([WEIGHTS[n] for n in FEATURES]) / sum(WEIGHTS.values())
 class Snapshot:
     token: str
     ids: np.ndarray  # (N,) case ids
-    algorithms: np.ndarray  # (N,) algorithm names
+    algorithms: tuple[str, ...]  # the distinct algorithm names, indexed by `codes`
+    codes: np.ndarray  # (N,) each case's algorithm as an index into `algorithms`
     matrix: np.ndarray  # (N, F) features in FEATURES order
     lower: np.ndarray  # (N,) Score.lower of each case's incumbent
     restarts: np.ndarray  # (N,)
@@ -83,10 +84,13 @@ def load(session: Session, token: str) -> Snapshot:
     feats = [vector(r.features) if r.feature_version == FEATURE_VERSION
              else vector(extract(ScenarioSpec.from_dict(bodies[r.spec_id]))) for r in rows]
     matrix = np.array(feats, dtype=np.float64).reshape(len(rows), len(FEATURES))
+    names = tuple(sorted({r.algorithm for r in rows}))
+    code = {n: i for i, n in enumerate(names)}
     return Snapshot(
         token=token,
         ids=np.array([r.id for r in rows], dtype=object),
-        algorithms=np.array([r.algorithm for r in rows], dtype=object),
+        algorithms=names,
+        codes=np.array([code[r.algorithm] for r in rows], dtype=np.int64),
         matrix=matrix,
         lower=np.array([r.score_lower for r in rows], dtype=np.float64),
         restarts=np.array([r.restarts for r in rows], dtype=np.int64),
@@ -106,8 +110,9 @@ def nearest(snap: Snapshot, query: dict[str, float], k: int, *, algorithms: Coll
     scale = np.divide(_W, span, out=np.zeros_like(span), where=span > 0)
     contrib = np.abs(snap.matrix - q)
     dist = contrib @ scale
-    if algorithms is not None:
-        dist[~np.isin(snap.algorithms, list(algorithms))] = np.inf
+    if algorithms is not None and not set(snap.algorithms) <= set(algorithms):
+        allowed = [i for i, n in enumerate(snap.algorithms) if n in algorithms]
+        dist[~np.isin(snap.codes, allowed)] = np.inf
     if exclude:
         dist[np.isin(snap.ids, list(exclude))] = np.inf
     k = min(k, len(dist))

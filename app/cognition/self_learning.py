@@ -244,7 +244,7 @@ def close_cycle(session: Session, cycle: Cycle, *, note: str | None = None, stat
                                "restarts": case.restarts}})
     outcomes = Counter(r.outcome for r in results.values())
     summary = {
-        **cycle.summary, "finished": len(results), "failed": sum(1 for s in statuses.values() if s != "succeeded"),
+        **cycle.summary, "filed": len(results), "jobs": dict(Counter(statuses.values())),
         "outcomes": dict(outcomes), "cases_changed": sum(k["changed"] for k in kept),
         "mean_score_before": _mean([k["before"]["score"] for k in kept]),
         "mean_score_after": _mean([k["after"]["score"] for k in kept]),

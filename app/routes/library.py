@@ -84,22 +84,23 @@ def list_case_events(case_id: str, session: SessionDep) -> dict:
                        "created_at": e.created_at} for e in rows]}
 
 
+def _curate(session: SessionDep, case_id: str, status: str, actor: str, reason: str) -> dict:
+    case = _case(session, case_id)
+    curation.set_status(session, case, status=status, actor=actor, reason=reason)
+    session.commit()
+    return case_view(case)
+
+
 @router.post("/cases/{case_id}/quarantine", response_model=CaseOut, operation_id="quarantine_case")
 def quarantine_case(case_id: str, body: QuarantineIn, session: SessionDep, principal: Admin) -> dict:
     """Take a bad case out of selection and self-learning (admin); the reason joins its audit trail."""
-    case = _case(session, case_id)
-    curation.set_status(session, case, status="quarantined", actor=principal.key_id or "local", reason=body.reason)
-    session.commit()
-    return case_view(case)
+    return _curate(session, case_id, "quarantined", principal.key_id or "local", body.reason)
 
 
 @router.post("/cases/{case_id}/restore", response_model=CaseOut, operation_id="restore_case")
 def restore_case(case_id: str, body: QuarantineIn, session: SessionDep, principal: Admin) -> dict:
     """Put a quarantined case back into selection (admin); the reason joins its audit trail."""
-    case = _case(session, case_id)
-    curation.set_status(session, case, status="active", actor=principal.key_id or "local", reason=body.reason)
-    session.commit()
-    return case_view(case)
+    return _curate(session, case_id, "active", principal.key_id or "local", body.reason)
 
 
 @router.post("/recommendations", response_model=Selection, operation_id="recommend")
