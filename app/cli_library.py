@@ -93,7 +93,12 @@ def seed(
         run_ids = [r.id for j in created for r in j.runs]
         console.print(f"{len(job_ids)} seed job(s), {len(run_ids)} run(s) of {env_steps} env steps")
         if inline:
+            import torch
+
+            from app.settings import get_settings
             from worker.runner import run_training
+
+            torch.set_num_threads(get_settings().cores())  # as a worker process does (worker/celery_app.py)
 
             for i, run_id in enumerate(run_ids, 1):
                 console.print(f"run {i}/{len(run_ids)}: {run_training(run_id)}")

@@ -91,6 +91,19 @@ def beats(challenger: Score, incumbent: Score) -> tuple[bool, str]:
     )
 
 
+def pool_metrics(a: dict[str, Any], n_a: int, b: dict[str, Any], n_b: int) -> dict[str, Any]:
+    """Aggregated metrics of two results over n_a and n_b restarts, as if they were one result."""
+    out: dict[str, Any] = {}
+    for key in a.keys() & b.keys():
+        x, y = a[key], b[key]
+        if not (isinstance(x, dict) and isinstance(y, dict) and {"mean", "std"} <= x.keys() & y.keys()):
+            continue
+        s = Score(x["mean"], x["std"], n_a).pooled(Score(y["mean"], y["std"], n_b))
+        out[key] = {"mean": s.mean, "std": s.std, "min": min(x.get("min", x["mean"]), y.get("min", y["mean"])),
+                    "max": max(x.get("max", x["mean"]), y.get("max", y["mean"]))}
+    return out
+
+
 def aggregate(per_restart: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
     """Mean and spread over restarts of every protocol metric."""
     out: dict[str, dict[str, float]] = {}

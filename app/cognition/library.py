@@ -13,12 +13,13 @@ Every write to a case goes through this module or app.cognition.curation, and ea
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from app.cognition.evaluation import Score, beats
+from app.cognition.evaluation import Score, beats, pool_metrics
 from app.cognition.features import FEATURE_VERSION, extract
 from app.db import utcnow
 from app.models import Case, CaseResult, Job, LibraryState, new_id
@@ -57,13 +58,25 @@ def history(session: Session, case_id: str) -> list[CaseResult]:
                                 .order_by(CaseResult.created_at, CaseResult.id)))
 
 
-def evidence(results: list[CaseResult]) -> dict[str, tuple[Score, CaseResult]]:
-    """Pooled score of each configuration, with its latest result."""
-    out: dict[str, tuple[Score, CaseResult]] = {}
+@dataclass(frozen=True)
+class Evidence:
+    """Everything a case has seen of one configuration, pooled over its results."""
+
+    score: Score
+    metrics: dict[str, Any]
+    latest: CaseResult
+
+    def add(self, score: Score, metrics: dict[str, Any], latest: CaseResult) -> Evidence:
+        return Evidence(self.score.pooled(score), pool_metrics(self.metrics, self.score.restarts, metrics, score.restarts),
+                        latest)
+
+
+def evidence(results: list[CaseResult]) -> dict[str, Evidence]:
+    """Pooled score and metrics of each configuration, with its latest result."""
+    out: dict[str, Evidence] = {}
     for r in results:
         key = result_key(r)
-        pooled = out[key][0].pooled(result_score(r)) if key in out else result_score(r)
-        out[key] = (pooled, r)
+        out[key] = out[key].add(result_score(r), r.metrics, r) if key in out else Evidence(result_score(r), r.metrics, r)
     return out
 
 
@@ -122,7 +135,8 @@ def file_result(session: Session, job: Job, score: Score, metrics: dict[str, Any
     else:
         past = evidence(history(session, case.id))
         inc_key, new_key = incumbent_key(session, case), result_key(result)
-        pooled = past[new_key][0].pooled(score) if new_key in past else score
+        mine = past[new_key].add(score, metrics, result) if new_key in past else Evidence(score, metrics, result)
+        pooled = mine.score
         earlier = f" (pooled with {pooled.restarts - score.restarts} earlier restart(s))" if new_key in past else ""
         result.case_id = case.id
         session.add(result)
@@ -132,13 +146,14 @@ def file_result(session: Session, job: Job, score: Score, metrics: dict[str, Any
             result.reason = (f"re-test of the incumbent: {score.restarts} more restart(s), its mean goes from "
                              f"{case.score:.4f} to {pooled.mean:.4f} over {pooled.restarts}")
             set_score(case, pooled)
+            case.metrics = mine.metrics
             result.reason += recall(session, case, {k: v for k, v in past.items() if k != inc_key}, pooled)
         else:
             incumbent = Score(case.score, case.score_std, case.restarts)
             replace, why = beats(pooled, incumbent)
             result.outcome, result.reason = ("replaced" if replace else "kept_incumbent"), why + earlier
             if replace:
-                set_choice(case, result, pooled, metrics)
+                set_choice(case, result, pooled, mine.metrics)
                 if origin != "online":
                     case.origin = origin
         case.features, case.feature_version = extract(load(job.spec)), FEATURE_VERSION
@@ -148,13 +163,13 @@ def file_result(session: Session, job: Job, score: Score, metrics: dict[str, Any
     return result
 
 
-def recall(session: Session, case: Case, others: dict[str, tuple[Score, CaseResult]], incumbent: Score) -> str:
+def recall(session: Session, case: Case, others: dict[str, Evidence], incumbent: Score) -> str:
     """After a re-test: the historical results of the case compete again with the updated incumbent."""
     if not others:
         return ""
-    key, (best, latest) = max(others.items(), key=lambda kv: kv[1][0].lower)
-    replace, why = beats(best, incumbent)
+    best = max(others.values(), key=lambda e: e.score.lower)
+    replace, why = beats(best.score, incumbent)
     if not replace:
-        return f"; the best other configuration in the case's history (result {latest.id}) still does not win: {why}"
-    set_choice(case, latest, best, latest.metrics)
-    return f"; recalled from the history, the configuration of result {latest.id} replaces it: {why}"
+        return f"; the best other configuration in the case's history (result {best.latest.id}) still does not win: {why}"
+    set_choice(case, best.latest, best.score, best.metrics)
+    return f"; recalled from the history, the configuration of result {best.latest.id} replaces it: {why}"
