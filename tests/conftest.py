@@ -36,6 +36,13 @@ os.environ.update(
     COGRL_TORCH_THREADS="1",
 )
 
+# Tests that train in this process (test_jobs_service, test_learning_*) get one torch thread, as
+# COGRL_TORCH_THREADS=1 gives the workers: torch's default of a thread per core thrashes on a
+# shared machine (about ten times slower for these tiny networks when the cores are busy).
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
+
 # Tiny but real training: a few hundred env steps of the true learner.
 TINY_HP: dict[str, Any] = {"n_envs": 4, "learning_starts": 100, "batch_size": 8, "channels": 8, "hidden": 32,
                            "heads": 2, "head_dim": 8, "buffer_size": 2000}

@@ -37,6 +37,9 @@ def close_cycle_after(run_id: str) -> None:
 def self_learning_start() -> str | None:
     """Beat: start a self-learning cycle with the settings' plan, unless one is under way."""
     with session_factory()() as session:
+        if not self_learning.has_active_cases(session):
+            log.info("self-learning: the library has no active case yet")
+            return None
         try:
             cycle, run_ids = self_learning.start_cycle(session, plan=self_learning.make_plan(), trigger="beat",
                                                        actor="beat")

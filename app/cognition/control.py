@@ -84,6 +84,7 @@ def select_configuration(
     near = [m for m in found if m.distance <= radius]
     cases = {c.id: c for c in session.scalars(select(Case).options(lazyload(Case.spec))
                                               .where(Case.id.in_([m.case_id for m in found])))}
+    found = [m for m in found if m.case_id in cases]  # a case gone since the matrix was loaded
     if near:
         ranked = sorted(near, key=lambda m: (-cases[m.case_id].score_lower, m.distance, m.case_id))
         best, case = ranked[0], cases[ranked[0].case_id]

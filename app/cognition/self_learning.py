@@ -93,6 +93,10 @@ def try_lock(session: Session) -> bool:
     return bool(session.scalar(text("SELECT pg_try_advisory_xact_lock(:key)"), {"key": LOCK_KEY}))
 
 
+def has_active_cases(session: Session) -> bool:
+    return session.scalar(select(Case.id).where(Case.status == "active").limit(1)) is not None
+
+
 def running_cycle(session: Session) -> Cycle | None:
     return session.scalar(select(Cycle).where(Cycle.status == "running"))
 
