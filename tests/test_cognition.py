@@ -229,6 +229,11 @@ def test_the_lock_keeps_a_second_cycle_out(lib, client) -> None:
                           sampled=[], kept=[], summary={}))
             lib.flush()
     assert lib.scalar(select(func.count()).select_from(Cycle).where(Cycle.status == "running")) == 1
+    # Cancelling frees the slot: its open jobs are cancelled and the next cycle may start.
+    self_learning.cancel_cycle(lib, cycle, "test")
+    assert cycle.status == "cancelled" and cycle.summary["jobs"] == {"cancelled": len(cycle.candidates)}
+    nxt, _ = self_learning.start_cycle(lib, plan=plan, trigger="beat", actor="beat")
+    assert nxt.status == "running" and nxt.id != cycle.id
 
 
 def test_cycle_plan_refusals_name_the_field(client) -> None:
