@@ -241,3 +241,14 @@ def test_cycle_plan_refusals_name_the_field(client) -> None:
                         ({"fixed_hyperparameters": {"lr": -1}}, "fixed_hyperparameters.lr"), ({"cases": 0}, "cases")]:
         resp = client.post("/v1/self-learning/runs", json=body)
         assert resp.status_code == 422 and words in resp.json()["message"], (body, resp.text)
+
+
+def test_beat_starts_cycles_only_when_asked() -> None:
+    from app.queue import SELF_LEARNING_START, make_celery
+    from app.settings import Settings
+
+    assert Settings(profile="test").self_learning_interval_s == 0
+    assert "self-learning" not in make_celery(Settings(profile="test")).conf.beat_schedule
+    entry = make_celery(Settings(profile="test", self_learning_interval_s=90)).conf.beat_schedule["self-learning"]
+    assert entry["task"] == SELF_LEARNING_START and entry["schedule"].total_seconds() == 90
+    assert Settings(profile="development").self_learning_interval_s == 3600
