@@ -252,3 +252,25 @@ def test_beat_starts_cycles_only_when_asked() -> None:
     entry = make_celery(Settings(profile="test", self_learning_interval_s=90)).conf.beat_schedule["self-learning"]
     assert entry["task"] == SELF_LEARNING_START and entry["schedule"].total_seconds() == 90
     assert Settings(profile="development").self_learning_interval_s == 3600
+
+
+def test_the_tree_and_the_full_pass_find_the_same_neighbours() -> None:
+    import dataclasses
+
+    import numpy as np
+
+    from app.cognition import matcher
+
+    rng = np.random.default_rng(3)
+    n = matcher.TREE_FROM + 1000
+    m = rng.normal(size=(n, len(FEATURES))) * rng.uniform(0.1, 5, size=len(FEATURES))
+    snap = matcher.build("t", [f"c{i:05d}" for i in range(n)], ["crl_cbam"] * n, m)
+    flat = dataclasses.replace(snap, tree=None)
+    assert snap.tree is not None
+    for row in rng.integers(0, n, size=40):
+        q = dict(zip(FEATURES, np.clip(m[row] + rng.normal(scale=0.05, size=len(FEATURES)), snap.lo, snap.hi)))
+        exclude = {f"c{row:05d}"}
+        fast = matcher.nearest(snap, q, 5, exclude=exclude)
+        full = matcher.nearest(flat, q, 5, exclude=exclude)
+        assert [x.case_id for x in fast] == [x.case_id for x in full]
+        assert [x.distance for x in fast] == pytest.approx([x.distance for x in full])
