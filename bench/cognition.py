@@ -126,6 +126,7 @@ def build_library() -> dict[str, Any]:
     from app.models import Cycle, Job, Run
     from app.schemas import CycleIn, JobIn
 
+    started = time.perf_counter()
     with session() as s:
         if not s.scalar(select(func.count()).select_from(Job).where(Job.purpose == "seed")):
             for name, params in SOURCES.items():
@@ -159,7 +160,7 @@ def build_library() -> dict[str, Any]:
                            "candidates": len(cycle.candidates), "outcomes": cycle.summary.get("outcomes"),
                            "kept": cycle.kept})
         save("cycles", cycles)
-    library = {"seed_env_steps": seed_steps, "cycles": cycles}
+    library = {"seed_env_steps": seed_steps, "cycles": cycles, "wall_s": time.perf_counter() - started}
     save("library", library)
     return library
 

@@ -107,6 +107,27 @@ def insert_cases(url: str, count: int, start: int, rng: np.random.Generator) -> 
         bump(session)
 
 
+def matcher_times(url: str, count: int) -> list[float]:
+    """The matcher's own share of a request (nearest cases in the in-process matrix), in this process."""
+    from sqlalchemy.orm import Session
+
+    from app import specs
+    from app.cognition import matcher
+    from app.cognition.features import extract
+    from app.db import engine_for
+    from app.schemas import RecommendationIn
+
+    queries = [extract(specs.build(RecommendationIn(**q))) for q in QUERIES]
+    with Session(engine_for(url)) as session:
+        snap = matcher.snapshot(session)
+    out = []
+    for i in range(count):
+        t = time.perf_counter()
+        matcher.nearest(snap, queries[i % len(queries)], 5, algorithms=["crl_cbam"])
+        out.append(1000 * (time.perf_counter() - t))
+    return sorted(out)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -155,9 +176,11 @@ def latency(pg_server: str, sizes: tuple[int, ...], requests: int, say: Callable
                 times.append(1000 * (time.perf_counter() - t))
                 assert r.status_code == 200 and r.json()["library_size"] > 0.9 * size, r.text
             times.sort()
+            match = matcher_times(url, requests)
             rows.append({"cases": size, "requests": requests, "p50_ms": statistics.median(times),
                          "p99_ms": times[int(0.99 * (len(times) - 1))], "max_ms": times[-1],
-                         "first_after_change_ms": refresh_ms})
+                         "first_after_change_ms": refresh_ms, "match_p50_ms": statistics.median(match),
+                         "match_p99_ms": match[int(0.99 * (len(match) - 1))], "load_1min": os.getloadavg()[0]})
             say(f"  {size} cases: p50 {rows[-1]['p50_ms']:.1f} ms, p99 {rows[-1]['p99_ms']:.1f} ms, "
                 f"first request after the change (matrix reload) {refresh_ms:.0f} ms")
         client.close()

@@ -25,18 +25,52 @@ def _ratio(warm: dict[str, Any], cold: dict[str, Any]) -> tuple[str, float | Non
     return "n/a (warm not reached)", None
 
 
+def _trial_minutes(rows: list[dict[str, Any]]) -> float:
+    return sum(t.get("wall_s", 0.0) for r in rows for m in ("warm", "cold", "defaults") if r.get(m)
+               for t in r[m]["trials"]) / 60
+
+
+def _caveats(rows: list[dict[str, Any]], config: dict[str, Any]) -> list[str]:
+    """Read off the data, so the text stays true when the numbers change."""
+    from app import registry
+
+    defaults = {k: v for k, v in registry.get("crl_cbam").defaults().items() if k not in config["fixed"]}
+    firsts = [r["warm"]["trials"][0]["params"] for r in rows if r["warm"]["trials"]]
+    same = sum(all(p.get(k) == v for k, v in defaults.items() if k in p) for p in firsts)
+    cold = [t for r in rows for t in r["cold"]["trials"]]
+    late = sum(t["params"].get("learning_starts", 0) >= config["trial_env_steps"] // 2 for t in cold)
+    seeds = sorted({r["seed"] for r in rows})
+    return [
+        f"In {same} of {len(firsts)} pairs the configuration cognitive control picked is the registry defaults "
+        "(with the fixed architecture): the neighbouring cases' incumbents are still the configurations they were "
+        "seeded with, because the two self-learning cycles below found nothing better. The measured gain is "
+        "therefore that of starting from a configuration that worked on a neighbouring scenario, against a cold "
+        "search; the library has not yet learned anything the defaults did not know.",
+        f"Cold TPE's first trials are random draws from the registry space; {late} of {len(cold)} cold trials drew "
+        f"learning_starts >= {config['trial_env_steps'] // 2:,} (uniform on [0, 50,000]), leaving few or no updates "
+        "within a trial. The cold sampler is seeded by the seed column, so each seed draws the same configurations "
+        f"on every scenario: {len(seeds)} x {config['max_trials']} distinct configurations in all.",
+        "Trials are stopped at the first learning-curve point that reaches the target, so a single lucky "
+        "evaluation (10 episodes) counts; the warm and cold searches are measured the same way.",
+    ]
+
+
 def render(*, library: dict[str, Any], rows: list[dict[str, Any]], latency: list[dict[str, Any]], wall_s: float,
            config: dict[str, Any]) -> str:
     load1, load5, load15 = os.getloadavg()
     lines = [START, "## Cognition (`make bench-cognition`)", "",
              f"Machine: {os.cpu_count()} cores ({platform.processor() or platform.machine()}), load average "
              f"{load1:.2f} / {load5:.2f} / {load15:.2f} at the end of the run (shared with other work); this "
-             f"invocation took {wall_s / 60:.0f} min (a resumed run counts only its own part).", "",
+             f"invocation took {wall_s / 60:.0f} min (a resumed run counts only its own part); the warm, cold and "
+             f"defaults trials took {_trial_minutes(rows):.0f} min of wall time in all"
+             + (f", building the library {library['wall_s'] / 60:.0f} min" if library.get("wall_s") else "") + ".", "",
              "### Warm start against cold start", "",
              f"Scenarios not in the library; target: mean per-step reward >= {config['target_reward']} on 10 "
              f"validation episodes at a learning-curve point (every tenth of a trial), which standing still "
-             f"does not reach (column *still*). A success-rate target (40 % within {config['threshold']} m in "
-             "6,000 env steps) was tried first and no method reached it on the first scenario. "
+             f"does not reach (column *still*: agents that never move). Calibration, before these runs: a "
+             f"success-rate target (40 % within {config['threshold']} m, 6,000-step trials, on a map with one "
+             "obstacle) was reached by no method; a reward target of -0.65 was then met by standing still on that "
+             "map; hence obstacle-free maps, a target above the still column and 10,000-step trials. "
              f"Each trial trains crl_cbam for at most {config['trial_env_steps']:,} env steps "
              f"and stops when it reaches the target; compute is the env steps of every trial until then (at most "
              f"{config['max_trials']} trials). Same search space for all (crl_cbam's registry space with the "
@@ -64,8 +98,10 @@ def render(*, library: dict[str, Any], rows: list[dict[str, Any]], latency: list
         geo **= 1 / len(ratios)
         hits = sum(r >= 3 for r in ratios)
         lines += ["", f"Geometric mean of cold / warm over {len(ratios)} scenario-seed pairs: **{geo:.1f}x** "
-                      f"({hits} of {len(ratios)} at 3x or more; the goal is 3x)."]
-    lines += ["", "### Self-learning improves the library", "",
+                      f"({hits} of {len(ratios)} at 3x or more; the goal is 3x; '>=' marks a cold search that never "
+                      "reached the target, whose total is only a lower bound)."]
+    lines += ["", "What this does and does not show:"] + [f"- {note}" for note in _caveats(rows, config)]
+    lines += ["", "### Self-learning: the library before and after the cycles", "",
               f"The library: {len(config['sources'])} cases ({', '.join(config['sources'])}) seeded by one job each "
               f"(registry defaults, 2 restarts of {config['library_env_steps']:,} env steps; {library['seed_env_steps']:,} "
               "in all), then "
@@ -81,14 +117,35 @@ def render(*, library: dict[str, Any], rows: list[dict[str, Any]], latency: list
                      f"{b['mean_reward']:.3f} -> {a['mean_reward']:.3f} |")
     lines += ["", "A re-test changes a case's score without changing its choice: its new restarts are pooled with "
               "the old ones, so the mean moves towards the configuration's true level, up or down. Only a "
-              "changed choice is an improvement found by the cycle.", "", "### Selection latency", "",
+              "changed choice is an improvement found by the cycle.", ""]
+    changed = sum(k["changed"] for c in library["cycles"] for k in c["kept"])
+    spent = sum(c["spent_env_steps"] for c in library["cycles"])
+    lines += [f"Verdict: {changed} choice(s) changed over {len(library['cycles'])} cycles and {spent:,} env steps. "
+              + ("Self-learning did not improve this library at this budget: every candidate (TPE draws and "
+                 "neighbours' configurations) scored below the seeded incumbents, and the rule kept them. Finding "
+                 "better configurations in this 18-dimensional space takes more candidates than two cycles of "
+                 "two per case; the cycles did re-test both incumbents (2 -> 4 restarts), which is what makes "
+                 "their scores trustworthy." if not changed else
+                 "Each change is a challenger whose lower bound cleared the incumbent's mean."),
+              "", "### Selection latency", "",
               "`POST /v1/recommendations` against a uvicorn process on PostgreSQL, synthetic cases bulk-inserted "
               "(2 % of them quarantined), 20 distinct queries in rotation after each has been perceived once.", "",
-              "| cases | requests | p50 ms | p99 ms | max ms | first request after the library changed (matrix reload) ms |",
-              "|---|---|---|---|---|---|"]
+              "| cases | requests | p50 ms | p99 ms | max ms | matcher alone p50 / p99 ms | first request after the library changed (matrix reload) ms | load (1 min) |",
+              "|---|---|---|---|---|---|---|---|"]
     for r in latency:
         lines.append(f"| {r['cases']:,} | {r['requests']} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['max_ms']:.1f} | "
-                     f"{r['first_after_change_ms']:.0f} |")
+                     f"{r.get('match_p50_ms', float('nan')):.2f} / {r.get('match_p99_ms', float('nan')):.2f} | "
+                     f"{r['first_after_change_ms']:.0f} | {r.get('load_1min', float('nan')):.1f} |")
+    if latency:
+        big = latency[-1]
+        verdict = "meets" if big["p99_ms"] < 20 else "misses"
+        lines += ["", f"At {big['cases']:,} cases the p99 {verdict} the 20 ms goal ({big['p99_ms']:.1f} ms). The matcher's "
+                      f"own share stays at {big.get('match_p99_ms', float('nan')):.2f} ms p99 (a k-d tree; 1,000 cases "
+                      "use the full pass). The rest of a request is HTTP, validation, the perceive step "
+                      "(spec lookup) and four short PostgreSQL round trips, on two cores shared with other "
+                      "work at the load shown: the p99 hardly moves from 1k to 100k cases, so its tail is the "
+                      "machine's, not the library size's. A change to the library costs each process one "
+                      "reload, on its next request (last column)."]
     lines += ["", END]
     return "\n".join(lines)
 
