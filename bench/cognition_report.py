@@ -121,8 +121,8 @@ def render(*, library: dict[str, Any], rows: list[dict[str, Any]], latency: list
     changed = sum(k["changed"] for c in library["cycles"] for k in c["kept"])
     spent = sum(c["spent_env_steps"] for c in library["cycles"])
     lines += [f"Verdict: {changed} choice(s) changed over {len(library['cycles'])} cycles and {spent:,} env steps. "
-              + ("Self-learning did not improve this library at this budget: every candidate (TPE draws and "
-                 "neighbours' configurations) scored below the seeded incumbents, and the rule kept them. Finding "
+              + ("Self-learning did not improve this library at this budget: every challenger scored below "
+                 "the seeded incumbents, and the rule kept them. Finding "
                  "better configurations in this 18-dimensional space takes more candidates than two cycles of "
                  "two per case; the cycles did re-test both incumbents (2 -> 4 restarts), which is what makes "
                  "their scores trustworthy." if not changed else
