@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from sim import kernels
 from sim.spec import ScenarioSpec
 
 TWO_PI = 2 * np.pi
@@ -35,14 +35,8 @@ def slots(spec: ScenarioSpec, pos: np.ndarray, landmarks: np.ndarray) -> np.ndar
 def match(pos: np.ndarray, slot_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Optimal assignment of agents to slots by Euclidean distance.
 
-    Returns (distance (B, n), slot index (B, n)). scipy's Hungarian solver is the reference; it
-    runs once per environment because no batched solver we measured was faster (docs/benchmarks.md).
+    Returns (distance (B, n), slot index (B, n)). scipy's Hungarian solver is the reference; this
+    runs its algorithm, tie-breaking included, compiled over the whole batch, which beats calling
+    scipy once per environment (docs/benchmarks.md has both).
     """
-    diff = pos[:, :, None, :] - slot_pos[:, None, :, :]
-    cost = np.sqrt(np.einsum("bijd,bijd->bij", diff, diff))
-    batch, n = pos.shape[:2]
-    col = np.empty((batch, n), dtype=np.intp)
-    for b in range(batch):
-        col[b] = linear_sum_assignment(cost[b])[1]
-    dist = np.take_along_axis(cost, col[:, :, None], axis=2)[:, :, 0]
-    return dist, col
+    return kernels.match(np.ascontiguousarray(pos, dtype=np.float64), np.ascontiguousarray(slot_pos, dtype=np.float64))

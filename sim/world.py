@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-from sim import layout
+from sim import kernels, layout
 from sim.assignment import match, slots
 from sim.observation import Obs, observe
 from sim.spec import ScenarioSpec
@@ -70,11 +70,7 @@ def move(spec: ScenarioSpec, state: State, actions: np.ndarray) -> tuple[np.ndar
 
 def agent_contacts(spec: ScenarioSpec, pos: np.ndarray) -> np.ndarray:
     """(B, n) agents closer than two radii to another agent."""
-    rel = pos[:, :, None, :] - pos[:, None, :, :]
-    d2 = np.einsum("bijd,bijd->bij", rel, rel)
-    n = pos.shape[1]
-    d2[:, np.arange(n), np.arange(n)] = np.inf
-    return (d2 < (2 * spec.agent_radius) ** 2).any(axis=2)
+    return kernels.contacts(np.ascontiguousarray(pos, dtype=np.float64), 2 * spec.agent_radius)
 
 
 class World:
