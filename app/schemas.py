@@ -38,6 +38,7 @@ class EnvironmentIn(Strict):
     obstacle_radius: float | None = _bounded("obstacle_radius")
     detection_radius: float | None = _bounded("detection_radius")
     communication_radius: float | None = _bounded("communication_radius")
+    mass: float | None = _bounded("mass")
     speed: float | None = _bounded("speed")
     dt: float | None = _bounded("dt")
 

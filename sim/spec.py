@@ -24,6 +24,7 @@ LIMITS: dict[str, tuple[float, float]] = {
     "obstacle_radius": (0.01, 1.0),
     "detection_radius": (0.1, 5.0),
     "communication_radius": (0.1, 5.0),
+    "mass": (0.01, 100.0),
     "speed": (0.1, 5.0),
     "dt": (0.01, 1.0),
     "max_steps": (1, 1000),
@@ -62,6 +63,8 @@ class ScenarioSpec:
     obstacle_radius: float = 0.2
     detection_radius: float = 0.8
     communication_radius: float = 1.0
+    # Recorded, not used: the dynamics are first order, so mass never enters an update.
+    mass: float = 1.0
     speed: float = 1.0
     dt: float = 0.1
     max_steps: int = 80

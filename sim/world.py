@@ -73,6 +73,17 @@ def agent_contacts(spec: ScenarioSpec, pos: np.ndarray) -> np.ndarray:
     return kernels.contacts(np.ascontiguousarray(pos, dtype=np.float64), 2 * spec.agent_radius)
 
 
+def outcome(
+    spec: ScenarioSpec, pos: np.ndarray, slot_pos: np.ndarray, collided: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Reward (B, n), success (B,) and matched distance (B, n) of positions (SCENARIOS.md)."""
+    dist, _ = match(pos, slot_pos)
+    shared = -np.minimum(dist, spec.distance_clip).mean(axis=1, keepdims=True)
+    reward = (shared - spec.collision_penalty * collided).astype(np.float32)
+    success = (dist < spec.success_threshold).all(axis=1) & ~collided.any(axis=1)
+    return reward, success, dist
+
+
 class World:
     """B environments of one scenario. Deterministic for a seed, bit for bit."""
 
@@ -124,10 +135,7 @@ class World:
         pos, touching = move(spec, state, actions)
         collided = touching | agent_contacts(spec, pos)
         slot_pos = slots(spec, pos, state.landmarks)
-        dist, _ = match(pos, slot_pos)
-        shared = -np.minimum(dist, spec.distance_clip).mean(axis=1, keepdims=True)
-        reward = (shared - spec.collision_penalty * collided).astype(np.float32)
-        success = (dist < spec.success_threshold).all(axis=1) & ~collided.any(axis=1)
+        reward, success, dist = outcome(spec, pos, slot_pos, collided)
         t = state.t + 1
         truncated = ~success & (t >= spec.max_steps)
         final = State(pos, state.landmarks, state.obstacles, t, actions.astype(np.int8))
