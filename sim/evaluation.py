@@ -169,3 +169,28 @@ class RandomPolicy:
 
     def act(self, obs: Obs, state: State) -> np.ndarray:
         return self.rng.integers(0, 5, size=(obs.vec.shape[0], self.n_agents))
+
+
+class SlotPolicy:
+    """Scripted reference controller with full information: each agent steps along the larger
+    axis of the gap to its assigned slot. It ignores the others, so it collides on the way; it
+    shows what an episode looks like and that success is reachable, nothing more."""
+
+    def __init__(self, spec: ScenarioSpec) -> None:
+        self.spec = spec
+
+    def reset(self, batch_size: int) -> None:
+        pass
+
+    def act(self, obs: Obs, state: State) -> np.ndarray:
+        from sim.assignment import match, slots
+
+        target = slots(self.spec, state.pos, state.landmarks)
+        _, col = match(state.pos, target)
+        gap = np.take_along_axis(target, col[..., None], axis=1) - state.pos
+        step = self.spec.speed * self.spec.dt
+        along_x = np.abs(gap[..., 0]) >= np.abs(gap[..., 1])
+        big = np.where(along_x, np.abs(gap[..., 0]), np.abs(gap[..., 1]))
+        sign = np.where(along_x, gap[..., 0], gap[..., 1]) > 0
+        action = np.where(along_x, np.where(sign, 1, 2), np.where(sign, 3, 4))
+        return np.where(big > step / 2, action, 0)

@@ -73,6 +73,23 @@ def test_submit_runs_succeeds_and_files_a_case(stack: Stack) -> None:
     res, _ = evaluate(load_policy(blob.content), preset("formation-5"), 3)
     assert res.episodes == 3
 
+    # The worker recorded a validation episode of the policy and drew it.
+    from sim.episode import load_episode
+
+    pid = result["policy_id"]
+    ep = httpx.get(f"{stack.url}/v1/policies/{pid}/episode", timeout=30)
+    assert ep.status_code == 200 and ep.headers["content-type"] == "application/x-npz"
+    rec = load_episode(ep.content)
+    assert rec.spec == preset("formation-5") and rec.pos.shape[1:] == (5, 2)
+    assert 2 <= len(rec.pos) <= 81 and len(rec.actions) == len(rec.pos) - 1
+    png = httpx.get(f"{stack.url}/v1/policies/{pid}/trajectory.png", timeout=30)
+    assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+    assert png.content.startswith(b"\x89PNG\r\n\x1a\n")
+    svg = httpx.get(f"{stack.url}/v1/policies/{pid}/trajectory.svg", timeout=30)
+    assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml")
+    assert b"<svg" in svg.content[:2000]
+    assert httpx.get(f"{stack.url}/v1/policies/{'0' * 32}/trajectory.png", timeout=10).status_code == 404
+
     curves = httpx.get(f"{stack.url}/v1/jobs/{job['id']}/curves", timeout=10).json()
     assert all(len(r["curve"]) >= 1 for r in curves["restarts"])
 

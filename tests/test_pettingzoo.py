@@ -58,7 +58,7 @@ def test_many_steps_and_episodes_are_deterministic() -> None:
 
 
 def test_spaces_hold_the_observations_and_state() -> None:
-    env = parallel_env("formation-15-6m", detection_radius=1.0)
+    env = parallel_env("formation-15-6m", render_mode="rgb_array", detection_radius=1.0)
     obs, infos = env.reset(seed=3)
     assert env.spec.map_size == 6.0 and env.spec.detection_radius == 1.0
     for agent in env.agents:
@@ -67,3 +67,5 @@ def test_spaces_hold_the_observations_and_state() -> None:
     assert env.state_space.contains(env.state())
     obs, rew, *_ = env.step({a: 1 for a in env.agents})
     assert len(set(rew.values())) <= 2  # shared part, minus a penalty for those who collided
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.shape[2] == 3

@@ -14,6 +14,7 @@ from app.settings import get_settings
 from sim.evaluation import validation_seeds
 from worker.algorithms import evaluate, load_policy, train
 from worker.algorithms.common import Cancelled, Progress
+from worker.recording import record_episode, store_episode
 
 log = logging.getLogger("cogrl.worker")
 PROGRESS_EVERY_S = 1.0
@@ -86,6 +87,7 @@ def run_training(run_id: str) -> str:
     try:
         outcome = train(spec, algorithm, hp, budget, seed, Reporter(run_id), RunCheckpoint(run_id, job_id))
         result, _ = evaluate(load_policy(outcome.policy_blob), spec, episodes, validation_seeds(episodes))
+        files = record_episode(outcome.policy_blob, spec)
     except Cancelled:
         with session_factory()() as session, session.begin():
             jobs.finish_run(session, session.get(Run, run_id), "cancelled", error="cancelled by request")
@@ -104,6 +106,7 @@ def run_training(run_id: str) -> str:
             dispatch(run_id)
         return "failed"
     with session_factory()() as session, session.begin():
+        store_episode(session, files, job_id, run_id)
         jobs.finish_run(session, session.get(Run, run_id), "succeeded", metrics=result.summary(), curve=outcome.curve,
                         policy_blob=outcome.policy_blob, wall_s=outcome.wall_s, env_steps=outcome.env_steps)
     log.info("run %s succeeded: %s", run_id, result.summary())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Response
+from sqlalchemy import select
 
 from app.deps import SessionDep
 from app.errors import not_found
@@ -23,7 +24,8 @@ def get_policy(policy_id: str, session: SessionDep) -> dict:
     p = _policy(session, policy_id)
     return {"id": p.id, "job_id": p.job_id, "run_id": p.run_id, "spec_id": p.spec_id, "algorithm": p.algorithm,
             "hyperparameters": p.hyperparameters, "metrics": p.metrics, "created_at": p.created_at,
-            "checkpoint_url": f"/v1/policies/{p.id}/checkpoint"}
+            "checkpoint_url": f"/v1/policies/{p.id}/checkpoint", "episode_url": f"/v1/policies/{p.id}/episode",
+            "trajectory_urls": {fmt: f"/v1/policies/{p.id}/trajectory.{fmt}" for fmt in ("png", "svg")}}
 
 
 @router.get("/{policy_id}/checkpoint", operation_id="download_policy_checkpoint",
@@ -35,3 +37,36 @@ def download_checkpoint(policy_id: str, session: SessionDep) -> Response:
         raise not_found("checkpoint of policy", policy_id)
     return Response(art.content, media_type=art.media_type,
                     headers={"Content-Disposition": f'attachment; filename="{art.filename}"', "ETag": art.sha256})
+
+
+def _run_artifact(session: SessionDep, policy_id: str, kind: str, media_type: str | None, what: str) -> Response:
+    """The newest artifact of this kind that the policy's run stored (a retried run may store twice)."""
+    query = select(Artifact).where(Artifact.run_id == _policy(session, policy_id).run_id, Artifact.kind == kind)
+    if media_type is not None:
+        query = query.where(Artifact.media_type == media_type)
+    art = session.scalars(query.order_by(Artifact.created_at.desc()).limit(1)).first()
+    if art is None:
+        raise not_found(what, policy_id)
+    return Response(art.content, media_type=art.media_type,
+                    headers={"Content-Disposition": f'inline; filename="{art.filename}"', "ETag": art.sha256})
+
+
+@router.get("/{policy_id}/episode", operation_id="download_policy_episode",
+            responses={200: {"content": {"application/x-npz": {}}}})
+def download_episode(policy_id: str, session: SessionDep) -> Response:
+    """One recorded validation episode (cogrl-episode/1 .npz; load with sim.episode.load_episode)."""
+    return _run_artifact(session, policy_id, "episode", None, "recorded episode of policy")
+
+
+@router.get("/{policy_id}/trajectory.png", operation_id="get_policy_trajectory_png",
+            responses={200: {"content": {"image/png": {}}}})
+def trajectory_png(policy_id: str, session: SessionDep) -> Response:
+    """The recorded episode's trajectory picture (paths, rings, slots, landmarks, obstacles)."""
+    return _run_artifact(session, policy_id, "picture", "image/png", "trajectory picture of policy")
+
+
+@router.get("/{policy_id}/trajectory.svg", operation_id="get_policy_trajectory_svg",
+            responses={200: {"content": {"image/svg+xml": {}}}})
+def trajectory_svg(policy_id: str, session: SessionDep) -> Response:
+    """The same picture as SVG."""
+    return _run_artifact(session, policy_id, "picture", "image/svg+xml", "trajectory picture of policy")
