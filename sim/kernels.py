@@ -175,6 +175,8 @@ def observe(
     det2 = detection**2
     comm2 = communication**2
     rim = solid_radius + fine / 2
+    fine_x = np.empty(g, np.bool_)
+    coarse_x = np.empty(g, np.bool_)
     for b in range(batch):
         for i in range(n):
             px, py = pos[b, i, 0], pos[b, i, 1]
@@ -214,14 +216,17 @@ def observe(
                     for x in range(g):
                         if grid[b, i, ch, y, x] > 1.0:
                             grid[b, i, ch, y, x] = 1.0
-            # 2 and 6: cells whose centre lies outside the map
+            # 2 and 6: cells whose centre lies outside the map (a row out, or a column out)
+            for x in range(g):
+                fine_x[x] = abs(px + offs_fine[x]) > half
+                coarse_x[x] = abs(px + offs_coarse[x]) > half
             for y in range(g):
                 fine_y = abs(py + offs_fine[y]) > half
                 coarse_y = abs(py + offs_coarse[y]) > half
                 for x in range(g):
-                    if fine_y or abs(px + offs_fine[x]) > half:
+                    if fine_y or fine_x[x]:
                         grid[b, i, 2, y, x] = 1.0
-                    if coarse_y or abs(px + offs_coarse[x]) > half:
+                    if coarse_y or coarse_x[x]:
                         grid[b, i, 6, y, x] = 1.0
             # 1: solid disks, 1 inside, falling to 0 over one fine cell at the rim
             for s in range(n_solid):
@@ -235,6 +240,8 @@ def observe(
                         continue
                     for x in range(g):
                         ddx = offs_fine[x] - rx
+                        if abs(ddx) >= rim:
+                            continue
                         cover = (rim - math.sqrt(ddy * ddy + ddx * ddx)) / fine
                         if cover > 1.0:
                             cover = 1.0

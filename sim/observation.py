@@ -54,17 +54,22 @@ def fine_cell(spec: ScenarioSpec) -> float:
     return 2 * spec.detection_radius / (GRID - 1)
 
 
-def observe(spec: ScenarioSpec, state: State, slot_pos: np.ndarray | None = None) -> Obs:
-    """Every agent's observation; `slot_pos` saves recomputing the slots when the caller has them."""
+def observe(spec: ScenarioSpec, state: State, slot_pos: np.ndarray | None = None, out: Obs | None = None) -> Obs:
+    """Every agent's observation; `slot_pos` saves recomputing the slots when the caller has them,
+    `out` gives arrays of the right shapes to fill instead of new ones."""
     pos = np.ascontiguousarray(state.pos, dtype=np.float64)
     if slot_pos is None:
         slot_pos = ring_slots(spec, pos, state.landmarks)
     fine = fine_cell(spec)
     coarse = fine * COARSE
     batch, n = pos.shape[:2]
-    grid = np.zeros((batch, n, N_CHANNELS, GRID, GRID), dtype=np.float32)
-    vec = np.empty((batch, n, N_VECTOR), dtype=np.float32)
-    adj = np.empty((batch, n, n), dtype=bool)
+    if out is None:
+        grid = np.zeros((batch, n, N_CHANNELS, GRID, GRID), dtype=np.float32)
+        vec = np.empty((batch, n, N_VECTOR), dtype=np.float32)
+        adj = np.empty((batch, n, n), dtype=bool)
+    else:
+        grid, vec, adj = out
+        grid.fill(0.0)
     kernels.observe(
         pos,
         np.ascontiguousarray(slot_pos, dtype=np.float64),
@@ -86,7 +91,7 @@ def observe(spec: ScenarioSpec, state: State, slot_pos: np.ndarray | None = None
         vec,
         adj,
     )
-    return Obs(grid=grid, vec=vec, adj=adj)
+    return Obs(grid=grid, vec=vec, adj=adj) if out is None else out
 
 
 def global_state(spec: ScenarioSpec, state: State) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+import sys
 from typing import Sequence
 
 import numpy as np
@@ -94,6 +95,7 @@ class World:
         self.auto_reset = auto_reset
         self.rng = np.random.default_rng(seed)
         self.obstacles = layout.obstacles(spec)
+        self._observations: list[Obs] = []
         self.state = new_episodes(spec, self.rng, self.obstacles, batch_size)
         self._slots = slots(spec, self.state.pos, self.state.landmarks)
 
@@ -114,7 +116,25 @@ class World:
         return self.observe()
 
     def observe(self) -> Obs:
-        return observe(self.spec, self.state, self._slots)
+        spare = self._spare_observation()
+        obs = observe(self.spec, self.state, self._slots, spare)
+        if spare is None:
+            self._observations = (self._observations + [obs])[-2:]
+        return obs
+
+    def _spare_observation(self) -> Obs | None:
+        """An earlier observation that nobody holds any more, to be overwritten in place.
+
+        A fresh 35 MB grid (B = 1024, n = 15) pays its page faults on every step. Whatever can
+        still read an old observation holds a reference to it or to its arrays (the Obs, a Step,
+        a view, a torch tensor from torch.from_numpy), so reference counts of only our own
+        references prove that overwriting it is invisible to everyone else.
+        """
+        for obs in self._observations:
+            # The Obs: our list, `obs`, getrefcount's argument. Each array: the Obs, `a`, the argument.
+            if sys.getrefcount(obs) == 3 and all(sys.getrefcount(a) == 3 for a in obs):
+                return obs
+        return None
 
     def snapshot(self) -> dict:
         """Everything needed to continue bit for bit: the state and the generator's position."""

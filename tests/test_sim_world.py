@@ -100,3 +100,32 @@ def test_spec_limits() -> None:
         ScenarioSpec(map_size=0.5)
     with pytest.raises(SpecError, match="finite"):
         ScenarioSpec(dt=float("nan"))
+
+
+def test_observations_still_held_are_never_overwritten() -> None:
+    """The world refills the arrays of observations nobody holds; anything held must stay put."""
+    import torch
+
+    spec = preset("formation-5")
+    world = World(spec, 6, seed=4)
+    rng = np.random.default_rng(0)
+    held = []
+    for t in range(12):
+        out = world.step(rng.integers(0, 5, (6, 5)))
+        kind = t % 4
+        if kind == 0:
+            keep = out  # the Step
+        elif kind == 1:
+            keep = out.obs.grid[2]  # a view
+        elif kind == 2:
+            keep = torch.from_numpy(out.obs.vec)  # a tensor sharing the memory
+        else:
+            keep = None  # dropped: its arrays may be reused
+        if keep is not None:
+            snapshot = out.obs.grid.copy() if kind != 2 else out.obs.vec.copy()
+            held.append((kind, keep, snapshot))
+        del out
+    for kind, keep, snapshot in held:
+        now = {0: lambda k: k.obs.grid, 1: lambda k: k, 2: lambda k: k.numpy()}[kind](keep)
+        expected = snapshot[2] if kind == 1 else snapshot
+        assert np.array_equal(now, expected)

@@ -1,0 +1,268 @@
+"""`make bench-sim`: agent-steps per second of sim.World beside mpe2 and VMAS, measured in one run.
+
+A step here is everything a learner gets: move, collisions, slots, the optimal assignment, reward,
+success, auto-reset of finished environments and the full observation (grid, vector, adjacency).
+The peers are timed by their own scripts in ../shared/peers (imported, not copied), with random
+actions and reset excluded, as their README describes. Writes docs/benchmarks.md between the
+`bench-sim` markers.
+
+    python -m bench.sim [--seconds 1.5] [--repeats 3] [--no-peers]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as dt
+import importlib
+import os
+import platform
+import statistics
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from sim import World, preset
+from sim.assignment import match, slots
+from sim.observation import observe
+from sim.spec import ScenarioSpec
+from sim.world import agent_contacts, move
+
+ROOT = Path(__file__).resolve().parent.parent
+PEERS = ROOT.parent / "shared" / "peers"
+DOC = ROOT / "docs" / "benchmarks.md"
+START, END = "<!-- bench-sim:start -->", "<!-- bench-sim:end -->"
+TEAMS = (5, 15, 50)
+BATCHES = (1, 64, 1024)
+
+
+def scenario(n: int) -> ScenarioSpec:
+    """The formation presets; 50 agents need the 6 m map (their ring, R_k = 2.4 m, fits no 3 m map)."""
+    if n in (5, 10, 15):
+        return preset(f"formation-{n}")
+    return preset("formation-5-6m", n_agents=n)
+
+
+def time_ours(spec: ScenarioSpec, batch: int, seconds: float) -> float:
+    """Agent-steps per second of World.step over about `seconds`."""
+    world = World(spec, batch, seed=0)
+    bank = np.random.default_rng(1).integers(0, 5, (32, batch, spec.n_agents))
+    for i in range(3):
+        world.step(bank[i])
+    steps, start = 0, time.perf_counter()
+    while True:
+        world.step(bank[steps % 32])
+        steps += 1
+        elapsed = time.perf_counter() - start
+        if elapsed >= seconds and steps >= 3:
+            return steps * batch * spec.n_agents / elapsed
+
+
+def step_memory(spec: ScenarioSpec, batch: int) -> tuple[float, float]:
+    """(MB held by the world between steps, peak MB while stepping), traced by tracemalloc."""
+    tracemalloc.start()
+    world = World(spec, batch, seed=0)
+    actions = np.random.default_rng(1).integers(0, 5, (batch, spec.n_agents))
+    out = world.step(actions)
+    del out
+    held = tracemalloc.get_traced_memory()[0]
+    tracemalloc.reset_peak()
+    out = world.step(actions)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return held / 2**20, peak / 2**20
+
+
+def best_of(fn: Callable[[], Any], repeats: int = 5) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def step_parts(spec: ScenarioSpec, batch: int) -> dict[str, float]:
+    """Milliseconds of each part of a step (the profile the optimisation started from)."""
+    world = World(spec, batch, seed=0)
+    for a in np.random.default_rng(2).integers(0, 5, (10, batch, spec.n_agents)):
+        world.step(a)
+    state = world.state
+    actions = np.random.default_rng(3).integers(0, 5, (batch, spec.n_agents))
+    pos, _ = move(spec, state, actions)
+    s = slots(spec, pos, state.landmarks)
+    parts = {
+        "move (walls, obstacles)": lambda: move(spec, state, actions),
+        "agent contacts": lambda: agent_contacts(spec, pos),
+        "ring slots": lambda: slots(spec, pos, state.landmarks),
+        "assignment (compiled, batched)": lambda: match(pos, s),
+        "observation (grid, vector, adjacency)": lambda: observe(spec, state._replace(pos=pos), s),
+        "whole step": lambda: world.step(actions),
+    }
+    return {name: 1000 * best_of(fn) for name, fn in parts.items()}
+
+
+def assignment_methods(n: int, batch: int) -> dict[str, float]:
+    """Milliseconds per batch: scipy once per environment against our batched compiled solver."""
+    from scipy.optimize import linear_sum_assignment
+
+    spec = scenario(n)
+    world = World(spec, batch, seed=0)
+    for a in np.random.default_rng(2).integers(0, 5, (10, batch, n)):
+        world.step(a)
+    pos = world.state.pos
+    s = slots(spec, pos, world.state.landmarks)
+
+    def scipy_loop() -> None:
+        diff = pos[:, :, None, :] - s[:, None, :, :]
+        cost = np.sqrt(np.einsum("bijd,bijd->bij", diff, diff))
+        for b in range(batch):
+            linear_sum_assignment(cost[b])
+
+    return {"scipy per env": 1000 * best_of(scipy_loop, 3), "batched": 1000 * best_of(lambda: match(pos, s), 3)}
+
+
+@contextlib.contextmanager
+def peer_module(name: str) -> Iterator[Any]:
+    """Import a peer script; they read sys.argv at import, so give them a bare one."""
+    argv, sys.argv = sys.argv, [name]
+    sys.path.insert(0, str(PEERS))
+    try:
+        yield importlib.import_module(name)
+    finally:
+        sys.argv = argv
+        sys.path.remove(str(PEERS))
+
+
+def time_peers(seconds: float, repeats: int) -> dict[str, list[float]]:
+    """Agent-steps/s of mpe2 (1 env) and VMAS (CPU), per configuration, one value per repeat."""
+    out: dict[str, list[float]] = {}
+    with peer_module("bench_mpe") as mpe:
+        from mpe2 import simple_formation_v1, simple_spread_v3
+
+        for _ in range(repeats):
+            for mod in (simple_formation_v1, simple_spread_v3):
+                for n in (5, 15):
+                    r = mpe.bench(mod, n, 25, seconds)
+                    out.setdefault(f"mpe2 {r['env']}|{n}|1", []).append(r["agent_steps_per_s"])
+    with peer_module("bench_vmas") as vmas_bench:
+        import torch
+
+        torch.set_grad_enabled(False)
+        vmas_bench.SCEN = "simple_spread"
+        for _ in range(repeats):
+            for n in (5, 15):
+                for envs in (1, 1024):
+                    r = vmas_bench.bench(n, envs, seconds)
+                    out.setdefault(f"VMAS simple_spread (CPU)|{n}|{envs}", []).append(r["agent_steps_per_s"])
+    return out
+
+
+def fmt(x: float) -> str:
+    if x >= 1e6:
+        return f"{x / 1e6:.2f}M"
+    if x >= 1e3:
+        return f"{x / 1e3:.1f}k"
+    return f"{x:.0f}"
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=1.5, help="timing per configuration and repeat")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--no-peers", action="store_true", help="skip mpe2 and VMAS (no ratios then)")
+    ap.add_argument("--no-write", action="store_true", help="print only, leave docs/benchmarks.md")
+    args = ap.parse_args(argv)
+    load_before = os.getloadavg()
+    started = time.perf_counter()
+
+    World(scenario(5), 2, seed=0).step(np.zeros((2, 5), dtype=int))  # compile (or load) the kernels
+    ours: dict[tuple[int, int], list[float]] = {}
+    for rep in range(args.repeats):
+        for n in TEAMS:
+            for b in BATCHES:
+                ours.setdefault((n, b), []).append(time_ours(scenario(n), b, args.seconds))
+                print(f"ours rep {rep} N={n} B={b}: {fmt(ours[(n, b)][-1])} agent-steps/s", flush=True)
+    med = {k: statistics.median(v) for k, v in ours.items()}
+    peers = {} if args.no_peers else time_peers(args.seconds, args.repeats)
+    peer_med = {k: statistics.median(v) for k, v in peers.items()}
+    held, peak = step_memory(scenario(15), 1024)
+    parts = step_parts(scenario(15), 1024)
+    assign = {n: assignment_methods(n, 1024) for n in TEAMS}
+    load_after = os.getloadavg()
+
+    lines = [
+        f"Measured {dt.date.today().isoformat()} by `make bench-sim` ({time.perf_counter() - started:.0f} s) on "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"NumPy {np.__version__}. The machine is shared with other developers' tests and training: load average "
+        f"{load_before[0]:.1f} / {load_before[1]:.1f} / {load_before[2]:.1f} (1 / 5 / 15 min) before, "
+        f"{load_after[0]:.1f} / {load_after[1]:.1f} / {load_after[2]:.1f} after; figures move with it, ratios "
+        f"less so, since every column ran in this one run. Medians of {args.repeats} repeats of "
+        f"~{args.seconds:g} s each.",
+        "",
+        "Agent-steps per second (environment steps x N over all environments of a batch). Ours: a full step "
+        "(move, collisions, assignment, reward, auto-reset, full observation) of formation control, N = 5 and "
+        "15 on the 3 m presets, N = 50 on a 6 m map (its ring does not fit in 3 m). Peers: random actions, "
+        "reset excluded; VMAS's actions are Discrete(9), ours and mpe2's Discrete(5).",
+        "",
+        "| simulator | N | B = 1 | B = 64 | B = 1024 |",
+        "|---|---|---|---|---|",
+    ]
+    for n in TEAMS:
+        lines.append(f"| cogrl sim | {n} | " + " | ".join(fmt(med[(n, b)]) for b in BATCHES) + " |")
+    for key in sorted({k.rsplit("|", 2)[0] + "|" + k.rsplit("|", 2)[1] for k in peer_med}):
+        name, n = key.split("|")
+        cells = [fmt(peer_med[f"{key}|{b}"]) if f"{key}|{b}" in peer_med else "" for b in BATCHES]
+        lines.append(f"| {name} | {n} | " + " | ".join(cells) + " |")
+    lines.append("")
+    growth = (1 / med[(50, 1024)]) / (1 / med[(5, 1024)])
+    rows = [
+        ("memory at B = 1024, N = 15: held between steps / peak during a step (tracemalloc)", f"{held:.0f} MB / {peak:.0f} MB", "< 300 MB"),
+        ("cost per agent-step, N = 50 over N = 5, B = 1024", f"{growth:.1f}x", "< 3x"),
+    ]
+    if peer_med:
+        vmas = peer_med.get("VMAS simple_spread (CPU)|15|1024")
+        form15, form5 = peer_med.get("mpe2 simple_formation_v1|15|1"), peer_med.get("mpe2 simple_formation_v1|5|1")
+        if vmas:
+            rows.insert(0, ("B = 1024, N = 15 over VMAS at 1024 envs", f"{med[(15, 1024)] / vmas:.1f}x", ">= 5x"))
+        if form15:
+            rows.insert(1, ("B = 1024, N = 15 over mpe2 simple_formation_v1, 1 env", f"{med[(15, 1024)] / form15:.0f}x", ">= 100x"))
+        for n, ref in ((5, form5), (15, form15)):
+            if ref:
+                rows.insert(2, (f"B = 1, N = {n}: step time of mpe2 simple_formation_v1 over ours", f"{med[(n, 1)] / ref:.1f}x", ">= 1x"))
+    lines += ["| ratio | measured | target |", "|---|---|---|"] + [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    lines += ["", "Where a step's time goes at B = 1024, N = 15 (median ms of 5 calls):", "",
+              "| part | ms |", "|---|---|"] + [f"| {k} | {v:.1f} |" for k, v in parts.items()]
+    lines += ["", "The assignment, ms per batch of 1024 environments (states after 10 random steps): scipy's "
+              "`linear_sum_assignment` called once per environment against our compiled batch running the "
+              "same algorithm:", "", "| N | scipy per environment | batched |", "|---|---|---|"]
+    lines += [f"| {n} | {a['scipy per env']:.1f} | {a['batched']:.1f} |" for n, a in assign.items()]
+    table = "\n".join(lines)
+    print("\n" + table)
+    if not args.no_write:
+        write_section(table)
+        print(f"\nwrote {DOC.relative_to(ROOT)}")
+
+
+def write_section(table: str) -> None:
+    """Replace our marker section of docs/benchmarks.md; other benchmarks own other sections."""
+    section = f"{START}\n{table}\n{END}"
+    if DOC.exists():
+        text = DOC.read_text()
+    else:
+        text = "# Benchmarks\n\nEach section is written by its `make bench-*` target; edit around the markers.\n"
+    if START in text and END in text:
+        head, rest = text.split(START, 1)
+        text = head + section + rest.split(END, 1)[1]
+    else:
+        text = text.rstrip("\n") + "\n\n## Simulator (`make bench-sim`)\n\n" + section + "\n"
+    DOC.parent.mkdir(exist_ok=True)
+    DOC.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
