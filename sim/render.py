@@ -94,3 +94,73 @@ def snapshot_rgb(spec: ScenarioSpec, state: State, slots: np.ndarray, env: int =
     _draw(ax, spec, state.pos[env][None], state.landmarks[env], state.obstacles[env], slots[env], title)
     fig.canvas.draw()
     return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+
+def observation_picture(spec: ScenarioSpec, state: State, slot_pos: np.ndarray, agent: int, env: int = 0) -> bytes:
+    """PNG of one agent's observation: the world with its fine and coarse windows, then each
+    grid channel as the agent sees it (docs/observation.md is drawn with this)."""
+    from matplotlib.patches import Rectangle as Rect
+
+    from sim.observation import CHANNELS, COARSE, GRID, VECTOR, fine_cell, observe
+
+    obs = observe(spec, state, slot_pos)
+    fig = Figure(figsize=(13, 5.6), dpi=100)
+    FigureCanvasAgg(fig)
+    grid_spec = fig.add_gridspec(2, 6, width_ratios=[2.2, 1, 1, 1, 1, 1.5])
+    ax = fig.add_subplot(grid_spec[:, 0])
+    _draw(ax, spec, state.pos[env][None], state.landmarks[env], state.obstacles[env], slot_pos[env],
+          f"agent {agent}: fine (solid) and coarse (dotted) windows")
+    p = state.pos[env, agent]
+    ax.add_patch(Circle(p, spec.agent_radius * 1.6, fill=False, lw=2, ec="black", zorder=7))
+    fine = fine_cell(spec)
+    for cell, style in ((fine, "-"), (fine * COARSE, ":")):
+        side = GRID * cell
+        ax.add_patch(Rect(p - side / 2, side, side, fill=False, ls=style, lw=1.2, ec="crimson", zorder=7))
+    ax.add_patch(Circle(p, spec.detection_radius, fill=False, ls="-.", lw=0.8, ec="crimson", zorder=7))
+    reach = GRID * fine * COARSE / 2 + 0.1
+    half = spec.map_size / 2 + 0.1
+    ax.set_xlim(min(-half, p[0] - reach), max(half, p[0] + reach))
+    ax.set_ylim(min(-half, p[1] - reach), max(half, p[1] + reach))
+    for c, name in enumerate(CHANNELS):
+        a = fig.add_subplot(grid_spec[c // 4, 1 + c % 4])
+        a.imshow(obs.grid[env, agent, c], origin="lower", vmin=0, vmax=1, cmap="viridis")
+        a.set_title(f"{c}: {name}", fontsize=9)
+        a.set_xticks([])
+        a.set_yticks([])
+    text = fig.add_subplot(grid_spec[:, 5])
+    text.axis("off")
+    values = "\n".join(f"{i:2d} {name:<13s} {v:+.3f}" for i, (name, v) in enumerate(zip(VECTOR, obs.vec[env, agent])))
+    neighbours = np.flatnonzero(obs.adj[env, agent])
+    text.text(0, 1, f"vector\n{values}\n\nadjacency row\n{list(map(int, neighbours))}", va="top",
+              family="monospace", fontsize=9)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def _docs_pictures(folder: str) -> None:
+    """The pictures docs/ shows, made from fixed seeds so they can be remade identically."""
+    from pathlib import Path
+
+    from sim.evaluation import SlotPolicy, evaluate
+    from sim.spec import preset
+    from sim.world import World
+
+    out = Path(folder)
+    spec = preset("containment-8", n_obstacles=1)
+    world = World(spec, 1, seed=0)
+    world.reset([5])
+    for a in np.random.default_rng(0).integers(0, 5, (4, 1, spec.n_agents)):
+        world.step(a)
+    (out / "observation.png").write_bytes(observation_picture(spec, world.state, world._slots, agent=0))
+    for name in ("formation-15", "containment-14"):
+        s = preset(name)
+        _, (rec,) = evaluate(SlotPolicy(s), s, 1, record=1)
+        (out / f"trajectory-{name}.png").write_bytes(trajectory_picture(rec, "png"))
+
+
+if __name__ == "__main__":
+    import sys
+
+    _docs_pictures(sys.argv[1] if len(sys.argv) > 1 else "docs")
