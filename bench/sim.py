@@ -6,7 +6,7 @@ The peers are timed by their own scripts in ../shared/peers (imported, not copie
 actions and reset excluded, as their README describes. Writes docs/benchmarks.md between the
 `bench-sim` markers.
 
-    python -m bench.sim [--seconds 1.5] [--repeats 3] [--no-peers]
+    python -m bench.sim [--seconds 2] [--repeats 3] [--no-peers] [--no-write]
 """
 
 from __future__ import annotations
@@ -139,7 +139,7 @@ def peer_module(name: str) -> Iterator[Any]:
 
 
 def time_peers(seconds: float, repeats: int) -> dict[str, list[float]]:
-    """Agent-steps/s of mpe2 (1 env) and VMAS (CPU), per configuration, one value per repeat."""
+    """Agent-steps/s of mpe2 (1 env), VMAS (CPU) and the bare NumPy ceiling, one value per repeat."""
     out: dict[str, list[float]] = {}
     with peer_module("bench_mpe") as mpe:
         from mpe2 import simple_formation_v1, simple_spread_v3
@@ -159,6 +159,12 @@ def time_peers(seconds: float, repeats: int) -> dict[str, list[float]]:
                 for envs in (1, 1024):
                     r = vmas_bench.bench(n, envs, seconds)
                     out.setdefault(f"VMAS simple_spread (CPU)|{n}|{envs}", []).append(r["agent_steps_per_s"])
+    with peer_module("bench_numpy_opt") as bare:
+        for _ in range(repeats):
+            for n in (5, 15):
+                r = bare.bench(1024, n, seconds)
+                out.setdefault(f"bare NumPy step, no observation or assignment (ceiling)|{n}|1024", []).append(
+                    r["agent_steps_per_s"])
     return out
 
 
@@ -172,7 +178,7 @@ def fmt(x: float) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=1.5, help="timing per configuration and repeat")
+    ap.add_argument("--seconds", type=float, default=2.0, help="timing per configuration and repeat")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-peers", action="store_true", help="skip mpe2 and VMAS (no ratios then)")
     ap.add_argument("--no-write", action="store_true", help="print only, leave docs/benchmarks.md")
