@@ -154,11 +154,18 @@ def time_peers(seconds: float, repeats: int) -> dict[str, list[float]]:
 
         torch.set_grad_enabled(False)
         vmas_bench.SCEN = "simple_spread"
-        for _ in range(repeats):
-            for n in (5, 15):
-                for envs in (1, 1024):
-                    r = vmas_bench.bench(n, envs, seconds)
-                    out.setdefault(f"VMAS simple_spread (CPU)|{n}|{envs}", []).append(r["agent_steps_per_s"])
+        threads = torch.get_num_threads()
+        # Its default (one torch thread a core) and one thread, as our step uses: on a loaded
+        # machine the default suffers most from oversubscription.
+        for label, count in ((f"{threads} torch threads", threads), ("1 torch thread", 1)):
+            torch.set_num_threads(count)
+            for _ in range(repeats):
+                for n in (5, 15):
+                    for envs in (1, 1024):
+                        r = vmas_bench.bench(n, envs, seconds)
+                        out.setdefault(f"VMAS simple_spread (CPU, {label})|{n}|{envs}", []).append(
+                            r["agent_steps_per_s"])
+        torch.set_num_threads(threads)
     with peer_module("bench_numpy_opt") as bare:
         for _ in range(repeats):
             for n in (5, 15):
@@ -231,10 +238,10 @@ def main(argv: list[str] | None = None) -> None:
         ("cost per agent-step, N = 50 over N = 5, B = 1024", f"{growth:.1f}x", "< 3x"),
     ]
     if peer_med:
-        vmas = peer_med.get("VMAS simple_spread (CPU)|15|1024")
+        vmas = max((v for k, v in peer_med.items() if k.startswith("VMAS") and k.endswith("|15|1024")), default=None)
         form15, form5 = peer_med.get("mpe2 simple_formation_v1|15|1"), peer_med.get("mpe2 simple_formation_v1|5|1")
         if vmas:
-            rows.insert(0, ("B = 1024, N = 15 over VMAS at 1024 envs", f"{med[(15, 1024)] / vmas:.1f}x", ">= 5x"))
+            rows.insert(0, ("B = 1024, N = 15 over VMAS at 1024 envs (its faster thread setting)", f"{med[(15, 1024)] / vmas:.1f}x", ">= 5x"))
         if form15:
             rows.insert(1, ("B = 1024, N = 15 over mpe2 simple_formation_v1, 1 env", f"{med[(15, 1024)] / form15:.0f}x", ">= 100x"))
         for n, ref in ((5, form5), (15, form15)):

@@ -85,16 +85,6 @@ def _lsap_one(cost: np.ndarray, col4row: np.ndarray) -> None:
 
 
 @njit(**_JIT)
-def assign(cost: np.ndarray) -> np.ndarray:
-    """(B, n) column of each row in the optimal assignment of each (n, n) matrix of `cost`."""
-    batch, n = cost.shape[0], cost.shape[1]
-    out = np.empty((batch, n), np.int64)
-    for b in range(batch):
-        _lsap_one(cost[b], out[b])
-    return out
-
-
-@njit(**_JIT)
 def match(pos: np.ndarray, slot_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Euclidean cost of every agent-slot pair, then the optimal assignment, per environment.
 
@@ -161,14 +151,15 @@ def observe(
     half: float,
     agent_radius: float,
     ring_radius: float,
-    grid: np.ndarray,  # (B, n, C, G, G) float32, zeros on entry
+    grid: np.ndarray,  # (B, n, C, G, G) float32, any contents on entry
     vec: np.ndarray,  # (B, n, V) float32
     adj: np.ndarray,  # (B, n, n) bool
 ) -> None:
     """Fill grid, vector and adjacency of every agent (layout in sim/observation.py).
 
-    The caller allocates: NumPy's zeroed pages come from the OS lazily, numba's are memset here,
-    which measured ten times slower for the 35 MB grid of B = 1024, n = 15."""
+    The caller allocates (np.empty, or arrays of an earlier observation): an array allocated
+    inside numba is memset first, which measured ten times slower for the 35 MB grid of
+    B = 1024, n = 15 than letting these writes be the first touch."""
     batch, n = pos.shape[0], pos.shape[1]
     m, n_solid, g = landmarks.shape[1], solids.shape[1], offs_fine.shape[0]
     centre = (g - 1) / 2
@@ -180,6 +171,11 @@ def observe(
     for b in range(batch):
         for i in range(n):
             px, py = pos[b, i, 0], pos[b, i, 1]
+            # Every cell is written here, so the caller need not clear a reused grid.
+            for ch in (0, 1, 3, 4, 5):
+                for y in range(g):
+                    for x in range(g):
+                        grid[b, i, ch, y, x] = 0.0
             # 0: other agents within detection radius; adjacency within communication radius
             neighbours = 0
             for j in range(n):
@@ -224,10 +220,8 @@ def observe(
                 fine_y = abs(py + offs_fine[y]) > half
                 coarse_y = abs(py + offs_coarse[y]) > half
                 for x in range(g):
-                    if fine_y or fine_x[x]:
-                        grid[b, i, 2, y, x] = 1.0
-                    if coarse_y or coarse_x[x]:
-                        grid[b, i, 6, y, x] = 1.0
+                    grid[b, i, 2, y, x] = 1.0 if fine_y or fine_x[x] else 0.0
+                    grid[b, i, 6, y, x] = 1.0 if coarse_y or coarse_x[x] else 0.0
             # 1: solid disks, 1 inside, falling to 0 over one fine cell at the rim
             for s in range(n_solid):
                 rx = solids[b, s, 0] - px

@@ -64,12 +64,11 @@ def observe(spec: ScenarioSpec, state: State, slot_pos: np.ndarray | None = None
     coarse = fine * COARSE
     batch, n = pos.shape[:2]
     if out is None:
-        grid = np.zeros((batch, n, N_CHANNELS, GRID, GRID), dtype=np.float32)
+        grid = np.empty((batch, n, N_CHANNELS, GRID, GRID), dtype=np.float32)
         vec = np.empty((batch, n, N_VECTOR), dtype=np.float32)
         adj = np.empty((batch, n, n), dtype=bool)
     else:
-        grid, vec, adj = out
-        grid.fill(0.0)
+        grid, vec, adj = out  # every element is overwritten
     kernels.observe(
         pos,
         np.ascontiguousarray(slot_pos, dtype=np.float64),

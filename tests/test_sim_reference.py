@@ -175,8 +175,13 @@ def test_observation_equals_reference(spec: ScenarioSpec) -> None:
     np.testing.assert_allclose(ours.vec, ref.vec, rtol=0, atol=1e-6)
     assert np.array_equal(ours.adj, ref.adj)
     assert ref.grid.any(axis=(0, 1, 3, 4)).all(), "every channel is exercised"
-    # Without precomputed slots the same observation comes out.
+    # Without precomputed slots the same observation comes out, and refilling old arrays
+    # (what the world does with observations nobody holds) leaves nothing of their contents.
     assert np.array_equal(observe(spec, state).grid, ours.grid)
+    stale = Obs(np.full_like(ours.grid, np.nan), np.full_like(ours.vec, np.nan), ~ours.adj)
+    refilled = observe(spec, state, s, out=stale)
+    assert refilled is stale
+    assert all(np.array_equal(a, b) for a, b in zip(refilled, ours))
 
 
 @pytest.mark.parametrize("spec", SPECS, ids=lambda s: f"{s.kind}-{s.n_agents}-{s.map_size:g}m")
