@@ -19,11 +19,37 @@ _JIT = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 
 
 @njit(**_JIT)
+def _nearest_is_optimal(cost: np.ndarray, col4row: np.ndarray) -> bool:
+    """Whether every row has a unique cheapest column and these columns are all different.
+
+    Then that permutation is the only optimum (any other pays more in some row and less in
+    none), so it is what scipy returns; agents settled near their slots take this exit.
+    """
+    n = cost.shape[0]
+    taken = np.zeros(n, np.bool_)
+    for i in range(n):
+        best = 0
+        for j in range(1, n):
+            if cost[i, j] < cost[i, best]:
+                best = j
+        for j in range(n):
+            if j != best and cost[i, j] == cost[i, best]:
+                return False
+        if taken[best]:
+            return False
+        taken[best] = True
+        col4row[i] = best
+    return True
+
+
+@njit(**_JIT)
 def _lsap_one(cost: np.ndarray, col4row: np.ndarray) -> None:
     """Optimal assignment of one square cost matrix: the shortest augmenting path method of
     Crouse (2016), as scipy.optimize.linear_sum_assignment runs it, with the same order of visits
     and tie-breaking so that even tied problems get scipy's answer."""
     n = cost.shape[0]
+    if _nearest_is_optimal(cost, col4row):
+        return
     shift = cost.min()  # scipy works on cost - min(cost); so do we, for the same rounding
     u = np.zeros(n)
     v = np.zeros(n)

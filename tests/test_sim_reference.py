@@ -204,9 +204,11 @@ def test_assignment_is_scipys_even_with_ties(n: int) -> None:
     rng = np.random.default_rng(n)
     pos = rng.uniform(-1.5, 1.5, (40, n, 2))
     slot_pos = rng.uniform(-1.5, 1.5, (40, n, 2))
-    # Half the batch on a coarse lattice, so that many assignments tie exactly.
-    pos[20:] = np.round(pos[20:])
-    slot_pos[20:] = np.round(slot_pos[20:])
+    # A quarter on a coarse lattice, so that many assignments tie exactly; a quarter settled a
+    # few cm from a shuffle of the slots, where the nearest slots already are the optimum.
+    pos[20:30] = np.round(pos[20:30])
+    slot_pos[20:30] = np.round(slot_pos[20:30])
+    pos[30:] = slot_pos[30:, rng.permutation(n)] + rng.normal(0, 0.02, pos[30:].shape)
     dist, col = match(pos, slot_pos)
     ref_dist, ref_col = ref_match(pos, slot_pos)
     assert np.array_equal(col, ref_col) and np.array_equal(dist, ref_dist)
