@@ -299,3 +299,38 @@ def contacts(pos: np.ndarray, reach: float) -> np.ndarray:
                     out[b, i] = True
                     out[b, j] = True
     return out
+
+
+@njit(**_JIT)
+def move(pos: np.ndarray, moves: np.ndarray, disks: np.ndarray, lim: float, reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions after the moves: clipped to the walls, pushed out of the disks to their
+    surface, clipped again; and who touched a disk. The arithmetic is that of the NumPy
+    version this replaced, in its order, so trajectories are bit for bit the same."""
+    batch, n, n_disk = pos.shape[0], pos.shape[1], disks.shape[1]
+    out = np.empty((batch, n, 2))
+    touching = np.zeros((batch, n), np.bool_)
+    for b in range(batch):
+        for i in range(n):
+            x = min(max(pos[b, i, 0] + moves[b, i, 0], -lim), lim)
+            y = min(max(pos[b, i, 1] + moves[b, i, 1], -lim), lim)
+            if n_disk:
+                push_x = push_y = 0.0
+                for s in range(n_disk):
+                    rx = x - disks[b, s, 0]
+                    ry = y - disks[b, s, 1]
+                    dist = math.sqrt(rx * rx + ry * ry)
+                    tx = ty = 0.0
+                    if dist < reach:
+                        safe = max(dist, 1e-9)
+                        tx = rx / safe * (reach - dist)
+                        ty = ry / safe * (reach - dist)
+                    # A sum that starts from its first term, as NumPy's does (0.0 + -0.0 is 0.0).
+                    push_x = tx if s == 0 else push_x + tx
+                    push_y = ty if s == 0 else push_y + ty
+                    if dist < reach + 1e-6:
+                        touching[b, i] = True
+                x = min(max(x + push_x, -lim), lim)
+                y = min(max(y + push_y, -lim), lim)
+            out[b, i, 0] = x
+            out[b, i, 1] = y
+    return out, touching

@@ -52,21 +52,13 @@ def move(spec: ScenarioSpec, state: State, actions: np.ndarray) -> tuple[np.ndar
     Returns (new positions, touching a solid (B, n)).
     """
     step = ACTION_VECTORS[actions] * (spec.speed * spec.dt)
-    lim = spec.map_size / 2 - spec.agent_radius
-    pos = np.clip(state.pos + step, -lim, lim)
-    disks = solids(spec, state)
-    touching = np.zeros(pos.shape[:2], dtype=bool)
-    if disks.shape[1]:
-        reach = spec.obstacle_radius + spec.agent_radius
-        rel = pos[:, :, None, :] - disks[:, None, :, :]  # (B, n, S, 2)
-        dist = np.sqrt(np.einsum("bnsd,bnsd->bns", rel, rel))
-        inside = dist < reach
-        safe = np.maximum(dist, 1e-9)[..., None]
-        push = np.where(inside[..., None], rel / safe * (reach - dist)[..., None], 0.0)
-        pos = np.clip(pos + push.sum(axis=2), -lim, lim)
-        # Touching: inside before the push, or resting on the surface.
-        touching = (dist < reach + 1e-6).any(axis=2)
-    return pos, touching
+    return kernels.move(
+        np.ascontiguousarray(state.pos, dtype=np.float64),
+        step,
+        np.ascontiguousarray(solids(spec, state), dtype=np.float64),
+        spec.map_size / 2 - spec.agent_radius,
+        spec.obstacle_radius + spec.agent_radius,
+    )
 
 
 def agent_contacts(spec: ScenarioSpec, pos: np.ndarray) -> np.ndarray:

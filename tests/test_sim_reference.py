@@ -125,11 +125,32 @@ def ref_contacts(spec: ScenarioSpec, pos: np.ndarray) -> np.ndarray:
     return (d2 < (2 * spec.agent_radius) ** 2).any(axis=2)
 
 
+def ref_move(spec: ScenarioSpec, state: State, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First-order update; walls clip, solids push back to their surface.
+
+    Returns (new positions, touching a solid (B, n)).
+    """
+    step = ACTION_VECTORS[actions] * (spec.speed * spec.dt)
+    lim = spec.map_size / 2 - spec.agent_radius
+    pos = np.clip(state.pos + step, -lim, lim)
+    disks = solids(spec, state)
+    touching = np.zeros(pos.shape[:2], dtype=bool)
+    if disks.shape[1]:
+        reach = spec.obstacle_radius + spec.agent_radius
+        rel = pos[:, :, None, :] - disks[:, None, :, :]  # (B, n, S, 2)
+        dist = np.sqrt(np.einsum("bnsd,bnsd->bns", rel, rel))
+        inside = dist < reach
+        safe = np.maximum(dist, 1e-9)[..., None]
+        push = np.where(inside[..., None], rel / safe * (reach - dist)[..., None], 0.0)
+        pos = np.clip(pos + push.sum(axis=2), -lim, lim)
+        # Touching: inside before the push, or resting on the surface.
+        touching = (dist < reach + 1e-6).any(axis=2)
+    return pos, touching
+
+
 def ref_step(spec: ScenarioSpec, state: State, actions: np.ndarray) -> dict[str, np.ndarray]:
     """One step by SCENARIOS.md, without auto-reset."""
-    from sim.world import move
-
-    pos, touching = move(spec, state, actions)
+    pos, touching = ref_move(spec, state, actions)
     collided = touching | ref_contacts(spec, pos)
     dist, _ = ref_match(pos, slots(spec, pos, state.landmarks))
     shared = -np.minimum(dist, spec.distance_clip).mean(axis=1, keepdims=True)
@@ -188,6 +209,16 @@ def test_observation_equals_reference(spec: ScenarioSpec) -> None:
 def test_step_equals_reference(spec: ScenarioSpec) -> None:
     rng = np.random.default_rng(1000 + spec.n_agents)
     world = World(spec, 32, seed=3, auto_reset=False)
+    disks = solids(spec, world.state)
+    if disks.shape[1]:
+        # Some agents start against a disk or a wall, so that pushes and clips happen.
+        pos = world.state.pos.copy()
+        which = rng.integers(0, disks.shape[1], 32)
+        angle = rng.uniform(0, 2 * np.pi, 32)
+        reach = spec.obstacle_radius + spec.agent_radius + rng.uniform(0, 0.08, 32)
+        pos[:, 0] = disks[np.arange(32), which] + reach[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
+        pos[:, 1, 0] = spec.map_size / 2 - spec.agent_radius - rng.uniform(0, 0.05, 32)
+        world.state = world.state._replace(pos=pos)
     for _ in range(15):
         actions = rng.integers(0, 5, (32, spec.n_agents))
         expected = ref_step(spec, world.state, actions)
