@@ -101,15 +101,6 @@ def ref_observe(spec: ScenarioSpec, state: State, slot_pos: np.ndarray | None = 
     return Obs(grid=grid, vec=vec, adj=adj)
 
 
-def global_state(spec: ScenarioSpec, state: State) -> np.ndarray:
-    """(B, 2n + 2m + 2L + 1) positions over the half map side, and time: for centralised critics."""
-    half = spec.map_size / 2
-    parts = [state.pos, state.landmarks, state.obstacles]
-    flat = [p.reshape(p.shape[0], -1) / half for p in parts]
-    flat.append((state.t / spec.max_steps)[:, None])
-    return np.concatenate(flat, axis=1).astype(np.float32)
-
-
 def ref_match(pos: np.ndarray, slot_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     diff = pos[:, :, None, :] - slot_pos[:, None, :, :]
     cost = np.sqrt(np.einsum("bijd,bijd->bij", diff, diff))
