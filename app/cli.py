@@ -74,8 +74,15 @@ def serve(host: Annotated[Optional[str], typer.Option()] = None, port: Annotated
     """Run the API (uvicorn app.main:app)."""
     import uvicorn
 
+    from app.settings import is_loopback
+
     settings = get_settings()
-    uvicorn.run("app.main:app", host=host or settings.host, port=port or settings.port, log_level="info")
+    host = host or settings.host
+    if settings.auth == "open" and not is_loopback(host):
+        console.print(f"[red]refusing to serve open access on {host}: bind 127.0.0.1, or create keys and set "
+                      "COGRL_AUTH=keys[/red]")
+        raise typer.Exit(2)
+    uvicorn.run("app.main:app", host=host, port=port or settings.port, log_level="info")
 
 
 def _celery(*args: str) -> list[str]:
@@ -90,9 +97,12 @@ def worker_argv(concurrency: int | None = None) -> list[str]:
 
 
 def beat_argv() -> list[str]:
+    """Beat, embedded in a one-process worker that runs the housekeeping queue: the reaper never
+    waits behind training. Two of them are safe (app.schedule claims each tick once)."""
     settings = get_settings()
     schedule = settings.data_dir.resolve() / "celerybeat-schedule"
-    return _celery("beat", "--loglevel", "INFO", "-s", str(schedule))
+    return _celery("worker", "-B", "-s", str(schedule), "-Q", settings.housekeeping_queue, "--pool", "solo",
+                   "--loglevel", "INFO", "--without-mingle", "--without-gossip", "-n", f"cogrl-beat-%h-{os.getpid()}")
 
 
 @cli.command()
@@ -103,8 +113,58 @@ def worker(concurrency: Annotated[Optional[int], typer.Option("-c")] = None) -> 
 
 @cli.command()
 def beat() -> None:
-    """Run Celery beat (the reaper and the self-learning schedule). Run exactly one."""
+    """Run beat and the housekeeping queue (the reaper, the self-learning schedule)."""
     os.execv(sys.executable, beat_argv())
+
+
+keys_cli = typer.Typer(help="API keys: shown once when created, stored only as hashes.", no_args_is_help=True)
+cli.add_typer(keys_cli, name="keys")
+
+
+@keys_cli.command("create")
+def keys_create(scope: Annotated[str, typer.Option(help="read | submit | admin")],
+                name: Annotated[str, typer.Option(help="a label, e.g. who holds it")] = "") -> None:
+    """Create a key and print it once (it cannot be shown again)."""
+    from app import keys
+    from app.db import session_factory
+
+    if scope not in keys.SCOPES:
+        console.print(f"[red]--scope must be one of {', '.join(keys.SCOPES)}[/red]")
+        raise typer.Exit(2)
+    with session_factory()() as session, session.begin():
+        issued = keys.create_key(session, scope=scope, name=name)
+    console.print(f"key {issued.id} ({issued.scope}) created; store it now, it is not shown again:", highlight=False)
+    print(issued.key)
+
+
+@keys_cli.command("list")
+def keys_list() -> None:
+    """List keys (ids, scopes, names, last use); never the keys themselves."""
+    from app import keys
+    from app.db import session_factory
+
+    with session_factory()() as session:
+        rows = keys.list_keys(session)
+    t = Table("id", "scope", "name", "created", "last used", "revoked")
+    for r in rows:
+        t.add_row(r.id, r.scope, r.name, f"{r.created_at:%Y-%m-%d %H:%M}",
+                  f"{r.last_used_at:%Y-%m-%d %H:%M}" if r.last_used_at else "",
+                  f"{r.revoked_at:%Y-%m-%d %H:%M}" if r.revoked_at else "")
+    console.print(t)
+
+
+@keys_cli.command("revoke")
+def keys_revoke(key_id: Annotated[str, typer.Argument(help="the id `cogrl keys list` shows")]) -> None:
+    """Revoke a key: its requests and sessions are refused from now on."""
+    from app import keys
+    from app.db import session_factory
+
+    with session_factory()() as session, session.begin():
+        ok = keys.revoke_key(session, key_id)
+    if not ok:
+        console.print(f"[red]no live key {key_id}[/red]")
+        raise typer.Exit(1)
+    console.print(f"key {key_id} revoked")
 
 
 @cli.command()
@@ -121,6 +181,8 @@ def up() -> None:
     }
     url = f"http://{settings.host}:{settings.port}"
     console.print(f"[bold]cogrl[/bold] is starting: API {url}  (docs {url}/docs, dashboard {url}/)")
+    if settings.auth == "open":
+        console.print(f"[yellow]open access: no API key needed, for clients on {settings.host} only[/yellow]")
     console.print(f"data in {settings.data_dir.resolve()}  database {settings.database_url}  broker {settings.broker_url}")
     console.print("Ctrl-C stops the API, the worker and beat.")
     stopping = False

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from datetime import datetime, timezone
 from functools import lru_cache
+from typing import TypeVar
 
 from sqlalchemy import JSON, DateTime, Engine, MetaData, TypeDecorator, create_engine, event
 from sqlalchemy.dialects.postgresql import JSONB
@@ -46,6 +47,18 @@ class UTCDateTime(TypeDecorator[datetime]):
 
 class Base(DeclarativeBase):
     metadata = MetaData(naming_convention=NAMING)
+
+
+T = TypeVar("T", bound=Base)
+_HEX = frozenset("0123456789abcdef")
+
+
+def by_id(session: Session, model: type[T], ident: str) -> T | None:
+    """A row by its id. Ids are 32 lowercase hex digits; anything else (too long, `../`, NUL bytes)
+    is simply not found, so it never reaches the database as a query parameter."""
+    if len(ident) != 32 or not _HEX.issuperset(ident):
+        return None
+    return session.get(model, ident)
 
 
 def utcnow() -> datetime:

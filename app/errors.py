@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import logging
 from typing import Any, Sequence
 
 from fastapi import HTTPException, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
+from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
+
+log = logging.getLogger("cogrl")
 
 
 def field_error(loc: Sequence[str | int], message: str, kind: str = "value_error") -> RequestValidationError:
@@ -40,3 +45,46 @@ def not_found(what: str, ident: str) -> HTTPException:
 
 def conflict(message: str) -> HTTPException:
     return HTTPException(status.HTTP_409_CONFLICT, message)
+
+
+TRANSIENT_DB_ERRORS = (OperationalError, InterfaceError)
+
+
+def is_transient_db_error(exc: BaseException) -> bool:
+    """A lost connection or a database that is restarting: worth retrying, not a bug."""
+    return isinstance(exc, TRANSIENT_DB_ERRORS) or (isinstance(exc, DBAPIError) and bool(exc.connection_invalidated))
+
+
+async def database_unavailable_handler(_: Request, exc: Exception) -> JSONResponse:
+    """Registered for TRANSIENT_DB_ERRORS: the request failed because the database went away."""
+    log.warning("database unavailable: %s", type(exc).__name__)
+    return JSONResponse(status_code=status.HTTP_503_SERVICE_UNAVAILABLE, headers={"Retry-After": "2"},
+                        content={"detail": "the database is unavailable; try again shortly"})
+
+
+class ErrorOut(BaseModel):
+    detail: str
+
+
+class ValidationErrorOut(BaseModel):
+    detail: list[dict[str, Any]]
+    message: str
+
+
+def _error(description: str, model: type[BaseModel] = ErrorOut) -> dict[str, Any]:
+    return {"model": model, "description": description}
+
+
+# Every refusal a route can answer with, so the OpenAPI schema (and schemathesis) know them.
+AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: _error("no valid API key or session"),
+    403: _error("the key lacks the scope"),
+    429: _error("rate limit reached; see Retry-After"),
+    503: _error("the database is unavailable; see Retry-After"),
+}
+NOT_FOUND = {404: _error("no such object, or not yours")}
+BODY_RESPONSES: dict[int | str, dict[str, Any]] = {
+    413: _error("request body too large"),
+    422: _error("a field is out of bounds; `message` names it and the limit", ValidationErrorOut),
+}
+QUERY_RESPONSES: dict[int | str, dict[str, Any]] = {422: BODY_RESPONSES[422]}

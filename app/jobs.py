@@ -8,6 +8,8 @@ claim runs, report progress and finish them; the last run to finish finalises th
 from __future__ import annotations
 
 import hashlib
+import os
+import secrets
 import socket
 from datetime import datetime, timedelta
 from typing import Any
@@ -15,12 +17,12 @@ from typing import Any
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
-from app import specs
+from app import queue, specs
 from app.cognition.control import select_configuration
 from app.cognition.evaluation import aggregate, score
 from app.cognition.library import file_result
 from app.db import utcnow
-from app.errors import field_error
+from app.errors import TRANSIENT_DB_ERRORS, field_error
 from app.models import TERMINAL, Artifact, Job, Policy, Run, Spec
 from app.schemas import JobIn, Selection
 from app.settings import get_settings
@@ -67,6 +69,20 @@ def insert_job(session: Session, *, spec_row: Spec, selection: Selection, budget
 
 def mark_dispatched(session: Session, run_ids: list[str]) -> None:
     session.execute(update(Run).where(Run.id.in_(run_ids)).values(dispatched_at=utcnow()))
+
+
+def send_runs(session: Session, run_ids: list[str]) -> int:
+    """Send committed runs to the broker and note when. A run the broker refuses keeps
+    `dispatched_at` NULL: it stays queued in the database and the reaper sends it later."""
+    sent = [run_id for run_id in run_ids if queue.dispatch(run_id)]
+    if sent:
+        try:
+            mark_dispatched(session, sent)
+            session.commit()
+        except TRANSIENT_DB_ERRORS:
+            # The messages went out; the reaper may send one again, and claim_run absorbs the repeat.
+            session.rollback()
+    return len(sent)
 
 
 def job_view(job: Job) -> dict[str, Any]:
@@ -128,22 +144,59 @@ def cancel_job(session: Session, job: Job) -> Job:
 
 # --- the worker's side ---------------------------------------------------------------------
 
+_NONCE = secrets.token_hex(4)
+
 
 def worker_name() -> str:
-    return socket.gethostname()
+    """This process: host, pid and a nonce (a reused pid is another worker)."""
+    return f"{socket.gethostname()}:{os.getpid()}:{_NONCE}"
+
+
+def holder_is_gone(run: Run, now: datetime | None = None) -> bool:
+    """True when the worker that holds a running run is known to be dead: its heartbeat is stale,
+    or it ran on this host and its process no longer exists (a killed pool child's redelivered
+    message then resumes at once instead of waiting out the heartbeat timeout)."""
+    now = now or utcnow()
+    if run.heartbeat_at is None or now - run.heartbeat_at > timedelta(seconds=get_settings().heartbeat_timeout_s):
+        return True
+    host, _, rest = (run.worker or "").partition(":")
+    pid = rest.partition(":")[0]
+    if host != socket.gethostname() or not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
 
 
 def claim_run(session: Session, run_id: str, worker: str) -> Run | None:
-    """Take a queued run, or one whose worker stopped beating; None if it is not ours to run."""
+    """Take a queued run, or a running one whose worker is gone; None if it is not ours to run.
+
+    The UPDATE is conditional on the state just read (status and attempts), so of two workers
+    racing for one run exactly one wins. A run that has used up COGRL_MAX_ATTEMPTS is failed here
+    instead of started again: a job that kills its worker every time cannot loop forever.
+    """
     settings = get_settings()
     now = utcnow()
-    stale = now - timedelta(seconds=settings.heartbeat_timeout_s)
+    run = session.get(Run, run_id, populate_existing=True)
+    if run is None or run.status in TERMINAL:
+        return None
+    if run.status == "running" and not holder_is_gone(run, now):
+        return None  # a live worker has it (a duplicate delivery)
+    seen = (Run.id == run_id) & (Run.status == run.status) & (Run.attempts == run.attempts)
+    if run.attempts >= settings.max_attempts:
+        reason = f"gave up after {run.attempts} attempt(s); last: {run.error or 'the worker was lost'}"
+        if session.execute(update(Run).where(seen).values(status="failed", finished_at=now, error=reason)
+                           .execution_options(synchronize_session=False)).rowcount:
+            finalize_job(session, run.job_id)
+        return None
     claimed = session.execute(
-        update(Run)
-        .where(Run.id == run_id)
-        .where((Run.status == "queued") | ((Run.status == "running") & (Run.heartbeat_at < stale)))
+        update(Run).where(seen)
         .values(status="running", attempts=Run.attempts + 1, heartbeat_at=now, worker=worker,
-                started_at=func.coalesce(Run.started_at, now), error=None)
+                started_at=func.coalesce(Run.started_at, now))
         .execution_options(synchronize_session=False)
     ).rowcount
     if not claimed:
@@ -156,11 +209,20 @@ def claim_run(session: Session, run_id: str, worker: str) -> Run | None:
     return run
 
 
-def record_progress(session: Session, run_id: str, env_steps: int, updates: int, progress: dict[str, Any]) -> bool:
+def heartbeat(session: Session, run_id: str, worker: str) -> bool:
+    """Beat the heart of a run we hold; False when it is no longer ours (taken over, or closed)."""
+    return bool(session.execute(
+        update(Run).where(Run.id == run_id, Run.status == "running", Run.worker == worker)
+        .values(heartbeat_at=utcnow()).execution_options(synchronize_session=False)
+    ).rowcount)
+
+
+def record_progress(session: Session, run_id: str, worker: str, env_steps: int, updates: int,
+                    progress: dict[str, Any]) -> bool:
     """Store progress and beat the heart; True when the job was asked to stop."""
     session.execute(
         update(Run)
-        .where(Run.id == run_id, Run.status == "running")
+        .where(Run.id == run_id, Run.status == "running", Run.worker == worker)
         .values(env_steps=env_steps, updates=updates, progress=progress, heartbeat_at=utcnow())
     )
     job_id = select(Run.job_id).where(Run.id == run_id).scalar_subquery()
@@ -184,12 +246,15 @@ def save_artifact(session: Session, *, kind: str, content: bytes, filename: str,
 
 def finish_run(session: Session, run: Run, status: str, *, metrics: dict[str, Any] | None = None,
                curve: list[dict[str, Any]] | None = None, policy_blob: bytes | None = None,
-               wall_s: float | None = None, error: str | None = None, env_steps: int | None = None) -> None:
-    """Close a run (only if it is still ours and running), then try to finalise its job."""
+               wall_s: float | None = None, error: str | None = None, env_steps: int | None = None,
+               worker: str | None = None) -> None:
+    """Close a run (only if it is still running, and still `worker`'s when one is named), then try
+    to finalise its job."""
+    q = update(Run).where(Run.id == run.id, Run.status == "running")
+    if worker is not None:
+        q = q.where(Run.worker == worker)
     closed = session.execute(
-        update(Run).where(Run.id == run.id, Run.status == "running")
-        .values(status=status, finished_at=utcnow(), error=error)
-        .execution_options(synchronize_session=False)
+        q.values(status=status, finished_at=utcnow(), error=error).execution_options(synchronize_session=False)
     ).rowcount
     if not closed:
         return
@@ -219,14 +284,20 @@ def finish_run(session: Session, run: Run, status: str, *, metrics: dict[str, An
     finalize_job(session, run.job_id)
 
 
-def requeue_run(session: Session, run: Run, error: str) -> bool:
-    """Give a failed attempt back to the queue while attempts remain; False when they are spent."""
-    if run.attempts >= get_settings().max_attempts:
+def requeue_run(session: Session, run: Run, error: str, *, worker: str | None = None, preempted: bool = False) -> bool:
+    """Give an attempt back to the queue while attempts remain; False when they are spent.
+
+    A preempted attempt (its worker was shut down, SIGTERM) is handed back uncounted: deploys
+    must not use up a job's attempts."""
+    if not preempted and run.attempts >= get_settings().max_attempts:
         return False
-    return bool(session.execute(
-        update(Run).where(Run.id == run.id, Run.status == "running")
-        .values(status="queued", error=error, dispatched_at=None)
-    ).rowcount)
+    q = update(Run).where(Run.id == run.id, Run.status == "running")
+    if worker is not None:
+        q = q.where(Run.worker == worker)
+    values: dict[str, Any] = {"status": "queued", "error": error, "dispatched_at": None}
+    if preempted:
+        values["attempts"] = Run.attempts - 1
+    return bool(session.execute(q.values(**values).execution_options(synchronize_session=False)).rowcount)
 
 
 def finalize_job(session: Session, job_id: str) -> None:
@@ -281,6 +352,21 @@ def stale_runs(session: Session, now: datetime | None = None) -> list[Run]:
 
 
 def undispatched_runs(session: Session, older_than_s: float = 5.0) -> list[Run]:
+    """Queued runs no message was sent for (the broker was down): the outbox the reaper empties."""
     cutoff = utcnow() - timedelta(seconds=older_than_s)
     q = select(Run).join(Job).where(Run.status == "queued", Run.dispatched_at.is_(None), Job.created_at < cutoff)
     return list(session.scalars(q))
+
+
+def lost_runs(session: Session, held: queue.Held, now: datetime | None = None) -> list[Run]:
+    """Queued runs sent more than COGRL_REDISPATCH_AFTER_S ago whose message the broker no longer
+    has ready, nor delivered within that time: it was lost (a restarted broker, a worker killed
+    before its claim). Each is sent once more; its new message is then held, so it is not sent
+    a third time while it waits, and a late copy of the old one is absorbed by claim_run."""
+    now = now or utcnow()
+    after = get_settings().redispatch_after_s
+    cutoff = now - timedelta(seconds=after)
+    q = select(Run).where(Run.status == "queued", Run.dispatched_at.is_not(None), Run.dispatched_at < cutoff)
+    fresh_delivery = now.timestamp() - after
+    return [r for r in session.scalars(q)
+            if r.id not in held.ready and held.unacked_since.get(r.id, 0.0) < fresh_delivery]

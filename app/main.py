@@ -9,10 +9,13 @@ from typing import AsyncIterator
 from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse
 
-from app.errors import validation_handler
+from app.auth import Reader
+from app.errors import TRANSIENT_DB_ERRORS, database_unavailable_handler, validation_handler
 from app.middleware import BodyLimit
-from app.routes import health, jobs, library, policies, self_learning
+from app.routes import health, jobs, library, policies, self_learning, session
 from app.settings import Settings, get_settings
 
 log = logging.getLogger("cogrl")
@@ -25,6 +28,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         if settings.embedded:
             log.warning("cogrl runs on the embedded default (SQLite, filesystem broker): for one machine only")
+        if settings.auth == "open":
+            log.warning("cogrl runs OPEN: no API key is needed, and only clients on 127.0.0.1 are served")
         yield
 
     app = FastAPI(
@@ -32,14 +37,29 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="0.1.0",
         summary="Learns how to learn multi-agent cooperation: cognitive RL with CBAM attention.",
         lifespan=lifespan,
+        # The schema and its pages need a key like every route but /healthz (the session cookie
+        # serves /docs in a browser).
+        openapi_url=None, docs_url=None, redoc_url=None,
     )
     app.add_exception_handler(RequestValidationError, validation_handler)  # type: ignore[arg-type]
+    for exc in TRANSIENT_DB_ERRORS:
+        app.add_exception_handler(exc, database_unavailable_handler)
     if settings.cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
-                           allow_headers=["Authorization", "Content-Type"])
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_credentials=True,
+                           allow_methods=["GET", "POST", "DELETE"],
+                           allow_headers=["Authorization", "Content-Type", "X-Cogrl-Csrf"])
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
-    for module in (health, jobs, library, policies, self_learning):
+    for module in (health, session, jobs, library, policies, self_learning):
         app.include_router(module.router)
+
+    @app.get("/openapi.json", include_in_schema=False)
+    def openapi(_: Reader) -> JSONResponse:
+        return JSONResponse(app.openapi())
+
+    @app.get("/docs", include_in_schema=False)
+    def docs(_: Reader) -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url="/openapi.json", title="cogrl API")
+
     return app
 
 

@@ -2,22 +2,36 @@
 
 Celery only carries ids; the database owns every state. Settings follow Celery's reliability
 advice (REFERENCES.md): late acks, requeue on a lost worker, prefetch 1, and a visibility
-timeout longer than the longest job.
+timeout longer than the longest job. A message the broker loses (a Redis restarted without
+persistence, the filesystem broker's read-time delete, a worker killed before it claimed its
+run) is found by the reaper, which compares the queued runs in the database with what the
+broker still holds (`held_runs`) and sends the missing ones again.
 """
 
 from __future__ import annotations
 
+import base64
+import json
+import logging
+import time
+from dataclasses import dataclass, field
 from datetime import timedelta
 from functools import lru_cache
+from typing import Any
 
 from celery import Celery
 
 from app.settings import Settings, get_settings
 
+log = logging.getLogger("cogrl")
 TRAIN_RUN = "cogrl.train_run"
 REAP = "cogrl.reap"
 SELF_LEARNING_START = "cogrl.self_learning_start"
 SELF_LEARNING_ADVANCE = "cogrl.self_learning_advance"
+# After a failed send, later sends skip the broker for this long (the reaper sends them instead),
+# so a broker outage costs one slow submit, not one per request.
+_SEND_BACKOFF_S = 5.0
+_send_down_until = 0.0
 
 
 def make_celery(settings: Settings) -> Celery:
@@ -37,10 +51,15 @@ def make_celery(settings: Settings) -> Celery:
         transport = {"visibility_timeout": settings.visibility_timeout_s}
     app.conf.update(
         task_default_queue=settings.queue,
+        # Housekeeping has its own queue, consumed by `cogrl beat`: a pool busy with hours of
+        # training must never hold up the reaper that rescues its lost runs.
+        task_routes={REAP: {"queue": settings.housekeeping_queue}},
         task_acks_late=True,
         task_reject_on_worker_lost=True,
         task_ignore_result=True,
         worker_prefetch_multiplier=1,
+        # A broker that drops its connection does not stop training: the database owns the run.
+        worker_cancel_long_running_tasks_on_connection_loss=False,
         task_time_limit=settings.job_time_limit_s + 300,
         task_soft_time_limit=settings.job_time_limit_s,
         broker_transport_options=transport,
@@ -73,9 +92,18 @@ def celery_app() -> Celery:
     return make_celery(get_settings())
 
 
-def dispatch(run_id: str) -> None:
-    """Send one run to the workers. Raises when the broker cannot be reached."""
-    celery_app().send_task(TRAIN_RUN, args=[run_id], queue=get_settings().queue, retry=True)
+def dispatch(run_id: str) -> bool:
+    """Send one run to the workers; False when the broker cannot be reached (the run waits for the reaper)."""
+    global _send_down_until
+    if time.monotonic() < _send_down_until:
+        return False
+    try:
+        celery_app().send_task(TRAIN_RUN, args=[run_id], queue=get_settings().queue, retry=True)
+        return True
+    except Exception as exc:  # kombu raises several families for an unreachable broker
+        log.warning("broker unreachable (%s); runs wait in the database for the reaper", type(exc).__name__)
+        _send_down_until = time.monotonic() + _SEND_BACKOFF_S
+        return False
 
 
 def broker_reachable() -> bool:
@@ -85,3 +113,64 @@ def broker_reachable() -> bool:
         return True
     except Exception:
         return False
+
+
+# --- what the broker still holds ---------------------------------------------------------
+
+
+@dataclass
+class Held:
+    """Run ids with a message in the broker: waiting in the queue, or delivered and not yet acked."""
+
+    ready: set[str] = field(default_factory=set)
+    unacked_since: dict[str, float] = field(default_factory=dict)  # run id -> epoch seconds of delivery
+
+
+def _run_id_of(payload: dict[str, Any]) -> str | None:
+    """The run id inside a kombu message for cogrl.train_run (Celery protocol 2: args in the body)."""
+    if (payload.get("headers") or {}).get("task") != TRAIN_RUN:
+        return None
+    try:
+        body = payload["body"]
+        if payload.get("properties", {}).get("body_encoding") == "base64":
+            body = base64.b64decode(body)
+        args = json.loads(body)[0]
+        return str(args[0])
+    except (KeyError, IndexError, TypeError, ValueError):
+        return None
+
+
+def held_runs() -> Held | None:
+    """What the broker holds for our queue; None for a broker we cannot look into."""
+    settings = get_settings()
+    url = settings.broker_url
+    held = Held()
+    if url.startswith("filesystem"):
+        suffix = f".{settings.queue}.msg"
+        for path in (settings.broker_dir / "queue").glob(f"*{suffix}"):
+            try:
+                run_id = _run_id_of(json.loads(path.read_bytes()))
+            except (OSError, ValueError):
+                continue  # read and deleted by a worker between the listing and now
+            if run_id:
+                held.ready.add(run_id)
+        return held
+    if not url.startswith(("redis://", "rediss://")):
+        return None
+    import redis
+    from kombu.transport.redis import PRIORITY_STEPS, Channel
+
+    client = redis.Redis.from_url(url, socket_connect_timeout=2, socket_timeout=5)
+    for pri in PRIORITY_STEPS:
+        key = settings.queue if not pri else f"{settings.queue}{Channel.sep}{pri}"
+        for raw in client.lrange(key, 0, -1):
+            run_id = _run_id_of(json.loads(raw))
+            if run_id:
+                held.ready.add(run_id)
+    since = {tag.decode(): score for tag, score in client.zrange(Channel.unacked_index_key, 0, -1, withscores=True)}
+    for tag, raw in client.hgetall(Channel.unacked_key).items():
+        payload = json.loads(raw)[0]
+        run_id = _run_id_of(payload)
+        if run_id:
+            held.unacked_since[run_id] = since.get(tag.decode(), 0.0)
+    return held

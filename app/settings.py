@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import os
 from functools import lru_cache
 from pathlib import Path
@@ -26,6 +27,15 @@ class Settings(BaseSettings):
     cors_origins: list[str] = []
     queue: str = "cogrl"
 
+    # Who may call: "keys" (Bearer API keys or the session cookie) or "open" (no keys, loopback
+    # only). Unset: open in development and test, keys in production (which refuses open).
+    auth: Literal["keys", "open"] | None = None
+    session_max_age_s: int = Field(12 * 3600, ge=60, le=30 * 24 * 3600)
+    # Requests per key (or per client address when open) per minute; 0 turns the limit off.
+    # Counted in Redis (COGRL_RATE_LIMIT_URL, else the broker when it is Redis), in process otherwise.
+    rate_limit_per_minute: int = Field(600, ge=0)
+    rate_limit_url: str = ""
+
     # Limits on what a request may ask for.
     max_body_bytes: int = 64 * 1024
     max_env_steps: int = 5_000_000
@@ -36,9 +46,14 @@ class Settings(BaseSettings):
     worker_concurrency: int = 1
     torch_threads: int = Field(0, description="0: one per core of the worker's machine")
     job_time_limit_s: int = 6 * 3600
-    heartbeat_timeout_s: int = 180
-    max_attempts: int = 3
-    reaper_interval_s: float = 30.0
+    # A thread beats every heartbeat_interval_s whatever training does; a run silent for
+    # heartbeat_timeout_s is taken as lost and the reaper requeues it.
+    heartbeat_interval_s: float = Field(10.0, gt=0)
+    heartbeat_timeout_s: float = Field(60.0, gt=0)
+    max_attempts: int = Field(3, ge=1)
+    reaper_interval_s: float = Field(30.0, gt=0)
+    # A queued run whose message is older than this and that the broker no longer holds is sent again.
+    redispatch_after_s: float = Field(60.0, gt=0)
 
     # Cognitive control: beyond this scaled distance a case is not a neighbour.
     match_radius: float = Field(0.35, gt=0, le=1)
@@ -61,12 +76,21 @@ class Settings(BaseSettings):
             self.broker_url = "filesystem://"
         if self.self_learning_interval_s is None:
             self.self_learning_interval_s = 0.0 if self.profile == "test" else 3600.0
+        if self.auth is None:
+            self.auth = "keys" if self.profile == "production" else "open"
+        if self.auth == "open" and not is_loopback(self.host):
+            raise ValueError(f"COGRL_AUTH=open serves anyone who can reach it: refusing to bind {self.host}; "
+                             "bind 127.0.0.1 or create API keys and set COGRL_AUTH=keys")
         if self.profile == "production":
             problems = []
+            if self.auth == "open":
+                problems.append("COGRL_AUTH may not be 'open'")
             if self.secret_key.get_secret_value() == DEFAULT_SECRET:
                 problems.append("COGRL_SECRET_KEY still has its default value")
-            if "*" in self.cors_origins:
-                problems.append("COGRL_CORS_ORIGINS may not be '*'")
+            elif len(self.secret_key.get_secret_value()) < 32:
+                problems.append("COGRL_SECRET_KEY must be at least 32 characters")
+            if any("*" in o or o == "null" for o in self.cors_origins):
+                problems.append("COGRL_CORS_ORIGINS may not be '*', a wildcard or 'null'")
             if self.database_url.startswith("sqlite"):
                 problems.append("DATABASE_URL must name a server database, not SQLite")
             if self.broker_url.startswith("filesystem"):
@@ -88,8 +112,28 @@ class Settings(BaseSettings):
         # Longer than the longest job, or Redis redelivers a running task (Celery docs).
         return self.job_time_limit_s + 3600
 
+    @property
+    def housekeeping_queue(self) -> str:
+        """Where beat's tasks go: consumed by `cogrl beat`, so a busy training pool never delays them."""
+        return f"{self.queue}-housekeeping"
+
+    @property
+    def rate_limit_backend(self) -> str:
+        if self.rate_limit_url:
+            return self.rate_limit_url
+        return self.broker_url if self.broker_url.startswith(("redis://", "rediss://")) else "memory://"
+
     def cores(self) -> int:
         return self.torch_threads or len(os.sched_getaffinity(0))
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 @lru_cache

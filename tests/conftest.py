@@ -115,7 +115,7 @@ def client(db: Any) -> Iterator[Any]:
         yield db
 
     app.dependency_overrides[get_session] = session_override
-    with TestClient(app) as c:
+    with TestClient(app, client=("127.0.0.1", 50000)) as c:
         yield c
 
 

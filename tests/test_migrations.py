@@ -11,7 +11,7 @@ from sqlalchemy import create_engine, inspect
 from tests.conftest import ROOT, create_database, drop_database
 
 TABLES = {"specs", "algorithms", "cases", "case_results", "jobs", "runs", "artifacts", "policies",
-          "case_events", "library_state", "cycles", "cycle_candidates"}
+          "case_events", "library_state", "cycles", "cycle_candidates", "api_keys", "schedule_ticks"}
 
 
 def _cfg(url: str) -> Config:

@@ -1,14 +1,24 @@
-"""One restart, start to finish: claim, train with progress and checkpoints, evaluate, store."""
+"""One restart, start to finish: claim, train with progress and checkpoints, evaluate, store.
+
+While a run trains, a heartbeat thread stamps its row every COGRL_HEARTBEAT_INTERVAL_S whatever
+training is doing, so a silent row means a dead worker, not a slow step. The row names its
+worker (host:pid:nonce); every write is conditional on that name, so a worker whose run was
+taken over (it was presumed dead) stops instead of writing over the new holder.
+"""
 
 from __future__ import annotations
 
 import logging
+import multiprocessing
+import threading
 import time
 import traceback
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 from app import jobs, specs
 from app.db import session_factory
+from app.errors import TRANSIENT_DB_ERRORS
 from app.models import Artifact, Job, Run
 from app.settings import get_settings
 from sim.evaluation import validation_seeds
@@ -18,40 +28,102 @@ from worker.recording import record_episode, store_episode
 
 log = logging.getLogger("cogrl.worker")
 PROGRESS_EVERY_S = 1.0
+T = TypeVar("T")
+
+# Set by the worker's main process when it is told to shut down (worker/celery_app.py). Shared
+# memory created before the pool forks, so every pool child sees it at its next progress report.
+DRAINING = multiprocessing.RawValue("b", 0)
+
+
+class Preempted(Exception):
+    """The worker is shutting down: hand the run back to the queue."""
+
+
+class Superseded(Exception):
+    """Another worker holds this run now (we were presumed dead): stop without writing."""
+
+
+def with_db_retry(fn: Callable[[], T], what: str, patience_s: float = 60.0) -> T:
+    """Run a database step, retrying while the database is briefly away (a restart, a killed
+    connection); the pool's pre-ping reconnects. Past `patience_s` the error propagates."""
+    deadline = time.monotonic() + patience_s
+    delay = 0.2
+    while True:
+        try:
+            return fn()
+        except TRANSIENT_DB_ERRORS as exc:
+            if time.monotonic() > deadline:
+                raise
+            log.warning("%s: database unavailable (%s); retrying", what, type(exc).__name__)
+            time.sleep(delay)
+            delay = min(delay * 2, 5.0)
+
+
+class Heartbeat(threading.Thread):
+    def __init__(self, run_id: str, worker: str, interval_s: float) -> None:
+        super().__init__(name=f"heartbeat-{run_id}", daemon=True)
+        self.run_id, self.worker, self.interval_s = run_id, worker, interval_s
+        self.stopping = threading.Event()
+        self.lost = False
+
+    def run(self) -> None:
+        while not self.stopping.wait(self.interval_s):
+            try:
+                with session_factory()() as session, session.begin():
+                    if not jobs.heartbeat(session, self.run_id, self.worker):
+                        self.lost = True
+                        return
+            except Exception as exc:  # the database is away: beat again next time
+                log.warning("heartbeat of run %s failed: %s", self.run_id, type(exc).__name__)
+
+    def stop(self) -> None:
+        self.stopping.set()
 
 
 class RunCheckpoint:
     """A run's rolling checkpoint, kept in the database so any host can resume it."""
 
-    def __init__(self, run_id: str, job_id: str) -> None:
-        self.run_id, self.job_id = run_id, job_id
+    def __init__(self, run_id: str, job_id: str, worker: str) -> None:
+        self.run_id, self.job_id, self.worker = run_id, job_id, worker
 
     def load(self) -> bytes | None:
-        with session_factory()() as session:
-            run = session.get(Run, self.run_id)
-            art = session.get(Artifact, run.checkpoint_id) if run and run.checkpoint_id else None
-            return art.content if art else None
+        def read() -> bytes | None:
+            with session_factory()() as session:
+                run = session.get(Run, self.run_id)
+                art = session.get(Artifact, run.checkpoint_id) if run and run.checkpoint_id else None
+                return art.content if art else None
+
+        return with_db_retry(read, f"checkpoint of run {self.run_id}")
 
     def save(self, blob: bytes) -> None:
-        with session_factory()() as session, session.begin():
-            run = session.get(Run, self.run_id)
-            if run is None or run.status != "running":
-                return
-            art = jobs.save_artifact(session, kind="checkpoint", content=blob, filename=f"checkpoint-{run.id}.pt",
-                                     media_type="application/octet-stream", job_id=self.job_id, run_id=run.id,
-                                     artifact_id=run.checkpoint_id)
-            run.checkpoint_id = art.id
+        try:
+            with session_factory()() as session, session.begin():
+                run = session.get(Run, self.run_id)
+                if run is None or run.status != "running" or run.worker != self.worker:
+                    return
+                art = jobs.save_artifact(session, kind="checkpoint", content=blob, filename=f"checkpoint-{run.id}.pt",
+                                         media_type="application/octet-stream", job_id=self.job_id, run_id=run.id,
+                                         artifact_id=run.checkpoint_id)
+                run.checkpoint_id = art.id
+        except TRANSIENT_DB_ERRORS as exc:
+            # A missed checkpoint costs only the progress since the previous one.
+            log.warning("checkpoint of run %s skipped: database unavailable (%s)", self.run_id, type(exc).__name__)
 
 
 class Reporter:
-    """Progress to the run's row at most once a second (and at every curve point); stops on cancel."""
+    """Progress to the run's row at most once a second (and at every curve point); stops on
+    cancel, on shutdown (preempted) and when the run was taken over."""
 
-    def __init__(self, run_id: str) -> None:
-        self.run_id = run_id
+    def __init__(self, run_id: str, worker: str, heart: Heartbeat) -> None:
+        self.run_id, self.worker, self.heart = run_id, worker, heart
         self.last = 0.0
         self.latest_eval: dict[str, Any] | None = None
 
     def __call__(self, p: Progress) -> None:
+        if self.heart.lost:
+            raise Superseded()
+        if DRAINING.value:
+            raise Preempted()
         if p.evaluation is not None:
             self.latest_eval = p.evaluation
         now = time.monotonic()
@@ -59,8 +131,12 @@ class Reporter:
             return
         self.last = now
         body = {"fraction": round(p.env_steps / p.budget, 4), "metrics": _finite(p.metrics), "evaluation": self.latest_eval}
-        with session_factory()() as session, session.begin():
-            stop = jobs.record_progress(session, self.run_id, p.env_steps, p.updates, body)
+        try:
+            with session_factory()() as session, session.begin():
+                stop = jobs.record_progress(session, self.run_id, self.worker, p.env_steps, p.updates, body)
+        except TRANSIENT_DB_ERRORS as exc:  # progress is best effort; the heartbeat keeps the claim
+            log.warning("progress of run %s not recorded: %s", self.run_id, type(exc).__name__)
+            return
         if stop:
             raise Cancelled()
 
@@ -69,45 +145,88 @@ def _finite(d: dict[str, float]) -> dict[str, float | None]:
     return {k: (v if v == v and abs(v) != float("inf") else None) for k, v in d.items()}
 
 
+def _close(run_id: str, what: str, fn: Callable[[Any, Run], None]) -> None:
+    def step() -> None:
+        with session_factory()() as session, session.begin():
+            fn(session, session.get(Run, run_id))
+
+    with_db_retry(step, what)
+
+
 def run_training(run_id: str) -> str:
     settings = get_settings()
-    with session_factory()() as session, session.begin():
-        run = jobs.claim_run(session, run_id, jobs.worker_name())
-        if run is None:
-            return "skipped"
-        job = session.get(Job, run.job_id)
-        assert job is not None
-        if job.cancel_requested:
-            jobs.finish_run(session, run, "cancelled", error="cancelled before it started")
-            return "cancelled"
-        spec = specs.load(job.spec)
-        algorithm, hp, budget, seed = job.algorithm, dict(job.hyperparameters), job.budget_env_steps, run.seed
-        episodes, job_id = job.eval_episodes, job.id
-    log.info("run %s (job %s, restart %s): %s for %d env steps", run_id, job_id, run.restart, algorithm, budget)
+    me = jobs.worker_name()
+
+    def claim() -> Run | None:
+        with session_factory()() as session, session.begin():
+            return jobs.claim_run(session, run_id, me)
+
+    run = with_db_retry(claim, f"claim of run {run_id}")
+    if run is None:
+        return "skipped"
+    heart = Heartbeat(run_id, me, settings.heartbeat_interval_s)
+    heart.start()
     try:
-        outcome = train(spec, algorithm, hp, budget, seed, Reporter(run_id), RunCheckpoint(run_id, job_id))
+        return _train_claimed(run_id, me, heart)
+    finally:
+        heart.stop()
+
+
+def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
+    try:
+        with session_factory()() as session:
+            run = session.get(Run, run_id)
+            job = session.get(Job, run.job_id)
+            if job.cancel_requested:
+                _close(run_id, "cancel", lambda s, r: jobs.finish_run(s, r, "cancelled", worker=me,
+                                                                     error="cancelled before it started"))
+                return "cancelled"
+            spec = specs.load(job.spec)
+            algorithm, hp, budget, seed = job.algorithm, dict(job.hyperparameters), job.budget_env_steps, run.seed
+            episodes, job_id, restart = job.eval_episodes, job.id, run.restart
+        log.info("run %s (job %s, restart %s, attempt %s): %s for %d env steps", run_id, job_id, restart,
+                 run.attempts, algorithm, budget)
+        outcome = train(spec, algorithm, hp, budget, seed, Reporter(run_id, me, heart), RunCheckpoint(run_id, job_id, me))
         result, _ = evaluate(load_policy(outcome.policy_blob), spec, episodes, validation_seeds(episodes))
         files = record_episode(outcome.policy_blob, spec)
+    except Superseded:
+        log.warning("run %s was taken over by another worker; stopping", run_id)
+        return "superseded"
     except Cancelled:
-        with session_factory()() as session, session.begin():
-            jobs.finish_run(session, session.get(Run, run_id), "cancelled", error="cancelled by request")
+        _close(run_id, "cancel", lambda s, r: jobs.finish_run(s, r, "cancelled", worker=me, error="cancelled by request"))
         return "cancelled"
+    except Preempted:
+        log.info("run %s preempted by worker shutdown; back to the queue", run_id)
+        _requeue(run_id, me, "preempted by a worker shutdown; resumes from its last checkpoint", preempted=True)
+        return "preempted"
     except Exception as exc:  # a crash in training: retry while attempts remain, then fail
         log.exception("run %s failed", run_id)
         error = f"{type(exc).__name__}: {exc}"
-        with session_factory()() as session, session.begin():
-            run = session.get(Run, run_id)
-            retry = jobs.requeue_run(session, run, error)
-            if not retry:
-                jobs.finish_run(session, run, "failed", error=error + "\n" + traceback.format_exc(limit=3))
-        if retry:
-            from app.queue import dispatch
-
-            dispatch(run_id)
+        if not _requeue(run_id, me, error):
+            _close(run_id, "failure", lambda s, r: jobs.finish_run(
+                s, r, "failed", worker=me, error=error + "\n" + traceback.format_exc(limit=3)))
         return "failed"
-    with session_factory()() as session, session.begin():
+    def succeed(session: Any, run: Run) -> None:
+        if run.status != "running" or run.worker != me:
+            return  # taken over meanwhile: the new holder files the result
         store_episode(session, files, job_id, run_id)
-        jobs.finish_run(session, session.get(Run, run_id), "succeeded", metrics=result.summary(), curve=outcome.curve,
-                        policy_blob=outcome.policy_blob, wall_s=outcome.wall_s, env_steps=outcome.env_steps)
-    log.info("run %s succeeded: %s", run_id, result.summary())
+        run.progress = {**(run.progress or {}), "resumed_from": outcome.resumed_from}
+        jobs.finish_run(session, run, "succeeded", metrics=result.summary(), curve=outcome.curve,
+                        policy_blob=outcome.policy_blob, wall_s=outcome.wall_s, env_steps=outcome.env_steps, worker=me)
+
+    _close(run_id, "result", succeed)
+    log.info("run %s succeeded (resumed from %d env steps): %s", run_id, outcome.resumed_from, result.summary())
     return "succeeded"
+
+
+def _requeue(run_id: str, me: str, error: str, preempted: bool = False) -> bool:
+    """Back to the queue (and sent at once); False when the run has no attempts left."""
+    def step() -> bool:
+        with session_factory()() as session:
+            with session.begin():
+                ok = jobs.requeue_run(session, session.get(Run, run_id), error, worker=me, preempted=preempted)
+            if ok:
+                jobs.send_runs(session, [run_id])
+            return ok
+
+    return with_db_retry(step, f"requeue of run {run_id}")

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import logging
 
-from app import jobs
+from app import jobs, queue
 from app.cognition import self_learning
 from app.db import session_factory
-from app.queue import REAP, SELF_LEARNING_ADVANCE, SELF_LEARNING_START, TRAIN_RUN, celery_app, dispatch
+from app.queue import REAP, SELF_LEARNING_ADVANCE, SELF_LEARNING_START, TRAIN_RUN, celery_app
+from app.schedule import claim_ticks
+from app.settings import get_settings
 from worker.runner import run_training
 
 log = logging.getLogger("cogrl.worker")
@@ -62,25 +64,32 @@ def self_learning_advance() -> list[str]:
 
 @app.task(name=REAP, ignore_result=True)
 def reap() -> dict[str, int]:
-    """Housekeeping on beat: requeue runs whose worker died, send runs that never reached the broker."""
-    requeued = failed = sent = 0
+    """Housekeeping on beat, once per tick however many beats send it (app.schedule)."""
+    settings = get_settings()
     with session_factory()() as session:
-        for run in jobs.stale_runs(session):
-            if jobs.requeue_run(session, run, error="worker stopped reporting"):
-                requeued += 1
-            else:
-                jobs.finish_run(session, run, "failed", error=f"worker lost {run.attempts} time(s)")
-                failed += 1
-        session.commit()
-        for run in jobs.undispatched_runs(session):
-            try:
-                dispatch(run.id)
-            except Exception:
-                log.warning("broker unreachable; run %s stays queued", run.id)
-                break
-            jobs.mark_dispatched(session, [run.id])
-            session.commit()
-            sent += 1
-    if requeued or failed or sent:
-        log.info("reaper: requeued %d, failed %d, sent %d", requeued, failed, sent)
-    return {"requeued": requeued, "failed": failed, "sent": sent}
+        ticks = claim_ticks(session, "reap", settings.reaper_interval_s, claimed_by=jobs.worker_name())
+        if not ticks:
+            return {}
+        counts = reap_once(session)
+    log.info("reaper tick %d: %s", ticks[-1], counts)
+    return counts
+
+
+def reap_once(session) -> dict[str, int]:  # type: ignore[no-untyped-def]
+    """Requeue runs whose worker died, send runs that never reached the broker or that it lost."""
+    counts = {"requeued": 0, "failed": 0, "sent": 0, "resent": 0}
+    for run in jobs.stale_runs(session):
+        if jobs.requeue_run(session, run, error="worker stopped reporting"):
+            counts["requeued"] += 1
+        else:
+            jobs.finish_run(session, run, "failed", error=f"worker lost; gave up after {run.attempts} attempt(s)")
+            counts["failed"] += 1
+    session.commit()
+    counts["sent"] = jobs.send_runs(session, [r.id for r in jobs.undispatched_runs(session)])
+    held = queue.held_runs()
+    if held is not None:
+        lost = jobs.lost_runs(session, held)
+        if lost:
+            log.warning("the broker lost %d queued run(s); sending them again", len(lost))
+            counts["resent"] = jobs.send_runs(session, [r.id for r in lost])
+    return counts

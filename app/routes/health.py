@@ -7,7 +7,9 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import text
 
 from app import queue
+from app.auth import Reader
 from app.db import get_engine
+from app.errors import AUTH_RESPONSES
 
 router = APIRouter(tags=["health"])
 
@@ -18,8 +20,8 @@ def healthz() -> dict:
     return {"status": "ok"}
 
 
-@router.get("/readyz", operation_id="readyz")
-def readyz() -> JSONResponse:
+@router.get("/readyz", operation_id="readyz", responses=AUTH_RESPONSES)
+def readyz(_: Reader) -> JSONResponse:
     """The database and the broker are reachable."""
     checks = {"database": False, "broker": False}
     try:

@@ -1,82 +1,76 @@
-"""The online process over REST: submit, watch, list and cancel jobs."""
+"""The online process over REST: submit, watch, list and cancel jobs. A key sees only its own."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
-from fastapi import APIRouter, HTTPException, Query, Response
+from fastapi import APIRouter, Query, Response
 from fastapi import status as http
 
 from app import jobs as service
-from app import queue
+from app.auth import Principal, Reader, Submitter
+from app.db import by_id
 from app.deps import Limit, Offset, SessionDep
-from app.errors import not_found
+from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, not_found
 from app.models import JOB_STATUSES, Job, Run
 from app.schemas import JobIn, JobOut, Page
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=AUTH_RESPONSES)
+JobStatus = Literal[JOB_STATUSES]  # type: ignore[valid-type]
 
 
-@router.post("", status_code=http.HTTP_202_ACCEPTED, response_model=JobOut, operation_id="submit_job")
-def submit_job(body: JobIn, session: SessionDep, response: Response) -> dict:
-    """Perceive, extract features, select (a*, lambda*), and queue the job's restarts."""
-    job = service.create_job(session, body)
-    run_ids = [r.id for r in job.runs]
+@router.post("", status_code=http.HTTP_202_ACCEPTED, response_model=JobOut, operation_id="submit_job",
+             responses=BODY_RESPONSES)
+def submit_job(body: JobIn, session: SessionDep, principal: Submitter, response: Response) -> dict:
+    """Perceive, extract features, select (a*, lambda*), and queue the job's restarts.
+
+    202 means the job's rows are committed: it will run. If the broker is down the restarts wait
+    in the database and the reaper sends them once it is back."""
+    job = service.create_job(session, body, owner=principal.key_id)
     session.commit()  # enqueue only after the rows exist
-    try:
-        for run_id in run_ids:
-            queue.dispatch(run_id)
-    except Exception as exc:
-        job.status, job.error = "failed", f"broker unreachable at submit, nothing was queued: {type(exc).__name__}"
-        for run in job.runs:
-            run.status = "failed"
-        session.commit()
-        raise HTTPException(http.HTTP_503_SERVICE_UNAVAILABLE, "the job queue is unreachable; try again shortly",
-                            headers={"Retry-After": "5"}) from exc
-    service.mark_dispatched(session, run_ids)
-    session.commit()
+    service.send_runs(session, [r.id for r in job.runs])
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     return service.job_view(job)
 
 
-@router.get("", response_model=Page, operation_id="list_jobs")
-def list_jobs(session: SessionDep, limit: Limit = 20, offset: Offset = 0, status: Annotated[str | None, Query(alias="status", max_length=16)] = None) -> dict:
-    """Jobs, newest first."""
-    if status is not None and status not in JOB_STATUSES:
-        raise HTTPException(422, f"status must be one of {', '.join(JOB_STATUSES)}")
-    rows, total = service.list_jobs(session, limit, offset, status=status)
+@router.get("", response_model=Page, operation_id="list_jobs", responses=QUERY_RESPONSES)
+def list_jobs(session: SessionDep, principal: Reader, limit: Limit = 20, offset: Offset = 0,
+              status: Annotated[JobStatus | None, Query()] = None) -> dict:
+    """Jobs, newest first (a key's own; an admin's: all)."""
+    rows, total = service.list_jobs(session, limit, offset, owner=principal.owner, status=status)
     return {"items": [service.job_view(j) for j in rows], "total": total, "limit": limit, "offset": offset}
 
 
-def _job(session: SessionDep, job_id: str) -> Job:
-    job = session.get(Job, job_id) if len(job_id) <= 64 else None
-    if job is None:
-        raise not_found("job", job_id)
+def _job(session: SessionDep, job_id: str, principal: Principal) -> Job:
+    """The job, if this caller may see it; another key's job is as absent as a missing one."""
+    job = by_id(session, Job, job_id)
+    if job is None or not principal.owns(job.owner):
+        raise not_found("job", job_id[:64])
     return job
 
 
-@router.get("/{job_id}", response_model=JobOut, operation_id="get_job")
-def get_job(job_id: str, session: SessionDep) -> dict:
+@router.get("/{job_id}", response_model=JobOut, operation_id="get_job", responses=NOT_FOUND)
+def get_job(job_id: str, session: SessionDep, principal: Reader) -> dict:
     """Status, live progress and, at the end, the result."""
-    job = _job(session, job_id)
+    job = _job(session, job_id, principal)
     session.refresh(job)
     for run in job.runs:
         session.refresh(run)
     return service.job_view(job)
 
 
-@router.get("/{job_id}/curves", operation_id="get_job_curves")
-def get_job_curves(job_id: str, session: SessionDep) -> dict:
+@router.get("/{job_id}/curves", operation_id="get_job_curves", responses=NOT_FOUND)
+def get_job_curves(job_id: str, session: SessionDep, principal: Reader) -> dict:
     """Learning curves of every restart (validation success and reward against env steps)."""
-    job = _job(session, job_id)
+    job = _job(session, job_id, principal)
     runs = session.query(Run).filter(Run.job_id == job.id).order_by(Run.restart).all()
     return {"job_id": job.id, "restarts": [{"restart": r.restart, "curve": r.curve or []} for r in runs]}
 
 
-@router.post("/{job_id}/cancel", response_model=JobOut, operation_id="cancel_job")
-def cancel_job(job_id: str, session: SessionDep) -> dict:
+@router.post("/{job_id}/cancel", response_model=JobOut, operation_id="cancel_job", responses=NOT_FOUND)
+def cancel_job(job_id: str, session: SessionDep, principal: Submitter) -> dict:
     """Cancel: queued restarts stop now, running ones at their next progress report."""
-    job = service.cancel_job(session, _job(session, job_id))
+    job = service.cancel_job(session, _job(session, job_id, principal))
     session.commit()
     session.refresh(job)
     return service.job_view(job)

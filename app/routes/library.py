@@ -8,17 +8,18 @@ from fastapi import APIRouter, Query
 from sqlalchemy import func, select
 
 from app import registry, specs
-from app.auth import Admin
+from app.auth import Admin, Reader, Submitter
 from app.cognition import curation
 from app.cognition.control import select_configuration
 from app.cognition.library import history
+from app.db import by_id
 from app.deps import Limit, Offset, SessionDep
-from app.errors import not_found
+from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, not_found
 from app.models import Case
 from app.schemas import CaseOut, Page, QuarantineIn, RecommendationIn, Selection
 from sim.spec import PRESETS
 
-router = APIRouter(prefix="/v1", tags=["library"])
+router = APIRouter(prefix="/v1", tags=["library"], responses=AUTH_RESPONSES)
 
 SortKey = Literal["updated", "score", "n_agents", "created"]
 
@@ -35,9 +36,10 @@ def case_view(case: Case) -> dict:
     }
 
 
-@router.get("/cases", response_model=Page, operation_id="list_cases")
+@router.get("/cases", response_model=Page, operation_id="list_cases", responses=QUERY_RESPONSES)
 def list_cases(
     session: SessionDep,
+    _: Reader,
     limit: Limit = 50,
     offset: Offset = 0,
     status: Annotated[Literal["active", "quarantined"] | None, Query()] = None,
@@ -52,20 +54,20 @@ def list_cases(
 
 
 def _case(session: SessionDep, case_id: str) -> Case:
-    case = session.get(Case, case_id) if len(case_id) <= 64 else None
+    case = by_id(session, Case, case_id)
     if case is None:
-        raise not_found("case", case_id)
+        raise not_found("case", case_id[:64])
     return case
 
 
-@router.get("/cases/{case_id}", response_model=CaseOut, operation_id="get_case")
-def get_case(case_id: str, session: SessionDep) -> dict:
-    """One case: its features, chosen (a*, lambda*) and outcome."""
+@router.get("/cases/{case_id}", response_model=CaseOut, operation_id="get_case", responses=NOT_FOUND)
+def get_case(case_id: str, session: SessionDep, _: Reader) -> dict:
+    """One case: its features, chosen (a*, lambda*) and outcome (the library is shared by every key)."""
     return case_view(_case(session, case_id))
 
 
-@router.get("/cases/{case_id}/results", operation_id="list_case_results")
-def list_case_results(case_id: str, session: SessionDep) -> dict:
+@router.get("/cases/{case_id}/results", operation_id="list_case_results", responses=NOT_FOUND)
+def list_case_results(case_id: str, session: SessionDep, _: Reader) -> dict:
     """Every result that competed for the case, oldest first, with its outcome, the reason and its provenance."""
     rows = history(session, _case(session, case_id).id)
     return {"items": [
@@ -76,8 +78,8 @@ def list_case_results(case_id: str, session: SessionDep) -> dict:
         for r in rows]}
 
 
-@router.get("/cases/{case_id}/events", operation_id="list_case_events")
-def list_case_events(case_id: str, session: SessionDep) -> dict:
+@router.get("/cases/{case_id}/events", operation_id="list_case_events", responses=NOT_FOUND)
+def list_case_events(case_id: str, session: SessionDep, _: Reader) -> dict:
     """The case's audit trail: who quarantined, restored or imported it, when and why."""
     rows = curation.events(session, _case(session, case_id).id)
     return {"items": [{"id": e.id, "action": e.action, "actor": e.actor, "reason": e.reason,
@@ -91,20 +93,22 @@ def _curate(session: SessionDep, case_id: str, status: str, actor: str, reason: 
     return case_view(case)
 
 
-@router.post("/cases/{case_id}/quarantine", response_model=CaseOut, operation_id="quarantine_case")
+@router.post("/cases/{case_id}/quarantine", response_model=CaseOut, operation_id="quarantine_case",
+             responses={**NOT_FOUND, **BODY_RESPONSES})
 def quarantine_case(case_id: str, body: QuarantineIn, session: SessionDep, principal: Admin) -> dict:
     """Take a bad case out of selection and self-learning (admin); the reason joins its audit trail."""
     return _curate(session, case_id, "quarantined", principal.key_id or "local", body.reason)
 
 
-@router.post("/cases/{case_id}/restore", response_model=CaseOut, operation_id="restore_case")
+@router.post("/cases/{case_id}/restore", response_model=CaseOut, operation_id="restore_case",
+             responses={**NOT_FOUND, **BODY_RESPONSES})
 def restore_case(case_id: str, body: QuarantineIn, session: SessionDep, principal: Admin) -> dict:
     """Put a quarantined case back into selection (admin); the reason joins its audit trail."""
     return _curate(session, case_id, "active", principal.key_id or "local", body.reason)
 
 
-@router.post("/recommendations", response_model=Selection, operation_id="recommend")
-def recommend(body: RecommendationIn, session: SessionDep) -> Selection:
+@router.post("/recommendations", response_model=Selection, operation_id="recommend", responses=BODY_RESPONSES)
+def recommend(body: RecommendationIn, session: SessionDep, _: Submitter) -> Selection:
     """Steps 1 to 3 of the online process without running anything."""
     spec = specs.build(body)
     specs.store(session, spec)
@@ -112,7 +116,7 @@ def recommend(body: RecommendationIn, session: SessionDep) -> Selection:
 
 
 @router.get("/algorithms", operation_id="list_algorithms")
-def list_algorithms() -> dict:
+def list_algorithms(_: Reader) -> dict:
     """The algorithm registry (A, Lambda): each hyperparameter space and its defaults."""
     return {
         "items": [
@@ -124,6 +128,6 @@ def list_algorithms() -> dict:
 
 
 @router.get("/presets", operation_id="list_presets")
-def list_presets() -> dict:
+def list_presets(_: Reader) -> dict:
     """The paper's scenarios, each on the 3 m map and the 6 m map of the robustness experiment."""
     return {"items": [{"name": name, **fields} for name, fields in PRESETS.items()]}

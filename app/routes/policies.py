@@ -5,23 +5,28 @@ from __future__ import annotations
 from fastapi import APIRouter, Response
 from sqlalchemy import select
 
+from app.auth import Principal, Reader
+from app.db import by_id
 from app.deps import SessionDep
-from app.errors import not_found
-from app.models import Artifact, Policy
+from app.errors import AUTH_RESPONSES, NOT_FOUND, not_found
+from app.models import Artifact, Job, Policy
 
-router = APIRouter(prefix="/v1/policies", tags=["policies"])
+router = APIRouter(prefix="/v1/policies", tags=["policies"], responses={**AUTH_RESPONSES, **NOT_FOUND})
 
 
-def _policy(session: SessionDep, policy_id: str) -> Policy:
-    policy = session.get(Policy, policy_id) if len(policy_id) <= 64 else None
-    if policy is None:
-        raise not_found("policy", policy_id)
+def _policy(session: SessionDep, policy_id: str, principal: Principal) -> Policy:
+    """The policy, if this caller may see its job; another key's is as absent as a missing one."""
+    policy = by_id(session, Policy, policy_id)
+    job = session.get(Job, policy.job_id) if policy is not None else None
+    if policy is None or job is None or not principal.owns(job.owner):
+        raise not_found("policy", policy_id[:64])
     return policy
 
 
 @router.get("/{policy_id}", operation_id="get_policy")
-def get_policy(policy_id: str, session: SessionDep) -> dict:
-    p = _policy(session, policy_id)
+def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
+    """A trained policy: its job, algorithm, hyperparameters and validation metrics."""
+    p = _policy(session, policy_id, principal)
     return {"id": p.id, "job_id": p.job_id, "run_id": p.run_id, "spec_id": p.spec_id, "algorithm": p.algorithm,
             "hyperparameters": p.hyperparameters, "metrics": p.metrics, "created_at": p.created_at,
             "checkpoint_url": f"/v1/policies/{p.id}/checkpoint", "episode_url": f"/v1/policies/{p.id}/episode",
@@ -30,11 +35,14 @@ def get_policy(policy_id: str, session: SessionDep) -> dict:
 
 @router.get("/{policy_id}/checkpoint", operation_id="download_policy_checkpoint",
             responses={200: {"content": {"application/octet-stream": {}}}})
-def download_checkpoint(policy_id: str, session: SessionDep) -> Response:
-    """The trained weights (torch.save format; load with worker.algorithms.load_policy)."""
-    art = session.get(Artifact, _policy(session, policy_id).artifact_id)
+def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) -> Response:
+    """The trained weights (torch.save format; load with worker.algorithms.load_policy).
+
+    Artifacts are rows, never paths: an id names a row or nothing, so no download can reach
+    outside the store."""
+    art = session.get(Artifact, _policy(session, policy_id, principal).artifact_id)
     if art is None:
-        raise not_found("checkpoint of policy", policy_id)
+        raise not_found("checkpoint of policy", policy_id[:64])
     return Response(art.content, media_type=art.media_type,
                     headers={"Content-Disposition": f'attachment; filename="{art.filename}"', "ETag": art.sha256})
 
