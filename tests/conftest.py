@@ -14,6 +14,7 @@ import tempfile
 import time
 import uuid
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -167,6 +168,26 @@ class Stack:
         wait_for(lambda: b"ready." in (self.logdir / f"{name}.log").read_bytes(), 90, what=f"{name} to be ready")
         return proc
 
+    def start_beat(self, name: str = "beat") -> subprocess.Popen[bytes]:
+        """`cogrl beat`: beat embedded in a one-process worker on the housekeeping queue."""
+        argv = [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-B",
+                "-s", str(self.logdir / f"{name}-schedule"), "-Q", f"{self.env['COGRL_QUEUE']}-housekeeping",
+                "--pool", "solo", "--loglevel", "INFO", "--without-mingle", "--without-gossip", "-n", f"{name}@%h"]
+        proc = self.start(name, argv)
+        wait_for(lambda: b"ready." in (self.logdir / f"{name}.log").read_bytes(), 90, what=f"{name} to be ready")
+        return proc
+
+    def children(self, name: str) -> list[int]:
+        """Pids of a process's children (a Celery worker's pool processes)."""
+        out = subprocess.run(["pgrep", "-P", str(self.procs[name].pid)], capture_output=True, text=True).stdout
+        return [int(p) for p in out.split()]
+
+    def kill(self, name: str, sig: int = 9) -> None:
+        """Signal a process's whole group (a worker and its pool child) and forget it."""
+        proc = self.procs.pop(name)
+        os.killpg(proc.pid, sig)
+        proc.wait(30)
+
     def log(self, name: str) -> str:
         path = self.logdir / f"{name}.log"
         return path.read_text(errors="replace") if path.exists() else ""
@@ -187,27 +208,38 @@ class Stack:
             self.stop(name)
 
 
-@pytest.fixture(scope="module")
-def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    """API + one worker on PostgreSQL and Redis, with its own database and queue for the module."""
+@contextmanager
+def new_stack(logdir: Path, *, broker_url: str = REDIS_URL, database_url: str | None = None,
+              **env_extra: str) -> Iterator[Stack]:
+    """A migrated database of its own (on the shared server unless `database_url` is given), a
+    queue of its own, and a Stack whose processes are stopped on the way out."""
     ident = uuid.uuid4().hex[:10]
     name = f"cogrl_e2e_{ident}"
-    url = create_database(name)
+    url = database_url or create_database(name)
     from app.cli import migrate_database
 
     migrate_database(url)
-    logdir = tmp_path_factory.mktemp("stack")
-    env = dict(os.environ, DATABASE_URL=url, BROKER_URL=REDIS_URL, COGRL_QUEUE=f"cogrl-e2e-{ident}",
-               COGRL_DATA_DIR=str(logdir), PORT=str(free_port()), COGRL_TORCH_THREADS="1", PYTHONUNBUFFERED="1")
+    env = dict(os.environ, DATABASE_URL=url, BROKER_URL=broker_url, COGRL_QUEUE=f"cogrl-e2e-{ident}",
+               COGRL_DATA_DIR=str(logdir), PORT=str(free_port()), COGRL_TORCH_THREADS="1", PYTHONUNBUFFERED="1",
+               **env_extra)
     s = Stack(env, logdir)
     try:
-        s.start_api()
-        s.start_worker()
         yield s
     finally:
         s.stop_all()
         from app.db import engine_for
 
         engine_for(url).dispose()
-        drop_database(name)
-        delete_queue(env["COGRL_QUEUE"])
+        if database_url is None:
+            drop_database(name)
+        if broker_url == REDIS_URL:
+            delete_queue(env["COGRL_QUEUE"])
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """API + one worker on PostgreSQL and Redis, with its own database and queue for the module."""
+    with new_stack(tmp_path_factory.mktemp("stack")) as s:
+        s.start_api()
+        s.start_worker()
+        yield s

@@ -71,7 +71,7 @@ def reap() -> dict[str, int]:
         if not ticks:
             return {}
         counts = reap_once(session)
-    log.info("reaper tick %d: %s", ticks[-1], counts)
+    log.info("reaper ticks %s: %s", ticks, counts)
     return counts
 
 
