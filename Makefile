@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: install run test test-fast bench bench-sim bench-learn bench-cognition bench-api clean
+.PHONY: install run test test-fast chaos fuzz bench bench-sim bench-learn bench-cognition bench-api clean
 
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -23,7 +23,15 @@ test: $(STAMP)
 	$(BIN)/pytest
 
 test-fast: $(STAMP)
-	$(BIN)/pytest -m "not e2e and not slow"
+	$(BIN)/pytest -m "not e2e and not slow and not chaos and not fuzz"
+
+# Faults injected into real processes (workers killed, Redis restarted, PostgreSQL cut off, two beats).
+chaos: $(STAMP)
+	$(BIN)/pytest -m chaos
+
+# schemathesis against the live API: all checks, stateful phase, with and without a key.
+fuzz: $(STAMP)
+	$(BIN)/pytest -m fuzz
 
 bench: bench-sim bench-learn bench-cognition bench-api
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 from typing import Any, Sequence
 
 from fastapi import HTTPException, Request, status
@@ -84,7 +85,21 @@ AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 NOT_FOUND = {404: _error("no such object, or not yours")}
 BODY_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: _error("the body is not JSON"),
     413: _error("request body too large"),
     422: _error("a field is out of bounds; `message` names it and the limit", ValidationErrorOut),
 }
 QUERY_RESPONSES: dict[int | str, dict[str, Any]] = {422: BODY_RESPONSES[422]}
+
+
+async def method_not_allowed_handler(request: Request, exc: Exception) -> JSONResponse:
+    """405 whose Allow lists every method of the path. Starlette's names only the first route
+    that matched the path, and GET and POST of one path are two routes here."""
+    allowed = set()
+    for template, ops in request.app.openapi()["paths"].items():
+        if re.fullmatch(re.sub(r"\\{[^/]+\\}", "[^/]+", re.escape(template)), request.url.path):
+            allowed |= {m.upper() for m in ops}
+    if "GET" in allowed:
+        allowed.add("HEAD")
+    return JSONResponse({"detail": "Method Not Allowed"}, status_code=status.HTTP_405_METHOD_NOT_ALLOWED,
+                        headers={"Allow": ", ".join(sorted(allowed))})

@@ -13,7 +13,7 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 
 from app.auth import Reader
-from app.errors import TRANSIENT_DB_ERRORS, database_unavailable_handler, validation_handler
+from app.errors import TRANSIENT_DB_ERRORS, database_unavailable_handler, method_not_allowed_handler, validation_handler
 from app.middleware import BodyLimit
 from app.routes import health, jobs, library, policies, self_learning, session
 from app.settings import Settings, get_settings
@@ -42,6 +42,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         openapi_url=None, docs_url=None, redoc_url=None,
     )
     app.add_exception_handler(RequestValidationError, validation_handler)  # type: ignore[arg-type]
+    app.add_exception_handler(405, method_not_allowed_handler)
     for exc in TRANSIENT_DB_ERRORS:
         app.add_exception_handler(exc, database_unavailable_handler)
     if settings.cors_origins:

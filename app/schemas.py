@@ -5,8 +5,11 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
+from typing_extensions import Annotated
 
+from app import registry
+from app.settings import get_settings
 from sim.spec import LIMITS, PRESETS
 
 
@@ -16,7 +19,8 @@ def _bounded(name: str, default: Any = None) -> Any:
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    # strict: a JSON false is not a seed, 0 is not a bool, 3.5 is not an integer
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
 
 class TaskIn(Strict):
@@ -52,7 +56,19 @@ class TaskPatch(TaskIn):
 
 
 class BudgetIn(Strict):
-    env_steps: int = Field(ge=100, description="environment steps per restart (agent-steps = env_steps x n_agents); capped by COGRL_MAX_ENV_STEPS")
+    # The cap is a setting, checked in app.jobs.create_job (whose message names it); the schema
+    # states the value in force so that clients and schemathesis know it too.
+    env_steps: int = Field(ge=100, description="environment steps per restart (agent-steps = env_steps x n_agents); capped by COGRL_MAX_ENV_STEPS",
+                           json_schema_extra={"maximum": get_settings().max_env_steps})
+
+
+# The runtime checks (app.registry.parse, app.cognition.control) name the field at fault; these
+# schemas tell clients up front what the registry accepts.
+AlgorithmName = Annotated[str, Field(max_length=32), WithJsonSchema(
+    {"type": "string", "enum": ["auto", *registry.ALGORITHMS], "description": "'auto' lets cognitive control choose"})]
+HyperparameterOverrides = Annotated[dict[str, Any] | None, WithJsonSchema(
+    {"anyOf": [*(e.params.model_json_schema() for e in registry.ALGORITHMS.values()), {"type": "null"}],
+     "description": "overrides; any given are kept as the user's choice"})]
 
 
 PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
@@ -60,6 +76,14 @@ PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
 
 class ScenarioIn(Strict):
     """A task and its environment, or a preset standing for both (fields given override it)."""
+
+    # Stated in the schema as well as checked below: a preset, or a task with its kind and size.
+    model_config = ConfigDict(json_schema_extra={"anyOf": [
+        {"required": ["preset"], "properties": {"preset": {"type": "string"}}},
+        {"required": ["task"], "properties": {"task": {"type": "object", "required": ["kind", "n_agents"],
+                                                       "properties": {"kind": {"type": "string"},
+                                                                      "n_agents": {"type": "integer"}}}}},
+    ]})
 
     preset: PresetName | None = None
     task: TaskPatch | None = None
@@ -85,17 +109,18 @@ class ScenarioIn(Strict):
 
 
 class JobIn(ScenarioIn):
-    algorithm: str = Field("auto", max_length=32, description="'auto' lets cognitive control choose")
-    hyperparameters: dict[str, Any] | None = Field(None, description="overrides; any given are kept as the user's choice")
+    algorithm: AlgorithmName = "auto"
+    hyperparameters: HyperparameterOverrides = None
     budget: BudgetIn
-    restarts: int = Field(1, ge=1, description="independent restarts with their own seeds; capped by COGRL_MAX_RESTARTS")
+    restarts: int = Field(1, ge=1, description="independent restarts with their own seeds; capped by COGRL_MAX_RESTARTS",
+                          json_schema_extra={"maximum": get_settings().max_restarts})
     seed: int = Field(0, ge=0, le=2**31 - 1, description="base seed; restart r trains with a seed derived from it")
     eval_episodes: int | None = Field(None, ge=1, le=1000, description="validation episodes per restart (default 30)")
 
 
 class RecommendationIn(ScenarioIn):
-    algorithm: str = Field("auto", max_length=32)
-    hyperparameters: dict[str, Any] | None = None
+    algorithm: AlgorithmName = "auto"
+    hyperparameters: HyperparameterOverrides = None
 
 
 class Neighbour(BaseModel):

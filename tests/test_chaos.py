@@ -166,12 +166,13 @@ def test_worker_dead_before_its_first_heartbeat_is_reaped(chaos: Stack) -> None:
     claimed = wait_for(lambda: (r := run_of(chaos, job_id)).status == "running" and r, 240, 0.02, "the claim")
     chaos.kill("worker", signal.SIGKILL)
     t0 = time.monotonic()
+    reaped_before = chaos.log("beat").count("'requeued': 1")
     assert run_of(chaos, job_id).heartbeat_at == claimed.heartbeat_at  # no beat after the claim
     chaos.start_worker()
     _, recovered = resumed(chaos, job_id, 2, t0)
     job = finished(chaos, job_id)
     one_effect(chaos, job_id)
-    assert "worker stopped reporting" in (chaos.log("beat") + json.dumps(job.result)) or run_of(chaos, job_id).attempts == 2
+    assert chaos.log("beat").count("'requeued': 1") == reaped_before + 1  # the reaper, not a redelivery
     record("worker dies before its first heartbeat", recovered_s=recovered, attempts=run_of(chaos, job_id).attempts,
            status=job.status)
 
@@ -200,15 +201,18 @@ def test_redis_restarted_with_jobs_queued_and_running(chaos: Stack, redis_server
     ids = [submit(chaos) for _ in range(3)]
     wait_for(lambda: run_of(chaos, ids[0]).status == "running", 240, 0.1, "the first job to run")
     assert run_of(chaos, ids[2]).status == "queued"
+    lost_before = chaos.log("beat").count("the broker lost")
     t0 = time.monotonic()
     redis_server.restart()  # no persistence: both queued messages are gone
-    last, recovered = resumed(chaos, ids[2], 1, t0)
+    wait_for(lambda: chaos.log("beat").count("the broker lost") > lost_before, 120, 0.1, "the reaper to resend")
+    recovered = measure(t0)
     jobs_ = [finished(chaos, i) for i in ids]
     for i in ids:
         one_effect(chaos, i)
     attempts = [run_of(chaos, i).attempts for i in ids]
     assert all(a <= 2 for a in attempts)
-    record("Redis restarted with jobs queued and running", jobs=len(ids), lost=0, recovered_s=recovered,
+    record("Redis restarted with jobs queued and running", jobs=len(ids), lost=0, resent_after_s=recovered,
+           all_done_s=measure(t0),
            attempts=attempts, statuses=[j.status for j in jobs_])
 
 
@@ -255,13 +259,15 @@ def test_the_same_message_delivered_twice_has_one_effect(chaos: Stack) -> None:
 
 
 def test_a_job_that_always_crashes_is_capped_and_the_queue_flows(chaos: Stack) -> None:
-    # A job whose training raises every time (its stored hyperparameters no longer parse).
+    chaos.stop("worker")  # so the jobs below wait in the queue until they are set up
+    # A job whose training raises every time (its stored hyperparameters no longer parse),
     bad = submit(chaos, budget=10**6)
     with Session(chaos.db) as session, session.begin():  # type: ignore[attr-defined]
         session.execute(update(Job).where(Job.id == bad).values(hyperparameters={"no_such_parameter": 1}))
-    # and a job whose worker process dies every time it runs it.
+    # a job whose worker process dies every time it runs it, and a good one behind them.
     poison = submit(chaos, budget=10**6)
     good = submit(chaos)
+    chaos.start_worker()
     kills = 0
     t0 = time.monotonic()
     while kills < 3:  # kill the pool child each time it starts the poison job
