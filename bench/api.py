@@ -1,0 +1,202 @@
+"""`make bench-api`: submit and read throughput and latency of the API under 50 and 200 clients.
+
+Everything on loopback: one uvicorn process serving the app (production profile: API keys, the
+Redis rate limiter on, PostgreSQL, Redis as the broker), a trivial FastAPI endpoint served the
+same way as the ceiling, and an asyncio load generator sharing the same cores. No worker runs,
+so every submitted restart stays a message in the queue: afterwards the rows in the database and
+the messages in Redis are counted against the 202s, so nothing lost and nothing duplicated is
+checked, not assumed. Writes its section of docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import re
+import secrets
+import socket
+import statistics
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parent.parent
+DOC = ROOT / "docs" / "benchmarks.md"
+PG_SERVER = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
+REDIS_URL = os.environ.get("COGRL_BENCH_REDIS", "redis://127.0.0.1:6379/0")
+SECONDS = float(os.environ.get("COGRL_BENCH_SECONDS", "8"))
+CLIENTS = (50, 200)
+BODY = {"preset": "formation-5", "budget": {"env_steps": 1000}, "restarts": 1}
+
+
+@dataclass
+class Result:
+    name: str
+    clients: int
+    ok: int
+    errors: dict[int, int]
+    seconds: float
+    latencies_ms: list[float]
+
+    @property
+    def rate(self) -> float:
+        return self.ok / self.seconds
+
+    def pct(self, q: float) -> float:
+        xs = sorted(self.latencies_ms)
+        return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else float("nan")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def serve(app: str, env: dict[str, str], log: Path) -> tuple[subprocess.Popen[bytes], str]:
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port),
+                             "--log-level", "warning", "--backlog", "4096"], cwd=ROOT, env=env,
+                            stdout=log.open("wb"), stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(300):
+        try:
+            if httpx.get(url + "/healthz" if "main" in app else url + "/ping", timeout=1).status_code == 200:
+                return proc, url
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise RuntimeError(f"{app} did not start; see {log}")
+
+
+async def load(name: str, clients: int, call, seconds: float = SECONDS) -> Result:  # type: ignore[no-untyped-def]
+    """`clients` concurrent loops, each sending one request after another, for `seconds`."""
+    latencies: list[float] = []
+    errors: dict[int, int] = {}
+    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    async with httpx.AsyncClient(limits=limits, timeout=60) as client:
+        stop = time.monotonic() + seconds
+
+        async def one() -> None:
+            while time.monotonic() < stop:
+                t0 = time.perf_counter()
+                try:
+                    code = await call(client)
+                except httpx.HTTPError:
+                    code = -1
+                if 200 <= code < 300:
+                    latencies.append((time.perf_counter() - t0) * 1000)
+                else:
+                    errors[code] = errors.get(code, 0) + 1
+
+        t0 = time.monotonic()
+        await asyncio.gather(*(one() for _ in range(clients)))
+        took = time.monotonic() - t0
+    return Result(name, clients, len(latencies), errors, took, latencies)
+
+
+def main() -> None:
+    import psycopg
+    import redis
+
+    cores, load_before = os.cpu_count(), os.getloadavg()
+    db = f"cogrl_bench_{uuid.uuid4().hex[:8]}"
+    queue = f"cogrl-bench-{uuid.uuid4().hex[:8]}"
+    admin_url = PG_SERVER.replace("+psycopg", "") + "/postgres"
+    with psycopg.connect(admin_url, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{db}"')
+    url = f"{PG_SERVER}/{db}"
+    logdir = ROOT / "bench" / "out"
+    logdir.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, COGRL_PROFILE="production", COGRL_SECRET_KEY=secrets.token_urlsafe(32), DATABASE_URL=url,
+               BROKER_URL=REDIS_URL, COGRL_QUEUE=queue, COGRL_DATA_DIR=str(logdir), COGRL_RATE_LIMIT_PER_MINUTE="1000000000")
+    procs = []
+    try:
+        subprocess.run([sys.executable, "-m", "app.cli", "migrate"], cwd=ROOT, env=env, check=True, capture_output=True)
+        out = subprocess.run([sys.executable, "-m", "app.cli", "keys", "create", "--scope", "submit", "--name", "bench"],
+                             cwd=ROOT, env=env, check=True, capture_output=True, text=True).stdout
+        key = out.strip().splitlines()[-1]
+        headers = {"Authorization": f"Bearer {key}"}
+        api, api_url = serve("app.main:app", env, logdir / "bench-api.log")
+        ceiling, ceiling_url = serve("bench.ceiling:app", env, logdir / "bench-ceiling.log")
+        procs = [api, ceiling]
+        accepted: list[str] = []
+
+        async def submit(client: httpx.AsyncClient) -> int:
+            resp = await client.post(api_url + "/v1/jobs", json=BODY, headers=headers)
+            if resp.status_code == 202:
+                accepted.append(resp.json()["id"])
+            return resp.status_code
+
+        async def read(client: httpx.AsyncClient) -> int:
+            job_id = accepted[secrets.randbelow(len(accepted))]
+            return (await client.get(f"{api_url}/v1/jobs/{job_id}", headers=headers)).status_code
+
+        async def ping(client: httpx.AsyncClient) -> int:
+            return (await client.get(ceiling_url + "/ping")).status_code
+
+        async def run_all() -> list[Result]:
+            results = []
+            for clients in CLIENTS:
+                results.append(await load("ceiling GET /ping", clients, ping))
+                results.append(await load("submit POST /v1/jobs", clients, submit))
+                results.append(await load("read GET /v1/jobs/{id}", clients, read))
+            return results
+
+        results = asyncio.run(run_all())
+        time.sleep(1)
+        with psycopg.connect(PG_SERVER.replace("+psycopg", "") + f"/{db}") as conn:
+            jobs = conn.execute("SELECT count(*), count(DISTINCT id) FROM jobs").fetchone()
+            runs = conn.execute("SELECT count(*), count(*) FILTER (WHERE dispatched_at IS NOT NULL) FROM runs").fetchone()
+        messages = redis.Redis.from_url(REDIS_URL).llen(queue)
+        load_after = os.getloadavg()
+    finally:
+        for p in procs:
+            p.terminate()
+            p.wait(30)
+        with psycopg.connect(admin_url, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{db}" WITH (FORCE)')
+        r = redis.Redis.from_url(REDIS_URL)
+        for k in r.scan_iter(match=f"*{queue}*"):
+            r.delete(k)
+
+    lost = len(accepted) - jobs[0]
+    duplicated = jobs[0] - jobs[1] + max(0, messages - runs[0])
+    check = (f"{len(accepted)} submits answered 202; {jobs[0]} job rows ({jobs[1]} distinct), {runs[0]} run rows, "
+             f"{runs[1]} marked sent, {messages} messages in the queue: lost {lost}, duplicated {duplicated}")
+    lines = [
+        "## API under load (`make bench-api`)",
+        "",
+        f"One uvicorn process per app on loopback, {cores} cores shared with the load generator (and, on the "
+        f"development machine, with other developers' work: load average {load_before[0]:.2f} before, "
+        f"{load_after[0]:.2f} after). Production profile: every request carries an API key and passes the "
+        f"Redis rate limiter; PostgreSQL and Redis on the same machine; {SECONDS:.0f} s per row.",
+        "",
+        "| what | clients | requests/s | p50 ms | p99 ms | errors |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in results:
+        errs = ", ".join(f"{n}×{c}" for c, n in sorted(r.errors.items())) or "0"
+        lines.append(f"| {r.name} | {r.clients} | {r.rate:.0f} | {r.pct(0.5):.1f} | {r.pct(0.99):.1f} | {errs} |")
+    lines += ["", f"Counted afterwards: {check}.", ""]
+    section = "\n".join(lines)
+    print(section)
+    text = DOC.read_text() if DOC.exists() else "# Benchmarks\n\nEach section is written by its benchmark.\n"
+    block = f"<!-- bench-api:start -->\n{section}\n<!-- bench-api:end -->"
+    if "<!-- bench-api:start -->" in text:
+        text = re.sub(r"<!-- bench-api:start -->.*?<!-- bench-api:end -->", lambda _: block, text, flags=re.S)
+    else:
+        text = text.rstrip() + "\n\n" + block + "\n"
+    DOC.parent.mkdir(exist_ok=True)
+    DOC.write_text(text)
+    if lost or duplicated:
+        raise SystemExit(f"FAILED: {check}")
+
+
+if __name__ == "__main__":
+    main()
