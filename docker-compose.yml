@@ -1,5 +1,6 @@
-# Multi-host style deployment: PostgreSQL, Redis, the API, N workers, one beat, Flower.
+# Multi-host style deployment: PostgreSQL, Redis, the API, N workers, beat, Flower.
 #   COGRL_SECRET_KEY=... docker compose up --scale worker=4
+#   docker compose run --rm api cogrl keys create --scope submit   # the API needs keys in production
 # Artifacts (checkpoints, policies, episodes) live in PostgreSQL, so workers need no shared volume.
 x-cogrl: &cogrl
   build: .
@@ -44,12 +45,16 @@ services:
     depends_on:
       migrate: {condition: service_completed_successfully}
 
+  # SIGTERM (docker stop) hands running restarts back to the queue within a progress report.
   worker:
     <<: *cogrl
     command: ["cogrl", "worker"]
+    stop_grace_period: 60s
     depends_on:
       migrate: {condition: service_completed_successfully}
 
+  # Beat and the housekeeping queue (the reaper). One is enough; a second is harmless, since each
+  # tick is claimed once in the database (app/schedule.py).
   beat:
     <<: *cogrl
     command: ["cogrl", "beat"]

@@ -5,7 +5,7 @@ as `Authorization: Bearer cgrl_...`, or the signed session cookie `POST /v1/sess
 dashboard. With COGRL_AUTH=open (the embedded default, loopback only) a request without a key is
 the local admin; a key that is sent is still checked, so ownership can be tried locally.
 Missing or bad credentials answer 401, a missing scope 403; each authenticated request also
-passes the per-key rate limit (429).
+passes the per-key rate limit (429); the open local principal is not limited.
 """
 
 from __future__ import annotations
@@ -122,17 +122,16 @@ def current_principal(request: Request, session: SessionDep,
             raise unauthorized("an API key is required (Authorization: Bearer cgrl_...)")
         if not _client_is_local(request):
             raise unauthorized("this server runs open for 127.0.0.1 only; send an API key")
-        principal, who = OPEN, f"local:{request.client.host if request.client else ''}"
-    else:
-        principal, who = Principal(key_id=row.id, scope=row.scope), f"key:{row.id}"
-        if row.last_used_at is None or utcnow() - row.last_used_at > timedelta(minutes=1):
-            row.last_used_at = utcnow()  # at most one write a minute per key
-    retry_after = check_rate(who, settings)
+        # The loopback-only open principal is the one local user: not rate limited.
+        return OPEN
+    if row.last_used_at is None or utcnow() - row.last_used_at > timedelta(minutes=1):
+        row.last_used_at = utcnow()  # at most one write a minute per key
+    retry_after = check_rate(f"key:{row.id}", settings)
     if retry_after is not None:
         raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
                             f"rate limit of {settings.rate_limit_per_minute} requests a minute reached "
                             "(COGRL_RATE_LIMIT_PER_MINUTE)", headers={"Retry-After": str(retry_after)})
-    return principal
+    return Principal(key_id=row.id, scope=row.scope)
 
 
 def require(scope: str) -> Callable[..., Principal]:

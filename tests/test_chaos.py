@@ -323,15 +323,25 @@ def test_two_beats_and_a_restarted_beat_tick_once_each(chaos: Stack) -> None:
            caught_up_after_restart_s=recovered)
 
 
+WHOLE = {
+    "runs stuck queued or running": "SELECT count(*) FROM runs WHERE status IN ('queued', 'running')",
+    "succeeded jobs without a result, one case result and a policy per restart":
+        "SELECT count(*) FROM jobs j WHERE j.status = 'succeeded' AND (j.result IS NULL OR (SELECT count(*) "
+        "FROM case_results c WHERE c.job_id = j.id) <> 1 OR (SELECT count(*) FROM policies p WHERE p.job_id = j.id) "
+        "<> j.restarts)",
+    "runs with two policies": "SELECT count(*) FROM (SELECT run_id FROM policies GROUP BY run_id HAVING count(*) > 1) d",
+    "cases without a result": "SELECT count(*) FROM cases c WHERE NOT EXISTS "
+                              "(SELECT 1 FROM case_results r WHERE r.case_id = c.id)",
+}
+
+
+def assert_whole(engine: Any) -> None:
+    """Nothing half-written, nothing stuck, nothing twice."""
+    with engine.connect() as conn:
+        found = {what: conn.execute(text(q)).scalar() for what, q in WHOLE.items()}
+    assert all(n == 0 for n in found.values()), found
+
+
 def test_database_state_is_whole(chaos: Stack) -> None:
-    """After every fault above: no job half-written, nothing stuck."""
-    with Session(chaos.db) as session:  # type: ignore[attr-defined]
-        stuck = session.execute(text("SELECT count(*) FROM runs WHERE status IN ('queued', 'running')")).scalar()
-        assert stuck == 0
-        half = session.execute(text(
-            "SELECT count(*) FROM jobs j WHERE j.status = 'succeeded' AND (j.result IS NULL OR NOT EXISTS "
-            "(SELECT 1 FROM case_results c WHERE c.job_id = j.id))")).scalar()
-        assert half == 0
-        dup = session.execute(text("SELECT count(*) FROM (SELECT run_id FROM policies GROUP BY run_id "
-                                   "HAVING count(*) > 1) d")).scalar()
-        assert dup == 0
+    """After every fault above."""
+    assert_whole(chaos.db)  # type: ignore[attr-defined]

@@ -16,7 +16,7 @@ from sqlalchemy import create_engine, text
 
 from tests.conftest import Stack, new_stack, wait_for
 from tests.faults import PrivatePostgres, measure
-from tests.test_chaos import CHAOS_ENV, checkpointed, finished, job_body, one_effect, record, run_of, submit
+from tests.test_chaos import CHAOS_ENV, assert_whole, checkpointed, finished, job_body, one_effect, record, run_of, submit
 
 pytestmark = pytest.mark.chaos
 
@@ -98,14 +98,7 @@ def test_connections_killed_then_server_restarted(pg_stack: tuple[Stack, Private
         wait_for(lambda: conn.execute(text("SELECT count(*) FROM jobs WHERE status NOT IN "
                                            "('succeeded', 'failed', 'cancelled')")).scalar() == 0
                  or conn.rollback(), 300, 1.0, "every job to finish")
-        half = conn.execute(text(
-            "SELECT count(*) FROM jobs j WHERE j.status = 'succeeded' AND (j.result IS NULL OR (SELECT count(*) "
-            "FROM case_results c WHERE c.job_id = j.id) <> 1 OR (SELECT count(*) FROM policies p WHERE p.job_id = "
-            "j.id) <> j.restarts)")).scalar()
-        assert half == 0
-        orphans = conn.execute(text("SELECT count(*) FROM cases c WHERE NOT EXISTS "
-                                    "(SELECT 1 FROM case_results r WHERE r.case_id = c.id)")).scalar()
-        assert orphans == 0
+    assert_whole(s.db)  # type: ignore[attr-defined]
     run = run_of(s, job_id)
     record("PostgreSQL connections killed (pg_terminate_backend)", backends_killed=killed,
            api_recovered_s=recovery(after_kill), codes=sorted({c for _, c in after_kill}))
