@@ -166,13 +166,16 @@ def test_worker_dead_before_its_first_heartbeat_is_reaped(chaos: Stack) -> None:
     claimed = wait_for(lambda: (r := run_of(chaos, job_id)).status == "running" and r, 240, 0.02, "the claim")
     chaos.kill("worker", signal.SIGKILL)
     t0 = time.monotonic()
-    reaped_before = chaos.log("beat").count("'requeued': 1")
+    def reaped() -> int:
+        return sum("reaper ticks" in line and "'requeued': 1" in line for line in chaos.log("beat").splitlines())
+
+    reaped_before = reaped()
     assert run_of(chaos, job_id).heartbeat_at == claimed.heartbeat_at  # no beat after the claim
     chaos.start_worker()
     _, recovered = resumed(chaos, job_id, 2, t0)
     job = finished(chaos, job_id)
     one_effect(chaos, job_id)
-    assert chaos.log("beat").count("'requeued': 1") == reaped_before + 1  # the reaper, not a redelivery
+    assert reaped() == reaped_before + 1  # the reaper requeued it, not a redelivery
     record("worker dies before its first heartbeat", recovered_s=recovered, attempts=run_of(chaos, job_id).attempts,
            status=job.status)
 
