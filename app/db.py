@@ -79,7 +79,10 @@ def make_engine(url: str) -> Engine:
             cur.close()
 
         return engine
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+    # As many connections as the threads that serve sync routes (anyio's 40), so a request holding
+    # a thread never waits for a connection held by a request waiting for a thread; a wait past
+    # pool_timeout is overload, answered 503 (app.errors), not a 500 after 30 s.
+    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=30, pool_timeout=10)
 
 
 @lru_cache

@@ -11,6 +11,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 
 log = logging.getLogger("cogrl")
 
@@ -48,7 +49,8 @@ def conflict(message: str) -> HTTPException:
     return HTTPException(status.HTTP_409_CONFLICT, message)
 
 
-TRANSIENT_DB_ERRORS = (OperationalError, InterfaceError)
+# The database went away, or every pooled connection is busy (overload): retry shortly.
+TRANSIENT_DB_ERRORS = (OperationalError, InterfaceError, PoolTimeoutError)
 
 
 def is_transient_db_error(exc: BaseException) -> bool:
@@ -58,7 +60,7 @@ def is_transient_db_error(exc: BaseException) -> bool:
 
 async def database_unavailable_handler(_: Request, exc: Exception) -> JSONResponse:
     """Registered for TRANSIENT_DB_ERRORS: the request failed because the database went away."""
-    log.warning("database unavailable: %s", type(exc).__name__)
+    log.warning("database unavailable: %s: %s", type(exc).__name__, str(exc).splitlines()[0][:200])
     return JSONResponse(status_code=status.HTTP_503_SERVICE_UNAVAILABLE, headers={"Retry-After": "2"},
                         content={"detail": "the database is unavailable; try again shortly"})
 

@@ -15,6 +15,7 @@ from datetime import datetime, timedelta
 from typing import Any
 
 from sqlalchemy import func, select, update
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from app import queue, specs
@@ -22,7 +23,7 @@ from app.cognition.control import select_configuration
 from app.cognition.evaluation import aggregate, score
 from app.cognition.library import file_result
 from app.db import utcnow
-from app.errors import TRANSIENT_DB_ERRORS, field_error
+from app.errors import field_error
 from app.models import TERMINAL, Artifact, Job, Policy, Run, Spec
 from app.schemas import JobIn, Selection
 from app.settings import get_settings
@@ -79,8 +80,9 @@ def send_runs(session: Session, run_ids: list[str]) -> int:
         try:
             mark_dispatched(session, sent)
             session.commit()
-        except TRANSIENT_DB_ERRORS:
-            # The messages went out; the reaper may send one again, and claim_run absorbs the repeat.
+        except SQLAlchemyError:
+            # The job is committed and its messages went out: the answer stays 202. The reaper may
+            # send a run once more (dispatched_at is still NULL); claim_run absorbs the repeat.
             session.rollback()
     return len(sent)
 

@@ -14,7 +14,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 
 from app.auth import Reader
 from app.errors import TRANSIENT_DB_ERRORS, database_unavailable_handler, method_not_allowed_handler, validation_handler
-from app.middleware import BodyLimit
+from app.middleware import BodyLimit, InFlightLimit
 from app.routes import health, jobs, library, policies, self_learning, session
 from app.settings import Settings, get_settings
 
@@ -50,6 +50,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                            allow_methods=["GET", "POST", "DELETE"],
                            allow_headers=["Authorization", "Content-Type", "X-Cogrl-Csrf"])
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(InFlightLimit, limit=settings.max_in_flight)
     for module in (health, session, jobs, library, policies, self_learning):
         app.include_router(module.router)
 

@@ -1,4 +1,6 @@
-"""Request body cap: Starlette does not limit bodies, so we do (413 past the limit).
+"""Request body cap (413) and a bound on requests in flight (below the database pool).
+
+Starlette does not limit bodies, so we do (413 past the limit).
 
 The body is read up front, up to the cap, whether or not it declares a length (chunked uploads
 too); bodies are small by design, so buffering them costs nothing.
@@ -6,6 +8,7 @@ too); bodies are small by design, so buffering them costs nothing.
 
 from __future__ import annotations
 
+import asyncio
 import json
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -47,3 +50,38 @@ class BodyLimit:
         await send({"type": "http.response.start", "status": 413,
                     "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
+
+
+class InFlightLimit:
+    """At most `limit` requests inside the app at once; the rest wait here, holding nothing.
+
+    FastAPI runs a request's sync dependencies and its route in separate threadpool calls, and the
+    request's session keeps its connection between them: with more requests in flight than pooled
+    connections, requests that hold a connection wait for a thread while requests that hold a
+    thread wait for a connection, until the pool times out. Keeping the requests in flight below
+    the pool size (app.db) removes the wait; one that cannot get in within `wait_s` gets 503.
+    """
+
+    def __init__(self, app: ASGIApp, limit: int, wait_s: float = 30.0, exempt: tuple[str, ...] = ("/healthz",)) -> None:
+        self.app, self.limit, self.wait_s, self.exempt = app, limit, wait_s, exempt
+        self.slots: asyncio.Semaphore | None = None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] in self.exempt:
+            await self.app(scope, receive, send)
+            return
+        if self.slots is None:
+            self.slots = asyncio.Semaphore(self.limit)  # created in the server's event loop
+        try:
+            await asyncio.wait_for(self.slots.acquire(), self.wait_s)
+        except asyncio.TimeoutError:
+            body = json.dumps({"detail": "the server is busy; try again shortly"}).encode()
+            await send({"type": "http.response.start", "status": 503,
+                        "headers": [(b"content-type", b"application/json"), (b"retry-after", b"2"),
+                                    (b"content-length", str(len(body)).encode())]})
+            await send({"type": "http.response.body", "body": body})
+            return
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self.slots.release()

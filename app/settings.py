@@ -38,6 +38,8 @@ class Settings(BaseSettings):
 
     # Limits on what a request may ask for.
     max_body_bytes: int = 64 * 1024
+    # Requests inside the app at once per API process; keep it below the pool (40, app.db).
+    max_in_flight: int = Field(32, ge=1, le=40)
     max_env_steps: int = 5_000_000
     max_restarts: int = 16
     eval_episodes: int = Field(30, ge=1, le=1000)

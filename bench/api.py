@@ -152,23 +152,30 @@ def main() -> None:
         time.sleep(1)
         with psycopg.connect(PG_SERVER.replace("+psycopg", "") + f"/{db}") as conn:
             jobs = conn.execute("SELECT count(*), count(DISTINCT id) FROM jobs").fetchone()
+            stored = {row[0] for row in conn.execute("SELECT id FROM jobs")}
             runs = conn.execute("SELECT count(*), count(*) FILTER (WHERE dispatched_at IS NOT NULL) FROM runs").fetchone()
         messages = redis.Redis.from_url(REDIS_URL).llen(queue)
         load_after = os.getloadavg()
     finally:
         for p in procs:
             p.terminate()
-            p.wait(30)
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:  # still draining keep-alive connections
+                p.kill()
+                p.wait(15)
         with psycopg.connect(admin_url, autocommit=True) as conn:
             conn.execute(f'DROP DATABASE IF EXISTS "{db}" WITH (FORCE)')
         r = redis.Redis.from_url(REDIS_URL)
         for k in r.scan_iter(match=f"*{queue}*"):
             r.delete(k)
 
-    lost = len(accepted) - jobs[0]
-    duplicated = jobs[0] - jobs[1] + max(0, messages - runs[0])
-    check = (f"{len(accepted)} submits answered 202; {jobs[0]} job rows ({jobs[1]} distinct), {runs[0]} run rows, "
-             f"{runs[1]} marked sent, {messages} messages in the queue: lost {lost}, duplicated {duplicated}")
+    lost = len(set(accepted) - stored)  # answered 202 but not in the database
+    duplicated = (len(accepted) - len(set(accepted))) + (jobs[0] - jobs[1]) + max(0, messages - runs[0])
+    unanswered = len(stored - set(accepted))  # committed, but the client saw an error or timed out
+    check = (f"{len(accepted)} submits answered 202, all {len(set(accepted) & stored)} in the database; {jobs[0]} job "
+             f"rows ({unanswered} committed whose answer the client did not get), {runs[0]} run rows, {runs[1]} "
+             f"marked sent, {messages} messages in the queue: lost {lost}, duplicated {duplicated}")
     lines = [
         "## API under load (`make bench-api`)",
         "",
@@ -186,7 +193,7 @@ def main() -> None:
     lines += ["", f"Counted afterwards: {check}.", ""]
     section = "\n".join(lines)
     print(section)
-    text = DOC.read_text() if DOC.exists() else "# Benchmarks\n\nEach section is written by its benchmark.\n"
+    text = DOC.read_text() if DOC.exists() else "# Benchmarks\n\nEach benchmark writes its own section.\n"
     block = f"<!-- bench-api:start -->\n{section}\n<!-- bench-api:end -->"
     if "<!-- bench-api:start -->" in text:
         text = re.sub(r"<!-- bench-api:start -->.*?<!-- bench-api:end -->", lambda _: block, text, flags=re.S)
