@@ -24,6 +24,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from app import keys
 from app.db import utcnow
 from app.deps import SessionDep
+from app.models import ApiKey
 from app.ratelimit import check_rate
 from app.settings import Settings, get_settings
 
@@ -74,12 +75,12 @@ def _mac(settings: Settings, key_id: str, expires: int, key_hash: str) -> str:
     return hmac.new(settings.secret_key.get_secret_value().encode(), msg, hashlib.sha256).hexdigest()
 
 
-def session_token(settings: Settings, row: keys.ApiKey) -> tuple[str, int]:
+def session_token(settings: Settings, row: ApiKey) -> tuple[str, int]:
     expires = int(time.time()) + settings.session_max_age_s
     return f"{row.id}.{expires}.{_mac(settings, row.id, expires, row.hash)}", expires
 
 
-def _from_session(session: SessionDep, settings: Settings, token: str) -> keys.ApiKey | None:
+def _from_session(session: SessionDep, settings: Settings, token: str) -> ApiKey | None:
     parts = token.split(".")
     if len(token) > 200 or len(parts) != 3 or not parts[1].isdigit() or int(parts[1]) < time.time():
         return None
@@ -105,7 +106,7 @@ def _client_is_local(request: Request) -> bool:
 def current_principal(request: Request, session: SessionDep,
                       credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
     settings = get_settings()
-    row: keys.ApiKey | None = None
+    row: ApiKey | None = None
     if credentials is not None:
         row = keys.authenticate(session, credentials.credentials)
         if row is None:

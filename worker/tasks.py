@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 
+from sqlalchemy.orm import Session
+
 from app import jobs, queue
 from app.cognition import self_learning
 from app.db import session_factory
@@ -75,7 +77,7 @@ def reap() -> dict[str, int]:
     return counts
 
 
-def reap_once(session) -> dict[str, int]:  # type: ignore[no-untyped-def]
+def reap_once(session: Session) -> dict[str, int]:
     """Requeue runs whose worker died, send runs that never reached the broker or that it lost."""
     counts = {"requeued": 0, "failed": 0, "sent": 0, "resent": 0}
     for run in jobs.stale_runs(session):
