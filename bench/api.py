@@ -31,6 +31,7 @@ PG_SERVER = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.
 REDIS_URL = os.environ.get("COGRL_BENCH_REDIS", "redis://127.0.0.1:6379/0")
 SECONDS = float(os.environ.get("COGRL_BENCH_SECONDS", "8"))
 CLIENTS = (50, 200)
+MAX_IN_FLIGHT = 32  # the default of COGRL_MAX_IN_FLIGHT
 BODY = {"preset": "formation-5", "budget": {"env_steps": 1000}, "restarts": 1}
 
 
@@ -39,7 +40,7 @@ class Result:
     name: str
     clients: int
     ok: int
-    errors: dict[int, int]
+    errors: dict[int | str, int]  # HTTP status, or the client-side exception
     seconds: float
     latencies_ms: list[float]
 
@@ -61,7 +62,9 @@ def free_port() -> int:
 def serve(app: str, env: dict[str, str], log: Path) -> tuple[subprocess.Popen[bytes], str]:
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port),
-                             "--log-level", "warning", "--backlog", "4096"], cwd=ROOT, env=env,
+                             "--log-level", "warning", "--backlog", "4096",
+                             # longer than a starved client loop can stall, so keep-alive reuse never races a close
+                             "--timeout-keep-alive", "60"], cwd=ROOT, env=env,
                             stdout=log.open("wb"), stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     for _ in range(300):
@@ -77,7 +80,7 @@ def serve(app: str, env: dict[str, str], log: Path) -> tuple[subprocess.Popen[by
 async def load(name: str, clients: int, call, seconds: float = SECONDS) -> Result:  # type: ignore[no-untyped-def]
     """`clients` concurrent loops, each sending one request after another, for `seconds`."""
     latencies: list[float] = []
-    errors: dict[int, int] = {}
+    errors: dict[int | str, int] = {}
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
     async with httpx.AsyncClient(limits=limits, timeout=60) as client:
         stop = time.monotonic() + seconds
@@ -85,11 +88,12 @@ async def load(name: str, clients: int, call, seconds: float = SECONDS) -> Resul
         async def one() -> None:
             while time.monotonic() < stop:
                 t0 = time.perf_counter()
+                code: int | str
                 try:
                     code = await call(client)
-                except httpx.HTTPError:
-                    code = -1
-                if 200 <= code < 300:
+                except httpx.HTTPError as exc:
+                    code = type(exc).__name__
+                if isinstance(code, int) and 200 <= code < 300:
                     latencies.append((time.perf_counter() - t0) * 1000)
                 else:
                     errors[code] = errors.get(code, 0) + 1
@@ -182,13 +186,15 @@ def main() -> None:
         f"One uvicorn process per app on loopback, {cores} cores shared with the load generator (and, on the "
         f"development machine, with other developers' work: load average {load_before[0]:.2f} before, "
         f"{load_after[0]:.2f} after). Production profile: every request carries an API key and passes the "
-        f"Redis rate limiter; PostgreSQL and Redis on the same machine; {SECONDS:.0f} s per row.",
+        f"Redis rate limiter; PostgreSQL and Redis on the same machine; {SECONDS:.0f} s per row. The API admits "
+        f"{MAX_IN_FLIGHT} requests at a time (COGRL_MAX_IN_FLIGHT, below its 40 pooled connections): at 200 clients "
+        "the others wait their turn, so latency grows while throughput holds and nothing fails.",
         "",
         "| what | clients | requests/s | p50 ms | p99 ms | errors |",
         "|---|---:|---:|---:|---:|---:|",
     ]
     for r in results:
-        errs = ", ".join(f"{n}×{c}" for c, n in sorted(r.errors.items())) or "0"
+        errs = ", ".join(f"{n}×{c}" for c, n in sorted(r.errors.items(), key=str)) or "0"
         lines.append(f"| {r.name} | {r.clients} | {r.rate:.0f} | {r.pct(0.5):.1f} | {r.pct(0.99):.1f} | {errs} |")
     lines += ["", f"Counted afterwards: {check}.", ""]
     section = "\n".join(lines)
