@@ -53,7 +53,8 @@ def make_celery(settings: Settings) -> Celery:
         task_default_queue=settings.queue,
         # Housekeeping has its own queue, consumed by `cogrl beat`: a pool busy with hours of
         # training must never hold up the reaper that rescues its lost runs.
-        task_routes={REAP: {"queue": settings.housekeeping_queue}},
+        task_routes={name: {"queue": settings.housekeeping_queue}
+                     for name in (REAP, SELF_LEARNING_START, SELF_LEARNING_ADVANCE)},
         task_acks_late=True,
         task_reject_on_worker_lost=True,
         task_ignore_result=True,

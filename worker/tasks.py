@@ -39,8 +39,13 @@ def close_cycle_after(run_id: str) -> None:
 
 @app.task(name=SELF_LEARNING_START, ignore_result=True)
 def self_learning_start() -> str | None:
-    """Beat: start a self-learning cycle with the settings' plan, unless one is under way."""
+    """Beat: start a self-learning cycle with the settings' plan, unless one is under way.
+
+    Once per interval whatever beat does (two beats, a restarted one): app.schedule claims the tick."""
     with session_factory()() as session:
+        if not claim_ticks(session, "self_learning", get_settings().self_learning_interval_s or 3600.0,
+                           claimed_by=jobs.worker_name(), catch_up=1):
+            return None
         if not self_learning.has_active_cases(session):
             log.info("self-learning: the library has no active case yet")
             return None

@@ -18,7 +18,6 @@ the sampling and proposing work.
 
 from __future__ import annotations
 
-import logging
 from collections import Counter
 from dataclasses import asdict, dataclass
 from datetime import timedelta
@@ -38,7 +37,6 @@ from app.models import TERMINAL, Case, CaseResult, Cycle, CycleCandidate, Job, R
 from app.schemas import CycleIn, Selection
 from app.settings import get_settings
 
-log = logging.getLogger("cogrl.self_learning")
 # pg_try_advisory_xact_lock key of the cycle slot (any fixed bigint; "cogrl" in ASCII).
 LOCK_KEY = 0x636F67726C
 # Cases read per ordering (weakest, oldest) before priorities are computed in Python.
@@ -285,20 +283,7 @@ def after_run(session: Session, run_id: str) -> list[str]:
 
 def send_runs(session: Session, run_ids: list[str]) -> int:
     """Dispatch committed runs; any the broker refuses stay queued and the reaper sends them later."""
-    from app import queue
-
-    sent = []
-    try:
-        for run_id in run_ids:
-            queue.dispatch(run_id)
-            sent.append(run_id)
-    except Exception as exc:
-        log.warning("broker unreachable (%s): %d run(s) stay queued for the reaper", type(exc).__name__,
-                    len(run_ids) - len(sent))
-    if sent:
-        jobs.mark_dispatched(session, sent)
-        session.commit()
-    return len(sent)
+    return jobs.send_runs(session, run_ids)
 
 
 def _mean(values: list[float]) -> float | None:

@@ -10,12 +10,13 @@ from sqlalchemy import func, select
 
 from app.auth import Admin, Reader
 from app.cognition import self_learning as service
+from app.db import by_id
 from app.deps import Limit, Offset, SessionDep
-from app.errors import conflict, not_found
+from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, ErrorOut, conflict, not_found
 from app.models import CaseResult, Cycle, Job
 from app.schemas import CycleIn, Page
 
-router = APIRouter(prefix="/v1/self-learning/runs", tags=["self-learning"])
+router = APIRouter(prefix="/v1/self-learning/runs", tags=["self-learning"], responses=AUTH_RESPONSES)
 
 
 def actor_of(principal: Any) -> str:
@@ -45,13 +46,15 @@ def cycle_view(session: SessionDep, cycle: Cycle) -> dict[str, Any]:
 
 
 def _cycle(session: SessionDep, cycle_id: str) -> Cycle:
-    cycle = session.get(Cycle, cycle_id, populate_existing=True) if len(cycle_id) <= 64 else None
+    cycle = by_id(session, Cycle, cycle_id)
     if cycle is None:
-        raise not_found("self-learning cycle", cycle_id)
+        raise not_found("self-learning cycle", cycle_id[:64])
+    session.refresh(cycle)
     return cycle
 
 
-@router.post("", status_code=http.HTTP_202_ACCEPTED, operation_id="start_self_learning_cycle")
+@router.post("", status_code=http.HTTP_202_ACCEPTED, operation_id="start_self_learning_cycle",
+             responses={**BODY_RESPONSES, 409: {"model": ErrorOut, "description": "a cycle is already under way"}})
 def start_cycle(session: SessionDep, principal: Admin, response: Response,
                 body: CycleIn | None = Body(None)) -> dict[str, Any]:
     """Start a self-learning cycle now (admin): sample cases, queue their candidates as jobs; 409 while one runs."""
@@ -74,13 +77,13 @@ def list_cycles(session: SessionDep, _: Reader, limit: Limit = 20, offset: Offse
     return {"items": [cycle_view(session, c) for c in rows], "total": total, "limit": limit, "offset": offset}
 
 
-@router.get("/{cycle_id}", operation_id="get_self_learning_cycle")
+@router.get("/{cycle_id}", operation_id="get_self_learning_cycle", responses=NOT_FOUND)
 def get_cycle(cycle_id: str, session: SessionDep, _: Reader) -> dict[str, Any]:
     """One cycle: sampled cases and why, every candidate with its job and outcome, what was kept and why."""
     return cycle_view(session, _cycle(session, cycle_id))
 
 
-@router.post("/{cycle_id}/cancel", operation_id="cancel_self_learning_cycle")
+@router.post("/{cycle_id}/cancel", operation_id="cancel_self_learning_cycle", responses=NOT_FOUND)
 def cancel_cycle(cycle_id: str, session: SessionDep, principal: Admin) -> dict[str, Any]:
     """Cancel a running cycle (admin): its open candidate jobs are cancelled, the finished ones stay filed."""
     cycle = _cycle(session, cycle_id)

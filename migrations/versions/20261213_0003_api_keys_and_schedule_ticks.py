@@ -2,7 +2,7 @@
 
 Revision ID: 0003
 Revises: 0002
-Create Date: 2026-12-12 23:00:00
+Create Date: 2026-12-13 00:40:00
 """
 
 from __future__ import annotations
