@@ -110,9 +110,13 @@ def test_scopes_and_ownership(keyed: TestClient, db: Any) -> None:
                     hyperparameters={}, metrics={}, artifact_id=art.id)
     db.add(policy)
     db.flush()
+    db.add(Artifact(kind="picture", media_type="image/png", filename="t.png", size=3, sha256="1" * 64,
+                    content=b"png", job_id=job_id, run_id=run.id))
+    db.flush()
     for who, code in ((alice, 200), (admin, 200), (bob, 404)):
         assert keyed.get(f"/v1/policies/{policy.id}", headers=auth(who)).status_code == code
         assert keyed.get(f"/v1/policies/{policy.id}/checkpoint", headers=auth(who)).status_code == code
+        assert keyed.get(f"/v1/policies/{policy.id}/trajectory.png", headers=auth(who)).status_code == code
     assert keyed.get(f"/v1/policies/{policy.id}/checkpoint", headers=auth(alice)).content == b"abc"
 
     assert keyed.post(f"/v1/jobs/{job_id}/cancel", headers=auth(alice)).json()["status"] == "cancelled"
@@ -121,7 +125,8 @@ def test_scopes_and_ownership(keyed: TestClient, db: Any) -> None:
 def test_traversal_and_odd_ids_are_404(keyed: TestClient, db: Any) -> None:
     k = key(db, "admin")
     for ident in ("..%2F..%2Fetc%2Fpasswd", "%2e%2e", "%00", "a" * 5000, "0" * 31 + "G", "ABCDEF" * 6):
-        for path in ("/v1/jobs/{}", "/v1/jobs/{}/curves", "/v1/cases/{}", "/v1/policies/{}", "/v1/policies/{}/checkpoint"):
+        for path in ("/v1/jobs/{}", "/v1/jobs/{}/curves", "/v1/cases/{}", "/v1/policies/{}", "/v1/policies/{}/checkpoint",
+                     "/v1/policies/{}/episode", "/v1/policies/{}/trajectory.png"):
             resp = keyed.get(path.format(ident), headers=auth(k))
             assert resp.status_code == 404, (path, ident, resp.status_code)
 

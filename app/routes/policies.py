@@ -47,34 +47,36 @@ def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) 
                     headers={"Content-Disposition": f'attachment; filename="{art.filename}"', "ETag": art.sha256})
 
 
-def _run_artifact(session: SessionDep, policy_id: str, kind: str, media_type: str | None, what: str) -> Response:
+def _run_artifact(session: SessionDep, policy_id: str, principal: Principal, kind: str, media_type: str | None,
+                  what: str) -> Response:
     """The newest artifact of this kind that the policy's run stored (a retried run may store twice)."""
-    query = select(Artifact).where(Artifact.run_id == _policy(session, policy_id).run_id, Artifact.kind == kind)
+    run_id = _policy(session, policy_id, principal).run_id
+    query = select(Artifact).where(Artifact.run_id == run_id, Artifact.kind == kind)
     if media_type is not None:
         query = query.where(Artifact.media_type == media_type)
     art = session.scalars(query.order_by(Artifact.created_at.desc()).limit(1)).first()
     if art is None:
-        raise not_found(what, policy_id)
+        raise not_found(what, policy_id[:64])
     return Response(art.content, media_type=art.media_type,
                     headers={"Content-Disposition": f'inline; filename="{art.filename}"', "ETag": art.sha256})
 
 
 @router.get("/{policy_id}/episode", operation_id="download_policy_episode",
             responses={200: {"content": {"application/x-npz": {}}}})
-def download_episode(policy_id: str, session: SessionDep) -> Response:
+def download_episode(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """One recorded validation episode (cogrl-episode/1 .npz; load with sim.episode.load_episode)."""
-    return _run_artifact(session, policy_id, "episode", None, "recorded episode of policy")
+    return _run_artifact(session, policy_id, principal, "episode", None, "recorded episode of policy")
 
 
 @router.get("/{policy_id}/trajectory.png", operation_id="get_policy_trajectory_png",
             responses={200: {"content": {"image/png": {}}}})
-def trajectory_png(policy_id: str, session: SessionDep) -> Response:
+def trajectory_png(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """The recorded episode's trajectory picture (paths, rings, slots, landmarks, obstacles)."""
-    return _run_artifact(session, policy_id, "picture", "image/png", "trajectory picture of policy")
+    return _run_artifact(session, policy_id, principal, "picture", "image/png", "trajectory picture of policy")
 
 
 @router.get("/{policy_id}/trajectory.svg", operation_id="get_policy_trajectory_svg",
             responses={200: {"content": {"image/svg+xml": {}}}})
-def trajectory_svg(policy_id: str, session: SessionDep) -> Response:
+def trajectory_svg(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """The same picture as SVG."""
-    return _run_artifact(session, policy_id, "picture", "image/svg+xml", "trajectory picture of policy")
+    return _run_artifact(session, policy_id, principal, "picture", "image/svg+xml", "trajectory picture of policy")
