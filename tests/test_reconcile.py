@@ -77,6 +77,7 @@ def test_claim_ticks_once_each_and_catches_up(db: Any) -> None:
     assert claim_ticks(db, name, 10, now=1005.0) == []  # the same tick: another beat already has it
     assert claim_ticks(db, name, 10, now=1042.0) == [101, 102, 103, 104]  # missed ticks are claimed
     assert claim_ticks(db, name, 10, now=1200.0, catch_up=3) == [118, 119, 120]
+    assert claim_ticks(db, name, 10, now=1200.0) == []
     db.add(ScheduleTick(name=name, slot=121, claimed_by="another beat"))
     db.flush()
     assert claim_ticks(db, name, 10, now=1215.0) == []
