@@ -30,7 +30,8 @@ def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
     return {"id": p.id, "job_id": p.job_id, "run_id": p.run_id, "spec_id": p.spec_id, "algorithm": p.algorithm,
             "hyperparameters": p.hyperparameters, "metrics": p.metrics, "created_at": p.created_at,
             "checkpoint_url": f"/v1/policies/{p.id}/checkpoint", "episode_url": f"/v1/policies/{p.id}/episode",
-            "trajectory_urls": {fmt: f"/v1/policies/{p.id}/trajectory.{fmt}" for fmt in ("png", "svg")}}
+            "trajectory_urls": {fmt: f"/v1/policies/{p.id}/trajectory.{fmt}" for fmt in ("png", "svg")},
+            "attention_url": f"/v1/policies/{p.id}/attention"}
 
 
 @router.get("/{policy_id}/checkpoint", operation_id="download_policy_checkpoint",
@@ -80,3 +81,12 @@ def trajectory_png(policy_id: str, session: SessionDep, principal: Reader) -> Re
 def trajectory_svg(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """The same picture as SVG."""
     return _run_artifact(session, policy_id, principal, "picture", "image/svg+xml", "trajectory picture of policy")
+
+
+@router.get("/{policy_id}/attention", operation_id="get_policy_attention",
+            responses={200: {"content": {"application/json": {}}}})
+def attention(policy_id: str, session: SessionDep, principal: Reader) -> Response:
+    """CBAM's spatial attention over agent 0's egocentric grid at a few steps of a test episode
+    (`cogrl-attention/1`: per step the (G, G) map in [0, 1] and the grid's channels); 404 when the
+    policy has none (use_cbam off, or an algorithm without CBAM)."""
+    return _run_artifact(session, policy_id, principal, "attention", None, "attention maps of policy")
