@@ -10,13 +10,15 @@ from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.docs import get_swagger_ui_html
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.requests import Request
+from fastapi.responses import HTMLResponse, JSONResponse, Response
 
 from app.auth import Reader
 from app.errors import TRANSIENT_DB_ERRORS, database_unavailable_handler, method_not_allowed_handler, validation_handler
 from app.middleware import BodyLimit, InFlightLimit
 from app.routes import health, jobs, library, policies, self_learning, session
 from app.settings import Settings, get_settings
+from app.web import pages
 
 log = logging.getLogger("cogrl")
 
@@ -41,7 +43,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # serves /docs in a browser).
         openapi_url=None, docs_url=None, redoc_url=None,
     )
-    app.add_exception_handler(RequestValidationError, validation_handler)  # type: ignore[arg-type]
+    async def on_validation_error(request: Request, exc: RequestValidationError) -> Response:
+        # The dashboard's pages answer a bad query parameter with an HTML page; the API with JSON.
+        return pages.page_validation_error(request, exc) if pages.is_page(request) else await validation_handler(request, exc)
+
+    app.add_exception_handler(RequestValidationError, on_validation_error)  # type: ignore[arg-type]
+    app.add_exception_handler(pages.LoginRequired, pages.login_redirect)
+    app.add_exception_handler(pages.PageError, pages.page_error)
     app.add_exception_handler(405, method_not_allowed_handler)
     for exc in TRANSIENT_DB_ERRORS:
         app.add_exception_handler(exc, database_unavailable_handler)
@@ -53,6 +61,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(InFlightLimit, limit=settings.max_in_flight)
     for module in (health, session, jobs, library, policies, self_learning):
         app.include_router(module.router)
+    # The dashboard (app/web): pages at /, their CSS and JavaScript at /static, none in the schema.
+    app.include_router(pages.router)
+    app.mount("/static", pages.static, name="static")
 
     @app.get("/openapi.json", include_in_schema=False)
     def openapi(_: Reader) -> JSONResponse:

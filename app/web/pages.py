@@ -1,0 +1,440 @@
+"""The dashboard's pages, served at / by the API's own app.
+
+Pages read the database through the same service functions and views as the API and render
+Jinja2 templates with plots drawn as inline SVG on the server (app/web/charts.py). Writes never
+happen here: the pages' few lines of JavaScript (static/app.js) call the API itself with the
+session cookie and the CSRF header, so every rule of the API (scopes, ownership, validation)
+holds in the browser too. Live parts of a page are HTML fragments the page polls (`.../live`).
+
+Pages authenticate like the API (a Bearer key, the session cookie, or the open local principal);
+when that fails with 401 the browser is sent to /login, other refusals render as an HTML page.
+"""
+
+from __future__ import annotations
+
+import json
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Annotated, Any, Literal
+from urllib.parse import quote, urlencode
+
+from fastapi import APIRouter, Depends, HTTPException, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, RedirectResponse, Response
+from fastapi.security import HTTPAuthorizationCredentials
+from fastapi.staticfiles import StaticFiles
+from fastapi.templating import Jinja2Templates
+from sqlalchemy import func, select
+from sqlalchemy.orm import lazyload
+
+from app import jobs as job_service
+from app import registry
+from app.auth import Principal, bearer, current_principal
+from app.cognition import matcher
+from app.cognition.library import history
+from app.db import by_id
+from app.deps import SessionDep
+from app.models import JOB_STATUSES, TERMINAL, Artifact, Case, CaseResult, Cycle, Job, Policy, Run, Spec
+from app.routes.self_learning import cycle_view
+from app.settings import get_settings
+from app.web import charts
+from sim.spec import LIMITS, PRESETS, ScenarioSpec
+
+HERE = Path(__file__).parent
+templates = Jinja2Templates(directory=HERE / "templates")
+templates.env.globals.update(bar=charts.progress_bar, terminal=TERMINAL)
+router = APIRouter(include_in_schema=False)
+static = StaticFiles(directory=HERE / "static")
+
+
+# --- who is looking --------------------------------------------------------------------------
+
+
+class LoginRequired(Exception):
+    """A page asked without valid credentials: the browser goes to /login and comes back."""
+
+    def __init__(self, next_url: str) -> None:
+        self.next_url = next_url
+
+
+class PageError(Exception):
+    def __init__(self, status_code: int, message: str) -> None:
+        self.status_code, self.message = status_code, message
+
+
+def page_principal(request: Request, session: SessionDep,
+                   credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
+    try:
+        principal = current_principal(request, session, credentials)
+    except HTTPException as exc:
+        if exc.status_code == 401:
+            url = request.url.path + (f"?{request.url.query}" if request.url.query else "")
+            raise LoginRequired(url) from exc
+        raise PageError(exc.status_code, str(exc.detail)) from exc
+    if not principal.can("read"):
+        raise PageError(403, "this key lacks the 'read' scope")
+    return principal
+
+
+Viewer = Annotated[Principal, Depends(page_principal)]
+
+
+def login_redirect(_: Request, exc: Exception) -> Response:
+    assert isinstance(exc, LoginRequired)
+    return RedirectResponse(f"/login?next={quote(exc.next_url, safe='')}", status_code=303)
+
+
+def page_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, PageError)
+    return templates.TemplateResponse(request, "error.html", {"status": exc.status_code, "message": exc.message,
+                                                              "principal": None}, status_code=exc.status_code)
+
+
+def is_page(request: Request) -> bool:
+    return not request.url.path.startswith(("/v1/", "/healthz", "/readyz", "/openapi.json", "/docs"))
+
+
+def page_validation_error(request: Request, exc: RequestValidationError) -> Response:
+    """A bad query parameter of a page: 422 as an HTML page whose message names the parameter."""
+    msgs = [f"{'.'.join(str(p) for p in e.get('loc', ()) if p != 'query')}: {e.get('msg', '')}" for e in exc.errors()]
+    return templates.TemplateResponse(request, "error.html", {"status": 422, "message": "; ".join(msgs), "principal": None},
+                                      status_code=422)
+
+
+def render(request: Request, name: str, principal: Principal | None, **context: Any) -> HTMLResponse:
+    context.update(principal=principal, auth=get_settings().auth, path=request.url.path)
+    return templates.TemplateResponse(request, name, context)
+
+
+def fragment(request: Request, name: str, **context: Any) -> HTMLResponse:
+    return templates.TemplateResponse(request, name, context, headers={"Cache-Control": "no-store"})
+
+
+def page_url(request: Request, **changes: Any) -> str:
+    """This page's URL with some query parameters changed (None drops one)."""
+    params = dict(request.query_params)
+    for k, v in changes.items():
+        if v is None:
+            params.pop(k, None)
+        else:
+            params[k] = str(v)
+    return request.url.path + ("?" + urlencode(params) if params else "")
+
+
+# --- shared views ----------------------------------------------------------------------------
+
+
+def scenario_label(body: dict[str, Any]) -> str:
+    return f"{body.get('kind', '?')} n={body.get('n_agents')} m={body.get('n_landmarks')} L={body.get('map_size')} m"
+
+
+def metric(metrics: dict[str, Any] | None, key: str) -> float | None:
+    """A case's aggregated metric (a {mean, std, ...} dict) or a run's plain number."""
+    v = (metrics or {}).get(key)
+    return v.get("mean") if isinstance(v, dict) else v
+
+
+def key_hyperparameters(algorithm: str, hp: dict[str, Any], limit: int = 4) -> list[tuple[str, Any]]:
+    """The hyperparameters that differ from the registry's defaults: what makes this choice this one."""
+    try:
+        defaults = registry.get(algorithm).defaults()
+    except KeyError:
+        return list(hp.items())[:limit]
+    return [(k, v) for k, v in hp.items() if defaults.get(k) != v][:limit]
+
+
+templates.env.globals.update(scenario=scenario_label, metric=metric, key_hp=key_hyperparameters)
+
+
+def _fmt_time(value: datetime | None) -> str:
+    if value is None:
+        return "—"
+    return value.astimezone(timezone.utc).strftime("%Y-%m-%d %H:%M")
+
+
+def _num(value: Any, digits: int = 3) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, int):
+        return f"{value:,}"
+    if isinstance(value, float):
+        return f"{value:.{digits}g}" if abs(value) < 1000 else f"{value:,.0f}"
+    return str(value)
+
+
+templates.env.filters.update(when=_fmt_time, num=_num, tojson_compact=lambda v: json.dumps(v, separators=(",", ":")))
+
+
+def curves_of(session: SessionDep, job_id: str) -> list[list[dict[str, Any]]]:
+    rows = session.execute(select(Run.curve).where(Run.job_id == job_id).order_by(Run.restart)).scalars().all()
+    return [list(c or []) for c in rows]
+
+
+def curve_charts(curves: list[list[dict[str, Any]]]) -> list[Any]:
+    out = [charts.band_chart(curves, "success_rate", "success rate %", "validation success rate over training", (0, 100)),
+           charts.band_chart(curves, "mean_reward", "reward per step", "validation reward over training")]
+    return [c for c in out if c is not None]
+
+
+def policy_assets(session: SessionDep, policy_id: str | None, principal: Principal) -> dict[str, Any] | None:
+    """What the page can show of a policy: its downloads, picture and attention (if this caller may see them)."""
+    if not policy_id:
+        return None
+    policy = session.get(Policy, policy_id)
+    if policy is None:
+        return None
+    owner = session.scalar(select(Job.owner).where(Job.id == policy.job_id))
+    if not principal.owns(owner):
+        return {"id": policy.id, "hidden": True}
+    kinds = dict(session.execute(
+        select(Artifact.kind, func.max(Artifact.id)).where(Artifact.run_id == policy.run_id).group_by(Artifact.kind)).all())
+    attention = None
+    if "attention" in kinds:
+        art = session.scalars(select(Artifact).where(Artifact.run_id == policy.run_id, Artifact.kind == "attention")
+                              .order_by(Artifact.created_at.desc()).limit(1)).first()
+        doc = json.loads(art.content) if art is not None else None
+        if doc:
+            attention = {"agent": doc["agent"], "seed": doc["seed"], "episode_steps": doc["episode_steps"],
+                         "maps": [(s["t"], charts.attention_map(s["attention"], s["view"],
+                                                               f"attention of agent {doc['agent']} at step {s['t']}"))
+                                  for s in doc["steps"]]}
+    hp = policy.hyperparameters or {}
+    return {"id": policy.id, "hidden": False, "algorithm": policy.algorithm, "picture": "picture" in kinds,
+            "episode": "episode" in kinds, "attention": attention,
+            "why_no_attention": (None if attention else
+                                 "CBAM is off for this policy (use_cbam: false)" if hp.get("use_cbam") is False else
+                                 f"{policy.algorithm} has no CBAM spatial attention" if "use_cbam" not in hp else
+                                 "this policy was trained before attention maps were recorded")}
+
+
+# --- pages -----------------------------------------------------------------------------------
+
+
+@router.get("/", response_class=HTMLResponse)
+def home(_: Viewer) -> Response:
+    return RedirectResponse("/cases", status_code=303)
+
+
+@router.get("/login", response_class=HTMLResponse)
+def login(request: Request, next: Annotated[str, Query(max_length=2000)] = "/cases") -> HTMLResponse:
+    # Only paths of this site: never a redirect elsewhere.
+    target = next if next.startswith("/") and not next.startswith("//") else "/cases"
+    return render(request, "login.html", None, next=target)
+
+
+CaseSort = Literal["improved", "updated", "created", "n_agents", "success", "steps", "reward", "score", "restarts"]
+
+
+def _case_sort_column(sort: str) -> Any:
+    return {
+        "improved": Case.improved_at, "updated": Case.updated_at, "created": Case.created_at,
+        "n_agents": Spec.body["n_agents"].as_integer(), "score": Case.score_lower, "restarts": Case.restarts,
+        "success": Case.metrics[("success_rate", "mean")].as_float(),
+        "steps": Case.metrics[("mean_steps", "mean")].as_float(),
+        "reward": Case.metrics[("mean_reward", "mean")].as_float(),
+    }[sort]
+
+
+@router.get("/cases", response_class=HTMLResponse)
+def cases_page(
+    request: Request, session: SessionDep, principal: Viewer,
+    kind: Annotated[Literal["formation", "containment"] | None, Query()] = None,
+    algorithm: Annotated[str | None, Query(max_length=32)] = None,
+    origin: Annotated[Literal["online", "self_learning", "seeded", "imported"] | None, Query()] = None,
+    status: Annotated[Literal["active", "quarantined"] | None, Query()] = None,
+    n_min: Annotated[int | None, Query(ge=1, le=200)] = None,
+    n_max: Annotated[int | None, Query(ge=1, le=200)] = None,
+    sort: Annotated[CaseSort, Query()] = "improved",
+    order: Annotated[Literal["asc", "desc"], Query()] = "desc",
+    page: Annotated[int, Query(ge=1, le=100_000)] = 1,
+    per_page: Annotated[int, Query(ge=1, le=200)] = 50,
+) -> HTMLResponse:
+    """The case library: one row per case, filtered, sorted and paginated in SQL; the chart
+    aggregates outcome by team size and algorithm in SQL too, so neither grows with the library."""
+    if algorithm and algorithm not in registry.ALGORITHMS and not session.scalar(
+            select(Case.id).where(Case.algorithm == algorithm).limit(1)):
+        raise RequestValidationError([{"loc": ("query", "algorithm"), "msg": f"unknown algorithm {algorithm!r}",
+                                       "type": "value_error"}])
+    n_agents = Spec.body["n_agents"].as_integer()
+    where = []
+    if kind:
+        where.append(Spec.kind == kind)
+    if algorithm:
+        where.append(Case.algorithm == algorithm)
+    if origin:
+        where.append(Case.origin == origin)
+    if status:
+        where.append(Case.status == status)
+    if n_min is not None:
+        where.append(n_agents >= n_min)
+    if n_max is not None:
+        where.append(n_agents <= n_max)
+    base = select(Case.id).join(Spec, Spec.id == Case.spec_id).where(*where)
+    total = session.scalar(select(func.count()).select_from(base.subquery())) or 0
+    column = _case_sort_column(sort)
+    rows = session.execute(
+        select(Case.id, Case.algorithm, Case.hyperparameters, Case.metrics, Case.restarts, Case.improved_at,
+               Case.origin, Case.status, Case.score, Case.score_std, Spec.body)
+        .join(Spec, Spec.id == Case.spec_id).where(*where)
+        .order_by(column.asc().nulls_last() if order == "asc" else column.desc().nulls_last(), Case.id)
+        .limit(per_page).offset((page - 1) * per_page)
+    ).all()
+    success = Case.metrics[("success_rate", "mean")].as_float()
+    grouped = session.execute(
+        select(Case.algorithm, n_agents, func.avg(success), func.count())
+        .join(Spec, Spec.id == Case.spec_id).where(*where).group_by(Case.algorithm, n_agents)
+    ).all()
+    series: dict[str, list[tuple[int, float, int]]] = {}
+    for alg, n, mean, count in grouped:
+        if n is not None and mean is not None:
+            series.setdefault(alg, []).append((int(n), float(mean), int(count)))
+    algorithms = sorted(set(registry.ALGORITHMS) | set(session.scalars(select(Case.algorithm).distinct())))
+    pages = max(1, -(-total // per_page))
+    return render(request, "cases.html", principal, rows=rows, total=total, page=page, pages=pages, per_page=per_page,
+                  chart=charts.outcome_chart(series, "success rate against team size, by algorithm"),
+                  algorithms=algorithms, filters={"kind": kind, "algorithm": algorithm, "origin": origin, "status": status,
+                                                  "n_min": n_min, "n_max": n_max, "sort": sort, "order": order},
+                  url=lambda **kw: page_url(request, **kw))
+
+
+@router.get("/cases/{case_id}", response_class=HTMLResponse)
+def case_page(case_id: str, request: Request, session: SessionDep, principal: Viewer) -> HTMLResponse:
+    case = by_id(session, Case, case_id)
+    if case is None:
+        raise PageError(404, f"case {case_id[:64]} not found")
+    results = history(session, case.id)
+    best = next((r for r in results if r.id == case.best_result_id), None)
+    # Neighbours as cognitive control sees them: the active library, scaled kND distance.
+    snap = matcher.snapshot(session)
+    found = matcher.nearest(snap, case.features, 6, exclude=[case.id])[:5]
+    near = {c.id: c for c in session.scalars(select(Case).options(lazyload(Case.spec))
+                                             .where(Case.id.in_([m.case_id for m in found])))}
+    specs = dict(session.execute(select(Case.id, Spec.body).join(Spec, Spec.id == Case.spec_id)
+                                 .where(Case.id.in_(list(near)))).all())
+    neighbours = [{"match": m, "case": near[m.case_id], "body": specs.get(m.case_id, {})} for m in found if m.case_id in near]
+    best_job = session.get(Job, best.job_id) if best is not None and best.job_id else None
+    curves = curves_of(session, best_job.id) if best_job is not None and principal.owns(best_job.owner) else []
+    policy_id = (best_job.result or {}).get("policy_id") if best_job is not None else None
+    return render(request, "case.html", principal, case=case, results=results, best=best, best_job=best_job,
+                  neighbours=neighbours, curves=curve_charts(curves), policy=policy_assets(session, policy_id, principal),
+                  library_size=len(snap))
+
+
+JobStatus = Literal[JOB_STATUSES]  # type: ignore[valid-type]
+
+
+def _jobs_context(session: SessionDep, principal: Principal, status: str | None, page: int, per_page: int) -> dict[str, Any]:
+    rows, total = job_service.list_jobs(session, per_page, (page - 1) * per_page, owner=principal.owner, status=status)
+    return {"jobs": [job_service.job_view(j) for j in rows], "total": total, "page": page,
+            "pages": max(1, -(-total // per_page)), "status": status, "per_page": per_page}
+
+
+@router.get("/jobs", response_class=HTMLResponse)
+def jobs_page(request: Request, session: SessionDep, principal: Viewer,
+              status: Annotated[JobStatus | None, Query()] = None,
+              page: Annotated[int, Query(ge=1, le=100_000)] = 1,
+              per_page: Annotated[int, Query(ge=1, le=200)] = 25) -> HTMLResponse:
+    return render(request, "jobs.html", principal, statuses=JOB_STATUSES, url=lambda **kw: page_url(request, **kw),
+                  live_url=page_url(request).replace("/jobs", "/jobs/live", 1),
+                  **_jobs_context(session, principal, status, page, per_page))
+
+
+@router.get("/jobs/live", response_class=HTMLResponse)
+def jobs_live(request: Request, session: SessionDep, principal: Viewer,
+              status: Annotated[JobStatus | None, Query()] = None,
+              page: Annotated[int, Query(ge=1, le=100_000)] = 1,
+              per_page: Annotated[int, Query(ge=1, le=200)] = 25) -> HTMLResponse:
+    """The jobs table alone, for the list page to poll."""
+    return fragment(request, "_jobs_table.html", principal=principal, **_jobs_context(session, principal, status, page, per_page))
+
+
+@router.get("/jobs/new", response_class=HTMLResponse)
+def new_job_page(request: Request, principal: Viewer,
+                 preset: Annotated[Literal[tuple(PRESETS)] | None, Query()] = "formation-5") -> HTMLResponse:  # type: ignore[valid-type]
+    defaults = ScenarioSpec().to_dict()
+    task_fields = ["kind", "n_agents", "n_landmarks", "max_steps", "success_threshold", "collision_penalty",
+                   "distance_clip", "min_ring_radius"]
+    env_fields = ["map_size", "n_obstacles", "seed", "agent_radius", "obstacle_radius", "detection_radius",
+                  "communication_radius", "mass", "speed", "dt"]
+    integers = {"n_agents", "n_landmarks", "max_steps", "n_obstacles", "seed"}
+
+    def field(group: str, name: str) -> dict[str, Any]:
+        low, high = LIMITS.get(name, (None, None))
+        return {"group": group, "name": name, "id": f"{group}.{name}", "int": name in integers,
+                "low": low, "high": high, "default": defaults.get(name)}
+
+    settings = get_settings()
+    return render(request, "new_job.html", principal, presets=PRESETS, preset=preset,
+                  task_fields=[field("task", n) for n in task_fields if n != "kind"],
+                  env_fields=[field("environment", n) for n in env_fields],
+                  algorithms=list(registry.ALGORITHMS.values()), max_env_steps=settings.max_env_steps,
+                  max_restarts=settings.max_restarts, eval_episodes=settings.eval_episodes)
+
+
+def _job_for(session: SessionDep, job_id: str, principal: Principal) -> Job:
+    job = by_id(session, Job, job_id)
+    if job is None or not principal.owns(job.owner):
+        raise PageError(404, f"job {job_id[:64]} not found")
+    return job
+
+
+def _job_live_context(session: SessionDep, job: Job, principal: Principal) -> dict[str, Any]:
+    view = job_service.job_view(job)
+    result = job.result or {}
+    return {"job": view, "curves": curve_charts(curves_of(session, job.id)),
+            "policy": policy_assets(session, result.get("policy_id"), principal),
+            "policies": {r["restart"]: r.get("policy_id") for r in result.get("restarts", [])}}
+
+
+@router.get("/jobs/{job_id}", response_class=HTMLResponse)
+def job_page(job_id: str, request: Request, session: SessionDep, principal: Viewer) -> HTMLResponse:
+    job = _job_for(session, job_id, principal)
+    neighbours = (job.selection or {}).get("neighbours", [])
+    return render(request, "job.html", principal, neighbours=neighbours, **_job_live_context(session, job, principal))
+
+
+@router.get("/jobs/{job_id}/live", response_class=HTMLResponse)
+def job_live(job_id: str, request: Request, session: SessionDep, principal: Viewer) -> HTMLResponse:
+    """The job page's live part (progress, curves, results), for the page to poll while it runs."""
+    job = _job_for(session, job_id, principal)
+    return fragment(request, "_job_live.html", principal=principal, **_job_live_context(session, job, principal))
+
+
+@router.get("/algorithms", response_class=HTMLResponse)
+def algorithms_page(request: Request, principal: Viewer) -> HTMLResponse:
+    """Read from the registry itself: an algorithm registered anywhere appears here."""
+    return render(request, "algorithms.html", principal, algorithms=list(registry.ALGORITHMS.values()))
+
+
+@router.get("/self-learning", response_class=HTMLResponse)
+def self_learning_page(request: Request, session: SessionDep, principal: Viewer,
+                       page: Annotated[int, Query(ge=1, le=100_000)] = 1,
+                       per_page: Annotated[int, Query(ge=1, le=100)] = 10) -> HTMLResponse:
+    settings = get_settings()
+    total = session.scalar(select(func.count()).select_from(Cycle)) or 0
+    rows = session.scalars(select(Cycle).order_by(Cycle.created_at.desc(), Cycle.id)
+                           .limit(per_page).offset((page - 1) * per_page)).all()
+    interval = settings.self_learning_interval_s or 0
+    next_tick = None
+    if interval > 0:
+        now = datetime.now(timezone.utc).timestamp()
+        next_tick = datetime.fromtimestamp((now // interval + 1) * interval, timezone.utc)
+    running = any(c.status == "running" for c in rows) or bool(
+        session.scalar(select(Cycle.id).where(Cycle.status == "running").limit(1)))
+    return render(request, "self_learning.html", principal, cycles=[cycle_view(session, c) for c in rows], total=total,
+                  page=page, pages=max(1, -(-total // per_page)), interval=interval, next_tick=next_tick, running=running,
+                  settings=settings, url=lambda **kw: page_url(request, **kw),
+                  active_cases=session.scalar(select(func.count()).select_from(Case).where(Case.status == "active")) or 0)
+
+
+@router.get("/results/{result_id}", response_class=HTMLResponse)
+def result_redirect(result_id: str, session: SessionDep, _: Viewer) -> Response:
+    """A case result named in a reason: its case's page, at the row."""
+    r = by_id(session, CaseResult, result_id)
+    if r is None:
+        raise PageError(404, f"result {result_id[:64]} not found")
+    return RedirectResponse(f"/cases/{r.case_id}#result-{r.id}", status_code=303)
+
+
