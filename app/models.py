@@ -82,7 +82,7 @@ class Case(Base):
     best_result_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, onupdate=utcnow)
-    improved_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    improved_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, index=True)
     revisited_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # last self-learning cycle
 
     spec: Mapped[Spec] = relationship(lazy="joined")
@@ -177,7 +177,7 @@ class Artifact(Base):
     sha256: Mapped[str] = mapped_column(String(64))
     content: Mapped[bytes] = mapped_column(LargeBinary)
     job_id: Mapped[str | None] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), nullable=True, index=True)
-    run_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    run_id: Mapped[str | None] = mapped_column(String(32), nullable=True, index=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 

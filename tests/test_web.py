@@ -71,6 +71,7 @@ def lib(db: Any) -> Any:
 @pytest.fixture
 def web(client: TestClient, lib: Any, monkeypatch: pytest.MonkeyPatch) -> TestClient:
     monkeypatch.setattr("app.queue.dispatch", lambda run_id: False)
+    monkeypatch.setattr("app.web.pages.NEIGHBOURS_STALE_S", 0.0)  # every test's own library
     return client
 
 
@@ -196,6 +197,7 @@ def keyed(monkeypatch: pytest.MonkeyPatch, lib: Any) -> Iterator[TestClient]:
 
     monkeypatch.setenv("COGRL_AUTH", "keys")
     monkeypatch.setattr("app.queue.dispatch", lambda run_id: False)
+    monkeypatch.setattr("app.web.pages.NEIGHBOURS_STALE_S", 0.0)
     get_settings.cache_clear()
     app = create_app()
     app.dependency_overrides[get_session] = lambda: (yield lib)

@@ -13,6 +13,7 @@ when that fails with 401 the browser is sent to /login, other refusals render as
 from __future__ import annotations
 
 import json
+import time
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -31,7 +32,7 @@ from app import jobs as job_service
 from app import registry
 from app.auth import Principal, bearer, current_principal
 from app.cognition import matcher
-from app.cognition.library import history
+from app.cognition.library import history, state_token
 from app.db import by_id
 from app.deps import SessionDep
 from app.models import JOB_STATUSES, TERMINAL, Artifact, Case, CaseResult, Cycle, Job, Policy, Run, Spec
@@ -237,6 +238,57 @@ def _case_sort_column(sort: str) -> Any:
     }[sort]
 
 
+N_AGENTS = Spec.body["n_agents"].as_integer()
+SUCCESS = Case.metrics[("success_rate", "mean")].as_float()
+
+
+def _case_filters(kind: str | None, algorithm: str | None, origin: str | None, status: str | None,
+                  n_min: int | None, n_max: int | None) -> list[Any]:
+    where = []
+    if kind:
+        where.append(Spec.kind == kind)
+    if algorithm:
+        where.append(Case.algorithm == algorithm)
+    if origin:
+        where.append(Case.origin == origin)
+    if status:
+        where.append(Case.status == status)
+    if n_min is not None:
+        where.append(N_AGENTS >= n_min)
+    if n_max is not None:
+        where.append(N_AGENTS <= n_max)
+    return where
+
+
+# The library's count and chart change only when the library does, and every write to a case
+# changes library_state's token (app.cognition.library.bump): they are kept per token and filter,
+# so a page view costs one primary-key read for them instead of a pass over every case.
+_summaries: dict[tuple[Any, ...], tuple[int, dict[str, list[tuple[int, float, int]]], list[str]]] = {}
+_SUMMARIES_KEPT = 256
+
+
+def _library_summary(session: SessionDep, filters: tuple[Any, ...], where: list[Any]) -> tuple[
+        int, dict[str, list[tuple[int, float, int]]], list[str]]:
+    key = (str(session.get_bind().engine.url), state_token(session), filters)
+    if key in _summaries:
+        return _summaries[key]
+    # One pass: the chart's groups also count the cases (their sum is the total).
+    grouped = session.execute(
+        select(Case.algorithm, N_AGENTS, func.avg(SUCCESS), func.count())
+        .join(Spec, Spec.id == Case.spec_id).where(*where).group_by(Case.algorithm, N_AGENTS)
+    ).all()
+    series: dict[str, list[tuple[int, float, int]]] = {}
+    total = sum(int(row[3]) for row in grouped)
+    for alg, n, mean, count in grouped:
+        if n is not None and mean is not None:
+            series.setdefault(alg, []).append((int(n), float(mean), int(count)))
+    algorithms = sorted(set(registry.ALGORITHMS) | set(session.scalars(select(Case.algorithm).distinct())))
+    if len(_summaries) >= _SUMMARIES_KEPT:
+        _summaries.clear()
+    _summaries[key] = (total, series, algorithms)
+    return _summaries[key]
+
+
 @router.get("/cases", response_class=HTMLResponse)
 def cases_page(
     request: Request, session: SessionDep, principal: Viewer,
@@ -257,46 +309,44 @@ def cases_page(
             select(Case.id).where(Case.algorithm == algorithm).limit(1)):
         raise RequestValidationError([{"loc": ("query", "algorithm"), "msg": f"unknown algorithm {algorithm!r}",
                                        "type": "value_error"}])
-    n_agents = Spec.body["n_agents"].as_integer()
-    where = []
-    if kind:
-        where.append(Spec.kind == kind)
-    if algorithm:
-        where.append(Case.algorithm == algorithm)
-    if origin:
-        where.append(Case.origin == origin)
-    if status:
-        where.append(Case.status == status)
-    if n_min is not None:
-        where.append(n_agents >= n_min)
-    if n_max is not None:
-        where.append(n_agents <= n_max)
-    base = select(Case.id).join(Spec, Spec.id == Case.spec_id).where(*where)
-    total = session.scalar(select(func.count()).select_from(base.subquery())) or 0
+    where = _case_filters(kind, algorithm, origin, status, n_min, n_max)
+    joined = select(Case.id).join(Spec, Spec.id == Case.spec_id).where(*where)
+    total, series, algorithms = _library_summary(session, (kind, algorithm, origin, status, n_min, n_max), where)
+    # Two steps: sort and cut the page over the sort key and id alone, then read the page's rows.
     column = _case_sort_column(sort)
+    if sort in ("success", "steps", "reward", "n_agents"):  # JSON values: a case without one sorts last
+        ordered = column.asc().nulls_last() if order == "asc" else column.desc().nulls_last()
+    else:  # plain columns, never null: an index can serve the order
+        ordered = column.asc() if order == "asc" else column.desc()
+    ids = joined.order_by(ordered, Case.id).limit(per_page).offset((page - 1) * per_page).subquery()
     rows = session.execute(
         select(Case.id, Case.algorithm, Case.hyperparameters, Case.metrics, Case.restarts, Case.improved_at,
                Case.origin, Case.status, Case.score, Case.score_std, Spec.body)
-        .join(Spec, Spec.id == Case.spec_id).where(*where)
-        .order_by(column.asc().nulls_last() if order == "asc" else column.desc().nulls_last(), Case.id)
-        .limit(per_page).offset((page - 1) * per_page)
-    ).all()
-    success = Case.metrics[("success_rate", "mean")].as_float()
-    grouped = session.execute(
-        select(Case.algorithm, n_agents, func.avg(success), func.count())
-        .join(Spec, Spec.id == Case.spec_id).where(*where).group_by(Case.algorithm, n_agents)
-    ).all()
-    series: dict[str, list[tuple[int, float, int]]] = {}
-    for alg, n, mean, count in grouped:
-        if n is not None and mean is not None:
-            series.setdefault(alg, []).append((int(n), float(mean), int(count)))
-    algorithms = sorted(set(registry.ALGORITHMS) | set(session.scalars(select(Case.algorithm).distinct())))
+        .join(Spec, Spec.id == Case.spec_id).join(ids, ids.c.id == Case.id).order_by(ordered, Case.id)).all()
     pages = max(1, -(-total // per_page))
     return render(request, "cases.html", principal, rows=rows, total=total, page=page, pages=pages, per_page=per_page,
                   chart=charts.outcome_chart(series, "success rate against team size, by algorithm"),
                   algorithms=algorithms, filters={"kind": kind, "algorithm": algorithm, "origin": origin, "status": status,
                                                   "n_min": n_min, "n_max": n_max, "sort": sort, "order": order},
                   url=lambda **kw: page_url(request, **kw))
+
+
+# The case page shows neighbours from the matrix this process already holds when it was loaded
+# less than NEIGHBOURS_STALE_S ago, even if the library changed since: reloading it costs about
+# 0.4 s at 10,000 cases (bench-web), and a neighbour list a minute old is still a faithful picture.
+# Cognitive control itself (app.cognition.control) always matches against the current library.
+NEIGHBOURS_STALE_S = 60.0
+_held: dict[str, tuple[matcher.Snapshot, float]] = {}
+
+
+def neighbour_snapshot(session: SessionDep) -> matcher.Snapshot:
+    key = str(session.get_bind().engine.url)
+    held = _held.get(key)
+    if held is not None and time.monotonic() - held[1] < NEIGHBOURS_STALE_S:
+        return held[0]
+    snap = matcher.snapshot(session)
+    _held[key] = (snap, time.monotonic())
+    return snap
 
 
 @router.get("/cases/{case_id}", response_class=HTMLResponse)
@@ -307,7 +357,7 @@ def case_page(case_id: str, request: Request, session: SessionDep, principal: Vi
     results = history(session, case.id)
     best = next((r for r in results if r.id == case.best_result_id), None)
     # Neighbours as cognitive control sees them: the active library, scaled kND distance.
-    snap = matcher.snapshot(session)
+    snap = neighbour_snapshot(session)
     found = matcher.nearest(snap, case.features, 6, exclude=[case.id])[:5]
     near = {c.id: c for c in session.scalars(select(Case).options(lazyload(Case.spec))
                                              .where(Case.id.in_([m.case_id for m in found])))}
