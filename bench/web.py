@@ -59,10 +59,10 @@ def _metrics(rng: random.Random, n: int) -> dict[str, dict[str, float]]:
     return out
 
 
-def populate(session: Any, cases: int, jobs: int, seed: int = 0) -> dict[str, Any]:
+def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2) -> dict[str, Any]:
     """Synthetic rows, bulk-inserted: `cases` cases (one to three competing results each), `jobs`
     jobs on their scenarios (one to three restarts with ten-point curves; mostly succeeded, with
-    a policy, a picture and attention maps), two self-learning cycles. Returns ids to look at."""
+    a policy, a picture and attention maps), `cycles` self-learning cycles. Returns ids to look at."""
     from sqlalchemy import insert
 
     from app import registry
@@ -177,8 +177,8 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0) -> dict[str, An
                         (Case, case_rows), (CaseResult, results)):
         for i in range(0, len(rows), chunk):
             session.execute(insert(model), rows[i:i + chunk])
-    cycles = []
-    for c in range(2):
+    cycle_ids = []
+    for c in range(cycles):
         cyc = new_id()
         session.execute(insert(Cycle), [{"id": cyc, "status": "succeeded", "trigger": "beat", "actor": "beat", "plan": {},
                                          "budget_env_steps": 400000, "spent_env_steps": 300000,
@@ -189,11 +189,11 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0) -> dict[str, An
                                                   "job_id": None, "source": "tpe", "algorithm": case_rows[k]["algorithm"],
                                                   "hyperparameters": case_rows[k]["hyperparameters"], "why": "TPE",
                                                   "created_at": now} for k in range(6)])
-        cycles.append(cyc)
+        cycle_ids.append(cyc)
     bump(session)
     session.commit()
-    succeeded = next(r for r in job_rows if r["status"] == "succeeded")
-    return {"case": case_rows[0]["id"], "job": succeeded["id"], "cycle": cycles[0]}
+    succeeded = next((r["id"] for r in job_rows if r["status"] == "succeeded"), None)
+    return {"case": case_rows[0]["id"] if case_rows else None, "job": succeeded, "cycle": cycle_ids[0] if cycle_ids else None}
 
 
 def pages(ids: dict[str, Any]) -> list[tuple[str, str]]:

@@ -24,15 +24,22 @@ function message(data) {
   return JSON.stringify(data.detail || data);
 }
 
+// A swap between a button's mousedown and mouseup would turn the click into a click on the
+// container: no swap while the pointer was pressed in the last second.
+let lastPress = 0;
+document.addEventListener("pointerdown", () => { lastPress = Date.now(); }, true);
+
 // Poll an element's data-poll URL and swap its content while data-live is "1" inside it.
 function poll(el) {
   const every = parseInt(el.dataset.every || "1500", 10);
   async function tick() {
     if (!el.querySelector("[data-live='1']")) return;  // nothing running: stop
+    if (Date.now() - lastPress < 1000) { setTimeout(tick, 300); return; }
     try {
       const resp = await fetch(el.dataset.poll, {credentials: "same-origin", headers: {"Accept": "text/html"}});
       if (resp.redirected && resp.url.includes("/login")) { location.href = resp.url; return; }
-      if (resp.ok) { el.innerHTML = await resp.text(); }
+      const html = resp.ok ? await resp.text() : null;
+      if (html !== null && Date.now() - lastPress >= 1000) el.innerHTML = html;
     } catch (e) { /* the server is briefly away: try again */ }
     setTimeout(tick, every);
   }
