@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: install run test test-fast chaos fuzz bench bench-sim bench-learn bench-cognition bench-api clean
+.PHONY: install run test test-fast chaos fuzz bench bench-sim bench-learn bench-cognition bench-api bench-web clean
 
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -33,7 +33,7 @@ chaos: $(STAMP)
 fuzz: $(STAMP)
 	$(BIN)/pytest -m fuzz
 
-bench: bench-sim bench-learn bench-cognition bench-api
+bench: bench-sim bench-learn bench-cognition bench-api bench-web
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim
@@ -46,6 +46,10 @@ bench-cognition: $(STAMP)
 
 bench-api: $(STAMP)
 	$(BIN)/python -m bench.api
+
+# Server-side render time of the dashboard's pages at 10,000 cases and 1,000 jobs.
+bench-web: $(STAMP)
+	$(BIN)/python -m bench.web
 
 clean:
 	rm -rf $(VENV) data .pytest_cache

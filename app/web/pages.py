@@ -331,18 +331,20 @@ def cases_page(
                   url=lambda **kw: page_url(request, **kw))
 
 
-# The case page shows neighbours from the matrix this process already holds when it was loaded
-# less than NEIGHBOURS_STALE_S ago, even if the library changed since: reloading it costs about
-# 0.4 s at 10,000 cases (bench-web), and a neighbour list a minute old is still a faithful picture.
-# Cognitive control itself (app.cognition.control) always matches against the current library.
+# On a large library the case page shows neighbours from the matrix this process already holds
+# when it was loaded less than NEIGHBOURS_STALE_S ago, even if the library changed since:
+# reloading it costs about 0.4 s at 10,000 cases (bench-web), and a neighbour list a minute old is
+# still a faithful picture. A small library reloads at every change (milliseconds). Cognitive
+# control itself (app.cognition.control) always matches against the current library.
 NEIGHBOURS_STALE_S = 60.0
+STALE_FROM_CASES = 2000
 _held: dict[str, tuple[matcher.Snapshot, float]] = {}
 
 
 def neighbour_snapshot(session: SessionDep) -> matcher.Snapshot:
     key = str(session.get_bind().engine.url)
     held = _held.get(key)
-    if held is not None and time.monotonic() - held[1] < NEIGHBOURS_STALE_S:
+    if held is not None and len(held[0]) >= STALE_FROM_CASES and time.monotonic() - held[1] < NEIGHBOURS_STALE_S:
         return held[0]
     snap = matcher.snapshot(session)
     _held[key] = (snap, time.monotonic())

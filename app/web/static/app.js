@@ -118,6 +118,7 @@ function setupJobForm(form) {
       fs.hidden = !on;
       fs.disabled = !on;
     });
+    form.querySelectorAll(".auto-note").forEach((n) => { n.hidden = algorithm.value !== "auto"; });
   }
   preset.addEventListener("change", applyPreset);
   algorithm.addEventListener("change", showHyperparameters);
