@@ -227,6 +227,9 @@ def measure(url: str, label: str) -> dict[str, Any]:
     with Session(engine) as s:
         ids = populate(s, CASES, JOBS)
     fill_s = time.perf_counter() - t0
+    if engine.dialect.name == "postgresql":  # statistics, as autovacuum would gather after a bulk load
+        with engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
+            conn.exec_driver_sql("ANALYZE")
     app = create_app()
 
     def session_override() -> Any:
@@ -248,12 +251,30 @@ def measure(url: str, label: str) -> dict[str, Any]:
                 resp = c.get(path)
                 times.append((time.perf_counter() - t) * 1000)
                 assert resp.status_code == 200, (path, resp.status_code, resp.text[:300])
-            times.sort()
-            rows.append({"page": name, "path": path, "median": statistics.median(times),
-                         "p95": times[min(len(times) - 1, int(0.95 * len(times)))], "max": times[-1],
-                         "kb": len(resp.content) / 1024})
+            rows.append(_row(name, path, times, resp))
+        # After every change to the library its count and chart are recomputed once per filter
+        # (a pass over every case), and the case page's neighbour matrix may reload.
+        from app.cognition.library import bump
+
+        changed: dict[str, list[float]] = {}
+        for _ in range(max(3, REPEAT // 4)):
+            with Session(engine) as s:
+                bump(s)
+                s.commit()
+            for name, path in pages(ids)[:2]:
+                t = time.perf_counter()
+                resp = c.get(path)
+                changed.setdefault(name, []).append((time.perf_counter() - t) * 1000)
+        for name, path in pages(ids)[:2]:
+            rows.append(_row(f"{name}, first view after a library change", path, changed[name], resp))
     engine.dispose()
     return {"label": label, "rows": rows, "cold_case_ms": cold_ms, "fill_s": fill_s}
+
+
+def _row(name: str, path: str, times: list[float], resp: Any) -> dict[str, Any]:
+    times = sorted(times)
+    return {"page": name, "path": path, "median": statistics.median(times),
+            "p95": times[min(len(times) - 1, int(0.95 * len(times)))], "max": times[-1], "kb": len(resp.content) / 1024}
 
 
 def report(results: list[dict[str, Any]]) -> str:
@@ -262,7 +283,8 @@ def report(results: list[dict[str, Any]]) -> str:
     lines = [START, "## Dashboard pages (`make bench-web`)", "",
              f"Server-side render time of every page at {CASES:,} cases and {JOBS:,} jobs (synthetic rows, `bench/web.py`), "
              f"in process through the app (routing, auth, queries, template; no network), {REPEAT} requests per page after "
-             f"one warm-up, on {os.cpu_count()} shared CPU cores ({platform.processor() or platform.machine()}). "
+             f"one warm-up, on {os.cpu_count()} shared CPU cores ({platform.processor() or platform.machine()}; load average "
+             f"{os.getloadavg()[0]:.1f} at the end, other work included). "
              f"Budget: {BUDGET_MS:.0f} ms.", ""]
     head = "| page | " + " | ".join(f"{r['label']} median / p95 / max ms" for r in results) + " | size KiB |"
     lines += [head, "|---|" + "---:|" * (len(results) + 1)]
@@ -270,8 +292,9 @@ def report(results: list[dict[str, Any]]) -> str:
         cells = [f"{r['rows'][i]['median']:.0f} / {r['rows'][i]['p95']:.0f} / {r['rows'][i]['max']:.0f}" for r in results]
         lines.append(f"| {row['page']} (`{row['path'].split('?')[0][:22]}`) | " + " | ".join(cells) + f" | {row['kb']:.0f} |")
     worst = max(row["p95"] for r in results for row in r["rows"])
-    lines += ["", "First request of the case page after a library change (it loads the matcher's feature matrix, "
-              "once per change and process): " + ", ".join(f"{r['label']} {r['cold_case_ms']:.0f} ms" for r in results) + ".",
+    lines += ["", "First request of the case page in a fresh process (it loads the matcher's feature matrix; later "
+              "views use it for up to a minute, docs/decisions.md): " +
+              ", ".join(f"{r['label']} {r['cold_case_ms']:.0f} ms" for r in results) + ".",
               f"Worst p95 over all pages: {worst:.0f} ms ({'within' if worst < BUDGET_MS else 'OVER'} the {BUDGET_MS:.0f} ms budget).",
               END]
     return "\n".join(lines)

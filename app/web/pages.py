@@ -35,7 +35,8 @@ from app.cognition import matcher
 from app.cognition.library import history, state_token
 from app.db import by_id
 from app.deps import SessionDep
-from app.models import JOB_STATUSES, TERMINAL, Artifact, Case, CaseResult, Cycle, Job, Policy, Run, Spec
+from app.models import JOB_STATUSES, TERMINAL, Artifact, Case, Cycle, Job, Policy, Run, Spec
+from app.routes.jobs import JobStatus
 from app.routes.self_learning import cycle_view
 from app.settings import get_settings
 from app.web import charts
@@ -374,9 +375,6 @@ def case_page(case_id: str, request: Request, session: SessionDep, principal: Vi
                   library_size=len(snap))
 
 
-JobStatus = Literal[JOB_STATUSES]  # type: ignore[valid-type]
-
-
 def _jobs_context(session: SessionDep, principal: Principal, status: str | None, page: int, per_page: int) -> dict[str, Any]:
     rows, total = job_service.list_jobs(session, per_page, (page - 1) * per_page, owner=principal.owner, status=status)
     return {"jobs": [job_service.job_view(j) for j in rows], "total": total, "page": page,
@@ -479,14 +477,3 @@ def self_learning_page(request: Request, session: SessionDep, principal: Viewer,
                   page=page, pages=max(1, -(-total // per_page)), interval=interval, next_tick=next_tick, running=running,
                   settings=settings, url=lambda **kw: page_url(request, **kw),
                   active_cases=session.scalar(select(func.count()).select_from(Case).where(Case.status == "active")) or 0)
-
-
-@router.get("/results/{result_id}", response_class=HTMLResponse)
-def result_redirect(result_id: str, session: SessionDep, _: Viewer) -> Response:
-    """A case result named in a reason: its case's page, at the row."""
-    r = by_id(session, CaseResult, result_id)
-    if r is None:
-        raise PageError(404, f"result {result_id[:64]} not found")
-    return RedirectResponse(f"/cases/{r.case_id}#result-{r.id}", status_code=303)
-
-
