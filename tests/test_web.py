@@ -214,7 +214,8 @@ def test_with_auth_on_pages_go_to_login_and_the_session_cookie_opens_them(keyed:
     assert "next=%2Fjobs%3Fpage%3D1" in keyed.get("/jobs?page=1", follow_redirects=False).headers["location"]
     login = keyed.get("/login", params={"next": "/jobs"})
     assert login.status_code == 200 and 'id="login-form"' in login.text and 'data-next="/jobs"' in login.text
-    assert 'data-next="/cases"' in keyed.get("/login", params={"next": "https://evil.example"}).text
+    for elsewhere in ("https://evil.example", "//evil.example", "/\\evil.example"):
+        assert 'data-next="/cases"' in keyed.get("/login", params={"next": elsewhere}).text, elsewhere
     assert keyed.get("/static/app.js").status_code == 200  # assets need no key
 
     reader = keys.create_key(lib, scope="read", name="reader").key

@@ -166,7 +166,7 @@ def _num(value: Any, digits: int = 3) -> str:
     return str(value)
 
 
-templates.env.filters.update(when=_fmt_time, num=_num, tojson_compact=lambda v: json.dumps(v, separators=(",", ":")))
+templates.env.filters.update(when=_fmt_time, num=_num)
 
 
 def curves_of(session: SessionDep, job_id: str) -> list[list[dict[str, Any]]]:
@@ -221,8 +221,8 @@ def home(_: Viewer) -> Response:
 
 @router.get("/login", response_class=HTMLResponse)
 def login(request: Request, next: Annotated[str, Query(max_length=2000)] = "/cases") -> HTMLResponse:
-    # Only paths of this site: never a redirect elsewhere.
-    target = next if next.startswith("/") and not next.startswith("//") else "/cases"
+    # Only paths of this site: never a redirect elsewhere ("//host" and "/\host" are other sites).
+    target = next if next.startswith("/") and not next.startswith(("//", "/\\")) else "/cases"
     return render(request, "login.html", None, next=target)
 
 
