@@ -237,3 +237,26 @@ def test_with_auth_on_pages_go_to_login_and_the_session_cookie_opens_them(keyed:
     assert keyed.post("/v1/session", json={"key": reader}).status_code == 200
     keys.revoke_key(lib, reader.split("_")[1])
     assert keyed.get("/cases", follow_redirects=False).status_code == 303
+
+
+def test_the_worker_reads_cbam_attention_over_an_agents_view() -> None:
+    """worker.attention on an untrained CRL-CBAM network: four steps of a test episode, each a
+    G x G map in [0, 1] beside the agent's grid; none without CBAM."""
+    from app.registry import CrlCbamParams
+    from sim import preset
+    from sim.observation import CHANNELS, GRID
+    from worker.algorithms.common import policy_blob
+    from worker.algorithms.crl_cbam import QNetwork
+    from worker.attention import FORMAT, attention_maps
+
+    spec = preset("formation-5")
+    hp = CrlCbamParams(channels=8, hidden=32, heads=2, head_dim=8)
+    doc = json.loads(attention_maps(policy_blob("crl_cbam", hp.model_dump(), spec, QNetwork(hp).state_dict()), spec))
+    assert doc["format"] == FORMAT and doc["grid"] == GRID and doc["channels"] == list(CHANNELS)
+    assert len(doc["steps"]) == 4 and doc["steps"][0]["t"] == 0 and doc["steps"][-1]["t"] == doc["episode_steps"] - 1
+    for step in doc["steps"]:
+        values = [v for row in step["attention"] for v in row]
+        assert len(values) == GRID * GRID and all(0.0 <= v <= 1.0 for v in values)
+        assert set(step["view"]) == set(CHANNELS) and len(step["view"]["walls"]) == GRID
+    off = hp.model_copy(update={"use_cbam": False})
+    assert attention_maps(policy_blob("crl_cbam", off.model_dump(), spec, QNetwork(off).state_dict()), spec) is None
