@@ -134,10 +134,12 @@ def cancel_job(session: Session, job: Job) -> Job:
     """Queued jobs stop at once; running ones at their next progress report."""
     if job.status in TERMINAL:
         return job
-    job.cancel_requested = True
+    # The runs first, then the job: the order claim_run and finish_run lock them in, so a cancel
+    # racing a worker's claim waits for it instead of deadlocking (tests/test_jobs_cancel_race.py).
     session.execute(
         update(Run).where(Run.job_id == job.id, Run.status == "queued").values(status="cancelled", finished_at=utcnow())
     )
+    job.cancel_requested = True
     session.flush()
     finalize_job(session, job.id)
     session.flush()
