@@ -25,7 +25,9 @@ def _p(default: Any, low: float | None = None, high: float | None = None, log: b
     return Field(default, ge=low, le=high, description=doc, json_schema_extra=extra)
 
 
-class DQNCommon(Hyperparameters):
+class ReplayCommon(Hyperparameters):
+    """What every off-policy learner with a replay buffer and target networks shares."""
+
     n_envs: int = _p(8, 1, 64, doc="environments stepped together while collecting")
     lr: float = _p(5e-4, 1e-5, 1e-2, log=True, doc="Adam learning rate")
     gamma: float = _p(0.95, 0.8, 0.999, doc="discount factor")
@@ -34,11 +36,25 @@ class DQNCommon(Hyperparameters):
     learning_starts: int = _p(1000, 0, 50000, doc="environment steps collected before the first update")
     train_every: int = _p(1, 1, 16, doc="vector steps between updates")
     tau: float = _p(0.01, 0.001, 1.0, log=True, doc="soft target-network update rate (DGN: 0.01)")
+
+
+class EpsilonCommon(ReplayCommon):
     eps_start: float = _p(1.0, 0.0, 1.0, doc="initial exploration rate")
     eps_end: float = _p(0.05, 0.0, 1.0, doc="final exploration rate")
     eps_fraction: float = _p(0.4, 0.01, 1.0, doc="fraction of the budget over which epsilon decays linearly")
     grad_clip: float = _p(10.0, 0.1, 100.0, log=True, doc="gradient norm clip")
+
+
+class DQNCommon(EpsilonCommon):
     double_q: bool = Field(True, description="double-Q targets (online argmax, target value)")
+
+
+class EncoderCommon(Hyperparameters):
+    """The grid encoder every baseline shares with CRL-CBAM (without CBAM)."""
+
+    channels: int = _p(32, 4, 64, doc="convolution channels of the grid encoder")
+    conv_layers: int = _p(1, 1, 3, doc="full-resolution 3x3 convolutions of the grid encoder")
+    hidden: int = _p(128, 16, 512, log=True, doc="width of the agent embedding")
 
 
 class CrlCbamParams(DQNCommon):
@@ -57,6 +73,42 @@ class CrlCbamParams(DQNCommon):
     relation_layers: int = _p(2, 1, 3, doc="graph-attention rounds (DGN: 2)")
     heads: int = _p(4, 1, 8, doc="attention heads per round (DGN: 8)")
     head_dim: int = _p(16, 4, 64, log=True, doc="width of one head (DGN: 16)")
+
+
+class MaddpgParams(EpsilonCommon, EncoderCommon):
+    """MADDPG (Lowe et al. 2017) for discrete actions: per-agent actors on the local observation,
+    per-agent centralised critics on the global state and every agent's action, Gumbel-softmax."""
+
+    eps_start: float = _p(0.5, 0.0, 1.0, doc="initial rate of uniform random actions on top of the actors' own sampling")
+    actor_lr: float = _p(5e-4, 1e-5, 1e-2, log=True, doc="Adam learning rate of the actors (`lr` is the critics')")
+    gumbel_temperature: float = _p(1.0, 0.1, 5.0, doc="temperature of the Gumbel-softmax relaxation in the actor update")
+    logit_reg: float = _p(1e-3, 0.0, 0.1, doc="penalty on squared actor logits (MADDPG's reference code: 1e-3)")
+
+
+class RMaddpgParams(MaddpgParams):
+    """R-MADDPG (Wang, Everett, How 2019): MADDPG with a GRU in the actor and in the critic."""
+
+    seq_len: int = _p(8, 2, 40, doc="length of the replayed sequences the GRUs are trained on (BPTT, zero initial state)")
+
+
+class TransferParams(EncoderCommon):
+    """TRANSFER (Agarwal, Kumar, Sycara 2019): one shared policy with attention message passing
+    masked beyond the communication radius, trained with PPO and GAE."""
+
+    n_envs: int = _p(8, 1, 64, doc="environments stepped together while collecting")
+    lr: float = _p(3e-4, 1e-5, 1e-2, log=True, doc="Adam learning rate (TRANSFER: 1e-4)")
+    gamma: float = _p(0.95, 0.8, 0.999, doc="discount factor (TRANSFER: 0.99)")
+    gae_lambda: float = _p(0.95, 0.5, 1.0, doc="GAE lambda (TRANSFER: 0.95)")
+    rollout_steps: int = _p(32, 4, 512, log=True, doc="vector steps per rollout (TRANSFER: 128 with 32 envs)")
+    epochs: int = _p(4, 1, 16, doc="PPO epochs over each rollout (TRANSFER: 4)")
+    batch_size: int = _p(64, 4, 1024, log=True, doc="environment steps per PPO minibatch; each carries n agent samples")
+    clip: float = _p(0.2, 0.05, 0.5, doc="PPO ratio clip (TRANSFER: 0.2)")
+    entropy_coef: float = _p(0.01, 0.0, 0.1, doc="entropy bonus (TRANSFER: 0.01)")
+    value_coef: float = _p(0.5, 0.1, 2.0, doc="weight of the value loss")
+    grad_clip: float = _p(0.5, 0.1, 100.0, log=True, doc="gradient norm clip")
+    rounds: int = _p(3, 1, 4, doc="rounds of attention message passing (TRANSFER: 3)")
+    heads: int = _p(4, 1, 8, doc="attention heads per round")
+    head_dim: int = _p(16, 4, 64, log=True, doc="width of one head")
 
 
 @dataclass(frozen=True)
@@ -119,6 +171,43 @@ register(
         ),
         params=CrlCbamParams,
         trainer="worker.algorithms.crl_cbam:train",
+    )
+)
+
+register(
+    AlgorithmEntry(
+        name="maddpg",
+        title="MADDPG",
+        description=(
+            "Decentralised actors (a shared grid encoder, one output head per agent) and centralised "
+            "critics over the global state and every agent's action; Gumbel-softmax for the discrete "
+            "actions. The critics and the per-agent heads are sized for the training team."
+        ),
+        params=MaddpgParams,
+        trainer="worker.algorithms.maddpg:train",
+        transfers_across_n=False,
+    )
+)
+register(
+    AlgorithmEntry(
+        name="r_maddpg",
+        title="R-MADDPG",
+        description="MADDPG with a GRU in every actor and in the critic, trained on replayed sequences.",
+        params=RMaddpgParams,
+        trainer="worker.algorithms.r_maddpg:train",
+        transfers_across_n=False,
+    )
+)
+register(
+    AlgorithmEntry(
+        name="transfer",
+        title="TRANSFER",
+        description=(
+            "One policy shared by all agents: a grid encoder, rounds of multi-head attention message "
+            "passing masked beyond the communication radius, policy and value heads; PPO with GAE."
+        ),
+        params=TransferParams,
+        trainer="worker.algorithms.transfer:train",
     )
 )
 

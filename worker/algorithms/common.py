@@ -152,3 +152,125 @@ def policy_blob(algorithm: str, hyperparameters: dict[str, Any], spec: ScenarioS
         }
     )
 
+
+
+class RngState:
+    """A NumPy generator as a checkpointable object."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.rng.bit_generator.state
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        self.rng.bit_generator.state = d
+
+
+class WorldState:
+    """A World as a checkpointable object (its snapshot is its state)."""
+
+    def __init__(self, world: Any) -> None:
+        self.world = world
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.world.snapshot()
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        self.world.restore(d)
+
+
+class TensorState:
+    """A tensor that a trainer mutates in place between steps (a recurrent policy's hidden state)."""
+
+    def __init__(self, value: torch.Tensor) -> None:
+        self.value = value
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"value": self.value.clone()}
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        self.value = d["value"].clone()
+
+
+class Bookkeeping:
+    """The loop's housekeeping shared by the trainers that came after crl_cbam: counters, wall
+    clock, learning curve, progress reports, and checkpoints of every stateful object at a fixed
+    cadence of env steps, so that a resumed run replays the uninterrupted one exactly.
+
+    `objects` maps names to things with `state_dict`/`load_state_dict` (modules, optimisers, the
+    replay buffer, RngState/WorldState/TensorState wrappers); torch's global generator is saved too.
+    """
+
+    def __init__(self, name: str, spec: ScenarioSpec, budget: int, n_envs: int, objects: dict[str, Any],
+                 progress: ProgressFn | None, checkpoint: Checkpoint | None) -> None:
+        self.name, self.budget, self.objects = name, budget, objects
+        self.progress, self.checkpoint = progress, checkpoint
+        self.curve = Curve(spec, budget, n_envs)
+        self.env_steps = self.updates = self.resumed_from = 0
+        self.clock = Clock()
+        blob = checkpoint.load() if checkpoint is not None else None
+        if blob:
+            saved = loads(blob)
+            if saved.get("format") != CHECKPOINT_FORMAT or saved.get("algorithm") != name:
+                raise ValueError(f"checkpoint is not a {name} checkpoint")
+            for key, obj in objects.items():
+                obj.load_state_dict(saved["objects"][key])
+            torch.set_rng_state(saved["torch_rng"])
+            self.curve.load_state_dict(saved["curve"])
+            self.env_steps, self.updates = saved["env_steps"], saved["updates"]
+            self.clock = Clock(saved["wall_s"])
+            self.resumed_from = self.env_steps
+        self.every = checkpoint_interval(budget, n_envs)
+        self.next_checkpoint = (self.env_steps // self.every + 1) * self.every
+
+    @property
+    def done(self) -> bool:
+        return self.env_steps >= self.budget
+
+    def tick(self, make_policy: Callable[[], Any], metrics: dict[str, float], can_checkpoint: bool = True) -> None:
+        """After a vector step: a curve point when due, a progress report (which may raise
+        Cancelled), and a checkpoint when due and the trainer is at a resumable point."""
+        point = self.curve.add(make_policy(), self.env_steps, self.updates, self.clock()) if self.curve.due(self.env_steps) else None
+        if self.progress is not None:
+            self.progress(Progress(self.env_steps, self.budget, self.updates, metrics, point))
+        if can_checkpoint and self.checkpoint is not None and self.next_checkpoint <= self.env_steps < self.budget:
+            self.checkpoint.save(dumps({
+                "format": CHECKPOINT_FORMAT, "algorithm": self.name,
+                "objects": {k: o.state_dict() for k, o in self.objects.items()},
+                "torch_rng": torch.get_rng_state(), "curve": self.curve.state_dict(),
+                "env_steps": self.env_steps, "updates": self.updates, "wall_s": self.clock(),
+            }))
+            while self.next_checkpoint <= self.env_steps:
+                self.next_checkpoint += self.every
+
+    def outcome(self, hp: Any, spec: ScenarioSpec, state_dict: dict[str, Any]) -> TrainOutcome:
+        blob = policy_blob(self.name, hp.model_dump(), spec, state_dict)
+        return TrainOutcome(blob, self.env_steps, self.updates, self.clock(), self.curve.points, self.resumed_from)
+
+
+def optimise(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, grad_clip: float, what: str) -> float:
+    """One guarded gradient step: NaN check, backward, norm clip, step."""
+    check_finite(loss, what)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    opt.step()
+    return float(loss.item())
+
+
+def soft_update(net: torch.nn.Module, target: torch.nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for p, tp in zip(net.parameters(), target.parameters()):
+            tp.lerp_(p, tau)
+        for b, tb in zip(net.buffers(), target.buffers()):
+            tb.copy_(b)
+
+
+def frozen_copy(net: torch.nn.Module) -> torch.nn.Module:
+    import copy
+
+    target = copy.deepcopy(net)
+    for p in target.parameters():
+        p.requires_grad_(False)
+    return target

@@ -115,5 +115,49 @@ class GraphAttention(nn.Module):
         return self.out(mixed)
 
 
+class AgentHeads(nn.Module):
+    """One linear layer per agent, applied to all agents at once: (..., n, D) -> (..., n, out)."""
+
+    def __init__(self, n_agents: int, dim: int, out: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(n_agents, dim, out))
+        self.bias = nn.Parameter(torch.zeros(n_agents, out))
+        bound = 1 / math.sqrt(dim)  # nn.Linear's default initialisation
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.einsum("...nd,ndo->...no", x, self.weight) + self.bias
+
+
+class Memory(nn.Module):
+    """A GRU over time (R-MADDPG) or the identity (MADDPG), on features shaped (..., D)."""
+
+    def __init__(self, dim: int, recurrent: bool) -> None:
+        super().__init__()
+        self.dim = dim
+        self.cell = nn.GRUCell(dim, dim) if recurrent else None
+
+    def step(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        if self.cell is None:
+            return x
+        return self.cell(x.reshape(-1, self.dim), h.reshape(-1, self.dim)).reshape(x.shape)
+
+    def scan(self, x: torch.Tensor, starts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (L, b, ..., D), starts (L, b) bool: where a sequence starts an episode (state zeroed).
+        Returns the outputs after each step and the state entering each step, both like x."""
+        if self.cell is None:
+            return x, torch.zeros_like(x)
+        mask = starts.reshape(*starts.shape, *([1] * (x.dim() - 2)))
+        h = torch.zeros_like(x[0])
+        outs, ins = [], []
+        for t in range(x.shape[0]):
+            h = h.masked_fill(mask[t], 0.0)
+            ins.append(h)
+            h = self.step(x[t], h)
+            outs.append(h)
+        return torch.stack(outs), torch.stack(ins)
+
+
 def huber(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return F.smooth_l1_loss(pred, target)

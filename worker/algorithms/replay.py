@@ -50,6 +50,26 @@ class Replay:
         nxt = State(**{k: v[idx] for k, v in self.next.items()})
         return now, self.actions[idx], self.reward[idx], self.terminated[idx], nxt
 
+    def sample_sequences(self, batch: int, length: int, n_envs: int) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, State]:
+        """`batch` runs of `length` consecutive steps of one environment each (recurrent learners).
+
+        Needs a capacity that is a multiple of `n_envs` and adds of `n_envs` rows: then vector step
+        v occupies one block of rows and an environment's history is a stride through the blocks.
+        States come time-major and flat (length * batch rows); the rest shaped (length, batch, ...).
+        A run may cross an episode boundary: its `t == 0` rows say where the next episode starts.
+        """
+        blocks, filled = self.capacity // n_envs, self.size // n_envs
+        newest = (self.cursor // n_envs - 1) % blocks
+        age = self.rng.integers(length - 1, filled, size=batch)  # of the run's first block
+        env = self.rng.integers(0, n_envs, size=batch)
+        steps = ((newest - age)[None, :] + np.arange(length)[:, None]) % blocks
+        idx = (steps * n_envs + env[None, :]).reshape(-1)
+        now = State(**{k: v[idx] for k, v in self.now.items()})
+        nxt = State(**{k: v[idx] for k, v in self.next.items()})
+        lead = (length, batch)
+        return (now, self.actions[idx].reshape(*lead, -1), self.reward[idx].reshape(*lead, -1),
+                self.terminated[idx].reshape(lead), nxt)
+
     def state_dict(self) -> dict[str, Any]:
         keep = slice(0, self.size)
         return {

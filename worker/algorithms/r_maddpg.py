@@ -1,0 +1,35 @@
+"""R-MADDPG (Wang, Everett, How 2019): MADDPG with recurrent actors and critic.
+
+A GRU (not an LSTM: one state tensor to carry and checkpoint, fewer parameters, and the same
+choice the reference code offers) follows the grid encoder of every actor and the input layers of
+the centralised critic. It is trained on replayed runs of `seq_len` consecutive steps of one
+environment from a zero state (states reset where a replayed episode starts); acting carries the
+actors' state from step to step and zeroes it when an environment starts a new episode. The
+update itself is MADDPG's (worker.algorithms.maddpg), written over sequences.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from app.registry import RMaddpgParams
+from sim.spec import ScenarioSpec
+from worker.algorithms import maddpg
+from worker.algorithms.common import Checkpoint, ProgressFn, TrainOutcome
+
+NAME = "r_maddpg"
+
+
+def load_policy(saved: dict[str, Any]) -> maddpg.Policy:
+    return maddpg.load_policy(saved, RMaddpgParams, recurrent=True)
+
+
+def train(
+    spec: ScenarioSpec,
+    hp: RMaddpgParams,
+    budget: int,
+    seed: int,
+    progress: ProgressFn | None = None,
+    checkpoint: Checkpoint | None = None,
+) -> TrainOutcome:
+    return maddpg.train(spec, hp, budget, seed, progress, checkpoint, name=NAME, recurrent=True, seq_len=hp.seq_len)
