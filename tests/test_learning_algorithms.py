@@ -1,0 +1,148 @@
+"""Every registered algorithm, by being registered: tiny real training runs that checkpoint, resume
+to the same parameters, evaluate, load, respect the team-size rule, stop on NaN, and go through
+the job path. A new algorithm is tested by adding it to the registry (BenchMARL's habit)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from sqlalchemy import select
+
+from app import registry
+from sim import preset
+from sim.evaluation import RandomPolicy, evaluate
+from tests.conftest import TINY_HP
+from worker.algorithms import load_policy, train
+from worker.algorithms.common import Cancelled, MemoryCheckpoint, loads
+
+ALGORITHMS = sorted(registry.ALGORITHMS)
+# What keeps each algorithm's tiny run short beyond TINY_HP's shared fields.
+EXTRA: dict[str, dict[str, Any]] = {"r_maddpg": {"seq_len": 4}, "transfer": {"rollout_steps": 25}}
+
+
+def tiny(algorithm: str) -> dict[str, Any]:
+    fields = registry.get(algorithm).params.model_fields
+    return {k: v for k, v in TINY_HP.items() if k in fields} | EXTRA.get(algorithm, {})
+
+
+def params(blob: bytes) -> list[torch.Tensor]:
+    return list(loads(blob)["state_dict"].values())
+
+
+def test_every_entry_is_complete() -> None:
+    for name, entry in registry.ALGORITHMS.items():
+        module = __import__(entry.trainer.split(":")[0], fromlist=["train"])
+        assert callable(module.train) and callable(module.load_policy) and module.NAME == name
+        for p in entry.space():
+            assert p["description"], (name, p["name"])
+            if p["type"] in ("int", "float"):
+                assert p["low"] is not None and p["high"] is not None, (name, p["name"])
+        registry.parse(name, tiny(name))  # the tiny settings are inside the bounds
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_same_seed_same_weights(algorithm: str) -> None:
+    spec = preset("formation-5")
+    a = train(spec, algorithm, tiny(algorithm), 300, seed=3)
+    b = train(spec, algorithm, tiny(algorithm), 300, seed=3)
+    assert a.updates > 0 and a.updates == b.updates
+    assert all(torch.equal(x, y) for x, y in zip(params(a.policy_blob), params(b.policy_blob)))
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_resume_from_checkpoint_matches_uninterrupted_run(algorithm: str) -> None:
+    spec = preset("containment-8")
+    full = train(spec, algorithm, tiny(algorithm), 600, seed=11)
+    ckpt = MemoryCheckpoint()
+
+    def crash_after_first_checkpoint(p) -> None:
+        if ckpt.saves >= 1:
+            raise Cancelled()
+
+    with pytest.raises(Cancelled):
+        train(spec, algorithm, tiny(algorithm), 600, seed=11, progress=crash_after_first_checkpoint, checkpoint=ckpt)
+    resumed = train(spec, algorithm, tiny(algorithm), 600, seed=11, checkpoint=ckpt)
+    assert 0 < resumed.resumed_from < 600
+    assert resumed.updates == full.updates and resumed.env_steps == full.env_steps
+    assert all(torch.equal(x, y) for x, y in zip(params(full.policy_blob), params(resumed.policy_blob)))
+    assert [p["env_steps"] for p in resumed.curve] == [p["env_steps"] for p in full.curve]
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_evaluates_loads_and_keeps_the_team_size_rule(algorithm: str) -> None:
+    out = train(preset("formation-5"), algorithm, tiny(algorithm), 200, seed=0)
+    policy = load_policy(out.policy_blob)
+    res, _ = evaluate(policy, preset("formation-5"), 3)
+    assert res.episodes == 3 and res.mean_reward < 0
+    assert out.curve and {"env_steps", "success_rate", "mean_reward"} <= set(out.curve[-1])
+    if registry.get(algorithm).transfers_across_n:
+        for name in ("formation-10", "containment-10-6m"):
+            assert evaluate(policy, preset(name), 2)[0].episodes == 2
+    else:
+        with pytest.raises(ValueError, match="n = 5"):
+            evaluate(policy, preset("formation-10"), 2)
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_nan_guard_stops_the_run(algorithm: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    import sim.world
+
+    real = sim.world.outcome
+
+    def poisoned(*args: Any) -> Any:
+        reward, success, dist = real(*args)
+        return np.full_like(reward, np.nan), success, dist
+
+    monkeypatch.setattr(sim.world, "outcome", poisoned)
+    with pytest.raises(FloatingPointError, match="became nan"):
+        train(preset("formation-5"), algorithm, tiny(algorithm), 300, seed=0)
+
+
+def test_short_crl_cbam_run_beats_random_over_seeds() -> None:
+    spec = preset("formation-5")
+    floor = evaluate(RandomPolicy(spec.n_agents), spec, 20)[0].mean_reward
+    hp = {**TINY_HP, "hidden": 64, "learning_starts": 200, "eps_fraction": 0.3}
+    for seed in range(3):
+        out = train(spec, "crl_cbam", hp, 1500, seed=seed)
+        reward = evaluate(load_policy(out.policy_blob), spec, 20)[0].mean_reward
+        assert reward > floor + 0.15, (seed, reward, floor)
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_post_jobs_accepts_the_algorithm(client, algorithm: str) -> None:
+    body = {"preset": "formation-5", "algorithm": algorithm, "hyperparameters": tiny(algorithm),
+            "budget": {"env_steps": 300}, "restarts": 1, "eval_episodes": 3}
+    resp = client.post("/v1/jobs", json=body)
+    assert resp.status_code == 202, resp.text
+    sel = resp.json()["selection"]
+    assert sel["algorithm"] == algorithm and sel["source"] == "user"
+    listed = {a["name"]: a for a in client.get("/v1/algorithms").json()["items"]}
+    assert listed[algorithm]["transfers_across_n"] == registry.get(algorithm).transfers_across_n
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_the_job_path_trains_evaluates_and_stores_each_algorithm(database, algorithm: str) -> None:
+    """The worker's own code path (worker.runner) on PostgreSQL: train, evaluate, store, reload."""
+    from app import jobs
+    from app.db import session_factory
+    from app.models import Artifact, Job, Policy, Run
+    from app.schemas import JobIn
+    from worker.runner import run_training
+
+    body = JobIn(preset="formation-5", algorithm=algorithm, hyperparameters=tiny(algorithm),
+                 budget={"env_steps": 300}, restarts=1, eval_episodes=3, seed=7)
+    with session_factory()() as s, s.begin():
+        job_id = jobs.create_job(s, body).id
+    with session_factory()() as s:
+        run_id = s.scalar(select(Run.id).where(Run.job_id == job_id))
+    assert run_training(run_id) == "succeeded"
+    with session_factory()() as s:
+        job = s.get(Job, job_id)
+        assert job.status == "succeeded" and job.algorithm == algorithm
+        stored = s.scalar(select(Policy).where(Policy.job_id == job_id))
+        assert stored.algorithm == algorithm
+        blob = s.get(Artifact, stored.artifact_id).content
+    assert evaluate(load_policy(blob), preset("formation-5"), 2)[0].episodes == 2
