@@ -1,0 +1,178 @@
+"""`make bench-learn`: the learning experiments of issue 4, run for real, written to docs/results.md.
+
+Every run trains one algorithm on one preset for one seed with the same budget of environment
+steps (registry defaults, nothing tuned on test seeds), then evaluates the final policy with the
+SCENARIOS.md protocol on test seeds (2e9 + i, never used for anything else). Each run writes one
+JSON under the output folder and is skipped when that JSON exists, so an interrupted run resumes
+and the report can be rebuilt from the files alone (`--report-only`). A full run and a quick run
+are the same code with other flags.
+
+    python -m bench.learn [--budget 20000] [--seeds 3] [--episodes 100] [--jobs 2]
+                          [--experiments table2,curves,robustness,ablation] [--report-only]
+
+Experiments:
+- table2: containment-8 and containment-14, every algorithm, `--seeds` seeds (the paper's Table 2);
+- curves: formation-5 and formation-15, every algorithm, `--curve-seeds` seeds (learning curves,
+  updates to converge);
+- robustness: the formation-5 and containment-8 policies of the runs above, evaluated unchanged on
+  formation-10 / containment-10 on the 3 m and 6 m maps (algorithms whose critics fit one n skip);
+- ablation: crl_cbam without CBAM and without communication at N = 15 (formation-15), beside the
+  full crl_cbam of the curves;
+- the scripted reference (sim.evaluation.SlotPolicy) on every evaluated preset;
+- training speed: agent-steps per second of the whole loop, from the runs' own wall times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "bench" / "out" / "learn"
+ALGORITHMS = ("crl_cbam", "maddpg", "r_maddpg", "transfer")
+TABLE2 = ("containment-8", "containment-14")
+CURVES = ("formation-5", "formation-15")
+ROBUST = {"formation-5": ("formation-10", "formation-10-6m"), "containment-8": ("containment-10", "containment-10-6m")}
+ABLATIONS = {"no_cbam": {"use_cbam": False}, "no_comm": {"use_comm": False}}
+
+
+def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Every training run the chosen experiments need, each once (robustness reuses policies)."""
+    runs: dict[str, dict[str, Any]] = {}
+
+    def add(algorithm: str, preset: str, seed: int, variant: str = "", hp: dict[str, Any] | None = None) -> None:
+        key = f"{algorithm}{'-' + variant if variant else ''}_{preset}_s{seed}_b{args.budget}"
+        evals = [preset]
+        if "robustness" in args.experiments and preset in ROBUST and not variant:
+            evals += list(ROBUST[preset])
+        if key in runs:
+            runs[key]["evals"] = list(dict.fromkeys(runs[key]["evals"] + evals))
+            return
+        runs[key] = {"key": key, "algorithm": algorithm, "variant": variant, "preset": preset, "seed": seed,
+                     "hp": dict(hp or {}), "budget": args.budget, "evals": evals}
+
+    exps = args.experiments
+    for algorithm in ALGORITHMS:
+        if "table2" in exps or "robustness" in exps:
+            for preset in TABLE2 if "table2" in exps else ("containment-8",):
+                for seed in range(args.seeds if preset in TABLE2 and "table2" in exps else args.curve_seeds):
+                    add(algorithm, preset, seed)
+        if "curves" in exps or "robustness" in exps:
+            for preset in CURVES if "curves" in exps else ("formation-5",):
+                for seed in range(args.curve_seeds):
+                    add(algorithm, preset, seed)
+    if "ablation" in exps:
+        for seed in range(args.curve_seeds):
+            add("crl_cbam", "formation-15", seed)
+            for variant, hp in ABLATIONS.items():
+                add("crl_cbam", "formation-15", seed, variant, hp)
+    return list(runs.values())
+
+
+def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
+    """Train, evaluate on test seeds, write the run's JSON (and its policy) and return it."""
+    import torch
+
+    torch.set_num_threads(1)
+    from app import registry
+    from sim import preset
+    from sim.evaluation import test_seeds
+    from worker.algorithms import evaluate, load_policy, train
+
+    path = out / "runs" / f"{run['key']}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    spec = preset(run["preset"])
+    t0 = time.perf_counter()
+    outcome = train(spec, run["algorithm"], run["hp"], run["budget"], run["seed"])
+    wall = time.perf_counter() - t0
+    (out / "policies").mkdir(parents=True, exist_ok=True)
+    (out / "policies" / f"{run['key']}.pt").write_bytes(outcome.policy_blob)
+    policy = load_policy(outcome.policy_blob)
+    evals: dict[str, Any] = {}
+    for name in run["evals"]:
+        target = preset(name)
+        if target.n_agents != spec.n_agents and not registry.get(run["algorithm"]).transfers_across_n:
+            evals[name] = None  # its critics and per-agent heads are sized for the training team
+            continue
+        result, _ = evaluate(policy, target, episodes, test_seeds(episodes))
+        evals[name] = result.summary()
+    record = {**run, "env_steps": outcome.env_steps, "updates": outcome.updates, "train_wall_s": round(outcome.wall_s, 2),
+              "wall_s": round(wall, 2), "agent_steps_per_s": round(outcome.env_steps * spec.n_agents / outcome.wall_s, 1),
+              "n_agents": spec.n_agents, "curve": outcome.curve, "eval": evals, "episodes": episodes,
+              "hyperparameters": registry.parse(run["algorithm"], run["hp"]).model_dump(),
+              "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=1))
+    print(f"{time.strftime('%H:%M:%S')} {run['key']}: {outcome.env_steps} env steps, {outcome.updates} updates, "
+          f"{wall:.0f} s; " + ", ".join(f"{k}: {v['success_rate']:.0f}% {v['mean_reward']:.3f}" for k, v in evals.items() if v),
+          flush=True)
+    return record
+
+
+def _execute(job: tuple[dict[str, Any], int, str]) -> dict[str, Any]:
+    os.nice(int(os.environ.get("BENCH_NICE", "0")))
+    return execute(job[0], job[1], Path(job[2]))
+
+
+def scripted(presets: list[str], episodes: int, out: Path) -> dict[str, Any]:
+    """The scripted reference (full information, no learning) on every preset, on the test seeds."""
+    from sim import preset
+    from sim.evaluation import SlotPolicy, evaluate, test_seeds
+
+    path = out / f"scripted_e{episodes}.json"
+    done = json.loads(path.read_text()) if path.exists() else {}
+    for name in presets:
+        if name not in done:
+            spec = preset(name)
+            done[name] = evaluate(SlotPolicy(spec), spec, episodes, test_seeds(episodes))[0].summary()
+    path.write_text(json.dumps(done, indent=1))
+    return done
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--budget", type=int, default=20000, help="environment steps per training run")
+    ap.add_argument("--seeds", type=int, default=3, help="training seeds per algorithm for Table 2")
+    ap.add_argument("--curve-seeds", type=int, default=1, help="seeds for curves, robustness and ablation")
+    ap.add_argument("--episodes", type=int, default=100, help="evaluation episodes on test seeds")
+    ap.add_argument("--jobs", type=int, default=2, help="training runs in parallel (one torch thread each)")
+    ap.add_argument("--experiments", default="table2,curves,robustness,ablation")
+    ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--report-only", action="store_true", help="rebuild the report from the JSONs there")
+    ap.add_argument("--no-write", action="store_true", help="do not touch docs/")
+    args = ap.parse_args(argv)
+    args.experiments = set(args.experiments.split(","))
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs = plan(args)
+    t0 = time.time()
+    if not args.report_only:
+        jobs = [(r, args.episodes, str(args.out)) for r in runs]
+        # Seed 0 of every algorithm and preset first, ablation variants last: a run cut short still
+        # leaves a table with every row.
+        order = [*TABLE2, *CURVES]
+        jobs.sort(key=lambda j: (j[0]["variant"] != "", j[0]["seed"], order.index(j[0]["preset"])))
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(args.jobs, maxtasksperchild=1) as pool:
+            for _ in pool.imap_unordered(_execute, jobs):
+                pass
+        presets = sorted({p for r in runs for p in r["evals"]})
+        scripted(presets, args.episodes, args.out)
+        meta = {"budget": args.budget, "seeds": args.seeds, "curve_seeds": args.curve_seeds, "episodes": args.episodes,
+                "jobs": args.jobs, "experiments": sorted(args.experiments), "wall_s": round(time.time() - t0, 1),
+                "machine": f"{platform.machine()}, {os.cpu_count()} cores (shared)", "python": platform.python_version(),
+                "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        (args.out / f"meta_b{args.budget}.json").write_text(json.dumps(meta, indent=1))
+    from bench.learn_report import write_report
+
+    write_report(args.out, args.budget, args.episodes, write_docs=not args.no_write)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,238 @@
+"""Tables, curves and the speed section of `make bench-learn`, built only from the runs' JSON files.
+
+Writes docs/results.md, docs/learning-curves.png, docs/results/learn-b<budget>.json (every run's
+summary, so the figures survive bench/out) and the `bench-learn` section of docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCS = ROOT / "docs"
+ALGORITHMS = ("crl_cbam", "maddpg", "r_maddpg", "transfer")
+TITLES = {"crl_cbam": "CRL-CBAM", "maddpg": "MADDPG", "r_maddpg": "R-MADDPG", "transfer": "TRANSFER",
+          "scripted": "scripted reference (full information)"}
+# The paper's Table 2 (crl-cbam-paper.txt, section 5.2): steps, success %, rewards at N = 8, then N = 14.
+PAPER = {"crl_cbam": (13.8, 100, -0.49, 13.1, 100, -0.62), "maddpg": (80.21, 0, -1.58, 80, 0, -4.62),
+         "r_maddpg": (31.07, 70, -0.94, 80, 0, -2.9), "transfer": (17.7, 95, -0.67, 14.58, 87, -0.84)}
+START, END = "<!-- bench-learn:start -->", "<!-- bench-learn:end -->"
+
+
+def load(out: Path, budget: int) -> tuple[list[dict[str, Any]], dict[str, Any], dict[str, Any]]:
+    runs = [json.loads(p.read_text()) for p in sorted((out / "runs").glob(f"*_b{budget}.json"))]
+    scripted = {}
+    for p in sorted(out.glob("scripted_e*.json")):
+        scripted.update(json.loads(p.read_text()))
+    meta_path = out / f"meta_b{budget}.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    return runs, scripted, meta
+
+
+def pick(runs: list[dict[str, Any]], algorithm: str, preset: str, variant: str = "") -> list[dict[str, Any]]:
+    return [r for r in runs if r["algorithm"] == algorithm and r["preset"] == preset and r["variant"] == variant]
+
+
+def spread(values: list[float], digits: int = 2) -> str:
+    """mean ± standard deviation over seeds (± 0 with one seed), and the seed count."""
+    if not values:
+        return "–"
+    mean = statistics.fmean(values)
+    sd = statistics.stdev(values) if len(values) > 1 else 0.0
+    return f"{mean:.{digits}f} ± {sd:.{digits}f}"
+
+
+def metric(rs: list[dict[str, Any]], preset: str, key: str, digits: int = 2) -> str:
+    vals = [r["eval"][preset][key] for r in rs if r["eval"].get(preset)]
+    return spread(vals, digits)
+
+
+def table2(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
+    head = ["| method | seeds | N=8 steps | N=8 success % | N=8 reward | N=14 steps | N=14 success % | N=14 reward |",
+            "|---|---|---|---|---|---|---|---|"]
+    lines = []
+    for a in ALGORITHMS:
+        r8, r14 = pick(runs, a, "containment-8"), pick(runs, a, "containment-14")
+        if not r8 and not r14:
+            continue
+        cells = [f"{len(r8)}/{len(r14)}"]
+        for rs, p in ((r8, "containment-8"), (r14, "containment-14")):
+            cells += [metric(rs, p, "mean_steps", 1), metric(rs, p, "success_rate", 0), metric(rs, p, "mean_reward")]
+        lines.append(f"| {TITLES[a]} (ours) | " + " | ".join(cells) + " |")
+    cells = []
+    for p in ("containment-8", "containment-14"):
+        s = scripted.get(p)
+        cells += [f"{s['mean_steps']:.1f}", f"{s['success_rate']:.0f}", f"{s['mean_reward']:.2f}"] if s else ["–"] * 3
+    lines.append(f"| {TITLES['scripted']} | – | " + " | ".join(cells) + " |")
+    for a, row in PAPER.items():
+        lines.append(f"| {TITLES[a]} (paper) | – | " + " | ".join(str(v) for v in row) + " |")
+    return head + lines
+
+
+def convergence(curve: list[dict[str, Any]], tol: float = 0.05) -> int | None:
+    """Updates at the first curve point after which the validation reward stays within `tol` of
+    its final level (the mean of the last two points)."""
+    if len(curve) < 3:
+        return None
+    final = statistics.fmean(p["mean_reward"] for p in curve[-2:])
+    if final - curve[0]["mean_reward"] <= tol:
+        return None  # no improvement to converge to
+    for i, p in enumerate(curve):
+        if all(abs(q["mean_reward"] - final) <= tol for q in curve[i:]):
+            return int(p["updates"])
+    return None
+
+
+def curves_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
+    lines = ["| preset | method | seeds | success % | reward | steps | collisions / episode | updates in the run | updates to converge |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for p in ("formation-5", "formation-15"):
+        for a in ALGORITHMS:
+            rs = pick(runs, a, p)
+            if not rs:
+                continue
+            conv = [c for c in (convergence(r["curve"]) for r in rs) if c is not None]
+            lines.append(f"| {p} | {TITLES[a]} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
+                         f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | "
+                         f"{spread([r['updates'] for r in rs], 0)} | {spread(conv, 0) if conv else 'not converged'} |")
+        if p in scripted:
+            s = scripted[p]
+            lines.append(f"| {p} | {TITLES['scripted']} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
+                         f"{s['mean_steps']:.1f} | {s['collisions']:.1f} | – | – |")
+    return lines
+
+
+def robustness_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
+    lines = ["| trained on | evaluated on | method | seeds | success % | reward | steps |", "|---|---|---|---|---|---|---|"]
+    for src, targets in (("formation-5", ("formation-10", "formation-10-6m")),
+                         ("containment-8", ("containment-10", "containment-10-6m"))):
+        for t in targets:
+            for a in ALGORITHMS:
+                rs = [r for r in pick(runs, a, src) if t in r["eval"]]
+                if not rs:
+                    continue
+                if all(r["eval"][t] is None for r in rs):
+                    lines.append(f"| {src} | {t} | {TITLES[a]} | {len(rs)} | n/a: critics and heads sized for n = "
+                                 f"{rs[0]['n_agents']} | | |")
+                    continue
+                lines.append(f"| {src} | {t} | {TITLES[a]} | {len(rs)} | {metric(rs, t, 'success_rate', 0)} | "
+                             f"{metric(rs, t, 'mean_reward')} | {metric(rs, t, 'mean_steps', 1)} |")
+            if t in scripted:
+                s = scripted[t]
+                lines.append(f"| – | {t} | {TITLES['scripted']} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
+                             f"{s['mean_steps']:.1f} |")
+    return lines
+
+
+def ablation_table(runs: list[dict[str, Any]]) -> list[str]:
+    lines = ["| crl_cbam at formation-15 | seeds | success % | reward | steps | collisions / episode | final distance (m) |",
+             "|---|---|---|---|---|---|---|"]
+    p = "formation-15"
+    for variant, label in (("", "full (CBAM + communication)"), ("no_cbam", "without CBAM"), ("no_comm", "without communication")):
+        rs = pick(runs, "crl_cbam", p, variant)
+        if rs:
+            lines.append(f"| {label} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
+                         f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | {metric(rs, p, 'final_distance')} |")
+    return lines
+
+
+def speed_table(runs: list[dict[str, Any]]) -> list[str]:
+    lines = ["| algorithm | N | preset | runs | env steps per run | agent-steps/s (whole loop) | updates/s |",
+             "|---|---|---|---|---|---|---|"]
+    for a in ALGORITHMS:
+        for p in ("containment-8", "containment-14", "formation-15"):
+            rs = pick(runs, a, p)
+            if rs:
+                lines.append(f"| {TITLES[a]} | {rs[0]['n_agents']} | {p} | {len(rs)} | {rs[0]['env_steps']} | "
+                             f"{spread([r['agent_steps_per_s'] for r in rs], 0)} | "
+                             f"{spread([r['updates'] / r['train_wall_s'] for r in rs], 1)} |")
+    return lines
+
+
+def plot(runs: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex="col")
+    for row, p in enumerate(("formation-5", "formation-15")):
+        for col, key in enumerate(("success_rate", "mean_reward")):
+            ax = axes[row][col]
+            for a in ALGORITHMS:
+                for i, r in enumerate(pick(runs, a, p)):
+                    xs = [q["env_steps"] for q in r["curve"]]
+                    ax.plot(xs, [q[key] for q in r["curve"]], color=f"C{ALGORITHMS.index(a)}", alpha=0.8,
+                            label=TITLES[a] if i == 0 else None, marker=".")
+            ax.set_title(f"{p}: {'success %' if col == 0 else 'per-step reward'} (validation seeds)")
+            ax.grid(alpha=0.3)
+            if row == 1:
+                ax.set_xlabel("environment steps")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def write_section(doc: Path, table: str) -> None:
+    section = f"{START}\n{table}\n{END}"
+    text = doc.read_text() if doc.exists() else "# Benchmarks\n"
+    if START in text and END in text:
+        head, rest = text.split(START, 1)
+        text = head + section + rest.split(END, 1)[1]
+    else:
+        text = text.rstrip("\n") + "\n\n## Training loop (`make bench-learn`)\n\n" + section + "\n"
+    doc.write_text(text)
+
+
+def write_report(out: Path, budget: int, episodes: int, write_docs: bool = True) -> str:
+    runs, scripted, meta = load(out, budget)
+    if not runs:
+        raise SystemExit(f"no runs with budget {budget} under {out}")
+    wall = sum(r["wall_s"] for r in runs)
+    seeds = sorted({r["seed"] for r in runs})
+    what = (f"Budget: **{budget:,} environment steps per run** (every algorithm, every preset, registry defaults); "
+            f"{len(runs)} training runs, seeds {seeds}; evaluation: {episodes} episodes on test seeds "
+            f"2,000,000,000 + i, greedy actions; learning curves on 10 validation episodes (1e9 + i). "
+            f"Sum of the runs' wall times {wall / 60:.1f} min"
+            + (f", {meta['jobs']} runs in parallel, whole bench {meta['wall_s'] / 60:.1f} min on {meta['machine']}, "
+               f"finished {meta['finished_at']}" if meta else "") + ". Mean ± standard deviation over seeds.")
+    speed = speed_table(runs)
+    parts = [
+        "# Results of `make bench-learn`", "",
+        "Written by `python -m bench.learn` from the runs' JSON (copied to "
+        f"`docs/results/learn-b{budget}.json`); do not edit the tables by hand.", "", what, "",
+        "## Group containment (our Table 2)", "",
+        "Steps: mean episode length, failures at the 80-step cap. Success: % of episodes. Reward: mean per-step "
+        "reward. The paper's rows are its own world and budget (30 min per seed); ours are this machine's.", "",
+        *table2(runs, scripted), "",
+        "## Formation control: learning curves and updates to converge", "",
+        "![learning curves](learning-curves.png)", "",
+        "Updates to converge: the first curve point after which the validation reward stays within 0.05 of its "
+        "final level (paper: 6,200 for CRL-CBAM, 7,500 for the others at N = 15).", "",
+        *curves_table(runs, scripted), "",
+        "## Robustness: trained on one preset, evaluated unchanged on twice the team, 3 m and 6 m maps", "",
+        *robustness_table(runs, scripted), "",
+        "## Ablation: CRL-CBAM with and without CBAM and communication (N = 15)", "",
+        *ablation_table(runs), "",
+        "## Training speed", "",
+        "Agent-steps per second of the whole loop (collection, inference, updates and the learning-curve "
+        "evaluations), from each run's own wall time, one torch thread per run, two runs at a time on a shared "
+        "2-core machine.", "", *speed, "",
+    ]
+    text = "\n".join(parts)
+    if write_docs:
+        notes = DOCS / "results-notes.md"
+        if notes.exists():
+            text += "\n" + notes.read_text()
+        (DOCS / "results.md").write_text(text)
+        plot(runs, DOCS / "learning-curves.png")
+        (DOCS / "results").mkdir(exist_ok=True)
+        summary = {"meta": meta, "scripted": scripted, "runs": runs}
+        (DOCS / "results" / f"learn-b{budget}.json").write_text(json.dumps(summary, indent=1))
+        write_section(DOCS / "benchmarks.md", what + "\n\n" + "\n".join(speed))
+    print(text)
+    return text
