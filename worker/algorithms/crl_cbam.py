@@ -9,7 +9,6 @@ soft-updated target network, double-Q targets and a linear epsilon schedule. `us
 
 from __future__ import annotations
 
-import copy
 from typing import Any
 
 import numpy as np
@@ -22,21 +21,18 @@ from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS, State
 from sim.world import World
 from worker.algorithms.common import (
-    CHECKPOINT_FORMAT,
+    Bookkeeping,
     Checkpoint,
-    Clock,
-    Curve,
-    Progress,
     ProgressFn,
+    RngState,
     TrainOutcome,
-    check_finite,
-    checkpoint_interval,
-    dumps,
+    WorldState,
+    frozen_copy,
     linear_schedule,
-    loads,
     obs_tensors,
-    policy_blob,
+    optimise,
     seed_everything,
+    soft_update,
 )
 from worker.algorithms.nets import GraphAttention, GridEncoder, huber
 from worker.algorithms.replay import Replay
@@ -109,39 +105,19 @@ def train(
     rng = seed_everything(seed)
     world = World(spec, hp.n_envs, seed=int(rng.integers(2**31)))
     net = QNetwork(hp)
-    target = copy.deepcopy(net)
-    for p in target.parameters():
-        p.requires_grad_(False)
+    target = frozen_copy(net)
     opt = torch.optim.Adam(net.parameters(), lr=hp.lr)
-    replay = Replay(spec, hp.buffer_size, np.random.default_rng([seed, 0x5A])) 
+    replay = Replay(spec, hp.buffer_size, np.random.default_rng([seed, 0x5A]))
     explore = np.random.default_rng([seed, 0xE5])
-    curve = Curve(spec, budget, hp.n_envs)
-    env_steps = updates = vstep = 0
-    clock = Clock()
-    resumed_from = 0
+    book = Bookkeeping(NAME, spec, budget, hp.n_envs, {
+        "net": net, "target": target, "opt": opt, "replay": replay, "world": WorldState(world),
+        "explore": RngState(explore),
+    }, progress, checkpoint)
 
-    saved = loads(blob) if checkpoint is not None and (blob := checkpoint.load()) else None
-    if saved is not None:
-        if saved.get("format") != CHECKPOINT_FORMAT or saved.get("algorithm") != NAME:
-            raise ValueError("checkpoint is not a crl_cbam checkpoint")
-        net.load_state_dict(saved["net"])
-        target.load_state_dict(saved["target"])
-        opt.load_state_dict(saved["opt"])
-        replay.load_state_dict(saved["replay"])
-        world.restore(saved["world"])
-        explore.bit_generator.state = saved["explore"]
-        torch.set_rng_state(saved["torch_rng"])
-        curve.load_state_dict(saved["curve"])
-        env_steps, updates, vstep = saved["env_steps"], saved["updates"], saved["vstep"]
-        clock = Clock(saved["wall_s"])
-        resumed_from = env_steps
-
-    every = checkpoint_interval(budget, hp.n_envs)
-    next_checkpoint = (env_steps // every + 1) * every
     loss_value = float("nan")
     obs = world.observe()
-    while env_steps < budget:
-        eps = linear_schedule(hp.eps_start, hp.eps_end, hp.eps_fraction, env_steps / budget)
+    while not book.done:
+        eps = linear_schedule(hp.eps_start, hp.eps_end, hp.eps_fraction, book.env_steps / budget)
         with torch.no_grad():
             greedy = net(*obs_tensors(obs)).argmax(dim=-1).numpy()
         random = explore.integers(0, N_ACTIONS, size=greedy.shape)
@@ -150,34 +126,15 @@ def train(
         out = world.step(actions)
         replay.add(before, actions, out.reward, out.terminated, out.final_state)
         obs = out.obs
-        env_steps += hp.n_envs
-        vstep += 1
+        book.env_steps += hp.n_envs
 
-        if env_steps >= hp.learning_starts and replay.size >= hp.batch_size and vstep % hp.train_every == 0:
+        vstep = book.env_steps // hp.n_envs
+        if book.env_steps >= hp.learning_starts and replay.size >= hp.batch_size and vstep % hp.train_every == 0:
             loss_value = _update(spec, hp, net, target, opt, replay)
-            updates += 1
-
-        point = curve.add(QPolicy(net), env_steps, updates, clock()) if curve.due(env_steps) else None
+            book.updates += 1
+        book.tick(lambda: QPolicy(net), {"epsilon": eps, "loss": loss_value})
         net.train()
-        if progress is not None:
-            progress(Progress(env_steps, budget, updates, {"epsilon": eps, "loss": loss_value}, point))
-        if checkpoint is not None and env_steps >= next_checkpoint and env_steps < budget:
-            checkpoint.save(
-                dumps(
-                    {
-                        "format": CHECKPOINT_FORMAT, "algorithm": NAME,
-                        "net": net.state_dict(), "target": target.state_dict(), "opt": opt.state_dict(),
-                        "replay": replay.state_dict(), "world": world.snapshot(),
-                        "explore": explore.bit_generator.state, "torch_rng": torch.get_rng_state(),
-                        "curve": curve.state_dict(), "env_steps": env_steps, "updates": updates,
-                        "vstep": vstep, "wall_s": clock(),
-                    }
-                )
-            )
-            next_checkpoint += every
-
-    blob = policy_blob(NAME, hp.model_dump(), spec, net.state_dict())
-    return TrainOutcome(blob, env_steps, updates, clock(), curve.points, resumed_from)
+    return book.outcome(hp, spec, net.state_dict())
 
 
 def _update(spec: ScenarioSpec, hp: CrlCbamParams, net: QNetwork, target: QNetwork, opt: torch.optim.Optimizer, replay: Replay) -> float:
@@ -194,15 +151,6 @@ def _update(spec: ScenarioSpec, hp: CrlCbamParams, net: QNetwork, target: QNetwo
         q_next = q_next_target.gather(-1, best)[..., 0]
         alive = torch.from_numpy(~terminated).float()[:, None]
         y = torch.from_numpy(reward) + hp.gamma * alive * q_next
-    loss = huber(q_taken, y)
-    check_finite(loss, "td_loss")
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    nn.utils.clip_grad_norm_(net.parameters(), hp.grad_clip)
-    opt.step()
-    with torch.no_grad():
-        for p, tp in zip(net.parameters(), target.parameters()):
-            tp.lerp_(p, hp.tau)
-        for b, tb in zip(net.buffers(), target.buffers()):
-            tb.copy_(b)
-    return float(loss.item())
+    value = optimise(opt, huber(q_taken, y), net.parameters(), hp.grad_clip, "td_loss")
+    soft_update(net, target, hp.tau)
+    return value
