@@ -117,8 +117,7 @@ def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
 
 
 def _execute(job: tuple[dict[str, Any], int, str]) -> dict[str, Any]:
-    os.nice(int(os.environ.get("BENCH_NICE", "0")))
-    return execute(job[0], job[1], Path(job[2]))
+    return execute(job[0], job[1], Path(job[2]))  # run the bench under `nice` to yield to others
 
 
 def scripted(presets: list[str], episodes: int, out: Path) -> dict[str, Any]:
@@ -159,7 +158,7 @@ def main(argv: list[str] | None = None) -> None:
         order = [*TABLE2, *CURVES]
         jobs.sort(key=lambda j: (j[0]["variant"] != "", j[0]["seed"], order.index(j[0]["preset"])))
         ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(args.jobs, maxtasksperchild=1) as pool:
+        with ctx.Pool(args.jobs) as pool:
             for _ in pool.imap_unordered(_execute, jobs):
                 pass
         presets = sorted({p for r in runs for p in r["evals"]})
