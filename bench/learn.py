@@ -120,19 +120,20 @@ def _execute(job: tuple[dict[str, Any], int, str]) -> dict[str, Any]:
     return execute(job[0], job[1], Path(job[2]))  # run the bench under `nice` to yield to others
 
 
-def scripted(presets: list[str], episodes: int, out: Path) -> dict[str, Any]:
-    """The scripted reference (full information, no learning) on every preset, on the test seeds."""
+def references(presets: list[str], episodes: int, out: Path) -> None:
+    """The scripted reference (full information, no learning) and the random policy on every
+    preset, on the test seeds: the ceiling and the floor of every table."""
     from sim import preset
-    from sim.evaluation import SlotPolicy, evaluate, test_seeds
+    from sim.evaluation import RandomPolicy, SlotPolicy, evaluate, test_seeds
 
-    path = out / f"scripted_e{episodes}.json"
-    done = json.loads(path.read_text()) if path.exists() else {}
-    for name in presets:
-        if name not in done:
-            spec = preset(name)
-            done[name] = evaluate(SlotPolicy(spec), spec, episodes, test_seeds(episodes))[0].summary()
-    path.write_text(json.dumps(done, indent=1))
-    return done
+    for kind, make in (("scripted", SlotPolicy), ("random", lambda spec: RandomPolicy(spec.n_agents))):
+        path = out / f"{kind}_e{episodes}.json"
+        done = json.loads(path.read_text()) if path.exists() else {}
+        for name in presets:
+            if name not in done:
+                spec = preset(name)
+                done[name] = evaluate(make(spec), spec, episodes, test_seeds(episodes))[0].summary()
+        path.write_text(json.dumps(done, indent=1))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -146,6 +147,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--report-only", action="store_true", help="rebuild the report from the JSONs there")
     ap.add_argument("--no-write", action="store_true", help="do not touch docs/")
+    ap.add_argument("--also-budgets", default="", help="comma-separated budgets of earlier runs there whose Table 2 "
+                    "is added to the report (e.g. a longer table2-only run)")
     args = ap.parse_args(argv)
     args.experiments = set(args.experiments.split(","))
     args.out.mkdir(parents=True, exist_ok=True)
@@ -161,16 +164,16 @@ def main(argv: list[str] | None = None) -> None:
         with ctx.Pool(args.jobs) as pool:
             for _ in pool.imap_unordered(_execute, jobs):
                 pass
-        presets = sorted({p for r in runs for p in r["evals"]})
-        scripted(presets, args.episodes, args.out)
         meta = {"budget": args.budget, "seeds": args.seeds, "curve_seeds": args.curve_seeds, "episodes": args.episodes,
                 "jobs": args.jobs, "experiments": sorted(args.experiments), "wall_s": round(time.time() - t0, 1),
                 "machine": f"{platform.machine()}, {os.cpu_count()} cores (shared)", "python": platform.python_version(),
                 "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         (args.out / f"meta_b{args.budget}.json").write_text(json.dumps(meta, indent=1))
+    references(sorted({p for r in runs for p in r["evals"]}), args.episodes, args.out)
     from bench.learn_report import write_report
 
-    write_report(args.out, args.budget, args.episodes, write_docs=not args.no_write)
+    also = [int(b) for b in args.also_budgets.split(",") if b]
+    write_report(args.out, args.budget, args.episodes, write_docs=not args.no_write, also=also)
 
 
 if __name__ == "__main__":

@@ -24,9 +24,11 @@ START, END = "<!-- bench-learn:start -->", "<!-- bench-learn:end -->"
 
 def load(out: Path, budget: int) -> tuple[list[dict[str, Any]], dict[str, Any], dict[str, Any]]:
     runs = [json.loads(p.read_text()) for p in sorted((out / "runs").glob(f"*_b{budget}.json"))]
-    scripted = {}
+    scripted: dict[str, Any] = {"random": {}}
     for p in sorted(out.glob("scripted_e*.json")):
         scripted.update(json.loads(p.read_text()))
+    for p in sorted(out.glob("random_e*.json")):
+        scripted["random"].update(json.loads(p.read_text()))
     meta_path = out / f"meta_b{budget}.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     return runs, scripted, meta
@@ -67,6 +69,11 @@ def table2(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
         s = scripted.get(p)
         cells += [f"{s['mean_steps']:.1f}", f"{s['success_rate']:.0f}", f"{s['mean_reward']:.2f}"] if s else ["–"] * 3
     lines.append(f"| {TITLES['scripted']} | – | " + " | ".join(cells) + " |")
+    cells = []
+    for p in ("containment-8", "containment-14"):
+        s = scripted["random"].get(p)
+        cells += [f"{s['mean_steps']:.1f}", f"{s['success_rate']:.0f}", f"{s['mean_reward']:.2f}"] if s else ["–"] * 3
+    lines.append("| random policy | – | " + " | ".join(cells) + " |")
     for a, row in PAPER.items():
         lines.append(f"| {TITLES[a]} (paper) | – | " + " | ".join(str(v) for v in row) + " |")
     return head + lines
@@ -98,10 +105,10 @@ def curves_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[s
             lines.append(f"| {p} | {TITLES[a]} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
                          f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | "
                          f"{spread([r['updates'] for r in rs], 0)} | {spread(conv, 0) if conv else 'not converged'} |")
-        if p in scripted:
-            s = scripted[p]
-            lines.append(f"| {p} | {TITLES['scripted']} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
-                         f"{s['mean_steps']:.1f} | {s['collisions']:.1f} | – | – |")
+        for label, s in ((TITLES["scripted"], scripted.get(p)), ("random policy", scripted["random"].get(p))):
+            if s:
+                lines.append(f"| {p} | {label} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
+                             f"{s['mean_steps']:.1f} | {s['collisions']:.1f} | – | – |")
     return lines
 
 
@@ -120,10 +127,10 @@ def robustness_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> li
                     continue
                 lines.append(f"| {src} | {t} | {TITLES[a]} | {len(rs)} | {metric(rs, t, 'success_rate', 0)} | "
                              f"{metric(rs, t, 'mean_reward')} | {metric(rs, t, 'mean_steps', 1)} |")
-            if t in scripted:
-                s = scripted[t]
-                lines.append(f"| – | {t} | {TITLES['scripted']} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
-                             f"{s['mean_steps']:.1f} |")
+            for label, s in ((TITLES["scripted"], scripted.get(t)), ("random policy", scripted["random"].get(t))):
+                if s:
+                    lines.append(f"| – | {t} | {label} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
+                                 f"{s['mean_steps']:.1f} |")
     return lines
 
 
@@ -177,6 +184,35 @@ def plot(runs: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
+def goals_table(runs: list[dict[str, Any]]) -> list[str]:
+    """The issue's goals against what was measured, each figure from the runs."""
+    lines = ["| goal | measured (crl_cbam, mean over seeds) | short by |", "|---|---|---|"]
+
+    def mean(rs: list[dict[str, Any]], preset: str, key: str) -> float | None:
+        vals = [r["eval"][preset][key] for r in rs if r["eval"].get(preset)]
+        return statistics.fmean(vals) if vals else None
+
+    for p in ("containment-8", "containment-14"):
+        m = mean(pick(runs, "crl_cbam", p), p, "success_rate")
+        if m is not None:
+            lines.append(f"| 100 % success on {p} | {m:.0f} % | {100 - m:.0f} points |")
+    for src, targets in (("formation-5", ("formation-10", "formation-10-6m")), ("containment-8", ("containment-10", "containment-10-6m"))):
+        for t in targets:
+            m = mean(pick(runs, "crl_cbam", src), t, "success_rate")
+            if m is not None:
+                lines.append(f"| at least 90 % on {t} (trained on {src}) | {m:.0f} % | {max(0.0, 90 - m):.0f} points |")
+    for p in ("containment-8", "containment-14"):
+        ours = mean(pick(runs, "crl_cbam", p), p, "mean_reward")
+        others = {a: mean(pick(runs, a, p), p, "mean_reward") for a in ALGORITHMS if a != "crl_cbam"}
+        others = {a: v for a, v in others.items() if v is not None}
+        if ours is not None and others:
+            best = max(others, key=lambda a: others[a])
+            verdict = "ahead" if ours > others[best] else f"behind {TITLES[best]} by {others[best] - ours:.2f}"
+            lines.append(f"| ahead of every baseline on {p} (per-step reward) | {ours:.2f} against {TITLES[best]}'s "
+                         f"{others[best]:.2f} | {verdict} |")
+    return lines
+
+
 def write_section(doc: Path, table: str) -> None:
     section = f"{START}\n{table}\n{END}"
     text = doc.read_text() if doc.exists() else "# Benchmarks\n"
@@ -188,18 +224,35 @@ def write_section(doc: Path, table: str) -> None:
     doc.write_text(text)
 
 
-def write_report(out: Path, budget: int, episodes: int, write_docs: bool = True) -> str:
-    runs, scripted, meta = load(out, budget)
-    if not runs:
-        raise SystemExit(f"no runs with budget {budget} under {out}")
+def describe(runs: list[dict[str, Any]], meta: dict[str, Any], budget: int, episodes: int) -> str:
     wall = sum(r["wall_s"] for r in runs)
     seeds = sorted({r["seed"] for r in runs})
-    what = (f"Budget: **{budget:,} environment steps per run** (every algorithm, every preset, registry defaults); "
+    return (f"Budget: **{budget:,} environment steps per run** (every algorithm, every preset, registry defaults); "
             f"{len(runs)} training runs, seeds {seeds}; evaluation: {episodes} episodes on test seeds "
             f"2,000,000,000 + i, greedy actions; learning curves on 10 validation episodes (1e9 + i). "
             f"Sum of the runs' wall times {wall / 60:.1f} min"
             + (f", {meta['jobs']} runs in parallel, whole bench {meta['wall_s'] / 60:.1f} min on {meta['machine']}, "
                f"finished {meta['finished_at']}" if meta else "") + ". Mean ± standard deviation over seeds.")
+
+
+def supplement(out: Path, budget: int, episodes: int, scripted: dict[str, Any]) -> tuple[list[str], list[dict[str, Any]]]:
+    runs, _, meta = load(out, budget)
+    if not runs:
+        return [], []
+    return [f"## Table 2 again at {budget:,} environment steps per run", "", describe(runs, meta, budget, episodes), "",
+            *table2(runs, scripted), "", *goals_table(runs), ""], runs
+
+
+def write_report(out: Path, budget: int, episodes: int, write_docs: bool = True, also: list[int] | None = None) -> str:
+    runs, scripted, meta = load(out, budget)
+    if not runs:
+        raise SystemExit(f"no runs with budget {budget} under {out}")
+    what = describe(runs, meta, budget, episodes)
+    extra: list[str] = []
+    extra_runs: dict[int, list[dict[str, Any]]] = {}
+    for b in also or []:
+        lines, extra_runs[b] = supplement(out, b, episodes, scripted)
+        extra += lines
     speed = speed_table(runs)
     parts = [
         "# Results of `make bench-learn`", "",
@@ -209,6 +262,7 @@ def write_report(out: Path, budget: int, episodes: int, write_docs: bool = True)
         "Steps: mean episode length, failures at the 80-step cap. Success: % of episodes. Reward: mean per-step "
         "reward. The paper's rows are its own world and budget (30 min per seed); ours are this machine's.", "",
         *table2(runs, scripted), "",
+        "### Against the goals of issue 4", "", *goals_table(runs), "", *extra,
         "## Formation control: learning curves and updates to converge", "",
         "![learning curves](learning-curves.png)", "",
         "Updates to converge: the first curve point after which the validation reward stays within 0.05 of its "
@@ -231,8 +285,9 @@ def write_report(out: Path, budget: int, episodes: int, write_docs: bool = True)
         (DOCS / "results.md").write_text(text)
         plot(runs, DOCS / "learning-curves.png")
         (DOCS / "results").mkdir(exist_ok=True)
-        summary = {"meta": meta, "scripted": scripted, "runs": runs}
-        (DOCS / "results" / f"learn-b{budget}.json").write_text(json.dumps(summary, indent=1))
+        for b, rs in [(budget, runs), *extra_runs.items()]:
+            summary = {"meta": load(out, b)[2], "scripted": scripted, "runs": rs}
+            (DOCS / "results" / f"learn-b{b}.json").write_text(json.dumps(summary, indent=1))
         write_section(DOCS / "benchmarks.md", what + "\n\n" + "\n".join(speed))
     print(text)
     return text
