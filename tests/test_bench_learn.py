@@ -1,0 +1,42 @@
+"""make bench-learn: a run writes its JSON once, the report reads only the JSONs, and the speed
+table goes into its own marker section of docs/benchmarks.md."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import bench.learn as bench_learn
+import bench.learn_report as report
+from tests.test_learning_algorithms import tiny
+
+
+def test_runs_write_json_once_and_the_report_reads_them(tmp_path: Path) -> None:
+    runs = [{"key": f"{a}_formation-5_s0_b64", "algorithm": a, "variant": "", "preset": "formation-5", "seed": 0,
+             "hp": tiny(a), "budget": 64, "evals": ["formation-5", "formation-10"]} for a in ("crl_cbam", "maddpg")]
+    first = [bench_learn.execute(r, 2, tmp_path) for r in runs]
+    assert first[0]["eval"]["formation-10"]["episodes"] == 2
+    assert first[1]["eval"]["formation-10"] is None  # MADDPG's critics are sized for n = 5
+    assert bench_learn.execute(runs[0], 2, tmp_path) == json.loads(json.dumps(first[0]))  # skipped, not rerun
+    bench_learn.references(["formation-5"], 2, tmp_path)
+    text = report.write_report(tmp_path, 64, 2, write_docs=False)
+    assert "| formation-5 | CRL-CBAM | 1 |" in text and "random policy" in text and "scripted reference" in text
+
+
+def test_plan_covers_every_experiment_once() -> None:
+    args = argparse.Namespace(budget=100, seeds=3, curve_seeds=1,
+                              experiments={"table2", "curves", "robustness", "ablation"})
+    keys = [r["key"] for r in bench_learn.plan(args)]
+    assert len(keys) == len(set(keys)) == 4 * 2 * 3 + 4 * 2 + 2
+    c8 = next(r for r in bench_learn.plan(args) if r["key"] == "crl_cbam_containment-8_s0_b100")
+    assert c8["evals"] == ["containment-8", "containment-10", "containment-10-6m"]
+
+
+def test_section_is_replaced_in_place(tmp_path: Path) -> None:
+    doc = tmp_path / "benchmarks.md"
+    doc.write_text("# Benchmarks\n\n<!-- bench-sim:start -->\nsim\n<!-- bench-sim:end -->\n")
+    report.write_section(doc, "first")
+    report.write_section(doc, "second")
+    text = doc.read_text()
+    assert "sim" in text and "second" in text and "first" not in text and text.count(report.START) == 1
