@@ -120,13 +120,27 @@ def _execute(job: tuple[dict[str, Any], int, str]) -> dict[str, Any]:
     return execute(job[0], job[1], Path(job[2]))  # run the bench under `nice` to yield to others
 
 
+class StayPolicy:
+    """Every agent stays put: collision-free from a collision-free start, and no closer to a slot.
+    A learner that learned only to avoid the collision penalty scores exactly this."""
+
+    def reset(self, batch_size: int) -> None:
+        pass
+
+    def act(self, obs: Any, state: Any) -> Any:
+        import numpy as np
+
+        return np.zeros(obs.vec.shape[:2], dtype=np.int64)
+
+
 def references(presets: list[str], episodes: int, out: Path) -> None:
-    """The scripted reference (full information, no learning) and the random policy on every
-    preset, on the test seeds: the ceiling and the floor of every table."""
+    """The scripted reference (full information, no learning), the random policy and the
+    stand-still policy on every preset, on the test seeds: the yardsticks of every table."""
     from sim import preset
     from sim.evaluation import RandomPolicy, SlotPolicy, evaluate, test_seeds
 
-    for kind, make in (("scripted", SlotPolicy), ("random", lambda spec: RandomPolicy(spec.n_agents))):
+    for kind, make in (("scripted", SlotPolicy), ("random", lambda spec: RandomPolicy(spec.n_agents)),
+                       ("stay", lambda spec: StayPolicy())):
         path = out / f"{kind}_e{episodes}.json"
         done = json.loads(path.read_text()) if path.exists() else {}
         for name in presets:

@@ -24,11 +24,12 @@ START, END = "<!-- bench-learn:start -->", "<!-- bench-learn:end -->"
 
 def load(out: Path, budget: int) -> tuple[list[dict[str, Any]], dict[str, Any], dict[str, Any]]:
     runs = [json.loads(p.read_text()) for p in sorted((out / "runs").glob(f"*_b{budget}.json"))]
-    scripted: dict[str, Any] = {"random": {}}
+    scripted: dict[str, Any] = {"random": {}, "stay": {}}
     for p in sorted(out.glob("scripted_e*.json")):
         scripted.update(json.loads(p.read_text()))
-    for p in sorted(out.glob("random_e*.json")):
-        scripted["random"].update(json.loads(p.read_text()))
+    for kind in ("random", "stay"):
+        for p in sorted(out.glob(f"{kind}_e*.json")):
+            scripted[kind].update(json.loads(p.read_text()))
     meta_path = out / f"meta_b{budget}.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     return runs, scripted, meta
@@ -69,11 +70,12 @@ def table2(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
         s = scripted.get(p)
         cells += [f"{s['mean_steps']:.1f}", f"{s['success_rate']:.0f}", f"{s['mean_reward']:.2f}"] if s else ["–"] * 3
     lines.append(f"| {TITLES['scripted']} | – | " + " | ".join(cells) + " |")
-    cells = []
-    for p in ("containment-8", "containment-14"):
-        s = scripted["random"].get(p)
-        cells += [f"{s['mean_steps']:.1f}", f"{s['success_rate']:.0f}", f"{s['mean_reward']:.2f}"] if s else ["–"] * 3
-    lines.append("| random policy | – | " + " | ".join(cells) + " |")
+    for kind, label in (("random", "random policy"), ("stay", "stand-still policy")):
+        cells = []
+        for p in ("containment-8", "containment-14"):
+            s = scripted[kind].get(p)
+            cells += [f"{s['mean_steps']:.1f}", f"{s['success_rate']:.0f}", f"{s['mean_reward']:.2f}"] if s else ["–"] * 3
+        lines.append(f"| {label} | – | " + " | ".join(cells) + " |")
     for a, row in PAPER.items():
         lines.append(f"| {TITLES[a]} (paper) | – | " + " | ".join(str(v) for v in row) + " |")
     return head + lines
@@ -105,7 +107,8 @@ def curves_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[s
             lines.append(f"| {p} | {TITLES[a]} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
                          f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | "
                          f"{spread([r['updates'] for r in rs], 0)} | {spread(conv, 0) if conv else 'not converged'} |")
-        for label, s in ((TITLES["scripted"], scripted.get(p)), ("random policy", scripted["random"].get(p))):
+        for label, s in ((TITLES["scripted"], scripted.get(p)), ("random policy", scripted["random"].get(p)),
+                         ("stand-still policy", scripted["stay"].get(p))):
             if s:
                 lines.append(f"| {p} | {label} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
                              f"{s['mean_steps']:.1f} | {s['collisions']:.1f} | – | – |")
@@ -127,7 +130,8 @@ def robustness_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> li
                     continue
                 lines.append(f"| {src} | {t} | {TITLES[a]} | {len(rs)} | {metric(rs, t, 'success_rate', 0)} | "
                              f"{metric(rs, t, 'mean_reward')} | {metric(rs, t, 'mean_steps', 1)} |")
-            for label, s in ((TITLES["scripted"], scripted.get(t)), ("random policy", scripted["random"].get(t))):
+            for label, s in ((TITLES["scripted"], scripted.get(t)), ("random policy", scripted["random"].get(t)),
+                             ("stand-still policy", scripted["stay"].get(t))):
                 if s:
                     lines.append(f"| – | {t} | {label} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
                                  f"{s['mean_steps']:.1f} |")

@@ -21,7 +21,8 @@ def test_runs_write_json_once_and_the_report_reads_them(tmp_path: Path) -> None:
     assert bench_learn.execute(runs[0], 2, tmp_path) == json.loads(json.dumps(first[0]))  # skipped, not rerun
     bench_learn.references(["formation-5"], 2, tmp_path)
     text = report.write_report(tmp_path, 64, 2, write_docs=False)
-    assert "| formation-5 | CRL-CBAM | 1 |" in text and "random policy" in text and "scripted reference" in text
+    assert "| formation-5 | CRL-CBAM | 1 |" in text and "scripted reference" in text
+    assert "random policy" in text and "stand-still policy" in text
 
 
 def test_plan_covers_every_experiment_once() -> None:
