@@ -179,6 +179,8 @@ def plot(runs: list[dict[str, Any]], path: Path) -> None:
                     ax.plot(xs, [q[key] for q in r["curve"]], color=f"C{ALGORITHMS.index(a)}", alpha=0.8,
                             label=TITLES[a] if i == 0 else None, marker=".")
             ax.set_title(f"{p}: {'success %' if col == 0 else 'per-step reward'} (validation seeds)")
+            if col == 0:
+                ax.set_ylim(-5, 105)
             ax.grid(alpha=0.3)
             if row == 1:
                 ax.set_xlabel("environment steps")
@@ -270,7 +272,9 @@ def write_report(out: Path, budget: int, episodes: int, write_docs: bool = True,
         "## Formation control: learning curves and updates to converge", "",
         "![learning curves](learning-curves.png)", "",
         "Updates to converge: the first curve point after which the validation reward stays within 0.05 of its "
-        "final level (paper: 6,200 for CRL-CBAM, 7,500 for the others at N = 15).", "",
+        "final level, and improved on the first point by more than that (paper: 6,200 for CRL-CBAM, 7,500 for the "
+        "others at N = 15). An update is one gradient step for the replay learners and one PPO rollout (of "
+        "epochs x minibatches steps) for TRANSFER.", "",
         *curves_table(runs, scripted), "",
         "## Robustness: trained on one preset, evaluated unchanged on twice the team, 3 m and 6 m maps", "",
         *robustness_table(runs, scripted), "",
