@@ -8,9 +8,8 @@ cognitive control and Optuna explore is derived from the same fields, so the lim
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -222,6 +221,3 @@ def parse(name: str, hyperparameters: dict[str, Any] | None) -> Hyperparameters:
     """Validate a user's (possibly partial) hyperparameters; pydantic names the field at fault."""
     return get(name).params(**(hyperparameters or {}))
 
-
-def is_finite_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)

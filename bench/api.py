@@ -15,7 +15,6 @@ import os
 import re
 import secrets
 import socket
-import statistics
 import subprocess
 import sys
 import time

@@ -307,7 +307,7 @@ def test_two_beats_and_a_restarted_beat_tick_once_each(chaos: Stack) -> None:
     time.sleep(4)
     t0 = time.monotonic()
     chaos.start_beat("beat")
-    caught_up = wait_for(lambda: max(slots()) >= int(time.time()) - 1 and max(slots()), 60, 0.2, "ticks to resume")
+    wait_for(lambda: max(slots()) >= int(time.time()) - 1 and max(slots()), 60, 0.2, "ticks to resume")
     recovered = measure(t0)
     chaos.start_beat("beat2")
     time.sleep(4)
