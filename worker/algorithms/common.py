@@ -13,6 +13,7 @@ import torch
 from sim.evaluation import evaluate, validation_seeds
 from sim.observation import Obs
 from sim.spec import ScenarioSpec
+from sim.state import N_ACTIONS
 
 POLICY_FORMAT = "cogrl-policy/1"
 CHECKPOINT_FORMAT = "cogrl-checkpoint/1"
@@ -247,6 +248,18 @@ class Bookkeeping:
     def outcome(self, hp: Any, spec: ScenarioSpec, state_dict: dict[str, Any]) -> TrainOutcome:
         blob = policy_blob(self.name, hp.model_dump(), spec, state_dict)
         return TrainOutcome(blob, self.env_steps, self.updates, self.clock(), self.curve.points, self.resumed_from)
+
+
+def explore_step(world: Any, replay: Any, explore: np.random.Generator, chosen: np.ndarray, eps: float) -> Obs:
+    """One epsilon-greedy vector step of the replay learners: each agent takes a uniform action
+    with probability eps, else its chosen one; the transition goes into `replay`. Returns the next
+    observation."""
+    random = explore.integers(0, N_ACTIONS, size=chosen.shape)
+    actions = np.where(explore.random(chosen.shape) < eps, random, chosen)
+    before = world.state
+    out = world.step(actions)
+    replay.add(before, actions, out.reward, out.terminated, out.final_state)
+    return out.obs
 
 
 def optimise(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, grad_clip: float, what: str) -> float:

@@ -27,6 +27,7 @@ from worker.algorithms.common import (
     RngState,
     TrainOutcome,
     WorldState,
+    explore_step,
     frozen_copy,
     linear_schedule,
     obs_tensors,
@@ -120,12 +121,7 @@ def train(
         eps = linear_schedule(hp.eps_start, hp.eps_end, hp.eps_fraction, book.env_steps / budget)
         with torch.no_grad():
             greedy = net(*obs_tensors(obs)).argmax(dim=-1).numpy()
-        random = explore.integers(0, N_ACTIONS, size=greedy.shape)
-        actions = np.where(explore.random(greedy.shape) < eps, random, greedy)
-        before = world.state
-        out = world.step(actions)
-        replay.add(before, actions, out.reward, out.terminated, out.final_state)
-        obs = out.obs
+        obs = explore_step(world, replay, explore, greedy, eps)
         book.env_steps += hp.n_envs
 
         vstep = book.env_steps // hp.n_envs

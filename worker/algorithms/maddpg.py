@@ -31,6 +31,7 @@ from worker.algorithms.common import (
     TensorState,
     TrainOutcome,
     WorldState,
+    explore_step,
     frozen_copy,
     linear_schedule,
     obs_tensors,
@@ -144,12 +145,7 @@ def train(
             hidden.value = actors.memory.step(actors.features(grid, vec), hidden.value.masked_fill(start, 0.0))
             logits = actors.heads(hidden.value)
             sampled = (logits - torch.log(-torch.log(torch.rand_like(logits)))).argmax(dim=-1).numpy()  # Gumbel-max
-        random = explore.integers(0, N_ACTIONS, size=sampled.shape)
-        actions = np.where(explore.random(sampled.shape) < eps, random, sampled)
-        before = world.state
-        out = world.step(actions)
-        replay.add(before, actions, out.reward, out.terminated, out.final_state)
-        obs = out.obs
+        obs = explore_step(world, replay, explore, sampled, eps)
         book.env_steps += hp.n_envs
 
         vstep = book.env_steps // hp.n_envs
