@@ -106,8 +106,12 @@ def test_submit_through_the_form_watch_it_succeed_and_find_its_case(page: Any, s
     page.fill("#budget\\.env_steps", "400")
     page.fill("#hp-crl_cbam-lr", "5")
     page.click("button[type=submit]")
-    page.wait_for_function("document.querySelector('[data-error-for=\"hyperparameters.lr\"]').textContent.length > 0")
-    assert "0.01" in page.locator('[data-error-for="hyperparameters.lr"]').inner_text()
+    lr_error = 'fieldset[data-algorithm="crl_cbam"] [data-error-for="hyperparameters.lr"]'
+    page.wait_for_function(f"document.querySelector('{lr_error}').textContent.length > 0")
+    assert "0.01" in page.locator(lr_error).inner_text()
+    # The other algorithms' `lr` fields (hidden fieldsets) stay clear.
+    assert page.locator('fieldset[disabled] [data-error-for="hyperparameters.lr"]').all_inner_texts() == [""] * (
+        page.locator('fieldset[data-algorithm] [data-error-for="hyperparameters.lr"]').count() - 1)
     assert page.locator('[data-error-for="budget.env_steps"]').inner_text() == ""  # the fixed field is clear
     page.screenshot(path=str(shots / "new-job.png"), full_page=True)
     assert httpx.get(f"{stack.url}/v1/jobs", timeout=10).json()["total"] == 0

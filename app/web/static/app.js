@@ -168,7 +168,9 @@ function setupJobForm(form) {
       // A field's own error, or the nearest field above it (task.kind → task.kind; hyperparameters.lr).
       let el = null;
       const parts = path.split(".");
-      for (let i = parts.length; i > 0 && !el; i--) el = form.querySelector(`[data-error-for="${parts.slice(0, i).join(".")}"]`);
+      // Every algorithm has its own fieldset (several have an `lr`): only the one shown counts.
+      const shown = (sel) => Array.from(form.querySelectorAll(sel)).find((x) => !x.closest("fieldset[disabled]")) || null;
+      for (let i = parts.length; i > 0 && !el; i--) el = shown(`[data-error-for="${parts.slice(0, i).join(".")}"]`);
       if (el) { el.textContent = (el.textContent ? el.textContent + "; " : "") + e.msg; el.closest(".field").classList.add("invalid"); }
       else general.push(`${path || "body"}: ${e.msg}`);
     }
