@@ -82,6 +82,10 @@ class QPolicy:
     def spatial_attention(self, obs: Obs) -> np.ndarray | None:
         """(B, n, G, G) CBAM spatial attention of each agent at this step, in [0, 1]."""
         self.q_values(obs)
+        return self.last_spatial_attention(obs)
+
+    def last_spatial_attention(self, obs: Obs) -> np.ndarray | None:
+        """The attention the last forward pass (an `act` on `obs`) left behind: no second pass."""
         att = self.net.encoder.spatial_attention()
         if att is None:
             return None
