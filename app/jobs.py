@@ -248,6 +248,14 @@ def save_artifact(session: Session, *, kind: str, content: bytes, filename: str,
     return art
 
 
+def newest_run_artifact(session: Session, run_id: str, kind: str, media_type: str | None = None) -> Artifact | None:
+    """The newest artifact of this kind that a run stored (a retried run may store twice)."""
+    query = select(Artifact).where(Artifact.run_id == run_id, Artifact.kind == kind)
+    if media_type is not None:
+        query = query.where(Artifact.media_type == media_type)
+    return session.scalars(query.order_by(Artifact.created_at.desc()).limit(1)).first()
+
+
 def finish_run(session: Session, run: Run, status: str, *, metrics: dict[str, Any] | None = None,
                curve: list[dict[str, Any]] | None = None, policy_blob: bytes | None = None,
                wall_s: float | None = None, error: str | None = None, env_steps: int | None = None,

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Response
-from sqlalchemy import select
 
 from app.auth import Principal, Reader
 from app.db import by_id
 from app.deps import SessionDep
 from app.errors import AUTH_RESPONSES, NOT_FOUND, not_found
+from app.jobs import newest_run_artifact
 from app.models import Artifact, Job, Policy
 
 router = APIRouter(prefix="/v1/policies", tags=["policies"], responses={**AUTH_RESPONSES, **NOT_FOUND})
@@ -50,12 +50,8 @@ def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) 
 
 def _run_artifact(session: SessionDep, policy_id: str, principal: Principal, kind: str, media_type: str | None,
                   what: str) -> Response:
-    """The newest artifact of this kind that the policy's run stored (a retried run may store twice)."""
-    run_id = _policy(session, policy_id, principal).run_id
-    query = select(Artifact).where(Artifact.run_id == run_id, Artifact.kind == kind)
-    if media_type is not None:
-        query = query.where(Artifact.media_type == media_type)
-    art = session.scalars(query.order_by(Artifact.created_at.desc()).limit(1)).first()
+    """The newest artifact of this kind that the policy's run stored."""
+    art = newest_run_artifact(session, _policy(session, policy_id, principal).run_id, kind, media_type)
     if art is None:
         raise not_found(what, policy_id[:64])
     return Response(art.content, media_type=art.media_type,

@@ -190,12 +190,10 @@ def policy_assets(session: SessionDep, policy_id: str | None, principal: Princip
     owner = session.scalar(select(Job.owner).where(Job.id == policy.job_id))
     if not principal.owns(owner):
         return {"id": policy.id, "hidden": True}
-    kinds = dict(session.execute(
-        select(Artifact.kind, func.max(Artifact.id)).where(Artifact.run_id == policy.run_id).group_by(Artifact.kind)).all())
+    kinds = set(session.scalars(select(Artifact.kind).where(Artifact.run_id == policy.run_id).distinct()))
     attention = None
     if "attention" in kinds:
-        art = session.scalars(select(Artifact).where(Artifact.run_id == policy.run_id, Artifact.kind == "attention")
-                              .order_by(Artifact.created_at.desc()).limit(1)).first()
+        art = job_service.newest_run_artifact(session, policy.run_id, "attention")
         doc = json.loads(art.content) if art is not None else None
         if doc:
             attention = {"agent": doc["agent"], "seed": doc["seed"], "episode_steps": doc["episode_steps"],
