@@ -9,15 +9,17 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Annotated, Any, Optional
 
-import httpx
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from app.settings import get_settings
+from cogrl.client import ApiError, Client
 
 cli = typer.Typer(help="cogrl: learns how to learn multi-agent cooperation.", no_args_is_help=True)
 console = Console()
@@ -27,21 +29,19 @@ ApiOpt = Annotated[str, typer.Option(envvar="COGRL_API", help="base URL of the A
 KeyOpt = Annotated[Optional[str], typer.Option(envvar="COGRL_API_KEY", help="API key (Bearer)")]
 
 
-def _client(api: str, key: str | None) -> httpx.Client:
-    headers = {"Authorization": f"Bearer {key}"} if key else {}
-    return httpx.Client(base_url=api, headers=headers, timeout=30)
+def _client(api: str, key: str | None) -> Client:
+    return Client(api, api_key=key)
 
 
-def _check(resp: httpx.Response) -> Any:
-    if resp.status_code >= 400:
-        try:
-            body = resp.json()
-            msg = body.get("message") or body.get("detail")
-        except ValueError:
-            msg = resp.text
-        console.print(f"[red]{resp.status_code}[/red] {msg}")
-        raise typer.Exit(1)
-    return resp.json()
+@contextmanager
+def _api(api: str, key: str | None) -> Iterator[Client]:
+    """The Python client (cogrl.client); a refusal is printed with its status and exits 1."""
+    try:
+        with _client(api, key) as client:
+            yield client
+    except ApiError as exc:
+        console.print(f"[red]{exc.status or 'error'}[/red] {exc.message}", highlight=False)
+        raise typer.Exit(1) from None
 
 
 def migrate_database(url: str | None = None) -> None:
@@ -221,6 +221,7 @@ def submit(
     env_steps: Annotated[int, typer.Option(help="budget per restart")] = 20000,
     restarts: Annotated[int, typer.Option()] = 1,
     wait: Annotated[bool, typer.Option(help="wait with a progress bar")] = True,
+    poll_s: Annotated[float, typer.Option("--poll", help="seconds between progress polls")] = 1.0,
     api: ApiOpt = "http://127.0.0.1:8000",
     key: KeyOpt = None,
 ) -> None:
@@ -232,8 +233,8 @@ def submit(
     else:
         console.print("give --preset or --file")
         raise typer.Exit(2)
-    with _client(api, key) as client:
-        job = _check(client.post("/v1/jobs", json=body))
+    with _api(api, key) as client:
+        job = client.submit(body)
         sel = job["selection"]
         console.print(f"job {job['id']} queued: {sel['algorithm']} ({sel['source']}: {sel['reason']})")
         if not wait:
@@ -241,12 +242,13 @@ def submit(
         with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
                       TimeElapsedColumn(), console=console) as bar:
             task = bar.add_task(job["status"], total=1.0)
-            while job["status"] not in ("succeeded", "failed", "cancelled"):
-                time.sleep(1.0)
-                job = _check(client.get(f"/v1/jobs/{job['id']}"))
-                ev = job["progress"].get("latest_evaluation") or {}
-                desc = f"{job['status']}  success {ev.get('success_rate', 0):.0f}%" if ev else job["status"]
-                bar.update(task, completed=job["progress"]["fraction"], description=desc)
+
+            def show(state: dict[str, Any]) -> None:
+                ev = state["progress"].get("latest_evaluation") or {}
+                desc = f"{state['status']}  success {ev.get('success_rate', 0):.0f}%" if ev else state["status"]
+                bar.update(task, completed=state["progress"]["fraction"], description=desc)
+
+            job = client.wait(job["id"], poll_s=poll_s, progress=show)
         _print_result(job)
         if job["status"] != "succeeded":
             raise typer.Exit(1)
@@ -267,10 +269,11 @@ def _print_result(job: dict[str, Any]) -> None:
 
 
 @cli.command("jobs")
-def list_jobs(limit: int = 20, api: ApiOpt = "http://127.0.0.1:8000", key: KeyOpt = None) -> None:
+def list_jobs(limit: int = 20, status: Annotated[Optional[str], typer.Option(help="queued, running, succeeded, ...")] = None,
+              api: ApiOpt = "http://127.0.0.1:8000", key: KeyOpt = None) -> None:
     """List jobs, newest first."""
-    with _client(api, key) as client:
-        page = _check(client.get("/v1/jobs", params={"limit": limit}))
+    with _api(api, key) as client:
+        page = client.list_jobs(limit=limit, status=status)
     t = Table("id", "status", "algorithm", "scenario", "progress", "success %")
     for j in page["items"]:
         b = j["spec"]["body"]
@@ -284,8 +287,8 @@ def list_jobs(limit: int = 20, api: ApiOpt = "http://127.0.0.1:8000", key: KeyOp
 @cli.command("cases")
 def list_cases(limit: int = 50, api: ApiOpt = "http://127.0.0.1:8000", key: KeyOpt = None) -> None:
     """List the case library."""
-    with _client(api, key) as client:
-        page = _check(client.get("/v1/cases", params={"limit": limit}))
+    with _api(api, key) as client:
+        page = client.list_cases(limit=limit)
     t = Table("id", "scenario", "algorithm", "score", "success %", "restarts", "origin", "status")
     for c in page["items"]:
         b = c["spec"]["body"]

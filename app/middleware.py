@@ -4,6 +4,12 @@ Starlette does not limit bodies, so we do (413 past the limit).
 
 The body is read up front, up to the cap, whether or not it declares a length (chunked uploads
 too); bodies are small by design, so buffering them costs nothing.
+
+A refused body is drained (read and dropped, up to `drain_bytes`, 1 MiB or 16 caps) before the 413
+is sent with `Connection: close`. Closing a socket with unread data makes the kernel send a reset,
+and a client that writes its whole body before reading (Python's urllib, curl without
+Expect) then sees ECONNRESET or a broken pipe instead of the 413. Past `drain_bytes` the
+connection is closed at once: a client streaming megabytes at a 64 KiB API gets the reset.
 """
 
 from __future__ import annotations
@@ -15,8 +21,9 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 
 class BodyLimit:
-    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_bytes: int, drain_bytes: int | None = None) -> None:
         self.app, self.max_bytes = app, max_bytes
+        self.drain_bytes = drain_bytes if drain_bytes is not None else max(1 << 20, 16 * max_bytes)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS"):
@@ -24,7 +31,7 @@ class BodyLimit:
             return
         declared = dict(scope.get("headers") or []).get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > self.max_bytes:
-            await self._refuse(send)
+            await self._refuse(receive, send, drain=int(declared) <= self.drain_bytes)
             return
         messages: list[Message] = []
         size = 0
@@ -35,7 +42,7 @@ class BodyLimit:
                 break
             size += len(message.get("body", b""))
             if size > self.max_bytes:
-                await self._refuse(send)
+                await self._refuse(receive, send, drain=message.get("more_body", False), drained=size)
                 return
             if not message.get("more_body", False):
                 break
@@ -45,10 +52,19 @@ class BodyLimit:
 
         await self.app(scope, replay, send)
 
-    async def _refuse(self, send: Send) -> None:
+    async def _refuse(self, receive: Receive, send: Send, drain: bool, drained: int = 0) -> None:
+        """413, after reading what is left of the body (bounded), so the client is done writing
+        and reads the answer instead of a reset."""
+        while drain and drained <= self.drain_bytes:
+            message = await receive()
+            if message["type"] != "http.request":
+                break
+            drained += len(message.get("body", b""))
+            drain = message.get("more_body", False)
         body = json.dumps({"detail": f"request body larger than {self.max_bytes} bytes (COGRL_MAX_BODY_BYTES)"}).encode()
         await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
         await send({"type": "http.response.body", "body": body})
 
 

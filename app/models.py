@@ -300,3 +300,20 @@ class ScheduleTick(Base):
     slot: Mapped[int] = mapped_column(BigInteger, primary_key=True)  # floor(epoch seconds / interval)
     claimed_by: Mapped[str] = mapped_column(String(255))
     claimed_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class IdempotencyKey(Base):
+    """An `Idempotency-Key` of `POST /v1/jobs`, per principal: the same key and body give the same job.
+
+    The primary key is (principal, key), so two concurrent requests with one key cannot both
+    insert: the loser's transaction (and the job it made) rolls back and it answers the winner's job.
+    """
+
+    __tablename__ = "idempotency_keys"
+
+    principal: Mapped[str] = mapped_column(String(32), primary_key=True)  # the API key's id; "local" when open
+    key: Mapped[str] = mapped_column(String(255), primary_key=True)
+    body_hash: Mapped[str] = mapped_column(String(64))  # SHA-256 of the canonical validated body
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    expires_at: Mapped[datetime] = mapped_column(UTCDateTime, index=True)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 from typing_extensions import Annotated
@@ -119,8 +119,22 @@ class JobIn(ScenarioIn):
 
 
 class RecommendationIn(ScenarioIn):
+    """A scenario and an optional algorithm; or the whole body of `POST /v1/jobs`, whose fields
+    that do not bear on the choice (budget, restarts, seed, eval_episodes) are accepted, checked
+    as a job's would be, and listed in the answer's `ignored`."""
+
     algorithm: AlgorithmName = "auto"
     hyperparameters: HyperparameterOverrides = None
+    budget: BudgetIn | None = Field(None, description="accepted as in a job body; does not bear on the choice")
+    restarts: int | None = Field(None, ge=1, description="accepted as in a job body; does not bear on the choice")
+    seed: int | None = Field(None, ge=0, le=2**31 - 1, description="accepted as in a job body; does not bear on the choice")
+    eval_episodes: int | None = Field(None, ge=1, le=1000, description="accepted as in a job body; does not bear on the choice")
+
+    IGNORED: ClassVar[tuple[str, ...]] = ("budget", "restarts", "seed", "eval_episodes")
+
+    def ignored(self) -> list[str]:
+        """The job-body fields given that the recommendation does not use."""
+        return [f for f in self.IGNORED if f in self.model_fields_set]
 
 
 class Neighbour(BaseModel):
@@ -160,6 +174,10 @@ class Selection(BaseModel):
     match_radius: float | None = None
     library_size: int | None = None  # active cases the matcher searched
     proposal: dict[str, Any] | None = None  # a self-learning candidate: cycle, case, source, why
+
+
+class Recommendation(Selection):
+    ignored: list[str] = Field([], description="fields of the body (a job's) that do not bear on the choice and were ignored")
 
 
 class SpecOut(BaseModel):

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Header, Query, Response
 from fastapi import status as http
 
+from app import idempotency
 from app import jobs as service
 from app.auth import Principal, Reader, Submitter
 from app.db import by_id
 from app.deps import Limit, Offset, SessionDep
-from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, not_found
+from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, ErrorOut, not_found
 from app.models import JOB_STATUSES, Job, Run
 from app.schemas import JobIn, JobOut, Page
 
@@ -19,16 +20,34 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=AUTH_RESPONSES)
 JobStatus = Literal[JOB_STATUSES]  # type: ignore[valid-type]
 
 
+IdempotencyHeader = Annotated[str | None, Header(
+    alias=idempotency.HEADER, max_length=idempotency.MAX_KEY_LENGTH,
+    description="any unique string (a UUID): the same key and body within 24 h answer the same job, "
+                "once; the same key with another body is a 409")]
+
+
 @router.post("", status_code=http.HTTP_202_ACCEPTED, response_model=JobOut, operation_id="submit_job",
-             responses=BODY_RESPONSES)
-def submit_job(body: JobIn, session: SessionDep, principal: Submitter, response: Response) -> dict:
+             responses={**BODY_RESPONSES, 409: {"model": ErrorOut, "description": "Idempotency-Key reused with another body"}})
+def submit_job(body: JobIn, session: SessionDep, principal: Submitter, response: Response,
+               idempotency_key: IdempotencyHeader = None) -> dict:
     """Perceive, extract features, select (a*, lambda*), and queue the job's restarts.
 
     202 means the job's rows are committed: it will run. If the broker is down the restarts wait
-    in the database and the reaper sends them once it is back."""
-    job = service.create_job(session, body, owner=principal.key_id)
-    session.commit()  # enqueue only after the rows exist
-    service.send_runs(session, [r.id for r in job.runs])
+    in the database and the reaper sends them once it is back. With an `Idempotency-Key` a
+    repeated request answers the first one's job (header `Idempotent-Replayed: true`)."""
+    if idempotency_key is None:
+        job = service.create_job(session, body, owner=principal.key_id)
+        session.commit()  # enqueue only after the rows exist
+        created = True
+    else:
+        job, created = idempotency.submit(session, body, principal, idempotency_key)
+    if created:
+        service.send_runs(session, [r.id for r in job.runs])
+    else:
+        session.refresh(job)
+        for run in job.runs:
+            session.refresh(run)
+        response.headers["Idempotent-Replayed"] = "true"
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     return service.job_view(job)
 

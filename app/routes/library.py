@@ -16,7 +16,7 @@ from app.db import by_id
 from app.deps import Limit, Offset, SessionDep
 from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, not_found
 from app.models import Case
-from app.schemas import CaseOut, Page, QuarantineIn, RecommendationIn, Selection
+from app.schemas import CaseOut, Page, QuarantineIn, Recommendation, RecommendationIn
 from sim.spec import PRESETS
 
 router = APIRouter(prefix="/v1", tags=["library"], responses=AUTH_RESPONSES)
@@ -107,12 +107,14 @@ def restore_case(case_id: str, body: QuarantineIn, session: SessionDep, principa
     return _curate(session, case_id, "active", principal.key_id or "local", body.reason)
 
 
-@router.post("/recommendations", response_model=Selection, operation_id="recommend", responses=BODY_RESPONSES)
-def recommend(body: RecommendationIn, session: SessionDep, _: Submitter) -> Selection:
-    """Steps 1 to 3 of the online process without running anything."""
+@router.post("/recommendations", response_model=Recommendation, operation_id="recommend", responses=BODY_RESPONSES)
+def recommend(body: RecommendationIn, session: SessionDep, _: Submitter) -> Recommendation:
+    """Steps 1 to 3 of the online process without running anything. Takes a job's body as it is:
+    what does not bear on the choice (budget, restarts, seed, eval_episodes) is listed in `ignored`."""
     spec = specs.build(body)
     specs.store(session, spec)
-    return select_configuration(session, spec, body.algorithm, body.hyperparameters)
+    selection = select_configuration(session, spec, body.algorithm, body.hyperparameters)
+    return Recommendation(**selection.model_dump(), ignored=body.ignored())
 
 
 @router.get("/algorithms", operation_id="list_algorithms")

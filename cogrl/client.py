@@ -1,0 +1,496 @@
+"""A typed Python client for the cogrl API, built on httpx.
+
+    from cogrl.client import Client
+
+    with Client("http://127.0.0.1:8000", api_key="cgrl_...") as api:
+        job = api.submit(preset="formation-5", env_steps=20_000)
+        job = api.wait(job["id"], progress=lambda j: print(j["status"], j["progress"]["fraction"]))
+        onnx = api.export(job["result"]["policy_id"], format="onnx")
+
+- Every refusal raises a typed exception carrying the API's detail (`ApiError` and its
+  subclasses: `ValidationError` lists the fields at fault, `RateLimited` and `Unavailable` carry
+  `retry_after`).
+- Timeouts are explicit: `timeout=` takes seconds or an `httpx.Timeout` (default 30 s, 5 s to
+  connect) and every method that downloads takes its own.
+- 429 and 503 are retried with exponential backoff (0.5 s, 1 s, 2 s, ... capped) or after the
+  server's `Retry-After`, at most `max_retries` times. A lost connection or a timeout is retried
+  only where repeating is harmless: reads, cancel, act, recommendations, and `submit`, which
+  sends an `Idempotency-Key` (a fresh uuid4 per call, the same across that call's retries), so a
+  retried submit never makes two jobs.
+
+Bodies and answers are the API's JSON as plain dicts (the TypedDicts below name their main keys).
+This module imports nothing from the service nor torch; numpy arrays given to `act` are sent
+with `.tolist()`.
+"""
+
+from __future__ import annotations
+
+import email.utils
+import random
+import time
+import uuid
+from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
+from typing import Any, Literal, TypedDict
+
+import httpx
+
+__all__ = [
+    "ApiError", "BadRequest", "Client", "Conflict", "ConnectionFailed", "Forbidden", "NotFound", "PayloadTooLarge",
+    "RateLimited", "ServerError", "Unauthorized", "Unavailable", "ValidationError", "WaitTimeout",
+]
+
+DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
+TERMINAL = ("succeeded", "failed", "cancelled")
+IDEMPOTENCY_HEADER = "Idempotency-Key"
+USER_AGENT = "cogrl-client/0.1.0"
+
+
+# --- what the API answers (the main keys; the dicts carry everything the API sends) -------------
+
+
+class Selection(TypedDict, total=False):
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    source: str  # case | default | user | self_learning
+    reason: str
+    confidence: float
+    neighbours: list[dict[str, Any]]
+    portfolio: list[dict[str, Any]]
+    user_overrides: list[str]
+    ignored: list[str]  # recommendations only: job-body fields that do not bear on the choice
+
+
+class Progress(TypedDict, total=False):
+    env_steps: int
+    total_env_steps: int
+    fraction: float
+    latest_evaluation: dict[str, Any] | None
+    runs: list[dict[str, Any]]
+
+
+class Job(TypedDict, total=False):
+    id: str
+    status: str  # queued | running | succeeded | failed | cancelled
+    spec: dict[str, Any]
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    selection: Selection
+    budget: dict[str, int]
+    restarts: int
+    seed: int
+    progress: Progress
+    result: dict[str, Any] | None  # restarts, aggregate, policy_id, case
+    error: str | None
+    cancel_requested: bool
+
+
+class Page(TypedDict):
+    items: list[Any]
+    total: int
+    limit: int
+    offset: int
+
+
+# --- errors ---------------------------------------------------------------------------------------
+
+
+class ApiError(Exception):
+    """A request the API refused (status >= 400), or one that never got an answer (status None).
+
+    `detail` is the API's `detail` as sent (a string, or the list of field errors of a 422);
+    `message` the readable summary (the API's `message` where it sends one)."""
+
+    status: int | None = None
+
+    def __init__(self, message: str, *, status: int | None = None, detail: Any = None,
+                 response: httpx.Response | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        if status is not None:
+            self.status = status
+        self.detail = detail
+        self.response = response
+
+    @property
+    def retry_after(self) -> float | None:
+        """Seconds the server asked to wait (`Retry-After`), if it said."""
+        return _retry_after(self.response) if self.response is not None else None
+
+    def __str__(self) -> str:
+        return f"{self.status} {self.message}" if self.status is not None else self.message
+
+
+class BadRequest(ApiError):
+    status = 400
+
+
+class Unauthorized(ApiError):
+    status = 401
+
+
+class Forbidden(ApiError):
+    status = 403
+
+
+class NotFound(ApiError):
+    status = 404
+
+
+class Conflict(ApiError):
+    """409: a self-learning cycle is already under way, or an Idempotency-Key reused with another body."""
+
+    status = 409
+
+
+class PayloadTooLarge(ApiError):
+    status = 413
+
+
+class ValidationError(ApiError):
+    """422: `errors` are the API's field errors ({loc, field, msg, type}); `fields` their names."""
+
+    status = 422
+
+    @property
+    def errors(self) -> list[dict[str, Any]]:
+        return list(self.detail) if isinstance(self.detail, list) else []
+
+    @property
+    def fields(self) -> list[str]:
+        return [e.get("field") or ".".join(str(p) for p in e.get("loc", [])) for e in self.errors]
+
+
+class RateLimited(ApiError):
+    """429 after the retries: the key's requests a minute are spent; see `retry_after`."""
+
+    status = 429
+
+
+class Unavailable(ApiError):
+    """503 after the retries: the server is busy or its database is away; see `retry_after`."""
+
+    status = 503
+
+
+class ServerError(ApiError):
+    """Another 5xx: a bug or an outage on the server's side."""
+
+
+class ConnectionFailed(ApiError):
+    """No answer: the connection failed or timed out (after the retries where they are safe).
+    The httpx exception is the `__cause__`."""
+
+
+class WaitTimeout(ApiError, TimeoutError):
+    """`wait` gave up before the job (or cycle) ended; `last` is its latest state."""
+
+    def __init__(self, message: str, last: Mapping[str, Any]) -> None:
+        super().__init__(message)
+        self.last = last
+
+
+_BY_STATUS: dict[int, type[ApiError]] = {c.status: c for c in (  # type: ignore[misc]
+    BadRequest, Unauthorized, Forbidden, NotFound, Conflict, PayloadTooLarge, ValidationError, RateLimited, Unavailable)}
+
+
+def error_from(response: httpx.Response) -> ApiError:
+    """The typed exception for a response with status >= 400."""
+    try:
+        body = response.json()
+    except ValueError:
+        body = None
+    detail = body.get("detail") if isinstance(body, dict) else (body if body is not None else response.text)
+    message = body.get("message") if isinstance(body, dict) else None
+    if not message:
+        if isinstance(detail, list):
+            message = "; ".join(f"{e.get('field', e.get('loc'))}: {e.get('msg')}" if isinstance(e, dict) else str(e)
+                                for e in detail)
+        else:
+            message = str(detail or response.reason_phrase)
+    status = response.status_code
+    cls = _BY_STATUS.get(status) or (ServerError if status >= 500 else ApiError)
+    return cls(message, status=status, detail=detail, response=response)
+
+
+def _retry_after(response: httpx.Response) -> float | None:
+    value = response.headers.get("retry-after")
+    if value is None:
+        return None
+    value = value.strip()
+    if value.isdigit():
+        return float(value)
+    try:
+        when = email.utils.parsedate_to_datetime(value)
+    except (TypeError, ValueError):
+        return None
+    return max(0.0, when.timestamp() - time.time())
+
+
+def _jsonable(value: Any) -> Any:
+    """numpy arrays and scalars (anything with .tolist()) as lists; containers recursively."""
+    if isinstance(value, Mapping):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    return value
+
+
+def _body(body: Mapping[str, Any] | None, **fields: Any) -> dict[str, Any]:
+    out = dict(body or {})
+    env_steps = fields.pop("env_steps", None)
+    if env_steps is not None:
+        out["budget"] = {**out.get("budget", {}), "env_steps": env_steps}
+    out.update({k: v for k, v in fields.items() if v is not None})
+    return out
+
+
+_DEFAULT = object()
+
+
+class Client:
+    """The cogrl API. `base_url` like "http://127.0.0.1:8000"; `api_key` a `cgrl_...` key (None
+    for an open local server). `transport` replaces httpx's (tests, proxies, ASGI apps)."""
+
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None, *,
+                 timeout: float | httpx.Timeout = DEFAULT_TIMEOUT, max_retries: int = 4, backoff_s: float = 0.5,
+                 max_backoff_s: float = 30.0, max_retry_after_s: float = 120.0,
+                 transport: httpx.BaseTransport | None = None, headers: Mapping[str, str] | None = None) -> None:
+        if max_retries < 0:
+            raise ValueError("max_retries must be >= 0")
+        hdrs = {"User-Agent": USER_AGENT, **(headers or {})}
+        if api_key:
+            hdrs["Authorization"] = f"Bearer {api_key}"
+        self.base_url = base_url
+        self.max_retries, self.backoff_s, self.max_backoff_s = max_retries, backoff_s, max_backoff_s
+        self.max_retry_after_s = max_retry_after_s
+        self.timeout = timeout if isinstance(timeout, httpx.Timeout) else httpx.Timeout(timeout)
+        self._http = httpx.Client(base_url=base_url, headers=hdrs, timeout=self.timeout, transport=transport)
+        self._sleep: Callable[[float], None] = time.sleep
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+    # --- the one place requests are made ------------------------------------------------------
+
+    def _delay(self, attempt: int) -> float:
+        """Exponential backoff with jitter: about backoff_s * 2**attempt, at most max_backoff_s."""
+        return min(self.max_backoff_s, self.backoff_s * 2 ** attempt) * random.uniform(0.5, 1.0)
+
+    def request(self, method: str, path: str, *, json: Any = None, params: Mapping[str, Any] | None = None,
+                headers: Mapping[str, str] | None = None, retry_transport: bool = False,
+                timeout: float | httpx.Timeout | None | object = _DEFAULT) -> httpx.Response:
+        """Send one request, retrying 429 and 503 (and, with `retry_transport`, lost connections and
+        timeouts); answer the response, or raise the typed error for a status >= 400."""
+        params = {k: v for k, v in (params or {}).items() if v is not None}
+        kwargs: dict[str, Any] = {} if timeout is _DEFAULT else {"timeout": timeout}
+        attempt = 0
+        while True:
+            try:
+                resp = self._http.request(method, path, json=json, params=params, headers=headers, **kwargs)
+            except httpx.TransportError as exc:
+                if not retry_transport or attempt >= self.max_retries:
+                    raise ConnectionFailed(f"{method} {path}: {type(exc).__name__}: {exc}") from exc
+                delay = self._delay(attempt)
+            else:
+                if resp.status_code < 400:
+                    return resp
+                error = error_from(resp)
+                if resp.status_code not in (429, 503) or attempt >= self.max_retries:
+                    raise error
+                wait = error.retry_after
+                delay = min(wait, self.max_retry_after_s) if wait is not None else self._delay(attempt)
+            attempt += 1
+            self._sleep(delay)
+
+    def _json(self, method: str, path: str, **kwargs: Any) -> Any:
+        return self.request(method, path, **kwargs).json()
+
+    def _bytes(self, path: str, params: Mapping[str, Any] | None, to: str | Path | None,
+               timeout: float | httpx.Timeout | None | object) -> bytes:
+        content = self.request("GET", path, params=params, retry_transport=True, timeout=timeout).content
+        if to is not None:
+            Path(to).write_bytes(content)
+        return content
+
+    # --- jobs: the online process -------------------------------------------------------------
+
+    def submit(self, body: Mapping[str, Any] | None = None, *, preset: str | None = None,
+               task: Mapping[str, Any] | None = None, environment: Mapping[str, Any] | None = None,
+               algorithm: str | None = None, hyperparameters: Mapping[str, Any] | None = None,
+               env_steps: int | None = None, restarts: int | None = None, seed: int | None = None,
+               eval_episodes: int | None = None, idempotency_key: str | None = None) -> Job:
+        """Submit a job (202): the body of POST /v1/jobs, or its fields as arguments (they
+        override the body's; `env_steps` is `budget.env_steps`). Sends an Idempotency-Key (a new
+        uuid4 unless given), the same on every retry of this call: it makes at most one job."""
+        payload = _body(body, preset=preset, task=task, environment=environment, algorithm=algorithm,
+                        hyperparameters=hyperparameters, env_steps=env_steps, restarts=restarts, seed=seed,
+                        eval_episodes=eval_episodes)
+        key = idempotency_key or str(uuid.uuid4())
+        return self._json("POST", "/v1/jobs", json=payload, headers={IDEMPOTENCY_HEADER: key}, retry_transport=True)
+
+    def get_job(self, job_id: str) -> Job:
+        """Status, live progress and, at the end, the result."""
+        return self._json("GET", f"/v1/jobs/{job_id}", retry_transport=True)
+
+    def list_jobs(self, limit: int = 20, offset: int = 0, status: str | None = None) -> Page:
+        """One page of jobs, newest first (a key's own; an admin's: all)."""
+        return self._json("GET", "/v1/jobs", params={"limit": limit, "offset": offset, "status": status},
+                          retry_transport=True)
+
+    def iter_jobs(self, status: str | None = None, page_size: int = 100) -> Iterator[Job]:
+        """Every job, newest first, page by page."""
+        offset = 0
+        while True:
+            page = self.list_jobs(limit=page_size, offset=offset, status=status)
+            yield from page["items"]
+            offset += len(page["items"])
+            if not page["items"] or offset >= page["total"]:
+                return
+
+    def cancel(self, job_id: str) -> Job:
+        """Cancel: queued restarts stop now, running ones at their next progress report."""
+        return self._json("POST", f"/v1/jobs/{job_id}/cancel", retry_transport=True)
+
+    def curves(self, job_id: str) -> dict[str, Any]:
+        """Learning curves of every restart: {"job_id", "restarts": [{"restart", "curve": [...]}]}."""
+        return self._json("GET", f"/v1/jobs/{job_id}/curves", retry_transport=True)
+
+    def wait(self, job: str | Mapping[str, Any], *, timeout: float | None = None, poll_s: float = 1.0,
+             progress: Callable[[Job], None] | None = None) -> Job:
+        """Poll until the job is succeeded, failed or cancelled and answer its last state (check
+        `status`; a failed job is not an exception). `progress(job)` is called after every poll.
+        Raises WaitTimeout past `timeout` seconds (None: wait as long as it takes)."""
+        job_id = job if isinstance(job, str) else job["id"]
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            state = self.get_job(job_id)
+            if progress is not None:
+                progress(state)
+            if state["status"] in TERMINAL:
+                return state
+            if deadline is not None and time.monotonic() + poll_s > deadline:
+                raise WaitTimeout(f"job {job_id} still {state['status']} after {timeout:g} s", state)
+            self._sleep(poll_s)
+
+    # --- the case library, the registry, the presets -------------------------------------------
+
+    def list_cases(self, limit: int = 50, offset: int = 0,
+                   status: Literal["active", "quarantined"] | None = None) -> Page:
+        return self._json("GET", "/v1/cases", params={"limit": limit, "offset": offset, "status": status},
+                          retry_transport=True)
+
+    def get_case(self, case_id: str) -> dict[str, Any]:
+        return self._json("GET", f"/v1/cases/{case_id}", retry_transport=True)
+
+    def case_results(self, case_id: str) -> list[dict[str, Any]]:
+        """Every result that competed for the case, oldest first, with outcome, reason and provenance."""
+        return self._json("GET", f"/v1/cases/{case_id}/results", retry_transport=True)["items"]
+
+    def case_events(self, case_id: str) -> list[dict[str, Any]]:
+        """The case's audit trail (quarantine, restore, import)."""
+        return self._json("GET", f"/v1/cases/{case_id}/events", retry_transport=True)["items"]
+
+    def quarantine_case(self, case_id: str, reason: str) -> dict[str, Any]:
+        """Take a case out of selection (admin)."""
+        return self._json("POST", f"/v1/cases/{case_id}/quarantine", json={"reason": reason}, retry_transport=True)
+
+    def restore_case(self, case_id: str, reason: str) -> dict[str, Any]:
+        """Put a quarantined case back (admin)."""
+        return self._json("POST", f"/v1/cases/{case_id}/restore", json={"reason": reason}, retry_transport=True)
+
+    def recommend(self, body: Mapping[str, Any] | None = None, *, preset: str | None = None,
+                  task: Mapping[str, Any] | None = None, environment: Mapping[str, Any] | None = None,
+                  algorithm: str | None = None, hyperparameters: Mapping[str, Any] | None = None) -> Selection:
+        """What cognitive control would choose, without running anything. A job's whole body is
+        accepted; the fields that do not bear on the choice come back in `ignored`."""
+        payload = _body(body, preset=preset, task=task, environment=environment, algorithm=algorithm,
+                        hyperparameters=hyperparameters)
+        return self._json("POST", "/v1/recommendations", json=payload, retry_transport=True)
+
+    def algorithms(self) -> list[dict[str, Any]]:
+        """The registry: each algorithm with its hyperparameter space and defaults."""
+        return self._json("GET", "/v1/algorithms", retry_transport=True)["items"]
+
+    def presets(self) -> list[dict[str, Any]]:
+        return self._json("GET", "/v1/presets", retry_transport=True)["items"]
+
+    # --- policies ------------------------------------------------------------------------------
+
+    def get_policy(self, policy_id: str) -> dict[str, Any]:
+        """A trained policy: its job, algorithm, hyperparameters and validation metrics."""
+        return self._json("GET", f"/v1/policies/{policy_id}", retry_transport=True)
+
+    def download_checkpoint(self, policy_id: str, to: str | Path | None = None, *,
+                            timeout: float | httpx.Timeout | None | object = _DEFAULT) -> bytes:
+        """The trained weights (torch.save format; worker.algorithms.load_policy reads them).
+        Written to `to` as well when given."""
+        return self._bytes(f"/v1/policies/{policy_id}/checkpoint", None, to, timeout)
+
+    def export(self, policy_id: str, format: Literal["onnx", "torchscript"] = "onnx", to: str | Path | None = None,
+               *, timeout: float | httpx.Timeout | None | object = _DEFAULT) -> bytes:
+        """The policy as an ONNX model (or TorchScript): (grid, vec, adj) to Q-values or logits per
+        agent, with the observation spec in its metadata. Written to `to` as well when given."""
+        return self._bytes(f"/v1/policies/{policy_id}/export", {"format": format}, to, timeout)
+
+    def act(self, policy_id: str, observations: Any, *, values: bool = False, **fields: Any) -> dict[str, Any]:
+        """Actions for a batch of observations (the PettingZoo adapter's layout; numpy arrays are
+        fine), and the values when `values` is true. Extra `fields` go into the body as given."""
+        body = {"observations": _jsonable(observations), "values": values, **_jsonable(fields)}
+        return self._json("POST", f"/v1/policies/{policy_id}/act", json=body, retry_transport=True)
+
+    def episode(self, policy_id: str, to: str | Path | None = None) -> bytes:
+        """One recorded validation episode (cogrl-episode/1 .npz; sim.episode.load_episode)."""
+        return self._bytes(f"/v1/policies/{policy_id}/episode", None, to, _DEFAULT)
+
+    # --- self-learning -------------------------------------------------------------------------
+
+    def start_cycle(self, body: Mapping[str, Any] | None = None, *, env_steps: int | None = None,
+                    restarts: int | None = None, cases: int | None = None,
+                    case_ids: list[str] | None = None, **fields: Any) -> dict[str, Any]:
+        """Start a self-learning cycle now (admin; Conflict while one runs). `env_steps` is the
+        whole cycle's budget; other CycleIn fields (candidate_env_steps, ...) as keywords."""
+        payload = _body(body, env_steps=env_steps, restarts=restarts, cases=cases, case_ids=case_ids, **fields)
+        return self._json("POST", "/v1/self-learning/runs", json=payload or None)
+
+    def list_cycles(self, limit: int = 20, offset: int = 0) -> Page:
+        return self._json("GET", "/v1/self-learning/runs", params={"limit": limit, "offset": offset},
+                          retry_transport=True)
+
+    def get_cycle(self, cycle_id: str) -> dict[str, Any]:
+        """What the cycle sampled, tried (each candidate's job and outcome), kept and why."""
+        return self._json("GET", f"/v1/self-learning/runs/{cycle_id}", retry_transport=True)
+
+    def cancel_cycle(self, cycle_id: str) -> dict[str, Any]:
+        return self._json("POST", f"/v1/self-learning/runs/{cycle_id}/cancel", retry_transport=True)
+
+    def wait_cycle(self, cycle_id: str, *, timeout: float | None = None, poll_s: float = 2.0,
+                   progress: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+        """Poll until the cycle is no longer running; as `wait`."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            state = self.get_cycle(cycle_id)
+            if progress is not None:
+                progress(state)
+            if state["status"] != "running":
+                return state
+            if deadline is not None and time.monotonic() + poll_s > deadline:
+                raise WaitTimeout(f"cycle {cycle_id} still running after {timeout:g} s", state)
+            self._sleep(poll_s)
+
+    # --- the service ---------------------------------------------------------------------------
+
+    def healthz(self) -> dict[str, Any]:
+        return self._json("GET", "/healthz", retry_transport=True)
+
+    def readyz(self) -> dict[str, Any]:
+        """Database and broker reachable (503, retried, then Unavailable, when not)."""
+        return self._json("GET", "/readyz", retry_transport=True)
