@@ -107,7 +107,7 @@ def evaluate(
         actions = np.asarray(policy.act(obs, world.state))
         out = world.step(actions)
         obs = out.obs
-        ret += np.where(active, out.reward.mean(axis=1), 0.0)
+        ret += np.where(active, out.team_reward, 0.0)
         collisions += np.where(active, out.collided.sum(axis=1), 0)
         steps += active
         final_d = np.where(active, out.distance.mean(axis=1), final_d)

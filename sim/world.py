@@ -20,7 +20,7 @@ class Step:
     episode; `final_state` holds the state each row reached before any reset."""
 
     obs: Obs
-    reward: np.ndarray  # (B, n) float32
+    reward: np.ndarray  # (B, n) float32, each agent's own: -min(d_i, clip) - penalty * collided_i
     terminated: np.ndarray  # (B,) success
     truncated: np.ndarray  # (B,) episode cap reached without success
     collided: np.ndarray  # (B, n) bool
@@ -30,6 +30,11 @@ class Step:
     @property
     def done(self) -> np.ndarray:
         return self.terminated | self.truncated
+
+    @property
+    def team_reward(self) -> np.ndarray:
+        """(B,) the mean of the agents' own rewards: what every table's "Rewards" column reports."""
+        return self.reward.mean(axis=1)
 
 
 def new_episodes(spec: ScenarioSpec, rng: np.random.Generator, obs_xy: np.ndarray, count: int) -> State:
@@ -69,10 +74,11 @@ def agent_contacts(spec: ScenarioSpec, pos: np.ndarray) -> np.ndarray:
 def outcome(
     spec: ScenarioSpec, pos: np.ndarray, slot_pos: np.ndarray, collided: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Reward (B, n), success (B,) and matched distance (B, n) of positions (SCENARIOS.md)."""
+    """Each agent's own reward (B, n), success (B,) and matched distance (B, n) of positions
+    (SCENARIOS.md, revised 2026-12-16): agent i is paid -min(d_i, clip) - penalty * collided_i,
+    with d_i from the team's optimal matching; the team reward is their mean over agents."""
     dist, _ = match(pos, slot_pos)
-    shared = -np.minimum(dist, spec.distance_clip).mean(axis=1, keepdims=True)
-    reward = (shared - spec.collision_penalty * collided).astype(np.float32)
+    reward = (-np.minimum(dist, spec.distance_clip) - spec.collision_penalty * collided).astype(np.float32)
     success = (dist < spec.success_threshold).all(axis=1) & ~collided.any(axis=1)
     return reward, success, dist
 

@@ -53,6 +53,32 @@ def test_same_seed_same_weights(algorithm: str) -> None:
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_credit_reaches_the_learner(algorithm: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`credit` decides what the learner is paid: with `own` it sees the world's per-agent rewards,
+    with `team` their mean given to every agent; the two runs then learn different weights."""
+    import worker.algorithms.common as common
+
+    seen: dict[str, list[np.ndarray]] = {"own": [], "team": []}
+    real = common.credited
+
+    def spy(reward: np.ndarray, credit: str) -> np.ndarray:
+        out = real(reward, credit)
+        seen[credit].append((reward.copy(), out.copy()))
+        return out
+
+    monkeypatch.setattr(common, "credited", spy)
+    # The trainer's own module too, where it imported the name (transfer's rollouts).
+    monkeypatch.setattr(registry.get(algorithm).trainer.split(":")[0] + ".credited", spy, raising=False)
+    spec = preset("containment-8")
+    runs = {c: train(spec, algorithm, tiny(algorithm) | {"credit": c}, 300, seed=5) for c in ("own", "team")}
+    own_in, own_out = seen["own"][-1]
+    team_in, team_out = seen["team"][-1]
+    assert np.array_equal(own_out, own_in) and not np.allclose(own_in, own_in.mean(axis=1, keepdims=True))
+    assert np.allclose(team_out, team_in.mean(axis=1, keepdims=True)) and team_out.shape == team_in.shape
+    assert not all(torch.equal(x, y) for x, y in zip(params(runs["own"].policy_blob), params(runs["team"].policy_blob)))
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_resume_from_checkpoint_matches_uninterrupted_run(algorithm: str) -> None:
     spec = preset("containment-8")
     full = train(spec, algorithm, tiny(algorithm), 600, seed=11)

@@ -65,7 +65,9 @@ def test_spaces_hold_the_observations_and_state() -> None:
         assert env.observation_space(agent).contains(obs[agent])
         assert obs[agent]["adj"][env.possible_agents.index(agent)] == 1  # itself
     assert env.state_space.contains(env.state())
-    obs, rew, *_ = env.step({a: 1 for a in env.agents})
-    assert len(set(rew.values())) <= 2  # shared part, minus a penalty for those who collided
+    obs, rew, _, _, infos = env.step({a: 1 for a in env.agents})
+    for agent in env.possible_agents:  # each agent's own reward: its matched distance and collision
+        own = -min(infos[agent]["distance"], env.spec.distance_clip) - env.spec.collision_penalty * infos[agent]["collided"]
+        assert np.isclose(rew[agent], own, atol=1e-6)
     frame = env.render()
     assert frame.dtype == np.uint8 and frame.shape[2] == 3

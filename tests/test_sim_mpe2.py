@@ -2,7 +2,8 @@
 
 With TRANSFER's parameters (ring 0.5 m, success below 0.05 m, no obstacles) the two worlds must
 agree on every state: same ring anchor (smallest angle around the landmark), same Hungarian
-match, same clipped mean. mpe2 has no collision term in its reward, so ours is compared with
+match, same clipped mean (our team reward, the mean of the agents' own rewards, against mpe2's
+shared reward). mpe2 has no collision term in its reward, so ours is compared with
 collision_penalty = 0; its success ignores collisions while ours requires none, so ours must
 equal "mpe2 says done and no agent collides".
 """
@@ -52,7 +53,7 @@ def test_formation_reward_and_success_agree_with_mpe2(n: int) -> None:
     successes = 0
     for b in range(batch):
         ref_reward, ref_done = mpe2_outcome(n, pos[b], landmark[b, 0])
-        np.testing.assert_allclose(reward[b], ref_reward, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(reward[b].mean(), ref_reward, rtol=0, atol=1e-6)
         assert success[b] == (ref_done and not collided[b].any())
         successes += bool(success[b])
     assert 0 < successes < batch // 2

@@ -144,8 +144,8 @@ def ref_step(spec: ScenarioSpec, state: State, actions: np.ndarray) -> dict[str,
     pos, touching = ref_move(spec, state, actions)
     collided = touching | ref_contacts(spec, pos)
     dist, _ = ref_match(pos, slots(spec, pos, state.landmarks))
-    shared = -np.minimum(dist, spec.distance_clip).mean(axis=1, keepdims=True)
-    reward = (shared - spec.collision_penalty * collided).astype(np.float32)
+    # Each agent's own matched distance and own collision (SCENARIOS.md, revised 2026-12-16).
+    reward = (-np.minimum(dist, spec.distance_clip) - spec.collision_penalty * collided).astype(np.float32)
     success = (dist < spec.success_threshold).all(axis=1) & ~collided.any(axis=1)
     return {"pos": pos, "reward": reward, "collided": collided, "distance": dist, "terminated": success}
 

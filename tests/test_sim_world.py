@@ -61,15 +61,33 @@ def test_obstacles_are_impenetrable() -> None:
         assert (d >= reach - 1e-9).all()
 
 
-def test_reward_is_shared_part_minus_own_collision() -> None:
+def test_reward_is_own_distance_minus_own_collision() -> None:
     spec = preset("containment-14")
     world = World(spec, 16, seed=5)
     rng = np.random.default_rng(1)
     for _ in range(30):
         out = world.step(rng.integers(0, 5, (16, spec.n_agents)))
-        shared = -np.minimum(out.distance, spec.distance_clip).mean(axis=1, keepdims=True)
-        assert np.allclose(out.reward, shared - spec.collision_penalty * out.collided, atol=1e-6)
+        own = -np.minimum(out.distance, spec.distance_clip) - spec.collision_penalty * out.collided
+        assert np.allclose(out.reward, own, atol=1e-6)
+        team = -np.minimum(out.distance, spec.distance_clip).mean(axis=1) - spec.collision_penalty * out.collided.mean(axis=1)
+        assert np.allclose(out.team_reward, team, atol=1e-6)
         assert (out.reward >= -spec.distance_clip - spec.collision_penalty - 1e-6).all()
+
+
+def test_own_and_team_reward_by_hand() -> None:
+    """Two agents on a formation ring of 0.5 m around the origin, its anchor at angle 0: agent 0
+    sits on slot (0.5, 0), agent 1 is 0.3 m short of slot (-0.5, 0) and touches nothing."""
+    from sim.world import outcome
+
+    spec = preset("formation-5", n_agents=2, n_obstacles=0)
+    pos = np.array([[[0.5, 0.0], [-0.2, 0.0]]])
+    slot_pos = np.array([[[0.5, 0.0], [-0.5, 0.0]]])
+    collided = np.array([[False, True]])  # as if agent 1 touched a body: its own penalty only
+    reward, success, dist = outcome(spec, pos, slot_pos, collided)
+    assert np.allclose(dist, [[0.0, 0.3]])
+    assert np.allclose(reward, [[-0.0, -0.3 - 0.5]])
+    assert np.isclose(reward.mean(), -(0.0 + 0.3) / 2 - 0.5 * (0 + 1) / 2)
+    assert not success[0]
 
 
 def test_success_when_every_agent_sits_on_its_slot() -> None:

@@ -31,6 +31,8 @@ class Progress:
     updates: int
     metrics: dict[str, float] = field(default_factory=dict)
     evaluation: dict[str, float] | None = None  # the latest learning-curve point, when new
+    # The greedy policy of the weights right now (it shares them: use it before returning).
+    policy: Callable[[], Any] | None = None
 
 
 ProgressFn = Callable[[Progress], None]
@@ -234,7 +236,7 @@ class Bookkeeping:
         Cancelled), and a checkpoint when due and the trainer is at a resumable point."""
         point = self.curve.add(make_policy(), self.env_steps, self.updates, self.clock()) if self.curve.due(self.env_steps) else None
         if self.progress is not None:
-            self.progress(Progress(self.env_steps, self.budget, self.updates, metrics, point))
+            self.progress(Progress(self.env_steps, self.budget, self.updates, metrics, point, make_policy))
         if can_checkpoint and self.checkpoint is not None and self.next_checkpoint <= self.env_steps < self.budget:
             self.checkpoint.save(dumps({
                 "format": CHECKPOINT_FORMAT, "algorithm": self.name,
@@ -250,15 +252,24 @@ class Bookkeeping:
         return TrainOutcome(blob, self.env_steps, self.updates, self.clock(), self.curve.points, self.resumed_from)
 
 
-def explore_step(world: Any, replay: Any, explore: np.random.Generator, chosen: np.ndarray, eps: float) -> Obs:
+def credited(reward: np.ndarray, credit: str) -> np.ndarray:
+    """The (B, n) reward each agent learns from: its own (`own`), or the team mean given to
+    every agent (`team`)."""
+    if credit == "own":
+        return reward
+    return np.broadcast_to(reward.mean(axis=1, keepdims=True), reward.shape).astype(np.float32)
+
+
+def explore_step(world: Any, replay: Any, explore: np.random.Generator, chosen: np.ndarray, eps: float,
+                 credit: str) -> Obs:
     """One epsilon-greedy vector step of the replay learners: each agent takes a uniform action
-    with probability eps, else its chosen one; the transition goes into `replay`. Returns the next
-    observation."""
+    with probability eps, else its chosen one; the transition, with the reward of `credit`, goes
+    into `replay`. Returns the next observation."""
     random = explore.integers(0, N_ACTIONS, size=chosen.shape)
     actions = np.where(explore.random(chosen.shape) < eps, random, chosen)
     before = world.state
     out = world.step(actions)
-    replay.add(before, actions, out.reward, out.terminated, out.final_state)
+    replay.add(before, actions, credited(out.reward, credit), out.terminated, out.final_state)
     return out.obs
 
 

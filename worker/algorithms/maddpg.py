@@ -145,7 +145,7 @@ def train(
             hidden.value = actors.memory.step(actors.features(grid, vec), hidden.value.masked_fill(start, 0.0))
             logits = actors.heads(hidden.value)
             sampled = (logits - torch.log(-torch.log(torch.rand_like(logits)))).argmax(dim=-1).numpy()  # Gumbel-max
-        obs = explore_step(world, replay, explore, sampled, eps)
+        obs = explore_step(world, replay, explore, sampled, eps, hp.credit)
         book.env_steps += hp.n_envs
 
         vstep = book.env_steps // hp.n_envs

@@ -4,8 +4,9 @@ with PPO and GAE.
 
 The network: the grid encoder (the one CRL-CBAM uses, without CBAM), `rounds` residual rounds of
 the masked multi-head attention of nets.GraphAttention, then a categorical head and a value head
-per agent. Each agent's advantage comes from its own reward and value (its reward carries the
-shared team term), with the shared parameters updated from all of them. The episode cap is in
+per agent. Each agent's advantage comes from its reward (its own, or the team mean with
+`credit="team"`, TRANSFER's original signal) and its value, with the shared parameters updated
+from all of them. The episode cap is in
 the observation (time / cap), so an episode that reaches it ends without bootstrapping.
 """
 
@@ -29,6 +30,7 @@ from worker.algorithms.common import (
     ProgressFn,
     TrainOutcome,
     WorldState,
+    credited,
     obs_tensors,
     optimise,
     seed_everything,
@@ -133,7 +135,7 @@ def train(
         rollout.grid[step], rollout.vec[step], rollout.adj[step] = grid, vec, adj  # copies
         rollout.actions[step], rollout.logp[step], rollout.values[step] = actions, dist.log_prob(actions), value
         out = world.step(actions.numpy())
-        rollout.rewards[step] = torch.from_numpy(out.reward)
+        rollout.rewards[step] = torch.from_numpy(credited(out.reward, hp.credit))
         rollout.done[step] = torch.from_numpy(out.done.astype(np.float32))
         obs = out.obs
         book.env_steps += hp.n_envs
