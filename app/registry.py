@@ -24,7 +24,17 @@ def _p(default: Any, low: float | None = None, high: float | None = None, log: b
     return Field(default, ge=low, le=high, description=doc, json_schema_extra=extra)
 
 
-class ReplayCommon(Hyperparameters):
+class CreditCommon(Hyperparameters):
+    """What every learner shares: which reward each agent learns from (SCENARIOS.md)."""
+
+    credit: Literal["own", "team"] = Field(
+        "own",
+        description="reward each agent learns from: its own matched distance and collision (own), or the "
+        "team mean given to every agent (team, TRANSFER's original signal)",
+    )
+
+
+class ReplayCommon(CreditCommon):
     """What every off-policy learner with a replay buffer and target networks shares."""
 
     n_envs: int = _p(8, 1, 64, doc="environments stepped together while collecting")
@@ -46,6 +56,7 @@ class EpsilonCommon(ReplayCommon):
 
 class DQNCommon(EpsilonCommon):
     double_q: bool = Field(True, description="double-Q targets (online argmax, target value)")
+    n_step: int = _p(1, 1, 10, doc="steps of reward summed before bootstrapping (n-step returns)")
 
 
 class EncoderCommon(Hyperparameters):
@@ -60,7 +71,7 @@ class CrlCbamParams(DQNCommon):
     """CRL-CBAM: shared Q-network, CNN with CBAM on the grid, DGN-style graph attention."""
 
     channels: int = _p(32, 4, 64, doc="convolution channels of the grid encoder")
-    conv_layers: int = _p(1, 1, 3, doc="full-resolution 3x3 convolutions before CBAM")
+    conv_layers: int = _p(1, 0, 3, doc="full-resolution 3x3 convolutions before CBAM (0: CBAM on the observation's channels)")
     hidden: int = _p(128, 16, 512, log=True, doc="width of the agent embedding")
     reduction: int = _p(8, 1, 32, doc="CBAM channel-attention reduction ratio r (Woo et al.: 16)")
     spatial_kernel: Literal[3, 5, 7] = Field(7, description="CBAM spatial-attention kernel (Woo et al.: 7)")
@@ -90,7 +101,7 @@ class RMaddpgParams(MaddpgParams):
     seq_len: int = _p(8, 2, 40, doc="length of the replayed sequences the GRUs are trained on (BPTT, zero initial state)")
 
 
-class TransferParams(EncoderCommon):
+class TransferParams(CreditCommon, EncoderCommon):
     """TRANSFER (Agarwal, Kumar, Sycara 2019): one shared policy with attention message passing
     masked beyond the communication radius, trained with PPO and GAE."""
 

@@ -63,3 +63,46 @@ def test_policy_runs_on_other_team_sizes_and_maps() -> None:
         assert res.episodes == 2
     att = policy.spatial_attention(__import__("sim").World(preset("formation-10"), 2, 0).observe())
     assert att.shape == (2, 10, GRID, GRID)
+
+
+def test_nstep_returns_match_a_walk_through_each_environment() -> None:
+    """The vectorised n-step sample against a plain walk: sum rewards of the same environment's
+    next steps, stop at a success (no bootstrap) or at the cap (bootstrap from there)."""
+    import numpy as np
+
+    from sim import World
+    from worker.algorithms.replay import Replay
+
+    spec = preset("formation-5", max_steps=6)
+    n_envs, steps, gamma = 3, 4, 0.9
+    world = World(spec, n_envs, seed=1)
+    replay = Replay(spec, 40 * n_envs, np.random.default_rng(0))
+    rng = np.random.default_rng(2)
+    for _ in range(55):  # wraps the 40-block buffer
+        before = world.state
+        out = world.step(rng.integers(0, 5, (n_envs, spec.n_agents)))
+        replay.add(before, out.final_state.last_action.astype(np.int64), out.reward, rng.random(n_envs) < 0.15,
+                   out.final_state)
+    draw = np.random.default_rng(0)
+    draw.bit_generator.state = replay.rng.bit_generator.state
+    now, actions, ret, discount, boot = replay.sample_nstep(64, steps, gamma, n_envs, spec.max_steps)
+    blocks = replay.capacity // n_envs
+    newest = (replay.cursor // n_envs - 1) % blocks
+    ages = draw.integers(steps - 1, replay.size // n_envs, size=64)
+    envs = draw.integers(0, n_envs, size=64)
+    for b, (age, env) in enumerate(zip(ages, envs)):
+        total, disc, row = 0.0, 1.0, None
+        for k in range(steps):
+            row = ((newest - age + k) % blocks) * n_envs + env
+            total += disc * replay.reward[row].astype(np.float64)
+            disc *= gamma
+            if replay.terminated[row]:
+                disc = 0.0
+                break
+            if replay.next["t"][row] >= spec.max_steps:
+                break
+        first = ((newest - age) % blocks) * n_envs + env
+        assert np.allclose(ret[b], total, atol=1e-5)
+        assert np.isclose(discount[b], disc, atol=1e-6)
+        assert np.array_equal(now.pos[b], replay.now["pos"][first]) and np.array_equal(actions[b], replay.actions[first])
+        assert np.array_equal(boot.pos[b], replay.next["pos"][row])

@@ -112,7 +112,8 @@ def train(
     net = QNetwork(hp)
     target = frozen_copy(net)
     opt = torch.optim.Adam(net.parameters(), lr=hp.lr)
-    replay = Replay(spec, hp.buffer_size, np.random.default_rng([seed, 0x5A]))
+    # Whole vector steps per block, so that an environment's next steps are a stride (n-step returns).
+    replay = Replay(spec, max(hp.buffer_size // hp.n_envs, hp.n_step + 1) * hp.n_envs, np.random.default_rng([seed, 0x5A]))
     explore = np.random.default_rng([seed, 0xE5])
     book = Bookkeeping(NAME, spec, budget, hp.n_envs, {
         "net": net, "target": target, "opt": opt, "replay": replay, "world": WorldState(world),
@@ -125,11 +126,12 @@ def train(
         eps = linear_schedule(hp.eps_start, hp.eps_end, hp.eps_fraction, book.env_steps / budget)
         with torch.no_grad():
             greedy = net(*obs_tensors(obs)).argmax(dim=-1).numpy()
-        obs = explore_step(world, replay, explore, greedy, eps)
+        obs = explore_step(world, replay, explore, greedy, eps, hp.credit)
         book.env_steps += hp.n_envs
 
         vstep = book.env_steps // hp.n_envs
-        if book.env_steps >= hp.learning_starts and replay.size >= hp.batch_size and vstep % hp.train_every == 0:
+        if (book.env_steps >= hp.learning_starts and replay.size >= max(hp.batch_size, hp.n_step * hp.n_envs)
+                and vstep % hp.train_every == 0):
             loss_value = _update(spec, hp, net, target, opt, replay)
             book.updates += 1
         book.tick(lambda: QPolicy(net), {"epsilon": eps, "loss": loss_value})
@@ -138,7 +140,12 @@ def train(
 
 
 def _update(spec: ScenarioSpec, hp: CrlCbamParams, net: QNetwork, target: QNetwork, opt: torch.optim.Optimizer, replay: Replay) -> float:
-    now, actions, reward, terminated, nxt = replay.sample(hp.batch_size)
+    if hp.n_step == 1:
+        now, actions, reward, terminated, nxt = replay.sample(hp.batch_size)
+        discount = hp.gamma * (~terminated).astype(np.float32)
+    else:
+        now, actions, reward, discount, nxt = replay.sample_nstep(hp.batch_size, hp.n_step, hp.gamma, hp.n_envs,
+                                                                  spec.max_steps)
     q = net(*obs_tensors(observe(spec, now)))  # (b, n, 5)
     q_taken = q.gather(-1, torch.from_numpy(actions)[..., None])[..., 0]
     with torch.no_grad():
@@ -149,8 +156,7 @@ def _update(spec: ScenarioSpec, hp: CrlCbamParams, net: QNetwork, target: QNetwo
         else:
             best = q_next_target.argmax(dim=-1, keepdim=True)
         q_next = q_next_target.gather(-1, best)[..., 0]
-        alive = torch.from_numpy(~terminated).float()[:, None]
-        y = torch.from_numpy(reward) + hp.gamma * alive * q_next
+        y = torch.from_numpy(reward) + torch.from_numpy(discount)[:, None] * q_next
     value = optimise(opt, huber(q_taken, y), net.parameters(), hp.grad_clip, "td_loss")
     soft_update(net, target, hp.tau)
     return value

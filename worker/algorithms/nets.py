@@ -22,20 +22,51 @@ class ChannelAttention(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(channels, hidden), nn.ReLU(), nn.Linear(hidden, channels))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        avg = self.mlp(x.mean(dim=(2, 3)))
-        mx = self.mlp(x.amax(dim=(2, 3)))
+        # Both descriptors through the shared MLP in one call; max() rather than amax(), whose
+        # backward spreads over ties with an extra comparison pass (either is a subgradient).
+        flat = x.flatten(2)
+        both = self.mlp(torch.cat([flat.mean(dim=-1), flat.max(dim=-1)[0]]))
+        avg, mx = both.split(x.shape[0])
         return torch.sigmoid(avg + mx)[:, :, None, None]
 
 
 class SpatialAttention(nn.Module):
+    """A k x k convolution (padding k // 2, no bias) from the channel-wise max and mean to one map.
+
+    On our 9 x 9 maps the convolution is computed as the one dense (2HW -> HW) matrix it is, made
+    from the same k x k weights by a fixed gather: the same function and parameters as Conv2d
+    (`self.conv` holds them), at matrix-multiply speed; oneDNN's backward of a 2 -> 1 channel
+    convolution was the slowest op of the whole update (docs/benchmarks.md).
+    """
+
     def __init__(self, kernel: int = 7, batchnorm: bool = False) -> None:
         super().__init__()
         self.conv = nn.Conv2d(2, 1, kernel, padding=kernel // 2, bias=False)
         self.bn = nn.BatchNorm2d(1) if batchnorm else nn.Identity()
+        self._gather: dict[tuple[int, int], torch.Tensor] = {}
+
+    def gather(self, h: int, w: int) -> torch.Tensor:
+        """(HW, 2HW) positions in the flattened weights (plus a last zero slot) of every entry."""
+        if (h, w) not in self._gather:
+            k = self.conv.kernel_size[0]
+            p = k // 2
+            oy, ox, c, ky, kx = torch.meshgrid(
+                torch.arange(h), torch.arange(w), torch.arange(2), torch.arange(k), torch.arange(k), indexing="ij")
+            iy, ix = oy + ky - p, ox + kx - p
+            inside = (iy >= 0) & (iy < h) & (ix >= 0) & (ix < w)
+            rows = (oy * w + ox)[inside]
+            cols = (c * h * w + iy * w + ix)[inside]
+            index = torch.full((h * w, 2 * h * w), 2 * k * k, dtype=torch.long)
+            index[rows, cols] = (c * k * k + ky * k + kx)[inside]
+            self._gather[(h, w)] = index
+        return self._gather[(h, w)]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        pooled = torch.cat([x.amax(dim=1, keepdim=True), x.mean(dim=1, keepdim=True)], dim=1)
-        return torch.sigmoid(self.bn(self.conv(pooled)))
+        n, _, h, w = x.shape
+        pooled = torch.cat([x.max(dim=1, keepdim=True)[0], x.mean(dim=1, keepdim=True)], dim=1)
+        weights = torch.cat([self.conv.weight.flatten(), self.conv.weight.new_zeros(1)])
+        dense = weights[self.gather(h, w)]  # (HW, 2HW)
+        return torch.sigmoid(self.bn((pooled.flatten(1) @ dense.t()).view(n, 1, h, w)))
 
 
 class CBAM(nn.Module):
@@ -75,8 +106,11 @@ class GridEncoder(nn.Module):
         for i in range(conv_layers):
             layers += [nn.Conv2d(in_channels if i == 0 else channels, channels, 3, padding=1), nn.ReLU()]
         self.conv = nn.Sequential(*layers)
-        self.cbam = CBAM(channels, reduction, spatial_kernel, cbam_batchnorm) if use_cbam else None
-        self.down = nn.Sequential(nn.Conv2d(channels, channels, 3, stride=2, padding=1), nn.ReLU())
+        # With no full-resolution convolution, CBAM weighs the observation's own channels and cells
+        # (the paper: "a CBAM module is added to the state representation").
+        width = channels if conv_layers else in_channels
+        self.cbam = CBAM(width, reduction, spatial_kernel, cbam_batchnorm) if use_cbam else None
+        self.down = nn.Sequential(nn.Conv2d(width, channels, 3, stride=2, padding=1), nn.ReLU())
         side = (grid + 1) // 2
         self.vec = nn.Sequential(nn.Linear(n_vector, hidden // 2), nn.ReLU())
         self.out = nn.Sequential(nn.Linear(channels * side * side + hidden // 2, hidden), nn.ReLU())

@@ -70,6 +70,32 @@ class Replay:
         return (now, self.actions[idx].reshape(*lead, -1), self.reward[idx].reshape(*lead, -1),
                 self.terminated[idx].reshape(lead), nxt)
 
+    def sample_nstep(self, batch: int, steps: int, gamma: float, n_envs: int,
+                     max_steps: int) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, State]:
+        """`batch` transitions with `steps`-step returns: the discounted sum of one environment's
+        next `steps` rewards, cut where its episode ends. Returns (state, actions, return,
+        discount, bootstrap state): the target is return + discount * max_a Q(bootstrap state, a),
+        with discount gamma^k after k steps, and 0 after a success (a cap still bootstraps, as the
+        one-step target does: time is in the observation). Same block layout as
+        `sample_sequences`; the run's last step is at most the newest vector step."""
+        blocks, filled = self.capacity // n_envs, self.size // n_envs
+        newest = (self.cursor // n_envs - 1) % blocks
+        age = self.rng.integers(steps - 1, filled, size=batch)
+        env = self.rng.integers(0, n_envs, size=batch)
+        rows = ((newest - age)[None, :] + np.arange(steps)[:, None]) % blocks * n_envs + env[None, :]  # (k, b)
+        success = self.terminated[rows]
+        ends = success | (self.next["t"][rows] >= max_steps)
+        # Step k counts while no earlier step of the run ended its episode.
+        live = np.concatenate([np.ones((1, batch), bool), ~np.cumsum(ends, axis=0)[:-1].astype(bool)])
+        powers = gamma ** np.arange(steps, dtype=np.float64)
+        ret = (self.reward[rows] * (powers[:, None] * live)[..., None]).sum(axis=0).astype(np.float32)
+        last = live.sum(axis=0) - 1  # index of the run's last counted step
+        last_row = rows[last, np.arange(batch)]
+        discount = (gamma ** (last + 1.0)) * ~success[last, np.arange(batch)]
+        now = State(**{k: v[rows[0]] for k, v in self.now.items()})
+        boot = State(**{k: v[last_row] for k, v in self.next.items()})
+        return now, self.actions[rows[0]], ret, discount.astype(np.float32), boot
+
     def state_dict(self) -> dict[str, Any]:
         keep = slice(0, self.size)
         return {
