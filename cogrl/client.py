@@ -436,16 +436,56 @@ class Client:
         return self._bytes(f"/v1/policies/{policy_id}/checkpoint", None, to, timeout)
 
     def export(self, policy_id: str, format: Literal["onnx", "torchscript"] = "onnx", to: str | Path | None = None,
-               *, timeout: float | httpx.Timeout | None | object = _DEFAULT) -> bytes:
+               *, timeout: float | httpx.Timeout | None | object = _DEFAULT, wait_s: float = 120.0) -> bytes:
         """The policy as an ONNX model (or TorchScript): (grid, vec, adj) to Q-values or logits per
-        agent, with the observation spec in its metadata. Written to `to` as well when given."""
-        return self._bytes(f"/v1/policies/{policy_id}/export", {"format": format}, to, timeout)
+        agent, with the observation spec in its metadata. Written to `to` as well when given.
 
-    def act(self, policy_id: str, observations: Any, *, values: bool = False, **fields: Any) -> dict[str, Any]:
-        """Actions for a batch of observations (the PettingZoo adapter's layout; numpy arrays are
-        fine), and the values when `values` is true. Extra `fields` go into the body as given."""
-        body = {"observations": _jsonable(observations), "values": values, **_jsonable(fields)}
-        return self._json("POST", f"/v1/policies/{policy_id}/act", json=body, retry_transport=True)
+        A policy made before exports existed answers 202 while a worker converts it: polled after
+        its Retry-After for up to `wait_s` seconds (then Unavailable). One that cannot be exported
+        raises ValidationError (422) saying why."""
+        path, deadline = f"/v1/policies/{policy_id}/export", time.monotonic() + wait_s
+        while True:
+            resp = self.request("GET", path, params={"format": format}, retry_transport=True, timeout=timeout)
+            if resp.status_code != 202:
+                break
+            delay = _retry_after(resp) or 2.0
+            if time.monotonic() + delay > deadline:
+                raise Unavailable(f"the {format} file of policy {policy_id} is still being made after {wait_s:g} s",
+                                  status=202, detail=resp.json().get("detail"), response=resp)
+            self._sleep(delay)
+        if to is not None:
+            Path(to).write_bytes(resp.content)
+        return resp.content
+
+    def act(self, policy_id: str, observations: Any = None, *, state: Mapping[str, Any] | None = None,
+            hidden: Any = None, values: bool = False, wait_s: float = 120.0) -> dict[str, Any]:
+        """Greedy actions of the policy, run by the server (onnxruntime), for
+
+        - `observations`: one PettingZoo observation dict ({"agent_0": {"grid", "vec", "adj"}, ...},
+          as sim.pettingzoo_env gives it; numpy arrays are fine) or a list of them, one per
+          environment; or
+        - `state`: world states {"positions": (B, n, 2), "landmarks": (B, m, 2), "obstacles",
+          "t", "last_actions"}, observed on the server with the policy's scenario.
+
+        Answers {"actions": (B, n), ...}; `values=True` adds "values" (Q-values or logits, see
+        "values_kind"). r_maddpg answers "hidden": pass it back as `hidden` on the next step.
+        While an older policy's ONNX file is being made (409 with Retry-After) the call waits
+        for it up to `wait_s` seconds."""
+        if isinstance(observations, Mapping):
+            observations = [observations]
+        body: dict[str, Any] = {"return_values": values}
+        for name, value in (("observations", observations), ("state", state), ("hidden", hidden)):
+            if value is not None:
+                body[name] = _jsonable(value)
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                return self._json("POST", f"/v1/policies/{policy_id}/act", json=body, retry_transport=True)
+            except Conflict as exc:  # the ONNX file is being made: it says when to come back
+                delay = exc.retry_after
+                if delay is None or time.monotonic() + delay > deadline:
+                    raise
+                self._sleep(delay)
 
     def episode(self, policy_id: str, to: str | Path | None = None) -> bytes:
         """One recorded validation episode (cogrl-episode/1 .npz; sim.episode.load_episode)."""

@@ -377,3 +377,30 @@ def test_urllib_reads_the_413_of_a_body_over_the_cap(stack: Stack) -> None:
             assert "COGRL_MAX_BODY_BYTES" in json.loads(exc.value.read())["detail"]
     # The server is still well after it.
     assert httpx.get(f"{stack.url}/healthz", timeout=5).status_code == 200
+
+
+def test_export_waits_out_a_202_and_act_sends_the_apis_body(tmp_path: Any) -> None:
+    import numpy as np
+
+    transport, seen = scripted(
+        httpx.Response(202, headers={"Retry-After": "2"}, json={"detail": "a worker is writing its onnx file now"}),
+        httpx.Response(200, content=b"ONNX", headers={"content-type": "application/octet-stream"}),
+        httpx.Response(409, headers={"Retry-After": "2"}, json={"detail": "the ONNX file is being made"}),
+        httpx.Response(200, json={"actions": [[0, 4]], "values": [[[0.1] * 5] * 2]}),
+        httpx.Response(422, json={"detail": "policy p cannot be exported: maddpg fixes n"}),
+    )
+    c = Client("http://x", transport=transport)
+    slept: list[float] = []
+    c._sleep = slept.append
+    assert c.export("p" * 32, "onnx", to=tmp_path / "p.onnx") == b"ONNX" == (tmp_path / "p.onnx").read_bytes()
+    assert seen[0].url.path.endswith("/export") and seen[0].url.params["format"] == "onnx" and slept == [2.0]
+    obs = {f"agent_{i}": {"grid": np.zeros((1, 2, 2), np.float32), "vec": np.ones(3, np.float32),
+                          "adj": np.array([1, 1], np.int8)} for i in range(2)}
+    out = c.act("p" * 32, obs, values=True)
+    assert out["actions"] == [[0, 4]] and slept == [2.0, 2.0]
+    body = json.loads(seen[3].content)
+    assert body == {"return_values": True, "observations": [{a: {"grid": [[[0.0, 0.0], [0.0, 0.0]]], "vec": [1.0] * 3,
+                                                                  "adj": [1, 1]} for a in obs}]}
+    with pytest.raises(ValidationError) as exc:
+        c.export("p" * 32, "torchscript")
+    assert "cannot be exported" in exc.value.message
