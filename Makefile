@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: install run test test-fast chaos fuzz bench bench-sim bench-learn bench-cognition bench-api bench-web clean
+.PHONY: install run test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-api bench-web clean
 
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -33,13 +33,21 @@ chaos: $(STAMP)
 fuzz: $(STAMP)
 	$(BIN)/pytest -m fuzz
 
-bench: bench-sim bench-learn bench-cognition bench-api bench-web
+bench: bench-sim bench-loop bench-learn bench-cognition bench-api bench-web
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim
 
+# Agent-steps/s of the whole training loop per algorithm (N = 8 and 15) and crl_cbam's time to 90 %.
+bench-loop: $(STAMP)
+	$(BIN)/python -m bench.loop --time-to-success
+
 bench-learn: $(STAMP)
 	$(BIN)/python -m bench.learn
+
+# crl_cbam on formation-5 and containment-8, one seed (under 30 minutes on two cores).
+bench-learn-quick: $(STAMP)
+	$(BIN)/python -m bench.learn --quick
 
 bench-cognition: $(STAMP)
 	$(BIN)/python -m bench.cognition

@@ -7,8 +7,13 @@ JSON under the output folder and is skipped when that JSON exists, so an interru
 and the report can be rebuilt from the files alone (`--report-only`). A full run and a quick run
 are the same code with other flags.
 
-    python -m bench.learn [--budget 20000] [--seeds 3] [--episodes 100] [--jobs 2]
-                          [--experiments table2,curves,robustness,ablation] [--report-only]
+    python -m bench.learn [--budget N] [--seeds 3] [--episodes 100] [--jobs 2]
+                          [--experiments table2,curves,robustness,ablation] [--report-only] [--quick]
+
+Without `--budget` every preset trains for its own budget (BUDGETS: what CRL-CBAM needs there
+at its defaults, within issue 11's 30 minutes per seed on this 2-core machine).
+`--quick`: CRL-CBAM alone on formation-5 and containment-8, one seed, with the robustness
+evaluations of both (under 30 minutes).
 
 Experiments:
 - table2: containment-8 and containment-14, every algorithm, `--seeds` seeds (the paper's Table 2);
@@ -39,7 +44,9 @@ ALGORITHMS = ("crl_cbam", "maddpg", "r_maddpg", "transfer")
 TABLE2 = ("containment-8", "containment-14")
 CURVES = ("formation-5", "formation-15")
 ROBUST = {"formation-5": ("formation-10", "formation-10-6m"), "containment-8": ("containment-10", "containment-10-6m")}
-ABLATIONS = {"no_cbam": {"use_cbam": False}, "no_comm": {"use_comm": False}}
+ABLATIONS = {"no_cbam": {"use_cbam": False}, "no_comm": {"use_comm": False}, "team_credit": {"credit": "team"}}
+# Env steps per run when --budget is not given: per preset, so the larger teams get more.
+BUDGETS = {"formation-5": 40000, "formation-15": 100000, "containment-8": 120000, "containment-14": 150000}
 
 
 def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
@@ -47,7 +54,8 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
     runs: dict[str, dict[str, Any]] = {}
 
     def add(algorithm: str, preset: str, seed: int, variant: str = "", hp: dict[str, Any] | None = None) -> None:
-        key = f"{algorithm}{'-' + variant if variant else ''}_{preset}_s{seed}_b{args.budget}"
+        budget = args.budget or BUDGETS[preset]
+        key = f"{algorithm}{'-' + variant if variant else ''}_{preset}_s{seed}_b{budget}"
         evals = [preset]
         if "robustness" in args.experiments and preset in ROBUST and not variant:
             evals += list(ROBUST[preset])
@@ -55,9 +63,15 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
             runs[key]["evals"] = list(dict.fromkeys(runs[key]["evals"] + evals))
             return
         runs[key] = {"key": key, "algorithm": algorithm, "variant": variant, "preset": preset, "seed": seed,
-                     "hp": dict(hp or {}), "budget": args.budget, "evals": evals}
+                     "hp": dict(hp or {}), "budget": budget, "evals": evals}
 
     exps = args.experiments
+    if "quick" in exps:
+        for preset in ("formation-5", "containment-8"):
+            add("crl_cbam", preset, 0)
+        for run in runs.values():
+            run["evals"] += list(ROBUST[run["preset"]])
+        return list(runs.values())
     for algorithm in ALGORITHMS:
         if "table2" in exps or "robustness" in exps:
             for preset in TABLE2 if "table2" in exps else ("containment-8",):
@@ -152,19 +166,20 @@ def references(presets: list[str], episodes: int, out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--budget", type=int, default=20000, help="environment steps per training run")
+    ap.add_argument("--budget", type=int, default=None, help="environment steps per training run (default: BUDGETS)")
     ap.add_argument("--seeds", type=int, default=3, help="training seeds per algorithm for Table 2")
     ap.add_argument("--curve-seeds", type=int, default=1, help="seeds for curves, robustness and ablation")
     ap.add_argument("--episodes", type=int, default=100, help="evaluation episodes on test seeds")
     ap.add_argument("--jobs", type=int, default=2, help="training runs in parallel (one torch thread each)")
     ap.add_argument("--experiments", default="table2,curves,robustness,ablation")
+    ap.add_argument("--quick", action="store_true", help="crl_cbam on formation-5 and containment-8, one seed")
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--report-only", action="store_true", help="rebuild the report from the JSONs there")
     ap.add_argument("--no-write", action="store_true", help="do not touch docs/")
     ap.add_argument("--also-budgets", default="", help="comma-separated budgets of earlier runs there whose Table 2 "
                     "is added to the report (e.g. a longer table2-only run)")
     args = ap.parse_args(argv)
-    args.experiments = set(args.experiments.split(","))
+    args.experiments = {"quick"} if args.quick else set(args.experiments.split(","))
     args.out.mkdir(parents=True, exist_ok=True)
     runs = plan(args)
     t0 = time.time()
@@ -172,17 +187,17 @@ def main(argv: list[str] | None = None) -> None:
         jobs = [(r, args.episodes, str(args.out)) for r in runs]
         # Seed 0 of every algorithm and preset first, ablation variants last: a run cut short still
         # leaves a table with every row.
-        order = [*TABLE2, *CURVES]
+        order = [*CURVES, *TABLE2]
         jobs.sort(key=lambda j: (j[0]["variant"] != "", j[0]["seed"], order.index(j[0]["preset"])))
         ctx = multiprocessing.get_context("spawn")
         with ctx.Pool(args.jobs) as pool:
             for _ in pool.imap_unordered(_execute, jobs):
                 pass
-        meta = {"budget": args.budget, "seeds": args.seeds, "curve_seeds": args.curve_seeds, "episodes": args.episodes,
+        meta = {"budget": args.budget or BUDGETS, "seeds": args.seeds, "curve_seeds": args.curve_seeds, "episodes": args.episodes,
                 "jobs": args.jobs, "experiments": sorted(args.experiments), "wall_s": round(time.time() - t0, 1),
                 "machine": f"{platform.machine()}, {os.cpu_count()} cores (shared)", "python": platform.python_version(),
                 "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-        (args.out / f"meta_b{args.budget}.json").write_text(json.dumps(meta, indent=1))
+        (args.out / f"meta_b{args.budget or 'presets'}.json").write_text(json.dumps(meta, indent=1))
     references(sorted({p for r in runs for p in r["evals"]}), args.episodes, args.out)
     from bench.learn_report import write_report
 

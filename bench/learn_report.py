@@ -22,15 +22,21 @@ PAPER = {"crl_cbam": (13.8, 100, -0.49, 13.1, 100, -0.62), "maddpg": (80.21, 0, 
 START, END = "<!-- bench-learn:start -->", "<!-- bench-learn:end -->"
 
 
-def load(out: Path, budget: int) -> tuple[list[dict[str, Any]], dict[str, Any], dict[str, Any]]:
-    runs = [json.loads(p.read_text()) for p in sorted((out / "runs").glob(f"*_b{budget}.json"))]
+def load(out: Path, budget: int | None) -> tuple[list[dict[str, Any]], dict[str, Any], dict[str, Any]]:
+    """The runs of one budget, or with `budget=None` those of the per-preset budgets (BUDGETS)."""
+    from bench.learn import BUDGETS
+
+    paths = sorted((out / "runs").glob(f"*_b{budget}.json")) if budget else [
+        p for p in sorted((out / "runs").glob("*.json")) if any(f"_{k}_" in p.name and p.stem.endswith(f"_b{v}")
+                                                               for k, v in BUDGETS.items())]
+    runs = [json.loads(p.read_text()) for p in paths]
     scripted: dict[str, Any] = {"random": {}, "stay": {}}
     for p in sorted(out.glob("scripted_e*.json")):
         scripted.update(json.loads(p.read_text()))
     for kind in ("random", "stay"):
         for p in sorted(out.glob(f"{kind}_e*.json")):
             scripted[kind].update(json.loads(p.read_text()))
-    meta_path = out / f"meta_b{budget}.json"
+    meta_path = out / f"meta_b{budget or 'presets'}.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     return runs, scripted, meta
 
@@ -142,7 +148,8 @@ def ablation_table(runs: list[dict[str, Any]]) -> list[str]:
     lines = ["| crl_cbam at formation-15 | seeds | success % | reward | steps | collisions / episode | final distance (m) |",
              "|---|---|---|---|---|---|---|"]
     p = "formation-15"
-    for variant, label in (("", "full (CBAM + communication)"), ("no_cbam", "without CBAM"), ("no_comm", "without communication")):
+    for variant, label in (("", "full (CBAM + communication, own credit)"), ("no_cbam", "without CBAM"),
+                           ("no_comm", "without communication"), ("team_credit", "team credit (the team mean for every agent)")):
         rs = pick(runs, "crl_cbam", p, variant)
         if rs:
             lines.append(f"| {label} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
@@ -190,32 +197,41 @@ def plot(runs: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
-def goals_table(runs: list[dict[str, Any]]) -> list[str]:
-    """The issue's goals against what was measured, each figure from the runs."""
+def goals_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
+    """Issue 11's goals against what was measured, each figure from the runs."""
     lines = ["| goal | measured (crl_cbam, mean over seeds) | short by |", "|---|---|---|"]
 
     def mean(rs: list[dict[str, Any]], preset: str, key: str) -> float | None:
         vals = [r["eval"][preset][key] for r in rs if r["eval"].get(preset)]
         return statistics.fmean(vals) if vals else None
 
-    for p in ("containment-8", "containment-14"):
-        m = mean(pick(runs, "crl_cbam", p), p, "success_rate")
+    for p, goal in (("formation-5", 95), ("containment-8", 95), ("formation-15", 90), ("containment-14", 90)):
+        rs = pick(runs, "crl_cbam", p)
+        m = mean(rs, p, "success_rate")
         if m is not None:
-            lines.append(f"| 100 % success on {p} | {m:.0f} % | {100 - m:.0f} points |")
+            lines.append(f"| at least {goal} % success on {p} | {m:.0f} % ({len(rs)} seed{'s' if len(rs) > 1 else ''}) | "
+                         f"{'met' if m >= goal else f'{goal - m:.0f} points'} |")
+        steps, ref = mean(rs, p, "mean_steps"), scripted.get(p)
+        if steps is not None and ref:
+            verdict = "met" if steps <= ref["mean_steps"] else f"{steps - ref['mean_steps']:.1f} steps"
+            lines.append(f"| mean steps on {p} at or below the scripted controller's {ref['mean_steps']:.1f} | "
+                         f"{steps:.1f} | {verdict} |")
     for src, targets in (("formation-5", ("formation-10", "formation-10-6m")), ("containment-8", ("containment-10", "containment-10-6m"))):
         for t in targets:
             m = mean(pick(runs, "crl_cbam", src), t, "success_rate")
             if m is not None:
-                lines.append(f"| at least 90 % on {t} (trained on {src}) | {m:.0f} % | {max(0.0, 90 - m):.0f} points |")
+                goal = "at least 80 %" if not t.endswith("6m") else "reported beside it"
+                short = (f"{max(0.0, 80 - m):.0f} points" if m < 80 else "met") if not t.endswith("6m") else "–"
+                lines.append(f"| {goal} on {t}, zero-shot from {src} | {m:.0f} % | {short} |")
     for p in ("containment-8", "containment-14"):
-        ours = mean(pick(runs, "crl_cbam", p), p, "mean_reward")
-        others = {a: mean(pick(runs, a, p), p, "mean_reward") for a in ALGORITHMS if a != "crl_cbam"}
+        ours = mean(pick(runs, "crl_cbam", p), p, "success_rate")
+        others = {a: mean(pick(runs, a, p), p, "success_rate") for a in ALGORITHMS if a != "crl_cbam"}
         others = {a: v for a, v in others.items() if v is not None}
         if ours is not None and others:
             best = max(others, key=lambda a: others[a])
-            verdict = "ahead" if ours > others[best] else f"behind {TITLES[best]} by {others[best] - ours:.2f}"
-            lines.append(f"| ahead of every baseline on {p} (per-step reward) | {ours:.2f} against {TITLES[best]}'s "
-                         f"{others[best]:.2f} | {verdict} |")
+            verdict = "leads" if ours > others[best] else f"{TITLES[best]} leads by {others[best] - ours:.0f} points"
+            lines.append(f"| CRL-CBAM leads every baseline on {p} (success) | {ours:.0f} % against {TITLES[best]}'s "
+                         f"{others[best]:.0f} % | {verdict} |")
     return lines
 
 
@@ -230,10 +246,16 @@ def write_section(doc: Path, table: str) -> None:
     doc.write_text(text)
 
 
-def describe(runs: list[dict[str, Any]], meta: dict[str, Any], budget: int, episodes: int) -> str:
+def describe(runs: list[dict[str, Any]], meta: dict[str, Any], budget: int | None, episodes: int) -> str:
     wall = sum(r["wall_s"] for r in runs)
     seeds = sorted({r["seed"] for r in runs})
-    return (f"Budget: **{budget:,} environment steps per run** (every algorithm, every preset, registry defaults); "
+    if budget:
+        what = f"**{budget:,} environment steps per run** (every algorithm, every preset, registry defaults)"
+    else:
+        per = {r["preset"]: r["budget"] for r in runs}
+        what = ("**per-preset budgets of environment steps** (" + ", ".join(f"{p} {b:,}" for p, b in sorted(per.items()))
+                + "; every algorithm at its registry defaults)")
+    return (f"Budget: {what}; "
             f"{len(runs)} training runs, seeds {seeds}; evaluation: {episodes} episodes on test seeds "
             f"2,000,000,000 + i, greedy actions; learning curves on 10 validation episodes (1e9 + i). "
             f"Sum of the runs' wall times {wall / 60:.1f} min"
@@ -246,10 +268,10 @@ def supplement(out: Path, budget: int, episodes: int, scripted: dict[str, Any]) 
     if not runs:
         return [], []
     return [f"## Table 2 again at {budget:,} environment steps per run", "", describe(runs, meta, budget, episodes), "",
-            *table2(runs, scripted), "", *goals_table(runs), ""], runs
+            *table2(runs, scripted), "", *goals_table(runs, scripted), ""], runs
 
 
-def write_report(out: Path, budget: int, episodes: int, write_docs: bool = True, also: list[int] | None = None) -> str:
+def write_report(out: Path, budget: int | None, episodes: int, write_docs: bool = True, also: list[int] | None = None) -> str:
     runs, scripted, meta = load(out, budget)
     if not runs:
         raise SystemExit(f"no runs with budget {budget} under {out}")
@@ -263,12 +285,12 @@ def write_report(out: Path, budget: int, episodes: int, write_docs: bool = True,
     parts = [
         "# Results of `make bench-learn`", "",
         "Written by `python -m bench.learn` from the runs' JSON (copied to "
-        f"`docs/results/learn-b{budget}.json`); do not edit the tables by hand.", "", what, "",
+        f"`docs/results/learn-b{budget or 'presets'}.json`); do not edit the tables by hand.", "", what, "",
         "## Group containment (our Table 2)", "",
         "Steps: mean episode length, failures at the 80-step cap. Success: % of episodes. Reward: mean per-step "
         "reward. The paper's rows are its own world and budget (30 min per seed); ours are this machine's.", "",
         *table2(runs, scripted), "",
-        "### Against the goals of issue 4", "", *goals_table(runs), "", *extra,
+        "### Against the goals of issue 11", "", *goals_table(runs, scripted), "", *extra,
         "## Formation control: learning curves and updates to converge", "",
         "![learning curves](learning-curves.png)", "",
         "Updates to converge: the first curve point after which the validation reward stays within 0.05 of its "
@@ -295,7 +317,7 @@ def write_report(out: Path, budget: int, episodes: int, write_docs: bool = True,
         (DOCS / "results").mkdir(exist_ok=True)
         for b, rs in [(budget, runs), *extra_runs.items()]:
             summary = {"meta": load(out, b)[2], "scripted": scripted, "runs": rs}
-            (DOCS / "results" / f"learn-b{b}.json").write_text(json.dumps(summary, indent=1))
+            (DOCS / "results" / f"learn-b{b or 'presets'}.json").write_text(json.dumps(summary, indent=1))
         write_section(DOCS / "benchmarks.md", what + "\n\n" + "\n".join(speed))
     print(text)
     return text

@@ -106,3 +106,19 @@ def test_nstep_returns_match_a_walk_through_each_environment() -> None:
         assert np.isclose(discount[b], disc, atol=1e-6)
         assert np.array_equal(now.pos[b], replay.now["pos"][first]) and np.array_equal(actions[b], replay.actions[first])
         assert np.array_equal(boot.pos[b], replay.next["pos"][row])
+
+
+@pytest.mark.slow
+def test_learning_regression_crl_cbam_solves_formation_5() -> None:
+    """A regression check, not a statistic: CRL-CBAM at its registry defaults, one fixed seed, a
+    small budget, must solve at least half of 30 validation episodes of formation-5 (the same run
+    reached 100 % when this was written; docs/results.md has the benchmark over seeds)."""
+    from sim.evaluation import validation_seeds
+
+    spec = preset("formation-5")
+    out = train(spec, "crl_cbam", {}, REGRESSION_BUDGET, seed=0)
+    result, _ = evaluate(load_policy(out.policy_blob), spec, 30, validation_seeds(30))
+    assert result.success_rate >= 50, result.summary()
+
+
+REGRESSION_BUDGET = 36000

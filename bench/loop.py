@@ -1,0 +1,149 @@
+"""`make bench-loop`: the speed of the whole training loop (collection, updates and curve points)
+per algorithm at N = 8 (containment-8) and N = 15 (formation-15), and crl_cbam's time to success.
+
+Loop speed keeps issue 11's settings: registry defaults, so n_envs 8, batch 32 and one update per
+vector step for the replay learners, at one torch thread (what each of the bench's two parallel
+runs gets). Time to success trains crl_cbam at its defaults on formation-5 and evaluates 30
+validation episodes every `--every` env steps, outside the clock: the figure is the training wall
+time at the first point at or above 90 %.
+
+    python -m bench.loop [--budget 6000] [--threads 1] [--label after] [--time-to-success]
+
+`--label` names the column; run the same script from an older checkout (PYTHONPATH=that tree) for
+the "before" column. Results go to bench/out/loop/<label>.json; `--report` writes the table into
+docs/benchmarks.md from every label there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "bench" / "out" / "loop"
+ALGORITHMS = ("crl_cbam", "maddpg", "r_maddpg", "transfer")
+PRESETS = ("containment-8", "formation-15")
+START, END = "<!-- bench-loop:start -->", "<!-- bench-loop:end -->"
+
+
+def loop_speed(algorithm: str, preset_name: str, budget: int) -> dict[str, Any]:
+    from sim import preset
+    from worker.algorithms import train
+
+    spec = preset(preset_name)
+    # Updates from the first vector step that has a minibatch, so the figure is the steady loop.
+    hp = {"learning_starts": 256} if algorithm != "transfer" else {}
+    t0 = time.perf_counter()
+    out = train(spec, algorithm, hp, budget, seed=0)
+    wall = time.perf_counter() - t0
+    return {"algorithm": algorithm, "preset": preset_name, "n_agents": spec.n_agents, "env_steps": out.env_steps,
+            "updates": out.updates, "wall_s": round(wall, 2),
+            "agent_steps_per_s": round(out.env_steps * spec.n_agents / wall, 1)}
+
+
+def time_to_success(budget: int, every: int, seed: int, target: float = 90.0) -> dict[str, Any]:
+    """Training wall time until 30 validation episodes first reach `target` % success."""
+    from sim import preset
+    from sim.evaluation import evaluate, validation_seeds
+    from worker.algorithms import train
+    from worker.algorithms.common import Cancelled, Progress
+
+    spec = preset("formation-5")
+    points: list[dict[str, float]] = []
+    spent = {"eval": 0.0}
+    t0 = time.perf_counter()
+    state: dict[str, Any] = {"next": every}
+
+    def progress(p: Progress) -> None:
+        if p.env_steps < state["next"] or p.policy is None:
+            return
+        state["next"] += every
+        e0 = time.perf_counter()
+        result, _ = evaluate(p.policy(), spec, 30, validation_seeds(30))
+        spent["eval"] += time.perf_counter() - e0
+        points.append({"env_steps": p.env_steps, "wall_s": round(time.perf_counter() - t0 - spent["eval"], 1),
+                       "success_rate": result.success_rate})
+        print(f"  {p.env_steps} env steps, {points[-1]['wall_s']} s: {result.success_rate:.0f} %", flush=True)
+        if result.success_rate >= target:
+            raise Cancelled()
+
+    try:
+        train(spec, "crl_cbam", {}, budget, seed, progress=progress)
+    except Cancelled:
+        pass
+    hit = next((p for p in points if p["success_rate"] >= target), None)
+    return {"seed": seed, "target": target, "every": every, "points": points,
+            "wall_s": hit["wall_s"] if hit else None, "env_steps": hit["env_steps"] if hit else None}
+
+
+def report(out: Path) -> str:
+    labels = {p.stem: json.loads(p.read_text()) for p in sorted(out.glob("*.json"))}
+    if not labels:
+        return ""
+    names = list(labels)
+    lines = ["| algorithm | N | " + " | ".join(f"{n} (agent-steps/s)" for n in names) + " |",
+             "|---|---|" + "---|" * len(names)]
+    for a in ALGORITHMS:
+        for p in PRESETS:
+            cells = []
+            for n in names:
+                row = next((r for r in labels[n]["loop"] if r["algorithm"] == a and r["preset"] == p), None)
+                cells.append(f"{row['agent_steps_per_s']:,.0f}" if row else "–")
+            n_agents = 8 if p == "containment-8" else 15
+            lines.append(f"| {a} | {n_agents} | " + " | ".join(cells) + " |")
+    notes = [f"- `{n}`: {labels[n]['machine']}, {labels[n]['threads']} torch thread(s), {labels[n]['budget']:,} env steps "
+             f"per run, load before {labels[n]['load_before']}, finished {labels[n]['finished_at']}" for n in names]
+    tts = [f"- `{n}`: crl_cbam on formation-5 (seed {t['seed']}) first reached {t['target']:.0f} % on 30 validation "
+           f"episodes after {t['wall_s']} s of training ({t['env_steps']:,} env steps); points: "
+           + ", ".join(f"{p['env_steps']:,}: {p['success_rate']:.0f} %" for p in t["points"])
+           for n in names for t in labels[n].get("time_to_success", []) if t.get("wall_s") is not None]
+    return "\n".join(lines + [""] + notes + ([""] + tts if tts else []))
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--budget", type=int, default=6000, help="env steps per loop-speed run")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--label", default="after")
+    ap.add_argument("--algorithms", default=",".join(ALGORITHMS))
+    ap.add_argument("--time-to-success", action="store_true", help="also time crl_cbam to 90 % on formation-5")
+    ap.add_argument("--tts-seeds", type=int, default=1)
+    ap.add_argument("--tts-every", type=int, default=4000)
+    ap.add_argument("--tts-budget", type=int, default=120000)
+    ap.add_argument("--report", action="store_true", help="only write docs/benchmarks.md from bench/out/loop")
+    args = ap.parse_args(argv)
+    OUT.mkdir(parents=True, exist_ok=True)
+    if not args.report:
+        import torch
+
+        torch.set_num_threads(args.threads)
+        record: dict[str, Any] = {"machine": f"{platform.machine()}, {os.cpu_count()} cores", "threads": args.threads,
+                                  "budget": args.budget, "load_before": open("/proc/loadavg").read().split()[0], "loop": []}
+        for a in args.algorithms.split(","):
+            for p in PRESETS:
+                row = loop_speed(a, p, args.budget)
+                print(json.dumps(row), flush=True)
+                record["loop"].append(row)
+        if args.time_to_success:
+            record["time_to_success"] = [time_to_success(args.tts_budget, args.tts_every, s) for s in range(args.tts_seeds)]
+        record["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        (OUT / f"{args.label}.json").write_text(json.dumps(record, indent=1))
+    table = report(OUT)
+    print(table)
+    path = ROOT / "docs" / "benchmarks.md"
+    text = path.read_text()
+    block = f"{START}\n{table}\n{END}"
+    if START in text:
+        text = text[: text.index(START)] + block + text[text.index(END) + len(END):]
+    else:
+        text += "\n## Training loop (`make bench-loop`)\n\n" + block + "\n"
+    path.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
