@@ -28,6 +28,10 @@ TRAIN_RUN = "cogrl.train_run"
 REAP = "cogrl.reap"
 SELF_LEARNING_START = "cogrl.self_learning_start"
 SELF_LEARNING_ADVANCE = "cogrl.self_learning_advance"
+EXPORT_POLICY = "cogrl.export_policy"
+# A policy's conversion is asked for again only after this long (the message may have been lost).
+_EXPORT_RESEND_S = 30.0
+_export_sent: dict[str, float] = {}
 # After a failed send, later sends skip the broker for this long (the reaper sends them instead),
 # so a broker outage costs one slow submit, not one per request.
 _SEND_BACKOFF_S = 5.0
@@ -105,6 +109,26 @@ def dispatch(run_id: str) -> bool:
         log.warning("broker unreachable (%s); runs wait in the database for the reaper", type(exc).__name__)
         _send_down_until = time.monotonic() + _SEND_BACKOFF_S
         return False
+
+
+def request_export(policy_id: str) -> bool:
+    """Ask a worker to write the ONNX and TorchScript files of a policy made before exports
+    existed (worker.export.convert_policy, idempotent). Sent at most once per _EXPORT_RESEND_S per
+    policy and process, so clients polling for the file do not flood the queue."""
+    global _send_down_until
+    now = time.monotonic()
+    if now < _send_down_until or now - _export_sent.get(policy_id, -1e9) < _EXPORT_RESEND_S:
+        return False
+    try:
+        celery_app().send_task(EXPORT_POLICY, args=[policy_id], queue=get_settings().queue, retry=True)
+    except Exception as exc:
+        log.warning("broker unreachable (%s); export of policy %s not requested", type(exc).__name__, policy_id)
+        _send_down_until = now + _SEND_BACKOFF_S
+        return False
+    if len(_export_sent) > 10_000:
+        _export_sent.clear()
+    _export_sent[policy_id] = now
+    return True
 
 
 def broker_reachable() -> bool:

@@ -44,6 +44,11 @@ class Settings(BaseSettings):
     max_restarts: int = 16
     eval_episodes: int = Field(30, ge=1, le=1000)
 
+    # Serving policies in the API process (POST /v1/policies/{id}/act, app/inference.py).
+    inference_threads: int = Field(1, ge=1, le=64, description="onnxruntime threads per call")
+    inference_cache_bytes: int = Field(256 * 1024 * 1024, ge=0, description="ONNX files kept loaded per API process")
+    max_act_agents: int = Field(4096, ge=1, description="environments x agents in one act call")
+
     # Worker behaviour.
     worker_concurrency: int = 1
     torch_threads: int = Field(0, description="0: one per core of the worker's machine")

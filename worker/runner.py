@@ -25,6 +25,7 @@ from sim.evaluation import validation_seeds
 from worker.algorithms import evaluate, load_policy, train
 from worker.algorithms.common import Cancelled, Progress
 from worker.attention import attention_maps, store_attention
+from worker.export import store_exports, try_export
 from worker.recording import record_episode, store_episode
 
 log = logging.getLogger("cogrl.worker")
@@ -191,6 +192,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
         result, _ = evaluate(load_policy(outcome.policy_blob), spec, episodes, validation_seeds(episodes))
         files = record_episode(outcome.policy_blob, spec)
         attention = attention_maps(outcome.policy_blob, spec)
+        exports = try_export(outcome.policy_blob)
     except Superseded:
         log.warning("run %s was taken over by another worker; stopping", run_id)
         return "superseded"
@@ -213,6 +215,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             return  # taken over meanwhile: the new holder files the result
         store_episode(session, files, job_id, run_id)
         store_attention(session, attention, job_id, run_id)
+        store_exports(session, exports, job_id, run_id)
         run.progress = {**(run.progress or {}), "resumed_from": outcome.resumed_from}
         jobs.finish_run(session, run, "succeeded", metrics=result.summary(), curve=outcome.curve,
                         policy_blob=outcome.policy_blob, wall_s=outcome.wall_s, env_steps=outcome.env_steps, worker=me)

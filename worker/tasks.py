@@ -9,7 +9,8 @@ from sqlalchemy.orm import Session
 from app import jobs, queue
 from app.cognition import self_learning
 from app.db import session_factory
-from app.queue import REAP, SELF_LEARNING_ADVANCE, SELF_LEARNING_START, TRAIN_RUN, celery_app
+from app.models import Policy
+from app.queue import EXPORT_POLICY, REAP, SELF_LEARNING_ADVANCE, SELF_LEARNING_START, TRAIN_RUN, celery_app
 from app.schedule import claim_ticks
 from app.settings import get_settings
 from worker.runner import run_training
@@ -35,6 +36,21 @@ def close_cycle_after(run_id: str) -> None:
             log.info("self-learning cycle(s) closed: %s", ", ".join(closed))
     except Exception:  # the beat's advance task closes it later
         log.exception("closing the cycle after run %s failed", run_id)
+
+
+@app.task(name=EXPORT_POLICY, acks_late=True, ignore_result=True)
+def export_policy(policy_id: str) -> str:
+    """The ONNX and TorchScript files of a policy made before the worker wrote them (idempotent:
+    a policy that has them, or a recorded refusal, is left alone)."""
+    from worker.export import convert_policy
+
+    with session_factory()() as session, session.begin():
+        policy = session.get(Policy, policy_id)
+        if policy is None:
+            return "missing"
+        outcome = convert_policy(session, policy)
+    log.info("export of policy %s: %s", policy_id, outcome)
+    return outcome
 
 
 @app.task(name=SELF_LEARNING_START, ignore_result=True)

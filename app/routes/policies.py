@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Response
+import json
+from typing import Any
 
+from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi.responses import JSONResponse
+from sqlalchemy import select
+
+from app import inference, queue
 from app.auth import Principal, Reader
 from app.db import by_id
 from app.deps import SessionDep
-from app.errors import AUTH_RESPONSES, NOT_FOUND, not_found
+from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, ErrorOut, not_found
 from app.jobs import newest_run_artifact
 from app.models import Artifact, Job, Policy
 
@@ -31,7 +37,9 @@ def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
             "hyperparameters": p.hyperparameters, "metrics": p.metrics, "created_at": p.created_at,
             "checkpoint_url": f"/v1/policies/{p.id}/checkpoint", "episode_url": f"/v1/policies/{p.id}/episode",
             "trajectory_urls": {fmt: f"/v1/policies/{p.id}/trajectory.{fmt}" for fmt in ("png", "svg")},
-            "attention_url": f"/v1/policies/{p.id}/attention"}
+            "attention_url": f"/v1/policies/{p.id}/attention",
+            "export_urls": {fmt: f"/v1/policies/{p.id}/export?format={fmt}" for fmt in EXPORT_EXT},
+            "act_url": f"/v1/policies/{p.id}/act"}
 
 
 @router.get("/{policy_id}/checkpoint", operation_id="download_policy_checkpoint",
@@ -86,3 +94,72 @@ def attention(policy_id: str, session: SessionDep, principal: Reader) -> Respons
     (`cogrl-attention/1`: per step the (G, G) map in [0, 1] and the grid's channels); 404 when the
     policy has none (use_cbam off, or an algorithm without CBAM)."""
     return _run_artifact(session, policy_id, principal, "attention", None, "attention maps of policy")
+
+
+# --- export and act ----------------------------------------------------------------------------
+
+EXPORT_EXT = {"onnx": "onnx", "torchscript": "torchscript.pt"}
+RETRY_AFTER_S = 2
+EXPORT_ERROR = "export_error"  # worker.export.ERROR_KIND (the API does not import the worker)
+_EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
+    422: {"model": ErrorOut, "description": "this policy cannot be exported; `detail` says why"},
+}
+
+
+def _refusal(session: SessionDep, policy: Policy) -> HTTPException | None:
+    """The 422 of a policy the worker could not export, if it tried."""
+    art = newest_run_artifact(session, policy.run_id, EXPORT_ERROR)
+    if art is None:
+        return None
+    reason = json.loads(art.content).get("reason", "unknown")
+    return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"policy {policy.id} cannot be exported: {reason}")
+
+
+def _pending(policy: Policy, what: str) -> str:
+    queue.request_export(policy.id)
+    return (f"policy {policy.id} was made before exports existed; a worker is writing its {what} now. "
+            f"Retry in {RETRY_AFTER_S} s")
+
+
+@router.get("/{policy_id}/export", operation_id="export_policy",
+            responses={200: {"content": {"application/octet-stream": {}}, "description": "the model file"},
+                       202: {"model": ErrorOut, "description": "the file is being made (older policy); see Retry-After"},
+                       **_EXPORT_RESPONSES, **BODY_RESPONSES})
+def export(policy_id: str, session: SessionDep, principal: Reader,
+           format: inference.Format = Query("onnx", description="onnx (onnxruntime, any language) or torchscript (torch.jit.load)")) -> Response:
+    """The policy as a model file: (grid, vec, adj) -> per-agent Q-values or logits, batch (and, where
+    the policy allows, agent) axes dynamic; the metadata carries the observation spec, algorithm,
+    hyperparameters and spec hash (worker/export.py). A policy made before exports existed answers
+    202 with Retry-After while a worker converts it; one that cannot be exported, 422 saying why."""
+    p = _policy(session, policy_id, principal)
+    art = newest_run_artifact(session, p.run_id, format)
+    if art is not None:
+        return Response(art.content, media_type=art.media_type,
+                        headers={"Content-Disposition": f'attachment; filename="policy-{p.id}.{EXPORT_EXT[format]}"',
+                                 "ETag": art.sha256})
+    refusal = _refusal(session, p)
+    if refusal is not None:
+        raise refusal
+    return JSONResponse({"detail": _pending(p, f"{format} file")}, status_code=status.HTTP_202_ACCEPTED,
+                        headers={"Retry-After": str(RETRY_AFTER_S)})
+
+
+@router.post("/{policy_id}/act", operation_id="act_policy",
+             responses={409: {"model": ErrorOut, "description": "the ONNX file is being made (older policy); see Retry-After"},
+                        **_EXPORT_RESPONSES, **BODY_RESPONSES})
+def act(policy_id: str, body: inference.ActIn, session: SessionDep, principal: Reader) -> dict[str, Any]:
+    """Greedy actions of the policy for a batch of observations (the PettingZoo adapter's layout)
+    or world states (the server observes them with the policy's scenario), run by onnxruntime on
+    the policy's ONNX file; `return_values` adds the model's per-action values. r_maddpg returns
+    its GRU state as `hidden`, to pass back with the next step."""
+    p = _policy(session, policy_id, principal)
+    onnx_id = session.scalar(select(Artifact.id).where(Artifact.run_id == p.run_id, Artifact.kind == "onnx")
+                             .order_by(Artifact.created_at.desc()).limit(1))
+    if onnx_id is None:
+        refusal = _refusal(session, p)
+        if refusal is not None:
+            raise refusal
+        raise HTTPException(status.HTTP_409_CONFLICT, _pending(p, "ONNX file"),
+                            headers={"Retry-After": str(RETRY_AFTER_S)})
+    model = inference.cache().get(onnx_id, lambda: session.get(Artifact, onnx_id).content)
+    return {"policy_id": p.id, **inference.act(model, body, json.loads(model.meta["trained_on"]))}

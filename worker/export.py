@@ -1,0 +1,289 @@
+"""A trained policy as a file that runs without this project: ONNX, and TorchScript beside it.
+
+Every exported model maps one step of observations to per-agent action scores:
+
+    grid (B, n, C, G, G) float32, vec (B, n, V) float32, adj (B, n, n) bool
+        -> q_values or logits (B, n, 5)            [crl_cbam: q_values; the others: logits]
+           values (B, n)                            [transfer only: the critic's state value]
+    r_maddpg also takes h (B, n, D) float32, its GRU state (zeros at an episode's start), and
+    returns h_out (B, n, D), the state to feed to the next step.
+
+The batch axis is dynamic everywhere; the agent axis too for the policies that run on any team
+size (crl_cbam, transfer); maddpg and r_maddpg fix n (one actor head per agent). The ONNX
+metadata (`metadata_props`) and the TorchScript file's `cogrl.json` carry the same description:
+the observation spec (channels, grid, vector layout, action meanings), the algorithm, its
+hyperparameters, the spec it was trained on and that spec's hash.
+
+The worker exports when it makes a policy (worker/runner.py); policies made before get their
+files from the `cogrl.export_policy` task or `cogrl export --all` (`convert_policy`).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import types
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from sqlalchemy.orm import Session
+from torch import nn
+
+from app import jobs, specs
+from app.models import Artifact, Policy
+from sim.observation import CHANNELS, COARSE, GRID, N_CHANNELS, N_VECTOR, VECTOR, fine_cell
+from sim.spec import ScenarioSpec
+from sim.state import N_ACTIONS
+from worker.algorithms import load_policy
+from worker.algorithms.common import POLICY_FORMAT, loads
+from worker.algorithms.nets import ChannelAttention
+
+log = logging.getLogger("cogrl.worker")
+FORMAT = "cogrl-onnx/1"
+OPSET = 17
+ACTIONS = ("stay", "+x", "-x", "+y", "-y")  # sim/state.py ACTION_VECTORS, one speed step
+# Artifact kinds and media types (the API serves them; app.inference reads the ONNX one).
+KINDS = {"onnx": ("onnx", "application/octet-stream", "onnx"),
+         "torchscript": ("torchscript", "application/octet-stream", "torchscript.pt")}
+ERROR_KIND = "export_error"
+
+
+class NotExportable(ValueError):
+    """This policy cannot be exported; the message says why (the API answers it as a 422)."""
+
+
+@dataclass
+class ExportFiles:
+    onnx: bytes
+    torchscript: bytes
+    metadata: dict[str, str]
+
+
+class _QValues(nn.Module):
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        return self.net(grid, vec, adj)
+
+
+class _ActorCritic(_QValues):
+    def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.net(grid, vec, adj)
+
+
+class _Actors(nn.Module):
+    """MADDPG's decentralised actors: each agent's head over its own observation. adj is taken
+    (and ignored) so every exported model has the same inputs."""
+
+    def __init__(self, actors: nn.Module) -> None:
+        super().__init__()
+        self.actors = actors
+
+    def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        return self.actors.heads(self.actors.features(grid, vec)) + 0.0 * adj[..., :1].to(grid.dtype)
+
+
+class _RecurrentActors(_Actors):
+    """R-MADDPG's actors, one step: the GRU state is an explicit input and output."""
+
+    def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor,  # type: ignore[override]
+                h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h_out = self.actors.memory.step(self.actors.features(grid, vec), h)
+        return self.actors.heads(h_out) + 0.0 * adj[..., :1].to(grid.dtype), h_out
+
+
+def _wrap(algorithm: str, policy: Any) -> tuple[nn.Module, list[str], list[str], int | None, int | None]:
+    """(module, input names, output names, fixed n or None, recurrent state size or None)."""
+    if algorithm == "crl_cbam":
+        return _QValues(policy.net), ["grid", "vec", "adj"], ["q_values"], None, None
+    if algorithm == "transfer":
+        return _ActorCritic(policy.net), ["grid", "vec", "adj"], ["logits", "values"], None, None
+    if algorithm in ("maddpg", "r_maddpg"):
+        actors, n = policy.actors, policy.n_agents
+        if actors.memory.cell is None:
+            return _Actors(actors), ["grid", "vec", "adj"], ["logits"], n, None
+        return _RecurrentActors(actors), ["grid", "vec", "adj", "h"], ["logits", "h_out"], n, actors.memory.dim
+    raise NotExportable(f"algorithm {algorithm!r} has no exporter: its policy is not a per-agent network")
+
+
+def observation_spec(spec: ScenarioSpec) -> dict[str, Any]:
+    fine = fine_cell(spec)
+    return {
+        "grid": {"shape": [N_CHANNELS, GRID, GRID], "channels": list(CHANNELS), "fine_cell_m": round(fine, 6),
+                 "coarse_cell_m": round(fine * COARSE, 6),
+                 "layout": "row 0 is the southmost row (+y up), column 0 the westmost; the agent sits on the centre cell"},
+        "vec": {"shape": [N_VECTOR], "fields": list(VECTOR)},
+        "adj": {"shape": ["n"], "meaning": "within the communication radius, the agent itself included"},
+        "source": "sim.observation.observe (docs/observation.md); the PettingZoo adapter's grid, vec and adj",
+    }
+
+
+def _channel_attention(self: Any, x: torch.Tensor) -> torch.Tensor:
+    """nets.ChannelAttention's function with a split a tracer keeps symbolic: chunk(2), where the
+    network's own `split(x.shape[0])` is recorded with the example's batch as a constant."""
+    flat = x.flatten(2)
+    avg, mx = self.mlp(torch.cat([flat.mean(dim=-1), flat.amax(dim=-1)])).chunk(2)
+    return torch.sigmoid(avg + mx)[:, :, None, None]
+
+
+def _traceable(module: nn.Module) -> nn.Module:
+    """The module with every block whose forward a trace would fix to the example's shapes given a
+    forward that computes the same function symbolically. `_verify` checks the result on other
+    shapes, so a block this does not know fails the export instead of the user's run."""
+    for m in module.modules():
+        if isinstance(m, ChannelAttention):
+            m.forward = types.MethodType(_channel_attention, m)  # type: ignore[method-assign]
+    return module
+
+
+def _verify(module: nn.Module, traced: Any, onnx_bytes: bytes, inputs: list[str], fixed_n: int | None,
+            state_dim: int | None) -> None:
+    """Both files against the module on a batch (and team size) other than the example's."""
+    import numpy as np
+    import onnxruntime as ort
+
+    gen = torch.Generator().manual_seed(0)
+    b, n = 5, fixed_n or 4
+    feed = [torch.rand(b, n, N_CHANNELS, GRID, GRID, generator=gen), torch.randn(b, n, N_VECTOR, generator=gen),
+            (torch.rand(b, n, n, generator=gen) < 0.5) | torch.eye(n, dtype=torch.bool)]
+    if state_dim is not None:
+        feed.append(torch.randn(b, n, state_dim, generator=gen))
+    with torch.no_grad():
+        want = [t.numpy() for t in _as_tuple(module(*feed))]
+        scripted = [t.numpy() for t in _as_tuple(traced(*feed))]
+    session = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+    try:
+        got = session.run(None, {k: t.numpy() for k, t in zip(inputs, feed)})
+    except Exception as exc:
+        raise RuntimeError(f"the ONNX file fails on batch {b} x {n} agents: {exc}") from exc
+    for name, files in (("ONNX", got), ("TorchScript", scripted)):
+        for g, w in zip(files, want):
+            if g.shape != w.shape or not np.allclose(g, w, rtol=0, atol=1e-5):
+                raise RuntimeError(f"the {name} file does not reproduce the policy on batch {b} x {n} agents")
+
+
+def _as_tuple(out: Any) -> tuple[torch.Tensor, ...]:
+    return tuple(out) if isinstance(out, (tuple, list)) else (out,)
+
+
+def describe(saved: dict[str, Any], outputs: list[str], fixed_n: int | None, state_dim: int | None) -> dict[str, str]:
+    """The metadata, every value a string (ONNX metadata_props are string pairs)."""
+    spec = ScenarioSpec.from_dict(saved["trained_on"])
+    inputs = {"grid": "(batch, agents, %d, %d, %d) float32" % (N_CHANNELS, GRID, GRID),
+              "vec": "(batch, agents, %d) float32" % N_VECTOR, "adj": "(batch, agents, agents) bool"}
+    out_doc = {"q_values": "(batch, agents, 5) Q-value of each action; greedy action = argmax",
+               "logits": "(batch, agents, 5) action logits; greedy action = argmax",
+               "values": "(batch, agents) the critic's value of the state"}
+    if state_dim is not None:
+        inputs["h"] = f"(batch, agents, {state_dim}) float32 GRU state; zeros at an episode's start"
+        out_doc["h_out"] = f"(batch, agents, {state_dim}) the GRU state to pass as h at the next step"
+    meta = {
+        "cogrl_format": FORMAT,
+        "algorithm": saved["algorithm"],
+        "hyperparameters": json.dumps(saved["hyperparameters"], sort_keys=True),
+        "spec_hash": specs.spec_hash(spec),
+        "trained_on": json.dumps(spec.to_dict(), sort_keys=True),
+        "observation": json.dumps(observation_spec(spec)),
+        "actions": json.dumps(list(ACTIONS)),
+        "n_actions": str(N_ACTIONS),
+        "inputs": json.dumps(inputs),
+        "outputs": json.dumps({k: out_doc[k] for k in outputs}),
+        "agents": "any" if fixed_n is None else str(fixed_n),
+        "recurrent_state_dim": "" if state_dim is None else str(state_dim),
+    }
+    return meta
+
+
+def export_policy(policy_blob: bytes) -> ExportFiles:
+    """Both files of a policy (a few seconds on a CPU); NotExportable says why one cannot be."""
+    saved = loads(policy_blob)
+    if saved.get("format") != POLICY_FORMAT:
+        raise NotExportable("not a cogrl policy file")
+    algorithm = saved["algorithm"]
+    module, inputs, outputs, fixed_n, state_dim = _wrap(algorithm, load_policy(policy_blob))
+    module = _traceable(module.eval())
+    n = fixed_n or 3
+    example: list[torch.Tensor] = [torch.zeros(2, n, N_CHANNELS, GRID, GRID), torch.zeros(2, n, N_VECTOR),
+                                   torch.ones(2, n, n, dtype=torch.bool)]
+    if state_dim is not None:
+        example.append(torch.zeros(2, n, state_dim))
+    axes = {"batch": 0} if fixed_n else {"batch": 0, "agents": 1}
+    dynamic: dict[str, dict[int, str]] = {}
+    for name in inputs + outputs:
+        dynamic[name] = {i: a for a, i in axes.items()}
+    if fixed_n is None:
+        dynamic["adj"][2] = "agents"
+    meta = describe(saved, outputs, fixed_n, state_dim)
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the legacy exporter's deprecation and tracer warnings
+        torch.onnx.export(module, tuple(example), buf, input_names=inputs, output_names=outputs,
+                          dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
+        module.requires_grad_(False)  # the TorchScript file runs without autograd
+        with torch.no_grad():
+            traced = torch.jit.trace(module, tuple(example), check_trace=False)
+    onnx_bytes = _with_metadata(buf.getvalue(), meta)
+    _verify(module, traced, onnx_bytes, inputs, fixed_n, state_dim)
+    ts = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # torch.jit's deprecation in favour of torch.export (docs/decisions.md)
+        torch.jit.save(traced, ts, _extra_files={"cogrl.json": json.dumps(meta)})
+    return ExportFiles(onnx_bytes, ts.getvalue(), meta)
+
+
+def _with_metadata(model_bytes: bytes, meta: dict[str, str]) -> bytes:
+    import onnx
+
+    model = onnx.load_from_string(model_bytes)
+    del model.metadata_props[:]
+    for k, v in meta.items():
+        model.metadata_props.add(key=k, value=v)
+    model.producer_name = "cogrl"
+    model.doc_string = "cogrl policy: (grid, vec, adj) -> per-agent action scores; see metadata_props"
+    onnx.checker.check_model(model)
+    return model.SerializeToString()
+
+
+def try_export(policy_blob: bytes) -> ExportFiles | str:
+    """The files, or the reason there are none (never raises: a trained run keeps its result)."""
+    try:
+        return export_policy(policy_blob)
+    except NotExportable as exc:
+        return str(exc)
+    except Exception as exc:
+        log.exception("exporting the policy failed")
+        return f"export failed: {type(exc).__name__}: {exc}"
+
+
+def store_exports(session: Session, files: ExportFiles | str | None, job_id: str, run_id: str) -> None:
+    """Artifacts "onnx" and "torchscript" of the run, or "export_error" with the reason."""
+    if files is None:
+        return
+    if isinstance(files, str):
+        jobs.save_artifact(session, kind=ERROR_KIND, content=json.dumps({"reason": files}).encode(),
+                           filename=f"export-error-{run_id}.json", media_type="application/json",
+                           job_id=job_id, run_id=run_id)
+        return
+    for fmt, content in (("onnx", files.onnx), ("torchscript", files.torchscript)):
+        kind, media, ext = KINDS[fmt]
+        jobs.save_artifact(session, kind=kind, content=content, filename=f"policy-{run_id}.{ext}",
+                           media_type=media, job_id=job_id, run_id=run_id)
+
+
+def has_exports(session: Session, policy: Policy) -> bool:
+    return any(jobs.newest_run_artifact(session, policy.run_id, k) is not None for k in ("onnx", ERROR_KIND))
+
+
+def convert_policy(session: Session, policy: Policy) -> str:
+    """Export a policy made before exports existed (idempotent): 'exported', 'refused' or 'present'."""
+    if has_exports(session, policy):
+        return "present"
+    art = session.get(Artifact, policy.artifact_id)
+    files = try_export(art.content) if art is not None else "the policy's weights are missing"
+    store_exports(session, files, policy.job_id, policy.run_id)
+    return "refused" if isinstance(files, str) else "exported"
