@@ -70,11 +70,11 @@ class EncoderCommon(Hyperparameters):
 class CrlCbamParams(DQNCommon):
     """CRL-CBAM: shared Q-network, CNN with CBAM on the grid, DGN-style graph attention."""
 
-    # 16 and 64 (the baselines keep 32 and 128): a third of the update's cost and no less success
-    # on validation seeds (docs/decisions.md, "A smaller CRL-CBAM encoder").
-    channels: int = _p(16, 4, 64, doc="convolution channels of the grid encoder")
+    # 32 and 128: 16 and 64 cost a third per update and solved formation-5, but not containment-8
+    # (docs/decisions.md, "The encoder keeps its size").
+    channels: int = _p(32, 4, 64, doc="convolution channels of the grid encoder")
     conv_layers: int = _p(1, 0, 3, doc="full-resolution 3x3 convolutions before CBAM (0: CBAM on the observation's channels)")
-    hidden: int = _p(64, 16, 512, log=True, doc="width of the agent embedding")
+    hidden: int = _p(128, 16, 512, log=True, doc="width of the agent embedding")
     reduction: int = _p(8, 1, 32, doc="CBAM channel-attention reduction ratio r (Woo et al.: 16)")
     spatial_kernel: Literal[3, 5, 7] = Field(7, description="CBAM spatial-attention kernel (Woo et al.: 7)")
     use_cbam: bool = Field(True, description="insert CBAM after the convolutions (ablation: off)")

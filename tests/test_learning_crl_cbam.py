@@ -108,6 +108,10 @@ def test_nstep_returns_match_a_walk_through_each_environment() -> None:
         assert np.array_equal(boot.pos[b], replay.next["pos"][row])
 
 
+# The budget of the validation run that chose the defaults (docs/decisions.md): 100 % there.
+REGRESSION_BUDGET = 40000
+
+
 @pytest.mark.slow
 def test_learning_regression_crl_cbam_solves_formation_5() -> None:
     """A regression check, not a statistic: CRL-CBAM at its registry defaults, one fixed seed, a
@@ -120,5 +124,3 @@ def test_learning_regression_crl_cbam_solves_formation_5() -> None:
     result, _ = evaluate(load_policy(out.policy_blob), spec, 30, validation_seeds(30))
     assert result.success_rate >= 50, result.summary()
 
-
-REGRESSION_BUDGET = 36000
