@@ -2,8 +2,10 @@
 body, and the 413 an ordinary client can read.
 
 In process (the app on the test's rolled-back PostgreSQL transaction, the client on its ASGI
-transport) for the refusals and the key's rules; against a live API and worker for the whole loop,
-a dropped response that the client retries, concurrent submits with one key, and urllib's 413.
+transport) for the refusals and the key's rules; against a live API and worker for the whole loop
+(submit, wait, curves, checkpoint, the README's ONNX loop on the PettingZoo env beside the server's
+act, the CLI), a dropped response that the client retries, concurrent submits with one key, and
+urllib's 413.
 """
 
 from __future__ import annotations
@@ -348,6 +350,28 @@ def test_the_whole_loop_with_the_client_and_the_cli(stack: Stack, tmp_path: Any)
         assert len(blob) > 1000 and (tmp_path / "policy.pt").read_bytes() == blob
         case = api.get_case(done["result"]["case"]["id"])
         assert job["id"] in [r["job_id"] for r in api.case_results(case["id"])]
+
+        # The README's loop: export to ONNX, run it with onnxruntime on the PettingZoo env; the
+        # server's act answers the same actions for the same observations.
+        import numpy as np
+        import onnxruntime as ort
+
+        from sim.pettingzoo_env import parallel_env
+
+        api.export(policy_id, format="onnx", to=tmp_path / "policy.onnx")
+        model = ort.InferenceSession(str(tmp_path / "policy.onnx"))
+        env = parallel_env("formation-5", n_obstacles=0)
+        obs, _ = env.reset(seed=0)
+        for _ in range(3):
+            grid = np.stack([obs[a]["grid"] for a in env.agents])[None]
+            vec = np.stack([obs[a]["vec"] for a in env.agents])[None]
+            adj = np.stack([obs[a]["adj"] for a in env.agents])[None].astype(bool)
+            scores = model.run(None, {"grid": grid, "vec": vec, "adj": adj})[0]
+            assert scores.shape == (1, 5, 5)
+            served = api.act(policy_id, obs, values=True)
+            assert served["actions"] == scores.argmax(-1).tolist()
+            assert np.allclose(served["values"], scores, atol=1e-5)
+            obs, *_ = env.step({a: int(scores[0, i].argmax()) for i, a in enumerate(env.agents)})
 
     # The CLI's `jobs` and `submit` go through the client.
     runner = CliRunner()
