@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: install run test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-api bench-web clean
+.PHONY: install run test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-api bench-web bench-serve clean
 
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -33,7 +33,7 @@ chaos: $(STAMP)
 fuzz: $(STAMP)
 	$(BIN)/pytest -m fuzz
 
-bench: bench-sim bench-loop bench-learn bench-cognition bench-api bench-web
+bench: bench-sim bench-loop bench-learn bench-cognition bench-api bench-web bench-serve
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim
@@ -58,6 +58,10 @@ bench-api: $(STAMP)
 # Server-side render time of the dashboard's pages at 10,000 cases and 1,000 jobs.
 bench-web: $(STAMP)
 	$(BIN)/python -m bench.web
+
+# Acting with a policy: onnxruntime beside torch eager (one step of 15 agents, batches) and POST .../act.
+bench-serve: $(STAMP)
+	$(BIN)/python -m bench.serve
 
 clean:
 	rm -rf $(VENV) data .pytest_cache

@@ -300,6 +300,55 @@ def list_cases(limit: int = 50, api: ApiOpt = "http://127.0.0.1:8000", key: KeyO
     console.print(f"{page['total']} case(s)")
 
 
+@cli.command("export")
+def export_policy(
+    policy_id: Annotated[Optional[str], typer.Argument(help="the policy to download")] = None,
+    format: Annotated[str, typer.Option("--format", "-f", help="onnx | torchscript")] = "onnx",
+    out: Annotated[Optional[Path], typer.Option("--output", "-o", help="file to write (default policy-ID.onnx)")] = None,
+    all_: Annotated[bool, typer.Option("--all", help="write the files of every policy that lacks them, here, into the database")] = False,
+    database_url: Annotated[Optional[str], typer.Option("--database-url", help="with --all: database instead of DATABASE_URL")] = None,
+    api: ApiOpt = "http://127.0.0.1:8000", key: KeyOpt = None,
+) -> None:
+    """Download a policy as ONNX (or TorchScript) through the API; or, with --all, convert every
+    policy made before exports existed, in this process (it needs torch, as a worker does)."""
+    if all_:
+        if policy_id is not None:
+            raise typer.BadParameter("give a policy id or --all, not both")
+        _export_all(database_url)
+        return
+    if policy_id is None:
+        raise typer.BadParameter("give a policy id (or --all)")
+    if format not in ("onnx", "torchscript"):
+        raise typer.BadParameter(f"--format must be onnx or torchscript, got {format!r}")
+    path = out or Path(f"policy-{policy_id}.{'onnx' if format == 'onnx' else 'torchscript.pt'}")
+    with _api(api, key) as client:
+        content = client.export(policy_id, format=format, to=path)  # type: ignore[arg-type]
+    console.print(f"wrote {path} ({len(content):,} bytes, {format})")
+
+
+def _export_all(database_url: str | None) -> None:
+    import torch
+    from sqlalchemy import select
+    from sqlalchemy.orm import Session
+
+    from app.db import engine_for
+    from app.models import Policy
+    from worker.export import convert_policy
+
+    torch.set_num_threads(get_settings().cores())  # as a worker process does (worker/celery_app.py)
+    counts: dict[str, int] = {}
+    engine = engine_for(database_url or get_settings().database_url)
+    with Session(engine, expire_on_commit=False) as session:
+        ids = list(session.scalars(select(Policy.id).order_by(Policy.created_at)))
+    for policy_id in ids:  # one transaction per policy: an interrupted run keeps what it made
+        with Session(engine, expire_on_commit=False) as session, session.begin():
+            outcome = convert_policy(session, session.get(Policy, policy_id))
+        counts[outcome] = counts.get(outcome, 0) + 1
+        if outcome != "present":
+            console.print(f"policy {policy_id}: {outcome}")
+    console.print(f"{len(ids)} policies: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) if ids else "no policies")
+
+
 from app.cli_library import library as _library  # noqa: E402  (the `cogrl library` sub-commands)
 
 cli.add_typer(_library, name="library")

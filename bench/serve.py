@@ -1,0 +1,215 @@
+"""Serving a policy: onnxruntime (what POST /v1/policies/{id}/act runs) beside torch eager on the
+same inputs, for one step of 15 agents and for batches, then the act endpoint itself over loopback.
+
+The policy is CRL-CBAM with the registry's defaults (the weights are untrained: the time of a
+forward pass does not depend on their values), exported by the worker's own code
+(worker/export.py); the observations are formation-15's, recorded from the simulator. The HTTP
+part runs a real API process (uvicorn, the embedded default: SQLite) with the policy stored as the
+worker stores it, and a client on the same machine. Writes its section of docs/benchmarks.md.
+
+    python -m bench.serve [--seconds 2.0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+DOC = ROOT / "docs" / "benchmarks.md"
+N = 15
+BATCH = 128  # environments per batched call: 1,920 agent-observations
+
+
+def pct(samples: list[float], q: float) -> float:
+    return float(np.percentile(np.array(samples) * 1e3, q))
+
+
+def timed(fn: Callable[[], Any], seconds: float, max_calls: int = 20_000) -> list[float]:
+    for _ in range(20):  # warm up (allocations, caches, the JIT of the first call)
+        fn()
+    out: list[float] = []
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end and len(out) < max_calls:
+        t = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def observations(batch: int, seed: int) -> Any:
+    from sim import preset
+    from sim.world import World
+
+    world = World(preset("formation-15"), batch, seed=seed)
+    obs = world.reset()
+    for _ in range(5):
+        obs = world.step(np.random.default_rng(seed).integers(0, 5, size=(batch, N))).obs
+    return obs, world.state
+
+
+def model_rows(blob: bytes, onnx: bytes, seconds: float) -> list[dict[str, Any]]:
+    import onnxruntime as ort
+    import torch
+
+    from worker.algorithms import load_policy
+
+    net = load_policy(blob).net
+    rows = []
+    for label, batch, threads in (("one step, 15 agents", 1, 1), (f"batch of {BATCH} x 15 agents", BATCH, 1),
+                                  (f"batch of {BATCH} x 15 agents", BATCH, 2)):
+        obs, _ = observations(batch, seed=batch)
+        feed = {"grid": obs.grid, "vec": obs.vec, "adj": obs.adj}
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+        session = ort.InferenceSession(onnx, sess_options=opts, providers=["CPUExecutionProvider"])
+        torch.set_num_threads(threads)
+        tensors = [torch.from_numpy(a) for a in (obs.grid, obs.vec, obs.adj)]
+
+        def eager() -> Any:
+            with torch.no_grad():
+                return net(*tensors)
+
+        ref = eager().numpy()
+        got = session.run(None, feed)[0]
+        assert np.abs(ref - got).max() < 1e-5
+        for engine, fn in (("onnxruntime", lambda: session.run(None, feed)), ("torch eager", eager)):
+            s = timed(fn, seconds)
+            rows.append({"case": label, "threads": threads, "engine": engine, "calls": len(s), "p50": pct(s, 50),
+                         "p99": pct(s, 99), "rate": batch * N * len(s) / sum(s)})
+            print(rows[-1], flush=True)
+    return rows
+
+
+def store_policy(url: str, blob: bytes, files: Any) -> str:
+    from sqlalchemy.orm import Session
+
+    from app import jobs
+    from app.db import engine_for
+    from app.models import Policy
+    from app.schemas import JobIn
+    from worker.export import store_exports
+
+    with Session(engine_for(url), expire_on_commit=False) as session, session.begin():
+        job = jobs.create_job(session, JobIn(preset="formation-15", algorithm="crl_cbam", budget={"env_steps": 1000},
+                                             restarts=1))
+        run = job.runs[0]
+        jobs.claim_run(session, run.id, "bench")
+        store_exports(session, files, job.id, run.id)
+        metrics = {"episodes": 1, "success_rate": 0.0, "mean_steps": 80.0, "mean_reward": -1.0, "collisions": 0.0,
+                   "final_distance": 1.0}
+        jobs.finish_run(session, run, "succeeded", metrics=metrics, curve=[], policy_blob=blob, wall_s=0.0,
+                        env_steps=1000, worker="bench")
+        session.flush()
+        return session.query(Policy).filter(Policy.run_id == run.id).one().id
+
+
+def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
+    import httpx
+
+    from bench.api import serve
+
+    data = Path(tempfile.mkdtemp(prefix="cogrl-bench-serve-"))
+    url = f"sqlite:///{data / 'cogrl.sqlite3'}"
+    env = dict(os.environ, COGRL_PROFILE="development", COGRL_AUTH="open", DATABASE_URL=url, BROKER_URL="filesystem://",
+               COGRL_DATA_DIR=str(data), COGRL_RATE_LIMIT_PER_MINUTE="0")
+    subprocess.run([sys.executable, "-m", "app.cli", "migrate"], cwd=ROOT, env=env, check=True, capture_output=True)
+    os.environ.update({k: env[k] for k in ("DATABASE_URL", "BROKER_URL", "COGRL_DATA_DIR")})
+    policy_id = store_policy(url, blob, files)
+    proc, base = serve("app.main:app", env, data / "api.log")
+    rows = []
+    try:
+        obs1, state1 = observations(1, seed=1)
+        pz = {"observations": [{f"agent_{i}": {"grid": obs1.grid[0, i].tolist(), "vec": obs1.vec[0, i].tolist(),
+                                               "adj": obs1.adj[0, i].astype(int).tolist()} for i in range(N)}]}
+        _, state64 = observations(64, seed=64)
+
+        def world(st: Any) -> dict[str, Any]:
+            return {"state": {"positions": np.round(st.pos, 4).tolist(), "landmarks": np.round(st.landmarks, 4).tolist(),
+                              "obstacles": np.round(st.obstacles, 4).tolist(), "t": st.t.tolist(),
+                              "last_actions": st.last_action.tolist()}}
+
+        with httpx.Client(base_url=base, timeout=30) as client:
+            for label, body, batch in (("one step, 15 agents, PettingZoo observations", pz, 1),
+                                       ("one step, 15 agents, world state", world(state1), 1),
+                                       ("64 environments x 15 agents, world states", world(state64), 64)):
+                content = json.dumps(body, separators=(",", ":")).encode()
+                headers = {"content-type": "application/json"}
+
+                def call() -> None:
+                    r = client.post(f"/v1/policies/{policy_id}/act", content=content, headers=headers)
+                    assert r.status_code == 200, r.text
+
+                s = timed(call, seconds, max_calls=3000)
+                rows.append({"case": label, "bytes": len(content), "calls": len(s), "p50": pct(s, 50), "p99": pct(s, 99),
+                             "rate": batch * N * len(s) / sum(s)})
+                print(rows[-1], flush=True)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seconds", type=float, default=2.0, help="timing per row")
+    args = parser.parse_args()
+    load_before = open("/proc/loadavg").read().split()[:3]
+    import torch
+
+    from app import registry
+    from sim import preset
+    from worker.algorithms.common import policy_blob
+    from worker.algorithms.crl_cbam import QNetwork
+    from worker.export import export_policy
+
+    torch.manual_seed(0)
+    hp = registry.parse("crl_cbam", None)
+    blob = policy_blob("crl_cbam", hp.model_dump(), preset("formation-15"), QNetwork(hp).state_dict())
+    files = export_policy(blob)
+    models = model_rows(blob, files.onnx, args.seconds)
+    http = http_rows(blob, files, args.seconds)
+    load_after = open("/proc/loadavg").read().split()[:3]
+
+    lines = [
+        "## Serving a policy (`make bench-serve`)",
+        "",
+        f"CRL-CBAM with the registry defaults ({hp.channels} channels, hidden {hp.hidden}), exported by the worker's "
+        "code; formation-15 observations from the simulator. onnxruntime is what `POST /v1/policies/{id}/act` runs; "
+        "torch eager is the policy's own network on the same inputs (outputs agree to 1e-5). "
+        f"{os.cpu_count()} cores; load average {' '.join(load_before)} before, {' '.join(load_after)} after "
+        f"(/proc/loadavg); {time.strftime('%Y-%m-%d', time.gmtime())}.",
+        "",
+        "| the model alone | threads | engine | p50 ms | p99 ms | agent-actions/s |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in models:
+        lines.append(f"| {r['case']} | {r['threads']} | {r['engine']} | {r['p50']:.2f} | {r['p99']:.2f} | {r['rate']:,.0f} |")
+    lines += ["", "| `POST /v1/policies/{id}/act` over loopback (one client, SQLite) | body | p50 ms | p99 ms | agent-actions/s |",
+              "|---|---|---|---|---|"]
+    for r in http:
+        lines.append(f"| {r['case']} | {r['bytes'] / 1024:.1f} KiB | {r['p50']:.2f} | {r['p99']:.2f} | {r['rate']:,.0f} |")
+    lines.append("")
+    section = "\n".join(lines)
+    print(section)
+    text = DOC.read_text() if DOC.exists() else "# Benchmarks\n"
+    block = f"<!-- bench-serve:start -->\n{section}\n<!-- bench-serve:end -->"
+    if "<!-- bench-serve:start -->" in text:
+        text = re.sub(r"<!-- bench-serve:start -->.*?<!-- bench-serve:end -->", lambda _: block, text, flags=re.S)
+    else:
+        text = text.rstrip() + "\n\n" + block + "\n"
+    DOC.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
