@@ -36,8 +36,11 @@ def pct(samples: list[float], q: float) -> float:
 
 
 def timed(fn: Callable[[], Any], seconds: float, max_calls: int = 20_000) -> list[float]:
+    warm = time.perf_counter() + 0.3
     for _ in range(20):  # warm up (allocations, caches, the JIT of the first call)
         fn()
+        if time.perf_counter() > warm:
+            break
     out: list[float] = []
     end = time.perf_counter() + seconds
     while time.perf_counter() < end and len(out) < max_calls:
@@ -154,6 +157,10 @@ def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
                 rows.append({"case": label, "bytes": len(content), "calls": len(s), "p50": pct(s, 50), "p99": pct(s, 99),
                              "rate": batch * N * len(s) / sum(s)})
                 print(rows[-1], flush=True)
+            # The floor: the same route machinery (auth, ownership, database) without a model.
+            s = timed(lambda: client.get(f"/v1/policies/{policy_id}").raise_for_status(), seconds, max_calls=3000)
+            rows.append({"case": "beside it: GET /v1/policies/{id} (no model)", "bytes": 0, "calls": len(s),
+                         "p50": pct(s, 50), "p99": pct(s, 99), "rate": float("nan")})
     finally:
         proc.terminate()
         proc.wait(10)
@@ -198,7 +205,8 @@ def main() -> None:
     lines += ["", "| `POST /v1/policies/{id}/act` over loopback (one client, SQLite) | body | p50 ms | p99 ms | agent-actions/s |",
               "|---|---|---|---|---|"]
     for r in http:
-        lines.append(f"| {r['case']} | {r['bytes'] / 1024:.1f} KiB | {r['p50']:.2f} | {r['p99']:.2f} | {r['rate']:,.0f} |")
+        rate = "" if r["rate"] != r["rate"] else f"{r['rate']:,.0f}"
+        lines.append(f"| {r['case']} | {r['bytes'] / 1024:.1f} KiB | {r['p50']:.2f} | {r['p99']:.2f} | {rate} |")
     lines.append("")
     section = "\n".join(lines)
     print(section)

@@ -138,7 +138,20 @@ def _traceable(module: nn.Module) -> nn.Module:
     for m in module.modules():
         if isinstance(m, ChannelAttention):
             m.forward = types.MethodType(_channel_attention, m)  # type: ignore[method-assign]
+        if callable(getattr(m, "gather", None)):
+            m.forward = types.MethodType(_spatial_attention, m)  # type: ignore[method-assign]
+            m.gather(GRID, GRID)  # made (and cached) here, so the trace sees a constant
     return module
+
+
+def _spatial_attention(self: Any, x: torch.Tensor) -> torch.Tensor:
+    """nets.SpatialAttention's function on the G x G grid with its dense-convolution index as a
+    constant (made before the trace). Traced as written, the index is built inside the trace, and
+    the file would rebuild it at every call (meshgrid, nonzero, scatters: 80 % of a step's time)."""
+    pooled = torch.cat([x.amax(dim=1, keepdim=True), x.mean(dim=1, keepdim=True)], dim=1)
+    weights = torch.cat([self.conv.weight.flatten(), self.conv.weight.new_zeros(1)])
+    dense = weights[self.gather(GRID, GRID)]  # (G*G, 2*G*G)
+    return torch.sigmoid(self.bn((pooled.flatten(1) @ dense.t()).view(-1, 1, GRID, GRID)))
 
 
 def _verify(module: nn.Module, traced: Any, onnx_bytes: bytes, inputs: list[str], fixed_n: int | None,
