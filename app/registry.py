@@ -24,17 +24,22 @@ def _p(default: Any, low: float | None = None, high: float | None = None, log: b
     return Field(default, ge=low, le=high, description=doc, json_schema_extra=extra)
 
 
-class CreditCommon(Hyperparameters):
-    """What every learner shares: which reward each agent learns from (SCENARIOS.md)."""
+class LearnerCommon(Hyperparameters):
+    """What every learner shares: which reward each agent learns from (SCENARIOS.md), and which
+    weights the trained policy keeps."""
 
     credit: Literal["own", "team"] = Field(
         "own",
         description="reward each agent learns from: its own matched distance and collision (own), or the "
         "team mean given to every agent (team, TRANSFER's original signal)",
     )
+    keep_best: bool = Field(
+        True, description="the policy keeps the weights of its best learning-curve point on validation seeds, "
+        "not the last (off: the last)",
+    )
 
 
-class ReplayCommon(CreditCommon):
+class ReplayCommon(LearnerCommon):
     """What every off-policy learner with a replay buffer and target networks shares."""
 
     n_envs: int = _p(8, 1, 64, doc="environments stepped together while collecting")
@@ -103,7 +108,7 @@ class RMaddpgParams(MaddpgParams):
     seq_len: int = _p(8, 2, 40, doc="length of the replayed sequences the GRUs are trained on (BPTT, zero initial state)")
 
 
-class TransferParams(CreditCommon, EncoderCommon):
+class TransferParams(LearnerCommon, EncoderCommon):
     """TRANSFER (Agarwal, Kumar, Sycara 2019): one shared policy with attention message passing
     masked beyond the communication radius, trained with PPO and GAE."""
 

@@ -70,12 +70,37 @@ def test_credit_reaches_the_learner(algorithm: str, monkeypatch: pytest.MonkeyPa
     # The trainer's own module too, where it imported the name (transfer's rollouts).
     monkeypatch.setattr(registry.get(algorithm).trainer.split(":")[0] + ".credited", spy, raising=False)
     spec = preset("containment-8")
-    runs = {c: train(spec, algorithm, tiny(algorithm) | {"credit": c}, 300, seed=5) for c in ("own", "team")}
+    runs = {c: train(spec, algorithm, tiny(algorithm) | {"credit": c, "keep_best": False}, 300, seed=5) for c in ("own", "team")}
     own_in, own_out = seen["own"][-1]
     team_in, team_out = seen["team"][-1]
     assert np.array_equal(own_out, own_in) and not np.allclose(own_in, own_in.mean(axis=1, keepdims=True))
     assert np.allclose(team_out, team_in.mean(axis=1, keepdims=True)) and team_out.shape == team_in.shape
     assert not all(torch.equal(x, y) for x, y in zip(params(runs["own"].policy_blob), params(runs["team"].policy_blob)))
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_keep_best_returns_the_best_curve_points_weights(algorithm: str) -> None:
+    """keep_best: the policy has the weights of the best learning-curve point (success, then
+    steps, then reward, later points winning ties); without it, the last weights."""
+    from worker.algorithms.common import curve_score
+
+    seen: list[tuple[dict[str, float], list[torch.Tensor]]] = []
+
+    def watch(p) -> None:
+        if p.evaluation is not None:
+            policy = p.policy()
+            net = getattr(policy, "net", None) or policy.actors
+            seen.append((p.evaluation, [t.detach().clone() for t in net.state_dict().values()]))
+
+    spec = preset("formation-5")
+    kept = train(spec, algorithm, tiny(algorithm) | {"keep_best": True}, 400, seed=2, progress=watch)
+    best = max(range(len(seen)), key=lambda i: (curve_score(seen[i][0]), i))
+    assert kept.kept_at == seen[best][0]["env_steps"]
+    assert all(torch.equal(x, y) for x, y in zip(params(kept.policy_blob), seen[best][1]))
+    seen.clear()
+    last = train(spec, algorithm, tiny(algorithm) | {"keep_best": False}, 400, seed=2, progress=watch)
+    assert last.kept_at is None
+    assert all(torch.equal(x, y) for x, y in zip(params(last.policy_blob), seen[-1][1]))
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)

@@ -216,7 +216,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
         store_episode(session, files, job_id, run_id)
         store_attention(session, attention, job_id, run_id)
         store_exports(session, exports, job_id, run_id)
-        run.progress = {**(run.progress or {}), "resumed_from": outcome.resumed_from}
+        run.progress = {**(run.progress or {}), "resumed_from": outcome.resumed_from, "kept_at": outcome.kept_at}
         jobs.finish_run(session, run, "succeeded", metrics=result.summary(), curve=outcome.curve,
                         policy_blob=outcome.policy_blob, wall_s=outcome.wall_s, env_steps=outcome.env_steps, worker=me)
 

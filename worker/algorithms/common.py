@@ -69,6 +69,12 @@ class TrainOutcome:
     wall_s: float
     curve: list[dict[str, float]]
     resumed_from: int = 0  # env steps restored from a checkpoint
+    kept_at: int | None = None  # env steps of the curve point whose weights the policy has (keep_best)
+
+
+def curve_score(point: dict[str, float]) -> tuple[float, float, float]:
+    """How curve points compare: success first, then fewer steps, then reward (as restarts do)."""
+    return (point["success_rate"], -point["mean_steps"], point["mean_reward"])
 
 
 def dumps(obj: Any) -> bytes:
@@ -206,9 +212,14 @@ class Bookkeeping:
     """
 
     def __init__(self, name: str, spec: ScenarioSpec, budget: int, n_envs: int, objects: dict[str, Any],
-                 progress: ProgressFn | None, checkpoint: Checkpoint | None) -> None:
+                 progress: ProgressFn | None, checkpoint: Checkpoint | None, *,
+                 weights: Callable[[], dict[str, Any]] | None = None, keep_best: bool = False) -> None:
         self.name, self.budget, self.objects = name, budget, objects
         self.progress, self.checkpoint = progress, checkpoint
+        # keep_best: the policy's weights are those of the best learning-curve point (validation
+        # seeds), not the last: DQN's greedy policy swings between points (docs/decisions.md).
+        self.weights, self.keep_best = weights, keep_best and weights is not None
+        self.best: dict[str, Any] | None = None
         self.curve = Curve(spec, budget, n_envs)
         self.env_steps = self.updates = self.resumed_from = 0
         self.clock = Clock()
@@ -222,6 +233,7 @@ class Bookkeeping:
             torch.set_rng_state(saved["torch_rng"])
             self.curve.load_state_dict(saved["curve"])
             self.env_steps, self.updates = saved["env_steps"], saved["updates"]
+            self.best = saved.get("best")
             self.clock = Clock(saved["wall_s"])
             self.resumed_from = self.env_steps
         self.every = checkpoint_interval(budget, n_envs)
@@ -235,21 +247,31 @@ class Bookkeeping:
         """After a vector step: a curve point when due, a progress report (which may raise
         Cancelled), and a checkpoint when due and the trainer is at a resumable point."""
         point = self.curve.add(make_policy(), self.env_steps, self.updates, self.clock()) if self.curve.due(self.env_steps) else None
+        if point is not None and self.keep_best and (self.best is None or curve_score(point) >= tuple(self.best["score"])):
+            assert self.weights is not None
+            self.best = {"score": list(curve_score(point)), "env_steps": self.env_steps,
+                         "state_dict": {k: v.detach().clone() for k, v in self.weights().items()}}
         if self.progress is not None:
             self.progress(Progress(self.env_steps, self.budget, self.updates, metrics, point, make_policy))
         if can_checkpoint and self.checkpoint is not None and self.next_checkpoint <= self.env_steps < self.budget:
             self.checkpoint.save(dumps({
                 "format": CHECKPOINT_FORMAT, "algorithm": self.name,
                 "objects": {k: o.state_dict() for k, o in self.objects.items()},
-                "torch_rng": torch.get_rng_state(), "curve": self.curve.state_dict(),
+                "torch_rng": torch.get_rng_state(), "curve": self.curve.state_dict(), "best": self.best,
                 "env_steps": self.env_steps, "updates": self.updates, "wall_s": self.clock(),
             }))
             while self.next_checkpoint <= self.env_steps:
                 self.next_checkpoint += self.every
 
     def outcome(self, hp: Any, spec: ScenarioSpec, state_dict: dict[str, Any]) -> TrainOutcome:
+        """The trained policy: the last weights, or with keep_best those of the best curve point
+        when it beats the last one (the last point is the final weights, so a tie keeps them)."""
+        kept = None
+        if self.keep_best and self.best is not None and self.best["env_steps"] != self.env_steps:
+            state_dict, kept = self.best["state_dict"], self.best["env_steps"]
         blob = policy_blob(self.name, hp.model_dump(), spec, state_dict)
-        return TrainOutcome(blob, self.env_steps, self.updates, self.clock(), self.curve.points, self.resumed_from)
+        return TrainOutcome(blob, self.env_steps, self.updates, self.clock(), self.curve.points, self.resumed_from,
+                            kept_at=kept if kept is not None else (self.env_steps if self.keep_best else None))
 
 
 def credited(reward: np.ndarray, credit: str) -> np.ndarray:

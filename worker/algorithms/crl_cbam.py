@@ -118,7 +118,7 @@ def train(
     book = Bookkeeping(NAME, spec, budget, hp.n_envs, {
         "net": net, "target": target, "opt": opt, "replay": replay, "world": WorldState(world),
         "explore": RngState(explore),
-    }, progress, checkpoint)
+    }, progress, checkpoint, weights=net.state_dict, keep_best=hp.keep_best)
 
     loss_value = float("nan")
     obs = world.observe()

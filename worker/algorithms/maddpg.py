@@ -133,7 +133,7 @@ def train(
         "actors": actors, "critics": critics, "target_actors": target_actors, "target_critics": target_critics,
         "actor_opt": actor_opt, "critic_opt": critic_opt, "replay": replay, "world": WorldState(world),
         "explore": RngState(explore), "hidden": hidden,
-    }, progress, checkpoint)
+    }, progress, checkpoint, weights=actors.state_dict, keep_best=hp.keep_best)
 
     losses = {"critic_loss": float("nan"), "actor_loss": float("nan")}
     obs = world.observe()

@@ -121,7 +121,7 @@ def train(
     net = ActorCritic(hp)
     opt = torch.optim.Adam(net.parameters(), lr=hp.lr, eps=1e-5)
     book = Bookkeeping(NAME, spec, budget, hp.n_envs, {"net": net, "opt": opt, "world": WorldState(world)},
-                       progress, checkpoint)
+                       progress, checkpoint, weights=net.state_dict, keep_best=hp.keep_best)
     rollout = Rollout(spec, hp.rollout_steps, hp.n_envs)
     losses = {"policy_loss": float("nan"), "value_loss": float("nan"), "entropy": float("nan")}
     obs = world.observe()
