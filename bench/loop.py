@@ -7,7 +7,7 @@ runs gets). Time to success trains crl_cbam at its defaults on formation-5 and e
 validation episodes every `--every` env steps, outside the clock: the figure is the training wall
 time at the first point at or above 90 %.
 
-    python -m bench.loop [--budget 6000] [--threads 1] [--label after] [--time-to-success]
+    python -m bench.loop [--budget 3000] [--threads 1] [--label after] [--time-to-success] [--algorithms a,b]
 
 `--label` names the column; run the same script from an older checkout (PYTHONPATH=that tree) for
 the "before" column. Results go to bench/out/loop/<label>.json; `--report` writes the table into
@@ -46,9 +46,13 @@ def loop_speed(algorithm: str, preset_name: str, budget: int) -> dict[str, Any]:
             "agent_steps_per_s": round(out.env_steps * spec.n_agents / wall, 1)}
 
 
-def time_to_success(budget: int, every: int, seed: int, target: float = 90.0) -> dict[str, Any]:
+def time_to_success(budget: int, every: int, seed: int, threads: int, target: float = 90.0) -> dict[str, Any]:
     """Training wall time until 30 validation episodes first reach `target` % success."""
+    import torch
+
     from sim import preset
+
+    torch.set_num_threads(threads)
     from sim.evaluation import evaluate, validation_seeds
     from worker.algorithms import train
     from worker.algorithms.common import Cancelled, Progress
@@ -77,7 +81,7 @@ def time_to_success(budget: int, every: int, seed: int, target: float = 90.0) ->
     except Cancelled:
         pass
     hit = next((p for p in points if p["success_rate"] >= target), None)
-    return {"seed": seed, "target": target, "every": every, "points": points,
+    return {"seed": seed, "target": target, "every": every, "threads": threads, "budget": budget, "points": points,
             "wall_s": hit["wall_s"] if hit else None, "env_steps": hit["env_steps"] if hit else None}
 
 
@@ -98,8 +102,9 @@ def report(out: Path) -> str:
             lines.append(f"| {a} | {n_agents} | " + " | ".join(cells) + " |")
     notes = [f"- `{n}`: {labels[n]['machine']}, {labels[n]['threads']} torch thread(s), {labels[n]['budget']:,} env steps "
              f"per run, load before {labels[n]['load_before']}, finished {labels[n]['finished_at']}" for n in names]
-    tts = [f"- `{n}`: crl_cbam on formation-5 (seed {t['seed']}) first reached {t['target']:.0f} % on 30 validation "
-           f"episodes after {t['wall_s']} s of training ({t['env_steps']:,} env steps); points: "
+    tts = [f"- `{n}`: crl_cbam on formation-5 (seed {t['seed']}, budget {t.get('budget', 0):,}, {t.get('threads', 1)} "
+           f"threads) first reached {t['target']:.0f} % on 30 validation episodes after {t['wall_s']} s of training "
+           f"({t['env_steps']:,} env steps); points: "
            + ", ".join(f"{p['env_steps']:,}: {p['success_rate']:.0f} %" for p in t["points"])
            for n in names for t in labels[n].get("time_to_success", []) if t.get("wall_s") is not None]
     return "\n".join(lines + [""] + notes + ([""] + tts if tts else []))
@@ -107,14 +112,15 @@ def report(out: Path) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--budget", type=int, default=6000, help="env steps per loop-speed run")
+    ap.add_argument("--budget", type=int, default=3000, help="env steps per loop-speed run")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--label", default="after")
     ap.add_argument("--algorithms", default=",".join(ALGORITHMS))
     ap.add_argument("--time-to-success", action="store_true", help="also time crl_cbam to 90 % on formation-5")
     ap.add_argument("--tts-seeds", type=int, default=1)
     ap.add_argument("--tts-every", type=int, default=4000)
-    ap.add_argument("--tts-budget", type=int, default=120000)
+    ap.add_argument("--tts-budget", type=int, default=40000)
+    ap.add_argument("--tts-threads", type=int, default=2, help="torch threads for the time to success (2 idle cores)")
     ap.add_argument("--report", action="store_true", help="only write docs/benchmarks.md from bench/out/loop")
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
@@ -122,17 +128,21 @@ def main(argv: list[str] | None = None) -> None:
         import torch
 
         torch.set_num_threads(args.threads)
-        record: dict[str, Any] = {"machine": f"{platform.machine()}, {os.cpu_count()} cores", "threads": args.threads,
-                                  "budget": args.budget, "load_before": open("/proc/loadavg").read().split()[0], "loop": []}
-        for a in args.algorithms.split(","):
+        path = OUT / f"{args.label}.json"
+        # A later call with the same label adds to it (e.g. the time to success on its own).
+        record: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores", "threads": args.threads,
+            "budget": args.budget, "load_before": open("/proc/loadavg").read().split()[0], "loop": []}
+        for a in [a for a in args.algorithms.split(",") if a]:
             for p in PRESETS:
                 row = loop_speed(a, p, args.budget)
                 print(json.dumps(row), flush=True)
-                record["loop"].append(row)
+                record["loop"] = [r for r in record["loop"] if (r["algorithm"], r["preset"]) != (a, p)] + [row]
         if args.time_to_success:
-            record["time_to_success"] = [time_to_success(args.tts_budget, args.tts_every, s) for s in range(args.tts_seeds)]
+            record["time_to_success"] = [time_to_success(args.tts_budget, args.tts_every, s, args.tts_threads)
+                                         for s in range(args.tts_seeds)]
         record["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        (OUT / f"{args.label}.json").write_text(json.dumps(record, indent=1))
+        path.write_text(json.dumps(record, indent=1))
     table = report(OUT)
     print(table)
     path = ROOT / "docs" / "benchmarks.md"
