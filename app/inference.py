@@ -19,7 +19,7 @@ from functools import lru_cache
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, StrictBool, model_validator
+from pydantic import Field, StrictBool
 from typing_extensions import Annotated
 
 from app.errors import field_error
@@ -68,12 +68,6 @@ class ActIn(Strict):
     hidden: list[list[list[Finite]]] | None = Field(
         None, description="r_maddpg: (B, n, D) GRU state returned by the previous call; zeros (an episode's start) when omitted")
     return_values: StrictBool = Field(False, description="also return the model's per-action values (Q-values or logits)")
-
-    @model_validator(mode="after")
-    def _one_form(self) -> ActIn:
-        if (self.observations is None) == (self.state is None):
-            raise ValueError("give exactly one of observations and state")
-        return self
 
 
 @dataclass
@@ -227,6 +221,10 @@ def from_state(state: WorldStateIn, trained_on: dict[str, Any]) -> tuple[Scenari
 
 
 def act(model: Model, body: ActIn, trained_on: dict[str, Any]) -> dict[str, Any]:
+    # Checked here, after the policy was found, not in the model: an unknown policy is a 404
+    # whatever the body, and JSON Schema cannot say "exactly one of".
+    if (body.observations is None) == (body.state is None):
+        raise field_error(("body",), "give exactly one of observations and state")
     if body.observations is not None:
         obs = from_observations(body.observations)
         where: tuple[str, ...] = ("body", "observations")

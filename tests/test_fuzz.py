@@ -29,9 +29,11 @@ MAX_EXAMPLES = os.environ.get("COGRL_FUZZ_EXAMPLES", "20")
 # cover at most a quarter of the map, ...) that JSON Schema cannot state; sim.spec checks them and
 # the API answers 422 naming the field. On the two operations that build a scenario, and only
 # there, positive_data_acceptance therefore also accepts 422; every other check stays on them.
+# So does acting with a policy: its team size, the observations' form and a recurrent state follow
+# from the policy, not from the schema.
 CONFIG = """
 [[operations]]
-include-operation-id-regex = "^(submit_job|recommend)$"
+include-operation-id-regex = "^(submit_job|recommend|act_policy)$"
 checks.positive_data_acceptance.expected-statuses = ["2xx", "3xx", "401", "403", "404", "409", "422", "429", "5xx"]
 """
 
