@@ -207,7 +207,16 @@ def main() -> None:
     for r in http:
         rate = "" if r["rate"] != r["rate"] else f"{r['rate']:,.0f}"
         lines.append(f"| {r['case']} | {r['bytes'] / 1024:.1f} KiB | {r['p50']:.2f} | {r['p99']:.2f} | {rate} |")
-    lines.append("")
+    one = next(r for r in models if r["engine"] == "onnxruntime" and r["case"].startswith("one step"))
+    route = next(r for r in http if "world state" in r["case"] and r["case"].startswith("one step"))
+    best = max(r["rate"] for r in models if r["engine"] == "onnxruntime")
+    best_http = max(r["rate"] for r in http if r["rate"] == r["rate"])
+    verdict = lambda ok: "met" if ok else "not met"  # noqa: E731
+    lines += ["", "Goals (issue 12), on this machine as loaded above: p99 under 10 ms for one step of 15 agents: "
+              f"{verdict(one['p99'] < 10)} by the model ({one['p99']:.1f} ms), {verdict(route['p99'] < 10)} through the "
+              f"route ({route['p99']:.1f} ms, whose floor without a model is the last row); at least 50,000 "
+              f"agent-actions/s batched: {verdict(best >= 50_000)} ({best:,.0f} by the model, {best_http:,.0f} through "
+              "the route).", ""]
     section = "\n".join(lines)
     print(section)
     text = DOC.read_text() if DOC.exists() else "# Benchmarks\n"
