@@ -89,7 +89,7 @@ def report(out: Path) -> str:
     labels = {p.stem: json.loads(p.read_text()) for p in sorted(out.glob("*.json"))}
     if not labels:
         return ""
-    names = list(labels)
+    names = sorted(labels, key=lambda n: (n != "before", n))  # the older code first
     lines = ["| algorithm | N | " + " | ".join(f"{n} (agent-steps/s)" for n in names) + " |",
              "|---|---|" + "---|" * len(names)]
     for a in ALGORITHMS:
