@@ -36,13 +36,19 @@ def run_seed(job_seed: int, restart: int) -> int:
     return int.from_bytes(digest[:8], "big") % TRAIN_SEED_LIMIT
 
 
+def check_caps(env_steps: int | None, restarts: int | None) -> None:
+    """The service's caps on a job's budget and restarts (settings, so not in the schema's bounds)."""
+    settings = get_settings()
+    if env_steps is not None and env_steps > settings.max_env_steps:
+        raise field_error(("body", "budget", "env_steps"), f"must be at most {settings.max_env_steps} (COGRL_MAX_ENV_STEPS)")
+    if restarts is not None and restarts > settings.max_restarts:
+        raise field_error(("body", "restarts"), f"must be at most {settings.max_restarts} (COGRL_MAX_RESTARTS)")
+
+
 def create_job(session: Session, body: JobIn, owner: str | None = None, purpose: str = "online") -> Job:
     """Steps 1 to 3 of the online process (perceive, extract, select), then the job's rows."""
     settings = get_settings()
-    if body.budget.env_steps > settings.max_env_steps:
-        raise field_error(("body", "budget", "env_steps"), f"must be at most {settings.max_env_steps} (COGRL_MAX_ENV_STEPS)")
-    if body.restarts > settings.max_restarts:
-        raise field_error(("body", "restarts"), f"must be at most {settings.max_restarts} (COGRL_MAX_RESTARTS)")
+    check_caps(body.budget.env_steps, body.restarts)
     spec = specs.build(body)
     row = specs.store(session, spec)
     selection = select_configuration(session, spec, body.algorithm, body.hyperparameters)

@@ -160,6 +160,9 @@ def test_recommendations_accept_a_job_body_and_say_what_they_ignored(client: Tes
     assert client.post("/v1/recommendations", json={"preset": "formation-5"}).json()["ignored"] == []
     # What it accepts is still checked as a job's would be.
     assert client.post("/v1/recommendations", json={**BODY, "budget": {"env_steps": 5}}).status_code == 422
+    # and so are the service's caps on a job (COGRL_MAX_ENV_STEPS), found by schemathesis.
+    over = client.post("/v1/recommendations", json={**BODY, "budget": {"env_steps": 10**9}})
+    assert over.status_code == 422 and "budget" in over.text
 
 
 # --- the client's errors and retries -------------------------------------------------------------

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Query
 from sqlalchemy import func, select
 
-from app import registry, specs
+from app import jobs, registry, specs
 from app.auth import Admin, Reader, Submitter
 from app.cognition import curation
 from app.cognition.control import select_configuration
@@ -111,6 +111,8 @@ def restore_case(case_id: str, body: QuarantineIn, session: SessionDep, principa
 def recommend(body: RecommendationIn, session: SessionDep, _: Submitter) -> Recommendation:
     """Steps 1 to 3 of the online process without running anything. Takes a job's body as it is:
     what does not bear on the choice (budget, restarts, seed, eval_episodes) is listed in `ignored`."""
+    # Checked as a job's would be, so a body refused by POST /v1/jobs is refused here too.
+    jobs.check_caps(body.budget.env_steps if body.budget else None, body.restarts)
     spec = specs.build(body)
     specs.store(session, spec)
     selection = select_configuration(session, spec, body.algorithm, body.hyperparameters)
