@@ -113,6 +113,7 @@ REGRESSION_BUDGET = 40000
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # about 6 minutes on an idle core, far more on a loaded one
 def test_learning_regression_crl_cbam_solves_formation_5() -> None:
     """A regression check, not a statistic: CRL-CBAM at its registry defaults, one fixed seed, a
     small budget, must solve at least half of 30 validation episodes of formation-5 (the same run
