@@ -39,7 +39,6 @@ from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS
 from worker.algorithms import load_policy
 from worker.algorithms.common import POLICY_FORMAT, loads
-from worker.algorithms.nets import ChannelAttention
 
 log = logging.getLogger("cogrl.worker")
 FORMAT = "cogrl-onnx/1"
@@ -123,21 +122,11 @@ def observation_spec(spec: ScenarioSpec) -> dict[str, Any]:
     }
 
 
-def _channel_attention(self: Any, x: torch.Tensor) -> torch.Tensor:
-    """nets.ChannelAttention's function with a split a tracer keeps symbolic: chunk(2), where the
-    network's own `split(x.shape[0])` is recorded with the example's batch as a constant."""
-    flat = x.flatten(2)
-    avg, mx = self.mlp(torch.cat([flat.mean(dim=-1), flat.amax(dim=-1)])).chunk(2)
-    return torch.sigmoid(avg + mx)[:, :, None, None]
-
-
 def _traceable(module: nn.Module) -> nn.Module:
     """The module with every block whose forward a trace would fix to the example's shapes given a
     forward that computes the same function symbolically. `_verify` checks the result on other
     shapes, so a block this does not know fails the export instead of the user's run."""
     for m in module.modules():
-        if isinstance(m, ChannelAttention):
-            m.forward = types.MethodType(_channel_attention, m)  # type: ignore[method-assign]
         if callable(getattr(m, "gather", None)):
             m.forward = types.MethodType(_spatial_attention, m)  # type: ignore[method-assign]
             m.gather(GRID, GRID)  # made (and cached) here, so the trace sees a constant

@@ -25,8 +25,8 @@ class ChannelAttention(nn.Module):
         # Both descriptors through the shared MLP in one call; max() rather than amax(), whose
         # backward spreads over ties with an extra comparison pass (either is a subgradient).
         flat = x.flatten(2)
-        both = self.mlp(torch.cat([flat.mean(dim=-1), flat.max(dim=-1)[0]]))
-        avg, mx = both.split(x.shape[0])
+        # chunk(2), not split(batch): a trace (the ONNX export) keeps it symbolic in the batch.
+        avg, mx = self.mlp(torch.cat([flat.mean(dim=-1), flat.max(dim=-1)[0]])).chunk(2)
         return torch.sigmoid(avg + mx)[:, :, None, None]
 
 
