@@ -44,6 +44,8 @@ class ReplayCommon(LearnerCommon):
 
     n_envs: int = _p(8, 1, 64, doc="environments stepped together while collecting")
     lr: float = _p(5e-4, 1e-5, 1e-2, log=True, doc="Adam learning rate")
+    lr_final: float = _p(1.0, 0.01, 1.0, doc="learning rate at the end of the budget, as a fraction of the first: "
+                         "linear decay (1: constant)")
     gamma: float = _p(0.95, 0.8, 0.999, doc="discount factor")
     batch_size: int = _p(32, 4, 256, log=True, doc="environment steps per minibatch; each carries n agent samples")
     buffer_size: int = _p(20000, 1000, 200000, log=True, doc="replay capacity in environment steps")

@@ -78,6 +78,46 @@ def test_credit_reaches_the_learner(algorithm: str, monkeypatch: pytest.MonkeyPa
     assert not all(torch.equal(x, y) for x, y in zip(params(runs["own"].policy_blob), params(runs["team"].policy_blob)))
 
 
+REPLAY_LEARNERS = [a for a in ALGORITHMS if "lr_final" in registry.get(a).params.model_fields]
+
+
+def test_anneal_lr_is_linear_from_each_groups_rate_to_its_fraction() -> None:
+    from worker.algorithms.common import anneal_lr
+
+    opt = torch.optim.Adam([{"params": [torch.zeros(1, requires_grad=True)], "lr": 1e-3},
+                            {"params": [torch.zeros(1, requires_grad=True)], "lr": 4e-3}])
+    for progress, scale in ((0.0, 1.0), (0.5, 0.55), (1.0, 0.1), (2.0, 0.1)):
+        anneal_lr(opt, [1e-3, 4e-3], 0.1, progress)
+        assert [g["lr"] for g in opt.param_groups] == pytest.approx([1e-3 * scale, 4e-3 * scale])
+
+
+@pytest.mark.parametrize("algorithm", REPLAY_LEARNERS)
+def test_lr_final_decays_the_learners_rates(algorithm: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`lr_final` < 1 lowers every optimiser's rate as the budget is spent (the default, 1, keeps
+    it), so the two runs learn different weights from the same data."""
+    import worker.algorithms.common as common
+
+    rates: list[float] = []
+    real = common.optimise
+
+    def spy(opt: torch.optim.Optimizer, *args: Any) -> float:
+        rates.append(opt.param_groups[0]["lr"])
+        return real(opt, *args)
+
+    module = __import__(registry.get(algorithm).trainer.split(":")[0], fromlist=["train"])
+    # R-MADDPG trains through MADDPG's update.
+    monkeypatch.setattr(module if hasattr(module, "optimise") else __import__("worker.algorithms.maddpg", fromlist=["x"]),
+                        "optimise", spy)
+    spec = preset("formation-5")
+    const = train(spec, algorithm, tiny(algorithm) | {"keep_best": False}, 400, seed=4)
+    assert len(set(rates)) <= 2  # one rate per optimiser (MADDPG's actors and critics)
+    rates.clear()
+    decayed = train(spec, algorithm, tiny(algorithm) | {"keep_best": False, "lr_final": 0.1}, 400, seed=4)
+    first = max(rates[:2])
+    assert all(r <= first for r in rates) and max(rates[-2:]) < 0.2 * first  # near 0.1x at the end
+    assert not all(torch.equal(x, y) for x, y in zip(params(const.policy_blob), params(decayed.policy_blob)))
+
+
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_keep_best_returns_the_best_curve_points_weights(algorithm: str) -> None:
     """keep_best: the policy has the weights of the best learning-curve point (success, then

@@ -295,6 +295,13 @@ def explore_step(world: Any, replay: Any, explore: np.random.Generator, chosen: 
     return out.obs
 
 
+def anneal_lr(opt: torch.optim.Optimizer, base: list[float], final: float, progress: float) -> None:
+    """Linear learning-rate decay from each group's `base` to `final` times it over the budget."""
+    scale = 1.0 - (1.0 - final) * min(max(progress, 0.0), 1.0)
+    for group, lr in zip(opt.param_groups, base):
+        group["lr"] = lr * scale
+
+
 def optimise(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, grad_clip: float, what: str) -> float:
     """One guarded gradient step: NaN check, backward, norm clip, step."""
     check_finite(loss, what)

@@ -15,6 +15,16 @@ from torch import nn
 from torch.nn import functional as F
 
 
+def pool_max(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Max over `dim`, kept. The same values either way; without autograd amax() is 3 to 4 times
+    faster than max(), whose indices it need not compute, and with autograd max() is faster,
+    since amax()'s backward spreads over ties with an extra comparison pass (either gives a
+    subgradient). Three of the four forward passes of a DQN update need no gradient."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return x.max(dim=dim, keepdim=True)[0]
+    return x.amax(dim=dim, keepdim=True)
+
+
 class ChannelAttention(nn.Module):
     def __init__(self, channels: int, reduction: int) -> None:
         super().__init__()
@@ -22,11 +32,10 @@ class ChannelAttention(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(channels, hidden), nn.ReLU(), nn.Linear(hidden, channels))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # Both descriptors through the shared MLP in one call; max() rather than amax(), whose
-        # backward spreads over ties with an extra comparison pass (either is a subgradient).
+        # Both descriptors through the shared MLP in one call.
         flat = x.flatten(2)
         # chunk(2), not split(batch): a trace (the ONNX export) keeps it symbolic in the batch.
-        avg, mx = self.mlp(torch.cat([flat.mean(dim=-1), flat.max(dim=-1)[0]])).chunk(2)
+        avg, mx = self.mlp(torch.cat([flat.mean(dim=-1), pool_max(flat, -1)[..., 0]])).chunk(2)
         return torch.sigmoid(avg + mx)[:, :, None, None]
 
 
@@ -63,7 +72,7 @@ class SpatialAttention(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n, _, h, w = x.shape
-        pooled = torch.cat([x.max(dim=1, keepdim=True)[0], x.mean(dim=1, keepdim=True)], dim=1)
+        pooled = torch.cat([pool_max(x, 1), x.mean(dim=1, keepdim=True)], dim=1)
         weights = torch.cat([self.conv.weight.flatten(), self.conv.weight.new_zeros(1)])
         dense = weights[self.gather(h, w)]  # (HW, 2HW)
         return torch.sigmoid(self.bn((pooled.flatten(1) @ dense.t()).view(n, 1, h, w)))
