@@ -89,7 +89,8 @@ def report(out: Path) -> str:
     labels = {p.stem: json.loads(p.read_text()) for p in sorted(out.glob("*.json"))}
     if not labels:
         return ""
-    names = sorted(labels, key=lambda n: (n != "before", n))  # the older code first
+    # By thread count, the older code ("before...") first within each.
+    names = sorted(labels, key=lambda n: (labels[n]["threads"], not n.startswith("before"), n))
     lines = ["| algorithm | N | " + " | ".join(f"{n} (agent-steps/s)" for n in names) + " |",
              "|---|---|" + "---|" * len(names)]
     for a in ALGORITHMS:
