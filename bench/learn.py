@@ -12,7 +12,7 @@ are the same code with other flags.
 
 Without `--budget` every preset trains for its own budget (BUDGETS: what CRL-CBAM needs there
 at its defaults, within issue 11's 30 minutes per seed on this 2-core machine).
-`--quick`: CRL-CBAM alone on formation-5 and containment-8, one seed, with the robustness
+`--quick`: CRL-CBAM alone on formation-5 and containment-8, one seed (`--curve-seeds K`: K), with the robustness
 evaluations of both (under 30 minutes).
 
 Experiments:
@@ -67,8 +67,9 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
 
     exps = args.experiments
     if "quick" in exps:
-        for preset in ("formation-5", "containment-8"):
-            add("crl_cbam", preset, 0)
+        for seed in range(args.curve_seeds):  # one by default; `--curve-seeds 3` for the goals' three
+            for preset in ("formation-5", "containment-8"):
+                add("crl_cbam", preset, seed)
         for run in runs.values():
             run["evals"] += list(ROBUST[run["preset"]])
         return list(runs.values())

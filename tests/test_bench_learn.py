@@ -40,6 +40,9 @@ def test_quick_plan_is_crl_cbam_on_two_presets_with_robustness() -> None:
     assert [(r["algorithm"], r["preset"], r["seed"], r["budget"]) for r in runs] == [
         ("crl_cbam", p, 0, bench_learn.BUDGETS[p]) for p in ("formation-5", "containment-8")]
     assert runs[1]["evals"] == ["containment-8", "containment-10", "containment-10-6m"]
+    three = bench_learn.plan(argparse.Namespace(budget=None, seeds=3, curve_seeds=3, experiments={"quick"}))
+    assert sorted((r["preset"], r["seed"]) for r in three) == sorted(
+        (p, s) for p in ("formation-5", "containment-8") for s in range(3))
 
 
 def test_section_is_replaced_in_place(tmp_path: Path) -> None:
