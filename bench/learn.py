@@ -8,7 +8,7 @@ and the report can be rebuilt from the files alone (`--report-only`). A full run
 are the same code with other flags.
 
     python -m bench.learn [--budget N] [--seeds 3] [--episodes 100] [--jobs 2]
-                          [--experiments table2,curves,robustness,ablation] [--report-only] [--quick]
+                          [--experiments table2,curves,robustness,ablation] [--presets a,b] [--report-only] [--quick]
 
 Without `--budget` every preset trains for its own budget (BUDGETS: what CRL-CBAM needs there
 at its defaults, within issue 11's 30 minutes per seed on this 2-core machine).
@@ -87,7 +87,8 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
             add("crl_cbam", "formation-15", seed)
             for variant, hp in ABLATIONS.items():
                 add("crl_cbam", "formation-15", seed, variant, hp)
-    return list(runs.values())
+    only = [p for p in getattr(args, "presets", "").split(",") if p]
+    return [r for r in runs.values() if not only or r["preset"] in only]
 
 
 def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
@@ -174,6 +175,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--jobs", type=int, default=2, help="training runs in parallel (one torch thread each)")
     ap.add_argument("--experiments", default="table2,curves,robustness,ablation")
     ap.add_argument("--quick", action="store_true", help="crl_cbam on formation-5 and containment-8, one seed")
+    ap.add_argument("--presets", default="", help="comma-separated: train only the planned runs on these presets "
+                    "(e.g. containment-8 for Table 2's first half)")
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--report-only", action="store_true", help="rebuild the report from the JSONs there")
     ap.add_argument("--no-write", action="store_true", help="do not touch docs/")

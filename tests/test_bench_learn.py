@@ -34,6 +34,13 @@ def test_plan_covers_every_experiment_once() -> None:
     assert c8["evals"] == ["containment-8", "containment-10", "containment-10-6m"]
 
 
+def test_presets_keep_only_the_runs_on_them() -> None:
+    args = argparse.Namespace(budget=None, seeds=1, curve_seeds=1, experiments={"table2"}, presets="containment-8")
+    runs = bench_learn.plan(args)
+    assert sorted(r["algorithm"] for r in runs) == sorted(bench_learn.ALGORITHMS)
+    assert {r["preset"] for r in runs} == {"containment-8"}
+
+
 def test_quick_plan_is_crl_cbam_on_two_presets_with_robustness() -> None:
     args = argparse.Namespace(budget=None, seeds=3, curve_seeds=1, experiments={"quick"})
     runs = bench_learn.plan(args)
