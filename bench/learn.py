@@ -87,7 +87,7 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
             add("crl_cbam", "formation-15", seed)
             for variant, hp in ABLATIONS.items():
                 add("crl_cbam", "formation-15", seed, variant, hp)
-    only = [p for p in getattr(args, "presets", "").split(",") if p]
+    only = [p for p in args.presets.split(",") if p]
     return [r for r in runs.values() if not only or r["preset"] in only]
 
 
@@ -186,6 +186,7 @@ def main(argv: list[str] | None = None) -> None:
     args.experiments = {"quick"} if args.quick else set(args.experiments.split(","))
     args.out.mkdir(parents=True, exist_ok=True)
     runs = plan(args)
+    load = os.getloadavg()[0]  # what else shares the cores bears on every wall time
     t0 = time.time()
     if not args.report_only:
         jobs = [(r, args.episodes, str(args.out)) for r in runs]
@@ -199,7 +200,7 @@ def main(argv: list[str] | None = None) -> None:
                 pass
         meta = {"budget": args.budget or BUDGETS, "seeds": args.seeds, "curve_seeds": args.curve_seeds, "episodes": args.episodes,
                 "jobs": args.jobs, "experiments": sorted(args.experiments), "wall_s": round(time.time() - t0, 1),
-                "machine": f"{platform.machine()}, {os.cpu_count()} cores (shared)", "python": platform.python_version(),
+                "machine": f"{platform.machine()}, {os.cpu_count()} cores, load average {load:.2f} at the start", "python": platform.python_version(),
                 "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         (args.out / f"meta_b{args.budget or 'presets'}.json").write_text(json.dumps(meta, indent=1))
     references(sorted({p for r in runs for p in r["evals"]}), args.episodes, args.out)

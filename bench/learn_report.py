@@ -259,7 +259,7 @@ def describe(runs: list[dict[str, Any]], meta: dict[str, Any], budget: int | Non
             f"{len(runs)} training runs, seeds {seeds}; evaluation: {episodes} episodes on test seeds "
             f"2,000,000,000 + i, greedy actions; learning curves on 10 validation episodes (1e9 + i). "
             f"Sum of the runs' wall times {wall / 60:.1f} min"
-            + (f", {meta['jobs']} runs in parallel, whole bench {meta['wall_s'] / 60:.1f} min on {meta['machine']}, "
+            + (f", {meta['jobs']} runs in parallel, the last invocation of the bench {meta['wall_s'] / 60:.1f} min on {meta['machine']}, "
                f"finished {meta['finished_at']}" if meta else "") + ". Mean ± standard deviation over seeds.")
 
 
@@ -304,8 +304,8 @@ def write_report(out: Path, budget: int | None, episodes: int, write_docs: bool 
         *ablation_table(runs), "",
         "## Training speed", "",
         "Agent-steps per second of the whole loop (collection, inference, updates and the learning-curve "
-        "evaluations), from each run's own wall time, one torch thread per run, two runs at a time on a shared "
-        "2-core machine.", "", *speed, "",
+        "evaluations), from each run's own wall time, one torch thread per run, two runs at a time on the "
+        "2-core machine (the load at the start is in the budget line above).", "", *speed, "",
     ]
     text = "\n".join(parts)
     if write_docs:

@@ -23,7 +23,6 @@ from sim.state import ACTION_VECTORS, State
 from sim.world import agent_contacts, move
 
 NEAR = 0.3  # metres: a farthest agent closer than this to its slot is a near miss
-INSIDE = 0.1  # SCENARIOS.md's success radius
 WINDOW = 20  # the last steps in which the farthest agent's behaviour is read
 
 
@@ -31,7 +30,7 @@ WINDOW = 20  # the last steps in which the farthest agent's behaviour is read
 class Failure:
     episode: int  # index in the recordings
     kind: str  # near_miss | stuck | lost
-    inside_at_end: int  # agents within 0.1 m of their slots at the last step
+    inside_at_end: int  # agents within the success threshold (0.1 m) of their slots at the last step
     most_inside: int  # the most agents ever inside at one step
     worst_agent: int
     worst_distance: float  # its matched distance at the last step, metres
@@ -45,28 +44,26 @@ class Failure:
         return asdict(self)
 
 
-def _distances(spec: ScenarioSpec, pos: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(T, n) matched distances, (T, n) slot indices and (T, n, 2) slots over an episode."""
-    lm = np.ascontiguousarray(np.broadcast_to(landmarks, (len(pos),) + landmarks.shape))
-    s = slots(spec, pos, lm)
-    d, col = match(pos, s)
-    return d, col, s
+def _distances(spec: ScenarioSpec, pos: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T, n) matched distances and (T, n, 2) slots of positions (T, n, 2) around fixed landmarks."""
+    s = slots(spec, pos, np.ascontiguousarray(np.broadcast_to(landmarks, (len(pos),) + landmarks.shape)))
+    return match(pos, s)[0], s
 
 
 def _one_move_succeeds(spec: ScenarioSpec, rec: Recording, agent: int) -> bool:
-    """Whether some move of `agent` alone, the others standing, ends the episode in success
-    (through the world's own dynamics: walls clip, bodies push back, contacts count)."""
-    n = spec.n_agents
-    state = State(pos=rec.pos[-1][None], landmarks=rec.landmarks[None], obstacles=rec.obstacles[None],
-                  t=np.zeros(1, dtype=np.int32), last_action=np.zeros((1, n), dtype=np.int8))
-    for a in range(1, len(ACTION_VECTORS)):
-        actions = np.zeros((1, n), dtype=np.int64)
-        actions[0, agent] = a
-        pos, touched = move(spec, state, actions)
-        d, _, _ = _distances(spec, pos, rec.landmarks)
-        if (d < INSIDE).all() and not (touched | agent_contacts(spec, pos)).any():
-            return True
-    return False
+    """Whether some move of `agent` alone, the others standing, ends the episode in success:
+    the four moves as one batch through the world's own dynamics (walls clip, bodies push back,
+    contacts count)."""
+    moves = len(ACTION_VECTORS) - 1
+    state = State(pos=np.repeat(rec.pos[-1][None], moves, axis=0), landmarks=np.repeat(rec.landmarks[None], moves, axis=0),
+                  obstacles=np.repeat(rec.obstacles[None], moves, axis=0), t=np.zeros(moves, dtype=np.int32),
+                  last_action=np.zeros((moves, spec.n_agents), dtype=np.int8))
+    actions = np.zeros((moves, spec.n_agents), dtype=np.int64)
+    actions[:, agent] = np.arange(1, moves + 1)
+    pos, touched = move(spec, state, actions)
+    d = match(pos, slots(spec, pos, state.landmarks))[0]
+    ok = (d < spec.success_threshold).all(axis=1) & ~(touched | agent_contacts(spec, pos)).any(axis=1)
+    return bool(ok.any())
 
 
 def diagnose(spec: ScenarioSpec, recordings: list[Recording]) -> list[Failure]:
@@ -75,8 +72,8 @@ def diagnose(spec: ScenarioSpec, recordings: list[Recording]) -> list[Failure]:
     for e, rec in enumerate(recordings):
         if rec.success or len(rec.actions) == 0:
             continue
-        d, _, s = _distances(spec, rec.pos, rec.landmarks)
-        inside = (d < INSIDE).sum(axis=1)
+        d, s = _distances(spec, rec.pos, rec.landmarks)
+        inside = (d < spec.success_threshold).sum(axis=1)
         worst = int(d[-1].argmax())
         acts = rec.actions[-WINDOW:, worst]
         moved = np.linalg.norm(np.diff(rec.pos[-WINDOW - 1:, worst], axis=0), axis=1) > 1e-9

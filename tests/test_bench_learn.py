@@ -27,7 +27,7 @@ def test_runs_write_json_once_and_the_report_reads_them(tmp_path: Path) -> None:
 
 def test_plan_covers_every_experiment_once() -> None:
     args = argparse.Namespace(budget=100, seeds=3, curve_seeds=1,
-                              experiments={"table2", "curves", "robustness", "ablation"})
+                              experiments={"table2", "curves", "robustness", "ablation"}, presets="")
     keys = [r["key"] for r in bench_learn.plan(args)]
     assert len(keys) == len(set(keys)) == 4 * 2 * 3 + 4 * 2 + 3
     c8 = next(r for r in bench_learn.plan(args) if r["key"] == "crl_cbam_containment-8_s0_b100")
@@ -42,12 +42,12 @@ def test_presets_keep_only_the_runs_on_them() -> None:
 
 
 def test_quick_plan_is_crl_cbam_on_two_presets_with_robustness() -> None:
-    args = argparse.Namespace(budget=None, seeds=3, curve_seeds=1, experiments={"quick"})
+    args = argparse.Namespace(budget=None, seeds=3, curve_seeds=1, experiments={"quick"}, presets="")
     runs = bench_learn.plan(args)
     assert [(r["algorithm"], r["preset"], r["seed"], r["budget"]) for r in runs] == [
         ("crl_cbam", p, 0, bench_learn.BUDGETS[p]) for p in ("formation-5", "containment-8")]
     assert runs[1]["evals"] == ["containment-8", "containment-10", "containment-10-6m"]
-    three = bench_learn.plan(argparse.Namespace(budget=None, seeds=3, curve_seeds=3, experiments={"quick"}))
+    three = bench_learn.plan(argparse.Namespace(budget=None, seeds=3, curve_seeds=3, experiments={"quick"}, presets=""))
     assert sorted((r["preset"], r["seed"]) for r in three) == sorted(
         (p, s) for p in ("formation-5", "containment-8") for s in range(3))
 

@@ -4,6 +4,7 @@ the job path. A new algorithm is tested by adding it to the registry (BenchMARL'
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 import numpy as np
@@ -86,9 +87,14 @@ def test_anneal_lr_is_linear_from_each_groups_rate_to_its_fraction() -> None:
 
     opt = torch.optim.Adam([{"params": [torch.zeros(1, requires_grad=True)], "lr": 1e-3},
                             {"params": [torch.zeros(1, requires_grad=True)], "lr": 4e-3}])
+    other = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=2e-3)
     for progress, scale in ((0.0, 1.0), (0.5, 0.55), (1.0, 0.1), (2.0, 0.1)):
-        anneal_lr(opt, [1e-3, 4e-3], 0.1, progress)
-        assert [g["lr"] for g in opt.param_groups] == pytest.approx([1e-3 * scale, 4e-3 * scale])
+        anneal_lr(0.1, progress, opt, other)
+        assert [g["lr"] for g in opt.param_groups + other.param_groups] == pytest.approx([1e-3 * scale, 4e-3 * scale, 2e-3 * scale])
+    resumed = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=2e-3)
+    resumed.load_state_dict(other.state_dict())  # the first rate travels with a checkpoint
+    anneal_lr(0.1, 0.5, resumed)
+    assert resumed.param_groups[0]["lr"] == pytest.approx(2e-3 * 0.55)
 
 
 @pytest.mark.parametrize("algorithm", REPLAY_LEARNERS)
@@ -104,9 +110,9 @@ def test_lr_final_decays_the_learners_rates(algorithm: str, monkeypatch: pytest.
         rates.append(opt.param_groups[0]["lr"])
         return real(opt, *args)
 
-    module = __import__(registry.get(algorithm).trainer.split(":")[0], fromlist=["train"])
+    module = importlib.import_module(registry.get(algorithm).trainer.split(":")[0])
     # R-MADDPG trains through MADDPG's update.
-    monkeypatch.setattr(module if hasattr(module, "optimise") else __import__("worker.algorithms.maddpg", fromlist=["x"]),
+    monkeypatch.setattr(module if hasattr(module, "optimise") else importlib.import_module("worker.algorithms.maddpg"),
                         "optimise", spy)
     spec = preset("formation-5")
     const = train(spec, algorithm, tiny(algorithm) | {"keep_best": False}, 400, seed=4)

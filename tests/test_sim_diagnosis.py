@@ -33,11 +33,16 @@ def test_an_agent_one_move_off_its_slot_is_a_near_miss_that_one_move_solves() ->
     home, lm, obs = _at_slots(spec, 1_000_000_000)
     assert match(home[None], slots(spec, home[None], lm[None]))[0].max() < 1e-9
     rel = home - lm[np.linalg.norm(home[:, None] - lm[None], axis=-1).argmin(axis=1)]
-    anchors = {int(np.where(np.linalg.norm(home - l, axis=1) < 1, np.mod(np.arctan2(*(home - l).T[::-1]), 2 * np.pi),
-                            np.inf).argmin()) for l in lm}
-    agent = next(i for i in range(spec.n_agents) if i not in anchors and abs(rel[i, 1]) > 0.2)
-    off = home.copy()
-    off[agent, 1] += 0.15 * np.sign(rel[agent, 1])  # outward along y: away from the body
+
+    def stepped_out(i: int) -> np.ndarray:
+        out = home.copy()
+        out[i, 1] += 0.15 * np.sign(rel[i, 1])  # outward along y: away from the body
+        return out
+
+    # An agent that is not an anchor: stepping out leaves every slot where it was.
+    agent = next(i for i in range(spec.n_agents) if abs(rel[i, 1]) > 0.2
+                 and np.allclose(slots(spec, stepped_out(i)[None], lm[None]), slots(spec, home[None], lm[None])))
+    off = stepped_out(agent)
     pos = np.stack([home, off, off])  # it stepped out and stood there
     actions = np.zeros((2, spec.n_agents), dtype=np.int8)
     actions[0, agent] = 3 if rel[agent, 1] > 0 else 4

@@ -295,11 +295,14 @@ def explore_step(world: Any, replay: Any, explore: np.random.Generator, chosen: 
     return out.obs
 
 
-def anneal_lr(opt: torch.optim.Optimizer, base: list[float], final: float, progress: float) -> None:
-    """Linear learning-rate decay from each group's `base` to `final` times it over the budget."""
+def anneal_lr(final: float, progress: float, *opts: torch.optim.Optimizer) -> None:
+    """Linear learning-rate decay of every group from its first rate to `final` times it over the
+    budget. The first rate is kept in the group as `initial_lr` (torch's schedulers' key), so it
+    travels with the optimiser's checkpoint."""
     scale = 1.0 - (1.0 - final) * min(max(progress, 0.0), 1.0)
-    for group, lr in zip(opt.param_groups, base):
-        group["lr"] = lr * scale
+    for opt in opts:
+        for group in opt.param_groups:
+            group["lr"] = group.setdefault("initial_lr", group["lr"]) * scale
 
 
 def optimise(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, grad_clip: float, what: str) -> float:

@@ -113,7 +113,6 @@ def train(
     net = QNetwork(hp)
     target = frozen_copy(net)
     opt = torch.optim.Adam(net.parameters(), lr=hp.lr)
-    base_lr = [g["lr"] for g in opt.param_groups]
     # Whole vector steps per block, so that an environment's next steps are a stride (n-step returns).
     replay = Replay(spec, max(hp.buffer_size // hp.n_envs, hp.n_step + 1) * hp.n_envs, np.random.default_rng([seed, 0x5A]))
     explore = np.random.default_rng([seed, 0xE5])
@@ -134,7 +133,7 @@ def train(
         vstep = book.env_steps // hp.n_envs
         if (book.env_steps >= hp.learning_starts and replay.size >= max(hp.batch_size, hp.n_step * hp.n_envs)
                 and vstep % hp.train_every == 0):
-            anneal_lr(opt, base_lr, hp.lr_final, book.env_steps / budget)
+            anneal_lr(hp.lr_final, book.env_steps / budget, opt)
             loss_value = _update(spec, hp, net, target, opt, replay)
             book.updates += 1
         book.tick(lambda: QPolicy(net), {"epsilon": eps, "loss": loss_value})

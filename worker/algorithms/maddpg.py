@@ -126,7 +126,6 @@ def train(
     target_actors, target_critics = frozen_copy(actors), frozen_copy(critics)
     actor_opt = torch.optim.Adam(actors.parameters(), lr=hp.actor_lr)
     critic_opt = torch.optim.Adam(critics.parameters(), lr=hp.lr)
-    base_lr = {"actor": [hp.actor_lr], "critic": [hp.lr]}
     # Whole vector steps per block, so that a replayed sequence of one environment is a stride.
     replay = Replay(spec, max(hp.buffer_size // hp.n_envs, seq_len + 1) * hp.n_envs, np.random.default_rng([seed, 0x5A]))
     explore = np.random.default_rng([seed, 0xE5])
@@ -154,8 +153,7 @@ def train(
         if (book.env_steps >= hp.learning_starts and replay.size >= max(hp.batch_size, (seq_len + 1) * hp.n_envs)
                 and vstep % hp.train_every == 0):
             batch = replay.sample_sequences(max(hp.batch_size // seq_len, 1), seq_len, hp.n_envs)
-            anneal_lr(actor_opt, base_lr["actor"], hp.lr_final, book.env_steps / budget)
-            anneal_lr(critic_opt, base_lr["critic"], hp.lr_final, book.env_steps / budget)
+            anneal_lr(hp.lr_final, book.env_steps / budget, actor_opt, critic_opt)
             losses = update(spec, hp, batch, actors, critics, target_actors, target_critics, actor_opt, critic_opt)
             book.updates += 1
         book.tick(lambda: Policy(actors, n), {"epsilon": eps, **losses})
