@@ -64,6 +64,9 @@ class EpsilonCommon(ReplayCommon):
 class DQNCommon(EpsilonCommon):
     double_q: bool = Field(True, description="double-Q targets (online argmax, target value)")
     n_step: int = _p(1, 1, 10, doc="steps of reward summed before bootstrapping (n-step returns)")
+    prioritised: float = _p(0.0, 0.0, 1.0, doc="prioritised replay exponent alpha on |TD error| (0: uniform; "
+                            "Schaul et al.: 0.6); importance weights anneal from 0.4 to 1; one-step targets only "
+                            "(with n_step > 1 replay stays uniform)")
 
 
 class EncoderCommon(Hyperparameters):
@@ -92,6 +95,8 @@ class CrlCbamParams(DQNCommon):
     relation_layers: int = _p(2, 1, 3, doc="graph-attention rounds (DGN: 2)")
     heads: int = _p(4, 1, 8, doc="attention heads per round (DGN: 8)")
     head_dim: int = _p(16, 4, 64, log=True, doc="width of one head (DGN: 16)")
+    dueling: bool = Field(False, description="dueling Q head: a state value plus mean-centred action advantages "
+                          "(Wang et al. 2016)")
 
 
 class MaddpgParams(EpsilonCommon, EncoderCommon):

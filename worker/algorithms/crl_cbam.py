@@ -53,6 +53,9 @@ class QNetwork(nn.Module):
         self.relations = nn.ModuleList(GraphAttention(hp.hidden, hp.heads, hp.head_dim) for _ in range(layers))
         # DGN: the Q head reads the embedding and every relation layer, concatenated.
         self.head = nn.Linear(hp.hidden * (1 + layers), N_ACTIONS)
+        # Dueling: the value learns what every action shares (here, the team's time to success), so
+        # the head's own output only has to learn how the actions differ.
+        self.value = nn.Linear(hp.hidden * (1 + layers), 1) if hp.dueling else None
 
     def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
         h = self.encoder(grid, vec)  # (B, n, D)
@@ -60,7 +63,11 @@ class QNetwork(nn.Module):
         for layer in self.relations:
             h = layer(h, adj)
             feats.append(h)
-        return self.head(torch.cat(feats, dim=-1))  # (B, n, 5)
+        x = torch.cat(feats, dim=-1)
+        q = self.head(x)  # (B, n, 5)
+        if self.value is not None:
+            q = self.value(x) + q - q.mean(dim=-1, keepdim=True)
+        return q
 
 
 class QPolicy:
@@ -134,15 +141,21 @@ def train(
         if (book.env_steps >= hp.learning_starts and replay.size >= max(hp.batch_size, hp.n_step * hp.n_envs)
                 and vstep % hp.train_every == 0):
             anneal_lr(hp.lr_final, book.env_steps / budget, opt)
-            loss_value = _update(spec, hp, net, target, opt, replay)
+            loss_value = _update(spec, hp, net, target, opt, replay, book.env_steps / budget)
             book.updates += 1
         book.tick(lambda: QPolicy(net), {"epsilon": eps, "loss": loss_value})
         net.train()
     return book.outcome(hp, spec, net.state_dict())
 
 
-def _update(spec: ScenarioSpec, hp: CrlCbamParams, net: QNetwork, target: QNetwork, opt: torch.optim.Optimizer, replay: Replay) -> float:
-    if hp.n_step == 1:
+def _update(spec: ScenarioSpec, hp: CrlCbamParams, net: QNetwork, target: QNetwork, opt: torch.optim.Optimizer,
+            replay: Replay, progress: float) -> float:
+    rows, weights = None, None
+    if hp.n_step == 1 and hp.prioritised > 0:
+        beta = 0.4 + 0.6 * min(progress, 1.0)
+        rows, weights, (now, actions, reward, terminated, nxt) = replay.sample_prioritised(hp.batch_size, beta)
+        discount = hp.gamma * (~terminated).astype(np.float32)
+    elif hp.n_step == 1:
         now, actions, reward, terminated, nxt = replay.sample(hp.batch_size)
         discount = hp.gamma * (~terminated).astype(np.float32)
     else:
@@ -159,6 +172,11 @@ def _update(spec: ScenarioSpec, hp: CrlCbamParams, net: QNetwork, target: QNetwo
             best = q_next_target.argmax(dim=-1, keepdim=True)
         q_next = q_next_target.gather(-1, best)[..., 0]
         y = torch.from_numpy(reward) + torch.from_numpy(discount)[:, None] * q_next
-    value = optimise(opt, huber(q_taken, y), net.parameters(), hp.grad_clip, "td_loss")
+    if rows is None:
+        loss = huber(q_taken, y)
+    else:
+        loss = (nn.functional.smooth_l1_loss(q_taken, y, reduction="none") * torch.from_numpy(weights)[:, None]).mean()
+        replay.update_priorities(rows, (y - q_taken).detach().abs().amax(dim=-1).numpy(), hp.prioritised)
+    value = optimise(opt, loss, net.parameters(), hp.grad_clip, "td_loss")
     soft_update(net, target, hp.tau)
     return value

@@ -34,6 +34,10 @@ class Replay:
         self.actions = np.zeros((capacity, n), dtype=np.int64)
         self.reward = np.zeros((capacity, n), dtype=np.float32)
         self.terminated = np.zeros(capacity, dtype=bool)
+        # Prioritised replay (Schaul et al. 2016, proportional): each row's priority^alpha; new rows
+        # get the largest seen so far, so every transition is replayed at least once soon.
+        self.priority = np.zeros(capacity)
+        self.max_priority = 1.0
 
     def add(self, state: State, actions: np.ndarray, reward: np.ndarray, terminated: np.ndarray, next_state: State) -> None:
         rows = (self.cursor + np.arange(len(actions))) % self.capacity
@@ -41,6 +45,7 @@ class Replay:
             for name, value in s._asdict().items():
                 store[name][rows] = value
         self.actions[rows], self.reward[rows], self.terminated[rows] = actions, reward, terminated
+        self.priority[rows] = self.max_priority
         self.cursor = int((self.cursor + len(actions)) % self.capacity)
         self.size = min(self.size + len(actions), self.capacity)
 
@@ -49,6 +54,23 @@ class Replay:
         now = State(**{k: v[idx] for k, v in self.now.items()})
         nxt = State(**{k: v[idx] for k, v in self.next.items()})
         return now, self.actions[idx], self.reward[idx], self.terminated[idx], nxt
+
+    def sample_prioritised(self, batch: int, beta: float) -> tuple[np.ndarray, np.ndarray, tuple[State, np.ndarray, np.ndarray, np.ndarray, State]]:
+        """Like `sample`, drawn in proportion to the stored priorities. Returns the rows (for
+        `update_priorities`), importance weights (N P(i))^-beta over their maximum, and the batch."""
+        p = self.priority[: self.size]
+        total = p.sum()
+        idx = np.minimum(np.searchsorted(np.cumsum(p), self.rng.random(batch) * total, side="right"), self.size - 1)
+        weights = (self.size * p[idx] / total) ** -beta
+        now = State(**{k: v[idx] for k, v in self.now.items()})
+        nxt = State(**{k: v[idx] for k, v in self.next.items()})
+        return idx, (weights / weights.max()).astype(np.float32), (now, self.actions[idx], self.reward[idx], self.terminated[idx], nxt)
+
+    def update_priorities(self, idx: np.ndarray, td_error: np.ndarray, alpha: float) -> None:
+        """Priority of each row: (|TD error| + 1e-3)^alpha, the row's largest over its agents."""
+        priority = (np.abs(td_error) + 1e-3) ** alpha
+        self.priority[idx] = priority
+        self.max_priority = max(self.max_priority, float(priority.max()))
 
     def sample_sequences(self, batch: int, length: int, n_envs: int) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, State]:
         """`batch` runs of `length` consecutive steps of one environment each (recurrent learners).
@@ -107,6 +129,8 @@ class Replay:
             "actions": self.actions[keep].copy(),
             "reward": self.reward[keep].copy(),
             "terminated": self.terminated[keep].copy(),
+            "priority": self.priority[keep].copy(),
+            "max_priority": self.max_priority,
         }
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
@@ -117,3 +141,7 @@ class Replay:
             for k, v in saved.items():
                 store[k][keep] = v
         self.actions[keep], self.reward[keep], self.terminated[keep] = d["actions"], d["reward"], d["terminated"]
+        if "priority" in d:  # checkpoints from before prioritised replay resume uniform
+            self.priority[keep], self.max_priority = d["priority"], d["max_priority"]
+        else:
+            self.priority[keep] = 1.0
