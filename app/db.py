@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from datetime import datetime, timezone
 from functools import lru_cache
+from pathlib import Path
 from typing import TypeVar
 
 from sqlalchemy import JSON, DateTime, Engine, MetaData, TypeDecorator, create_engine, event
@@ -107,3 +108,21 @@ def get_session() -> Iterator[Session]:
         except Exception:
             session.rollback()
             raise
+
+
+_ROOT = Path(__file__).resolve().parent.parent
+
+
+def migrate_database(url: str | None = None) -> None:
+    """alembic upgrade head, then mirror the algorithm registry into its table."""
+    from alembic import command
+    from alembic.config import Config
+
+    cfg = Config(str(_ROOT / "alembic.ini"))
+    cfg.set_main_option("script_location", str(_ROOT / "migrations"))
+    if url:
+        cfg.attributes["url"] = url
+    command.upgrade(cfg, "head")
+    from app.registry_sync import sync_algorithms
+
+    sync_algorithms(engine_for(url or get_settings().database_url))

@@ -1,7 +1,7 @@
 """The memory module of the paper as tables.
 
 - specs: the data base D of submitted environment/task specs, deduplicated by a canonical hash
-- algorithms: the algorithm and hyperparameter base (A, Lambda), mirrored from app.registry
+- algorithms: the algorithm and hyperparameter base (A, Lambda), mirrored from learn.registry
 - cases, case_results: the cognitive case base [f(e, x), (a*, lambda*)] with outcome Y, and every
   result that ever competed for a case with the reason it was kept or not; case_events is the
   curation audit trail; library_state is the version the in-process matchers refresh on

@@ -5,7 +5,7 @@ from __future__ import annotations
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
-from app import registry
+from learn import registry
 from app.db import utcnow
 from app.models import Algorithm
 

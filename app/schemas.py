@@ -8,7 +8,7 @@ from typing import Any, ClassVar, Literal
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 from typing_extensions import Annotated
 
-from app import registry
+from learn import registry
 from app.settings import get_settings
 from sim.spec import LIMITS, PRESETS
 
@@ -62,7 +62,7 @@ class BudgetIn(Strict):
                            json_schema_extra={"maximum": get_settings().max_env_steps})
 
 
-# The runtime checks (app.registry.parse, app.cognition.control) name the field at fault; these
+# The runtime checks (learn.registry.parse, app.cognition.control) name the field at fault; these
 # schemas tell clients up front what the registry accepts.
 AlgorithmName = Annotated[str, Field(max_length=32), WithJsonSchema(
     {"type": "string", "enum": ["auto", *registry.ALGORITHMS], "description": "'auto' lets cognitive control choose"})]

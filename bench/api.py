@@ -120,8 +120,8 @@ def main() -> None:
                BROKER_URL=REDIS_URL, COGRL_QUEUE=queue, COGRL_DATA_DIR=str(logdir), COGRL_RATE_LIMIT_PER_MINUTE="1000000000")
     procs = []
     try:
-        subprocess.run([sys.executable, "-m", "app.cli", "migrate"], cwd=ROOT, env=env, check=True, capture_output=True)
-        out = subprocess.run([sys.executable, "-m", "app.cli", "keys", "create", "--scope", "submit", "--name", "bench"],
+        subprocess.run([sys.executable, "-m", "worker.cli", "migrate"], cwd=ROOT, env=env, check=True, capture_output=True)
+        out = subprocess.run([sys.executable, "-m", "worker.cli", "keys", "create", "--scope", "submit", "--name", "bench"],
                              cwd=ROOT, env=env, check=True, capture_output=True, text=True).stdout
         key = out.strip().splitlines()[-1]
         headers = {"Authorization": f"Bearer {key}"}

@@ -184,7 +184,7 @@ class Reached(Exception):
 
 def trial(spec: Any, hp: dict[str, Any], seed: int) -> dict[str, Any]:
     """Train until a curve point reaches the target (compute = env steps so far) or the trial's budget."""
-    from worker.algorithms import train
+    from learn.training import train
 
     best = {"success_rate": 0.0, "mean_reward": -2.0}
 
@@ -251,7 +251,7 @@ def search(mode: str, name: str, seed: int) -> dict[str, Any]:
         for params in queued[len(record["trials"]):]:
             study.enqueue_trial(params)
     elif mode == "defaults":
-        from app import registry
+        from learn import registry
 
         study.enqueue_trial({k: v for k, v in registry.get("crl_cbam").defaults().items() if k in dists})
     for t in record["trials"]:
@@ -297,7 +297,7 @@ def main() -> None:
     started = time.perf_counter()
     if load("library_db") is None:
         create_database(PG_SERVER, LIBRARY_DB)
-        from app.cli import migrate_database
+        from app.db import migrate_database
 
         migrate_database(os.environ["DATABASE_URL"])
         save("library_db", {"name": LIBRARY_DB})

@@ -137,7 +137,7 @@ def free_port() -> int:
 def latency(pg_server: str, sizes: tuple[int, ...], requests: int, say: Callable[[str], None]) -> list[dict[str, Any]]:
     import httpx
 
-    from app.cli import migrate_database
+    from app.db import migrate_database
 
     name = f"cogrl_bench_latency_{uuid.uuid4().hex[:8]}"
     url = create_database(pg_server, name)

@@ -32,7 +32,7 @@ def _trial_minutes(rows: list[dict[str, Any]]) -> float:
 
 def _caveats(rows: list[dict[str, Any]], config: dict[str, Any]) -> list[str]:
     """Read off the data, so the text stays true when the numbers change."""
-    from app import registry
+    from learn import registry
 
     defaults = {k: v for k, v in registry.get("crl_cbam").defaults().items() if k not in config["fixed"]}
     firsts = [r["warm"]["trials"][0]["params"] for r in rows if r["warm"]["trials"]]

@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> None:
     from sim import preset
     from sim.diagnosis import diagnose, summary
     from sim.evaluation import validation_seeds
-    from worker.algorithms import evaluate, load_policy
+    from learn.training import evaluate, load_policy
 
     spec = preset(args.preset)
     result, recordings = evaluate(load_policy(args.policy.read_bytes()), spec, args.episodes,

@@ -96,10 +96,10 @@ def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
-    from app import registry
+    from learn import registry
     from sim import preset
     from sim.evaluation import test_seeds
-    from worker.algorithms import evaluate, load_policy, train
+    from learn.training import evaluate, load_policy, train
 
     path = out / "runs" / f"{run['key']}.json"
     if path.exists():

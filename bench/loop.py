@@ -33,7 +33,7 @@ START, END = "<!-- bench-loop:start -->", "<!-- bench-loop:end -->"
 
 def loop_speed(algorithm: str, preset_name: str, budget: int) -> dict[str, Any]:
     from sim import preset
-    from worker.algorithms import train
+    from learn.training import train
 
     spec = preset(preset_name)
     # Updates from the first vector step that has a minibatch, so the figure is the steady loop.
@@ -54,8 +54,8 @@ def time_to_success(budget: int, every: int, seed: int, threads: int, target: fl
 
     torch.set_num_threads(threads)
     from sim.evaluation import evaluate, validation_seeds
-    from worker.algorithms import train
-    from worker.algorithms.common import Cancelled, Progress
+    from learn.training import train
+    from learn.common import Cancelled, Progress
 
     spec = preset("formation-5")
     points: list[dict[str, float]] = []

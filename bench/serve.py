@@ -65,7 +65,7 @@ def model_rows(blob: bytes, onnx: bytes, seconds: float) -> list[dict[str, Any]]
     import onnxruntime as ort
     import torch
 
-    from worker.algorithms import load_policy
+    from learn.training import load_policy
 
     net = load_policy(blob).net
     rows = []
@@ -126,7 +126,7 @@ def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
     url = f"sqlite:///{data / 'cogrl.sqlite3'}"
     env = dict(os.environ, COGRL_PROFILE="development", COGRL_AUTH="open", DATABASE_URL=url, BROKER_URL="filesystem://",
                COGRL_DATA_DIR=str(data), COGRL_RATE_LIMIT_PER_MINUTE="0")
-    subprocess.run([sys.executable, "-m", "app.cli", "migrate"], cwd=ROOT, env=env, check=True, capture_output=True)
+    subprocess.run([sys.executable, "-m", "worker.cli", "migrate"], cwd=ROOT, env=env, check=True, capture_output=True)
     os.environ.update({k: env[k] for k in ("DATABASE_URL", "BROKER_URL", "COGRL_DATA_DIR")})
     policy_id = store_policy(url, blob, files)
     proc, base = serve("app.main:app", env, data / "api.log")
@@ -174,10 +174,10 @@ def main() -> None:
     load_before = open("/proc/loadavg").read().split()[:3]
     import torch
 
-    from app import registry
+    from learn import registry
     from sim import preset
-    from worker.algorithms.common import policy_blob
-    from worker.algorithms.crl_cbam import QNetwork
+    from learn.common import policy_blob
+    from learn.crl_cbam.trainer import QNetwork
     from worker.export import export_policy
 
     torch.manual_seed(0)

@@ -65,7 +65,7 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
     a policy, a picture and attention maps), `cycles` self-learning cycles. Returns ids to look at."""
     from sqlalchemy import insert
 
-    from app import registry
+    from learn import registry
     from app.cognition.features import FEATURE_VERSION, extract
     from app.cognition.library import bump
     from app.db import utcnow
@@ -217,7 +217,7 @@ def measure(url: str, label: str) -> dict[str, Any]:
     from fastapi.testclient import TestClient
     from sqlalchemy.orm import Session
 
-    from app.cli import migrate_database
+    from app.db import migrate_database
     from app.db import engine_for, get_session
     from app.main import create_app
 

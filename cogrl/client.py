@@ -431,7 +431,7 @@ class Client:
 
     def download_checkpoint(self, policy_id: str, to: str | Path | None = None, *,
                             timeout: float | httpx.Timeout | None | object = _DEFAULT) -> bytes:
-        """The trained weights (torch.save format; worker.algorithms.load_policy reads them).
+        """The trained weights (torch.save format; learn.training.load_policy reads them).
         Written to `to` as well when given."""
         return self._bytes(f"/v1/policies/{policy_id}/checkpoint", None, to, timeout)
 

@@ -75,7 +75,7 @@ def delete_queue(queue: str) -> None:
 @pytest.fixture(scope="session")
 def database() -> Iterator[str]:
     url = create_database(TEST_DB)
-    from app.cli import migrate_database
+    from app.db import migrate_database
 
     migrate_database(url)
     yield url
@@ -216,7 +216,7 @@ def new_stack(logdir: Path, *, broker_url: str = REDIS_URL, database_url: str | 
     ident = uuid.uuid4().hex[:10]
     name = f"cogrl_e2e_{ident}"
     url = database_url or create_database(name)
-    from app.cli import migrate_database
+    from app.db import migrate_database
 
     migrate_database(url)
     env = dict(os.environ, DATABASE_URL=url, BROKER_URL=broker_url, COGRL_QUEUE=f"cogrl-e2e-{ident}",

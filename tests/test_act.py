@@ -25,7 +25,7 @@ from sim.observation import observe
 from sim.pettingzoo_env import parallel_env
 from sim.world import World
 from tests.test_export import exported, tiny, trained
-from worker.algorithms import load_policy
+from learn.training import load_policy
 from worker.export import store_exports
 
 METRICS = {"episodes": 1, "success_rate": 0.0, "mean_steps": 80.0, "mean_reward": -0.5, "collisions": 0.0,

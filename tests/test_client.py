@@ -337,7 +337,7 @@ def test_concurrent_submits_with_one_key_make_one_job(stack: Stack) -> None:
 
 @pytest.mark.e2e
 def test_the_whole_loop_with_the_client_and_the_cli(stack: Stack, tmp_path: Any) -> None:
-    from app.cli import cli
+    from worker.cli import cli
 
     with Client(stack.url, timeout=httpx.Timeout(30.0, connect=5.0)) as api:
         job = api.submit(live_job(seed=303))

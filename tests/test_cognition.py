@@ -14,8 +14,9 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.exc import IntegrityError
 from typer.testing import CliRunner
 
-from app import jobs, registry, specs
-from app.cli import cli
+from app import jobs, specs
+from learn import registry
+from worker.cli import cli
 from app.cognition import curation, self_learning
 from app.cognition.control import select_configuration
 from app.cognition.evaluation import MIN_RESTARTS, Score, beats
@@ -169,7 +170,7 @@ def test_export_then_import_round_trips(lib, tmp_path) -> None:
     name = f"cogrl_import_{uuid.uuid4().hex[:8]}"
     url = create_database(name)
     try:
-        from app.cli import migrate_database
+        from app.db import migrate_database
 
         migrate_database(url)
         runner = CliRunner()

@@ -21,7 +21,7 @@ def test_cogrl_up_runs_a_job_and_stops_cleanly(tmp_path) -> None:
     env.update(COGRL_DATA_DIR=str(tmp_path / "data"), PORT=str(port), COGRL_PROFILE="development",
                COGRL_REAPER_INTERVAL_S="2", PYTHONUNBUFFERED="1")
     log = open(tmp_path / "up.log", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "up"], cwd=ROOT, env=env, stdout=log,
+    proc = subprocess.Popen([sys.executable, "-m", "worker.cli", "up"], cwd=ROOT, env=env, stdout=log,
                             stderr=subprocess.STDOUT, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
     try:

@@ -15,14 +15,15 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from app import registry, specs
+from app import specs
+from learn import registry
 from sim import preset
 from sim.observation import CHANNELS, VECTOR, Obs
 from sim.spec import ScenarioSpec
 from sim.world import World
 from tests.conftest import TINY_HP
-from worker.algorithms import load_policy, train
-from worker.algorithms.common import obs_tensors
+from learn.training import load_policy, train
+from learn.common import obs_tensors
 from worker.export import ACTIONS, export_policy
 
 ALGORITHMS = sorted(registry.ALGORITHMS)

@@ -73,7 +73,7 @@ def test_export_act_and_conversion_live(stack: Stack, tmp_path: Path) -> None:
     assert "export of policy %s: exported" % pid in stack.log("worker")
 
     # The CLI: --all converts in its own process; one policy downloads through the API.
-    from app.cli import cli
+    from worker.cli import cli
 
     drop_exports(stack, policy["run_id"])
     runner = CliRunner()

@@ -17,7 +17,7 @@ from sqlalchemy import update
 from sqlalchemy.orm import Session
 
 from app import jobs
-from app.cli import migrate_database
+from app.db import migrate_database
 from app.db import engine_for
 from app.models import Job, Run
 from app.schemas import JobIn

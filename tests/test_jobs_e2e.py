@@ -68,7 +68,7 @@ def test_submit_runs_succeeds_and_files_a_case(stack: Stack) -> None:
     blob = httpx.get(f"{stack.url}/v1/policies/{result['policy_id']}/checkpoint", timeout=30)
     assert blob.status_code == 200 and blob.headers["content-type"] == "application/octet-stream"
     from sim import preset
-    from worker.algorithms import evaluate, load_policy
+    from learn.training import evaluate, load_policy
 
     res, _ = evaluate(load_policy(blob.content), preset("formation-5"), 3)
     assert res.episodes == 3

@@ -12,12 +12,12 @@ import pytest
 import torch
 from sqlalchemy import select
 
-from app import registry
+from learn import registry
 from sim import preset
 from sim.evaluation import RandomPolicy, evaluate
 from tests.conftest import TINY_HP
-from worker.algorithms import load_policy, train
-from worker.algorithms.common import Cancelled, MemoryCheckpoint, loads
+from learn.training import TRAINERS, load_policy, train
+from learn.common import Cancelled, MemoryCheckpoint, loads
 
 ALGORITHMS = sorted(registry.ALGORITHMS)
 # What keeps each algorithm's tiny run short beyond TINY_HP's shared fields.
@@ -34,8 +34,9 @@ def params(blob: bytes) -> list[torch.Tensor]:
 
 
 def test_every_entry_is_complete() -> None:
+    assert set(TRAINERS) == set(registry.ALGORITHMS)
     for name, entry in registry.ALGORITHMS.items():
-        module = __import__(entry.trainer.split(":")[0], fromlist=["train"])
+        module = TRAINERS[name]  # every name has its trainer, by the module object
         assert callable(module.train) and callable(module.load_policy) and module.NAME == name
         for p in entry.space():
             assert p["description"], (name, p["name"])
@@ -57,7 +58,7 @@ def test_same_seed_same_weights(algorithm: str) -> None:
 def test_credit_reaches_the_learner(algorithm: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """`credit` decides what the learner is paid: with `own` it sees the world's per-agent rewards,
     with `team` their mean given to every agent; the two runs then learn different weights."""
-    import worker.algorithms.common as common
+    import learn.common as common
 
     seen: dict[str, list[np.ndarray]] = {"own": [], "team": []}
     real = common.credited
@@ -69,7 +70,7 @@ def test_credit_reaches_the_learner(algorithm: str, monkeypatch: pytest.MonkeyPa
 
     monkeypatch.setattr(common, "credited", spy)
     # The trainer's own module too, where it imported the name (transfer's rollouts).
-    monkeypatch.setattr(registry.get(algorithm).trainer.split(":")[0] + ".credited", spy, raising=False)
+    monkeypatch.setattr(TRAINERS[algorithm].__name__ + ".credited", spy, raising=False)
     spec = preset("containment-8")
     runs = {c: train(spec, algorithm, tiny(algorithm) | {"credit": c, "keep_best": False}, 300, seed=5) for c in ("own", "team")}
     own_in, own_out = seen["own"][-1]
@@ -83,7 +84,7 @@ REPLAY_LEARNERS = [a for a in ALGORITHMS if "lr_final" in registry.get(a).params
 
 
 def test_anneal_lr_is_linear_from_each_groups_rate_to_its_fraction() -> None:
-    from worker.algorithms.common import anneal_lr
+    from learn.common import anneal_lr
 
     opt = torch.optim.Adam([{"params": [torch.zeros(1, requires_grad=True)], "lr": 1e-3},
                             {"params": [torch.zeros(1, requires_grad=True)], "lr": 4e-3}])
@@ -101,7 +102,7 @@ def test_anneal_lr_is_linear_from_each_groups_rate_to_its_fraction() -> None:
 def test_lr_final_decays_the_learners_rates(algorithm: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """`lr_final` < 1 lowers every optimiser's rate as the budget is spent (the default, 1, keeps
     it), so the two runs learn different weights from the same data."""
-    import worker.algorithms.common as common
+    import learn.common as common
 
     rates: list[float] = []
     real = common.optimise
@@ -110,9 +111,9 @@ def test_lr_final_decays_the_learners_rates(algorithm: str, monkeypatch: pytest.
         rates.append(opt.param_groups[0]["lr"])
         return real(opt, *args)
 
-    module = importlib.import_module(registry.get(algorithm).trainer.split(":")[0])
+    module = TRAINERS[algorithm]
     # R-MADDPG trains through MADDPG's update.
-    monkeypatch.setattr(module if hasattr(module, "optimise") else importlib.import_module("worker.algorithms.maddpg"),
+    monkeypatch.setattr(module if hasattr(module, "optimise") else importlib.import_module("learn.maddpg.trainer"),
                         "optimise", spy)
     spec = preset("formation-5")
     const = train(spec, algorithm, tiny(algorithm) | {"keep_best": False}, 400, seed=4)
@@ -128,7 +129,7 @@ def test_lr_final_decays_the_learners_rates(algorithm: str, monkeypatch: pytest.
 def test_keep_best_returns_the_best_curve_points_weights(algorithm: str) -> None:
     """keep_best: the policy has the weights of the best learning-curve point (success, then
     steps, then reward, later points winning ties); without it, the last weights."""
-    from worker.algorithms.common import curve_score
+    from learn.common import curve_score
 
     seen: list[tuple[dict[str, float], list[torch.Tensor]]] = []
 

@@ -9,9 +9,9 @@ from sim import preset
 from sim.evaluation import evaluate
 from sim.observation import GRID
 from tests.conftest import TINY_HP
-from worker.algorithms import load_policy, train
-from worker.algorithms.common import Cancelled, MemoryCheckpoint
-from worker.algorithms.nets import CBAM
+from learn.training import load_policy, train
+from learn.common import Cancelled, MemoryCheckpoint
+from learn.nets import CBAM
 
 
 def test_cbam_shapes_and_attention_ranges() -> None:
@@ -26,7 +26,7 @@ def test_cbam_shapes_and_attention_ranges() -> None:
 
 
 def _params(blob: bytes) -> list[torch.Tensor]:
-    from worker.algorithms.common import loads
+    from learn.common import loads
 
     return list(loads(blob)["state_dict"].values())
 
@@ -71,7 +71,7 @@ def test_nstep_returns_match_a_walk_through_each_environment() -> None:
     import numpy as np
 
     from sim import World
-    from worker.algorithms.replay import Replay
+    from learn.replay import Replay
 
     spec = preset("formation-5", max_steps=6)
     n_envs, steps, gamma = 3, 4, 0.9

@@ -213,7 +213,7 @@ def test_production_refuses_to_start(change: dict[str, Any], words: str) -> None
 
 
 def test_keys_cli_creates_lists_and_revokes(database: str) -> None:
-    from app.cli import cli
+    from worker.cli import cli
 
     runner = CliRunner()
     out = runner.invoke(cli, ["keys", "create", "--scope", "submit", "--name", "ci"])

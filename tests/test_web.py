@@ -169,7 +169,7 @@ def test_jobs_pages_show_progress_results_selection_and_downloads(web: TestClien
 
 
 def test_new_job_algorithms_and_self_learning_pages(web: TestClient, lib: Any) -> None:
-    from app import registry
+    from learn import registry
 
     form = web.get("/jobs/new", params={"preset": "containment-8"}).text
     assert 'id="job-form"' in form and '"containment-8"' in form and 'value="containment-8" selected' in form
@@ -242,11 +242,11 @@ def test_with_auth_on_pages_go_to_login_and_the_session_cookie_opens_them(keyed:
 def test_the_worker_reads_cbam_attention_over_an_agents_view() -> None:
     """worker.attention on an untrained CRL-CBAM network: four steps of a test episode, each a
     G x G map in [0, 1] beside the agent's grid; none without CBAM."""
-    from app.registry import CrlCbamParams
+    from learn.crl_cbam.params import CrlCbamParams
     from sim import preset
     from sim.observation import CHANNELS, GRID
-    from worker.algorithms.common import policy_blob
-    from worker.algorithms.crl_cbam import QNetwork
+    from learn.common import policy_blob
+    from learn.crl_cbam.trainer import QNetwork
     from worker.attention import FORMAT, attention_maps
 
     spec = preset("formation-5")

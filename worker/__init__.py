@@ -1,1 +1,2 @@
-"""Celery workers: the tasks (train, reap) and the learning algorithms they run."""
+"""The outermost layer: the Celery app and its tasks (train, evaluate, export, self-learn,
+housekeeping) and the `cogrl` command line, calling app's services and the learning code."""

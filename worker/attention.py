@@ -23,7 +23,7 @@ from sim.evaluation import test_seeds
 from sim.observation import CHANNELS, Obs
 from sim.spec import ScenarioSpec
 from sim.state import State
-from worker.algorithms import evaluate, load_policy
+from learn.training import evaluate, load_policy
 
 log = logging.getLogger("cogrl.worker")
 FORMAT = "cogrl-attention/1"

@@ -37,8 +37,8 @@ from app.models import Artifact, Policy
 from sim.observation import CHANNELS, COARSE, GRID, N_CHANNELS, N_VECTOR, VECTOR, fine_cell
 from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS
-from worker.algorithms import load_policy
-from worker.algorithms.common import POLICY_FORMAT, loads
+from learn.training import load_policy
+from learn.common import POLICY_FORMAT, loads
 
 log = logging.getLogger("cogrl.worker")
 FORMAT = "cogrl-onnx/1"

@@ -16,7 +16,7 @@ from sim.episode import MEDIA_TYPE, save_episode
 from sim.evaluation import validation_seeds
 from sim.render import FORMATS, trajectory_picture
 from sim.spec import ScenarioSpec
-from worker.algorithms import evaluate, load_policy
+from learn.training import evaluate, load_policy
 
 log = logging.getLogger("cogrl.worker")
 

@@ -22,8 +22,8 @@ from app.errors import TRANSIENT_DB_ERRORS
 from app.models import Artifact, Job, Run
 from app.settings import get_settings
 from sim.evaluation import validation_seeds
-from worker.algorithms import evaluate, load_policy, train
-from worker.algorithms.common import Cancelled, Progress
+from learn.training import evaluate, load_policy, train
+from learn.common import Cancelled, Progress
 from worker.attention import attention_maps, store_attention
 from worker.export import store_exports, try_export
 from worker.recording import record_episode, store_episode

@@ -16,7 +16,7 @@ from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session, lazyload
 
-from app import registry
+from learn import registry
 from app.cognition import matcher
 from app.cognition.features import FEATURE_VERSION, extract
 from app.errors import field_error, from_pydantic

@@ -17,7 +17,8 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app import jobs, registry, specs
+from app import jobs, specs
+from learn import registry
 from app.cognition.control import default_portfolio
 from app.cognition.evaluation import Score
 from app.cognition.features import FEATURE_VERSION, extract

@@ -20,7 +20,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app import registry
+from learn import registry
 from app.cognition import matcher
 from app.cognition.features import extract
 from app.cognition.library import config_key, history

@@ -28,7 +28,8 @@ from sqlalchemy import func, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app import jobs, registry
+from app import jobs
+from learn import registry
 from app.cognition.evaluation import Score
 from app.cognition.proposals import Proposal, propose, seed_for
 from app.db import utcnow

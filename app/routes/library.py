@@ -7,7 +7,8 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Query
 from sqlalchemy import func, select
 
-from app import jobs, registry, specs
+from app import jobs, specs
+from learn import registry
 from app.auth import Admin, Reader, Submitter
 from app.cognition import curation
 from app.cognition.control import select_configuration

@@ -45,7 +45,7 @@ def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
 @router.get("/{policy_id}/checkpoint", operation_id="download_policy_checkpoint",
             responses={200: {"content": {"application/octet-stream": {}}}})
 def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) -> Response:
-    """The trained weights (torch.save format; load with worker.algorithms.load_policy).
+    """The trained weights (torch.save format; load with learn.training.load_policy).
 
     Artifacts are rows, never paths: an id names a row or nothing, so no download can reach
     outside the store."""

@@ -29,7 +29,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import lazyload
 
 from app import jobs as job_service
-from app import registry
+from learn import registry
 from app.auth import Principal, bearer, current_principal
 from app.cognition import matcher
 from app.cognition.library import history, state_token

@@ -19,12 +19,12 @@ import torch
 from torch import nn
 from torch.distributions import Categorical
 
-from app.registry import TransferParams
+from learn.transfer.params import TransferParams
 from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs
 from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS, State
 from sim.world import World
-from worker.algorithms.common import (
+from learn.common import (
     Bookkeeping,
     Checkpoint,
     ProgressFn,
@@ -35,7 +35,7 @@ from worker.algorithms.common import (
     optimise,
     seed_everything,
 )
-from worker.algorithms.nets import GraphAttention, GridEncoder
+from learn.nets import GraphAttention, GridEncoder
 
 NAME = "transfer"
 

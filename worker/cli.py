@@ -18,6 +18,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from app.db import migrate_database
 from app.settings import get_settings
 from cogrl.client import ApiError, Client
 
@@ -42,22 +43,6 @@ def _api(api: str, key: str | None) -> Iterator[Client]:
     except ApiError as exc:
         console.print(f"[red]{exc.status or 'error'}[/red] {exc.message}", highlight=False)
         raise typer.Exit(1) from None
-
-
-def migrate_database(url: str | None = None) -> None:
-    """alembic upgrade head, then mirror the algorithm registry into its table."""
-    from alembic import command
-    from alembic.config import Config
-
-    cfg = Config(str(ROOT / "alembic.ini"))
-    cfg.set_main_option("script_location", str(ROOT / "migrations"))
-    if url:
-        cfg.attributes["url"] = url
-    command.upgrade(cfg, "head")
-    from app.db import engine_for
-    from app.registry_sync import sync_algorithms
-
-    sync_algorithms(engine_for(url or get_settings().database_url))
 
 
 @cli.command()
@@ -349,7 +334,7 @@ def _export_all(database_url: str | None) -> None:
     console.print(f"{len(ids)} policies: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) if ids else "no policies")
 
 
-from app.cli_library import library as _library  # noqa: E402  (the `cogrl library` sub-commands)
+from worker.cli_library import library as _library  # noqa: E402  (the `cogrl library` sub-commands)
 
 cli.add_typer(_library, name="library")
 

@@ -15,7 +15,7 @@ from rich.table import Table
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app import registry
+from learn import registry
 from app.cognition import curation
 from app.models import TERMINAL, Job
 

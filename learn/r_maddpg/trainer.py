@@ -5,17 +5,17 @@ choice the reference code offers) follows the grid encoder of every actor and th
 the centralised critic. It is trained on replayed runs of `seq_len` consecutive steps of one
 environment from a zero state (states reset where a replayed episode starts); acting carries the
 actors' state from step to step and zeroes it when an environment starts a new episode. The
-update itself is MADDPG's (worker.algorithms.maddpg), written over sequences.
+update itself is MADDPG's (learn.maddpg.trainer), written over sequences.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from app.registry import RMaddpgParams
+from learn.r_maddpg.params import RMaddpgParams
 from sim.spec import ScenarioSpec
-from worker.algorithms import maddpg
-from worker.algorithms.common import Checkpoint, ProgressFn, TrainOutcome
+from learn.maddpg import trainer as maddpg
+from learn.common import Checkpoint, ProgressFn, TrainOutcome
 
 NAME = "r_maddpg"
 

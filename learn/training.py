@@ -2,18 +2,26 @@
 
 from __future__ import annotations
 
-import importlib
+from types import ModuleType
 from typing import Any
 
-from app import registry
+from learn import registry
+from learn.common import POLICY_FORMAT, Checkpoint, ProgressFn, TrainOutcome, loads
+from learn.crl_cbam import trainer as crl_cbam
+from learn.maddpg import trainer as maddpg
+from learn.r_maddpg import trainer as r_maddpg
+from learn.transfer import trainer as transfer
 from sim.evaluation import EvaluationResult, Policy, Recording, evaluate as run_protocol
 from sim.spec import ScenarioSpec
-from worker.algorithms.common import POLICY_FORMAT, Checkpoint, ProgressFn, TrainOutcome, loads
+
+# Each registry name's trainer module: `train(spec, hp, budget, seed, progress, checkpoint)` and
+# `load_policy(saved)`. The registry itself stays torch-free, so the objects live here.
+TRAINERS: dict[str, ModuleType] = {"crl_cbam": crl_cbam, "maddpg": maddpg, "r_maddpg": r_maddpg, "transfer": transfer}
 
 
-def _module(algorithm: str) -> Any:
-    path = registry.get(algorithm).trainer.split(":")[0]
-    return importlib.import_module(path)
+def _module(algorithm: str) -> ModuleType:
+    registry.get(algorithm)  # a KeyError names an unknown algorithm
+    return TRAINERS[algorithm]
 
 
 def train(

@@ -15,12 +15,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from app.registry import CrlCbamParams
+from learn.crl_cbam.params import CrlCbamParams
 from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, observe
 from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS, State
 from sim.world import World
-from worker.algorithms.common import (
+from learn.common import (
     Bookkeeping,
     Checkpoint,
     ProgressFn,
@@ -36,8 +36,8 @@ from worker.algorithms.common import (
     seed_everything,
     soft_update,
 )
-from worker.algorithms.nets import GraphAttention, GridEncoder, huber
-from worker.algorithms.replay import Replay
+from learn.nets import GraphAttention, GridEncoder, huber
+from learn.replay import Replay
 
 NAME = "crl_cbam"
 

@@ -18,12 +18,12 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from app.registry import MaddpgParams
+from learn.maddpg.params import MaddpgParams
 from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, global_state, observe
 from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS, State
 from sim.world import World
-from worker.algorithms.common import (
+from learn.common import (
     Bookkeeping,
     Checkpoint,
     ProgressFn,
@@ -40,8 +40,8 @@ from worker.algorithms.common import (
     seed_everything,
     soft_update,
 )
-from worker.algorithms.nets import AgentHeads, GridEncoder, Memory
-from worker.algorithms.replay import Replay
+from learn.nets import AgentHeads, GridEncoder, Memory
+from learn.replay import Replay
 
 NAME = "maddpg"
 

@@ -1,0 +1,1 @@
+"""The crl_cbam algorithm: `params` (its hyperparameters, torch-free) and `trainer` (torch)."""

@@ -1,0 +1,1 @@
+"""The maddpg algorithm: `params` (its hyperparameters, torch-free) and `trainer` (torch)."""

@@ -1,0 +1,1 @@
+"""The r_maddpg algorithm: `params` (its hyperparameters, torch-free) and `trainer` (torch)."""

@@ -1,0 +1,1 @@
+"""The transfer algorithm: `params` (its hyperparameters, torch-free) and `trainer` (torch)."""
