@@ -6,7 +6,9 @@ COPY requirements.lock pyproject.toml README.md ./
 # The CPU build of torch, pinned; the default index would pull a multi-GB CUDA build.
 RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu -r requirements.lock
 COPY app app
+COPY learn learn
 COPY worker worker
+COPY cogrl cogrl
 COPY sim sim
 COPY migrations migrations
 COPY alembic.ini ./
