@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session
 
 from app import queue, specs
 from app.cognition.control import select_configuration
-from app.cognition.evaluation import aggregate, score
+from app.cognition.scoring import aggregate, score
 from app.cognition.library import file_result
 from app.db import utcnow
 from app.errors import field_error

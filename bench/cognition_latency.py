@@ -74,7 +74,7 @@ def insert_cases(url: str, count: int, start: int, rng: np.random.Generator) -> 
     """Bulk-insert specs and their cases (Core executemany in chunks), then bump the library once."""
     from sqlalchemy import insert
 
-    from app.cognition.evaluation import Score
+    from app.cognition.scoring import Score
     from app.cognition.features import FEATURE_VERSION, extract
     from app.cognition.library import bump
     from app.db import engine_for, utcnow

@@ -202,10 +202,12 @@ class TensorState:
         self.value = d["value"].clone()
 
 
-class Bookkeeping:
-    """The loop's housekeeping shared by the trainers that came after crl_cbam: counters, wall
-    clock, learning curve, progress reports, and checkpoints of every stateful object at a fixed
-    cadence of env steps, so that a resumed run replays the uninterrupted one exactly.
+class TrainingLoop:
+    """What every trainer's loop shares around its own collection and updates: the counters, the
+    wall clock, the learning curve (and, with keep_best, the best point's weights), progress
+    reports, and checkpoints of every stateful object at a fixed cadence of env steps, so that a
+    resumed run replays the uninterrupted one exactly. A trainer loops `while not loop.done`,
+    calls `loop.tick(...)` once per vector step and returns `loop.outcome(...)`.
 
     `objects` maps names to things with `state_dict`/`load_state_dict` (modules, optimisers, the
     replay buffer, RngState/WorldState/TensorState wrappers); torch's global generator is saved too.

@@ -19,7 +19,7 @@ from learn import registry
 from worker.cli import cli
 from app.cognition import curation, self_learning
 from app.cognition.control import select_configuration
-from app.cognition.evaluation import MIN_RESTARTS, Score, beats
+from app.cognition.scoring import MIN_RESTARTS, Score, beats
 from app.cognition.features import FEATURES, extract
 from app.cognition.library import bump, file_result
 from app.db import session_factory

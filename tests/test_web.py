@@ -18,7 +18,7 @@ from app.cognition.library import bump
 from app.models import Case, CaseEvent, CaseResult, Cycle, Job
 from app.schemas import JobIn
 from app.settings import get_settings
-from worker.attention import store_attention
+from worker.attention_maps import store_attention
 
 METRICS = {"episodes": 5, "success_rate": 60.0, "mean_steps": 50.0, "mean_reward": -0.4, "collisions": 1.0,
            "final_distance": 0.2}
@@ -240,14 +240,14 @@ def test_with_auth_on_pages_go_to_login_and_the_session_cookie_opens_them(keyed:
 
 
 def test_the_worker_reads_cbam_attention_over_an_agents_view() -> None:
-    """worker.attention on an untrained CRL-CBAM network: four steps of a test episode, each a
+    """worker.attention_maps on an untrained CRL-CBAM network: four steps of a test episode, each a
     G x G map in [0, 1] beside the agent's grid; none without CBAM."""
     from learn.crl_cbam.params import CrlCbamParams
     from sim import preset
     from sim.observation import CHANNELS, GRID
     from learn.common import policy_blob
     from learn.crl_cbam.trainer import QNetwork
-    from worker.attention import FORMAT, attention_maps
+    from worker.attention_maps import FORMAT, attention_maps
 
     spec = preset("formation-5")
     hp = CrlCbamParams(channels=8, hidden=32, heads=2, head_dim=8)

@@ -24,7 +24,7 @@ from app.settings import get_settings
 from sim.evaluation import validation_seeds
 from learn.training import evaluate, load_policy, train
 from learn.common import Cancelled, Progress
-from worker.attention import attention_maps, store_attention
+from worker.attention_maps import attention_maps, store_attention
 from worker.export import store_exports, try_export
 from worker.recording import record_episode, store_episode
 

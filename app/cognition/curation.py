@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session
 from app import jobs, specs
 from learn import registry
 from app.cognition.control import default_portfolio
-from app.cognition.evaluation import Score
+from app.cognition.scoring import Score
 from app.cognition.features import FEATURE_VERSION, extract
 from app.cognition.library import bump, history
 from app.db import utcnow

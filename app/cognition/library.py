@@ -19,7 +19,7 @@ from typing import Any
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from app.cognition.evaluation import Score, beats, pool_metrics
+from app.cognition.scoring import Score, beats, pool_metrics
 from app.cognition.features import FEATURE_VERSION, extract
 from app.db import utcnow
 from app.models import Case, CaseResult, Job, LibraryState, new_id

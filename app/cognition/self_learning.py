@@ -30,7 +30,7 @@ from sqlalchemy.orm import Session
 
 from app import jobs
 from learn import registry
-from app.cognition.evaluation import Score
+from app.cognition.scoring import Score
 from app.cognition.proposals import Proposal, propose, seed_for
 from app.db import utcnow
 from app.errors import field_error, from_pydantic

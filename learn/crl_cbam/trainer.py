@@ -21,7 +21,7 @@ from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS, State
 from sim.world import World
 from learn.common import (
-    Bookkeeping,
+    TrainingLoop,
     Checkpoint,
     ProgressFn,
     RngState,
@@ -46,8 +46,8 @@ class QNetwork(nn.Module):
     def __init__(self, hp: CrlCbamParams) -> None:
         super().__init__()
         self.encoder = GridEncoder(
-            N_CHANNELS, GRID, N_VECTOR, hp.channels, hp.hidden, hp.use_cbam, hp.reduction,
-            hp.spatial_kernel, hp.cbam_batchnorm, hp.conv_layers,
+            N_CHANNELS, GRID, N_VECTOR, hp.channels, hp.hidden, use_cbam=hp.use_cbam, reduction=hp.reduction,
+            spatial_kernel=hp.spatial_kernel, cbam_batchnorm=hp.cbam_batchnorm, conv_layers=hp.conv_layers,
         )
         layers = hp.relation_layers if hp.use_comm else 0
         self.relations = nn.ModuleList(GraphAttention(hp.hidden, hp.heads, hp.head_dim) for _ in range(layers))
@@ -123,29 +123,29 @@ def train(
     # Whole vector steps per block, so that an environment's next steps are a stride (n-step returns).
     replay = Replay(spec, max(hp.buffer_size // hp.n_envs, hp.n_step + 1) * hp.n_envs, np.random.default_rng([seed, 0x5A]))
     explore = np.random.default_rng([seed, 0xE5])
-    book = Bookkeeping(NAME, spec, budget, hp.n_envs, {
+    loop = TrainingLoop(NAME, spec, budget, hp.n_envs, {
         "net": net, "target": target, "opt": opt, "replay": replay, "world": WorldState(world),
         "explore": RngState(explore),
     }, progress, checkpoint, weights=net.state_dict, keep_best=hp.keep_best)
 
     loss_value = float("nan")
     obs = world.observe()
-    while not book.done:
-        eps = linear_schedule(hp.eps_start, hp.eps_end, hp.eps_fraction, book.env_steps / budget)
+    while not loop.done:
+        eps = linear_schedule(hp.eps_start, hp.eps_end, hp.eps_fraction, loop.env_steps / budget)
         with torch.no_grad():
             greedy = net(*obs_tensors(obs)).argmax(dim=-1).numpy()
         obs = explore_step(world, replay, explore, greedy, eps, hp.credit)
-        book.env_steps += hp.n_envs
+        loop.env_steps += hp.n_envs
 
-        vstep = book.env_steps // hp.n_envs
-        if (book.env_steps >= hp.learning_starts and replay.size >= max(hp.batch_size, hp.n_step * hp.n_envs)
+        vstep = loop.env_steps // hp.n_envs
+        if (loop.env_steps >= hp.learning_starts and replay.size >= max(hp.batch_size, hp.n_step * hp.n_envs)
                 and vstep % hp.train_every == 0):
-            anneal_lr(hp.lr_final, book.env_steps / budget, opt)
-            loss_value = _update(spec, hp, net, target, opt, replay, book.env_steps / budget)
-            book.updates += 1
-        book.tick(lambda: QPolicy(net), {"epsilon": eps, "loss": loss_value})
+            anneal_lr(hp.lr_final, loop.env_steps / budget, opt)
+            loss_value = _update(spec, hp, net, target, opt, replay, loop.env_steps / budget)
+            loop.updates += 1
+        loop.tick(lambda: QPolicy(net), {"epsilon": eps, "loss": loss_value})
         net.train()
-    return book.outcome(hp, spec, net.state_dict())
+    return loop.outcome(hp, spec, net.state_dict())
 
 
 def _update(spec: ScenarioSpec, hp: CrlCbamParams, net: QNetwork, target: QNetwork, opt: torch.optim.Optimizer,

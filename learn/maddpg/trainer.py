@@ -24,7 +24,7 @@ from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS, State
 from sim.world import World
 from learn.common import (
-    Bookkeeping,
+    TrainingLoop,
     Checkpoint,
     ProgressFn,
     RngState,
@@ -53,7 +53,7 @@ def state_dim(spec: ScenarioSpec) -> int:
 class Actors(nn.Module):
     def __init__(self, hp: MaddpgParams, n_agents: int, recurrent: bool) -> None:
         super().__init__()
-        self.encoder = GridEncoder(N_CHANNELS, GRID, N_VECTOR, hp.channels, hp.hidden, False, 1, conv_layers=hp.conv_layers)
+        self.encoder = GridEncoder(N_CHANNELS, GRID, N_VECTOR, hp.channels, hp.hidden, conv_layers=hp.conv_layers)  # no CBAM
         self.memory = Memory(hp.hidden, recurrent)
         self.heads = AgentHeads(n_agents, hp.hidden, N_ACTIONS)
 
@@ -76,7 +76,7 @@ class Critics(nn.Module):
         return self.inp(torch.cat([gs, onehot.flatten(-2)], dim=-1))
 
 
-class Policy:
+class ActorPolicy:
     """Greedy actions of the actors; keeps the GRU state between calls (reset at an episode start)."""
 
     def __init__(self, actors: Actors, n_agents: int) -> None:
@@ -101,11 +101,11 @@ class Policy:
         return self.logits(obs).argmax(dim=-1).numpy()
 
 
-def load_policy(saved: dict[str, Any], params: type = MaddpgParams, recurrent: bool = False) -> Policy:
+def load_policy(saved: dict[str, Any], params: type = MaddpgParams, recurrent: bool = False) -> ActorPolicy:
     n = saved["trained_on"]["n_agents"]
     actors = Actors(params(**saved["hyperparameters"]), n, recurrent)
     actors.load_state_dict(saved["state_dict"])
-    return Policy(actors, n)
+    return ActorPolicy(actors, n)
 
 
 def train(
@@ -130,7 +130,7 @@ def train(
     replay = Replay(spec, max(hp.buffer_size // hp.n_envs, seq_len + 1) * hp.n_envs, np.random.default_rng([seed, 0x5A]))
     explore = np.random.default_rng([seed, 0xE5])
     hidden = TensorState(torch.zeros(hp.n_envs, n, hp.hidden))
-    book = Bookkeeping(name, spec, budget, hp.n_envs, {
+    loop = TrainingLoop(name, spec, budget, hp.n_envs, {
         "actors": actors, "critics": critics, "target_actors": target_actors, "target_critics": target_critics,
         "actor_opt": actor_opt, "critic_opt": critic_opt, "replay": replay, "world": WorldState(world),
         "explore": RngState(explore), "hidden": hidden,
@@ -138,8 +138,8 @@ def train(
 
     losses = {"critic_loss": float("nan"), "actor_loss": float("nan")}
     obs = world.observe()
-    while not book.done:
-        eps = linear_schedule(hp.eps_start, hp.eps_end, hp.eps_fraction, book.env_steps / budget)
+    while not loop.done:
+        eps = linear_schedule(hp.eps_start, hp.eps_end, hp.eps_fraction, loop.env_steps / budget)
         with torch.no_grad():
             grid, vec, _ = obs_tensors(obs)
             start = torch.from_numpy(world.state.t == 0)[:, None, None]
@@ -147,18 +147,18 @@ def train(
             logits = actors.heads(hidden.value)
             sampled = (logits - torch.log(-torch.log(torch.rand_like(logits)))).argmax(dim=-1).numpy()  # Gumbel-max
         obs = explore_step(world, replay, explore, sampled, eps, hp.credit)
-        book.env_steps += hp.n_envs
+        loop.env_steps += hp.n_envs
 
-        vstep = book.env_steps // hp.n_envs
-        if (book.env_steps >= hp.learning_starts and replay.size >= max(hp.batch_size, (seq_len + 1) * hp.n_envs)
+        vstep = loop.env_steps // hp.n_envs
+        if (loop.env_steps >= hp.learning_starts and replay.size >= max(hp.batch_size, (seq_len + 1) * hp.n_envs)
                 and vstep % hp.train_every == 0):
             batch = replay.sample_sequences(max(hp.batch_size // seq_len, 1), seq_len, hp.n_envs)
-            anneal_lr(hp.lr_final, book.env_steps / budget, actor_opt, critic_opt)
+            anneal_lr(hp.lr_final, loop.env_steps / budget, actor_opt, critic_opt)
             losses = update(spec, hp, batch, actors, critics, target_actors, target_critics, actor_opt, critic_opt)
-            book.updates += 1
-        book.tick(lambda: Policy(actors, n), {"epsilon": eps, **losses})
+            loop.updates += 1
+        loop.tick(lambda: ActorPolicy(actors, n), {"epsilon": eps, **losses})
         actors.train()
-    return book.outcome(hp, spec, actors.state_dict())
+    return loop.outcome(hp, spec, actors.state_dict())
 
 
 def _onehot(actions: torch.Tensor) -> torch.Tensor:

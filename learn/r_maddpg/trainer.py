@@ -20,7 +20,7 @@ from learn.common import Checkpoint, ProgressFn, TrainOutcome
 NAME = "r_maddpg"
 
 
-def load_policy(saved: dict[str, Any]) -> maddpg.Policy:
+def load_policy(saved: dict[str, Any]) -> maddpg.ActorPolicy:
     return maddpg.load_policy(saved, RMaddpgParams, recurrent=True)
 
 

@@ -25,7 +25,7 @@ from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS, State
 from sim.world import World
 from learn.common import (
-    Bookkeeping,
+    TrainingLoop,
     Checkpoint,
     ProgressFn,
     TrainOutcome,
@@ -43,7 +43,7 @@ NAME = "transfer"
 class ActorCritic(nn.Module):
     def __init__(self, hp: TransferParams) -> None:
         super().__init__()
-        self.encoder = GridEncoder(N_CHANNELS, GRID, N_VECTOR, hp.channels, hp.hidden, False, 1, conv_layers=hp.conv_layers)
+        self.encoder = GridEncoder(N_CHANNELS, GRID, N_VECTOR, hp.channels, hp.hidden, conv_layers=hp.conv_layers)  # no CBAM
         self.rounds = nn.ModuleList(GraphAttention(hp.hidden, hp.heads, hp.head_dim) for _ in range(hp.rounds))
         self.pi = nn.Linear(hp.hidden, N_ACTIONS)
         self.v = nn.Linear(hp.hidden, 1)
@@ -56,7 +56,7 @@ class ActorCritic(nn.Module):
         return self.pi(h), self.v(h)[..., 0]
 
 
-class Policy:
+class SharedPolicy:
     """Greedy actions of the shared policy; any n, m and map."""
 
     def __init__(self, net: ActorCritic) -> None:
@@ -70,10 +70,10 @@ class Policy:
         return self.net(*obs_tensors(obs))[0].argmax(dim=-1).numpy()
 
 
-def load_policy(saved: dict[str, Any]) -> Policy:
+def load_policy(saved: dict[str, Any]) -> SharedPolicy:
     net = ActorCritic(TransferParams(**saved["hyperparameters"]))
     net.load_state_dict(saved["state_dict"])
-    return Policy(net)
+    return SharedPolicy(net)
 
 
 class Rollout:
@@ -120,13 +120,13 @@ def train(
     world = World(spec, hp.n_envs, seed=int(rng.integers(2**31)))
     net = ActorCritic(hp)
     opt = torch.optim.Adam(net.parameters(), lr=hp.lr, eps=1e-5)
-    book = Bookkeeping(NAME, spec, budget, hp.n_envs, {"net": net, "opt": opt, "world": WorldState(world)},
+    loop = TrainingLoop(NAME, spec, budget, hp.n_envs, {"net": net, "opt": opt, "world": WorldState(world)},
                        progress, checkpoint, weights=net.state_dict, keep_best=hp.keep_best)
     rollout = Rollout(spec, hp.rollout_steps, hp.n_envs)
     losses = {"policy_loss": float("nan"), "value_loss": float("nan"), "entropy": float("nan")}
     obs = world.observe()
     step = 0
-    while not book.done:
+    while not loop.done:
         grid, vec, adj = obs_tensors(obs)
         with torch.no_grad():
             logits, value = net(grid, vec, adj)
@@ -138,19 +138,19 @@ def train(
         rollout.rewards[step] = torch.from_numpy(credited(out.reward, hp.credit))
         rollout.done[step] = torch.from_numpy(out.done.astype(np.float32))
         obs = out.obs
-        book.env_steps += hp.n_envs
+        loop.env_steps += hp.n_envs
         step += 1
         # A rollout ends when full or when the budget is spent; checkpoints fall between rollouts.
-        end = step == hp.rollout_steps or book.done
+        end = step == hp.rollout_steps or loop.done
         if end:
             with torch.no_grad():
                 last_value = net(*obs_tensors(obs))[1]
             losses = ppo_update(hp, net, opt, rollout, step, last_value)
-            book.updates += 1
+            loop.updates += 1
             step = 0
-        book.tick(lambda: Policy(net), losses, can_checkpoint=end)
+        loop.tick(lambda: SharedPolicy(net), losses, can_checkpoint=end)
         net.train()
-    return book.outcome(hp, spec, net.state_dict())
+    return loop.outcome(hp, spec, net.state_dict())
 
 
 def _truncate(rollout: Rollout, steps: int) -> Rollout:

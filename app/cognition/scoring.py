@@ -1,4 +1,5 @@
-"""Cognitive evaluation: a score with its uncertainty from several restarts.
+"""Cognitive scoring: a score with its uncertainty from several restarts (the evaluation protocol
+itself is sim.evaluation).
 
 Per restart, success rate comes first, then steps, then reward, folded into one number whose
 terms cannot outrank the term before them: one more successful episode in 1000 outweighs any
