@@ -38,9 +38,12 @@ def test_same_seed_same_weights() -> None:
     assert all(torch.equal(x, y) for x, y in zip(_params(a.policy_blob), _params(b.policy_blob)))
 
 
-def test_resume_from_checkpoint_matches_uninterrupted_run() -> None:
+@pytest.mark.parametrize("options", [{}, {"prioritised": 0.6, "dueling": True}], ids=["uniform", "prioritised_dueling"])
+def test_resume_from_checkpoint_matches_uninterrupted_run(options: dict) -> None:
+    """Exact resume, with the priorities of prioritised replay part of the checkpoint."""
     spec = preset("containment-8")
-    full = train(spec, "crl_cbam", TINY_HP, 800, seed=11)
+    hp = TINY_HP | options
+    full = train(spec, "crl_cbam", hp, 800, seed=11)
     ckpt = MemoryCheckpoint()
 
     def crash_after_first_checkpoint(p) -> None:
@@ -48,11 +51,67 @@ def test_resume_from_checkpoint_matches_uninterrupted_run() -> None:
             raise Cancelled()
 
     with pytest.raises(Cancelled):
-        train(spec, "crl_cbam", TINY_HP, 800, seed=11, progress=crash_after_first_checkpoint, checkpoint=ckpt)
-    resumed = train(spec, "crl_cbam", TINY_HP, 800, seed=11, checkpoint=ckpt)
+        train(spec, "crl_cbam", hp, 800, seed=11, progress=crash_after_first_checkpoint, checkpoint=ckpt)
+    resumed = train(spec, "crl_cbam", hp, 800, seed=11, checkpoint=ckpt)
     assert 0 < resumed.resumed_from < 800
     assert all(torch.equal(x, y) for x, y in zip(_params(full.policy_blob), _params(resumed.policy_blob)))
     assert resumed.updates == full.updates
+
+
+def test_prioritised_replay_draws_in_proportion_and_weights_the_rare() -> None:
+    """Rows are drawn in proportion to their priority; the importance weights undo it exactly at
+    beta 1 (weight * probability is the same for every row) and the largest weight is 1."""
+    import numpy as np
+
+    from learn.replay import Replay
+    from sim.world import World
+
+    spec = preset("formation-5")
+    world = World(spec, 4, seed=0)
+    replay = Replay(spec, 40, np.random.default_rng(0))
+    for _ in range(10):
+        state = world.state
+        actions = np.zeros((4, spec.n_agents), dtype=np.int64)
+        out = world.step(actions)
+        replay.add(state, actions, out.reward, out.terminated, out.final_state)
+    assert np.all(replay.priority == 1.0)  # new rows get the largest priority seen
+    td = np.zeros(40)
+    td[7] = 9.0  # one transition far more surprising than the rest
+    replay.update_priorities(np.arange(40), td, alpha=1.0)
+    assert replay.max_priority == pytest.approx(9.001)
+    rows, weights, batch = replay.sample_prioritised(4000, beta=1.0)
+    share = float(np.mean(rows == 7))
+    expected = 9.001 / (9.001 + 39 * 1e-3)
+    assert share == pytest.approx(expected, abs=0.02)
+    p = replay.priority[rows] / replay.priority.sum()
+    assert np.allclose(weights * p, (weights * p)[0], rtol=1e-5) and weights.max() == 1.0
+    assert batch[1].shape == (4000, spec.n_agents)
+    saved = replay.state_dict()
+    other = Replay(spec, 40, np.random.default_rng(1))
+    other.load_state_dict(saved)
+    assert np.array_equal(other.priority, replay.priority) and other.max_priority == replay.max_priority
+
+
+def test_dueling_head_centres_the_advantages() -> None:
+    """Q = V + A - mean(A): the mean over actions of Q is the value stream's output."""
+    from learn.crl_cbam.params import CrlCbamParams
+    from learn.crl_cbam.trainer import QNetwork
+    from sim.world import World
+
+    from learn.common import obs_tensors
+
+    net = QNetwork(CrlCbamParams(**(TINY_HP | {"dueling": True}))).eval()
+    obs = World(preset("formation-5"), 2, seed=0).observe()
+    with torch.no_grad():
+        grid, vec, adj = obs_tensors(obs)
+        q = net(grid, vec, adj)
+        h = net.encoder(grid, vec)
+        feats = [h]
+        for layer in net.relations:
+            h = layer(h, adj)
+            feats.append(h)
+        value = net.value(torch.cat(feats, dim=-1))
+    assert torch.allclose(q.mean(dim=-1, keepdim=True), value, atol=1e-6)
 
 
 def test_policy_runs_on_other_team_sizes_and_maps() -> None:
