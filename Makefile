@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: install run test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-api bench-web bench-serve clean
+.PHONY: install run lint format test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-api bench-web bench-serve clean
 
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -18,6 +18,17 @@ install: $(STAMP)
 # API on http://127.0.0.1:$${PORT:-8000}, one worker and beat, data under $${COGRL_DATA_DIR:-./data}.
 run: $(STAMP)
 	$(BIN)/cogrl up
+
+# ruff (lint and format check) and mypy, configured in pyproject.toml; `make format` applies ruff's fixes.
+LINTED := app sim learn worker bench cogrl tests
+lint: $(STAMP)
+	$(BIN)/ruff check $(LINTED)
+	$(BIN)/ruff format --check $(LINTED)
+	$(BIN)/mypy
+
+format: $(STAMP)
+	$(BIN)/ruff check --fix $(LINTED)
+	$(BIN)/ruff format $(LINTED)
 
 test: $(STAMP)
 	$(BIN)/pytest
