@@ -5,7 +5,7 @@ from __future__ import annotations
 import io
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Protocol, TypeVar, cast
 
 import numpy as np
 import torch
@@ -18,6 +18,8 @@ from sim.state import N_ACTIONS
 POLICY_FORMAT = "cogrl-policy/1"
 CHECKPOINT_FORMAT = "cogrl-checkpoint/1"
 CURVE_EPISODES = 10  # validation episodes per learning-curve point
+
+ModuleT = TypeVar("ModuleT", bound=torch.nn.Module)
 
 
 class Cancelled(Exception):
@@ -170,7 +172,8 @@ class RngState:
         self.rng = rng
 
     def state_dict(self) -> dict[str, Any]:
-        return self.rng.bit_generator.state
+        # numpy's stubs say Mapping; the property returns a fresh dict.
+        return cast(dict[str, Any], self.rng.bit_generator.state)
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
         self.rng.bit_generator.state = d
@@ -325,7 +328,7 @@ def soft_update(net: torch.nn.Module, target: torch.nn.Module, tau: float) -> No
             tb.copy_(b)
 
 
-def frozen_copy(net: torch.nn.Module) -> torch.nn.Module:
+def frozen_copy(net: ModuleT) -> ModuleT:
     import copy
 
     target = copy.deepcopy(net)

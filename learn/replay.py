@@ -18,6 +18,7 @@ from sim.state import State
 class Replay:
     def __init__(self, spec: ScenarioSpec, capacity: int, rng: np.random.Generator) -> None:
         n, m, o = spec.n_agents, spec.n_landmarks, spec.n_obstacles
+        assert o is not None  # ScenarioSpec.__post_init__ resolves None
         self.capacity, self.rng = capacity, rng
         self.size = self.cursor = 0
 

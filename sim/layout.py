@@ -21,6 +21,7 @@ def obstacles(spec: ScenarioSpec) -> np.ndarray:
     of them (SCENARIOS.md: "never on the ring"); the landmark sampler enforces it per episode.
     """
     count = spec.n_obstacles
+    assert count is not None  # ScenarioSpec.__post_init__ resolves None to the task's default
     if count == 0:
         return np.zeros((0, 2))
     rng = np.random.default_rng([spec.seed, 0x0B5])

@@ -52,6 +52,7 @@ class CogrlParallelEnv(ParallelEnv):
             for a in self.possible_agents
         }
         self._act_spaces = {a: spaces.Discrete(N_ACTIONS) for a in self.possible_agents}
+        assert spec.n_obstacles is not None  # ScenarioSpec.__post_init__ resolves None
         size = 2 * (n + spec.n_landmarks + spec.n_obstacles) + 1
         self.state_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
         self._world = World(spec, 1, seed=0, auto_reset=False)

@@ -9,6 +9,7 @@ the frame. No pyplot: a Figure per call is thread-safe inside a worker.
 from __future__ import annotations
 
 import io
+from typing import cast
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -92,8 +93,9 @@ def snapshot_rgb(spec: ScenarioSpec, state: State, slots: np.ndarray, env: int =
     ax = fig.add_subplot()
     title = f"{spec.kind}, n = {spec.n_agents}, t = {int(state.t[env])}"
     _draw(ax, spec, state.pos[env][None], state.landmarks[env], state.obstacles[env], slots[env], title)
-    fig.canvas.draw()
-    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    canvas = cast(FigureCanvasAgg, fig.canvas)  # _figure attached an Agg canvas
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
 def observation_picture(spec: ScenarioSpec, state: State, slot_pos: np.ndarray, agent: int, env: int = 0) -> bytes:

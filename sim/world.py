@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import sys
-from typing import Sequence
+from typing import Sequence, cast
 
 import numpy as np
 
@@ -79,7 +79,8 @@ def outcome(
     with d_i from the team's optimal matching; the team reward is their mean over agents."""
     dist, _ = match(pos, slot_pos)
     reward = (-np.minimum(dist, spec.distance_clip) - spec.collision_penalty * collided).astype(np.float32)
-    success = (dist < spec.success_threshold).all(axis=1) & ~collided.any(axis=1)
+    # (B, n) reduced over axis 1 is an array; numpy's stubs allow a scalar for any input.
+    success = cast(np.ndarray, (dist < spec.success_threshold).all(axis=1) & ~collided.any(axis=1))
     return reward, success, dist
 
 

@@ -47,6 +47,7 @@ NAME = "maddpg"
 
 
 def state_dim(spec: ScenarioSpec) -> int:
+    assert spec.n_obstacles is not None  # ScenarioSpec.__post_init__ resolves None
     return 2 * (spec.n_agents + spec.n_landmarks + spec.n_obstacles) + 1
 
 
@@ -93,6 +94,7 @@ class ActorPolicy:
                              f"got n = {grid.shape[1]}")
         if self.h is None or self.h.shape[0] != grid.shape[0]:
             self.reset(grid.shape[0])
+        assert self.h is not None  # reset set it
         self.h = self.actors.memory.step(self.actors.features(grid, vec), self.h)
         return self.actors.heads(self.h)
 
