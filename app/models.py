@@ -181,8 +181,9 @@ class Artifact(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
-class Policy(Base):
-    """A trained, evaluated policy: the weights of one run."""
+class PolicyRecord(Base):
+    """A trained, evaluated policy: the weights of one run. Named apart from the evaluation
+    protocol sim.evaluation.Policy (a callable that acts), which is another thing."""
 
     __tablename__ = "policies"
 
@@ -317,3 +318,7 @@ class IdempotencyKey(Base):
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     expires_at: Mapped[datetime] = mapped_column(UTCDateTime, index=True)
+
+
+# removed once worker/export.py is updated (and worker/cli.py): they still import the old name.
+Policy = PolicyRecord

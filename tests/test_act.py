@@ -17,7 +17,7 @@ import torch
 from fastapi.testclient import TestClient
 
 from app import jobs, keys
-from app.models import Artifact, Policy
+from app.models import Artifact, PolicyRecord
 from app.schemas import JobIn
 from app.settings import get_settings
 from sim import preset
@@ -52,7 +52,7 @@ def key(db: Any, scope: str) -> tuple[str, dict[str, str]]:
     return issued.id, {"Authorization": f"Bearer {issued.key}"}
 
 
-def policy_of(db: Any, algorithm: str, owner: str, exports: bool = True) -> Policy:
+def policy_of(db: Any, algorithm: str, owner: str, exports: bool = True) -> PolicyRecord:
     """A job of `owner` trained (for real, tiny) and finished through the state machine, with the
     worker's export files stored as the runner stores them."""
     job = jobs.create_job(db, JobIn(preset="formation-5", algorithm=algorithm, hyperparameters=tiny(algorithm),
@@ -64,7 +64,7 @@ def policy_of(db: Any, algorithm: str, owner: str, exports: bool = True) -> Poli
     jobs.finish_run(db, run, "succeeded", metrics=METRICS, curve=[], policy_blob=trained(algorithm),
                     wall_s=1.0, env_steps=200, worker="w")
     db.flush()
-    return db.query(Policy).filter(Policy.run_id == run.id).one()
+    return db.query(PolicyRecord).filter(PolicyRecord.run_id == run.id).one()
 
 
 def pz_body(n_envs: int = 2, preset_name: str = "formation-5", **extra: Any) -> tuple[dict[str, Any], list[dict]]:

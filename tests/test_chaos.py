@@ -20,7 +20,7 @@ import pytest
 from sqlalchemy import create_engine, func, select, text, update
 from sqlalchemy.orm import Session
 
-from app.models import CaseResult, Job, Policy, Run, ScheduleTick
+from app.models import CaseResult, Job, PolicyRecord, Run, ScheduleTick
 from tests.conftest import ROOT, TINY_HP, Stack, new_stack, wait_for
 from tests.faults import PrivateRedis, measure
 
@@ -88,7 +88,7 @@ def one_effect(s: Stack, job_id: str) -> None:
     with Session(s.db) as session:  # type: ignore[attr-defined]
         job = session.get(Job, job_id)
         assert job.status == "succeeded", (job.error, s.log("worker")[-3000:])
-        policies = session.scalar(select(func.count()).select_from(Policy).where(Policy.job_id == job_id))
+        policies = session.scalar(select(func.count()).select_from(PolicyRecord).where(PolicyRecord.job_id == job_id))
         results = session.scalar(select(func.count()).select_from(CaseResult).where(CaseResult.job_id == job_id))
         assert (policies, results) == (job.restarts, 1)
         assert job.result["case"]["id"]

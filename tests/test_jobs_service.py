@@ -6,7 +6,7 @@ from sqlalchemy import func, select
 
 from app import jobs
 from app.db import session_factory
-from app.models import CaseResult, Job, Policy, Run
+from app.models import CaseResult, Job, PolicyRecord, Run
 from app.schemas import JobIn
 from tests.conftest import TINY_HP
 from worker.runner import run_training
@@ -29,7 +29,7 @@ def test_second_delivery_of_a_finished_run_does_nothing(database) -> None:
     with session_factory()() as s:
         job = s.get(Job, job_id)
         assert job.status == "succeeded"
-        assert s.scalar(select(func.count()).select_from(Policy).where(Policy.job_id == job_id)) == 1
+        assert s.scalar(select(func.count()).select_from(PolicyRecord).where(PolicyRecord.job_id == job_id)) == 1
         assert s.scalar(select(func.count()).select_from(CaseResult).where(CaseResult.job_id == job_id)) == 1
         assert s.get(Run, run_id).attempts == 1
 

@@ -229,7 +229,7 @@ def test_the_job_path_trains_evaluates_and_stores_each_algorithm(database, algor
     """The worker's own code path (worker.runner) on PostgreSQL: train, evaluate, store, reload."""
     from app import jobs
     from app.db import session_factory
-    from app.models import Artifact, Job, Policy, Run
+    from app.models import Artifact, Job, PolicyRecord, Run
     from app.schemas import JobIn
     from worker.runner import run_training
 
@@ -243,7 +243,7 @@ def test_the_job_path_trains_evaluates_and_stores_each_algorithm(database, algor
     with session_factory()() as s:
         job = s.get(Job, job_id)
         assert job.status == "succeeded" and job.algorithm == algorithm
-        stored = s.scalar(select(Policy).where(Policy.job_id == job_id))
+        stored = s.scalar(select(PolicyRecord).where(PolicyRecord.job_id == job_id))
         assert stored.algorithm == algorithm
         blob = s.get(Artifact, stored.artifact_id).content
     assert evaluate(load_policy(blob), preset("formation-5"), 2)[0].episodes == 2

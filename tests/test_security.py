@@ -14,7 +14,7 @@ from sqlalchemy import select
 from typer.testing import CliRunner
 
 from app import keys
-from app.models import ApiKey, Artifact, Job, Policy, Run
+from app.models import ApiKey, Artifact, Job, PolicyRecord, Run
 from app.settings import DEFAULT_SECRET, Settings, get_settings
 from tests.conftest import REDIS_URL
 
@@ -106,8 +106,8 @@ def test_scopes_and_ownership(keyed: TestClient, db: Any) -> None:
                    content=b"abc", job_id=job_id, run_id=run.id)
     db.add(art)
     db.flush()
-    policy = Policy(run_id=run.id, job_id=job_id, spec_id=db.get(Job, job_id).spec_id, algorithm="crl_cbam",
-                    hyperparameters={}, metrics={}, artifact_id=art.id)
+    policy = PolicyRecord(run_id=run.id, job_id=job_id, spec_id=db.get(Job, job_id).spec_id, algorithm="crl_cbam",
+                          hyperparameters={}, metrics={}, artifact_id=art.id)
     db.add(policy)
     db.flush()
     db.add(Artifact(kind="picture", media_type="image/png", filename="t.png", size=3, sha256="1" * 64,
