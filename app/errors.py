@@ -1,12 +1,20 @@
-"""Refusals as 4xx responses whose message names the field and the limit."""
+"""Refusals: the services' domain errors, and their one translation into 4xx responses whose
+message names the field and the limit.
+
+Services (app.jobs, app.cognition, app.specs, app.inference, app.idempotency) raise only the
+CogrlError family below and never an HTTP exception, so the same code can run in a Celery worker,
+where an HTTP type means nothing. The API turns them into its answers here, once
+(`domain_error_handler`, registered in app.main); the dashboard renders them as pages.
+"""
 
 from __future__ import annotations
 
 import logging
 import re
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
-from fastapi import HTTPException, Request, status
+from fastapi import Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
@@ -16,15 +24,72 @@ from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 log = logging.getLogger("cogrl")
 
 
-def field_error(loc: Sequence[str | int], message: str, kind: str = "value_error") -> RequestValidationError:
-    return RequestValidationError([{"type": kind, "loc": tuple(loc), "msg": message, "input": None}])
+# --- the domain errors -----------------------------------------------------------------------
 
 
-def from_pydantic(exc: Any, prefix: Sequence[str]) -> RequestValidationError:
+class CogrlError(Exception):
+    """Base of every refusal a service raises; `message` is what the caller is told."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+
+
+class NotFound(CogrlError):
+    """No such object, or not the caller's: another user's object is as absent as a missing one."""
+
+    def __init__(self, what: str, ident: str) -> None:
+        super().__init__(f"{what} {ident} not found")
+
+
+class Conflict(CogrlError):
+    """The request is valid but clashes with the state (a reused key, a case already in that state)."""
+
+
+class Invalid(CogrlError):
+    """Fields the request got wrong, each with the `loc`, `msg` and `type` that a 422 lists."""
+
+    def __init__(self, problems: Sequence[dict[str, Any]]) -> None:
+        self._errors = [{"type": p["type"], "loc": tuple(p["loc"]), "msg": p["msg"], "input": None} for p in problems]
+        super().__init__("; ".join(f"{_where(p['loc'])}: {p['msg']}" for p in self._errors))
+
+    def errors(self) -> list[dict[str, Any]]:
+        """As pydantic's and FastAPI's validation errors name it, so code reading either reads this."""
+        return list(self._errors)
+
+
+class InvalidField(Invalid):
+    """One field out of bounds, located as a request names it: ("body", "budget", "env_steps")."""
+
+    def __init__(self, loc: Sequence[str | int], message: str, kind: str = "value_error") -> None:
+        super().__init__([{"type": kind, "loc": loc, "msg": message}])
+
+
+def from_pydantic(exc: Any, prefix: Sequence[str]) -> Invalid:
     """A pydantic ValidationError raised below the request layer, located under `prefix`."""
-    return RequestValidationError(
-        [{"type": e["type"], "loc": (*prefix, *e["loc"]), "msg": e["msg"], "input": None} for e in exc.errors()]
-    )
+    return Invalid([{"type": e["type"], "loc": (*prefix, *e["loc"]), "msg": e["msg"]} for e in exc.errors()])
+
+
+# --- their translation into HTTP answers -----------------------------------------------------
+
+# Invalid is a 422 in the shape of FastAPI's own validation errors (validation_handler).
+HTTP_STATUS: dict[type[CogrlError], int] = {NotFound: status.HTTP_404_NOT_FOUND, Conflict: status.HTTP_409_CONFLICT,
+                                            Invalid: status.HTTP_422_UNPROCESSABLE_CONTENT}
+
+
+def http_status(exc: CogrlError) -> int:
+    return next((code for cls, code in HTTP_STATUS.items() if isinstance(exc, cls)), status.HTTP_400_BAD_REQUEST)
+
+
+def as_validation_error(exc: Invalid) -> RequestValidationError:
+    return RequestValidationError(exc.errors())
+
+
+async def domain_error_handler(request: Request, exc: CogrlError) -> JSONResponse:
+    """The API's answer to a domain error: the JSON that HTTPException or a validation error gave."""
+    if isinstance(exc, Invalid):
+        return await validation_handler(request, as_validation_error(exc))
+    return JSONResponse(status_code=http_status(exc), content={"detail": exc.message})
 
 
 def _where(loc: Sequence[Any]) -> str:
@@ -39,14 +104,6 @@ async def validation_handler(_: Request, exc: RequestValidationError) -> JSONRes
         errors.append({"loc": list(e.get("loc", ())), "field": where, "msg": e.get("msg", ""), "type": e.get("type", "")})
     message = "; ".join(f"{e['field']}: {e['msg']}" for e in errors)
     return JSONResponse(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, content={"detail": errors, "message": message})
-
-
-def not_found(what: str, ident: str) -> HTTPException:
-    return HTTPException(status.HTTP_404_NOT_FOUND, f"{what} {ident} not found")
-
-
-def conflict(message: str) -> HTTPException:
-    return HTTPException(status.HTTP_409_CONFLICT, message)
 
 
 # The database went away, or every pooled connection is busy (overload): retry shortly.
@@ -85,7 +142,7 @@ AUTH_RESPONSES: dict[int | str, dict[str, Any]] = {
     429: _error("rate limit reached; see Retry-After"),
     503: _error("the database is unavailable; see Retry-After"),
 }
-NOT_FOUND = {404: _error("no such object, or not yours")}
+NOT_FOUND: dict[int | str, dict[str, Any]] = {404: _error("no such object, or not yours")}
 BODY_RESPONSES: dict[int | str, dict[str, Any]] = {
     400: _error("the body is not JSON"),
     413: _error("request body too large"),

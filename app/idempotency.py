@@ -19,7 +19,6 @@ import json
 import time
 from datetime import timedelta
 
-from fastapi import HTTPException
 from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -27,7 +26,7 @@ from sqlalchemy.orm import Session
 from app import jobs as service
 from app.auth import Principal
 from app.db import utcnow
-from app.errors import conflict, field_error
+from app.errors import Conflict, InvalidField
 from app.models import IdempotencyKey, Job
 from app.schemas import JobIn
 
@@ -49,8 +48,8 @@ def body_hash(body: JobIn) -> str:
 
 def check_key(key: str) -> str:
     if not 1 <= len(key) <= MAX_KEY_LENGTH or not all(33 <= ord(c) <= 126 for c in key):
-        raise field_error(("header", HEADER),
-                          f"must be 1 to {MAX_KEY_LENGTH} printable ASCII characters without spaces (a UUID, say)")
+        raise InvalidField(("header", HEADER),
+                           f"must be 1 to {MAX_KEY_LENGTH} printable ASCII characters without spaces (a UUID, say)")
     return key
 
 
@@ -71,11 +70,11 @@ def _live(session: Session, principal: str, key: str) -> IdempotencyKey | None:
 
 def _replay(session: Session, row: IdempotencyKey, digest: str, key: str) -> Job:
     if row.body_hash != digest:
-        raise conflict(f"{HEADER} {key[:64]!r} was used with another body (for job {row.job_id}) within the last "
+        raise Conflict(f"{HEADER} {key[:64]!r} was used with another body (for job {row.job_id}) within the last "
                        f"{TTL.total_seconds() / 3600:.0f} h; send a new key for a new job")
     job = session.get(Job, row.job_id)
     if job is None:  # the job was deleted (its key goes with it): as absent as an unknown key
-        raise conflict(f"the job of {HEADER} {key[:64]!r} no longer exists; send a new key")
+        raise Conflict(f"the job of {HEADER} {key[:64]!r} no longer exists; send a new key")
     return job
 
 
@@ -99,6 +98,6 @@ def submit(session: Session, body: JobIn, principal: Principal, key: str) -> tup
         session.rollback()
         row = _live(session, owner, key)
         if row is None:
-            raise HTTPException(409, f"another request with {HEADER} {key[:64]!r} is under way; retry") from None
+            raise Conflict(f"another request with {HEADER} {key[:64]!r} is under way; retry") from None
         return _replay(session, row, digest, key), False
     return job, True

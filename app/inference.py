@@ -10,7 +10,6 @@ used first out, within COGRL_INFERENCE_CACHE_BYTES of ONNX files.
 from __future__ import annotations
 
 import dataclasses
-import json
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
@@ -19,10 +18,10 @@ from functools import lru_cache
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, StrictBool
+from pydantic import BaseModel, Field, StrictBool
 from typing_extensions import Annotated
 
-from app.errors import field_error
+from app.errors import InvalidField
 from app.schemas import Strict
 from app.settings import get_settings
 from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs
@@ -68,6 +67,20 @@ class ActIn(Strict):
     hidden: list[list[list[Finite]]] | None = Field(
         None, description="r_maddpg: (B, n, D) GRU state returned by the previous call; zeros (an episode's start) when omitted")
     return_values: StrictBool = Field(False, description="also return the model's per-action values (Q-values or logits)")
+
+
+class ActOut(BaseModel):
+    """Greedy actions; the optional parts appear only when they apply (the route excludes unset fields)."""
+
+    policy_id: str
+    algorithm: str
+    batch: int
+    agents: int
+    actions: list[list[int]] = Field(description="(B, n) greedy action of each agent")
+    values_kind: str | None = Field(None, description="with return_values: what `values` holds (q_values or logits)")
+    values: list[Any] | None = Field(None, description="with return_values: (B, n, actions) per-action values")
+    state_values: list[Any] | None = Field(None, description="with return_values, where the model has them: (B, n) state values")
+    hidden: list[Any] | None = Field(None, description="r_maddpg: (B, n, D) GRU state to pass back with the next step")
 
 
 @dataclass
@@ -155,12 +168,12 @@ def from_observations(batch: list[dict[str, AgentObsIn]]) -> Obs:
     names = _agents(n)
     for b, env in enumerate(batch):
         if sorted(env, key=_agent_order) != names:
-            raise field_error(("body", "observations", b), f"expected the agents {names[0]} .. {names[-1]} "
-                              f"(n = {n}, as in environment 0), got {sorted(env, key=_agent_order)[:6]}")
+            raise InvalidField(("body", "observations", b), f"expected the agents {names[0]} .. {names[-1]} "
+                               f"(n = {n}, as in environment 0), got {sorted(env, key=_agent_order)[:6]}")
         for name in names:
             if len(env[name].adj) != n:
-                raise field_error(("body", "observations", b, name, "adj"),
-                                  f"adj has {len(env[name].adj)} entries; it needs one per agent, n = {n}")
+                raise InvalidField(("body", "observations", b, name, "adj"),
+                                   f"adj has {len(env[name].adj)} entries; it needs one per agent, n = {n}")
     grid = np.array([[env[a].grid for a in names] for env in batch], dtype=np.float32)
     vec = np.array([[env[a].vec for a in names] for env in batch], dtype=np.float32)
     adj = np.array([[env[a].adj for a in names] for env in batch], dtype=bool)
@@ -175,7 +188,7 @@ def _agent_order(name: str) -> tuple[int, str]:
 def _stack(rows: list[list[Any]], loc: tuple[str, ...], what: str, dims: int) -> np.ndarray:
     lengths = {len(r) for r in rows}
     if len(lengths) > 1:
-        raise field_error(loc, f"every environment must have the same number of {what}, got {sorted(lengths)}")
+        raise InvalidField(loc, f"every environment must have the same number of {what}, got {sorted(lengths)}")
     return np.array(rows, dtype=np.float64).reshape(len(rows), -1, dims) if dims else np.array(rows)
 
 
@@ -187,32 +200,32 @@ def from_state(state: WorldStateIn, trained_on: dict[str, Any]) -> tuple[Scenari
     pos = _stack(state.positions, (*loc, "positions"), "agents", 2)
     marks = _stack(state.landmarks, (*loc, "landmarks"), "landmarks", 2)
     if marks.shape[0] != b:
-        raise field_error((*loc, "landmarks"), f"has {marks.shape[0]} environments, positions has {b}")
+        raise InvalidField((*loc, "landmarks"), f"has {marks.shape[0]} environments, positions has {b}")
     obst = np.zeros((b, 0, 2))
     if state.obstacles is not None:
         if len(state.obstacles) != b:
-            raise field_error((*loc, "obstacles"), f"has {len(state.obstacles)} environments, positions has {b}")
+            raise InvalidField((*loc, "obstacles"), f"has {len(state.obstacles)} environments, positions has {b}")
         obst = _stack(state.obstacles, (*loc, "obstacles"), "obstacles", 2) if any(state.obstacles) else np.zeros((b, 0, 2))
     n, m = pos.shape[1], marks.shape[1]
     t = np.zeros(b, dtype=np.int64)
     if state.t is not None:
         if len(state.t) != b:
-            raise field_error((*loc, "t"), f"has {len(state.t)} entries, one per environment needed ({b})")
+            raise InvalidField((*loc, "t"), f"has {len(state.t)} entries, one per environment needed ({b})")
         t = np.array(state.t, dtype=np.int64)
     last = np.zeros((b, n), dtype=np.int8)
     if state.last_actions is not None:
         last_arr = _stack(state.last_actions, (*loc, "last_actions"), "agents", 0)
         if last_arr.shape != (b, n):
-            raise field_error((*loc, "last_actions"), f"must be (B, n) = ({b}, {n}), got {tuple(last_arr.shape)}")
+            raise InvalidField((*loc, "last_actions"), f"must be (B, n) = ({b}, {n}), got {tuple(last_arr.shape)}")
         last = last_arr.astype(np.int8)
     try:
         spec = dataclasses.replace(ScenarioSpec.from_dict(trained_on), n_agents=n, n_landmarks=m,
                                    n_obstacles=obst.shape[1])  # validated by ScenarioSpec itself
     except SpecError as exc:
         field = {"n_agents": "positions", "n_landmarks": "landmarks", "n_obstacles": "obstacles"}.get(exc.field, exc.field)
-        raise field_error((*loc, field), exc.message) from exc
+        raise InvalidField((*loc, field), exc.message) from exc
     except TypeError as exc:
-        raise field_error(loc, str(exc)) from exc
+        raise InvalidField(loc, str(exc)) from exc
     st = State(pos=pos, landmarks=marks, obstacles=obst, t=t, last_action=last)
     return spec, observe(spec, st)
 
@@ -224,7 +237,7 @@ def act(model: Model, body: ActIn, trained_on: dict[str, Any]) -> dict[str, Any]
     # Checked here, after the policy was found, not in the model: an unknown policy is a 404
     # whatever the body, and JSON Schema cannot say "exactly one of".
     if (body.observations is None) == (body.state is None):
-        raise field_error(("body",), "give exactly one of observations and state")
+        raise InvalidField(("body",), "give exactly one of observations and state")
     if body.observations is not None:
         obs = from_observations(body.observations)
         where: tuple[str, ...] = ("body", "observations")
@@ -234,16 +247,16 @@ def act(model: Model, body: ActIn, trained_on: dict[str, Any]) -> dict[str, Any]
     b, n = obs.vec.shape[:2]
     settings = get_settings()
     if b * n > settings.max_act_agents:
-        raise field_error(where, f"{b} environments x {n} agents = {b * n} agent-observations; at most "
-                          f"{settings.max_act_agents} per call (COGRL_MAX_ACT_AGENTS)")
+        raise InvalidField(where, f"{b} environments x {n} agents = {b * n} agent-observations; at most "
+                           f"{settings.max_act_agents} per call (COGRL_MAX_ACT_AGENTS)")
     if model.fixed_n is not None and n != model.fixed_n:
-        raise field_error(where, f"this policy ({model.algorithm}) has one actor per agent and acts for exactly "
-                          f"n = {model.fixed_n} agents, got n = {n}")
+        raise InvalidField(where, f"this policy ({model.algorithm}) has one actor per agent and acts for exactly "
+                           f"n = {model.fixed_n} agents, got n = {n}")
     feed: dict[str, np.ndarray] = {"grid": obs.grid, "vec": obs.vec, "adj": obs.adj}
     if model.state_dim is not None:
         feed["h"] = _hidden(body.hidden, b, n, model.state_dim)
     elif body.hidden is not None:
-        raise field_error(("body", "hidden"), f"this policy ({model.algorithm}) has no recurrent state")
+        raise InvalidField(("body", "hidden"), f"this policy ({model.algorithm}) has no recurrent state")
     outs = dict(zip(model.outputs, model.session.run(None, {k: feed[k] for k in model.inputs})))
     scores = outs[model.outputs[0]]
     out: dict[str, Any] = {"algorithm": model.algorithm, "batch": b, "agents": n,
@@ -266,8 +279,8 @@ def _hidden(hidden: list[Any] | None, b: int, n: int, dim: int) -> np.ndarray:
     except ValueError:
         h = np.zeros(0)
     if h.shape != (b, n, dim):
-        raise field_error(("body", "hidden"), f"must be (B, n, {dim}) = ({b}, {n}, {dim}), the `hidden` the previous "
-                          f"call returned, got {'a ragged array' if h.ndim == 1 and h.size == 0 else tuple(h.shape)}")
+        raise InvalidField(("body", "hidden"), f"must be (B, n, {dim}) = ({b}, {n}, {dim}), the `hidden` the previous "
+                           f"call returned, got {'a ragged array' if h.ndim == 1 and h.size == 0 else tuple(h.shape)}")
     return h
 
 

@@ -12,7 +12,7 @@ import os
 import secrets
 import socket
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, Protocol
 
 from sqlalchemy import func, select, update
 from sqlalchemy.exc import SQLAlchemyError
@@ -20,11 +20,11 @@ from sqlalchemy.orm import Session
 
 from app import queue, specs
 from app.cognition.control import select_configuration
-from app.cognition.scoring import aggregate, score
 from app.cognition.library import file_result
-from app.db import utcnow
-from app.errors import field_error
-from app.models import TERMINAL, Artifact, Job, Policy, Run, Spec
+from app.cognition.scoring import aggregate, score
+from app.db import by_id, utcnow
+from app.errors import InvalidField, NotFound
+from app.models import TERMINAL, Artifact, Job, JobStatus, PolicyRecord, Run, RunStatus, Spec
 from app.schemas import JobIn, Selection
 from app.settings import get_settings
 from sim.evaluation import TRAIN_SEED_LIMIT
@@ -36,13 +36,16 @@ def run_seed(job_seed: int, restart: int) -> int:
     return int.from_bytes(digest[:8], "big") % TRAIN_SEED_LIMIT
 
 
-def check_caps(env_steps: int | None, restarts: int | None) -> None:
-    """The service's caps on a job's budget and restarts (settings, so not in the schema's bounds)."""
+def check_caps(env_steps: int | None, restarts: int | None,
+               env_steps_loc: tuple[str, ...] = ("body", "budget", "env_steps")) -> None:
+    """The service's caps on env steps per restart and on restarts (settings, so not in the
+    schema's bounds), for jobs, recommendations and self-learning cycles alike. `env_steps_loc`
+    names the field the steps came in: a cycle's per-candidate steps are not a job's budget."""
     settings = get_settings()
     if env_steps is not None and env_steps > settings.max_env_steps:
-        raise field_error(("body", "budget", "env_steps"), f"must be at most {settings.max_env_steps} (COGRL_MAX_ENV_STEPS)")
+        raise InvalidField(env_steps_loc, f"must be at most {settings.max_env_steps} (COGRL_MAX_ENV_STEPS)")
     if restarts is not None and restarts > settings.max_restarts:
-        raise field_error(("body", "restarts"), f"must be at most {settings.max_restarts} (COGRL_MAX_RESTARTS)")
+        raise InvalidField(("body", "restarts"), f"must be at most {settings.max_restarts} (COGRL_MAX_RESTARTS)")
 
 
 def create_job(session: Session, body: JobIn, owner: str | None = None, purpose: str = "online") -> Job:
@@ -61,7 +64,8 @@ def insert_job(session: Session, *, spec_row: Spec, selection: Selection, budget
                seed: int, eval_episodes: int, purpose: str, owner: str | None = None) -> Job:
     """The job's row and one queued run per restart (also used by self-learning cycles and seeding)."""
     job = Job(
-        spec_id=spec_row.id, spec=spec_row, status="queued", purpose=purpose, algorithm=selection.algorithm,
+        spec_id=spec_row.id, spec=spec_row, status=JobStatus.QUEUED, purpose=purpose,
+        algorithm=selection.algorithm,
         hyperparameters=selection.hyperparameters, selection=selection.model_dump(mode="json"),
         budget_env_steps=budget_env_steps, restarts=restarts, seed=seed, eval_episodes=eval_episodes, owner=owner,
     )
@@ -93,47 +97,31 @@ def send_runs(session: Session, run_ids: list[str]) -> int:
     return len(sent)
 
 
-def job_view(job: Job) -> dict[str, Any]:
-    """The API's view of a job, with live progress summed over its runs."""
-    runs = sorted(job.runs, key=lambda r: r.restart)
-    done = sum(min(r.env_steps, job.budget_env_steps) for r in runs)
-    total = job.budget_env_steps * job.restarts
-    latest = None
-    for r in runs:
-        point = (r.progress or {}).get("evaluation")
-        if point and (latest is None or point.get("env_steps", 0) >= latest.get("env_steps", 0)):
-            latest = point
-    return {
-        "id": job.id, "status": job.status, "purpose": job.purpose, "created_at": job.created_at,
-        "started_at": job.started_at, "finished_at": job.finished_at,
-        "spec": {"id": job.spec.id, "hash": job.spec.hash, "kind": job.spec.kind, "body": job.spec.body},
-        "algorithm": job.algorithm, "hyperparameters": job.hyperparameters, "selection": job.selection,
-        "budget": {"env_steps": job.budget_env_steps}, "restarts": job.restarts, "seed": job.seed,
-        "progress": {
-            "env_steps": done, "total_env_steps": total, "fraction": round(done / total, 4) if total else 0.0,
-            "latest_evaluation": latest,
-            "runs": [
-                {
-                    "restart": r.restart, "seed": r.seed, "status": r.status, "env_steps": r.env_steps,
-                    "updates": r.updates, "attempts": r.attempts, "metrics": r.metrics, "error": r.error,
-                    "latest_evaluation": (r.progress or {}).get("evaluation"),
-                }
-                for r in runs
-            ],
-        },
-        "result": job.result, "error": job.error, "cancel_requested": job.cancel_requested,
-    }
+class Viewer(Protocol):
+    """Who asks (app.auth.Principal): all the service needs to know is whether they own a job."""
+
+    def owns(self, owner: str | None) -> bool: ...
 
 
-def list_jobs(session: Session, limit: int, offset: int, owner: str | None = None, status: str | None = None) -> tuple[list[Job], int]:
-    q = select(Job)
-    if owner is not None:
-        q = q.where(Job.owner == owner)
-    if status is not None:
-        q = q.where(Job.status == status)
-    total = session.scalar(select(func.count()).select_from(q.subquery())) or 0
-    rows = session.scalars(q.order_by(Job.created_at.desc(), Job.id.desc()).limit(limit).offset(offset)).all()
-    return list(rows), total
+def find_job_for(session: Session, viewer: Viewer, job_id: str) -> Job | None:
+    """The job if this viewer may see it; None both when it does not exist and when it is another
+    user's, so that no caller can tell the two apart."""
+    job = by_id(session, Job, job_id)
+    return job if job is not None and viewer.owns(job.owner) else None
+
+
+def get_job_for(session: Session, viewer: Viewer, job_id: str) -> Job:
+    """As find_job_for, for the API and the job pages: a missing (or hidden) job is NotFound."""
+    job = find_job_for(session, viewer, job_id)
+    if job is None:
+        raise NotFound("job", job_id[:64])
+    return job
+
+
+def find_policy_for(session: Session, viewer: Viewer, policy_id: str) -> PolicyRecord | None:
+    """A policy is its job's: visible to whoever may see the job, as absent as it to anyone else."""
+    policy = by_id(session, PolicyRecord, policy_id)
+    return policy if policy is not None and find_job_for(session, viewer, policy.job_id) is not None else None
 
 
 def cancel_job(session: Session, job: Job) -> Job:
@@ -143,7 +131,8 @@ def cancel_job(session: Session, job: Job) -> Job:
     # The runs first, then the job: the order claim_run and finish_run lock them in, so a cancel
     # racing a worker's claim waits for it instead of deadlocking (tests/test_jobs_cancel_race.py).
     session.execute(
-        update(Run).where(Run.job_id == job.id, Run.status == "queued").values(status="cancelled", finished_at=utcnow())
+        update(Run).where(Run.job_id == job.id, Run.status == RunStatus.QUEUED)
+        .values(status=RunStatus.CANCELLED, finished_at=utcnow())
     )
     job.cancel_requested = True
     session.flush()
@@ -194,18 +183,18 @@ def claim_run(session: Session, run_id: str, worker: str) -> Run | None:
     run = session.get(Run, run_id, populate_existing=True)
     if run is None or run.status in TERMINAL:
         return None
-    if run.status == "running" and not holder_is_gone(run, now):
+    if run.status == RunStatus.RUNNING and not holder_is_gone(run, now):
         return None  # a live worker has it (a duplicate delivery)
     seen = (Run.id == run_id) & (Run.status == run.status) & (Run.attempts == run.attempts)
     if run.attempts >= settings.max_attempts:
         reason = f"gave up after {run.attempts} attempt(s); last: {run.error or 'the worker was lost'}"
-        if session.execute(update(Run).where(seen).values(status="failed", finished_at=now, error=reason)
+        if session.execute(update(Run).where(seen).values(status=RunStatus.FAILED, finished_at=now, error=reason)
                            .execution_options(synchronize_session=False)).rowcount:
             finalize_job(session, run.job_id)
         return None
     claimed = session.execute(
         update(Run).where(seen)
-        .values(status="running", attempts=Run.attempts + 1, heartbeat_at=now, worker=worker,
+        .values(status=RunStatus.RUNNING, attempts=Run.attempts + 1, heartbeat_at=now, worker=worker,
                 started_at=func.coalesce(Run.started_at, now))
         .execution_options(synchronize_session=False)
     ).rowcount
@@ -214,7 +203,8 @@ def claim_run(session: Session, run_id: str, worker: str) -> Run | None:
     run = session.get(Run, run_id, populate_existing=True)
     assert run is not None
     session.execute(
-        update(Job).where(Job.id == run.job_id, Job.status == "queued").values(status="running", started_at=now)
+        update(Job).where(Job.id == run.job_id, Job.status == JobStatus.QUEUED)
+        .values(status=JobStatus.RUNNING, started_at=now)
     )
     return run
 
@@ -222,7 +212,7 @@ def claim_run(session: Session, run_id: str, worker: str) -> Run | None:
 def heartbeat(session: Session, run_id: str, worker: str) -> bool:
     """Beat the heart of a run we hold; False when it is no longer ours (taken over, or closed)."""
     return bool(session.execute(
-        update(Run).where(Run.id == run_id, Run.status == "running", Run.worker == worker)
+        update(Run).where(Run.id == run_id, Run.status == RunStatus.RUNNING, Run.worker == worker)
         .values(heartbeat_at=utcnow()).execution_options(synchronize_session=False)
     ).rowcount)
 
@@ -232,7 +222,7 @@ def record_progress(session: Session, run_id: str, worker: str, env_steps: int, 
     """Store progress and beat the heart; True when the job was asked to stop."""
     session.execute(
         update(Run)
-        .where(Run.id == run_id, Run.status == "running", Run.worker == worker)
+        .where(Run.id == run_id, Run.status == RunStatus.RUNNING, Run.worker == worker)
         .values(env_steps=env_steps, updates=updates, progress=progress, heartbeat_at=utcnow())
     )
     job_id = select(Run.job_id).where(Run.id == run_id).scalar_subquery()
@@ -262,13 +252,13 @@ def newest_run_artifact(session: Session, run_id: str, kind: str, media_type: st
     return session.scalars(query.order_by(Artifact.created_at.desc()).limit(1)).first()
 
 
-def finish_run(session: Session, run: Run, status: str, *, metrics: dict[str, Any] | None = None,
+def finish_run(session: Session, run: Run, status: RunStatus, *, metrics: dict[str, Any] | None = None,
                curve: list[dict[str, Any]] | None = None, policy_blob: bytes | None = None,
                wall_s: float | None = None, error: str | None = None, env_steps: int | None = None,
                worker: str | None = None) -> None:
     """Close a run (only if it is still running, and still `worker`'s when one is named), then try
     to finalise its job."""
-    q = update(Run).where(Run.id == run.id, Run.status == "running")
+    q = update(Run).where(Run.id == run.id, Run.status == RunStatus.RUNNING)
     if worker is not None:
         q = q.where(Run.worker == worker)
     closed = session.execute(
@@ -290,9 +280,9 @@ def finish_run(session: Session, run: Run, status: str, *, metrics: dict[str, An
         assert job is not None
         art = save_artifact(session, kind="policy", content=policy_blob, filename=f"policy-{run.id}.pt",
                             media_type="application/octet-stream", job_id=job.id, run_id=run.id)
-        session.add(Policy(run_id=run.id, job_id=job.id, spec_id=job.spec_id, algorithm=job.algorithm,
-                           hyperparameters=job.hyperparameters, metrics=metrics or {}, artifact_id=art.id))
-    if status in ("succeeded", "cancelled") and run.checkpoint_id:
+        session.add(PolicyRecord(run_id=run.id, job_id=job.id, spec_id=job.spec_id, algorithm=job.algorithm,
+                                 hyperparameters=job.hyperparameters, metrics=metrics or {}, artifact_id=art.id))
+    if status in (RunStatus.SUCCEEDED, RunStatus.CANCELLED) and run.checkpoint_id:
         ckpt = session.get(Artifact, run.checkpoint_id)
         run.checkpoint_id = None
         session.flush()
@@ -309,10 +299,10 @@ def requeue_run(session: Session, run: Run, error: str, *, worker: str | None = 
     must not use up a job's attempts."""
     if not preempted and run.attempts >= get_settings().max_attempts:
         return False
-    q = update(Run).where(Run.id == run.id, Run.status == "running")
+    q = update(Run).where(Run.id == run.id, Run.status == RunStatus.RUNNING)
     if worker is not None:
         q = q.where(Run.worker == worker)
-    values: dict[str, Any] = {"status": "queued", "error": error, "dispatched_at": None}
+    values: dict[str, Any] = {"status": RunStatus.QUEUED, "error": error, "dispatched_at": None}
     if preempted:
         values["attempts"] = Run.attempts - 1
     return bool(session.execute(q.values(**values).execution_options(synchronize_session=False)).rowcount)
@@ -331,16 +321,16 @@ def finalize_job(session: Session, job_id: str) -> None:
     if any(r.status not in TERMINAL for r in runs):
         return
     now = utcnow()
-    ok = [r for r in runs if r.status == "succeeded" and r.metrics]
+    ok = [r for r in runs if r.status == RunStatus.SUCCEEDED and r.metrics]
     if job.cancel_requested and len(ok) < len(runs):
-        job.status, job.finished_at = "cancelled", now
+        job.status, job.finished_at = JobStatus.CANCELLED, now
         job.error = "cancelled by request"
         return
     if not ok:
-        job.status, job.finished_at = "failed", now
+        job.status, job.finished_at = JobStatus.FAILED, now
         job.error = "; ".join(f"restart {r.restart}: {r.error or r.status}" for r in runs)
         return
-    policies = {p.run_id: p.id for p in session.scalars(select(Policy).where(Policy.job_id == job_id))}
+    policies = {p.run_id: p.id for p in session.scalars(select(PolicyRecord).where(PolicyRecord.job_id == job_id))}
     per_restart = [
         {"restart": r.restart, "seed": r.seed, "env_steps": r.env_steps, "wall_s": r.wall_s,
          "policy_id": policies.get(r.id), **r.metrics}
@@ -360,19 +350,19 @@ def finalize_job(session: Session, job_id: str) -> None:
         "evaluation": {"episodes": job.eval_episodes, "seeds": "validation"},
         "case": {"id": filed.case_id, "outcome": filed.outcome, "reason": filed.reason},
     }
-    job.status, job.finished_at = "succeeded", now
+    job.status, job.finished_at = JobStatus.SUCCEEDED, now
 
 
 def stale_runs(session: Session, now: datetime | None = None) -> list[Run]:
     now = now or utcnow()
     stale = now - timedelta(seconds=get_settings().heartbeat_timeout_s)
-    return list(session.scalars(select(Run).where(Run.status == "running", Run.heartbeat_at < stale)))
+    return list(session.scalars(select(Run).where(Run.status == RunStatus.RUNNING, Run.heartbeat_at < stale)))
 
 
 def undispatched_runs(session: Session, older_than_s: float = 5.0) -> list[Run]:
     """Queued runs no message was sent for (the broker was down): the outbox the reaper empties."""
     cutoff = utcnow() - timedelta(seconds=older_than_s)
-    q = select(Run).join(Job).where(Run.status == "queued", Run.dispatched_at.is_(None), Job.created_at < cutoff)
+    q = select(Run).join(Job).where(Run.status == RunStatus.QUEUED, Run.dispatched_at.is_(None), Job.created_at < cutoff)
     return list(session.scalars(q))
 
 
@@ -384,7 +374,7 @@ def lost_runs(session: Session, held: queue.Held, now: datetime | None = None) -
     now = now or utcnow()
     after = get_settings().redispatch_after_s
     cutoff = now - timedelta(seconds=after)
-    q = select(Run).where(Run.status == "queued", Run.dispatched_at.is_not(None), Run.dispatched_at < cutoff)
+    q = select(Run).where(Run.status == RunStatus.QUEUED, Run.dispatched_at.is_not(None), Run.dispatched_at < cutoff)
     fresh_delivery = now.timestamp() - after
     return [r for r in session.scalars(q)
             if r.id not in held.ready and held.unacked_since.get(r.id, 0.0) < fresh_delivery]

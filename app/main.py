@@ -14,7 +14,14 @@ from fastapi.requests import Request
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 
 from app.auth import Reader
-from app.errors import TRANSIENT_DB_ERRORS, database_unavailable_handler, method_not_allowed_handler, validation_handler
+from app.errors import (
+    TRANSIENT_DB_ERRORS,
+    CogrlError,
+    database_unavailable_handler,
+    domain_error_handler,
+    method_not_allowed_handler,
+    validation_handler,
+)
 from app.middleware import BodyLimit, InFlightLimit
 from app.routes import health, jobs, library, policies, self_learning, session
 from app.settings import Settings, get_settings
@@ -47,7 +54,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # The dashboard's pages answer a bad query parameter with an HTML page; the API with JSON.
         return pages.page_validation_error(request, exc) if pages.is_page(request) else await validation_handler(request, exc)
 
+    async def on_domain_error(request: Request, exc: CogrlError) -> Response:
+        # The services' refusals, translated once: pages render them, the API answers JSON.
+        return pages.page_domain_error(request, exc) if pages.is_page(request) else await domain_error_handler(request, exc)
+
     app.add_exception_handler(RequestValidationError, on_validation_error)  # type: ignore[arg-type]
+    app.add_exception_handler(CogrlError, on_domain_error)  # type: ignore[arg-type]
     app.add_exception_handler(pages.LoginRequired, pages.login_redirect)
     app.add_exception_handler(pages.PageError, pages.page_error)
     app.add_exception_handler(405, method_not_allowed_handler)

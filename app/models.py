@@ -11,9 +11,10 @@
 
 from __future__ import annotations
 
+import enum
 import uuid
 from datetime import datetime
-from typing import Any
+from typing import Any, Literal
 
 from sqlalchemy import (
     BigInteger,
@@ -32,8 +33,33 @@ from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from app.db import Base, JSONType, UTCDateTime, utcnow
 
-JOB_STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
-TERMINAL = ("succeeded", "failed", "cancelled")
+
+class JobStatus(enum.StrEnum):
+    """A job's state; its members equal their strings, so the column and the JSON hold plain text."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+# A run goes through the same states as its job (app.jobs keeps both machines in step).
+RunStatus = JobStatus
+
+
+class CycleStatus(enum.StrEnum):
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+# Plain strings, for Literal types of query parameters and for templates.
+JOB_STATUSES = tuple(s.value for s in JobStatus)
+# A status as a query parameter: a Literal, so its schema and its 422 are those it always had.
+JobStatusName = Literal[JOB_STATUSES]  # type: ignore[valid-type]
+TERMINAL = (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
 
 
 def new_id() -> str:
@@ -114,7 +140,7 @@ class Job(Base):
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
     spec_id: Mapped[str] = mapped_column(ForeignKey("specs.id"), index=True)
-    status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    status: Mapped[str] = mapped_column(String(16), default=JobStatus.QUEUED, index=True)
     purpose: Mapped[str] = mapped_column(String(16), default="online")  # online|self_learning|seed
     algorithm: Mapped[str] = mapped_column(String(32))
     hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSONType)
@@ -145,7 +171,7 @@ class Run(Base):
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
     restart: Mapped[int] = mapped_column(Integer)
     seed: Mapped[int] = mapped_column(Integer)
-    status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    status: Mapped[str] = mapped_column(String(16), default=RunStatus.QUEUED, index=True)
     env_steps: Mapped[int] = mapped_column(Integer, default=0)
     updates: Mapped[int] = mapped_column(Integer, default=0)
     progress: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
@@ -226,9 +252,6 @@ class LibraryState(Base):
     changed_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
-CYCLE_STATUSES = ("running", "succeeded", "failed", "cancelled")
-
-
 class Cycle(Base):
     """One offline self-learning cycle: what it sampled, tried, kept and why."""
 
@@ -242,7 +265,7 @@ class Cycle(Base):
     )
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
-    status: Mapped[str] = mapped_column(String(16), default="running")
+    status: Mapped[str] = mapped_column(String(16), default=CycleStatus.RUNNING)
     trigger: Mapped[str] = mapped_column(String(16))  # beat|api
     actor: Mapped[str] = mapped_column(String(64))
     plan: Mapped[dict[str, Any]] = mapped_column(JSONType)  # budget, restarts, env steps, fixed hyperparameters

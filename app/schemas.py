@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
 from typing_extensions import Annotated
 
-from learn import registry
 from app.settings import get_settings
+from learn import registry
 from sim.spec import LIMITS, PRESETS
+
+if TYPE_CHECKING:
+    from app.models import Job, Run
+
+T = TypeVar("T")
 
 
 def _bounded(name: str, default: Any = None) -> Any:
@@ -181,6 +186,8 @@ class Recommendation(Selection):
 
 
 class SpecOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
     id: str
     hash: str
     kind: str
@@ -188,6 +195,8 @@ class SpecOut(BaseModel):
 
 
 class RunOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
     restart: int
     seed: int
     status: str
@@ -197,6 +206,10 @@ class RunOut(BaseModel):
     latest_evaluation: dict[str, Any] | None = None
     metrics: dict[str, Any] | None = None
     error: str | None = None
+
+    @classmethod
+    def of(cls, run: Run) -> RunOut:
+        return cls.model_validate(run).model_copy(update={"latest_evaluation": (run.progress or {}).get("evaluation")})
 
 
 class ProgressOut(BaseModel):
@@ -226,15 +239,52 @@ class JobOut(BaseModel):
     error: str | None
     cancel_requested: bool
 
+    @classmethod
+    def of(cls, job: Job) -> JobOut:
+        """The API's view of a job, with live progress summed over its runs."""
+        runs = sorted(job.runs, key=lambda r: r.restart)
+        done = sum(min(r.env_steps, job.budget_env_steps) for r in runs)
+        total = job.budget_env_steps * job.restarts
+        latest = None
+        for r in runs:
+            point = (r.progress or {}).get("evaluation")
+            if point and (latest is None or point.get("env_steps", 0) >= latest.get("env_steps", 0)):
+                latest = point
+        progress = ProgressOut(env_steps=done, total_env_steps=total, fraction=round(done / total, 4) if total else 0.0,
+                               latest_evaluation=latest, runs=[RunOut.of(r) for r in runs])
+        columns = {f: getattr(job, f) for f in cls.model_fields if f not in ("spec", "budget", "progress")}
+        return cls(**columns, spec=SpecOut.model_validate(job.spec), budget={"env_steps": job.budget_env_steps},
+                   progress=progress)
 
-class Page(BaseModel):
-    items: list[Any]
+
+class Page(BaseModel, Generic[T]):
+    """One page of a listing (app.queries.paginate): `total` counts the rows over all pages."""
+
+    items: list[T]
     total: int
     limit: int
     offset: int
 
 
+class Items(BaseModel, Generic[T]):
+    """A listing short enough to answer whole."""
+
+    items: list[T]
+
+
+class CurvePoints(BaseModel):
+    restart: int
+    curve: list[dict[str, Any]]
+
+
+class CurvesOut(BaseModel):
+    job_id: str
+    restarts: list[CurvePoints]
+
+
 class CaseOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
     id: str
     spec: SpecOut
     feature_version: int
@@ -270,3 +320,111 @@ class CycleIn(Strict):
 
 class QuarantineIn(Strict):
     reason: str = Field(min_length=1, max_length=2000, description="why, kept in the case's audit trail")
+
+
+class CaseResultOut(BaseModel):
+    """One result that competed for a case, with its outcome, the reason and its provenance."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: str
+    job_id: str | None
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    score: float
+    score_std: float
+    restarts: int
+    budget_env_steps: int
+    metrics: dict[str, Any]
+    outcome: str
+    reason: str
+    provenance: dict[str, Any]
+    created_at: datetime
+
+
+class CaseEventOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: str
+    action: str
+    actor: str
+    reason: str
+    created_at: datetime
+
+
+class AlgorithmOut(BaseModel):
+    name: str
+    title: str
+    version: int
+    description: str
+    transfers_across_n: bool
+    defaults: dict[str, Any]
+    space: list[dict[str, Any]]
+
+
+class PresetOut(BaseModel):
+    """A preset's name and the ScenarioSpec fields it sets (which ones vary by preset)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    name: str
+
+
+class CandidateOut(BaseModel):
+    """One candidate a cycle tried: its proposal, its job and what became of it."""
+
+    position: int
+    case_id: str
+    source: str
+    why: str
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    job_id: str | None
+    job_status: str | None
+    outcome: str | None
+    reason: str | None
+    score: dict[str, Any] | None  # mean, std and restarts of the candidate's filed result
+
+
+class CycleOut(BaseModel):
+    id: str
+    status: str
+    trigger: str
+    actor: str
+    plan: dict[str, Any]
+    budget: dict[str, int]
+    spent_env_steps: int
+    sampled: list[dict[str, Any]]
+    tried: list[CandidateOut]
+    kept: list[dict[str, Any]]
+    summary: dict[str, Any]
+    error: str | None
+    created_at: datetime
+    finished_at: datetime | None
+
+
+class PolicyOut(BaseModel):
+    id: str
+    job_id: str
+    run_id: str
+    spec_id: str
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    metrics: dict[str, Any]
+    created_at: datetime
+    checkpoint_url: str
+    episode_url: str
+    trajectory_urls: dict[str, str]
+    attention_url: str
+    export_urls: dict[str, str]
+    act_url: str
+
+
+class HealthOut(BaseModel):
+    status: str
+
+
+class ReadyOut(BaseModel):
+    status: Literal["ready", "unavailable"]
+    database: bool
+    broker: bool

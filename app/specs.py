@@ -10,7 +10,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.errors import field_error
+from app.errors import InvalidField
 from app.models import Spec
 from app.schemas import ScenarioIn, TaskIn
 from sim import layout
@@ -42,7 +42,7 @@ def build(body: ScenarioIn) -> ScenarioSpec:
     except SpecError as exc:
         part = "task" if exc.field in _TASK_FIELDS else ("body" if exc.field == "preset" else "environment")
         loc = ("body", exc.field) if part == "body" else ("body", part, exc.field)
-        raise field_error(loc, exc.message) from exc
+        raise InvalidField(loc, exc.message) from exc
     return spec
 
 

@@ -19,11 +19,11 @@ from typing import Any, TypeVar
 from app import jobs, specs
 from app.db import session_factory
 from app.errors import TRANSIENT_DB_ERRORS
-from app.models import Artifact, Job, Run
+from app.models import Artifact, Job, Run, RunStatus
 from app.settings import get_settings
-from sim.evaluation import validation_seeds
-from learn.training import evaluate, load_policy, train
 from learn.common import Cancelled, Progress
+from learn.training import evaluate, load_policy, train
+from sim.evaluation import validation_seeds
 from worker.attention_maps import attention_maps, store_attention
 from worker.export import store_exports, try_export
 from worker.recording import record_episode, store_episode
@@ -101,7 +101,7 @@ class RunCheckpoint:
         try:
             with session_factory()() as session, session.begin():
                 run = session.get(Run, self.run_id)
-                if run is None or run.status != "running" or run.worker != self.worker:
+                if run is None or run.status != RunStatus.RUNNING or run.worker != self.worker:
                     return
                 art = jobs.save_artifact(session, kind="checkpoint", content=blob, filename=f"checkpoint-{run.id}.pt",
                                          media_type="application/octet-stream", job_id=self.job_id, run_id=run.id,
@@ -180,9 +180,9 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             run = session.get(Run, run_id)
             job = session.get(Job, run.job_id)
             if job.cancel_requested:
-                _close(run_id, "cancel", lambda s, r: jobs.finish_run(s, r, "cancelled", worker=me,
+                _close(run_id, "cancel", lambda s, r: jobs.finish_run(s, r, RunStatus.CANCELLED, worker=me,
                                                                      error="cancelled before it started"))
-                return "cancelled"
+                return RunStatus.CANCELLED
             spec = specs.load(job.spec)
             algorithm, hp, budget, seed = job.algorithm, dict(job.hyperparameters), job.budget_env_steps, run.seed
             episodes, job_id, restart = job.eval_episodes, job.id, run.restart
@@ -197,8 +197,8 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
         log.warning("run %s was taken over by another worker; stopping", run_id)
         return "superseded"
     except Cancelled:
-        _close(run_id, "cancel", lambda s, r: jobs.finish_run(s, r, "cancelled", worker=me, error="cancelled by request"))
-        return "cancelled"
+        _close(run_id, "cancel", lambda s, r: jobs.finish_run(s, r, RunStatus.CANCELLED, worker=me, error="cancelled by request"))
+        return RunStatus.CANCELLED
     except Preempted:
         log.info("run %s preempted by worker shutdown; back to the queue", run_id)
         _requeue(run_id, me, "preempted by a worker shutdown; resumes from its last checkpoint", preempted=True)
@@ -208,21 +208,21 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
         error = f"{type(exc).__name__}: {exc}"
         if not _requeue(run_id, me, error):
             _close(run_id, "failure", lambda s, r: jobs.finish_run(
-                s, r, "failed", worker=me, error=error + "\n" + traceback.format_exc(limit=3)))
-        return "failed"
+                s, r, RunStatus.FAILED, worker=me, error=error + "\n" + traceback.format_exc(limit=3)))
+        return RunStatus.FAILED
     def succeed(session: Any, run: Run) -> None:
-        if run.status != "running" or run.worker != me:
+        if run.status != RunStatus.RUNNING or run.worker != me:
             return  # taken over meanwhile: the new holder files the result
         store_episode(session, files, job_id, run_id)
         store_attention(session, attention, job_id, run_id)
         store_exports(session, exports, job_id, run_id)
         run.progress = {**(run.progress or {}), "resumed_from": outcome.resumed_from, "kept_at": outcome.kept_at}
-        jobs.finish_run(session, run, "succeeded", metrics=result.summary(), curve=outcome.curve,
+        jobs.finish_run(session, run, RunStatus.SUCCEEDED, metrics=result.summary(), curve=outcome.curve,
                         policy_blob=outcome.policy_blob, wall_s=outcome.wall_s, env_steps=outcome.env_steps, worker=me)
 
     _close(run_id, "result", succeed)
     log.info("run %s succeeded (resumed from %d env steps): %s", run_id, outcome.resumed_from, result.summary())
-    return "succeeded"
+    return RunStatus.SUCCEEDED
 
 
 def _requeue(run_id: str, me: str, error: str, preempted: bool = False) -> bool:

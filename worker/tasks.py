@@ -9,8 +9,15 @@ from sqlalchemy.orm import Session
 from app import jobs, queue
 from app.cognition import self_learning
 from app.db import session_factory
-from app.models import Policy
-from app.queue import EXPORT_POLICY, REAP, SELF_LEARNING_ADVANCE, SELF_LEARNING_START, TRAIN_RUN, celery_app
+from app.models import PolicyRecord, RunStatus
+from app.queue import (
+    EXPORT_POLICY,
+    REAP,
+    SELF_LEARNING_ADVANCE,
+    SELF_LEARNING_START,
+    TRAIN_RUN,
+    celery_app,
+)
 from app.schedule import claim_ticks
 from app.settings import get_settings
 from worker.runner import run_training
@@ -45,7 +52,7 @@ def export_policy(policy_id: str) -> str:
     from worker.export import convert_policy
 
     with session_factory()() as session, session.begin():
-        policy = session.get(Policy, policy_id)
+        policy = session.get(PolicyRecord, policy_id)
         if policy is None:
             return "missing"
         outcome = convert_policy(session, policy)
@@ -105,7 +112,7 @@ def reap_once(session: Session) -> dict[str, int]:
         if jobs.requeue_run(session, run, error="worker stopped reporting"):
             counts["requeued"] += 1
         else:
-            jobs.finish_run(session, run, "failed", error=f"worker lost; gave up after {run.attempts} attempt(s)")
+            jobs.finish_run(session, run, RunStatus.FAILED, error=f"worker lost; gave up after {run.attempts} attempt(s)")
             counts["failed"] += 1
     session.commit()
     counts["sent"] = jobs.send_runs(session, [r.id for r in jobs.undispatched_runs(session)])

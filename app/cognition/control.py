@@ -13,16 +13,16 @@ from __future__ import annotations
 from typing import Any
 
 from pydantic import ValidationError
-from sqlalchemy import select
-from sqlalchemy.orm import Session, lazyload
+from sqlalchemy.orm import Session
 
-from learn import registry
+from app import queries
 from app.cognition import matcher
 from app.cognition.features import FEATURE_VERSION, extract
-from app.errors import field_error, from_pydantic
+from app.errors import InvalidField, from_pydantic
 from app.models import Case
 from app.schemas import Neighbour, PortfolioEntry, Selection
 from app.settings import get_settings
+from learn import registry
 from sim.spec import ScenarioSpec
 
 # The paper's method leads the default portfolio.
@@ -33,14 +33,19 @@ CONFIDENT_RESTARTS = 3
 
 
 def parse_choice(algorithm: str, hyperparameters: dict[str, Any] | None) -> dict[str, Any]:
-    """The full hyperparameters of `algorithm`, defaults filled in; a 422 naming the field if not valid."""
+    """The full hyperparameters of `algorithm`, defaults filled in; InvalidField naming the field if not valid."""
     if algorithm not in registry.ALGORITHMS:
         names = ", ".join(["auto", *registry.ALGORITHMS])
-        raise field_error(("body", "algorithm"), f"unknown algorithm {algorithm!r}; one of {names}")
+        raise InvalidField(("body", "algorithm"), f"unknown algorithm {algorithm!r}; one of {names}")
     try:
         return registry.parse(algorithm, hyperparameters).model_dump()
     except ValidationError as exc:
         raise from_pydantic(exc, ("body", "hyperparameters")) from exc
+
+
+def known_hyperparameters() -> set[str]:
+    """Every hyperparameter name some registered algorithm has (registered at import, so read per call)."""
+    return set().union(*(e.params.model_fields for e in registry.ALGORITHMS.values()))
 
 
 def compatible_algorithms(hyperparameters: dict[str, Any] | None) -> list[str]:
@@ -48,10 +53,9 @@ def compatible_algorithms(hyperparameters: dict[str, Any] | None) -> list[str]:
     keys = set(hyperparameters or {})
     names = [a for a, e in registry.ALGORITHMS.items() if keys <= set(e.params.model_fields)]
     if not names:
-        known = set().union(*(e.params.model_fields for e in registry.ALGORITHMS.values()))
-        unknown = sorted(keys - known) or sorted(keys)
-        raise field_error(("body", "hyperparameters", unknown[0]),
-                          "no registered algorithm has all of the hyperparameters given: " + ", ".join(sorted(keys)))
+        unknown = sorted(keys - known_hyperparameters()) or sorted(keys)
+        raise InvalidField(("body", "hyperparameters", unknown[0]),
+                           "no registered algorithm has all of the hyperparameters given: " + ", ".join(sorted(keys)))
     return sorted(names, key=lambda a: a != DEFAULT_ALGORITHM)
 
 
@@ -82,8 +86,7 @@ def select_configuration(
     snap = matcher.snapshot(session)
     found = matcher.nearest(snap, features, NEIGHBOURS, algorithms=allowed)
     near = [m for m in found if m.distance <= radius]
-    cases = {c.id: c for c in session.scalars(select(Case).options(lazyload(Case.spec))
-                                              .where(Case.id.in_([m.case_id for m in found])))}
+    cases = queries.cases_by_id(session, [m.case_id for m in found])
     found = [m for m in found if m.case_id in cases]  # a case gone since the matrix was loaded
     if near:
         ranked = sorted(near, key=lambda m: (-cases[m.case_id].score_lower, m.distance, m.case_id))

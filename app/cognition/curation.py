@@ -18,15 +18,15 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app import jobs, specs
-from learn import registry
 from app.cognition.control import default_portfolio
-from app.cognition.scoring import Score
 from app.cognition.features import FEATURE_VERSION, extract
 from app.cognition.library import bump, history
+from app.cognition.scoring import Score
 from app.db import utcnow
-from app.errors import conflict
+from app.errors import Conflict
 from app.models import Case, CaseEvent, CaseResult, Job, new_id
 from app.schemas import Selection
+from learn import registry
 from sim.spec import ScenarioSpec, SpecError, preset
 
 EXPORT_FORMAT = "cogrl-library/1"
@@ -39,7 +39,7 @@ _RESULT_FIELDS = ("algorithm", "hyperparameters", "score", "score_std", "restart
 def set_status(session: Session, case: Case, *, status: str, actor: str, reason: str) -> CaseEvent:
     """Quarantine ('quarantined') or restore ('active') a case, recorded in its audit trail."""
     if case.status == status:
-        raise conflict(f"case {case.id} is already {status}")
+        raise Conflict(f"case {case.id} is already {status}")
     case.status, case.updated_at = status, utcnow()
     event = CaseEvent(case_id=case.id, action="quarantine" if status == "quarantined" else "restore",
                       actor=actor, reason=reason)

@@ -29,14 +29,25 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app import jobs
-from learn import registry
-from app.cognition.scoring import Score
+from app.cognition.control import known_hyperparameters
+from app.cognition.library import result_score
 from app.cognition.proposals import Proposal, propose, seed_for
 from app.db import utcnow
-from app.errors import field_error, from_pydantic
-from app.models import TERMINAL, Case, CaseResult, Cycle, CycleCandidate, Job, Run, new_id
-from app.schemas import CycleIn, Selection
+from app.errors import InvalidField, from_pydantic
+from app.models import (
+    TERMINAL,
+    Case,
+    CaseResult,
+    Cycle,
+    CycleCandidate,
+    CycleStatus,
+    Job,
+    Run,
+    new_id,
+)
+from app.schemas import CandidateOut, CycleIn, CycleOut, Selection
 from app.settings import get_settings
+from learn import registry
 
 # pg_try_advisory_xact_lock key of the cycle slot (any fixed bigint; "cogrl" in ASCII).
 LOCK_KEY = 0x636F67726C
@@ -61,16 +72,12 @@ class Plan:
 
 
 def make_plan(body: CycleIn | None = None) -> Plan:
-    """The settings' plan with the request's overrides; a 422 naming the field when one is out of bounds."""
+    """The settings' plan with the request's overrides; InvalidField naming the field when one is out of bounds."""
     s, b = get_settings(), body or CycleIn()
-    if b.restarts is not None and b.restarts > s.max_restarts:
-        raise field_error(("body", "restarts"), f"must be at most {s.max_restarts} (COGRL_MAX_RESTARTS)")
-    if b.candidate_env_steps is not None and b.candidate_env_steps > s.max_env_steps:
-        raise field_error(("body", "candidate_env_steps"), f"must be at most {s.max_env_steps} (COGRL_MAX_ENV_STEPS)")
+    jobs.check_caps(b.candidate_env_steps, b.restarts, env_steps_loc=("body", "candidate_env_steps"))
     fixed = dict(b.fixed_hyperparameters or {})
-    known = set().union(*(e.params.model_fields for e in registry.ALGORITHMS.values()))
-    for key in sorted(set(fixed) - known):
-        raise field_error(("body", "fixed_hyperparameters", key), "no registered algorithm has this hyperparameter")
+    for key in sorted(set(fixed) - known_hyperparameters()):
+        raise InvalidField(("body", "fixed_hyperparameters", key), "no registered algorithm has this hyperparameter")
     for entry in registry.ALGORITHMS.values():
         try:
             entry.params(**{k: v for k, v in fixed.items() if k in entry.params.model_fields})
@@ -97,7 +104,7 @@ def has_active_cases(session: Session) -> bool:
 
 
 def running_cycle(session: Session) -> Cycle | None:
-    return session.scalar(select(Cycle).where(Cycle.status == "running"))
+    return session.scalar(select(Cycle).where(Cycle.status == CycleStatus.RUNNING))
 
 
 def start_cycle(session: Session, *, plan: Plan, trigger: str, actor: str) -> tuple[Cycle, list[str]]:
@@ -107,7 +114,7 @@ def start_cycle(session: Session, *, plan: Plan, trigger: str, actor: str) -> tu
     other = running_cycle(session)
     if other is not None:
         raise CycleBusy(f"cycle {other.id} is running since {other.created_at:%Y-%m-%d %H:%M:%S} UTC")
-    cycle = Cycle(id=new_id(), status="running", trigger=trigger, actor=actor, plan=asdict(plan),
+    cycle = Cycle(id=new_id(), status=CycleStatus.RUNNING, trigger=trigger, actor=actor, plan=asdict(plan),
                   budget_env_steps=plan.budget_env_steps, spent_env_steps=0, sampled=[], kept=[], summary={})
     try:
         with session.begin_nested():
@@ -176,9 +183,9 @@ def sample_cases(session: Session, plan: Plan) -> list[tuple[Case, dict[str, Any
         rows = {c.id: c for c in session.scalars(select(Case).where(Case.id.in_(plan.case_ids)))}
         for i, cid in enumerate(plan.case_ids):
             if cid not in rows:
-                raise field_error(("body", "case_ids", i), f"case {cid} not found")
+                raise InvalidField(("body", "case_ids", i), f"case {cid} not found")
             if rows[cid].status != "active":
-                raise field_error(("body", "case_ids", i), f"case {cid} is quarantined; restore it first")
+                raise InvalidField(("body", "case_ids", i), f"case {cid} is quarantined; restore it first")
         chosen = [(rows[cid], 0.0, "named in the request") for cid in dict.fromkeys(plan.case_ids)]
     else:
         active = select(Case).where(Case.status == "active")
@@ -198,7 +205,7 @@ def sample_cases(session: Session, plan: Plan) -> list[tuple[Case, dict[str, Any
 
 def advance(session: Session, cycle_id: str | None = None) -> list[str]:
     """Close every running cycle whose candidate jobs are all over (or that ran past its timeout)."""
-    q = select(Cycle).where(Cycle.status == "running")
+    q = select(Cycle).where(Cycle.status == CycleStatus.RUNNING)
     if cycle_id is not None:
         q = q.where(Cycle.id == cycle_id)
     closed = []
@@ -215,12 +222,13 @@ def advance(session: Session, cycle_id: str | None = None) -> list[str]:
             note = f"timed out after {timeout}; {len(open_jobs)} candidate job(s) cancelled"
         if not try_lock(session):
             continue
-        if close_cycle(session, cycle, note=note, status="failed" if note else "succeeded"):
+        if close_cycle(session, cycle, note=note, status=CycleStatus.FAILED if note else CycleStatus.SUCCEEDED):
             closed.append(cycle.id)
     return closed
 
 
-def close_cycle(session: Session, cycle: Cycle, *, note: str | None = None, status: str = "succeeded") -> bool:
+def close_cycle(session: Session, cycle: Cycle, *, note: str | None = None,
+                status: CycleStatus = CycleStatus.SUCCEEDED) -> bool:
     """Record what was tried and kept and why; one effect however many processes try."""
     ids = [c.job_id for c in cycle.candidates if c.job_id]
     results = {r.job_id: r for r in session.scalars(select(CaseResult).where(CaseResult.job_id.in_(ids)))}
@@ -237,7 +245,7 @@ def close_cycle(session: Session, cycle: Cycle, *, note: str | None = None, stat
         if winner is not None:
             why = f"{winner.algorithm} from result {winner.id} replaced the incumbent: {winner.reason}"
         elif mine:
-            best = max(mine, key=lambda r: Score(r.score, r.score_std, r.restarts).lower)
+            best = max(mine, key=lambda r: result_score(r).lower)
             why = f"the incumbent held against {len(mine)} candidate(s); the strongest: {best.reason}"
         else:
             why = "no candidate finished"
@@ -254,9 +262,9 @@ def close_cycle(session: Session, cycle: Cycle, *, note: str | None = None, stat
         **({"note": note} if note else {}),
     }
     done = session.execute(
-        update(Cycle).where(Cycle.id == cycle.id, Cycle.status == "running")
+        update(Cycle).where(Cycle.id == cycle.id, Cycle.status == CycleStatus.RUNNING)
         .values(status=status, kept=kept, summary=summary, spent_env_steps=int(spent),
-                finished_at=utcnow(), error=note if status != "succeeded" else None)
+                finished_at=utcnow(), error=note if status != CycleStatus.SUCCEEDED else None)
         .execution_options(synchronize_session=False)
     ).rowcount
     session.refresh(cycle)
@@ -269,7 +277,29 @@ def cancel_cycle(session: Session, cycle: Cycle, actor: str) -> None:
         job = session.get(Job, cand.job_id) if cand.job_id else None
         if job is not None and job.status not in TERMINAL:
             jobs.cancel_job(session, job)
-    close_cycle(session, cycle, note=f"cancelled by {actor}", status="cancelled")
+    close_cycle(session, cycle, note=f"cancelled by {actor}", status=CycleStatus.CANCELLED)
+
+
+def cycle_view(session: Session, cycle: Cycle) -> CycleOut:
+    """The cycle's record: what it sampled, tried (each candidate's job and outcome), kept and why."""
+    ids = [c.job_id for c in cycle.candidates if c.job_id]
+    statuses = dict(session.execute(select(Job.id, Job.status).where(Job.id.in_(ids))).all())
+    results = {r.job_id: r for r in session.scalars(select(CaseResult).where(CaseResult.job_id.in_(ids)))}
+    tried = []
+    for c in cycle.candidates:
+        r = results.get(c.job_id)
+        tried.append(CandidateOut(
+            position=c.position, case_id=c.case_id, source=c.source, why=c.why, algorithm=c.algorithm,
+            hyperparameters=c.hyperparameters, job_id=c.job_id, job_status=statuses.get(c.job_id),
+            outcome=r.outcome if r else None, reason=r.reason if r else None,
+            score={"mean": r.score, "std": r.score_std, "restarts": r.restarts} if r else None,
+        ))
+    return CycleOut(
+        id=cycle.id, status=cycle.status, trigger=cycle.trigger, actor=cycle.actor, plan=cycle.plan,
+        budget={"env_steps": cycle.budget_env_steps}, spent_env_steps=cycle.spent_env_steps,
+        sampled=cycle.sampled, tried=tried, kept=cycle.kept, summary=cycle.summary, error=cycle.error,
+        created_at=cycle.created_at, finished_at=cycle.finished_at,
+    )
 
 
 def after_run(session: Session, run_id: str) -> list[str]:

@@ -10,17 +10,19 @@ from app import queue
 from app.auth import Reader
 from app.db import get_engine
 from app.errors import AUTH_RESPONSES
+from app.schemas import HealthOut, ReadyOut
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", operation_id="healthz")
+@router.get("/healthz", response_model=HealthOut, operation_id="healthz")
 def healthz() -> dict:
     """The process answers."""
     return {"status": "ok"}
 
 
-@router.get("/readyz", operation_id="readyz", responses=AUTH_RESPONSES)
+# The answer is a JSONResponse (so 503 when not ready): the model only documents its body.
+@router.get("/readyz", response_model=ReadyOut, operation_id="readyz", responses=AUTH_RESPONSES)
 def readyz(_: Reader) -> JSONResponse:
     """The database and the broker are reachable."""
     checks = {"database": False, "broker": False}

@@ -2,22 +2,20 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Response
 from fastapi import status as http
 
-from app import idempotency
+from app import idempotency, queries
 from app import jobs as service
-from app.auth import Principal, Reader, Submitter
-from app.db import by_id
+from app.auth import Reader, Submitter
 from app.deps import Limit, Offset, SessionDep
-from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, ErrorOut, not_found
-from app.models import JOB_STATUSES, Job, Run
-from app.schemas import JobIn, JobOut, Page
+from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, ErrorOut
+from app.models import JobStatusName
+from app.schemas import CurvesOut, JobIn, JobOut, Page
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=AUTH_RESPONSES)
-JobStatus = Literal[JOB_STATUSES]  # type: ignore[valid-type]
 
 
 IdempotencyHeader = Annotated[str | None, Header(
@@ -29,7 +27,7 @@ IdempotencyHeader = Annotated[str | None, Header(
 @router.post("", status_code=http.HTTP_202_ACCEPTED, response_model=JobOut, operation_id="submit_job",
              responses={**BODY_RESPONSES, 409: {"model": ErrorOut, "description": "Idempotency-Key reused with another body"}})
 def submit_job(body: JobIn, session: SessionDep, principal: Submitter, response: Response,
-               idempotency_key: IdempotencyHeader = None) -> dict:
+               idempotency_key: IdempotencyHeader = None) -> JobOut:
     """Perceive, extract features, select (a*, lambda*), and queue the job's restarts.
 
     202 means the job's rows are committed: it will run. If the broker is down the restarts wait
@@ -49,47 +47,38 @@ def submit_job(body: JobIn, session: SessionDep, principal: Submitter, response:
             session.refresh(run)
         response.headers["Idempotent-Replayed"] = "true"
     response.headers["Location"] = f"/v1/jobs/{job.id}"
-    return service.job_view(job)
+    return JobOut.of(job)
 
 
-@router.get("", response_model=Page, operation_id="list_jobs", responses=QUERY_RESPONSES)
+@router.get("", response_model=Page[JobOut], operation_id="list_jobs", responses=QUERY_RESPONSES)
 def list_jobs(session: SessionDep, principal: Reader, limit: Limit = 20, offset: Offset = 0,
-              status: Annotated[JobStatus | None, Query()] = None) -> dict:
+              status: Annotated[JobStatusName | None, Query()] = None) -> Page[JobOut]:
     """Jobs, newest first (a key's own; an admin's: all)."""
-    rows, total = service.list_jobs(session, limit, offset, owner=principal.owner, status=status)
-    return {"items": [service.job_view(j) for j in rows], "total": total, "limit": limit, "offset": offset}
-
-
-def _job(session: SessionDep, job_id: str, principal: Principal) -> Job:
-    """The job, if this caller may see it; another key's job is as absent as a missing one."""
-    job = by_id(session, Job, job_id)
-    if job is None or not principal.owns(job.owner):
-        raise not_found("job", job_id[:64])
-    return job
+    rows, total = queries.list_jobs(session, limit, offset, owner=principal.owner, status=status)
+    return Page[JobOut](items=[JobOut.of(j) for j in rows], total=total, limit=limit, offset=offset)
 
 
 @router.get("/{job_id}", response_model=JobOut, operation_id="get_job", responses=NOT_FOUND)
-def get_job(job_id: str, session: SessionDep, principal: Reader) -> dict:
+def get_job(job_id: str, session: SessionDep, principal: Reader) -> JobOut:
     """Status, live progress and, at the end, the result."""
-    job = _job(session, job_id, principal)
+    job = service.get_job_for(session, principal, job_id)
     session.refresh(job)
     for run in job.runs:
         session.refresh(run)
-    return service.job_view(job)
+    return JobOut.of(job)
 
 
-@router.get("/{job_id}/curves", operation_id="get_job_curves", responses=NOT_FOUND)
+@router.get("/{job_id}/curves", response_model=CurvesOut, operation_id="get_job_curves", responses=NOT_FOUND)
 def get_job_curves(job_id: str, session: SessionDep, principal: Reader) -> dict:
     """Learning curves of every restart (validation success and reward against env steps)."""
-    job = _job(session, job_id, principal)
-    runs = session.query(Run).filter(Run.job_id == job.id).order_by(Run.restart).all()
-    return {"job_id": job.id, "restarts": [{"restart": r.restart, "curve": r.curve or []} for r in runs]}
+    job = service.get_job_for(session, principal, job_id)
+    return {"job_id": job.id, "restarts": [{"restart": r, "curve": c} for r, c in queries.restart_curves(session, job.id)]}
 
 
 @router.post("/{job_id}/cancel", response_model=JobOut, operation_id="cancel_job", responses=NOT_FOUND)
-def cancel_job(job_id: str, session: SessionDep, principal: Submitter) -> dict:
+def cancel_job(job_id: str, session: SessionDep, principal: Submitter) -> JobOut:
     """Cancel: queued restarts stop now, running ones at their next progress report."""
-    job = service.cancel_job(session, _job(session, job_id, principal))
+    job = service.cancel_job(session, service.get_job_for(session, principal, job_id))
     session.commit()
     session.refresh(job)
-    return service.job_view(job)
+    return JobOut.of(job)

@@ -11,25 +11,24 @@ from sqlalchemy import select
 
 from app import inference, queue
 from app.auth import Principal, Reader
-from app.db import by_id
 from app.deps import SessionDep
-from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, ErrorOut, not_found
-from app.jobs import newest_run_artifact
-from app.models import Artifact, Job, Policy
+from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, ErrorOut, NotFound
+from app.jobs import find_policy_for, newest_run_artifact
+from app.models import Artifact, PolicyRecord
+from app.schemas import PolicyOut
 
 router = APIRouter(prefix="/v1/policies", tags=["policies"], responses={**AUTH_RESPONSES, **NOT_FOUND})
 
 
-def _policy(session: SessionDep, policy_id: str, principal: Principal) -> Policy:
+def _policy(session: SessionDep, policy_id: str, principal: Principal) -> PolicyRecord:
     """The policy, if this caller may see its job; another key's is as absent as a missing one."""
-    policy = by_id(session, Policy, policy_id)
-    job = session.get(Job, policy.job_id) if policy is not None else None
-    if policy is None or job is None or not principal.owns(job.owner):
-        raise not_found("policy", policy_id[:64])
+    policy = find_policy_for(session, principal, policy_id)
+    if policy is None:
+        raise NotFound("policy", policy_id[:64])
     return policy
 
 
-@router.get("/{policy_id}", operation_id="get_policy")
+@router.get("/{policy_id}", response_model=PolicyOut, operation_id="get_policy")
 def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
     """A trained policy: its job, algorithm, hyperparameters and validation metrics."""
     p = _policy(session, policy_id, principal)
@@ -42,7 +41,7 @@ def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
             "act_url": f"/v1/policies/{p.id}/act"}
 
 
-@router.get("/{policy_id}/checkpoint", operation_id="download_policy_checkpoint",
+@router.get("/{policy_id}/checkpoint", operation_id="download_policy_checkpoint", response_class=Response,
             responses={200: {"content": {"application/octet-stream": {}}}})
 def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """The trained weights (torch.save format; load with learn.training.load_policy).
@@ -51,7 +50,7 @@ def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) 
     outside the store."""
     art = session.get(Artifact, _policy(session, policy_id, principal).artifact_id)
     if art is None:
-        raise not_found("checkpoint of policy", policy_id[:64])
+        raise NotFound("checkpoint of policy", policy_id[:64])
     return Response(art.content, media_type=art.media_type,
                     headers={"Content-Disposition": f'attachment; filename="{art.filename}"', "ETag": art.sha256})
 
@@ -61,33 +60,33 @@ def _run_artifact(session: SessionDep, policy_id: str, principal: Principal, kin
     """The newest artifact of this kind that the policy's run stored."""
     art = newest_run_artifact(session, _policy(session, policy_id, principal).run_id, kind, media_type)
     if art is None:
-        raise not_found(what, policy_id[:64])
+        raise NotFound(what, policy_id[:64])
     return Response(art.content, media_type=art.media_type,
                     headers={"Content-Disposition": f'inline; filename="{art.filename}"', "ETag": art.sha256})
 
 
-@router.get("/{policy_id}/episode", operation_id="download_policy_episode",
+@router.get("/{policy_id}/episode", operation_id="download_policy_episode", response_class=Response,
             responses={200: {"content": {"application/x-npz": {}}}})
 def download_episode(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """One recorded validation episode (cogrl-episode/1 .npz; load with sim.episode.load_episode)."""
     return _run_artifact(session, policy_id, principal, "episode", None, "recorded episode of policy")
 
 
-@router.get("/{policy_id}/trajectory.png", operation_id="get_policy_trajectory_png",
+@router.get("/{policy_id}/trajectory.png", operation_id="get_policy_trajectory_png", response_class=Response,
             responses={200: {"content": {"image/png": {}}}})
 def trajectory_png(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """The recorded episode's trajectory picture (paths, rings, slots, landmarks, obstacles)."""
     return _run_artifact(session, policy_id, principal, "picture", "image/png", "trajectory picture of policy")
 
 
-@router.get("/{policy_id}/trajectory.svg", operation_id="get_policy_trajectory_svg",
+@router.get("/{policy_id}/trajectory.svg", operation_id="get_policy_trajectory_svg", response_class=Response,
             responses={200: {"content": {"image/svg+xml": {}}}})
 def trajectory_svg(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """The same picture as SVG."""
     return _run_artifact(session, policy_id, principal, "picture", "image/svg+xml", "trajectory picture of policy")
 
 
-@router.get("/{policy_id}/attention", operation_id="get_policy_attention",
+@router.get("/{policy_id}/attention", operation_id="get_policy_attention", response_class=Response,
             responses={200: {"content": {"application/json": {}}}})
 def attention(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """CBAM's spatial attention over agent 0's egocentric grid at a few steps of a test episode
@@ -106,7 +105,7 @@ _EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-def _refusal(session: SessionDep, policy: Policy) -> HTTPException | None:
+def _refusal(session: SessionDep, policy: PolicyRecord) -> HTTPException | None:
     """The 422 of a policy the worker could not export, if it tried."""
     art = newest_run_artifact(session, policy.run_id, EXPORT_ERROR)
     if art is None:
@@ -115,13 +114,13 @@ def _refusal(session: SessionDep, policy: Policy) -> HTTPException | None:
     return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"policy {policy.id} cannot be exported: {reason}")
 
 
-def _pending(policy: Policy, what: str) -> str:
+def _pending(policy: PolicyRecord, what: str) -> str:
     queue.request_export(policy.id)
     return (f"policy {policy.id} was made before exports existed; a worker is writing its {what} now. "
             f"Retry in {RETRY_AFTER_S} s")
 
 
-@router.get("/{policy_id}/export", operation_id="export_policy",
+@router.get("/{policy_id}/export", operation_id="export_policy", response_class=Response,
             responses={200: {"content": {"application/octet-stream": {}}, "description": "the model file"},
                        202: {"model": ErrorOut, "description": "the file is being made (older policy); see Retry-After"},
                        **_EXPORT_RESPONSES, **BODY_RESPONSES})
@@ -144,7 +143,8 @@ def export(policy_id: str, session: SessionDep, principal: Reader,
                         headers={"Retry-After": str(RETRY_AFTER_S)})
 
 
-@router.post("/{policy_id}/act", operation_id="act_policy",
+@router.post("/{policy_id}/act", response_model=inference.ActOut, response_model_exclude_unset=True,
+             operation_id="act_policy",
              responses={409: {"model": ErrorOut, "description": "the ONNX file is being made (older policy); see Retry-After"},
                         **_EXPORT_RESPONSES, **BODY_RESPONSES})
 def act(policy_id: str, body: inference.ActIn, session: SessionDep, principal: Reader) -> dict[str, Any]:

@@ -25,21 +25,21 @@ from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
-from sqlalchemy import func, select
-from sqlalchemy.orm import lazyload
 
 from app import jobs as job_service
-from learn import registry
+from app import queries
 from app.auth import Principal, bearer, current_principal
 from app.cognition import matcher
 from app.cognition.library import history, state_token
+from app.cognition.self_learning import cycle_view
 from app.db import by_id
 from app.deps import SessionDep
-from app.models import JOB_STATUSES, TERMINAL, Artifact, Case, Cycle, Job, Policy, Run, Spec
-from app.routes.jobs import JobStatus
-from app.routes.self_learning import cycle_view
+from app.errors import CogrlError, Invalid, as_validation_error, http_status
+from app.models import JOB_STATUSES, TERMINAL, Case, CycleStatus, Job, JobStatusName, PolicyRecord
+from app.schemas import JobOut
 from app.settings import get_settings
 from app.web import charts
+from learn import registry
 from sim.spec import LIMITS, PRESETS, ScenarioSpec
 
 HERE = Path(__file__).parent
@@ -101,6 +101,13 @@ def page_validation_error(request: Request, exc: RequestValidationError) -> Resp
     msgs = [f"{'.'.join(str(p) for p in e.get('loc', ()) if p != 'query')}: {e.get('msg', '')}" for e in exc.errors()]
     return templates.TemplateResponse(request, "error.html", {"status": 422, "message": "; ".join(msgs), "principal": None},
                                       status_code=422)
+
+
+def page_domain_error(request: Request, exc: CogrlError) -> Response:
+    """A service's refusal on a page: a 422 as page_validation_error does it, others by their status."""
+    if isinstance(exc, Invalid):
+        return page_validation_error(request, as_validation_error(exc))
+    return page_error(request, PageError(http_status(exc), exc.message))
 
 
 def render(request: Request, name: str, principal: Principal | None, **context: Any) -> HTMLResponse:
@@ -170,8 +177,7 @@ templates.env.filters.update(when=_fmt_time, num=_num)
 
 
 def curves_of(session: SessionDep, job_id: str) -> list[list[dict[str, Any]]]:
-    rows = session.execute(select(Run.curve).where(Run.job_id == job_id).order_by(Run.restart)).scalars().all()
-    return [list(c or []) for c in rows]
+    return [curve for _, curve in queries.restart_curves(session, job_id)]
 
 
 def curve_charts(curves: list[list[dict[str, Any]]]) -> list[Any]:
@@ -184,13 +190,12 @@ def policy_assets(session: SessionDep, policy_id: str | None, principal: Princip
     """What the page can show of a policy: its downloads, picture and attention (if this caller may see them)."""
     if not policy_id:
         return None
-    policy = session.get(Policy, policy_id)
+    policy = session.get(PolicyRecord, policy_id)
     if policy is None:
         return None
-    owner = session.scalar(select(Job.owner).where(Job.id == policy.job_id))
-    if not principal.owns(owner):
+    if job_service.find_job_for(session, principal, policy.job_id) is None:  # shown, but not opened
         return {"id": policy.id, "hidden": True}
-    kinds = set(session.scalars(select(Artifact.kind).where(Artifact.run_id == policy.run_id).distinct()))
+    kinds = queries.artifact_kinds(session, policy.run_id)
     attention = None
     if "attention" in kinds:
         art = job_service.newest_run_artifact(session, policy.run_id, "attention")
@@ -227,38 +232,6 @@ def login(request: Request, next: Annotated[str, Query(max_length=2000)] = "/cas
 CaseSort = Literal["improved", "updated", "created", "n_agents", "success", "steps", "reward", "score", "restarts"]
 
 
-def _case_sort_column(sort: str) -> Any:
-    return {
-        "improved": Case.improved_at, "updated": Case.updated_at, "created": Case.created_at,
-        "n_agents": Spec.body["n_agents"].as_integer(), "score": Case.score_lower, "restarts": Case.restarts,
-        "success": Case.metrics[("success_rate", "mean")].as_float(),
-        "steps": Case.metrics[("mean_steps", "mean")].as_float(),
-        "reward": Case.metrics[("mean_reward", "mean")].as_float(),
-    }[sort]
-
-
-N_AGENTS = Spec.body["n_agents"].as_integer()
-SUCCESS = Case.metrics[("success_rate", "mean")].as_float()
-
-
-def _case_filters(kind: str | None, algorithm: str | None, origin: str | None, status: str | None,
-                  n_min: int | None, n_max: int | None) -> list[Any]:
-    where = []
-    if kind:
-        where.append(Spec.kind == kind)
-    if algorithm:
-        where.append(Case.algorithm == algorithm)
-    if origin:
-        where.append(Case.origin == origin)
-    if status:
-        where.append(Case.status == status)
-    if n_min is not None:
-        where.append(N_AGENTS >= n_min)
-    if n_max is not None:
-        where.append(N_AGENTS <= n_max)
-    return where
-
-
 # The library's count and chart change only when the library does, and every write to a case
 # changes library_state's token (app.cognition.library.bump): they are kept per token and filter,
 # so a page view costs one primary-key read for them instead of a pass over every case.
@@ -272,16 +245,13 @@ def _library_summary(session: SessionDep, filters: tuple[Any, ...], where: list[
     if key in _summaries:
         return _summaries[key]
     # One pass: the chart's groups also count the cases (their sum is the total).
-    grouped = session.execute(
-        select(Case.algorithm, N_AGENTS, func.avg(SUCCESS), func.count())
-        .join(Spec, Spec.id == Case.spec_id).where(*where).group_by(Case.algorithm, N_AGENTS)
-    ).all()
+    grouped = queries.outcome_groups(session, where)
     series: dict[str, list[tuple[int, float, int]]] = {}
     total = sum(int(row[3]) for row in grouped)
     for alg, n, mean, count in grouped:
         if n is not None and mean is not None:
             series.setdefault(alg, []).append((int(n), float(mean), int(count)))
-    algorithms = sorted(set(registry.ALGORITHMS) | set(session.scalars(select(Case.algorithm).distinct())))
+    algorithms = sorted(set(registry.ALGORITHMS) | queries.case_algorithms(session))
     if len(_summaries) >= _SUMMARIES_KEPT:
         _summaries.clear()
     _summaries[key] = (total, series, algorithms)
@@ -304,25 +274,13 @@ def cases_page(
 ) -> HTMLResponse:
     """The case library: one row per case, filtered, sorted and paginated in SQL; the chart
     aggregates outcome by team size and algorithm in SQL too, so neither grows with the library."""
-    if algorithm and algorithm not in registry.ALGORITHMS and not session.scalar(
-            select(Case.id).where(Case.algorithm == algorithm).limit(1)):
+    if algorithm and algorithm not in registry.ALGORITHMS and not queries.algorithm_in_library(session, algorithm):
         raise RequestValidationError([{"loc": ("query", "algorithm"), "msg": f"unknown algorithm {algorithm!r}",
                                        "type": "value_error"}])
-    where = _case_filters(kind, algorithm, origin, status, n_min, n_max)
-    joined = select(Case.id).join(Spec, Spec.id == Case.spec_id).where(*where)
+    where = queries.case_filters(kind, algorithm, origin, status, n_min, n_max)
     total, series, algorithms = _library_summary(session, (kind, algorithm, origin, status, n_min, n_max), where)
-    # Two steps: sort and cut the page over the sort key and id alone, then read the page's rows.
-    column = _case_sort_column(sort)
-    if sort in ("success", "steps", "reward", "n_agents"):  # JSON values: a case without one sorts last
-        ordered = column.asc().nulls_last() if order == "asc" else column.desc().nulls_last()
-    else:  # plain columns, never null: an index can serve the order
-        ordered = column.asc() if order == "asc" else column.desc()
-    ids = joined.order_by(ordered, Case.id).limit(per_page).offset((page - 1) * per_page).subquery()
-    rows = session.execute(
-        select(Case.id, Case.algorithm, Case.hyperparameters, Case.metrics, Case.restarts, Case.improved_at,
-               Case.origin, Case.status, Case.score, Case.score_std, Spec.body)
-        .join(Spec, Spec.id == Case.spec_id).join(ids, ids.c.id == Case.id).order_by(ordered, Case.id)).all()
-    pages = max(1, -(-total // per_page))
+    rows = queries.case_rows(session, where, sort, order, per_page, queries.page_offset(page, per_page))
+    pages = queries.page_count(total, per_page)
     return render(request, "cases.html", principal, rows=rows, total=total, page=page, pages=pages, per_page=per_page,
                   chart=charts.outcome_chart(series, "success rate against team size, by algorithm"),
                   algorithms=algorithms, filters={"kind": kind, "algorithm": algorithm, "origin": origin, "status": status,
@@ -360,13 +318,12 @@ def case_page(case_id: str, request: Request, session: SessionDep, principal: Vi
     # Neighbours as cognitive control sees them: the active library, scaled kND distance.
     snap = neighbour_snapshot(session)
     found = matcher.nearest(snap, case.features, 6, exclude=[case.id])[:5]
-    near = {c.id: c for c in session.scalars(select(Case).options(lazyload(Case.spec))
-                                             .where(Case.id.in_([m.case_id for m in found])))}
-    specs = dict(session.execute(select(Case.id, Spec.body).join(Spec, Spec.id == Case.spec_id)
-                                 .where(Case.id.in_(list(near)))).all())
+    near = queries.cases_by_id(session, [m.case_id for m in found])
+    specs = queries.spec_bodies(session, list(near))
     neighbours = [{"match": m, "case": near[m.case_id], "body": specs.get(m.case_id, {})} for m in found if m.case_id in near]
     best_job = session.get(Job, best.job_id) if best is not None and best.job_id else None
-    curves = curves_of(session, best_job.id) if best_job is not None and principal.owns(best_job.owner) else []
+    visible = job_service.find_job_for(session, principal, best_job.id) if best_job is not None else None
+    curves = curves_of(session, visible.id) if visible is not None else []
     policy_id = (best_job.result or {}).get("policy_id") if best_job is not None else None
     return render(request, "case.html", principal, case=case, results=results, best=best, best_job=best_job,
                   neighbours=neighbours, curves=curve_charts(curves), policy=policy_assets(session, policy_id, principal),
@@ -374,14 +331,15 @@ def case_page(case_id: str, request: Request, session: SessionDep, principal: Vi
 
 
 def _jobs_context(session: SessionDep, principal: Principal, status: str | None, page: int, per_page: int) -> dict[str, Any]:
-    rows, total = job_service.list_jobs(session, per_page, (page - 1) * per_page, owner=principal.owner, status=status)
-    return {"jobs": [job_service.job_view(j) for j in rows], "total": total, "page": page,
-            "pages": max(1, -(-total // per_page)), "status": status, "per_page": per_page}
+    rows, total = queries.list_jobs(session, per_page, queries.page_offset(page, per_page), owner=principal.owner,
+                                    status=status)
+    return {"jobs": [JobOut.of(j).model_dump() for j in rows], "total": total, "page": page,
+            "pages": queries.page_count(total, per_page), "status": status, "per_page": per_page}
 
 
 @router.get("/jobs", response_class=HTMLResponse)
 def jobs_page(request: Request, session: SessionDep, principal: Viewer,
-              status: Annotated[JobStatus | None, Query()] = None,
+              status: Annotated[JobStatusName | None, Query()] = None,
               page: Annotated[int, Query(ge=1, le=100_000)] = 1,
               per_page: Annotated[int, Query(ge=1, le=200)] = 25) -> HTMLResponse:
     return render(request, "jobs.html", principal, statuses=JOB_STATUSES, url=lambda **kw: page_url(request, **kw),
@@ -391,7 +349,7 @@ def jobs_page(request: Request, session: SessionDep, principal: Viewer,
 
 @router.get("/jobs/live", response_class=HTMLResponse)
 def jobs_live(request: Request, session: SessionDep, principal: Viewer,
-              status: Annotated[JobStatus | None, Query()] = None,
+              status: Annotated[JobStatusName | None, Query()] = None,
               page: Annotated[int, Query(ge=1, le=100_000)] = 1,
               per_page: Annotated[int, Query(ge=1, le=200)] = 25) -> HTMLResponse:
     """The jobs table alone, for the list page to poll."""
@@ -421,15 +379,8 @@ def new_job_page(request: Request, principal: Viewer,
                   max_restarts=settings.max_restarts, eval_episodes=settings.eval_episodes)
 
 
-def _job_for(session: SessionDep, job_id: str, principal: Principal) -> Job:
-    job = by_id(session, Job, job_id)
-    if job is None or not principal.owns(job.owner):
-        raise PageError(404, f"job {job_id[:64]} not found")
-    return job
-
-
 def _job_live_context(session: SessionDep, job: Job, principal: Principal) -> dict[str, Any]:
-    view = job_service.job_view(job)
+    view = JobOut.of(job).model_dump()
     result = job.result or {}
     return {"job": view, "curves": curve_charts(curves_of(session, job.id)),
             "policy": policy_assets(session, result.get("policy_id"), principal),
@@ -438,7 +389,7 @@ def _job_live_context(session: SessionDep, job: Job, principal: Principal) -> di
 
 @router.get("/jobs/{job_id}", response_class=HTMLResponse)
 def job_page(job_id: str, request: Request, session: SessionDep, principal: Viewer) -> HTMLResponse:
-    job = _job_for(session, job_id, principal)
+    job = job_service.get_job_for(session, principal, job_id)  # NotFound renders as the 404 page
     neighbours = (job.selection or {}).get("neighbours", [])
     return render(request, "job.html", principal, neighbours=neighbours, **_job_live_context(session, job, principal))
 
@@ -446,7 +397,7 @@ def job_page(job_id: str, request: Request, session: SessionDep, principal: View
 @router.get("/jobs/{job_id}/live", response_class=HTMLResponse)
 def job_live(job_id: str, request: Request, session: SessionDep, principal: Viewer) -> HTMLResponse:
     """The job page's live part (progress, curves, results), for the page to poll while it runs."""
-    job = _job_for(session, job_id, principal)
+    job = job_service.get_job_for(session, principal, job_id)
     return fragment(request, "_job_live.html", principal=principal, **_job_live_context(session, job, principal))
 
 
@@ -461,17 +412,14 @@ def self_learning_page(request: Request, session: SessionDep, principal: Viewer,
                        page: Annotated[int, Query(ge=1, le=100_000)] = 1,
                        per_page: Annotated[int, Query(ge=1, le=100)] = 10) -> HTMLResponse:
     settings = get_settings()
-    total = session.scalar(select(func.count()).select_from(Cycle)) or 0
-    rows = session.scalars(select(Cycle).order_by(Cycle.created_at.desc(), Cycle.id)
-                           .limit(per_page).offset((page - 1) * per_page)).all()
+    rows, total = queries.list_cycles(session, per_page, queries.page_offset(page, per_page))
     interval = settings.self_learning_interval_s or 0
     next_tick = None
     if interval > 0:
         now = datetime.now(timezone.utc).timestamp()
         next_tick = datetime.fromtimestamp((now // interval + 1) * interval, timezone.utc)
-    running = any(c.status == "running" for c in rows) or bool(
-        session.scalar(select(Cycle.id).where(Cycle.status == "running").limit(1)))
-    return render(request, "self_learning.html", principal, cycles=[cycle_view(session, c) for c in rows], total=total,
-                  page=page, pages=max(1, -(-total // per_page)), interval=interval, next_tick=next_tick, running=running,
-                  settings=settings, url=lambda **kw: page_url(request, **kw),
-                  active_cases=session.scalar(select(func.count()).select_from(Case).where(Case.status == "active")) or 0)
+    running = any(c.status == CycleStatus.RUNNING for c in rows) or queries.any_cycle_running(session)
+    return render(request, "self_learning.html", principal, cycles=[cycle_view(session, c).model_dump() for c in rows],
+                  total=total, page=page, pages=queries.page_count(total, per_page), interval=interval,
+                  next_tick=next_tick, running=running, settings=settings, url=lambda **kw: page_url(request, **kw),
+                  active_cases=queries.count_active_cases(session))

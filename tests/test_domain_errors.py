@@ -1,0 +1,57 @@
+"""The services raise domain errors (app.errors.CogrlError), never HTTP ones, and the app
+translates them once: the same JSON as FastAPI's own errors for the API, an HTML page for the
+dashboard. A source check keeps the HTTP layer out of the services."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from app.errors import Conflict, InvalidField, NotFound, from_pydantic, http_status
+from tests.test_architecture import imports
+
+ROOT = Path(__file__).resolve().parent.parent
+SERVICES = ["app/jobs.py", "app/specs.py", "app/queries.py", "app/inference.py", "app/idempotency.py",
+            *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "app/cognition").glob("*.py"))]
+
+
+@pytest.mark.parametrize("module", SERVICES)
+def test_services_import_no_http_layer(module: str) -> None:
+    assert {"fastapi", "starlette"} & {top for _, top in imports(ROOT / module)} == set()
+
+
+def test_each_domain_error_has_its_status() -> None:
+    assert http_status(NotFound("job", "x")) == 404
+    assert http_status(Conflict("taken")) == 409
+    assert http_status(InvalidField(("body", "restarts"), "too many")) == 422
+
+
+def test_pydantic_errors_keep_their_type_under_the_prefix() -> None:
+    from pydantic import BaseModel, ValidationError
+
+    class M(BaseModel):
+        lr: float
+
+    with pytest.raises(ValidationError) as caught:
+        M(lr="x")  # type: ignore[arg-type]
+    err = from_pydantic(caught.value, ("body", "hyperparameters")).errors()
+    assert err == [{"type": "float_parsing", "loc": ("body", "hyperparameters", "lr"),
+                    "msg": "Input should be a valid number, unable to parse string as a number", "input": None}]
+
+
+def test_a_service_refusal_answers_as_fastapi_would(client: Any) -> None:
+    resp = client.post("/v1/jobs", json={"preset": "formation-5", "budget": {"env_steps": 10**12}})
+    assert resp.status_code == 422
+    body = resp.json()
+    assert body["detail"][0]["loc"] == ["body", "budget", "env_steps"] and body["detail"][0]["type"] == "value_error"
+    assert body["message"].startswith("budget.env_steps: must be at most")
+    missing = client.get("/v1/jobs/" + "0" * 32)
+    assert missing.status_code == 404 and missing.json() == {"detail": f"job {'0' * 32} not found"}
+
+
+def test_a_missing_job_is_the_dashboard_404_page(client: Any) -> None:
+    resp = client.get("/jobs/" + "0" * 32)
+    assert resp.status_code == 404 and "text/html" in resp.headers["content-type"]
+    assert f"job {'0' * 32} not found" in resp.text
