@@ -401,30 +401,3 @@ class CycleOut(BaseModel):
     error: str | None
     created_at: datetime
     finished_at: datetime | None
-
-
-class PolicyOut(BaseModel):
-    id: str
-    job_id: str
-    run_id: str
-    spec_id: str
-    algorithm: str
-    hyperparameters: dict[str, Any]
-    metrics: dict[str, Any]
-    created_at: datetime
-    checkpoint_url: str
-    episode_url: str
-    trajectory_urls: dict[str, str]
-    attention_url: str
-    export_urls: dict[str, str]
-    act_url: str
-
-
-class HealthOut(BaseModel):
-    status: str
-
-
-class ReadyOut(BaseModel):
-    status: Literal["ready", "unavailable"]
-    database: bool
-    broker: bool

@@ -2,17 +2,29 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 from sqlalchemy import text
 
 from app import queue
 from app.auth import Reader
 from app.db import get_engine
 from app.errors import AUTH_RESPONSES
-from app.schemas import HealthOut, ReadyOut
 
 router = APIRouter(tags=["health"])
+
+
+class HealthOut(BaseModel):
+    status: str
+
+
+class ReadyOut(BaseModel):
+    status: Literal["ready", "unavailable"]
+    database: bool
+    broker: bool
 
 
 @router.get("/healthz", response_model=HealthOut, operation_id="healthz")

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+from datetime import datetime
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 from sqlalchemy import select
 
 from app import inference, queue
@@ -15,9 +17,25 @@ from app.deps import SessionDep
 from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, ErrorOut, NotFound
 from app.jobs import find_policy_for, newest_run_artifact
 from app.models import Artifact, PolicyRecord
-from app.schemas import PolicyOut
 
 router = APIRouter(prefix="/v1/policies", tags=["policies"], responses={**AUTH_RESPONSES, **NOT_FOUND})
+
+
+class PolicyOut(BaseModel):
+    id: str
+    job_id: str
+    run_id: str
+    spec_id: str
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    metrics: dict[str, Any]
+    created_at: datetime
+    checkpoint_url: str
+    episode_url: str
+    trajectory_urls: dict[str, str]
+    attention_url: str
+    export_urls: dict[str, str]
+    act_url: str
 
 
 def _policy(session: SessionDep, policy_id: str, principal: Principal) -> PolicyRecord:
