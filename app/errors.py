@@ -78,6 +78,7 @@ HTTP_STATUS: dict[type[CogrlError], int] = {NotFound: status.HTTP_404_NOT_FOUND,
 
 
 def http_status(exc: CogrlError) -> int:
+    # A CogrlError of none of these kinds is a refusal the caller can fix: 400.
     return next((code for cls, code in HTTP_STATUS.items() if isinstance(exc, cls)), status.HTTP_400_BAD_REQUEST)
 
 

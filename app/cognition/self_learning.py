@@ -33,7 +33,7 @@ from app.cognition.control import known_hyperparameters
 from app.cognition.library import result_score
 from app.cognition.proposals import Proposal, propose, seed_for
 from app.db import utcnow
-from app.errors import InvalidField, from_pydantic
+from app.errors import Conflict, InvalidField, from_pydantic
 from app.models import (
     TERMINAL,
     Case,
@@ -55,8 +55,9 @@ LOCK_KEY = 0x636F67726C
 SAMPLE_POOL = 200
 
 
-class CycleBusy(Exception):
-    """A cycle is running, or another process is starting or closing one."""
+class CycleBusy(Conflict):
+    """A cycle is running, or another process is starting or closing one (the beat task logs it
+    and waits for its next tick; the API says 409 with what is under way)."""
 
 
 @dataclass(frozen=True)
