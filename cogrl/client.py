@@ -190,7 +190,7 @@ class WaitTimeout(ApiError, TimeoutError):
         self.last = last
 
 
-_BY_STATUS: dict[int, type[ApiError]] = {c.status: c for c in (  # type: ignore[misc]
+_BY_STATUS: dict[int, type[ApiError]] = {c.status: c for c in (
     BadRequest, Unauthorized, Forbidden, NotFound, Conflict, PayloadTooLarge, ValidationError, RateLimited, Unavailable)}
 
 

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Annotated, Any, Optional
+from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
@@ -20,7 +20,7 @@ from rich.table import Table
 
 from app.db import migrate_database
 from app.settings import get_settings
-from cogrl.client import ApiError, Client
+from cogrl.client import ApiError, Client, Job
 
 cli = typer.Typer(help="cogrl: learns how to learn multi-agent cooperation.", no_args_is_help=True)
 console = Console()
@@ -228,7 +228,7 @@ def submit(
                       TimeElapsedColumn(), console=console) as bar:
             task = bar.add_task(job["status"], total=1.0)
 
-            def show(state: dict[str, Any]) -> None:
+            def show(state: Job) -> None:
                 ev = state["progress"].get("latest_evaluation") or {}
                 desc = f"{state['status']}  success {ev.get('success_rate', 0):.0f}%" if ev else state["status"]
                 bar.update(task, completed=state["progress"]["fraction"], description=desc)
@@ -239,7 +239,7 @@ def submit(
             raise typer.Exit(1)
 
 
-def _print_result(job: dict[str, Any]) -> None:
+def _print_result(job: Job) -> None:
     console.print(f"job {job['id']}: [bold]{job['status']}[/bold]" + (f" ({job['error']})" if job.get("error") else ""))
     result = job.get("result")
     if not result:
@@ -317,17 +317,19 @@ def _export_all(database_url: str | None) -> None:
     from sqlalchemy.orm import Session
 
     from app.db import engine_for
-    from app.models import Policy
+    from app.models import PolicyRecord
     from worker.export import convert_policy
 
     torch.set_num_threads(get_settings().cores())  # as a worker process does (worker/celery_app.py)
     counts: dict[str, int] = {}
     engine = engine_for(database_url or get_settings().database_url)
     with Session(engine, expire_on_commit=False) as session:
-        ids = list(session.scalars(select(Policy.id).order_by(Policy.created_at)))
+        ids = list(session.scalars(select(PolicyRecord.id).order_by(PolicyRecord.created_at)))
     for policy_id in ids:  # one transaction per policy: an interrupted run keeps what it made
         with Session(engine, expire_on_commit=False) as session, session.begin():
-            outcome = convert_policy(session, session.get(Policy, policy_id))
+            policy = session.get(PolicyRecord, policy_id)
+            assert policy is not None  # its id was listed above, and nothing deletes policies
+            outcome = convert_policy(session, policy)
         counts[outcome] = counts.get(outcome, 0) + 1
         if outcome != "present":
             console.print(f"policy {policy_id}: {outcome}")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Optional
@@ -116,7 +116,7 @@ def seed(
         _print_seeded(session.scalars(select(Job).where(Job.id.in_(job_ids))).all())
 
 
-def _print_seeded(rows: list[Job]) -> None:
+def _print_seeded(rows: Sequence[Job]) -> None:
     t = Table("preset scenario", "algorithm", "status", "success %", "case", "outcome")
     for j in rows:
         b, res = j.spec.body, j.result or {}

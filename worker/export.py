@@ -33,10 +33,11 @@ from sqlalchemy.orm import Session
 from torch import nn
 
 from app import jobs, specs
-from app.models import Artifact, Policy
+from app.models import Artifact, PolicyRecord
 from sim.observation import CHANNELS, COARSE, GRID, N_CHANNELS, N_VECTOR, VECTOR, fine_cell
 from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS
+from learn.maddpg.trainer import Actors
 from learn.training import load_policy
 from learn.common import POLICY_FORMAT, loads
 
@@ -61,16 +62,20 @@ class ExportFiles:
     metadata: dict[str, str]
 
 
-class _QValues(nn.Module):
+class _Net(nn.Module):
+    """A policy's own network, exported as it is called."""
+
     def __init__(self, net: nn.Module) -> None:
         super().__init__()
         self.net = net
 
+
+class _QValues(_Net):
     def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
         return self.net(grid, vec, adj)
 
 
-class _ActorCritic(_QValues):
+class _ActorCritic(_Net):
     def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.net(grid, vec, adj)
 
@@ -79,7 +84,7 @@ class _Actors(nn.Module):
     """MADDPG's decentralised actors: each agent's head over its own observation. adj is taken
     (and ignored) so every exported model has the same inputs."""
 
-    def __init__(self, actors: nn.Module) -> None:
+    def __init__(self, actors: Actors) -> None:
         super().__init__()
         self.actors = actors
 
@@ -127,9 +132,10 @@ def _traceable(module: nn.Module) -> nn.Module:
     forward that computes the same function symbolically. `_verify` checks the result on other
     shapes, so a block this does not know fails the export instead of the user's run."""
     for m in module.modules():
-        if callable(getattr(m, "gather", None)):
-            m.forward = types.MethodType(_spatial_attention, m)  # type: ignore[method-assign]
-            m.gather(GRID, GRID)  # made (and cached) here, so the trace sees a constant
+        gather = getattr(m, "gather", None)
+        if callable(gather):
+            m.forward = types.MethodType(_spatial_attention, m)
+            gather(GRID, GRID)  # made (and cached) here, so the trace sees a constant
     return module
 
 
@@ -224,7 +230,8 @@ def export_policy(policy_blob: bytes) -> ExportFiles:
     buf = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the legacy exporter's deprecation and tracer warnings
-        torch.onnx.export(module, tuple(example), buf, input_names=inputs, output_names=outputs,
+        # torch's annotation names only paths; the legacy exporter (dynamo=False) writes to a file object.
+        torch.onnx.export(module, tuple(example), buf, input_names=inputs, output_names=outputs,  # type: ignore[arg-type]
                           dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
         module.requires_grad_(False)  # the TorchScript file runs without autograd
         with torch.no_grad():
@@ -277,11 +284,11 @@ def store_exports(session: Session, files: ExportFiles | str | None, job_id: str
                            media_type=media, job_id=job_id, run_id=run_id)
 
 
-def has_exports(session: Session, policy: Policy) -> bool:
+def has_exports(session: Session, policy: PolicyRecord) -> bool:
     return any(jobs.newest_run_artifact(session, policy.run_id, k) is not None for k in ("onnx", ERROR_KIND))
 
 
-def convert_policy(session: Session, policy: Policy) -> str:
+def convert_policy(session: Session, policy: PolicyRecord) -> str:
     """Export a policy made before exports existed (idempotent): 'exported', 'refused' or 'present'."""
     if has_exports(session, policy):
         return "present"
