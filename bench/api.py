@@ -19,6 +19,7 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -76,7 +77,8 @@ def serve(app: str, env: dict[str, str], log: Path) -> tuple[subprocess.Popen[by
     raise RuntimeError(f"{app} did not start; see {log}")
 
 
-async def load(name: str, clients: int, call, seconds: float = SECONDS) -> Result:  # type: ignore[no-untyped-def]
+async def load(name: str, clients: int, call: Callable[[httpx.AsyncClient], Awaitable[int]],
+               seconds: float = SECONDS) -> Result:
     """`clients` concurrent loops, each sending one request after another, for `seconds`."""
     latencies: list[float] = []
     errors: dict[int | str, int] = {}
@@ -157,6 +159,7 @@ def main() -> None:
             jobs = conn.execute("SELECT count(*), count(DISTINCT id) FROM jobs").fetchone()
             stored = {row[0] for row in conn.execute("SELECT id FROM jobs")}
             runs = conn.execute("SELECT count(*), count(*) FILTER (WHERE dispatched_at IS NOT NULL) FROM runs").fetchone()
+        assert jobs is not None and runs is not None  # an aggregate without GROUP BY returns one row
         messages = redis.Redis.from_url(REDIS_URL).llen(queue)
         load_after = os.getloadavg()
     finally:
@@ -169,9 +172,9 @@ def main() -> None:
                 p.wait(15)
         with psycopg.connect(admin_url, autocommit=True) as conn:
             conn.execute(f'DROP DATABASE IF EXISTS "{db}" WITH (FORCE)')
-        r = redis.Redis.from_url(REDIS_URL)
-        for k in r.scan_iter(match=f"*{queue}*"):
-            r.delete(k)
+        broker = redis.Redis.from_url(REDIS_URL)
+        for k in broker.scan_iter(match=f"*{queue}*"):
+            broker.delete(k)
 
     lost = len(set(accepted) - stored)  # answered 202 but not in the database
     duplicated = (len(accepted) - len(set(accepted))) + (jobs[0] - jobs[1]) + max(0, messages - runs[0])

@@ -16,7 +16,10 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from sqlalchemy.orm import Session
 
 ROOT = Path(__file__).resolve().parent.parent
 # --smoke: the same steps in a few minutes, to check the machinery (nothing is written to docs/).
@@ -43,13 +46,13 @@ TARGET_REWARD = -0.45
 # success rates are not all zero at these budgets; they are reported alongside.
 THRESHOLD = 0.3
 MAX_TRIALS = 6
-SEEDS = (0, 1)
+SEEDS: tuple[int, ...] = (0, 1)
 CYCLES = 2
 # (n_agents, map side, obstacles, layout seed): the library is built on SOURCES; TARGETS are not in it.
 SOURCES = {"formation n=3 L=2.0": (3, 2.0, 0, 0), "formation n=4 L=2.5": (4, 2.5, 0, 0)}
 TARGETS = {"formation n=3 L=2.2": (3, 2.2, 0, 1), "formation n=4 L=2.2": (4, 2.2, 0, 3),
            "formation n=3 L=2.4": (3, 2.4, 0, 2)}
-LATENCY_SIZES = (1_000, 10_000, 100_000)
+LATENCY_SIZES: tuple[int, ...] = (1_000, 10_000, 100_000)
 LATENCY_REQUESTS = 400
 if SMOKE:
     TRIAL_ENV_STEPS, LIBRARY_ENV_STEPS, MAX_TRIALS, CYCLES, SEEDS = 600, 600, 2, 1, (0,)
@@ -79,7 +82,7 @@ def say(msg: str) -> None:
 # --- the library: seed jobs, then self-learning cycles, all through the service -------------
 
 
-def session():  # type: ignore[no-untyped-def]
+def session() -> Session:
     from app.db import session_factory
 
     return session_factory()()
@@ -109,7 +112,7 @@ def library_stats() -> dict[str, Any]:
 
     with session() as s:
         cases = s.scalars(select(Case).where(Case.status == "active")).all()
-        rows = [{"case": c.id, "score": c.score, "lower": c.score_lower, "restarts": c.restarts,
+        rows: list[dict[str, Any]] = [{"case": c.id, "score": c.score, "lower": c.score_lower, "restarts": c.restarts,
                  "success": (c.metrics.get("success_rate") or {}).get("mean"),
                  "reward": (c.metrics.get("mean_reward") or {}).get("mean")} for c in cases]
     n = max(1, len(rows))
@@ -124,21 +127,21 @@ def build_library() -> dict[str, Any]:
     from app import jobs
     from app.cognition import self_learning
     from app.models import Cycle, Job, Run
-    from app.schemas import CycleIn, JobIn
+    from app.schemas import BudgetIn, CycleIn, JobIn
 
     started = time.perf_counter()
     with session() as s:
         if not s.scalar(select(func.count()).select_from(Job).where(Job.purpose == "seed")):
             for name, params in SOURCES.items():
                 body = JobIn(**scenario(*params), algorithm="crl_cbam", hyperparameters=FIXED,
-                             budget={"env_steps": LIBRARY_ENV_STEPS}, restarts=2, eval_episodes=10)
+                             budget=BudgetIn(env_steps=LIBRARY_ENV_STEPS), restarts=2, eval_episodes=10)
                 jobs.create_job(s, body, purpose="seed")
                 say(f"seed job for {name}")
             s.commit()
     run_pending()
     seed_steps = _env_steps("seed")
     cycles = load("cycles") or []
-    plan = CycleIn(budget={"env_steps": 2 * 2 * LIBRARY_ENV_STEPS * len(SOURCES)}, restarts=2, cases=len(SOURCES),
+    plan = CycleIn(budget=BudgetIn(env_steps=2 * 2 * LIBRARY_ENV_STEPS * len(SOURCES)), restarts=2, cases=len(SOURCES),
                    candidates_per_case=2, fixed_hyperparameters=FIXED, eval_episodes=10)
     while len(cycles) < CYCLES:
         with session() as s:
@@ -153,12 +156,13 @@ def build_library() -> dict[str, Any]:
         with session() as s:
             closed = self_learning.advance(s)
             s.commit()
-            cycle = s.get(Cycle, closed[0]) if closed else s.scalar(select(Cycle).order_by(Cycle.created_at.desc()))
+            ended = s.get(Cycle, closed[0]) if closed else s.scalar(select(Cycle).order_by(Cycle.created_at.desc()))
+            assert ended is not None  # a cycle exists: the one found running or the one started above
             spent = s.scalar(select(func.coalesce(func.sum(Run.env_steps), 0)).join(Job).where(
-                Job.id.in_([c.job_id for c in cycle.candidates]))) or 0
-            cycles.append({"id": cycle.id, "before": before, "after": library_stats(), "spent_env_steps": int(spent),
-                           "candidates": len(cycle.candidates), "outcomes": cycle.summary.get("outcomes"),
-                           "kept": cycle.kept})
+                Job.id.in_([c.job_id for c in ended.candidates]))) or 0
+            cycles.append({"id": ended.id, "before": before, "after": library_stats(), "spent_env_steps": int(spent),
+                           "candidates": len(ended.candidates), "outcomes": ended.summary.get("outcomes"),
+                           "kept": ended.kept})
         save("cycles", cycles)
     library = {"seed_env_steps": seed_steps, "cycles": cycles, "wall_s": time.perf_counter() - started}
     save("library", library)
@@ -309,7 +313,7 @@ def main() -> None:
     lat = load("latency") or latency(PG_SERVER, LATENCY_SIZES, LATENCY_REQUESTS, say)
     save("latency", lat)
     drop_database(PG_SERVER, LIBRARY_DB)  # all the report needs is under bench/out/cognition now
-    parts = dict(library=library, rows=rows, latency=lat, wall_s=time.perf_counter() - started,
+    parts: dict[str, Any] = dict(library=library, rows=rows, latency=lat, wall_s=time.perf_counter() - started,
                  config={"trial_env_steps": TRIAL_ENV_STEPS, "library_env_steps": LIBRARY_ENV_STEPS, "target_reward": TARGET_REWARD, "threshold": THRESHOLD,
                          "max_trials": MAX_TRIALS, "fixed": FIXED, "sources": SOURCES, "targets": TARGETS,
                          "cycles": CYCLES})

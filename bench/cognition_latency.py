@@ -12,7 +12,7 @@ import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -72,7 +72,7 @@ def synthetic_specs(count: int, start: int, rng: np.random.Generator) -> list[An
 
 def insert_cases(url: str, count: int, start: int, rng: np.random.Generator) -> None:
     """Bulk-insert specs and their cases (Core executemany in chunks), then bump the library once."""
-    from sqlalchemy import insert
+    from sqlalchemy import Table, insert
 
     from app.cognition.scoring import Score
     from app.cognition.features import FEATURE_VERSION, extract
@@ -98,8 +98,9 @@ def insert_cases(url: str, count: int, start: int, rng: np.random.Generator) -> 
                           "status": "quarantined" if rng.random() < 0.02 else "active", "created_at": now,
                           "updated_at": now, "improved_at": now})
         with engine.begin() as conn:
-            conn.execute(insert(Spec.__table__), specs)
-            conn.execute(insert(Case.__table__), cases)
+            # Declarative's stubs type __table__ as a FromClause; a mapped class's is its Table.
+            conn.execute(insert(cast(Table, Spec.__table__)), specs)
+            conn.execute(insert(cast(Table, Case.__table__)), cases)
         done += len(batch)
     from sqlalchemy.orm import Session
 

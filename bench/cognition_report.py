@@ -132,10 +132,10 @@ def render(*, library: dict[str, Any], rows: list[dict[str, Any]], latency: list
               "(2 % of them quarantined), 20 distinct queries in rotation after each has been perceived once.", "",
               "| cases | requests | p50 ms | p99 ms | max ms | matcher alone p50 / p99 ms | first request after the library changed (matrix reload) ms | load (1 min) |",
               "|---|---|---|---|---|---|---|---|"]
-    for r in latency:
-        lines.append(f"| {r['cases']:,} | {r['requests']} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['max_ms']:.1f} | "
-                     f"{r.get('match_p50_ms', float('nan')):.2f} / {r.get('match_p99_ms', float('nan')):.2f} | "
-                     f"{r['first_after_change_ms']:.0f} | {r.get('load_1min', float('nan')):.1f} |")
+    for lat in latency:
+        lines.append(f"| {lat['cases']:,} | {lat['requests']} | {lat['p50_ms']:.1f} | {lat['p99_ms']:.1f} | {lat['max_ms']:.1f} | "
+                     f"{lat.get('match_p50_ms', float('nan')):.2f} / {lat.get('match_p99_ms', float('nan')):.2f} | "
+                     f"{lat['first_after_change_ms']:.0f} | {lat.get('load_1min', float('nan')):.1f} |")
     if latency:
         big = latency[-1]
         verdict = "meets" if big["p99_ms"] < 20 else "misses"

@@ -44,7 +44,7 @@ ALGORITHMS = ("crl_cbam", "maddpg", "r_maddpg", "transfer")
 TABLE2 = ("containment-8", "containment-14")
 CURVES = ("formation-5", "formation-15")
 ROBUST = {"formation-5": ("formation-10", "formation-10-6m"), "containment-8": ("containment-10", "containment-10-6m")}
-ABLATIONS = {"no_cbam": {"use_cbam": False}, "no_comm": {"use_comm": False}, "team_credit": {"credit": "team"}}
+ABLATIONS: dict[str, dict[str, Any]] = {"no_cbam": {"use_cbam": False}, "no_comm": {"use_comm": False}, "team_credit": {"credit": "team"}}
 # Env steps per run when --budget is not given: per preset, so the larger teams get more.
 BUDGETS = {"formation-5": 40000, "formation-15": 100000, "containment-8": 120000, "containment-14": 150000}
 

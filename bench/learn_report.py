@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import statistics
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +46,7 @@ def pick(runs: list[dict[str, Any]], algorithm: str, preset: str, variant: str =
     return [r for r in runs if r["algorithm"] == algorithm and r["preset"] == preset and r["variant"] == variant]
 
 
-def spread(values: list[float], digits: int = 2) -> str:
+def spread(values: Sequence[float], digits: int = 2) -> str:
     """mean ± standard deviation over seeds (± 0 with one seed), and the seed count."""
     if not values:
         return "–"
@@ -220,13 +221,13 @@ def goals_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[st
         for t in targets:
             m = mean(pick(runs, "crl_cbam", src), t, "success_rate")
             if m is not None:
-                goal = "at least 80 %" if not t.endswith("6m") else "reported beside it"
+                claim = "at least 80 %" if not t.endswith("6m") else "reported beside it"
                 short = (f"{max(0.0, 80 - m):.0f} points" if m < 80 else "met") if not t.endswith("6m") else "–"
-                lines.append(f"| {goal} on {t}, zero-shot from {src} | {m:.0f} % | {short} |")
+                lines.append(f"| {claim} on {t}, zero-shot from {src} | {m:.0f} % | {short} |")
     for p in ("containment-8", "containment-14"):
         ours = mean(pick(runs, "crl_cbam", p), p, "success_rate")
-        others = {a: mean(pick(runs, a, p), p, "success_rate") for a in ALGORITHMS if a != "crl_cbam"}
-        others = {a: v for a, v in others.items() if v is not None}
+        baselines = {a: mean(pick(runs, a, p), p, "success_rate") for a in ALGORITHMS if a != "crl_cbam"}
+        others = {a: v for a, v in baselines.items() if v is not None}
         if ours is not None and others:
             best = max(others, key=lambda a: others[a])
             verdict = "leads" if ours > others[best] else f"{TITLES[best]} leads by {others[best] - ours:.0f} points"
@@ -315,9 +316,9 @@ def write_report(out: Path, budget: int | None, episodes: int, write_docs: bool 
         (DOCS / "results.md").write_text(text)
         plot(runs, DOCS / "learning-curves.png")
         (DOCS / "results").mkdir(exist_ok=True)
-        for b, rs in [(budget, runs), *extra_runs.items()]:
-            summary = {"meta": load(out, b)[2], "scripted": scripted, "runs": rs}
-            (DOCS / "results" / f"learn-b{b or 'presets'}.json").write_text(json.dumps(summary, indent=1))
+        for run_budget, rs in [(budget, runs), *extra_runs.items()]:
+            summary = {"meta": load(out, run_budget)[2], "scripted": scripted, "runs": rs}
+            (DOCS / "results" / f"learn-b{run_budget or 'presets'}.json").write_text(json.dumps(summary, indent=1))
         write_section(DOCS / "benchmarks.md", what + "\n\n" + "\n".join(speed))
     print(text)
     return text

@@ -21,7 +21,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, cast
 
 import numpy as np
 
@@ -65,9 +65,10 @@ def model_rows(blob: bytes, onnx: bytes, seconds: float) -> list[dict[str, Any]]
     import onnxruntime as ort
     import torch
 
+    from learn.crl_cbam.trainer import QPolicy
     from learn.training import load_policy
 
-    net = load_policy(blob).net
+    net = cast(QPolicy, load_policy(blob)).net  # the blob is crl_cbam's
     rows = []
     for label, batch, threads in (("one step, 15 agents", 1, 1), (f"batch of {BATCH} x 15 agents", BATCH, 1),
                                   (f"batch of {BATCH} x 15 agents", BATCH, 2)):
@@ -99,22 +100,22 @@ def store_policy(url: str, blob: bytes, files: Any) -> str:
 
     from app import jobs
     from app.db import engine_for
-    from app.models import Policy
-    from app.schemas import JobIn
+    from app.models import PolicyRecord, RunStatus
+    from app.schemas import BudgetIn, JobIn
     from worker.export import store_exports
 
     with Session(engine_for(url), expire_on_commit=False) as session, session.begin():
-        job = jobs.create_job(session, JobIn(preset="formation-15", algorithm="crl_cbam", budget={"env_steps": 1000},
+        job = jobs.create_job(session, JobIn(preset="formation-15", algorithm="crl_cbam", budget=BudgetIn(env_steps=1000),
                                              restarts=1))
         run = job.runs[0]
         jobs.claim_run(session, run.id, "bench")
         store_exports(session, files, job.id, run.id)
         metrics = {"episodes": 1, "success_rate": 0.0, "mean_steps": 80.0, "mean_reward": -1.0, "collisions": 0.0,
                    "final_distance": 1.0}
-        jobs.finish_run(session, run, "succeeded", metrics=metrics, curve=[], policy_blob=blob, wall_s=0.0,
+        jobs.finish_run(session, run, RunStatus.SUCCEEDED, metrics=metrics, curve=[], policy_blob=blob, wall_s=0.0,
                         env_steps=1000, worker="bench")
         session.flush()
-        return session.query(Policy).filter(Policy.run_id == run.id).one().id
+        return session.query(PolicyRecord).filter(PolicyRecord.run_id == run.id).one().id
 
 
 def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
@@ -177,11 +178,12 @@ def main() -> None:
     from learn import registry
     from sim import preset
     from learn.common import policy_blob
+    from learn.crl_cbam.params import CrlCbamParams
     from learn.crl_cbam.trainer import QNetwork
     from worker.export import export_policy
 
     torch.manual_seed(0)
-    hp = registry.parse("crl_cbam", None)
+    hp = cast(CrlCbamParams, registry.parse("crl_cbam", None))
     blob = policy_blob("crl_cbam", hp.model_dump(), preset("formation-15"), QNetwork(hp).state_dict())
     files = export_policy(blob)
     models = model_rows(blob, files.onnx, args.seconds)

@@ -228,9 +228,9 @@ def main(argv: list[str] | None = None) -> None:
     for n in TEAMS:
         lines.append(f"| cogrl sim | {n} | " + " | ".join(fmt(med[(n, b)]) for b in BATCHES) + " |")
     for key in sorted({k.rsplit("|", 2)[0] + "|" + k.rsplit("|", 2)[1] for k in peer_med}):
-        name, n = key.split("|")
+        name, team = key.split("|")
         cells = [fmt(peer_med[f"{key}|{b}"]) if f"{key}|{b}" in peer_med else "" for b in BATCHES]
-        lines.append(f"| {name} | {n} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | {team} | " + " | ".join(cells) + " |")
     lines.append("")
     growth = (1 / med[(50, 1024)]) / (1 / med[(5, 1024)])
     rows = [

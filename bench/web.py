@@ -16,7 +16,6 @@ import os
 import random
 import re
 import statistics
-import sys
 import tempfile
 import time
 import uuid
@@ -69,17 +68,18 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
     from app.cognition.features import FEATURE_VERSION, extract
     from app.cognition.library import bump
     from app.db import utcnow
-    from app.models import Artifact, Case, CaseResult, Cycle, CycleCandidate, Job, Policy, Run, Spec, new_id
+    from app.models import Artifact, Case, CaseResult, Cycle, CycleCandidate, Job, PolicyRecord, Run, Spec, new_id
     from app.specs import canonical, spec_hash
-    from sim.spec import ScenarioSpec
+    from sim.spec import ScenarioSpec, TaskKind
 
     rng = random.Random(seed)
     now = utcnow()
     algorithms = list(registry.ALGORITHMS)
-    specs, case_rows, results, case_of_spec = [], [], [], {}
+    specs: list[dict[str, Any]] = []
+    case_rows, results, case_of_spec = [], [], {}
     seen: set[str] = set()
     for i in range(cases):
-        kind = "formation" if i % 2 == 0 else "containment"
+        kind: TaskKind = "formation" if i % 2 == 0 else "containment"
         m = 1 if kind == "formation" else 2
         n = m * rng.randint(2 if kind == "formation" else 2, 15)
         while True:  # one case per scenario: draw again on the rare repeat
@@ -132,11 +132,11 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
                       "success_rate": min(100.0, s / budget * (60 + 10 * r) + rng.random() * 5), "mean_steps": 70.0,
                       "mean_reward": -1.2 + s / budget, "collisions": 0.5, "final_distance": 0.3}
                      for s in range(budget // 10, budget + 1, budget // 10)]
-            m = {"episodes": 30, "success_rate": curve[-1]["success_rate"], "mean_steps": 60.0, "mean_reward": -0.4,
+            scores = {"episodes": 30, "success_rate": curve[-1]["success_rate"], "mean_steps": 60.0, "mean_reward": -0.4,
                  "collisions": 0.4, "final_distance": 0.2}
             run_rows.append({"id": rid, "job_id": jid, "restart": r, "seed": rng.randint(0, 10**9), "status": status,
                              "env_steps": budget if done else budget // 2, "updates": 100, "curve": curve if done else curve[:5],
-                             "progress": {"evaluation": curve[4]}, "metrics": m if done else None, "wall_s": 40.0,
+                             "progress": {"evaluation": curve[4]}, "metrics": scores if done else None, "wall_s": 40.0,
                              "attempts": 1})
             pid = None
             if done:
@@ -147,9 +147,9 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
                                   "size": len(attention), "sha256": "0" * 64, "content": attention, "job_id": jid,
                                   "run_id": rid, "created_at": now})
                 policies.append({"id": pid, "run_id": rid, "job_id": jid, "spec_id": sid, "algorithm": case["algorithm"],
-                                 "hyperparameters": case["hyperparameters"], "metrics": m, "artifact_id": art, "created_at": now})
+                                 "hyperparameters": case["hyperparameters"], "metrics": scores, "artifact_id": art, "created_at": now})
                 best_policy = best_policy or pid
-            per_restart.append({"restart": r, "seed": 0, "env_steps": budget, "wall_s": 40.0, "policy_id": pid, **m})
+            per_restart.append({"restart": r, "seed": 0, "env_steps": budget, "wall_s": 40.0, "policy_id": pid, **scores})
         result = None
         if status == "succeeded":
             result = {"restarts": per_restart, "failed_restarts": [], "aggregate": case["metrics"],
@@ -173,7 +173,7 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
                     res["job_id"] = jid
                     break
     chunk = 2000
-    for model, rows in ((Spec, specs), (Job, job_rows), (Run, run_rows), (Artifact, artifacts), (Policy, policies),
+    for model, rows in ((Spec, specs), (Job, job_rows), (Run, run_rows), (Artifact, artifacts), (PolicyRecord, policies),
                         (Case, case_rows), (CaseResult, results)):
         for i in range(0, len(rows), chunk):
             session.execute(insert(model), rows[i:i + chunk])
@@ -328,4 +328,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()
