@@ -71,7 +71,7 @@ def step_memory(spec: ScenarioSpec, batch: int) -> tuple[float, float]:
     del out
     held = tracemalloc.get_traced_memory()[0]
     tracemalloc.reset_peak()
-    out = world.step(actions)
+    _held_result = world.step(actions)  # alive while the peak is read
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     return held / 2**20, peak / 2**20

@@ -235,12 +235,12 @@ def observe(
                 _splat(grid, b, i, 5, rx, ry, coarse, centre)
             # 4: landmark centres (coarse)
             best_l, best_d = 0, np.inf
-            for l in range(m):
-                rx = landmarks[b, l, 0] - px
-                ry = landmarks[b, l, 1] - py
+            for lm in range(m):
+                rx = landmarks[b, lm, 0] - px
+                ry = landmarks[b, lm, 1] - py
                 d = math.sqrt(rx * rx + ry * ry)
                 if d < best_d:
-                    best_l, best_d = l, d
+                    best_l, best_d = lm, d
                 _splat(grid, b, i, 4, rx, ry, coarse, centre)
             for ch in (0, 3, 4, 5):
                 for y in range(g):

@@ -132,5 +132,5 @@ def test_fixed_team_size_is_in_the_file() -> None:
     session = ort.InferenceSession(files.onnx, providers=["CPUExecutionProvider"])
     assert session.get_inputs()[0].shape == ["batch", 5, 7, 9, 9]
     obs = recorded(load_policy(trained("crl_cbam")), preset("containment-8"), steps=1)[0]
-    with pytest.raises(Exception):
+    with pytest.raises(Exception, match="(?i)dimension"):  # onnxruntime's InvalidArgument
         session.run(None, {"grid": obs.grid, "vec": obs.vec, "adj": obs.adj})

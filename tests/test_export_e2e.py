@@ -70,7 +70,7 @@ def test_export_act_and_conversion_live(stack: Stack, tmp_path: Path) -> None:
     assert first.status_code == 202 and first.headers["retry-after"] == "2", first.text
     wait_for(lambda: httpx.get(f"{stack.url}/v1/policies/{pid}/export", timeout=30).status_code == 200, 120, 0.5,
              "the worker's conversion")
-    assert "export of policy %s: exported" % pid in stack.log("worker")
+    assert f"export of policy {pid}: exported" in stack.log("worker")
 
     # The CLI: --all converts in its own process; one policy downloads through the API.
     from worker.cli import cli

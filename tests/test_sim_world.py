@@ -105,7 +105,7 @@ def test_success_when_every_agent_sits_on_its_slot() -> None:
 def test_episode_cap_truncates() -> None:
     spec = preset("formation-5", max_steps=5)
     world = World(spec, 2, seed=0)
-    for t in range(5):
+    for _ in range(5):
         out = world.step(np.zeros((2, 5), dtype=int))
     assert out.truncated.all() and (world.state.t == 0).all()  # reset after the cap
     assert (out.final_state.t == 5).all()

@@ -182,8 +182,8 @@ def _as_tuple(out: Any) -> tuple[torch.Tensor, ...]:
 def describe(saved: dict[str, Any], outputs: list[str], fixed_n: int | None, state_dim: int | None) -> dict[str, str]:
     """The metadata, every value a string (ONNX metadata_props are string pairs)."""
     spec = ScenarioSpec.from_dict(saved["trained_on"])
-    inputs = {"grid": "(batch, agents, %d, %d, %d) float32" % (N_CHANNELS, GRID, GRID),
-              "vec": "(batch, agents, %d) float32" % N_VECTOR, "adj": "(batch, agents, agents) bool"}
+    inputs = {"grid": f"(batch, agents, {N_CHANNELS}, {GRID}, {GRID}) float32",
+              "vec": f"(batch, agents, {N_VECTOR}) float32", "adj": "(batch, agents, agents) bool"}
     out_doc = {"q_values": "(batch, agents, 5) Q-value of each action; greedy action = argmax",
                "logits": "(batch, agents, 5) action logits; greedy action = argmax",
                "values": "(batch, agents) the critic's value of the state"}
