@@ -341,7 +341,3 @@ class IdempotencyKey(Base):
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     expires_at: Mapped[datetime] = mapped_column(UTCDateTime, index=True)
-
-
-# removed once worker/export.py is updated (and worker/cli.py): they still import the old name.
-Policy = PolicyRecord
