@@ -14,9 +14,10 @@ import hashlib
 import hmac
 import ipaddress
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
-from typing import Annotated, Callable
+from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -35,8 +36,12 @@ SESSION_COOKIE = "cogrl_session"
 CSRF_HEADER = "X-Cogrl-Csrf"
 _SAFE_METHODS = ("GET", "HEAD", "OPTIONS")
 
-bearer = HTTPBearer(auto_error=False, scheme_name="api_key", bearerFormat="cgrl_<id>_<secret>",
-                    description="An API key from `cogrl keys create`; or the session cookie POST /v1/session sets")
+bearer = HTTPBearer(
+    auto_error=False,
+    scheme_name="api_key",
+    bearerFormat="cgrl_<id>_<secret>",
+    description="An API key from `cogrl keys create`; or the session cookie POST /v1/session sets",
+)
 
 
 @dataclass(frozen=True)
@@ -64,7 +69,9 @@ OPEN = Principal(key_id=None, scope="admin")
 
 
 def unauthorized(message: str) -> HTTPException:
-    return HTTPException(status.HTTP_401_UNAUTHORIZED, message, headers={"WWW-Authenticate": "Bearer"})
+    return HTTPException(
+        status.HTTP_401_UNAUTHORIZED, message, headers={"WWW-Authenticate": "Bearer"}
+    )
 
 
 # --- the session cookie: key id, expiry, and a MAC over both and the key's hash -------------
@@ -72,7 +79,9 @@ def unauthorized(message: str) -> HTTPException:
 
 def _mac(settings: Settings, key_id: str, expires: int, key_hash: str) -> str:
     msg = f"{key_id}.{expires}.{key_hash}".encode()
-    return hmac.new(settings.secret_key.get_secret_value().encode(), msg, hashlib.sha256).hexdigest()
+    return hmac.new(
+        settings.secret_key.get_secret_value().encode(), msg, hashlib.sha256
+    ).hexdigest()
 
 
 def session_token(settings: Settings, row: ApiKey) -> tuple[str, int]:
@@ -85,7 +94,9 @@ def _from_session(session: SessionDep, settings: Settings, token: str) -> ApiKey
     if len(token) > 200 or len(parts) != 3 or not parts[1].isdigit() or int(parts[1]) < time.time():
         return None
     row = keys.find_live_key(session, parts[0])
-    if row is None or not hmac.compare_digest(parts[2], _mac(settings, row.id, int(parts[1]), row.hash)):
+    if row is None or not hmac.compare_digest(
+        parts[2], _mac(settings, row.id, int(parts[1]), row.hash)
+    ):
         return None
     return row
 
@@ -103,8 +114,11 @@ def _client_is_local(request: Request) -> bool:
         return False
 
 
-def current_principal(request: Request, session: SessionDep,
-                      credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
+def current_principal(
+    request: Request,
+    session: SessionDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+) -> Principal:
     settings = get_settings()
     row: ApiKey | None = None
     if credentials is not None:
@@ -116,8 +130,13 @@ def current_principal(request: Request, session: SessionDep,
         if row is None:
             raise unauthorized("the session has expired or its key was revoked; log in again")
         # A cookie rides along on cross-site requests; a write must prove it came from our own pages.
-        if request.method not in _SAFE_METHODS and not (request.headers.get(CSRF_HEADER) or _same_origin(request)):
-            raise HTTPException(status.HTTP_403_FORBIDDEN, f"a cookie-authenticated write needs the {CSRF_HEADER} header")
+        if request.method not in _SAFE_METHODS and not (
+            request.headers.get(CSRF_HEADER) or _same_origin(request)
+        ):
+            raise HTTPException(
+                status.HTTP_403_FORBIDDEN,
+                f"a cookie-authenticated write needs the {CSRF_HEADER} header",
+            )
     if row is None:
         if settings.auth != "open":
             raise unauthorized("an API key is required (Authorization: Bearer cgrl_...)")
@@ -129,9 +148,12 @@ def current_principal(request: Request, session: SessionDep,
         row.last_used_at = utcnow()  # at most one write a minute per key
     retry_after = check_rate(f"key:{row.id}", settings)
     if retry_after is not None:
-        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
-                            f"rate limit of {settings.rate_limit_per_minute} requests a minute reached "
-                            "(COGRL_RATE_LIMIT_PER_MINUTE)", headers={"Retry-After": str(retry_after)})
+        raise HTTPException(
+            status.HTTP_429_TOO_MANY_REQUESTS,
+            f"rate limit of {settings.rate_limit_per_minute} requests a minute reached "
+            "(COGRL_RATE_LIMIT_PER_MINUTE)",
+            headers={"Retry-After": str(retry_after)},
+        )
     return Principal(key_id=row.id, scope=row.scope)
 
 

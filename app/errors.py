@@ -50,7 +50,10 @@ class Invalid(CogrlError):
     """Fields the request got wrong, each with the `loc`, `msg` and `type` that a 422 lists."""
 
     def __init__(self, problems: Sequence[dict[str, Any]]) -> None:
-        self._errors = [{"type": p["type"], "loc": tuple(p["loc"]), "msg": p["msg"], "input": None} for p in problems]
+        self._errors = [
+            {"type": p["type"], "loc": tuple(p["loc"]), "msg": p["msg"], "input": None}
+            for p in problems
+        ]
         super().__init__("; ".join(f"{_where(p['loc'])}: {p['msg']}" for p in self._errors))
 
     def errors(self) -> list[dict[str, Any]]:
@@ -67,19 +70,27 @@ class InvalidField(Invalid):
 
 def from_pydantic(exc: Any, prefix: Sequence[str]) -> Invalid:
     """A pydantic ValidationError raised below the request layer, located under `prefix`."""
-    return Invalid([{"type": e["type"], "loc": (*prefix, *e["loc"]), "msg": e["msg"]} for e in exc.errors()])
+    return Invalid(
+        [{"type": e["type"], "loc": (*prefix, *e["loc"]), "msg": e["msg"]} for e in exc.errors()]
+    )
 
 
 # --- their translation into HTTP answers -----------------------------------------------------
 
 # Invalid is a 422 in the shape of FastAPI's own validation errors (validation_handler).
-HTTP_STATUS: dict[type[CogrlError], int] = {NotFound: status.HTTP_404_NOT_FOUND, Conflict: status.HTTP_409_CONFLICT,
-                                            Invalid: status.HTTP_422_UNPROCESSABLE_CONTENT}
+HTTP_STATUS: dict[type[CogrlError], int] = {
+    NotFound: status.HTTP_404_NOT_FOUND,
+    Conflict: status.HTTP_409_CONFLICT,
+    Invalid: status.HTTP_422_UNPROCESSABLE_CONTENT,
+}
 
 
 def http_status(exc: CogrlError) -> int:
     # A CogrlError of none of these kinds is a refusal the caller can fix: 400.
-    return next((code for cls, code in HTTP_STATUS.items() if isinstance(exc, cls)), status.HTTP_400_BAD_REQUEST)
+    return next(
+        (code for cls, code in HTTP_STATUS.items() if isinstance(exc, cls)),
+        status.HTTP_400_BAD_REQUEST,
+    )
 
 
 def as_validation_error(exc: Invalid) -> RequestValidationError:
@@ -102,9 +113,19 @@ async def validation_handler(_: Request, exc: RequestValidationError) -> JSONRes
     errors = []
     for e in exc.errors():
         where = _where(e.get("loc", ()))
-        errors.append({"loc": list(e.get("loc", ())), "field": where, "msg": e.get("msg", ""), "type": e.get("type", "")})
+        errors.append(
+            {
+                "loc": list(e.get("loc", ())),
+                "field": where,
+                "msg": e.get("msg", ""),
+                "type": e.get("type", ""),
+            }
+        )
     message = "; ".join(f"{e['field']}: {e['msg']}" for e in errors)
-    return JSONResponse(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, content={"detail": errors, "message": message})
+    return JSONResponse(
+        status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+        content={"detail": errors, "message": message},
+    )
 
 
 # The database went away, or every pooled connection is busy (overload): retry shortly.
@@ -113,14 +134,19 @@ TRANSIENT_DB_ERRORS = (OperationalError, InterfaceError, PoolTimeoutError)
 
 def is_transient_db_error(exc: BaseException) -> bool:
     """A lost connection or a database that is restarting: worth retrying, not a bug."""
-    return isinstance(exc, TRANSIENT_DB_ERRORS) or (isinstance(exc, DBAPIError) and bool(exc.connection_invalidated))
+    return isinstance(exc, TRANSIENT_DB_ERRORS) or (
+        isinstance(exc, DBAPIError) and bool(exc.connection_invalidated)
+    )
 
 
 async def database_unavailable_handler(_: Request, exc: Exception) -> JSONResponse:
     """Registered for TRANSIENT_DB_ERRORS: the request failed because the database went away."""
     log.warning("database unavailable: %s: %s", type(exc).__name__, str(exc).splitlines()[0][:200])
-    return JSONResponse(status_code=status.HTTP_503_SERVICE_UNAVAILABLE, headers={"Retry-After": "2"},
-                        content={"detail": "the database is unavailable; try again shortly"})
+    return JSONResponse(
+        status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
+        headers={"Retry-After": "2"},
+        content={"detail": "the database is unavailable; try again shortly"},
+    )
 
 
 class ErrorOut(BaseModel):
@@ -161,5 +187,8 @@ async def method_not_allowed_handler(request: Request, exc: Exception) -> JSONRe
             allowed |= {m.upper() for m in ops}
     if "GET" in allowed:
         allowed.add("HEAD")
-    return JSONResponse({"detail": "Method Not Allowed"}, status_code=status.HTTP_405_METHOD_NOT_ALLOWED,
-                        headers={"Allow": ", ".join(sorted(allowed))})
+    return JSONResponse(
+        {"detail": "Method Not Allowed"},
+        status_code=status.HTTP_405_METHOD_NOT_ALLOWED,
+        headers={"Allow": ", ".join(sorted(allowed))},
+    )

@@ -48,8 +48,10 @@ def body_hash(body: JobIn) -> str:
 
 def check_key(key: str) -> str:
     if not 1 <= len(key) <= MAX_KEY_LENGTH or not all(33 <= ord(c) <= 126 for c in key):
-        raise InvalidField(("header", HEADER),
-                           f"must be 1 to {MAX_KEY_LENGTH} printable ASCII characters without spaces (a UUID, say)")
+        raise InvalidField(
+            ("header", HEADER),
+            f"must be 1 to {MAX_KEY_LENGTH} printable ASCII characters without spaces (a UUID, say)",
+        )
     return key
 
 
@@ -60,18 +62,30 @@ def sweep(session: Session, force: bool = False) -> int:
     if not force and now - _last_sweep < SWEEP_EVERY_S:
         return 0
     _last_sweep = now
-    return session.execute(delete(IdempotencyKey).where(IdempotencyKey.expires_at <= utcnow())).rowcount or 0
+    return (
+        session.execute(
+            delete(IdempotencyKey).where(IdempotencyKey.expires_at <= utcnow())
+        ).rowcount
+        or 0
+    )
 
 
 def _live(session: Session, principal: str, key: str) -> IdempotencyKey | None:
-    return session.scalar(select(IdempotencyKey).where(
-        IdempotencyKey.principal == principal, IdempotencyKey.key == key, IdempotencyKey.expires_at > utcnow()))
+    return session.scalar(
+        select(IdempotencyKey).where(
+            IdempotencyKey.principal == principal,
+            IdempotencyKey.key == key,
+            IdempotencyKey.expires_at > utcnow(),
+        )
+    )
 
 
 def _replay(session: Session, row: IdempotencyKey, digest: str, key: str) -> Job:
     if row.body_hash != digest:
-        raise Conflict(f"{HEADER} {key[:64]!r} was used with another body (for job {row.job_id}) within the last "
-                       f"{TTL.total_seconds() / 3600:.0f} h; send a new key for a new job")
+        raise Conflict(
+            f"{HEADER} {key[:64]!r} was used with another body (for job {row.job_id}) within the last "
+            f"{TTL.total_seconds() / 3600:.0f} h; send a new key for a new job"
+        )
     job = session.get(Job, row.job_id)
     if job is None:  # the job was deleted (its key goes with it): as absent as an unknown key
         raise Conflict(f"the job of {HEADER} {key[:64]!r} no longer exists; send a new key")
@@ -87,10 +101,19 @@ def submit(session: Session, body: JobIn, principal: Principal, key: str) -> tup
     if row is not None:
         return _replay(session, row, digest, key), False
     # A stale row for this key would collide with the new one: it is past its 24 h, so it goes now.
-    session.execute(delete(IdempotencyKey).where(IdempotencyKey.principal == owner, IdempotencyKey.key == key,
-                                                 IdempotencyKey.expires_at <= utcnow()))
+    session.execute(
+        delete(IdempotencyKey).where(
+            IdempotencyKey.principal == owner,
+            IdempotencyKey.key == key,
+            IdempotencyKey.expires_at <= utcnow(),
+        )
+    )
     job = service.create_job(session, body, owner=principal.key_id)
-    session.add(IdempotencyKey(principal=owner, key=key, body_hash=digest, job_id=job.id, expires_at=utcnow() + TTL))
+    session.add(
+        IdempotencyKey(
+            principal=owner, key=key, body_hash=digest, job_id=job.id, expires_at=utcnow() + TTL
+        )
+    )
     try:
         session.commit()
     except IntegrityError:
@@ -98,6 +121,8 @@ def submit(session: Session, body: JobIn, principal: Principal, key: str) -> tup
         session.rollback()
         row = _live(session, owner, key)
         if row is None:
-            raise Conflict(f"another request with {HEADER} {key[:64]!r} is under way; retry") from None
+            raise Conflict(
+                f"another request with {HEADER} {key[:64]!r} is under way; retry"
+            ) from None
         return _replay(session, row, digest, key), False
     return job, True

@@ -15,11 +15,10 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, Field, StrictBool
-from typing_extensions import Annotated
 
 from app.errors import InvalidField
 from app.schemas import Strict
@@ -31,42 +30,78 @@ from sim.state import N_ACTIONS, State
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Row = Annotated[list[Finite], Field(min_length=GRID, max_length=GRID)]
 Plane = Annotated[list[Row], Field(min_length=GRID, max_length=GRID)]
-Point = Annotated[list[Annotated[float, Field(allow_inf_nan=False, ge=-1000, le=1000)]], Field(min_length=2, max_length=2)]
+Point = Annotated[
+    list[Annotated[float, Field(allow_inf_nan=False, ge=-1000, le=1000)]],
+    Field(min_length=2, max_length=2),
+]
 MAX_AGENTS = int(LIMITS["n_agents"][1])
 
 
 class AgentObsIn(Strict):
     """One agent's observation, as the PettingZoo adapter gives it (sim/pettingzoo_env.py)."""
 
-    grid: Annotated[list[Plane], Field(min_length=N_CHANNELS, max_length=N_CHANNELS,
-                                       description=f"({N_CHANNELS}, {GRID}, {GRID}) egocentric grid")]
-    vec: Annotated[list[Finite], Field(min_length=N_VECTOR, max_length=N_VECTOR, description="the vector part")]
-    adj: Annotated[list[StrictBool | Annotated[int, Field(ge=0, le=1)]], Field(
-        min_length=1, max_length=MAX_AGENTS, description="this agent's row of the communication adjacency (0/1 or booleans), one entry per agent")]
+    grid: Annotated[
+        list[Plane],
+        Field(
+            min_length=N_CHANNELS,
+            max_length=N_CHANNELS,
+            description=f"({N_CHANNELS}, {GRID}, {GRID}) egocentric grid",
+        ),
+    ]
+    vec: Annotated[
+        list[Finite], Field(min_length=N_VECTOR, max_length=N_VECTOR, description="the vector part")
+    ]
+    adj: Annotated[
+        list[StrictBool | Annotated[int, Field(ge=0, le=1)]],
+        Field(
+            min_length=1,
+            max_length=MAX_AGENTS,
+            description="this agent's row of the communication adjacency (0/1 or booleans), one entry per agent",
+        ),
+    ]
 
 
 class WorldStateIn(Strict):
     """World states of B environments; the server observes them with the policy's trained-on
     scenario (ranges, radii, map), for the numbers of agents, landmarks and obstacles given."""
 
-    positions: Annotated[list[Annotated[list[Point], Field(min_length=1, max_length=MAX_AGENTS)]], Field(
-        min_length=1, description="(B, n, 2) agent centres in metres, the map centred on the origin")]
-    landmarks: Annotated[list[Annotated[list[Point], Field(min_length=1, max_length=int(LIMITS["n_landmarks"][1]))]], Field(
-        min_length=1, description="(B, m, 2) landmark centres")]
-    obstacles: list[Annotated[list[Point], Field(max_length=int(LIMITS["n_obstacles"][1]))]] | None = Field(
-        None, description="(B, L, 2) obstacle centres; none when omitted")
-    t: list[Annotated[int, Field(ge=0, le=100_000)]] | None = Field(None, description="(B,) steps into the episode; 0 when omitted")
+    positions: Annotated[
+        list[Annotated[list[Point], Field(min_length=1, max_length=MAX_AGENTS)]],
+        Field(
+            min_length=1,
+            description="(B, n, 2) agent centres in metres, the map centred on the origin",
+        ),
+    ]
+    landmarks: Annotated[
+        list[Annotated[list[Point], Field(min_length=1, max_length=int(LIMITS["n_landmarks"][1]))]],
+        Field(min_length=1, description="(B, m, 2) landmark centres"),
+    ]
+    obstacles: (
+        list[Annotated[list[Point], Field(max_length=int(LIMITS["n_obstacles"][1]))]] | None
+    ) = Field(None, description="(B, L, 2) obstacle centres; none when omitted")
+    t: list[Annotated[int, Field(ge=0, le=100_000)]] | None = Field(
+        None, description="(B,) steps into the episode; 0 when omitted"
+    )
     last_actions: list[list[Annotated[int, Field(ge=0, le=N_ACTIONS - 1)]]] | None = Field(
-        None, description="(B, n) each agent's previous action (0 stay, 1 +x, 2 -x, 3 +y, 4 -y); 0 when omitted")
+        None,
+        description="(B, n) each agent's previous action (0 stay, 1 +x, 2 -x, 3 +y, 4 -y); 0 when omitted",
+    )
 
 
 class ActIn(Strict):
     observations: list[dict[str, AgentObsIn]] | None = Field(
-        None, min_length=1, description="one PettingZoo observation dict per environment: agent_0 .. agent_{n-1}")
+        None,
+        min_length=1,
+        description="one PettingZoo observation dict per environment: agent_0 .. agent_{n-1}",
+    )
     state: WorldStateIn | None = Field(None, description="world states instead of observations")
     hidden: list[list[list[Finite]]] | None = Field(
-        None, description="r_maddpg: (B, n, D) GRU state returned by the previous call; zeros (an episode's start) when omitted")
-    return_values: StrictBool = Field(False, description="also return the model's per-action values (Q-values or logits)")
+        None,
+        description="r_maddpg: (B, n, D) GRU state returned by the previous call; zeros (an episode's start) when omitted",
+    )
+    return_values: StrictBool = Field(
+        False, description="also return the model's per-action values (Q-values or logits)"
+    )
 
 
 class ActOut(BaseModel):
@@ -77,10 +112,18 @@ class ActOut(BaseModel):
     batch: int
     agents: int
     actions: list[list[int]] = Field(description="(B, n) greedy action of each agent")
-    values_kind: str | None = Field(None, description="with return_values: what `values` holds (q_values or logits)")
-    values: list[Any] | None = Field(None, description="with return_values: (B, n, actions) per-action values")
-    state_values: list[Any] | None = Field(None, description="with return_values, where the model has them: (B, n) state values")
-    hidden: list[Any] | None = Field(None, description="r_maddpg: (B, n, D) GRU state to pass back with the next step")
+    values_kind: str | None = Field(
+        None, description="with return_values: what `values` holds (q_values or logits)"
+    )
+    values: list[Any] | None = Field(
+        None, description="with return_values: (B, n, actions) per-action values"
+    )
+    state_values: list[Any] | None = Field(
+        None, description="with return_values, where the model has them: (B, n) state values"
+    )
+    hidden: list[Any] | None = Field(
+        None, description="r_maddpg: (B, n, D) GRU state to pass back with the next step"
+    )
 
 
 @dataclass
@@ -114,9 +157,17 @@ def _load(content: bytes) -> Model:
     options.intra_op_num_threads = settings.inference_threads
     options.inter_op_num_threads = 1
     options.log_severity_level = 3
-    session = ort.InferenceSession(content, sess_options=options, providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(
+        content, sess_options=options, providers=["CPUExecutionProvider"]
+    )
     meta = dict(session.get_modelmeta().custom_metadata_map)
-    return Model(session, meta, [i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()], len(content))
+    return Model(
+        session,
+        meta,
+        [i.name for i in session.get_inputs()],
+        [o.name for o in session.get_outputs()],
+        len(content),
+    )
 
 
 class ModelCache:
@@ -168,12 +219,17 @@ def from_observations(batch: list[dict[str, AgentObsIn]]) -> Obs:
     names = _agents(n)
     for b, env in enumerate(batch):
         if sorted(env, key=_agent_order) != names:
-            raise InvalidField(("body", "observations", b), f"expected the agents {names[0]} .. {names[-1]} "
-                               f"(n = {n}, as in environment 0), got {sorted(env, key=_agent_order)[:6]}")
+            raise InvalidField(
+                ("body", "observations", b),
+                f"expected the agents {names[0]} .. {names[-1]} "
+                f"(n = {n}, as in environment 0), got {sorted(env, key=_agent_order)[:6]}",
+            )
         for name in names:
             if len(env[name].adj) != n:
-                raise InvalidField(("body", "observations", b, name, "adj"),
-                                   f"adj has {len(env[name].adj)} entries; it needs one per agent, n = {n}")
+                raise InvalidField(
+                    ("body", "observations", b, name, "adj"),
+                    f"adj has {len(env[name].adj)} entries; it needs one per agent, n = {n}",
+                )
     grid = np.array([[env[a].grid for a in names] for env in batch], dtype=np.float32)
     vec = np.array([[env[a].vec for a in names] for env in batch], dtype=np.float32)
     adj = np.array([[env[a].adj for a in names] for env in batch], dtype=bool)
@@ -188,7 +244,9 @@ def _agent_order(name: str) -> tuple[int, str]:
 def _stack(rows: list[list[Any]], loc: tuple[str, ...], what: str, dims: int) -> np.ndarray:
     lengths = {len(r) for r in rows}
     if len(lengths) > 1:
-        raise InvalidField(loc, f"every environment must have the same number of {what}, got {sorted(lengths)}")
+        raise InvalidField(
+            loc, f"every environment must have the same number of {what}, got {sorted(lengths)}"
+        )
     return np.array(rows, dtype=np.float64).reshape(len(rows), -1, dims) if dims else np.array(rows)
 
 
@@ -200,29 +258,46 @@ def from_state(state: WorldStateIn, trained_on: dict[str, Any]) -> tuple[Scenari
     pos = _stack(state.positions, (*loc, "positions"), "agents", 2)
     marks = _stack(state.landmarks, (*loc, "landmarks"), "landmarks", 2)
     if marks.shape[0] != b:
-        raise InvalidField((*loc, "landmarks"), f"has {marks.shape[0]} environments, positions has {b}")
+        raise InvalidField(
+            (*loc, "landmarks"), f"has {marks.shape[0]} environments, positions has {b}"
+        )
     obst = np.zeros((b, 0, 2))
     if state.obstacles is not None:
         if len(state.obstacles) != b:
-            raise InvalidField((*loc, "obstacles"), f"has {len(state.obstacles)} environments, positions has {b}")
-        obst = _stack(state.obstacles, (*loc, "obstacles"), "obstacles", 2) if any(state.obstacles) else np.zeros((b, 0, 2))
+            raise InvalidField(
+                (*loc, "obstacles"), f"has {len(state.obstacles)} environments, positions has {b}"
+            )
+        obst = (
+            _stack(state.obstacles, (*loc, "obstacles"), "obstacles", 2)
+            if any(state.obstacles)
+            else np.zeros((b, 0, 2))
+        )
     n, m = pos.shape[1], marks.shape[1]
     t = np.zeros(b, dtype=np.int64)
     if state.t is not None:
         if len(state.t) != b:
-            raise InvalidField((*loc, "t"), f"has {len(state.t)} entries, one per environment needed ({b})")
+            raise InvalidField(
+                (*loc, "t"), f"has {len(state.t)} entries, one per environment needed ({b})"
+            )
         t = np.array(state.t, dtype=np.int64)
     last = np.zeros((b, n), dtype=np.int8)
     if state.last_actions is not None:
         last_arr = _stack(state.last_actions, (*loc, "last_actions"), "agents", 0)
         if last_arr.shape != (b, n):
-            raise InvalidField((*loc, "last_actions"), f"must be (B, n) = ({b}, {n}), got {tuple(last_arr.shape)}")
+            raise InvalidField(
+                (*loc, "last_actions"), f"must be (B, n) = ({b}, {n}), got {tuple(last_arr.shape)}"
+            )
         last = last_arr.astype(np.int8)
     try:
-        spec = dataclasses.replace(ScenarioSpec.from_dict(trained_on), n_agents=n, n_landmarks=m,
-                                   n_obstacles=obst.shape[1])  # validated by ScenarioSpec itself
+        spec = dataclasses.replace(
+            ScenarioSpec.from_dict(trained_on), n_agents=n, n_landmarks=m, n_obstacles=obst.shape[1]
+        )  # validated by ScenarioSpec itself
     except SpecError as exc:
-        field = {"n_agents": "positions", "n_landmarks": "landmarks", "n_obstacles": "obstacles"}.get(exc.field, exc.field)
+        field = {
+            "n_agents": "positions",
+            "n_landmarks": "landmarks",
+            "n_obstacles": "obstacles",
+        }.get(exc.field, exc.field)
         raise InvalidField((*loc, field), exc.message) from exc
     except TypeError as exc:
         raise InvalidField(loc, str(exc)) from exc
@@ -247,20 +322,32 @@ def act(model: Model, body: ActIn, trained_on: dict[str, Any]) -> dict[str, Any]
     b, n = obs.vec.shape[:2]
     settings = get_settings()
     if b * n > settings.max_act_agents:
-        raise InvalidField(where, f"{b} environments x {n} agents = {b * n} agent-observations; at most "
-                           f"{settings.max_act_agents} per call (COGRL_MAX_ACT_AGENTS)")
+        raise InvalidField(
+            where,
+            f"{b} environments x {n} agents = {b * n} agent-observations; at most "
+            f"{settings.max_act_agents} per call (COGRL_MAX_ACT_AGENTS)",
+        )
     if model.fixed_n is not None and n != model.fixed_n:
-        raise InvalidField(where, f"this policy ({model.algorithm}) has one actor per agent and acts for exactly "
-                           f"n = {model.fixed_n} agents, got n = {n}")
+        raise InvalidField(
+            where,
+            f"this policy ({model.algorithm}) has one actor per agent and acts for exactly "
+            f"n = {model.fixed_n} agents, got n = {n}",
+        )
     feed: dict[str, np.ndarray] = {"grid": obs.grid, "vec": obs.vec, "adj": obs.adj}
     if model.state_dim is not None:
         feed["h"] = _hidden(body.hidden, b, n, model.state_dim)
     elif body.hidden is not None:
-        raise InvalidField(("body", "hidden"), f"this policy ({model.algorithm}) has no recurrent state")
+        raise InvalidField(
+            ("body", "hidden"), f"this policy ({model.algorithm}) has no recurrent state"
+        )
     outs = dict(zip(model.outputs, model.session.run(None, {k: feed[k] for k in model.inputs})))
     scores = outs[model.outputs[0]]
-    out: dict[str, Any] = {"algorithm": model.algorithm, "batch": b, "agents": n,
-                           "actions": scores.argmax(axis=-1).tolist()}
+    out: dict[str, Any] = {
+        "algorithm": model.algorithm,
+        "batch": b,
+        "agents": n,
+        "actions": scores.argmax(axis=-1).tolist(),
+    }
     if body.return_values:
         out["values_kind"] = model.outputs[0]
         out["values"] = scores.tolist()
@@ -279,8 +366,11 @@ def _hidden(hidden: list[Any] | None, b: int, n: int, dim: int) -> np.ndarray:
     except ValueError:
         h = np.zeros(0)
     if h.shape != (b, n, dim):
-        raise InvalidField(("body", "hidden"), f"must be (B, n, {dim}) = ({b}, {n}, {dim}), the `hidden` the previous "
-                           f"call returned, got {'a ragged array' if h.ndim == 1 and h.size == 0 else tuple(h.shape)}")
+        raise InvalidField(
+            ("body", "hidden"),
+            f"must be (B, n, {dim}) = ({b}, {n}, {dim}), the `hidden` the previous "
+            f"call returned, got {'a ragged array' if h.ndim == 1 and h.size == 0 else tuple(h.shape)}",
+        )
     return h
 
 

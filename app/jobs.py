@@ -36,38 +36,73 @@ def run_seed(job_seed: int, restart: int) -> int:
     return int.from_bytes(digest[:8], "big") % TRAIN_SEED_LIMIT
 
 
-def check_caps(env_steps: int | None, restarts: int | None,
-               env_steps_loc: tuple[str, ...] = ("body", "budget", "env_steps")) -> None:
+def check_caps(
+    env_steps: int | None,
+    restarts: int | None,
+    env_steps_loc: tuple[str, ...] = ("body", "budget", "env_steps"),
+) -> None:
     """The service's caps on env steps per restart and on restarts (settings, so not in the
     schema's bounds), for jobs, recommendations and self-learning cycles alike. `env_steps_loc`
     names the field the steps came in: a cycle's per-candidate steps are not a job's budget."""
     settings = get_settings()
     if env_steps is not None and env_steps > settings.max_env_steps:
-        raise InvalidField(env_steps_loc, f"must be at most {settings.max_env_steps} (COGRL_MAX_ENV_STEPS)")
+        raise InvalidField(
+            env_steps_loc, f"must be at most {settings.max_env_steps} (COGRL_MAX_ENV_STEPS)"
+        )
     if restarts is not None and restarts > settings.max_restarts:
-        raise InvalidField(("body", "restarts"), f"must be at most {settings.max_restarts} (COGRL_MAX_RESTARTS)")
+        raise InvalidField(
+            ("body", "restarts"), f"must be at most {settings.max_restarts} (COGRL_MAX_RESTARTS)"
+        )
 
 
-def create_job(session: Session, body: JobIn, owner: str | None = None, purpose: str = "online") -> Job:
+def create_job(
+    session: Session, body: JobIn, owner: str | None = None, purpose: str = "online"
+) -> Job:
     """Steps 1 to 3 of the online process (perceive, extract, select), then the job's rows."""
     settings = get_settings()
     check_caps(body.budget.env_steps, body.restarts)
     spec = specs.build(body)
     row = specs.store(session, spec)
     selection = select_configuration(session, spec, body.algorithm, body.hyperparameters)
-    return insert_job(session, spec_row=row, selection=selection, budget_env_steps=body.budget.env_steps,
-                      restarts=body.restarts, seed=body.seed, eval_episodes=body.eval_episodes or settings.eval_episodes,
-                      purpose=purpose, owner=owner)
+    return insert_job(
+        session,
+        spec_row=row,
+        selection=selection,
+        budget_env_steps=body.budget.env_steps,
+        restarts=body.restarts,
+        seed=body.seed,
+        eval_episodes=body.eval_episodes or settings.eval_episodes,
+        purpose=purpose,
+        owner=owner,
+    )
 
 
-def insert_job(session: Session, *, spec_row: Spec, selection: Selection, budget_env_steps: int, restarts: int,
-               seed: int, eval_episodes: int, purpose: str, owner: str | None = None) -> Job:
+def insert_job(
+    session: Session,
+    *,
+    spec_row: Spec,
+    selection: Selection,
+    budget_env_steps: int,
+    restarts: int,
+    seed: int,
+    eval_episodes: int,
+    purpose: str,
+    owner: str | None = None,
+) -> Job:
     """The job's row and one queued run per restart (also used by self-learning cycles and seeding)."""
     job = Job(
-        spec_id=spec_row.id, spec=spec_row, status=JobStatus.QUEUED, purpose=purpose,
+        spec_id=spec_row.id,
+        spec=spec_row,
+        status=JobStatus.QUEUED,
+        purpose=purpose,
         algorithm=selection.algorithm,
-        hyperparameters=selection.hyperparameters, selection=selection.model_dump(mode="json"),
-        budget_env_steps=budget_env_steps, restarts=restarts, seed=seed, eval_episodes=eval_episodes, owner=owner,
+        hyperparameters=selection.hyperparameters,
+        selection=selection.model_dump(mode="json"),
+        budget_env_steps=budget_env_steps,
+        restarts=restarts,
+        seed=seed,
+        eval_episodes=eval_episodes,
+        owner=owner,
     )
     session.add(job)
     session.flush()
@@ -121,7 +156,11 @@ def get_job_for(session: Session, viewer: Viewer, job_id: str) -> Job:
 def find_policy_for(session: Session, viewer: Viewer, policy_id: str) -> PolicyRecord | None:
     """A policy is its job's: visible to whoever may see the job, as absent as it to anyone else."""
     policy = by_id(session, PolicyRecord, policy_id)
-    return policy if policy is not None and find_job_for(session, viewer, policy.job_id) is not None else None
+    return (
+        policy
+        if policy is not None and find_job_for(session, viewer, policy.job_id) is not None
+        else None
+    )
 
 
 def cancel_job(session: Session, job: Job) -> Job:
@@ -131,7 +170,8 @@ def cancel_job(session: Session, job: Job) -> Job:
     # The runs first, then the job: the order claim_run and finish_run lock them in, so a cancel
     # racing a worker's claim waits for it instead of deadlocking (tests/test_jobs_cancel_race.py).
     session.execute(
-        update(Run).where(Run.job_id == job.id, Run.status == RunStatus.QUEUED)
+        update(Run)
+        .where(Run.job_id == job.id, Run.status == RunStatus.QUEUED)
         .values(status=RunStatus.CANCELLED, finished_at=utcnow())
     )
     job.cancel_requested = True
@@ -156,7 +196,9 @@ def holder_is_gone(run: Run, now: datetime | None = None) -> bool:
     or it ran on this host and its process no longer exists (a killed pool child's redelivered
     message then resumes at once instead of waiting out the heartbeat timeout)."""
     now = now or utcnow()
-    if run.heartbeat_at is None or now - run.heartbeat_at > timedelta(seconds=get_settings().heartbeat_timeout_s):
+    if run.heartbeat_at is None or now - run.heartbeat_at > timedelta(
+        seconds=get_settings().heartbeat_timeout_s
+    ):
         return True
     host, _, rest = (run.worker or "").partition(":")
     pid = rest.partition(":")[0]
@@ -187,15 +229,27 @@ def claim_run(session: Session, run_id: str, worker: str) -> Run | None:
         return None  # a live worker has it (a duplicate delivery)
     seen = (Run.id == run_id) & (Run.status == run.status) & (Run.attempts == run.attempts)
     if run.attempts >= settings.max_attempts:
-        reason = f"gave up after {run.attempts} attempt(s); last: {run.error or 'the worker was lost'}"
-        if session.execute(update(Run).where(seen).values(status=RunStatus.FAILED, finished_at=now, error=reason)
-                           .execution_options(synchronize_session=False)).rowcount:
+        reason = (
+            f"gave up after {run.attempts} attempt(s); last: {run.error or 'the worker was lost'}"
+        )
+        if session.execute(
+            update(Run)
+            .where(seen)
+            .values(status=RunStatus.FAILED, finished_at=now, error=reason)
+            .execution_options(synchronize_session=False)
+        ).rowcount:
             finalize_job(session, run.job_id)
         return None
     claimed = session.execute(
-        update(Run).where(seen)
-        .values(status=RunStatus.RUNNING, attempts=Run.attempts + 1, heartbeat_at=now, worker=worker,
-                started_at=func.coalesce(Run.started_at, now))
+        update(Run)
+        .where(seen)
+        .values(
+            status=RunStatus.RUNNING,
+            attempts=Run.attempts + 1,
+            heartbeat_at=now,
+            worker=worker,
+            started_at=func.coalesce(Run.started_at, now),
+        )
         .execution_options(synchronize_session=False)
     ).rowcount
     if not claimed:
@@ -203,7 +257,8 @@ def claim_run(session: Session, run_id: str, worker: str) -> Run | None:
     run = session.get(Run, run_id, populate_existing=True)
     assert run is not None
     session.execute(
-        update(Job).where(Job.id == run.job_id, Job.status == JobStatus.QUEUED)
+        update(Job)
+        .where(Job.id == run.job_id, Job.status == JobStatus.QUEUED)
         .values(status=JobStatus.RUNNING, started_at=now)
     )
     return run
@@ -211,14 +266,24 @@ def claim_run(session: Session, run_id: str, worker: str) -> Run | None:
 
 def heartbeat(session: Session, run_id: str, worker: str) -> bool:
     """Beat the heart of a run we hold; False when it is no longer ours (taken over, or closed)."""
-    return bool(session.execute(
-        update(Run).where(Run.id == run_id, Run.status == RunStatus.RUNNING, Run.worker == worker)
-        .values(heartbeat_at=utcnow()).execution_options(synchronize_session=False)
-    ).rowcount)
+    return bool(
+        session.execute(
+            update(Run)
+            .where(Run.id == run_id, Run.status == RunStatus.RUNNING, Run.worker == worker)
+            .values(heartbeat_at=utcnow())
+            .execution_options(synchronize_session=False)
+        ).rowcount
+    )
 
 
-def record_progress(session: Session, run_id: str, worker: str, env_steps: int, updates: int,
-                    progress: dict[str, Any]) -> bool:
+def record_progress(
+    session: Session,
+    run_id: str,
+    worker: str,
+    env_steps: int,
+    updates: int,
+    progress: dict[str, Any],
+) -> bool:
     """Store progress and beat the heart; True when the job was asked to stop."""
     session.execute(
         update(Run)
@@ -229,14 +294,31 @@ def record_progress(session: Session, run_id: str, worker: str, env_steps: int, 
     return bool(session.scalar(select(Job.cancel_requested).where(Job.id == job_id)))
 
 
-def save_artifact(session: Session, *, kind: str, content: bytes, filename: str, media_type: str,
-                  job_id: str | None, run_id: str | None, artifact_id: str | None = None) -> Artifact:
+def save_artifact(
+    session: Session,
+    *,
+    kind: str,
+    content: bytes,
+    filename: str,
+    media_type: str,
+    job_id: str | None,
+    run_id: str | None,
+    artifact_id: str | None = None,
+) -> Artifact:
     """Create an artifact, or overwrite one in place (a run's rolling checkpoint)."""
     digest = hashlib.sha256(content).hexdigest()
     art = session.get(Artifact, artifact_id) if artifact_id else None
     if art is None:
-        art = Artifact(kind=kind, filename=filename, media_type=media_type, job_id=job_id, run_id=run_id,
-                       content=content, size=len(content), sha256=digest)
+        art = Artifact(
+            kind=kind,
+            filename=filename,
+            media_type=media_type,
+            job_id=job_id,
+            run_id=run_id,
+            content=content,
+            size=len(content),
+            sha256=digest,
+        )
         session.add(art)
     else:
         art.content, art.size, art.sha256, art.created_at = content, len(content), digest, utcnow()
@@ -244,7 +326,9 @@ def save_artifact(session: Session, *, kind: str, content: bytes, filename: str,
     return art
 
 
-def newest_run_artifact(session: Session, run_id: str, kind: str, media_type: str | None = None) -> Artifact | None:
+def newest_run_artifact(
+    session: Session, run_id: str, kind: str, media_type: str | None = None
+) -> Artifact | None:
     """The newest artifact of this kind that a run stored (a retried run may store twice)."""
     query = select(Artifact).where(Artifact.run_id == run_id, Artifact.kind == kind)
     if media_type is not None:
@@ -252,17 +336,28 @@ def newest_run_artifact(session: Session, run_id: str, kind: str, media_type: st
     return session.scalars(query.order_by(Artifact.created_at.desc()).limit(1)).first()
 
 
-def finish_run(session: Session, run: Run, status: RunStatus, *, metrics: dict[str, Any] | None = None,
-               curve: list[dict[str, Any]] | None = None, policy_blob: bytes | None = None,
-               wall_s: float | None = None, error: str | None = None, env_steps: int | None = None,
-               worker: str | None = None) -> None:
+def finish_run(
+    session: Session,
+    run: Run,
+    status: RunStatus,
+    *,
+    metrics: dict[str, Any] | None = None,
+    curve: list[dict[str, Any]] | None = None,
+    policy_blob: bytes | None = None,
+    wall_s: float | None = None,
+    error: str | None = None,
+    env_steps: int | None = None,
+    worker: str | None = None,
+) -> None:
     """Close a run (only if it is still running, and still `worker`'s when one is named), then try
     to finalise its job."""
     q = update(Run).where(Run.id == run.id, Run.status == RunStatus.RUNNING)
     if worker is not None:
         q = q.where(Run.worker == worker)
     closed = session.execute(
-        q.values(status=status, finished_at=utcnow(), error=error).execution_options(synchronize_session=False)
+        q.values(status=status, finished_at=utcnow(), error=error).execution_options(
+            synchronize_session=False
+        )
     ).rowcount
     if not closed:
         return
@@ -278,10 +373,26 @@ def finish_run(session: Session, run: Run, status: RunStatus, *, metrics: dict[s
     if policy_blob is not None:
         job = session.get(Job, run.job_id)
         assert job is not None
-        art = save_artifact(session, kind="policy", content=policy_blob, filename=f"policy-{run.id}.pt",
-                            media_type="application/octet-stream", job_id=job.id, run_id=run.id)
-        session.add(PolicyRecord(run_id=run.id, job_id=job.id, spec_id=job.spec_id, algorithm=job.algorithm,
-                                 hyperparameters=job.hyperparameters, metrics=metrics or {}, artifact_id=art.id))
+        art = save_artifact(
+            session,
+            kind="policy",
+            content=policy_blob,
+            filename=f"policy-{run.id}.pt",
+            media_type="application/octet-stream",
+            job_id=job.id,
+            run_id=run.id,
+        )
+        session.add(
+            PolicyRecord(
+                run_id=run.id,
+                job_id=job.id,
+                spec_id=job.spec_id,
+                algorithm=job.algorithm,
+                hyperparameters=job.hyperparameters,
+                metrics=metrics or {},
+                artifact_id=art.id,
+            )
+        )
     if status in (RunStatus.SUCCEEDED, RunStatus.CANCELLED) and run.checkpoint_id:
         ckpt = session.get(Artifact, run.checkpoint_id)
         run.checkpoint_id = None
@@ -292,7 +403,9 @@ def finish_run(session: Session, run: Run, status: RunStatus, *, metrics: dict[s
     finalize_job(session, run.job_id)
 
 
-def requeue_run(session: Session, run: Run, error: str, *, worker: str | None = None, preempted: bool = False) -> bool:
+def requeue_run(
+    session: Session, run: Run, error: str, *, worker: str | None = None, preempted: bool = False
+) -> bool:
     """Give an attempt back to the queue while attempts remain; False when they are spent.
 
     A preempted attempt (its worker was shut down, SIGTERM) is handed back uncounted: deploys
@@ -305,18 +418,26 @@ def requeue_run(session: Session, run: Run, error: str, *, worker: str | None = 
     values: dict[str, Any] = {"status": RunStatus.QUEUED, "error": error, "dispatched_at": None}
     if preempted:
         values["attempts"] = Run.attempts - 1
-    return bool(session.execute(q.values(**values).execution_options(synchronize_session=False)).rowcount)
+    return bool(
+        session.execute(q.values(**values).execution_options(synchronize_session=False)).rowcount
+    )
 
 
 def finalize_job(session: Session, job_id: str) -> None:
     """When every run is over: aggregate, score, file the case, close the job. Runs once."""
     job = session.scalar(
-        select(Job).where(Job.id == job_id).with_for_update(of=Job).execution_options(populate_existing=True)
+        select(Job)
+        .where(Job.id == job_id)
+        .with_for_update(of=Job)
+        .execution_options(populate_existing=True)
     )
     if job is None or job.status in TERMINAL:
         return
     runs = session.scalars(
-        select(Run).where(Run.job_id == job_id).order_by(Run.restart).execution_options(populate_existing=True)
+        select(Run)
+        .where(Run.job_id == job_id)
+        .order_by(Run.restart)
+        .execution_options(populate_existing=True)
     ).all()
     if any(r.status not in TERMINAL for r in runs):
         return
@@ -330,10 +451,19 @@ def finalize_job(session: Session, job_id: str) -> None:
         job.status, job.finished_at = JobStatus.FAILED, now
         job.error = "; ".join(f"restart {r.restart}: {r.error or r.status}" for r in runs)
         return
-    policies = {p.run_id: p.id for p in session.scalars(select(PolicyRecord).where(PolicyRecord.job_id == job_id))}
+    policies = {
+        p.run_id: p.id
+        for p in session.scalars(select(PolicyRecord).where(PolicyRecord.job_id == job_id))
+    }
     per_restart = [
-        {"restart": r.restart, "seed": r.seed, "env_steps": r.env_steps, "wall_s": r.wall_s,
-         "policy_id": policies.get(r.id), **r.metrics}
+        {
+            "restart": r.restart,
+            "seed": r.seed,
+            "env_steps": r.env_steps,
+            "wall_s": r.wall_s,
+            "policy_id": policies.get(r.id),
+            **r.metrics,
+        }
         for r in ok
     ]
     max_steps = int(job.spec.body["max_steps"])
@@ -356,13 +486,21 @@ def finalize_job(session: Session, job_id: str) -> None:
 def stale_runs(session: Session, now: datetime | None = None) -> list[Run]:
     now = now or utcnow()
     stale = now - timedelta(seconds=get_settings().heartbeat_timeout_s)
-    return list(session.scalars(select(Run).where(Run.status == RunStatus.RUNNING, Run.heartbeat_at < stale)))
+    return list(
+        session.scalars(
+            select(Run).where(Run.status == RunStatus.RUNNING, Run.heartbeat_at < stale)
+        )
+    )
 
 
 def undispatched_runs(session: Session, older_than_s: float = 5.0) -> list[Run]:
     """Queued runs no message was sent for (the broker was down): the outbox the reaper empties."""
     cutoff = utcnow() - timedelta(seconds=older_than_s)
-    q = select(Run).join(Job).where(Run.status == RunStatus.QUEUED, Run.dispatched_at.is_(None), Job.created_at < cutoff)
+    q = (
+        select(Run)
+        .join(Job)
+        .where(Run.status == RunStatus.QUEUED, Run.dispatched_at.is_(None), Job.created_at < cutoff)
+    )
     return list(session.scalars(q))
 
 
@@ -374,7 +512,12 @@ def lost_runs(session: Session, held: queue.Held, now: datetime | None = None) -
     now = now or utcnow()
     after = get_settings().redispatch_after_s
     cutoff = now - timedelta(seconds=after)
-    q = select(Run).where(Run.status == RunStatus.QUEUED, Run.dispatched_at.is_not(None), Run.dispatched_at < cutoff)
+    q = select(Run).where(
+        Run.status == RunStatus.QUEUED, Run.dispatched_at.is_not(None), Run.dispatched_at < cutoff
+    )
     fresh_delivery = now.timestamp() - after
-    return [r for r in session.scalars(q)
-            if r.id not in held.ready and held.unacked_since.get(r.id, 0.0) < fresh_delivery]
+    return [
+        r
+        for r in session.scalars(q)
+        if r.id not in held.ready and held.unacked_since.get(r.id, 0.0) < fresh_delivery
+    ]

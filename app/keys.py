@@ -50,9 +50,13 @@ def create_key(session: Session, *, scope: str, name: str = "") -> IssuedKey:
 
 def key_id_of(key: str) -> str | None:
     """The public id inside a well-formed key, else None."""
-    if len(key) > MAX_KEY_LEN or not key.startswith(PREFIX) or key[len(PREFIX) + _ID_LEN: len(PREFIX) + _ID_LEN + 1] != "_":
+    if (
+        len(key) > MAX_KEY_LEN
+        or not key.startswith(PREFIX)
+        or key[len(PREFIX) + _ID_LEN : len(PREFIX) + _ID_LEN + 1] != "_"
+    ):
         return None
-    key_id = key[len(PREFIX): len(PREFIX) + _ID_LEN]
+    key_id = key[len(PREFIX) : len(PREFIX) + _ID_LEN]
     return key_id if all(c in "0123456789abcdef" for c in key_id) else None
 
 

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from typing import AsyncIterator
 
 from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
@@ -36,9 +36,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         if settings.embedded:
-            log.warning("cogrl runs on the embedded default (SQLite, filesystem broker): for one machine only")
+            log.warning(
+                "cogrl runs on the embedded default (SQLite, filesystem broker): for one machine only"
+            )
         if settings.auth == "open":
-            log.warning("cogrl runs OPEN: no API key is needed, and only clients on 127.0.0.1 are served")
+            log.warning(
+                "cogrl runs OPEN: no API key is needed, and only clients on 127.0.0.1 are served"
+            )
         yield
 
     app = FastAPI(
@@ -48,15 +52,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
         # The schema and its pages need a key like every route but /healthz (the session cookie
         # serves /docs in a browser).
-        openapi_url=None, docs_url=None, redoc_url=None,
+        openapi_url=None,
+        docs_url=None,
+        redoc_url=None,
     )
+
     async def on_validation_error(request: Request, exc: RequestValidationError) -> Response:
         # The dashboard's pages answer a bad query parameter with an HTML page; the API with JSON.
-        return pages.page_validation_error(request, exc) if pages.is_page(request) else await validation_handler(request, exc)
+        return (
+            pages.page_validation_error(request, exc)
+            if pages.is_page(request)
+            else await validation_handler(request, exc)
+        )
 
     async def on_domain_error(request: Request, exc: CogrlError) -> Response:
         # The services' refusals, translated once: pages render them, the API answers JSON.
-        return pages.page_domain_error(request, exc) if pages.is_page(request) else await domain_error_handler(request, exc)
+        return (
+            pages.page_domain_error(request, exc)
+            if pages.is_page(request)
+            else await domain_error_handler(request, exc)
+        )
 
     app.add_exception_handler(RequestValidationError, on_validation_error)  # type: ignore[arg-type]
     app.add_exception_handler(CogrlError, on_domain_error)  # type: ignore[arg-type]
@@ -66,9 +81,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for exc in TRANSIENT_DB_ERRORS:
         app.add_exception_handler(exc, database_unavailable_handler)
     if settings.cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_credentials=True,
-                           allow_methods=["GET", "POST", "DELETE"],
-                           allow_headers=["Authorization", "Content-Type", "X-Cogrl-Csrf"])
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_credentials=True,
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["Authorization", "Content-Type", "X-Cogrl-Csrf"],
+        )
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(InFlightLimit, limit=settings.max_in_flight)
     for module in (health, session, jobs, library, policies, self_learning):

@@ -42,7 +42,9 @@ class BodyLimit:
                 break
             size += len(message.get("body", b""))
             if size > self.max_bytes:
-                await self._refuse(receive, send, drain=message.get("more_body", False), drained=size)
+                await self._refuse(
+                    receive, send, drain=message.get("more_body", False), drained=size
+                )
                 return
             if not message.get("more_body", False):
                 break
@@ -61,10 +63,20 @@ class BodyLimit:
                 break
             drained += len(message.get("body", b""))
             drain = message.get("more_body", False)
-        body = json.dumps({"detail": f"request body larger than {self.max_bytes} bytes (COGRL_MAX_BODY_BYTES)"}).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                                (b"connection", b"close")]})
+        body = json.dumps(
+            {"detail": f"request body larger than {self.max_bytes} bytes (COGRL_MAX_BODY_BYTES)"}
+        ).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
 
@@ -78,7 +90,13 @@ class InFlightLimit:
     the pool size (app.db) removes the wait; one that cannot get in within `wait_s` gets 503.
     """
 
-    def __init__(self, app: ASGIApp, limit: int, wait_s: float = 30.0, exempt: tuple[str, ...] = ("/healthz",)) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        limit: int,
+        wait_s: float = 30.0,
+        exempt: tuple[str, ...] = ("/healthz",),
+    ) -> None:
         self.app, self.limit, self.wait_s, self.exempt = app, limit, wait_s, exempt
         self.slots: asyncio.Semaphore | None = None
 
@@ -90,11 +108,19 @@ class InFlightLimit:
             self.slots = asyncio.Semaphore(self.limit)  # created in the server's event loop
         try:
             await asyncio.wait_for(self.slots.acquire(), self.wait_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             body = json.dumps({"detail": "the server is busy; try again shortly"}).encode()
-            await send({"type": "http.response.start", "status": 503,
-                        "headers": [(b"content-type", b"application/json"), (b"retry-after", b"2"),
-                                    (b"content-length", str(len(body)).encode())]})
+            await send(
+                {
+                    "type": "http.response.start",
+                    "status": 503,
+                    "headers": [
+                        (b"content-type", b"application/json"),
+                        (b"retry-after", b"2"),
+                        (b"content-length", str(len(body)).encode()),
+                    ],
+                }
+            )
             await send({"type": "http.response.body", "body": body})
             return
         try:

@@ -103,13 +103,19 @@ class Case(Base):
     score_lower: Mapped[float] = mapped_column(Float, default=0.0)
     metrics: Mapped[dict[str, Any]] = mapped_column(JSONType)  # aggregated outcome Y
     restarts: Mapped[int] = mapped_column(Integer)
-    origin: Mapped[str] = mapped_column(String(16), default="online")  # online|self_learning|seeded|imported
-    status: Mapped[str] = mapped_column(String(16), default="active", index=True)  # active|quarantined
+    origin: Mapped[str] = mapped_column(
+        String(16), default="online"
+    )  # online|self_learning|seeded|imported
+    status: Mapped[str] = mapped_column(
+        String(16), default="active", index=True
+    )  # active|quarantined
     best_result_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, onupdate=utcnow)
     improved_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, index=True)
-    revisited_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)  # last self-learning cycle
+    revisited_at: Mapped[datetime | None] = mapped_column(
+        UTCDateTime, nullable=True
+    )  # last self-learning cycle
 
     spec: Mapped[Spec] = relationship(lazy="joined")
 
@@ -127,7 +133,9 @@ class CaseResult(Base):
     restarts: Mapped[int] = mapped_column(Integer)
     budget_env_steps: Mapped[int] = mapped_column(Integer)
     metrics: Mapped[dict[str, Any]] = mapped_column(JSONType)
-    outcome: Mapped[str] = mapped_column(String(16))  # first|replaced|kept_incumbent|retested|imported
+    outcome: Mapped[str] = mapped_column(
+        String(16)
+    )  # first|replaced|kept_incumbent|retested|imported
     reason: Mapped[str] = mapped_column(Text)
     # What produced it: the job's purpose, its selection (source, reason, neighbours), the cycle
     # and proposal for a self-learning candidate, the origin deployment for an imported one.
@@ -158,7 +166,9 @@ class Job(Base):
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
     spec: Mapped[Spec] = relationship(lazy="joined")
-    runs: Mapped[list[Run]] = relationship(back_populates="job", order_by="Run.restart", lazy="selectin")
+    runs: Mapped[list[Run]] = relationship(
+        back_populates="job", order_by="Run.restart", lazy="selectin"
+    )
 
 
 class Run(Base):
@@ -181,7 +191,9 @@ class Run(Base):
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     worker: Mapped[str | None] = mapped_column(String(255), nullable=True)
-    checkpoint_id: Mapped[str | None] = mapped_column(ForeignKey("artifacts.id", ondelete="SET NULL"), nullable=True)
+    checkpoint_id: Mapped[str | None] = mapped_column(
+        ForeignKey("artifacts.id", ondelete="SET NULL"), nullable=True
+    )
     dispatched_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     heartbeat_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
@@ -202,7 +214,9 @@ class Artifact(Base):
     size: Mapped[int] = mapped_column(Integer)
     sha256: Mapped[str] = mapped_column(String(64))
     content: Mapped[bytes] = mapped_column(LargeBinary)
-    job_id: Mapped[str | None] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), nullable=True, index=True)
+    job_id: Mapped[str | None] = mapped_column(
+        ForeignKey("jobs.id", ondelete="CASCADE"), nullable=True, index=True
+    )
     run_id: Mapped[str | None] = mapped_column(String(32), nullable=True, index=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
@@ -260,15 +274,22 @@ class Cycle(Base):
     # refuses a second one (on SQLite as on PostgreSQL); app.cognition.self_learning also takes an
     # advisory lock on PostgreSQL so two starters do not both do the sampling work.
     __table_args__ = (
-        Index("uq_cycles_running", "status", unique=True,
-              postgresql_where=text("status = 'running'"), sqlite_where=text("status = 'running'")),
+        Index(
+            "uq_cycles_running",
+            "status",
+            unique=True,
+            postgresql_where=text("status = 'running'"),
+            sqlite_where=text("status = 'running'"),
+        ),
     )
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
     status: Mapped[str] = mapped_column(String(16), default=CycleStatus.RUNNING)
     trigger: Mapped[str] = mapped_column(String(16))  # beat|api
     actor: Mapped[str] = mapped_column(String(64))
-    plan: Mapped[dict[str, Any]] = mapped_column(JSONType)  # budget, restarts, env steps, fixed hyperparameters
+    plan: Mapped[dict[str, Any]] = mapped_column(
+        JSONType
+    )  # budget, restarts, env steps, fixed hyperparameters
     budget_env_steps: Mapped[int] = mapped_column(Integer)
     spent_env_steps: Mapped[int] = mapped_column(Integer, default=0)
     sampled: Mapped[list[dict[str, Any]]] = mapped_column(JSONType, default=list)
@@ -279,7 +300,8 @@ class Cycle(Base):
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
 
     candidates: Mapped[list[CycleCandidate]] = relationship(
-        back_populates="cycle", order_by="CycleCandidate.position", lazy="selectin")
+        back_populates="cycle", order_by="CycleCandidate.position", lazy="selectin"
+    )
 
 
 class CycleCandidate(Base):
@@ -291,7 +313,9 @@ class CycleCandidate(Base):
     cycle_id: Mapped[str] = mapped_column(ForeignKey("cycles.id", ondelete="CASCADE"), index=True)
     position: Mapped[int] = mapped_column(Integer)
     case_id: Mapped[str] = mapped_column(ForeignKey("cases.id", ondelete="CASCADE"), index=True)
-    job_id: Mapped[str | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True, unique=True)
+    job_id: Mapped[str | None] = mapped_column(
+        ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True, unique=True
+    )
     source: Mapped[str] = mapped_column(String(16))  # retest|neighbour|algorithm|tpe
     algorithm: Mapped[str] = mapped_column(String(32))
     hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSONType)
@@ -306,7 +330,9 @@ class ApiKey(Base):
 
     __tablename__ = "api_keys"
 
-    id: Mapped[str] = mapped_column(String(32), primary_key=True, default=lambda: uuid.uuid4().hex[:16])
+    id: Mapped[str] = mapped_column(
+        String(32), primary_key=True, default=lambda: uuid.uuid4().hex[:16]
+    )
     name: Mapped[str] = mapped_column(String(64), default="")
     scope: Mapped[str] = mapped_column(String(16))  # read|submit|admin
     hash: Mapped[str] = mapped_column(String(64))
@@ -321,7 +347,9 @@ class ScheduleTick(Base):
     __tablename__ = "schedule_ticks"
 
     name: Mapped[str] = mapped_column(String(64), primary_key=True)
-    slot: Mapped[int] = mapped_column(BigInteger, primary_key=True)  # floor(epoch seconds / interval)
+    slot: Mapped[int] = mapped_column(
+        BigInteger, primary_key=True
+    )  # floor(epoch seconds / interval)
     claimed_by: Mapped[str] = mapped_column(String(255))
     claimed_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
@@ -335,7 +363,9 @@ class IdempotencyKey(Base):
 
     __tablename__ = "idempotency_keys"
 
-    principal: Mapped[str] = mapped_column(String(32), primary_key=True)  # the API key's id; "local" when open
+    principal: Mapped[str] = mapped_column(
+        String(32), primary_key=True
+    )  # the API key's id; "local" when open
     key: Mapped[str] = mapped_column(String(255), primary_key=True)
     body_hash: Mapped[str] = mapped_column(String(64))  # SHA-256 of the canonical validated body
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)

@@ -39,8 +39,9 @@ def page_count(total: int, per_page: int) -> int:
 # --- jobs and runs -----------------------------------------------------------------------------
 
 
-def list_jobs(session: Session, limit: int, offset: int, owner: str | None = None,
-              status: str | None = None) -> tuple[list[Job], int]:
+def list_jobs(
+    session: Session, limit: int, offset: int, owner: str | None = None, status: str | None = None
+) -> tuple[list[Job], int]:
     """Jobs newest first; `owner` None lists everyone's (an admin)."""
     q = select(Job)
     if owner is not None:
@@ -52,7 +53,9 @@ def list_jobs(session: Session, limit: int, offset: int, owner: str | None = Non
 
 def restart_curves(session: Session, job_id: str) -> list[tuple[int, list[dict[str, Any]]]]:
     """(restart, learning curve) of each of a job's runs, in restart order."""
-    rows = session.execute(select(Run.restart, Run.curve).where(Run.job_id == job_id).order_by(Run.restart)).all()
+    rows = session.execute(
+        select(Run.restart, Run.curve).where(Run.job_id == job_id).order_by(Run.restart)
+    ).all()
     return [(restart, list(curve or [])) for restart, curve in rows]
 
 
@@ -71,16 +74,26 @@ JSON_SORTS = frozenset({"success", "steps", "reward", "n_agents"})
 
 def case_sort_column(sort: str) -> Any:
     return {
-        "improved": Case.improved_at, "updated": Case.updated_at, "created": Case.created_at,
-        "n_agents": N_AGENTS, "score": Case.score_lower, "restarts": Case.restarts,
+        "improved": Case.improved_at,
+        "updated": Case.updated_at,
+        "created": Case.created_at,
+        "n_agents": N_AGENTS,
+        "score": Case.score_lower,
+        "restarts": Case.restarts,
         "success": SUCCESS,
         "steps": Case.metrics[("mean_steps", "mean")].as_float(),
         "reward": Case.metrics[("mean_reward", "mean")].as_float(),
     }[sort]
 
 
-def case_filters(kind: str | None, algorithm: str | None, origin: str | None, status: str | None,
-                 n_min: int | None, n_max: int | None) -> list[Any]:
+def case_filters(
+    kind: str | None,
+    algorithm: str | None,
+    origin: str | None,
+    status: str | None,
+    n_min: int | None,
+    n_max: int | None,
+) -> list[Any]:
     """WHERE clauses over cases joined with their specs."""
     where = []
     if kind:
@@ -98,7 +111,9 @@ def case_filters(kind: str | None, algorithm: str | None, origin: str | None, st
     return where
 
 
-def list_cases(session: Session, limit: int, offset: int, status: str | None = None) -> tuple[list[Case], int]:
+def list_cases(
+    session: Session, limit: int, offset: int, status: str | None = None
+) -> tuple[list[Case], int]:
     """The API's listing: most recently updated first."""
     q = select(Case)
     if status is not None:
@@ -106,7 +121,9 @@ def list_cases(session: Session, limit: int, offset: int, status: str | None = N
     return paginate(session, q.order_by(Case.updated_at.desc(), Case.id), limit, offset)
 
 
-def case_rows(session: Session, where: list[Any], sort: str, order: str, limit: int, offset: int) -> list[Any]:
+def case_rows(
+    session: Session, where: list[Any], sort: str, order: str, limit: int, offset: int
+) -> list[Any]:
     """The dashboard's page of cases, in two steps: sort and cut the page over the sort key and id
     alone, then read the page's columns, so a large library is never read whole."""
     column = case_sort_column(sort)
@@ -116,18 +133,38 @@ def case_rows(session: Session, where: list[Any], sort: str, order: str, limit: 
         ordered = column.asc() if order == "asc" else column.desc()
     joined = select(Case.id).join(Spec, Spec.id == Case.spec_id).where(*where)
     ids = joined.order_by(ordered, Case.id).limit(limit).offset(offset).subquery()
-    return list(session.execute(
-        select(Case.id, Case.algorithm, Case.hyperparameters, Case.metrics, Case.restarts, Case.improved_at,
-               Case.origin, Case.status, Case.score, Case.score_std, Spec.body)
-        .join(Spec, Spec.id == Case.spec_id).join(ids, ids.c.id == Case.id).order_by(ordered, Case.id)).all())
+    return list(
+        session.execute(
+            select(
+                Case.id,
+                Case.algorithm,
+                Case.hyperparameters,
+                Case.metrics,
+                Case.restarts,
+                Case.improved_at,
+                Case.origin,
+                Case.status,
+                Case.score,
+                Case.score_std,
+                Spec.body,
+            )
+            .join(Spec, Spec.id == Case.spec_id)
+            .join(ids, ids.c.id == Case.id)
+            .order_by(ordered, Case.id)
+        ).all()
+    )
 
 
 def outcome_groups(session: Session, where: list[Any]) -> list[Any]:
     """(algorithm, n_agents, mean success, count) over the filtered cases, in one pass."""
-    return list(session.execute(
-        select(Case.algorithm, N_AGENTS, func.avg(SUCCESS), func.count())
-        .join(Spec, Spec.id == Case.spec_id).where(*where).group_by(Case.algorithm, N_AGENTS)
-    ).all())
+    return list(
+        session.execute(
+            select(Case.algorithm, N_AGENTS, func.avg(SUCCESS), func.count())
+            .join(Spec, Spec.id == Case.spec_id)
+            .where(*where)
+            .group_by(Case.algorithm, N_AGENTS)
+        ).all()
+    )
 
 
 def case_algorithms(session: Session) -> set[str]:
@@ -141,17 +178,27 @@ def algorithm_in_library(session: Session, algorithm: str) -> bool:
 
 def cases_by_id(session: Session, ids: list[str]) -> dict[str, Case]:
     """The cases of these ids that exist, without their specs."""
-    return {c.id: c for c in session.scalars(select(Case).options(lazyload(Case.spec)).where(Case.id.in_(ids)))}
+    return {
+        c.id: c
+        for c in session.scalars(select(Case).options(lazyload(Case.spec)).where(Case.id.in_(ids)))
+    }
 
 
 def spec_bodies(session: Session, case_ids: list[str]) -> dict[str, dict[str, Any]]:
     """Each case's scenario, by case id."""
-    return dict(session.execute(select(Case.id, Spec.body).join(Spec, Spec.id == Case.spec_id)
-                                .where(Case.id.in_(case_ids))).all())
+    return dict(
+        session.execute(
+            select(Case.id, Spec.body)
+            .join(Spec, Spec.id == Case.spec_id)
+            .where(Case.id.in_(case_ids))
+        ).all()
+    )
 
 
 def count_active_cases(session: Session) -> int:
-    return session.scalar(select(func.count()).select_from(Case).where(Case.status == "active")) or 0
+    return (
+        session.scalar(select(func.count()).select_from(Case).where(Case.status == "active")) or 0
+    )
 
 
 # --- self-learning -----------------------------------------------------------------------------
@@ -159,8 +206,13 @@ def count_active_cases(session: Session) -> int:
 
 def list_cycles(session: Session, limit: int, offset: int) -> tuple[list[Cycle], int]:
     """Self-learning cycles, newest first."""
-    return paginate(session, select(Cycle).order_by(Cycle.created_at.desc(), Cycle.id), limit, offset)
+    return paginate(
+        session, select(Cycle).order_by(Cycle.created_at.desc(), Cycle.id), limit, offset
+    )
 
 
 def any_cycle_running(session: Session) -> bool:
-    return session.scalar(select(Cycle.id).where(Cycle.status == CycleStatus.RUNNING).limit(1)) is not None
+    return (
+        session.scalar(select(Cycle.id).where(Cycle.status == CycleStatus.RUNNING).limit(1))
+        is not None
+    )

@@ -57,8 +57,10 @@ def make_celery(settings: Settings) -> Celery:
         task_default_queue=settings.queue,
         # Housekeeping has its own queue, consumed by `cogrl beat`: a pool busy with hours of
         # training must never hold up the reaper that rescues its lost runs.
-        task_routes={name: {"queue": settings.housekeeping_queue}
-                     for name in (REAP, SELF_LEARNING_START, SELF_LEARNING_ADVANCE)},
+        task_routes={
+            name: {"queue": settings.housekeeping_queue}
+            for name in (REAP, SELF_LEARNING_START, SELF_LEARNING_ADVANCE)
+        },
         task_acks_late=True,
         task_reject_on_worker_lost=True,
         task_ignore_result=True,
@@ -70,7 +72,12 @@ def make_celery(settings: Settings) -> Celery:
         broker_transport_options=transport,
         broker_connection_retry_on_startup=True,
         broker_connection_timeout=3,
-        task_publish_retry_policy={"max_retries": 2, "interval_start": 0.2, "interval_step": 0.5, "interval_max": 1.0},
+        task_publish_retry_policy={
+            "max_retries": 2,
+            "interval_start": 0.2,
+            "interval_step": 0.5,
+            "interval_max": 1.0,
+        },
         worker_send_task_events=False,
         worker_hijack_root_logger=False,
         timezone="UTC",
@@ -84,11 +91,17 @@ def make_celery(settings: Settings) -> Celery:
 
 def self_learning_schedule(settings: Settings) -> dict:
     """Start a cycle every interval (when on); close finished cycles as often as the reaper runs."""
-    out: dict = {"self-learning-advance": {"task": SELF_LEARNING_ADVANCE,
-                                           "schedule": timedelta(seconds=settings.reaper_interval_s)}}
+    out: dict = {
+        "self-learning-advance": {
+            "task": SELF_LEARNING_ADVANCE,
+            "schedule": timedelta(seconds=settings.reaper_interval_s),
+        }
+    }
     if settings.self_learning_interval_s:
-        out["self-learning"] = {"task": SELF_LEARNING_START,
-                                "schedule": timedelta(seconds=settings.self_learning_interval_s)}
+        out["self-learning"] = {
+            "task": SELF_LEARNING_START,
+            "schedule": timedelta(seconds=settings.self_learning_interval_s),
+        }
     return out
 
 
@@ -106,7 +119,9 @@ def dispatch(run_id: str) -> bool:
         celery_app().send_task(TRAIN_RUN, args=[run_id], queue=get_settings().queue, retry=True)
         return True
     except Exception as exc:  # kombu raises several families for an unreachable broker
-        log.warning("broker unreachable (%s); runs wait in the database for the reaper", type(exc).__name__)
+        log.warning(
+            "broker unreachable (%s); runs wait in the database for the reaper", type(exc).__name__
+        )
         _send_down_until = time.monotonic() + _SEND_BACKOFF_S
         return False
 
@@ -120,9 +135,15 @@ def request_export(policy_id: str) -> bool:
     if now < _send_down_until or now - _export_sent.get(policy_id, -1e9) < _EXPORT_RESEND_S:
         return False
     try:
-        celery_app().send_task(EXPORT_POLICY, args=[policy_id], queue=get_settings().queue, retry=True)
+        celery_app().send_task(
+            EXPORT_POLICY, args=[policy_id], queue=get_settings().queue, retry=True
+        )
     except Exception as exc:
-        log.warning("broker unreachable (%s); export of policy %s not requested", type(exc).__name__, policy_id)
+        log.warning(
+            "broker unreachable (%s); export of policy %s not requested",
+            type(exc).__name__,
+            policy_id,
+        )
         _send_down_until = now + _SEND_BACKOFF_S
         return False
     if len(_export_sent) > 10_000:
@@ -148,7 +169,9 @@ class Held:
     """Run ids with a message in the broker: waiting in the queue, or delivered and not yet acked."""
 
     ready: set[str] = field(default_factory=set)
-    unacked_since: dict[str, float] = field(default_factory=dict)  # run id -> epoch seconds of delivery
+    unacked_since: dict[str, float] = field(
+        default_factory=dict
+    )  # run id -> epoch seconds of delivery
 
 
 def _run_id_of(payload: dict[str, Any]) -> str | None:
@@ -192,7 +215,10 @@ def held_runs() -> Held | None:
             run_id = _run_id_of(json.loads(raw))
             if run_id:
                 held.ready.add(run_id)
-    since = {tag.decode(): score for tag, score in client.zrange(Channel.unacked_index_key, 0, -1, withscores=True)}
+    since = {
+        tag.decode(): score
+        for tag, score in client.zrange(Channel.unacked_index_key, 0, -1, withscores=True)
+    }
     for tag, raw in client.hgetall(Channel.unacked_key).items():
         payload = json.loads(raw)[0]
         run_id = _run_id_of(payload)

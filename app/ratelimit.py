@@ -53,7 +53,11 @@ class RedisCounter:
             count, _ = pipe.execute()
             return int(count)
         except redis.RedisError as exc:
-            log.warning("rate limiter unreachable (%s); not limiting for %.0fs", type(exc).__name__, _BACKOFF_S)
+            log.warning(
+                "rate limiter unreachable (%s); not limiting for %.0fs",
+                type(exc).__name__,
+                _BACKOFF_S,
+            )
             self.down_until = time.monotonic() + _BACKOFF_S
             return 0
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session
 
-from learn import registry
 from app.db import utcnow
 from app.models import Algorithm
+from learn import registry
 
 
 def sync_algorithms(engine: Engine) -> None:

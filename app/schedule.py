@@ -33,8 +33,15 @@ def current_slot(every_s: float, now: float | None = None) -> int:
     return math.floor((time.time() if now is None else now) / every_s)
 
 
-def claim_ticks(session: Session, name: str, every_s: float, *, claimed_by: str = "", catch_up: int = 100,
-                now: float | None = None) -> list[int]:
+def claim_ticks(
+    session: Session,
+    name: str,
+    every_s: float,
+    *,
+    claimed_by: str = "",
+    catch_up: int = 100,
+    now: float | None = None,
+) -> list[int]:
     """Claim the slots of schedule `name` due by now that nobody has claimed, and commit.
 
     Returns the slots this caller won, oldest first: empty when another caller already has the
@@ -47,7 +54,10 @@ def claim_ticks(session: Session, name: str, every_s: float, *, claimed_by: str 
     if first > slot:
         return []
     insert = pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
-    rows = [{"name": name, "slot": s, "claimed_by": claimed_by[:255], "claimed_at": utcnow()} for s in range(first, slot + 1)]
+    rows = [
+        {"name": name, "slot": s, "claimed_by": claimed_by[:255], "claimed_at": utcnow()}
+        for s in range(first, slot + 1)
+    ]
     stmt = insert(ScheduleTick).values(rows).on_conflict_do_nothing().returning(ScheduleTick.slot)
     won = sorted(session.scalars(stmt))
     session.commit()

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import TYPE_CHECKING, Any, ClassVar, Generic, Literal, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
-from typing_extensions import Annotated
 
 from app.settings import get_settings
 from learn import registry
@@ -63,17 +62,38 @@ class TaskPatch(TaskIn):
 class BudgetIn(Strict):
     # The cap is a setting, checked in app.jobs.create_job (whose message names it); the schema
     # states the value in force so that clients and schemathesis know it too.
-    env_steps: int = Field(ge=100, description="environment steps per restart (agent-steps = env_steps x n_agents); capped by COGRL_MAX_ENV_STEPS",
-                           json_schema_extra={"maximum": get_settings().max_env_steps})
+    env_steps: int = Field(
+        ge=100,
+        description="environment steps per restart (agent-steps = env_steps x n_agents); capped by COGRL_MAX_ENV_STEPS",
+        json_schema_extra={"maximum": get_settings().max_env_steps},
+    )
 
 
 # The runtime checks (learn.registry.parse, app.cognition.control) name the field at fault; these
 # schemas tell clients up front what the registry accepts.
-AlgorithmName = Annotated[str, Field(max_length=32), WithJsonSchema(
-    {"type": "string", "enum": ["auto", *registry.ALGORITHMS], "description": "'auto' lets cognitive control choose"})]
-HyperparameterOverrides = Annotated[dict[str, Any] | None, WithJsonSchema(
-    {"anyOf": [*(e.params.model_json_schema() for e in registry.ALGORITHMS.values()), {"type": "null"}],
-     "description": "overrides; any given are kept as the user's choice"})]
+AlgorithmName = Annotated[
+    str,
+    Field(max_length=32),
+    WithJsonSchema(
+        {
+            "type": "string",
+            "enum": ["auto", *registry.ALGORITHMS],
+            "description": "'auto' lets cognitive control choose",
+        }
+    ),
+]
+HyperparameterOverrides = Annotated[
+    dict[str, Any] | None,
+    WithJsonSchema(
+        {
+            "anyOf": [
+                *(e.params.model_json_schema() for e in registry.ALGORITHMS.values()),
+                {"type": "null"},
+            ],
+            "description": "overrides; any given are kept as the user's choice",
+        }
+    ),
+]
 
 
 PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
@@ -83,12 +103,26 @@ class ScenarioIn(Strict):
     """A task and its environment, or a preset standing for both (fields given override it)."""
 
     # Stated in the schema as well as checked below: a preset, or a task with its kind and size.
-    model_config = ConfigDict(json_schema_extra={"anyOf": [
-        {"required": ["preset"], "properties": {"preset": {"type": "string"}}},
-        {"required": ["task"], "properties": {"task": {"type": "object", "required": ["kind", "n_agents"],
-                                                       "properties": {"kind": {"type": "string"},
-                                                                      "n_agents": {"type": "integer"}}}}},
-    ]})
+    model_config = ConfigDict(
+        json_schema_extra={
+            "anyOf": [
+                {"required": ["preset"], "properties": {"preset": {"type": "string"}}},
+                {
+                    "required": ["task"],
+                    "properties": {
+                        "task": {
+                            "type": "object",
+                            "required": ["kind", "n_agents"],
+                            "properties": {
+                                "kind": {"type": "string"},
+                                "n_agents": {"type": "integer"},
+                            },
+                        }
+                    },
+                },
+            ]
+        }
+    )
 
     preset: PresetName | None = None
     task: TaskPatch | None = None
@@ -117,10 +151,18 @@ class JobIn(ScenarioIn):
     algorithm: AlgorithmName = "auto"
     hyperparameters: HyperparameterOverrides = None
     budget: BudgetIn
-    restarts: int = Field(1, ge=1, description="independent restarts with their own seeds; capped by COGRL_MAX_RESTARTS",
-                          json_schema_extra={"maximum": get_settings().max_restarts})
-    seed: int = Field(0, ge=0, le=2**31 - 1, description="base seed; restart r trains with a seed derived from it")
-    eval_episodes: int | None = Field(None, ge=1, le=1000, description="validation episodes per restart (default 30)")
+    restarts: int = Field(
+        1,
+        ge=1,
+        description="independent restarts with their own seeds; capped by COGRL_MAX_RESTARTS",
+        json_schema_extra={"maximum": get_settings().max_restarts},
+    )
+    seed: int = Field(
+        0, ge=0, le=2**31 - 1, description="base seed; restart r trains with a seed derived from it"
+    )
+    eval_episodes: int | None = Field(
+        None, ge=1, le=1000, description="validation episodes per restart (default 30)"
+    )
 
 
 class RecommendationIn(ScenarioIn):
@@ -130,10 +172,21 @@ class RecommendationIn(ScenarioIn):
 
     algorithm: AlgorithmName = "auto"
     hyperparameters: HyperparameterOverrides = None
-    budget: BudgetIn | None = Field(None, description="accepted as in a job body; does not bear on the choice")
-    restarts: int | None = Field(None, ge=1, description="accepted as in a job body; does not bear on the choice")
-    seed: int | None = Field(None, ge=0, le=2**31 - 1, description="accepted as in a job body; does not bear on the choice")
-    eval_episodes: int | None = Field(None, ge=1, le=1000, description="accepted as in a job body; does not bear on the choice")
+    budget: BudgetIn | None = Field(
+        None, description="accepted as in a job body; does not bear on the choice"
+    )
+    restarts: int | None = Field(
+        None, ge=1, description="accepted as in a job body; does not bear on the choice"
+    )
+    seed: int | None = Field(
+        None,
+        ge=0,
+        le=2**31 - 1,
+        description="accepted as in a job body; does not bear on the choice",
+    )
+    eval_episodes: int | None = Field(
+        None, ge=1, le=1000, description="accepted as in a job body; does not bear on the choice"
+    )
 
     IGNORED: ClassVar[tuple[str, ...]] = ("budget", "restarts", "seed", "eval_episodes")
 
@@ -173,7 +226,9 @@ class Selection(BaseModel):
     feature_version: int
     features: dict[str, float]
     neighbours: list[Neighbour] = []
-    weights: dict[str, float] = {}  # the features that weighed most in the distance to the chosen case
+    weights: dict[
+        str, float
+    ] = {}  # the features that weighed most in the distance to the chosen case
     user_overrides: list[str] = []
     portfolio: list[PortfolioEntry] = []
     match_radius: float | None = None
@@ -182,7 +237,10 @@ class Selection(BaseModel):
 
 
 class Recommendation(Selection):
-    ignored: list[str] = Field([], description="fields of the body (a job's) that do not bear on the choice and were ignored")
+    ignored: list[str] = Field(
+        [],
+        description="fields of the body (a job's) that do not bear on the choice and were ignored",
+    )
 
 
 class SpecOut(BaseModel):
@@ -209,7 +267,9 @@ class RunOut(BaseModel):
 
     @classmethod
     def of(cls, run: Run) -> RunOut:
-        return cls.model_validate(run).model_copy(update={"latest_evaluation": (run.progress or {}).get("evaluation")})
+        return cls.model_validate(run).model_copy(
+            update={"latest_evaluation": (run.progress or {}).get("evaluation")}
+        )
 
 
 class ProgressOut(BaseModel):
@@ -248,13 +308,26 @@ class JobOut(BaseModel):
         latest = None
         for r in runs:
             point = (r.progress or {}).get("evaluation")
-            if point and (latest is None or point.get("env_steps", 0) >= latest.get("env_steps", 0)):
+            if point and (
+                latest is None or point.get("env_steps", 0) >= latest.get("env_steps", 0)
+            ):
                 latest = point
-        progress = ProgressOut(env_steps=done, total_env_steps=total, fraction=round(done / total, 4) if total else 0.0,
-                               latest_evaluation=latest, runs=[RunOut.of(r) for r in runs])
-        columns = {f: getattr(job, f) for f in cls.model_fields if f not in ("spec", "budget", "progress")}
-        return cls(**columns, spec=SpecOut.model_validate(job.spec), budget={"env_steps": job.budget_env_steps},
-                   progress=progress)
+        progress = ProgressOut(
+            env_steps=done,
+            total_env_steps=total,
+            fraction=round(done / total, 4) if total else 0.0,
+            latest_evaluation=latest,
+            runs=[RunOut.of(r) for r in runs],
+        )
+        columns = {
+            f: getattr(job, f) for f in cls.model_fields if f not in ("spec", "budget", "progress")
+        }
+        return cls(
+            **columns,
+            spec=SpecOut.model_validate(job.spec),
+            budget={"env_steps": job.budget_env_steps},
+            progress=progress,
+        )
 
 
 class Page(BaseModel, Generic[T]):
@@ -308,18 +381,34 @@ class CaseOut(BaseModel):
 class CycleIn(Strict):
     """A self-learning cycle's plan; every field defaults to the COGRL_SELF_LEARNING_* settings."""
 
-    budget: BudgetIn | None = Field(None, description="training compute of the whole cycle, env steps over every candidate restart")
-    candidate_env_steps: int | None = Field(None, ge=100, description="env steps per candidate restart; default: the budget the case's incumbent was trained with")
-    restarts: int | None = Field(None, ge=1, description="restarts per candidate; capped by COGRL_MAX_RESTARTS")
+    budget: BudgetIn | None = Field(
+        None,
+        description="training compute of the whole cycle, env steps over every candidate restart",
+    )
+    candidate_env_steps: int | None = Field(
+        None,
+        ge=100,
+        description="env steps per candidate restart; default: the budget the case's incumbent was trained with",
+    )
+    restarts: int | None = Field(
+        None, ge=1, description="restarts per candidate; capped by COGRL_MAX_RESTARTS"
+    )
     cases: int | None = Field(None, ge=1, le=100, description="cases to sample")
     candidates_per_case: int | None = Field(None, ge=1, le=20)
-    case_ids: list[str] | None = Field(None, max_length=100, description="revisit these cases instead of sampling")
-    fixed_hyperparameters: dict[str, Any] | None = Field(None, description="applied to every candidate that has them (not to re-tests); TPE searches the rest")
+    case_ids: list[str] | None = Field(
+        None, max_length=100, description="revisit these cases instead of sampling"
+    )
+    fixed_hyperparameters: dict[str, Any] | None = Field(
+        None,
+        description="applied to every candidate that has them (not to re-tests); TPE searches the rest",
+    )
     eval_episodes: int | None = Field(None, ge=1, le=1000)
 
 
 class QuarantineIn(Strict):
-    reason: str = Field(min_length=1, max_length=2000, description="why, kept in the case's audit trail")
+    reason: str = Field(
+        min_length=1, max_length=2000, description="why, kept in the case's audit trail"
+    )
 
 
 class CaseResultOut(BaseModel):

@@ -19,7 +19,9 @@ class Settings(BaseSettings):
 
     profile: Literal["development", "test", "production"] = "development"
     data_dir: Path = Path("data")
-    database_url: str = Field("", validation_alias=AliasChoices("DATABASE_URL", "COGRL_DATABASE_URL"))
+    database_url: str = Field(
+        "", validation_alias=AliasChoices("DATABASE_URL", "COGRL_DATABASE_URL")
+    )
     broker_url: str = Field("", validation_alias=AliasChoices("BROKER_URL", "COGRL_BROKER_URL"))
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=1, le=65535, validation_alias=AliasChoices("PORT", "COGRL_PORT"))
@@ -46,7 +48,9 @@ class Settings(BaseSettings):
 
     # Serving policies in the API process (POST /v1/policies/{id}/act, app/inference.py).
     inference_threads: int = Field(1, ge=1, le=64, description="onnxruntime threads per call")
-    inference_cache_bytes: int = Field(256 * 1024 * 1024, ge=0, description="ONNX files kept loaded per API process")
+    inference_cache_bytes: int = Field(
+        256 * 1024 * 1024, ge=0, description="ONNX files kept loaded per API process"
+    )
     max_act_agents: int = Field(4096, ge=1, description="environments x agents in one act call")
 
     # Worker behaviour.
@@ -68,12 +72,22 @@ class Settings(BaseSettings):
     # Offline self-learning (docs/cognition.md). Interval between cycles started by beat; 0 is
     # off. Unset, it is 3600 s, and 0 under the test profile (a test that wants it sets it).
     self_learning_interval_s: float | None = Field(None, ge=0)
-    self_learning_budget_env_steps: int = Field(400_000, ge=100, description="training compute per cycle, env steps over every candidate restart")
+    self_learning_budget_env_steps: int = Field(
+        400_000,
+        ge=100,
+        description="training compute per cycle, env steps over every candidate restart",
+    )
     self_learning_restarts: int = Field(3, ge=1, description="restarts per candidate")
     self_learning_cases: int = Field(4, ge=1, description="cases sampled per cycle")
-    self_learning_candidates: int = Field(3, ge=1, description="candidates proposed per sampled case")
-    self_learning_stale_s: float = Field(7 * 86400, gt=0, description="age at which a case counts as fully due for a revisit")
-    self_learning_timeout_s: float = Field(24 * 3600, gt=0, description="a cycle still open after this is closed, its jobs cancelled")
+    self_learning_candidates: int = Field(
+        3, ge=1, description="candidates proposed per sampled case"
+    )
+    self_learning_stale_s: float = Field(
+        7 * 86400, gt=0, description="age at which a case counts as fully due for a revisit"
+    )
+    self_learning_timeout_s: float = Field(
+        24 * 3600, gt=0, description="a cycle still open after this is closed, its jobs cancelled"
+    )
 
     @model_validator(mode="after")
     def _defaults(self) -> Settings:
@@ -86,8 +100,10 @@ class Settings(BaseSettings):
         if self.auth is None:
             self.auth = "keys" if self.profile == "production" else "open"
         if self.auth == "open" and not is_loopback(self.host):
-            raise ValueError(f"COGRL_AUTH=open serves anyone who can reach it: refusing to bind {self.host}; "
-                             "bind 127.0.0.1 or create API keys and set COGRL_AUTH=keys")
+            raise ValueError(
+                f"COGRL_AUTH=open serves anyone who can reach it: refusing to bind {self.host}; "
+                "bind 127.0.0.1 or create API keys and set COGRL_AUTH=keys"
+            )
         if self.profile == "production":
             problems = []
             if self.auth == "open":
@@ -101,7 +117,9 @@ class Settings(BaseSettings):
             if self.database_url.startswith("sqlite"):
                 problems.append("DATABASE_URL must name a server database, not SQLite")
             if self.broker_url.startswith("filesystem"):
-                problems.append("BROKER_URL must name a broker server, not the filesystem transport")
+                problems.append(
+                    "BROKER_URL must name a broker server, not the filesystem transport"
+                )
             if problems:
                 raise ValueError("production profile refuses to start: " + "; ".join(problems))
         return self
@@ -128,7 +146,11 @@ class Settings(BaseSettings):
     def rate_limit_backend(self) -> str:
         if self.rate_limit_url:
             return self.rate_limit_url
-        return self.broker_url if self.broker_url.startswith(("redis://", "rediss://")) else "memory://"
+        return (
+            self.broker_url
+            if self.broker_url.startswith(("redis://", "rediss://"))
+            else "memory://"
+        )
 
     def cores(self) -> int:
         return self.torch_threads or len(os.sched_getaffinity(0))

@@ -31,7 +31,9 @@ def canonical(spec: ScenarioSpec) -> dict[str, Any]:
 
 
 def spec_hash(spec: ScenarioSpec) -> str:
-    return hashlib.sha256(json.dumps(canonical(spec), sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    return hashlib.sha256(
+        json.dumps(canonical(spec), sort_keys=True, separators=(",", ":")).encode()
+    ).hexdigest()
 
 
 def build(body: ScenarioIn) -> ScenarioSpec:
@@ -40,7 +42,11 @@ def build(body: ScenarioIn) -> ScenarioSpec:
         spec = ScenarioSpec.from_dict(body.spec_fields())
         layout.check_feasible(spec)
     except SpecError as exc:
-        part = "task" if exc.field in _TASK_FIELDS else ("body" if exc.field == "preset" else "environment")
+        part = (
+            "task"
+            if exc.field in _TASK_FIELDS
+            else ("body" if exc.field == "preset" else "environment")
+        )
         loc = ("body", exc.field) if part == "body" else ("body", part, exc.field)
         raise InvalidField(loc, exc.message) from exc
     return spec

@@ -61,15 +61,38 @@ def free_port() -> int:
 
 def serve(app: str, env: dict[str, str], log: Path) -> tuple[subprocess.Popen[bytes], str]:
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port),
-                             "--log-level", "warning", "--backlog", "4096",
-                             # longer than a starved client loop can stall, so keep-alive reuse never races a close
-                             "--timeout-keep-alive", "60"], cwd=ROOT, env=env,
-                            stdout=log.open("wb"), stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "uvicorn",
+            app,
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--log-level",
+            "warning",
+            "--backlog",
+            "4096",
+            # longer than a starved client loop can stall, so keep-alive reuse never races a close
+            "--timeout-keep-alive",
+            "60",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=log.open("wb"),
+        stderr=subprocess.STDOUT,
+    )
     url = f"http://127.0.0.1:{port}"
     for _ in range(300):
         try:
-            if httpx.get(url + "/healthz" if "main" in app else url + "/ping", timeout=1).status_code == 200:
+            if (
+                httpx.get(
+                    url + "/healthz" if "main" in app else url + "/ping", timeout=1
+                ).status_code
+                == 200
+            ):
                 return proc, url
         except httpx.HTTPError:
             pass
@@ -77,8 +100,12 @@ def serve(app: str, env: dict[str, str], log: Path) -> tuple[subprocess.Popen[by
     raise RuntimeError(f"{app} did not start; see {log}")
 
 
-async def load(name: str, clients: int, call: Callable[[httpx.AsyncClient], Awaitable[int]],
-               seconds: float = SECONDS) -> Result:
+async def load(
+    name: str,
+    clients: int,
+    call: Callable[[httpx.AsyncClient], Awaitable[int]],
+    seconds: float = SECONDS,
+) -> Result:
     """`clients` concurrent loops, each sending one request after another, for `seconds`."""
     latencies: list[float] = []
     errors: dict[int | str, int] = {}
@@ -118,13 +145,43 @@ def main() -> None:
     url = f"{PG_SERVER}/{db}"
     logdir = ROOT / "bench" / "out"
     logdir.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, COGRL_PROFILE="production", COGRL_SECRET_KEY=secrets.token_urlsafe(32), DATABASE_URL=url,
-               BROKER_URL=REDIS_URL, COGRL_QUEUE=queue, COGRL_DATA_DIR=str(logdir), COGRL_RATE_LIMIT_PER_MINUTE="1000000000")
+    env = dict(
+        os.environ,
+        COGRL_PROFILE="production",
+        COGRL_SECRET_KEY=secrets.token_urlsafe(32),
+        DATABASE_URL=url,
+        BROKER_URL=REDIS_URL,
+        COGRL_QUEUE=queue,
+        COGRL_DATA_DIR=str(logdir),
+        COGRL_RATE_LIMIT_PER_MINUTE="1000000000",
+    )
     procs = []
     try:
-        subprocess.run([sys.executable, "-m", "worker.cli", "migrate"], cwd=ROOT, env=env, check=True, capture_output=True)
-        out = subprocess.run([sys.executable, "-m", "worker.cli", "keys", "create", "--scope", "submit", "--name", "bench"],
-                             cwd=ROOT, env=env, check=True, capture_output=True, text=True).stdout
+        subprocess.run(
+            [sys.executable, "-m", "worker.cli", "migrate"],
+            cwd=ROOT,
+            env=env,
+            check=True,
+            capture_output=True,
+        )
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "worker.cli",
+                "keys",
+                "create",
+                "--scope",
+                "submit",
+                "--name",
+                "bench",
+            ],
+            cwd=ROOT,
+            env=env,
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
         key = out.strip().splitlines()[-1]
         headers = {"Authorization": f"Bearer {key}"}
         api, api_url = serve("app.main:app", env, logdir / "bench-api.log")
@@ -158,8 +215,12 @@ def main() -> None:
         with psycopg.connect(PG_SERVER.replace("+psycopg", "") + f"/{db}") as conn:
             jobs = conn.execute("SELECT count(*), count(DISTINCT id) FROM jobs").fetchone()
             stored = {row[0] for row in conn.execute("SELECT id FROM jobs")}
-            runs = conn.execute("SELECT count(*), count(*) FILTER (WHERE dispatched_at IS NOT NULL) FROM runs").fetchone()
-        assert jobs is not None and runs is not None  # an aggregate without GROUP BY returns one row
+            runs = conn.execute(
+                "SELECT count(*), count(*) FILTER (WHERE dispatched_at IS NOT NULL) FROM runs"
+            ).fetchone()
+        assert (
+            jobs is not None and runs is not None
+        )  # an aggregate without GROUP BY returns one row
         messages = redis.Redis.from_url(REDIS_URL).llen(queue)
         load_after = os.getloadavg()
     finally:
@@ -177,11 +238,15 @@ def main() -> None:
             broker.delete(k)
 
     lost = len(set(accepted) - stored)  # answered 202 but not in the database
-    duplicated = (len(accepted) - len(set(accepted))) + (jobs[0] - jobs[1]) + max(0, messages - runs[0])
+    duplicated = (
+        (len(accepted) - len(set(accepted))) + (jobs[0] - jobs[1]) + max(0, messages - runs[0])
+    )
     unanswered = len(stored - set(accepted))  # committed, but the client saw an error or timed out
-    check = (f"{len(accepted)} submits answered 202, all {len(set(accepted) & stored)} in the database; {jobs[0]} job "
-             f"rows ({unanswered} committed whose answer the client did not get), {runs[0]} run rows, {runs[1]} "
-             f"marked sent, {messages} messages in the queue: lost {lost}, duplicated {duplicated}")
+    check = (
+        f"{len(accepted)} submits answered 202, all {len(set(accepted) & stored)} in the database; {jobs[0]} job "
+        f"rows ({unanswered} committed whose answer the client did not get), {runs[0]} run rows, {runs[1]} "
+        f"marked sent, {messages} messages in the queue: lost {lost}, duplicated {duplicated}"
+    )
     lines = [
         "## API under load (`make bench-api`)",
         "",
@@ -197,14 +262,22 @@ def main() -> None:
     ]
     for r in results:
         errs = ", ".join(f"{n}×{c}" for c, n in sorted(r.errors.items(), key=str)) or "0"
-        lines.append(f"| {r.name} | {r.clients} | {r.rate:.0f} | {r.pct(0.5):.1f} | {r.pct(0.99):.1f} | {errs} |")
+        lines.append(
+            f"| {r.name} | {r.clients} | {r.rate:.0f} | {r.pct(0.5):.1f} | {r.pct(0.99):.1f} | {errs} |"
+        )
     lines += ["", f"Counted afterwards: {check}.", ""]
     section = "\n".join(lines)
     print(section)
-    text = DOC.read_text() if DOC.exists() else "# Benchmarks\n\nEach benchmark writes its own section.\n"
+    text = (
+        DOC.read_text()
+        if DOC.exists()
+        else "# Benchmarks\n\nEach benchmark writes its own section.\n"
+    )
     block = f"<!-- bench-api:start -->\n{section}\n<!-- bench-api:end -->"
     if "<!-- bench-api:start -->" in text:
-        text = re.sub(r"<!-- bench-api:start -->.*?<!-- bench-api:end -->", lambda _: block, text, flags=re.S)
+        text = re.sub(
+            r"<!-- bench-api:start -->.*?<!-- bench-api:end -->", lambda _: block, text, flags=re.S
+        )
     else:
         text = text.rstrip() + "\n\n" + block + "\n"
     DOC.parent.mkdir(exist_ok=True)

@@ -25,27 +25,46 @@ def main(argv: list[str] | None = None) -> None:
     import torch
 
     torch.set_num_threads(1)
+    from learn.training import evaluate, load_policy
     from sim import preset
     from sim.diagnosis import diagnose, summary
     from sim.evaluation import validation_seeds
-    from learn.training import evaluate, load_policy
 
     spec = preset(args.preset)
-    result, recordings = evaluate(load_policy(args.policy.read_bytes()), spec, args.episodes,
-                                  validation_seeds(args.episodes), record=args.episodes)
+    result, recordings = evaluate(
+        load_policy(args.policy.read_bytes()),
+        spec,
+        args.episodes,
+        validation_seeds(args.episodes),
+        record=args.episodes,
+    )
     failures = diagnose(spec, recordings)
     total = summary(failures, args.episodes)
     if args.json:
-        print(json.dumps({"evaluation": result.summary(), "summary": total, "failures": [f.to_dict() for f in failures]}))
+        print(
+            json.dumps(
+                {
+                    "evaluation": result.summary(),
+                    "summary": total,
+                    "failures": [f.to_dict() for f in failures],
+                }
+            )
+        )
         return
-    print(f"{args.preset}: {result.success_rate:.0f} % of {args.episodes} validation episodes, "
-          f"{result.mean_steps:.1f} steps, {result.collisions:.1f} collisions per episode")
-    print("| episode | kind | inside at end | most inside | farthest d (m) | still | blocked | net move (m) "
-          "| one move succeeds | anchor moves |")
+    print(
+        f"{args.preset}: {result.success_rate:.0f} % of {args.episodes} validation episodes, "
+        f"{result.mean_steps:.1f} steps, {result.collisions:.1f} collisions per episode"
+    )
+    print(
+        "| episode | kind | inside at end | most inside | farthest d (m) | still | blocked | net move (m) "
+        "| one move succeeds | anchor moves |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for f in failures:
-        print(f"| {f.episode} | {f.kind} | {f.inside_at_end} | {f.most_inside} | {f.worst_distance:.2f} | {f.worst_still:.2f} "
-              f"| {f.worst_blocked:.2f} | {f.worst_net_move:.2f} | {'yes' if f.one_move_succeeds else 'no'} | {f.anchor_moves} |")
+        print(
+            f"| {f.episode} | {f.kind} | {f.inside_at_end} | {f.most_inside} | {f.worst_distance:.2f} | {f.worst_still:.2f} "
+            f"| {f.worst_blocked:.2f} | {f.worst_net_move:.2f} | {'yes' if f.one_move_succeeds else 'no'} | {f.anchor_moves} |"
+        )
     print(json.dumps(total))
 
 

@@ -43,17 +43,31 @@ OUT = ROOT / "bench" / "out" / "learn"
 ALGORITHMS = ("crl_cbam", "maddpg", "r_maddpg", "transfer")
 TABLE2 = ("containment-8", "containment-14")
 CURVES = ("formation-5", "formation-15")
-ROBUST = {"formation-5": ("formation-10", "formation-10-6m"), "containment-8": ("containment-10", "containment-10-6m")}
-ABLATIONS: dict[str, dict[str, Any]] = {"no_cbam": {"use_cbam": False}, "no_comm": {"use_comm": False}, "team_credit": {"credit": "team"}}
+ROBUST = {
+    "formation-5": ("formation-10", "formation-10-6m"),
+    "containment-8": ("containment-10", "containment-10-6m"),
+}
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "no_cbam": {"use_cbam": False},
+    "no_comm": {"use_comm": False},
+    "team_credit": {"credit": "team"},
+}
 # Env steps per run when --budget is not given: per preset, so the larger teams get more.
-BUDGETS = {"formation-5": 40000, "formation-15": 100000, "containment-8": 120000, "containment-14": 150000}
+BUDGETS = {
+    "formation-5": 40000,
+    "formation-15": 100000,
+    "containment-8": 120000,
+    "containment-14": 150000,
+}
 
 
 def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
     """Every training run the chosen experiments need, each once (robustness reuses policies)."""
     runs: dict[str, dict[str, Any]] = {}
 
-    def add(algorithm: str, preset: str, seed: int, variant: str = "", hp: dict[str, Any] | None = None) -> None:
+    def add(
+        algorithm: str, preset: str, seed: int, variant: str = "", hp: dict[str, Any] | None = None
+    ) -> None:
         budget = args.budget or BUDGETS[preset]
         key = f"{algorithm}{'-' + variant if variant else ''}_{preset}_s{seed}_b{budget}"
         evals = [preset]
@@ -62,12 +76,22 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
         if key in runs:
             runs[key]["evals"] = list(dict.fromkeys(runs[key]["evals"] + evals))
             return
-        runs[key] = {"key": key, "algorithm": algorithm, "variant": variant, "preset": preset, "seed": seed,
-                     "hp": dict(hp or {}), "budget": budget, "evals": evals}
+        runs[key] = {
+            "key": key,
+            "algorithm": algorithm,
+            "variant": variant,
+            "preset": preset,
+            "seed": seed,
+            "hp": dict(hp or {}),
+            "budget": budget,
+            "evals": evals,
+        }
 
     exps = args.experiments
     if "quick" in exps:
-        for seed in range(args.curve_seeds):  # one by default; `--curve-seeds 3` for the goals' three
+        for seed in range(
+            args.curve_seeds
+        ):  # one by default; `--curve-seeds 3` for the goals' three
             for preset in ("formation-5", "containment-8"):
                 add("crl_cbam", preset, seed)
         for run in runs.values():
@@ -76,7 +100,9 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
     for algorithm in ALGORITHMS:
         if "table2" in exps or "robustness" in exps:
             for preset in TABLE2 if "table2" in exps else ("containment-8",):
-                for seed in range(args.seeds if preset in TABLE2 and "table2" in exps else args.curve_seeds):
+                for seed in range(
+                    args.seeds if preset in TABLE2 and "table2" in exps else args.curve_seeds
+                ):
                     add(algorithm, preset, seed)
         if "curves" in exps or "robustness" in exps:
             for preset in CURVES if "curves" in exps else ("formation-5",):
@@ -97,9 +123,9 @@ def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     from learn import registry
+    from learn.training import evaluate, load_policy, train
     from sim import preset
     from sim.evaluation import test_seeds
-    from learn.training import evaluate, load_policy, train
 
     path = out / "runs" / f"{run['key']}.json"
     if path.exists():
@@ -114,21 +140,38 @@ def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
     evals: dict[str, Any] = {}
     for name in run["evals"]:
         target = preset(name)
-        if target.n_agents != spec.n_agents and not registry.get(run["algorithm"]).transfers_across_n:
+        if (
+            target.n_agents != spec.n_agents
+            and not registry.get(run["algorithm"]).transfers_across_n
+        ):
             evals[name] = None  # its critics and per-agent heads are sized for the training team
             continue
         result, _ = evaluate(policy, target, episodes, test_seeds(episodes))
         evals[name] = result.summary()
-    record = {**run, "env_steps": outcome.env_steps, "updates": outcome.updates, "train_wall_s": round(outcome.wall_s, 2),
-              "wall_s": round(wall, 2), "agent_steps_per_s": round(outcome.env_steps * spec.n_agents / outcome.wall_s, 1),
-              "n_agents": spec.n_agents, "curve": outcome.curve, "eval": evals, "episodes": episodes,
-              "hyperparameters": registry.parse(run["algorithm"], run["hp"]).model_dump(),
-              "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    record = {
+        **run,
+        "env_steps": outcome.env_steps,
+        "updates": outcome.updates,
+        "train_wall_s": round(outcome.wall_s, 2),
+        "wall_s": round(wall, 2),
+        "agent_steps_per_s": round(outcome.env_steps * spec.n_agents / outcome.wall_s, 1),
+        "n_agents": spec.n_agents,
+        "curve": outcome.curve,
+        "eval": evals,
+        "episodes": episodes,
+        "hyperparameters": registry.parse(run["algorithm"], run["hp"]).model_dump(),
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=1))
-    print(f"{time.strftime('%H:%M:%S')} {run['key']}: {outcome.env_steps} env steps, {outcome.updates} updates, "
-          f"{wall:.0f} s; " + ", ".join(f"{k}: {v['success_rate']:.0f}% {v['mean_reward']:.3f}" for k, v in evals.items() if v),
-          flush=True)
+    print(
+        f"{time.strftime('%H:%M:%S')} {run['key']}: {outcome.env_steps} env steps, {outcome.updates} updates, "
+        f"{wall:.0f} s; "
+        + ", ".join(
+            f"{k}: {v['success_rate']:.0f}% {v['mean_reward']:.3f}" for k, v in evals.items() if v
+        ),
+        flush=True,
+    )
     return record
 
 
@@ -155,8 +198,11 @@ def references(presets: list[str], episodes: int, out: Path) -> None:
     from sim import preset
     from sim.evaluation import RandomPolicy, SlotPolicy, evaluate, test_seeds
 
-    for kind, make in (("scripted", SlotPolicy), ("random", lambda spec: RandomPolicy(spec.n_agents)),
-                       ("stay", lambda spec: StayPolicy())):
+    for kind, make in (
+        ("scripted", SlotPolicy),
+        ("random", lambda spec: RandomPolicy(spec.n_agents)),
+        ("stay", lambda spec: StayPolicy()),
+    ):
         path = out / f"{kind}_e{episodes}.json"
         done = json.loads(path.read_text()) if path.exists() else {}
         for name in presets:
@@ -168,20 +214,41 @@ def references(presets: list[str], episodes: int, out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--budget", type=int, default=None, help="environment steps per training run (default: BUDGETS)")
+    ap.add_argument(
+        "--budget",
+        type=int,
+        default=None,
+        help="environment steps per training run (default: BUDGETS)",
+    )
     ap.add_argument("--seeds", type=int, default=3, help="training seeds per algorithm for Table 2")
-    ap.add_argument("--curve-seeds", type=int, default=1, help="seeds for curves, robustness and ablation")
+    ap.add_argument(
+        "--curve-seeds", type=int, default=1, help="seeds for curves, robustness and ablation"
+    )
     ap.add_argument("--episodes", type=int, default=100, help="evaluation episodes on test seeds")
-    ap.add_argument("--jobs", type=int, default=2, help="training runs in parallel (one torch thread each)")
+    ap.add_argument(
+        "--jobs", type=int, default=2, help="training runs in parallel (one torch thread each)"
+    )
     ap.add_argument("--experiments", default="table2,curves,robustness,ablation")
-    ap.add_argument("--quick", action="store_true", help="crl_cbam on formation-5 and containment-8, one seed")
-    ap.add_argument("--presets", default="", help="comma-separated: train only the planned runs on these presets "
-                    "(e.g. containment-8 for Table 2's first half)")
+    ap.add_argument(
+        "--quick", action="store_true", help="crl_cbam on formation-5 and containment-8, one seed"
+    )
+    ap.add_argument(
+        "--presets",
+        default="",
+        help="comma-separated: train only the planned runs on these presets "
+        "(e.g. containment-8 for Table 2's first half)",
+    )
     ap.add_argument("--out", type=Path, default=OUT)
-    ap.add_argument("--report-only", action="store_true", help="rebuild the report from the JSONs there")
+    ap.add_argument(
+        "--report-only", action="store_true", help="rebuild the report from the JSONs there"
+    )
     ap.add_argument("--no-write", action="store_true", help="do not touch docs/")
-    ap.add_argument("--also-budgets", default="", help="comma-separated budgets of earlier runs there whose Table 2 "
-                    "is added to the report (e.g. a longer table2-only run)")
+    ap.add_argument(
+        "--also-budgets",
+        default="",
+        help="comma-separated budgets of earlier runs there whose Table 2 "
+        "is added to the report (e.g. a longer table2-only run)",
+    )
     args = ap.parse_args(argv)
     args.experiments = {"quick"} if args.quick else set(args.experiments.split(","))
     args.out.mkdir(parents=True, exist_ok=True)
@@ -198,10 +265,18 @@ def main(argv: list[str] | None = None) -> None:
         with ctx.Pool(args.jobs) as pool:
             for _ in pool.imap_unordered(_execute, jobs):
                 pass
-        meta = {"budget": args.budget or BUDGETS, "seeds": args.seeds, "curve_seeds": args.curve_seeds, "episodes": args.episodes,
-                "jobs": args.jobs, "experiments": sorted(args.experiments), "wall_s": round(time.time() - t0, 1),
-                "machine": f"{platform.machine()}, {os.cpu_count()} cores, load average {load:.2f} at the start", "python": platform.python_version(),
-                "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        meta = {
+            "budget": args.budget or BUDGETS,
+            "seeds": args.seeds,
+            "curve_seeds": args.curve_seeds,
+            "episodes": args.episodes,
+            "jobs": args.jobs,
+            "experiments": sorted(args.experiments),
+            "wall_s": round(time.time() - t0, 1),
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores, load average {load:.2f} at the start",
+            "python": platform.python_version(),
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
         (args.out / f"meta_b{args.budget or 'presets'}.json").write_text(json.dumps(meta, indent=1))
     references(sorted({p for r in runs for p in r["evals"]}), args.episodes, args.out)
     from bench.learn_report import write_report

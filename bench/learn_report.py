@@ -15,21 +15,38 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 ALGORITHMS = ("crl_cbam", "maddpg", "r_maddpg", "transfer")
-TITLES = {"crl_cbam": "CRL-CBAM", "maddpg": "MADDPG", "r_maddpg": "R-MADDPG", "transfer": "TRANSFER",
-          "scripted": "scripted reference (full information)"}
+TITLES = {
+    "crl_cbam": "CRL-CBAM",
+    "maddpg": "MADDPG",
+    "r_maddpg": "R-MADDPG",
+    "transfer": "TRANSFER",
+    "scripted": "scripted reference (full information)",
+}
 # The paper's Table 2 (crl-cbam-paper.txt, section 5.2): steps, success %, rewards at N = 8, then N = 14.
-PAPER = {"crl_cbam": (13.8, 100, -0.49, 13.1, 100, -0.62), "maddpg": (80.21, 0, -1.58, 80, 0, -4.62),
-         "r_maddpg": (31.07, 70, -0.94, 80, 0, -2.9), "transfer": (17.7, 95, -0.67, 14.58, 87, -0.84)}
+PAPER = {
+    "crl_cbam": (13.8, 100, -0.49, 13.1, 100, -0.62),
+    "maddpg": (80.21, 0, -1.58, 80, 0, -4.62),
+    "r_maddpg": (31.07, 70, -0.94, 80, 0, -2.9),
+    "transfer": (17.7, 95, -0.67, 14.58, 87, -0.84),
+}
 START, END = "<!-- bench-learn:start -->", "<!-- bench-learn:end -->"
 
 
-def load(out: Path, budget: int | None) -> tuple[list[dict[str, Any]], dict[str, Any], dict[str, Any]]:
+def load(
+    out: Path, budget: int | None
+) -> tuple[list[dict[str, Any]], dict[str, Any], dict[str, Any]]:
     """The runs of one budget, or with `budget=None` those of the per-preset budgets (BUDGETS)."""
     from bench.learn import BUDGETS
 
-    paths = sorted((out / "runs").glob(f"*_b{budget}.json")) if budget else [
-        p for p in sorted((out / "runs").glob("*.json")) if any(f"_{k}_" in p.name and p.stem.endswith(f"_b{v}")
-                                                               for k, v in BUDGETS.items())]
+    paths = (
+        sorted((out / "runs").glob(f"*_b{budget}.json"))
+        if budget
+        else [
+            p
+            for p in sorted((out / "runs").glob("*.json"))
+            if any(f"_{k}_" in p.name and p.stem.endswith(f"_b{v}") for k, v in BUDGETS.items())
+        ]
+    )
     runs = [json.loads(p.read_text()) for p in paths]
     scripted: dict[str, Any] = {"random": {}, "stay": {}}
     for p in sorted(out.glob("scripted_e*.json")):
@@ -42,8 +59,14 @@ def load(out: Path, budget: int | None) -> tuple[list[dict[str, Any]], dict[str,
     return runs, scripted, meta
 
 
-def pick(runs: list[dict[str, Any]], algorithm: str, preset: str, variant: str = "") -> list[dict[str, Any]]:
-    return [r for r in runs if r["algorithm"] == algorithm and r["preset"] == preset and r["variant"] == variant]
+def pick(
+    runs: list[dict[str, Any]], algorithm: str, preset: str, variant: str = ""
+) -> list[dict[str, Any]]:
+    return [
+        r
+        for r in runs
+        if r["algorithm"] == algorithm and r["preset"] == preset and r["variant"] == variant
+    ]
 
 
 def spread(values: Sequence[float], digits: int = 2) -> str:
@@ -61,8 +84,10 @@ def metric(rs: list[dict[str, Any]], preset: str, key: str, digits: int = 2) -> 
 
 
 def table2(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
-    head = ["| method | seeds | N=8 steps | N=8 success % | N=8 reward | N=14 steps | N=14 success % | N=14 reward |",
-            "|---|---|---|---|---|---|---|---|"]
+    head = [
+        "| method | seeds | N=8 steps | N=8 success % | N=8 reward | N=14 steps | N=14 success % | N=14 reward |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     lines = []
     for a in ALGORITHMS:
         r8, r14 = pick(runs, a, "containment-8"), pick(runs, a, "containment-14")
@@ -70,18 +95,30 @@ def table2(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
             continue
         cells = [f"{len(r8)}/{len(r14)}"]
         for rs, p in ((r8, "containment-8"), (r14, "containment-14")):
-            cells += [metric(rs, p, "mean_steps", 1), metric(rs, p, "success_rate", 0), metric(rs, p, "mean_reward")]
+            cells += [
+                metric(rs, p, "mean_steps", 1),
+                metric(rs, p, "success_rate", 0),
+                metric(rs, p, "mean_reward"),
+            ]
         lines.append(f"| {TITLES[a]} (ours) | " + " | ".join(cells) + " |")
     cells = []
     for p in ("containment-8", "containment-14"):
         s = scripted.get(p)
-        cells += [f"{s['mean_steps']:.1f}", f"{s['success_rate']:.0f}", f"{s['mean_reward']:.2f}"] if s else ["–"] * 3
+        cells += (
+            [f"{s['mean_steps']:.1f}", f"{s['success_rate']:.0f}", f"{s['mean_reward']:.2f}"]
+            if s
+            else ["–"] * 3
+        )
     lines.append(f"| {TITLES['scripted']} | – | " + " | ".join(cells) + " |")
     for kind, label in (("random", "random policy"), ("stay", "stand-still policy")):
         cells = []
         for p in ("containment-8", "containment-14"):
             s = scripted[kind].get(p)
-            cells += [f"{s['mean_steps']:.1f}", f"{s['success_rate']:.0f}", f"{s['mean_reward']:.2f}"] if s else ["–"] * 3
+            cells += (
+                [f"{s['mean_steps']:.1f}", f"{s['success_rate']:.0f}", f"{s['mean_reward']:.2f}"]
+                if s
+                else ["–"] * 3
+            )
         lines.append(f"| {label} | – | " + " | ".join(cells) + " |")
     for a, row in PAPER.items():
         lines.append(f"| {TITLES[a]} (paper) | – | " + " | ".join(str(v) for v in row) + " |")
@@ -103,71 +140,106 @@ def convergence(curve: list[dict[str, Any]], tol: float = 0.05) -> int | None:
 
 
 def curves_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
-    lines = ["| preset | method | seeds | success % | reward | steps | collisions / episode | updates in the run | updates to converge |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| preset | method | seeds | success % | reward | steps | collisions / episode | updates in the run | updates to converge |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for p in ("formation-5", "formation-15"):
         for a in ALGORITHMS:
             rs = pick(runs, a, p)
             if not rs:
                 continue
             conv = [c for c in (convergence(r["curve"]) for r in rs) if c is not None]
-            lines.append(f"| {p} | {TITLES[a]} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
-                         f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | "
-                         f"{spread([r['updates'] for r in rs], 0)} | {spread(conv, 0) if conv else 'not converged'} |")
-        for label, s in ((TITLES["scripted"], scripted.get(p)), ("random policy", scripted["random"].get(p)),
-                         ("stand-still policy", scripted["stay"].get(p))):
+            lines.append(
+                f"| {p} | {TITLES[a]} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
+                f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | "
+                f"{spread([r['updates'] for r in rs], 0)} | {spread(conv, 0) if conv else 'not converged'} |"
+            )
+        for label, s in (
+            (TITLES["scripted"], scripted.get(p)),
+            ("random policy", scripted["random"].get(p)),
+            ("stand-still policy", scripted["stay"].get(p)),
+        ):
             if s:
-                lines.append(f"| {p} | {label} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
-                             f"{s['mean_steps']:.1f} | {s['collisions']:.1f} | – | – |")
+                lines.append(
+                    f"| {p} | {label} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
+                    f"{s['mean_steps']:.1f} | {s['collisions']:.1f} | – | – |"
+                )
     return lines
 
 
 def robustness_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
-    lines = ["| trained on | evaluated on | method | seeds | success % | reward | steps |", "|---|---|---|---|---|---|---|"]
-    for src, targets in (("formation-5", ("formation-10", "formation-10-6m")),
-                         ("containment-8", ("containment-10", "containment-10-6m"))):
+    lines = [
+        "| trained on | evaluated on | method | seeds | success % | reward | steps |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for src, targets in (
+        ("formation-5", ("formation-10", "formation-10-6m")),
+        ("containment-8", ("containment-10", "containment-10-6m")),
+    ):
         for t in targets:
             for a in ALGORITHMS:
                 rs = [r for r in pick(runs, a, src) if t in r["eval"]]
                 if not rs:
                     continue
                 if all(r["eval"][t] is None for r in rs):
-                    lines.append(f"| {src} | {t} | {TITLES[a]} | {len(rs)} | n/a: critics and heads sized for n = "
-                                 f"{rs[0]['n_agents']} | | |")
+                    lines.append(
+                        f"| {src} | {t} | {TITLES[a]} | {len(rs)} | n/a: critics and heads sized for n = "
+                        f"{rs[0]['n_agents']} | | |"
+                    )
                     continue
-                lines.append(f"| {src} | {t} | {TITLES[a]} | {len(rs)} | {metric(rs, t, 'success_rate', 0)} | "
-                             f"{metric(rs, t, 'mean_reward')} | {metric(rs, t, 'mean_steps', 1)} |")
-            for label, s in ((TITLES["scripted"], scripted.get(t)), ("random policy", scripted["random"].get(t)),
-                             ("stand-still policy", scripted["stay"].get(t))):
+                lines.append(
+                    f"| {src} | {t} | {TITLES[a]} | {len(rs)} | {metric(rs, t, 'success_rate', 0)} | "
+                    f"{metric(rs, t, 'mean_reward')} | {metric(rs, t, 'mean_steps', 1)} |"
+                )
+            for label, s in (
+                (TITLES["scripted"], scripted.get(t)),
+                ("random policy", scripted["random"].get(t)),
+                ("stand-still policy", scripted["stay"].get(t)),
+            ):
                 if s:
-                    lines.append(f"| – | {t} | {label} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
-                                 f"{s['mean_steps']:.1f} |")
+                    lines.append(
+                        f"| – | {t} | {label} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
+                        f"{s['mean_steps']:.1f} |"
+                    )
     return lines
 
 
 def ablation_table(runs: list[dict[str, Any]]) -> list[str]:
-    lines = ["| crl_cbam at formation-15 | seeds | success % | reward | steps | collisions / episode | final distance (m) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| crl_cbam at formation-15 | seeds | success % | reward | steps | collisions / episode | final distance (m) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     p = "formation-15"
-    for variant, label in (("", "full (CBAM + communication, own credit)"), ("no_cbam", "without CBAM"),
-                           ("no_comm", "without communication"), ("team_credit", "team credit (the team mean for every agent)")):
+    for variant, label in (
+        ("", "full (CBAM + communication, own credit)"),
+        ("no_cbam", "without CBAM"),
+        ("no_comm", "without communication"),
+        ("team_credit", "team credit (the team mean for every agent)"),
+    ):
         rs = pick(runs, "crl_cbam", p, variant)
         if rs:
-            lines.append(f"| {label} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
-                         f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | {metric(rs, p, 'final_distance')} |")
+            lines.append(
+                f"| {label} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
+                f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | {metric(rs, p, 'final_distance')} |"
+            )
     return lines
 
 
 def speed_table(runs: list[dict[str, Any]]) -> list[str]:
-    lines = ["| algorithm | N | preset | runs | env steps per run | agent-steps/s (whole loop) | updates/s |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| algorithm | N | preset | runs | env steps per run | agent-steps/s (whole loop) | updates/s |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for a in ALGORITHMS:
         for p in ("containment-8", "containment-14", "formation-15"):
             rs = pick(runs, a, p)
             if rs:
-                lines.append(f"| {TITLES[a]} | {rs[0]['n_agents']} | {p} | {len(rs)} | {rs[0]['env_steps']} | "
-                             f"{spread([r['agent_steps_per_s'] for r in rs], 0)} | "
-                             f"{spread([r['updates'] / r['train_wall_s'] for r in rs], 1)} |")
+                lines.append(
+                    f"| {TITLES[a]} | {rs[0]['n_agents']} | {p} | {len(rs)} | {rs[0]['env_steps']} | "
+                    f"{spread([r['agent_steps_per_s'] for r in rs], 0)} | "
+                    f"{spread([r['updates'] / r['train_wall_s'] for r in rs], 1)} |"
+                )
     return lines
 
 
@@ -184,9 +256,17 @@ def plot(runs: list[dict[str, Any]], path: Path) -> None:
             for a in ALGORITHMS:
                 for i, r in enumerate(pick(runs, a, p)):
                     xs = [q["env_steps"] for q in r["curve"]]
-                    ax.plot(xs, [q[key] for q in r["curve"]], color=f"C{ALGORITHMS.index(a)}", alpha=0.8,
-                            label=TITLES[a] if i == 0 else None, marker=".")
-            ax.set_title(f"{p}: {'success %' if col == 0 else 'per-step reward'} (validation seeds)")
+                    ax.plot(
+                        xs,
+                        [q[key] for q in r["curve"]],
+                        color=f"C{ALGORITHMS.index(a)}",
+                        alpha=0.8,
+                        label=TITLES[a] if i == 0 else None,
+                        marker=".",
+                    )
+            ax.set_title(
+                f"{p}: {'success %' if col == 0 else 'per-step reward'} (validation seeds)"
+            )
             if col == 0:
                 ax.set_ylim(-5, 105)
             ax.grid(alpha=0.3)
@@ -206,33 +286,59 @@ def goals_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[st
         vals = [r["eval"][preset][key] for r in rs if r["eval"].get(preset)]
         return statistics.fmean(vals) if vals else None
 
-    for p, goal in (("formation-5", 95), ("containment-8", 95), ("formation-15", 90), ("containment-14", 90)):
+    for p, goal in (
+        ("formation-5", 95),
+        ("containment-8", 95),
+        ("formation-15", 90),
+        ("containment-14", 90),
+    ):
         rs = pick(runs, "crl_cbam", p)
         m = mean(rs, p, "success_rate")
         if m is not None:
-            lines.append(f"| at least {goal} % success on {p} | {m:.0f} % ({len(rs)} seed{'s' if len(rs) > 1 else ''}) | "
-                         f"{'met' if m >= goal else f'{goal - m:.0f} points'} |")
+            lines.append(
+                f"| at least {goal} % success on {p} | {m:.0f} % ({len(rs)} seed{'s' if len(rs) > 1 else ''}) | "
+                f"{'met' if m >= goal else f'{goal - m:.0f} points'} |"
+            )
         steps, ref = mean(rs, p, "mean_steps"), scripted.get(p)
         if steps is not None and ref:
-            verdict = "met" if steps <= ref["mean_steps"] else f"{steps - ref['mean_steps']:.1f} steps"
-            lines.append(f"| mean steps on {p} at or below the scripted controller's {ref['mean_steps']:.1f} | "
-                         f"{steps:.1f} | {verdict} |")
-    for src, targets in (("formation-5", ("formation-10", "formation-10-6m")), ("containment-8", ("containment-10", "containment-10-6m"))):
+            verdict = (
+                "met" if steps <= ref["mean_steps"] else f"{steps - ref['mean_steps']:.1f} steps"
+            )
+            lines.append(
+                f"| mean steps on {p} at or below the scripted controller's {ref['mean_steps']:.1f} | "
+                f"{steps:.1f} | {verdict} |"
+            )
+    for src, targets in (
+        ("formation-5", ("formation-10", "formation-10-6m")),
+        ("containment-8", ("containment-10", "containment-10-6m")),
+    ):
         for t in targets:
             m = mean(pick(runs, "crl_cbam", src), t, "success_rate")
             if m is not None:
                 claim = "at least 80 %" if not t.endswith("6m") else "reported beside it"
-                short = (f"{max(0.0, 80 - m):.0f} points" if m < 80 else "met") if not t.endswith("6m") else "–"
+                short = (
+                    (f"{max(0.0, 80 - m):.0f} points" if m < 80 else "met")
+                    if not t.endswith("6m")
+                    else "–"
+                )
                 lines.append(f"| {claim} on {t}, zero-shot from {src} | {m:.0f} % | {short} |")
     for p in ("containment-8", "containment-14"):
         ours = mean(pick(runs, "crl_cbam", p), p, "success_rate")
-        baselines = {a: mean(pick(runs, a, p), p, "success_rate") for a in ALGORITHMS if a != "crl_cbam"}
+        baselines = {
+            a: mean(pick(runs, a, p), p, "success_rate") for a in ALGORITHMS if a != "crl_cbam"
+        }
         others = {a: v for a, v in baselines.items() if v is not None}
         if ours is not None and others:
             best = max(others, key=lambda a: others[a])
-            verdict = "leads" if ours > others[best] else f"{TITLES[best]} leads by {others[best] - ours:.0f} points"
-            lines.append(f"| CRL-CBAM leads every baseline on {p} (success) | {ours:.0f} % against {TITLES[best]}'s "
-                         f"{others[best]:.0f} % | {verdict} |")
+            verdict = (
+                "leads"
+                if ours > others[best]
+                else f"{TITLES[best]} leads by {others[best] - ours:.0f} points"
+            )
+            lines.append(
+                f"| CRL-CBAM leads every baseline on {p} (success) | {ours:.0f} % against {TITLES[best]}'s "
+                f"{others[best]:.0f} % | {verdict} |"
+            )
     return lines
 
 
@@ -247,32 +353,60 @@ def write_section(doc: Path, table: str) -> None:
     doc.write_text(text)
 
 
-def describe(runs: list[dict[str, Any]], meta: dict[str, Any], budget: int | None, episodes: int) -> str:
+def describe(
+    runs: list[dict[str, Any]], meta: dict[str, Any], budget: int | None, episodes: int
+) -> str:
     wall = sum(r["wall_s"] for r in runs)
     seeds = sorted({r["seed"] for r in runs})
     if budget:
         what = f"**{budget:,} environment steps per run** (every algorithm, every preset, registry defaults)"
     else:
         per = {r["preset"]: r["budget"] for r in runs}
-        what = ("**per-preset budgets of environment steps** (" + ", ".join(f"{p} {b:,}" for p, b in sorted(per.items()))
-                + "; every algorithm at its registry defaults)")
-    return (f"Budget: {what}; "
-            f"{len(runs)} training runs, seeds {seeds}; evaluation: {episodes} episodes on test seeds "
-            f"2,000,000,000 + i, greedy actions; learning curves on 10 validation episodes (1e9 + i). "
-            f"Sum of the runs' wall times {wall / 60:.1f} min"
-            + (f", {meta['jobs']} runs in parallel, the last invocation of the bench {meta['wall_s'] / 60:.1f} min on {meta['machine']}, "
-               f"finished {meta['finished_at']}" if meta else "") + ". Mean ± standard deviation over seeds.")
+        what = (
+            "**per-preset budgets of environment steps** ("
+            + ", ".join(f"{p} {b:,}" for p, b in sorted(per.items()))
+            + "; every algorithm at its registry defaults)"
+        )
+    return (
+        f"Budget: {what}; "
+        f"{len(runs)} training runs, seeds {seeds}; evaluation: {episodes} episodes on test seeds "
+        f"2,000,000,000 + i, greedy actions; learning curves on 10 validation episodes (1e9 + i). "
+        f"Sum of the runs' wall times {wall / 60:.1f} min"
+        + (
+            f", {meta['jobs']} runs in parallel, the last invocation of the bench {meta['wall_s'] / 60:.1f} min on {meta['machine']}, "
+            f"finished {meta['finished_at']}"
+            if meta
+            else ""
+        )
+        + ". Mean ± standard deviation over seeds."
+    )
 
 
-def supplement(out: Path, budget: int, episodes: int, scripted: dict[str, Any]) -> tuple[list[str], list[dict[str, Any]]]:
+def supplement(
+    out: Path, budget: int, episodes: int, scripted: dict[str, Any]
+) -> tuple[list[str], list[dict[str, Any]]]:
     runs, _, meta = load(out, budget)
     if not runs:
         return [], []
-    return [f"## Table 2 again at {budget:,} environment steps per run", "", describe(runs, meta, budget, episodes), "",
-            *table2(runs, scripted), "", *goals_table(runs, scripted), ""], runs
+    return [
+        f"## Table 2 again at {budget:,} environment steps per run",
+        "",
+        describe(runs, meta, budget, episodes),
+        "",
+        *table2(runs, scripted),
+        "",
+        *goals_table(runs, scripted),
+        "",
+    ], runs
 
 
-def write_report(out: Path, budget: int | None, episodes: int, write_docs: bool = True, also: list[int] | None = None) -> str:
+def write_report(
+    out: Path,
+    budget: int | None,
+    episodes: int,
+    write_docs: bool = True,
+    also: list[int] | None = None,
+) -> str:
     runs, scripted, meta = load(out, budget)
     if not runs:
         raise SystemExit(f"no runs with budget {budget} under {out}")
@@ -284,29 +418,52 @@ def write_report(out: Path, budget: int | None, episodes: int, write_docs: bool 
         extra += lines
     speed = speed_table(runs)
     parts = [
-        "# Results of `make bench-learn`", "",
+        "# Results of `make bench-learn`",
+        "",
         "Written by `python -m bench.learn` from the runs' JSON (copied to "
-        f"`docs/results/learn-b{budget or 'presets'}.json`); do not edit the tables by hand.", "", what, "",
-        "## Group containment (our Table 2)", "",
+        f"`docs/results/learn-b{budget or 'presets'}.json`); do not edit the tables by hand.",
+        "",
+        what,
+        "",
+        "## Group containment (our Table 2)",
+        "",
         "Steps: mean episode length, failures at the 80-step cap. Success: % of episodes. Reward: mean per-step "
-        "reward. The paper's rows are its own world and budget (30 min per seed); ours are this machine's.", "",
-        *table2(runs, scripted), "",
-        "### Against the goals of issue 11", "", *goals_table(runs, scripted), "", *extra,
-        "## Formation control: learning curves and updates to converge", "",
-        "![learning curves](learning-curves.png)", "",
+        "reward. The paper's rows are its own world and budget (30 min per seed); ours are this machine's.",
+        "",
+        *table2(runs, scripted),
+        "",
+        "### Against the goals of issue 11",
+        "",
+        *goals_table(runs, scripted),
+        "",
+        *extra,
+        "## Formation control: learning curves and updates to converge",
+        "",
+        "![learning curves](learning-curves.png)",
+        "",
         "Updates to converge: the first curve point after which the validation reward stays within 0.05 of its "
         "final level, and improved on the first point by more than that (paper: 6,200 for CRL-CBAM, 7,500 for the "
         "others at N = 15). An update is one gradient step for the replay learners and one PPO rollout (of "
-        "epochs x minibatches steps) for TRANSFER.", "",
-        *curves_table(runs, scripted), "",
-        "## Robustness: trained on one preset, evaluated unchanged on twice the team, 3 m and 6 m maps", "",
-        *robustness_table(runs, scripted), "",
-        "## Ablation: CRL-CBAM with and without CBAM and communication (N = 15)", "",
-        *ablation_table(runs), "",
-        "## Training speed", "",
+        "epochs x minibatches steps) for TRANSFER.",
+        "",
+        *curves_table(runs, scripted),
+        "",
+        "## Robustness: trained on one preset, evaluated unchanged on twice the team, 3 m and 6 m maps",
+        "",
+        *robustness_table(runs, scripted),
+        "",
+        "## Ablation: CRL-CBAM with and without CBAM and communication (N = 15)",
+        "",
+        *ablation_table(runs),
+        "",
+        "## Training speed",
+        "",
         "Agent-steps per second of the whole loop (collection, inference, updates and the learning-curve "
         "evaluations), from each run's own wall time, one torch thread per run, two runs at a time on the "
-        "2-core machine (the load at the start is in the budget line above).", "", *speed, "",
+        "2-core machine (the load at the start is in the budget line above).",
+        "",
+        *speed,
+        "",
     ]
     text = "\n".join(parts)
     if write_docs:
@@ -318,7 +475,9 @@ def write_report(out: Path, budget: int | None, episodes: int, write_docs: bool 
         (DOCS / "results").mkdir(exist_ok=True)
         for run_budget, rs in [(budget, runs), *extra_runs.items()]:
             summary = {"meta": load(out, run_budget)[2], "scripted": scripted, "runs": rs}
-            (DOCS / "results" / f"learn-b{run_budget or 'presets'}.json").write_text(json.dumps(summary, indent=1))
+            (DOCS / "results" / f"learn-b{run_budget or 'presets'}.json").write_text(
+                json.dumps(summary, indent=1)
+            )
         write_section(DOCS / "benchmarks.md", what + "\n\n" + "\n".join(speed))
     print(text)
     return text

@@ -32,8 +32,8 @@ START, END = "<!-- bench-loop:start -->", "<!-- bench-loop:end -->"
 
 
 def loop_speed(algorithm: str, preset_name: str, budget: int) -> dict[str, Any]:
-    from sim import preset
     from learn.training import train
+    from sim import preset
 
     spec = preset(preset_name)
     # Updates from the first vector step that has a minibatch, so the figure is the steady loop.
@@ -41,21 +41,29 @@ def loop_speed(algorithm: str, preset_name: str, budget: int) -> dict[str, Any]:
     t0 = time.perf_counter()
     out = train(spec, algorithm, hp, budget, seed=0)
     wall = time.perf_counter() - t0
-    return {"algorithm": algorithm, "preset": preset_name, "n_agents": spec.n_agents, "env_steps": out.env_steps,
-            "updates": out.updates, "wall_s": round(wall, 2),
-            "agent_steps_per_s": round(out.env_steps * spec.n_agents / wall, 1)}
+    return {
+        "algorithm": algorithm,
+        "preset": preset_name,
+        "n_agents": spec.n_agents,
+        "env_steps": out.env_steps,
+        "updates": out.updates,
+        "wall_s": round(wall, 2),
+        "agent_steps_per_s": round(out.env_steps * spec.n_agents / wall, 1),
+    }
 
 
-def time_to_success(budget: int, every: int, seed: int, threads: int, target: float = 90.0) -> dict[str, Any]:
+def time_to_success(
+    budget: int, every: int, seed: int, threads: int, target: float = 90.0
+) -> dict[str, Any]:
     """Training wall time until 30 validation episodes first reach `target` % success."""
     import torch
 
     from sim import preset
 
     torch.set_num_threads(threads)
-    from sim.evaluation import evaluate, validation_seeds
-    from learn.training import train
     from learn.common import Cancelled, Progress
+    from learn.training import train
+    from sim.evaluation import evaluate, validation_seeds
 
     spec = preset("formation-5")
     points: list[dict[str, float]] = []
@@ -70,9 +78,17 @@ def time_to_success(budget: int, every: int, seed: int, threads: int, target: fl
         e0 = time.perf_counter()
         result, _ = evaluate(p.policy(), spec, 30, validation_seeds(30))
         spent["eval"] += time.perf_counter() - e0
-        points.append({"env_steps": p.env_steps, "wall_s": round(time.perf_counter() - t0 - spent["eval"], 1),
-                       "success_rate": result.success_rate})
-        print(f"  {p.env_steps} env steps, {points[-1]['wall_s']} s: {result.success_rate:.0f} %", flush=True)
+        points.append(
+            {
+                "env_steps": p.env_steps,
+                "wall_s": round(time.perf_counter() - t0 - spent["eval"], 1),
+                "success_rate": result.success_rate,
+            }
+        )
+        print(
+            f"  {p.env_steps} env steps, {points[-1]['wall_s']} s: {result.success_rate:.0f} %",
+            flush=True,
+        )
         if result.success_rate >= target:
             raise Cancelled()
 
@@ -81,8 +97,16 @@ def time_to_success(budget: int, every: int, seed: int, threads: int, target: fl
     except Cancelled:
         pass
     hit = next((p for p in points if p["success_rate"] >= target), None)
-    return {"seed": seed, "target": target, "every": every, "threads": threads, "budget": budget, "points": points,
-            "wall_s": hit["wall_s"] if hit else None, "env_steps": hit["env_steps"] if hit else None}
+    return {
+        "seed": seed,
+        "target": target,
+        "every": every,
+        "threads": threads,
+        "budget": budget,
+        "points": points,
+        "wall_s": hit["wall_s"] if hit else None,
+        "env_steps": hit["env_steps"] if hit else None,
+    }
 
 
 def report(out: Path) -> str:
@@ -91,23 +115,34 @@ def report(out: Path) -> str:
         return ""
     # By thread count, the older code ("before...") first within each.
     names = sorted(labels, key=lambda n: (labels[n]["threads"], not n.startswith("before"), n))
-    lines = ["| algorithm | N | " + " | ".join(f"{n} (agent-steps/s)" for n in names) + " |",
-             "|---|---|" + "---|" * len(names)]
+    lines = [
+        "| algorithm | N | " + " | ".join(f"{n} (agent-steps/s)" for n in names) + " |",
+        "|---|---|" + "---|" * len(names),
+    ]
     for a in ALGORITHMS:
         for p in PRESETS:
             cells = []
             for n in names:
-                row = next((r for r in labels[n]["loop"] if r["algorithm"] == a and r["preset"] == p), None)
+                row = next(
+                    (r for r in labels[n]["loop"] if r["algorithm"] == a and r["preset"] == p), None
+                )
                 cells.append(f"{row['agent_steps_per_s']:,.0f}" if row else "–")
             n_agents = 8 if p == "containment-8" else 15
             lines.append(f"| {a} | {n_agents} | " + " | ".join(cells) + " |")
-    notes = [f"- `{n}`: {labels[n]['machine']}, {labels[n]['threads']} torch thread(s), {labels[n]['budget']:,} env steps "
-             f"per run, load before {labels[n]['load_before']}, finished {labels[n]['finished_at']}" for n in names]
-    tts = [f"- `{n}`: crl_cbam on formation-5 (seed {t['seed']}, budget {t.get('budget', 0):,}, {t.get('threads', 1)} "
-           f"threads) first reached {t['target']:.0f} % on 30 validation episodes after {t['wall_s']} s of training "
-           f"({t['env_steps']:,} env steps); points: "
-           + ", ".join(f"{p['env_steps']:,}: {p['success_rate']:.0f} %" for p in t["points"])
-           for n in names for t in labels[n].get("time_to_success", []) if t.get("wall_s") is not None]
+    notes = [
+        f"- `{n}`: {labels[n]['machine']}, {labels[n]['threads']} torch thread(s), {labels[n]['budget']:,} env steps "
+        f"per run, load before {labels[n]['load_before']}, finished {labels[n]['finished_at']}"
+        for n in names
+    ]
+    tts = [
+        f"- `{n}`: crl_cbam on formation-5 (seed {t['seed']}, budget {t.get('budget', 0):,}, {t.get('threads', 1)} "
+        f"threads) first reached {t['target']:.0f} % on 30 validation episodes after {t['wall_s']} s of training "
+        f"({t['env_steps']:,} env steps); points: "
+        + ", ".join(f"{p['env_steps']:,}: {p['success_rate']:.0f} %" for p in t["points"])
+        for n in names
+        for t in labels[n].get("time_to_success", [])
+        if t.get("wall_s") is not None
+    ]
     return "\n".join(lines + [""] + notes + ([""] + tts if tts else []))
 
 
@@ -117,12 +152,21 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--label", default="after")
     ap.add_argument("--algorithms", default=",".join(ALGORITHMS))
-    ap.add_argument("--time-to-success", action="store_true", help="also time crl_cbam to 90 % on formation-5")
+    ap.add_argument(
+        "--time-to-success", action="store_true", help="also time crl_cbam to 90 % on formation-5"
+    )
     ap.add_argument("--tts-seeds", type=int, default=1)
     ap.add_argument("--tts-every", type=int, default=4000)
     ap.add_argument("--tts-budget", type=int, default=40000)
-    ap.add_argument("--tts-threads", type=int, default=2, help="torch threads for the time to success (2 idle cores)")
-    ap.add_argument("--report", action="store_true", help="only write docs/benchmarks.md from bench/out/loop")
+    ap.add_argument(
+        "--tts-threads",
+        type=int,
+        default=2,
+        help="torch threads for the time to success (2 idle cores)",
+    )
+    ap.add_argument(
+        "--report", action="store_true", help="only write docs/benchmarks.md from bench/out/loop"
+    )
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     if not args.report:
@@ -131,17 +175,29 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(args.threads)
         path = OUT / f"{args.label}.json"
         # A later call with the same label adds to it (e.g. the time to success on its own).
-        record: dict[str, Any] = json.loads(path.read_text()) if path.exists() else {
-            "machine": f"{platform.machine()}, {os.cpu_count()} cores", "threads": args.threads,
-            "budget": args.budget, "load_before": open("/proc/loadavg").read().split()[0], "loop": []}
+        record: dict[str, Any] = (
+            json.loads(path.read_text())
+            if path.exists()
+            else {
+                "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+                "threads": args.threads,
+                "budget": args.budget,
+                "load_before": open("/proc/loadavg").read().split()[0],
+                "loop": [],
+            }
+        )
         for a in [a for a in args.algorithms.split(",") if a]:
             for p in PRESETS:
                 row = loop_speed(a, p, args.budget)
                 print(json.dumps(row), flush=True)
-                record["loop"] = [r for r in record["loop"] if (r["algorithm"], r["preset"]) != (a, p)] + [row]
+                record["loop"] = [
+                    r for r in record["loop"] if (r["algorithm"], r["preset"]) != (a, p)
+                ] + [row]
         if args.time_to_success:
-            record["time_to_success"] = [time_to_success(args.tts_budget, args.tts_every, s, args.tts_threads)
-                                         for s in range(args.tts_seeds)]
+            record["time_to_success"] = [
+                time_to_success(args.tts_budget, args.tts_every, s, args.tts_threads)
+                for s in range(args.tts_seeds)
+            ]
         record["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         path.write_text(json.dumps(record, indent=1))
     table = report(OUT)
@@ -150,7 +206,7 @@ def main(argv: list[str] | None = None) -> None:
     text = path.read_text()
     block = f"{START}\n{table}\n{END}"
     if START in text:
-        text = text[: text.index(START)] + block + text[text.index(END) + len(END):]
+        text = text[: text.index(START)] + block + text[text.index(END) + len(END) :]
     else:
         text += "\n## Training loop (`make bench-loop`)\n\n" + block + "\n"
     path.write_text(text)

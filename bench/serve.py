@@ -20,8 +20,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, cast
+from typing import Any, cast
 
 import numpy as np
 
@@ -70,8 +71,11 @@ def model_rows(blob: bytes, onnx: bytes, seconds: float) -> list[dict[str, Any]]
 
     net = cast(QPolicy, load_policy(blob)).net  # the blob is crl_cbam's
     rows = []
-    for label, batch, threads in (("one step, 15 agents", 1, 1), (f"batch of {BATCH} x 15 agents", BATCH, 1),
-                                  (f"batch of {BATCH} x 15 agents", BATCH, 2)):
+    for label, batch, threads in (
+        ("one step, 15 agents", 1, 1),
+        (f"batch of {BATCH} x 15 agents", BATCH, 1),
+        (f"batch of {BATCH} x 15 agents", BATCH, 2),
+    ):
         obs, _ = observations(batch, seed=batch)
         feed = {"grid": obs.grid, "vec": obs.vec, "adj": obs.adj}
         opts = ort.SessionOptions()
@@ -87,10 +91,22 @@ def model_rows(blob: bytes, onnx: bytes, seconds: float) -> list[dict[str, Any]]
         ref = eager().numpy()
         got = session.run(None, feed)[0]
         assert np.abs(ref - got).max() < 1e-5
-        for engine, fn in (("onnxruntime", lambda: session.run(None, feed)), ("torch eager", eager)):
+        for engine, fn in (
+            ("onnxruntime", lambda: session.run(None, feed)),
+            ("torch eager", eager),
+        ):
             s = timed(fn, seconds)
-            rows.append({"case": label, "threads": threads, "engine": engine, "calls": len(s), "p50": pct(s, 50),
-                         "p99": pct(s, 99), "rate": batch * N * len(s) / sum(s)})
+            rows.append(
+                {
+                    "case": label,
+                    "threads": threads,
+                    "engine": engine,
+                    "calls": len(s),
+                    "p50": pct(s, 50),
+                    "p99": pct(s, 99),
+                    "rate": batch * N * len(s) / sum(s),
+                }
+            )
             print(rows[-1], flush=True)
     return rows
 
@@ -105,15 +121,37 @@ def store_policy(url: str, blob: bytes, files: Any) -> str:
     from worker.export import store_exports
 
     with Session(engine_for(url), expire_on_commit=False) as session, session.begin():
-        job = jobs.create_job(session, JobIn(preset="formation-15", algorithm="crl_cbam", budget=BudgetIn(env_steps=1000),
-                                             restarts=1))
+        job = jobs.create_job(
+            session,
+            JobIn(
+                preset="formation-15",
+                algorithm="crl_cbam",
+                budget=BudgetIn(env_steps=1000),
+                restarts=1,
+            ),
+        )
         run = job.runs[0]
         jobs.claim_run(session, run.id, "bench")
         store_exports(session, files, job.id, run.id)
-        metrics = {"episodes": 1, "success_rate": 0.0, "mean_steps": 80.0, "mean_reward": -1.0, "collisions": 0.0,
-                   "final_distance": 1.0}
-        jobs.finish_run(session, run, RunStatus.SUCCEEDED, metrics=metrics, curve=[], policy_blob=blob, wall_s=0.0,
-                        env_steps=1000, worker="bench")
+        metrics = {
+            "episodes": 1,
+            "success_rate": 0.0,
+            "mean_steps": 80.0,
+            "mean_reward": -1.0,
+            "collisions": 0.0,
+            "final_distance": 1.0,
+        }
+        jobs.finish_run(
+            session,
+            run,
+            RunStatus.SUCCEEDED,
+            metrics=metrics,
+            curve=[],
+            policy_blob=blob,
+            wall_s=0.0,
+            env_steps=1000,
+            worker="bench",
+        )
         session.flush()
         return session.query(PolicyRecord).filter(PolicyRecord.run_id == run.id).one().id
 
@@ -125,43 +163,96 @@ def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
 
     data = Path(tempfile.mkdtemp(prefix="cogrl-bench-serve-"))
     url = f"sqlite:///{data / 'cogrl.sqlite3'}"
-    env = dict(os.environ, COGRL_PROFILE="development", COGRL_AUTH="open", DATABASE_URL=url, BROKER_URL="filesystem://",
-               COGRL_DATA_DIR=str(data), COGRL_RATE_LIMIT_PER_MINUTE="0")
-    subprocess.run([sys.executable, "-m", "worker.cli", "migrate"], cwd=ROOT, env=env, check=True, capture_output=True)
+    env = dict(
+        os.environ,
+        COGRL_PROFILE="development",
+        COGRL_AUTH="open",
+        DATABASE_URL=url,
+        BROKER_URL="filesystem://",
+        COGRL_DATA_DIR=str(data),
+        COGRL_RATE_LIMIT_PER_MINUTE="0",
+    )
+    subprocess.run(
+        [sys.executable, "-m", "worker.cli", "migrate"],
+        cwd=ROOT,
+        env=env,
+        check=True,
+        capture_output=True,
+    )
     os.environ.update({k: env[k] for k in ("DATABASE_URL", "BROKER_URL", "COGRL_DATA_DIR")})
     policy_id = store_policy(url, blob, files)
     proc, base = serve("app.main:app", env, data / "api.log")
     rows = []
     try:
         obs1, state1 = observations(1, seed=1)
-        pz = {"observations": [{f"agent_{i}": {"grid": obs1.grid[0, i].tolist(), "vec": obs1.vec[0, i].tolist(),
-                                               "adj": obs1.adj[0, i].astype(int).tolist()} for i in range(N)}]}
+        pz = {
+            "observations": [
+                {
+                    f"agent_{i}": {
+                        "grid": obs1.grid[0, i].tolist(),
+                        "vec": obs1.vec[0, i].tolist(),
+                        "adj": obs1.adj[0, i].astype(int).tolist(),
+                    }
+                    for i in range(N)
+                }
+            ]
+        }
         _, state64 = observations(64, seed=64)
 
         def world(st: Any) -> dict[str, Any]:
-            return {"state": {"positions": np.round(st.pos, 4).tolist(), "landmarks": np.round(st.landmarks, 4).tolist(),
-                              "obstacles": np.round(st.obstacles, 4).tolist(), "t": st.t.tolist(),
-                              "last_actions": st.last_action.tolist()}}
+            return {
+                "state": {
+                    "positions": np.round(st.pos, 4).tolist(),
+                    "landmarks": np.round(st.landmarks, 4).tolist(),
+                    "obstacles": np.round(st.obstacles, 4).tolist(),
+                    "t": st.t.tolist(),
+                    "last_actions": st.last_action.tolist(),
+                }
+            }
 
         with httpx.Client(base_url=base, timeout=30) as client:
-            for label, body, batch in (("one step, 15 agents, PettingZoo observations", pz, 1),
-                                       ("one step, 15 agents, world state", world(state1), 1),
-                                       ("64 environments x 15 agents, world states", world(state64), 64)):
+            for label, body, batch in (
+                ("one step, 15 agents, PettingZoo observations", pz, 1),
+                ("one step, 15 agents, world state", world(state1), 1),
+                ("64 environments x 15 agents, world states", world(state64), 64),
+            ):
                 content = json.dumps(body, separators=(",", ":")).encode()
                 headers = {"content-type": "application/json"}
 
                 def call() -> None:
-                    r = client.post(f"/v1/policies/{policy_id}/act", content=content, headers=headers)
+                    r = client.post(
+                        f"/v1/policies/{policy_id}/act", content=content, headers=headers
+                    )
                     assert r.status_code == 200, r.text
 
                 s = timed(call, seconds, max_calls=3000)
-                rows.append({"case": label, "bytes": len(content), "calls": len(s), "p50": pct(s, 50), "p99": pct(s, 99),
-                             "rate": batch * N * len(s) / sum(s)})
+                rows.append(
+                    {
+                        "case": label,
+                        "bytes": len(content),
+                        "calls": len(s),
+                        "p50": pct(s, 50),
+                        "p99": pct(s, 99),
+                        "rate": batch * N * len(s) / sum(s),
+                    }
+                )
                 print(rows[-1], flush=True)
             # The floor: the same route machinery (auth, ownership, database) without a model.
-            s = timed(lambda: client.get(f"/v1/policies/{policy_id}").raise_for_status(), seconds, max_calls=3000)
-            rows.append({"case": "beside it: GET /v1/policies/{id} (no model)", "bytes": 0, "calls": len(s),
-                         "p50": pct(s, 50), "p99": pct(s, 99), "rate": float("nan")})
+            s = timed(
+                lambda: client.get(f"/v1/policies/{policy_id}").raise_for_status(),
+                seconds,
+                max_calls=3000,
+            )
+            rows.append(
+                {
+                    "case": "beside it: GET /v1/policies/{id} (no model)",
+                    "bytes": 0,
+                    "calls": len(s),
+                    "p50": pct(s, 50),
+                    "p99": pct(s, 99),
+                    "rate": float("nan"),
+                }
+            )
     finally:
         proc.terminate()
         proc.wait(10)
@@ -176,15 +267,17 @@ def main() -> None:
     import torch
 
     from learn import registry
-    from sim import preset
     from learn.common import policy_blob
     from learn.crl_cbam.params import CrlCbamParams
     from learn.crl_cbam.trainer import QNetwork
+    from sim import preset
     from worker.export import export_policy
 
     torch.manual_seed(0)
     hp = cast(CrlCbamParams, registry.parse("crl_cbam", None))
-    blob = policy_blob("crl_cbam", hp.model_dump(), preset("formation-15"), QNetwork(hp).state_dict())
+    blob = policy_blob(
+        "crl_cbam", hp.model_dump(), preset("formation-15"), QNetwork(hp).state_dict()
+    )
     files = export_policy(blob)
     models = model_rows(blob, files.onnx, args.seconds)
     http = http_rows(blob, files, args.seconds)
@@ -203,28 +296,46 @@ def main() -> None:
         "|---|---|---|---|---|---|",
     ]
     for r in models:
-        lines.append(f"| {r['case']} | {r['threads']} | {r['engine']} | {r['p50']:.2f} | {r['p99']:.2f} | {r['rate']:,.0f} |")
-    lines += ["", "| `POST /v1/policies/{id}/act` over loopback (one client, SQLite) | body | p50 ms | p99 ms | agent-actions/s |",
-              "|---|---|---|---|---|"]
+        lines.append(
+            f"| {r['case']} | {r['threads']} | {r['engine']} | {r['p50']:.2f} | {r['p99']:.2f} | {r['rate']:,.0f} |"
+        )
+    lines += [
+        "",
+        "| `POST /v1/policies/{id}/act` over loopback (one client, SQLite) | body | p50 ms | p99 ms | agent-actions/s |",
+        "|---|---|---|---|---|",
+    ]
     for r in http:
         rate = "" if r["rate"] != r["rate"] else f"{r['rate']:,.0f}"
-        lines.append(f"| {r['case']} | {r['bytes'] / 1024:.1f} KiB | {r['p50']:.2f} | {r['p99']:.2f} | {rate} |")
-    one = next(r for r in models if r["engine"] == "onnxruntime" and r["case"].startswith("one step"))
+        lines.append(
+            f"| {r['case']} | {r['bytes'] / 1024:.1f} KiB | {r['p50']:.2f} | {r['p99']:.2f} | {rate} |"
+        )
+    one = next(
+        r for r in models if r["engine"] == "onnxruntime" and r["case"].startswith("one step")
+    )
     route = next(r for r in http if "world state" in r["case"] and r["case"].startswith("one step"))
     best = max(r["rate"] for r in models if r["engine"] == "onnxruntime")
     best_http = max(r["rate"] for r in http if r["rate"] == r["rate"])
     verdict = lambda ok: "met" if ok else "not met"  # noqa: E731
-    lines += ["", "Goals (issue 12), on this machine as loaded above: p99 under 10 ms for one step of 15 agents: "
-              f"{verdict(one['p99'] < 10)} by the model ({one['p99']:.1f} ms), {verdict(route['p99'] < 10)} through the "
-              f"route ({route['p99']:.1f} ms, whose floor without a model is the last row); at least 50,000 "
-              f"agent-actions/s batched: {verdict(best >= 50_000)} ({best:,.0f} by the model, {best_http:,.0f} through "
-              "the route).", ""]
+    lines += [
+        "",
+        "Goals (issue 12), on this machine as loaded above: p99 under 10 ms for one step of 15 agents: "
+        f"{verdict(one['p99'] < 10)} by the model ({one['p99']:.1f} ms), {verdict(route['p99'] < 10)} through the "
+        f"route ({route['p99']:.1f} ms, whose floor without a model is the last row); at least 50,000 "
+        f"agent-actions/s batched: {verdict(best >= 50_000)} ({best:,.0f} by the model, {best_http:,.0f} through "
+        "the route).",
+        "",
+    ]
     section = "\n".join(lines)
     print(section)
     text = DOC.read_text() if DOC.exists() else "# Benchmarks\n"
     block = f"<!-- bench-serve:start -->\n{section}\n<!-- bench-serve:end -->"
     if "<!-- bench-serve:start -->" in text:
-        text = re.sub(r"<!-- bench-serve:start -->.*?<!-- bench-serve:end -->", lambda _: block, text, flags=re.S)
+        text = re.sub(
+            r"<!-- bench-serve:start -->.*?<!-- bench-serve:end -->",
+            lambda _: block,
+            text,
+            flags=re.S,
+        )
     else:
         text = text.rstrip() + "\n\n" + block + "\n"
     DOC.write_text(text)

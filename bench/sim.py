@@ -21,8 +21,9 @@ import statistics
 import sys
 import time
 import tracemalloc
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -123,7 +124,10 @@ def assignment_methods(n: int, batch: int) -> dict[str, float]:
         for b in range(batch):
             linear_sum_assignment(cost[b])
 
-    return {"scipy per env": 1000 * best_of(scipy_loop, 3), "batched": 1000 * best_of(lambda: match(pos, s), 3)}
+    return {
+        "scipy per env": 1000 * best_of(scipy_loop, 3),
+        "batched": 1000 * best_of(lambda: match(pos, s), 3),
+    }
 
 
 @contextlib.contextmanager
@@ -164,14 +168,16 @@ def time_peers(seconds: float, repeats: int) -> dict[str, list[float]]:
                     for envs in (1, 1024):
                         r = vmas_bench.bench(n, envs, seconds)
                         out.setdefault(f"VMAS simple_spread (CPU, {label})|{n}|{envs}", []).append(
-                            r["agent_steps_per_s"])
+                            r["agent_steps_per_s"]
+                        )
         torch.set_num_threads(threads)
     with peer_module("bench_numpy_opt") as bare:
         for _ in range(repeats):
             for n in (5, 15):
                 r = bare.bench(1024, n, seconds)
-                out.setdefault(f"bare NumPy step, no observation or assignment (ceiling)|{n}|1024", []).append(
-                    r["agent_steps_per_s"])
+                out.setdefault(
+                    f"bare NumPy step, no observation or assignment (ceiling)|{n}|1024", []
+                ).append(r["agent_steps_per_s"])
     return out
 
 
@@ -185,7 +191,9 @@ def fmt(x: float) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=2.0, help="timing per configuration and repeat")
+    ap.add_argument(
+        "--seconds", type=float, default=2.0, help="timing per configuration and repeat"
+    )
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-peers", action="store_true", help="skip mpe2 and VMAS (no ratios then)")
     ap.add_argument("--no-write", action="store_true", help="print only, leave docs/benchmarks.md")
@@ -199,7 +207,9 @@ def main(argv: list[str] | None = None) -> None:
         for n in TEAMS:
             for b in BATCHES:
                 ours.setdefault((n, b), []).append(time_ours(scenario(n), b, args.seconds))
-                print(f"ours rep {rep} N={n} B={b}: {fmt(ours[(n, b)][-1])} agent-steps/s", flush=True)
+                print(
+                    f"ours rep {rep} N={n} B={b}: {fmt(ours[(n, b)][-1])} agent-steps/s", flush=True
+                )
     med = {k: statistics.median(v) for k, v in ours.items()}
     peers = {} if args.no_peers else time_peers(args.seconds, args.repeats)
     peer_med = {k: statistics.median(v) for k, v in peers.items()}
@@ -234,25 +244,69 @@ def main(argv: list[str] | None = None) -> None:
     lines.append("")
     growth = (1 / med[(50, 1024)]) / (1 / med[(5, 1024)])
     rows = [
-        ("memory at B = 1024, N = 15: held between steps / peak during a step (tracemalloc)", f"{held:.0f} MB / {peak:.0f} MB", "< 300 MB"),
+        (
+            "memory at B = 1024, N = 15: held between steps / peak during a step (tracemalloc)",
+            f"{held:.0f} MB / {peak:.0f} MB",
+            "< 300 MB",
+        ),
         ("cost per agent-step, N = 50 over N = 5, B = 1024", f"{growth:.1f}x", "< 3x"),
     ]
     if peer_med:
-        vmas = max((v for k, v in peer_med.items() if k.startswith("VMAS") and k.endswith("|15|1024")), default=None)
-        form15, form5 = peer_med.get("mpe2 simple_formation_v1|15|1"), peer_med.get("mpe2 simple_formation_v1|5|1")
+        vmas = max(
+            (v for k, v in peer_med.items() if k.startswith("VMAS") and k.endswith("|15|1024")),
+            default=None,
+        )
+        form15, form5 = (
+            peer_med.get("mpe2 simple_formation_v1|15|1"),
+            peer_med.get("mpe2 simple_formation_v1|5|1"),
+        )
         if vmas:
-            rows.insert(0, ("B = 1024, N = 15 over VMAS at 1024 envs (its faster thread setting)", f"{med[(15, 1024)] / vmas:.1f}x", ">= 5x"))
+            rows.insert(
+                0,
+                (
+                    "B = 1024, N = 15 over VMAS at 1024 envs (its faster thread setting)",
+                    f"{med[(15, 1024)] / vmas:.1f}x",
+                    ">= 5x",
+                ),
+            )
         if form15:
-            rows.insert(1, ("B = 1024, N = 15 over mpe2 simple_formation_v1, 1 env", f"{med[(15, 1024)] / form15:.0f}x", ">= 100x"))
+            rows.insert(
+                1,
+                (
+                    "B = 1024, N = 15 over mpe2 simple_formation_v1, 1 env",
+                    f"{med[(15, 1024)] / form15:.0f}x",
+                    ">= 100x",
+                ),
+            )
         for n, ref in ((5, form5), (15, form15)):
             if ref:
-                rows.insert(2, (f"B = 1, N = {n}: step time of mpe2 simple_formation_v1 over ours", f"{med[(n, 1)] / ref:.1f}x", ">= 1x"))
-    lines += ["| ratio | measured | target |", "|---|---|---|"] + [f"| {a} | {b} | {c} |" for a, b, c in rows]
-    lines += ["", "Where a step's time goes at B = 1024, N = 15 (median ms of 5 calls):", "",
-              "| part | ms |", "|---|---|"] + [f"| {k} | {v:.1f} |" for k, v in parts.items()]
-    lines += ["", "The assignment, ms per batch of 1024 environments (states after 10 random steps): scipy's "
-              "`linear_sum_assignment` called once per environment against our compiled batch running the "
-              "same algorithm:", "", "| N | scipy per environment | batched |", "|---|---|---|"]
+                rows.insert(
+                    2,
+                    (
+                        f"B = 1, N = {n}: step time of mpe2 simple_formation_v1 over ours",
+                        f"{med[(n, 1)] / ref:.1f}x",
+                        ">= 1x",
+                    ),
+                )
+    lines += ["| ratio | measured | target |", "|---|---|---|"] + [
+        f"| {a} | {b} | {c} |" for a, b, c in rows
+    ]
+    lines += [
+        "",
+        "Where a step's time goes at B = 1024, N = 15 (median ms of 5 calls):",
+        "",
+        "| part | ms |",
+        "|---|---|",
+    ] + [f"| {k} | {v:.1f} |" for k, v in parts.items()]
+    lines += [
+        "",
+        "The assignment, ms per batch of 1024 environments (states after 10 random steps): scipy's "
+        "`linear_sum_assignment` called once per environment against our compiled batch running the "
+        "same algorithm:",
+        "",
+        "| N | scipy per environment | batched |",
+        "|---|---|---|",
+    ]
     lines += [f"| {n} | {a['scipy per env']:.1f} | {a['batched']:.1f} |" for n, a in assign.items()]
     table = "\n".join(lines)
     print("\n" + table)

@@ -42,17 +42,34 @@ def _attention_doc(rng: random.Random) -> bytes:
     steps = []
     for t in (0, 26, 53, 79):
         att = [[round(rng.random(), 4) for _ in range(GRID)] for _ in range(GRID)]
-        view = {c: [[float(rng.random() < 0.08) for _ in range(GRID)] for _ in range(GRID)] for c in CHANNELS}
+        view = {
+            c: [[float(rng.random() < 0.08) for _ in range(GRID)] for _ in range(GRID)]
+            for c in CHANNELS
+        }
         steps.append({"t": t, "attention": att, "view": view})
-    return json.dumps({"format": "cogrl-attention/1", "agent": 0, "seed": 2_000_000_000, "episode_steps": 80,
-                       "grid": GRID, "channels": list(CHANNELS), "steps": steps}).encode()
+    return json.dumps(
+        {
+            "format": "cogrl-attention/1",
+            "agent": 0,
+            "seed": 2_000_000_000,
+            "episode_steps": 80,
+            "grid": GRID,
+            "channels": list(CHANNELS),
+            "steps": steps,
+        }
+    ).encode()
 
 
 def _metrics(rng: random.Random, n: int) -> dict[str, dict[str, float]]:
     base = max(0.0, min(100.0, 95 - 3.2 * n + rng.gauss(0, 12)))
     out = {}
-    for key, mean in (("success_rate", base), ("mean_steps", 80 - 0.5 * base), ("mean_reward", -1.5 + base / 80),
-                      ("collisions", rng.random() * 3), ("final_distance", 0.1 + rng.random()), ):
+    for key, mean in (
+        ("success_rate", base),
+        ("mean_steps", 80 - 0.5 * base),
+        ("mean_reward", -1.5 + base / 80),
+        ("collisions", rng.random() * 3),
+        ("final_distance", 0.1 + rng.random()),
+    ):
         std = abs(mean) * 0.1
         out[key] = {"mean": mean, "std": std, "min": mean - std, "max": mean + std}
     return out
@@ -64,12 +81,23 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
     a policy, a picture and attention maps), `cycles` self-learning cycles. Returns ids to look at."""
     from sqlalchemy import insert
 
-    from learn import registry
     from app.cognition.features import FEATURE_VERSION, extract
     from app.cognition.library import bump
     from app.db import utcnow
-    from app.models import Artifact, Case, CaseResult, Cycle, CycleCandidate, Job, PolicyRecord, Run, Spec, new_id
+    from app.models import (
+        Artifact,
+        Case,
+        CaseResult,
+        Cycle,
+        CycleCandidate,
+        Job,
+        PolicyRecord,
+        Run,
+        Spec,
+        new_id,
+    )
     from app.specs import canonical, spec_hash
+    from learn import registry
     from sim.spec import ScenarioSpec, TaskKind
 
     rng = random.Random(seed)
@@ -83,14 +111,21 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
         m = 1 if kind == "formation" else 2
         n = m * rng.randint(2 if kind == "formation" else 2, 15)
         while True:  # one case per scenario: draw again on the rare repeat
-            spec = ScenarioSpec(kind=kind, n_agents=n, n_landmarks=m, map_size=round(3.0 + 9.0 * rng.random(), 3),
-                                n_obstacles=rng.randint(0, 4))
+            spec = ScenarioSpec(
+                kind=kind,
+                n_agents=n,
+                n_landmarks=m,
+                map_size=round(3.0 + 9.0 * rng.random(), 3),
+                n_obstacles=rng.randint(0, 4),
+            )
             digest = spec_hash(spec)
             if digest not in seen:
                 seen.add(digest)
                 break
         sid = new_id()
-        specs.append({"id": sid, "hash": digest, "kind": kind, "body": canonical(spec), "created_at": now})
+        specs.append(
+            {"id": sid, "hash": digest, "kind": kind, "body": canonical(spec), "created_at": now}
+        )
         cid = new_id()
         algorithm = rng.choice(algorithms)
         hp = registry.get(algorithm).defaults()
@@ -102,18 +137,48 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
         for k in range(rng.randint(1, 3)):
             rid = new_id()
             outcome = "first" if k == 0 else rng.choice(["replaced", "kept_incumbent", "retested"])
-            history.append({"id": rid, "case_id": cid, "job_id": None, "algorithm": algorithm, "hyperparameters": hp,
-                            "score": score - 0.05 * k, "score_std": 0.05, "restarts": 3, "budget_env_steps": 20000,
-                            "metrics": metrics, "outcome": outcome, "reason": f"synthetic result {k} for the benchmark",
-                            "provenance": {"purpose": "online"}, "created_at": now - timedelta(hours=3 - k)})
+            history.append(
+                {
+                    "id": rid,
+                    "case_id": cid,
+                    "job_id": None,
+                    "algorithm": algorithm,
+                    "hyperparameters": hp,
+                    "score": score - 0.05 * k,
+                    "score_std": 0.05,
+                    "restarts": 3,
+                    "budget_env_steps": 20000,
+                    "metrics": metrics,
+                    "outcome": outcome,
+                    "reason": f"synthetic result {k} for the benchmark",
+                    "provenance": {"purpose": "online"},
+                    "created_at": now - timedelta(hours=3 - k),
+                }
+            )
         results += history
         age = timedelta(minutes=rng.randint(0, 60 * 24 * 30))
-        case_rows.append({
-            "id": cid, "spec_id": sid, "feature_version": FEATURE_VERSION, "features": extract(spec), "algorithm": algorithm,
-            "hyperparameters": hp, "score": score, "score_std": 0.05, "score_lower": score - 0.1, "metrics": metrics,
-            "restarts": 3, "origin": rng.choice(["online", "online", "self_learning", "seeded"]), "status": "active",
-            "best_result_id": history[0]["id"], "created_at": now - age, "updated_at": now - age, "improved_at": now - age,
-            "revisited_at": None})
+        case_rows.append(
+            {
+                "id": cid,
+                "spec_id": sid,
+                "feature_version": FEATURE_VERSION,
+                "features": extract(spec),
+                "algorithm": algorithm,
+                "hyperparameters": hp,
+                "score": score,
+                "score_std": 0.05,
+                "score_lower": score - 0.1,
+                "metrics": metrics,
+                "restarts": 3,
+                "origin": rng.choice(["online", "online", "self_learning", "seeded"]),
+                "status": "active",
+                "best_result_id": history[0]["id"],
+                "created_at": now - age,
+                "updated_at": now - age,
+                "improved_at": now - age,
+                "revisited_at": None,
+            }
+        )
         case_of_spec[sid] = (cid, history[0]["id"])
     job_rows, run_rows, artifacts, policies = [], [], [], []
     attention = _attention_doc(rng)
@@ -122,50 +187,163 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
         sid = spec_ids[j % len(spec_ids)]
         cid, best_result = case_of_spec[sid]
         case = case_rows[j % len(case_rows)]
-        status = "succeeded" if j % 10 < 8 else rng.choice(["running", "queued", "failed", "cancelled"])
+        status = (
+            "succeeded" if j % 10 < 8 else rng.choice(["running", "queued", "failed", "cancelled"])
+        )
         jid, restarts, budget = new_id(), rng.randint(1, 3), 20000
         per_restart, best_policy = [], None
         for r in range(restarts):
             rid = new_id()
             done = status == "succeeded"
-            curve = [{"env_steps": s, "updates": s // 8, "wall_s": s / 500, "episodes": 10,
-                      "success_rate": min(100.0, s / budget * (60 + 10 * r) + rng.random() * 5), "mean_steps": 70.0,
-                      "mean_reward": -1.2 + s / budget, "collisions": 0.5, "final_distance": 0.3}
-                     for s in range(budget // 10, budget + 1, budget // 10)]
-            scores = {"episodes": 30, "success_rate": curve[-1]["success_rate"], "mean_steps": 60.0, "mean_reward": -0.4,
-                 "collisions": 0.4, "final_distance": 0.2}
-            run_rows.append({"id": rid, "job_id": jid, "restart": r, "seed": rng.randint(0, 10**9), "status": status,
-                             "env_steps": budget if done else budget // 2, "updates": 100, "curve": curve if done else curve[:5],
-                             "progress": {"evaluation": curve[4]}, "metrics": scores if done else None, "wall_s": 40.0,
-                             "attempts": 1})
+            curve = [
+                {
+                    "env_steps": s,
+                    "updates": s // 8,
+                    "wall_s": s / 500,
+                    "episodes": 10,
+                    "success_rate": min(100.0, s / budget * (60 + 10 * r) + rng.random() * 5),
+                    "mean_steps": 70.0,
+                    "mean_reward": -1.2 + s / budget,
+                    "collisions": 0.5,
+                    "final_distance": 0.3,
+                }
+                for s in range(budget // 10, budget + 1, budget // 10)
+            ]
+            scores = {
+                "episodes": 30,
+                "success_rate": curve[-1]["success_rate"],
+                "mean_steps": 60.0,
+                "mean_reward": -0.4,
+                "collisions": 0.4,
+                "final_distance": 0.2,
+            }
+            run_rows.append(
+                {
+                    "id": rid,
+                    "job_id": jid,
+                    "restart": r,
+                    "seed": rng.randint(0, 10**9),
+                    "status": status,
+                    "env_steps": budget if done else budget // 2,
+                    "updates": 100,
+                    "curve": curve if done else curve[:5],
+                    "progress": {"evaluation": curve[4]},
+                    "metrics": scores if done else None,
+                    "wall_s": 40.0,
+                    "attempts": 1,
+                }
+            )
             pid = None
             if done:
                 pid, art = new_id(), new_id()
-                artifacts.append({"id": art, "kind": "policy", "media_type": "application/octet-stream", "filename": "p.pt",
-                                  "size": 1, "sha256": "0" * 64, "content": b"x", "job_id": jid, "run_id": rid, "created_at": now})
-                artifacts.append({"id": new_id(), "kind": "attention", "media_type": "application/json", "filename": "a.json",
-                                  "size": len(attention), "sha256": "0" * 64, "content": attention, "job_id": jid,
-                                  "run_id": rid, "created_at": now})
-                policies.append({"id": pid, "run_id": rid, "job_id": jid, "spec_id": sid, "algorithm": case["algorithm"],
-                                 "hyperparameters": case["hyperparameters"], "metrics": scores, "artifact_id": art, "created_at": now})
+                artifacts.append(
+                    {
+                        "id": art,
+                        "kind": "policy",
+                        "media_type": "application/octet-stream",
+                        "filename": "p.pt",
+                        "size": 1,
+                        "sha256": "0" * 64,
+                        "content": b"x",
+                        "job_id": jid,
+                        "run_id": rid,
+                        "created_at": now,
+                    }
+                )
+                artifacts.append(
+                    {
+                        "id": new_id(),
+                        "kind": "attention",
+                        "media_type": "application/json",
+                        "filename": "a.json",
+                        "size": len(attention),
+                        "sha256": "0" * 64,
+                        "content": attention,
+                        "job_id": jid,
+                        "run_id": rid,
+                        "created_at": now,
+                    }
+                )
+                policies.append(
+                    {
+                        "id": pid,
+                        "run_id": rid,
+                        "job_id": jid,
+                        "spec_id": sid,
+                        "algorithm": case["algorithm"],
+                        "hyperparameters": case["hyperparameters"],
+                        "metrics": scores,
+                        "artifact_id": art,
+                        "created_at": now,
+                    }
+                )
                 best_policy = best_policy or pid
-            per_restart.append({"restart": r, "seed": 0, "env_steps": budget, "wall_s": 40.0, "policy_id": pid, **scores})
+            per_restart.append(
+                {
+                    "restart": r,
+                    "seed": 0,
+                    "env_steps": budget,
+                    "wall_s": 40.0,
+                    "policy_id": pid,
+                    **scores,
+                }
+            )
         result = None
         if status == "succeeded":
-            result = {"restarts": per_restart, "failed_restarts": [], "aggregate": case["metrics"],
-                      "score": {"mean": case["score"], "std": 0.05, "restarts": restarts, "lower": case["score_lower"]},
-                      "policy_id": best_policy, "evaluation": {"episodes": 30, "seeds": "validation"},
-                      "case": {"id": cid, "outcome": "first", "reason": "synthetic"}}
-        job_rows.append({
-            "id": jid, "spec_id": sid, "status": status, "purpose": "online", "algorithm": case["algorithm"],
-            "hyperparameters": case["hyperparameters"], "selection": {
-                "algorithm": case["algorithm"], "hyperparameters": case["hyperparameters"], "source": "case",
-                "reason": "synthetic selection", "confidence": 0.5, "feature_version": FEATURE_VERSION, "features": case["features"],
-                "neighbours": [{"case_id": case_rows[(j + k) % len(case_rows)]["id"], "distance": 0.01 * k, "algorithm": case["algorithm"],
-                                "score": 0.5, "restarts": 3, "success_rate": 50.0} for k in range(1, 6)]},
-            "budget_env_steps": budget, "restarts": restarts, "seed": j, "eval_episodes": 30, "result": result,
-            "cancel_requested": False, "owner": None, "created_at": now - timedelta(seconds=jobs - j),
-            "started_at": now, "finished_at": now if status in ("succeeded", "failed", "cancelled") else None})
+            result = {
+                "restarts": per_restart,
+                "failed_restarts": [],
+                "aggregate": case["metrics"],
+                "score": {
+                    "mean": case["score"],
+                    "std": 0.05,
+                    "restarts": restarts,
+                    "lower": case["score_lower"],
+                },
+                "policy_id": best_policy,
+                "evaluation": {"episodes": 30, "seeds": "validation"},
+                "case": {"id": cid, "outcome": "first", "reason": "synthetic"},
+            }
+        job_rows.append(
+            {
+                "id": jid,
+                "spec_id": sid,
+                "status": status,
+                "purpose": "online",
+                "algorithm": case["algorithm"],
+                "hyperparameters": case["hyperparameters"],
+                "selection": {
+                    "algorithm": case["algorithm"],
+                    "hyperparameters": case["hyperparameters"],
+                    "source": "case",
+                    "reason": "synthetic selection",
+                    "confidence": 0.5,
+                    "feature_version": FEATURE_VERSION,
+                    "features": case["features"],
+                    "neighbours": [
+                        {
+                            "case_id": case_rows[(j + k) % len(case_rows)]["id"],
+                            "distance": 0.01 * k,
+                            "algorithm": case["algorithm"],
+                            "score": 0.5,
+                            "restarts": 3,
+                            "success_rate": 50.0,
+                        }
+                        for k in range(1, 6)
+                    ],
+                },
+                "budget_env_steps": budget,
+                "restarts": restarts,
+                "seed": j,
+                "eval_episodes": 30,
+                "result": result,
+                "cancel_requested": False,
+                "owner": None,
+                "created_at": now - timedelta(seconds=jobs - j),
+                "started_at": now,
+                "finished_at": now if status in ("succeeded", "failed", "cancelled") else None,
+            }
+        )
         # The case's chosen result came from this job: the case page then has curves, picture and attention.
         if status == "succeeded" and j < len(case_rows):
             for res in results:
@@ -173,33 +351,83 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
                     res["job_id"] = jid
                     break
     chunk = 2000
-    for model, rows in ((Spec, specs), (Job, job_rows), (Run, run_rows), (Artifact, artifacts), (PolicyRecord, policies),
-                        (Case, case_rows), (CaseResult, results)):
+    for model, rows in (
+        (Spec, specs),
+        (Job, job_rows),
+        (Run, run_rows),
+        (Artifact, artifacts),
+        (PolicyRecord, policies),
+        (Case, case_rows),
+        (CaseResult, results),
+    ):
         for i in range(0, len(rows), chunk):
-            session.execute(insert(model), rows[i:i + chunk])
+            session.execute(insert(model), rows[i : i + chunk])
     cycle_ids = []
     for c in range(cycles):
         cyc = new_id()
-        session.execute(insert(Cycle), [{"id": cyc, "status": "succeeded", "trigger": "beat", "actor": "beat", "plan": {},
-                                         "budget_env_steps": 400000, "spent_env_steps": 300000,
-                                         "sampled": [{"case_id": case_rows[k]["id"], "priority": 1.0, "why": "weak",
-                                                      "algorithm": case_rows[k]["algorithm"], "score": 0.4} for k in range(4)],
-                                         "kept": [], "summary": {"filed": 4}, "created_at": now - timedelta(hours=c)}])
-        session.execute(insert(CycleCandidate), [{"id": new_id(), "cycle_id": cyc, "position": k, "case_id": case_rows[k]["id"],
-                                                  "job_id": None, "source": "tpe", "algorithm": case_rows[k]["algorithm"],
-                                                  "hyperparameters": case_rows[k]["hyperparameters"], "why": "TPE",
-                                                  "created_at": now} for k in range(6)])
+        session.execute(
+            insert(Cycle),
+            [
+                {
+                    "id": cyc,
+                    "status": "succeeded",
+                    "trigger": "beat",
+                    "actor": "beat",
+                    "plan": {},
+                    "budget_env_steps": 400000,
+                    "spent_env_steps": 300000,
+                    "sampled": [
+                        {
+                            "case_id": case_rows[k]["id"],
+                            "priority": 1.0,
+                            "why": "weak",
+                            "algorithm": case_rows[k]["algorithm"],
+                            "score": 0.4,
+                        }
+                        for k in range(4)
+                    ],
+                    "kept": [],
+                    "summary": {"filed": 4},
+                    "created_at": now - timedelta(hours=c),
+                }
+            ],
+        )
+        session.execute(
+            insert(CycleCandidate),
+            [
+                {
+                    "id": new_id(),
+                    "cycle_id": cyc,
+                    "position": k,
+                    "case_id": case_rows[k]["id"],
+                    "job_id": None,
+                    "source": "tpe",
+                    "algorithm": case_rows[k]["algorithm"],
+                    "hyperparameters": case_rows[k]["hyperparameters"],
+                    "why": "TPE",
+                    "created_at": now,
+                }
+                for k in range(6)
+            ],
+        )
         cycle_ids.append(cyc)
     bump(session)
     session.commit()
     succeeded = next((r["id"] for r in job_rows if r["status"] == "succeeded"), None)
-    return {"case": case_rows[0]["id"] if case_rows else None, "job": succeeded, "cycle": cycle_ids[0] if cycle_ids else None}
+    return {
+        "case": case_rows[0]["id"] if case_rows else None,
+        "job": succeeded,
+        "cycle": cycle_ids[0] if cycle_ids else None,
+    }
 
 
 def pages(ids: dict[str, Any]) -> list[tuple[str, str]]:
     return [
         ("case library, default", "/cases"),
-        ("case library, filtered and sorted by success", "/cases?kind=formation&n_min=4&n_max=20&sort=success&order=asc"),
+        (
+            "case library, filtered and sorted by success",
+            "/cases?kind=formation&n_min=4&n_max=20&sort=success&order=asc",
+        ),
         ("case library, page 150", "/cases?page=150"),
         ("case", f"/cases/{ids['case']}"),
         ("jobs", "/jobs"),
@@ -217,8 +445,7 @@ def measure(url: str, label: str) -> dict[str, Any]:
     from fastapi.testclient import TestClient
     from sqlalchemy.orm import Session
 
-    from app.db import migrate_database
-    from app.db import engine_for, get_session
+    from app.db import engine_for, get_session, migrate_database
     from app.main import create_app
 
     migrate_database(url)
@@ -227,7 +454,9 @@ def measure(url: str, label: str) -> dict[str, Any]:
     with Session(engine) as s:
         ids = populate(s, CASES, JOBS)
     fill_s = time.perf_counter() - t0
-    if engine.dialect.name == "postgresql":  # statistics, as autovacuum would gather after a bulk load
+    if (
+        engine.dialect.name == "postgresql"
+    ):  # statistics, as autovacuum would gather after a bulk load
         with engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
             conn.exec_driver_sql("ANALYZE")
     app = create_app()
@@ -266,37 +495,65 @@ def measure(url: str, label: str) -> dict[str, Any]:
                 resp = c.get(path)
                 changed.setdefault(name, []).append((time.perf_counter() - t) * 1000)
         for name, path in pages(ids)[:2]:
-            rows.append(_row(f"{name}, first view after a library change", path, changed[name], resp))
+            rows.append(
+                _row(f"{name}, first view after a library change", path, changed[name], resp)
+            )
     engine.dispose()
     return {"label": label, "rows": rows, "cold_case_ms": cold_ms, "fill_s": fill_s}
 
 
 def _row(name: str, path: str, times: list[float], resp: Any) -> dict[str, Any]:
     times = sorted(times)
-    return {"page": name, "path": path, "median": statistics.median(times),
-            "p95": times[min(len(times) - 1, int(0.95 * len(times)))], "max": times[-1], "kb": len(resp.content) / 1024}
+    return {
+        "page": name,
+        "path": path,
+        "median": statistics.median(times),
+        "p95": times[min(len(times) - 1, int(0.95 * len(times)))],
+        "max": times[-1],
+        "kb": len(resp.content) / 1024,
+    }
 
 
 def report(results: list[dict[str, Any]]) -> str:
     import platform
 
-    lines = [START, "## Dashboard pages (`make bench-web`)", "",
-             f"Server-side render time of every page at {CASES:,} cases and {JOBS:,} jobs (synthetic rows, `bench/web.py`), "
-             f"in process through the app (routing, auth, queries, template; no network), {REPEAT} requests per page after "
-             f"one warm-up, on {os.cpu_count()} shared CPU cores ({platform.processor() or platform.machine()}; load average "
-             f"{os.getloadavg()[0]:.1f} at the end, other work included). "
-             f"Budget: {BUDGET_MS:.0f} ms.", ""]
-    head = "| page | " + " | ".join(f"{r['label']} median / p95 / max ms" for r in results) + " | size KiB |"
+    lines = [
+        START,
+        "## Dashboard pages (`make bench-web`)",
+        "",
+        f"Server-side render time of every page at {CASES:,} cases and {JOBS:,} jobs (synthetic rows, `bench/web.py`), "
+        f"in process through the app (routing, auth, queries, template; no network), {REPEAT} requests per page after "
+        f"one warm-up, on {os.cpu_count()} shared CPU cores ({platform.processor() or platform.machine()}; load average "
+        f"{os.getloadavg()[0]:.1f} at the end, other work included). "
+        f"Budget: {BUDGET_MS:.0f} ms.",
+        "",
+    ]
+    head = (
+        "| page | "
+        + " | ".join(f"{r['label']} median / p95 / max ms" for r in results)
+        + " | size KiB |"
+    )
     lines += [head, "|---|" + "---:|" * (len(results) + 1)]
     for i, row in enumerate(results[0]["rows"]):
-        cells = [f"{r['rows'][i]['median']:.0f} / {r['rows'][i]['p95']:.0f} / {r['rows'][i]['max']:.0f}" for r in results]
-        lines.append(f"| {row['page']} (`{row['path'].split('?')[0][:22]}`) | " + " | ".join(cells) + f" | {row['kb']:.0f} |")
+        cells = [
+            f"{r['rows'][i]['median']:.0f} / {r['rows'][i]['p95']:.0f} / {r['rows'][i]['max']:.0f}"
+            for r in results
+        ]
+        lines.append(
+            f"| {row['page']} (`{row['path'].split('?')[0][:22]}`) | "
+            + " | ".join(cells)
+            + f" | {row['kb']:.0f} |"
+        )
     worst = max(row["p95"] for r in results for row in r["rows"])
-    lines += ["", "First request of the case page in a fresh process (it loads the matcher's feature matrix; later "
-              "views use it for up to a minute, docs/decisions.md): " +
-              ", ".join(f"{r['label']} {r['cold_case_ms']:.0f} ms" for r in results) + ".",
-              f"Worst p95 over all pages: {worst:.0f} ms ({'within' if worst < BUDGET_MS else 'OVER'} the {BUDGET_MS:.0f} ms budget).",
-              END]
+    lines += [
+        "",
+        "First request of the case page in a fresh process (it loads the matcher's feature matrix; later "
+        "views use it for up to a minute, docs/decisions.md): "
+        + ", ".join(f"{r['label']} {r['cold_case_ms']:.0f} ms" for r in results)
+        + ".",
+        f"Worst p95 over all pages: {worst:.0f} ms ({'within' if worst < BUDGET_MS else 'OVER'} the {BUDGET_MS:.0f} ms budget).",
+        END,
+    ]
     return "\n".join(lines)
 
 
@@ -319,9 +576,15 @@ def main() -> None:
     results.append(measure(f"sqlite:///{sqlite}", "SQLite"))
     section = report(results)
     print(section)
-    text = DOC.read_text() if DOC.exists() else "# Benchmarks\n\nEach benchmark writes its own section.\n"
+    text = (
+        DOC.read_text()
+        if DOC.exists()
+        else "# Benchmarks\n\nEach benchmark writes its own section.\n"
+    )
     if START in text:
-        text = re.sub(re.escape(START) + ".*?" + re.escape(END), lambda _: section, text, flags=re.S)
+        text = re.sub(
+            re.escape(START) + ".*?" + re.escape(END), lambda _: section, text, flags=re.S
+        )
     else:
         text = text.rstrip("\n") + "\n\n" + section + "\n"
     DOC.write_text(text)

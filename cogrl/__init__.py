@@ -22,6 +22,18 @@ from cogrl.client import (
 )
 
 __all__ = [
-    "ApiError", "BadRequest", "Client", "Conflict", "ConnectionFailed", "Forbidden", "NotFound", "PayloadTooLarge",
-    "RateLimited", "ServerError", "Unauthorized", "Unavailable", "ValidationError", "WaitTimeout",
+    "ApiError",
+    "BadRequest",
+    "Client",
+    "Conflict",
+    "ConnectionFailed",
+    "Forbidden",
+    "NotFound",
+    "PayloadTooLarge",
+    "RateLimited",
+    "ServerError",
+    "Unauthorized",
+    "Unavailable",
+    "ValidationError",
+    "WaitTimeout",
 ]

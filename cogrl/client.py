@@ -36,8 +36,20 @@ from typing import Any, Literal, TypedDict
 import httpx
 
 __all__ = [
-    "ApiError", "BadRequest", "Client", "Conflict", "ConnectionFailed", "Forbidden", "NotFound", "PayloadTooLarge",
-    "RateLimited", "ServerError", "Unauthorized", "Unavailable", "ValidationError", "WaitTimeout",
+    "ApiError",
+    "BadRequest",
+    "Client",
+    "Conflict",
+    "ConnectionFailed",
+    "Forbidden",
+    "NotFound",
+    "PayloadTooLarge",
+    "RateLimited",
+    "ServerError",
+    "Unauthorized",
+    "Unavailable",
+    "ValidationError",
+    "WaitTimeout",
 ]
 
 DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
@@ -103,8 +115,14 @@ class ApiError(Exception):
 
     status: int | None = None
 
-    def __init__(self, message: str, *, status: int | None = None, detail: Any = None,
-                 response: httpx.Response | None = None) -> None:
+    def __init__(
+        self,
+        message: str,
+        *,
+        status: int | None = None,
+        detail: Any = None,
+        response: httpx.Response | None = None,
+    ) -> None:
         super().__init__(message)
         self.message = message
         if status is not None:
@@ -190,8 +208,20 @@ class WaitTimeout(ApiError, TimeoutError):
         self.last = last
 
 
-_BY_STATUS: dict[int, type[ApiError]] = {c.status: c for c in (
-    BadRequest, Unauthorized, Forbidden, NotFound, Conflict, PayloadTooLarge, ValidationError, RateLimited, Unavailable)}
+_BY_STATUS: dict[int, type[ApiError]] = {
+    c.status: c
+    for c in (
+        BadRequest,
+        Unauthorized,
+        Forbidden,
+        NotFound,
+        Conflict,
+        PayloadTooLarge,
+        ValidationError,
+        RateLimited,
+        Unavailable,
+    )
+}
 
 
 def error_from(response: httpx.Response) -> ApiError:
@@ -200,12 +230,18 @@ def error_from(response: httpx.Response) -> ApiError:
         body = response.json()
     except ValueError:
         body = None
-    detail = body.get("detail") if isinstance(body, dict) else (body if body is not None else response.text)
+    detail = (
+        body.get("detail")
+        if isinstance(body, dict)
+        else (body if body is not None else response.text)
+    )
     message = body.get("message") if isinstance(body, dict) else None
     if not message:
         if isinstance(detail, list):
-            message = "; ".join(f"{e.get('field', e.get('loc'))}: {e.get('msg')}" if isinstance(e, dict) else str(e)
-                                for e in detail)
+            message = "; ".join(
+                f"{e.get('field', e.get('loc'))}: {e.get('msg')}" if isinstance(e, dict) else str(e)
+                for e in detail
+            )
         else:
             message = str(detail or response.reason_phrase)
     status = response.status_code
@@ -254,10 +290,19 @@ class Client:
     """The cogrl API. `base_url` like "http://127.0.0.1:8000"; `api_key` a `cgrl_...` key (None
     for an open local server). `transport` replaces httpx's (tests, proxies, ASGI apps)."""
 
-    def __init__(self, base_url: str = "http://127.0.0.1:8000", api_key: str | None = None, *,
-                 timeout: float | httpx.Timeout = DEFAULT_TIMEOUT, max_retries: int = 4, backoff_s: float = 0.5,
-                 max_backoff_s: float = 30.0, max_retry_after_s: float = 120.0,
-                 transport: httpx.BaseTransport | None = None, headers: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        base_url: str = "http://127.0.0.1:8000",
+        api_key: str | None = None,
+        *,
+        timeout: float | httpx.Timeout = DEFAULT_TIMEOUT,
+        max_retries: int = 4,
+        backoff_s: float = 0.5,
+        max_backoff_s: float = 30.0,
+        max_retry_after_s: float = 120.0,
+        transport: httpx.BaseTransport | None = None,
+        headers: Mapping[str, str] | None = None,
+    ) -> None:
         if max_retries < 0:
             raise ValueError("max_retries must be >= 0")
         hdrs = {"User-Agent": USER_AGENT, **(headers or {})}
@@ -267,7 +312,9 @@ class Client:
         self.max_retries, self.backoff_s, self.max_backoff_s = max_retries, backoff_s, max_backoff_s
         self.max_retry_after_s = max_retry_after_s
         self.timeout = timeout if isinstance(timeout, httpx.Timeout) else httpx.Timeout(timeout)
-        self._http = httpx.Client(base_url=base_url, headers=hdrs, timeout=self.timeout, transport=transport)
+        self._http = httpx.Client(
+            base_url=base_url, headers=hdrs, timeout=self.timeout, transport=transport
+        )
         self._sleep: Callable[[float], None] = time.sleep
 
     def close(self) -> None:
@@ -283,11 +330,19 @@ class Client:
 
     def _delay(self, attempt: int) -> float:
         """Exponential backoff with jitter: about backoff_s * 2**attempt, at most max_backoff_s."""
-        return min(self.max_backoff_s, self.backoff_s * 2 ** attempt) * random.uniform(0.5, 1.0)
+        return min(self.max_backoff_s, self.backoff_s * 2**attempt) * random.uniform(0.5, 1.0)
 
-    def request(self, method: str, path: str, *, json: Any = None, params: Mapping[str, Any] | None = None,
-                headers: Mapping[str, str] | None = None, retry_transport: bool = False,
-                timeout: float | httpx.Timeout | None | object = _DEFAULT) -> httpx.Response:
+    def request(
+        self,
+        method: str,
+        path: str,
+        *,
+        json: Any = None,
+        params: Mapping[str, Any] | None = None,
+        headers: Mapping[str, str] | None = None,
+        retry_transport: bool = False,
+        timeout: float | httpx.Timeout | None | object = _DEFAULT,
+    ) -> httpx.Response:
         """Send one request, retrying 429 and 503 (and, with `retry_transport`, lost connections and
         timeouts); answer the response, or raise the typed error for a status >= 400."""
         params = {k: v for k, v in (params or {}).items() if v is not None}
@@ -295,7 +350,9 @@ class Client:
         attempt = 0
         while True:
             try:
-                resp = self._http.request(method, path, json=json, params=params, headers=headers, **kwargs)
+                resp = self._http.request(
+                    method, path, json=json, params=params, headers=headers, **kwargs
+                )
             except httpx.TransportError as exc:
                 if not retry_transport or attempt >= self.max_retries:
                     raise ConnectionFailed(f"{method} {path}: {type(exc).__name__}: {exc}") from exc
@@ -307,35 +364,69 @@ class Client:
                 if resp.status_code not in (429, 503) or attempt >= self.max_retries:
                     raise error
                 wait = error.retry_after
-                delay = min(wait, self.max_retry_after_s) if wait is not None else self._delay(attempt)
+                delay = (
+                    min(wait, self.max_retry_after_s) if wait is not None else self._delay(attempt)
+                )
             attempt += 1
             self._sleep(delay)
 
     def _json(self, method: str, path: str, **kwargs: Any) -> Any:
         return self.request(method, path, **kwargs).json()
 
-    def _bytes(self, path: str, params: Mapping[str, Any] | None, to: str | Path | None,
-               timeout: float | httpx.Timeout | None | object) -> bytes:
-        content = self.request("GET", path, params=params, retry_transport=True, timeout=timeout).content
+    def _bytes(
+        self,
+        path: str,
+        params: Mapping[str, Any] | None,
+        to: str | Path | None,
+        timeout: float | httpx.Timeout | None | object,
+    ) -> bytes:
+        content = self.request(
+            "GET", path, params=params, retry_transport=True, timeout=timeout
+        ).content
         if to is not None:
             Path(to).write_bytes(content)
         return content
 
     # --- jobs: the online process -------------------------------------------------------------
 
-    def submit(self, body: Mapping[str, Any] | None = None, *, preset: str | None = None,
-               task: Mapping[str, Any] | None = None, environment: Mapping[str, Any] | None = None,
-               algorithm: str | None = None, hyperparameters: Mapping[str, Any] | None = None,
-               env_steps: int | None = None, restarts: int | None = None, seed: int | None = None,
-               eval_episodes: int | None = None, idempotency_key: str | None = None) -> Job:
+    def submit(
+        self,
+        body: Mapping[str, Any] | None = None,
+        *,
+        preset: str | None = None,
+        task: Mapping[str, Any] | None = None,
+        environment: Mapping[str, Any] | None = None,
+        algorithm: str | None = None,
+        hyperparameters: Mapping[str, Any] | None = None,
+        env_steps: int | None = None,
+        restarts: int | None = None,
+        seed: int | None = None,
+        eval_episodes: int | None = None,
+        idempotency_key: str | None = None,
+    ) -> Job:
         """Submit a job (202): the body of POST /v1/jobs, or its fields as arguments (they
         override the body's; `env_steps` is `budget.env_steps`). Sends an Idempotency-Key (a new
         uuid4 unless given), the same on every retry of this call: it makes at most one job."""
-        payload = _body(body, preset=preset, task=task, environment=environment, algorithm=algorithm,
-                        hyperparameters=hyperparameters, env_steps=env_steps, restarts=restarts, seed=seed,
-                        eval_episodes=eval_episodes)
+        payload = _body(
+            body,
+            preset=preset,
+            task=task,
+            environment=environment,
+            algorithm=algorithm,
+            hyperparameters=hyperparameters,
+            env_steps=env_steps,
+            restarts=restarts,
+            seed=seed,
+            eval_episodes=eval_episodes,
+        )
         key = idempotency_key or str(uuid.uuid4())
-        return self._json("POST", "/v1/jobs", json=payload, headers={IDEMPOTENCY_HEADER: key}, retry_transport=True)
+        return self._json(
+            "POST",
+            "/v1/jobs",
+            json=payload,
+            headers={IDEMPOTENCY_HEADER: key},
+            retry_transport=True,
+        )
 
     def get_job(self, job_id: str) -> Job:
         """Status, live progress and, at the end, the result."""
@@ -343,8 +434,12 @@ class Client:
 
     def list_jobs(self, limit: int = 20, offset: int = 0, status: str | None = None) -> Page:
         """One page of jobs, newest first (a key's own; an admin's: all)."""
-        return self._json("GET", "/v1/jobs", params={"limit": limit, "offset": offset, "status": status},
-                          retry_transport=True)
+        return self._json(
+            "GET",
+            "/v1/jobs",
+            params={"limit": limit, "offset": offset, "status": status},
+            retry_transport=True,
+        )
 
     def iter_jobs(self, status: str | None = None, page_size: int = 100) -> Iterator[Job]:
         """Every job, newest first, page by page."""
@@ -364,8 +459,14 @@ class Client:
         """Learning curves of every restart: {"job_id", "restarts": [{"restart", "curve": [...]}]}."""
         return self._json("GET", f"/v1/jobs/{job_id}/curves", retry_transport=True)
 
-    def wait(self, job: str | Mapping[str, Any], *, timeout: float | None = None, poll_s: float = 1.0,
-             progress: Callable[[Job], None] | None = None) -> Job:
+    def wait(
+        self,
+        job: str | Mapping[str, Any],
+        *,
+        timeout: float | None = None,
+        poll_s: float = 1.0,
+        progress: Callable[[Job], None] | None = None,
+    ) -> Job:
         """Poll until the job is succeeded, failed or cancelled and answer its last state (check
         `status`; a failed job is not an exception). `progress(job)` is called after every poll.
         Raises WaitTimeout past `timeout` seconds (None: wait as long as it takes)."""
@@ -378,15 +479,25 @@ class Client:
             if state["status"] in TERMINAL:
                 return state
             if deadline is not None and time.monotonic() + poll_s > deadline:
-                raise WaitTimeout(f"job {job_id} still {state['status']} after {timeout:g} s", state)
+                raise WaitTimeout(
+                    f"job {job_id} still {state['status']} after {timeout:g} s", state
+                )
             self._sleep(poll_s)
 
     # --- the case library, the registry, the presets -------------------------------------------
 
-    def list_cases(self, limit: int = 50, offset: int = 0,
-                   status: Literal["active", "quarantined"] | None = None) -> Page:
-        return self._json("GET", "/v1/cases", params={"limit": limit, "offset": offset, "status": status},
-                          retry_transport=True)
+    def list_cases(
+        self,
+        limit: int = 50,
+        offset: int = 0,
+        status: Literal["active", "quarantined"] | None = None,
+    ) -> Page:
+        return self._json(
+            "GET",
+            "/v1/cases",
+            params={"limit": limit, "offset": offset, "status": status},
+            retry_transport=True,
+        )
 
     def get_case(self, case_id: str) -> dict[str, Any]:
         return self._json("GET", f"/v1/cases/{case_id}", retry_transport=True)
@@ -401,19 +512,36 @@ class Client:
 
     def quarantine_case(self, case_id: str, reason: str) -> dict[str, Any]:
         """Take a case out of selection (admin)."""
-        return self._json("POST", f"/v1/cases/{case_id}/quarantine", json={"reason": reason}, retry_transport=True)
+        return self._json(
+            "POST", f"/v1/cases/{case_id}/quarantine", json={"reason": reason}, retry_transport=True
+        )
 
     def restore_case(self, case_id: str, reason: str) -> dict[str, Any]:
         """Put a quarantined case back (admin)."""
-        return self._json("POST", f"/v1/cases/{case_id}/restore", json={"reason": reason}, retry_transport=True)
+        return self._json(
+            "POST", f"/v1/cases/{case_id}/restore", json={"reason": reason}, retry_transport=True
+        )
 
-    def recommend(self, body: Mapping[str, Any] | None = None, *, preset: str | None = None,
-                  task: Mapping[str, Any] | None = None, environment: Mapping[str, Any] | None = None,
-                  algorithm: str | None = None, hyperparameters: Mapping[str, Any] | None = None) -> Selection:
+    def recommend(
+        self,
+        body: Mapping[str, Any] | None = None,
+        *,
+        preset: str | None = None,
+        task: Mapping[str, Any] | None = None,
+        environment: Mapping[str, Any] | None = None,
+        algorithm: str | None = None,
+        hyperparameters: Mapping[str, Any] | None = None,
+    ) -> Selection:
         """What cognitive control would choose, without running anything. A job's whole body is
         accepted; the fields that do not bear on the choice come back in `ignored`."""
-        payload = _body(body, preset=preset, task=task, environment=environment, algorithm=algorithm,
-                        hyperparameters=hyperparameters)
+        payload = _body(
+            body,
+            preset=preset,
+            task=task,
+            environment=environment,
+            algorithm=algorithm,
+            hyperparameters=hyperparameters,
+        )
         return self._json("POST", "/v1/recommendations", json=payload, retry_transport=True)
 
     def algorithms(self) -> list[dict[str, Any]]:
@@ -429,14 +557,26 @@ class Client:
         """A trained policy: its job, algorithm, hyperparameters and validation metrics."""
         return self._json("GET", f"/v1/policies/{policy_id}", retry_transport=True)
 
-    def download_checkpoint(self, policy_id: str, to: str | Path | None = None, *,
-                            timeout: float | httpx.Timeout | None | object = _DEFAULT) -> bytes:
+    def download_checkpoint(
+        self,
+        policy_id: str,
+        to: str | Path | None = None,
+        *,
+        timeout: float | httpx.Timeout | None | object = _DEFAULT,
+    ) -> bytes:
         """The trained weights (torch.save format; learn.training.load_policy reads them).
         Written to `to` as well when given."""
         return self._bytes(f"/v1/policies/{policy_id}/checkpoint", None, to, timeout)
 
-    def export(self, policy_id: str, format: Literal["onnx", "torchscript"] = "onnx", to: str | Path | None = None,
-               *, timeout: float | httpx.Timeout | None | object = _DEFAULT, wait_s: float = 120.0) -> bytes:
+    def export(
+        self,
+        policy_id: str,
+        format: Literal["onnx", "torchscript"] = "onnx",
+        to: str | Path | None = None,
+        *,
+        timeout: float | httpx.Timeout | None | object = _DEFAULT,
+        wait_s: float = 120.0,
+    ) -> bytes:
         """The policy as an ONNX model (or TorchScript): (grid, vec, adj) to Q-values or logits per
         agent, with the observation spec in its metadata. Written to `to` as well when given.
 
@@ -445,20 +585,34 @@ class Client:
         raises ValidationError (422) saying why."""
         path, deadline = f"/v1/policies/{policy_id}/export", time.monotonic() + wait_s
         while True:
-            resp = self.request("GET", path, params={"format": format}, retry_transport=True, timeout=timeout)
+            resp = self.request(
+                "GET", path, params={"format": format}, retry_transport=True, timeout=timeout
+            )
             if resp.status_code != 202:
                 break
             delay = _retry_after(resp) or 2.0
             if time.monotonic() + delay > deadline:
-                raise Unavailable(f"the {format} file of policy {policy_id} is still being made after {wait_s:g} s",
-                                  status=202, detail=resp.json().get("detail"), response=resp)
+                raise Unavailable(
+                    f"the {format} file of policy {policy_id} is still being made after {wait_s:g} s",
+                    status=202,
+                    detail=resp.json().get("detail"),
+                    response=resp,
+                )
             self._sleep(delay)
         if to is not None:
             Path(to).write_bytes(resp.content)
         return resp.content
 
-    def act(self, policy_id: str, observations: Any = None, *, state: Mapping[str, Any] | None = None,
-            hidden: Any = None, values: bool = False, wait_s: float = 120.0) -> dict[str, Any]:
+    def act(
+        self,
+        policy_id: str,
+        observations: Any = None,
+        *,
+        state: Mapping[str, Any] | None = None,
+        hidden: Any = None,
+        values: bool = False,
+        wait_s: float = 120.0,
+    ) -> dict[str, Any]:
         """Greedy actions of the policy, run by the server (onnxruntime), for
 
         - `observations`: one PettingZoo observation dict ({"agent_0": {"grid", "vec", "adj"}, ...},
@@ -480,7 +634,9 @@ class Client:
         deadline = time.monotonic() + wait_s
         while True:
             try:
-                return self._json("POST", f"/v1/policies/{policy_id}/act", json=body, retry_transport=True)
+                return self._json(
+                    "POST", f"/v1/policies/{policy_id}/act", json=body, retry_transport=True
+                )
             except Conflict as exc:  # the ONNX file is being made: it says when to come back
                 delay = exc.retry_after
                 if delay is None or time.monotonic() + delay > deadline:
@@ -493,17 +649,30 @@ class Client:
 
     # --- self-learning -------------------------------------------------------------------------
 
-    def start_cycle(self, body: Mapping[str, Any] | None = None, *, env_steps: int | None = None,
-                    restarts: int | None = None, cases: int | None = None,
-                    case_ids: list[str] | None = None, **fields: Any) -> dict[str, Any]:
+    def start_cycle(
+        self,
+        body: Mapping[str, Any] | None = None,
+        *,
+        env_steps: int | None = None,
+        restarts: int | None = None,
+        cases: int | None = None,
+        case_ids: list[str] | None = None,
+        **fields: Any,
+    ) -> dict[str, Any]:
         """Start a self-learning cycle now (admin; Conflict while one runs). `env_steps` is the
         whole cycle's budget; other CycleIn fields (candidate_env_steps, ...) as keywords."""
-        payload = _body(body, env_steps=env_steps, restarts=restarts, cases=cases, case_ids=case_ids, **fields)
+        payload = _body(
+            body, env_steps=env_steps, restarts=restarts, cases=cases, case_ids=case_ids, **fields
+        )
         return self._json("POST", "/v1/self-learning/runs", json=payload or None)
 
     def list_cycles(self, limit: int = 20, offset: int = 0) -> Page:
-        return self._json("GET", "/v1/self-learning/runs", params={"limit": limit, "offset": offset},
-                          retry_transport=True)
+        return self._json(
+            "GET",
+            "/v1/self-learning/runs",
+            params={"limit": limit, "offset": offset},
+            retry_transport=True,
+        )
 
     def get_cycle(self, cycle_id: str) -> dict[str, Any]:
         """What the cycle sampled, tried (each candidate's job and outcome), kept and why."""
@@ -512,8 +681,14 @@ class Client:
     def cancel_cycle(self, cycle_id: str) -> dict[str, Any]:
         return self._json("POST", f"/v1/self-learning/runs/{cycle_id}/cancel", retry_transport=True)
 
-    def wait_cycle(self, cycle_id: str, *, timeout: float | None = None, poll_s: float = 2.0,
-                   progress: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    def wait_cycle(
+        self,
+        cycle_id: str,
+        *,
+        timeout: float | None = None,
+        poll_s: float = 2.0,
+        progress: Callable[[dict[str, Any]], None] | None = None,
+    ) -> dict[str, Any]:
         """Poll until the cycle is no longer running; as `wait`."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import io
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol, TypeVar, cast
+from typing import Any, Protocol, TypeVar, cast
 
 import numpy as np
 import torch
@@ -71,7 +72,9 @@ class TrainOutcome:
     wall_s: float
     curve: list[dict[str, float]]
     resumed_from: int = 0  # env steps restored from a checkpoint
-    kept_at: int | None = None  # env steps of the curve point whose weights the policy has (keep_best)
+    kept_at: int | None = (
+        None  # env steps of the curve point whose weights the policy has (keep_best)
+    )
 
 
 def curve_score(point: dict[str, float]) -> tuple[float, float, float]:
@@ -123,7 +126,12 @@ class Curve:
 
     def add(self, policy: Any, env_steps: int, updates: int, wall_s: float) -> dict[str, float]:
         result, _ = evaluate(policy, self.spec, CURVE_EPISODES, validation_seeds(CURVE_EPISODES))
-        point = {"env_steps": env_steps, "updates": updates, "wall_s": round(wall_s, 2), **result.summary()}
+        point = {
+            "env_steps": env_steps,
+            "updates": updates,
+            "wall_s": round(wall_s, 2),
+            **result.summary(),
+        }
         self.points.append(point)
         while self.next_at <= env_steps:
             self.next_at += self.every
@@ -152,7 +160,9 @@ def check_finite(loss: torch.Tensor, what: str) -> None:
         raise FloatingPointError(f"{what} became {loss.item()}; lower lr or grad_clip")
 
 
-def policy_blob(algorithm: str, hyperparameters: dict[str, Any], spec: ScenarioSpec, state_dict: dict[str, Any]) -> bytes:
+def policy_blob(
+    algorithm: str, hyperparameters: dict[str, Any], spec: ScenarioSpec, state_dict: dict[str, Any]
+) -> bytes:
     return dumps(
         {
             "format": POLICY_FORMAT,
@@ -162,7 +172,6 @@ def policy_blob(algorithm: str, hyperparameters: dict[str, Any], spec: ScenarioS
             "state_dict": state_dict,
         }
     )
-
 
 
 class RngState:
@@ -216,9 +225,19 @@ class TrainingLoop:
     replay buffer, RngState/WorldState/TensorState wrappers); torch's global generator is saved too.
     """
 
-    def __init__(self, name: str, spec: ScenarioSpec, budget: int, n_envs: int, objects: dict[str, Any],
-                 progress: ProgressFn | None, checkpoint: Checkpoint | None, *,
-                 weights: Callable[[], dict[str, Any]] | None = None, keep_best: bool = False) -> None:
+    def __init__(
+        self,
+        name: str,
+        spec: ScenarioSpec,
+        budget: int,
+        n_envs: int,
+        objects: dict[str, Any],
+        progress: ProgressFn | None,
+        checkpoint: Checkpoint | None,
+        *,
+        weights: Callable[[], dict[str, Any]] | None = None,
+        keep_best: bool = False,
+    ) -> None:
         self.name, self.budget, self.objects = name, budget, objects
         self.progress, self.checkpoint = progress, checkpoint
         # keep_best: the policy's weights are those of the best learning-curve point (validation
@@ -248,23 +267,51 @@ class TrainingLoop:
     def done(self) -> bool:
         return self.env_steps >= self.budget
 
-    def tick(self, make_policy: Callable[[], Any], metrics: dict[str, float], can_checkpoint: bool = True) -> None:
+    def tick(
+        self, make_policy: Callable[[], Any], metrics: dict[str, float], can_checkpoint: bool = True
+    ) -> None:
         """After a vector step: a curve point when due, a progress report (which may raise
         Cancelled), and a checkpoint when due and the trainer is at a resumable point."""
-        point = self.curve.add(make_policy(), self.env_steps, self.updates, self.clock()) if self.curve.due(self.env_steps) else None
-        if point is not None and self.keep_best and (self.best is None or curve_score(point) >= tuple(self.best["score"])):
+        point = (
+            self.curve.add(make_policy(), self.env_steps, self.updates, self.clock())
+            if self.curve.due(self.env_steps)
+            else None
+        )
+        if (
+            point is not None
+            and self.keep_best
+            and (self.best is None or curve_score(point) >= tuple(self.best["score"]))
+        ):
             assert self.weights is not None
-            self.best = {"score": list(curve_score(point)), "env_steps": self.env_steps,
-                         "state_dict": {k: v.detach().clone() for k, v in self.weights().items()}}
+            self.best = {
+                "score": list(curve_score(point)),
+                "env_steps": self.env_steps,
+                "state_dict": {k: v.detach().clone() for k, v in self.weights().items()},
+            }
         if self.progress is not None:
-            self.progress(Progress(self.env_steps, self.budget, self.updates, metrics, point, make_policy))
-        if can_checkpoint and self.checkpoint is not None and self.next_checkpoint <= self.env_steps < self.budget:
-            self.checkpoint.save(dumps({
-                "format": CHECKPOINT_FORMAT, "algorithm": self.name,
-                "objects": {k: o.state_dict() for k, o in self.objects.items()},
-                "torch_rng": torch.get_rng_state(), "curve": self.curve.state_dict(), "best": self.best,
-                "env_steps": self.env_steps, "updates": self.updates, "wall_s": self.clock(),
-            }))
+            self.progress(
+                Progress(self.env_steps, self.budget, self.updates, metrics, point, make_policy)
+            )
+        if (
+            can_checkpoint
+            and self.checkpoint is not None
+            and self.next_checkpoint <= self.env_steps < self.budget
+        ):
+            self.checkpoint.save(
+                dumps(
+                    {
+                        "format": CHECKPOINT_FORMAT,
+                        "algorithm": self.name,
+                        "objects": {k: o.state_dict() for k, o in self.objects.items()},
+                        "torch_rng": torch.get_rng_state(),
+                        "curve": self.curve.state_dict(),
+                        "best": self.best,
+                        "env_steps": self.env_steps,
+                        "updates": self.updates,
+                        "wall_s": self.clock(),
+                    }
+                )
+            )
             while self.next_checkpoint <= self.env_steps:
                 self.next_checkpoint += self.every
 
@@ -275,8 +322,15 @@ class TrainingLoop:
         if self.keep_best and self.best is not None and self.best["env_steps"] != self.env_steps:
             state_dict, kept = self.best["state_dict"], self.best["env_steps"]
         blob = policy_blob(self.name, hp.model_dump(), spec, state_dict)
-        return TrainOutcome(blob, self.env_steps, self.updates, self.clock(), self.curve.points, self.resumed_from,
-                            kept_at=kept if kept is not None else (self.env_steps if self.keep_best else None))
+        return TrainOutcome(
+            blob,
+            self.env_steps,
+            self.updates,
+            self.clock(),
+            self.curve.points,
+            self.resumed_from,
+            kept_at=kept if kept is not None else (self.env_steps if self.keep_best else None),
+        )
 
 
 def credited(reward: np.ndarray, credit: str) -> np.ndarray:
@@ -287,8 +341,14 @@ def credited(reward: np.ndarray, credit: str) -> np.ndarray:
     return np.broadcast_to(reward.mean(axis=1, keepdims=True), reward.shape).astype(np.float32)
 
 
-def explore_step(world: Any, replay: Any, explore: np.random.Generator, chosen: np.ndarray, eps: float,
-                 credit: str) -> Obs:
+def explore_step(
+    world: Any,
+    replay: Any,
+    explore: np.random.Generator,
+    chosen: np.ndarray,
+    eps: float,
+    credit: str,
+) -> Obs:
     """One epsilon-greedy vector step of the replay learners: each agent takes a uniform action
     with probability eps, else its chosen one; the transition, with the reward of `credit`, goes
     into `replay`. Returns the next observation."""
@@ -310,7 +370,9 @@ def anneal_lr(final: float, progress: float, *opts: torch.optim.Optimizer) -> No
             group["lr"] = group.setdefault("initial_lr", group["lr"]) * scale
 
 
-def optimise(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, grad_clip: float, what: str) -> float:
+def optimise(
+    opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, grad_clip: float, what: str
+) -> float:
     """One guarded gradient step: NaN check, backward, norm clip, step."""
     check_finite(loss, what)
     opt.zero_grad(set_to_none=True)

@@ -29,7 +29,9 @@ class ChannelAttention(nn.Module):
     def __init__(self, channels: int, reduction: int) -> None:
         super().__init__()
         hidden = max(channels // reduction, 1)  # at least one hidden unit (CBAM reference)
-        self.mlp = nn.Sequential(nn.Linear(channels, hidden), nn.ReLU(), nn.Linear(hidden, channels))
+        self.mlp = nn.Sequential(
+            nn.Linear(channels, hidden), nn.ReLU(), nn.Linear(hidden, channels)
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # Both descriptors through the shared MLP in one call.
@@ -60,7 +62,13 @@ class SpatialAttention(nn.Module):
             k = self.conv.kernel_size[0]
             p = k // 2
             oy, ox, c, ky, kx = torch.meshgrid(
-                torch.arange(h), torch.arange(w), torch.arange(2), torch.arange(k), torch.arange(k), indexing="ij")
+                torch.arange(h),
+                torch.arange(w),
+                torch.arange(2),
+                torch.arange(k),
+                torch.arange(k),
+                indexing="ij",
+            )
             iy, ix = oy + ky - p, ox + kx - p
             inside = (iy >= 0) & (iy < h) & (ix >= 0) & (ix < w)
             rows = (oy * w + ox)[inside]
@@ -81,7 +89,9 @@ class SpatialAttention(nn.Module):
 class CBAM(nn.Module):
     """Channel attention, then spatial attention (the order Woo et al. found best)."""
 
-    def __init__(self, channels: int, reduction: int, kernel: int = 7, batchnorm: bool = False) -> None:
+    def __init__(
+        self, channels: int, reduction: int, kernel: int = 7, batchnorm: bool = False
+    ) -> None:
         super().__init__()
         self.channel = ChannelAttention(channels, reduction)
         self.spatial = SpatialAttention(kernel, batchnorm)
@@ -114,7 +124,10 @@ class GridEncoder(nn.Module):
         super().__init__()
         layers: list[nn.Module] = []
         for i in range(conv_layers):
-            layers += [nn.Conv2d(in_channels if i == 0 else channels, channels, 3, padding=1), nn.ReLU()]
+            layers += [
+                nn.Conv2d(in_channels if i == 0 else channels, channels, 3, padding=1),
+                nn.ReLU(),
+            ]
         self.conv = nn.Sequential(*layers)
         # With no full-resolution convolution, CBAM weighs the observation's own channels and cells
         # (the paper: "a CBAM module is added to the state representation").

@@ -18,8 +18,18 @@ from learn.params import Hyperparameters
 from learn.r_maddpg.params import RMaddpgParams
 from learn.transfer.params import TransferParams
 
-__all__ = ["ALGORITHMS", "AlgorithmEntry", "CrlCbamParams", "Hyperparameters", "MaddpgParams", "RMaddpgParams",
-           "TransferParams", "get", "parse", "search_space"]
+__all__ = [
+    "ALGORITHMS",
+    "AlgorithmEntry",
+    "CrlCbamParams",
+    "Hyperparameters",
+    "MaddpgParams",
+    "RMaddpgParams",
+    "TransferParams",
+    "get",
+    "parse",
+    "search_space",
+]
 
 
 @dataclass(frozen=True)
@@ -44,8 +54,14 @@ def search_space(params: type[Hyperparameters]) -> list[dict[str, Any]]:
     out = []
     for name, f in params.model_fields.items():
         ann = f.annotation
-        item: dict[str, Any] = {"name": name, "default": f.default, "description": f.description or ""}
-        choices = getattr(ann, "__args__", None) if getattr(ann, "__origin__", None) is Literal else None
+        item: dict[str, Any] = {
+            "name": name,
+            "default": f.default,
+            "description": f.description or "",
+        }
+        choices = (
+            getattr(ann, "__args__", None) if getattr(ann, "__origin__", None) is Literal else None
+        )
         if ann is bool:
             item.update(type="bool", choices=[False, True])
         elif choices is not None:
@@ -56,7 +72,12 @@ def search_space(params: type[Hyperparameters]) -> list[dict[str, Any]]:
                 low = getattr(m, "ge", low)
                 high = getattr(m, "le", high)
             extra = f.json_schema_extra if isinstance(f.json_schema_extra, dict) else {}
-            item.update(type="int" if ann is int else "float", low=low, high=high, log=bool(extra.get("log")))
+            item.update(
+                type="int" if ann is int else "float",
+                low=low,
+                high=high,
+                log=bool(extra.get("log")),
+            )
         out.append(item)
     return out
 
@@ -127,4 +148,3 @@ def get(name: str) -> AlgorithmEntry:
 def parse(name: str, hyperparameters: dict[str, Any] | None) -> Hyperparameters:
     """Validate a user's (possibly partial) hyperparameters; pydantic names the field at fault."""
     return get(name).params(**(hyperparameters or {}))
-

@@ -40,7 +40,14 @@ class Replay:
         self.priority = np.zeros(capacity)
         self.max_priority = 1.0
 
-    def add(self, state: State, actions: np.ndarray, reward: np.ndarray, terminated: np.ndarray, next_state: State) -> None:
+    def add(
+        self,
+        state: State,
+        actions: np.ndarray,
+        reward: np.ndarray,
+        terminated: np.ndarray,
+        next_state: State,
+    ) -> None:
         rows = (self.cursor + np.arange(len(actions))) % self.capacity
         for store, s in ((self.now, state), (self.next, next_state)):
             for name, value in s._asdict().items():
@@ -56,16 +63,25 @@ class Replay:
         nxt = State(**{k: v[idx] for k, v in self.next.items()})
         return now, self.actions[idx], self.reward[idx], self.terminated[idx], nxt
 
-    def sample_prioritised(self, batch: int, beta: float) -> tuple[np.ndarray, np.ndarray, tuple[State, np.ndarray, np.ndarray, np.ndarray, State]]:
+    def sample_prioritised(
+        self, batch: int, beta: float
+    ) -> tuple[np.ndarray, np.ndarray, tuple[State, np.ndarray, np.ndarray, np.ndarray, State]]:
         """Like `sample`, drawn in proportion to the stored priorities. Returns the rows (for
         `update_priorities`), importance weights (N P(i))^-beta over their maximum, and the batch."""
         p = self.priority[: self.size]
         total = p.sum()
-        idx = np.minimum(np.searchsorted(np.cumsum(p), self.rng.random(batch) * total, side="right"), self.size - 1)
+        idx = np.minimum(
+            np.searchsorted(np.cumsum(p), self.rng.random(batch) * total, side="right"),
+            self.size - 1,
+        )
         weights = (self.size * p[idx] / total) ** -beta
         now = State(**{k: v[idx] for k, v in self.now.items()})
         nxt = State(**{k: v[idx] for k, v in self.next.items()})
-        return idx, (weights / weights.max()).astype(np.float32), (now, self.actions[idx], self.reward[idx], self.terminated[idx], nxt)
+        return (
+            idx,
+            (weights / weights.max()).astype(np.float32),
+            (now, self.actions[idx], self.reward[idx], self.terminated[idx], nxt),
+        )
 
     def update_priorities(self, idx: np.ndarray, td_error: np.ndarray, alpha: float) -> None:
         """Priority of each row: (|TD error| + 1e-3)^alpha, the row's largest over its agents."""
@@ -73,7 +89,9 @@ class Replay:
         self.priority[idx] = priority
         self.max_priority = max(self.max_priority, float(priority.max()))
 
-    def sample_sequences(self, batch: int, length: int, n_envs: int) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, State]:
+    def sample_sequences(
+        self, batch: int, length: int, n_envs: int
+    ) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, State]:
         """`batch` runs of `length` consecutive steps of one environment each (recurrent learners).
 
         Needs a capacity that is a multiple of `n_envs` and adds of `n_envs` rows: then vector step
@@ -90,11 +108,17 @@ class Replay:
         now = State(**{k: v[idx] for k, v in self.now.items()})
         nxt = State(**{k: v[idx] for k, v in self.next.items()})
         lead = (length, batch)
-        return (now, self.actions[idx].reshape(*lead, -1), self.reward[idx].reshape(*lead, -1),
-                self.terminated[idx].reshape(lead), nxt)
+        return (
+            now,
+            self.actions[idx].reshape(*lead, -1),
+            self.reward[idx].reshape(*lead, -1),
+            self.terminated[idx].reshape(lead),
+            nxt,
+        )
 
-    def sample_nstep(self, batch: int, steps: int, gamma: float, n_envs: int,
-                     max_steps: int) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, State]:
+    def sample_nstep(
+        self, batch: int, steps: int, gamma: float, n_envs: int, max_steps: int
+    ) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, State]:
         """`batch` transitions with `steps`-step returns: the discounted sum of one environment's
         next `steps` rewards, cut where its episode ends. Returns (state, actions, return,
         discount, bootstrap state): the target is return + discount * max_a Q(bootstrap state, a),
@@ -105,13 +129,19 @@ class Replay:
         newest = (self.cursor // n_envs - 1) % blocks
         age = self.rng.integers(steps - 1, filled, size=batch)
         env = self.rng.integers(0, n_envs, size=batch)
-        rows = ((newest - age)[None, :] + np.arange(steps)[:, None]) % blocks * n_envs + env[None, :]  # (k, b)
+        rows = ((newest - age)[None, :] + np.arange(steps)[:, None]) % blocks * n_envs + env[
+            None, :
+        ]  # (k, b)
         success = self.terminated[rows]
         ends = success | (self.next["t"][rows] >= max_steps)
         # Step k counts while no earlier step of the run ended its episode.
-        live = np.concatenate([np.ones((1, batch), bool), ~np.cumsum(ends, axis=0)[:-1].astype(bool)])
+        live = np.concatenate(
+            [np.ones((1, batch), bool), ~np.cumsum(ends, axis=0)[:-1].astype(bool)]
+        )
         powers = gamma ** np.arange(steps, dtype=np.float64)
-        ret = (self.reward[rows] * (powers[:, None] * live)[..., None]).sum(axis=0).astype(np.float32)
+        ret = (
+            (self.reward[rows] * (powers[:, None] * live)[..., None]).sum(axis=0).astype(np.float32)
+        )
         last = live.sum(axis=0) - 1  # index of the run's last counted step
         last_row = rows[last, np.arange(batch)]
         discount = (gamma ** (last + 1.0)) * ~success[last, np.arange(batch)]
@@ -141,7 +171,11 @@ class Replay:
         for store, saved in ((self.now, d["now"]), (self.next, d["next"])):
             for k, v in saved.items():
                 store[k][keep] = v
-        self.actions[keep], self.reward[keep], self.terminated[keep] = d["actions"], d["reward"], d["terminated"]
+        self.actions[keep], self.reward[keep], self.terminated[keep] = (
+            d["actions"],
+            d["reward"],
+            d["terminated"],
+        )
         if "priority" in d:  # checkpoints from before prioritised replay resume uniform
             self.priority[keep], self.max_priority = d["priority"], d["max_priority"]
         else:

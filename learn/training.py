@@ -11,12 +11,18 @@ from learn.crl_cbam import trainer as crl_cbam
 from learn.maddpg import trainer as maddpg
 from learn.r_maddpg import trainer as r_maddpg
 from learn.transfer import trainer as transfer
-from sim.evaluation import EvaluationResult, Policy, Recording, evaluate as run_protocol
+from sim.evaluation import EvaluationResult, Policy, Recording
+from sim.evaluation import evaluate as run_protocol
 from sim.spec import ScenarioSpec
 
 # Each registry name's trainer module: `train(spec, hp, budget, seed, progress, checkpoint)` and
 # `load_policy(saved)`. The registry itself stays torch-free, so the objects live here.
-TRAINERS: dict[str, ModuleType] = {"crl_cbam": crl_cbam, "maddpg": maddpg, "r_maddpg": r_maddpg, "transfer": transfer}
+TRAINERS: dict[str, ModuleType] = {
+    "crl_cbam": crl_cbam,
+    "maddpg": maddpg,
+    "r_maddpg": r_maddpg,
+    "transfer": transfer,
+}
 
 
 def _module(algorithm: str) -> ModuleType:
@@ -46,7 +52,11 @@ def load_policy(blob: bytes) -> Policy:
 
 
 def evaluate(
-    policy: Policy, spec: ScenarioSpec, episodes: int, seeds: list[int] | None = None, record: int = 0
+    policy: Policy,
+    spec: ScenarioSpec,
+    episodes: int,
+    seeds: list[int] | None = None,
+    record: int = 0,
 ) -> tuple[EvaluationResult, list[Recording]]:
     """The protocol of SCENARIOS.md (sim.evaluation), the same for every algorithm."""
     return run_protocol(policy, spec, episodes, seeds, record)

@@ -10,6 +10,17 @@ from sim.state import N_ACTIONS, State
 from sim.world import Step, World
 
 __all__ = [
-    "EvaluationResult", "N_ACTIONS", "Obs", "PRESETS", "Policy", "ScenarioSpec", "SpecError",
-    "State", "Step", "World", "evaluate", "observe", "preset",
+    "EvaluationResult",
+    "N_ACTIONS",
+    "Obs",
+    "PRESETS",
+    "Policy",
+    "ScenarioSpec",
+    "SpecError",
+    "State",
+    "Step",
+    "World",
+    "evaluate",
+    "observe",
+    "preset",
 ]

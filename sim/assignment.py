@@ -39,4 +39,7 @@ def match(pos: np.ndarray, slot_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray
     runs its algorithm, tie-breaking included, compiled over the whole batch, which beats calling
     scipy once per environment (docs/benchmarks.md has both).
     """
-    return kernels.match(np.ascontiguousarray(pos, dtype=np.float64), np.ascontiguousarray(slot_pos, dtype=np.float64))
+    return kernels.match(
+        np.ascontiguousarray(pos, dtype=np.float64),
+        np.ascontiguousarray(slot_pos, dtype=np.float64),
+    )

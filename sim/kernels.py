@@ -143,7 +143,9 @@ def match(pos: np.ndarray, slot_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 @njit(inline="always", **_JIT)
-def _splat(grid: np.ndarray, b: int, i: int, ch: int, rx: float, ry: float, cell: float, centre: float) -> None:
+def _splat(
+    grid: np.ndarray, b: int, i: int, ch: int, rx: float, ry: float, cell: float, centre: float
+) -> None:
     """Bilinear splat of one point (rx, ry metres from agent i) into channel ch of its grid."""
     g = grid.shape[3]
     ux = rx / cell + centre
@@ -311,7 +313,9 @@ def contacts(pos: np.ndarray, reach: float) -> np.ndarray:
 
 
 @njit(**_JIT)
-def move(pos: np.ndarray, moves: np.ndarray, disks: np.ndarray, lim: float, reach: float) -> tuple[np.ndarray, np.ndarray]:
+def move(
+    pos: np.ndarray, moves: np.ndarray, disks: np.ndarray, lim: float, reach: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Positions after the moves: clipped to the walls, pushed out of the disks to their
     surface, clipped again; and who touched a disk. The arithmetic is that of the NumPy
     version this replaced, in its order, so trajectories are bit for bit the same."""

@@ -80,7 +80,9 @@ def _landmarks_clear(spec: ScenarioSpec, cand: np.ndarray, obs: np.ndarray) -> n
     return ok
 
 
-def landmarks(spec: ScenarioSpec, rng: np.random.Generator, obs: np.ndarray, count: int) -> np.ndarray:
+def landmarks(
+    spec: ScenarioSpec, rng: np.random.Generator, obs: np.ndarray, count: int
+) -> np.ndarray:
     """(count, m, 2) landmark centres for `count` new episodes."""
     out = np.zeros((count, spec.n_landmarks, 2))
     todo = np.arange(count)

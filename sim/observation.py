@@ -29,18 +29,24 @@ CHANNELS = (
     "walls_coarse",  # coarse: cells outside the map
 )
 VECTOR = (
-    "last_vx", "last_vy",  # last move, in units of speed
-    "landmark_dx", "landmark_dy",  # nearest landmark, metres
+    "last_vx",
+    "last_vy",  # last move, in units of speed
+    "landmark_dx",
+    "landmark_dy",  # nearest landmark, metres
     "ring_gap",  # distance to that landmark's ring (negative inside), metres
     "ring_radius",  # its R_k, metres
-    "slot_dx", "slot_dy",  # nearest slot, metres
-    "wall_east", "wall_west", "wall_north", "wall_south",  # clearance / detection radius, <= 1
+    "slot_dx",
+    "slot_dy",  # nearest slot, metres
+    "wall_east",
+    "wall_west",
+    "wall_north",
+    "wall_south",  # clearance / detection radius, <= 1
     "time",  # t / episode cap
     "neighbours",  # agents within communication radius / 10
 )
 N_CHANNELS, N_VECTOR = len(CHANNELS), len(VECTOR)
 _C = (GRID - 1) / 2
-_OFFS = (np.arange(GRID) - _C)  # cell centre offsets in cells
+_OFFS = np.arange(GRID) - _C  # cell centre offsets in cells
 
 
 class Obs(NamedTuple):
@@ -54,7 +60,9 @@ def fine_cell(spec: ScenarioSpec) -> float:
     return 2 * spec.detection_radius / (GRID - 1)
 
 
-def observe(spec: ScenarioSpec, state: State, slot_pos: np.ndarray | None = None, out: Obs | None = None) -> Obs:
+def observe(
+    spec: ScenarioSpec, state: State, slot_pos: np.ndarray | None = None, out: Obs | None = None
+) -> Obs:
     """Every agent's observation; `slot_pos` saves recomputing the slots when the caller has them,
     `out` gives arrays of the right shapes to fill instead of new ones."""
     pos = np.ascontiguousarray(state.pos, dtype=np.float64)

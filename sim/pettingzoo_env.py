@@ -90,7 +90,10 @@ class CogrlParallelEnv(ParallelEnv):
         terminations = {a: done_ok for a in agents}
         truncations = {a: done_cap for a in agents}
         infos = {
-            a: {"collided": bool(out.collided[0, self._index[a]]), "distance": float(out.distance[0, self._index[a]])}
+            a: {
+                "collided": bool(out.collided[0, self._index[a]]),
+                "distance": float(out.distance[0, self._index[a]]),
+            }
             for a in agents
         }
         if done_ok or done_cap:
@@ -117,6 +120,8 @@ class CogrlParallelEnv(ParallelEnv):
         }
 
 
-def parallel_env(preset: str = "formation-5", render_mode: str | None = None, **overrides: Any) -> CogrlParallelEnv:
+def parallel_env(
+    preset: str = "formation-5", render_mode: str | None = None, **overrides: Any
+) -> CogrlParallelEnv:
     """The named preset (sim.spec.PRESETS) with any ScenarioSpec field overridden."""
     return CogrlParallelEnv(preset_spec(preset, **overrides), render_mode=render_mode)

@@ -30,11 +30,20 @@ def _colours(n: int) -> np.ndarray:
     return np.array([cmap(i % cmap.N) for i in range(n)])
 
 
-def _draw(ax, spec: ScenarioSpec, paths: np.ndarray, landmarks: np.ndarray, obstacles: np.ndarray,
-          slots: np.ndarray, title: str) -> None:
+def _draw(
+    ax,
+    spec: ScenarioSpec,
+    paths: np.ndarray,
+    landmarks: np.ndarray,
+    obstacles: np.ndarray,
+    slots: np.ndarray,
+    title: str,
+) -> None:
     """paths (T + 1, n, 2); a single row draws one moment."""
     half = spec.map_size / 2
-    ax.add_patch(Rectangle((-half, -half), spec.map_size, spec.map_size, fill=False, lw=1.5, ec="black"))
+    ax.add_patch(
+        Rectangle((-half, -half), spec.map_size, spec.map_size, fill=False, lw=1.5, ec="black")
+    )
     for o in obstacles:
         ax.add_patch(Circle(o, spec.obstacle_radius, color="0.55", zorder=2))
     for lm in landmarks:
@@ -79,7 +88,15 @@ def trajectory_picture(rec: Recording, fmt: str = "png") -> bytes:
     fig = _figure()
     ax = fig.add_subplot()
     pos = np.asarray(rec.pos)
-    _draw(ax, rec.spec, pos, rec.landmarks, rec.obstacles, rec.slots, _title(rec.spec, len(pos) - 1, rec.success))
+    _draw(
+        ax,
+        rec.spec,
+        pos,
+        rec.landmarks,
+        rec.obstacles,
+        rec.slots,
+        _title(rec.spec, len(pos) - 1, rec.success),
+    )
     fig.tight_layout()
     buf = io.BytesIO()
     # No date in the SVG, so one episode always gives the same bytes.
@@ -92,13 +109,23 @@ def snapshot_rgb(spec: ScenarioSpec, state: State, slots: np.ndarray, env: int =
     fig = _figure()
     ax = fig.add_subplot()
     title = f"{spec.kind}, n = {spec.n_agents}, t = {int(state.t[env])}"
-    _draw(ax, spec, state.pos[env][None], state.landmarks[env], state.obstacles[env], slots[env], title)
+    _draw(
+        ax,
+        spec,
+        state.pos[env][None],
+        state.landmarks[env],
+        state.obstacles[env],
+        slots[env],
+        title,
+    )
     canvas = cast(FigureCanvasAgg, fig.canvas)  # _figure attached an Agg canvas
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
-def observation_picture(spec: ScenarioSpec, state: State, slot_pos: np.ndarray, agent: int, env: int = 0) -> bytes:
+def observation_picture(
+    spec: ScenarioSpec, state: State, slot_pos: np.ndarray, agent: int, env: int = 0
+) -> bytes:
     """PNG of one agent's observation: the world with its fine and coarse windows, then each
     grid channel as the agent sees it (docs/observation.md is drawn with this)."""
     from matplotlib.patches import Rectangle as Rect
@@ -110,15 +137,26 @@ def observation_picture(spec: ScenarioSpec, state: State, slot_pos: np.ndarray, 
     FigureCanvasAgg(fig)
     grid_spec = fig.add_gridspec(2, 6, width_ratios=[2.2, 1, 1, 1, 1, 1.5])
     ax = fig.add_subplot(grid_spec[:, 0])
-    _draw(ax, spec, state.pos[env][None], state.landmarks[env], state.obstacles[env], slot_pos[env],
-          f"agent {agent}: fine (solid) and coarse (dotted) windows")
+    _draw(
+        ax,
+        spec,
+        state.pos[env][None],
+        state.landmarks[env],
+        state.obstacles[env],
+        slot_pos[env],
+        f"agent {agent}: fine (solid) and coarse (dotted) windows",
+    )
     p = state.pos[env, agent]
     ax.add_patch(Circle(p, spec.agent_radius * 1.6, fill=False, lw=2, ec="black", zorder=7))
     fine = fine_cell(spec)
     for cell, style in ((fine, "-"), (fine * COARSE, ":")):
         side = GRID * cell
-        ax.add_patch(Rect(p - side / 2, side, side, fill=False, ls=style, lw=1.2, ec="crimson", zorder=7))
-    ax.add_patch(Circle(p, spec.detection_radius, fill=False, ls="-.", lw=0.8, ec="crimson", zorder=7))
+        ax.add_patch(
+            Rect(p - side / 2, side, side, fill=False, ls=style, lw=1.2, ec="crimson", zorder=7)
+        )
+    ax.add_patch(
+        Circle(p, spec.detection_radius, fill=False, ls="-.", lw=0.8, ec="crimson", zorder=7)
+    )
     reach = GRID * fine * COARSE / 2 + 0.1
     half = spec.map_size / 2 + 0.1
     ax.set_xlim(min(-half, p[0] - reach), max(half, p[0] + reach))
@@ -131,10 +169,19 @@ def observation_picture(spec: ScenarioSpec, state: State, slot_pos: np.ndarray, 
         a.set_yticks([])
     text = fig.add_subplot(grid_spec[:, 5])
     text.axis("off")
-    values = "\n".join(f"{i:2d} {name:<13s} {v:+.3f}" for i, (name, v) in enumerate(zip(VECTOR, obs.vec[env, agent])))
+    values = "\n".join(
+        f"{i:2d} {name:<13s} {v:+.3f}"
+        for i, (name, v) in enumerate(zip(VECTOR, obs.vec[env, agent]))
+    )
     neighbours = np.flatnonzero(obs.adj[env, agent])
-    text.text(0, 1, f"vector\n{values}\n\nadjacency row\n{list(map(int, neighbours))}", va="top",
-              family="monospace", fontsize=9)
+    text.text(
+        0,
+        1,
+        f"vector\n{values}\n\nadjacency row\n{list(map(int, neighbours))}",
+        va="top",
+        family="monospace",
+        fontsize=9,
+    )
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
@@ -155,7 +202,9 @@ def _docs_pictures(folder: str) -> None:
     world.reset([5])
     for a in np.random.default_rng(0).integers(0, 5, (4, 1, spec.n_agents)):
         world.step(a)
-    (out / "observation.png").write_bytes(observation_picture(spec, world.state, world._slots, agent=0))
+    (out / "observation.png").write_bytes(
+        observation_picture(spec, world.state, world._slots, agent=0)
+    )
     for name in ("formation-15", "containment-14"):
         s = preset(name)
         _, (rec,) = evaluate(SlotPolicy(s), s, 1, record=1)

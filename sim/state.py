@@ -23,11 +23,11 @@ class State(NamedTuple):
     t: np.ndarray  # (B,) steps taken in the episode
     last_action: np.ndarray  # (B, n) int8
 
-    def take(self, index: np.ndarray) -> "State":
+    def take(self, index: np.ndarray) -> State:
         return State(*(a[index] for a in self))
 
     @staticmethod
-    def concat(parts: list["State"]) -> "State":
+    def concat(parts: list[State]) -> State:
         return State(*(np.concatenate(a) for a in zip(*parts)))
 
 

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 import sys
-from typing import Sequence, cast
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -13,6 +14,7 @@ from sim.assignment import match, slots
 from sim.observation import Obs, observe
 from sim.spec import ScenarioSpec
 from sim.state import ACTION_VECTORS, N_ACTIONS, State, solids
+
 
 @dataclass
 class Step:
@@ -37,7 +39,9 @@ class Step:
         return self.reward.mean(axis=1)
 
 
-def new_episodes(spec: ScenarioSpec, rng: np.random.Generator, obs_xy: np.ndarray, count: int) -> State:
+def new_episodes(
+    spec: ScenarioSpec, rng: np.random.Generator, obs_xy: np.ndarray, count: int
+) -> State:
     lm = layout.landmarks(spec, rng, obs_xy, count)
     obstacles = np.broadcast_to(obs_xy, (count, *obs_xy.shape)).copy()
     solid = np.concatenate([obstacles, lm], axis=1) if spec.embodied_landmarks else obstacles
@@ -78,7 +82,9 @@ def outcome(
     (SCENARIOS.md, revised 2026-12-16): agent i is paid -min(d_i, clip) - penalty * collided_i,
     with d_i from the team's optimal matching; the team reward is their mean over agents."""
     dist, _ = match(pos, slot_pos)
-    reward = (-np.minimum(dist, spec.distance_clip) - spec.collision_penalty * collided).astype(np.float32)
+    reward = (-np.minimum(dist, spec.distance_clip) - spec.collision_penalty * collided).astype(
+        np.float32
+    )
     # (B, n) reduced over axis 1 is an array; numpy's stubs allow a scalar for any input.
     success = cast(np.ndarray, (dist < spec.success_threshold).all(axis=1) & ~collided.any(axis=1))
     return reward, success, dist
@@ -87,7 +93,9 @@ def outcome(
 class World:
     """B environments of one scenario. Deterministic for a seed, bit for bit."""
 
-    def __init__(self, spec: ScenarioSpec, batch_size: int, seed: int, auto_reset: bool = True) -> None:
+    def __init__(
+        self, spec: ScenarioSpec, batch_size: int, seed: int, auto_reset: bool = True
+    ) -> None:
         layout.check_feasible(spec)
         self.spec = spec
         self.batch_size = batch_size
@@ -148,7 +156,9 @@ class World:
         spec, state = self.spec, self.state
         actions = np.asarray(actions)
         if actions.shape != (self.batch_size, spec.n_agents):
-            raise ValueError(f"actions must be shaped {(self.batch_size, spec.n_agents)}, got {actions.shape}")
+            raise ValueError(
+                f"actions must be shaped {(self.batch_size, spec.n_agents)}, got {actions.shape}"
+            )
         if actions.min(initial=0) < 0 or actions.max(initial=0) >= N_ACTIONS:
             raise ValueError(f"actions must lie in 0..{N_ACTIONS - 1}")
         pos, touching = move(spec, state, actions)

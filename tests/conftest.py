@@ -45,8 +45,16 @@ import torch  # noqa: E402
 torch.set_num_threads(1)
 
 # Tiny but real training: a few hundred env steps of the true learner.
-TINY_HP: dict[str, Any] = {"n_envs": 4, "learning_starts": 100, "batch_size": 8, "channels": 8, "hidden": 32,
-                           "heads": 2, "head_dim": 8, "buffer_size": 2000}
+TINY_HP: dict[str, Any] = {
+    "n_envs": 4,
+    "learning_starts": 100,
+    "batch_size": 8,
+    "channels": 8,
+    "hidden": 32,
+    "heads": 2,
+    "head_dim": 8,
+    "buffer_size": 2000,
+}
 
 
 def create_database(name: str) -> str:
@@ -126,7 +134,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_for(check: Callable[[], Any], timeout: float = 60.0, every: float = 0.3, what: str = "condition") -> Any:
+def wait_for(
+    check: Callable[[], Any], timeout: float = 60.0, every: float = 0.3, what: str = "condition"
+) -> Any:
     deadline = time.monotonic() + timeout
     last: Any = None
     while time.monotonic() < deadline:
@@ -151,35 +161,102 @@ class Stack:
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
         log = open(self.logdir / f"{name}.log", "ab")
-        proc = subprocess.Popen(argv, cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        proc = subprocess.Popen(
+            argv,
+            cwd=ROOT,
+            env=self.env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
         self.procs[name] = proc
         return proc
 
     def start_api(self) -> None:
-        self.start("api", [sys.executable, "-m", "uvicorn", "app.main:app", "--host", "127.0.0.1", "--port", str(self.port)])
+        self.start(
+            "api",
+            [
+                sys.executable,
+                "-m",
+                "uvicorn",
+                "app.main:app",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+            ],
+        )
         import httpx
 
-        wait_for(lambda: httpx.get(self.url + "/healthz", timeout=1).status_code == 200, 60, what="the API")
+        wait_for(
+            lambda: httpx.get(self.url + "/healthz", timeout=1).status_code == 200,
+            60,
+            what="the API",
+        )
 
     def start_worker(self, name: str = "worker", concurrency: int = 1) -> subprocess.Popen[bytes]:
-        argv = [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-Q", self.env["COGRL_QUEUE"],
-                "-c", str(concurrency), "--loglevel", "INFO", "--without-mingle", "--without-gossip", "-n", f"{name}@%h"]
+        argv = [
+            sys.executable,
+            "-m",
+            "celery",
+            "-A",
+            "worker.celery_app",
+            "worker",
+            "-Q",
+            self.env["COGRL_QUEUE"],
+            "-c",
+            str(concurrency),
+            "--loglevel",
+            "INFO",
+            "--without-mingle",
+            "--without-gossip",
+            "-n",
+            f"{name}@%h",
+        ]
         proc = self.start(name, argv)
-        wait_for(lambda: b"ready." in (self.logdir / f"{name}.log").read_bytes(), 90, what=f"{name} to be ready")
+        wait_for(
+            lambda: b"ready." in (self.logdir / f"{name}.log").read_bytes(),
+            90,
+            what=f"{name} to be ready",
+        )
         return proc
 
     def start_beat(self, name: str = "beat") -> subprocess.Popen[bytes]:
         """`cogrl beat`: beat embedded in a one-process worker on the housekeeping queue."""
-        argv = [sys.executable, "-m", "celery", "-A", "worker.celery_app", "worker", "-B",
-                "-s", str(self.logdir / f"{name}-schedule"), "-Q", f"{self.env['COGRL_QUEUE']}-housekeeping",
-                "--pool", "solo", "--loglevel", "INFO", "--without-mingle", "--without-gossip", "-n", f"{name}@%h"]
+        argv = [
+            sys.executable,
+            "-m",
+            "celery",
+            "-A",
+            "worker.celery_app",
+            "worker",
+            "-B",
+            "-s",
+            str(self.logdir / f"{name}-schedule"),
+            "-Q",
+            f"{self.env['COGRL_QUEUE']}-housekeeping",
+            "--pool",
+            "solo",
+            "--loglevel",
+            "INFO",
+            "--without-mingle",
+            "--without-gossip",
+            "-n",
+            f"{name}@%h",
+        ]
         proc = self.start(name, argv)
-        wait_for(lambda: b"ready." in (self.logdir / f"{name}.log").read_bytes(), 90, what=f"{name} to be ready")
+        wait_for(
+            lambda: b"ready." in (self.logdir / f"{name}.log").read_bytes(),
+            90,
+            what=f"{name} to be ready",
+        )
         return proc
 
     def children(self, name: str) -> list[int]:
         """Pids of a process's children (a Celery worker's pool processes)."""
-        out = subprocess.run(["pgrep", "-P", str(self.procs[name].pid)], capture_output=True, text=True).stdout
+        out = subprocess.run(
+            ["pgrep", "-P", str(self.procs[name].pid)], capture_output=True, text=True
+        ).stdout
         return [int(p) for p in out.split()]
 
     def kill(self, name: str, sig: int = 9) -> None:
@@ -209,8 +286,9 @@ class Stack:
 
 
 @contextmanager
-def new_stack(logdir: Path, *, broker_url: str = REDIS_URL, database_url: str | None = None,
-              **env_extra: str) -> Iterator[Stack]:
+def new_stack(
+    logdir: Path, *, broker_url: str = REDIS_URL, database_url: str | None = None, **env_extra: str
+) -> Iterator[Stack]:
     """A migrated database of its own (on the shared server unless `database_url` is given), a
     queue of its own, and a Stack whose processes are stopped on the way out."""
     ident = uuid.uuid4().hex[:10]
@@ -219,9 +297,17 @@ def new_stack(logdir: Path, *, broker_url: str = REDIS_URL, database_url: str | 
     from app.db import migrate_database
 
     migrate_database(url)
-    env = dict(os.environ, DATABASE_URL=url, BROKER_URL=broker_url, COGRL_QUEUE=f"cogrl-e2e-{ident}",
-               COGRL_DATA_DIR=str(logdir), PORT=str(free_port()), COGRL_TORCH_THREADS="1", PYTHONUNBUFFERED="1",
-               **env_extra)
+    env = dict(
+        os.environ,
+        DATABASE_URL=url,
+        BROKER_URL=broker_url,
+        COGRL_QUEUE=f"cogrl-e2e-{ident}",
+        COGRL_DATA_DIR=str(logdir),
+        PORT=str(free_port()),
+        COGRL_TORCH_THREADS="1",
+        PYTHONUNBUFFERED="1",
+        **env_extra,
+    )
     s = Stack(env, logdir)
     try:
         yield s

@@ -20,16 +20,22 @@ from app import jobs, keys
 from app.models import Artifact, PolicyRecord
 from app.schemas import JobIn
 from app.settings import get_settings
+from learn.training import load_policy
 from sim import preset
 from sim.observation import observe
 from sim.pettingzoo_env import parallel_env
 from sim.world import World
 from tests.test_export import exported, tiny, trained
-from learn.training import load_policy
 from worker.export import store_exports
 
-METRICS = {"episodes": 1, "success_rate": 0.0, "mean_steps": 80.0, "mean_reward": -0.5, "collisions": 0.0,
-           "final_distance": 0.5}
+METRICS = {
+    "episodes": 1,
+    "success_rate": 0.0,
+    "mean_steps": 80.0,
+    "mean_reward": -0.5,
+    "collisions": 0.0,
+    "final_distance": 0.5,
+}
 
 
 @pytest.fixture
@@ -55,19 +61,39 @@ def key(db: Any, scope: str) -> tuple[str, dict[str, str]]:
 def policy_of(db: Any, algorithm: str, owner: str, exports: bool = True) -> PolicyRecord:
     """A job of `owner` trained (for real, tiny) and finished through the state machine, with the
     worker's export files stored as the runner stores them."""
-    job = jobs.create_job(db, JobIn(preset="formation-5", algorithm=algorithm, hyperparameters=tiny(algorithm),
-                                    budget={"env_steps": 200}, restarts=1), owner=owner)
+    job = jobs.create_job(
+        db,
+        JobIn(
+            preset="formation-5",
+            algorithm=algorithm,
+            hyperparameters=tiny(algorithm),
+            budget={"env_steps": 200},
+            restarts=1,
+        ),
+        owner=owner,
+    )
     run = job.runs[0]
     assert jobs.claim_run(db, run.id, "w") is not None
     if exports:
         store_exports(db, exported(algorithm), job.id, run.id)
-    jobs.finish_run(db, run, "succeeded", metrics=METRICS, curve=[], policy_blob=trained(algorithm),
-                    wall_s=1.0, env_steps=200, worker="w")
+    jobs.finish_run(
+        db,
+        run,
+        "succeeded",
+        metrics=METRICS,
+        curve=[],
+        policy_blob=trained(algorithm),
+        wall_s=1.0,
+        env_steps=200,
+        worker="w",
+    )
     db.flush()
     return db.query(PolicyRecord).filter(PolicyRecord.run_id == run.id).one()
 
 
-def pz_body(n_envs: int = 2, preset_name: str = "formation-5", **extra: Any) -> tuple[dict[str, Any], list[dict]]:
+def pz_body(
+    n_envs: int = 2, preset_name: str = "formation-5", **extra: Any
+) -> tuple[dict[str, Any], list[dict]]:
     envs = []
     for seed in range(n_envs):
         env = parallel_env(preset_name)
@@ -78,8 +104,10 @@ def pz_body(n_envs: int = 2, preset_name: str = "formation-5", **extra: Any) -> 
 
 def stacked(envs: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     names = sorted(envs[0], key=lambda a: int(a.split("_")[1]))
-    return tuple(np.array([[e[a][k] for a in names] for e in envs], dtype=dt)  # type: ignore[return-value]
-                 for k, dt in (("grid", np.float32), ("vec", np.float32), ("adj", bool)))
+    return tuple(
+        np.array([[e[a][k] for a in names] for e in envs], dtype=dt)  # type: ignore[return-value]
+        for k, dt in (("grid", np.float32), ("vec", np.float32), ("adj", bool))
+    )
 
 
 def test_act_from_pettingzoo_observations_matches_torch(keyed: TestClient, db: Any) -> None:
@@ -91,13 +119,19 @@ def test_act_from_pettingzoo_observations_matches_torch(keyed: TestClient, db: A
     out = resp.json()
     grid, vec, adj = stacked(envs)
     with torch.no_grad():
-        q = load_policy(trained("crl_cbam")).net(torch.from_numpy(grid), torch.from_numpy(vec), torch.from_numpy(adj)).numpy()
+        q = (
+            load_policy(trained("crl_cbam"))
+            .net(torch.from_numpy(grid), torch.from_numpy(vec), torch.from_numpy(adj))
+            .numpy()
+        )
     assert out["actions"] == q.argmax(-1).tolist()
     assert out["values_kind"] == "q_values" and np.abs(np.array(out["values"]) - q).max() < 1e-5
     assert (out["batch"], out["agents"], out["algorithm"]) == (2, 5, "crl_cbam")
     # Another team size: the same file (dynamic agent axis).
     body8, _ = pz_body(1, "containment-8")
-    assert np.array(keyed.post(f"/v1/policies/{p.id}/act", json=body8, headers=auth).json()["actions"]).shape == (1, 8)
+    assert np.array(
+        keyed.post(f"/v1/policies/{p.id}/act", json=body8, headers=auth).json()["actions"]
+    ).shape == (1, 8)
 
 
 def test_act_from_world_states_observes_them_on_the_server(keyed: TestClient, db: Any) -> None:
@@ -109,8 +143,16 @@ def test_act_from_world_states_observes_them_on_the_server(keyed: TestClient, db
     for _ in range(3):
         world.step(np.random.default_rng(0).integers(0, 5, size=(3, 5)))
     st = world.state
-    body = {"state": {"positions": st.pos.tolist(), "landmarks": st.landmarks.tolist(), "obstacles": st.obstacles.tolist(),
-                      "t": st.t.tolist(), "last_actions": st.last_action.tolist()}, "return_values": True}
+    body = {
+        "state": {
+            "positions": st.pos.tolist(),
+            "landmarks": st.landmarks.tolist(),
+            "obstacles": st.obstacles.tolist(),
+            "t": st.t.tolist(),
+            "last_actions": st.last_action.tolist(),
+        },
+        "return_values": True,
+    }
     resp = keyed.post(f"/v1/policies/{p.id}/act", json=body, headers=auth)
     assert resp.status_code == 200, resp.text
     obs = observe(spec, st)
@@ -129,9 +171,13 @@ def test_recurrent_state_goes_out_and_back_in(keyed: TestClient, db: Any) -> Non
     first = keyed.post(f"/v1/policies/{p.id}/act", json=body, headers=auth).json()
     h = np.array(first["hidden"])
     assert h.shape[:2] == (1, 5) and np.abs(h).sum() > 0
-    second = keyed.post(f"/v1/policies/{p.id}/act", json={**body, "hidden": first["hidden"]}, headers=auth).json()
+    second = keyed.post(
+        f"/v1/policies/{p.id}/act", json={**body, "hidden": first["hidden"]}, headers=auth
+    ).json()
     assert second["hidden"] != first["hidden"]  # the same observation from another state
-    bad = keyed.post(f"/v1/policies/{p.id}/act", json={**body, "hidden": [[[0.0] * 3] * 5]}, headers=auth)
+    bad = keyed.post(
+        f"/v1/policies/{p.id}/act", json={**body, "hidden": [[[0.0] * 3] * 5]}, headers=auth
+    )
     assert bad.status_code == 422 and "hidden" in bad.json()["message"], bad.text
 
 
@@ -142,7 +188,11 @@ def test_bad_input_is_refused_naming_what_is_wrong(keyed: TestClient, db: Any) -
     body, envs = pz_body(1)
 
     def refused(payload: Any, *words: str, raw: bool = False) -> None:
-        kw = {"content": payload, "headers": {**auth, "content-type": "application/json"}} if raw else {"json": payload, "headers": auth}
+        kw = (
+            {"content": payload, "headers": {**auth, "content-type": "application/json"}}
+            if raw
+            else {"json": payload, "headers": auth}
+        )
         resp = keyed.post(url, **kw)
         assert resp.status_code == 422, resp.text
         msg = resp.json()["message"]
@@ -157,14 +207,22 @@ def test_bad_input_is_refused_naming_what_is_wrong(keyed: TestClient, db: Any) -
     body8, _ = pz_body(1, "containment-8")
     refused(body8, "exactly n = 5", "got n = 8")  # maddpg's actors are per agent
     refused({}, "exactly one of observations and state")
-    refused({"state": {"positions": [[[0.0, 0.0]] * 5], "landmarks": [[[0.0, 0.0]]], "t": [1, 2]}}, "state.t")
-    refused({"state": {"positions": [[[0.0, 0.0]] * 7], "landmarks": [[[0.0, 0.0]], [[0.0, 0.0]]]}}, "state.landmarks")
+    refused(
+        {"state": {"positions": [[[0.0, 0.0]] * 5], "landmarks": [[[0.0, 0.0]]], "t": [1, 2]}},
+        "state.t",
+    )
+    refused(
+        {"state": {"positions": [[[0.0, 0.0]] * 7], "landmarks": [[[0.0, 0.0]], [[0.0, 0.0]]]}},
+        "state.landmarks",
+    )
     # The body cap holds (64 KiB): 413 before anything is parsed.
     big, _ = pz_body(8)
     assert keyed.post(url, json=big, headers=auth).status_code == 413
 
 
-def test_others_and_unknown_policies_are_404_and_export_serves_both_files(keyed: TestClient, db: Any) -> None:
+def test_others_and_unknown_policies_are_404_and_export_serves_both_files(
+    keyed: TestClient, db: Any
+) -> None:
     alice, a_auth = key(db, "submit")
     _, b_auth = key(db, "submit")
     _, admin = key(db, "admin")
@@ -174,19 +232,31 @@ def test_others_and_unknown_policies_are_404_and_export_serves_both_files(keyed:
     assert keyed.post(f"/v1/policies/{'0' * 32}/act", json=body, headers=a_auth).status_code == 404
     assert keyed.post(f"/v1/policies/{p.id}/act", json=body, headers=admin).status_code == 200
     for fmt in ("onnx", "torchscript"):
-        assert keyed.get(f"/v1/policies/{p.id}/export", params={"format": fmt}, headers=b_auth).status_code == 404
+        assert (
+            keyed.get(
+                f"/v1/policies/{p.id}/export", params={"format": fmt}, headers=b_auth
+            ).status_code
+            == 404
+        )
         resp = keyed.get(f"/v1/policies/{p.id}/export", params={"format": fmt}, headers=a_auth)
         assert resp.status_code == 200 and resp.content == getattr(exported("crl_cbam"), fmt)
         assert f"policy-{p.id}." in resp.headers["content-disposition"]
     served = keyed.get(f"/v1/policies/{p.id}/export", headers=a_auth).content  # onnx by default
-    assert ort.InferenceSession(served).get_modelmeta().custom_metadata_map["algorithm"] == "crl_cbam"
+    assert (
+        ort.InferenceSession(served).get_modelmeta().custom_metadata_map["algorithm"] == "crl_cbam"
+    )
     bad = keyed.get(f"/v1/policies/{p.id}/export", params={"format": "pickle"}, headers=a_auth)
     assert bad.status_code == 422 and "format" in bad.json()["message"]
-    assert keyed.get(f"/v1/policies/{p.id}", headers=a_auth).json()["export_urls"]["onnx"].endswith("format=onnx")
+    assert (
+        keyed.get(f"/v1/policies/{p.id}", headers=a_auth)
+        .json()["export_urls"]["onnx"]
+        .endswith("format=onnx")
+    )
 
 
-def test_an_older_policy_is_converted_on_request_or_refused(keyed: TestClient, db: Any,
-                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+def test_an_older_policy_is_converted_on_request_or_refused(
+    keyed: TestClient, db: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
     asked: list[str] = []
     monkeypatch.setattr("app.queue.request_export", lambda pid: asked.append(pid) or True)
     me, auth = key(db, "submit")
@@ -205,15 +275,19 @@ def test_an_older_policy_is_converted_on_request_or_refused(keyed: TestClient, d
     db.get(Artifact, q.artifact_id).content = b"not a policy"
     db.flush()
     assert convert_policy(db, q) == "refused"
-    for resp in (keyed.get(f"/v1/policies/{q.id}/export", headers=auth),
-                 keyed.post(f"/v1/policies/{q.id}/act", json=pz_body(1)[0], headers=auth)):
+    for resp in (
+        keyed.get(f"/v1/policies/{q.id}/export", headers=auth),
+        keyed.post(f"/v1/policies/{q.id}/act", json=pz_body(1)[0], headers=auth),
+    ):
         assert resp.status_code == 422 and "cannot be exported" in resp.json()["detail"], resp.text
     assert asked == [p.id, p.id]
 
 
 def test_the_api_process_never_imports_torch() -> None:
-    code = ("import sys; from app.main import create_app; import app.inference, app.routes.policies; create_app(); "
-            "import onnxruntime; assert 'torch' not in sys.modules, 'torch imported'")
+    code = (
+        "import sys; from app.main import create_app; import app.inference, app.routes.policies; create_app(); "
+        "import onnxruntime; assert 'torch' not in sys.modules, 'torch imported'"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 

@@ -28,7 +28,11 @@ def with_(path: str, value: Any) -> dict[str, Any]:
 
 CASES = [
     # (change, expected status, words the message must contain)
-    (("task", {"kind": "containment", "n_agents": 7, "n_landmarks": 2}), 422, ["task.n_agents", "whole number", "7/2"]),
+    (
+        ("task", {"kind": "containment", "n_agents": 7, "n_landmarks": 2}),
+        422,
+        ["task.n_agents", "whole number", "7/2"],
+    ),
     (("task.n_agents", 0), 422, ["task.n_agents", "greater than or equal to 1"]),
     (("task.n_agents", 201), 422, ["task.n_agents", "less than or equal to 200"]),
     (("environment.map_size", 0.5), 422, ["environment.map_size", "greater than or equal to 1"]),
@@ -45,7 +49,9 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("change,code,words", CASES, ids=[c[0][0] + "=" + str(c[0][1]) for c in CASES])
+@pytest.mark.parametrize(
+    "change,code,words", CASES, ids=[c[0][0] + "=" + str(c[0][1]) for c in CASES]
+)
 def test_refusals_name_the_field_and_limit(client, change, code, words) -> None:
     resp = client.post("/v1/jobs", json=with_(*change))
     assert resp.status_code == code, resp.text
@@ -96,7 +102,9 @@ def test_body_without_length_is_capped_too(client) -> None:
 
 
 def test_malformed_json_is_422(client) -> None:
-    resp = client.post("/v1/jobs", content=b"{not json", headers={"content-type": "application/json"})
+    resp = client.post(
+        "/v1/jobs", content=b"{not json", headers={"content-type": "application/json"}
+    )
     assert resp.status_code == 422
 
 

@@ -14,8 +14,16 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 LAYERS = {"sim": 0, "learn": 1, "app": 2, "worker": 3}
 # What the API reads without torch: the registry and every hyperparameter model.
-TORCH_FREE = ["learn/__init__.py", "learn/params.py", "learn/registry.py", *sorted(
-    str(p.relative_to(ROOT)) for p in ROOT.glob("learn/*/*.py") if p.name in ("params.py", "__init__.py"))]
+TORCH_FREE = [
+    "learn/__init__.py",
+    "learn/params.py",
+    "learn/registry.py",
+    *sorted(
+        str(p.relative_to(ROOT))
+        for p in ROOT.glob("learn/*/*.py")
+        if p.name in ("params.py", "__init__.py")
+    ),
+]
 
 
 def imports(path: Path) -> list[tuple[int, str]]:
@@ -31,9 +39,12 @@ def imports(path: Path) -> list[tuple[int, str]]:
 
 def violations(package: str, allowed: set[str]) -> list[str]:
     ours = set(LAYERS) | {"cogrl", "bench", "tests"}
-    return [f"{path.relative_to(ROOT)}:{line} imports {top}"
-            for path in sorted((ROOT / package).rglob("*.py"))
-            for line, top in imports(path) if top in ours and top not in allowed]
+    return [
+        f"{path.relative_to(ROOT)}:{line} imports {top}"
+        for path in sorted((ROOT / package).rglob("*.py"))
+        for line, top in imports(path)
+        if top in ours and top not in allowed
+    ]
 
 
 @pytest.mark.parametrize("package", sorted(LAYERS))

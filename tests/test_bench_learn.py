@@ -13,12 +13,25 @@ from tests.test_learning_algorithms import tiny
 
 
 def test_runs_write_json_once_and_the_report_reads_them(tmp_path: Path) -> None:
-    runs = [{"key": f"{a}_formation-5_s0_b64", "algorithm": a, "variant": "", "preset": "formation-5", "seed": 0,
-             "hp": tiny(a), "budget": 64, "evals": ["formation-5", "formation-10"]} for a in ("crl_cbam", "maddpg")]
+    runs = [
+        {
+            "key": f"{a}_formation-5_s0_b64",
+            "algorithm": a,
+            "variant": "",
+            "preset": "formation-5",
+            "seed": 0,
+            "hp": tiny(a),
+            "budget": 64,
+            "evals": ["formation-5", "formation-10"],
+        }
+        for a in ("crl_cbam", "maddpg")
+    ]
     first = [bench_learn.execute(r, 2, tmp_path) for r in runs]
     assert first[0]["eval"]["formation-10"]["episodes"] == 2
     assert first[1]["eval"]["formation-10"] is None  # MADDPG's critics are sized for n = 5
-    assert bench_learn.execute(runs[0], 2, tmp_path) == json.loads(json.dumps(first[0]))  # skipped, not rerun
+    assert bench_learn.execute(runs[0], 2, tmp_path) == json.loads(
+        json.dumps(first[0])
+    )  # skipped, not rerun
     bench_learn.references(["formation-5"], 2, tmp_path)
     text = report.write_report(tmp_path, 64, 2, write_docs=False)
     assert "| formation-5 | CRL-CBAM | 1 |" in text and "scripted reference" in text
@@ -26,8 +39,13 @@ def test_runs_write_json_once_and_the_report_reads_them(tmp_path: Path) -> None:
 
 
 def test_plan_covers_every_experiment_once() -> None:
-    args = argparse.Namespace(budget=100, seeds=3, curve_seeds=1,
-                              experiments={"table2", "curves", "robustness", "ablation"}, presets="")
+    args = argparse.Namespace(
+        budget=100,
+        seeds=3,
+        curve_seeds=1,
+        experiments={"table2", "curves", "robustness", "ablation"},
+        presets="",
+    )
     keys = [r["key"] for r in bench_learn.plan(args)]
     assert len(keys) == len(set(keys)) == 4 * 2 * 3 + 4 * 2 + 3
     c8 = next(r for r in bench_learn.plan(args) if r["key"] == "crl_cbam_containment-8_s0_b100")
@@ -35,21 +53,29 @@ def test_plan_covers_every_experiment_once() -> None:
 
 
 def test_presets_keep_only_the_runs_on_them() -> None:
-    args = argparse.Namespace(budget=None, seeds=1, curve_seeds=1, experiments={"table2"}, presets="containment-8")
+    args = argparse.Namespace(
+        budget=None, seeds=1, curve_seeds=1, experiments={"table2"}, presets="containment-8"
+    )
     runs = bench_learn.plan(args)
     assert sorted(r["algorithm"] for r in runs) == sorted(bench_learn.ALGORITHMS)
     assert {r["preset"] for r in runs} == {"containment-8"}
 
 
 def test_quick_plan_is_crl_cbam_on_two_presets_with_robustness() -> None:
-    args = argparse.Namespace(budget=None, seeds=3, curve_seeds=1, experiments={"quick"}, presets="")
+    args = argparse.Namespace(
+        budget=None, seeds=3, curve_seeds=1, experiments={"quick"}, presets=""
+    )
     runs = bench_learn.plan(args)
     assert [(r["algorithm"], r["preset"], r["seed"], r["budget"]) for r in runs] == [
-        ("crl_cbam", p, 0, bench_learn.BUDGETS[p]) for p in ("formation-5", "containment-8")]
+        ("crl_cbam", p, 0, bench_learn.BUDGETS[p]) for p in ("formation-5", "containment-8")
+    ]
     assert runs[1]["evals"] == ["containment-8", "containment-10", "containment-10-6m"]
-    three = bench_learn.plan(argparse.Namespace(budget=None, seeds=3, curve_seeds=3, experiments={"quick"}, presets=""))
+    three = bench_learn.plan(
+        argparse.Namespace(budget=None, seeds=3, curve_seeds=3, experiments={"quick"}, presets="")
+    )
     assert sorted((r["preset"], r["seed"]) for r in three) == sorted(
-        (p, s) for p in ("formation-5", "containment-8") for s in range(3))
+        (p, s) for p in ("formation-5", "containment-8") for s in range(3)
+    )
 
 
 def test_section_is_replaced_in_place(tmp_path: Path) -> None:
@@ -58,4 +84,6 @@ def test_section_is_replaced_in_place(tmp_path: Path) -> None:
     report.write_section(doc, "first")
     report.write_section(doc, "second")
     text = doc.read_text()
-    assert "sim" in text and "second" in text and "first" not in text and text.count(report.START) == 1
+    assert (
+        "sim" in text and "second" in text and "first" not in text and text.count(report.START) == 1
+    )

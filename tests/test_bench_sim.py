@@ -9,7 +9,9 @@ import pytest
 import bench.sim as bench_sim
 
 
-def test_section_is_created_then_replaced_in_place(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_section_is_created_then_replaced_in_place(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     doc = tmp_path / "docs" / "benchmarks.md"
     monkeypatch.setattr(bench_sim, "DOC", doc)
     bench_sim.write_section("first table")

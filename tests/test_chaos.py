@@ -27,8 +27,13 @@ from tests.faults import PrivateRedis, measure
 pytestmark = pytest.mark.chaos
 
 # Fast clocks so faults are noticed in seconds (production: 10 s, 60 s, 30 s, 60 s).
-CHAOS_ENV = dict(COGRL_HEARTBEAT_INTERVAL_S="1", COGRL_HEARTBEAT_TIMEOUT_S="6", COGRL_REAPER_INTERVAL_S="1",
-                 COGRL_REDISPATCH_AFTER_S="4", COGRL_MAX_ATTEMPTS="3")
+CHAOS_ENV = dict(
+    COGRL_HEARTBEAT_INTERVAL_S="1",
+    COGRL_HEARTBEAT_TIMEOUT_S="6",
+    COGRL_REAPER_INTERVAL_S="1",
+    COGRL_REDISPATCH_AFTER_S="4",
+    COGRL_MAX_ATTEMPTS="3",
+)
 BUDGET = 1500  # env steps: checkpoints every ~150 (a tenth), a few seconds of training each
 FIGURES = ROOT / "bench" / "out" / "reliability.jsonl"
 
@@ -59,8 +64,14 @@ def chaos(tmp_path_factory: pytest.TempPathFactory, redis_server: PrivateRedis) 
 
 
 def job_body(budget: int = BUDGET, **extra: Any) -> dict[str, Any]:
-    return {"preset": "formation-5", "hyperparameters": TINY_HP, "budget": {"env_steps": budget}, "restarts": 1,
-            "eval_episodes": 3, **extra}
+    return {
+        "preset": "formation-5",
+        "hyperparameters": TINY_HP,
+        "budget": {"env_steps": budget},
+        "restarts": 1,
+        "eval_episodes": 3,
+        **extra,
+    }
 
 
 def submit(s: Stack, **kw: Any) -> str:
@@ -88,21 +99,33 @@ def one_effect(s: Stack, job_id: str) -> None:
     with Session(s.db) as session:  # type: ignore[attr-defined]
         job = session.get(Job, job_id)
         assert job.status == "succeeded", (job.error, s.log("worker")[-3000:])
-        policies = session.scalar(select(func.count()).select_from(PolicyRecord).where(PolicyRecord.job_id == job_id))
-        results = session.scalar(select(func.count()).select_from(CaseResult).where(CaseResult.job_id == job_id))
+        policies = session.scalar(
+            select(func.count()).select_from(PolicyRecord).where(PolicyRecord.job_id == job_id)
+        )
+        results = session.scalar(
+            select(func.count()).select_from(CaseResult).where(CaseResult.job_id == job_id)
+        )
         assert (policies, results) == (job.restarts, 1)
         assert job.result["case"]["id"]
 
 
 def checkpointed(s: Stack, job_id: str, past: int = 2) -> Run:
     """Wait until the run is training past its `past`-th checkpoint (a tenth of the budget each)."""
-    return wait_for(lambda: (r := run_of(s, job_id)).checkpoint_id and r.env_steps >= past * BUDGET // 10 and r,
-                    240, 0.1, "a checkpoint")
+    return wait_for(
+        lambda: (r := run_of(s, job_id)).checkpoint_id and r.env_steps >= past * BUDGET // 10 and r,
+        240,
+        0.1,
+        "a checkpoint",
+    )
 
 
 def resumed(s: Stack, job_id: str, attempt: int, since: float) -> tuple[Run, float]:
-    run = wait_for(lambda: (r := run_of(s, job_id)).status == "running" and r.attempts == attempt and r,
-                   240, 0.05, f"attempt {attempt} to start")
+    run = wait_for(
+        lambda: (r := run_of(s, job_id)).status == "running" and r.attempts == attempt and r,
+        240,
+        0.05,
+        f"attempt {attempt} to start",
+    )
     return run, measure(since)
 
 
@@ -120,8 +143,13 @@ def test_kill_9_of_the_pool_child_resumes_from_its_checkpoint(chaos: Stack) -> N
     run = run_of(chaos, job_id)
     assert run.attempts == 2 and run.progress["resumed_from"] > 0
     assert run.progress["resumed_from"] <= before.env_steps + BUDGET // 10
-    record("kill -9 of the pool child mid-training", recovered_s=recovered, attempts=run.attempts,
-           resumed_from=run.progress["resumed_from"], status=job.status)
+    record(
+        "kill -9 of the pool child mid-training",
+        recovered_s=recovered,
+        attempts=run.attempts,
+        resumed_from=run.progress["resumed_from"],
+        status=job.status,
+    )
 
 
 def test_kill_9_of_worker_and_child_requeued_by_the_reaper(chaos: Stack) -> None:
@@ -135,8 +163,13 @@ def test_kill_9_of_worker_and_child_requeued_by_the_reaper(chaos: Stack) -> None
     one_effect(chaos, job_id)
     run = run_of(chaos, job_id)
     assert run.attempts == 2 and run.progress["resumed_from"] > 0
-    record("kill -9 of the worker and its pool child", recovered_s=recovered, attempts=run.attempts,
-           resumed_from=run.progress["resumed_from"], status=job.status)
+    record(
+        "kill -9 of the worker and its pool child",
+        recovered_s=recovered,
+        attempts=run.attempts,
+        resumed_from=run.progress["resumed_from"],
+        status=job.status,
+    )
 
 
 def test_sigterm_hands_the_running_job_back_to_the_queue(chaos: Stack) -> None:
@@ -156,18 +189,30 @@ def test_sigterm_hands_the_running_job_back_to_the_queue(chaos: Stack) -> None:
     one_effect(chaos, job_id)
     run = run_of(chaos, job_id)
     assert run.progress["resumed_from"] > 0 and run.attempts == 1
-    record("SIGTERM to the worker (deploy)", worker_exit_s=exited, recovered_s=recovered, attempts=run.attempts,
-           resumed_from=run.progress["resumed_from"], status=job.status)
+    record(
+        "SIGTERM to the worker (deploy)",
+        worker_exit_s=exited,
+        recovered_s=recovered,
+        attempts=run.attempts,
+        resumed_from=run.progress["resumed_from"],
+        status=job.status,
+    )
 
 
 def test_worker_dead_before_its_first_heartbeat_is_reaped(chaos: Stack) -> None:
     job_id = submit(chaos)
     # Kill the worker the moment it claims the run: before the heartbeat thread's first beat.
-    claimed = wait_for(lambda: (r := run_of(chaos, job_id)).status == "running" and r, 240, 0.02, "the claim")
+    claimed = wait_for(
+        lambda: (r := run_of(chaos, job_id)).status == "running" and r, 240, 0.02, "the claim"
+    )
     chaos.kill("worker", signal.SIGKILL)
     t0 = time.monotonic()
+
     def reaped() -> int:
-        return sum("reaper ticks" in line and "'requeued': 1" in line for line in chaos.log("beat").splitlines())
+        return sum(
+            "reaper ticks" in line and "'requeued': 1" in line
+            for line in chaos.log("beat").splitlines()
+        )
 
     reaped_before = reaped()
     assert run_of(chaos, job_id).heartbeat_at == claimed.heartbeat_at  # no beat after the claim
@@ -176,8 +221,12 @@ def test_worker_dead_before_its_first_heartbeat_is_reaped(chaos: Stack) -> None:
     job = finished(chaos, job_id)
     one_effect(chaos, job_id)
     assert reaped() == reaped_before + 1  # the reaper requeued it, not a redelivery
-    record("worker dies before its first heartbeat", recovered_s=recovered, attempts=run_of(chaos, job_id).attempts,
-           status=job.status)
+    record(
+        "worker dies before its first heartbeat",
+        recovered_s=recovered,
+        attempts=run_of(chaos, job_id).attempts,
+        status=job.status,
+    )
 
 
 def test_a_message_taken_and_never_acked_is_sent_again(chaos: Stack) -> None:
@@ -197,29 +246,48 @@ def test_a_message_taken_and_never_acked_is_sent_again(chaos: Stack) -> None:
         q.close()
     one_effect(chaos, job_id)
     assert "sending them again" in chaos.log("beat")
-    record("message delivered to a worker that died before claiming", recovered_s=recovered, status=job.status)
+    record(
+        "message delivered to a worker that died before claiming",
+        recovered_s=recovered,
+        status=job.status,
+    )
 
 
-def test_redis_restarted_with_jobs_queued_and_running(chaos: Stack, redis_server: PrivateRedis) -> None:
+def test_redis_restarted_with_jobs_queued_and_running(
+    chaos: Stack, redis_server: PrivateRedis
+) -> None:
     ids = [submit(chaos) for _ in range(3)]
     wait_for(lambda: run_of(chaos, ids[0]).status == "running", 240, 0.1, "the first job to run")
     assert run_of(chaos, ids[2]).status == "queued"
     lost_before = chaos.log("beat").count("the broker lost")
     t0 = time.monotonic()
     redis_server.restart()  # no persistence: both queued messages are gone
-    wait_for(lambda: chaos.log("beat").count("the broker lost") > lost_before, 120, 0.1, "the reaper to resend")
+    wait_for(
+        lambda: chaos.log("beat").count("the broker lost") > lost_before,
+        120,
+        0.1,
+        "the reaper to resend",
+    )
     recovered = measure(t0)
     jobs_ = [finished(chaos, i) for i in ids]
     for i in ids:
         one_effect(chaos, i)
     attempts = [run_of(chaos, i).attempts for i in ids]
     assert all(a <= 2 for a in attempts)
-    record("Redis restarted with jobs queued and running", jobs=len(ids), lost=0, resent_after_s=recovered,
-           all_done_s=measure(t0),
-           attempts=attempts, statuses=[j.status for j in jobs_])
+    record(
+        "Redis restarted with jobs queued and running",
+        jobs=len(ids),
+        lost=0,
+        resent_after_s=recovered,
+        all_done_s=measure(t0),
+        attempts=attempts,
+        statuses=[j.status for j in jobs_],
+    )
 
 
-def test_redis_down_during_submit_accepts_and_runs_later(chaos: Stack, redis_server: PrivateRedis) -> None:
+def test_redis_down_during_submit_accepts_and_runs_later(
+    chaos: Stack, redis_server: PrivateRedis
+) -> None:
     redis_server.stop()
     try:
         t0 = time.monotonic()
@@ -236,24 +304,39 @@ def test_redis_down_during_submit_accepts_and_runs_later(chaos: Stack, redis_ser
     _, recovered = resumed(chaos, job_id, 1, t1)
     job = finished(chaos, job_id)
     one_effect(chaos, job_id)
-    record("Redis down during a submit", http_status=resp.status_code, submit_s=submit_s,
-           recovered_after_redis_back_s=recovered, status=job.status)
+    record(
+        "Redis down during a submit",
+        http_status=resp.status_code,
+        submit_s=submit_s,
+        recovered_after_redis_back_s=recovered,
+        status=job.status,
+    )
 
 
 def test_the_same_message_delivered_twice_has_one_effect(chaos: Stack) -> None:
     from app.queue import TRAIN_RUN, make_celery
     from app.settings import Settings
 
-    sender = make_celery(Settings(broker_url=chaos.env["BROKER_URL"], queue=chaos.env["COGRL_QUEUE"]))
+    sender = make_celery(
+        Settings(broker_url=chaos.env["BROKER_URL"], queue=chaos.env["COGRL_QUEUE"])
+    )
     chaos.start_worker("worker2")
     try:
         job_id = submit(chaos)
-        run = wait_for(lambda: (r := run_of(chaos, job_id)).status == "running" and r, 240, 0.1, "training")
+        run = wait_for(
+            lambda: (r := run_of(chaos, job_id)).status == "running" and r, 240, 0.1, "training"
+        )
         sender.send_task(TRAIN_RUN, args=[run.id], queue=chaos.env["COGRL_QUEUE"])  # while it runs
         finished(chaos, job_id)
-        sender.send_task(TRAIN_RUN, args=[run.id], queue=chaos.env["COGRL_QUEUE"])  # after it finished
-        wait_for(lambda: (chaos.log("worker") + chaos.log("worker2")).count("'skipped'") >= 2, 120, 0.3,
-                 "both copies to be skipped")
+        sender.send_task(
+            TRAIN_RUN, args=[run.id], queue=chaos.env["COGRL_QUEUE"]
+        )  # after it finished
+        wait_for(
+            lambda: (chaos.log("worker") + chaos.log("worker2")).count("'skipped'") >= 2,
+            120,
+            0.3,
+            "both copies to be skipped",
+        )
     finally:
         chaos.stop("worker2")
     one_effect(chaos, job_id)
@@ -266,7 +349,9 @@ def test_a_job_that_always_crashes_is_capped_and_the_queue_flows(chaos: Stack) -
     # A job whose training raises every time (its stored hyperparameters no longer parse),
     bad = submit(chaos, budget=10**6)
     with Session(chaos.db) as session, session.begin():  # type: ignore[attr-defined]
-        session.execute(update(Job).where(Job.id == bad).values(hyperparameters={"no_such_parameter": 1}))
+        session.execute(
+            update(Job).where(Job.id == bad).values(hyperparameters={"no_such_parameter": 1})
+        )
     # a job whose worker process dies every time it runs it, and a good one behind them.
     poison = submit(chaos, budget=10**6)
     good = submit(chaos)
@@ -276,7 +361,12 @@ def test_a_job_that_always_crashes_is_capped_and_the_queue_flows(chaos: Stack) -
     while kills < 3:  # kill the pool child each time it starts the poison job
         run = run_of(chaos, poison)
         children = chaos.children("worker")
-        if run.status == "running" and run.attempts > kills and children and f":{children[0]}:" in (run.worker or ""):
+        if (
+            run.status == "running"
+            and run.attempts > kills
+            and children
+            and f":{children[0]}:" in (run.worker or "")
+        ):
             os.kill(children[0], signal.SIGKILL)
             kills += 1
         assert time.monotonic() - t0 < 400, "the poison job never ran three times"
@@ -284,19 +374,31 @@ def test_a_job_that_always_crashes_is_capped_and_the_queue_flows(chaos: Stack) -
     for job_id, words in ((bad, "no_such_parameter"), (poison, "gave up after 3 attempt")):
         job = finished(chaos, job_id)
         run = run_of(chaos, job_id)
-        assert job.status == "failed" and run.status == "failed" and run.attempts == 3, (run.error, job.error)
+        assert job.status == "failed" and run.status == "failed" and run.attempts == 3, (
+            run.error,
+            job.error,
+        )
         assert words in job.error, job.error
     finished(chaos, good)
     one_effect(chaos, good)
-    record("a job that always crashes (exception / killed worker)", attempts=3, status="failed",
-           queue_after="next job succeeded")
+    record(
+        "a job that always crashes (exception / killed worker)",
+        attempts=3,
+        status="failed",
+        queue_after="next job succeeded",
+    )
 
 
 def test_two_beats_and_a_restarted_beat_tick_once_each(chaos: Stack) -> None:
     def slots() -> list[int]:
         with Session(chaos.db) as session:  # type: ignore[attr-defined]
-            return list(session.scalars(select(ScheduleTick.slot).where(ScheduleTick.name == "reap")
-                                        .order_by(ScheduleTick.slot)))
+            return list(
+                session.scalars(
+                    select(ScheduleTick.slot)
+                    .where(ScheduleTick.name == "reap")
+                    .order_by(ScheduleTick.slot)
+                )
+            )
 
     start = max(slots(), default=0)
     chaos.start_beat("beat2")
@@ -307,7 +409,9 @@ def test_two_beats_and_a_restarted_beat_tick_once_each(chaos: Stack) -> None:
     time.sleep(4)
     t0 = time.monotonic()
     chaos.start_beat("beat")
-    wait_for(lambda: max(slots()) >= int(time.time()) - 1 and max(slots()), 60, 0.2, "ticks to resume")
+    wait_for(
+        lambda: max(slots()) >= int(time.time()) - 1 and max(slots()), 60, 0.2, "ticks to resume"
+    )
     recovered = measure(t0)
     chaos.start_beat("beat2")
     time.sleep(4)
@@ -322,19 +426,23 @@ def test_two_beats_and_a_restarted_beat_tick_once_each(chaos: Stack) -> None:
                 logged += json.loads(line.split("reaper ticks ", 1)[1].split(":", 1)[0])
     logged = [s for s in logged if s > start]
     assert sorted(logged) == got, (sorted(logged)[:20], got[:20])
-    record("two beats, a beat killed and restarted, no beat for 4 s", ticks=len(got), duplicates=0, missed=0,
-           caught_up_after_restart_s=recovered)
+    record(
+        "two beats, a beat killed and restarted, no beat for 4 s",
+        ticks=len(got),
+        duplicates=0,
+        missed=0,
+        caught_up_after_restart_s=recovered,
+    )
 
 
 WHOLE = {
     "runs stuck queued or running": "SELECT count(*) FROM runs WHERE status IN ('queued', 'running')",
-    "succeeded jobs without a result, one case result and a policy per restart":
-        "SELECT count(*) FROM jobs j WHERE j.status = 'succeeded' AND (j.result IS NULL OR (SELECT count(*) "
-        "FROM case_results c WHERE c.job_id = j.id) <> 1 OR (SELECT count(*) FROM policies p WHERE p.job_id = j.id) "
-        "<> j.restarts)",
+    "succeeded jobs without a result, one case result and a policy per restart": "SELECT count(*) FROM jobs j WHERE j.status = 'succeeded' AND (j.result IS NULL OR (SELECT count(*) "
+    "FROM case_results c WHERE c.job_id = j.id) <> 1 OR (SELECT count(*) FROM policies p WHERE p.job_id = j.id) "
+    "<> j.restarts)",
     "runs with two policies": "SELECT count(*) FROM (SELECT run_id FROM policies GROUP BY run_id HAVING count(*) > 1) d",
     "cases without a result": "SELECT count(*) FROM cases c WHERE NOT EXISTS "
-                              "(SELECT 1 FROM case_results r WHERE r.case_id = c.id)",
+    "(SELECT 1 FROM case_results r WHERE r.case_id = c.id)",
 }
 
 

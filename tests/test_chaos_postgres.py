@@ -16,7 +16,17 @@ from sqlalchemy import create_engine, text
 
 from tests.conftest import Stack, new_stack, wait_for
 from tests.faults import PrivatePostgres, measure
-from tests.test_chaos import CHAOS_ENV, assert_whole, checkpointed, finished, job_body, one_effect, record, run_of, submit
+from tests.test_chaos import (
+    CHAOS_ENV,
+    assert_whole,
+    checkpointed,
+    finished,
+    job_body,
+    one_effect,
+    record,
+    run_of,
+    submit,
+)
 
 pytestmark = pytest.mark.chaos
 
@@ -95,14 +105,35 @@ def test_connections_killed_then_server_restarted(pg_stack: tuple[Stack, Private
     with s.db.connect() as conn:  # type: ignore[attr-defined]
         total = conn.execute(text("SELECT count(*) FROM jobs")).scalar()
         assert total == 1 + submitted["accepted"]  # a refused submit left no job behind
-        wait_for(lambda: conn.execute(text("SELECT count(*) FROM jobs WHERE status NOT IN "
-                                           "('succeeded', 'failed', 'cancelled')")).scalar() == 0
-                 or conn.rollback(), 300, 1.0, "every job to finish")
+        wait_for(
+            lambda: (
+                conn.execute(
+                    text(
+                        "SELECT count(*) FROM jobs WHERE status NOT IN "
+                        "('succeeded', 'failed', 'cancelled')"
+                    )
+                ).scalar()
+                == 0
+                or conn.rollback()
+            ),
+            300,
+            1.0,
+            "every job to finish",
+        )
     assert_whole(s.db)  # type: ignore[attr-defined]
     run = run_of(s, job_id)
-    record("PostgreSQL connections killed (pg_terminate_backend)", backends_killed=killed,
-           api_recovered_s=recovery(after_kill), codes=sorted({c for _, c in after_kill}))
-    record("PostgreSQL server down (crash) and started again mid-training", outage_s=restarted_in,
-           api_answering_after_start_s=round(min(t for t, c in back if c == 200), 2),
-           codes=sorted({c for _, c in during}), submits=submitted,
-           job=job.status, attempts=run.attempts)
+    record(
+        "PostgreSQL connections killed (pg_terminate_backend)",
+        backends_killed=killed,
+        api_recovered_s=recovery(after_kill),
+        codes=sorted({c for _, c in after_kill}),
+    )
+    record(
+        "PostgreSQL server down (crash) and started again mid-training",
+        outage_s=restarted_in,
+        api_answering_after_start_s=round(min(t for t, c in back if c == 200), 2),
+        codes=sorted({c for _, c in during}),
+        submits=submitted,
+        job=job.status,
+        attempts=run.attempts,
+    )

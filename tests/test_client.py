@@ -87,12 +87,18 @@ def keyed(monkeypatch: pytest.MonkeyPatch, db: Any, sent: list[str]) -> Iterator
 # --- Idempotency-Key --------------------------------------------------------------------------
 
 
-def test_same_key_same_body_is_one_job_sent_once(client: TestClient, db: Any, sent: list[str]) -> None:
+def test_same_key_same_body_is_one_job_sent_once(
+    client: TestClient, db: Any, sent: list[str]
+) -> None:
     before = jobs_in(db)
     first = client.post("/v1/jobs", json=BODY, headers={"Idempotency-Key": "k-1"})
     assert first.status_code == 202 and "idempotent-replayed" not in first.headers
     # The same body spelled with its defaults is the same body (the canonical validated form).
-    again = client.post("/v1/jobs", json={**BODY, "restarts": 1, "algorithm": "auto"}, headers={"Idempotency-Key": "k-1"})
+    again = client.post(
+        "/v1/jobs",
+        json={**BODY, "restarts": 1, "algorithm": "auto"},
+        headers={"Idempotency-Key": "k-1"},
+    )
     assert again.status_code == 202 and again.headers["idempotent-replayed"] == "true"
     assert again.json()["id"] == first.json()["id"]
     assert jobs_in(db) == before + 1
@@ -106,32 +112,60 @@ def test_same_key_other_body_is_409(client: TestClient, db: Any) -> None:
     first = client.post("/v1/jobs", json=BODY, headers={"Idempotency-Key": "k-2"})
     resp = client.post("/v1/jobs", json={**BODY, "restarts": 2}, headers={"Idempotency-Key": "k-2"})
     assert resp.status_code == 409
-    assert "Idempotency-Key" in resp.json()["detail"] and first.json()["id"] in resp.json()["detail"]
+    assert (
+        "Idempotency-Key" in resp.json()["detail"] and first.json()["id"] in resp.json()["detail"]
+    )
 
 
-def test_keys_are_per_principal_and_expire(keyed: TestClient, db: Any, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(idempotency, "_last_sweep", float("inf"))  # no lazy sweep until the forced one
-    alice, bob = keys.create_key(db, scope="submit", name="a").key, keys.create_key(db, scope="submit", name="b").key
-    a = keyed.post("/v1/jobs", json=BODY, headers={"Authorization": f"Bearer {alice}", "Idempotency-Key": "same"})
-    b = keyed.post("/v1/jobs", json=BODY, headers={"Authorization": f"Bearer {bob}", "Idempotency-Key": "same"})
+def test_keys_are_per_principal_and_expire(
+    keyed: TestClient, db: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(
+        idempotency, "_last_sweep", float("inf")
+    )  # no lazy sweep until the forced one
+    alice, bob = (
+        keys.create_key(db, scope="submit", name="a").key,
+        keys.create_key(db, scope="submit", name="b").key,
+    )
+    a = keyed.post(
+        "/v1/jobs",
+        json=BODY,
+        headers={"Authorization": f"Bearer {alice}", "Idempotency-Key": "same"},
+    )
+    b = keyed.post(
+        "/v1/jobs", json=BODY, headers={"Authorization": f"Bearer {bob}", "Idempotency-Key": "same"}
+    )
     assert a.status_code == b.status_code == 202 and a.json()["id"] != b.json()["id"]
     # Past 24 h the key is free again: a new job, and the sweep deletes what expired.
     db.execute(update(IdempotencyKey).values(expires_at=utcnow() - timedelta(seconds=1)))
-    again = keyed.post("/v1/jobs", json=BODY, headers={"Authorization": f"Bearer {alice}", "Idempotency-Key": "same"})
+    again = keyed.post(
+        "/v1/jobs",
+        json=BODY,
+        headers={"Authorization": f"Bearer {alice}", "Idempotency-Key": "same"},
+    )
     assert again.status_code == 202 and again.json()["id"] != a.json()["id"]
-    assert idempotency.sweep(db, force=True) == 1  # bob's; alice's stale one went when she reused it
-    assert db.scalar(select(IdempotencyKey.job_id).where(IdempotencyKey.key == "same")) == again.json()["id"]
+    assert (
+        idempotency.sweep(db, force=True) == 1
+    )  # bob's; alice's stale one went when she reused it
+    assert (
+        db.scalar(select(IdempotencyKey.job_id).where(IdempotencyKey.key == "same"))
+        == again.json()["id"]
+    )
 
 
 def test_a_key_that_is_not_a_token_is_422(client: TestClient) -> None:
     for bad in ("has space", "x" * 256, ""):
         resp = client.post("/v1/jobs", json=BODY, headers={"Idempotency-Key": bad})
         assert resp.status_code == 422, bad
-        assert "Idempotency-Key" in resp.json()["message"] or "idempotency-key" in resp.json()["message"].lower()
+        assert (
+            "Idempotency-Key" in resp.json()["message"]
+            or "idempotency-key" in resp.json()["message"].lower()
+        )
 
 
-def test_the_loser_of_a_race_answers_the_winners_job(client: TestClient, db: Any, sent: list[str],
-                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_loser_of_a_race_answers_the_winners_job(
+    client: TestClient, db: Any, sent: list[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Two requests with one key both looked and found nothing: the unique key lets one insert,
     the other rolls back its job and answers the winner's."""
     winner = client.post("/v1/jobs", json=BODY, headers={"Idempotency-Key": "race"}).json()
@@ -139,7 +173,9 @@ def test_the_loser_of_a_race_answers_the_winners_job(client: TestClient, db: Any
 
     def live(*args: Any) -> Any:
         looks.append(args)
-        return None if len(looks) == 1 else real_live(*args)  # the first look came before the winner's commit
+        return (
+            None if len(looks) == 1 else real_live(*args)
+        )  # the first look came before the winner's commit
 
     monkeypatch.setattr(idempotency, "_live", live)
     loser = client.post("/v1/jobs", json=BODY, headers={"Idempotency-Key": "race"})
@@ -157,9 +193,14 @@ def test_recommendations_accept_a_job_body_and_say_what_they_ignored(client: Tes
     assert resp.status_code == 200, resp.text
     out = resp.json()
     assert out["ignored"] == ["budget", "restarts", "seed"] and out["user_overrides"] == ["lr"]
-    assert client.post("/v1/recommendations", json={"preset": "formation-5"}).json()["ignored"] == []
+    assert (
+        client.post("/v1/recommendations", json={"preset": "formation-5"}).json()["ignored"] == []
+    )
     # What it accepts is still checked as a job's would be.
-    assert client.post("/v1/recommendations", json={**BODY, "budget": {"env_steps": 5}}).status_code == 422
+    assert (
+        client.post("/v1/recommendations", json={**BODY, "budget": {"env_steps": 5}}).status_code
+        == 422
+    )
     # and so are the service's caps on a job (COGRL_MAX_ENV_STEPS), found by schemathesis.
     over = client.post("/v1/recommendations", json={**BODY, "budget": {"env_steps": 10**9}})
     assert over.status_code == 422 and "budget" in over.text
@@ -210,7 +251,9 @@ def test_client_needs_a_key_where_the_api_does(keyed: TestClient, db: Any) -> No
     anon = Client("https://testserver", transport=keyed._transport)
     with pytest.raises(Unauthorized):
         anon.list_jobs()
-    reader = Client("https://testserver", keys.create_key(db, scope="read").key, transport=keyed._transport)
+    reader = Client(
+        "https://testserver", keys.create_key(db, scope="read").key, transport=keyed._transport
+    )
     assert reader.list_jobs()["total"] >= 0
 
 
@@ -231,15 +274,22 @@ def scripted(*answers: Any) -> tuple[httpx.MockTransport, list[httpx.Request]]:
 
 def test_429_and_503_are_retried_with_backoff_and_retry_after() -> None:
     ok = httpx.Response(200, json={"items": [], "total": 0, "limit": 20, "offset": 0})
-    transport, seen = scripted(httpx.Response(429, headers={"Retry-After": "7"}, json={"detail": "slow down"}),
-                               httpx.Response(503, json={"detail": "busy"}), ok)
+    transport, seen = scripted(
+        httpx.Response(429, headers={"Retry-After": "7"}, json={"detail": "slow down"}),
+        httpx.Response(503, json={"detail": "busy"}),
+        ok,
+    )
     c = Client("http://x", transport=transport, backoff_s=0.5)
     slept: list[float] = []
     c._sleep = slept.append
     assert c.list_jobs()["total"] == 0
-    assert len(seen) == 3 and slept[0] == 7.0 and 0.25 <= slept[1] <= 1.0  # Retry-After, then backoff 2**1 * 0.5 jittered
+    assert (
+        len(seen) == 3 and slept[0] == 7.0 and 0.25 <= slept[1] <= 1.0
+    )  # Retry-After, then backoff 2**1 * 0.5 jittered
     # Bounded: past max_retries the typed error, carrying Retry-After.
-    transport, seen = scripted(*[httpx.Response(429, headers={"Retry-After": "1"}, json={"detail": "limit"})] * 3)
+    transport, seen = scripted(
+        *[httpx.Response(429, headers={"Retry-After": "1"}, json={"detail": "limit"})] * 3
+    )
     c = Client("http://x", transport=transport, max_retries=2)
     c._sleep = lambda s: None
     with pytest.raises(RateLimited) as exc:
@@ -254,7 +304,9 @@ def test_429_and_503_are_retried_with_backoff_and_retry_after() -> None:
 
 def test_lost_connections_are_retried_only_where_repeating_is_harmless() -> None:
     job = {"id": "a" * 32, "status": "queued"}
-    transport, seen = scripted(httpx.ReadError("reset"), httpx.ReadTimeout("slow"), httpx.Response(202, json=job))
+    transport, seen = scripted(
+        httpx.ReadError("reset"), httpx.ReadTimeout("slow"), httpx.Response(202, json=job)
+    )
     c = Client("http://x", transport=transport, timeout=3.0)
     c._sleep = lambda s: None
     assert c.submit(BODY)["id"] == job["id"]
@@ -286,7 +338,9 @@ class DropFirstResponse(httpx.BaseTransport):
                 self.dropped += 1
                 response.read()
                 response.close()
-                raise httpx.ReadError("connection reset while reading the answer (injected)", request=request)
+                raise httpx.ReadError(
+                    "connection reset while reading the answer (injected)", request=request
+                )
         return response
 
     def close(self) -> None:
@@ -294,9 +348,14 @@ class DropFirstResponse(httpx.BaseTransport):
 
 
 def live_job(**extra: Any) -> dict[str, Any]:
-    body = {"task": {"kind": "formation", "n_agents": 5, "n_landmarks": 1},
-            "environment": {"map_size": 3.0, "n_obstacles": 0, "seed": 0},
-            "hyperparameters": TINY_HP, "budget": {"env_steps": 300}, "restarts": 1, "eval_episodes": 2}
+    body = {
+        "task": {"kind": "formation", "n_agents": 5, "n_landmarks": 1},
+        "environment": {"map_size": 3.0, "n_obstacles": 0, "seed": 0},
+        "hyperparameters": TINY_HP,
+        "budget": {"env_steps": 300},
+        "restarts": 1,
+        "eval_episodes": 2,
+    }
     body.update(extra)
     return body
 
@@ -307,7 +366,9 @@ def test_a_dropped_answer_is_retried_into_one_job(stack: Stack) -> None:
     with Client(stack.url, transport=transport, backoff_s=0.05) as api:
         before = api.list_jobs()["total"]
         job = api.submit(live_job(seed=101))
-        assert transport.dropped == 1 and len(transport.posts) == 2 and len(set(transport.posts)) == 1
+        assert (
+            transport.dropped == 1 and len(transport.posts) == 2 and len(set(transport.posts)) == 1
+        )
         after = api.list_jobs(limit=200)
         assert after["total"] == before + 1
         assert [j["id"] for j in after["items"] if j["seed"] == 101] == [job["id"]]
@@ -342,8 +403,12 @@ def test_the_whole_loop_with_the_client_and_the_cli(stack: Stack, tmp_path: Any)
     with Client(stack.url, timeout=httpx.Timeout(30.0, connect=5.0)) as api:
         job = api.submit(live_job(seed=303))
         seen: list[tuple[str, float]] = []
-        done = api.wait(job["id"], timeout=240, poll_s=0.3,
-                        progress=lambda j: seen.append((j["status"], j["progress"]["fraction"])))
+        done = api.wait(
+            job["id"],
+            timeout=240,
+            poll_s=0.3,
+            progress=lambda j: seen.append((j["status"], j["progress"]["fraction"])),
+        )
         assert done["status"] == "succeeded", (done["error"], stack.log("worker")[-2000:])
         assert seen[-1] == ("succeeded", 1.0) and {s for s, _ in seen} >= {"succeeded"}
         assert api.curves(job["id"])["restarts"][0]["curve"]
@@ -381,10 +446,16 @@ def test_the_whole_loop_with_the_client_and_the_cli(stack: Stack, tmp_path: Any)
     out = runner.invoke(cli, ["jobs", "--api", stack.url, "--limit", "5"])
     assert out.exit_code == 0 and "job(s)" in out.output and "succeeded" in out.output, out.output
     (tmp_path / "body.json").write_text(json.dumps(live_job(seed=304)))
-    out = runner.invoke(cli, ["submit", "--file", str(tmp_path / "body.json"), "--no-wait", "--api", stack.url])
+    out = runner.invoke(
+        cli, ["submit", "--file", str(tmp_path / "body.json"), "--no-wait", "--api", stack.url]
+    )
     assert out.exit_code == 0 and "queued" in out.output, out.output
-    out = runner.invoke(cli, ["submit", "--preset", "formation-5", "--env-steps", "5", "--api", stack.url])
-    assert out.exit_code == 1 and "422" in out.output and "budget.env_steps" in out.output, out.output
+    out = runner.invoke(
+        cli, ["submit", "--preset", "formation-5", "--env-steps", "5", "--api", stack.url]
+    )
+    assert out.exit_code == 1 and "422" in out.output and "budget.env_steps" in out.output, (
+        out.output
+    )
     with Client(stack.url) as api:
         for j in api.list_jobs(status="queued")["items"]:
             api.cancel(j["id"])
@@ -396,8 +467,12 @@ def test_urllib_reads_the_413_of_a_body_over_the_cap(stack: Stack) -> None:
     for size in (cap + 1, 4 * cap, 14 * cap):  # the last one got a reset before the drain
         body = json.dumps({"preset": "formation-5", "pad": "x" * size}).encode()
         for _ in range(3):
-            req = urllib.request.Request(f"{stack.url}/v1/jobs", data=body, method="POST",
-                                         headers={"Content-Type": "application/json"})
+            req = urllib.request.Request(
+                f"{stack.url}/v1/jobs",
+                data=body,
+                method="POST",
+                headers={"Content-Type": "application/json"},
+            )
             with pytest.raises(urllib.error.HTTPError) as exc:
                 urllib.request.urlopen(req, timeout=30)
             assert exc.value.code == 413, size
@@ -410,24 +485,48 @@ def test_export_waits_out_a_202_and_act_sends_the_apis_body(tmp_path: Any) -> No
     import numpy as np
 
     transport, seen = scripted(
-        httpx.Response(202, headers={"Retry-After": "2"}, json={"detail": "a worker is writing its onnx file now"}),
+        httpx.Response(
+            202,
+            headers={"Retry-After": "2"},
+            json={"detail": "a worker is writing its onnx file now"},
+        ),
         httpx.Response(200, content=b"ONNX", headers={"content-type": "application/octet-stream"}),
-        httpx.Response(409, headers={"Retry-After": "2"}, json={"detail": "the ONNX file is being made"}),
+        httpx.Response(
+            409, headers={"Retry-After": "2"}, json={"detail": "the ONNX file is being made"}
+        ),
         httpx.Response(200, json={"actions": [[0, 4]], "values": [[[0.1] * 5] * 2]}),
         httpx.Response(422, json={"detail": "policy p cannot be exported: maddpg fixes n"}),
     )
     c = Client("http://x", transport=transport)
     slept: list[float] = []
     c._sleep = slept.append
-    assert c.export("p" * 32, "onnx", to=tmp_path / "p.onnx") == b"ONNX" == (tmp_path / "p.onnx").read_bytes()
-    assert seen[0].url.path.endswith("/export") and seen[0].url.params["format"] == "onnx" and slept == [2.0]
-    obs = {f"agent_{i}": {"grid": np.zeros((1, 2, 2), np.float32), "vec": np.ones(3, np.float32),
-                          "adj": np.array([1, 1], np.int8)} for i in range(2)}
+    assert (
+        c.export("p" * 32, "onnx", to=tmp_path / "p.onnx")
+        == b"ONNX"
+        == (tmp_path / "p.onnx").read_bytes()
+    )
+    assert (
+        seen[0].url.path.endswith("/export")
+        and seen[0].url.params["format"] == "onnx"
+        and slept == [2.0]
+    )
+    obs = {
+        f"agent_{i}": {
+            "grid": np.zeros((1, 2, 2), np.float32),
+            "vec": np.ones(3, np.float32),
+            "adj": np.array([1, 1], np.int8),
+        }
+        for i in range(2)
+    }
     out = c.act("p" * 32, obs, values=True)
     assert out["actions"] == [[0, 4]] and slept == [2.0, 2.0]
     body = json.loads(seen[3].content)
-    assert body == {"return_values": True, "observations": [{a: {"grid": [[[0.0, 0.0], [0.0, 0.0]]], "vec": [1.0] * 3,
-                                                                  "adj": [1, 1]} for a in obs}]}
+    assert body == {
+        "return_values": True,
+        "observations": [
+            {a: {"grid": [[[0.0, 0.0], [0.0, 0.0]]], "vec": [1.0] * 3, "adj": [1, 1]} for a in obs}
+        ],
+    }
     with pytest.raises(ValidationError) as exc:
         c.export("p" * 32, "torchscript")
     assert "cannot be exported" in exc.value.message

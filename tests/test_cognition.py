@@ -15,18 +15,18 @@ from sqlalchemy.exc import IntegrityError
 from typer.testing import CliRunner
 
 from app import jobs, specs
-from learn import registry
-from worker.cli import cli
 from app.cognition import curation, self_learning
 from app.cognition.control import select_configuration
-from app.cognition.scoring import MIN_RESTARTS, Score, beats
 from app.cognition.features import FEATURES, extract
 from app.cognition.library import bump, file_result
+from app.cognition.scoring import MIN_RESTARTS, Score, beats
 from app.db import session_factory
 from app.models import Case, CaseEvent, CaseResult, Cycle, Job
 from app.schemas import CycleIn, Selection
+from learn import registry
 from sim.spec import ScenarioSpec
 from tests.conftest import create_database, drop_database
+from worker.cli import cli
 
 FORMATION = ScenarioSpec(kind="formation", n_agents=5, n_landmarks=1, map_size=3.0)
 CONTAINMENT = ScenarioSpec(kind="containment", n_agents=8, n_landmarks=2, map_size=3.0)
@@ -41,14 +41,38 @@ def lib(db: Any) -> Any:
     return db
 
 
-def file(db: Any, spec: ScenarioSpec, *, mean: float, std: float = 0.02, restarts: int = 3,
-         algorithm: str = "crl_cbam", hp: dict[str, Any] | None = None, budget: int = 1000) -> CaseResult:
+def file(
+    db: Any,
+    spec: ScenarioSpec,
+    *,
+    mean: float,
+    std: float = 0.02,
+    restarts: int = 3,
+    algorithm: str = "crl_cbam",
+    hp: dict[str, Any] | None = None,
+    budget: int = 1000,
+) -> CaseResult:
     """A result filed through the library's own path: a job row, then file_result."""
     hp = registry.parse(algorithm, hp).model_dump()
-    selection = Selection(algorithm=algorithm, hyperparameters=hp, source="user", reason="test", confidence=1.0,
-                          feature_version=2, features=extract(spec))
-    job = jobs.insert_job(db, spec_row=specs.store(db, spec), selection=selection, budget_env_steps=budget,
-                          restarts=restarts, seed=0, eval_episodes=3, purpose="online")
+    selection = Selection(
+        algorithm=algorithm,
+        hyperparameters=hp,
+        source="user",
+        reason="test",
+        confidence=1.0,
+        feature_version=2,
+        features=extract(spec),
+    )
+    job = jobs.insert_job(
+        db,
+        spec_row=specs.store(db, spec),
+        selection=selection,
+        budget_env_steps=budget,
+        restarts=restarts,
+        seed=0,
+        eval_episodes=3,
+        purpose="online",
+    )
     return file_result(db, job, Score(mean, std, restarts), {"success_rate": {"mean": 100 * mean}})
 
 
@@ -83,7 +107,9 @@ def test_nearest_case_wins_with_provenance(lib) -> None:
 def test_far_query_or_empty_library_falls_back_to_the_default_portfolio(lib) -> None:
     sel = select_configuration(lib, FORMATION)
     assert sel.source == "default" and "no active case" in sel.reason and sel.confidence == 0.0
-    assert [p.algorithm for p in sel.portfolio] == sorted(registry.ALGORITHMS, key=lambda a: a != "crl_cbam")
+    assert [p.algorithm for p in sel.portfolio] == sorted(
+        registry.ALGORITHMS, key=lambda a: a != "crl_cbam"
+    )
     assert sel.hyperparameters == registry.get(sel.algorithm).defaults()
     file(lib, FORMATION, mean=0.9)
     far = ScenarioSpec(kind="containment", n_agents=40, n_landmarks=4, map_size=12.0)
@@ -95,7 +121,11 @@ def test_far_query_or_empty_library_falls_back_to_the_default_portfolio(lib) -> 
 def test_user_choices_override_and_are_recorded(lib, client) -> None:
     file(lib, FORMATION, mean=0.9, hp={"lr": 1e-3, "gamma": 0.9})
     sel = select_configuration(lib, FORMATION, "auto", {"lr": 5e-3})
-    assert sel.source == "case" and sel.hyperparameters["lr"] == 5e-3 and sel.hyperparameters["gamma"] == 0.9
+    assert (
+        sel.source == "case"
+        and sel.hyperparameters["lr"] == 5e-3
+        and sel.hyperparameters["gamma"] == 0.9
+    )
     assert sel.user_overrides == ["lr"] and "the user set lr" in sel.reason
     sel = select_configuration(lib, FORMATION, "crl_cbam", None)
     assert sel.source == "user" and sel.hyperparameters == registry.get("crl_cbam").defaults()
@@ -104,8 +134,17 @@ def test_user_choices_override_and_are_recorded(lib, client) -> None:
     assert resp.status_code == 422 and "hyperparameters.warp_drive" in resp.json()["message"]
 
 
-@given(st.floats(0, 1), st.floats(0, 0.5), st.integers(1, 8), st.floats(0, 1), st.floats(0, 0.5), st.integers(1, 8))
-def test_a_challenger_wins_only_with_a_higher_mean_and_enough_restarts(m1, s1, n1, m2, s2, n2) -> None:
+@given(
+    st.floats(0, 1),
+    st.floats(0, 0.5),
+    st.integers(1, 8),
+    st.floats(0, 1),
+    st.floats(0, 0.5),
+    st.integers(1, 8),
+)
+def test_a_challenger_wins_only_with_a_higher_mean_and_enough_restarts(
+    m1, s1, n1, m2, s2, n2
+) -> None:
     won, why = beats(Score(m1, s1, n1), Score(m2, s2, n2))
     assert why
     if won:
@@ -127,7 +166,9 @@ def test_a_worse_result_never_replaces_a_better_one(lib) -> None:
     assert case.hyperparameters["lr"] == 3e-3 and case.score == pytest.approx(0.99)
     history = lib.scalars(select(CaseResult).where(CaseResult.case_id == case.id)).all()
     assert {r.id for r in history} == {first.id, worse.id, lucky.id, better.id}
-    assert all(r.provenance["purpose"] == "online" and r.provenance["job_id"] == r.job_id for r in history)
+    assert all(
+        r.provenance["purpose"] == "online" and r.provenance["job_id"] == r.job_id for r in history
+    )
 
 
 def test_a_lucky_incumbent_is_caught_by_a_retest_and_the_history_is_recalled(lib) -> None:
@@ -143,21 +184,34 @@ def test_a_lucky_incumbent_is_caught_by_a_retest_and_the_history_is_recalled(lib
 def test_a_quarantined_case_is_never_selected_and_the_trail_is_kept(lib, client) -> None:
     bad = case_of(lib, file(lib, FORMATION, mean=0.9))
     body = {"preset": "formation-5"}
-    assert client.post("/v1/recommendations", json=body).json()["neighbours"][0]["case_id"] == bad.id
+    assert (
+        client.post("/v1/recommendations", json=body).json()["neighbours"][0]["case_id"] == bad.id
+    )
     assert client.post(f"/v1/cases/{bad.id}/quarantine", json={}).status_code == 422
-    resp = client.post(f"/v1/cases/{bad.id}/quarantine", json={"reason": "trained on a broken simulator"})
+    resp = client.post(
+        f"/v1/cases/{bad.id}/quarantine", json={"reason": "trained on a broken simulator"}
+    )
     assert resp.status_code == 200 and resp.json()["status"] == "quarantined"
-    assert client.post(f"/v1/cases/{bad.id}/quarantine", json={"reason": "again"}).status_code == 409
+    assert (
+        client.post(f"/v1/cases/{bad.id}/quarantine", json={"reason": "again"}).status_code == 409
+    )
     sel = client.post("/v1/recommendations", json=body).json()
     assert sel["source"] == "default" and bad.id not in [n["case_id"] for n in sel["neighbours"]]
     with pytest.raises(Exception) as refused:
         self_learning.sample_cases(lib, self_learning.make_plan(CycleIn(case_ids=[bad.id])))
     assert "quarantined" in str(refused.value.errors())
-    assert client.post(f"/v1/cases/{bad.id}/restore", json={"reason": "simulator fixed"}).status_code == 200
-    assert client.post("/v1/recommendations", json=body).json()["neighbours"][0]["case_id"] == bad.id
+    assert (
+        client.post(f"/v1/cases/{bad.id}/restore", json={"reason": "simulator fixed"}).status_code
+        == 200
+    )
+    assert (
+        client.post("/v1/recommendations", json=body).json()["neighbours"][0]["case_id"] == bad.id
+    )
     trail = client.get(f"/v1/cases/{bad.id}/events").json()["items"]
     assert [(e["action"], e["actor"], e["reason"]) for e in trail] == [
-        ("quarantine", "local", "trained on a broken simulator"), ("restore", "local", "simulator fixed")]
+        ("quarantine", "local", "trained on a broken simulator"),
+        ("restore", "local", "simulator fixed"),
+    ]
 
 
 def test_export_then_import_round_trips(lib, tmp_path) -> None:
@@ -174,11 +228,17 @@ def test_export_then_import_round_trips(lib, tmp_path) -> None:
 
         migrate_database(url)
         runner = CliRunner()
-        out = runner.invoke(cli, ["library", "import", str(tmp_path / "lib.jsonl"), "--database-url", url])
+        out = runner.invoke(
+            cli, ["library", "import", str(tmp_path / "lib.jsonl"), "--database-url", url]
+        )
         assert out.exit_code == 0, out.output
-        again = runner.invoke(cli, ["library", "import", str(tmp_path / "lib.jsonl"), "--database-url", url])
+        again = runner.invoke(
+            cli, ["library", "import", str(tmp_path / "lib.jsonl"), "--database-url", url]
+        )
         assert "0 case(s)" in again.output and "2 already had a case here" in again.output
-        exported = runner.invoke(cli, ["library", "export", str(tmp_path / "back.jsonl"), "--database-url", url])
+        exported = runner.invoke(
+            cli, ["library", "export", str(tmp_path / "back.jsonl"), "--database-url", url]
+        )
         assert exported.exit_code == 0, exported.output
         back = (tmp_path / "back.jsonl").read_text().splitlines()
     finally:
@@ -189,13 +249,31 @@ def test_export_then_import_round_trips(lib, tmp_path) -> None:
 
     def comparable(line: str) -> dict[str, Any]:
         rec = json.loads(line)
-        case = {k: v for k, v in rec["case"].items() if k not in ("id", "best_result_id", "origin", "revisited_at")}
-        results = [{k: v for k, v in r.items() if k not in ("id", "job_id", "provenance")} for r in rec["results"]]
+        case = {
+            k: v
+            for k, v in rec["case"].items()
+            if k not in ("id", "best_result_id", "origin", "revisited_at")
+        }
+        results = [
+            {k: v for k, v in r.items() if k not in ("id", "job_id", "provenance")}
+            for r in rec["results"]
+        ]
         best = [r["outcome"] for r in rec["results"] if r["id"] == rec["case"]["best_result_id"]]
-        return {"spec": rec["spec"], "case": case, "results": results, "best": best,
-                "events": [(e["action"], e["actor"], e["reason"]) for e in rec["events"] if e["action"] != "import"]}
+        return {
+            "spec": rec["spec"],
+            "case": case,
+            "results": results,
+            "best": best,
+            "events": [
+                (e["action"], e["actor"], e["reason"])
+                for e in rec["events"]
+                if e["action"] != "import"
+            ],
+        }
 
-    assert sorted(map(json.dumps, map(comparable, back[1:]))) == sorted(map(json.dumps, map(comparable, original[1:])))
+    assert sorted(map(json.dumps, map(comparable, back[1:]))) == sorted(
+        map(json.dumps, map(comparable, original[1:]))
+    )
     imported = [json.loads(line) for line in back[1:]]
     assert {c["case"]["origin"] for c in imported} == {"imported"}
     formation = next(c for c in imported if c["spec"]["kind"] == "formation")
@@ -206,9 +284,14 @@ def test_export_then_import_round_trips(lib, tmp_path) -> None:
 def test_the_lock_keeps_a_second_cycle_out(lib, client) -> None:
     weak = case_of(lib, file(lib, FORMATION, mean=0.2, restarts=1))
     strong = case_of(lib, file(lib, CONTAINMENT, mean=0.9))
-    plan = self_learning.make_plan(CycleIn(budget={"env_steps": 100_000}, restarts=2, cases=2, candidates_per_case=2))
+    plan = self_learning.make_plan(
+        CycleIn(budget={"env_steps": 100_000}, restarts=2, cases=2, candidates_per_case=2)
+    )
     cycle, run_ids = self_learning.start_cycle(lib, plan=plan, trigger="api", actor="test")
-    assert cycle.status == "running" and [s["case_id"] for s in cycle.sampled] == [weak.id, strong.id]
+    assert cycle.status == "running" and [s["case_id"] for s in cycle.sampled] == [
+        weak.id,
+        strong.id,
+    ]
     sources = [c.source for c in cycle.candidates if c.case_id == weak.id]
     assert sources[0] == "retest" and len(run_ids) == 2 * len(cycle.candidates)
     jobs_ = lib.scalars(select(Job).where(Job.id.in_([c.job_id for c in cycle.candidates]))).all()
@@ -226,20 +309,37 @@ def test_the_lock_keeps_a_second_cycle_out(lib, client) -> None:
     # And the database itself refuses a second running row, whatever the caller.
     with pytest.raises(IntegrityError):
         with lib.begin_nested():
-            lib.add(Cycle(status="running", trigger="api", actor="x", plan={}, budget_env_steps=1, spent_env_steps=0,
-                          sampled=[], kept=[], summary={}))
+            lib.add(
+                Cycle(
+                    status="running",
+                    trigger="api",
+                    actor="x",
+                    plan={},
+                    budget_env_steps=1,
+                    spent_env_steps=0,
+                    sampled=[],
+                    kept=[],
+                    summary={},
+                )
+            )
             lib.flush()
     assert lib.scalar(select(func.count()).select_from(Cycle).where(Cycle.status == "running")) == 1
     # Cancelling frees the slot: its open jobs are cancelled and the next cycle may start.
     self_learning.cancel_cycle(lib, cycle, "test")
-    assert cycle.status == "cancelled" and cycle.summary["jobs"] == {"cancelled": len(cycle.candidates)}
+    assert cycle.status == "cancelled" and cycle.summary["jobs"] == {
+        "cancelled": len(cycle.candidates)
+    }
     nxt, _ = self_learning.start_cycle(lib, plan=plan, trigger="beat", actor="beat")
     assert nxt.status == "running" and nxt.id != cycle.id
 
 
 def test_cycle_plan_refusals_name_the_field(client) -> None:
-    for body, words in [({"restarts": 1000}, "restarts"), ({"fixed_hyperparameters": {"warp": 1}}, "fixed_hyperparameters.warp"),
-                        ({"fixed_hyperparameters": {"lr": -1}}, "fixed_hyperparameters.lr"), ({"cases": 0}, "cases")]:
+    for body, words in [
+        ({"restarts": 1000}, "restarts"),
+        ({"fixed_hyperparameters": {"warp": 1}}, "fixed_hyperparameters.warp"),
+        ({"fixed_hyperparameters": {"lr": -1}}, "fixed_hyperparameters.lr"),
+        ({"cases": 0}, "cases"),
+    ]:
         resp = client.post("/v1/self-learning/runs", json=body)
         assert resp.status_code == 422 and words in resp.json()["message"], (body, resp.text)
 
@@ -250,7 +350,9 @@ def test_beat_starts_cycles_only_when_asked() -> None:
 
     assert Settings(profile="test").self_learning_interval_s == 0
     assert "self-learning" not in make_celery(Settings(profile="test")).conf.beat_schedule
-    entry = make_celery(Settings(profile="test", self_learning_interval_s=90)).conf.beat_schedule["self-learning"]
+    entry = make_celery(Settings(profile="test", self_learning_interval_s=90)).conf.beat_schedule[
+        "self-learning"
+    ]
     assert entry["task"] == SELF_LEARNING_START and entry["schedule"].total_seconds() == 90
     assert Settings(profile="development").self_learning_interval_s == 3600
 
@@ -269,7 +371,12 @@ def test_the_tree_and_the_full_pass_find_the_same_neighbours() -> None:
     flat = dataclasses.replace(snap, tree=None)
     assert snap.tree is not None
     for row in rng.integers(0, n, size=40):
-        q = dict(zip(FEATURES, np.clip(m[row] + rng.normal(scale=0.05, size=len(FEATURES)), snap.lo, snap.hi)))
+        q = dict(
+            zip(
+                FEATURES,
+                np.clip(m[row] + rng.normal(scale=0.05, size=len(FEATURES)), snap.lo, snap.hi),
+            )
+        )
         exclude = {f"c{row:05d}"}
         fast = matcher.nearest(snap, q, 5, exclude=exclude)
         full = matcher.nearest(flat, q, 5, exclude=exclude)

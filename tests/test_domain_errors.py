@@ -13,8 +13,14 @@ from app.errors import Conflict, InvalidField, NotFound, from_pydantic, http_sta
 from tests.test_architecture import imports
 
 ROOT = Path(__file__).resolve().parent.parent
-SERVICES = ["app/jobs.py", "app/specs.py", "app/queries.py", "app/inference.py", "app/idempotency.py",
-            *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "app/cognition").glob("*.py"))]
+SERVICES = [
+    "app/jobs.py",
+    "app/specs.py",
+    "app/queries.py",
+    "app/inference.py",
+    "app/idempotency.py",
+    *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "app/cognition").glob("*.py")),
+]
 
 
 @pytest.mark.parametrize("module", SERVICES)
@@ -37,15 +43,24 @@ def test_pydantic_errors_keep_their_type_under_the_prefix() -> None:
     with pytest.raises(ValidationError) as caught:
         M(lr="x")  # type: ignore[arg-type]
     err = from_pydantic(caught.value, ("body", "hyperparameters")).errors()
-    assert err == [{"type": "float_parsing", "loc": ("body", "hyperparameters", "lr"),
-                    "msg": "Input should be a valid number, unable to parse string as a number", "input": None}]
+    assert err == [
+        {
+            "type": "float_parsing",
+            "loc": ("body", "hyperparameters", "lr"),
+            "msg": "Input should be a valid number, unable to parse string as a number",
+            "input": None,
+        }
+    ]
 
 
 def test_a_service_refusal_answers_as_fastapi_would(client: Any) -> None:
     resp = client.post("/v1/jobs", json={"preset": "formation-5", "budget": {"env_steps": 10**12}})
     assert resp.status_code == 422
     body = resp.json()
-    assert body["detail"][0]["loc"] == ["body", "budget", "env_steps"] and body["detail"][0]["type"] == "value_error"
+    assert (
+        body["detail"][0]["loc"] == ["body", "budget", "env_steps"]
+        and body["detail"][0]["type"] == "value_error"
+    )
     assert body["message"].startswith("budget.env_steps: must be at most")
     missing = client.get("/v1/jobs/" + "0" * 32)
     assert missing.status_code == 404 and missing.json() == {"detail": f"job {'0' * 32} not found"}

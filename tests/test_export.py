@@ -7,7 +7,7 @@ from __future__ import annotations
 import io
 import json
 import warnings
-from functools import lru_cache
+from functools import cache
 from typing import Any
 
 import numpy as np
@@ -17,13 +17,13 @@ import torch
 
 from app import specs
 from learn import registry
+from learn.common import obs_tensors
+from learn.training import load_policy, train
 from sim import preset
 from sim.observation import CHANNELS, VECTOR, Obs
 from sim.spec import ScenarioSpec
 from sim.world import World
 from tests.conftest import TINY_HP
-from learn.training import load_policy, train
-from learn.common import obs_tensors
 from worker.export import ACTIONS, export_policy
 
 ALGORITHMS = sorted(registry.ALGORITHMS)
@@ -36,12 +36,14 @@ def tiny(algorithm: str) -> dict[str, Any]:
     return {k: v for k, v in TINY_HP.items() if k in fields} | EXTRA.get(algorithm, {})
 
 
-@lru_cache(maxsize=None)
+@cache
 def trained(algorithm: str) -> bytes:
     return train(preset("formation-5"), algorithm, tiny(algorithm), 200, seed=1).policy_blob
 
 
-def recorded(policy: Any, spec: ScenarioSpec, steps: int, batch: int = 3, seed: int = 7) -> list[Obs]:
+def recorded(
+    policy: Any, spec: ScenarioSpec, steps: int, batch: int = 3, seed: int = 7
+) -> list[Obs]:
     """Observations of `steps` consecutive steps while the policy acts (copies: the world reuses arrays)."""
     world = World(spec, batch, seed=seed)
     obs = world.reset()
@@ -64,7 +66,7 @@ def torch_outputs(algorithm: str, policy: Any, obs: Obs) -> list[np.ndarray]:
         return [logits] if algorithm == "maddpg" else [logits, policy.h.numpy()]
 
 
-@lru_cache(maxsize=None)
+@cache
 def exported(algorithm: str) -> Any:
     return export_policy(trained(algorithm))
 
@@ -84,12 +86,21 @@ def test_exported_outputs_match_torch(algorithm: str) -> None:
         policy = load_policy(blob)
         steps = recorded(load_policy(blob), spec, steps=6)
         policy.reset(steps[0].vec.shape[0])
-        h = np.zeros((steps[0].vec.shape[0], spec.n_agents, policy.actors.memory.dim), np.float32) if recurrent else None
+        h = (
+            np.zeros((steps[0].vec.shape[0], spec.n_agents, policy.actors.memory.dim), np.float32)
+            if recurrent
+            else None
+        )
         for obs in steps:
-            feed = {"grid": obs.grid, "vec": obs.vec, "adj": obs.adj} | ({"h": h} if recurrent else {})
+            feed = {"grid": obs.grid, "vec": obs.vec, "adj": obs.adj} | (
+                {"h": h} if recurrent else {}
+            )
             got = session.run(None, feed)
             with torch.no_grad():
-                scripted = [t.numpy() for t in _as_list(script(*(torch.from_numpy(feed[k]) for k in inputs)))]
+                scripted = [
+                    t.numpy()
+                    for t in _as_list(script(*(torch.from_numpy(feed[k]) for k in inputs)))
+                ]
             want = torch_outputs(algorithm, policy, obs)
             assert len(got) == len(want) == len(scripted)
             for g, s, w in zip(got, scripted, want):
@@ -113,9 +124,15 @@ def _as_list(out: Any) -> list[torch.Tensor]:
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_metadata_describes_the_policy(algorithm: str) -> None:
     files = exported(algorithm)
-    meta = ort.InferenceSession(files.onnx, providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map
+    meta = (
+        ort.InferenceSession(files.onnx, providers=["CPUExecutionProvider"])
+        .get_modelmeta()
+        .custom_metadata_map
+    )
     assert meta["cogrl_format"] == "cogrl-onnx/1" and meta["algorithm"] == algorithm
-    assert json.loads(meta["hyperparameters"]) == json.loads(json.dumps(registry.parse(algorithm, tiny(algorithm)).model_dump(), sort_keys=True))
+    assert json.loads(meta["hyperparameters"]) == json.loads(
+        json.dumps(registry.parse(algorithm, tiny(algorithm)).model_dump(), sort_keys=True)
+    )
     assert meta["spec_hash"] == specs.spec_hash(preset("formation-5"))
     obs = json.loads(meta["observation"])
     assert obs["grid"]["channels"] == list(CHANNELS) and obs["vec"]["fields"] == list(VECTOR)

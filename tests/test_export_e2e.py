@@ -26,15 +26,33 @@ pytestmark = pytest.mark.e2e
 def drop_exports(stack: Stack, run_id: str) -> None:
     """Make the policy look as if it was made before exports existed."""
     with Session(engine_for(stack.env["DATABASE_URL"])) as session, session.begin():
-        session.execute(delete(Artifact).where(Artifact.run_id == run_id, Artifact.kind.in_(("onnx", "torchscript"))))
+        session.execute(
+            delete(Artifact).where(
+                Artifact.run_id == run_id, Artifact.kind.in_(("onnx", "torchscript"))
+            )
+        )
 
 
 def test_export_act_and_conversion_live(stack: Stack, tmp_path: Path) -> None:
-    body = {"preset": "formation-5", "algorithm": "maddpg", "hyperparameters": tiny("maddpg"),
-            "budget": {"env_steps": 200}, "restarts": 1, "eval_episodes": 2}
+    body = {
+        "preset": "formation-5",
+        "algorithm": "maddpg",
+        "hyperparameters": tiny("maddpg"),
+        "budget": {"env_steps": 200},
+        "restarts": 1,
+        "eval_episodes": 2,
+    }
     job = httpx.post(f"{stack.url}/v1/jobs", json=body, timeout=30).json()
-    done = wait_for(lambda: (j := httpx.get(f"{stack.url}/v1/jobs/{job['id']}", timeout=10).json())["status"]
-                    in ("succeeded", "failed") and j, 240, 0.3, "the job")
+    done = wait_for(
+        lambda: (
+            (j := httpx.get(f"{stack.url}/v1/jobs/{job['id']}", timeout=10).json())["status"]
+            in ("succeeded", "failed")
+            and j
+        ),
+        240,
+        0.3,
+        "the job",
+    )
     assert done["status"] == "succeeded", (done["error"], stack.log("worker")[-3000:])
     pid = done["result"]["policy_id"]
     policy = httpx.get(f"{stack.url}/v1/policies/{pid}", timeout=10).json()
@@ -45,31 +63,52 @@ def test_export_act_and_conversion_live(stack: Stack, tmp_path: Path) -> None:
     model = ort.InferenceSession(resp.content)
     meta = model.get_modelmeta().custom_metadata_map
     assert meta["algorithm"] == "maddpg" and meta["agents"] == "5"
-    assert httpx.get(f"{stack.url}{policy['export_urls']['torchscript']}", timeout=30).status_code == 200
+    assert (
+        httpx.get(f"{stack.url}{policy['export_urls']['torchscript']}", timeout=30).status_code
+        == 200
+    )
 
     # act answers what the file computes on the same PettingZoo observation.
     env = parallel_env("formation-5")
     obs, _ = env.reset(seed=3)
     env_obs = {a: {k: v.tolist() for k, v in o.items()} for a, o in obs.items()}
-    out = httpx.post(f"{stack.url}/v1/policies/{pid}/act", json={"observations": [env_obs], "return_values": True}, timeout=30)
+    out = httpx.post(
+        f"{stack.url}/v1/policies/{pid}/act",
+        json={"observations": [env_obs], "return_values": True},
+        timeout=30,
+    )
     assert out.status_code == 200, out.text
     names = sorted(obs, key=lambda a: int(a.split("_")[1]))
-    feed = {"grid": np.stack([obs[a]["grid"] for a in names])[None], "vec": np.stack([obs[a]["vec"] for a in names])[None],
-            "adj": np.stack([obs[a]["adj"] for a in names])[None].astype(bool)}
+    feed = {
+        "grid": np.stack([obs[a]["grid"] for a in names])[None],
+        "vec": np.stack([obs[a]["vec"] for a in names])[None],
+        "adj": np.stack([obs[a]["adj"] for a in names])[None].astype(bool),
+    }
     logits = model.run(None, feed)[0]
     assert out.json()["actions"] == logits.argmax(-1).tolist()
     assert np.abs(np.array(out.json()["values"]) - logits).max() < 1e-5
     other = parallel_env("containment-8").reset(seed=0)[0]
-    wrong = httpx.post(f"{stack.url}/v1/policies/{pid}/act", timeout=30,
-                       json={"observations": [{a: {k: v.tolist() for k, v in o.items()} for a, o in other.items()}]})
+    wrong = httpx.post(
+        f"{stack.url}/v1/policies/{pid}/act",
+        timeout=30,
+        json={
+            "observations": [{a: {k: v.tolist() for k, v in o.items()} for a, o in other.items()}]
+        },
+    )
     assert wrong.status_code == 422 and "exactly n = 5" in wrong.json()["message"]
 
     # An older policy: 202 (and act 409) while the live worker converts it, then the files.
     drop_exports(stack, policy["run_id"])
-    first = httpx.get(f"{stack.url}/v1/policies/{pid}/export", params={"format": "torchscript"}, timeout=30)
+    first = httpx.get(
+        f"{stack.url}/v1/policies/{pid}/export", params={"format": "torchscript"}, timeout=30
+    )
     assert first.status_code == 202 and first.headers["retry-after"] == "2", first.text
-    wait_for(lambda: httpx.get(f"{stack.url}/v1/policies/{pid}/export", timeout=30).status_code == 200, 120, 0.5,
-             "the worker's conversion")
+    wait_for(
+        lambda: httpx.get(f"{stack.url}/v1/policies/{pid}/export", timeout=30).status_code == 200,
+        120,
+        0.5,
+        "the worker's conversion",
+    )
     assert f"export of policy {pid}: exported" in stack.log("worker")
 
     # The CLI: --all converts in its own process; one policy downloads through the API.
@@ -80,8 +119,13 @@ def test_export_act_and_conversion_live(stack: Stack, tmp_path: Path) -> None:
     res = runner.invoke(cli, ["export", "--all", "--database-url", stack.env["DATABASE_URL"]])
     assert res.exit_code == 0 and f"policy {pid}: exported" in res.output, res.output
     target = tmp_path / "p.onnx"
-    res = runner.invoke(cli, ["export", pid, "--format", "onnx", "-o", str(target), "--api", stack.url])
+    res = runner.invoke(
+        cli, ["export", pid, "--format", "onnx", "-o", str(target), "--api", stack.url]
+    )
     assert res.exit_code == 0 and "wrote" in res.output, res.output
-    assert ort.InferenceSession(str(target)).get_modelmeta().custom_metadata_map["spec_hash"] == meta["spec_hash"]
+    assert (
+        ort.InferenceSession(str(target)).get_modelmeta().custom_metadata_map["spec_hash"]
+        == meta["spec_hash"]
+    )
     res = runner.invoke(cli, ["export", "0" * 32, "--api", stack.url])
     assert res.exit_code == 1 and "404" in res.output, res.output

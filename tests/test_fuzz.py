@@ -40,35 +40,77 @@ checks.positive_data_acceptance.expected-statuses = ["2xx", "3xx", "401", "403",
 
 @pytest.fixture(scope="module")
 def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Stack, dict[str, str]]]:
-    with new_stack(tmp_path_factory.mktemp("fuzz"), COGRL_PROFILE="production", COGRL_AUTH="keys",
-                   COGRL_SECRET_KEY=secrets.token_urlsafe(32), COGRL_RATE_LIMIT_PER_MINUTE="1000000") as s:
+    with new_stack(
+        tmp_path_factory.mktemp("fuzz"),
+        COGRL_PROFILE="production",
+        COGRL_AUTH="keys",
+        COGRL_SECRET_KEY=secrets.token_urlsafe(32),
+        COGRL_RATE_LIMIT_PER_MINUTE="1000000",
+    ) as s:
         engine = create_engine(s.env["DATABASE_URL"])
         with Session(engine) as session, session.begin():
-            issued = {name: keys.create_key(session, scope=scope, name=name).key
-                      for name, scope in (("alice", "submit"), ("bob", "submit"), ("admin", "admin"))}
+            issued = {
+                name: keys.create_key(session, scope=scope, name=name).key
+                for name, scope in (("alice", "submit"), ("bob", "submit"), ("admin", "admin"))
+            }
         engine.dispose()
         s.start_api()
         yield s, issued
 
 
-def st_run(s: Stack, workdir: Path, schema_key: str, config: str) -> subprocess.CompletedProcess[str]:
+def st_run(
+    s: Stack, workdir: Path, schema_key: str, config: str
+) -> subprocess.CompletedProcess[str]:
     """`st run` on the schema the API serves (fetched with a key, as every route but /healthz needs one)."""
-    schema = httpx.get(f"{s.url}/openapi.json", headers={"Authorization": f"Bearer {schema_key}"}, timeout=30)
+    schema = httpx.get(
+        f"{s.url}/openapi.json", headers={"Authorization": f"Bearer {schema_key}"}, timeout=30
+    )
     schema.raise_for_status()
     (workdir / "openapi.json").write_text(schema.text)
     (workdir / "schemathesis.toml").write_text(config)
-    argv = [ST, "--config-file", str(workdir / "schemathesis.toml"), "run", str(workdir / "openapi.json"),
-            "--url", s.url, "--checks", "all", "--phases", "examples,coverage,fuzzing,stateful",
-            "--max-examples", MAX_EXAMPLES, "--workers", "1", "--seed", "20261212", "--request-timeout", "30",
-            "--no-shrink"]
-    return subprocess.run(argv, cwd=workdir, capture_output=True, text=True, timeout=900,
-                          env=dict(os.environ, NO_COLOR="1", SCHEMATHESIS_HOOKS=""))
+    argv = [
+        ST,
+        "--config-file",
+        str(workdir / "schemathesis.toml"),
+        "run",
+        str(workdir / "openapi.json"),
+        "--url",
+        s.url,
+        "--checks",
+        "all",
+        "--phases",
+        "examples,coverage,fuzzing,stateful",
+        "--max-examples",
+        MAX_EXAMPLES,
+        "--workers",
+        "1",
+        "--seed",
+        "20261212",
+        "--request-timeout",
+        "30",
+        "--no-shrink",
+    ]
+    return subprocess.run(
+        argv,
+        cwd=workdir,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=dict(os.environ, NO_COLOR="1", SCHEMATHESIS_HOOKS=""),
+    )
 
 
-def test_schemathesis_with_keys_finds_nothing(api: tuple[Stack, dict[str, str]], tmp_path: Path) -> None:
+def test_schemathesis_with_keys_finds_nothing(
+    api: tuple[Stack, dict[str, str]], tmp_path: Path
+) -> None:
     s, issued = api
-    auth: dict[str, Any] = {"auth": [{"name": name, "fixedHeaders": [{"name": "Authorization", "value": f"Bearer {k}"}]}
-                                     for name, k in issued.items() if name != "admin"]}
+    auth: dict[str, Any] = {
+        "auth": [
+            {"name": name, "fixedHeaders": [{"name": "Authorization", "value": f"Bearer {k}"}]}
+            for name, k in issued.items()
+            if name != "admin"
+        ]
+    }
     (tmp_path / "auth.json").write_text(json.dumps(auth))
     config = f'[auth.wfc]\npath = "{tmp_path / "auth.json"}"\npeers = ["alice", "bob"]\n' + CONFIG
     out = st_run(s, tmp_path, issued["admin"], config)
@@ -77,7 +119,9 @@ def test_schemathesis_with_keys_finds_nothing(api: tuple[Stack, dict[str, str]],
     assert "object_level_authorization" in out.stdout or "passed" in out.stdout
 
 
-def test_schemathesis_without_a_key_finds_nothing(api: tuple[Stack, dict[str, str]], tmp_path: Path) -> None:
+def test_schemathesis_without_a_key_finds_nothing(
+    api: tuple[Stack, dict[str, str]], tmp_path: Path
+) -> None:
     s, issued = api
     out = st_run(s, tmp_path, issued["admin"], CONFIG)
     print(out.stdout[-20000:])

@@ -17,8 +17,7 @@ from sqlalchemy import update
 from sqlalchemy.orm import Session
 
 from app import jobs
-from app.db import migrate_database
-from app.db import engine_for
+from app.db import engine_for, migrate_database
 from app.models import Job, Run
 from app.schemas import JobIn
 from tests.conftest import create_database, drop_database
@@ -36,7 +35,11 @@ def test_a_cancel_racing_a_claim_does_not_deadlock() -> None:
             job_id, run_id = job.id, job.runs[0].id
         worker = Session(engine)
         # The claim's first statement (claim_run): the run row is now locked by the worker.
-        worker.execute(update(Run).where(Run.id == run_id, Run.status == "queued").values(status="running", worker="w"))
+        worker.execute(
+            update(Run)
+            .where(Run.id == run_id, Run.status == "queued")
+            .values(status="running", worker="w")
+        )
         outcome: dict[str, Any] = {}
 
         def cancel() -> None:
@@ -50,10 +53,14 @@ def test_a_cancel_racing_a_claim_does_not_deadlock() -> None:
 
         thread = threading.Thread(target=cancel)
         thread.start()
-        time.sleep(1.5)  # the cancel is now waiting on a lock (PostgreSQL's deadlock_timeout is 1 s)
+        time.sleep(
+            1.5
+        )  # the cancel is now waiting on a lock (PostgreSQL's deadlock_timeout is 1 s)
         try:
             # The claim's second statement: the job goes running (needs the job row).
-            worker.execute(update(Job).where(Job.id == job_id, Job.status == "queued").values(status="running"))
+            worker.execute(
+                update(Job).where(Job.id == job_id, Job.status == "queued").values(status="running")
+            )
             worker.commit()
         except Exception as exc:
             outcome["worker_error"] = exc
@@ -64,7 +71,9 @@ def test_a_cancel_racing_a_claim_does_not_deadlock() -> None:
         assert outcome == {"ok": True}, outcome
         with Session(engine) as s:
             job = s.get(Job, job_id)
-            assert job.cancel_requested and job.status == "running"  # the run stops at its next report
+            assert (
+                job.cancel_requested and job.status == "running"
+            )  # the run stops at its next report
         engine.dispose()
     finally:
         drop_database(name)

@@ -67,8 +67,8 @@ def test_submit_runs_succeeds_and_files_a_case(stack: Stack) -> None:
     # The trained weights download and load into a policy that evaluates.
     blob = httpx.get(f"{stack.url}/v1/policies/{result['policy_id']}/checkpoint", timeout=30)
     assert blob.status_code == 200 and blob.headers["content-type"] == "application/octet-stream"
-    from sim import preset
     from learn.training import evaluate, load_policy
+    from sim import preset
 
     res, _ = evaluate(load_policy(blob.content), preset("formation-5"), 3)
     assert res.episodes == 3
@@ -88,13 +88,20 @@ def test_submit_runs_succeeds_and_files_a_case(stack: Stack) -> None:
     svg = httpx.get(f"{stack.url}/v1/policies/{pid}/trajectory.svg", timeout=30)
     assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml")
     assert b"<svg" in svg.content[:2000]
-    assert httpx.get(f"{stack.url}/v1/policies/{'0' * 32}/trajectory.png", timeout=10).status_code == 404
+    assert (
+        httpx.get(f"{stack.url}/v1/policies/{'0' * 32}/trajectory.png", timeout=10).status_code
+        == 404
+    )
 
     curves = httpx.get(f"{stack.url}/v1/jobs/{job['id']}/curves", timeout=10).json()
     assert all(len(r["curve"]) >= 1 for r in curves["restarts"])
 
     # The same scenario again: cognitive control now finds the case.
-    again = httpx.post(f"{stack.url}/v1/jobs", json=tiny_job(hyperparameters=None, budget={"env_steps": 100}), timeout=30).json()
+    again = httpx.post(
+        f"{stack.url}/v1/jobs",
+        json=tiny_job(hyperparameters=None, budget={"env_steps": 100}),
+        timeout=30,
+    ).json()
     assert again["selection"]["source"] == "case"
     assert again["selection"]["neighbours"][0]["case_id"] == case["id"]
     assert again["selection"]["neighbours"][0]["distance"] == 0.0
@@ -102,20 +109,38 @@ def test_submit_runs_succeeds_and_files_a_case(stack: Stack) -> None:
 
 
 def test_cancel_a_running_job(stack: Stack) -> None:
-    job = httpx.post(f"{stack.url}/v1/jobs", json=tiny_job(budget={"env_steps": 200000}, restarts=1), timeout=30).json()
-    wait_for(lambda: job_state(stack, job["id"])["progress"]["env_steps"] > 0, 120, 0.2, "training to start")
+    job = httpx.post(
+        f"{stack.url}/v1/jobs", json=tiny_job(budget={"env_steps": 200000}, restarts=1), timeout=30
+    ).json()
+    wait_for(
+        lambda: job_state(stack, job["id"])["progress"]["env_steps"] > 0,
+        120,
+        0.2,
+        "training to start",
+    )
     resp = httpx.post(f"{stack.url}/v1/jobs/{job['id']}/cancel", timeout=10)
     assert resp.status_code == 200 and resp.json()["cancel_requested"]
-    done = wait_for(lambda: (j := job_state(stack, job["id"]))["status"] in ("cancelled", "failed", "succeeded") and j,
-                    60, 0.3, "the cancel to land")
+    done = wait_for(
+        lambda: (
+            (j := job_state(stack, job["id"]))["status"] in ("cancelled", "failed", "succeeded")
+            and j
+        ),
+        60,
+        0.3,
+        "the cancel to land",
+    )
     assert done["status"] == "cancelled"
     assert done["progress"]["runs"][0]["status"] == "cancelled"
     assert done["progress"]["env_steps"] < 200000
 
 
 def test_list_jobs_newest_first_and_paginated(stack: Stack) -> None:
-    ids = [httpx.post(f"{stack.url}/v1/jobs", json=tiny_job(budget={"env_steps": 100}, restarts=1), timeout=30).json()["id"]
-           for _ in range(3)]
+    ids = [
+        httpx.post(
+            f"{stack.url}/v1/jobs", json=tiny_job(budget={"env_steps": 100}, restarts=1), timeout=30
+        ).json()["id"]
+        for _ in range(3)
+    ]
     page = httpx.get(f"{stack.url}/v1/jobs", params={"limit": 2}, timeout=10).json()
     assert [j["id"] for j in page["items"]] == ids[::-1][:2]
     assert page["total"] >= 3
@@ -127,7 +152,11 @@ def test_list_jobs_newest_first_and_paginated(stack: Stack) -> None:
 
 def test_readyz_and_registry(stack: Stack) -> None:
     r = httpx.get(f"{stack.url}/readyz", timeout=10)
-    assert r.status_code == 200 and r.json() == {"status": "ready", "database": True, "broker": True}
+    assert r.status_code == 200 and r.json() == {
+        "status": "ready",
+        "database": True,
+        "broker": True,
+    }
     algos = httpx.get(f"{stack.url}/v1/algorithms", timeout=10).json()["items"]
     crl = next(a for a in algos if a["name"] == "crl_cbam")
     lr = next(p for p in crl["space"] if p["name"] == "lr")

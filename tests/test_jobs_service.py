@@ -13,8 +13,14 @@ from worker.runner import run_training
 
 
 def _job(restarts: int = 1) -> str:
-    body = JobIn(preset="formation-5", hyperparameters=TINY_HP, budget={"env_steps": 300}, restarts=restarts,
-                 eval_episodes=3, seed=42)
+    body = JobIn(
+        preset="formation-5",
+        hyperparameters=TINY_HP,
+        budget={"env_steps": 300},
+        restarts=restarts,
+        eval_episodes=3,
+        seed=42,
+    )
     with session_factory()() as s, s.begin():
         job = jobs.create_job(s, body)
         return job.id
@@ -29,15 +35,27 @@ def test_second_delivery_of_a_finished_run_does_nothing(database) -> None:
     with session_factory()() as s:
         job = s.get(Job, job_id)
         assert job.status == "succeeded"
-        assert s.scalar(select(func.count()).select_from(PolicyRecord).where(PolicyRecord.job_id == job_id)) == 1
-        assert s.scalar(select(func.count()).select_from(CaseResult).where(CaseResult.job_id == job_id)) == 1
+        assert (
+            s.scalar(
+                select(func.count()).select_from(PolicyRecord).where(PolicyRecord.job_id == job_id)
+            )
+            == 1
+        )
+        assert (
+            s.scalar(
+                select(func.count()).select_from(CaseResult).where(CaseResult.job_id == job_id)
+            )
+            == 1
+        )
         assert s.get(Run, run_id).attempts == 1
 
 
 def test_finalize_waits_for_every_restart_and_runs_once(database) -> None:
     job_id = _job(restarts=2)
     with session_factory()() as s:
-        first, second = s.scalars(select(Run.id).where(Run.job_id == job_id).order_by(Run.restart)).all()
+        first, second = s.scalars(
+            select(Run.id).where(Run.job_id == job_id).order_by(Run.restart)
+        ).all()
     run_training(first)
     with session_factory()() as s:
         assert s.get(Job, job_id).status == "running"
@@ -62,6 +80,12 @@ def test_cancel_of_a_queued_job_is_immediate(db) -> None:
 
 def test_spec_is_stored_once(db) -> None:
     a = jobs.create_job(db, JobIn(preset="formation-15", budget={"env_steps": 1000}))
-    b = jobs.create_job(db, JobIn(task={"kind": "formation", "n_agents": 15}, environment={"map_size": 3},
-                                  budget={"env_steps": 1000}))
+    b = jobs.create_job(
+        db,
+        JobIn(
+            task={"kind": "formation", "n_agents": 15},
+            environment={"map_size": 3},
+            budget={"env_steps": 1000},
+        ),
+    )
     assert a.spec_id == b.spec_id

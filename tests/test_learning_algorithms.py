@@ -13,11 +13,11 @@ import torch
 from sqlalchemy import select
 
 from learn import registry
+from learn.common import Cancelled, MemoryCheckpoint, loads
+from learn.training import TRAINERS, load_policy, train
 from sim import preset
 from sim.evaluation import RandomPolicy, evaluate
 from tests.conftest import TINY_HP
-from learn.training import TRAINERS, load_policy, train
-from learn.common import Cancelled, MemoryCheckpoint, loads
 
 ALGORITHMS = sorted(registry.ALGORITHMS)
 # What keeps each algorithm's tiny run short beyond TINY_HP's shared fields.
@@ -72,12 +72,23 @@ def test_credit_reaches_the_learner(algorithm: str, monkeypatch: pytest.MonkeyPa
     # The trainer's own module too, where it imported the name (transfer's rollouts).
     monkeypatch.setattr(TRAINERS[algorithm].__name__ + ".credited", spy, raising=False)
     spec = preset("containment-8")
-    runs = {c: train(spec, algorithm, tiny(algorithm) | {"credit": c, "keep_best": False}, 300, seed=5) for c in ("own", "team")}
+    runs = {
+        c: train(spec, algorithm, tiny(algorithm) | {"credit": c, "keep_best": False}, 300, seed=5)
+        for c in ("own", "team")
+    }
     own_in, own_out = seen["own"][-1]
     team_in, team_out = seen["team"][-1]
-    assert np.array_equal(own_out, own_in) and not np.allclose(own_in, own_in.mean(axis=1, keepdims=True))
-    assert np.allclose(team_out, team_in.mean(axis=1, keepdims=True)) and team_out.shape == team_in.shape
-    assert not all(torch.equal(x, y) for x, y in zip(params(runs["own"].policy_blob), params(runs["team"].policy_blob)))
+    assert np.array_equal(own_out, own_in) and not np.allclose(
+        own_in, own_in.mean(axis=1, keepdims=True)
+    )
+    assert (
+        np.allclose(team_out, team_in.mean(axis=1, keepdims=True))
+        and team_out.shape == team_in.shape
+    )
+    assert not all(
+        torch.equal(x, y)
+        for x, y in zip(params(runs["own"].policy_blob), params(runs["team"].policy_blob))
+    )
 
 
 REPLAY_LEARNERS = [a for a in ALGORITHMS if "lr_final" in registry.get(a).params.model_fields]
@@ -86,12 +97,18 @@ REPLAY_LEARNERS = [a for a in ALGORITHMS if "lr_final" in registry.get(a).params
 def test_anneal_lr_is_linear_from_each_groups_rate_to_its_fraction() -> None:
     from learn.common import anneal_lr
 
-    opt = torch.optim.Adam([{"params": [torch.zeros(1, requires_grad=True)], "lr": 1e-3},
-                            {"params": [torch.zeros(1, requires_grad=True)], "lr": 4e-3}])
+    opt = torch.optim.Adam(
+        [
+            {"params": [torch.zeros(1, requires_grad=True)], "lr": 1e-3},
+            {"params": [torch.zeros(1, requires_grad=True)], "lr": 4e-3},
+        ]
+    )
     other = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=2e-3)
     for progress, scale in ((0.0, 1.0), (0.5, 0.55), (1.0, 0.1), (2.0, 0.1)):
         anneal_lr(0.1, progress, opt, other)
-        assert [g["lr"] for g in opt.param_groups + other.param_groups] == pytest.approx([1e-3 * scale, 4e-3 * scale, 2e-3 * scale])
+        assert [g["lr"] for g in opt.param_groups + other.param_groups] == pytest.approx(
+            [1e-3 * scale, 4e-3 * scale, 2e-3 * scale]
+        )
     resumed = torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=2e-3)
     resumed.load_state_dict(other.state_dict())  # the first rate travels with a checkpoint
     anneal_lr(0.1, 0.5, resumed)
@@ -99,7 +116,9 @@ def test_anneal_lr_is_linear_from_each_groups_rate_to_its_fraction() -> None:
 
 
 @pytest.mark.parametrize("algorithm", REPLAY_LEARNERS)
-def test_lr_final_decays_the_learners_rates(algorithm: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_lr_final_decays_the_learners_rates(
+    algorithm: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """`lr_final` < 1 lowers every optimiser's rate as the budget is spent (the default, 1, keeps
     it), so the two runs learn different weights from the same data."""
     import learn.common as common
@@ -113,16 +132,23 @@ def test_lr_final_decays_the_learners_rates(algorithm: str, monkeypatch: pytest.
 
     module = TRAINERS[algorithm]
     # R-MADDPG trains through MADDPG's update.
-    monkeypatch.setattr(module if hasattr(module, "optimise") else importlib.import_module("learn.maddpg.trainer"),
-                        "optimise", spy)
+    monkeypatch.setattr(
+        module if hasattr(module, "optimise") else importlib.import_module("learn.maddpg.trainer"),
+        "optimise",
+        spy,
+    )
     spec = preset("formation-5")
     const = train(spec, algorithm, tiny(algorithm) | {"keep_best": False}, 400, seed=4)
     assert len(set(rates)) <= 2  # one rate per optimiser (MADDPG's actors and critics)
     rates.clear()
-    decayed = train(spec, algorithm, tiny(algorithm) | {"keep_best": False, "lr_final": 0.1}, 400, seed=4)
+    decayed = train(
+        spec, algorithm, tiny(algorithm) | {"keep_best": False, "lr_final": 0.1}, 400, seed=4
+    )
     first = max(rates[:2])
     assert all(r <= first for r in rates) and max(rates[-2:]) < 0.2 * first  # near 0.1x at the end
-    assert not all(torch.equal(x, y) for x, y in zip(params(const.policy_blob), params(decayed.policy_blob)))
+    assert not all(
+        torch.equal(x, y) for x, y in zip(params(const.policy_blob), params(decayed.policy_blob))
+    )
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
@@ -140,12 +166,16 @@ def test_keep_best_returns_the_best_curve_points_weights(algorithm: str) -> None
             seen.append((p.evaluation, [t.detach().clone() for t in net.state_dict().values()]))
 
     spec = preset("formation-5")
-    kept = train(spec, algorithm, tiny(algorithm) | {"keep_best": True}, 400, seed=2, progress=watch)
+    kept = train(
+        spec, algorithm, tiny(algorithm) | {"keep_best": True}, 400, seed=2, progress=watch
+    )
     best = max(range(len(seen)), key=lambda i: (curve_score(seen[i][0]), i))
     assert kept.kept_at == seen[best][0]["env_steps"]
     assert all(torch.equal(x, y) for x, y in zip(params(kept.policy_blob), seen[best][1]))
     seen.clear()
-    last = train(spec, algorithm, tiny(algorithm) | {"keep_best": False}, 400, seed=2, progress=watch)
+    last = train(
+        spec, algorithm, tiny(algorithm) | {"keep_best": False}, 400, seed=2, progress=watch
+    )
     assert last.kept_at is None
     assert all(torch.equal(x, y) for x, y in zip(params(last.policy_blob), seen[-1][1]))
 
@@ -161,11 +191,21 @@ def test_resume_from_checkpoint_matches_uninterrupted_run(algorithm: str) -> Non
             raise Cancelled()
 
     with pytest.raises(Cancelled):
-        train(spec, algorithm, tiny(algorithm), 600, seed=11, progress=crash_after_first_checkpoint, checkpoint=ckpt)
+        train(
+            spec,
+            algorithm,
+            tiny(algorithm),
+            600,
+            seed=11,
+            progress=crash_after_first_checkpoint,
+            checkpoint=ckpt,
+        )
     resumed = train(spec, algorithm, tiny(algorithm), 600, seed=11, checkpoint=ckpt)
     assert 0 < resumed.resumed_from < 600
     assert resumed.updates == full.updates and resumed.env_steps == full.env_steps
-    assert all(torch.equal(x, y) for x, y in zip(params(full.policy_blob), params(resumed.policy_blob)))
+    assert all(
+        torch.equal(x, y) for x, y in zip(params(full.policy_blob), params(resumed.policy_blob))
+    )
     assert [p["env_steps"] for p in resumed.curve] == [p["env_steps"] for p in full.curve]
 
 
@@ -207,15 +247,25 @@ def test_short_crl_cbam_run_beats_random_over_seeds() -> None:
     spec = preset("formation-5")
     floor = evaluate(RandomPolicy(spec.n_agents), spec, 30)[0].mean_reward
     hp = {"n_envs": 4, "lr": 1e-3, "learning_starts": 300}
-    rewards = sorted(evaluate(load_policy(train(spec, "crl_cbam", hp, 4000, seed=seed).policy_blob), spec, 30)[0].mean_reward
-                     for seed in range(3))
+    rewards = sorted(
+        evaluate(load_policy(train(spec, "crl_cbam", hp, 4000, seed=seed).policy_blob), spec, 30)[
+            0
+        ].mean_reward
+        for seed in range(3)
+    )
     assert rewards[1] > floor + 0.1, (rewards, floor)
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_post_jobs_accepts_the_algorithm(client, algorithm: str) -> None:
-    body = {"preset": "formation-5", "algorithm": algorithm, "hyperparameters": tiny(algorithm),
-            "budget": {"env_steps": 300}, "restarts": 1, "eval_episodes": 3}
+    body = {
+        "preset": "formation-5",
+        "algorithm": algorithm,
+        "hyperparameters": tiny(algorithm),
+        "budget": {"env_steps": 300},
+        "restarts": 1,
+        "eval_episodes": 3,
+    }
     resp = client.post("/v1/jobs", json=body)
     assert resp.status_code == 202, resp.text
     sel = resp.json()["selection"]
@@ -233,8 +283,15 @@ def test_the_job_path_trains_evaluates_and_stores_each_algorithm(database, algor
     from app.schemas import JobIn
     from worker.runner import run_training
 
-    body = JobIn(preset="formation-5", algorithm=algorithm, hyperparameters=tiny(algorithm),
-                 budget={"env_steps": 300}, restarts=1, eval_episodes=3, seed=7)
+    body = JobIn(
+        preset="formation-5",
+        algorithm=algorithm,
+        hyperparameters=tiny(algorithm),
+        budget={"env_steps": 300},
+        restarts=1,
+        eval_episodes=3,
+        seed=7,
+    )
     with session_factory()() as s, s.begin():
         job_id = jobs.create_job(s, body).id
     with session_factory()() as s:

@@ -5,13 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 
+from learn.common import Cancelled, MemoryCheckpoint
+from learn.nets import CBAM
+from learn.training import load_policy, train
 from sim import preset
 from sim.evaluation import evaluate
 from sim.observation import GRID
 from tests.conftest import TINY_HP
-from learn.training import load_policy, train
-from learn.common import Cancelled, MemoryCheckpoint
-from learn.nets import CBAM
 
 
 def test_cbam_shapes_and_attention_ranges() -> None:
@@ -38,7 +38,9 @@ def test_same_seed_same_weights() -> None:
     assert all(torch.equal(x, y) for x, y in zip(_params(a.policy_blob), _params(b.policy_blob)))
 
 
-@pytest.mark.parametrize("options", [{}, {"prioritised": 0.6, "dueling": True}], ids=["uniform", "prioritised_dueling"])
+@pytest.mark.parametrize(
+    "options", [{}, {"prioritised": 0.6, "dueling": True}], ids=["uniform", "prioritised_dueling"]
+)
 def test_resume_from_checkpoint_matches_uninterrupted_run(options: dict) -> None:
     """Exact resume, with the priorities of prioritised replay part of the checkpoint."""
     spec = preset("containment-8")
@@ -51,10 +53,20 @@ def test_resume_from_checkpoint_matches_uninterrupted_run(options: dict) -> None
             raise Cancelled()
 
     with pytest.raises(Cancelled):
-        train(spec, "crl_cbam", hp, 800, seed=11, progress=crash_after_first_checkpoint, checkpoint=ckpt)
+        train(
+            spec,
+            "crl_cbam",
+            hp,
+            800,
+            seed=11,
+            progress=crash_after_first_checkpoint,
+            checkpoint=ckpt,
+        )
     resumed = train(spec, "crl_cbam", hp, 800, seed=11, checkpoint=ckpt)
     assert 0 < resumed.resumed_from < 800
-    assert all(torch.equal(x, y) for x, y in zip(_params(full.policy_blob), _params(resumed.policy_blob)))
+    assert all(
+        torch.equal(x, y) for x, y in zip(_params(full.policy_blob), _params(resumed.policy_blob))
+    )
     assert resumed.updates == full.updates
 
 
@@ -89,16 +101,18 @@ def test_prioritised_replay_draws_in_proportion_and_weights_the_rare() -> None:
     saved = replay.state_dict()
     other = Replay(spec, 40, np.random.default_rng(1))
     other.load_state_dict(saved)
-    assert np.array_equal(other.priority, replay.priority) and other.max_priority == replay.max_priority
+    assert (
+        np.array_equal(other.priority, replay.priority)
+        and other.max_priority == replay.max_priority
+    )
 
 
 def test_dueling_head_centres_the_advantages() -> None:
     """Q = V + A - mean(A): the mean over actions of Q is the value stream's output."""
+    from learn.common import obs_tensors
     from learn.crl_cbam.params import CrlCbamParams
     from learn.crl_cbam.trainer import QNetwork
     from sim.world import World
-
-    from learn.common import obs_tensors
 
     net = QNetwork(CrlCbamParams(**(TINY_HP | {"dueling": True}))).eval()
     obs = World(preset("formation-5"), 2, seed=0).observe()
@@ -129,8 +143,8 @@ def test_nstep_returns_match_a_walk_through_each_environment() -> None:
     next steps, stop at a success (no bootstrap) or at the cap (bootstrap from there)."""
     import numpy as np
 
-    from sim import World
     from learn.replay import Replay
+    from sim import World
 
     spec = preset("formation-5", max_steps=6)
     n_envs, steps, gamma = 3, 4, 0.9
@@ -140,11 +154,18 @@ def test_nstep_returns_match_a_walk_through_each_environment() -> None:
     for _ in range(55):  # wraps the 40-block buffer
         before = world.state
         out = world.step(rng.integers(0, 5, (n_envs, spec.n_agents)))
-        replay.add(before, out.final_state.last_action.astype(np.int64), out.reward, rng.random(n_envs) < 0.15,
-                   out.final_state)
+        replay.add(
+            before,
+            out.final_state.last_action.astype(np.int64),
+            out.reward,
+            rng.random(n_envs) < 0.15,
+            out.final_state,
+        )
     draw = np.random.default_rng(0)
     draw.bit_generator.state = replay.rng.bit_generator.state
-    now, actions, ret, discount, boot = replay.sample_nstep(64, steps, gamma, n_envs, spec.max_steps)
+    now, actions, ret, discount, boot = replay.sample_nstep(
+        64, steps, gamma, n_envs, spec.max_steps
+    )
     blocks = replay.capacity // n_envs
     newest = (replay.cursor // n_envs - 1) % blocks
     ages = draw.integers(steps - 1, replay.size // n_envs, size=64)
@@ -163,7 +184,9 @@ def test_nstep_returns_match_a_walk_through_each_environment() -> None:
         first = ((newest - age) % blocks) * n_envs + env
         assert np.allclose(ret[b], total, atol=1e-5)
         assert np.isclose(discount[b], disc, atol=1e-6)
-        assert np.array_equal(now.pos[b], replay.now["pos"][first]) and np.array_equal(actions[b], replay.actions[first])
+        assert np.array_equal(now.pos[b], replay.now["pos"][first]) and np.array_equal(
+            actions[b], replay.actions[first]
+        )
         assert np.array_equal(boot.pos[b], replay.next["pos"][row])
 
 
@@ -183,4 +206,3 @@ def test_learning_regression_crl_cbam_solves_formation_5() -> None:
     out = train(spec, "crl_cbam", {}, REGRESSION_BUDGET, seed=0)
     result, _ = evaluate(load_policy(out.policy_blob), spec, 30, validation_seeds(30))
     assert result.success_rate >= 50, result.summary()
-

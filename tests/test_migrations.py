@@ -10,9 +10,23 @@ from sqlalchemy import create_engine, inspect
 
 from tests.conftest import ROOT, create_database, drop_database
 
-TABLES = {"specs", "algorithms", "cases", "case_results", "jobs", "runs", "artifacts", "policies",
-          "case_events", "library_state", "cycles", "cycle_candidates", "api_keys", "schedule_ticks",
-          "idempotency_keys"}
+TABLES = {
+    "specs",
+    "algorithms",
+    "cases",
+    "case_results",
+    "jobs",
+    "runs",
+    "artifacts",
+    "policies",
+    "case_events",
+    "library_state",
+    "cycles",
+    "cycle_candidates",
+    "api_keys",
+    "schedule_ticks",
+    "idempotency_keys",
+}
 
 
 def _cfg(url: str) -> Config:

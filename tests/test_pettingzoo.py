@@ -67,7 +67,10 @@ def test_spaces_hold_the_observations_and_state() -> None:
     assert env.state_space.contains(env.state())
     obs, rew, _, _, infos = env.step({a: 1 for a in env.agents})
     for agent in env.possible_agents:  # each agent's own reward: its matched distance and collision
-        own = -min(infos[agent]["distance"], env.spec.distance_clip) - env.spec.collision_penalty * infos[agent]["collided"]
+        own = (
+            -min(infos[agent]["distance"], env.spec.distance_clip)
+            - env.spec.collision_penalty * infos[agent]["collided"]
+        )
         assert np.isclose(rew[agent], own, atol=1e-6)
     frame = env.render()
     assert frame.dtype == np.uint8 and frame.shape[2] == 3

@@ -64,8 +64,10 @@ def test_lost_runs_are_the_old_queued_ones_the_broker_lacks(db: Any) -> None:
     long_ago = utcnow() - timedelta(seconds=get_settings().redispatch_after_s + 30)
     db.execute(update(Run).where(Run.job_id == job.id).values(dispatched_at=long_ago))
     db.execute(update(Run).where(Run.id == runs[3].id).values(dispatched_at=utcnow()))  # just sent
-    held = queue.Held(ready={runs[0].id}, unacked_since={runs[1].id: utcnow().timestamp(),
-                                                          runs[2].id: long_ago.timestamp()})
+    held = queue.Held(
+        ready={runs[0].id},
+        unacked_since={runs[1].id: utcnow().timestamp(), runs[2].id: long_ago.timestamp()},
+    )
     lost = {r.id for r in jobs.lost_runs(db, held)}
     # ready: held; freshly delivered: a worker is on it; delivered long ago and still queued: lost.
     assert lost == {runs[2].id}

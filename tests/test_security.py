@@ -28,7 +28,9 @@ def keyed(monkeypatch: pytest.MonkeyPatch, db: Any) -> Iterator[TestClient]:
     from app.main import create_app
 
     monkeypatch.setenv("COGRL_AUTH", "keys")
-    monkeypatch.setattr("app.queue.dispatch", lambda run_id: False)  # no broker needed: runs wait for the reaper
+    monkeypatch.setattr(
+        "app.queue.dispatch", lambda run_id: False
+    )  # no broker needed: runs wait for the reaper
     get_settings.cache_clear()
     app = create_app()
 
@@ -65,14 +67,28 @@ def test_a_key_is_prefixed_shown_once_and_stored_as_a_hash(db: Any) -> None:
 def test_every_route_but_healthz_needs_a_key(keyed: TestClient) -> None:
     assert keyed.get("/healthz").status_code == 200
     paths = keyed.app.openapi()["paths"]
-    routes = [(m.upper(), p) for p, ops in paths.items() for m in ops] + [("GET", "/openapi.json"), ("GET", "/docs")]
+    routes = [(m.upper(), p) for p, ops in paths.items() for m in ops] + [
+        ("GET", "/openapi.json"),
+        ("GET", "/docs"),
+    ]
     checked = 0
     for method, path in routes:
-        if path == "/healthz" or (path, method) in (("/v1/session", "DELETE"), ("/v1/session", "POST")):
+        if path == "/healthz" or (path, method) in (
+            ("/v1/session", "DELETE"),
+            ("/v1/session", "POST"),
+        ):
             continue
-        url = path.replace("{job_id}", "0" * 32).replace("{case_id}", "0" * 32).replace("{policy_id}", "0" * 32)
+        url = (
+            path.replace("{job_id}", "0" * 32)
+            .replace("{case_id}", "0" * 32)
+            .replace("{policy_id}", "0" * 32)
+        )
         resp = keyed.request(method, url, json=BODY if method == "POST" else None)
-        assert resp.status_code in (401, 422), (method, path, resp.status_code)  # a bad body may be refused first
+        assert resp.status_code in (401, 422), (
+            method,
+            path,
+            resp.status_code,
+        )  # a bad body may be refused first
         if resp.status_code == 401:
             assert resp.headers["www-authenticate"] == "Bearer"
             checked += 1
@@ -82,7 +98,12 @@ def test_every_route_but_healthz_needs_a_key(keyed: TestClient) -> None:
 
 
 def test_scopes_and_ownership(keyed: TestClient, db: Any) -> None:
-    reader, alice, bob, admin = key(db, "read"), key(db, "submit"), key(db, "submit"), key(db, "admin")
+    reader, alice, bob, admin = (
+        key(db, "read"),
+        key(db, "submit"),
+        key(db, "submit"),
+        key(db, "admin"),
+    )
     assert keyed.post("/v1/jobs", json=BODY, headers=auth(reader)).status_code == 403
     assert "submit" in keyed.post("/v1/jobs", json=BODY, headers=auth(reader)).json()["detail"]
     resp = keyed.post("/v1/jobs", json=BODY, headers=auth(alice))
@@ -93,46 +114,108 @@ def test_scopes_and_ownership(keyed: TestClient, db: Any) -> None:
     assert {r.status for r in db.scalars(select(Run).where(Run.job_id == job_id))} == {"queued"}
 
     for who, seen in ((alice, True), (bob, False), (reader, False), (admin, True)):
-        assert keyed.get(f"/v1/jobs/{job_id}", headers=auth(who)).status_code == (200 if seen else 404)
-        assert keyed.get(f"/v1/jobs/{job_id}/curves", headers=auth(who)).status_code == (200 if seen else 404)
-        listed = [j["id"] for j in keyed.get("/v1/jobs", params={"limit": 200}, headers=auth(who)).json()["items"]]
+        assert keyed.get(f"/v1/jobs/{job_id}", headers=auth(who)).status_code == (
+            200 if seen else 404
+        )
+        assert keyed.get(f"/v1/jobs/{job_id}/curves", headers=auth(who)).status_code == (
+            200 if seen else 404
+        )
+        listed = [
+            j["id"]
+            for j in keyed.get("/v1/jobs", params={"limit": 200}, headers=auth(who)).json()["items"]
+        ]
         assert (job_id in listed) == seen
     assert keyed.post(f"/v1/jobs/{job_id}/cancel", headers=auth(bob)).status_code == 404
     assert not db.get(Job, job_id).cancel_requested
 
     # A policy of alice's job is hers (and the admin's) to read and download.
     run = db.scalars(select(Run).where(Run.job_id == job_id)).first()
-    art = Artifact(kind="policy", media_type="application/octet-stream", filename="p.pt", size=3, sha256="0" * 64,
-                   content=b"abc", job_id=job_id, run_id=run.id)
+    art = Artifact(
+        kind="policy",
+        media_type="application/octet-stream",
+        filename="p.pt",
+        size=3,
+        sha256="0" * 64,
+        content=b"abc",
+        job_id=job_id,
+        run_id=run.id,
+    )
     db.add(art)
     db.flush()
-    policy = PolicyRecord(run_id=run.id, job_id=job_id, spec_id=db.get(Job, job_id).spec_id, algorithm="crl_cbam",
-                          hyperparameters={}, metrics={}, artifact_id=art.id)
+    policy = PolicyRecord(
+        run_id=run.id,
+        job_id=job_id,
+        spec_id=db.get(Job, job_id).spec_id,
+        algorithm="crl_cbam",
+        hyperparameters={},
+        metrics={},
+        artifact_id=art.id,
+    )
     db.add(policy)
     db.flush()
-    db.add(Artifact(kind="picture", media_type="image/png", filename="t.png", size=3, sha256="1" * 64,
-                    content=b"png", job_id=job_id, run_id=run.id))
+    db.add(
+        Artifact(
+            kind="picture",
+            media_type="image/png",
+            filename="t.png",
+            size=3,
+            sha256="1" * 64,
+            content=b"png",
+            job_id=job_id,
+            run_id=run.id,
+        )
+    )
     db.flush()
     for who, code in ((alice, 200), (admin, 200), (bob, 404)):
         assert keyed.get(f"/v1/policies/{policy.id}", headers=auth(who)).status_code == code
-        assert keyed.get(f"/v1/policies/{policy.id}/checkpoint", headers=auth(who)).status_code == code
-        assert keyed.get(f"/v1/policies/{policy.id}/trajectory.png", headers=auth(who)).status_code == code
+        assert (
+            keyed.get(f"/v1/policies/{policy.id}/checkpoint", headers=auth(who)).status_code == code
+        )
+        assert (
+            keyed.get(f"/v1/policies/{policy.id}/trajectory.png", headers=auth(who)).status_code
+            == code
+        )
     assert keyed.get(f"/v1/policies/{policy.id}/checkpoint", headers=auth(alice)).content == b"abc"
 
-    assert keyed.post(f"/v1/jobs/{job_id}/cancel", headers=auth(alice)).json()["status"] == "cancelled"
+    assert (
+        keyed.post(f"/v1/jobs/{job_id}/cancel", headers=auth(alice)).json()["status"] == "cancelled"
+    )
 
 
 def test_traversal_and_odd_ids_are_404(keyed: TestClient, db: Any) -> None:
     k = key(db, "admin")
-    for ident in ("..%2F..%2Fetc%2Fpasswd", "%2e%2e", "%00", "a" * 5000, "0" * 31 + "G", "ABCDEF" * 6):
-        for path in ("/v1/jobs/{}", "/v1/jobs/{}/curves", "/v1/cases/{}", "/v1/policies/{}", "/v1/policies/{}/checkpoint",
-                     "/v1/policies/{}/episode", "/v1/policies/{}/trajectory.png"):
+    for ident in (
+        "..%2F..%2Fetc%2Fpasswd",
+        "%2e%2e",
+        "%00",
+        "a" * 5000,
+        "0" * 31 + "G",
+        "ABCDEF" * 6,
+    ):
+        for path in (
+            "/v1/jobs/{}",
+            "/v1/jobs/{}/curves",
+            "/v1/cases/{}",
+            "/v1/policies/{}",
+            "/v1/policies/{}/checkpoint",
+            "/v1/policies/{}/episode",
+            "/v1/policies/{}/trajectory.png",
+        ):
             resp = keyed.get(path.format(ident), headers=auth(k))
             assert resp.status_code == 404, (path, ident, resp.status_code)
 
 
-@pytest.mark.parametrize("params", [{"limit": "NaN"}, {"limit": "inf"}, {"offset": "-1"}, {"offset": "1e400"},
-                                    {"status": "x" * 100}, {"status": "\x00"}])
+@pytest.mark.parametrize(
+    "params",
+    [
+        {"limit": "NaN"},
+        {"limit": "inf"},
+        {"offset": "-1"},
+        {"offset": "1e400"},
+        {"status": "x" * 100},
+        {"status": "\x00"},
+    ],
+)
 def test_query_bounds(keyed: TestClient, db: Any, params: dict[str, str]) -> None:
     resp = keyed.get("/v1/jobs", params=params, headers=auth(key(db, "read")))
     assert resp.status_code == 422, resp.text
@@ -152,7 +235,12 @@ def test_session_cookie_for_the_dashboard(keyed: TestClient, db: Any) -> None:
     assert job.status_code == 202
     # A cookie-authenticated write without the header (what a cross-site form would send) is refused.
     assert keyed.post(f"/v1/jobs/{job.json()['id']}/cancel").status_code == 403
-    assert keyed.post(f"/v1/jobs/{job.json()['id']}/cancel", headers={"Origin": "https://testserver"}).status_code == 200
+    assert (
+        keyed.post(
+            f"/v1/jobs/{job.json()['id']}/cancel", headers={"Origin": "https://testserver"}
+        ).status_code
+        == 200
+    )
     # A tampered cookie, and the cookie of a revoked key, are refused.
     token = keyed.cookies.get("cogrl_session")
     keyed.cookies.set("cogrl_session", token[:-1] + ("0" if token[-1] != "0" else "1"))
@@ -165,7 +253,9 @@ def test_session_cookie_for_the_dashboard(keyed: TestClient, db: Any) -> None:
 
 
 @pytest.mark.parametrize("backend", ["memory://", REDIS_URL])
-def test_rate_limit_per_key(keyed: TestClient, db: Any, monkeypatch: pytest.MonkeyPatch, backend: str) -> None:
+def test_rate_limit_per_key(
+    keyed: TestClient, db: Any, monkeypatch: pytest.MonkeyPatch, backend: str
+) -> None:
     monkeypatch.setenv("COGRL_RATE_LIMIT_PER_MINUTE", "5")
     monkeypatch.setenv("COGRL_RATE_LIMIT_URL", backend)
     get_settings.cache_clear()
@@ -192,19 +282,26 @@ def test_open_access_is_loopback_only(client: TestClient, db: Any) -> None:
     assert Settings(host="0.0.0.0", auth="keys").auth == "keys"
 
 
-PROD = dict(profile="production", database_url="postgresql+psycopg://db/cogrl", broker_url="redis://r:6379/0",
-            secret_key="s" * 40)
+PROD = dict(
+    profile="production",
+    database_url="postgresql+psycopg://db/cogrl",
+    broker_url="redis://r:6379/0",
+    secret_key="s" * 40,
+)
 
 
-@pytest.mark.parametrize("change,words", [
-    ({"secret_key": DEFAULT_SECRET}, "default value"),
-    ({"secret_key": "short"}, "at least 32"),
-    ({"cors_origins": ["*"]}, "CORS"),
-    ({"cors_origins": ["https://*.example.com"]}, "CORS"),
-    ({"auth": "open"}, "COGRL_AUTH"),
-    ({"database_url": "sqlite:///x.db"}, "SQLite"),
-    ({"broker_url": "filesystem://"}, "filesystem"),
-])
+@pytest.mark.parametrize(
+    "change,words",
+    [
+        ({"secret_key": DEFAULT_SECRET}, "default value"),
+        ({"secret_key": "short"}, "at least 32"),
+        ({"cors_origins": ["*"]}, "CORS"),
+        ({"cors_origins": ["https://*.example.com"]}, "CORS"),
+        ({"auth": "open"}, "COGRL_AUTH"),
+        ({"database_url": "sqlite:///x.db"}, "SQLite"),
+        ({"broker_url": "filesystem://"}, "filesystem"),
+    ],
+)
 def test_production_refuses_to_start(change: dict[str, Any], words: str) -> None:
     with pytest.raises(ValueError, match=words):
         Settings(**{**PROD, **change})

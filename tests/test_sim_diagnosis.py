@@ -23,9 +23,18 @@ def _at_slots(spec, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return s[0][col[0]], st.landmarks[0], st.obstacles[0]
 
 
-def _recording(spec, pos: np.ndarray, landmarks: np.ndarray, obstacles: np.ndarray, actions: np.ndarray) -> Recording:
-    return Recording(spec=spec, pos=pos, landmarks=landmarks, obstacles=obstacles,
-                     slots=slots(spec, pos[-1:], landmarks[None])[0], actions=actions, success=False)
+def _recording(
+    spec, pos: np.ndarray, landmarks: np.ndarray, obstacles: np.ndarray, actions: np.ndarray
+) -> Recording:
+    return Recording(
+        spec=spec,
+        pos=pos,
+        landmarks=landmarks,
+        obstacles=obstacles,
+        slots=slots(spec, pos[-1:], landmarks[None])[0],
+        actions=actions,
+        success=False,
+    )
 
 
 def test_an_agent_one_move_off_its_slot_is_a_near_miss_that_one_move_solves() -> None:
@@ -40,8 +49,14 @@ def test_an_agent_one_move_off_its_slot_is_a_near_miss_that_one_move_solves() ->
         return out
 
     # An agent that is not an anchor: stepping out leaves every slot where it was.
-    agent = next(i for i in range(spec.n_agents) if abs(rel[i, 1]) > 0.2
-                 and np.allclose(slots(spec, stepped_out(i)[None], lm[None]), slots(spec, home[None], lm[None])))
+    agent = next(
+        i
+        for i in range(spec.n_agents)
+        if abs(rel[i, 1]) > 0.2
+        and np.allclose(
+            slots(spec, stepped_out(i)[None], lm[None]), slots(spec, home[None], lm[None])
+        )
+    )
     off = stepped_out(agent)
     pos = np.stack([home, off, off])  # it stepped out and stood there
     actions = np.zeros((2, spec.n_agents), dtype=np.int8)
@@ -63,7 +78,12 @@ def test_an_agent_far_off_and_walking_into_a_wall_is_stuck() -> None:
     actions[:, far] = 1  # east, every step
     (f,) = diagnose(spec, [_recording(spec, pos, lm, obs, actions)])
     assert f.worst_agent == far and f.worst_distance >= 0.3
-    assert f.kind == "stuck" and f.worst_blocked == 1.0 and f.worst_net_move == 0 and not f.one_move_succeeds
+    assert (
+        f.kind == "stuck"
+        and f.worst_blocked == 1.0
+        and f.worst_net_move == 0
+        and not f.one_move_succeeds
+    )
 
 
 def test_every_failure_of_the_scripted_controller_is_read() -> None:
@@ -75,4 +95,6 @@ def test_every_failure_of_the_scripted_controller_is_read() -> None:
     assert total["failed"] == total["near_miss"] + total["stuck"] + total["lost"] == len(failures)
     for f in failures:
         assert 0 <= f.inside_at_end <= f.most_inside < spec.n_agents
-        assert f.kind in ("near_miss", "stuck", "lost") and (f.kind == "near_miss") == (f.worst_distance < 0.3)
+        assert f.kind in ("near_miss", "stuck", "lost") and (f.kind == "near_miss") == (
+            f.worst_distance < 0.3
+        )

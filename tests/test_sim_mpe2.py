@@ -21,7 +21,9 @@ from sim.world import agent_contacts, outcome
 
 def transfer_spec(n: int):
     # R_k = max(0.5, 2 r_agent, 3 k r_agent / 2 pi) stays TRANSFER's 0.5 m up to n = 10.
-    spec = preset("formation-5", n_agents=n, n_obstacles=0, success_threshold=0.05, collision_penalty=0.0)
+    spec = preset(
+        "formation-5", n_agents=n, n_obstacles=0, success_threshold=0.05, collision_penalty=0.0
+    )
     assert spec.ring_radius == Scenario.TARGET_RADIUS
     return spec
 

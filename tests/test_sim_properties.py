@@ -16,8 +16,18 @@ SETTINGS = settings(max_examples=12, deadline=None, suppress_health_check=[Healt
 
 @st.composite
 def scenarios(draw) -> ScenarioSpec:
-    name = draw(st.sampled_from(["formation-5", "formation-10", "formation-15", "containment-8",
-                                 "containment-10", "containment-14"]))
+    name = draw(
+        st.sampled_from(
+            [
+                "formation-5",
+                "formation-10",
+                "formation-15",
+                "containment-8",
+                "containment-10",
+                "containment-14",
+            ]
+        )
+    )
     big = draw(st.booleans())
     overrides = dict(
         map_size=6.0 if big else 3.0,
@@ -73,7 +83,10 @@ def test_starts_follow_the_placement_rules(spec: ScenarioSpec, seed: int) -> Non
         assert (np.abs(s.landmarks) <= spec.map_size / 6).all()
     else:
         m = spec.n_landmarks
-        apart = np.linalg.norm(s.landmarks[:, :, None] - s.landmarks[:, None], axis=-1) + np.eye(m) * 1e9
+        apart = (
+            np.linalg.norm(s.landmarks[:, :, None] - s.landmarks[:, None], axis=-1)
+            + np.eye(m) * 1e9
+        )
         assert (apart >= 2 * spec.ring_radius + 4 * r_a - 1e-9).all()
         assert (np.abs(s.landmarks) <= half - spec.ring_radius - r_a + 1e-9).all()
     # Obstacles are the scenario's (its layout seed), the same in every episode.
@@ -81,8 +94,10 @@ def test_starts_follow_the_placement_rules(spec: ScenarioSpec, seed: int) -> Non
 
 
 @SETTINGS
-@given(seeds=st.lists(st.integers(0, 2**31 - 1), min_size=1, max_size=6, unique=True),
-       other=st.integers(0, 2**31 - 1))
+@given(
+    seeds=st.lists(st.integers(0, 2**31 - 1), min_size=1, max_size=6, unique=True),
+    other=st.integers(0, 2**31 - 1),
+)
 def test_an_episode_depends_on_its_own_seed_alone(seeds: list[int], other: int) -> None:
     spec = preset("containment-8")
     alone = World(spec, 1, seed=0)
@@ -108,4 +123,6 @@ def test_snapshot_resumes_bit_for_bit(spec: ScenarioSpec, seed: int, split: int)
     again = [world.step(a) for a in actions[split:]]
     for x, y in zip(first, again):
         assert np.array_equal(x.reward, y.reward) and np.array_equal(x.done, y.done)
-        assert np.array_equal(x.obs.grid, y.obs.grid) and np.array_equal(x.final_state.pos, y.final_state.pos)
+        assert np.array_equal(x.obs.grid, y.obs.grid) and np.array_equal(
+            x.final_state.pos, y.final_state.pos
+        )

@@ -34,7 +34,9 @@ def ref_splat(out: np.ndarray, ch: int, rel: np.ndarray, keep: np.ndarray, cell:
     for dx in (0, 1):
         for dy in (0, 1):
             x, y = lo[..., 0] + dx, lo[..., 1] + dy
-            w = (frac[..., 0] if dx else 1 - frac[..., 0]) * (frac[..., 1] if dy else 1 - frac[..., 1])
+            w = (frac[..., 0] if dx else 1 - frac[..., 0]) * (
+                frac[..., 1] if dy else 1 - frac[..., 1]
+            )
             ok = keep & (x >= 0) & (x < GRID) & (y >= 0) & (y < GRID)
             idx = base[ok] + y[ok] * GRID + x[ok]
             flat += np.bincount(idx, weights=w[ok], minlength=flat.size).astype(np.float32)
@@ -74,7 +76,10 @@ def ref_observe(spec: ScenarioSpec, state: State, slot_pos: np.ndarray | None = 
     disks = solids(spec, state)
     if disks.shape[1]:
         rel_o = disks[:, None, :, :] - pos[:, :, None, :]  # (B, n, S, 2)
-        seen = np.sqrt(np.einsum("bnsd,bnsd->bns", rel_o, rel_o)) <= spec.detection_radius + spec.obstacle_radius
+        seen = (
+            np.sqrt(np.einsum("bnsd,bnsd->bns", rel_o, rel_o))
+            <= spec.detection_radius + spec.obstacle_radius
+        )
         # Soft disk: 1 inside, falling to 0 over one cell at the rim.
         dx = _OFFS * fine - rel_o[..., 0, None]  # (B, n, S, G)
         dy = _OFFS * fine - rel_o[..., 1, None]
@@ -93,8 +98,12 @@ def ref_observe(spec: ScenarioSpec, state: State, slot_pos: np.ndarray | None = 
     vec[..., 5] = spec.ring_radius
     near_s = d2_s.argmin(axis=2)[..., None]
     vec[..., 6:8] = np.take_along_axis(rel_s, near_s[..., None], axis=2)[:, :, 0]
-    walls = np.stack([half - pos[..., 0], half + pos[..., 0], half - pos[..., 1], half + pos[..., 1]], -1)
-    vec[..., 8:12] = np.minimum(walls - spec.agent_radius, spec.detection_radius) / spec.detection_radius
+    walls = np.stack(
+        [half - pos[..., 0], half + pos[..., 0], half - pos[..., 1], half + pos[..., 1]], -1
+    )
+    vec[..., 8:12] = (
+        np.minimum(walls - spec.agent_radius, spec.detection_radius) / spec.detection_radius
+    )
     vec[..., 12] = (state.t / spec.max_steps)[:, None]
     adj = d2_a <= spec.communication_radius**2
     vec[..., 13] = (adj.sum(axis=2) - 1) / 10.0
@@ -116,7 +125,9 @@ def ref_contacts(spec: ScenarioSpec, pos: np.ndarray) -> np.ndarray:
     return (d2 < (2 * spec.agent_radius) ** 2).any(axis=2)
 
 
-def ref_move(spec: ScenarioSpec, state: State, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ref_move(
+    spec: ScenarioSpec, state: State, actions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """First-order update; walls clip, solids push back to their surface.
 
     Returns (new positions, touching a solid (B, n)).
@@ -145,9 +156,17 @@ def ref_step(spec: ScenarioSpec, state: State, actions: np.ndarray) -> dict[str,
     collided = touching | ref_contacts(spec, pos)
     dist, _ = ref_match(pos, slots(spec, pos, state.landmarks))
     # Each agent's own matched distance and own collision (SCENARIOS.md, revised 2026-12-16).
-    reward = (-np.minimum(dist, spec.distance_clip) - spec.collision_penalty * collided).astype(np.float32)
+    reward = (-np.minimum(dist, spec.distance_clip) - spec.collision_penalty * collided).astype(
+        np.float32
+    )
     success = (dist < spec.success_threshold).all(axis=1) & ~collided.any(axis=1)
-    return {"pos": pos, "reward": reward, "collided": collided, "distance": dist, "terminated": success}
+    return {
+        "pos": pos,
+        "reward": reward,
+        "collided": collided,
+        "distance": dist,
+        "terminated": success,
+    }
 
 
 SPECS = [
@@ -207,7 +226,9 @@ def test_step_equals_reference(spec: ScenarioSpec) -> None:
         which = rng.integers(0, disks.shape[1], 32)
         angle = rng.uniform(0, 2 * np.pi, 32)
         reach = spec.obstacle_radius + spec.agent_radius + rng.uniform(0, 0.08, 32)
-        pos[:, 0] = disks[np.arange(32), which] + reach[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1)
+        pos[:, 0] = disks[np.arange(32), which] + reach[:, None] * np.stack(
+            [np.cos(angle), np.sin(angle)], -1
+        )
         pos[:, 1, 0] = spec.map_size / 2 - spec.agent_radius - rng.uniform(0, 0.05, 32)
         world.state = world.state._replace(pos=pos)
     for _ in range(15):

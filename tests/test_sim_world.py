@@ -44,7 +44,9 @@ def test_moves_are_first_order_and_walls_clip() -> None:
     world = World(spec, 1, seed=0)
     start = world.state.pos.copy()
     world.step(np.full((1, 5), 1))
-    assert np.allclose(world.state.pos[..., 0] - start[..., 0], np.minimum(0.1, 1.4 - start[..., 0]))
+    assert np.allclose(
+        world.state.pos[..., 0] - start[..., 0], np.minimum(0.1, 1.4 - start[..., 0])
+    )
     for _ in range(40):
         world.step(np.full((1, 5), 1))
     assert np.allclose(world.state.pos[..., 0], spec.map_size / 2 - spec.agent_radius)
@@ -69,7 +71,9 @@ def test_reward_is_own_distance_minus_own_collision() -> None:
         out = world.step(rng.integers(0, 5, (16, spec.n_agents)))
         own = -np.minimum(out.distance, spec.distance_clip) - spec.collision_penalty * out.collided
         assert np.allclose(out.reward, own, atol=1e-6)
-        team = -np.minimum(out.distance, spec.distance_clip).mean(axis=1) - spec.collision_penalty * out.collided.mean(axis=1)
+        team = -np.minimum(out.distance, spec.distance_clip).mean(
+            axis=1
+        ) - spec.collision_penalty * out.collided.mean(axis=1)
         assert np.allclose(out.team_reward, team, atol=1e-6)
         assert (out.reward >= -spec.distance_clip - spec.collision_penalty - 1e-6).all()
 

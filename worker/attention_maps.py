@@ -19,11 +19,11 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from app import jobs
+from learn.training import evaluate, load_policy
 from sim.evaluation import test_seeds
 from sim.observation import CHANNELS, Obs
 from sim.spec import ScenarioSpec
 from sim.state import State
-from learn.training import evaluate, load_policy
 
 log = logging.getLogger("cogrl.worker")
 FORMAT = "cogrl-attention/1"
@@ -50,7 +50,9 @@ class _Watched:
         return actions
 
 
-def attention_maps(policy_blob: bytes, spec: ScenarioSpec, agent: int = 0, steps: int = STEPS) -> bytes | None:
+def attention_maps(
+    policy_blob: bytes, spec: ScenarioSpec, agent: int = 0, steps: int = STEPS
+) -> bytes | None:
     """The JSON document, or None when the policy has no spatial attention (or drawing failed)."""
     try:
         policy = load_policy(policy_blob)
@@ -62,14 +64,26 @@ def attention_maps(policy_blob: bytes, spec: ScenarioSpec, agent: int = 0, steps
         frames = watched.frames
         if not frames:
             return None
-        keep = sorted({int(i) for i in np.linspace(0, len(frames) - 1, min(steps, len(frames))).round()})
+        keep = sorted(
+            {int(i) for i in np.linspace(0, len(frames) - 1, min(steps, len(frames))).round()}
+        )
         doc = {
-            "format": FORMAT, "agent": agent, "seed": seed, "episode_steps": len(frames),
-            "grid": int(frames[0][0].shape[-1]), "channels": list(CHANNELS),
+            "format": FORMAT,
+            "agent": agent,
+            "seed": seed,
+            "episode_steps": len(frames),
+            "grid": int(frames[0][0].shape[-1]),
+            "channels": list(CHANNELS),
             "note": "row 0 is the southmost row (+y up), column 0 the westmost; the agent sits on the centre cell",
             "steps": [
-                {"t": t, "attention": np.round(frames[t][0].astype(np.float64), 4).tolist(),
-                 "view": {name: np.round(frames[t][1][c].astype(np.float64), 3).tolist() for c, name in enumerate(CHANNELS)}}
+                {
+                    "t": t,
+                    "attention": np.round(frames[t][0].astype(np.float64), 4).tolist(),
+                    "view": {
+                        name: np.round(frames[t][1][c].astype(np.float64), 3).tolist()
+                        for c, name in enumerate(CHANNELS)
+                    },
+                }
                 for t in keep
             ],
         }
@@ -83,5 +97,12 @@ def store_attention(session: Session, content: bytes | None, job_id: str, run_id
     """Artifact "attention" of the run (found again by run_id and kind)."""
     if content is None:
         return
-    jobs.save_artifact(session, kind="attention", content=content, filename=f"attention-{run_id}.json",
-                       media_type=MEDIA_TYPE, job_id=job_id, run_id=run_id)
+    jobs.save_artifact(
+        session,
+        kind="attention",
+        content=content,
+        filename=f"attention-{run_id}.json",
+        media_type=MEDIA_TYPE,
+        job_id=job_id,
+        run_id=run_id,
+    )

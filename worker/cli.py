@@ -8,10 +8,10 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Annotated, Optional
+from pathlib import Path
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -27,7 +27,7 @@ console = Console()
 ROOT = Path(__file__).resolve().parent.parent
 
 ApiOpt = Annotated[str, typer.Option(envvar="COGRL_API", help="base URL of the API")]
-KeyOpt = Annotated[Optional[str], typer.Option(envvar="COGRL_API_KEY", help="API key (Bearer)")]
+KeyOpt = Annotated[str | None, typer.Option(envvar="COGRL_API_KEY", help="API key (Bearer)")]
 
 
 def _client(api: str, key: str | None) -> Client:
@@ -55,7 +55,10 @@ def migrate() -> None:
 
 
 @cli.command()
-def serve(host: Annotated[Optional[str], typer.Option()] = None, port: Annotated[Optional[int], typer.Option()] = None) -> None:
+def serve(
+    host: Annotated[str | None, typer.Option()] = None,
+    port: Annotated[int | None, typer.Option()] = None,
+) -> None:
     """Run the API (uvicorn app.main:app)."""
     import uvicorn
 
@@ -64,8 +67,10 @@ def serve(host: Annotated[Optional[str], typer.Option()] = None, port: Annotated
     settings = get_settings()
     host = host or settings.host
     if settings.auth == "open" and not is_loopback(host):
-        console.print(f"[red]refusing to serve open access on {host}: bind 127.0.0.1, or create keys and set "
-                      "COGRL_AUTH=keys[/red]")
+        console.print(
+            f"[red]refusing to serve open access on {host}: bind 127.0.0.1, or create keys and set "
+            "COGRL_AUTH=keys[/red]"
+        )
         raise typer.Exit(2)
     uvicorn.run("app.main:app", host=host, port=port or settings.port, log_level="info")
 
@@ -76,8 +81,19 @@ def _celery(*args: str) -> list[str]:
 
 def worker_argv(concurrency: int | None = None) -> list[str]:
     settings = get_settings()
-    argv = ["worker", "-Q", settings.queue, "-c", str(concurrency or settings.worker_concurrency),
-            "--loglevel", "INFO", "--without-mingle", "--without-gossip", "-n", f"cogrl-%h-{os.getpid()}"]
+    argv = [
+        "worker",
+        "-Q",
+        settings.queue,
+        "-c",
+        str(concurrency or settings.worker_concurrency),
+        "--loglevel",
+        "INFO",
+        "--without-mingle",
+        "--without-gossip",
+        "-n",
+        f"cogrl-%h-{os.getpid()}",
+    ]
     return _celery(*argv)
 
 
@@ -86,12 +102,26 @@ def beat_argv() -> list[str]:
     waits behind training. Two of them are safe (app.schedule claims each tick once)."""
     settings = get_settings()
     schedule = settings.data_dir.resolve() / "celerybeat-schedule"
-    return _celery("worker", "-B", "-s", str(schedule), "-Q", settings.housekeeping_queue, "--pool", "solo",
-                   "--loglevel", "INFO", "--without-mingle", "--without-gossip", "-n", f"cogrl-beat-%h-{os.getpid()}")
+    return _celery(
+        "worker",
+        "-B",
+        "-s",
+        str(schedule),
+        "-Q",
+        settings.housekeeping_queue,
+        "--pool",
+        "solo",
+        "--loglevel",
+        "INFO",
+        "--without-mingle",
+        "--without-gossip",
+        "-n",
+        f"cogrl-beat-%h-{os.getpid()}",
+    )
 
 
 @cli.command()
-def worker(concurrency: Annotated[Optional[int], typer.Option("-c")] = None) -> None:
+def worker(concurrency: Annotated[int | None, typer.Option("-c")] = None) -> None:
     """Run a Celery worker on the job queue."""
     os.execv(sys.executable, worker_argv(concurrency))
 
@@ -102,13 +132,17 @@ def beat() -> None:
     os.execv(sys.executable, beat_argv())
 
 
-keys_cli = typer.Typer(help="API keys: shown once when created, stored only as hashes.", no_args_is_help=True)
+keys_cli = typer.Typer(
+    help="API keys: shown once when created, stored only as hashes.", no_args_is_help=True
+)
 cli.add_typer(keys_cli, name="keys")
 
 
 @keys_cli.command("create")
-def keys_create(scope: Annotated[str, typer.Option(help="read | submit | admin")],
-                name: Annotated[str, typer.Option(help="a label, e.g. who holds it")] = "") -> None:
+def keys_create(
+    scope: Annotated[str, typer.Option(help="read | submit | admin")],
+    name: Annotated[str, typer.Option(help="a label, e.g. who holds it")] = "",
+) -> None:
     """Create a key and print it once (it cannot be shown again)."""
     from app import keys
     from app.db import session_factory
@@ -118,7 +152,10 @@ def keys_create(scope: Annotated[str, typer.Option(help="read | submit | admin")
         raise typer.Exit(2)
     with session_factory()() as session, session.begin():
         issued = keys.create_key(session, scope=scope, name=name)
-    console.print(f"key {issued.id} ({issued.scope}) created; store it now, it is not shown again:", highlight=False)
+    console.print(
+        f"key {issued.id} ({issued.scope}) created; store it now, it is not shown again:",
+        highlight=False,
+    )
     print(issued.key)
 
 
@@ -132,14 +169,21 @@ def keys_list() -> None:
         rows = keys.list_keys(session)
     t = Table("id", "scope", "name", "created", "last used", "revoked")
     for r in rows:
-        t.add_row(r.id, r.scope, r.name, f"{r.created_at:%Y-%m-%d %H:%M}",
-                  f"{r.last_used_at:%Y-%m-%d %H:%M}" if r.last_used_at else "",
-                  f"{r.revoked_at:%Y-%m-%d %H:%M}" if r.revoked_at else "")
+        t.add_row(
+            r.id,
+            r.scope,
+            r.name,
+            f"{r.created_at:%Y-%m-%d %H:%M}",
+            f"{r.last_used_at:%Y-%m-%d %H:%M}" if r.last_used_at else "",
+            f"{r.revoked_at:%Y-%m-%d %H:%M}" if r.revoked_at else "",
+        )
     console.print(t)
 
 
 @keys_cli.command("revoke")
-def keys_revoke(key_id: Annotated[str, typer.Argument(help="the id `cogrl keys list` shows")]) -> None:
+def keys_revoke(
+    key_id: Annotated[str, typer.Argument(help="the id `cogrl keys list` shows")],
+) -> None:
     """Revoke a key: its requests and sessions are refused from now on."""
     from app import keys
     from app.db import session_factory
@@ -159,16 +203,30 @@ def up() -> None:
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     migrate_database()
     procs = {
-        "api": subprocess.Popen([sys.executable, "-m", "uvicorn", "app.main:app", "--host", settings.host,
-                                 "--port", str(settings.port)]),
+        "api": subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "uvicorn",
+                "app.main:app",
+                "--host",
+                settings.host,
+                "--port",
+                str(settings.port),
+            ]
+        ),
         "worker": subprocess.Popen(worker_argv()),
         "beat": subprocess.Popen(beat_argv()),
     }
     url = f"http://{settings.host}:{settings.port}"
     console.print(f"[bold]cogrl[/bold] is starting: API {url}  (docs {url}/docs, dashboard {url}/)")
     if settings.auth == "open":
-        console.print(f"[yellow]open access: no API key needed, for clients on {settings.host} only[/yellow]")
-    console.print(f"data in {settings.data_dir.resolve()}  database {settings.database_url}  broker {settings.broker_url}")
+        console.print(
+            f"[yellow]open access: no API key needed, for clients on {settings.host} only[/yellow]"
+        )
+    console.print(
+        f"data in {settings.data_dir.resolve()}  database {settings.database_url}  broker {settings.broker_url}"
+    )
     console.print("Ctrl-C stops the API, the worker and beat.")
     stopping = False
 
@@ -182,7 +240,9 @@ def up() -> None:
         while not stopping:
             for name, p in procs.items():
                 if p.poll() is not None:
-                    console.print(f"[red]{name} exited with {p.returncode}; stopping the rest[/red]")
+                    console.print(
+                        f"[red]{name} exited with {p.returncode}; stopping the rest[/red]"
+                    )
                     stopping = True
             time.sleep(0.5)
     finally:
@@ -200,8 +260,8 @@ def up() -> None:
 
 @cli.command()
 def submit(
-    preset: Annotated[Optional[str], typer.Option(help="a preset such as formation-5")] = None,
-    spec_file: Annotated[Optional[Path], typer.Option("--file", help="a JSON job body")] = None,
+    preset: Annotated[str | None, typer.Option(help="a preset such as formation-5")] = None,
+    spec_file: Annotated[Path | None, typer.Option("--file", help="a JSON job body")] = None,
     algorithm: Annotated[str, typer.Option()] = "auto",
     env_steps: Annotated[int, typer.Option(help="budget per restart")] = 20000,
     restarts: Annotated[int, typer.Option()] = 1,
@@ -214,23 +274,39 @@ def submit(
     if spec_file:
         body = json.loads(spec_file.read_text())
     elif preset:
-        body = {"preset": preset, "algorithm": algorithm, "budget": {"env_steps": env_steps}, "restarts": restarts}
+        body = {
+            "preset": preset,
+            "algorithm": algorithm,
+            "budget": {"env_steps": env_steps},
+            "restarts": restarts,
+        }
     else:
         console.print("give --preset or --file")
         raise typer.Exit(2)
     with _api(api, key) as client:
         job = client.submit(body)
         sel = job["selection"]
-        console.print(f"job {job['id']} queued: {sel['algorithm']} ({sel['source']}: {sel['reason']})")
+        console.print(
+            f"job {job['id']} queued: {sel['algorithm']} ({sel['source']}: {sel['reason']})"
+        )
         if not wait:
             return
-        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
-                      TimeElapsedColumn(), console=console) as bar:
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.percentage:>5.1f}%"),
+            TimeElapsedColumn(),
+            console=console,
+        ) as bar:
             task = bar.add_task(job["status"], total=1.0)
 
             def show(state: Job) -> None:
                 ev = state["progress"].get("latest_evaluation") or {}
-                desc = f"{state['status']}  success {ev.get('success_rate', 0):.0f}%" if ev else state["status"]
+                desc = (
+                    f"{state['status']}  success {ev.get('success_rate', 0):.0f}%"
+                    if ev
+                    else state["status"]
+                )
                 bar.update(task, completed=state["progress"]["fraction"], description=desc)
 
             job = client.wait(job["id"], poll_s=poll_s, progress=show)
@@ -240,22 +316,35 @@ def submit(
 
 
 def _print_result(job: Job) -> None:
-    console.print(f"job {job['id']}: [bold]{job['status']}[/bold]" + (f" ({job['error']})" if job.get("error") else ""))
+    console.print(
+        f"job {job['id']}: [bold]{job['status']}[/bold]"
+        + (f" ({job['error']})" if job.get("error") else "")
+    )
     result = job.get("result")
     if not result:
         return
     t = Table("restart", "success %", "steps", "reward/step", "collisions", "policy")
     for r in result["restarts"]:
-        t.add_row(str(r["restart"]), f"{r['success_rate']:.1f}", f"{r['mean_steps']:.1f}", f"{r['mean_reward']:.3f}",
-                  f"{r['collisions']:.1f}", r.get("policy_id") or "")
+        t.add_row(
+            str(r["restart"]),
+            f"{r['success_rate']:.1f}",
+            f"{r['mean_steps']:.1f}",
+            f"{r['mean_reward']:.3f}",
+            f"{r['collisions']:.1f}",
+            r.get("policy_id") or "",
+        )
     console.print(t)
     case = result.get("case") or {}
     console.print(f"case {case.get('id')}: {case.get('outcome')} ({case.get('reason')})")
 
 
 @cli.command("jobs")
-def list_jobs(limit: int = 20, status: Annotated[Optional[str], typer.Option(help="queued, running, succeeded, ...")] = None,
-              api: ApiOpt = "http://127.0.0.1:8000", key: KeyOpt = None) -> None:
+def list_jobs(
+    limit: int = 20,
+    status: Annotated[str | None, typer.Option(help="queued, running, succeeded, ...")] = None,
+    api: ApiOpt = "http://127.0.0.1:8000",
+    key: KeyOpt = None,
+) -> None:
     """List jobs, newest first."""
     with _api(api, key) as client:
         page = client.list_jobs(limit=limit, status=status)
@@ -263,8 +352,14 @@ def list_jobs(limit: int = 20, status: Annotated[Optional[str], typer.Option(hel
     for j in page["items"]:
         b = j["spec"]["body"]
         agg = ((j.get("result") or {}).get("aggregate") or {}).get("success_rate", {})
-        t.add_row(j["id"], j["status"], j["algorithm"], f"{b['kind']} n={b['n_agents']} m={b['n_landmarks']} L={b['map_size']}",
-                  f"{100 * j['progress']['fraction']:.0f}%", f"{agg['mean']:.1f}" if agg else "")
+        t.add_row(
+            j["id"],
+            j["status"],
+            j["algorithm"],
+            f"{b['kind']} n={b['n_agents']} m={b['n_landmarks']} L={b['map_size']}",
+            f"{100 * j['progress']['fraction']:.0f}%",
+            f"{agg['mean']:.1f}" if agg else "",
+        )
     console.print(t)
     console.print(f"{page['total']} job(s)")
 
@@ -278,21 +373,39 @@ def list_cases(limit: int = 50, api: ApiOpt = "http://127.0.0.1:8000", key: KeyO
     for c in page["items"]:
         b = c["spec"]["body"]
         sr = (c["metrics"].get("success_rate") or {}).get("mean")
-        t.add_row(c["id"], f"{b['kind']} n={b['n_agents']} m={b['n_landmarks']} L={b['map_size']}", c["algorithm"],
-                  f"{c['score']:.3f}±{c['score_std']:.3f}", f"{sr:.1f}" if sr is not None else "", str(c["restarts"]),
-                  c["origin"], c["status"])
+        t.add_row(
+            c["id"],
+            f"{b['kind']} n={b['n_agents']} m={b['n_landmarks']} L={b['map_size']}",
+            c["algorithm"],
+            f"{c['score']:.3f}±{c['score_std']:.3f}",
+            f"{sr:.1f}" if sr is not None else "",
+            str(c["restarts"]),
+            c["origin"],
+            c["status"],
+        )
     console.print(t)
     console.print(f"{page['total']} case(s)")
 
 
 @cli.command("export")
 def export_policy(
-    policy_id: Annotated[Optional[str], typer.Argument(help="the policy to download")] = None,
+    policy_id: Annotated[str | None, typer.Argument(help="the policy to download")] = None,
     format: Annotated[str, typer.Option("--format", "-f", help="onnx | torchscript")] = "onnx",
-    out: Annotated[Optional[Path], typer.Option("--output", "-o", help="file to write (default policy-ID.onnx)")] = None,
-    all_: Annotated[bool, typer.Option("--all", help="write the files of every policy that lacks them, here, into the database")] = False,
-    database_url: Annotated[Optional[str], typer.Option("--database-url", help="with --all: database instead of DATABASE_URL")] = None,
-    api: ApiOpt = "http://127.0.0.1:8000", key: KeyOpt = None,
+    out: Annotated[
+        Path | None, typer.Option("--output", "-o", help="file to write (default policy-ID.onnx)")
+    ] = None,
+    all_: Annotated[
+        bool,
+        typer.Option(
+            "--all", help="write the files of every policy that lacks them, here, into the database"
+        ),
+    ] = False,
+    database_url: Annotated[
+        str | None,
+        typer.Option("--database-url", help="with --all: database instead of DATABASE_URL"),
+    ] = None,
+    api: ApiOpt = "http://127.0.0.1:8000",
+    key: KeyOpt = None,
 ) -> None:
     """Download a policy as ONNX (or TorchScript) through the API; or, with --all, convert every
     policy made before exports existed, in this process (it needs torch, as a worker does)."""
@@ -333,7 +446,11 @@ def _export_all(database_url: str | None) -> None:
         counts[outcome] = counts.get(outcome, 0) + 1
         if outcome != "present":
             console.print(f"policy {policy_id}: {outcome}")
-    console.print(f"{len(ids)} policies: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) if ids else "no policies")
+    console.print(
+        f"{len(ids)} policies: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
+        if ids
+        else "no policies"
+    )
 
 
 from worker.cli_library import library as _library  # noqa: E402  (the `cogrl library` sub-commands)

@@ -7,7 +7,7 @@ import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -15,13 +15,15 @@ from rich.table import Table
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from learn import registry
 from app.cognition import curation
 from app.models import TERMINAL, Job
+from learn import registry
 
 library = typer.Typer(help="Export, import and seed the case library.", no_args_is_help=True)
 console = Console(stderr=True)
-UrlOpt = Annotated[Optional[str], typer.Option("--database-url", help="database to use instead of DATABASE_URL")]
+UrlOpt = Annotated[
+    str | None, typer.Option("--database-url", help="database to use instead of DATABASE_URL")
+]
 
 
 @contextmanager
@@ -36,8 +38,10 @@ def _session(url: str | None) -> Iterator[Session]:
 
 
 @library.command("export")
-def export(path: Annotated[str, typer.Argument(help="file to write, or - for stdout")] = "-",
-           database_url: UrlOpt = None) -> None:
+def export(
+    path: Annotated[str, typer.Argument(help="file to write, or - for stdout")] = "-",
+    database_url: UrlOpt = None,
+) -> None:
     """Write every case with its spec, result history and audit trail as JSON lines."""
     with _session(database_url) as session:
         lines = list(curation.export_lines(session))
@@ -50,10 +54,18 @@ def export(path: Annotated[str, typer.Argument(help="file to write, or - for std
 
 
 @library.command("import")
-def import_(path: Annotated[Path, typer.Argument(help="a file written by `cogrl library export`", exists=True,
-                                                  dir_okay=False)],
-            source: Annotated[Optional[str], typer.Option(help="where it came from, for the audit trail")] = None,
-            database_url: UrlOpt = None) -> None:
+def import_(
+    path: Annotated[
+        Path,
+        typer.Argument(
+            help="a file written by `cogrl library export`", exists=True, dir_okay=False
+        ),
+    ],
+    source: Annotated[
+        str | None, typer.Option(help="where it came from, for the audit trail")
+    ] = None,
+    database_url: UrlOpt = None,
+) -> None:
     """Add the file's cases (origin 'imported'); a spec that already has a case here is left alone."""
     try:
         with _session(database_url) as session, path.open() as f:
@@ -61,18 +73,30 @@ def import_(path: Annotated[Path, typer.Argument(help="a file written by `cogrl 
     except curation.LibraryFileError as exc:
         console.print(f"[red]{path}: {exc}[/red]; nothing was imported")
         raise typer.Exit(1) from exc
-    console.print(f"imported {counts['imported']} case(s) with {counts['results']} result(s); "
-                  f"{counts['existing']} already had a case here")
+    console.print(
+        f"imported {counts['imported']} case(s) with {counts['results']} result(s); "
+        f"{counts['existing']} already had a case here"
+    )
 
 
 @library.command("seed")
 def seed(
-    preset: Annotated[Optional[list[str]], typer.Option(help="a preset to train on (repeat); default: the paper's four")] = None,
-    algorithm: Annotated[Optional[list[str]], typer.Option(help="an algorithm (repeat); default: every registered one")] = None,
+    preset: Annotated[
+        list[str] | None,
+        typer.Option(help="a preset to train on (repeat); default: the paper's four"),
+    ] = None,
+    algorithm: Annotated[
+        list[str] | None, typer.Option(help="an algorithm (repeat); default: every registered one")
+    ] = None,
     env_steps: Annotated[int, typer.Option(min=100, help="env steps per restart")] = 50_000,
     restarts: Annotated[int, typer.Option(min=1, help="restarts per job")] = 3,
     eval_episodes: Annotated[int, typer.Option(min=1)] = 30,
-    inline: Annotated[bool, typer.Option(help="train in this process (the worker's code path) instead of on the workers")] = False,
+    inline: Annotated[
+        bool,
+        typer.Option(
+            help="train in this process (the worker's code path) instead of on the workers"
+        ),
+    ] = False,
     timeout: Annotated[float, typer.Option(help="seconds to wait for the workers")] = 7 * 86400,
 ) -> None:
     """Build a starting library by training on the presets: real jobs (purpose 'seed'), nothing shipped."""
@@ -82,12 +106,20 @@ def seed(
 
     names = preset or list(curation.PAPER_PRESETS)
     algos = algorithm or list(registry.ALGORITHMS)
-    for bad in [n for n in names if n not in PRESETS] + [a for a in algos if a not in registry.ALGORITHMS]:
+    for bad in [n for n in names if n not in PRESETS] + [
+        a for a in algos if a not in registry.ALGORITHMS
+    ]:
         console.print(f"[red]unknown preset or algorithm {bad!r}[/red]")
         raise typer.Exit(2)
     with session_factory()() as session:
-        created = curation.seed_jobs(session, presets=names, algorithms=algos, env_steps=env_steps, restarts=restarts,
-                                     eval_episodes=eval_episodes)
+        created = curation.seed_jobs(
+            session,
+            presets=names,
+            algorithms=algos,
+            env_steps=env_steps,
+            restarts=restarts,
+            eval_episodes=eval_episodes,
+        )
         session.commit()
         job_ids = [j.id for j in created]
         run_ids = [r.id for j in created for r in j.runs]
@@ -98,7 +130,9 @@ def seed(
             from app.settings import get_settings
             from worker.runner import run_training
 
-            torch.set_num_threads(get_settings().cores())  # as a worker process does (worker/celery_app.py)
+            torch.set_num_threads(
+                get_settings().cores()
+            )  # as a worker process does (worker/celery_app.py)
 
             for i, run_id in enumerate(run_ids, 1):
                 console.print(f"run {i}/{len(run_ids)}: {run_training(run_id)}")
@@ -107,7 +141,9 @@ def seed(
             deadline = time.monotonic() + timeout
             while time.monotonic() < deadline:
                 session.expire_all()
-                left = session.scalars(select(Job.id).where(Job.id.in_(job_ids), Job.status.not_in(TERMINAL))).all()
+                left = session.scalars(
+                    select(Job.id).where(Job.id.in_(job_ids), Job.status.not_in(TERMINAL))
+                ).all()
                 if not left:
                     break
                 console.print(f"waiting for {len(left)} job(s) on the workers...")
@@ -122,6 +158,12 @@ def _print_seeded(rows: Sequence[Job]) -> None:
         b, res = j.spec.body, j.result or {}
         sr = ((res.get("aggregate") or {}).get("success_rate") or {}).get("mean")
         case = res.get("case") or {}
-        t.add_row(f"{b['kind']} n={b['n_agents']} m={b['n_landmarks']} L={b['map_size']}", j.algorithm, j.status,
-                  f"{sr:.1f}" if sr is not None else "", case.get("id") or "", case.get("outcome") or (j.error or ""))
+        t.add_row(
+            f"{b['kind']} n={b['n_agents']} m={b['n_landmarks']} L={b['map_size']}",
+            j.algorithm,
+            j.status,
+            f"{sr:.1f}" if sr is not None else "",
+            case.get("id") or "",
+            case.get("outcome") or (j.error or ""),
+        )
     Console().print(t)

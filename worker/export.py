@@ -34,20 +34,22 @@ from torch import nn
 
 from app import jobs, specs
 from app.models import Artifact, PolicyRecord
+from learn.common import POLICY_FORMAT, loads
+from learn.maddpg.trainer import Actors
+from learn.training import load_policy
 from sim.observation import CHANNELS, COARSE, GRID, N_CHANNELS, N_VECTOR, VECTOR, fine_cell
 from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS
-from learn.maddpg.trainer import Actors
-from learn.training import load_policy
-from learn.common import POLICY_FORMAT, loads
 
 log = logging.getLogger("cogrl.worker")
 FORMAT = "cogrl-onnx/1"
 OPSET = 17
 ACTIONS = ("stay", "+x", "-x", "+y", "-y")  # sim/state.py ACTION_VECTORS, one speed step
 # Artifact kinds and media types (the API serves them; app.inference reads the ONNX one).
-KINDS = {"onnx": ("onnx", "application/octet-stream", "onnx"),
-         "torchscript": ("torchscript", "application/octet-stream", "torchscript.pt")}
+KINDS = {
+    "onnx": ("onnx", "application/octet-stream", "onnx"),
+    "torchscript": ("torchscript", "application/octet-stream", "torchscript.pt"),
+}
 ERROR_KIND = "export_error"
 
 
@@ -76,7 +78,9 @@ class _QValues(_Net):
 
 
 class _ActorCritic(_Net):
-    def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         return self.net(grid, vec, adj)
 
 
@@ -89,19 +93,28 @@ class _Actors(nn.Module):
         self.actors = actors
 
     def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
-        return self.actors.heads(self.actors.features(grid, vec)) + 0.0 * adj[..., :1].to(grid.dtype)
+        return self.actors.heads(self.actors.features(grid, vec)) + 0.0 * adj[..., :1].to(
+            grid.dtype
+        )
 
 
 class _RecurrentActors(_Actors):
     """R-MADDPG's actors, one step: the GRU state is an explicit input and output."""
 
-    def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor,  # type: ignore[override]
-                h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        grid: torch.Tensor,
+        vec: torch.Tensor,
+        adj: torch.Tensor,  # type: ignore[override]
+        h: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         h_out = self.actors.memory.step(self.actors.features(grid, vec), h)
         return self.actors.heads(h_out) + 0.0 * adj[..., :1].to(grid.dtype), h_out
 
 
-def _wrap(algorithm: str, policy: Any) -> tuple[nn.Module, list[str], list[str], int | None, int | None]:
+def _wrap(
+    algorithm: str, policy: Any
+) -> tuple[nn.Module, list[str], list[str], int | None, int | None]:
     """(module, input names, output names, fixed n or None, recurrent state size or None)."""
     if algorithm == "crl_cbam":
         return _QValues(policy.net), ["grid", "vec", "adj"], ["q_values"], None, None
@@ -111,18 +124,33 @@ def _wrap(algorithm: str, policy: Any) -> tuple[nn.Module, list[str], list[str],
         actors, n = policy.actors, policy.n_agents
         if actors.memory.cell is None:
             return _Actors(actors), ["grid", "vec", "adj"], ["logits"], n, None
-        return _RecurrentActors(actors), ["grid", "vec", "adj", "h"], ["logits", "h_out"], n, actors.memory.dim
-    raise NotExportable(f"algorithm {algorithm!r} has no exporter: its policy is not a per-agent network")
+        return (
+            _RecurrentActors(actors),
+            ["grid", "vec", "adj", "h"],
+            ["logits", "h_out"],
+            n,
+            actors.memory.dim,
+        )
+    raise NotExportable(
+        f"algorithm {algorithm!r} has no exporter: its policy is not a per-agent network"
+    )
 
 
 def observation_spec(spec: ScenarioSpec) -> dict[str, Any]:
     fine = fine_cell(spec)
     return {
-        "grid": {"shape": [N_CHANNELS, GRID, GRID], "channels": list(CHANNELS), "fine_cell_m": round(fine, 6),
-                 "coarse_cell_m": round(fine * COARSE, 6),
-                 "layout": "row 0 is the southmost row (+y up), column 0 the westmost; the agent sits on the centre cell"},
+        "grid": {
+            "shape": [N_CHANNELS, GRID, GRID],
+            "channels": list(CHANNELS),
+            "fine_cell_m": round(fine, 6),
+            "coarse_cell_m": round(fine * COARSE, 6),
+            "layout": "row 0 is the southmost row (+y up), column 0 the westmost; the agent sits on the centre cell",
+        },
         "vec": {"shape": [N_VECTOR], "fields": list(VECTOR)},
-        "adj": {"shape": ["n"], "meaning": "within the communication radius, the agent itself included"},
+        "adj": {
+            "shape": ["n"],
+            "meaning": "within the communication radius, the agent itself included",
+        },
         "source": "sim.observation.observe (docs/observation.md); the PettingZoo adapter's grid, vec and adj",
     }
 
@@ -149,16 +177,25 @@ def _spatial_attention(self: Any, x: torch.Tensor) -> torch.Tensor:
     return torch.sigmoid(self.bn((pooled.flatten(1) @ dense.t()).view(-1, 1, GRID, GRID)))
 
 
-def _verify(module: nn.Module, traced: Any, onnx_bytes: bytes, inputs: list[str], fixed_n: int | None,
-            state_dim: int | None) -> None:
+def _verify(
+    module: nn.Module,
+    traced: Any,
+    onnx_bytes: bytes,
+    inputs: list[str],
+    fixed_n: int | None,
+    state_dim: int | None,
+) -> None:
     """Both files against the module on a batch (and team size) other than the example's."""
     import numpy as np
     import onnxruntime as ort
 
     gen = torch.Generator().manual_seed(0)
     b, n = 5, fixed_n or 4
-    feed = [torch.rand(b, n, N_CHANNELS, GRID, GRID, generator=gen), torch.randn(b, n, N_VECTOR, generator=gen),
-            (torch.rand(b, n, n, generator=gen) < 0.5) | torch.eye(n, dtype=torch.bool)]
+    feed = [
+        torch.rand(b, n, N_CHANNELS, GRID, GRID, generator=gen),
+        torch.randn(b, n, N_VECTOR, generator=gen),
+        (torch.rand(b, n, n, generator=gen) < 0.5) | torch.eye(n, dtype=torch.bool),
+    ]
     if state_dim is not None:
         feed.append(torch.randn(b, n, state_dim, generator=gen))
     with torch.no_grad():
@@ -172,24 +209,35 @@ def _verify(module: nn.Module, traced: Any, onnx_bytes: bytes, inputs: list[str]
     for name, files in (("ONNX", got), ("TorchScript", scripted)):
         for g, w in zip(files, want):
             if g.shape != w.shape or not np.allclose(g, w, rtol=0, atol=1e-5):
-                raise RuntimeError(f"the {name} file does not reproduce the policy on batch {b} x {n} agents")
+                raise RuntimeError(
+                    f"the {name} file does not reproduce the policy on batch {b} x {n} agents"
+                )
 
 
 def _as_tuple(out: Any) -> tuple[torch.Tensor, ...]:
     return tuple(out) if isinstance(out, (tuple, list)) else (out,)
 
 
-def describe(saved: dict[str, Any], outputs: list[str], fixed_n: int | None, state_dim: int | None) -> dict[str, str]:
+def describe(
+    saved: dict[str, Any], outputs: list[str], fixed_n: int | None, state_dim: int | None
+) -> dict[str, str]:
     """The metadata, every value a string (ONNX metadata_props are string pairs)."""
     spec = ScenarioSpec.from_dict(saved["trained_on"])
-    inputs = {"grid": f"(batch, agents, {N_CHANNELS}, {GRID}, {GRID}) float32",
-              "vec": f"(batch, agents, {N_VECTOR}) float32", "adj": "(batch, agents, agents) bool"}
-    out_doc = {"q_values": "(batch, agents, 5) Q-value of each action; greedy action = argmax",
-               "logits": "(batch, agents, 5) action logits; greedy action = argmax",
-               "values": "(batch, agents) the critic's value of the state"}
+    inputs = {
+        "grid": f"(batch, agents, {N_CHANNELS}, {GRID}, {GRID}) float32",
+        "vec": f"(batch, agents, {N_VECTOR}) float32",
+        "adj": "(batch, agents, agents) bool",
+    }
+    out_doc = {
+        "q_values": "(batch, agents, 5) Q-value of each action; greedy action = argmax",
+        "logits": "(batch, agents, 5) action logits; greedy action = argmax",
+        "values": "(batch, agents) the critic's value of the state",
+    }
     if state_dim is not None:
         inputs["h"] = f"(batch, agents, {state_dim}) float32 GRU state; zeros at an episode's start"
-        out_doc["h_out"] = f"(batch, agents, {state_dim}) the GRU state to pass as h at the next step"
+        out_doc["h_out"] = (
+            f"(batch, agents, {state_dim}) the GRU state to pass as h at the next step"
+        )
     meta = {
         "cogrl_format": FORMAT,
         "algorithm": saved["algorithm"],
@@ -216,8 +264,11 @@ def export_policy(policy_blob: bytes) -> ExportFiles:
     module, inputs, outputs, fixed_n, state_dim = _wrap(algorithm, load_policy(policy_blob))
     module = _traceable(module.eval())
     n = fixed_n or 3
-    example: list[torch.Tensor] = [torch.zeros(2, n, N_CHANNELS, GRID, GRID), torch.zeros(2, n, N_VECTOR),
-                                   torch.ones(2, n, n, dtype=torch.bool)]
+    example: list[torch.Tensor] = [
+        torch.zeros(2, n, N_CHANNELS, GRID, GRID),
+        torch.zeros(2, n, N_VECTOR),
+        torch.ones(2, n, n, dtype=torch.bool),
+    ]
     if state_dim is not None:
         example.append(torch.zeros(2, n, state_dim))
     axes = {"batch": 0} if fixed_n else {"batch": 0, "agents": 1}
@@ -231,8 +282,16 @@ def export_policy(policy_blob: bytes) -> ExportFiles:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the legacy exporter's deprecation and tracer warnings
         # torch's annotation names only paths; the legacy exporter (dynamo=False) writes to a file object.
-        torch.onnx.export(module, tuple(example), buf, input_names=inputs, output_names=outputs,  # type: ignore[arg-type]
-                          dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
+        torch.onnx.export(
+            module,
+            tuple(example),
+            buf,
+            input_names=inputs,
+            output_names=outputs,  # type: ignore[arg-type]
+            dynamic_axes=dynamic,
+            opset_version=OPSET,
+            dynamo=False,
+        )
         module.requires_grad_(False)  # the TorchScript file runs without autograd
         with torch.no_grad():
             traced = torch.jit.trace(module, tuple(example), check_trace=False)
@@ -240,7 +299,9 @@ def export_policy(policy_blob: bytes) -> ExportFiles:
     _verify(module, traced, onnx_bytes, inputs, fixed_n, state_dim)
     ts = io.BytesIO()
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # torch.jit's deprecation in favour of torch.export (docs/decisions.md)
+        warnings.simplefilter(
+            "ignore"
+        )  # torch.jit's deprecation in favour of torch.export (docs/decisions.md)
         torch.jit.save(traced, ts, _extra_files={"cogrl.json": json.dumps(meta)})
     return ExportFiles(onnx_bytes, ts.getvalue(), meta)
 
@@ -253,7 +314,9 @@ def _with_metadata(model_bytes: bytes, meta: dict[str, str]) -> bytes:
     for k, v in meta.items():
         model.metadata_props.add(key=k, value=v)
     model.producer_name = "cogrl"
-    model.doc_string = "cogrl policy: (grid, vec, adj) -> per-agent action scores; see metadata_props"
+    model.doc_string = (
+        "cogrl policy: (grid, vec, adj) -> per-agent action scores; see metadata_props"
+    )
     onnx.checker.check_model(model)
     return model.SerializeToString()
 
@@ -269,23 +332,41 @@ def try_export(policy_blob: bytes) -> ExportFiles | str:
         return f"export failed: {type(exc).__name__}: {exc}"
 
 
-def store_exports(session: Session, files: ExportFiles | str | None, job_id: str, run_id: str) -> None:
+def store_exports(
+    session: Session, files: ExportFiles | str | None, job_id: str, run_id: str
+) -> None:
     """Artifacts "onnx" and "torchscript" of the run, or "export_error" with the reason."""
     if files is None:
         return
     if isinstance(files, str):
-        jobs.save_artifact(session, kind=ERROR_KIND, content=json.dumps({"reason": files}).encode(),
-                           filename=f"export-error-{run_id}.json", media_type="application/json",
-                           job_id=job_id, run_id=run_id)
+        jobs.save_artifact(
+            session,
+            kind=ERROR_KIND,
+            content=json.dumps({"reason": files}).encode(),
+            filename=f"export-error-{run_id}.json",
+            media_type="application/json",
+            job_id=job_id,
+            run_id=run_id,
+        )
         return
     for fmt, content in (("onnx", files.onnx), ("torchscript", files.torchscript)):
         kind, media, ext = KINDS[fmt]
-        jobs.save_artifact(session, kind=kind, content=content, filename=f"policy-{run_id}.{ext}",
-                           media_type=media, job_id=job_id, run_id=run_id)
+        jobs.save_artifact(
+            session,
+            kind=kind,
+            content=content,
+            filename=f"policy-{run_id}.{ext}",
+            media_type=media,
+            job_id=job_id,
+            run_id=run_id,
+        )
 
 
 def has_exports(session: Session, policy: PolicyRecord) -> bool:
-    return any(jobs.newest_run_artifact(session, policy.run_id, k) is not None for k in ("onnx", ERROR_KIND))
+    return any(
+        jobs.newest_run_artifact(session, policy.run_id, k) is not None
+        for k in ("onnx", ERROR_KIND)
+    )
 
 
 def convert_policy(session: Session, policy: PolicyRecord) -> str:

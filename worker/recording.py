@@ -12,11 +12,11 @@ from dataclasses import dataclass
 from sqlalchemy.orm import Session
 
 from app import jobs
+from learn.training import evaluate, load_policy
 from sim.episode import MEDIA_TYPE, save_episode
 from sim.evaluation import validation_seeds
 from sim.render import FORMATS, trajectory_picture
 from sim.spec import ScenarioSpec
-from learn.training import evaluate, load_policy
 
 log = logging.getLogger("cogrl.worker")
 
@@ -31,7 +31,9 @@ def record_episode(policy_blob: bytes, spec: ScenarioSpec) -> EpisodeFiles | Non
     """The first validation episode of the policy, recorded and drawn (about a second)."""
     try:
         _, (rec,) = evaluate(load_policy(policy_blob), spec, 1, validation_seeds(1), record=1)
-        return EpisodeFiles(save_episode(rec), {fmt: trajectory_picture(rec, fmt) for fmt in FORMATS})
+        return EpisodeFiles(
+            save_episode(rec), {fmt: trajectory_picture(rec, fmt) for fmt in FORMATS}
+        )
     except Exception:
         log.exception("recording an episode failed; the run keeps its result without pictures")
         return None
@@ -41,8 +43,22 @@ def store_episode(session: Session, files: EpisodeFiles | None, job_id: str, run
     """Artifacts "episode" and "picture" of the run (found again by run_id, kind and media type)."""
     if files is None:
         return
-    jobs.save_artifact(session, kind="episode", content=files.episode, filename=f"episode-{run_id}.npz",
-                       media_type=MEDIA_TYPE, job_id=job_id, run_id=run_id)
+    jobs.save_artifact(
+        session,
+        kind="episode",
+        content=files.episode,
+        filename=f"episode-{run_id}.npz",
+        media_type=MEDIA_TYPE,
+        job_id=job_id,
+        run_id=run_id,
+    )
     for fmt, content in files.pictures.items():
-        jobs.save_artifact(session, kind="picture", content=content, filename=f"trajectory-{run_id}.{fmt}",
-                           media_type=FORMATS[fmt], job_id=job_id, run_id=run_id)
+        jobs.save_artifact(
+            session,
+            kind="picture",
+            content=content,
+            filename=f"trajectory-{run_id}.{fmt}",
+            media_type=FORMATS[fmt],
+            job_id=job_id,
+            run_id=run_id,
+        )

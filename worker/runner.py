@@ -92,7 +92,9 @@ class RunCheckpoint:
         def read() -> bytes | None:
             with session_factory()() as session:
                 run = session.get(Run, self.run_id)
-                art = session.get(Artifact, run.checkpoint_id) if run and run.checkpoint_id else None
+                art = (
+                    session.get(Artifact, run.checkpoint_id) if run and run.checkpoint_id else None
+                )
                 return art.content if art else None
 
         return with_db_retry(read, f"checkpoint of run {self.run_id}")
@@ -103,13 +105,24 @@ class RunCheckpoint:
                 run = session.get(Run, self.run_id)
                 if run is None or run.status != RunStatus.RUNNING or run.worker != self.worker:
                     return
-                art = jobs.save_artifact(session, kind="checkpoint", content=blob, filename=f"checkpoint-{run.id}.pt",
-                                         media_type="application/octet-stream", job_id=self.job_id, run_id=run.id,
-                                         artifact_id=run.checkpoint_id)
+                art = jobs.save_artifact(
+                    session,
+                    kind="checkpoint",
+                    content=blob,
+                    filename=f"checkpoint-{run.id}.pt",
+                    media_type="application/octet-stream",
+                    job_id=self.job_id,
+                    run_id=run.id,
+                    artifact_id=run.checkpoint_id,
+                )
                 run.checkpoint_id = art.id
         except TRANSIENT_DB_ERRORS as exc:
             # A missed checkpoint costs only the progress since the previous one.
-            log.warning("checkpoint of run %s skipped: database unavailable (%s)", self.run_id, type(exc).__name__)
+            log.warning(
+                "checkpoint of run %s skipped: database unavailable (%s)",
+                self.run_id,
+                type(exc).__name__,
+            )
 
 
 class Reporter:
@@ -132,10 +145,16 @@ class Reporter:
         if p.evaluation is None and now - self.last < PROGRESS_EVERY_S and p.env_steps < p.budget:
             return
         self.last = now
-        body = {"fraction": round(p.env_steps / p.budget, 4), "metrics": _finite(p.metrics), "evaluation": self.latest_eval}
+        body = {
+            "fraction": round(p.env_steps / p.budget, 4),
+            "metrics": _finite(p.metrics),
+            "evaluation": self.latest_eval,
+        }
         try:
             with session_factory()() as session, session.begin():
-                stop = jobs.record_progress(session, self.run_id, self.worker, p.env_steps, p.updates, body)
+                stop = jobs.record_progress(
+                    session, self.run_id, self.worker, p.env_steps, p.updates, body
+                )
         except TRANSIENT_DB_ERRORS as exc:  # progress is best effort; the heartbeat keeps the claim
             log.warning("progress of run %s not recorded: %s", self.run_id, type(exc).__name__)
             return
@@ -180,16 +199,43 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             run = session.get(Run, run_id)
             job = session.get(Job, run.job_id)
             if job.cancel_requested:
-                _close(run_id, "cancel", lambda s, r: jobs.finish_run(s, r, RunStatus.CANCELLED, worker=me,
-                                                                     error="cancelled before it started"))
+                _close(
+                    run_id,
+                    "cancel",
+                    lambda s, r: jobs.finish_run(
+                        s, r, RunStatus.CANCELLED, worker=me, error="cancelled before it started"
+                    ),
+                )
                 return RunStatus.CANCELLED
             spec = specs.load(job.spec)
-            algorithm, hp, budget, seed = job.algorithm, dict(job.hyperparameters), job.budget_env_steps, run.seed
+            algorithm, hp, budget, seed = (
+                job.algorithm,
+                dict(job.hyperparameters),
+                job.budget_env_steps,
+                run.seed,
+            )
             episodes, job_id, restart = job.eval_episodes, job.id, run.restart
-        log.info("run %s (job %s, restart %s, attempt %s): %s for %d env steps", run_id, job_id, restart,
-                 run.attempts, algorithm, budget)
-        outcome = train(spec, algorithm, hp, budget, seed, Reporter(run_id, me, heart), RunCheckpoint(run_id, job_id, me))
-        result, _ = evaluate(load_policy(outcome.policy_blob), spec, episodes, validation_seeds(episodes))
+        log.info(
+            "run %s (job %s, restart %s, attempt %s): %s for %d env steps",
+            run_id,
+            job_id,
+            restart,
+            run.attempts,
+            algorithm,
+            budget,
+        )
+        outcome = train(
+            spec,
+            algorithm,
+            hp,
+            budget,
+            seed,
+            Reporter(run_id, me, heart),
+            RunCheckpoint(run_id, job_id, me),
+        )
+        result, _ = evaluate(
+            load_policy(outcome.policy_blob), spec, episodes, validation_seeds(episodes)
+        )
         files = record_episode(outcome.policy_blob, spec)
         attention = attention_maps(outcome.policy_blob, spec)
         exports = try_export(outcome.policy_blob)
@@ -197,40 +243,82 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
         log.warning("run %s was taken over by another worker; stopping", run_id)
         return "superseded"
     except Cancelled:
-        _close(run_id, "cancel", lambda s, r: jobs.finish_run(s, r, RunStatus.CANCELLED, worker=me, error="cancelled by request"))
+        _close(
+            run_id,
+            "cancel",
+            lambda s, r: jobs.finish_run(
+                s, r, RunStatus.CANCELLED, worker=me, error="cancelled by request"
+            ),
+        )
         return RunStatus.CANCELLED
     except Preempted:
         log.info("run %s preempted by worker shutdown; back to the queue", run_id)
-        _requeue(run_id, me, "preempted by a worker shutdown; resumes from its last checkpoint", preempted=True)
+        _requeue(
+            run_id,
+            me,
+            "preempted by a worker shutdown; resumes from its last checkpoint",
+            preempted=True,
+        )
         return "preempted"
     except Exception as exc:  # a crash in training: retry while attempts remain, then fail
         log.exception("run %s failed", run_id)
         error = f"{type(exc).__name__}: {exc}"
         if not _requeue(run_id, me, error):
-            _close(run_id, "failure", lambda s, r: jobs.finish_run(
-                s, r, RunStatus.FAILED, worker=me, error=error + "\n" + traceback.format_exc(limit=3)))
+            _close(
+                run_id,
+                "failure",
+                lambda s, r: jobs.finish_run(
+                    s,
+                    r,
+                    RunStatus.FAILED,
+                    worker=me,
+                    error=error + "\n" + traceback.format_exc(limit=3),
+                ),
+            )
         return RunStatus.FAILED
+
     def succeed(session: Any, run: Run) -> None:
         if run.status != RunStatus.RUNNING or run.worker != me:
             return  # taken over meanwhile: the new holder files the result
         store_episode(session, files, job_id, run_id)
         store_attention(session, attention, job_id, run_id)
         store_exports(session, exports, job_id, run_id)
-        run.progress = {**(run.progress or {}), "resumed_from": outcome.resumed_from, "kept_at": outcome.kept_at}
-        jobs.finish_run(session, run, RunStatus.SUCCEEDED, metrics=result.summary(), curve=outcome.curve,
-                        policy_blob=outcome.policy_blob, wall_s=outcome.wall_s, env_steps=outcome.env_steps, worker=me)
+        run.progress = {
+            **(run.progress or {}),
+            "resumed_from": outcome.resumed_from,
+            "kept_at": outcome.kept_at,
+        }
+        jobs.finish_run(
+            session,
+            run,
+            RunStatus.SUCCEEDED,
+            metrics=result.summary(),
+            curve=outcome.curve,
+            policy_blob=outcome.policy_blob,
+            wall_s=outcome.wall_s,
+            env_steps=outcome.env_steps,
+            worker=me,
+        )
 
     _close(run_id, "result", succeed)
-    log.info("run %s succeeded (resumed from %d env steps): %s", run_id, outcome.resumed_from, result.summary())
+    log.info(
+        "run %s succeeded (resumed from %d env steps): %s",
+        run_id,
+        outcome.resumed_from,
+        result.summary(),
+    )
     return RunStatus.SUCCEEDED
 
 
 def _requeue(run_id: str, me: str, error: str, preempted: bool = False) -> bool:
     """Back to the queue (and sent at once); False when the run has no attempts left."""
+
     def step() -> bool:
         with session_factory()() as session:
             with session.begin():
-                ok = jobs.requeue_run(session, session.get(Run, run_id), error, worker=me, preempted=preempted)
+                ok = jobs.requeue_run(
+                    session, session.get(Run, run_id), error, worker=me, preempted=preempted
+                )
             if ok:
                 jobs.send_runs(session, [run_id])
             return ok

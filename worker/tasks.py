@@ -66,22 +66,30 @@ def self_learning_start() -> str | None:
 
     Once per interval whatever beat does (two beats, a restarted one): app.schedule claims the tick."""
     with session_factory()() as session:
-        if not claim_ticks(session, "self_learning", get_settings().self_learning_interval_s or 3600.0,
-                           claimed_by=jobs.worker_name(), catch_up=1):
+        if not claim_ticks(
+            session,
+            "self_learning",
+            get_settings().self_learning_interval_s or 3600.0,
+            claimed_by=jobs.worker_name(),
+            catch_up=1,
+        ):
             return None
         if not self_learning.has_active_cases(session):
             log.info("self-learning: the library has no active case yet")
             return None
         try:
-            cycle, run_ids = self_learning.start_cycle(session, plan=self_learning.make_plan(), trigger="beat",
-                                                       actor="beat")
+            cycle, run_ids = self_learning.start_cycle(
+                session, plan=self_learning.make_plan(), trigger="beat", actor="beat"
+            )
         except self_learning.CycleBusy as exc:
             session.rollback()
             log.info("self-learning: not starting a cycle: %s", exc)
             return None
         session.commit()
         self_learning.send_runs(session, run_ids)
-        log.info("self-learning cycle %s started with %d candidate(s)", cycle.id, len(cycle.candidates))
+        log.info(
+            "self-learning cycle %s started with %d candidate(s)", cycle.id, len(cycle.candidates)
+        )
         return cycle.id
 
 
@@ -97,7 +105,9 @@ def reap() -> dict[str, int]:
     """Housekeeping on beat, once per tick however many beats send it (app.schedule)."""
     settings = get_settings()
     with session_factory()() as session:
-        ticks = claim_ticks(session, "reap", settings.reaper_interval_s, claimed_by=jobs.worker_name())
+        ticks = claim_ticks(
+            session, "reap", settings.reaper_interval_s, claimed_by=jobs.worker_name()
+        )
         if not ticks:
             return {}
         counts = reap_once(session)
@@ -112,7 +122,12 @@ def reap_once(session: Session) -> dict[str, int]:
         if jobs.requeue_run(session, run, error="worker stopped reporting"):
             counts["requeued"] += 1
         else:
-            jobs.finish_run(session, run, RunStatus.FAILED, error=f"worker lost; gave up after {run.attempts} attempt(s)")
+            jobs.finish_run(
+                session,
+                run,
+                RunStatus.FAILED,
+                error=f"worker lost; gave up after {run.attempts} attempt(s)",
+            )
             counts["failed"] += 1
     session.commit()
     counts["sent"] = jobs.send_runs(session, [r.id for r in jobs.undispatched_runs(session)])

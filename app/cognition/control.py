@@ -36,7 +36,9 @@ def parse_choice(algorithm: str, hyperparameters: dict[str, Any] | None) -> dict
     """The full hyperparameters of `algorithm`, defaults filled in; InvalidField naming the field if not valid."""
     if algorithm not in registry.ALGORITHMS:
         names = ", ".join(["auto", *registry.ALGORITHMS])
-        raise InvalidField(("body", "algorithm"), f"unknown algorithm {algorithm!r}; one of {names}")
+        raise InvalidField(
+            ("body", "algorithm"), f"unknown algorithm {algorithm!r}; one of {names}"
+        )
     try:
         return registry.parse(algorithm, hyperparameters).model_dump()
     except ValidationError as exc:
@@ -54,14 +56,24 @@ def compatible_algorithms(hyperparameters: dict[str, Any] | None) -> list[str]:
     names = [a for a, e in registry.ALGORITHMS.items() if keys <= set(e.params.model_fields)]
     if not names:
         unknown = sorted(keys - known_hyperparameters()) or sorted(keys)
-        raise InvalidField(("body", "hyperparameters", unknown[0]),
-                           "no registered algorithm has all of the hyperparameters given: " + ", ".join(sorted(keys)))
+        raise InvalidField(
+            ("body", "hyperparameters", unknown[0]),
+            "no registered algorithm has all of the hyperparameters given: "
+            + ", ".join(sorted(keys)),
+        )
     return sorted(names, key=lambda a: a != DEFAULT_ALGORITHM)
 
 
 def default_portfolio(algorithms: list[str]) -> list[PortfolioEntry]:
-    return [PortfolioEntry(algorithm=a, hyperparameters=registry.get(a).defaults(), source="default",
-                           why=f"registry defaults of {a}") for a in algorithms]
+    return [
+        PortfolioEntry(
+            algorithm=a,
+            hyperparameters=registry.get(a).defaults(),
+            source="default",
+            why=f"registry defaults of {a}",
+        )
+        for a in algorithms
+    ]
 
 
 def select_configuration(
@@ -77,9 +89,15 @@ def select_configuration(
     if algorithm != "auto":
         hp = parse_choice(algorithm, hyperparameters)
         return Selection(
-            algorithm=algorithm, hyperparameters=hp, source="user", confidence=1.0,
-            reason=f"the user chose {algorithm}" + (f" and set {', '.join(overrides)}" if overrides else ""),
-            feature_version=FEATURE_VERSION, features=features, user_overrides=overrides,
+            algorithm=algorithm,
+            hyperparameters=hp,
+            source="user",
+            confidence=1.0,
+            reason=f"the user chose {algorithm}"
+            + (f" and set {', '.join(overrides)}" if overrides else ""),
+            feature_version=FEATURE_VERSION,
+            features=features,
+            user_overrides=overrides,
         )
     allowed = compatible_algorithms(hyperparameters)
     radius = get_settings().match_radius
@@ -92,26 +110,54 @@ def select_configuration(
         ranked = sorted(near, key=lambda m: (-cases[m.case_id].score_lower, m.distance, m.case_id))
         best, case = ranked[0], cases[ranked[0].case_id]
         portfolio = _portfolio([cases[m.case_id] for m in ranked], allowed)
-        confidence = round(max(0.0, 1.0 - best.distance / radius) * min(1.0, case.restarts / CONFIDENT_RESTARTS), 3)
+        confidence = round(
+            max(0.0, 1.0 - best.distance / radius) * min(1.0, case.restarts / CONFIDENT_RESTARTS), 3
+        )
         reason = (
             f"best lower bound among {len(near)} case(s) within {radius:.2f}: case {case.id} at distance "
             f"{best.distance:.3f} scored {case.score:.3f} (lower bound {case.score_lower:.3f}, "
             f"{case.restarts} restart(s)) with {case.algorithm}"
         )
-        weights = {n: round(v, 4) for n, v in sorted(best.parts.items(), key=lambda kv: -kv[1])[:4] if v > 0}
+        weights = {
+            n: round(v, 4)
+            for n, v in sorted(best.parts.items(), key=lambda kv: -kv[1])[:4]
+            if v > 0
+        }
         shown, source = near, "case"
     else:
-        portfolio, confidence, weights, shown, source = default_portfolio(allowed), 0.0, {}, found, "default"
-        reason = "registry defaults (a portfolio of " + ", ".join(p.algorithm for p in portfolio) + ")"
-        reason += (f": the nearest case {found[0].case_id} is {found[0].distance:.2f} away, beyond {radius:.2f}"
-                   if found else ": the library has no active case to match")
+        portfolio, confidence, weights, shown, source = (
+            default_portfolio(allowed),
+            0.0,
+            {},
+            found,
+            "default",
+        )
+        reason = (
+            "registry defaults (a portfolio of " + ", ".join(p.algorithm for p in portfolio) + ")"
+        )
+        reason += (
+            f": the nearest case {found[0].case_id} is {found[0].distance:.2f} away, beyond {radius:.2f}"
+            if found
+            else ": the library has no active case to match"
+        )
     if hyperparameters:
         for entry in portfolio:
-            entry.hyperparameters = parse_choice(entry.algorithm, {**entry.hyperparameters, **hyperparameters})
+            entry.hyperparameters = parse_choice(
+                entry.algorithm, {**entry.hyperparameters, **hyperparameters}
+            )
     return Selection(
-        algorithm=portfolio[0].algorithm, hyperparameters=portfolio[0].hyperparameters, source=source,
-        reason=reason + said, confidence=confidence, feature_version=FEATURE_VERSION, features=features,
-        weights=weights, user_overrides=overrides, portfolio=portfolio, match_radius=radius, library_size=len(snap),
+        algorithm=portfolio[0].algorithm,
+        hyperparameters=portfolio[0].hyperparameters,
+        source=source,
+        reason=reason + said,
+        confidence=confidence,
+        feature_version=FEATURE_VERSION,
+        features=features,
+        weights=weights,
+        user_overrides=overrides,
+        portfolio=portfolio,
+        match_radius=radius,
+        library_size=len(snap),
         neighbours=[_neighbour(m, cases[m.case_id]) for m in shown],
     )
 
@@ -121,14 +167,28 @@ def _portfolio(ranked: list[Case], allowed: list[str]) -> list[PortfolioEntry]:
     out: list[PortfolioEntry] = []
     for c in ranked:
         if all((p.algorithm, p.hyperparameters) != (c.algorithm, c.hyperparameters) for p in out):
-            out.append(PortfolioEntry(algorithm=c.algorithm, hyperparameters=dict(c.hyperparameters), source="case",
-                                      case_id=c.id, why=f"incumbent of case {c.id} (lower bound {c.score_lower:.3f})"))
+            out.append(
+                PortfolioEntry(
+                    algorithm=c.algorithm,
+                    hyperparameters=dict(c.hyperparameters),
+                    source="case",
+                    case_id=c.id,
+                    why=f"incumbent of case {c.id} (lower bound {c.score_lower:.3f})",
+                )
+            )
     chosen = {p.algorithm for p in out}
     return out + [p for p in default_portfolio(allowed) if p.algorithm not in chosen]
 
 
 def _neighbour(m: matcher.Match, c: Case) -> Neighbour:
-    return Neighbour(case_id=c.id, distance=round(m.distance, 4), algorithm=c.algorithm,
-                     hyperparameters=c.hyperparameters, score=c.score, score_lower=c.score_lower,
-                     restarts=c.restarts, success_rate=(c.metrics.get("success_rate") or {}).get("mean"),
-                     features=c.features)
+    return Neighbour(
+        case_id=c.id,
+        distance=round(m.distance, 4),
+        algorithm=c.algorithm,
+        hyperparameters=c.hyperparameters,
+        score=c.score,
+        score_lower=c.score_lower,
+        restarts=c.restarts,
+        success_rate=(c.metrics.get("success_rate") or {}).get("mean"),
+        features=c.features,
+    )

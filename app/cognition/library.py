@@ -19,8 +19,8 @@ from typing import Any
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from app.cognition.scoring import Score, beats, pool_metrics
 from app.cognition.features import FEATURE_VERSION, extract
+from app.cognition.scoring import Score, beats, pool_metrics
 from app.db import utcnow
 from app.models import Case, CaseResult, Job, LibraryState, new_id
 from app.specs import load
@@ -31,7 +31,8 @@ ORIGIN_OF_PURPOSE = {"online": "online", "self_learning": "self_learning", "seed
 def bump(session: Session) -> None:
     """The library changed: every matcher reloads on its next selection."""
     session.execute(
-        update(LibraryState).where(LibraryState.id == 1)
+        update(LibraryState)
+        .where(LibraryState.id == 1)
         .values(version=LibraryState.version + 1, token=new_id(), changed_at=utcnow())
     )
 
@@ -54,8 +55,13 @@ def result_score(r: CaseResult) -> Score:
 
 def history(session: Session, case_id: str) -> list[CaseResult]:
     """Every result that competed for the case, oldest first."""
-    return list(session.scalars(select(CaseResult).where(CaseResult.case_id == case_id)
-                                .order_by(CaseResult.created_at, CaseResult.id)))
+    return list(
+        session.scalars(
+            select(CaseResult)
+            .where(CaseResult.case_id == case_id)
+            .order_by(CaseResult.created_at, CaseResult.id)
+        )
+    )
 
 
 @dataclass(frozen=True)
@@ -67,8 +73,11 @@ class Evidence:
     latest: CaseResult
 
     def add(self, score: Score, metrics: dict[str, Any], latest: CaseResult) -> Evidence:
-        return Evidence(self.score.pooled(score), pool_metrics(self.metrics, self.score.restarts, metrics, score.restarts),
-                        latest)
+        return Evidence(
+            self.score.pooled(score),
+            pool_metrics(self.metrics, self.score.restarts, metrics, score.restarts),
+            latest,
+        )
 
 
 def evidence(results: list[CaseResult]) -> dict[str, Evidence]:
@@ -76,7 +85,11 @@ def evidence(results: list[CaseResult]) -> dict[str, Evidence]:
     out: dict[str, Evidence] = {}
     for r in results:
         key = result_key(r)
-        out[key] = out[key].add(result_score(r), r.metrics, r) if key in out else Evidence(result_score(r), r.metrics, r)
+        out[key] = (
+            out[key].add(result_score(r), r.metrics, r)
+            if key in out
+            else Evidence(result_score(r), r.metrics, r)
+        )
     return out
 
 
@@ -87,7 +100,12 @@ def incumbent_key(session: Session, case: Case) -> str:
 
 
 def set_score(case: Case, score: Score) -> None:
-    case.score, case.score_std, case.restarts, case.score_lower = score.mean, score.std, score.restarts, score.lower
+    case.score, case.score_std, case.restarts, case.score_lower = (
+        score.mean,
+        score.std,
+        score.restarts,
+        score.lower,
+    )
 
 
 def set_choice(case: Case, result: CaseResult, score: Score, metrics: dict[str, Any]) -> None:
@@ -100,11 +118,17 @@ def set_choice(case: Case, result: CaseResult, score: Score, metrics: dict[str, 
 def job_provenance(job: Job) -> dict[str, Any]:
     sel = job.selection or {}
     return {
-        "purpose": job.purpose, "job_id": job.id,
+        "purpose": job.purpose,
+        "job_id": job.id,
         "selection": {
-            "source": sel.get("source"), "reason": sel.get("reason"), "confidence": sel.get("confidence"),
+            "source": sel.get("source"),
+            "reason": sel.get("reason"),
+            "confidence": sel.get("confidence"),
             "user_overrides": sel.get("user_overrides", []),
-            "neighbours": [{"case_id": n["case_id"], "distance": n["distance"]} for n in sel.get("neighbours", [])],
+            "neighbours": [
+                {"case_id": n["case_id"], "distance": n["distance"]}
+                for n in sel.get("neighbours", [])
+            ],
         },
         **({"proposal": sel["proposal"]} if sel.get("proposal") else {}),
     }
@@ -118,40 +142,77 @@ def file_result(session: Session, job: Job, score: Score, metrics: dict[str, Any
     origin = ORIGIN_OF_PURPOSE.get(job.purpose, "online")
     case = session.scalar(select(Case).where(Case.spec_id == job.spec_id).with_for_update(of=Case))
     result = CaseResult(
-        id=new_id(), job_id=job.id, algorithm=job.algorithm, hyperparameters=job.hyperparameters,
-        score=score.mean, score_std=score.std, restarts=score.restarts, budget_env_steps=job.budget_env_steps,
-        metrics=metrics, outcome="", reason="", provenance=job_provenance(job),
+        id=new_id(),
+        job_id=job.id,
+        algorithm=job.algorithm,
+        hyperparameters=job.hyperparameters,
+        score=score.mean,
+        score_std=score.std,
+        restarts=score.restarts,
+        budget_env_steps=job.budget_env_steps,
+        metrics=metrics,
+        outcome="",
+        reason="",
+        provenance=job_provenance(job),
     )
     if case is None:
-        case = Case(spec_id=job.spec_id, feature_version=FEATURE_VERSION, features=extract(load(job.spec)),
-                    origin=origin, algorithm=job.algorithm, hyperparameters=job.hyperparameters, score=0.0,
-                    score_std=0.0, restarts=0, metrics={})
+        case = Case(
+            spec_id=job.spec_id,
+            feature_version=FEATURE_VERSION,
+            features=extract(load(job.spec)),
+            origin=origin,
+            algorithm=job.algorithm,
+            hyperparameters=job.hyperparameters,
+            score=0.0,
+            score_std=0.0,
+            restarts=0,
+            metrics={},
+        )
         session.add(case)
         session.flush()
-        result.case_id, result.outcome, result.reason = case.id, "first", "first result for this scenario"
+        result.case_id, result.outcome, result.reason = (
+            case.id,
+            "first",
+            "first result for this scenario",
+        )
         session.add(result)
         session.flush()
         set_choice(case, result, score, metrics)
     else:
         past = evidence(history(session, case.id))
         inc_key, new_key = incumbent_key(session, case), result_key(result)
-        mine = past[new_key].add(score, metrics, result) if new_key in past else Evidence(score, metrics, result)
+        mine = (
+            past[new_key].add(score, metrics, result)
+            if new_key in past
+            else Evidence(score, metrics, result)
+        )
         pooled = mine.score
-        earlier = f" (pooled with {pooled.restarts - score.restarts} earlier restart(s))" if new_key in past else ""
+        earlier = (
+            f" (pooled with {pooled.restarts - score.restarts} earlier restart(s))"
+            if new_key in past
+            else ""
+        )
         result.case_id = case.id
         session.add(result)
         session.flush()
         if new_key == inc_key:
             result.outcome = "retested"
-            result.reason = (f"re-test of the incumbent: {score.restarts} more restart(s), its mean goes from "
-                             f"{case.score:.4f} to {pooled.mean:.4f} over {pooled.restarts}")
+            result.reason = (
+                f"re-test of the incumbent: {score.restarts} more restart(s), its mean goes from "
+                f"{case.score:.4f} to {pooled.mean:.4f} over {pooled.restarts}"
+            )
             set_score(case, pooled)
             case.metrics = mine.metrics
-            result.reason += recall(session, case, {k: v for k, v in past.items() if k != inc_key}, pooled)
+            result.reason += recall(
+                session, case, {k: v for k, v in past.items() if k != inc_key}, pooled
+            )
         else:
             incumbent = Score(case.score, case.score_std, case.restarts)
             replace, why = beats(pooled, incumbent)
-            result.outcome, result.reason = ("replaced" if replace else "kept_incumbent"), why + earlier
+            result.outcome, result.reason = (
+                ("replaced" if replace else "kept_incumbent"),
+                why + earlier,
+            )
             if replace:
                 set_choice(case, result, pooled, mine.metrics)
                 if origin != "online":

@@ -30,7 +30,11 @@ from sim.spec import ScenarioSpec
 
 # Task type and team structure matter more than map details: a containment policy and a
 # formation policy need different things, and team size changes the graph attention's work.
-WEIGHTS: dict[str, float] = {name: 1.0 for name in FEATURES} | {"containment": 4.0, "log_agents": 2.0, "log_k": 2.0}
+WEIGHTS: dict[str, float] = {name: 1.0 for name in FEATURES} | {
+    "containment": 4.0,
+    "log_agents": 2.0,
+    "log_k": 2.0,
+}
 _W = np.array([WEIGHTS[n] for n in FEATURES]) / sum(WEIGHTS.values())
 # Below this many cases a full NumPy pass is as fast as a k-d tree and needs no build.
 TREE_FROM = 5000
@@ -85,12 +89,17 @@ def load(session: Session, token: str) -> Snapshot:
     columns = [Case.features[name].as_float() for name in FEATURES]
     rows = session.execute(
         select(Case.id, Case.algorithm, Case.feature_version, Case.spec_id, *columns)
-        .where(Case.status == "active").order_by(Case.id)
+        .where(Case.status == "active")
+        .order_by(Case.id)
     ).all()
     matrix = np.array([r[4:] for r in rows], dtype=np.float64).reshape(len(rows), len(FEATURES))
     stale = [i for i, r in enumerate(rows) if r.feature_version != FEATURE_VERSION]
     if stale:  # extracted by an older version: re-extract from the stored spec, here only
-        bodies = dict(session.execute(select(Spec.id, Spec.body).where(Spec.id.in_({rows[i].spec_id for i in stale}))).all())
+        bodies = dict(
+            session.execute(
+                select(Spec.id, Spec.body).where(Spec.id.in_({rows[i].spec_id for i in stale}))
+            ).all()
+        )
         for i in stale:
             matrix[i] = vector(extract(ScenarioSpec.from_dict(bodies[rows[i].spec_id])))
     return build(token, [r.id for r in rows], [r.algorithm for r in rows], matrix)
@@ -103,8 +112,14 @@ def build(token: str, ids: list[str], algorithms: list[str], matrix: np.ndarray)
     hi = matrix.max(axis=0) if len(ids) else np.zeros(len(FEATURES))
     scale = _scale(hi - lo)
     return Snapshot(
-        token=token, ids=np.array(ids, dtype=object), algorithms=names,
-        codes=np.array([code[a] for a in algorithms], dtype=np.int64), matrix=matrix, lo=lo, hi=hi, scale=scale,
+        token=token,
+        ids=np.array(ids, dtype=object),
+        algorithms=names,
+        codes=np.array([code[a] for a in algorithms], dtype=np.int64),
+        matrix=matrix,
+        lo=lo,
+        hi=hi,
+        scale=scale,
         tree=cKDTree(matrix * scale) if len(ids) >= TREE_FROM else None,
     )
 
@@ -113,8 +128,14 @@ def _scale(span: np.ndarray) -> np.ndarray:
     return np.divide(_W, span, out=np.zeros_like(span), where=span > 0)
 
 
-def nearest(snap: Snapshot, query: dict[str, float], k: int, *, algorithms: Collection[str] | None = None,
-            exclude: Collection[str] = ()) -> list[Match]:
+def nearest(
+    snap: Snapshot,
+    query: dict[str, float],
+    k: int,
+    *,
+    algorithms: Collection[str] | None = None,
+    exclude: Collection[str] = (),
+) -> list[Match]:
     """The k nearest cases to the query, nearest first (ties by case id)."""
     if not len(snap):
         return []
@@ -125,7 +146,9 @@ def nearest(snap: Snapshot, query: dict[str, float], k: int, *, algorithms: Coll
         # is exactly the kND distance; a few spare neighbours absorb exclusions and ties.
         spare = min(len(snap), k + len(exclude) + 4)
         dist, idx = snap.tree.query(q * snap.scale, k=spare, p=1)
-        idx = np.array([i for i in np.atleast_1d(idx) if snap.ids[i] not in exclude], dtype=np.int64)
+        idx = np.array(
+            [i for i in np.atleast_1d(idx) if snap.ids[i] not in exclude], dtype=np.int64
+        )
         scale = snap.scale
         dist = np.abs(snap.matrix[idx] - q) @ scale
     else:
@@ -144,7 +167,11 @@ def nearest(snap: Snapshot, query: dict[str, float], k: int, *, algorithms: Coll
     idx, dist = idx[keep], dist[keep]
     order = np.lexsort((snap.ids[idx], dist))[:k]
     return [
-        Match(int(idx[j]), str(snap.ids[idx[j]]), float(dist[j]),
-              {n: float(v) for n, v in zip(FEATURES, np.abs(snap.matrix[idx[j]] - q) * scale)})
+        Match(
+            int(idx[j]),
+            str(snap.ids[idx[j]]),
+            float(dist[j]),
+            {n: float(v) for n, v in zip(FEATURES, np.abs(snap.matrix[idx[j]] - q) * scale)},
+        )
         for j in order
     ]

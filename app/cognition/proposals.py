@@ -20,13 +20,13 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from learn import registry
 from app.cognition import matcher
 from app.cognition.features import extract
 from app.cognition.library import config_key, history
 from app.models import Case, CaseResult
 from app.settings import get_settings
 from app.specs import load
+from learn import registry
 
 # An incumbent resting on fewer restarts than this is re-tested first.
 RETEST_BELOW = 4
@@ -42,14 +42,25 @@ class Proposal:
     why: str
 
 
-def with_fixed(algorithm: str, hyperparameters: dict[str, Any], fixed: dict[str, Any]) -> dict[str, Any]:
+def with_fixed(
+    algorithm: str, hyperparameters: dict[str, Any], fixed: dict[str, Any]
+) -> dict[str, Any]:
     """The full hyperparameters with the cycle's fixed ones applied where the algorithm has them."""
     known = registry.get(algorithm).params.model_fields
-    return registry.parse(algorithm, {**hyperparameters, **{k: v for k, v in fixed.items() if k in known}}).model_dump()
+    return registry.parse(
+        algorithm, {**hyperparameters, **{k: v for k, v in fixed.items() if k in known}}
+    ).model_dump()
 
 
-def propose(session: Session, case: Case, *, count: int, budget_env_steps: int, fixed: dict[str, Any],
-            seed: int) -> list[Proposal]:
+def propose(
+    session: Session,
+    case: Case,
+    *,
+    count: int,
+    budget_env_steps: int,
+    fixed: dict[str, Any],
+    seed: int,
+) -> list[Proposal]:
     """Up to `count` proposals for the case, in the order they should be tried."""
     past = history(session, case.id)
     seen = {config_key(r.algorithm, r.hyperparameters, r.budget_env_steps) for r in past}
@@ -64,9 +75,19 @@ def propose(session: Session, case: Case, *, count: int, budget_env_steps: int, 
         return True
 
     if case.restarts < RETEST_BELOW and case.algorithm in registry.ALGORITHMS:
-        add(Proposal("retest", case.algorithm, dict(case.hyperparameters),
-                     f"the incumbent rests on {case.restarts} restart(s) (< {RETEST_BELOW}): re-test it"))
-    streams = [_neighbours(session, case, fixed), _tpe(case, past, fixed, seed), _algorithms(case, fixed)]
+        add(
+            Proposal(
+                "retest",
+                case.algorithm,
+                dict(case.hyperparameters),
+                f"the incumbent rests on {case.restarts} restart(s) (< {RETEST_BELOW}): re-test it",
+            )
+        )
+    streams = [
+        _neighbours(session, case, fixed),
+        _tpe(case, past, fixed, seed),
+        _algorithms(case, fixed),
+    ]
     while len(out) < count and streams:
         for stream in list(streams):
             # Each stream gives its next proposal that is new to the case; an exhausted one drops out.
@@ -84,21 +105,34 @@ def propose(session: Session, case: Case, *, count: int, budget_env_steps: int, 
 
 def _neighbours(session: Session, case: Case, fixed: dict[str, Any]):  # type: ignore[no-untyped-def]
     snap = matcher.snapshot(session)
-    found = matcher.nearest(snap, extract(load(case.spec)), 5, exclude=[case.id], algorithms=list(registry.ALGORITHMS))
+    found = matcher.nearest(
+        snap, extract(load(case.spec)), 5, exclude=[case.id], algorithms=list(registry.ALGORITHMS)
+    )
     found = [m for m in found if m.distance <= get_settings().match_radius]
-    rows = {c.id: c for c in session.scalars(select(Case).where(Case.id.in_([m.case_id for m in found])))}
+    rows = {
+        c.id: c
+        for c in session.scalars(select(Case).where(Case.id.in_([m.case_id for m in found])))
+    }
     for m in found:
         other = rows[m.case_id]
-        yield Proposal("neighbour", other.algorithm, with_fixed(other.algorithm, other.hyperparameters, fixed),
-                       f"incumbent of neighbour case {other.id} at distance {m.distance:.3f} "
-                       f"(lower bound {other.score_lower:.3f})")
+        yield Proposal(
+            "neighbour",
+            other.algorithm,
+            with_fixed(other.algorithm, other.hyperparameters, fixed),
+            f"incumbent of neighbour case {other.id} at distance {m.distance:.3f} "
+            f"(lower bound {other.score_lower:.3f})",
+        )
 
 
 def _algorithms(case: Case, fixed: dict[str, Any]):  # type: ignore[no-untyped-def]
     for name, entry in registry.ALGORITHMS.items():
         if name != case.algorithm:
-            yield Proposal("algorithm", name, with_fixed(name, entry.defaults(), fixed),
-                           f"another algorithm type: {entry.title} with its registry defaults")
+            yield Proposal(
+                "algorithm",
+                name,
+                with_fixed(name, entry.defaults(), fixed),
+                f"another algorithm type: {entry.title} with its registry defaults",
+            )
 
 
 def distributions(algorithm: str, fixed: dict[str, Any]) -> dict[str, Any]:
@@ -117,7 +151,9 @@ def distributions(algorithm: str, fixed: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def tpe_study(algorithm: str, past: list[CaseResult], fixed: dict[str, Any], seed: int) -> tuple[Any, dict[str, Any], int]:
+def tpe_study(
+    algorithm: str, past: list[CaseResult], fixed: dict[str, Any], seed: int
+) -> tuple[Any, dict[str, Any], int]:
     """A TPE study over the algorithm's space with every past result of it told as a finished trial."""
     import optuna
 
@@ -125,18 +161,25 @@ def tpe_study(algorithm: str, past: list[CaseResult], fixed: dict[str, Any], see
     dists = distributions(algorithm, fixed)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # optuna's experimental-feature warnings
-        study = optuna.create_study(direction="maximize",
-                                    sampler=optuna.samplers.TPESampler(n_startup_trials=TPE_STARTUP, seed=seed))
+        study = optuna.create_study(
+            direction="maximize",
+            sampler=optuna.samplers.TPESampler(n_startup_trials=TPE_STARTUP, seed=seed),
+        )
     told = 0
     for r in past:
         if r.algorithm != algorithm:
             continue
         params = {k: r.hyperparameters[k] for k in dists if k in r.hyperparameters}
         try:
-            study.add_trial(optuna.trial.create_trial(params=params, distributions={k: dists[k] for k in params},
-                                                      value=r.score))
+            study.add_trial(
+                optuna.trial.create_trial(
+                    params=params, distributions={k: dists[k] for k in params}, value=r.score
+                )
+            )
             told += 1
-        except ValueError:  # a value outside today's space (the registry narrowed since): not evidence here
+        except (
+            ValueError
+        ):  # a value outside today's space (the registry narrowed since): not evidence here
             continue
     return study, dists, told
 
@@ -145,12 +188,20 @@ def _tpe(case: Case, past: list[CaseResult], fixed: dict[str, Any], seed: int): 
     if case.algorithm not in registry.ALGORITHMS:
         return
     study, dists, told = tpe_study(case.algorithm, past, fixed, seed)
-    how = f"TPE seeded with {told} past result(s)" if told >= TPE_STARTUP else f"TPE prior sample ({told} past result(s))"
+    how = (
+        f"TPE seeded with {told} past result(s)"
+        if told >= TPE_STARTUP
+        else f"TPE prior sample ({told} past result(s))"
+    )
     for _ in range(8):  # enough asks to find a configuration new to the case
         trial = study.ask(fixed_distributions=dists)
         base = {k: v for k, v in case.hyperparameters.items() if k not in dists}
-        yield Proposal("tpe", case.algorithm, with_fixed(case.algorithm, {**base, **trial.params}, fixed),
-                       f"{how} of {case.algorithm} on this case")
+        yield Proposal(
+            "tpe",
+            case.algorithm,
+            with_fixed(case.algorithm, {**base, **trial.params}, fixed),
+            f"{how} of {case.algorithm} on this case",
+        )
 
 
 def seed_for(*parts: str) -> int:

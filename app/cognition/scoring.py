@@ -13,8 +13,9 @@ pooled with the old ones (`Score.pooled`), which lowers its mean for challengers
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 # The spread assumed for a configuration before it is measured, as PRIOR_WEIGHT pseudo-restarts
 # mixed into the measured variance. Success rates of one configuration over seeds routinely span
@@ -60,8 +61,11 @@ class Score:
         if not self.restarts or not other.restarts:
             return other if not self.restarts else self
         mean = (self.restarts * self.mean + other.restarts * other.mean) / n
-        ss = ((self.restarts - 1) * self.std**2 + (other.restarts - 1) * other.std**2
-              + self.restarts * other.restarts / n * (self.mean - other.mean) ** 2)
+        ss = (
+            (self.restarts - 1) * self.std**2
+            + (other.restarts - 1) * other.std**2
+            + self.restarts * other.restarts / n * (self.mean - other.mean) ** 2
+        )
         return Score(mean, math.sqrt(ss / (n - 1)), n)
 
     def to_dict(self) -> dict[str, float]:
@@ -83,7 +87,10 @@ def beats(challenger: Score, incumbent: Score) -> tuple[bool, str]:
     if challenger.mean <= incumbent.mean:
         return False, f"{said} does not beat the incumbent's mean {incumbent.mean:.4f}"
     if challenger.restarts < MIN_RESTARTS:
-        return False, f"{said} is higher than the incumbent's {incumbent.mean:.4f} but rests on fewer than {MIN_RESTARTS} restarts"
+        return (
+            False,
+            f"{said} is higher than the incumbent's {incumbent.mean:.4f} but rests on fewer than {MIN_RESTARTS} restarts",
+        )
     if challenger.lower > incumbent.mean:
         return True, f"{said} clears the incumbent's mean {incumbent.mean:.4f} with its lower bound"
     return False, (
@@ -97,11 +104,17 @@ def pool_metrics(a: dict[str, Any], n_a: int, b: dict[str, Any], n_b: int) -> di
     out: dict[str, Any] = {}
     for key in a.keys() & b.keys():
         x, y = a[key], b[key]
-        if not (isinstance(x, dict) and isinstance(y, dict) and {"mean", "std"} <= x.keys() & y.keys()):
+        if not (
+            isinstance(x, dict) and isinstance(y, dict) and {"mean", "std"} <= x.keys() & y.keys()
+        ):
             continue
         s = Score(x["mean"], x["std"], n_a).pooled(Score(y["mean"], y["std"], n_b))
-        out[key] = {"mean": s.mean, "std": s.std, "min": min(x.get("min", x["mean"]), y.get("min", y["mean"])),
-                    "max": max(x.get("max", x["mean"]), y.get("max", y["mean"]))}
+        out[key] = {
+            "mean": s.mean,
+            "std": s.std,
+            "min": min(x.get("min", x["mean"]), y.get("min", y["mean"])),
+            "max": max(x.get("max", x["mean"]), y.get("max", y["mean"])),
+        }
     return out
 
 
@@ -114,6 +127,10 @@ def aggregate(per_restart: Sequence[dict[str, Any]]) -> dict[str, dict[str, floa
         if not vals:
             continue
         mean = sum(vals) / len(vals)
-        std = math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else 0.0
+        std = (
+            math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1))
+            if len(vals) > 1
+            else 0.0
+        )
         out[key] = {"mean": mean, "std": std, "min": min(vals), "max": max(vals)}
     return out

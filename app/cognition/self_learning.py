@@ -75,10 +75,15 @@ class Plan:
 def make_plan(body: CycleIn | None = None) -> Plan:
     """The settings' plan with the request's overrides; InvalidField naming the field when one is out of bounds."""
     s, b = get_settings(), body or CycleIn()
-    jobs.check_caps(b.candidate_env_steps, b.restarts, env_steps_loc=("body", "candidate_env_steps"))
+    jobs.check_caps(
+        b.candidate_env_steps, b.restarts, env_steps_loc=("body", "candidate_env_steps")
+    )
     fixed = dict(b.fixed_hyperparameters or {})
     for key in sorted(set(fixed) - known_hyperparameters()):
-        raise InvalidField(("body", "fixed_hyperparameters", key), "no registered algorithm has this hyperparameter")
+        raise InvalidField(
+            ("body", "fixed_hyperparameters", key),
+            "no registered algorithm has this hyperparameter",
+        )
     for entry in registry.ALGORITHMS.values():
         try:
             entry.params(**{k: v for k, v in fixed.items() if k in entry.params.model_fields})
@@ -86,9 +91,13 @@ def make_plan(body: CycleIn | None = None) -> Plan:
             raise from_pydantic(exc, ("body", "fixed_hyperparameters")) from exc
     return Plan(
         budget_env_steps=b.budget.env_steps if b.budget else s.self_learning_budget_env_steps,
-        candidate_env_steps=b.candidate_env_steps, restarts=b.restarts or s.self_learning_restarts,
-        cases=b.cases or s.self_learning_cases, candidates_per_case=b.candidates_per_case or s.self_learning_candidates,
-        case_ids=b.case_ids, fixed_hyperparameters=fixed, eval_episodes=b.eval_episodes or s.eval_episodes,
+        candidate_env_steps=b.candidate_env_steps,
+        restarts=b.restarts or s.self_learning_restarts,
+        cases=b.cases or s.self_learning_cases,
+        candidates_per_case=b.candidates_per_case or s.self_learning_candidates,
+        case_ids=b.case_ids,
+        fixed_hyperparameters=fixed,
+        eval_episodes=b.eval_episodes or s.eval_episodes,
     )
 
 
@@ -108,15 +117,29 @@ def running_cycle(session: Session) -> Cycle | None:
     return session.scalar(select(Cycle).where(Cycle.status == CycleStatus.RUNNING))
 
 
-def start_cycle(session: Session, *, plan: Plan, trigger: str, actor: str) -> tuple[Cycle, list[str]]:
+def start_cycle(
+    session: Session, *, plan: Plan, trigger: str, actor: str
+) -> tuple[Cycle, list[str]]:
     """Sample, propose and insert the candidate jobs; returns the cycle and the run ids to send after commit."""
     if not try_lock(session):
         raise CycleBusy("another process is starting or closing a cycle right now")
     other = running_cycle(session)
     if other is not None:
-        raise CycleBusy(f"cycle {other.id} is running since {other.created_at:%Y-%m-%d %H:%M:%S} UTC")
-    cycle = Cycle(id=new_id(), status=CycleStatus.RUNNING, trigger=trigger, actor=actor, plan=asdict(plan),
-                  budget_env_steps=plan.budget_env_steps, spent_env_steps=0, sampled=[], kept=[], summary={})
+        raise CycleBusy(
+            f"cycle {other.id} is running since {other.created_at:%Y-%m-%d %H:%M:%S} UTC"
+        )
+    cycle = Cycle(
+        id=new_id(),
+        status=CycleStatus.RUNNING,
+        trigger=trigger,
+        actor=actor,
+        plan=asdict(plan),
+        budget_env_steps=plan.budget_env_steps,
+        spent_env_steps=0,
+        sampled=[],
+        kept=[],
+        summary={},
+    )
     try:
         with session.begin_nested():
             session.add(cycle)
@@ -128,8 +151,14 @@ def start_cycle(session: Session, *, plan: Plan, trigger: str, actor: str) -> tu
     queue: list[tuple[Case, int, list[Proposal]]] = []
     for case, entry in sampled:
         env_steps = plan.candidate_env_steps or entry["budget_env_steps"]
-        proposals = propose(session, case, count=plan.candidates_per_case, budget_env_steps=env_steps,
-                            fixed=plan.fixed_hyperparameters, seed=seed_for(cycle.id, case.id))
+        proposals = propose(
+            session,
+            case,
+            count=plan.candidates_per_case,
+            budget_env_steps=env_steps,
+            fixed=plan.fixed_hyperparameters,
+            seed=seed_for(cycle.id, case.id),
+        )
         queue.append((case, env_steps, proposals))
         case.revisited_at = utcnow()
     run_ids: list[str] = []
@@ -143,11 +172,16 @@ def start_cycle(session: Session, *, plan: Plan, trigger: str, actor: str) -> tu
             if planned + cost > plan.budget_env_steps:
                 over_budget += 1
                 continue
-            job = _candidate_job(session, cycle, case, proposals[rank], len(cycle.candidates), env_steps, plan)
+            job = _candidate_job(
+                session, cycle, case, proposals[rank], len(cycle.candidates), env_steps, plan
+            )
             run_ids += [r.id for r in job.runs]
             planned += cost
-    cycle.summary = {"planned_env_steps": planned, "left_out_for_budget": over_budget,
-                     "candidates": len(cycle.candidates)}
+    cycle.summary = {
+        "planned_env_steps": planned,
+        "left_out_for_budget": over_budget,
+        "candidates": len(cycle.candidates),
+    }
     if not cycle.candidates:
         why = "no active case to sample" if not sampled else "no candidate fits the budget"
         close_cycle(session, cycle, note=why)
@@ -155,26 +189,67 @@ def start_cycle(session: Session, *, plan: Plan, trigger: str, actor: str) -> tu
     return cycle, run_ids
 
 
-def _candidate_job(session: Session, cycle: Cycle, case: Case, p: Proposal, position: int, env_steps: int,
-                   plan: Plan) -> Job:
-    proposal = {"cycle_id": cycle.id, "case_id": case.id, "source": p.source, "why": p.why, "position": position}
-    selection = Selection(algorithm=p.algorithm, hyperparameters=p.hyperparameters, source="self_learning",
-                          reason=f"self-learning cycle {cycle.id} for case {case.id}: {p.why}", confidence=0.0,
-                          feature_version=case.feature_version, features=case.features, proposal=proposal)
-    job = jobs.insert_job(session, spec_row=case.spec, selection=selection, budget_env_steps=env_steps,
-                          restarts=plan.restarts, seed=seed_for(cycle.id, str(position)),
-                          eval_episodes=plan.eval_episodes, purpose="self_learning")
-    cycle.candidates.append(CycleCandidate(position=position, case_id=case.id, job_id=job.id, source=p.source,
-                                           algorithm=p.algorithm, hyperparameters=p.hyperparameters, why=p.why))
+def _candidate_job(
+    session: Session,
+    cycle: Cycle,
+    case: Case,
+    p: Proposal,
+    position: int,
+    env_steps: int,
+    plan: Plan,
+) -> Job:
+    proposal = {
+        "cycle_id": cycle.id,
+        "case_id": case.id,
+        "source": p.source,
+        "why": p.why,
+        "position": position,
+    }
+    selection = Selection(
+        algorithm=p.algorithm,
+        hyperparameters=p.hyperparameters,
+        source="self_learning",
+        reason=f"self-learning cycle {cycle.id} for case {case.id}: {p.why}",
+        confidence=0.0,
+        feature_version=case.feature_version,
+        features=case.features,
+        proposal=proposal,
+    )
+    job = jobs.insert_job(
+        session,
+        spec_row=case.spec,
+        selection=selection,
+        budget_env_steps=env_steps,
+        restarts=plan.restarts,
+        seed=seed_for(cycle.id, str(position)),
+        eval_episodes=plan.eval_episodes,
+        purpose="self_learning",
+    )
+    cycle.candidates.append(
+        CycleCandidate(
+            position=position,
+            case_id=case.id,
+            job_id=job.id,
+            source=p.source,
+            algorithm=p.algorithm,
+            hyperparameters=p.hyperparameters,
+            why=p.why,
+        )
+    )
     session.flush()
     return job
 
 
 def _before(session: Session, case: Case) -> dict[str, Any]:
     best = session.get(CaseResult, case.best_result_id) if case.best_result_id else None
-    return {"algorithm": case.algorithm, "score": case.score, "score_lower": case.score_lower,
-            "restarts": case.restarts, "best_result_id": case.best_result_id,
-            "budget_env_steps": best.budget_env_steps if best else get_settings().max_env_steps // 100}
+    return {
+        "algorithm": case.algorithm,
+        "score": case.score,
+        "score_lower": case.score_lower,
+        "restarts": case.restarts,
+        "best_result_id": case.best_result_id,
+        "budget_env_steps": best.budget_env_steps if best else get_settings().max_env_steps // 100,
+    }
 
 
 def sample_cases(session: Session, plan: Plan) -> list[tuple[Case, dict[str, Any]]]:
@@ -186,22 +261,42 @@ def sample_cases(session: Session, plan: Plan) -> list[tuple[Case, dict[str, Any
             if cid not in rows:
                 raise InvalidField(("body", "case_ids", i), f"case {cid} not found")
             if rows[cid].status != "active":
-                raise InvalidField(("body", "case_ids", i), f"case {cid} is quarantined; restore it first")
+                raise InvalidField(
+                    ("body", "case_ids", i), f"case {cid} is quarantined; restore it first"
+                )
         chosen = [(rows[cid], 0.0, "named in the request") for cid in dict.fromkeys(plan.case_ids)]
     else:
         active = select(Case).where(Case.status == "active")
-        pool = {c.id: c for c in session.scalars(active.order_by(Case.score_lower, Case.id).limit(SAMPLE_POOL))}
+        pool = {
+            c.id: c
+            for c in session.scalars(active.order_by(Case.score_lower, Case.id).limit(SAMPLE_POOL))
+        }
         seen = func.coalesce(Case.revisited_at, Case.created_at)
-        pool |= {c.id: c for c in session.scalars(active.order_by(seen, Case.id).limit(SAMPLE_POOL))}
+        pool |= {
+            c.id: c for c in session.scalars(active.order_by(seen, Case.id).limit(SAMPLE_POOL))
+        }
         stale = get_settings().self_learning_stale_s
         ranked = []
         for c in pool.values():
             age = (now - (c.revisited_at or c.created_at)).total_seconds()
             need, due = 1.0 - c.score_lower, min(1.0, age / stale)
-            last = "never revisited" if c.revisited_at is None else f"last revisited {age / 3600:.1f} h ago"
-            ranked.append((c, need + due, f"lower bound {c.score_lower:.3f} over {c.restarts} restart(s), {last}"))
+            last = (
+                "never revisited"
+                if c.revisited_at is None
+                else f"last revisited {age / 3600:.1f} h ago"
+            )
+            ranked.append(
+                (
+                    c,
+                    need + due,
+                    f"lower bound {c.score_lower:.3f} over {c.restarts} restart(s), {last}",
+                )
+            )
         chosen = sorted(ranked, key=lambda t: (-t[1], t[0].id))[: plan.cases]
-    return [(c, {"case_id": c.id, "priority": round(p, 4), "why": why, **_before(session, c)}) for c, p, why in chosen]
+    return [
+        (c, {"case_id": c.id, "priority": round(p, 4), "why": why, **_before(session, c)})
+        for c, p, why in chosen
+    ]
 
 
 def advance(session: Session, cycle_id: str | None = None) -> list[str]:
@@ -213,7 +308,9 @@ def advance(session: Session, cycle_id: str | None = None) -> list[str]:
     timeout = timedelta(seconds=get_settings().self_learning_timeout_s)
     for cycle in session.scalars(q).all():
         ids = [c.job_id for c in cycle.candidates if c.job_id]
-        open_jobs = session.scalars(select(Job).where(Job.id.in_(ids), Job.status.not_in(TERMINAL))).all()
+        open_jobs = session.scalars(
+            select(Job).where(Job.id.in_(ids), Job.status.not_in(TERMINAL))
+        ).all()
         note = None
         if open_jobs:
             if utcnow() - cycle.created_at < timeout:
@@ -223,49 +320,87 @@ def advance(session: Session, cycle_id: str | None = None) -> list[str]:
             note = f"timed out after {timeout}; {len(open_jobs)} candidate job(s) cancelled"
         if not try_lock(session):
             continue
-        if close_cycle(session, cycle, note=note, status=CycleStatus.FAILED if note else CycleStatus.SUCCEEDED):
+        if close_cycle(
+            session, cycle, note=note, status=CycleStatus.FAILED if note else CycleStatus.SUCCEEDED
+        ):
             closed.append(cycle.id)
     return closed
 
 
-def close_cycle(session: Session, cycle: Cycle, *, note: str | None = None,
-                status: CycleStatus = CycleStatus.SUCCEEDED) -> bool:
+def close_cycle(
+    session: Session,
+    cycle: Cycle,
+    *,
+    note: str | None = None,
+    status: CycleStatus = CycleStatus.SUCCEEDED,
+) -> bool:
     """Record what was tried and kept and why; one effect however many processes try."""
     ids = [c.job_id for c in cycle.candidates if c.job_id]
-    results = {r.job_id: r for r in session.scalars(select(CaseResult).where(CaseResult.job_id.in_(ids)))}
+    results = {
+        r.job_id: r for r in session.scalars(select(CaseResult).where(CaseResult.job_id.in_(ids)))
+    }
     statuses = dict(session.execute(select(Job.id, Job.status).where(Job.id.in_(ids))).all())
-    spent = session.scalar(select(func.coalesce(func.sum(Run.env_steps), 0)).where(Run.job_id.in_(ids))) or 0
+    spent = (
+        session.scalar(select(func.coalesce(func.sum(Run.env_steps), 0)).where(Run.job_id.in_(ids)))
+        or 0
+    )
     kept = []
     for entry in cycle.sampled:
         case = session.get(Case, entry["case_id"])
         if case is None:
             continue
-        mine = [results[c.job_id] for c in cycle.candidates if c.case_id == case.id and c.job_id in results]
+        mine = [
+            results[c.job_id]
+            for c in cycle.candidates
+            if c.case_id == case.id and c.job_id in results
+        ]
         changed = case.best_result_id != entry["best_result_id"]
         winner = next((r for r in mine if r.id == case.best_result_id), None) if changed else None
         if winner is not None:
             why = f"{winner.algorithm} from result {winner.id} replaced the incumbent: {winner.reason}"
         elif mine:
             best = max(mine, key=lambda r: result_score(r).lower)
-            why = f"the incumbent held against {len(mine)} candidate(s); the strongest: {best.reason}"
+            why = (
+                f"the incumbent held against {len(mine)} candidate(s); the strongest: {best.reason}"
+            )
         else:
             why = "no candidate finished"
-        kept.append({"case_id": case.id, "changed": changed, "why": why,
-                     "before": {k: entry[k] for k in ("algorithm", "score", "score_lower", "restarts")},
-                     "after": {"algorithm": case.algorithm, "score": case.score, "score_lower": case.score_lower,
-                               "restarts": case.restarts}})
+        kept.append(
+            {
+                "case_id": case.id,
+                "changed": changed,
+                "why": why,
+                "before": {k: entry[k] for k in ("algorithm", "score", "score_lower", "restarts")},
+                "after": {
+                    "algorithm": case.algorithm,
+                    "score": case.score,
+                    "score_lower": case.score_lower,
+                    "restarts": case.restarts,
+                },
+            }
+        )
     outcomes = Counter(r.outcome for r in results.values())
     summary = {
-        **cycle.summary, "filed": len(results), "jobs": dict(Counter(statuses.values())),
-        "outcomes": dict(outcomes), "cases_changed": sum(k["changed"] for k in kept),
+        **cycle.summary,
+        "filed": len(results),
+        "jobs": dict(Counter(statuses.values())),
+        "outcomes": dict(outcomes),
+        "cases_changed": sum(k["changed"] for k in kept),
         "mean_score_before": _mean([k["before"]["score"] for k in kept]),
         "mean_score_after": _mean([k["after"]["score"] for k in kept]),
         **({"note": note} if note else {}),
     }
     done = session.execute(
-        update(Cycle).where(Cycle.id == cycle.id, Cycle.status == CycleStatus.RUNNING)
-        .values(status=status, kept=kept, summary=summary, spent_env_steps=int(spent),
-                finished_at=utcnow(), error=note if status != CycleStatus.SUCCEEDED else None)
+        update(Cycle)
+        .where(Cycle.id == cycle.id, Cycle.status == CycleStatus.RUNNING)
+        .values(
+            status=status,
+            kept=kept,
+            summary=summary,
+            spent_env_steps=int(spent),
+            finished_at=utcnow(),
+            error=note if status != CycleStatus.SUCCEEDED else None,
+        )
         .execution_options(synchronize_session=False)
     ).rowcount
     session.refresh(cycle)
@@ -285,31 +420,57 @@ def cycle_view(session: Session, cycle: Cycle) -> CycleOut:
     """The cycle's record: what it sampled, tried (each candidate's job and outcome), kept and why."""
     ids = [c.job_id for c in cycle.candidates if c.job_id]
     statuses = dict(session.execute(select(Job.id, Job.status).where(Job.id.in_(ids))).all())
-    results = {r.job_id: r for r in session.scalars(select(CaseResult).where(CaseResult.job_id.in_(ids)))}
+    results = {
+        r.job_id: r for r in session.scalars(select(CaseResult).where(CaseResult.job_id.in_(ids)))
+    }
     tried = []
     for c in cycle.candidates:
         r = results.get(c.job_id)
-        tried.append(CandidateOut(
-            position=c.position, case_id=c.case_id, source=c.source, why=c.why, algorithm=c.algorithm,
-            hyperparameters=c.hyperparameters, job_id=c.job_id, job_status=statuses.get(c.job_id),
-            outcome=r.outcome if r else None, reason=r.reason if r else None,
-            score={"mean": r.score, "std": r.score_std, "restarts": r.restarts} if r else None,
-        ))
+        tried.append(
+            CandidateOut(
+                position=c.position,
+                case_id=c.case_id,
+                source=c.source,
+                why=c.why,
+                algorithm=c.algorithm,
+                hyperparameters=c.hyperparameters,
+                job_id=c.job_id,
+                job_status=statuses.get(c.job_id),
+                outcome=r.outcome if r else None,
+                reason=r.reason if r else None,
+                score={"mean": r.score, "std": r.score_std, "restarts": r.restarts} if r else None,
+            )
+        )
     return CycleOut(
-        id=cycle.id, status=cycle.status, trigger=cycle.trigger, actor=cycle.actor, plan=cycle.plan,
-        budget={"env_steps": cycle.budget_env_steps}, spent_env_steps=cycle.spent_env_steps,
-        sampled=cycle.sampled, tried=tried, kept=cycle.kept, summary=cycle.summary, error=cycle.error,
-        created_at=cycle.created_at, finished_at=cycle.finished_at,
+        id=cycle.id,
+        status=cycle.status,
+        trigger=cycle.trigger,
+        actor=cycle.actor,
+        plan=cycle.plan,
+        budget={"env_steps": cycle.budget_env_steps},
+        spent_env_steps=cycle.spent_env_steps,
+        sampled=cycle.sampled,
+        tried=tried,
+        kept=cycle.kept,
+        summary=cycle.summary,
+        error=cycle.error,
+        created_at=cycle.created_at,
+        finished_at=cycle.finished_at,
     )
 
 
 def after_run(session: Session, run_id: str) -> list[str]:
     """On the worker, once a run is over: close its cycle if it was a candidate's last run."""
-    row = session.execute(select(Job.id, Job.purpose, Job.status).join(Run, Run.job_id == Job.id)
-                          .where(Run.id == run_id)).first()
+    row = session.execute(
+        select(Job.id, Job.purpose, Job.status)
+        .join(Run, Run.job_id == Job.id)
+        .where(Run.id == run_id)
+    ).first()
     if row is None or row.purpose != "self_learning" or row.status not in TERMINAL:
         return []
-    cycle_id = session.scalar(select(CycleCandidate.cycle_id).where(CycleCandidate.job_id == row.id))
+    cycle_id = session.scalar(
+        select(CycleCandidate.cycle_id).where(CycleCandidate.job_id == row.id)
+    )
     return advance(session, cycle_id) if cycle_id else []
 
 

@@ -46,4 +46,6 @@ def readyz(_: Reader) -> JSONResponse:
         pass
     checks["broker"] = queue.broker_reachable()
     ready = all(checks.values())
-    return JSONResponse({"status": "ready" if ready else "unavailable", **checks}, status_code=200 if ready else 503)
+    return JSONResponse(
+        {"status": "ready" if ready else "unavailable", **checks}, status_code=200 if ready else 503
+    )

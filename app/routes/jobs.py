@@ -18,16 +18,34 @@ from app.schemas import CurvesOut, JobIn, JobOut, Page
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=AUTH_RESPONSES)
 
 
-IdempotencyHeader = Annotated[str | None, Header(
-    alias=idempotency.HEADER, max_length=idempotency.MAX_KEY_LENGTH,
-    description="any unique string (a UUID): the same key and body within 24 h answer the same job, "
-                "once; the same key with another body is a 409")]
+IdempotencyHeader = Annotated[
+    str | None,
+    Header(
+        alias=idempotency.HEADER,
+        max_length=idempotency.MAX_KEY_LENGTH,
+        description="any unique string (a UUID): the same key and body within 24 h answer the same job, "
+        "once; the same key with another body is a 409",
+    ),
+]
 
 
-@router.post("", status_code=http.HTTP_202_ACCEPTED, response_model=JobOut, operation_id="submit_job",
-             responses={**BODY_RESPONSES, 409: {"model": ErrorOut, "description": "Idempotency-Key reused with another body"}})
-def submit_job(body: JobIn, session: SessionDep, principal: Submitter, response: Response,
-               idempotency_key: IdempotencyHeader = None) -> JobOut:
+@router.post(
+    "",
+    status_code=http.HTTP_202_ACCEPTED,
+    response_model=JobOut,
+    operation_id="submit_job",
+    responses={
+        **BODY_RESPONSES,
+        409: {"model": ErrorOut, "description": "Idempotency-Key reused with another body"},
+    },
+)
+def submit_job(
+    body: JobIn,
+    session: SessionDep,
+    principal: Submitter,
+    response: Response,
+    idempotency_key: IdempotencyHeader = None,
+) -> JobOut:
     """Perceive, extract features, select (a*, lambda*), and queue the job's restarts.
 
     202 means the job's rows are committed: it will run. If the broker is down the restarts wait
@@ -51,8 +69,13 @@ def submit_job(body: JobIn, session: SessionDep, principal: Submitter, response:
 
 
 @router.get("", response_model=Page[JobOut], operation_id="list_jobs", responses=QUERY_RESPONSES)
-def list_jobs(session: SessionDep, principal: Reader, limit: Limit = 20, offset: Offset = 0,
-              status: Annotated[JobStatusName | None, Query()] = None) -> Page[JobOut]:
+def list_jobs(
+    session: SessionDep,
+    principal: Reader,
+    limit: Limit = 20,
+    offset: Offset = 0,
+    status: Annotated[JobStatusName | None, Query()] = None,
+) -> Page[JobOut]:
     """Jobs, newest first (a key's own; an admin's: all)."""
     rows, total = queries.list_jobs(session, limit, offset, owner=principal.owner, status=status)
     return Page[JobOut](items=[JobOut.of(j) for j in rows], total=total, limit=limit, offset=offset)
@@ -68,14 +91,23 @@ def get_job(job_id: str, session: SessionDep, principal: Reader) -> JobOut:
     return JobOut.of(job)
 
 
-@router.get("/{job_id}/curves", response_model=CurvesOut, operation_id="get_job_curves", responses=NOT_FOUND)
+@router.get(
+    "/{job_id}/curves", response_model=CurvesOut, operation_id="get_job_curves", responses=NOT_FOUND
+)
 def get_job_curves(job_id: str, session: SessionDep, principal: Reader) -> dict:
     """Learning curves of every restart (validation success and reward against env steps)."""
     job = service.get_job_for(session, principal, job_id)
-    return {"job_id": job.id, "restarts": [{"restart": r, "curve": c} for r, c in queries.restart_curves(session, job.id)]}
+    return {
+        "job_id": job.id,
+        "restarts": [
+            {"restart": r, "curve": c} for r, c in queries.restart_curves(session, job.id)
+        ],
+    }
 
 
-@router.post("/{job_id}/cancel", response_model=JobOut, operation_id="cancel_job", responses=NOT_FOUND)
+@router.post(
+    "/{job_id}/cancel", response_model=JobOut, operation_id="cancel_job", responses=NOT_FOUND
+)
 def cancel_job(job_id: str, session: SessionDep, principal: Submitter) -> JobOut:
     """Cancel: queued restarts stop now, running ones at their next progress report."""
     job = service.cancel_job(session, service.get_job_for(session, principal, job_id))

@@ -35,7 +35,9 @@ router = APIRouter(prefix="/v1", tags=["library"], responses=AUTH_RESPONSES)
 SortKey = Literal["updated", "score", "n_agents", "created"]
 
 
-@router.get("/cases", response_model=Page[CaseOut], operation_id="list_cases", responses=QUERY_RESPONSES)
+@router.get(
+    "/cases", response_model=Page[CaseOut], operation_id="list_cases", responses=QUERY_RESPONSES
+)
 def list_cases(
     session: SessionDep,
     _: Reader,
@@ -45,7 +47,9 @@ def list_cases(
 ) -> Page[CaseOut]:
     """The case library: features, chosen algorithm and hyperparameters, outcome, last update."""
     rows, total = queries.list_cases(session, limit, offset, status=status)
-    return Page[CaseOut](items=[CaseOut.model_validate(c) for c in rows], total=total, limit=limit, offset=offset)
+    return Page[CaseOut](
+        items=[CaseOut.model_validate(c) for c in rows], total=total, limit=limit, offset=offset
+    )
 
 
 def _case(session: SessionDep, case_id: str) -> Case:
@@ -55,22 +59,32 @@ def _case(session: SessionDep, case_id: str) -> Case:
     return case
 
 
-@router.get("/cases/{case_id}", response_model=CaseOut, operation_id="get_case", responses=NOT_FOUND)
+@router.get(
+    "/cases/{case_id}", response_model=CaseOut, operation_id="get_case", responses=NOT_FOUND
+)
 def get_case(case_id: str, session: SessionDep, _: Reader) -> CaseOut:
     """One case: its features, chosen (a*, lambda*) and outcome (the library is shared by every key)."""
     return CaseOut.model_validate(_case(session, case_id))
 
 
-@router.get("/cases/{case_id}/results", response_model=Items[CaseResultOut], operation_id="list_case_results",
-            responses=NOT_FOUND)
+@router.get(
+    "/cases/{case_id}/results",
+    response_model=Items[CaseResultOut],
+    operation_id="list_case_results",
+    responses=NOT_FOUND,
+)
 def list_case_results(case_id: str, session: SessionDep, _: Reader) -> Items[CaseResultOut]:
     """Every result that competed for the case, oldest first, with its outcome, the reason and its provenance."""
     rows = history(session, _case(session, case_id).id)
     return Items[CaseResultOut](items=[CaseResultOut.model_validate(r) for r in rows])
 
 
-@router.get("/cases/{case_id}/events", response_model=Items[CaseEventOut], operation_id="list_case_events",
-            responses=NOT_FOUND)
+@router.get(
+    "/cases/{case_id}/events",
+    response_model=Items[CaseEventOut],
+    operation_id="list_case_events",
+    responses=NOT_FOUND,
+)
 def list_case_events(case_id: str, session: SessionDep, _: Reader) -> Items[CaseEventOut]:
     """The case's audit trail: who quarantined, restored or imported it, when and why."""
     rows = curation.events(session, _case(session, case_id).id)
@@ -84,21 +98,38 @@ def _curate(session: SessionDep, case_id: str, status: str, actor: str, reason: 
     return CaseOut.model_validate(case)
 
 
-@router.post("/cases/{case_id}/quarantine", response_model=CaseOut, operation_id="quarantine_case",
-             responses={**NOT_FOUND, **BODY_RESPONSES})
-def quarantine_case(case_id: str, body: QuarantineIn, session: SessionDep, principal: Admin) -> CaseOut:
+@router.post(
+    "/cases/{case_id}/quarantine",
+    response_model=CaseOut,
+    operation_id="quarantine_case",
+    responses={**NOT_FOUND, **BODY_RESPONSES},
+)
+def quarantine_case(
+    case_id: str, body: QuarantineIn, session: SessionDep, principal: Admin
+) -> CaseOut:
     """Take a bad case out of selection and self-learning (admin); the reason joins its audit trail."""
     return _curate(session, case_id, "quarantined", principal.key_id or "local", body.reason)
 
 
-@router.post("/cases/{case_id}/restore", response_model=CaseOut, operation_id="restore_case",
-             responses={**NOT_FOUND, **BODY_RESPONSES})
-def restore_case(case_id: str, body: QuarantineIn, session: SessionDep, principal: Admin) -> CaseOut:
+@router.post(
+    "/cases/{case_id}/restore",
+    response_model=CaseOut,
+    operation_id="restore_case",
+    responses={**NOT_FOUND, **BODY_RESPONSES},
+)
+def restore_case(
+    case_id: str, body: QuarantineIn, session: SessionDep, principal: Admin
+) -> CaseOut:
     """Put a quarantined case back into selection (admin); the reason joins its audit trail."""
     return _curate(session, case_id, "active", principal.key_id or "local", body.reason)
 
 
-@router.post("/recommendations", response_model=Recommendation, operation_id="recommend", responses=BODY_RESPONSES)
+@router.post(
+    "/recommendations",
+    response_model=Recommendation,
+    operation_id="recommend",
+    responses=BODY_RESPONSES,
+)
 def recommend(body: RecommendationIn, session: SessionDep, _: Submitter) -> Recommendation:
     """Steps 1 to 3 of the online process without running anything. Takes a job's body as it is:
     what does not bear on the choice (budget, restarts, seed, eval_episodes) is listed in `ignored`."""
@@ -115,8 +146,15 @@ def list_algorithms(_: Reader) -> dict:
     """The algorithm registry (A, Lambda): each hyperparameter space and its defaults."""
     return {
         "items": [
-            {"name": e.name, "title": e.title, "version": e.version, "description": e.description,
-             "transfers_across_n": e.transfers_across_n, "defaults": e.defaults(), "space": e.space()}
+            {
+                "name": e.name,
+                "title": e.title,
+                "version": e.version,
+                "description": e.description,
+                "transfers_across_n": e.transfers_across_n,
+                "defaults": e.defaults(),
+                "space": e.space(),
+            }
             for e in registry.ALGORITHMS.values()
         ]
     }

@@ -18,7 +18,9 @@ from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, ErrorOut, NotF
 from app.jobs import find_policy_for, newest_run_artifact
 from app.models import Artifact, PolicyRecord
 
-router = APIRouter(prefix="/v1/policies", tags=["policies"], responses={**AUTH_RESPONSES, **NOT_FOUND})
+router = APIRouter(
+    prefix="/v1/policies", tags=["policies"], responses={**AUTH_RESPONSES, **NOT_FOUND}
+)
 
 
 class PolicyOut(BaseModel):
@@ -50,17 +52,30 @@ def _policy(session: SessionDep, policy_id: str, principal: Principal) -> Policy
 def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
     """A trained policy: its job, algorithm, hyperparameters and validation metrics."""
     p = _policy(session, policy_id, principal)
-    return {"id": p.id, "job_id": p.job_id, "run_id": p.run_id, "spec_id": p.spec_id, "algorithm": p.algorithm,
-            "hyperparameters": p.hyperparameters, "metrics": p.metrics, "created_at": p.created_at,
-            "checkpoint_url": f"/v1/policies/{p.id}/checkpoint", "episode_url": f"/v1/policies/{p.id}/episode",
-            "trajectory_urls": {fmt: f"/v1/policies/{p.id}/trajectory.{fmt}" for fmt in ("png", "svg")},
-            "attention_url": f"/v1/policies/{p.id}/attention",
-            "export_urls": {fmt: f"/v1/policies/{p.id}/export?format={fmt}" for fmt in EXPORT_EXT},
-            "act_url": f"/v1/policies/{p.id}/act"}
+    return {
+        "id": p.id,
+        "job_id": p.job_id,
+        "run_id": p.run_id,
+        "spec_id": p.spec_id,
+        "algorithm": p.algorithm,
+        "hyperparameters": p.hyperparameters,
+        "metrics": p.metrics,
+        "created_at": p.created_at,
+        "checkpoint_url": f"/v1/policies/{p.id}/checkpoint",
+        "episode_url": f"/v1/policies/{p.id}/episode",
+        "trajectory_urls": {fmt: f"/v1/policies/{p.id}/trajectory.{fmt}" for fmt in ("png", "svg")},
+        "attention_url": f"/v1/policies/{p.id}/attention",
+        "export_urls": {fmt: f"/v1/policies/{p.id}/export?format={fmt}" for fmt in EXPORT_EXT},
+        "act_url": f"/v1/policies/{p.id}/act",
+    }
 
 
-@router.get("/{policy_id}/checkpoint", operation_id="download_policy_checkpoint", response_class=Response,
-            responses={200: {"content": {"application/octet-stream": {}}}})
+@router.get(
+    "/{policy_id}/checkpoint",
+    operation_id="download_policy_checkpoint",
+    response_class=Response,
+    responses={200: {"content": {"application/octet-stream": {}}}},
+)
 def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """The trained weights (torch.save format; load with learn.training.load_policy).
 
@@ -69,48 +84,89 @@ def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) 
     art = session.get(Artifact, _policy(session, policy_id, principal).artifact_id)
     if art is None:
         raise NotFound("checkpoint of policy", policy_id[:64])
-    return Response(art.content, media_type=art.media_type,
-                    headers={"Content-Disposition": f'attachment; filename="{art.filename}"', "ETag": art.sha256})
+    return Response(
+        art.content,
+        media_type=art.media_type,
+        headers={
+            "Content-Disposition": f'attachment; filename="{art.filename}"',
+            "ETag": art.sha256,
+        },
+    )
 
 
-def _run_artifact(session: SessionDep, policy_id: str, principal: Principal, kind: str, media_type: str | None,
-                  what: str) -> Response:
+def _run_artifact(
+    session: SessionDep,
+    policy_id: str,
+    principal: Principal,
+    kind: str,
+    media_type: str | None,
+    what: str,
+) -> Response:
     """The newest artifact of this kind that the policy's run stored."""
-    art = newest_run_artifact(session, _policy(session, policy_id, principal).run_id, kind, media_type)
+    art = newest_run_artifact(
+        session, _policy(session, policy_id, principal).run_id, kind, media_type
+    )
     if art is None:
         raise NotFound(what, policy_id[:64])
-    return Response(art.content, media_type=art.media_type,
-                    headers={"Content-Disposition": f'inline; filename="{art.filename}"', "ETag": art.sha256})
+    return Response(
+        art.content,
+        media_type=art.media_type,
+        headers={"Content-Disposition": f'inline; filename="{art.filename}"', "ETag": art.sha256},
+    )
 
 
-@router.get("/{policy_id}/episode", operation_id="download_policy_episode", response_class=Response,
-            responses={200: {"content": {"application/x-npz": {}}}})
+@router.get(
+    "/{policy_id}/episode",
+    operation_id="download_policy_episode",
+    response_class=Response,
+    responses={200: {"content": {"application/x-npz": {}}}},
+)
 def download_episode(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """One recorded validation episode (cogrl-episode/1 .npz; load with sim.episode.load_episode)."""
-    return _run_artifact(session, policy_id, principal, "episode", None, "recorded episode of policy")
+    return _run_artifact(
+        session, policy_id, principal, "episode", None, "recorded episode of policy"
+    )
 
 
-@router.get("/{policy_id}/trajectory.png", operation_id="get_policy_trajectory_png", response_class=Response,
-            responses={200: {"content": {"image/png": {}}}})
+@router.get(
+    "/{policy_id}/trajectory.png",
+    operation_id="get_policy_trajectory_png",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}}},
+)
 def trajectory_png(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """The recorded episode's trajectory picture (paths, rings, slots, landmarks, obstacles)."""
-    return _run_artifact(session, policy_id, principal, "picture", "image/png", "trajectory picture of policy")
+    return _run_artifact(
+        session, policy_id, principal, "picture", "image/png", "trajectory picture of policy"
+    )
 
 
-@router.get("/{policy_id}/trajectory.svg", operation_id="get_policy_trajectory_svg", response_class=Response,
-            responses={200: {"content": {"image/svg+xml": {}}}})
+@router.get(
+    "/{policy_id}/trajectory.svg",
+    operation_id="get_policy_trajectory_svg",
+    response_class=Response,
+    responses={200: {"content": {"image/svg+xml": {}}}},
+)
 def trajectory_svg(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """The same picture as SVG."""
-    return _run_artifact(session, policy_id, principal, "picture", "image/svg+xml", "trajectory picture of policy")
+    return _run_artifact(
+        session, policy_id, principal, "picture", "image/svg+xml", "trajectory picture of policy"
+    )
 
 
-@router.get("/{policy_id}/attention", operation_id="get_policy_attention", response_class=Response,
-            responses={200: {"content": {"application/json": {}}}})
+@router.get(
+    "/{policy_id}/attention",
+    operation_id="get_policy_attention",
+    response_class=Response,
+    responses={200: {"content": {"application/json": {}}}},
+)
 def attention(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """CBAM's spatial attention over agent 0's egocentric grid at a few steps of a test episode
     (`cogrl-attention/1`: per step the (G, G) map in [0, 1] and the grid's channels); 404 when the
     policy has none (use_cbam off, or an algorithm without CBAM)."""
-    return _run_artifact(session, policy_id, principal, "attention", None, "attention maps of policy")
+    return _run_artifact(
+        session, policy_id, principal, "attention", None, "attention maps of policy"
+    )
 
 
 # --- export and act ----------------------------------------------------------------------------
@@ -129,21 +185,41 @@ def _refusal(session: SessionDep, policy: PolicyRecord) -> HTTPException | None:
     if art is None:
         return None
     reason = json.loads(art.content).get("reason", "unknown")
-    return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"policy {policy.id} cannot be exported: {reason}")
+    return HTTPException(
+        status.HTTP_422_UNPROCESSABLE_CONTENT, f"policy {policy.id} cannot be exported: {reason}"
+    )
 
 
 def _pending(policy: PolicyRecord, what: str) -> str:
     queue.request_export(policy.id)
-    return (f"policy {policy.id} was made before exports existed; a worker is writing its {what} now. "
-            f"Retry in {RETRY_AFTER_S} s")
+    return (
+        f"policy {policy.id} was made before exports existed; a worker is writing its {what} now. "
+        f"Retry in {RETRY_AFTER_S} s"
+    )
 
 
-@router.get("/{policy_id}/export", operation_id="export_policy", response_class=Response,
-            responses={200: {"content": {"application/octet-stream": {}}, "description": "the model file"},
-                       202: {"model": ErrorOut, "description": "the file is being made (older policy); see Retry-After"},
-                       **_EXPORT_RESPONSES, **BODY_RESPONSES})
-def export(policy_id: str, session: SessionDep, principal: Reader,
-           format: inference.Format = Query("onnx", description="onnx (onnxruntime, any language) or torchscript (torch.jit.load)")) -> Response:
+@router.get(
+    "/{policy_id}/export",
+    operation_id="export_policy",
+    response_class=Response,
+    responses={
+        200: {"content": {"application/octet-stream": {}}, "description": "the model file"},
+        202: {
+            "model": ErrorOut,
+            "description": "the file is being made (older policy); see Retry-After",
+        },
+        **_EXPORT_RESPONSES,
+        **BODY_RESPONSES,
+    },
+)
+def export(
+    policy_id: str,
+    session: SessionDep,
+    principal: Reader,
+    format: inference.Format = Query(
+        "onnx", description="onnx (onnxruntime, any language) or torchscript (torch.jit.load)"
+    ),
+) -> Response:
     """The policy as a model file: (grid, vec, adj) -> per-agent Q-values or logits, batch (and, where
     the policy allows, agent) axes dynamic; the metadata carries the observation spec, algorithm,
     hyperparameters and spec hash (worker/export.py). A policy made before exports existed answers
@@ -151,33 +227,60 @@ def export(policy_id: str, session: SessionDep, principal: Reader,
     p = _policy(session, policy_id, principal)
     art = newest_run_artifact(session, p.run_id, format)
     if art is not None:
-        return Response(art.content, media_type=art.media_type,
-                        headers={"Content-Disposition": f'attachment; filename="policy-{p.id}.{EXPORT_EXT[format]}"',
-                                 "ETag": art.sha256})
+        return Response(
+            art.content,
+            media_type=art.media_type,
+            headers={
+                "Content-Disposition": f'attachment; filename="policy-{p.id}.{EXPORT_EXT[format]}"',
+                "ETag": art.sha256,
+            },
+        )
     refusal = _refusal(session, p)
     if refusal is not None:
         raise refusal
-    return JSONResponse({"detail": _pending(p, f"{format} file")}, status_code=status.HTTP_202_ACCEPTED,
-                        headers={"Retry-After": str(RETRY_AFTER_S)})
+    return JSONResponse(
+        {"detail": _pending(p, f"{format} file")},
+        status_code=status.HTTP_202_ACCEPTED,
+        headers={"Retry-After": str(RETRY_AFTER_S)},
+    )
 
 
-@router.post("/{policy_id}/act", response_model=inference.ActOut, response_model_exclude_unset=True,
-             operation_id="act_policy",
-             responses={409: {"model": ErrorOut, "description": "the ONNX file is being made (older policy); see Retry-After"},
-                        **_EXPORT_RESPONSES, **BODY_RESPONSES})
-def act(policy_id: str, body: inference.ActIn, session: SessionDep, principal: Reader) -> dict[str, Any]:
+@router.post(
+    "/{policy_id}/act",
+    response_model=inference.ActOut,
+    response_model_exclude_unset=True,
+    operation_id="act_policy",
+    responses={
+        409: {
+            "model": ErrorOut,
+            "description": "the ONNX file is being made (older policy); see Retry-After",
+        },
+        **_EXPORT_RESPONSES,
+        **BODY_RESPONSES,
+    },
+)
+def act(
+    policy_id: str, body: inference.ActIn, session: SessionDep, principal: Reader
+) -> dict[str, Any]:
     """Greedy actions of the policy for a batch of observations (the PettingZoo adapter's layout)
     or world states (the server observes them with the policy's scenario), run by onnxruntime on
     the policy's ONNX file; `return_values` adds the model's per-action values. r_maddpg returns
     its GRU state as `hidden`, to pass back with the next step."""
     p = _policy(session, policy_id, principal)
-    onnx_id = session.scalar(select(Artifact.id).where(Artifact.run_id == p.run_id, Artifact.kind == "onnx")
-                             .order_by(Artifact.created_at.desc()).limit(1))
+    onnx_id = session.scalar(
+        select(Artifact.id)
+        .where(Artifact.run_id == p.run_id, Artifact.kind == "onnx")
+        .order_by(Artifact.created_at.desc())
+        .limit(1)
+    )
     if onnx_id is None:
         refusal = _refusal(session, p)
         if refusal is not None:
             raise refusal
-        raise HTTPException(status.HTTP_409_CONFLICT, _pending(p, "ONNX file"),
-                            headers={"Retry-After": str(RETRY_AFTER_S)})
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            _pending(p, "ONNX file"),
+            headers={"Retry-After": str(RETRY_AFTER_S)},
+        )
     model = inference.cache().get(onnx_id, lambda: session.get(Artifact, onnx_id).content)
     return {"policy_id": p.id, **inference.act(model, body, json.loads(model.meta["trained_on"]))}

@@ -17,7 +17,9 @@ from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, Conflict, Erro
 from app.models import Cycle, CycleStatus
 from app.schemas import CycleIn, CycleOut, Page
 
-router = APIRouter(prefix="/v1/self-learning/runs", tags=["self-learning"], responses=AUTH_RESPONSES)
+router = APIRouter(
+    prefix="/v1/self-learning/runs", tags=["self-learning"], responses=AUTH_RESPONSES
+)
 
 
 def actor_of(principal: Any) -> str:
@@ -32,14 +34,25 @@ def _cycle(session: SessionDep, cycle_id: str) -> Cycle:
     return cycle
 
 
-@router.post("", status_code=http.HTTP_202_ACCEPTED, response_model=CycleOut, operation_id="start_self_learning_cycle",
-             responses={**BODY_RESPONSES, 409: {"model": ErrorOut, "description": "a cycle is already under way"}})
-def start_cycle(session: SessionDep, principal: Admin, response: Response,
-                body: CycleIn | None = Body(None)) -> CycleOut:
+@router.post(
+    "",
+    status_code=http.HTTP_202_ACCEPTED,
+    response_model=CycleOut,
+    operation_id="start_self_learning_cycle",
+    responses={
+        **BODY_RESPONSES,
+        409: {"model": ErrorOut, "description": "a cycle is already under way"},
+    },
+)
+def start_cycle(
+    session: SessionDep, principal: Admin, response: Response, body: CycleIn | None = Body(None)
+) -> CycleOut:
     """Start a self-learning cycle now (admin): sample cases, queue their candidates as jobs; 409 while one runs."""
     plan = service.make_plan(body)
     try:
-        cycle, run_ids = service.start_cycle(session, plan=plan, trigger="api", actor=actor_of(principal))
+        cycle, run_ids = service.start_cycle(
+            session, plan=plan, trigger="api", actor=actor_of(principal)
+        )
     except service.CycleBusy as exc:
         raise Conflict(f"a self-learning cycle is already under way: {exc}") from exc
     session.commit()  # send only after the rows exist
@@ -49,20 +62,33 @@ def start_cycle(session: SessionDep, principal: Admin, response: Response,
 
 
 @router.get("", response_model=Page[CycleOut], operation_id="list_self_learning_cycles")
-def list_cycles(session: SessionDep, _: Reader, limit: Limit = 20, offset: Offset = 0) -> Page[CycleOut]:
+def list_cycles(
+    session: SessionDep, _: Reader, limit: Limit = 20, offset: Offset = 0
+) -> Page[CycleOut]:
     """Self-learning cycles, newest first."""
     rows, total = queries.list_cycles(session, limit, offset)
-    return Page[CycleOut](items=[cycle_view(session, c) for c in rows], total=total, limit=limit, offset=offset)
+    return Page[CycleOut](
+        items=[cycle_view(session, c) for c in rows], total=total, limit=limit, offset=offset
+    )
 
 
-@router.get("/{cycle_id}", response_model=CycleOut, operation_id="get_self_learning_cycle", responses=NOT_FOUND)
+@router.get(
+    "/{cycle_id}",
+    response_model=CycleOut,
+    operation_id="get_self_learning_cycle",
+    responses=NOT_FOUND,
+)
 def get_cycle(cycle_id: str, session: SessionDep, _: Reader) -> CycleOut:
     """One cycle: sampled cases and why, every candidate with its job and outcome, what was kept and why."""
     return cycle_view(session, _cycle(session, cycle_id))
 
 
-@router.post("/{cycle_id}/cancel", response_model=CycleOut, operation_id="cancel_self_learning_cycle",
-             responses=NOT_FOUND)
+@router.post(
+    "/{cycle_id}/cancel",
+    response_model=CycleOut,
+    operation_id="cancel_self_learning_cycle",
+    responses=NOT_FOUND,
+)
 def cancel_cycle(cycle_id: str, session: SessionDep, principal: Admin) -> CycleOut:
     """Cancel a running cycle (admin): its open candidate jobs are cancelled, the finished ones stay filed."""
     cycle = _cycle(session, cycle_id)

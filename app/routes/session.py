@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 from fastapi import APIRouter, HTTPException, Response
 from fastapi import status as http
@@ -19,7 +19,9 @@ router = APIRouter(prefix="/v1/session", tags=["session"])
 
 
 class LoginIn(Strict):
-    key: str = Field(min_length=1, max_length=keys.MAX_KEY_LEN, description="an API key from `cogrl keys create`")
+    key: str = Field(
+        min_length=1, max_length=keys.MAX_KEY_LEN, description="an API key from `cogrl keys create`"
+    )
 
 
 class SessionOut(BaseModel):
@@ -28,21 +30,39 @@ class SessionOut(BaseModel):
     expires_at: datetime | None = None
 
 
-@router.post("", response_model=SessionOut, operation_id="create_session",
-             responses={**AUTH_RESPONSES, **BODY_RESPONSES})
-def create_session(body: LoginIn, session: SessionDep, settings: SettingsDep, response: Response) -> SessionOut:
+@router.post(
+    "",
+    response_model=SessionOut,
+    operation_id="create_session",
+    responses={**AUTH_RESPONSES, **BODY_RESPONSES},
+)
+def create_session(
+    body: LoginIn, session: SessionDep, settings: SettingsDep, response: Response
+) -> SessionOut:
     """Log in: check the key and set the session cookie (HttpOnly, Secure, SameSite=Strict)."""
     retry_after = check_rate("login", settings)  # one shared budget for guesses, whoever sends them
     if retry_after is not None:
-        raise HTTPException(http.HTTP_429_TOO_MANY_REQUESTS, "too many logins; try again later",
-                            headers={"Retry-After": str(retry_after)})
+        raise HTTPException(
+            http.HTTP_429_TOO_MANY_REQUESTS,
+            "too many logins; try again later",
+            headers={"Retry-After": str(retry_after)},
+        )
     row = keys.authenticate(session, body.key)
     if row is None:
         raise unauthorized("this API key is not valid (unknown, malformed or revoked)")
     token, expires = session_token(settings, row)
-    response.set_cookie(SESSION_COOKIE, token, max_age=settings.session_max_age_s, httponly=True, secure=True,
-                        samesite="strict", path="/")
-    return SessionOut(key_id=row.id, scope=row.scope, expires_at=datetime.fromtimestamp(expires, timezone.utc))
+    response.set_cookie(
+        SESSION_COOKIE,
+        token,
+        max_age=settings.session_max_age_s,
+        httponly=True,
+        secure=True,
+        samesite="strict",
+        path="/",
+    )
+    return SessionOut(
+        key_id=row.id, scope=row.scope, expires_at=datetime.fromtimestamp(expires, UTC)
+    )
 
 
 @router.get("", response_model=SessionOut, operation_id="get_session", responses=AUTH_RESPONSES)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Any, Literal
 from urllib.parse import quote, urlencode
@@ -64,8 +64,11 @@ class PageError(Exception):
         self.status_code, self.message = status_code, message
 
 
-def page_principal(request: Request, session: SessionDep,
-                   credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Principal:
+def page_principal(
+    request: Request,
+    session: SessionDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
+) -> Principal:
     try:
         principal = current_principal(request, session, credentials)
     except HTTPException as exc:
@@ -88,19 +91,32 @@ def login_redirect(_: Request, exc: Exception) -> Response:
 
 def page_error(request: Request, exc: Exception) -> Response:
     assert isinstance(exc, PageError)
-    return templates.TemplateResponse(request, "error.html", {"status": exc.status_code, "message": exc.message,
-                                                              "principal": None}, status_code=exc.status_code)
+    return templates.TemplateResponse(
+        request,
+        "error.html",
+        {"status": exc.status_code, "message": exc.message, "principal": None},
+        status_code=exc.status_code,
+    )
 
 
 def is_page(request: Request) -> bool:
-    return not request.url.path.startswith(("/v1/", "/healthz", "/readyz", "/openapi.json", "/docs"))
+    return not request.url.path.startswith(
+        ("/v1/", "/healthz", "/readyz", "/openapi.json", "/docs")
+    )
 
 
 def page_validation_error(request: Request, exc: RequestValidationError) -> Response:
     """A bad query parameter of a page: 422 as an HTML page whose message names the parameter."""
-    msgs = [f"{'.'.join(str(p) for p in e.get('loc', ()) if p != 'query')}: {e.get('msg', '')}" for e in exc.errors()]
-    return templates.TemplateResponse(request, "error.html", {"status": 422, "message": "; ".join(msgs), "principal": None},
-                                      status_code=422)
+    msgs = [
+        f"{'.'.join(str(p) for p in e.get('loc', ()) if p != 'query')}: {e.get('msg', '')}"
+        for e in exc.errors()
+    ]
+    return templates.TemplateResponse(
+        request,
+        "error.html",
+        {"status": 422, "message": "; ".join(msgs), "principal": None},
+        status_code=422,
+    )
 
 
 def page_domain_error(request: Request, exc: CogrlError) -> Response:
@@ -110,7 +126,9 @@ def page_domain_error(request: Request, exc: CogrlError) -> Response:
     return page_error(request, PageError(http_status(exc), exc.message))
 
 
-def render(request: Request, name: str, principal: Principal | None, **context: Any) -> HTMLResponse:
+def render(
+    request: Request, name: str, principal: Principal | None, **context: Any
+) -> HTMLResponse:
     context.update(principal=principal, auth=get_settings().auth, path=request.url.path)
     return templates.TemplateResponse(request, name, context)
 
@@ -143,7 +161,9 @@ def metric(metrics: dict[str, Any] | None, key: str) -> float | None:
     return v.get("mean") if isinstance(v, dict) else v
 
 
-def key_hyperparameters(algorithm: str, hp: dict[str, Any], limit: int = 4) -> list[tuple[str, Any]]:
+def key_hyperparameters(
+    algorithm: str, hp: dict[str, Any], limit: int = 4
+) -> list[tuple[str, Any]]:
     """The hyperparameters that differ from the registry's defaults: what makes this choice this one."""
     try:
         defaults = registry.get(algorithm).defaults()
@@ -158,7 +178,7 @@ templates.env.globals.update(scenario=scenario_label, metric=metric, key_hp=key_
 def _fmt_time(value: datetime | None) -> str:
     if value is None:
         return "—"
-    return value.astimezone(timezone.utc).strftime("%Y-%m-%d %H:%M")
+    return value.astimezone(UTC).strftime("%Y-%m-%d %H:%M")
 
 
 def _num(value: Any, digits: int = 3) -> str:
@@ -181,12 +201,24 @@ def curves_of(session: SessionDep, job_id: str) -> list[list[dict[str, Any]]]:
 
 
 def curve_charts(curves: list[list[dict[str, Any]]]) -> list[Any]:
-    out = [charts.band_chart(curves, "success_rate", "success rate %", "validation success rate over training", (0, 100)),
-           charts.band_chart(curves, "mean_reward", "reward per step", "validation reward over training")]
+    out = [
+        charts.band_chart(
+            curves,
+            "success_rate",
+            "success rate %",
+            "validation success rate over training",
+            (0, 100),
+        ),
+        charts.band_chart(
+            curves, "mean_reward", "reward per step", "validation reward over training"
+        ),
+    ]
     return [c for c in out if c is not None]
 
 
-def policy_assets(session: SessionDep, policy_id: str | None, principal: Principal) -> dict[str, Any] | None:
+def policy_assets(
+    session: SessionDep, policy_id: str | None, principal: Principal
+) -> dict[str, Any] | None:
     """What the page can show of a policy: its downloads, picture and attention (if this caller may see them)."""
     if not policy_id:
         return None
@@ -201,17 +233,40 @@ def policy_assets(session: SessionDep, policy_id: str | None, principal: Princip
         art = job_service.newest_run_artifact(session, policy.run_id, "attention")
         doc = json.loads(art.content) if art is not None else None
         if doc:
-            attention = {"agent": doc["agent"], "seed": doc["seed"], "episode_steps": doc["episode_steps"],
-                         "maps": [(s["t"], charts.attention_map(s["attention"], s["view"],
-                                                               f"attention of agent {doc['agent']} at step {s['t']}"))
-                                  for s in doc["steps"]]}
+            attention = {
+                "agent": doc["agent"],
+                "seed": doc["seed"],
+                "episode_steps": doc["episode_steps"],
+                "maps": [
+                    (
+                        s["t"],
+                        charts.attention_map(
+                            s["attention"],
+                            s["view"],
+                            f"attention of agent {doc['agent']} at step {s['t']}",
+                        ),
+                    )
+                    for s in doc["steps"]
+                ],
+            }
     hp = policy.hyperparameters or {}
-    return {"id": policy.id, "hidden": False, "algorithm": policy.algorithm, "picture": "picture" in kinds,
-            "episode": "episode" in kinds, "attention": attention,
-            "why_no_attention": (None if attention else
-                                 "CBAM is off for this policy (use_cbam: false)" if hp.get("use_cbam") is False else
-                                 f"{policy.algorithm} has no CBAM spatial attention" if "use_cbam" not in hp else
-                                 "this policy was trained before attention maps were recorded")}
+    return {
+        "id": policy.id,
+        "hidden": False,
+        "algorithm": policy.algorithm,
+        "picture": "picture" in kinds,
+        "episode": "episode" in kinds,
+        "attention": attention,
+        "why_no_attention": (
+            None
+            if attention
+            else "CBAM is off for this policy (use_cbam: false)"
+            if hp.get("use_cbam") is False
+            else f"{policy.algorithm} has no CBAM spatial attention"
+            if "use_cbam" not in hp
+            else "this policy was trained before attention maps were recorded"
+        ),
+    }
 
 
 # --- pages -----------------------------------------------------------------------------------
@@ -223,24 +278,31 @@ def home(_: Viewer) -> Response:
 
 
 @router.get("/login", response_class=HTMLResponse)
-def login(request: Request, next: Annotated[str, Query(max_length=2000)] = "/cases") -> HTMLResponse:
+def login(
+    request: Request, next: Annotated[str, Query(max_length=2000)] = "/cases"
+) -> HTMLResponse:
     # Only paths of this site: never a redirect elsewhere ("//host" and "/\host" are other sites).
     target = next if next.startswith("/") and not next.startswith(("//", "/\\")) else "/cases"
     return render(request, "login.html", None, next=target)
 
 
-CaseSort = Literal["improved", "updated", "created", "n_agents", "success", "steps", "reward", "score", "restarts"]
+CaseSort = Literal[
+    "improved", "updated", "created", "n_agents", "success", "steps", "reward", "score", "restarts"
+]
 
 
 # The library's count and chart change only when the library does, and every write to a case
 # changes library_state's token (app.cognition.library.bump): they are kept per token and filter,
 # so a page view costs one primary-key read for them instead of a pass over every case.
-_summaries: dict[tuple[Any, ...], tuple[int, dict[str, list[tuple[int, float, int]]], list[str]]] = {}
+_summaries: dict[
+    tuple[Any, ...], tuple[int, dict[str, list[tuple[int, float, int]]], list[str]]
+] = {}
 _SUMMARIES_KEPT = 256
 
 
-def _library_summary(session: SessionDep, filters: tuple[Any, ...], where: list[Any]) -> tuple[
-        int, dict[str, list[tuple[int, float, int]]], list[str]]:
+def _library_summary(
+    session: SessionDep, filters: tuple[Any, ...], where: list[Any]
+) -> tuple[int, dict[str, list[tuple[int, float, int]]], list[str]]:
     key = (str(session.get_bind().engine.url), state_token(session), filters)
     if key in _summaries:
         return _summaries[key]
@@ -260,10 +322,14 @@ def _library_summary(session: SessionDep, filters: tuple[Any, ...], where: list[
 
 @router.get("/cases", response_class=HTMLResponse)
 def cases_page(
-    request: Request, session: SessionDep, principal: Viewer,
+    request: Request,
+    session: SessionDep,
+    principal: Viewer,
     kind: Annotated[Literal["formation", "containment"] | None, Query()] = None,
     algorithm: Annotated[str | None, Query(max_length=32)] = None,
-    origin: Annotated[Literal["online", "self_learning", "seeded", "imported"] | None, Query()] = None,
+    origin: Annotated[
+        Literal["online", "self_learning", "seeded", "imported"] | None, Query()
+    ] = None,
     status: Annotated[Literal["active", "quarantined"] | None, Query()] = None,
     n_min: Annotated[int | None, Query(ge=1, le=200)] = None,
     n_max: Annotated[int | None, Query(ge=1, le=200)] = None,
@@ -274,18 +340,51 @@ def cases_page(
 ) -> HTMLResponse:
     """The case library: one row per case, filtered, sorted and paginated in SQL; the chart
     aggregates outcome by team size and algorithm in SQL too, so neither grows with the library."""
-    if algorithm and algorithm not in registry.ALGORITHMS and not queries.algorithm_in_library(session, algorithm):
-        raise RequestValidationError([{"loc": ("query", "algorithm"), "msg": f"unknown algorithm {algorithm!r}",
-                                       "type": "value_error"}])
+    if (
+        algorithm
+        and algorithm not in registry.ALGORITHMS
+        and not queries.algorithm_in_library(session, algorithm)
+    ):
+        raise RequestValidationError(
+            [
+                {
+                    "loc": ("query", "algorithm"),
+                    "msg": f"unknown algorithm {algorithm!r}",
+                    "type": "value_error",
+                }
+            ]
+        )
     where = queries.case_filters(kind, algorithm, origin, status, n_min, n_max)
-    total, series, algorithms = _library_summary(session, (kind, algorithm, origin, status, n_min, n_max), where)
-    rows = queries.case_rows(session, where, sort, order, per_page, queries.page_offset(page, per_page))
+    total, series, algorithms = _library_summary(
+        session, (kind, algorithm, origin, status, n_min, n_max), where
+    )
+    rows = queries.case_rows(
+        session, where, sort, order, per_page, queries.page_offset(page, per_page)
+    )
     pages = queries.page_count(total, per_page)
-    return render(request, "cases.html", principal, rows=rows, total=total, page=page, pages=pages, per_page=per_page,
-                  chart=charts.outcome_chart(series, "success rate against team size, by algorithm"),
-                  algorithms=algorithms, filters={"kind": kind, "algorithm": algorithm, "origin": origin, "status": status,
-                                                  "n_min": n_min, "n_max": n_max, "sort": sort, "order": order},
-                  url=lambda **kw: page_url(request, **kw))
+    return render(
+        request,
+        "cases.html",
+        principal,
+        rows=rows,
+        total=total,
+        page=page,
+        pages=pages,
+        per_page=per_page,
+        chart=charts.outcome_chart(series, "success rate against team size, by algorithm"),
+        algorithms=algorithms,
+        filters={
+            "kind": kind,
+            "algorithm": algorithm,
+            "origin": origin,
+            "status": status,
+            "n_min": n_min,
+            "n_max": n_max,
+            "sort": sort,
+            "order": order,
+        },
+        url=lambda **kw: page_url(request, **kw),
+    )
 
 
 # On a large library the case page shows neighbours from the matrix this process already holds
@@ -301,7 +400,11 @@ _held: dict[str, tuple[matcher.Snapshot, float]] = {}
 def neighbour_snapshot(session: SessionDep) -> matcher.Snapshot:
     key = str(session.get_bind().engine.url)
     held = _held.get(key)
-    if held is not None and len(held[0]) >= STALE_FROM_CASES and time.monotonic() - held[1] < NEIGHBOURS_STALE_S:
+    if (
+        held is not None
+        and len(held[0]) >= STALE_FROM_CASES
+        and time.monotonic() - held[1] < NEIGHBOURS_STALE_S
+    ):
         return held[0]
     snap = matcher.snapshot(session)
     _held[key] = (snap, time.monotonic())
@@ -309,7 +412,9 @@ def neighbour_snapshot(session: SessionDep) -> matcher.Snapshot:
 
 
 @router.get("/cases/{case_id}", response_class=HTMLResponse)
-def case_page(case_id: str, request: Request, session: SessionDep, principal: Viewer) -> HTMLResponse:
+def case_page(
+    case_id: str, request: Request, session: SessionDep, principal: Viewer
+) -> HTMLResponse:
     case = by_id(session, Case, case_id)
     if case is None:
         raise PageError(404, f"case {case_id[:64]} not found")
@@ -320,106 +425,216 @@ def case_page(case_id: str, request: Request, session: SessionDep, principal: Vi
     found = matcher.nearest(snap, case.features, 6, exclude=[case.id])[:5]
     near = queries.cases_by_id(session, [m.case_id for m in found])
     specs = queries.spec_bodies(session, list(near))
-    neighbours = [{"match": m, "case": near[m.case_id], "body": specs.get(m.case_id, {})} for m in found if m.case_id in near]
+    neighbours = [
+        {"match": m, "case": near[m.case_id], "body": specs.get(m.case_id, {})}
+        for m in found
+        if m.case_id in near
+    ]
     best_job = session.get(Job, best.job_id) if best is not None and best.job_id else None
-    visible = job_service.find_job_for(session, principal, best_job.id) if best_job is not None else None
+    visible = (
+        job_service.find_job_for(session, principal, best_job.id) if best_job is not None else None
+    )
     curves = curves_of(session, visible.id) if visible is not None else []
     policy_id = (best_job.result or {}).get("policy_id") if best_job is not None else None
-    return render(request, "case.html", principal, case=case, results=results, best=best, best_job=best_job,
-                  neighbours=neighbours, curves=curve_charts(curves), policy=policy_assets(session, policy_id, principal),
-                  library_size=len(snap))
+    return render(
+        request,
+        "case.html",
+        principal,
+        case=case,
+        results=results,
+        best=best,
+        best_job=best_job,
+        neighbours=neighbours,
+        curves=curve_charts(curves),
+        policy=policy_assets(session, policy_id, principal),
+        library_size=len(snap),
+    )
 
 
-def _jobs_context(session: SessionDep, principal: Principal, status: str | None, page: int, per_page: int) -> dict[str, Any]:
-    rows, total = queries.list_jobs(session, per_page, queries.page_offset(page, per_page), owner=principal.owner,
-                                    status=status)
-    return {"jobs": [JobOut.of(j).model_dump() for j in rows], "total": total, "page": page,
-            "pages": queries.page_count(total, per_page), "status": status, "per_page": per_page}
+def _jobs_context(
+    session: SessionDep, principal: Principal, status: str | None, page: int, per_page: int
+) -> dict[str, Any]:
+    rows, total = queries.list_jobs(
+        session, per_page, queries.page_offset(page, per_page), owner=principal.owner, status=status
+    )
+    return {
+        "jobs": [JobOut.of(j).model_dump() for j in rows],
+        "total": total,
+        "page": page,
+        "pages": queries.page_count(total, per_page),
+        "status": status,
+        "per_page": per_page,
+    }
 
 
 @router.get("/jobs", response_class=HTMLResponse)
-def jobs_page(request: Request, session: SessionDep, principal: Viewer,
-              status: Annotated[JobStatusName | None, Query()] = None,
-              page: Annotated[int, Query(ge=1, le=100_000)] = 1,
-              per_page: Annotated[int, Query(ge=1, le=200)] = 25) -> HTMLResponse:
-    return render(request, "jobs.html", principal, statuses=JOB_STATUSES, url=lambda **kw: page_url(request, **kw),
-                  live_url=page_url(request).replace("/jobs", "/jobs/live", 1),
-                  **_jobs_context(session, principal, status, page, per_page))
+def jobs_page(
+    request: Request,
+    session: SessionDep,
+    principal: Viewer,
+    status: Annotated[JobStatusName | None, Query()] = None,
+    page: Annotated[int, Query(ge=1, le=100_000)] = 1,
+    per_page: Annotated[int, Query(ge=1, le=200)] = 25,
+) -> HTMLResponse:
+    return render(
+        request,
+        "jobs.html",
+        principal,
+        statuses=JOB_STATUSES,
+        url=lambda **kw: page_url(request, **kw),
+        live_url=page_url(request).replace("/jobs", "/jobs/live", 1),
+        **_jobs_context(session, principal, status, page, per_page),
+    )
 
 
 @router.get("/jobs/live", response_class=HTMLResponse)
-def jobs_live(request: Request, session: SessionDep, principal: Viewer,
-              status: Annotated[JobStatusName | None, Query()] = None,
-              page: Annotated[int, Query(ge=1, le=100_000)] = 1,
-              per_page: Annotated[int, Query(ge=1, le=200)] = 25) -> HTMLResponse:
+def jobs_live(
+    request: Request,
+    session: SessionDep,
+    principal: Viewer,
+    status: Annotated[JobStatusName | None, Query()] = None,
+    page: Annotated[int, Query(ge=1, le=100_000)] = 1,
+    per_page: Annotated[int, Query(ge=1, le=200)] = 25,
+) -> HTMLResponse:
     """The jobs table alone, for the list page to poll."""
-    return fragment(request, "_jobs_table.html", principal=principal, **_jobs_context(session, principal, status, page, per_page))
+    return fragment(
+        request,
+        "_jobs_table.html",
+        principal=principal,
+        **_jobs_context(session, principal, status, page, per_page),
+    )
 
 
 @router.get("/jobs/new", response_class=HTMLResponse)
-def new_job_page(request: Request, principal: Viewer,
-                 preset: Annotated[Literal[tuple(PRESETS)] | None, Query()] = "formation-5") -> HTMLResponse:  # type: ignore[valid-type]
+def new_job_page(
+    request: Request,
+    principal: Viewer,
+    preset: Annotated[Literal[tuple(PRESETS)] | None, Query()] = "formation-5",
+) -> HTMLResponse:  # type: ignore[valid-type]
     defaults = ScenarioSpec().to_dict()
-    task_fields = ["kind", "n_agents", "n_landmarks", "max_steps", "success_threshold", "collision_penalty",
-                   "distance_clip", "min_ring_radius"]
-    env_fields = ["map_size", "n_obstacles", "seed", "agent_radius", "obstacle_radius", "detection_radius",
-                  "communication_radius", "mass", "speed", "dt"]
+    task_fields = [
+        "kind",
+        "n_agents",
+        "n_landmarks",
+        "max_steps",
+        "success_threshold",
+        "collision_penalty",
+        "distance_clip",
+        "min_ring_radius",
+    ]
+    env_fields = [
+        "map_size",
+        "n_obstacles",
+        "seed",
+        "agent_radius",
+        "obstacle_radius",
+        "detection_radius",
+        "communication_radius",
+        "mass",
+        "speed",
+        "dt",
+    ]
     integers = {"n_agents", "n_landmarks", "max_steps", "n_obstacles", "seed"}
 
     def field(group: str, name: str) -> dict[str, Any]:
         low, high = LIMITS.get(name, (None, None))
-        return {"group": group, "name": name, "id": f"{group}.{name}", "int": name in integers,
-                "low": low, "high": high, "default": defaults.get(name)}
+        return {
+            "group": group,
+            "name": name,
+            "id": f"{group}.{name}",
+            "int": name in integers,
+            "low": low,
+            "high": high,
+            "default": defaults.get(name),
+        }
 
     settings = get_settings()
-    return render(request, "new_job.html", principal, presets=PRESETS, preset=preset,
-                  task_fields=[field("task", n) for n in task_fields if n != "kind"],
-                  env_fields=[field("environment", n) for n in env_fields],
-                  algorithms=list(registry.ALGORITHMS.values()), max_env_steps=settings.max_env_steps,
-                  max_restarts=settings.max_restarts, eval_episodes=settings.eval_episodes)
+    return render(
+        request,
+        "new_job.html",
+        principal,
+        presets=PRESETS,
+        preset=preset,
+        task_fields=[field("task", n) for n in task_fields if n != "kind"],
+        env_fields=[field("environment", n) for n in env_fields],
+        algorithms=list(registry.ALGORITHMS.values()),
+        max_env_steps=settings.max_env_steps,
+        max_restarts=settings.max_restarts,
+        eval_episodes=settings.eval_episodes,
+    )
 
 
 def _job_live_context(session: SessionDep, job: Job, principal: Principal) -> dict[str, Any]:
     view = JobOut.of(job).model_dump()
     result = job.result or {}
-    return {"job": view, "curves": curve_charts(curves_of(session, job.id)),
-            "policy": policy_assets(session, result.get("policy_id"), principal),
-            "policies": {r["restart"]: r.get("policy_id") for r in result.get("restarts", [])}}
+    return {
+        "job": view,
+        "curves": curve_charts(curves_of(session, job.id)),
+        "policy": policy_assets(session, result.get("policy_id"), principal),
+        "policies": {r["restart"]: r.get("policy_id") for r in result.get("restarts", [])},
+    }
 
 
 @router.get("/jobs/{job_id}", response_class=HTMLResponse)
 def job_page(job_id: str, request: Request, session: SessionDep, principal: Viewer) -> HTMLResponse:
     job = job_service.get_job_for(session, principal, job_id)  # NotFound renders as the 404 page
     neighbours = (job.selection or {}).get("neighbours", [])
-    return render(request, "job.html", principal, neighbours=neighbours, **_job_live_context(session, job, principal))
+    return render(
+        request,
+        "job.html",
+        principal,
+        neighbours=neighbours,
+        **_job_live_context(session, job, principal),
+    )
 
 
 @router.get("/jobs/{job_id}/live", response_class=HTMLResponse)
 def job_live(job_id: str, request: Request, session: SessionDep, principal: Viewer) -> HTMLResponse:
     """The job page's live part (progress, curves, results), for the page to poll while it runs."""
     job = job_service.get_job_for(session, principal, job_id)
-    return fragment(request, "_job_live.html", principal=principal, **_job_live_context(session, job, principal))
+    return fragment(
+        request, "_job_live.html", principal=principal, **_job_live_context(session, job, principal)
+    )
 
 
 @router.get("/algorithms", response_class=HTMLResponse)
 def algorithms_page(request: Request, principal: Viewer) -> HTMLResponse:
     """Read from the registry itself: an algorithm registered anywhere appears here."""
-    return render(request, "algorithms.html", principal, algorithms=list(registry.ALGORITHMS.values()))
+    return render(
+        request, "algorithms.html", principal, algorithms=list(registry.ALGORITHMS.values())
+    )
 
 
 @router.get("/self-learning", response_class=HTMLResponse)
-def self_learning_page(request: Request, session: SessionDep, principal: Viewer,
-                       page: Annotated[int, Query(ge=1, le=100_000)] = 1,
-                       per_page: Annotated[int, Query(ge=1, le=100)] = 10) -> HTMLResponse:
+def self_learning_page(
+    request: Request,
+    session: SessionDep,
+    principal: Viewer,
+    page: Annotated[int, Query(ge=1, le=100_000)] = 1,
+    per_page: Annotated[int, Query(ge=1, le=100)] = 10,
+) -> HTMLResponse:
     settings = get_settings()
     rows, total = queries.list_cycles(session, per_page, queries.page_offset(page, per_page))
     interval = settings.self_learning_interval_s or 0
     next_tick = None
     if interval > 0:
-        now = datetime.now(timezone.utc).timestamp()
-        next_tick = datetime.fromtimestamp((now // interval + 1) * interval, timezone.utc)
-    running = any(c.status == CycleStatus.RUNNING for c in rows) or queries.any_cycle_running(session)
-    return render(request, "self_learning.html", principal, cycles=[cycle_view(session, c).model_dump() for c in rows],
-                  total=total, page=page, pages=queries.page_count(total, per_page), interval=interval,
-                  next_tick=next_tick, running=running, settings=settings, url=lambda **kw: page_url(request, **kw),
-                  active_cases=queries.count_active_cases(session))
+        now = datetime.now(UTC).timestamp()
+        next_tick = datetime.fromtimestamp((now // interval + 1) * interval, UTC)
+    running = any(c.status == CycleStatus.RUNNING for c in rows) or queries.any_cycle_running(
+        session
+    )
+    return render(
+        request,
+        "self_learning.html",
+        principal,
+        cycles=[cycle_view(session, c).model_dump() for c in rows],
+        total=total,
+        page=page,
+        pages=queries.page_count(total, per_page),
+        interval=interval,
+        next_tick=next_tick,
+        running=running,
+        settings=settings,
+        url=lambda **kw: page_url(request, **kw),
+        active_cases=queries.count_active_cases(session),
+    )

@@ -15,16 +15,32 @@ class CrlCbamParams(DQNCommon, EncoderCommon):
     # The encoder's 32 channels and 128-wide embedding (EncoderCommon): 16 and 64 cost a third per
     # update and solved formation-5, but not containment-8 (docs/decisions.md, "The encoder keeps its size").
     # CBAM may sit straight on the observation, so conv_layers may be 0 here.
-    conv_layers: int = tunable(1, 0, 3, doc="full-resolution 3x3 convolutions before CBAM (0: CBAM on the observation's channels)")
-    reduction: int = tunable(8, 1, 32, doc="CBAM channel-attention reduction ratio r (Woo et al.: 16)")
-    spatial_kernel: Literal[3, 5, 7] = Field(7, description="CBAM spatial-attention kernel (Woo et al.: 7)")
+    conv_layers: int = tunable(
+        1,
+        0,
+        3,
+        doc="full-resolution 3x3 convolutions before CBAM (0: CBAM on the observation's channels)",
+    )
+    reduction: int = tunable(
+        8, 1, 32, doc="CBAM channel-attention reduction ratio r (Woo et al.: 16)"
+    )
+    spatial_kernel: Literal[3, 5, 7] = Field(
+        7, description="CBAM spatial-attention kernel (Woo et al.: 7)"
+    )
     use_cbam: bool = Field(True, description="insert CBAM after the convolutions (ablation: off)")
     cbam_batchnorm: bool = Field(
-        False, description="batch norm in the spatial gate as in the official CBAM code; off by default (docs/decisions.md)"
+        False,
+        description="batch norm in the spatial gate as in the official CBAM code; off by default (docs/decisions.md)",
     )
-    use_comm: bool = Field(True, description="graph attention over neighbours within the communication radius (ablation: off)")
+    use_comm: bool = Field(
+        True,
+        description="graph attention over neighbours within the communication radius (ablation: off)",
+    )
     relation_layers: int = tunable(2, 1, 3, doc="graph-attention rounds (DGN: 2)")
     heads: int = tunable(4, 1, 8, doc="attention heads per round (DGN: 8)")
     head_dim: int = tunable(16, 4, 64, log=True, doc="width of one head (DGN: 16)")
-    dueling: bool = Field(False, description="dueling Q head: a state value plus mean-centred action advantages "
-                          "(Wang et al. 2016)")
+    dueling: bool = Field(
+        False,
+        description="dueling Q head: a state value plus mean-centred action advantages "
+        "(Wang et al. 2016)",
+    )

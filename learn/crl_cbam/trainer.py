@@ -15,16 +15,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from learn.crl_cbam.params import CrlCbamParams
-from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, observe
-from sim.spec import ScenarioSpec
-from sim.state import N_ACTIONS, State
-from sim.world import World
 from learn.common import (
-    TrainingLoop,
     Checkpoint,
     ProgressFn,
     RngState,
+    TrainingLoop,
     TrainOutcome,
     WorldState,
     anneal_lr,
@@ -36,8 +31,13 @@ from learn.common import (
     seed_everything,
     soft_update,
 )
+from learn.crl_cbam.params import CrlCbamParams
 from learn.nets import GraphAttention, GridEncoder, huber
 from learn.replay import Replay
+from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, observe
+from sim.spec import ScenarioSpec
+from sim.state import N_ACTIONS, State
+from sim.world import World
 
 NAME = "crl_cbam"
 
@@ -46,11 +46,21 @@ class QNetwork(nn.Module):
     def __init__(self, hp: CrlCbamParams) -> None:
         super().__init__()
         self.encoder = GridEncoder(
-            N_CHANNELS, GRID, N_VECTOR, hp.channels, hp.hidden, use_cbam=hp.use_cbam, reduction=hp.reduction,
-            spatial_kernel=hp.spatial_kernel, cbam_batchnorm=hp.cbam_batchnorm, conv_layers=hp.conv_layers,
+            N_CHANNELS,
+            GRID,
+            N_VECTOR,
+            hp.channels,
+            hp.hidden,
+            use_cbam=hp.use_cbam,
+            reduction=hp.reduction,
+            spatial_kernel=hp.spatial_kernel,
+            cbam_batchnorm=hp.cbam_batchnorm,
+            conv_layers=hp.conv_layers,
         )
         layers = hp.relation_layers if hp.use_comm else 0
-        self.relations = nn.ModuleList(GraphAttention(hp.hidden, hp.heads, hp.head_dim) for _ in range(layers))
+        self.relations = nn.ModuleList(
+            GraphAttention(hp.hidden, hp.heads, hp.head_dim) for _ in range(layers)
+        )
         # DGN: the Q head reads the embedding and every relation layer, concatenated.
         self.head = nn.Linear(hp.hidden * (1 + layers), N_ACTIONS)
         # Dueling: the value learns what every action shares (here, the team's time to success), so
@@ -121,12 +131,30 @@ def train(
     target = frozen_copy(net)
     opt = torch.optim.Adam(net.parameters(), lr=hp.lr)
     # Whole vector steps per block, so that an environment's next steps are a stride (n-step returns).
-    replay = Replay(spec, max(hp.buffer_size // hp.n_envs, hp.n_step + 1) * hp.n_envs, np.random.default_rng([seed, 0x5A]))
+    replay = Replay(
+        spec,
+        max(hp.buffer_size // hp.n_envs, hp.n_step + 1) * hp.n_envs,
+        np.random.default_rng([seed, 0x5A]),
+    )
     explore = np.random.default_rng([seed, 0xE5])
-    loop = TrainingLoop(NAME, spec, budget, hp.n_envs, {
-        "net": net, "target": target, "opt": opt, "replay": replay, "world": WorldState(world),
-        "explore": RngState(explore),
-    }, progress, checkpoint, weights=net.state_dict, keep_best=hp.keep_best)
+    loop = TrainingLoop(
+        NAME,
+        spec,
+        budget,
+        hp.n_envs,
+        {
+            "net": net,
+            "target": target,
+            "opt": opt,
+            "replay": replay,
+            "world": WorldState(world),
+            "explore": RngState(explore),
+        },
+        progress,
+        checkpoint,
+        weights=net.state_dict,
+        keep_best=hp.keep_best,
+    )
 
     loss_value = float("nan")
     obs = world.observe()
@@ -138,8 +166,11 @@ def train(
         loop.env_steps += hp.n_envs
 
         vstep = loop.env_steps // hp.n_envs
-        if (loop.env_steps >= hp.learning_starts and replay.size >= max(hp.batch_size, hp.n_step * hp.n_envs)
-                and vstep % hp.train_every == 0):
+        if (
+            loop.env_steps >= hp.learning_starts
+            and replay.size >= max(hp.batch_size, hp.n_step * hp.n_envs)
+            and vstep % hp.train_every == 0
+        ):
             anneal_lr(hp.lr_final, loop.env_steps / budget, opt)
             loss_value = _update(spec, hp, net, target, opt, replay, loop.env_steps / budget)
             loop.updates += 1
@@ -148,19 +179,29 @@ def train(
     return loop.outcome(hp, spec, net.state_dict())
 
 
-def _update(spec: ScenarioSpec, hp: CrlCbamParams, net: QNetwork, target: QNetwork, opt: torch.optim.Optimizer,
-            replay: Replay, progress: float) -> float:
+def _update(
+    spec: ScenarioSpec,
+    hp: CrlCbamParams,
+    net: QNetwork,
+    target: QNetwork,
+    opt: torch.optim.Optimizer,
+    replay: Replay,
+    progress: float,
+) -> float:
     rows, weights = None, None
     if hp.n_step == 1 and hp.prioritised > 0:
         beta = 0.4 + 0.6 * min(progress, 1.0)
-        rows, weights, (now, actions, reward, terminated, nxt) = replay.sample_prioritised(hp.batch_size, beta)
+        rows, weights, (now, actions, reward, terminated, nxt) = replay.sample_prioritised(
+            hp.batch_size, beta
+        )
         discount = hp.gamma * (~terminated).astype(np.float32)
     elif hp.n_step == 1:
         now, actions, reward, terminated, nxt = replay.sample(hp.batch_size)
         discount = hp.gamma * (~terminated).astype(np.float32)
     else:
-        now, actions, reward, discount, nxt = replay.sample_nstep(hp.batch_size, hp.n_step, hp.gamma, hp.n_envs,
-                                                                  spec.max_steps)
+        now, actions, reward, discount, nxt = replay.sample_nstep(
+            hp.batch_size, hp.n_step, hp.gamma, hp.n_envs, spec.max_steps
+        )
     q = net(*obs_tensors(observe(spec, now)))  # (b, n, 5)
     q_taken = q.gather(-1, torch.from_numpy(actions)[..., None])[..., 0]
     with torch.no_grad():
@@ -175,8 +216,13 @@ def _update(spec: ScenarioSpec, hp: CrlCbamParams, net: QNetwork, target: QNetwo
     if rows is None:
         loss = huber(q_taken, y)
     else:
-        loss = (nn.functional.smooth_l1_loss(q_taken, y, reduction="none") * torch.from_numpy(weights)[:, None]).mean()
-        replay.update_priorities(rows, (y - q_taken).detach().abs().amax(dim=-1).numpy(), hp.prioritised)
+        loss = (
+            nn.functional.smooth_l1_loss(q_taken, y, reduction="none")
+            * torch.from_numpy(weights)[:, None]
+        ).mean()
+        replay.update_priorities(
+            rows, (y - q_taken).detach().abs().amax(dim=-1).numpy(), hp.prioritised
+        )
     value = optimise(opt, loss, net.parameters(), hp.grad_clip, "td_loss")
     soft_update(net, target, hp.tau)
     return value

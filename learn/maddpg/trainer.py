@@ -18,17 +18,12 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from learn.maddpg.params import MaddpgParams
-from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, global_state, observe
-from sim.spec import ScenarioSpec
-from sim.state import N_ACTIONS, State
-from sim.world import World
 from learn.common import (
-    TrainingLoop,
     Checkpoint,
     ProgressFn,
     RngState,
     TensorState,
+    TrainingLoop,
     TrainOutcome,
     WorldState,
     anneal_lr,
@@ -40,8 +35,13 @@ from learn.common import (
     seed_everything,
     soft_update,
 )
+from learn.maddpg.params import MaddpgParams
 from learn.nets import AgentHeads, GridEncoder, Memory
 from learn.replay import Replay
+from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, global_state, observe
+from sim.spec import ScenarioSpec
+from sim.state import N_ACTIONS, State
+from sim.world import World
 
 NAME = "maddpg"
 
@@ -54,7 +54,9 @@ def state_dim(spec: ScenarioSpec) -> int:
 class Actors(nn.Module):
     def __init__(self, hp: MaddpgParams, n_agents: int, recurrent: bool) -> None:
         super().__init__()
-        self.encoder = GridEncoder(N_CHANNELS, GRID, N_VECTOR, hp.channels, hp.hidden, conv_layers=hp.conv_layers)  # no CBAM
+        self.encoder = GridEncoder(
+            N_CHANNELS, GRID, N_VECTOR, hp.channels, hp.hidden, conv_layers=hp.conv_layers
+        )  # no CBAM
         self.memory = Memory(hp.hidden, recurrent)
         self.heads = AgentHeads(n_agents, hp.hidden, N_ACTIONS)
 
@@ -68,8 +70,12 @@ class Critics(nn.Module):
     def __init__(self, hp: MaddpgParams, spec: ScenarioSpec, recurrent: bool) -> None:
         super().__init__()
         n = spec.n_agents
-        self.inp = nn.Sequential(nn.Linear(state_dim(spec) + n * N_ACTIONS, hp.hidden), nn.ReLU(),
-                                 nn.Linear(hp.hidden, hp.hidden), nn.ReLU())
+        self.inp = nn.Sequential(
+            nn.Linear(state_dim(spec) + n * N_ACTIONS, hp.hidden),
+            nn.ReLU(),
+            nn.Linear(hp.hidden, hp.hidden),
+            nn.ReLU(),
+        )
         self.memory = Memory(hp.hidden, recurrent)
         self.out = nn.Linear(hp.hidden, n)
 
@@ -90,8 +96,10 @@ class ActorPolicy:
     def logits(self, obs: Obs) -> torch.Tensor:
         grid, vec, _ = obs_tensors(obs)
         if grid.shape[1] != self.n_agents:
-            raise ValueError(f"this policy's actors and critics are sized for n = {self.n_agents}, "
-                             f"got n = {grid.shape[1]}")
+            raise ValueError(
+                f"this policy's actors and critics are sized for n = {self.n_agents}, "
+                f"got n = {grid.shape[1]}"
+            )
         if self.h is None or self.h.shape[0] != grid.shape[0]:
             self.reset(grid.shape[0])
         assert self.h is not None  # reset set it
@@ -103,7 +111,9 @@ class ActorPolicy:
         return self.logits(obs).argmax(dim=-1).numpy()
 
 
-def load_policy(saved: dict[str, Any], params: type = MaddpgParams, recurrent: bool = False) -> ActorPolicy:
+def load_policy(
+    saved: dict[str, Any], params: type = MaddpgParams, recurrent: bool = False
+) -> ActorPolicy:
     n = saved["trained_on"]["n_agents"]
     actors = Actors(params(**saved["hyperparameters"]), n, recurrent)
     actors.load_state_dict(saved["state_dict"])
@@ -129,14 +139,35 @@ def train(
     actor_opt = torch.optim.Adam(actors.parameters(), lr=hp.actor_lr)
     critic_opt = torch.optim.Adam(critics.parameters(), lr=hp.lr)
     # Whole vector steps per block, so that a replayed sequence of one environment is a stride.
-    replay = Replay(spec, max(hp.buffer_size // hp.n_envs, seq_len + 1) * hp.n_envs, np.random.default_rng([seed, 0x5A]))
+    replay = Replay(
+        spec,
+        max(hp.buffer_size // hp.n_envs, seq_len + 1) * hp.n_envs,
+        np.random.default_rng([seed, 0x5A]),
+    )
     explore = np.random.default_rng([seed, 0xE5])
     hidden = TensorState(torch.zeros(hp.n_envs, n, hp.hidden))
-    loop = TrainingLoop(name, spec, budget, hp.n_envs, {
-        "actors": actors, "critics": critics, "target_actors": target_actors, "target_critics": target_critics,
-        "actor_opt": actor_opt, "critic_opt": critic_opt, "replay": replay, "world": WorldState(world),
-        "explore": RngState(explore), "hidden": hidden,
-    }, progress, checkpoint, weights=actors.state_dict, keep_best=hp.keep_best)
+    loop = TrainingLoop(
+        name,
+        spec,
+        budget,
+        hp.n_envs,
+        {
+            "actors": actors,
+            "critics": critics,
+            "target_actors": target_actors,
+            "target_critics": target_critics,
+            "actor_opt": actor_opt,
+            "critic_opt": critic_opt,
+            "replay": replay,
+            "world": WorldState(world),
+            "explore": RngState(explore),
+            "hidden": hidden,
+        },
+        progress,
+        checkpoint,
+        weights=actors.state_dict,
+        keep_best=hp.keep_best,
+    )
 
     losses = {"critic_loss": float("nan"), "actor_loss": float("nan")}
     obs = world.observe()
@@ -145,18 +176,35 @@ def train(
         with torch.no_grad():
             grid, vec, _ = obs_tensors(obs)
             start = torch.from_numpy(world.state.t == 0)[:, None, None]
-            hidden.value = actors.memory.step(actors.features(grid, vec), hidden.value.masked_fill(start, 0.0))
+            hidden.value = actors.memory.step(
+                actors.features(grid, vec), hidden.value.masked_fill(start, 0.0)
+            )
             logits = actors.heads(hidden.value)
-            sampled = (logits - torch.log(-torch.log(torch.rand_like(logits)))).argmax(dim=-1).numpy()  # Gumbel-max
+            sampled = (
+                (logits - torch.log(-torch.log(torch.rand_like(logits)))).argmax(dim=-1).numpy()
+            )  # Gumbel-max
         obs = explore_step(world, replay, explore, sampled, eps, hp.credit)
         loop.env_steps += hp.n_envs
 
         vstep = loop.env_steps // hp.n_envs
-        if (loop.env_steps >= hp.learning_starts and replay.size >= max(hp.batch_size, (seq_len + 1) * hp.n_envs)
-                and vstep % hp.train_every == 0):
+        if (
+            loop.env_steps >= hp.learning_starts
+            and replay.size >= max(hp.batch_size, (seq_len + 1) * hp.n_envs)
+            and vstep % hp.train_every == 0
+        ):
             batch = replay.sample_sequences(max(hp.batch_size // seq_len, 1), seq_len, hp.n_envs)
             anneal_lr(hp.lr_final, loop.env_steps / budget, actor_opt, critic_opt)
-            losses = update(spec, hp, batch, actors, critics, target_actors, target_critics, actor_opt, critic_opt)
+            losses = update(
+                spec,
+                hp,
+                batch,
+                actors,
+                critics,
+                target_actors,
+                target_critics,
+                actor_opt,
+                critic_opt,
+            )
             loop.updates += 1
         loop.tick(lambda: ActorPolicy(actors, n), {"epsilon": eps, **losses})
         actors.train()
@@ -193,23 +241,31 @@ def update(
     grid, vec = local(now)
     next_grid, next_vec = local(nxt)
     gs, next_gs = glob(now), glob(nxt)
-    starts = torch.from_numpy(now.t == 0).reshape(lead)  # a replayed episode start: the GRUs begin at zero
+    starts = torch.from_numpy(now.t == 0).reshape(
+        lead
+    )  # a replayed episode start: the GRUs begin at zero
     a_taken = _onehot(torch.from_numpy(actions))  # (L, b, n, 5)
 
     with torch.no_grad():
         # Target: the target actors' greedy actions at s', their and the critic's GRU states carried
         # along the replayed sequence and then stepped once on s'.
         h_act, _ = target_actors.memory.scan(target_actors.features(grid, vec), starts)
-        next_logits = target_actors.heads(target_actors.memory.step(target_actors.features(next_grid, next_vec), h_act))
+        next_logits = target_actors.heads(
+            target_actors.memory.step(target_actors.features(next_grid, next_vec), h_act)
+        )
         next_a = _onehot(next_logits.argmax(dim=-1))
         hq, _ = target_critics.memory.scan(target_critics.features(gs, a_taken), starts)
-        q_next = target_critics.out(target_critics.memory.step(target_critics.features(next_gs, next_a), hq))
+        q_next = target_critics.out(
+            target_critics.memory.step(target_critics.features(next_gs, next_a), hq)
+        )
         alive = torch.from_numpy(~terminated).float().reshape(*lead, 1)
         y = torch.from_numpy(reward).reshape(*lead, n) + hp.gamma * alive * q_next
 
     outs, h_before = critics.memory.scan(critics.features(gs, a_taken), starts)
     critic_loss = F.mse_loss(critics.out(outs), y)
-    critic_value = optimise(critic_opt, critic_loss, critics.parameters(), hp.grad_clip, "critic_loss")
+    critic_value = optimise(
+        critic_opt, critic_loss, critics.parameters(), hp.grad_clip, "critic_loss"
+    )
 
     # Actor i's step: its own action from its actor (straight-through Gumbel-softmax), the others'
     # as replayed; all n variants at once on a new axis.

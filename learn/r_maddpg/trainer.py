@@ -12,10 +12,10 @@ from __future__ import annotations
 
 from typing import Any
 
+from learn.common import Checkpoint, ProgressFn, TrainOutcome
+from learn.maddpg import trainer as maddpg
 from learn.r_maddpg.params import RMaddpgParams
 from sim.spec import ScenarioSpec
-from learn.maddpg import trainer as maddpg
-from learn.common import Checkpoint, ProgressFn, TrainOutcome
 
 NAME = "r_maddpg"
 
@@ -32,4 +32,6 @@ def train(
     progress: ProgressFn | None = None,
     checkpoint: Checkpoint | None = None,
 ) -> TrainOutcome:
-    return maddpg.train(spec, hp, budget, seed, progress, checkpoint, name=NAME, recurrent=True, seq_len=hp.seq_len)
+    return maddpg.train(
+        spec, hp, budget, seed, progress, checkpoint, name=NAME, recurrent=True, seq_len=hp.seq_len
+    )

@@ -13,9 +13,17 @@ class TransferParams(LearnerCommon, EncoderCommon):
     lr: float = tunable(3e-4, 1e-5, 1e-2, log=True, doc="Adam learning rate (TRANSFER: 1e-4)")
     gamma: float = tunable(0.95, 0.8, 0.999, doc="discount factor (TRANSFER: 0.99)")
     gae_lambda: float = tunable(0.95, 0.5, 1.0, doc="GAE lambda (TRANSFER: 0.95)")
-    rollout_steps: int = tunable(32, 4, 512, log=True, doc="vector steps per rollout (TRANSFER: 128 with 32 envs)")
+    rollout_steps: int = tunable(
+        32, 4, 512, log=True, doc="vector steps per rollout (TRANSFER: 128 with 32 envs)"
+    )
     epochs: int = tunable(4, 1, 16, doc="PPO epochs over each rollout (TRANSFER: 4)")
-    batch_size: int = tunable(64, 4, 1024, log=True, doc="environment steps per PPO minibatch; each carries n agent samples")
+    batch_size: int = tunable(
+        64,
+        4,
+        1024,
+        log=True,
+        doc="environment steps per PPO minibatch; each carries n agent samples",
+    )
     clip: float = tunable(0.2, 0.05, 0.5, doc="PPO ratio clip (TRANSFER: 0.2)")
     entropy_coef: float = tunable(0.01, 0.0, 0.1, doc="entropy bonus (TRANSFER: 0.01)")
     value_coef: float = tunable(0.5, 0.1, 2.0, doc="weight of the value loss")

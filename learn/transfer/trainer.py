@@ -19,15 +19,10 @@ import torch
 from torch import nn
 from torch.distributions import Categorical
 
-from learn.transfer.params import TransferParams
-from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs
-from sim.spec import ScenarioSpec
-from sim.state import N_ACTIONS, State
-from sim.world import World
 from learn.common import (
-    TrainingLoop,
     Checkpoint,
     ProgressFn,
+    TrainingLoop,
     TrainOutcome,
     WorldState,
     credited,
@@ -36,6 +31,11 @@ from learn.common import (
     seed_everything,
 )
 from learn.nets import GraphAttention, GridEncoder
+from learn.transfer.params import TransferParams
+from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs
+from sim.spec import ScenarioSpec
+from sim.state import N_ACTIONS, State
+from sim.world import World
 
 NAME = "transfer"
 
@@ -43,12 +43,18 @@ NAME = "transfer"
 class ActorCritic(nn.Module):
     def __init__(self, hp: TransferParams) -> None:
         super().__init__()
-        self.encoder = GridEncoder(N_CHANNELS, GRID, N_VECTOR, hp.channels, hp.hidden, conv_layers=hp.conv_layers)  # no CBAM
-        self.rounds = nn.ModuleList(GraphAttention(hp.hidden, hp.heads, hp.head_dim) for _ in range(hp.rounds))
+        self.encoder = GridEncoder(
+            N_CHANNELS, GRID, N_VECTOR, hp.channels, hp.hidden, conv_layers=hp.conv_layers
+        )  # no CBAM
+        self.rounds = nn.ModuleList(
+            GraphAttention(hp.hidden, hp.heads, hp.head_dim) for _ in range(hp.rounds)
+        )
         self.pi = nn.Linear(hp.hidden, N_ACTIONS)
         self.v = nn.Linear(hp.hidden, 1)
 
-    def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Logits (B, n, 5) and values (B, n)."""
         h = self.encoder(grid, vec)
         for layer in self.rounds:
@@ -96,7 +102,9 @@ class Rollout:
         return [p.reshape(rows, *p.shape[2:]) for p in parts]
 
 
-def gae(rollout: Rollout, last_value: torch.Tensor, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+def gae(
+    rollout: Rollout, last_value: torch.Tensor, gamma: float, lam: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     adv = torch.zeros_like(rollout.rewards)
     running = torch.zeros_like(last_value)
     for t in reversed(range(rollout.rewards.shape[0])):
@@ -120,8 +128,17 @@ def train(
     world = World(spec, hp.n_envs, seed=int(rng.integers(2**31)))
     net = ActorCritic(hp)
     opt = torch.optim.Adam(net.parameters(), lr=hp.lr, eps=1e-5)
-    loop = TrainingLoop(NAME, spec, budget, hp.n_envs, {"net": net, "opt": opt, "world": WorldState(world)},
-                       progress, checkpoint, weights=net.state_dict, keep_best=hp.keep_best)
+    loop = TrainingLoop(
+        NAME,
+        spec,
+        budget,
+        hp.n_envs,
+        {"net": net, "opt": opt, "world": WorldState(world)},
+        progress,
+        checkpoint,
+        weights=net.state_dict,
+        keep_best=hp.keep_best,
+    )
     rollout = Rollout(spec, hp.rollout_steps, hp.n_envs)
     losses = {"policy_loss": float("nan"), "value_loss": float("nan"), "entropy": float("nan")}
     obs = world.observe()
@@ -133,7 +150,11 @@ def train(
             dist = Categorical(logits=logits)
             actions = dist.sample()
         rollout.grid[step], rollout.vec[step], rollout.adj[step] = grid, vec, adj  # copies
-        rollout.actions[step], rollout.logp[step], rollout.values[step] = actions, dist.log_prob(actions), value
+        rollout.actions[step], rollout.logp[step], rollout.values[step] = (
+            actions,
+            dist.log_prob(actions),
+            value,
+        )
         out = world.step(actions.numpy())
         rollout.rewards[step] = torch.from_numpy(credited(out.reward, hp.credit))
         rollout.done[step] = torch.from_numpy(out.done.astype(np.float32))
@@ -162,8 +183,14 @@ def _truncate(rollout: Rollout, steps: int) -> Rollout:
     return part
 
 
-def ppo_update(hp: TransferParams, net: ActorCritic, opt: torch.optim.Optimizer, full: Rollout, steps: int,
-               last_value: torch.Tensor) -> dict[str, float]:
+def ppo_update(
+    hp: TransferParams,
+    net: ActorCritic,
+    opt: torch.optim.Optimizer,
+    full: Rollout,
+    steps: int,
+    last_value: torch.Tensor,
+) -> dict[str, float]:
     rollout = _truncate(full, steps)
     adv, ret = gae(rollout, last_value, hp.gamma, hp.gae_lambda)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
@@ -175,11 +202,13 @@ def ppo_update(hp: TransferParams, net: ActorCritic, opt: torch.optim.Optimizer,
     for _ in range(hp.epochs):
         order = torch.randperm(rows)
         for start in range(0, rows, size):
-            idx = order[start:start + size]
+            idx = order[start : start + size]
             logits, value = net(grid[idx], vec[idx], adj[idx])
             dist = Categorical(logits=logits)
             ratio = torch.exp(dist.log_prob(actions[idx]) - old_logp[idx])
-            surrogate = torch.min(ratio * adv[idx], ratio.clamp(1 - hp.clip, 1 + hp.clip) * adv[idx])
+            surrogate = torch.min(
+                ratio * adv[idx], ratio.clamp(1 - hp.clip, 1 + hp.clip) * adv[idx]
+            )
             policy_loss = -surrogate.mean()
             value_loss = 0.5 * (value - ret[idx]).pow(2).mean()
             entropy = dist.entropy().mean()
