@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session
 
 from app import jobs as service
 from app.auth import Principal
-from app.db import utcnow
+from app.db import rows_changed, utcnow
 from app.errors import Conflict, InvalidField
 from app.models import IdempotencyKey, Job
 from app.schemas import JobIn
@@ -63,9 +63,9 @@ def sweep(session: Session, force: bool = False) -> int:
         return 0
     _last_sweep = now
     return (
-        session.execute(
-            delete(IdempotencyKey).where(IdempotencyKey.expires_at <= utcnow())
-        ).rowcount
+        rows_changed(
+            session.execute(delete(IdempotencyKey).where(IdempotencyKey.expires_at <= utcnow()))
+        )
         or 0
     )
 

@@ -364,7 +364,7 @@ def _hidden(hidden: list[Any] | None, b: int, n: int, dim: int) -> np.ndarray:
     try:
         h = np.array(hidden, dtype=np.float32)
     except ValueError:
-        h = np.zeros(0)
+        h = np.zeros(0, dtype=np.float32)
     if h.shape != (b, n, dim):
         raise InvalidField(
             ("body", "hidden"),

@@ -22,7 +22,7 @@ from app import queue, specs
 from app.cognition.control import select_configuration
 from app.cognition.library import file_result
 from app.cognition.scoring import aggregate, score
-from app.db import by_id, utcnow
+from app.db import by_id, rows_changed, utcnow
 from app.errors import InvalidField, NotFound
 from app.models import TERMINAL, Artifact, Job, JobStatus, PolicyRecord, Run, RunStatus, Spec
 from app.schemas import JobIn, Selection
@@ -232,26 +232,30 @@ def claim_run(session: Session, run_id: str, worker: str) -> Run | None:
         reason = (
             f"gave up after {run.attempts} attempt(s); last: {run.error or 'the worker was lost'}"
         )
-        if session.execute(
-            update(Run)
-            .where(seen)
-            .values(status=RunStatus.FAILED, finished_at=now, error=reason)
-            .execution_options(synchronize_session=False)
-        ).rowcount:
+        if rows_changed(
+            session.execute(
+                update(Run)
+                .where(seen)
+                .values(status=RunStatus.FAILED, finished_at=now, error=reason)
+                .execution_options(synchronize_session=False)
+            )
+        ):
             finalize_job(session, run.job_id)
         return None
-    claimed = session.execute(
-        update(Run)
-        .where(seen)
-        .values(
-            status=RunStatus.RUNNING,
-            attempts=Run.attempts + 1,
-            heartbeat_at=now,
-            worker=worker,
-            started_at=func.coalesce(Run.started_at, now),
+    claimed = rows_changed(
+        session.execute(
+            update(Run)
+            .where(seen)
+            .values(
+                status=RunStatus.RUNNING,
+                attempts=Run.attempts + 1,
+                heartbeat_at=now,
+                worker=worker,
+                started_at=func.coalesce(Run.started_at, now),
+            )
+            .execution_options(synchronize_session=False)
         )
-        .execution_options(synchronize_session=False)
-    ).rowcount
+    )
     if not claimed:
         return None
     run = session.get(Run, run_id, populate_existing=True)
@@ -267,12 +271,14 @@ def claim_run(session: Session, run_id: str, worker: str) -> Run | None:
 def heartbeat(session: Session, run_id: str, worker: str) -> bool:
     """Beat the heart of a run we hold; False when it is no longer ours (taken over, or closed)."""
     return bool(
-        session.execute(
-            update(Run)
-            .where(Run.id == run_id, Run.status == RunStatus.RUNNING, Run.worker == worker)
-            .values(heartbeat_at=utcnow())
-            .execution_options(synchronize_session=False)
-        ).rowcount
+        rows_changed(
+            session.execute(
+                update(Run)
+                .where(Run.id == run_id, Run.status == RunStatus.RUNNING, Run.worker == worker)
+                .values(heartbeat_at=utcnow())
+                .execution_options(synchronize_session=False)
+            )
+        )
     )
 
 
@@ -354,11 +360,13 @@ def finish_run(
     q = update(Run).where(Run.id == run.id, Run.status == RunStatus.RUNNING)
     if worker is not None:
         q = q.where(Run.worker == worker)
-    closed = session.execute(
-        q.values(status=status, finished_at=utcnow(), error=error).execution_options(
-            synchronize_session=False
+    closed = rows_changed(
+        session.execute(
+            q.values(status=status, finished_at=utcnow(), error=error).execution_options(
+                synchronize_session=False
+            )
         )
-    ).rowcount
+    )
     if not closed:
         return
     session.refresh(run)
@@ -419,7 +427,9 @@ def requeue_run(
     if preempted:
         values["attempts"] = Run.attempts - 1
     return bool(
-        session.execute(q.values(**values).execution_options(synchronize_session=False)).rowcount
+        rows_changed(
+            session.execute(q.values(**values).execution_options(synchronize_session=False))
+        )
     )
 
 
@@ -462,7 +472,7 @@ def finalize_job(session: Session, job_id: str) -> None:
             "env_steps": r.env_steps,
             "wall_s": r.wall_s,
             "policy_id": policies.get(r.id),
-            **r.metrics,
+            **(r.metrics or {}),  # never empty: `ok` holds only runs with metrics
         }
         for r in ok
     ]

@@ -17,7 +17,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import timedelta
 from functools import lru_cache
-from typing import Any
+from typing import Any, cast
 
 from celery import Celery
 
@@ -215,11 +215,14 @@ def held_runs() -> Held | None:
             run_id = _run_id_of(json.loads(raw))
             if run_id:
                 held.ready.add(run_id)
-    since = {
-        tag.decode(): score
-        for tag, score in client.zrange(Channel.unacked_index_key, 0, -1, withscores=True)
-    }
-    for tag, raw in client.hgetall(Channel.unacked_key).items():
+    # redis-py's annotations cover every client; this one (no decode_responses) answers bytes.
+    scored = cast(
+        list[tuple[bytes, float]],
+        client.zrange(Channel.unacked_index_key, 0, -1, withscores=True),
+    )
+    since = {tag.decode(): score for tag, score in scored}
+    unacked = cast(dict[bytes, bytes], client.hgetall(Channel.unacked_key))
+    for tag, raw in unacked.items():
         payload = json.loads(raw)[0]
         run_id = _run_id_of(payload)
         if run_id:

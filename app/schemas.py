@@ -96,7 +96,12 @@ HyperparameterOverrides = Annotated[
 ]
 
 
-PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
+# A preset's name as a Literal, so a bad one is refused with the names allowed. The names are known
+# only at run time, which a type checker cannot follow: to mypy a preset's name is a string.
+if TYPE_CHECKING:
+    PresetName = str
+else:
+    PresetName = Literal[tuple(PRESETS)]
 
 
 class ScenarioIn(Strict):

@@ -84,13 +84,18 @@ class _ActorCritic(_Net):
         return self.net(grid, vec, adj)
 
 
-class _Actors(nn.Module):
-    """MADDPG's decentralised actors: each agent's head over its own observation. adj is taken
-    (and ignored) so every exported model has the same inputs."""
+class _HoldsActors(nn.Module):
+    """The MADDPG wrappers' base: the Actors they call. Their inputs differ (R-MADDPG's also take
+    the GRU state), so neither overrides the other's forward."""
 
     def __init__(self, actors: Actors) -> None:
         super().__init__()
         self.actors = actors
+
+
+class _Actors(_HoldsActors):
+    """MADDPG's decentralised actors: each agent's head over its own observation. adj is taken
+    (and ignored) so every exported model has the same inputs."""
 
     def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
         return self.actors.heads(self.actors.features(grid, vec)) + 0.0 * adj[..., :1].to(
@@ -98,14 +103,14 @@ class _Actors(nn.Module):
         )
 
 
-class _RecurrentActors(_Actors):
+class _RecurrentActors(_HoldsActors):
     """R-MADDPG's actors, one step: the GRU state is an explicit input and output."""
 
     def forward(
         self,
         grid: torch.Tensor,
         vec: torch.Tensor,
-        adj: torch.Tensor,  # type: ignore[override]
+        adj: torch.Tensor,
         h: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         h_out = self.actors.memory.step(self.actors.features(grid, vec), h)
@@ -285,9 +290,9 @@ def export_policy(policy_blob: bytes) -> ExportFiles:
         torch.onnx.export(
             module,
             tuple(example),
-            buf,
+            buf,  # type: ignore[arg-type]
             input_names=inputs,
-            output_names=outputs,  # type: ignore[arg-type]
+            output_names=outputs,
             dynamic_axes=dynamic,
             opset_version=OPSET,
             dynamo=False,

@@ -169,7 +169,9 @@ def _finite(d: dict[str, float]) -> dict[str, float | None]:
 def _close(run_id: str, what: str, fn: Callable[[Any, Run], None]) -> None:
     def step() -> None:
         with session_factory()() as session, session.begin():
-            fn(session, session.get(Run, run_id))
+            run = session.get(Run, run_id)
+            assert run is not None  # claimed by this worker; nothing deletes a run
+            fn(session, run)
 
     with_db_retry(step, what)
 
@@ -197,7 +199,9 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
     try:
         with session_factory()() as session:
             run = session.get(Run, run_id)
+            assert run is not None  # claimed by this worker; nothing deletes a run
             job = session.get(Job, run.job_id)
+            assert job is not None  # a run's job_id is a foreign key
             if job.cancel_requested:
                 _close(
                     run_id,
@@ -316,9 +320,9 @@ def _requeue(run_id: str, me: str, error: str, preempted: bool = False) -> bool:
     def step() -> bool:
         with session_factory()() as session:
             with session.begin():
-                ok = jobs.requeue_run(
-                    session, session.get(Run, run_id), error, worker=me, preempted=preempted
-                )
+                run = session.get(Run, run_id)
+                assert run is not None  # claimed by this worker; nothing deletes a run
+                ok = jobs.requeue_run(session, run, error, worker=me, preempted=preempted)
             if ok:
                 jobs.send_runs(session, [run_id])
             return ok

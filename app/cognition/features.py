@@ -38,6 +38,7 @@ def extract(spec: ScenarioSpec) -> dict[str, float]:
     area = spec.map_size**2
     move = spec.speed * spec.dt
     n = spec.n_agents
+    assert spec.n_obstacles is not None  # ScenarioSpec.__post_init__ resolves None
     return {
         "containment": 1.0 if spec.kind == "containment" else 0.0,
         "log_agents": math.log2(n),

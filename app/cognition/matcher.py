@@ -17,6 +17,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Collection
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -95,7 +96,7 @@ def load(session: Session, token: str) -> Snapshot:
     matrix = np.array([r[4:] for r in rows], dtype=np.float64).reshape(len(rows), len(FEATURES))
     stale = [i for i, r in enumerate(rows) if r.feature_version != FEATURE_VERSION]
     if stale:  # extracted by an older version: re-extract from the stored spec, here only
-        bodies = dict(
+        bodies: dict[str, dict[str, Any]] = dict(
             session.execute(
                 select(Spec.id, Spec.body).where(Spec.id.in_({rows[i].spec_id for i in stale}))
             ).all()

@@ -103,7 +103,7 @@ def propose(
     return out
 
 
-def _neighbours(session: Session, case: Case, fixed: dict[str, Any]):  # type: ignore[no-untyped-def]
+def _neighbours(session: Session, case: Case, fixed: dict[str, Any]):
     snap = matcher.snapshot(session)
     found = matcher.nearest(
         snap, extract(load(case.spec)), 5, exclude=[case.id], algorithms=list(registry.ALGORITHMS)
@@ -124,7 +124,7 @@ def _neighbours(session: Session, case: Case, fixed: dict[str, Any]):  # type: i
         )
 
 
-def _algorithms(case: Case, fixed: dict[str, Any]):  # type: ignore[no-untyped-def]
+def _algorithms(case: Case, fixed: dict[str, Any]):
     for name, entry in registry.ALGORITHMS.items():
         if name != case.algorithm:
             yield Proposal(
@@ -184,7 +184,7 @@ def tpe_study(
     return study, dists, told
 
 
-def _tpe(case: Case, past: list[CaseResult], fixed: dict[str, Any], seed: int):  # type: ignore[no-untyped-def]
+def _tpe(case: Case, past: list[CaseResult], fixed: dict[str, Any], seed: int):
     if case.algorithm not in registry.ALGORITHMS:
         return
     study, dists, told = tpe_study(case.algorithm, past, fixed, seed)

@@ -112,8 +112,12 @@ def pool_metrics(a: dict[str, Any], n_a: int, b: dict[str, Any], n_b: int) -> di
         out[key] = {
             "mean": s.mean,
             "std": s.std,
-            "min": min(x.get("min", x["mean"]), y.get("min", y["mean"])),
-            "max": max(x.get("max", x["mean"]), y.get("max", y["mean"])),
+            "min": min(
+                x["min"] if "min" in x else x["mean"], y["min"] if "min" in y else y["mean"]
+            ),
+            "max": max(
+                x["max"] if "max" in x else x["mean"], y["max"] if "max" in y else y["mean"]
+            ),
         }
     return out
 

@@ -32,7 +32,7 @@ from app import jobs
 from app.cognition.control import known_hyperparameters
 from app.cognition.library import result_score
 from app.cognition.proposals import Proposal, propose, seed_for
-from app.db import utcnow
+from app.db import rows_changed, utcnow
 from app.errors import Conflict, InvalidField, from_pydantic
 from app.models import (
     TERMINAL,
@@ -390,19 +390,21 @@ def close_cycle(
         "mean_score_after": _mean([k["after"]["score"] for k in kept]),
         **({"note": note} if note else {}),
     }
-    done = session.execute(
-        update(Cycle)
-        .where(Cycle.id == cycle.id, Cycle.status == CycleStatus.RUNNING)
-        .values(
-            status=status,
-            kept=kept,
-            summary=summary,
-            spent_env_steps=int(spent),
-            finished_at=utcnow(),
-            error=note if status != CycleStatus.SUCCEEDED else None,
+    done = rows_changed(
+        session.execute(
+            update(Cycle)
+            .where(Cycle.id == cycle.id, Cycle.status == CycleStatus.RUNNING)
+            .values(
+                status=status,
+                kept=kept,
+                summary=summary,
+                spent_env_steps=int(spent),
+                finished_at=utcnow(),
+                error=note if status != CycleStatus.SUCCEEDED else None,
+            )
+            .execution_options(synchronize_session=False)
         )
-        .execution_options(synchronize_session=False)
-    ).rowcount
+    )
     session.refresh(cycle)
     return bool(done)
 
@@ -435,7 +437,7 @@ def cycle_view(session: Session, cycle: Cycle) -> CycleOut:
                 algorithm=c.algorithm,
                 hyperparameters=c.hyperparameters,
                 job_id=c.job_id,
-                job_status=statuses.get(c.job_id),
+                job_status=statuses.get(c.job_id) if c.job_id is not None else None,
                 outcome=r.outcome if r else None,
                 reason=r.reason if r else None,
                 score={"mean": r.score, "std": r.score_std, "restarts": r.restarts} if r else None,

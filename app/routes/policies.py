@@ -282,5 +282,11 @@ def act(
             _pending(p, "ONNX file"),
             headers={"Retry-After": str(RETRY_AFTER_S)},
         )
-    model = inference.cache().get(onnx_id, lambda: session.get(Artifact, onnx_id).content)
+
+    def content() -> bytes:
+        artifact = session.get(Artifact, onnx_id)
+        assert artifact is not None  # its id was selected just above
+        return artifact.content
+
+    model = inference.cache().get(onnx_id, content)
     return {"policy_id": p.id, **inference.act(model, body, json.loads(model.meta["trained_on"]))}

@@ -36,7 +36,7 @@ from app.db import by_id
 from app.deps import SessionDep
 from app.errors import CogrlError, Invalid, as_validation_error, http_status
 from app.models import JOB_STATUSES, TERMINAL, Case, CycleStatus, Job, JobStatusName, PolicyRecord
-from app.schemas import JobOut
+from app.schemas import JobOut, PresetName
 from app.settings import get_settings
 from app.web import charts
 from learn import registry
@@ -509,8 +509,8 @@ def jobs_live(
 def new_job_page(
     request: Request,
     principal: Viewer,
-    preset: Annotated[Literal[tuple(PRESETS)] | None, Query()] = "formation-5",
-) -> HTMLResponse:  # type: ignore[valid-type]
+    preset: Annotated[PresetName | None, Query()] = "formation-5",
+) -> HTMLResponse:
     defaults = ScenarioSpec().to_dict()
     task_fields = [
         "kind",
