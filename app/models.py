@@ -266,6 +266,24 @@ class LibraryState(Base):
     changed_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
+class LibraryChange(Base):
+    """One row per library change (`LibraryState.version`): which cases it touched, so a matcher
+    can update its matrix from those rows alone (app.cognition.matcher).
+
+    The version is taken under library_state's row lock and committed with the change, so versions
+    commit in order and without gaps; `token` ties a row to the state a matcher saw, so a matrix
+    loaded inside a rolled-back transaction never matches a committed row. `case_ids` null means the
+    change is not itemised (a bulk write): every matcher reloads in full. Old rows are pruned.
+    """
+
+    __tablename__ = "library_changes"
+
+    version: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    token: Mapped[str] = mapped_column(String(32))
+    case_ids: Mapped[list[str] | None] = mapped_column(JSONType, nullable=True)
+    changed_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
 class Cycle(Base):
     """One offline self-learning cycle: what it sampled, tried, kept and why."""
 

@@ -26,6 +26,7 @@ TABLES = {
     "api_keys",
     "schedule_ticks",
     "idempotency_keys",
+    "library_changes",
 }
 
 
