@@ -57,7 +57,7 @@ def set_status(session: Session, case: Case, *, status: str, actor: str, reason:
         reason=reason,
     )
     session.add(event)
-    bump(session)
+    bump(session, [case.id])
     session.flush()
     return event
 
@@ -138,6 +138,7 @@ def import_lines(
 ) -> dict[str, int]:
     """Import an export; returns how many cases were imported and how many already existed here."""
     counts = {"imported": 0, "existing": 0, "results": 0}
+    imported: list[str] = []
     it = iter(enumerate(lines, start=1))
     _, first = next(it, (1, ""))
     try:
@@ -162,10 +163,12 @@ def import_lines(
         if session.scalar(select(Case.id).where(Case.spec_id == row.id)) is not None:
             counts["existing"] += 1
             continue
-        counts["results"] += _import_case(session, row.id, spec, rec, actor=actor, source=source)
+        case_id, results = _import_case(session, row.id, spec, rec, actor=actor, source=source)
+        imported.append(case_id)
+        counts["results"] += results
         counts["imported"] += 1
-    if counts["imported"]:
-        bump(session)
+    if imported:
+        bump(session, imported)
     session.flush()
     return counts
 
@@ -182,7 +185,8 @@ def _import_case(
     *,
     actor: str,
     source: str,
-) -> int:
+) -> tuple[str, int]:
+    """Insert one exported case with its results and events; returns its id and its result count."""
     c = rec["case"]
     score = Score(float(c["score"]), float(c["score_std"]), int(c["restarts"]))
     case = Case(
@@ -242,7 +246,7 @@ def _import_case(
         )
     )
     session.flush()
-    return len(rec.get("results", []))
+    return case.id, len(rec.get("results", []))
 
 
 def seed_jobs(

@@ -13,32 +13,69 @@ Every write to a case goes through this module or app.cognition.curation, and ea
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select, update
+from sqlalchemy import delete, insert, select, update
 from sqlalchemy.orm import Session
 
 from app.cognition.features import FEATURE_VERSION, extract
 from app.cognition.scoring import Score, beats, pool_metrics
 from app.db import utcnow
-from app.models import Case, CaseResult, Job, LibraryState, new_id
+from app.models import Case, CaseResult, Job, LibraryChange, LibraryState, new_id
 from app.specs import load
 
 ORIGIN_OF_PURPOSE = {"online": "online", "self_learning": "self_learning", "seed": "seeded"}
 
 
-def bump(session: Session) -> None:
-    """The library changed: every matcher reloads on its next selection."""
-    session.execute(
+# A change that touches more cases than this is logged without its ids: a full reload is cheaper.
+LOGGED_IDS = 10_000
+# Change-log rows kept; a matcher further behind than this reloads in full.
+KEEP_CHANGES = 1000
+
+
+def bump(session: Session, case_ids: Iterable[str] | None = None) -> None:
+    """The library changed: every matcher refreshes on its next selection.
+
+    `case_ids` are the cases this transaction inserted, updated or deleted; a matcher then reads only
+    those rows. None (the default, for bulk writes) makes every matcher reload in full.
+    """
+    token, now = new_id(), utcnow()
+    # The UPDATE takes library_state's row lock until commit, so versions commit in order.
+    version = session.scalar(
         update(LibraryState)
         .where(LibraryState.id == 1)
-        .values(version=LibraryState.version + 1, token=new_id(), changed_at=utcnow())
+        .values(version=LibraryState.version + 1, token=token, changed_at=now)
+        .returning(LibraryState.version)
     )
+    if version is None:  # no library_state row (a database not built by the migrations)
+        return
+    ids = sorted(set(case_ids)) if case_ids is not None else None
+    session.execute(
+        insert(LibraryChange).values(
+            version=version,
+            token=token,
+            case_ids=ids if ids is None or len(ids) <= LOGGED_IDS else None,
+            changed_at=now,
+        )
+    )
+    if version % 100 == 0:
+        session.execute(
+            delete(LibraryChange).where(LibraryChange.version <= version - KEEP_CHANGES)
+        )
+
+
+def state(session: Session) -> tuple[int, str]:
+    """The library's (version, token): one primary-key read."""
+    row = session.execute(
+        select(LibraryState.version, LibraryState.token).where(LibraryState.id == 1)
+    ).first()
+    return (row[0], row[1]) if row is not None else (0, "none")
 
 
 def state_token(session: Session) -> str:
-    return session.scalar(select(LibraryState.token).where(LibraryState.id == 1)) or "none"
+    return state(session)[1]
 
 
 def config_key(algorithm: str, hyperparameters: dict[str, Any], budget_env_steps: int) -> str:
@@ -219,7 +256,7 @@ def file_result(session: Session, job: Job, score: Score, metrics: dict[str, Any
                     case.origin = origin
         case.features, case.feature_version = extract(load(job.spec)), FEATURE_VERSION
     case.updated_at = utcnow()
-    bump(session)
+    bump(session, [case.id])
     session.flush()
     return result
 
