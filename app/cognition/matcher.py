@@ -1,11 +1,21 @@
 """The matcher: the active cases' features as one in-process matrix, refreshed when the library changes.
 
-Selection reads one row (`library_state.token`) per request; only when the token differs from the
-one the matrix was loaded under does it read the cases again. A query inside the library's range
-(every feature between the library's minimum and maximum, the usual case for a large library) is
-answered exactly by a k-d tree over the scaled features (L1); any other query, or one restricted to
-some algorithms, by one NumPy pass over the (N, F) array (docs/benchmarks.md has the timings).
-Each process (API, every worker) has its own matrix per database.
+Selection reads one row (`library_state`: version and token) per request; only when the token
+differs from the one the matrix was loaded under does it look at the library again. Every change
+records which cases it touched (`library_changes`, one row per version), so the matrix is brought
+forward by reading only those rows and replacing, inserting or removing them in a copy of the arrays
+(rows stay in case-id order, so the result is row for row what a full reload gives). The k-d tree
+is then rebuilt in a background thread; until it is ready, queries use the old tree for the
+unchanged rows plus an exact pass over the changed ones, or, when the change moved the library's
+range (and so its scaling), the exact NumPy pass over the whole matrix. A full reload remains for
+the first load, a change not itemised (`bump` without ids), a gap the pruned log no longer covers,
+and a matrix loaded inside a transaction that was rolled back (its token is on no committed row).
+
+A query inside the library's range (every feature between the library's minimum and maximum, the
+usual case for a large library) is answered exactly by the k-d tree over the scaled features (L1);
+any other query, or one restricted to some algorithms, by one NumPy pass over the (N, F) array
+(docs/benchmarks.md has the timings). Each process (API, every worker) has its own matrix per
+database.
 
 Distance follows auto-sklearn's meta-learning warm start (kND): min-max scale each feature over
 the library plus the query, then a weighted L1 distance, here divided by the total weight so that
@@ -14,8 +24,9 @@ it lies in [0, 1].
 
 from __future__ import annotations
 
+import dataclasses
 import threading
-from collections.abc import Collection
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,8 +36,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.cognition.features import FEATURE_VERSION, FEATURES, extract, vector
-from app.cognition.library import state_token
-from app.models import Case, Spec
+from app.cognition.library import state
+from app.models import Case, LibraryChange, Spec
 from sim.spec import ScenarioSpec
 
 # Task type and team structure matter more than map details: a containment policy and a
@@ -39,19 +50,29 @@ WEIGHTS: dict[str, float] = {name: 1.0 for name in FEATURES} | {
 _W = np.array([WEIGHTS[n] for n in FEATURES]) / sum(WEIGHTS.values())
 # Below this many cases a full NumPy pass is as fast as a k-d tree and needs no build.
 TREE_FROM = 5000
+# Case ids per query when reading changed rows (well under any driver's parameter limit).
+ID_CHUNK = 5000
+_NO_ROWS = np.zeros(0, dtype=np.int64)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Snapshot:
     token: str
-    ids: np.ndarray  # (N,) case ids
+    ids: np.ndarray  # (N,) case ids, in increasing order
     algorithms: tuple[str, ...]  # the distinct algorithm names, indexed by `codes`
     codes: np.ndarray  # (N,) each case's algorithm as an index into `algorithms`
     matrix: np.ndarray  # (N, F) features in FEATURES order
     lo: np.ndarray  # (F,) column minima
     hi: np.ndarray  # (F,) column maxima
     scale: np.ndarray  # (F,) weight / span over the library alone
-    tree: cKDTree | None  # over matrix * scale, for queries inside the library's range
+    tree: cKDTree | None  # over matrix * scale (of the rows it was built on), for in-range queries
+    version: int = 0  # library_state.version this matrix is at
+    # After an incremental update and until the tree is rebuilt: the row each tree point now is
+    # (-1: removed or replaced since), and the rows the tree does not hold. None: the tree's points
+    # are the rows themselves.
+    tree_rows: np.ndarray | None = None
+    extra: np.ndarray = dataclasses.field(default_factory=lambda: _NO_ROWS)
+    dead: int = 0  # tree points that are no longer rows
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -67,11 +88,14 @@ class Match:
 
 _cache: dict[str, Snapshot] = {}
 _lock = threading.Lock()
+_builders: dict[str, threading.Thread] = {}
+# How each snapshot came about, per process: "full" reloads and "incremental" updates.
+counts: dict[str, int] = {"full": 0, "incremental": 0, "trees": 0}
 
 
 def snapshot(session: Session) -> Snapshot:
-    """The matrix of the library this session sees, reloaded only when its token changed."""
-    token = state_token(session)
+    """The matrix of the library this session sees, brought forward only when its token changed."""
+    version, token = state(session)
     key = str(session.get_bind().engine.url)
     snap = _cache.get(key)
     if snap is not None and snap.token == token:
@@ -79,20 +103,33 @@ def snapshot(session: Session) -> Snapshot:
     with _lock:
         snap = _cache.get(key)
         if snap is None or snap.token != token:
-            snap = load(session, token)
+            moved = advance(session, snap) if snap is not None else None
+            if moved is None:
+                snap = load(session, token, version)
+                counts["full"] += 1
+            else:
+                snap = moved
+                counts["incremental"] += 1
             _cache[key] = snap
+            _build_later(key, snap)
     return snap
 
 
-def load(session: Session, token: str) -> Snapshot:
+def _columns() -> list[Any]:
     # The features come out of the JSON column as floats in SQL: at 100k cases this is several
     # times faster than decoding every dict in Python.
-    columns = [Case.features[name].as_float() for name in FEATURES]
-    rows = session.execute(
-        select(Case.id, Case.algorithm, Case.feature_version, Case.spec_id, *columns)
-        .where(Case.status == "active")
-        .order_by(Case.id)
-    ).all()
+    return [
+        Case.id,
+        Case.algorithm,
+        Case.feature_version,
+        Case.spec_id,
+        *(Case.features[name].as_float() for name in FEATURES),
+    ]
+
+
+def _rows(session: Session, rows: Sequence[Any]) -> tuple[list[str], list[str], np.ndarray]:
+    """Ids, algorithms and feature matrix of case rows (of `_columns`), in case-id order."""
+    rows = sorted(rows, key=lambda r: r.id)  # Python's string order, whatever the collation
     matrix = np.array([r[4:] for r in rows], dtype=np.float64).reshape(len(rows), len(FEATURES))
     stale = [i for i, r in enumerate(rows) if r.feature_version != FEATURE_VERSION]
     if stale:  # extracted by an older version: re-extract from the stored spec, here only
@@ -103,10 +140,25 @@ def load(session: Session, token: str) -> Snapshot:
         )
         for i in stale:
             matrix[i] = vector(extract(ScenarioSpec.from_dict(bodies[rows[i].spec_id])))
-    return build(token, [r.id for r in rows], [r.algorithm for r in rows], matrix)
+    return [r.id for r in rows], [r.algorithm for r in rows], matrix
 
 
-def build(token: str, ids: list[str], algorithms: list[str], matrix: np.ndarray) -> Snapshot:
+def load(session: Session, token: str, version: int = 0) -> Snapshot:
+    """Every active case, read afresh."""
+    rows = session.execute(select(*_columns()).where(Case.status == "active")).all()
+    ids, algorithms, matrix = _rows(session, rows)
+    return build(token, ids, algorithms, matrix, version=version)
+
+
+def build(
+    token: str,
+    ids: list[str],
+    algorithms: list[str],
+    matrix: np.ndarray,
+    *,
+    version: int = 0,
+    tree: bool = True,
+) -> Snapshot:
     names = tuple(sorted(set(algorithms)))
     code = {n: i for i, n in enumerate(names)}
     lo = matrix.min(axis=0) if len(ids) else np.zeros(len(FEATURES))
@@ -121,8 +173,141 @@ def build(token: str, ids: list[str], algorithms: list[str], matrix: np.ndarray)
         lo=lo,
         hi=hi,
         scale=scale,
-        tree=cKDTree(matrix * scale) if len(ids) >= TREE_FROM else None,
+        tree=cKDTree(matrix * scale) if tree and len(ids) >= TREE_FROM else None,
+        version=version,
     )
+
+
+def advance(session: Session, snap: Snapshot) -> Snapshot | None:
+    """The snapshot brought forward by the changes logged since its version; None when the log
+    cannot vouch for it (its version is not a committed one, or is pruned, or a change after it is
+    not itemised), and the caller reloads in full."""
+    log = session.execute(
+        select(LibraryChange.version, LibraryChange.token, LibraryChange.case_ids)
+        .where(LibraryChange.version >= snap.version)
+        .order_by(LibraryChange.version)
+    ).all()
+    if len(log) < 2 or log[0].version != snap.version or log[0].token != snap.token:
+        return None
+    changed: set[str] = set()
+    for entry in log[1:]:
+        if entry.case_ids is None:
+            return None
+        changed.update(entry.case_ids)
+    wanted = sorted(changed)
+    rows: list[Any] = []
+    for i in range(0, len(wanted), ID_CHUNK):
+        rows += session.execute(
+            select(*_columns()).where(
+                Case.id.in_(wanted[i : i + ID_CHUNK]), Case.status == "active"
+            )
+        ).all()
+    ids, algorithms, matrix = _rows(session, rows)
+    return apply(
+        snap, wanted, ids, algorithms, matrix, token=log[-1].token, version=log[-1].version
+    )
+
+
+def apply(
+    snap: Snapshot,
+    changed: Sequence[str],
+    ids: list[str],
+    algorithms: list[str],
+    matrix: np.ndarray,
+    *,
+    token: str,
+    version: int,
+) -> Snapshot:
+    """Remove every `changed` case from the snapshot, then insert the rows given (the changed cases
+    that are active now, in id order): the arrays a full load would read, at O(changed) reads."""
+    n = len(snap)
+    keep = np.ones(n, dtype=bool)
+    if n and len(changed):
+        gone = np.array(sorted(changed), dtype=object)
+        at = np.searchsorted(snap.ids, gone)
+        hit = at < n
+        at = at[hit]
+        keep[at[snap.ids[at] == gone[hit]]] = False
+    new_ids = np.array(ids, dtype=object)
+    kept_ids = snap.ids[keep]
+    at = np.searchsorted(kept_ids, new_ids).astype(np.int64)  # each new row before kept_ids[at]
+    out_ids = np.insert(kept_ids, at, new_ids)
+    out_matrix = np.insert(snap.matrix[keep], at, matrix, axis=0)
+    # Algorithm codes over the union of names, then over the names still in use (sorted, as build).
+    union = sorted(set(snap.algorithms) | set(algorithms))
+    remap = np.array([union.index(a) for a in snap.algorithms], dtype=np.int64)
+    new_codes = np.array([union.index(a) for a in algorithms], dtype=np.int64)
+    codes = np.insert(remap[snap.codes[keep]] if n else snap.codes[keep], at, new_codes)
+    used = np.unique(codes)
+    names = tuple(union[i] for i in used)
+    codes = np.searchsorted(used, codes).astype(np.int64)
+    m = len(out_ids)
+    lo = out_matrix.min(axis=0) if m else np.zeros(len(FEATURES))
+    hi = out_matrix.max(axis=0) if m else np.zeros(len(FEATURES))
+    scale = _scale(hi - lo)
+    # Where each old row is now (-1: removed), and where the inserted ones went.
+    moved = np.full(n, -1, dtype=np.int64)
+    moved[keep] = np.arange(len(kept_ids)) + np.searchsorted(at, np.arange(len(kept_ids)), "right")
+    inserted = at + np.arange(len(at))
+    tree, tree_rows, extra, dead = None, None, _NO_ROWS, 0
+    if snap.tree is not None and np.array_equal(scale, snap.scale):
+        # Same range, same scaling: the old tree still holds the unchanged rows exactly.
+        base = snap.tree_rows if snap.tree_rows is not None else np.arange(n)
+        tree_rows = np.where(base >= 0, moved[np.maximum(base, 0)], -1)
+        old_extra = moved[snap.extra]
+        extra = np.sort(np.concatenate([old_extra[old_extra >= 0], inserted]))
+        tree, dead = snap.tree, int(np.count_nonzero(tree_rows < 0))
+    return Snapshot(
+        token=token,
+        ids=out_ids,
+        algorithms=names,
+        codes=codes,
+        matrix=out_matrix,
+        lo=lo,
+        hi=hi,
+        scale=scale,
+        tree=tree,
+        version=version,
+        tree_rows=tree_rows,
+        extra=extra,
+        dead=dead,
+    )
+
+
+def _wants_tree(snap: Snapshot) -> bool:
+    return len(snap) >= TREE_FROM and (snap.tree is None or snap.tree_rows is not None)
+
+
+def _build_later(key: str, snap: Snapshot) -> None:
+    """Rebuild the tree of the key's latest snapshot in a background thread (one per key). Called
+    with _lock held."""
+    if not _wants_tree(snap) or (key in _builders and _builders[key].is_alive()):
+        return
+    thread = threading.Thread(target=_build_trees, args=(key,), name="matcher-tree", daemon=True)
+    _builders[key] = thread
+    thread.start()
+
+
+def _build_trees(key: str) -> None:
+    while True:
+        with _lock:
+            snap = _cache.get(key)
+            if snap is None or not _wants_tree(snap):
+                _builders.pop(key, None)
+                return
+        tree = cKDTree(snap.matrix * snap.scale)  # the GIL is released while it builds
+        with _lock:
+            if _cache.get(key) is snap:  # otherwise a newer change came in: build for that one
+                _cache[key] = dataclasses.replace(
+                    snap, tree=tree, tree_rows=None, extra=_NO_ROWS, dead=0
+                )
+                counts["trees"] += 1
+
+
+def settle(timeout: float = 60.0) -> None:
+    """Wait for the background tree builds (tests and benchmarks)."""
+    for thread in list(_builders.values()):
+        thread.join(timeout)
 
 
 def _scale(span: np.ndarray) -> np.ndarray:
@@ -144,12 +329,15 @@ def nearest(
     restricted = algorithms is not None and not set(snap.algorithms) <= set(algorithms)
     if snap.tree is not None and not restricted and bool(np.all((snap.lo <= q) & (q <= snap.hi))):
         # Inside the library's range the scaling is the library's own, so the tree's L1 distance
-        # is exactly the kND distance; a few spare neighbours absorb exclusions and ties.
-        spare = min(len(snap), k + len(exclude) + 4)
-        dist, idx = snap.tree.query(q * snap.scale, k=spare, p=1)
-        idx = np.array(
-            [i for i in np.atleast_1d(idx) if snap.ids[i] not in exclude], dtype=np.int64
-        )
+        # is exactly the kND distance; a few spare neighbours absorb exclusions and ties, and as
+        # many again as the tree holds points that are no longer rows.
+        spare = min(snap.tree.n, k + len(exclude) + snap.dead + 4)
+        _, idx = snap.tree.query(q * snap.scale, k=spare, p=1)
+        idx = np.atleast_1d(idx).astype(np.int64)
+        if snap.tree_rows is not None:  # rows changed since the tree was built
+            idx = snap.tree_rows[idx]
+            idx = np.concatenate([idx[idx >= 0], snap.extra])
+        idx = np.array([i for i in idx if snap.ids[i] not in exclude], dtype=np.int64)
         scale = snap.scale
         dist = np.abs(snap.matrix[idx] - q) @ scale
     else:
