@@ -192,6 +192,7 @@ def assert_same(snap: matcher.Snapshot, session: Session, rng: np.random.Generat
     assert np.array_equal(snap.matrix, fresh.matrix)
     assert np.array_equal(snap.lo, fresh.lo) and np.array_equal(snap.hi, fresh.hi)
     assert np.array_equal(snap.scale, fresh.scale)
+    assert np.array_equal(snap.at_lo, fresh.at_lo) and np.array_equal(snap.at_hi, fresh.at_hi)
     for q in queries(fresh, rng):
         exclude = {str(fresh.ids[int(rng.integers(0, len(fresh)))])}
         (rows, dist), (want_rows, want_dist) = answers(snap, q, exclude), answers(fresh, q, exclude)

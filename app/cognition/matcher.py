@@ -73,6 +73,9 @@ class Snapshot:
     tree_rows: np.ndarray | None = None
     extra: np.ndarray = dataclasses.field(default_factory=lambda: _NO_ROWS)
     dead: int = 0  # tree points that are no longer rows
+    # How many rows hold each column's minimum and maximum (None: not counted).
+    at_lo: np.ndarray | None = None
+    at_hi: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -161,8 +164,8 @@ def build(
 ) -> Snapshot:
     names = tuple(sorted(set(algorithms)))
     code = {n: i for i, n in enumerate(names)}
-    lo = matrix.min(axis=0) if len(ids) else np.zeros(len(FEATURES))
-    hi = matrix.max(axis=0) if len(ids) else np.zeros(len(FEATURES))
+    zero = np.zeros(len(FEATURES))
+    lo, hi, at_lo, at_hi = _extremes_of(matrix) if len(ids) else (zero, zero, None, None)
     scale = _scale(hi - lo)
     return Snapshot(
         token=token,
@@ -175,6 +178,8 @@ def build(
         scale=scale,
         tree=cKDTree(matrix * scale) if tree and len(ids) >= TREE_FROM else None,
         version=version,
+        at_lo=at_lo,
+        at_hi=at_hi,
     )
 
 
@@ -218,41 +223,39 @@ def apply(
     token: str,
     version: int,
 ) -> Snapshot:
-    """Remove every `changed` case from the snapshot, then insert the rows given (the changed cases
-    that are active now, in id order): the arrays a full load would read, at O(changed) reads."""
-    n = len(snap)
-    keep = np.ones(n, dtype=bool)
-    if n and len(changed):
-        gone = np.array(sorted(changed), dtype=object)
-        at = np.searchsorted(snap.ids, gone)
-        hit = at < n
-        at = at[hit]
-        keep[at[snap.ids[at] == gone[hit]]] = False
+    """Remove every `changed` case from the snapshot and insert the rows given (the changed cases
+    that are active now, in id order): the arrays a full load would read, in one copy of each and
+    O(changed) work besides (the range is kept up to date from how many rows hold each extreme)."""
+    n, width = len(snap), len(FEATURES)
+    gone = np.array(sorted(changed), dtype=object)
+    at = np.searchsorted(snap.ids, gone) if n else np.zeros(len(gone), dtype=np.int64)
+    hit = at < n
+    removed = at[hit][snap.ids[at[hit]] == gone[hit]].astype(np.int64)  # sorted old rows
     new_ids = np.array(ids, dtype=object)
-    kept_ids = snap.ids[keep]
-    at = np.searchsorted(kept_ids, new_ids).astype(np.int64)  # each new row before kept_ids[at]
-    out_ids = np.insert(kept_ids, at, new_ids)
-    out_matrix = np.insert(snap.matrix[keep], at, matrix, axis=0)
+    # Each new row goes before old row `place` (a replaced case's new row before its old one).
+    place = np.searchsorted(snap.ids, new_ids).astype(np.int64) if n else np.zeros(len(ids), int)
+    out_ids = _splice(snap.ids, removed, place, new_ids)
+    out_matrix = _splice(snap.matrix, removed, place, matrix.reshape(len(ids), width))
     # Algorithm codes over the union of names, then over the names still in use (sorted, as build).
     union = sorted(set(snap.algorithms) | set(algorithms))
     remap = np.array([union.index(a) for a in snap.algorithms], dtype=np.int64)
     new_codes = np.array([union.index(a) for a in algorithms], dtype=np.int64)
-    codes = np.insert(remap[snap.codes[keep]] if n else snap.codes[keep], at, new_codes)
-    used = np.unique(codes)
-    names = tuple(union[i] for i in used)
-    codes = np.searchsorted(used, codes).astype(np.int64)
-    m = len(out_ids)
-    lo = out_matrix.min(axis=0) if m else np.zeros(len(FEATURES))
-    hi = out_matrix.max(axis=0) if m else np.zeros(len(FEATURES))
+    codes = _splice(remap[snap.codes] if n else snap.codes, removed, place, new_codes)
+    used = np.bincount(codes, minlength=len(union)) > 0
+    names = tuple(name for name, u in zip(union, used) if u)
+    if not used.all():
+        codes = (np.cumsum(used) - 1)[codes]
+    lo, hi, at_lo, at_hi = _extremes(snap, snap.matrix[removed], out_matrix, matrix)
     scale = _scale(hi - lo)
-    # Where each old row is now (-1: removed), and where the inserted ones went.
-    moved = np.full(n, -1, dtype=np.int64)
-    moved[keep] = np.arange(len(kept_ids)) + np.searchsorted(at, np.arange(len(kept_ids)), "right")
-    inserted = at + np.arange(len(at))
     tree, tree_rows, extra, dead = None, None, _NO_ROWS, 0
     if snap.tree is not None and np.array_equal(scale, snap.scale):
-        # Same range, same scaling: the old tree still holds the unchanged rows exactly.
-        base = snap.tree_rows if snap.tree_rows is not None else np.arange(n)
+        # Same range, same scaling: the old tree still holds the unchanged rows exactly. Where each
+        # old row is now (-1: removed), and where the inserted ones went:
+        old = np.arange(n)
+        moved = old - np.searchsorted(removed, old) + np.searchsorted(place, old, side="right")
+        moved[removed] = -1
+        inserted = place - np.searchsorted(removed, place) + np.arange(len(place))
+        base = snap.tree_rows if snap.tree_rows is not None else old
         tree_rows = np.where(base >= 0, moved[np.maximum(base, 0)], -1)
         old_extra = moved[snap.extra]
         extra = np.sort(np.concatenate([old_extra[old_extra >= 0], inserted]))
@@ -261,7 +264,7 @@ def apply(
         token=token,
         ids=out_ids,
         algorithms=names,
-        codes=codes,
+        codes=codes.astype(np.int64),
         matrix=out_matrix,
         lo=lo,
         hi=hi,
@@ -271,7 +274,64 @@ def apply(
         tree_rows=tree_rows,
         extra=extra,
         dead=dead,
+        at_lo=at_lo,
+        at_hi=at_hi,
     )
+
+
+def _splice(old: np.ndarray, removed: np.ndarray, place: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """`old` without the rows `removed` and with new[j] before old[place[j]] (both sorted), by
+    slices: one copy of the array, O(changed) steps."""
+    out = np.empty((len(old) - len(removed) + len(new), *old.shape[1:]), dtype=old.dtype)
+    src = dst = i = j = 0
+    while i < len(removed) or j < len(place):
+        insert = j < len(place) and (i == len(removed) or place[j] <= removed[i])
+        stop = int(place[j] if insert else removed[i])
+        out[dst : dst + stop - src] = old[src:stop]
+        dst += stop - src
+        if insert:
+            out[dst] = new[j]
+            dst, src, j = dst + 1, stop, j + 1
+        else:
+            src, i = stop + 1, i + 1
+    out[dst:] = old[src:]
+    return out
+
+
+def _extremes(
+    snap: Snapshot, gone: np.ndarray, out: np.ndarray, added: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Column minima and maxima of `out` (the snapshot less `gone` plus `added`) and how many rows
+    hold each: a column is scanned again only when a removal took its last holder of an extreme."""
+    if not len(out):
+        zero = np.zeros(len(FEATURES))
+        return (
+            zero,
+            zero.copy(),
+            np.zeros(len(FEATURES), np.int64),
+            np.zeros(len(FEATURES), np.int64),
+        )
+    if not len(snap) or snap.at_lo is None or snap.at_hi is None:
+        return _extremes_of(out)
+    lo, hi = snap.lo.copy(), snap.hi.copy()
+    at_lo = snap.at_lo - (gone == lo).sum(axis=0)
+    at_hi = snap.at_hi - (gone == hi).sum(axis=0)
+    if len(added):
+        low, high = added.min(axis=0), added.max(axis=0)
+        at_lo[low < lo], at_hi[high > hi] = 0, 0
+        lo, hi = np.minimum(lo, low), np.maximum(hi, high)
+        at_lo += (added == lo).sum(axis=0)
+        at_hi += (added == hi).sum(axis=0)
+    lost = np.flatnonzero((at_lo == 0) | (at_hi == 0))
+    if len(lost):
+        part = _extremes_of(out[:, lost])
+        lo[lost], hi[lost], at_lo[lost], at_hi[lost] = part
+    return lo, hi, at_lo, at_hi
+
+
+def _extremes_of(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    lo, hi = matrix.min(axis=0), matrix.max(axis=0)
+    return lo, hi, (matrix == lo).sum(axis=0), (matrix == hi).sum(axis=0)
 
 
 def _wants_tree(snap: Snapshot) -> bool:
