@@ -1,5 +1,15 @@
 """Selection latency: p50 and p99 of `POST /v1/recommendations` against a real API process with 1k,
-10k and 100k synthetic cases bulk-inserted into a PostgreSQL bench database (created, then dropped)."""
+10k and 100k synthetic cases bulk-inserted into a PostgreSQL bench database (created, then dropped).
+
+At the largest size it then changes the library as self-learning and curation do (a new case, a
+replaced choice, a quarantine, a restore: one committed change at a time, itemised, so the API's
+matcher updates incrementally) and times the requests that follow each change, while the k-d tree
+is rebuilt behind them. With `load=True` (`python -m bench.cognition_latency --load`) it repeats
+the steady requests and the changes with two busy processes on the two cores.
+
+`python -m bench.cognition_latency [--load] [--sizes 1000,100000]` runs this part alone and prints
+its rows; `make bench-cognition` runs it inside the whole bench.
+"""
 
 from __future__ import annotations
 
@@ -18,6 +28,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 CHUNK = 5000
+# Library changes at the largest size, and the requests timed after each one.
+CHANGES = 40
+AFTER_CHANGE = 10
 # What users ask for: the presets and a few variations of them.
 QUERIES: list[dict[str, Any]] = (
     [
@@ -106,55 +119,67 @@ def synthetic_specs(count: int, start: int, rng: np.random.Generator) -> list[An
     return out
 
 
-def insert_cases(url: str, count: int, start: int, rng: np.random.Generator) -> None:
-    """Bulk-insert specs and their cases (Core executemany in chunks), then bump the library once."""
-    from sqlalchemy import Table, insert
-
+def rows_of(
+    batch: list[Any], rng: np.random.Generator, quarantined: float = 0.02
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Spec rows and case rows for these scenarios (a random score, crl_cbam, a few quarantined)."""
     from app.cognition.features import FEATURE_VERSION, extract
-    from app.cognition.library import bump
     from app.cognition.scoring import Score
-    from app.db import engine_for, utcnow
-    from app.models import Case, Spec, new_id
+    from app.db import utcnow
+    from app.models import new_id
     from app.specs import canonical, spec_hash
 
-    engine = engine_for(url)
     now = utcnow()
+    specs, cases = [], []
+    for spec in batch:
+        sid = new_id()
+        specs.append(
+            {
+                "id": sid,
+                "hash": spec_hash(spec),
+                "kind": spec.kind,
+                "body": canonical(spec),
+                "created_at": now,
+            }
+        )
+        s = Score(float(rng.uniform(0, 1)), float(rng.uniform(0, 0.3)), int(rng.integers(1, 6)))
+        cases.append(
+            {
+                "id": new_id(),
+                "spec_id": sid,
+                "feature_version": FEATURE_VERSION,
+                "features": extract(spec),
+                "algorithm": "crl_cbam",
+                "hyperparameters": {"lr": float(10 ** rng.uniform(-4, -2.5))},
+                "score": s.mean,
+                "score_std": s.std,
+                "score_lower": s.lower,
+                "restarts": s.restarts,
+                "metrics": {"success_rate": {"mean": 100 * s.mean}},
+                "origin": "seeded",
+                "status": "quarantined" if rng.random() < quarantined else "active",
+                "created_at": now,
+                "updated_at": now,
+                "improved_at": now,
+            }
+        )
+    return specs, cases
+
+
+def insert_cases(url: str, count: int, start: int, rng: np.random.Generator) -> None:
+    """Bulk-insert specs and their cases (Core executemany in chunks), then bump the library once
+    (not itemised: every matcher reloads in full)."""
+    from sqlalchemy import Table, insert
+
+    from app.cognition.library import bump
+    from app.db import engine_for
+    from app.models import Case, Spec
+
+    engine = engine_for(url)
     done = 0
     while done < count:
         batch = synthetic_specs(min(CHUNK, count - done), start + done * 10, rng)
-        specs, cases = [], []
-        for spec in batch:
-            sid = new_id()
-            specs.append(
-                {
-                    "id": sid,
-                    "hash": spec_hash(spec),
-                    "kind": spec.kind,
-                    "body": canonical(spec),
-                    "created_at": now,
-                }
-            )
-            s = Score(float(rng.uniform(0, 1)), float(rng.uniform(0, 0.3)), int(rng.integers(1, 6)))
-            cases.append(
-                {
-                    "id": new_id(),
-                    "spec_id": sid,
-                    "feature_version": FEATURE_VERSION,
-                    "features": extract(spec),
-                    "algorithm": "crl_cbam",
-                    "hyperparameters": {"lr": float(10 ** rng.uniform(-4, -2.5))},
-                    "score": s.mean,
-                    "score_std": s.std,
-                    "score_lower": s.lower,
-                    "restarts": s.restarts,
-                    "metrics": {"success_rate": {"mean": 100 * s.mean}},
-                    "origin": "seeded",
-                    "status": "quarantined" if rng.random() < 0.02 else "active",
-                    "created_at": now,
-                    "updated_at": now,
-                    "improved_at": now,
-                }
-            )
+        specs, cases = rows_of(batch, rng)
         with engine.begin() as conn:
             # Declarative's stubs type __table__ as a FromClause; a mapped class's is its Table.
             conn.execute(insert(cast(Table, Spec.__table__)), specs)
@@ -164,6 +189,94 @@ def insert_cases(url: str, count: int, start: int, rng: np.random.Generator) -> 
 
     with Session(engine) as session, session.begin():
         bump(session)
+
+
+def change_library(url: str, i: int, rng: np.random.Generator) -> str:
+    """One committed, itemised change, the i-th of a rotation of what self-learning and curation
+    do: a new case, a replaced choice, a quarantine, a restore. Returns its kind."""
+    from sqlalchemy import Table, func, insert, select, update
+    from sqlalchemy.orm import Session
+
+    from app.cognition import curation
+    from app.cognition.library import bump
+    from app.db import engine_for, utcnow
+    from app.models import Case, Spec
+
+    kind = ("append", "replace", "quarantine", "restore")[i % 4]
+    with Session(engine_for(url)) as session, session.begin():
+        if kind == "append":  # a first result for a scenario the library has not seen
+            specs, cases = rows_of(synthetic_specs(1, 10_000_000 + 10 * i, rng), rng, 0.0)
+            session.execute(insert(cast(Table, Spec.__table__)), specs)
+            session.execute(insert(cast(Table, Case.__table__)), cases)
+            bump(session, [cases[0]["id"]])
+            return kind
+        status = "quarantined" if kind == "restore" else "active"
+        case = session.scalars(
+            select(Case).where(Case.status == status).order_by(func.random()).limit(1)
+        ).one()
+        if kind == "replace":  # a challenger won: another configuration and its score
+            session.execute(
+                update(Case)
+                .where(Case.id == case.id)
+                .values(
+                    hyperparameters={"lr": float(10 ** rng.uniform(-4, -2.5))},
+                    score=min(1.0, case.score + 0.05),
+                    improved_at=utcnow(),
+                )
+            )
+            bump(session, [case.id])
+        else:
+            curation.set_status(
+                session,
+                case,
+                status="quarantined" if kind == "quarantine" else "active",
+                actor="bench",
+                reason="bench",
+            )
+    return kind
+
+
+def after_changes(
+    url: str, client: Any, rng: np.random.Generator, changes: int, after: int
+) -> dict[str, Any]:
+    """Time the `after` requests that follow each of `changes` library changes."""
+    first: list[float] = []
+    rest: list[float] = []
+    for i in range(changes):
+        change_library(url, i, rng)
+        for j in range(after):
+            t = time.perf_counter()
+            r = client.post("/v1/recommendations", json=QUERIES[(i + j) % len(QUERIES)])
+            (first if j == 0 else rest).append(1000 * (time.perf_counter() - t))
+            assert r.status_code == 200, r.text
+        time.sleep(0.2)  # changes some time apart, as a cycle files them; the tree catches up
+    every = sorted(first + rest)
+    return {
+        "changes": changes,
+        "after": after,
+        "first_p50_ms": statistics.median(first),
+        "first_max_ms": max(first),
+        "p99_ms": every[int(0.99 * (len(every) - 1))],
+        "max_ms": every[-1],
+        "load_1min": os.getloadavg()[0],
+    }
+
+
+def steady(client: Any, requests: int, size: int) -> dict[str, Any]:
+    times = []
+    for i in range(requests):
+        t = time.perf_counter()
+        r = client.post("/v1/recommendations", json=QUERIES[i % len(QUERIES)])
+        times.append(1000 * (time.perf_counter() - t))
+        assert r.status_code == 200 and r.json()["library_size"] > 0.9 * size, r.text
+    times.sort()
+    return {
+        "requests": requests,
+        "p50_ms": statistics.median(times),
+        "p99_ms": times[int(0.99 * (len(times) - 1))],
+        "max_ms": times[-1],
+        "load_1min": os.getloadavg()[0],
+    }
 
 
 def matcher_times(url: str, count: int) -> list[float]:
@@ -194,7 +307,12 @@ def free_port() -> int:
 
 
 def latency(
-    pg_server: str, sizes: tuple[int, ...], requests: int, say: Callable[[str], None]
+    pg_server: str,
+    sizes: tuple[int, ...],
+    requests: int,
+    say: Callable[[str], None],
+    *,
+    load: bool = False,
 ) -> list[dict[str, Any]]:
     import httpx
 
@@ -250,31 +368,39 @@ def latency(
             first = client.post("/v1/recommendations", json=QUERIES[0])
             refresh_ms = 1000 * (time.perf_counter() - t0)
             assert first.status_code == 200, first.text
-            times = []
-            for i in range(requests):
-                t = time.perf_counter()
-                r = client.post("/v1/recommendations", json=QUERIES[i % len(QUERIES)])
-                times.append(1000 * (time.perf_counter() - t))
-                assert r.status_code == 200 and r.json()["library_size"] > 0.9 * size, r.text
-            times.sort()
+            row = steady(client, requests, size)
             match = matcher_times(url, requests)
             rows.append(
                 {
                     "cases": size,
-                    "requests": requests,
-                    "p50_ms": statistics.median(times),
-                    "p99_ms": times[int(0.99 * (len(times) - 1))],
-                    "max_ms": times[-1],
+                    **row,
                     "first_after_change_ms": refresh_ms,
                     "match_p50_ms": statistics.median(match),
                     "match_p99_ms": match[int(0.99 * (len(match) - 1))],
-                    "load_1min": os.getloadavg()[0],
                 }
             )
             say(
-                f"  {size} cases: p50 {rows[-1]['p50_ms']:.1f} ms, p99 {rows[-1]['p99_ms']:.1f} ms, "
-                f"first request after the change (matrix reload) {refresh_ms:.0f} ms"
+                f"  {size} cases: p50 {row['p50_ms']:.1f} ms, p99 {row['p99_ms']:.1f} ms, "
+                f"first request after the bulk insert (full reload) {refresh_ms:.0f} ms "
+                f"(load {row['load_1min']:.2f})"
             )
+        big = rows[-1]
+        big["incremental"] = after_changes(url, client, rng, CHANGES, AFTER_CHANGE)
+        say(f"  after {CHANGES} itemised changes: {big['incremental']}")
+        if load:
+            hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+            try:
+                time.sleep(5)
+                big["loaded"] = {
+                    "busy_processes": len(hogs),
+                    **steady(client, requests, big["cases"]),
+                    "incremental": after_changes(url, client, rng, CHANGES, AFTER_CHANGE),
+                }
+            finally:
+                for hog in hogs:
+                    hog.kill()
+                    hog.wait()
+            say(f"  with two busy processes: {big['loaded']}")
         client.close()
         return rows
     finally:
@@ -285,3 +411,26 @@ def latency(
 
         engine_for(url).dispose()
         drop_database(pg_server, name)
+
+
+def main() -> None:
+    import json
+
+    sizes: tuple[int, ...] = (1_000, 10_000, 100_000)
+    if "--sizes" in sys.argv:
+        sizes = tuple(int(x) for x in sys.argv[sys.argv.index("--sizes") + 1].split(","))
+    pg = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
+    say(f"load average before: {os.getloadavg()}")
+    rows = latency(pg, sizes, 400, say, load="--load" in sys.argv)
+    out = ROOT / "bench" / "out" / "cognition_latency.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rows, indent=1))
+    say(f"load average after: {os.getloadavg()}; rows in {out}")
+
+
+def say(msg: str) -> None:
+    print(time.strftime("%H:%M:%S"), msg, flush=True)
+
+
+if __name__ == "__main__":
+    main()
