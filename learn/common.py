@@ -390,6 +390,23 @@ def soft_update(net: torch.nn.Module, target: torch.nn.Module, tau: float) -> No
             tb.copy_(b)
 
 
+def start_from(net: torch.nn.Module, init: dict[str, Any] | None, algorithm: str) -> None:
+    """Load a trained policy's weights into a fresh network before training (fine-tuning on a
+    neighbouring task). The network must be the same shape: same algorithm, same architecture."""
+    if init is None:
+        return
+    if init.get("algorithm") != algorithm:
+        raise ValueError(f"a {init.get('algorithm')} policy cannot start a {algorithm} run")
+    try:
+        net.load_state_dict(init["state_dict"])
+    except RuntimeError as exc:  # missing keys or other sizes: name the first mismatch
+        detail = str(exc).strip().splitlines()
+        raise ValueError(
+            "the policy's network does not fit these hyperparameters: "
+            + (detail[1].strip() if len(detail) > 1 else detail[0])
+        ) from exc
+
+
 def frozen_copy(net: ModuleT) -> ModuleT:
     import copy
 

@@ -38,10 +38,25 @@ def train(
     seed: int,
     progress: ProgressFn | None = None,
     checkpoint: Checkpoint | None = None,
+    init: bytes | None = None,
 ) -> TrainOutcome:
-    """Train `algorithm` on `spec` for `budget` environment steps; resumes from `checkpoint`."""
+    """Train `algorithm` on `spec` for `budget` environment steps; resumes from `checkpoint`.
+
+    `init`, a policy file of the same algorithm and architecture, starts the network from its
+    weights instead of at random: fine-tuning a neighbouring case's policy (any team size and map,
+    for the algorithms whose networks do not depend on n). A checkpoint, when there is one, wins.
+    """
     hp = registry.parse(algorithm, hyperparameters)
-    return _module(algorithm).train(spec, hp, budget, seed, progress, checkpoint)
+    if init is None:
+        return _module(algorithm).train(spec, hp, budget, seed, progress, checkpoint)
+    if not registry.get(algorithm).transfers_across_n:
+        raise ValueError(
+            f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
+        )
+    saved = loads(init)
+    if saved.get("format") != POLICY_FORMAT:
+        raise ValueError("not a cogrl policy file")
+    return _module(algorithm).train(spec, hp, budget, seed, progress, checkpoint, init=saved)
 
 
 def load_policy(blob: bytes) -> Policy:

@@ -304,3 +304,54 @@ def test_the_job_path_trains_evaluates_and_stores_each_algorithm(database, algor
         assert stored.algorithm == algorithm
         blob = s.get(Artifact, stored.artifact_id).content
     assert evaluate(load_policy(blob), preset("formation-5"), 2)[0].episodes == 2
+
+
+@pytest.mark.parametrize("algorithm", [a for a in ALGORITHMS if registry.get(a).transfers_across_n])
+def test_a_run_can_start_from_another_teams_policy(algorithm: str) -> None:
+    """`init` loads a policy's weights before training: the run on formation-10 starts where the
+    formation-5 policy ended (DQN with no update in its budget keeps it to the bit; PPO updates once
+    at the end, at the smallest rate, and stays within rounding of it, far from a fresh start); an
+    architecture that does not fit, or another algorithm's file, is refused by name."""
+    source = train(preset("formation-5"), algorithm, tiny(algorithm), 300, seed=2)
+    frozen = tiny(algorithm) | {"keep_best": False}
+    if "learning_starts" in registry.get(algorithm).params.model_fields:
+        frozen["learning_starts"] = 10_000
+    else:  # PPO updates after its one (cut) rollout: at the smallest rate
+        frozen["lr"] = 1e-5
+    out = train(preset("formation-10"), algorithm, frozen, 40, seed=3, init=source.policy_blob)
+    fresh = train(preset("formation-10"), algorithm, frozen, 40, seed=3)
+    start, tuned, scratch = (
+        params(source.policy_blob),
+        params(out.policy_blob),
+        params(fresh.policy_blob),
+    )
+    assert all(torch.allclose(x, y, atol=1e-3) for x, y in zip(start, tuned))
+    assert not all(torch.allclose(x, y, atol=1e-3) for x, y in zip(start, scratch))
+    if out.updates == 0:
+        assert all(torch.equal(x, y) for x, y in zip(start, tuned))
+    with pytest.raises(ValueError, match="does not fit"):
+        train(
+            preset("formation-10"),
+            algorithm,
+            tiny(algorithm) | {"hidden": 48},
+            40,
+            seed=3,
+            init=source.policy_blob,
+        )
+    other = next(a for a in ALGORITHMS if a != algorithm and registry.get(a).transfers_across_n)
+    with pytest.raises(ValueError, match="cannot start"):
+        train(preset("formation-10"), other, tiny(other), 40, seed=3, init=source.policy_blob)
+
+
+def test_team_sized_learners_refuse_a_starting_policy() -> None:
+    source = train(preset("formation-5"), "crl_cbam", tiny("crl_cbam"), 200, seed=2)
+    for algorithm in [a for a in ALGORITHMS if not registry.get(a).transfers_across_n]:
+        with pytest.raises(ValueError, match="sized for one team"):
+            train(
+                preset("formation-5"),
+                algorithm,
+                tiny(algorithm),
+                40,
+                seed=3,
+                init=source.policy_blob,
+            )

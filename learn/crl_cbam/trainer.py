@@ -30,6 +30,7 @@ from learn.common import (
     optimise,
     seed_everything,
     soft_update,
+    start_from,
 )
 from learn.crl_cbam.params import CrlCbamParams
 from learn.nets import GraphAttention, GridEncoder, huber
@@ -124,10 +125,12 @@ def train(
     seed: int,
     progress: ProgressFn | None = None,
     checkpoint: Checkpoint | None = None,
+    init: dict[str, Any] | None = None,
 ) -> TrainOutcome:
     rng = seed_everything(seed)
     world = World(spec, hp.n_envs, seed=int(rng.integers(2**31)))
     net = QNetwork(hp)
+    start_from(net, init, NAME)  # before the target copy and the optimiser
     target = frozen_copy(net)
     opt = torch.optim.Adam(net.parameters(), lr=hp.lr)
     # Whole vector steps per block, so that an environment's next steps are a stride (n-step returns).

@@ -29,6 +29,7 @@ from learn.common import (
     obs_tensors,
     optimise,
     seed_everything,
+    start_from,
 )
 from learn.nets import GraphAttention, GridEncoder
 from learn.transfer.params import TransferParams
@@ -123,10 +124,12 @@ def train(
     seed: int,
     progress: ProgressFn | None = None,
     checkpoint: Checkpoint | None = None,
+    init: dict[str, Any] | None = None,
 ) -> TrainOutcome:
     rng = seed_everything(seed)
     world = World(spec, hp.n_envs, seed=int(rng.integers(2**31)))
     net = ActorCritic(hp)
+    start_from(net, init, NAME)  # before the optimiser
     opt = torch.optim.Adam(net.parameters(), lr=hp.lr, eps=1e-5)
     loop = TrainingLoop(
         NAME,
