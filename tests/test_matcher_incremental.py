@@ -216,7 +216,7 @@ def rounds(session: Session, rng: np.random.Generator, n: int, commit: bool = Fa
         assert_same(snap, session, rng)
         matcher.settle()
         settled = matcher.snapshot(session)
-        assert settled.tree is not None and settled.tree_rows is None
+        assert settled.tree is not None and settled.tree_ids is None
         assert_same(settled, session, rng)
 
 
@@ -262,8 +262,8 @@ def test_the_patched_tree_serves_until_the_new_one_is_built(lib: Any) -> None:
     bump(lib, [*ids, str(old.ids[inner[0]]), gone])
     new = matcher.advance(lib, old)  # not through snapshot(): no tree is rebuilt behind it
     assert new is not None and new.version == old.version + 1 and len(new) == len(old) + 2
-    assert new.tree is old.tree and new.tree_rows is not None
-    assert len(new.extra) == 4 and new.dead == 2
+    assert new.tree is old.tree and new.tree_ids is not None
+    assert len(new.extra) == 4 and len(new.stale) == 5
     assert_same(new, lib, rng)
 
 

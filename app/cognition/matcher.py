@@ -24,7 +24,9 @@ it lies in [0, 1].
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
 import threading
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
@@ -52,6 +54,8 @@ _W = np.array([WEIGHTS[n] for n in FEATURES]) / sum(WEIGHTS.values())
 TREE_FROM = 5000
 # Case ids per query when reading changed rows (well under any driver's parameter limit).
 ID_CHUNK = 5000
+# Beyond this many changes since the tree was built, queries take the full pass until it is rebuilt.
+STALE_MAX = 2000
 _NO_ROWS = np.zeros(0, dtype=np.int64)
 
 
@@ -67,12 +71,12 @@ class Snapshot:
     scale: np.ndarray  # (F,) weight / span over the library alone
     tree: cKDTree | None  # over matrix * scale (of the rows it was built on), for in-range queries
     version: int = 0  # library_state.version this matrix is at
-    # After an incremental update and until the tree is rebuilt: the row each tree point now is
-    # (-1: removed or replaced since), and the rows the tree does not hold. None: the tree's points
-    # are the rows themselves.
-    tree_rows: np.ndarray | None = None
+    # After an incremental update and until the tree is rebuilt: the case ids of the tree's points
+    # (None: the tree's points are this snapshot's rows), the ids changed since it was built (their
+    # points are no longer rows), and the rows of those that are active now, which the tree lacks.
+    tree_ids: np.ndarray | None = None
+    stale: frozenset[str] = frozenset()
     extra: np.ndarray = dataclasses.field(default_factory=lambda: _NO_ROWS)
-    dead: int = 0  # tree points that are no longer rows
     # How many rows hold each column's minimum and maximum (None: not counted).
     at_lo: np.ndarray | None = None
     at_hi: np.ndarray | None = None
@@ -240,26 +244,25 @@ def apply(
     union = sorted(set(snap.algorithms) | set(algorithms))
     remap = np.array([union.index(a) for a in snap.algorithms], dtype=np.int64)
     new_codes = np.array([union.index(a) for a in algorithms], dtype=np.int64)
-    codes = _splice(remap[snap.codes] if n else snap.codes, removed, place, new_codes)
+    same = list(snap.algorithms) == union
+    codes = _splice(snap.codes if same else remap[snap.codes], removed, place, new_codes)
     used = np.bincount(codes, minlength=len(union)) > 0
     names = tuple(name for name, u in zip(union, used) if u)
     if not used.all():
         codes = (np.cumsum(used) - 1)[codes]
     lo, hi, at_lo, at_hi = _extremes(snap, snap.matrix[removed], out_matrix, matrix)
     scale = _scale(hi - lo)
-    tree, tree_rows, extra, dead = None, None, _NO_ROWS, 0
+    tree, tree_ids, stale, extra = None, None, frozenset[str](), _NO_ROWS
     if snap.tree is not None and np.array_equal(scale, snap.scale):
-        # Same range, same scaling: the old tree still holds the unchanged rows exactly. Where each
-        # old row is now (-1: removed), and where the inserted ones went:
-        old = np.arange(n)
-        moved = old - np.searchsorted(removed, old) + np.searchsorted(place, old, side="right")
-        moved[removed] = -1
-        inserted = place - np.searchsorted(removed, place) + np.arange(len(place))
-        base = snap.tree_rows if snap.tree_rows is not None else old
-        tree_rows = np.where(base >= 0, moved[np.maximum(base, 0)], -1)
-        old_extra = moved[snap.extra]
-        extra = np.sort(np.concatenate([old_extra[old_extra >= 0], inserted]))
-        tree, dead = snap.tree, int(np.count_nonzero(tree_rows < 0))
+        # Same range, same scaling: the old tree still holds every unchanged row exactly; the
+        # changed ones that are active now are answered by an exact pass beside it.
+        stale = snap.stale | frozenset(changed)
+        if len(stale) <= STALE_MAX:
+            tree, tree_ids = snap.tree, snap.tree_ids if snap.tree_ids is not None else snap.ids
+            wanted = np.array(sorted(stale), dtype=object)
+            at = np.searchsorted(out_ids, wanted)
+            ok = at < len(out_ids)
+            extra = at[ok][out_ids[at[ok]] == wanted[ok]].astype(np.int64)
     return Snapshot(
         token=token,
         ids=out_ids,
@@ -271,9 +274,9 @@ def apply(
         scale=scale,
         tree=tree,
         version=version,
-        tree_rows=tree_rows,
+        tree_ids=tree_ids,
+        stale=stale,
         extra=extra,
-        dead=dead,
         at_lo=at_lo,
         at_hi=at_hi,
     )
@@ -335,7 +338,7 @@ def _extremes_of(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 
 def _wants_tree(snap: Snapshot) -> bool:
-    return len(snap) >= TREE_FROM and (snap.tree is None or snap.tree_rows is not None)
+    return len(snap) >= TREE_FROM and (snap.tree is None or snap.tree_ids is not None)
 
 
 def _build_later(key: str, snap: Snapshot) -> None:
@@ -349,6 +352,9 @@ def _build_later(key: str, snap: Snapshot) -> None:
 
 
 def _build_trees(key: str) -> None:
+    # Below the request threads: numpy and cKDTree release the GIL, so this thread only yields CPU.
+    with contextlib.suppress(AttributeError, OSError):  # per-thread niceness is Linux's
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
     while True:
         with _lock:
             snap = _cache.get(key)
@@ -359,7 +365,7 @@ def _build_trees(key: str) -> None:
         with _lock:
             if _cache.get(key) is snap:  # otherwise a newer change came in: build for that one
                 _cache[key] = dataclasses.replace(
-                    snap, tree=tree, tree_rows=None, extra=_NO_ROWS, dead=0
+                    snap, tree=tree, tree_ids=None, stale=frozenset(), extra=_NO_ROWS
                 )
                 counts["trees"] += 1
 
@@ -391,12 +397,12 @@ def nearest(
         # Inside the library's range the scaling is the library's own, so the tree's L1 distance
         # is exactly the kND distance; a few spare neighbours absorb exclusions and ties, and as
         # many again as the tree holds points that are no longer rows.
-        spare = min(snap.tree.n, k + len(exclude) + snap.dead + 4)
+        spare = min(snap.tree.n, k + len(exclude) + len(snap.stale) + 4)
         _, idx = snap.tree.query(q * snap.scale, k=spare, p=1)
         idx = np.atleast_1d(idx).astype(np.int64)
-        if snap.tree_rows is not None:  # rows changed since the tree was built
-            idx = snap.tree_rows[idx]
-            idx = np.concatenate([idx[idx >= 0], snap.extra])
+        if snap.tree_ids is not None:  # cases changed since the tree was built
+            live = np.array([c for c in snap.tree_ids[idx] if c not in snap.stale], dtype=object)
+            idx = np.concatenate([np.searchsorted(snap.ids, live), snap.extra]).astype(np.int64)
         idx = np.array([i for i in idx if snap.ids[i] not in exclude], dtype=np.int64)
         scale = snap.scale
         dist = np.abs(snap.matrix[idx] - q) @ scale
