@@ -426,6 +426,9 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=1))
     say(f"load average after: {os.getloadavg()}; rows in {out}")
+    from bench.cognition_report import latency_lines
+
+    print("\n".join(latency_lines(rows)))
 
 
 def say(msg: str) -> None:

@@ -184,12 +184,21 @@ def render(
             else "Each change is a challenger whose lower bound cleared the incumbent's mean."
         ),
         "",
+    ]
+    lines += latency_lines(latency)
+    lines += ["", END]
+    return "\n".join(lines)
+
+
+def latency_lines(latency: list[dict[str, Any]]) -> list[str]:
+    """The selection latency part (also printed by `python -m bench.cognition_latency`)."""
+    lines = [
         "### Selection latency",
         "",
         "`POST /v1/recommendations` against a uvicorn process on PostgreSQL, synthetic cases bulk-inserted "
         "(2 % of them quarantined), 20 distinct queries in rotation after each has been perceived once.",
         "",
-        "| cases | requests | p50 ms | p99 ms | max ms | matcher alone p50 / p99 ms | first request after the library changed (matrix reload) ms | load (1 min) |",
+        "| cases | requests | p50 ms | p99 ms | max ms | matcher alone p50 / p99 ms | first request after a bulk insert (full reload) ms | load (1 min) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for lat in latency:
@@ -208,11 +217,34 @@ def render(
             "use the full pass). The rest of a request is HTTP, validation, the perceive step "
             "(spec lookup) and four short PostgreSQL round trips, on two cores shared with other "
             "work at the load shown: the p99 hardly moves from 1k to 100k cases, so its tail is the "
-            "machine's, not the library size's. A change to the library costs each process one "
-            "reload, on its next request (last column).",
+            "machine's, not the library size's. A bulk insert (not itemised) costs each process one "
+            "full reload, on its next request (the reload column).",
         ]
-    lines += ["", END]
-    return "\n".join(lines)
+        inc = big.get("incremental")
+        if inc:
+            lines += [
+                "",
+                f"After {inc['changes']} itemised changes at {big['cases']:,} cases (a new case, a "
+                "replaced choice, a quarantine, a restore, in turn, each committed through the "
+                f"library's writers; {inc['after']} requests timed after each, while the k-d tree "
+                "is rebuilt in the background): the first request after a change "
+                f"p50 {inc['first_p50_ms']:.1f} ms, max {inc['first_max_ms']:.1f} ms; every request "
+                f"after a change p99 {inc['p99_ms']:.1f} ms, max {inc['max_ms']:.1f} ms "
+                f"(load {inc['load_1min']:.2f}).",
+            ]
+        loaded = big.get("loaded")
+        if loaded:
+            li = loaded["incremental"]
+            lines += [
+                "",
+                f"The same beside {loaded['busy_processes']} busy processes on the two cores: "
+                f"p50 / p99 / max {loaded['p50_ms']:.1f} / {loaded['p99_ms']:.1f} / "
+                f"{loaded['max_ms']:.1f} ms over {loaded['requests']} requests; after each change "
+                f"the first request p50 {li['first_p50_ms']:.1f} ms, max {li['first_max_ms']:.1f} ms, "
+                f"every request p99 {li['p99_ms']:.1f} ms, max {li['max_ms']:.1f} ms "
+                f"(load {li['load_1min']:.2f}).",
+            ]
+    return lines
 
 
 def write_report(**parts: Any) -> None:
