@@ -341,3 +341,57 @@ def test_every_writer_itemises_the_cases_it_changed(lib: Any) -> None:
     counts = curation.import_lines(lib, exported, actor="test", source="test")
     assert counts["imported"] == 1
     assert last_change(lib) == list(lib.scalars(select(Case.id)))
+
+
+def test_concurrent_changes_commit_their_versions_in_order() -> None:
+    """Two writers at once on PostgreSQL: the second one's version is taken only after the first
+    commits (library_state's row lock), so a matcher reading the log never skips a change."""
+    import threading
+
+    from tests.conftest import create_database, drop_database
+
+    name = f"cogrl_matcher_{new_id()[:8]}"
+    url = create_database(name)
+    try:
+        migrate_database(url)
+        engine = engine_for(url)
+        rng = np.random.default_rng(8)
+        with Session(engine) as s:
+            add_cases(s, rng, 80)
+            bump(s)
+            s.commit()
+            base = matcher.snapshot(s)
+        first, second = Session(engine), Session(engine)
+        one = add_cases(first, rng, 1)
+        bump(first, one)  # holds the row lock until it commits
+        two = add_cases(second, rng, 1)
+        done = threading.Event()
+
+        def write() -> None:
+            bump(second, two)  # waits for the first writer
+            second.commit()
+            done.set()
+
+        thread = threading.Thread(target=write)
+        thread.start()
+        assert not done.wait(0.5)  # blocked behind the first writer's lock
+        first.commit()
+        thread.join(10)
+        assert done.is_set()
+        with Session(engine) as s:
+            log = s.execute(
+                select(LibraryChange.version, LibraryChange.case_ids)
+                .where(LibraryChange.version > base.version)
+                .order_by(LibraryChange.version)
+            ).all()
+            assert [tuple(r) for r in log] == [(base.version + 1, one), (base.version + 2, two)]
+            before = matcher.counts["incremental"]
+            snap = matcher.snapshot(s)
+            assert matcher.counts["incremental"] == before + 1
+            assert snap.version == base.version + 2 and set(one + two) <= set(snap.ids)
+            assert_same(snap, s, rng)
+        first.close()
+        second.close()
+    finally:
+        engine_for(url).dispose()
+        drop_database(name)
