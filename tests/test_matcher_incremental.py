@@ -395,3 +395,24 @@ def test_concurrent_changes_commit_their_versions_in_order() -> None:
     finally:
         engine_for(url).dispose()
         drop_database(name)
+
+
+def test_past_stale_max_changes_the_full_pass_serves(lib: Any, monkeypatch: Any) -> None:
+    rng = np.random.default_rng(9)
+    add_cases(lib, rng, 150)
+    bump(lib)
+    old = matcher.snapshot(lib)
+    monkeypatch.setattr(matcher, "STALE_MAX", 3)
+    inside = old.lo + (old.hi - old.lo) / 2
+    ids = add_cases(lib, rng, 4)
+    for cid in ids:  # inside the range, so only the count of changes drops the tree
+        lib.execute(update(Case).where(Case.id == cid).values(features=dict(zip(FEATURES, inside))))
+    bump(lib, ids)
+    new = matcher.advance(lib, old)
+    assert (
+        new is not None
+        and new.tree is None
+        and not new.stale
+        and np.array_equal(new.scale, old.scale)
+    )
+    assert_same(new, lib, rng)

@@ -256,9 +256,10 @@ def apply(
     if snap.tree is not None and np.array_equal(scale, snap.scale):
         # Same range, same scaling: the old tree still holds every unchanged row exactly; the
         # changed ones that are active now are answered by an exact pass beside it.
-        stale = snap.stale | frozenset(changed)
-        if len(stale) <= STALE_MAX:
+        grown = snap.stale | frozenset(changed)
+        if len(grown) <= STALE_MAX:
             tree, tree_ids = snap.tree, snap.tree_ids if snap.tree_ids is not None else snap.ids
+            stale = grown
             wanted = np.array(sorted(stale), dtype=object)
             at = np.searchsorted(out_ids, wanted)
             ok = at < len(out_ids)
