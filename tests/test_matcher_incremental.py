@@ -118,7 +118,7 @@ def change(session: Session, rng: np.random.Generator) -> None:
         str(x) for x in rng.choice(ids, size=min(len(ids), int(rng.integers(1, 4))), replace=False)
     ]
     kind = rng.choice(
-        ["append", "replace", "quarantine", "restore", "stale", "delete", "wide", "algo"]
+        ["append", "replace", "quarantine", "restore", "stale", "delete", "wide", "algo", "retest"]
     )
     if kind == "append":
         bump(session, add_cases(session, rng, int(rng.integers(1, 6))))
@@ -129,6 +129,10 @@ def change(session: Session, rng: np.random.Generator) -> None:
             session.execute(
                 update(Case).where(Case.id == cid).values(features=extract(random_spec(rng)))
             )
+        bump(session, pick)
+    elif kind == "retest":  # nothing the matcher holds changes: the arrays are kept as they are
+        for cid in pick:
+            session.execute(update(Case).where(Case.id == cid).values(score=0.7, restarts=4))
         bump(session, pick)
     elif kind == "algo":
         for cid in pick:
@@ -416,3 +420,22 @@ def test_past_stale_max_changes_the_full_pass_serves(lib: Any, monkeypatch: Any)
         and np.array_equal(new.scale, old.scale)
     )
     assert_same(new, lib, rng)
+
+
+def test_a_change_that_moves_no_row_copies_nothing(lib: Any) -> None:
+    rng = np.random.default_rng(10)
+    add_cases(lib, rng, 120)
+    bump(lib)
+    old = matcher.snapshot(lib)
+    cid = str(old.ids[7])
+    lib.execute(update(Case).where(Case.id == cid).values(score=0.9))  # a new incumbent's score
+    bump(lib, [cid])
+    new = matcher.advance(lib, old)
+    assert new is not None and new.matrix is old.matrix and new.ids is old.ids
+    assert new.tree is old.tree and new.version == old.version + 1
+    assert_same(new, lib, rng)
+    lib.execute(update(Case).where(Case.id == cid).values(algorithm="qmix"))  # another algorithm
+    bump(lib, [cid])
+    newer = matcher.advance(lib, new)
+    assert newer is not None and newer.matrix is old.matrix and "qmix" in newer.algorithms
+    assert_same(newer, lib, rng)

@@ -238,8 +238,13 @@ def apply(
     new_ids = np.array(ids, dtype=object)
     # Each new row goes before old row `place` (a replaced case's new row before its old one).
     place = np.searchsorted(snap.ids, new_ids).astype(np.int64) if n else np.zeros(len(ids), int)
-    out_ids = _splice(snap.ids, removed, place, new_ids)
-    out_matrix = _splice(snap.matrix, removed, place, matrix.reshape(len(ids), width))
+    matrix = matrix.reshape(len(ids), width)
+    # A change that moves no row and no feature (a new incumbent or a re-test: the common change
+    # of self-learning) leaves the ids, the matrix, its range and the tree as they are.
+    in_place = np.array_equal(removed, place) and len(removed) == len(changed)
+    in_place = in_place and np.array_equal(snap.matrix[removed], matrix)
+    out_ids = snap.ids if in_place else _splice(snap.ids, removed, place, new_ids)
+    out_matrix = snap.matrix if in_place else _splice(snap.matrix, removed, place, matrix)
     # Algorithm codes over the union of names, then over the names still in use (sorted, as build).
     union = sorted(set(snap.algorithms) | set(algorithms))
     remap = np.array([union.index(a) for a in snap.algorithms], dtype=np.int64)
@@ -250,6 +255,10 @@ def apply(
     names = tuple(name for name, u in zip(union, used) if u)
     if not used.all():
         codes = (np.cumsum(used) - 1)[codes]
+    if in_place:
+        return dataclasses.replace(
+            snap, token=token, version=version, algorithms=names, codes=codes.astype(np.int64)
+        )
     lo, hi, at_lo, at_hi = _extremes(snap, snap.matrix[removed], out_matrix, matrix)
     scale = _scale(hi - lo)
     tree, tree_ids, stale, extra = None, None, frozenset[str](), _NO_ROWS
