@@ -439,3 +439,24 @@ def test_a_change_that_moves_no_row_copies_nothing(lib: Any) -> None:
     newer = matcher.advance(lib, new)
     assert newer is not None and newer.matrix is old.matrix and "qmix" in newer.algorithms
     assert_same(newer, lib, rng)
+
+
+def test_a_change_that_moves_the_range_keeps_the_tree_under_a_bound(lib: Any) -> None:
+    rng = np.random.default_rng(11)
+    add_cases(lib, rng, 300)
+    bump(lib)
+    old = matcher.snapshot(lib)
+    for widen, kept in ((1.2, True), (3.0, False)):  # each span x1.2: weights x0.83; x3: x0.33
+        base = matcher.snapshot(lib)
+        cid = add_cases(lib, rng, 1)[0]
+        far = base.lo - (widen - 1) * (base.hi - base.lo)
+        lib.execute(update(Case).where(Case.id == cid).values(features=dict(zip(FEATURES, far))))
+        bump(lib, [cid])
+        new = matcher.advance(lib, base)
+        assert new is not None and not np.array_equal(new.scale, base.scale)
+        assert (new.tree is base.tree and new.tree_scale is not None) == kept
+        for _ in range(3):  # many queries on this snapshot: the ball query is exact
+            assert_same(new, lib, rng)
+        with matcher._lock:
+            matcher._cache[str(lib.get_bind().engine.url)] = new
+    assert old.tree is not None

@@ -56,6 +56,9 @@ TREE_FROM = 5000
 ID_CHUNK = 5000
 # Beyond this many changes since the tree was built, queries take the full pass until it is rebuilt.
 STALE_MAX = 2000
+# A tree built under another scaling is kept while no feature's weight per unit has shrunk below
+# this share of what it was: distances under the new scaling are then bounded by the old ones.
+TREE_SHRINK = 0.5
 _NO_ROWS = np.zeros(0, dtype=np.int64)
 
 
@@ -75,6 +78,9 @@ class Snapshot:
     # (None: the tree's points are this snapshot's rows), the ids changed since it was built (their
     # points are no longer rows), and the rows of those that are active now, which the tree lacks.
     tree_ids: np.ndarray | None = None
+    # The scale the tree's points were built with, when a change has moved the range since (None:
+    # `scale` itself); each weight at most 1/TREE_SHRINK times smaller than now.
+    tree_scale: np.ndarray | None = None
     stale: frozenset[str] = frozenset()
     extra: np.ndarray = dataclasses.field(default_factory=lambda: _NO_ROWS)
     # How many rows hold each column's minimum and maximum (None: not counted).
@@ -261,13 +267,15 @@ def apply(
         )
     lo, hi, at_lo, at_hi = _extremes(snap, snap.matrix[removed], out_matrix, matrix)
     scale = _scale(hi - lo)
-    tree, tree_ids, stale, extra = None, None, frozenset[str](), _NO_ROWS
-    if snap.tree is not None and np.array_equal(scale, snap.scale):
-        # Same range, same scaling: the old tree still holds every unchanged row exactly; the
-        # changed ones that are active now are answered by an exact pass beside it.
+    tree, tree_ids, tree_scale, stale, extra = None, None, None, frozenset[str](), _NO_ROWS
+    built = snap.tree_scale if snap.tree_scale is not None else snap.scale
+    if snap.tree is not None and _shrink(scale, built) >= TREE_SHRINK:
+        # The old tree still holds every unchanged row exactly (under its own scaling, which
+        # bounds the new one); the changed ones that are active now are scanned exactly beside it.
         grown = snap.stale | frozenset(changed)
         if len(grown) <= STALE_MAX:
             tree, tree_ids = snap.tree, snap.tree_ids if snap.tree_ids is not None else snap.ids
+            tree_scale = None if np.array_equal(scale, built) else built
             stale = grown
             wanted = np.array(sorted(stale), dtype=object)
             at = np.searchsorted(out_ids, wanted)
@@ -285,6 +293,7 @@ def apply(
         tree=tree,
         version=version,
         tree_ids=tree_ids,
+        tree_scale=tree_scale,
         stale=stale,
         extra=extra,
         at_lo=at_lo,
@@ -375,7 +384,12 @@ def _build_trees(key: str) -> None:
         with _lock:
             if _cache.get(key) is snap:  # otherwise a newer change came in: build for that one
                 _cache[key] = dataclasses.replace(
-                    snap, tree=tree, tree_ids=None, stale=frozenset(), extra=_NO_ROWS
+                    snap,
+                    tree=tree,
+                    tree_ids=None,
+                    tree_scale=None,
+                    stale=frozenset(),
+                    extra=_NO_ROWS,
                 )
                 counts["trees"] += 1
 
@@ -386,8 +400,48 @@ def settle(timeout: float = 60.0) -> None:
         thread.join(timeout)
 
 
+def _shrink(scale: np.ndarray, built: np.ndarray) -> float:
+    """The smallest ratio of a feature's weight per unit now to when the tree was built (over the
+    features the tree weighs; 0 when one of them no longer counts)."""
+    on = built > 0
+    if not on.any() or bool(np.any(scale[on] <= 0)):
+        return 0.0
+    return float(np.min(scale[on] / built[on]))
+
+
 def _scale(span: np.ndarray) -> np.ndarray:
     return np.divide(_W, span, out=np.zeros_like(span), where=span > 0)
+
+
+def _in_tree(snap: Snapshot, q: np.ndarray, k: int, exclude: Collection[str]) -> np.ndarray | None:
+    """Candidate rows for an in-range query from the tree, a superset of the k nearest; None when
+    the tree cannot vouch for them. Inside the library's range the scaling is the library's own, so
+    the tree's L1 distance is exactly the kND distance; a few spare neighbours absorb exclusions and
+    ties, and as many again as the tree holds points that are no longer rows."""
+    assert snap.tree is not None
+    built = snap.tree_scale if snap.tree_scale is not None else snap.scale
+    spare = min(snap.tree.n, k + len(exclude) + len(snap.stale) + 4)
+    _, points = snap.tree.query(q * built, k=spare, p=1)
+    idx = _tree_rows(snap, np.atleast_1d(points), exclude)
+    if snap.tree_scale is None:
+        return idx
+    # Built under an older scaling: every row within the k-th best distance now lies within that
+    # distance / shrink under the old one, so one ball query finds them all.
+    dist = np.abs(snap.matrix[idx] - q) @ snap.scale
+    if len(dist) < k:
+        return None
+    bound = float(np.partition(dist, k - 1)[k - 1]) / _shrink(snap.scale, built)
+    ball = snap.tree.query_ball_point(q * built, r=bound * (1 + 1e-9) + 1e-12, p=1)
+    return _tree_rows(snap, np.asarray(ball, dtype=np.int64), exclude)
+
+
+def _tree_rows(snap: Snapshot, points: np.ndarray, exclude: Collection[str]) -> np.ndarray:
+    """The rows of these tree points that are still rows, the changed rows beside, less `exclude`."""
+    idx = points.astype(np.int64)
+    if snap.tree_ids is not None:  # cases changed since the tree was built
+        live = np.array([c for c in snap.tree_ids[idx] if c not in snap.stale], dtype=object)
+        idx = np.concatenate([np.searchsorted(snap.ids, live), snap.extra]).astype(np.int64)
+    return np.array([i for i in idx if snap.ids[i] not in exclude], dtype=np.int64)
 
 
 def nearest(
@@ -403,18 +457,11 @@ def nearest(
         return []
     q = np.array(vector(query))
     restricted = algorithms is not None and not set(snap.algorithms) <= set(algorithms)
+    found = None
     if snap.tree is not None and not restricted and bool(np.all((snap.lo <= q) & (q <= snap.hi))):
-        # Inside the library's range the scaling is the library's own, so the tree's L1 distance
-        # is exactly the kND distance; a few spare neighbours absorb exclusions and ties, and as
-        # many again as the tree holds points that are no longer rows.
-        spare = min(snap.tree.n, k + len(exclude) + len(snap.stale) + 4)
-        _, idx = snap.tree.query(q * snap.scale, k=spare, p=1)
-        idx = np.atleast_1d(idx).astype(np.int64)
-        if snap.tree_ids is not None:  # cases changed since the tree was built
-            live = np.array([c for c in snap.tree_ids[idx] if c not in snap.stale], dtype=object)
-            idx = np.concatenate([np.searchsorted(snap.ids, live), snap.extra]).astype(np.int64)
-        idx = np.array([i for i in idx if snap.ids[i] not in exclude], dtype=np.int64)
-        scale = snap.scale
+        found = _in_tree(snap, q, k, exclude)
+    if found is not None:
+        idx, scale = found, snap.scale
         dist = np.abs(snap.matrix[idx] - q) @ scale
     else:
         scale = _scale(np.maximum(snap.hi, q) - np.minimum(snap.lo, q))
