@@ -460,3 +460,22 @@ def test_a_change_that_moves_the_range_keeps_the_tree_under_a_bound(lib: Any) ->
         with matcher._lock:
             matcher._cache[str(lib.get_bind().engine.url)] = new
     assert old.tree is not None
+
+
+def test_ties_at_the_kth_distance_go_to_the_smallest_case_id(lib: Any) -> None:
+    """Equal rows tied at the boundary: the answer is the same whatever order the rows sit in,
+    the smallest case ids first (the full pass once kept an arbitrary one of them)."""
+    rng = np.random.default_rng(11)
+    add_cases(lib, rng, 40)
+    snap0 = matcher.snapshot(lib)
+    inside = snap0.lo + (snap0.hi - snap0.lo) / 2
+    ids = add_cases(lib, rng, 60)  # many equal rows, so a partial sort reorders them
+    for cid in ids:
+        lib.execute(update(Case).where(Case.id == cid).values(features=dict(zip(FEATURES, inside))))
+    bump(lib)
+    snap = matcher.snapshot(lib)
+    query = dict(zip(FEATURES, inside))
+    for k in (1, 2, 4, 7):
+        found = matcher.nearest(snap, query, k)
+        assert [m.case_id for m in found] == sorted(ids)[:k]
+        assert all(m.distance == 0.0 for m in found)

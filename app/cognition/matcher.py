@@ -473,7 +473,10 @@ def nearest(
             dist[np.isin(snap.ids, list(exclude))] = np.inf
         idx = np.arange(len(snap))
         if len(dist) > k:
-            part = np.argpartition(dist, k - 1)[:k]
+            # Every row tied with the k-th joins, so that the tie-break by case id below is over
+            # all of them: argpartition alone keeps an arbitrary one of equal rows.
+            kth = np.partition(dist, k - 1)[k - 1]
+            part = np.flatnonzero(dist <= kth)
             idx, dist = idx[part], dist[part]
     keep = np.isfinite(dist)
     idx, dist = idx[keep], dist[keep]
