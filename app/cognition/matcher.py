@@ -424,7 +424,16 @@ def _in_tree(snap: Snapshot, q: np.ndarray, k: int, exclude: Collection[str]) ->
     _, points = snap.tree.query(q * built, k=spare, p=1)
     idx = _tree_rows(snap, np.atleast_1d(points), exclude)
     if snap.tree_scale is None:
-        return idx
+        if len(idx) < k:
+            return idx
+        dist = np.abs(snap.matrix[idx] - q) @ snap.scale
+        kth = float(np.partition(dist, k - 1)[k - 1])
+        if dist.max() > kth:
+            return idx  # a candidate beyond the k-th: no row tied with it was left out
+        # Rows tied with the k-th may lie beyond the spare neighbours: take them all, so that the
+        # tie-break by case id is over every one of them.
+        ball = snap.tree.query_ball_point(q * built, r=kth * (1 + 1e-9) + 1e-12, p=1)
+        return _tree_rows(snap, np.asarray(ball, dtype=np.int64), exclude)
     # Built under an older scaling: every row within the k-th best distance now lies within that
     # distance / shrink under the old one, so one ball query finds them all.
     dist = np.abs(snap.matrix[idx] - q) @ snap.scale
