@@ -216,5 +216,10 @@ class Memory(nn.Module):
         return torch.stack(outs), torch.stack(ins)
 
 
-def huber(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    return F.smooth_l1_loss(pred, target)
+def huber(
+    pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Mean Huber loss; `weights` (broadcast over the elements) weigh each one (prioritised replay)."""
+    if weights is None:
+        return F.smooth_l1_loss(pred, target)
+    return (F.smooth_l1_loss(pred, target, reduction="none") * weights).mean()

@@ -58,7 +58,11 @@ class Replay:
         self.size = min(self.size + len(actions), self.capacity)
 
     def sample(self, batch: int) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, State]:
-        idx = self.rng.integers(0, self.size, size=batch)
+        return self._transitions(self.rng.integers(0, self.size, size=batch))
+
+    def _transitions(
+        self, idx: np.ndarray
+    ) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, State]:
         now = State(**{k: v[idx] for k, v in self.now.items()})
         nxt = State(**{k: v[idx] for k, v in self.next.items()})
         return now, self.actions[idx], self.reward[idx], self.terminated[idx], nxt
@@ -75,16 +79,11 @@ class Replay:
             self.size - 1,
         )
         weights = (self.size * p[idx] / total) ** -beta
-        now = State(**{k: v[idx] for k, v in self.now.items()})
-        nxt = State(**{k: v[idx] for k, v in self.next.items()})
-        return (
-            idx,
-            (weights / weights.max()).astype(np.float32),
-            (now, self.actions[idx], self.reward[idx], self.terminated[idx], nxt),
-        )
+        return idx, (weights / weights.max()).astype(np.float32), self._transitions(idx)
 
     def update_priorities(self, idx: np.ndarray, td_error: np.ndarray, alpha: float) -> None:
-        """Priority of each row: (|TD error| + 1e-3)^alpha, the row's largest over its agents."""
+        """Priority of each row: (|TD error| + 1e-3)^alpha (the caller passes a row's largest error
+        over its agents)."""
         priority = (np.abs(td_error) + 1e-3) ** alpha
         self.priority[idx] = priority
         self.max_priority = max(self.max_priority, float(priority.max()))

@@ -53,16 +53,20 @@ def train(
         raise ValueError(
             f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
         )
-    saved = loads(init)
-    if saved.get("format") != POLICY_FORMAT:
-        raise ValueError("not a cogrl policy file")
-    return _module(algorithm).train(spec, hp, budget, seed, progress, checkpoint, init=saved)
+    return _module(algorithm).train(
+        spec, hp, budget, seed, progress, checkpoint, init=_read_policy(init)
+    )
 
 
-def load_policy(blob: bytes) -> Policy:
+def _read_policy(blob: bytes) -> dict[str, Any]:
     saved = loads(blob)
     if saved.get("format") != POLICY_FORMAT:
         raise ValueError("not a cogrl policy file")
+    return saved
+
+
+def load_policy(blob: bytes) -> Policy:
+    saved = _read_policy(blob)
     return _module(saved["algorithm"]).load_policy(saved)
 
 

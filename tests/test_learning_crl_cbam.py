@@ -117,14 +117,9 @@ def test_dueling_head_centres_the_advantages() -> None:
     net = QNetwork(CrlCbamParams(**(TINY_HP | {"dueling": True}))).eval()
     obs = World(preset("formation-5"), 2, seed=0).observe()
     with torch.no_grad():
-        grid, vec, adj = obs_tensors(obs)
-        q = net(grid, vec, adj)
-        h = net.encoder(grid, vec)
-        feats = [h]
-        for layer in net.relations:
-            h = layer(h, adj)
-            feats.append(h)
-        value = net.value(torch.cat(feats, dim=-1))
+        tensors = obs_tensors(obs)
+        q = net(*tensors)
+        value = net.value(net.features(*tensors))
     assert torch.allclose(q.mean(dim=-1, keepdim=True), value, atol=1e-6)
 
 

@@ -68,13 +68,17 @@ class QNetwork(nn.Module):
         # the head's own output only has to learn how the actions differ.
         self.value = nn.Linear(hp.hidden * (1 + layers), 1) if hp.dueling else None
 
-    def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+    def features(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        """What the Q head reads: the embedding and every relation layer, concatenated."""
         h = self.encoder(grid, vec)  # (B, n, D)
         feats = [h]
         for layer in self.relations:
             h = layer(h, adj)
             feats.append(h)
-        x = torch.cat(feats, dim=-1)
+        return torch.cat(feats, dim=-1)
+
+    def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        x = self.features(grid, vec, adj)
         q = self.head(x)  # (B, n, 5)
         if self.value is not None:
             q = self.value(x) + q - q.mean(dim=-1, keepdim=True)
@@ -191,20 +195,19 @@ def _update(
     replay: Replay,
     progress: float,
 ) -> float:
-    rows, weights = None, None
-    if hp.n_step == 1 and hp.prioritised > 0:
-        beta = 0.4 + 0.6 * min(progress, 1.0)
-        rows, weights, (now, actions, reward, terminated, nxt) = replay.sample_prioritised(
-            hp.batch_size, beta
-        )
-        discount = hp.gamma * (~terminated).astype(np.float32)
-    elif hp.n_step == 1:
-        now, actions, reward, terminated, nxt = replay.sample(hp.batch_size)
-        discount = hp.gamma * (~terminated).astype(np.float32)
-    else:
+    rows = weights = None
+    if hp.n_step > 1:
         now, actions, reward, discount, nxt = replay.sample_nstep(
             hp.batch_size, hp.n_step, hp.gamma, hp.n_envs, spec.max_steps
         )
+    else:
+        if hp.prioritised > 0:  # importance weights anneal from 0.4 to 1 over the budget
+            beta = 0.4 + 0.6 * min(progress, 1.0)
+            rows, weights, batch = replay.sample_prioritised(hp.batch_size, beta)
+        else:
+            batch = replay.sample(hp.batch_size)
+        now, actions, reward, terminated, nxt = batch
+        discount = hp.gamma * (~terminated).astype(np.float32)
     q = net(*obs_tensors(observe(spec, now)))  # (b, n, 5)
     q_taken = q.gather(-1, torch.from_numpy(actions)[..., None])[..., 0]
     with torch.no_grad():
@@ -216,13 +219,8 @@ def _update(
             best = q_next_target.argmax(dim=-1, keepdim=True)
         q_next = q_next_target.gather(-1, best)[..., 0]
         y = torch.from_numpy(reward) + torch.from_numpy(discount)[:, None] * q_next
-    if rows is None:
-        loss = huber(q_taken, y)
-    else:
-        loss = (
-            nn.functional.smooth_l1_loss(q_taken, y, reduction="none")
-            * torch.from_numpy(weights)[:, None]
-        ).mean()
+    loss = huber(q_taken, y, None if weights is None else torch.from_numpy(weights)[:, None])
+    if rows is not None:
         replay.update_priorities(
             rows, (y - q_taken).detach().abs().amax(dim=-1).numpy(), hp.prioritised
         )
