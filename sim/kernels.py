@@ -317,8 +317,9 @@ def move(
     pos: np.ndarray, moves: np.ndarray, disks: np.ndarray, lim: float, reach: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Positions after the moves: clipped to the walls, pushed out of the disks to their
-    surface, clipped again; and who touched a disk. The arithmetic is that of the NumPy
-    version this replaced, in its order, so trajectories are bit for bit the same."""
+    surface, clipped again (or, where that leaves it inside a disk, kept where it was); and who
+    touched a disk. The arithmetic is that of the NumPy version this replaced, in its order, so
+    trajectories are bit for bit the same."""
     batch, n, n_disk = pos.shape[0], pos.shape[1], disks.shape[1]
     out = np.empty((batch, n, 2))
     touching = np.zeros((batch, n), np.bool_)
@@ -344,6 +345,16 @@ def move(
                         touching[b, i] = True
                 x = min(max(x + push_x, -lim), lim)
                 y = min(max(y + push_y, -lim), lim)
+                # A push can fail: a move that lands on a centre has no direction to push along,
+                # and a push out of one disk (or the wall clip after it) can end inside another.
+                # Then the agent stays where it was, which was outside every disk.
+                for s in range(n_disk):
+                    rx = x - disks[b, s, 0]
+                    ry = y - disks[b, s, 1]
+                    if rx * rx + ry * ry < (reach - 1e-9) * (reach - 1e-9):
+                        x = pos[b, i, 0]
+                        y = pos[b, i, 1]
+                        break
             out[b, i, 0] = x
             out[b, i, 1] = y
     return out, touching

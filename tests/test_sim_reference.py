@@ -145,6 +145,10 @@ def ref_move(
         safe = np.maximum(dist, 1e-9)[..., None]
         push = np.where(inside[..., None], rel / safe * (reach - dist)[..., None], 0.0)
         pos = np.clip(pos + push.sum(axis=2), -lim, lim)
+        # Where the push fails (a landing on a centre, a squeeze between disks), stay put.
+        after = np.linalg.norm(pos[:, :, None, :] - disks[:, None, :, :], axis=-1)
+        stuck = (after < reach - 1e-9).any(axis=2)
+        pos = np.where(stuck[..., None], state.pos, pos)
         # Touching: inside before the push, or resting on the surface.
         touching = (dist < reach + 1e-6).any(axis=2)
     return pos, touching

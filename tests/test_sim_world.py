@@ -8,6 +8,8 @@ import pytest
 from sim import PRESETS, World, preset
 from sim.observation import GRID, N_CHANNELS, N_VECTOR
 from sim.spec import ScenarioSpec, SpecError
+from sim.state import State
+from sim.world import move
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -61,6 +63,24 @@ def test_obstacles_are_impenetrable() -> None:
         world.step(rng.integers(0, 5, (8, spec.n_agents)))
         d = np.linalg.norm(world.state.pos[:, :, None] - world.state.obstacles[:, None], axis=-1)
         assert (d >= reach - 1e-9).all()
+
+
+def test_a_move_onto_a_centre_or_into_a_squeeze_stays_put() -> None:
+    """The push has no direction at a disk's centre, and two disks can push an agent into a
+    third; both once let hypothesis find an agent inside a solid (containment-10, speed 2)."""
+    spec = preset("formation-5", n_obstacles=3, obstacle_radius=0.15, agent_radius=0.05, speed=2.0)
+    reach = spec.obstacle_radius + spec.agent_radius  # 0.2, one step at speed 2
+    start = np.array([[[1.0, 0.0], [0.0, 0.5], [-1.0, -1.0], [-1.2, -1.0], [1.2, 1.2]]])
+    # Disk 0 sits one step right of agent 0; disks 1 and 2 touch each other, and agent 1
+    # steps down into the gap between them.
+    obstacles = np.array([[[1.2, 0.0], [-0.15, 0.3], [0.15, 0.3]]])
+    state = State(
+        start, np.zeros((1, 5, 2)), obstacles, np.zeros(1, int), np.zeros((1, 5), np.int8)
+    )
+    pos, touching = move(spec, state, np.array([[1, 4, 0, 0, 0]]))
+    assert np.array_equal(pos[0, :2], start[0, :2]) and touching[0, :2].all()
+    d = np.linalg.norm(pos[:, :, None] - obstacles[:, None], axis=-1)
+    assert (d >= reach - 1e-9).all()
 
 
 def test_reward_is_own_distance_minus_own_collision() -> None:
