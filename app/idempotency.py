@@ -108,7 +108,7 @@ def submit(session: Session, body: JobIn, principal: Principal, key: str) -> tup
             IdempotencyKey.expires_at <= utcnow(),
         )
     )
-    job = service.create_job(session, body, owner=principal.key_id)
+    job = service.create_job(session, body, owner=principal.key_id, viewer=principal)
     session.add(
         IdempotencyKey(
             principal=owner, key=key, body_hash=digest, job_id=job.id, expires_at=utcnow() + TTL

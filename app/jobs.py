@@ -55,15 +55,33 @@ def check_caps(
         )
 
 
+class Viewer(Protocol):
+    """Who asks (app.auth.Principal): all the service needs to know is whether they own a job."""
+
+    def owns(self, owner: str | None) -> bool: ...
+
+
 def create_job(
-    session: Session, body: JobIn, owner: str | None = None, purpose: str = "online"
+    session: Session,
+    body: JobIn,
+    owner: str | None = None,
+    purpose: str = "online",
+    viewer: Viewer | None = None,
 ) -> Job:
-    """Steps 1 to 3 of the online process (perceive, extract, select), then the job's rows."""
+    """Steps 1 to 3 of the online process (perceive, extract, select), then the job's rows.
+    `viewer`: who asks, for the policies they may name as a warm start (None: the service)."""
     settings = get_settings()
     check_caps(body.budget.env_steps, body.restarts)
     spec = specs.build(body)
     row = specs.store(session, spec)
-    selection = select_configuration(session, spec, body.algorithm, body.hyperparameters)
+    selection = select_configuration(
+        session,
+        spec,
+        body.algorithm,
+        body.hyperparameters,
+        warm_start=body.warm_start,
+        owns=viewer.owns if viewer is not None else None,
+    )
     return insert_job(
         session,
         spec_row=row,
@@ -103,6 +121,7 @@ def insert_job(
         seed=seed,
         eval_episodes=eval_episodes,
         owner=owner,
+        warm_start_policy_id=selection.warm_start.policy_id if selection.warm_start else None,
     )
     session.add(job)
     session.flush()
@@ -130,12 +149,6 @@ def send_runs(session: Session, run_ids: list[str]) -> int:
             # send a run once more (dispatched_at is still NULL); claim_run absorbs the repeat.
             session.rollback()
     return len(sent)
-
-
-class Viewer(Protocol):
-    """Who asks (app.auth.Principal): all the service needs to know is whether they own a job."""
-
-    def owns(self, owner: str | None) -> bool: ...
 
 
 def find_job_for(session: Session, viewer: Viewer, job_id: str) -> Job | None:

@@ -161,6 +161,11 @@ class Job(Base):
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     owner: Mapped[str | None] = mapped_column(String(32), nullable=True, index=True)
+    # Policy transfer: the runs start from this policy's weights (selection.warm_start says why).
+    # use_alter: policies refer to jobs too, so this key is added after both tables exist.
+    warm_start_policy_id: Mapped[str | None] = mapped_column(
+        ForeignKey("policies.id", ondelete="SET NULL", use_alter=True), nullable=True, index=True
+    )
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, index=True)
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)

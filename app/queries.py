@@ -11,7 +11,7 @@ from typing import Any, TypeVar
 from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session, lazyload
 
-from app.models import Artifact, Case, Cycle, CycleStatus, Job, Run, Spec
+from app.models import Artifact, Case, Cycle, CycleStatus, Job, PolicyRecord, Run, Spec
 
 T = TypeVar("T")
 
@@ -216,3 +216,42 @@ def any_cycle_running(session: Session) -> bool:
         session.scalar(select(Cycle.id).where(Cycle.status == CycleStatus.RUNNING).limit(1))
         is not None
     )
+
+
+def lineage(session: Session, job: Job | None, depth: int = 8) -> list[dict[str, Any]]:
+    """The chain of policies a job's weights descend from (policy transfer), nearest first: each
+    link the policy, the job that trained it, its scenario and the case of that scenario. Ends at
+    a job trained from random weights, at a policy since deleted, or after `depth` links."""
+    out: list[dict[str, Any]] = []
+    seen: set[str] = set()
+    while job is not None and len(out) < depth:
+        wanted = (job.selection or {}).get("warm_start")
+        if not wanted:
+            break
+        policy = (
+            session.get(PolicyRecord, job.warm_start_policy_id)
+            if job.warm_start_policy_id
+            else None
+        )
+        parent = session.get(Job, policy.job_id) if policy is not None else None
+        case = (
+            session.scalar(select(Case).where(Case.spec_id == policy.spec_id))
+            if policy is not None
+            else None
+        )
+        out.append(
+            {
+                "policy_id": wanted["policy_id"],
+                "why": wanted.get("why", ""),
+                "source": wanted.get("source", ""),
+                "exists": policy is not None,
+                "job": parent,
+                "case": case,
+                "body": parent.spec.body if parent is not None else {},
+            }
+        )
+        if parent is None or parent.id in seen:
+            break
+        seen.add(parent.id)
+        job = parent
+    return out

@@ -5,7 +5,15 @@ from __future__ import annotations
 from datetime import datetime
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    WithJsonSchema,
+    model_validator,
+)
 
 from app.settings import get_settings
 from learn import registry
@@ -152,9 +160,32 @@ class ScenarioIn(Strict):
         return fields
 
 
+class WarmStartPolicy(Strict):
+    """Start from this policy's weights (a policy id from a job's result or `GET /v1/policies`)."""
+
+    policy: str = Field(min_length=1, max_length=32, description="the policy to fine-tune")
+
+
+def _warm_start_kind(value: Any) -> str:
+    # A tag per shape, so an error names what is wrong with the shape given, not with both.
+    return "policy" if isinstance(value, dict | WarmStartPolicy) else "mode"
+
+
+WarmStartIn = Annotated[
+    Annotated[Literal["auto", "never"], Tag("mode")] | Annotated[WarmStartPolicy, Tag("policy")],
+    Discriminator(_warm_start_kind),
+    Field(
+        description="policy transfer: 'auto' lets cognitive control start from the best policy of "
+        "the nearest compatible case, 'never' trains from random weights, "
+        '{"policy": id} fine-tunes that policy (same algorithm and network shape)'
+    ),
+]
+
+
 class JobIn(ScenarioIn):
     algorithm: AlgorithmName = "auto"
     hyperparameters: HyperparameterOverrides = None
+    warm_start: WarmStartIn = "auto"
     budget: BudgetIn
     restarts: int = Field(
         1,
@@ -177,6 +208,7 @@ class RecommendationIn(ScenarioIn):
 
     algorithm: AlgorithmName = "auto"
     hyperparameters: HyperparameterOverrides = None
+    warm_start: WarmStartIn = "auto"
     budget: BudgetIn | None = Field(
         None, description="accepted as in a job body; does not bear on the choice"
     )
@@ -222,6 +254,18 @@ class PortfolioEntry(BaseModel):
     why: str
 
 
+class WarmStart(BaseModel):
+    """The policy a job's runs start from, and why (policy transfer between cases)."""
+
+    policy_id: str
+    source: Literal["user", "case", "self_learning"]
+    case_id: str | None = None  # the case whose best policy it is, when it is one
+    job_id: str  # the job that trained it
+    spec_id: str
+    algorithm: str
+    why: str
+
+
 class Selection(BaseModel):
     algorithm: str
     hyperparameters: dict[str, Any]
@@ -239,6 +283,10 @@ class Selection(BaseModel):
     match_radius: float | None = None
     library_size: int | None = None  # active cases the matcher searched
     proposal: dict[str, Any] | None = None  # a self-learning candidate: cycle, case, source, why
+    warm_start: WarmStart | None = None
+    # What was asked of policy transfer (auto, never, user) and, without a warm start, why not.
+    warm_start_mode: Literal["auto", "never", "user"] = "auto"
+    warm_start_note: str | None = None
 
 
 class Recommendation(Selection):

@@ -41,6 +41,9 @@ class AlgorithmEntry:
     version: int = 1
     # Critics tied to the team size cannot be evaluated on another n (robustness experiment).
     transfers_across_n: bool = True
+    # The hyperparameters that shape the network: a policy starts another run (policy transfer)
+    # only if these agree; everything else may differ (tests/test_learning_algorithms.py checks).
+    architecture: tuple[str, ...] = ()
 
     def defaults(self) -> dict[str, Any]:
         return self.params().model_dump()
@@ -101,6 +104,20 @@ register(
             "double-Q targets."
         ),
         params=CrlCbamParams,
+        architecture=(
+            "channels",
+            "conv_layers",
+            "hidden",
+            "reduction",
+            "spatial_kernel",
+            "use_cbam",
+            "cbam_batchnorm",
+            "use_comm",
+            "relation_layers",
+            "heads",
+            "head_dim",
+            "dueling",
+        ),
     )
 )
 
@@ -135,6 +152,7 @@ register(
             "passing masked beyond the communication radius, policy and value heads; PPO with GAE."
         ),
         params=TransferParams,
+        architecture=("channels", "conv_layers", "hidden", "rounds", "heads", "head_dim"),
     )
 )
 

@@ -355,3 +355,30 @@ def test_team_sized_learners_refuse_a_starting_policy() -> None:
                 seed=3,
                 init=source.policy_blob,
             )
+
+
+def _shapes(algorithm: str, hp: dict[str, Any]) -> dict[str, tuple[int, ...]]:
+    module = importlib.import_module(f"learn.{algorithm}.trainer")
+    net_class = module.QNetwork if algorithm == "crl_cbam" else module.ActorCritic
+    net = net_class(registry.parse(algorithm, hp))
+    return {k: tuple(v.shape) for k, v in net.state_dict().items()}
+
+
+def _other_value(item: dict[str, Any]) -> Any:
+    if item["type"] in ("bool", "categorical"):
+        return next(c for c in item["choices"] if c != item["default"])
+    bound = item["high"] if item["high"] is not None else item["default"] * 2
+    value = bound if bound != item["default"] else item["low"]
+    return int(value) if item["type"] == "int" else float(value)
+
+
+@pytest.mark.parametrize("algorithm", [a for a in ALGORITHMS if registry.get(a).transfers_across_n])
+def test_architecture_names_exactly_what_shapes_the_network(algorithm: str) -> None:
+    """Policy transfer checks compatibility from the registry, without torch: a hyperparameter
+    outside `architecture` never changes the network's tensors, and each one inside it does."""
+    entry = registry.get(algorithm)
+    base = _shapes(algorithm, {})
+    for item in entry.space():
+        changes = _shapes(algorithm, {item["name"]: _other_value(item)}) != base
+        assert changes == (item["name"] in entry.architecture), item["name"]
+    assert set(entry.architecture) <= {i["name"] for i in entry.space()}

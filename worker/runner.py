@@ -19,7 +19,7 @@ from typing import Any, TypeVar
 from app import jobs, specs
 from app.db import session_factory
 from app.errors import TRANSIENT_DB_ERRORS
-from app.models import Artifact, Job, Run, RunStatus
+from app.models import Artifact, Job, PolicyRecord, Run, RunStatus
 from app.settings import get_settings
 from learn.common import Cancelled, Progress
 from learn.training import evaluate, load_policy, train
@@ -176,6 +176,20 @@ def _close(run_id: str, what: str, fn: Callable[[Any, Run], None]) -> None:
     with_db_retry(step, what)
 
 
+def warm_start_weights(session: Any, job: Job) -> bytes | None:
+    """The policy file a job's runs start from (policy transfer), or None to start at random."""
+    wanted = (job.selection or {}).get("warm_start")
+    if not wanted:
+        return None
+    policy = (
+        session.get(PolicyRecord, job.warm_start_policy_id) if job.warm_start_policy_id else None
+    )
+    artifact = session.get(Artifact, policy.artifact_id) if policy is not None else None
+    if artifact is None:  # its job was deleted since (the key is SET NULL)
+        raise LookupError(f"the warm-start policy {wanted['policy_id']} no longer exists")
+    return bytes(artifact.content)
+
+
 def run_training(run_id: str) -> str:
     settings = get_settings()
     me = jobs.worker_name()
@@ -219,6 +233,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
                 run.seed,
             )
             episodes, job_id, restart = job.eval_episodes, job.id, run.restart
+            init = warm_start_weights(session, job)
         log.info(
             "run %s (job %s, restart %s, attempt %s): %s for %d env steps",
             run_id,
@@ -236,6 +251,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             seed,
             Reporter(run_id, me, heart),
             RunCheckpoint(run_id, job_id, me),
+            init=init,
         )
         result, _ = evaluate(
             load_policy(outcome.policy_blob), spec, episodes, validation_seeds(episodes)

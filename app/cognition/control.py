@@ -10,17 +10,18 @@ explicit algorithm or hyperparameters override the choice and are recorded as su
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
 from app import queries
-from app.cognition import matcher
+from app.cognition import matcher, transfer
 from app.cognition.features import FEATURE_VERSION, extract
 from app.errors import InvalidField, from_pydantic
 from app.models import Case
-from app.schemas import Neighbour, PortfolioEntry, Selection
+from app.schemas import Neighbour, PortfolioEntry, Selection, WarmStartPolicy
 from app.settings import get_settings
 from learn import registry
 from sim.spec import ScenarioSpec
@@ -81,13 +82,72 @@ def select_configuration(
     spec: ScenarioSpec,
     algorithm: str = "auto",
     hyperparameters: dict[str, Any] | None = None,
+    warm_start: str | WarmStartPolicy = "auto",
+    owns: Callable[[str | None], bool] | None = None,
 ) -> Selection:
-    """Steps 2 and 3 of the online process: extract features, select (a*, lambda*)."""
+    """Steps 2 and 3 of the online process: extract features, select (a*, lambda*), and the
+    policy its runs start from (`warm_start`: auto, never, or the user's policy, which `owns`
+    says whether the asker may use; None: the service itself, which may use any)."""
+    selection, near = _select(session, spec, algorithm, hyperparameters)
+    return with_warm_start(session, selection, near, warm_start, owns)
+
+
+def with_warm_start(
+    session: Session,
+    selection: Selection,
+    near: list[tuple[Case, float]],
+    warm_start: str | WarmStartPolicy,
+    owns: Callable[[str | None], bool] | None,
+) -> Selection:
+    """Policy transfer on top of the choice: the user's policy, none, or (auto) the incumbent
+    policy of the nearest case within the radius that fits the chosen configuration, unless the
+    case the choice comes from has seen that configuration do better from scratch."""
+    algorithm, hp = selection.algorithm, selection.hyperparameters
+    if isinstance(warm_start, WarmStartPolicy):
+        selection.warm_start_mode = "user"
+        selection.warm_start = transfer.user_policy(session, warm_start.policy, algorithm, hp, owns)
+    elif warm_start == "never":
+        selection.warm_start_mode = "never"
+        selection.warm_start_note = "the user asked to train from random weights"
+    elif not registry.get(algorithm).transfers_across_n:
+        selection.warm_start_note = (
+            f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
+        )
+    else:
+        chosen = selection.portfolio[0].case_id if selection.portfolio else None
+        origin = next((c for c, _ in near if c.id == chosen), None)
+        hurt = transfer.hurt_here(session, origin, algorithm, hp) if origin else None
+        if hurt:
+            selection.warm_start_note = hurt
+        else:
+            fits = [(c, d) for c, d in near if c.algorithm == algorithm]
+            selection.warm_start, note = transfer.nearest_policy(
+                session, fits, algorithm, hp, "case"
+            )
+            selection.warm_start_note = note or None
+    if selection.warm_start is not None:
+        selection.reason += f"; starts from {selection.warm_start.why}"
+    return selection
+
+
+def _select(
+    session: Session,
+    spec: ScenarioSpec,
+    algorithm: str,
+    hyperparameters: dict[str, Any] | None,
+) -> tuple[Selection, list[tuple[Case, float]]]:
+    """(a*, lambda*) and the cases within the match radius, nearest first."""
     features = extract(spec)
     overrides = sorted((hyperparameters or {}).keys())
     said = f"; the user set {', '.join(overrides)}" if overrides else ""
+    radius = get_settings().match_radius
+    snap = matcher.snapshot(session)
     if algorithm != "auto":
         hp = parse_choice(algorithm, hyperparameters)
+        # The neighbours do not choose here; they are searched only for a policy to start from.
+        found = matcher.nearest(snap, features, NEIGHBOURS, algorithms=[algorithm])
+        rows = queries.cases_by_id(session, [m.case_id for m in found if m.distance <= radius])
+        within = [(rows[m.case_id], m.distance) for m in found if m.case_id in rows]
         return Selection(
             algorithm=algorithm,
             hyperparameters=hp,
@@ -98,10 +158,8 @@ def select_configuration(
             feature_version=FEATURE_VERSION,
             features=features,
             user_overrides=overrides,
-        )
+        ), within
     allowed = compatible_algorithms(hyperparameters)
-    radius = get_settings().match_radius
-    snap = matcher.snapshot(session)
     found = matcher.nearest(snap, features, NEIGHBOURS, algorithms=allowed)
     near = [m for m in found if m.distance <= radius]
     cases = queries.cases_by_id(session, [m.case_id for m in found])
@@ -145,6 +203,7 @@ def select_configuration(
             entry.hyperparameters = parse_choice(
                 entry.algorithm, {**entry.hyperparameters, **hyperparameters}
             )
+    by_distance = [(cases[m.case_id], m.distance) for m in near if m.case_id in cases]
     return Selection(
         algorithm=portfolio[0].algorithm,
         hyperparameters=portfolio[0].hyperparameters,
@@ -159,7 +218,7 @@ def select_configuration(
         match_radius=radius,
         library_size=len(snap),
         neighbours=[_neighbour(m, cases[m.case_id]) for m in shown],
-    )
+    ), by_distance
 
 
 def _portfolio(ranked: list[Case], allowed: list[str]) -> list[PortfolioEntry]:

@@ -78,12 +78,24 @@ def state_token(session: Session) -> str:
     return state(session)[1]
 
 
-def config_key(algorithm: str, hyperparameters: dict[str, Any], budget_env_steps: int) -> str:
-    return json.dumps([algorithm, hyperparameters, budget_env_steps], sort_keys=True)
+def config_key(
+    algorithm: str, hyperparameters: dict[str, Any], budget_env_steps: int, warm: bool = False
+) -> str:
+    """A configuration's identity. Fine-tuned from a neighbour's policy (warm) and trained from
+    random weights are two configurations, so that each is judged on its own evidence."""
+    return json.dumps(
+        [algorithm, hyperparameters, budget_env_steps, *(["warm"] if warm else [])],
+        sort_keys=True,
+    )
+
+
+def is_warm(provenance: dict[str, Any] | None) -> bool:
+    """Whether a result (its provenance) came from runs that started from a policy."""
+    return bool((provenance or {}).get("warm_start"))
 
 
 def result_key(r: CaseResult) -> str:
-    return config_key(r.algorithm, r.hyperparameters, r.budget_env_steps)
+    return config_key(r.algorithm, r.hyperparameters, r.budget_env_steps, is_warm(r.provenance))
 
 
 def result_score(r: CaseResult) -> Score:
@@ -132,8 +144,9 @@ def evidence(results: list[CaseResult]) -> dict[str, Evidence]:
 
 def incumbent_key(session: Session, case: Case) -> str:
     best = session.get(CaseResult, case.best_result_id) if case.best_result_id else None
-    budget = best.budget_env_steps if best is not None else 0
-    return config_key(case.algorithm, case.hyperparameters, budget)
+    if best is None:
+        return config_key(case.algorithm, case.hyperparameters, 0)
+    return result_key(best)
 
 
 def set_score(case: Case, score: Score) -> None:
@@ -168,6 +181,7 @@ def job_provenance(job: Job) -> dict[str, Any]:
             ],
         },
         **({"proposal": sel["proposal"]} if sel.get("proposal") else {}),
+        **({"warm_start": sel["warm_start"]} if sel.get("warm_start") else {}),
     }
 
 

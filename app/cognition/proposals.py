@@ -1,8 +1,11 @@
 """Proposals for a case a self-learning cycle revisits: other (a, lambda) worth training.
 
-Four sources, interleaved so that a small budget still tries each kind:
+Five sources, interleaved so that a small budget still tries each kind:
 - retest: the incumbent itself while it rests on few restarts (a lucky incumbent gets caught);
 - neighbour: the incumbents of the nearest other cases (what worked on similar problems);
+- transfer: the incumbent configuration fine-tuned from the nearest compatible case's policy, or,
+  when the incumbent was itself fine-tuned, trained from random weights (each is judged on its
+  own evidence, so a transfer that hurts loses);
 - algorithm: the registry's defaults of every other algorithm type;
 - tpe: Optuna's TPE sampler over the incumbent algorithm's space, seeded with every result the
   case has ever had (ask-and-tell: past results are added as finished trials, then asked).
@@ -20,10 +23,11 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.cognition import matcher
+from app.cognition import matcher, transfer
 from app.cognition.features import extract
-from app.cognition.library import config_key, history
-from app.models import Case, CaseResult
+from app.cognition.library import config_key, history, is_warm, result_key
+from app.models import Case, CaseResult, PolicyRecord
+from app.schemas import WarmStart
 from app.settings import get_settings
 from app.specs import load
 from learn import registry
@@ -36,10 +40,11 @@ TPE_STARTUP = 2
 
 @dataclass(frozen=True)
 class Proposal:
-    source: str  # retest|neighbour|algorithm|tpe
+    source: str  # retest|neighbour|transfer|algorithm|tpe
     algorithm: str
     hyperparameters: dict[str, Any]
     why: str
+    warm_start: WarmStart | None = None
 
 
 def with_fixed(
@@ -63,11 +68,11 @@ def propose(
 ) -> list[Proposal]:
     """Up to `count` proposals for the case, in the order they should be tried."""
     past = history(session, case.id)
-    seen = {config_key(r.algorithm, r.hyperparameters, r.budget_env_steps) for r in past}
+    seen = {result_key(r) for r in past}
     out: list[Proposal] = []
 
     def add(p: Proposal) -> bool:
-        key = config_key(p.algorithm, p.hyperparameters, budget_env_steps)
+        key = config_key(p.algorithm, p.hyperparameters, budget_env_steps, p.warm_start is not None)
         if len(out) >= count or (key in seen and p.source != "retest"):
             return False
         seen.add(key)
@@ -81,10 +86,12 @@ def propose(
                 case.algorithm,
                 dict(case.hyperparameters),
                 f"the incumbent rests on {case.restarts} restart(s) (< {RETEST_BELOW}): re-test it",
+                _incumbent_warm_start(session, case, past),
             )
         )
     streams = [
         _neighbours(session, case, fixed),
+        _transfer(session, case, past, fixed),
         _tpe(case, past, fixed, seed),
         _algorithms(case, fixed),
     ]
@@ -121,6 +128,60 @@ def _neighbours(session: Session, case: Case, fixed: dict[str, Any]):
             with_fixed(other.algorithm, other.hyperparameters, fixed),
             f"incumbent of neighbour case {other.id} at distance {m.distance:.3f} "
             f"(lower bound {other.score_lower:.3f})",
+        )
+
+
+def _incumbent_warm_start(session: Session, case: Case, past: list[CaseResult]) -> WarmStart | None:
+    """A re-test starts where the incumbent did: from the same policy, if it started from one."""
+    best = next((r for r in past if r.id == case.best_result_id), None)
+    if best is None or not is_warm(best.provenance):
+        return None
+    was = best.provenance["warm_start"]
+    policy = session.get(PolicyRecord, was["policy_id"])
+    if policy is None:
+        return None
+    return transfer.warm_start_of(
+        policy, "self_learning", f"the incumbent's own start: {was['why']}"
+    )
+
+
+def _transfer(session: Session, case: Case, past: list[CaseResult], fixed: dict[str, Any]):
+    """The incumbent's configuration with the other start: fine-tuned from the nearest compatible
+    neighbour's policy if it was trained from random weights, and the other way round."""
+    if (
+        case.algorithm not in registry.ALGORITHMS
+        or not registry.get(case.algorithm).transfers_across_n
+    ):
+        return
+    hp = with_fixed(case.algorithm, case.hyperparameters, fixed)
+    if _incumbent_warm_start(session, case, past) is not None:
+        yield Proposal(
+            "transfer",
+            case.algorithm,
+            hp,
+            "the incumbent was fine-tuned from a policy: train its configuration from random weights",
+        )
+        return
+    snap = matcher.snapshot(session)
+    found = matcher.nearest(
+        snap, extract(load(case.spec)), 5, exclude=[case.id], algorithms=[case.algorithm]
+    )
+    radius = get_settings().match_radius
+    rows = {
+        c.id: c
+        for c in session.scalars(select(Case).where(Case.id.in_([m.case_id for m in found])))
+    }
+    near = [
+        (rows[m.case_id], m.distance) for m in found if m.distance <= radius and m.case_id in rows
+    ]
+    warm, _ = transfer.nearest_policy(session, near, case.algorithm, hp, "self_learning")
+    if warm is not None:
+        yield Proposal(
+            "transfer",
+            case.algorithm,
+            hp,
+            f"the incumbent's configuration fine-tuned from {warm.why}",
+            warm,
         )
 
 

@@ -214,6 +214,9 @@ def _candidate_job(
         feature_version=case.feature_version,
         features=case.features,
         proposal=proposal,
+        warm_start=p.warm_start,
+        warm_start_mode="auto",
+        warm_start_note=None if p.warm_start else "trained from random weights",
     )
     job = jobs.insert_job(
         session,

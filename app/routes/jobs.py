@@ -52,7 +52,7 @@ def submit_job(
     in the database and the reaper sends them once it is back. With an `Idempotency-Key` a
     repeated request answers the first one's job (header `Idempotent-Replayed: true`)."""
     if idempotency_key is None:
-        job = service.create_job(session, body, owner=principal.key_id)
+        job = service.create_job(session, body, owner=principal.key_id, viewer=principal)
         session.commit()  # enqueue only after the rows exist
         created = True
     else:

@@ -130,14 +130,21 @@ def restore_case(
     operation_id="recommend",
     responses=BODY_RESPONSES,
 )
-def recommend(body: RecommendationIn, session: SessionDep, _: Submitter) -> Recommendation:
+def recommend(body: RecommendationIn, session: SessionDep, principal: Submitter) -> Recommendation:
     """Steps 1 to 3 of the online process without running anything. Takes a job's body as it is:
     what does not bear on the choice (budget, restarts, seed, eval_episodes) is listed in `ignored`."""
     # Checked as a job's would be, so a body refused by POST /v1/jobs is refused here too.
     jobs.check_caps(body.budget.env_steps if body.budget else None, body.restarts)
     spec = specs.build(body)
     specs.store(session, spec)
-    selection = select_configuration(session, spec, body.algorithm, body.hyperparameters)
+    selection = select_configuration(
+        session,
+        spec,
+        body.algorithm,
+        body.hyperparameters,
+        warm_start=body.warm_start,
+        owns=principal.owns,
+    )
     return Recommendation(**selection.model_dump(), ignored=body.ignored())
 
 

@@ -448,6 +448,7 @@ def case_page(
         curves=curve_charts(curves),
         policy=policy_assets(session, policy_id, principal),
         library_size=len(snap),
+        lineage=queries.lineage(session, best_job),
     )
 
 

@@ -1,0 +1,157 @@
+"""Policy transfer between cases: a case's best policy as the starting point of its neighbours.
+
+crl_cbam's and TRANSFER's networks do not depend on the team size or the map, so the weights that
+solved one case can start the training of a similar one (issue 13). This module says which policy
+(the incumbent policy of the nearest compatible case within the match radius), whether a policy
+fits a configuration (same algorithm, same network: `registry.architecture`), and keeps the rule
+that a transfer which hurt a case is not proposed from it again. Torch-free: compatibility is read
+from the registry, and the worker loads the weights (`learn.training.train(init=...)`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.cognition.library import is_warm
+from app.cognition.scoring import Score
+from app.db import by_id
+from app.errors import InvalidField
+from app.models import Case, CaseResult, Job, PolicyRecord
+from app.schemas import WarmStart
+from learn import registry
+
+
+def incompatibility(
+    policy: PolicyRecord, algorithm: str, hyperparameters: dict[str, Any]
+) -> str | None:
+    """Why the policy cannot start a run of (algorithm, hyperparameters); None when it can."""
+    entry = registry.ALGORITHMS.get(algorithm)
+    if entry is None or not entry.transfers_across_n:
+        return f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
+    if policy.algorithm != algorithm:
+        return f"policy {policy.id} is a {policy.algorithm} policy; the job trains {algorithm}"
+    differ = [
+        f"{k} ({policy.hyperparameters.get(k)!r} there, {hyperparameters.get(k)!r} here)"
+        for k in entry.architecture
+        if policy.hyperparameters.get(k) != hyperparameters.get(k)
+    ]
+    if differ:
+        return f"policy {policy.id}'s network differs in " + ", ".join(differ)
+    return None
+
+
+def case_policy(session: Session, case: Case) -> PolicyRecord | None:
+    """The policy behind a case's incumbent: the best restart of the job that filed its best result."""
+    result = session.get(CaseResult, case.best_result_id) if case.best_result_id else None
+    job = session.get(Job, result.job_id) if result is not None and result.job_id else None
+    policy_id = (job.result or {}).get("policy_id") if job is not None else None
+    return session.get(PolicyRecord, policy_id) if policy_id else None
+
+
+def case_of_policy(session: Session, policy: PolicyRecord) -> Case | None:
+    """The case whose incumbent this policy is, if any (a library policy anyone may start from)."""
+    for case in session.scalars(
+        select(Case)
+        .join(CaseResult, Case.best_result_id == CaseResult.id)
+        .where(CaseResult.job_id == policy.job_id, Case.status == "active")
+    ):
+        if (p := case_policy(session, case)) is not None and p.id == policy.id:
+            return case
+    return None
+
+
+def warm_start_of(
+    policy: PolicyRecord, source: str, why: str, case: Case | None = None
+) -> WarmStart:
+    return WarmStart(
+        policy_id=policy.id,
+        source=source,
+        case_id=case.id if case is not None else None,
+        job_id=policy.job_id,
+        spec_id=policy.spec_id,
+        algorithm=policy.algorithm,
+        why=why,
+    )
+
+
+def hurt_here(
+    session: Session, case: Case, algorithm: str, hyperparameters: dict[str, Any]
+) -> str | None:
+    """Why transfer is not proposed on the strength of this case: its history holds both warm and
+    cold results of the configuration, and the cold ones' lower bound is the higher."""
+    pooled: dict[bool, Score] = {}
+    for r in session.scalars(
+        select(CaseResult).where(CaseResult.case_id == case.id, CaseResult.algorithm == algorithm)
+    ):
+        if r.hyperparameters != hyperparameters:
+            continue
+        s = Score(r.score, r.score_std, r.restarts)
+        warm = is_warm(r.provenance)
+        pooled[warm] = pooled[warm].pooled(s) if warm in pooled else s
+    if True in pooled and False in pooled and pooled[False].lower > pooled[True].lower:
+        return (
+            f"on case {case.id} this configuration scored better from scratch (lower bound "
+            f"{pooled[False].lower:.3f}) than fine-tuned (lower bound {pooled[True].lower:.3f})"
+        )
+    return None
+
+
+def nearest_policy(
+    session: Session,
+    cases: Iterable[tuple[Case, float]],
+    algorithm: str,
+    hyperparameters: dict[str, Any],
+    source: str,
+) -> tuple[WarmStart | None, str]:
+    """The incumbent policy of the nearest case that fits (cases in order of distance), or None
+    and why not."""
+    skipped: list[str] = []
+    for case, distance in cases:
+        policy = case_policy(session, case)
+        if policy is None:
+            continue
+        why_not = incompatibility(policy, algorithm, hyperparameters)
+        if why_not is not None:
+            skipped.append(f"case {case.id}: {why_not}")
+            continue
+        score = (case.metrics.get("success_rate") or {}).get("mean")
+        rate = f", {score:.0f} % success" if isinstance(score, int | float) else ""
+        return (
+            warm_start_of(
+                policy,
+                source,
+                f"the incumbent policy of case {case.id} at distance {distance:.3f}{rate}",
+                case,
+            ),
+            "",
+        )
+    if skipped:
+        return None, "no compatible policy among the neighbours (" + "; ".join(skipped[:3]) + ")"
+    return None, "no neighbour within the match radius has a stored policy"
+
+
+def user_policy(
+    session: Session,
+    policy_id: str,
+    algorithm: str,
+    hyperparameters: dict[str, Any],
+    owns: Callable[[str | None], bool] | None,
+) -> WarmStart:
+    """The policy a user named, if they may start from it and it fits; InvalidField naming
+    `warm_start.policy` if not. Anyone may start from a case's incumbent policy (the library is
+    shared knowledge: control proposes these to everyone); other policies only their job's owner."""
+    field = ("body", "warm_start", "policy")
+    policy = by_id(session, PolicyRecord, policy_id)
+    job = session.get(Job, policy.job_id) if policy is not None else None
+    visible = job is not None and (owns is None or owns(job.owner))
+    case = case_of_policy(session, policy) if policy is not None else None
+    if policy is None or (not visible and case is None):
+        raise InvalidField(field, f"no policy {policy_id[:64]!r} that this key may start from")
+    why_not = incompatibility(policy, algorithm, hyperparameters)
+    if why_not is not None:
+        raise InvalidField(field, why_not)
+    return warm_start_of(policy, "user", f"the user asked to start from policy {policy.id}", case)
