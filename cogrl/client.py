@@ -71,6 +71,11 @@ class Selection(TypedDict, total=False):
     portfolio: list[dict[str, Any]]
     user_overrides: list[str]
     ignored: list[str]  # recommendations only: job-body fields that do not bear on the choice
+    # Policy transfer: the policy the runs start from (policy_id, case_id, job_id, why), or None
+    # and warm_start_note says why not; warm_start_mode is auto | never | user.
+    warm_start: dict[str, Any] | None
+    warm_start_mode: str
+    warm_start_note: str | None
 
 
 class Progress(TypedDict, total=False):
@@ -276,6 +281,9 @@ def _jsonable(value: Any) -> Any:
 
 def _body(body: Mapping[str, Any] | None, **fields: Any) -> dict[str, Any]:
     out = dict(body or {})
+    warm = fields.pop("warm_start", None)
+    if warm is not None:  # "auto", "never", or a policy id
+        out["warm_start"] = warm if warm in ("auto", "never") else {"policy": warm}
     env_steps = fields.pop("env_steps", None)
     if env_steps is not None:
         out["budget"] = {**out.get("budget", {}), "env_steps": env_steps}
@@ -402,11 +410,13 @@ class Client:
         restarts: int | None = None,
         seed: int | None = None,
         eval_episodes: int | None = None,
+        warm_start: str | None = None,
         idempotency_key: str | None = None,
     ) -> Job:
         """Submit a job (202): the body of POST /v1/jobs, or its fields as arguments (they
-        override the body's; `env_steps` is `budget.env_steps`). Sends an Idempotency-Key (a new
-        uuid4 unless given), the same on every retry of this call: it makes at most one job."""
+        override the body's; `env_steps` is `budget.env_steps`; `warm_start` is "auto", "never"
+        or the id of a policy to fine-tune). Sends an Idempotency-Key (a new uuid4 unless
+        given), the same on every retry of this call: it makes at most one job."""
         payload = _body(
             body,
             preset=preset,
@@ -418,6 +428,7 @@ class Client:
             restarts=restarts,
             seed=seed,
             eval_episodes=eval_episodes,
+            warm_start=warm_start,
         )
         key = idempotency_key or str(uuid.uuid4())
         return self._json(
@@ -531,9 +542,11 @@ class Client:
         environment: Mapping[str, Any] | None = None,
         algorithm: str | None = None,
         hyperparameters: Mapping[str, Any] | None = None,
+        warm_start: str | None = None,
     ) -> Selection:
-        """What cognitive control would choose, without running anything. A job's whole body is
-        accepted; the fields that do not bear on the choice come back in `ignored`."""
+        """What cognitive control would choose, without running anything, the policy to start
+        from included. A job's whole body is accepted; the fields that do not bear on the choice
+        come back in `ignored`."""
         payload = _body(
             body,
             preset=preset,
@@ -541,6 +554,7 @@ class Client:
             environment=environment,
             algorithm=algorithm,
             hyperparameters=hyperparameters,
+            warm_start=warm_start,
         )
         return self._json("POST", "/v1/recommendations", json=payload, retry_transport=True)
 

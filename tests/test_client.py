@@ -206,6 +206,16 @@ def test_recommendations_accept_a_job_body_and_say_what_they_ignored(client: Tes
     assert over.status_code == 422 and "budget" in over.text
 
 
+def test_the_client_sends_warm_start_as_the_api_reads_it(api: Client) -> None:
+    """ "auto" and "never" as they are, a policy id as {"policy": id}: an unknown one is refused
+    on the field, which shows it arrived in the body's shape."""
+    assert api.recommend(preset="formation-5", warm_start="never")["warm_start_mode"] == "never"
+    assert api.recommend(preset="formation-5", warm_start="auto")["warm_start_mode"] == "auto"
+    with pytest.raises(ValidationError) as bad:
+        api.submit(BODY, warm_start="f" * 32)
+    assert "warm_start" in str(bad.value.detail) and "no policy" in str(bad.value.detail)
+
+
 # --- the client's errors and retries -------------------------------------------------------------
 
 
