@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: install run lint format test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-api bench-web bench-serve clean
+.PHONY: install run lint format test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-transfer bench-api bench-web bench-serve clean
 
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -44,7 +44,7 @@ chaos: $(STAMP)
 fuzz: $(STAMP)
 	$(BIN)/pytest -m fuzz
 
-bench: bench-sim bench-loop bench-learn bench-cognition bench-api bench-web bench-serve
+bench: bench-sim bench-loop bench-learn bench-cognition bench-transfer bench-api bench-web bench-serve
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim
@@ -62,6 +62,9 @@ bench-learn-quick: $(STAMP)
 
 bench-cognition: $(STAMP)
 	$(BIN)/python -m bench.cognition
+
+bench-transfer: $(STAMP)
+	$(BIN)/python -m bench.transfer
 
 bench-api: $(STAMP)
 	$(BIN)/python -m bench.api
