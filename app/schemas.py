@@ -504,6 +504,16 @@ class AlgorithmOut(BaseModel):
     space: list[dict[str, Any]]
 
 
+class ImportanceOut(BaseModel):
+    """How much each hyperparameter sets the library's best results apart (within cases)."""
+
+    algorithm: str
+    results: int
+    cases: int
+    importances: dict[str, float] | None
+    why: str
+
+
 class PresetOut(BaseModel):
     """A preset's name and the ScenarioSpec fields it sets (which ones vary by preset)."""
 

@@ -382,3 +382,30 @@ def test_the_tree_and_the_full_pass_find_the_same_neighbours() -> None:
         full = matcher.nearest(flat, q, 5, exclude=exclude)
         assert [x.case_id for x in fast] == [x.case_id for x in full]
         assert [x.distance for x in fast] == pytest.approx([x.distance for x in full])
+
+
+def test_importance_ranks_what_changed_the_score_within_cases(lib, client) -> None:
+    """Two cases of different difficulty, where lr moves the score and batch_size does not: PED-ANOVA
+    over scores relative to each case's mean puts lr first; the API and the Algorithms page show it."""
+    from app.cognition import importance
+
+    assert importance.importances(lib, "crl_cbam")["importances"] is None  # empty library
+    for spec, base in ((FORMATION, 0.6), (CONTAINMENT, 0.2)):
+        for i, lr in enumerate([1e-4, 3e-4, 1e-3, 3e-3, 5e-3, 8e-3]):
+            file(
+                lib,
+                spec,
+                mean=base + 0.3 * (lr > 2e-3) + 0.01 * (i % 2),
+                hp={"lr": lr, "batch_size": [16, 32, 64][i % 3]},
+            )
+    got = importance.importances(lib, "crl_cbam")
+    assert got["results"] == 12 and got["cases"] == 2
+    ranked = list(got["importances"])
+    assert ranked[0] == "lr" and got["importances"]["lr"] > 0.5
+    assert set(ranked) == {"lr", "batch_size"}  # nothing else varied
+    resp = client.get("/v1/algorithms/crl_cbam/importance")
+    assert resp.status_code == 200 and list(resp.json()["importances"])[0] == "lr"
+    assert client.get("/v1/algorithms/nope/importance").status_code == 404
+    assert importance.importances(lib, "maddpg")["importances"] is None
+    html = client.get("/algorithms").text
+    assert 'id="importance-crl_cbam"' in html and "What mattered" in html

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query
 
 from app import jobs, queries, specs
 from app.auth import Admin, Reader, Submitter
-from app.cognition import curation
+from app.cognition import curation, importance
 from app.cognition.control import select_configuration
 from app.cognition.library import history
 from app.db import by_id
@@ -20,6 +20,7 @@ from app.schemas import (
     CaseEventOut,
     CaseOut,
     CaseResultOut,
+    ImportanceOut,
     Items,
     Page,
     PresetOut,
@@ -165,6 +166,21 @@ def list_algorithms(_: Reader) -> dict:
             for e in registry.ALGORITHMS.values()
         ]
     }
+
+
+@router.get(
+    "/algorithms/{name}/importance",
+    response_model=ImportanceOut,
+    operation_id="get_algorithm_importance",
+    responses=NOT_FOUND,
+)
+def get_importance(name: str, session: SessionDep, _: Reader) -> dict:
+    """Which of the algorithm's hyperparameters mattered, by PED-ANOVA over every result of it in
+    the library (each score relative to its case's mean); None with the reason while the history
+    is too small."""
+    if name not in registry.ALGORITHMS:
+        raise NotFound("algorithm", name[:64])
+    return {"algorithm": name, **importance.importances(session, name)}
 
 
 @router.get("/presets", response_model=Items[PresetOut], operation_id="list_presets")

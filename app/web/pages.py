@@ -29,7 +29,7 @@ from fastapi.templating import Jinja2Templates
 from app import jobs as job_service
 from app import queries
 from app.auth import Principal, bearer, current_principal
-from app.cognition import matcher
+from app.cognition import importance, matcher
 from app.cognition.library import history, state_token
 from app.cognition.self_learning import cycle_view
 from app.db import by_id
@@ -599,10 +599,15 @@ def job_live(job_id: str, request: Request, session: SessionDep, principal: View
 
 
 @router.get("/algorithms", response_class=HTMLResponse)
-def algorithms_page(request: Request, principal: Viewer) -> HTMLResponse:
-    """Read from the registry itself: an algorithm registered anywhere appears here."""
+def algorithms_page(request: Request, session: SessionDep, principal: Viewer) -> HTMLResponse:
+    """Read from the registry itself: an algorithm registered anywhere appears here, with what
+    the library's history says of its hyperparameters."""
     return render(
-        request, "algorithms.html", principal, algorithms=list(registry.ALGORITHMS.values())
+        request,
+        "algorithms.html",
+        principal,
+        algorithms=list(registry.ALGORITHMS.values()),
+        importance={a: importance.importances(session, a) for a in registry.ALGORITHMS},
     )
 
 
