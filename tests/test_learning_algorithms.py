@@ -382,3 +382,26 @@ def test_architecture_names_exactly_what_shapes_the_network(algorithm: str) -> N
         changes = _shapes(algorithm, {item["name"]: _other_value(item)}) != base
         assert changes == (item["name"] in entry.architecture), item["name"]
     assert set(entry.architecture) <= {i["name"] for i in entry.space()}
+
+
+def test_a_warm_run_fine_tunes_with_its_own_rate_and_exploration() -> None:
+    """A run that starts from a policy steps at warm_lr and explores from warm_eps_start: lr and
+    eps_start do not touch it, and warm_lr does; a run from scratch is the other way round."""
+    source = train(preset("formation-5"), "crl_cbam", tiny("crl_cbam"), 300, seed=2).policy_blob
+    base = tiny("crl_cbam") | {"keep_best": False}
+
+    def weights(hp: dict[str, Any], init: bytes | None) -> list[torch.Tensor]:
+        return params(
+            train(preset("formation-10"), "crl_cbam", base | hp, 240, 3, init=init).policy_blob
+        )
+
+    def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
+        return all(torch.equal(x, y) for x, y in zip(a, b))
+
+    warm = weights({}, source)
+    assert same(warm, weights({"lr": 3e-3, "eps_start": 0.5}, source))
+    assert not same(warm, weights({"warm_lr": 3e-3}, source))
+    assert not same(warm, weights({"warm_eps_start": 0.9}, source))
+    cold = weights({}, None)
+    assert same(cold, weights({"warm_lr": 3e-3, "warm_eps_start": 0.9}, None))
+    assert not same(cold, weights({"lr": 3e-3}, None))

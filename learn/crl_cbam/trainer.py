@@ -136,7 +136,9 @@ def train(
     net = QNetwork(hp)
     start_from(net, init, NAME)  # before the target copy and the optimiser
     target = frozen_copy(net)
-    opt = torch.optim.Adam(net.parameters(), lr=hp.lr)
+    # A run that starts from a policy fine-tunes it: less exploration, smaller steps.
+    lr, eps_start = (hp.lr, hp.eps_start) if init is None else (hp.warm_lr, hp.warm_eps_start)
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
     # Whole vector steps per block, so that an environment's next steps are a stride (n-step returns).
     replay = Replay(
         spec,
@@ -166,7 +168,7 @@ def train(
     loss_value = float("nan")
     obs = world.observe()
     while not loop.done:
-        eps = linear_schedule(hp.eps_start, hp.eps_end, hp.eps_fraction, loop.env_steps / budget)
+        eps = linear_schedule(eps_start, hp.eps_end, hp.eps_fraction, loop.env_steps / budget)
         with torch.no_grad():
             greedy = net(*obs_tensors(obs)).argmax(dim=-1).numpy()
         obs = explore_step(world, replay, explore, greedy, eps, hp.credit)

@@ -1,0 +1,467 @@
+"""`make bench-transfer`: policy transfer and the library's pick, measured on success.
+
+A case's best policy is a starting point for its neighbours (issue 13): crl_cbam's network does
+not depend on the team size or the map. On scenarios that are not presets (formation with 7 and 9
+agents, containment with 10 agents on a 4 m map), over 3 seeds, this bench counts the env steps
+until validation success first reaches the target for:
+- scratch: crl_cbam at its registry defaults from random weights;
+- transfer: the same, fine-tuned from the policy of the nearest preset (formation-5, containment-8);
+- pick: what cognitive control chooses (`select_configuration`, its warm start included) from a
+  PostgreSQL library that holds the presets' cases with those policies, filed through the job
+  path; when the pick is the defaults with that policy it is the transfer run itself;
+- tpe: Optuna TPE cold over crl_cbam's whole registry space, trial after trial (each up to
+  TPE_TRIAL_ENV_STEPS) until one reaches the target; its cost is every trial's env steps.
+
+How the target is read: a learning-curve point every STEP env steps (10 validation episodes)
+that reaches the target is confirmed on CONFIRM validation episodes; the run stops at the first
+confirmed point. A run that never reaches it within its budget counts as its budget (a lower
+bound on its cost, marked "≥"). Test seeds are never used. Every finished run is a JSON under
+bench/out/transfer/, so the bench resumes where it stopped. Writes its section of
+docs/benchmarks.md. Env steps, not wall time, are the measure, so a busy machine changes only
+how long the bench takes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "bench" / "out" / "transfer"
+PG_SERVER = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
+LIBRARY_DB = "cogrl_bench_transfer"
+os.environ.update(
+    DATABASE_URL=f"{PG_SERVER}/{LIBRARY_DB}",
+    COGRL_TORCH_THREADS="1",
+    COGRL_PROFILE="development",
+    COGRL_DATA_DIR=str(OUT / "data"),
+)
+DOC = ROOT / "docs" / "benchmarks.md"
+START, END = "<!-- bench-transfer:start -->", "<!-- bench-transfer:end -->"
+
+TARGET = 0.8  # validation success
+STEP = 2000  # env steps between learning-curve points
+CONFIRM = 30  # validation episodes that confirm a point at the target
+SEEDS = (0, 1, 2)
+# Sources: the presets' policies at the defaults, trained once (seed 100, not a bench seed).
+SOURCES: dict[str, dict[str, Any]] = {
+    "formation-5": {"preset": "formation-5", "overrides": {}, "budget": 40_000},
+    "containment-8": {"preset": "containment-8", "overrides": {}, "budget": 120_000},
+}
+TARGETS: dict[str, dict[str, Any]] = {
+    "formation-7": {
+        "preset": "formation-5",
+        "overrides": {"n_agents": 7},
+        "source": "formation-5",
+        "budget": 60_000,
+    },
+    "formation-9": {
+        "preset": "formation-5",
+        "overrides": {"n_agents": 9},
+        "source": "formation-5",
+        "budget": 60_000,
+    },
+    "containment-10-4m": {
+        "preset": "containment-10",
+        "overrides": {"map_size": 4.0},
+        "source": "containment-8",
+        "budget": 150_000,
+    },
+}
+
+
+TPE_TARGETS = ("formation-7",)
+TPE_TRIAL_ENV_STEPS = 40_000
+TPE_MAX_TRIALS = 4
+
+
+class Reached(Exception):
+    def __init__(self, env_steps: int, success: float) -> None:
+        self.env_steps, self.success = env_steps, success
+
+
+def source_policy(name: str) -> bytes:
+    from learn.training import train
+    from sim import preset
+
+    path = OUT / "sources" / f"{name}.pt"
+    if path.exists():
+        return path.read_bytes()
+    src = SOURCES[name]
+    t0 = time.perf_counter()
+    outcome = train(preset(src["preset"], **src["overrides"]), "crl_cbam", None, src["budget"], 100)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(outcome.policy_blob)
+    print(f"source {name}: {src['budget']} env steps, {time.perf_counter() - t0:.0f} s", flush=True)
+    return outcome.policy_blob
+
+
+def spec_of(target: str) -> Any:
+    from sim import preset
+
+    t = TARGETS[target]
+    return preset(t["preset"], **t["overrides"])
+
+
+def until_target(
+    spec: Any, hp: dict[str, Any] | None, budget: int, seed: int, init: bytes | None
+) -> dict[str, Any]:
+    """Train until a curve point is confirmed at the target, or to the budget."""
+    import learn.common as common
+    from learn.common import Progress
+    from learn.training import evaluate, train
+    from sim.evaluation import validation_seeds
+
+    points: list[dict[str, Any]] = []
+
+    def progress(p: Progress) -> None:
+        if p.evaluation is None or p.policy is None:
+            return
+        points.append({"env_steps": p.env_steps, "success_rate": p.evaluation["success_rate"]})
+        if p.evaluation["success_rate"] >= 100 * TARGET:
+            result, _ = evaluate(p.policy(), spec, CONFIRM, validation_seeds(CONFIRM))
+            points[-1]["confirmed"] = result.success_rate
+            if result.success_rate >= 100 * TARGET:
+                raise Reached(p.env_steps, result.success_rate)
+
+    original = common.Curve.__init__
+
+    def every_step(self: Any, spec: Any, budget: int, n_envs: int, points: int = 10) -> None:
+        original(self, spec, budget, n_envs, points=max(1, budget // STEP))
+
+    common.Curve.__init__ = every_step  # type: ignore[method-assign]
+    t0 = time.perf_counter()
+    try:
+        outcome = train(spec, "crl_cbam", hp, budget, seed, progress, init=init)
+        reached, env_steps, success = False, outcome.env_steps, None
+    except Reached as hit:
+        reached, env_steps, success = True, hit.env_steps, hit.success
+    except FloatingPointError as exc:  # a diverged trial (TPE's) costs what it spent
+        reached, env_steps, success = False, budget, None
+        points.append({"diverged": str(exc)})
+    finally:
+        common.Curve.__init__ = original  # type: ignore[method-assign]
+    return {
+        "budget": budget,
+        "reached": reached,
+        "env_steps": env_steps,
+        "success": success,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "points": points,
+    }
+
+
+def cached(key: str, make: Any) -> dict[str, Any]:
+    path = OUT / "runs" / f"{key}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    record = make()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=1))
+    print(
+        f"{time.strftime('%H:%M:%S')} {key}: {'reached' if record['reached'] else 'missed'} at "
+        f"{record['env_steps']} env steps ({record['wall_s']} s)",
+        flush=True,
+    )
+    return record
+
+
+def run(target: str, arm: str, seed: int) -> dict[str, Any]:
+    """The scratch or transfer run of crl_cbam's defaults; its JSON, cached."""
+    t = TARGETS[target]
+    init = source_policy(t["source"]) if arm == "transfer" else None
+    return cached(
+        f"{target}-{arm}-{seed}",
+        lambda: {
+            "target": target,
+            "arm": arm,
+            "seed": seed,
+            "source": t["source"] if arm == "transfer" else None,
+            **until_target(spec_of(target), None, t["budget"], seed, init),
+        },
+    )
+
+
+# --- the library's pick: cognitive control on a library of the presets' cases ----------------
+
+
+def _session() -> Any:
+    from app.db import session_factory
+
+    return session_factory()()
+
+
+def library() -> None:
+    """A bench database whose library holds each source preset's case, filed through the job
+    path (a seed job whose one run finishes with the source policy and its validation metrics)."""
+    import sqlalchemy as sa
+
+    from app import jobs, specs
+    from app.cognition.control import select_configuration
+    from app.db import migrate_database
+    from app.models import Job, Run, RunStatus
+    from learn.training import evaluate, load_policy
+    from sim import preset
+    from sim.evaluation import validation_seeds
+
+    admin = sa.create_engine(f"{PG_SERVER}/postgres", isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        if not c.scalar(sa.text("SELECT 1 FROM pg_database WHERE datname = :n"), {"n": LIBRARY_DB}):
+            c.execute(sa.text(f'CREATE DATABASE "{LIBRARY_DB}"'))
+    admin.dispose()
+    migrate_database(os.environ["DATABASE_URL"])
+    for name, src in SOURCES.items():
+        with _session() as s, s.begin():
+            spec = preset(src["preset"], **src["overrides"])
+            row = specs.store(s, spec)
+            if s.scalar(sa.select(Job.id).where(Job.spec_id == row.id, Job.purpose == "seed")):
+                continue
+            blob = source_policy(name)
+            result, _ = evaluate(load_policy(blob), spec, CONFIRM, validation_seeds(CONFIRM))
+            selection = select_configuration(s, spec, "crl_cbam", None, warm_start="never")
+            job = jobs.insert_job(
+                s,
+                spec_row=row,
+                selection=selection,
+                budget_env_steps=src["budget"],
+                restarts=1,
+                seed=100,
+                eval_episodes=CONFIRM,
+                purpose="seed",
+            )
+            run_row = s.get(Run, job.runs[0].id)
+            run_row.status, run_row.worker = RunStatus.RUNNING, "bench"
+            s.flush()
+            jobs.finish_run(
+                s,
+                run_row,
+                RunStatus.SUCCEEDED,
+                metrics=result.summary(),
+                policy_blob=blob,
+                env_steps=src["budget"],
+                worker="bench",
+            )
+            print(f"library: {name} filed, {result.success_rate:.0f} % on validation", flush=True)
+
+
+def pick(target: str) -> dict[str, Any]:
+    """What cognitive control chooses for the target on that library (cached)."""
+    path = OUT / "picks" / f"{target}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    from app import specs
+    from app.cognition.control import select_configuration
+    from app.models import Artifact, PolicyRecord
+    from learn import registry
+
+    library()
+    with _session() as s:
+        spec = spec_of(target)
+        specs.store(s, spec)
+        sel = select_configuration(s, spec)
+        s.commit()
+        defaults = registry.get(sel.algorithm).defaults()
+        ws = sel.warm_start
+        blob = None
+        if ws is not None:
+            policy = s.get(PolicyRecord, ws.policy_id)
+            blob = bytes(s.get(Artifact, policy.artifact_id).content)
+        record = {
+            "target": target,
+            "algorithm": sel.algorithm,
+            "hyperparameters": sel.hyperparameters,
+            "differs_from_defaults": sorted(
+                k for k, v in sel.hyperparameters.items() if defaults.get(k) != v
+            ),
+            "source": sel.source,
+            "reason": sel.reason,
+            "warm_start": ws.model_dump() if ws is not None else None,
+            "warm_start_note": sel.warm_start_note,
+            "policy_is_source": blob is not None
+            and blob == source_policy(TARGETS[target]["source"]),
+        }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record, indent=1))
+    return record
+
+
+def run_pick(target: str, seed: int) -> dict[str, Any]:
+    """The pick trained; when it is the defaults fine-tuned from the source policy, that run."""
+    p = pick(target)
+    if p["algorithm"] == "crl_cbam" and not p["differs_from_defaults"]:
+        if p["warm_start"] is not None and p["policy_is_source"]:
+            return {**run(target, "transfer", seed), "arm": "pick", "same_as": "transfer"}
+        if p["warm_start"] is None:
+            return {**run(target, "scratch", seed), "arm": "pick", "same_as": "scratch"}
+    raise NotImplementedError(
+        "the pick differs from the defaults or starts from another policy: train it here"
+    )
+
+
+# --- cold TPE -------------------------------------------------------------------------------
+
+
+def tpe(target: str, seed: int) -> dict[str, Any]:
+    """Cold TPE (Optuna) over crl_cbam's registry space, trial after trial until the target."""
+    import optuna
+
+    from app.cognition.proposals import distributions
+
+    key = f"{target}-tpe-{seed}"
+    path = OUT / "runs" / f"{key}.json"
+    record: dict[str, Any] = (
+        json.loads(path.read_text())
+        if path.exists()
+        else {"target": target, "arm": "tpe", "seed": seed, "trials": []}
+    )
+    dists = distributions("crl_cbam", {})
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(direction="maximize", sampler=optuna.samplers.TPESampler(seed=seed))
+    for t in record["trials"]:
+        study.add_trial(
+            optuna.trial.create_trial(params=t["params"], distributions=dists, value=t["value"])
+        )
+    spec = spec_of(target)
+    while len(record["trials"]) < TPE_MAX_TRIALS and not any(
+        t["reached"] for t in record["trials"]
+    ):
+        asked = study.ask(dists)
+        got = until_target(
+            spec, asked.params, TPE_TRIAL_ENV_STEPS, seed * 1000 + len(record["trials"]), None
+        )
+        best = max([p.get("success_rate", 0.0) for p in got["points"]] or [0.0])
+        value = best + (100.0 if got["reached"] else 0.0)
+        study.tell(asked, value)
+        record["trials"].append({"params": asked.params, "value": value, "best": best, **got})
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(record, indent=1))
+        print(
+            f"{time.strftime('%H:%M:%S')} {key} trial {len(record['trials'])}: "
+            f"{'reached' if got['reached'] else 'missed'} at {got['env_steps']} (best {best:.0f} %)",
+            flush=True,
+        )
+    record["reached"] = any(t["reached"] for t in record["trials"])
+    record["env_steps"] = sum(t["env_steps"] for t in record["trials"])
+    record["wall_s"] = round(sum(t["wall_s"] for t in record["trials"]), 1)
+    path.write_text(json.dumps(record, indent=1))
+    return record
+
+
+def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> str:
+    arms = ("scratch", "transfer", "pick", "tpe")
+    lines = [
+        f"crl_cbam; env steps until validation success first reaches {TARGET:.0%} (a curve point "
+        f"every {STEP} env steps, confirmed on {CONFIRM} validation episodes; test seeds unused); "
+        f"seeds {', '.join(map(str, SEEDS))}. Sources: "
+        + ", ".join(f"{k} at {v['budget']:,} env steps (seed 100)" for k, v in SOURCES.items())
+        + f". tpe: cold TPE over the whole space, trials of up to {TPE_TRIAL_ENV_STEPS:,} env "
+        f"steps, at most {TPE_MAX_TRIALS}, cost = every trial's env steps. ≥: not reached within "
+        "the budget, counted as the budget (a lower bound).",
+        "",
+        "| scenario | "
+        + " | ".join(f"{a} (per seed)" for a in arms)
+        + " | scratch / transfer | tpe / pick |",
+        "|---|" + "---|" * (len(arms) + 2),
+    ]
+    for target in TARGETS:
+        cells, means = [], {}
+        for arm in arms:
+            rs = sorted(
+                (r for r in records if r["target"] == target and r["arm"] == arm),
+                key=lambda r: r["seed"],
+            )
+            if not rs:
+                cells.append("—")
+                continue
+            means[arm] = statistics.mean(r["env_steps"] for r in rs)
+            cells.append(
+                ", ".join(f"{'' if r['reached'] else '≥'}{r['env_steps']:,}" for r in rs)
+                + f" (mean {means[arm]:,.0f})"
+            )
+        if not means:
+            continue
+
+        def ratio(a: str, b: str, means: dict[str, float] = means) -> str:
+            return f"{means[a] / means[b]:.1f}x" if a in means and b in means else "—"
+
+        lines.append(
+            f"| {target} | "
+            + " | ".join(cells)
+            + f" | {ratio('scratch', 'transfer')} | {ratio('tpe', 'pick')} |"
+        )
+    lines += ["", "The library's pick per scenario:", ""]
+    for target, p in picks.items():
+        start = f"starts from {p['warm_start']['why']}" if p["warm_start"] else p["warm_start_note"]
+        differs = ", ".join(p["differs_from_defaults"]) or "none: the registry defaults"
+        lines.append(
+            f"- {target}: {p['algorithm']} ({p['source']}); hyperparameters that differ from "
+            f"the defaults: {differs}; {start}."
+        )
+    return "\n".join(lines)
+
+
+def write_section(text: str) -> None:
+    section = f"{START}\n{text}\n{END}"
+    doc = DOC.read_text()
+    if START in doc:
+        head, rest = doc.split(START, 1)
+        doc = head + section + rest.split(END, 1)[1]
+    else:
+        doc = (
+            doc.rstrip("\n") + "\n\n## Policy transfer (`make bench-transfer`)\n\n" + section + "\n"
+        )
+    DOC.write_text(doc)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--targets", nargs="*", default=list(TARGETS), choices=list(TARGETS))
+    ap.add_argument("--seeds", nargs="*", type=int, default=list(SEEDS))
+    ap.add_argument("--arms", nargs="*", default=["transfer", "scratch", "pick", "tpe"])
+    ap.add_argument("--report", action="store_true", help="only write the table from the JSONs")
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    if not args.report:
+        for target in args.targets:
+            for seed in args.seeds:
+                for arm in args.arms:
+                    if arm in ("transfer", "scratch"):
+                        run(target, arm, seed)
+                    elif arm == "pick":
+                        run_pick(target, seed)
+                    elif arm == "tpe" and target in TPE_TARGETS:
+                        tpe(target, seed)
+    records = [json.loads(p.read_text()) for p in sorted((OUT / "runs").glob("*.json"))]
+    records = [r for r in records if "reached" in r]
+    picks = {
+        t: json.loads((OUT / "picks" / f"{t}.json").read_text())
+        for t in TARGETS
+        if (OUT / "picks" / f"{t}.json").exists()
+    }
+    for t in picks:  # the pick's runs are those of the arm it equals
+        p = picks[t]
+        same = (
+            "transfer"
+            if p["warm_start"] and p["policy_is_source"] and not p["differs_from_defaults"]
+            else "scratch"
+            if not p["warm_start"] and not p["differs_from_defaults"]
+            else None
+        )
+        if same:
+            records += [
+                {**r, "arm": "pick"} for r in records if r["target"] == t and r["arm"] == same
+            ]
+    text = table(records, picks)
+    print(text)
+    write_section(text)
+
+
+if __name__ == "__main__":
+    main()
