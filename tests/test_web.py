@@ -133,7 +133,6 @@ def lib(db: Any) -> Any:
 @pytest.fixture
 def web(client: TestClient, lib: Any, monkeypatch: pytest.MonkeyPatch) -> TestClient:
     monkeypatch.setattr("app.queue.dispatch", lambda run_id: False)
-    monkeypatch.setattr("app.web.pages.NEIGHBOURS_STALE_S", 0.0)  # every test's own library
     return client
 
 
@@ -298,7 +297,6 @@ def keyed(monkeypatch: pytest.MonkeyPatch, lib: Any) -> Iterator[TestClient]:
 
     monkeypatch.setenv("COGRL_AUTH", "keys")
     monkeypatch.setattr("app.queue.dispatch", lambda run_id: False)
-    monkeypatch.setattr("app.web.pages.NEIGHBOURS_STALE_S", 0.0)
     get_settings.cache_clear()
     app = create_app()
     app.dependency_overrides[get_session] = lambda: (yield lib)

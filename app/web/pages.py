@@ -13,7 +13,6 @@ when that fails with 401 the browser is sent to /login, other refusals render as
 from __future__ import annotations
 
 import json
-import time
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -387,30 +386,6 @@ def cases_page(
     )
 
 
-# On a large library the case page shows neighbours from the matrix this process already holds
-# when it was loaded less than NEIGHBOURS_STALE_S ago, even if the library changed since:
-# reloading it costs about 0.4 s at 10,000 cases (bench-web), and a neighbour list a minute old is
-# still a faithful picture. A small library reloads at every change (milliseconds). Cognitive
-# control itself (app.cognition.control) always matches against the current library.
-NEIGHBOURS_STALE_S = 60.0
-STALE_FROM_CASES = 2000
-_held: dict[str, tuple[matcher.Snapshot, float]] = {}
-
-
-def neighbour_snapshot(session: SessionDep) -> matcher.Snapshot:
-    key = str(session.get_bind().engine.url)
-    held = _held.get(key)
-    if (
-        held is not None
-        and len(held[0]) >= STALE_FROM_CASES
-        and time.monotonic() - held[1] < NEIGHBOURS_STALE_S
-    ):
-        return held[0]
-    snap = matcher.snapshot(session)
-    _held[key] = (snap, time.monotonic())
-    return snap
-
-
 @router.get("/cases/{case_id}", response_class=HTMLResponse)
 def case_page(
     case_id: str, request: Request, session: SessionDep, principal: Viewer
@@ -420,8 +395,9 @@ def case_page(
         raise PageError(404, f"case {case_id[:64]} not found")
     results = history(session, case.id)
     best = next((r for r in results if r.id == case.best_result_id), None)
-    # Neighbours as cognitive control sees them: the active library, scaled kND distance.
-    snap = neighbour_snapshot(session)
+    # Neighbours as cognitive control sees them: the active library, scaled kND distance. The
+    # matcher follows a change by its changed rows (app.cognition.matcher), so this is current.
+    snap = matcher.snapshot(session)
     found = matcher.nearest(snap, case.features, 6, exclude=[case.id])[:5]
     near = queries.cases_by_id(session, [m.case_id for m in found])
     specs = queries.spec_bodies(session, list(near))
