@@ -15,7 +15,8 @@ A query inside the library's range (every feature between the library's minimum 
 usual case for a large library) is answered exactly by the k-d tree over the scaled features (L1);
 any other query, or one restricted to some algorithms, by one NumPy pass over the (N, F) array
 (docs/benchmarks.md has the timings). Each process (API, every worker) has its own matrix per
-database.
+database. The array work and the tree's queries are app.cognition.matrix; this module owns the
+caching, loading and background builds.
 
 Distance follows auto-sklearn's meta-learning warm start (kND): min-max scale each feature over
 the library plus the query, then a weighted L1 distance, here divided by the total weight so that
@@ -29,7 +30,6 @@ import dataclasses
 import os
 import threading
 from collections.abc import Collection, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -39,64 +39,27 @@ from sqlalchemy.orm import Session
 
 from app.cognition.features import FEATURE_VERSION, FEATURES, extract, vector
 from app.cognition.library import state
+from app.cognition.matrix import (
+    NO_ROWS,
+    TREE_SHRINK,
+    Match,
+    Snapshot,
+    extremes,
+    extremes_of,
+    in_tree,
+    scale_of,
+    shrink,
+    splice,
+)
 from app.models import Case, LibraryChange, Spec
 from sim.spec import ScenarioSpec
 
-# Task type and team structure matter more than map details: a containment policy and a
-# formation policy need different things, and team size changes the graph attention's work.
-WEIGHTS: dict[str, float] = {name: 1.0 for name in FEATURES} | {
-    "containment": 4.0,
-    "log_agents": 2.0,
-    "log_k": 2.0,
-}
-_W = np.array([WEIGHTS[n] for n in FEATURES]) / sum(WEIGHTS.values())
 # Below this many cases a full NumPy pass is as fast as a k-d tree and needs no build.
 TREE_FROM = 5000
 # Case ids per query when reading changed rows (well under any driver's parameter limit).
 ID_CHUNK = 5000
 # Beyond this many changes since the tree was built, queries take the full pass until it is rebuilt.
 STALE_MAX = 2000
-# A tree built under another scaling is kept while no feature's weight per unit has shrunk below
-# this share of what it was: distances under the new scaling are then bounded by the old ones.
-TREE_SHRINK = 0.5
-_NO_ROWS = np.zeros(0, dtype=np.int64)
-
-
-@dataclass(frozen=True, eq=False)
-class Snapshot:
-    token: str
-    ids: np.ndarray  # (N,) case ids, in increasing order
-    algorithms: tuple[str, ...]  # the distinct algorithm names, indexed by `codes`
-    codes: np.ndarray  # (N,) each case's algorithm as an index into `algorithms`
-    matrix: np.ndarray  # (N, F) features in FEATURES order
-    lo: np.ndarray  # (F,) column minima
-    hi: np.ndarray  # (F,) column maxima
-    scale: np.ndarray  # (F,) weight / span over the library alone
-    tree: cKDTree | None  # over matrix * scale (of the rows it was built on), for in-range queries
-    version: int = 0  # library_state.version this matrix is at
-    # After an incremental update and until the tree is rebuilt: the case ids of the tree's points
-    # (None: the tree's points are this snapshot's rows), the ids changed since it was built (their
-    # points are no longer rows), and the rows of those that are active now, which the tree lacks.
-    tree_ids: np.ndarray | None = None
-    # The scale the tree's points were built with, when a change has moved the range since (None:
-    # `scale` itself); each weight at most 1/TREE_SHRINK times smaller than now.
-    tree_scale: np.ndarray | None = None
-    stale: frozenset[str] = frozenset()
-    extra: np.ndarray = dataclasses.field(default_factory=lambda: _NO_ROWS)
-    # How many rows hold each column's minimum and maximum (None: not counted).
-    at_lo: np.ndarray | None = None
-    at_hi: np.ndarray | None = None
-
-    def __len__(self) -> int:
-        return len(self.ids)
-
-
-@dataclass(frozen=True)
-class Match:
-    index: int
-    case_id: str
-    distance: float
-    parts: dict[str, float]  # each feature's share of the distance
 
 
 _cache: dict[str, Snapshot] = {}
@@ -175,8 +138,8 @@ def build(
     names = tuple(sorted(set(algorithms)))
     code = {n: i for i, n in enumerate(names)}
     zero = np.zeros(len(FEATURES))
-    lo, hi, at_lo, at_hi = _extremes_of(matrix) if len(ids) else (zero, zero, None, None)
-    scale = _scale(hi - lo)
+    lo, hi, at_lo, at_hi = extremes_of(matrix) if len(ids) else (zero, zero, None, None)
+    scale = scale_of(hi - lo)
     return Snapshot(
         token=token,
         ids=np.array(ids, dtype=object),
@@ -249,14 +212,14 @@ def apply(
     # of self-learning) leaves the ids, the matrix, its range and the tree as they are.
     in_place = np.array_equal(removed, place) and len(removed) == len(changed)
     in_place = in_place and np.array_equal(snap.matrix[removed], matrix)
-    out_ids = snap.ids if in_place else _splice(snap.ids, removed, place, new_ids)
-    out_matrix = snap.matrix if in_place else _splice(snap.matrix, removed, place, matrix)
+    out_ids = snap.ids if in_place else splice(snap.ids, removed, place, new_ids)
+    out_matrix = snap.matrix if in_place else splice(snap.matrix, removed, place, matrix)
     # Algorithm codes over the union of names, then over the names still in use (sorted, as build).
     union = sorted(set(snap.algorithms) | set(algorithms))
     remap = np.array([union.index(a) for a in snap.algorithms], dtype=np.int64)
     new_codes = np.array([union.index(a) for a in algorithms], dtype=np.int64)
     same = list(snap.algorithms) == union
-    codes = _splice(snap.codes if same else remap[snap.codes], removed, place, new_codes)
+    codes = splice(snap.codes if same else remap[snap.codes], removed, place, new_codes)
     used = np.bincount(codes, minlength=len(union)) > 0
     names = tuple(name for name, u in zip(union, used) if u)
     if not used.all():
@@ -265,11 +228,11 @@ def apply(
         return dataclasses.replace(
             snap, token=token, version=version, algorithms=names, codes=codes.astype(np.int64)
         )
-    lo, hi, at_lo, at_hi = _extremes(snap, snap.matrix[removed], out_matrix, matrix)
-    scale = _scale(hi - lo)
-    tree, tree_ids, tree_scale, stale, extra = None, None, None, frozenset[str](), _NO_ROWS
+    lo, hi, at_lo, at_hi = extremes(snap, snap.matrix[removed], out_matrix, matrix)
+    scale = scale_of(hi - lo)
+    tree, tree_ids, tree_scale, stale, extra = None, None, None, frozenset[str](), NO_ROWS
     built = snap.tree_scale if snap.tree_scale is not None else snap.scale
-    if snap.tree is not None and _shrink(scale, built) >= TREE_SHRINK:
+    if snap.tree is not None and shrink(scale, built) >= TREE_SHRINK:
         # The old tree still holds every unchanged row exactly (under its own scaling, which
         # bounds the new one); the changed ones that are active now are scanned exactly beside it.
         grown = snap.stale | frozenset(changed)
@@ -299,61 +262,6 @@ def apply(
         at_lo=at_lo,
         at_hi=at_hi,
     )
-
-
-def _splice(old: np.ndarray, removed: np.ndarray, place: np.ndarray, new: np.ndarray) -> np.ndarray:
-    """`old` without the rows `removed` and with new[j] before old[place[j]] (both sorted), by
-    slices: one copy of the array, O(changed) steps."""
-    out = np.empty((len(old) - len(removed) + len(new), *old.shape[1:]), dtype=old.dtype)
-    src = dst = i = j = 0
-    while i < len(removed) or j < len(place):
-        insert = j < len(place) and (i == len(removed) or place[j] <= removed[i])
-        stop = int(place[j] if insert else removed[i])
-        out[dst : dst + stop - src] = old[src:stop]
-        dst += stop - src
-        if insert:
-            out[dst] = new[j]
-            dst, src, j = dst + 1, stop, j + 1
-        else:
-            src, i = stop + 1, i + 1
-    out[dst:] = old[src:]
-    return out
-
-
-def _extremes(
-    snap: Snapshot, gone: np.ndarray, out: np.ndarray, added: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Column minima and maxima of `out` (the snapshot less `gone` plus `added`) and how many rows
-    hold each: a column is scanned again only when a removal took its last holder of an extreme."""
-    if not len(out):
-        zero = np.zeros(len(FEATURES))
-        return (
-            zero,
-            zero.copy(),
-            np.zeros(len(FEATURES), np.int64),
-            np.zeros(len(FEATURES), np.int64),
-        )
-    if not len(snap) or snap.at_lo is None or snap.at_hi is None:
-        return _extremes_of(out)
-    lo, hi = snap.lo.copy(), snap.hi.copy()
-    at_lo = snap.at_lo - (gone == lo).sum(axis=0)
-    at_hi = snap.at_hi - (gone == hi).sum(axis=0)
-    if len(added):
-        low, high = added.min(axis=0), added.max(axis=0)
-        at_lo[low < lo], at_hi[high > hi] = 0, 0
-        lo, hi = np.minimum(lo, low), np.maximum(hi, high)
-        at_lo += (added == lo).sum(axis=0)
-        at_hi += (added == hi).sum(axis=0)
-    lost = np.flatnonzero((at_lo == 0) | (at_hi == 0))
-    if len(lost):
-        part = _extremes_of(out[:, lost])
-        lo[lost], hi[lost], at_lo[lost], at_hi[lost] = part
-    return lo, hi, at_lo, at_hi
-
-
-def _extremes_of(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    lo, hi = matrix.min(axis=0), matrix.max(axis=0)
-    return lo, hi, (matrix == lo).sum(axis=0), (matrix == hi).sum(axis=0)
 
 
 def _wants_tree(snap: Snapshot) -> bool:
@@ -389,7 +297,7 @@ def _build_trees(key: str) -> None:
                     tree_ids=None,
                     tree_scale=None,
                     stale=frozenset(),
-                    extra=_NO_ROWS,
+                    extra=NO_ROWS,
                 )
                 counts["trees"] += 1
 
@@ -398,59 +306,6 @@ def settle(timeout: float = 60.0) -> None:
     """Wait for the background tree builds (tests and benchmarks)."""
     for thread in list(_builders.values()):
         thread.join(timeout)
-
-
-def _shrink(scale: np.ndarray, built: np.ndarray) -> float:
-    """The smallest ratio of a feature's weight per unit now to when the tree was built (over the
-    features the tree weighs; 0 when one of them no longer counts)."""
-    on = built > 0
-    if not on.any() or bool(np.any(scale[on] <= 0)):
-        return 0.0
-    return float(np.min(scale[on] / built[on]))
-
-
-def _scale(span: np.ndarray) -> np.ndarray:
-    return np.divide(_W, span, out=np.zeros_like(span), where=span > 0)
-
-
-def _in_tree(snap: Snapshot, q: np.ndarray, k: int, exclude: Collection[str]) -> np.ndarray | None:
-    """Candidate rows for an in-range query from the tree, a superset of the k nearest; None when
-    the tree cannot vouch for them. Inside the library's range the scaling is the library's own, so
-    the tree's L1 distance is exactly the kND distance; a few spare neighbours absorb exclusions and
-    ties, and as many again as the tree holds points that are no longer rows."""
-    assert snap.tree is not None
-    built = snap.tree_scale if snap.tree_scale is not None else snap.scale
-    spare = min(snap.tree.n, k + len(exclude) + len(snap.stale) + 4)
-    _, points = snap.tree.query(q * built, k=spare, p=1)
-    idx = _tree_rows(snap, np.atleast_1d(points), exclude)
-    if snap.tree_scale is None:
-        if len(idx) < k:
-            return idx
-        dist = np.abs(snap.matrix[idx] - q) @ snap.scale
-        kth = float(np.partition(dist, k - 1)[k - 1])
-        if dist.max() > kth:
-            return idx  # a candidate beyond the k-th: no row tied with it was left out
-        # Rows tied with the k-th may lie beyond the spare neighbours: take them all, so that the
-        # tie-break by case id is over every one of them.
-        ball = snap.tree.query_ball_point(q * built, r=kth * (1 + 1e-9) + 1e-12, p=1)
-        return _tree_rows(snap, np.asarray(ball, dtype=np.int64), exclude)
-    # Built under an older scaling: every row within the k-th best distance now lies within that
-    # distance / shrink under the old one, so one ball query finds them all.
-    dist = np.abs(snap.matrix[idx] - q) @ snap.scale
-    if len(dist) < k:
-        return None
-    bound = float(np.partition(dist, k - 1)[k - 1]) / _shrink(snap.scale, built)
-    ball = snap.tree.query_ball_point(q * built, r=bound * (1 + 1e-9) + 1e-12, p=1)
-    return _tree_rows(snap, np.asarray(ball, dtype=np.int64), exclude)
-
-
-def _tree_rows(snap: Snapshot, points: np.ndarray, exclude: Collection[str]) -> np.ndarray:
-    """The rows of these tree points that are still rows, the changed rows beside, less `exclude`."""
-    idx = points.astype(np.int64)
-    if snap.tree_ids is not None:  # cases changed since the tree was built
-        live = np.array([c for c in snap.tree_ids[idx] if c not in snap.stale], dtype=object)
-        idx = np.concatenate([np.searchsorted(snap.ids, live), snap.extra]).astype(np.int64)
-    return np.array([i for i in idx if snap.ids[i] not in exclude], dtype=np.int64)
 
 
 def nearest(
@@ -468,12 +323,12 @@ def nearest(
     restricted = algorithms is not None and not set(snap.algorithms) <= set(algorithms)
     found = None
     if snap.tree is not None and not restricted and bool(np.all((snap.lo <= q) & (q <= snap.hi))):
-        found = _in_tree(snap, q, k, exclude)
+        found = in_tree(snap, q, k, exclude)
     if found is not None:
         idx, scale = found, snap.scale
         dist = np.abs(snap.matrix[idx] - q) @ scale
     else:
-        scale = _scale(np.maximum(snap.hi, q) - np.minimum(snap.lo, q))
+        scale = scale_of(np.maximum(snap.hi, q) - np.minimum(snap.lo, q))
         dist = np.abs(snap.matrix - q) @ scale
         if restricted:
             allowed = [i for i, n in enumerate(snap.algorithms) if n in algorithms]  # type: ignore[operator]
