@@ -456,6 +456,14 @@ class CycleIn(Strict):
         description="applied to every candidate that has them (not to re-tests); TPE searches the rest",
     )
     eval_episodes: int | None = Field(None, ge=1, le=1000)
+    tpe_top: int | None = Field(
+        None,
+        ge=1,
+        le=30,
+        description="TPE searches only this many hyperparameters, the most important by the "
+        "library's history (GET /v1/algorithms/{name}/importance); the rest stay at the "
+        "incumbent's values. Default: the whole space (also while importance is not yet known)",
+    )
 
 
 class QuarantineIn(Strict):

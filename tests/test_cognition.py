@@ -409,3 +409,20 @@ def test_importance_ranks_what_changed_the_score_within_cases(lib, client) -> No
     assert importance.importances(lib, "maddpg")["importances"] is None
     html = client.get("/algorithms").text
     assert 'id="importance-crl_cbam"' in html and "What mattered" in html
+
+    # tpe_top narrows TPE to what mattered: its proposals move lr only; the rest is the incumbent's.
+    from app.cognition import proposals
+
+    case = lib.scalar(select(Case).where(Case.spec_id == specs.store(lib, FORMATION).id))
+    got = proposals.propose(lib, case, count=12, budget_env_steps=1000, fixed={}, seed=3, tpe_top=1)
+    tpe = [p for p in got if p.source == "tpe"]
+    assert tpe and all("most important hyperparameters (lr)" in p.why for p in tpe)
+    for p in tpe:
+        moved = {k for k, v in p.hyperparameters.items() if case.hyperparameters.get(k) != v}
+        assert moved <= {"lr"}, moved
+    wide = proposals.propose(lib, case, count=12, budget_env_steps=1000, fixed={}, seed=3)
+    assert any(
+        {k for k, v in p.hyperparameters.items() if case.hyperparameters.get(k) != v} - {"lr"}
+        for p in wide
+        if p.source == "tpe"
+    )

@@ -65,8 +65,10 @@ def propose(
     budget_env_steps: int,
     fixed: dict[str, Any],
     seed: int,
+    tpe_top: int | None = None,
 ) -> list[Proposal]:
-    """Up to `count` proposals for the case, in the order they should be tried."""
+    """Up to `count` proposals for the case, in the order they should be tried. `tpe_top`: TPE
+    searches only that many hyperparameters, the most important by the library's history."""
     past = history(session, case.id)
     seen = {result_key(r) for r in past}
     out: list[Proposal] = []
@@ -92,7 +94,7 @@ def propose(
     streams = [
         _neighbours(session, case, fixed),
         _transfer(session, case, past, fixed),
-        _tpe(case, past, fixed, seed),
+        _tpe(case, past, fixed, seed, _narrowed(session, case.algorithm, tpe_top)),
         _algorithms(case, fixed),
     ]
     while len(out) < count and streams:
@@ -213,13 +215,20 @@ def distributions(algorithm: str, fixed: dict[str, Any]) -> dict[str, Any]:
 
 
 def tpe_study(
-    algorithm: str, past: list[CaseResult], fixed: dict[str, Any], seed: int
+    algorithm: str,
+    past: list[CaseResult],
+    fixed: dict[str, Any],
+    seed: int,
+    only: list[str] | None = None,
 ) -> tuple[Any, dict[str, Any], int]:
-    """A TPE study over the algorithm's space with every past result of it told as a finished trial."""
+    """A TPE study over the algorithm's space (or the `only` part of it) with every past result of
+    it told as a finished trial."""
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     dists = distributions(algorithm, fixed)
+    if only is not None:
+        dists = {k: dists[k] for k in only if k in dists}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # optuna's experimental-feature warnings
         study = optuna.create_study(
@@ -245,15 +254,34 @@ def tpe_study(
     return study, dists, told
 
 
-def _tpe(case: Case, past: list[CaseResult], fixed: dict[str, Any], seed: int):
+def _narrowed(session: Session, algorithm: str, top: int | None) -> list[str] | None:
+    """The `top` most important hyperparameters of the algorithm by the library's history, or
+    None (search them all) when not asked or not yet known."""
+    if top is None or algorithm not in registry.ALGORITHMS:
+        return None
+    from app.cognition.importance import importances  # it reads this module's distributions
+
+    ranked = importances(session, algorithm)["importances"]
+    return list(ranked)[:top] if ranked else None
+
+
+def _tpe(
+    case: Case,
+    past: list[CaseResult],
+    fixed: dict[str, Any],
+    seed: int,
+    only: list[str] | None = None,
+):
     if case.algorithm not in registry.ALGORITHMS:
         return
-    study, dists, told = tpe_study(case.algorithm, past, fixed, seed)
+    study, dists, told = tpe_study(case.algorithm, past, fixed, seed, only)
     how = (
         f"TPE seeded with {told} past result(s)"
         if told >= TPE_STARTUP
         else f"TPE prior sample ({told} past result(s))"
     )
+    if only is not None:
+        how += f" over the {len(dists)} most important hyperparameters ({', '.join(dists)})"
     for _ in range(8):  # enough asks to find a configuration new to the case
         trial = study.ask(fixed_distributions=dists)
         base = {k: v for k, v in case.hyperparameters.items() if k not in dists}

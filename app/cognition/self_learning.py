@@ -70,6 +70,7 @@ class Plan:
     case_ids: list[str] | None
     fixed_hyperparameters: dict[str, Any]
     eval_episodes: int
+    tpe_top: int | None = None
 
 
 def make_plan(body: CycleIn | None = None) -> Plan:
@@ -98,6 +99,7 @@ def make_plan(body: CycleIn | None = None) -> Plan:
         case_ids=b.case_ids,
         fixed_hyperparameters=fixed,
         eval_episodes=b.eval_episodes or s.eval_episodes,
+        tpe_top=b.tpe_top,
     )
 
 
@@ -158,6 +160,7 @@ def start_cycle(
             budget_env_steps=env_steps,
             fixed=plan.fixed_hyperparameters,
             seed=seed_for(cycle.id, case.id),
+            tpe_top=plan.tpe_top,
         )
         queue.append((case, env_steps, proposals))
         case.revisited_at = utcnow()
