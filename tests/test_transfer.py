@@ -276,3 +276,18 @@ def test_self_learning_proposes_the_other_start(lib, blob) -> None:
     # Each case starts from the other's policy (both are compatible neighbours within the radius).
     assert started[seven.id].warm_start_policy_id == policy.id
     assert started[five.id].warm_start_policy_id not in (None, policy.id)
+
+
+def test_a_run_whose_policy_is_gone_fails_with_the_reason(lib, blob) -> None:
+    """The key is SET NULL if the policy's job is ever deleted; the selection still names it, so
+    the run fails saying so instead of training from random weights unannounced."""
+    _, policy = solved(lib, FIVE, blob)
+    job = jobs.create_job(
+        lib, JobIn(preset="formation-10", budget={"env_steps": 1000}, hyperparameters=TINY)
+    )
+    assert job.warm_start_policy_id == policy.id
+    job.warm_start_policy_id = None  # what ON DELETE SET NULL leaves
+    from worker.runner import warm_start_weights
+
+    with pytest.raises(LookupError, match=f"warm-start policy {policy.id} no longer exists"):
+        warm_start_weights(lib, job)
