@@ -111,6 +111,20 @@ def db(database: str) -> Iterator[Any]:
 
 
 @pytest.fixture
+def lib(db: Any) -> Any:
+    """The test's transaction with every case (and what hangs off cases) deleted: an empty library."""
+    from sqlalchemy import delete
+
+    from app.cognition.library import bump
+    from app.models import Case, CaseEvent, CaseResult, Cycle
+
+    for table in (CaseEvent, CaseResult, Cycle, Case):
+        db.execute(delete(table))
+    bump(db)
+    return db
+
+
+@pytest.fixture
 def client(db: Any) -> Iterator[Any]:
     """The ASGI app in process, its requests on the test's rolled-back transaction."""
     from fastapi.testclient import TestClient

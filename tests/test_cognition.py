@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
-from sqlalchemy import delete, func, select
+from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from typer.testing import CliRunner
 
@@ -18,10 +18,10 @@ from app import jobs, specs
 from app.cognition import curation, self_learning
 from app.cognition.control import select_configuration
 from app.cognition.features import FEATURES, extract
-from app.cognition.library import bump, file_result
+from app.cognition.library import file_result
 from app.cognition.scoring import MIN_RESTARTS, Score, beats
 from app.db import session_factory
-from app.models import Case, CaseEvent, CaseResult, Cycle, Job
+from app.models import Case, CaseResult, Cycle, Job
 from app.schemas import CycleIn, Selection
 from learn import registry
 from sim.spec import ScenarioSpec
@@ -30,15 +30,6 @@ from worker.cli import cli
 
 FORMATION = ScenarioSpec(kind="formation", n_agents=5, n_landmarks=1, map_size=3.0)
 CONTAINMENT = ScenarioSpec(kind="containment", n_agents=8, n_landmarks=2, map_size=3.0)
-
-
-@pytest.fixture
-def lib(db: Any) -> Any:
-    """The test's transaction with every case (and what hangs off cases) deleted: an empty library."""
-    for table in (CaseEvent, CaseResult, Cycle, Case):
-        db.execute(delete(table))
-    bump(db)
-    return db
 
 
 def file(

@@ -19,7 +19,7 @@ from app.cognition import curation, matcher
 from app.cognition.features import FEATURE_VERSION, FEATURES, extract
 from app.cognition.library import KEEP_CHANGES, bump, state
 from app.db import engine_for, migrate_database, utcnow
-from app.models import Case, CaseEvent, CaseResult, Cycle, LibraryChange, LibraryState, Spec, new_id
+from app.models import Case, CaseEvent, CaseResult, LibraryChange, LibraryState, Spec, new_id
 from sim.spec import ScenarioSpec, SpecError
 from tests.test_cognition import FORMATION, file
 
@@ -32,14 +32,6 @@ def small_tree(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     monkeypatch.setattr(matcher, "TREE_FROM", TREE_FROM)
     yield
     matcher.settle()
-
-
-@pytest.fixture
-def lib(db: Any) -> Any:
-    for table in (CaseEvent, CaseResult, Cycle, Case):
-        db.execute(delete(table))
-    bump(db)
-    return db
 
 
 def random_spec(rng: np.random.Generator, wide: bool = False) -> ScenarioSpec:

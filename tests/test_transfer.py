@@ -8,16 +8,15 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from sqlalchemy import delete
 
 from app import jobs, specs
 from app.cognition import proposals, transfer
 from app.cognition.control import select_configuration
 from app.cognition.features import extract
-from app.cognition.library import bump, evidence, file_result, history
+from app.cognition.library import evidence, file_result, history
 from app.cognition.scoring import Score
 from app.errors import InvalidField
-from app.models import Case, CaseEvent, CaseResult, Cycle, Job, PolicyRecord
+from app.models import Case, Job, PolicyRecord
 from app.schemas import JobIn, Selection, WarmStart, WarmStartPolicy
 from learn import registry
 from sim.spec import ScenarioSpec
@@ -25,15 +24,7 @@ from tests.conftest import TINY_HP
 
 FIVE = ScenarioSpec(kind="formation", n_agents=5, n_landmarks=1, map_size=3.0)
 SEVEN = FIVE.replace(n_agents=7)
-TINY = {k: v for k, v in TINY_HP.items()}
-
-
-@pytest.fixture
-def lib(db: Any) -> Any:
-    for table in (CaseEvent, CaseResult, Cycle, Case):
-        db.execute(delete(table))
-    bump(db)
-    return db
+TINY = dict(TINY_HP)
 
 
 @pytest.fixture(scope="module")
