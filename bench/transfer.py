@@ -369,7 +369,7 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
         "|---|" + "---|" * (len(arms) + 2),
     ]
     for target in TARGETS:
-        cells, means = [], {}
+        cells, means, exact = [], {}, {}
         for arm in arms:
             rs = sorted(
                 (r for r in records if r["target"] == target and r["arm"] == arm),
@@ -379,6 +379,7 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
                 cells.append("—")
                 continue
             means[arm] = statistics.mean(r["env_steps"] for r in rs)
+            exact[arm] = all(r["reached"] for r in rs)
             cells.append(
                 ", ".join(f"{'' if r['reached'] else '≥'}{r['env_steps']:,}" for r in rs)
                 + f" (mean {means[arm]:,.0f})"
@@ -386,8 +387,13 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
         if not means:
             continue
 
-        def ratio(a: str, b: str, means: dict[str, float] = means) -> str:
-            return f"{means[a] / means[b]:.1f}x" if a in means and b in means else "—"
+        def ratio(
+            a: str, b: str, means: dict[str, float] = means, exact: dict[str, bool] = exact
+        ) -> str:
+            # Only against a cost that was reached: a bound over a bound says nothing.
+            if a not in means or b not in means or not exact[b]:
+                return "—"
+            return f"{'' if exact[a] else '≥'}{means[a] / means[b]:.1f}x"
 
         lines.append(
             f"| {target} | "
