@@ -19,7 +19,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from app import queue, specs
-from app.cognition.control import select_configuration
+from app.cognition.control import select_for
 from app.cognition.library import file_result
 from app.cognition.scoring import aggregate, score
 from app.db import by_id, rows_changed, utcnow
@@ -74,14 +74,7 @@ def create_job(
     check_caps(body.budget.env_steps, body.restarts)
     spec = specs.build(body)
     row = specs.store(session, spec)
-    selection = select_configuration(
-        session,
-        spec,
-        body.algorithm,
-        body.hyperparameters,
-        warm_start=body.warm_start,
-        owns=viewer.owns if viewer is not None else None,
-    )
+    selection = select_for(session, spec, body, viewer.owns if viewer is not None else None)
     return insert_job(
         session,
         spec_row=row,

@@ -11,7 +11,7 @@ explicit algorithm or hyperparameters override the choice and are recorded as su
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 from pydantic import ValidationError
 from sqlalchemy.orm import Session
@@ -90,6 +90,29 @@ def select_configuration(
     says whether the asker may use; None: the service itself, which may use any)."""
     selection, near = _select(session, spec, algorithm, hyperparameters)
     return with_warm_start(session, selection, near, warm_start, owns)
+
+
+class Asked(Protocol):
+    """What a job's or a recommendation's body asks of the choice."""
+
+    @property
+    def algorithm(self) -> str: ...
+    @property
+    def hyperparameters(self) -> dict[str, Any] | None: ...
+    @property
+    def warm_start(self) -> str | WarmStartPolicy: ...
+
+
+def select_for(
+    session: Session,
+    spec: ScenarioSpec,
+    body: Asked,
+    owns: Callable[[str | None], bool] | None = None,
+) -> Selection:
+    """select_configuration with what a body asks (POST /v1/jobs and /v1/recommendations alike)."""
+    return select_configuration(
+        session, spec, body.algorithm, body.hyperparameters, body.warm_start, owns
+    )
 
 
 def with_warm_start(

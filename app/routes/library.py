@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query
 from app import jobs, queries, specs
 from app.auth import Admin, Reader, Submitter
 from app.cognition import curation, importance
-from app.cognition.control import select_configuration
+from app.cognition.control import select_for
 from app.cognition.library import history
 from app.db import by_id
 from app.deps import Limit, Offset, SessionDep
@@ -138,14 +138,7 @@ def recommend(body: RecommendationIn, session: SessionDep, principal: Submitter)
     jobs.check_caps(body.budget.env_steps if body.budget else None, body.restarts)
     spec = specs.build(body)
     specs.store(session, spec)
-    selection = select_configuration(
-        session,
-        spec,
-        body.algorithm,
-        body.hyperparameters,
-        warm_start=body.warm_start,
-        owns=principal.owns,
-    )
+    selection = select_for(session, spec, body, principal.owns)
     return Recommendation(**selection.model_dump(), ignored=body.ignored())
 
 
