@@ -329,12 +329,14 @@ def move(
             y = min(max(pos[b, i, 1] + moves[b, i, 1], -lim), lim)
             if n_disk:
                 push_x = push_y = 0.0
+                pushed = False
                 for s in range(n_disk):
                     rx = x - disks[b, s, 0]
                     ry = y - disks[b, s, 1]
                     dist = math.sqrt(rx * rx + ry * ry)
                     tx = ty = 0.0
                     if dist < reach:
+                        pushed = True
                         safe = max(dist, 1e-9)
                         tx = rx / safe * (reach - dist)
                         ty = ry / safe * (reach - dist)
@@ -347,8 +349,9 @@ def move(
                 y = min(max(y + push_y, -lim), lim)
                 # A push can fail: a move that lands on a centre has no direction to push along,
                 # and a push out of one disk (or the wall clip after it) can end inside another.
-                # Then the agent stays where it was, which was outside every disk.
-                for s in range(n_disk):
+                # Then the agent stays where it was, which was outside every disk. Without a push
+                # the position is the clipped move, outside every disk by the loop above.
+                for s in range(n_disk if pushed else 0):
                     rx = x - disks[b, s, 0]
                     ry = y - disks[b, s, 1]
                     if rx * rx + ry * ry < (reach - 1e-9) * (reach - 1e-9):
