@@ -92,6 +92,26 @@ def select_configuration(
     return with_warm_start(session, selection, near, warm_start, owns)
 
 
+def within_radius(
+    session: Session,
+    features: dict[str, float],
+    algorithms: list[str],
+    exclude: list[str] | None = None,
+) -> list[tuple[Case, float]]:
+    """The nearest cases (of these algorithms) within the match radius, nearest first, with their
+    distance: where a policy to start from is looked for."""
+    radius = get_settings().match_radius
+    found = matcher.nearest(
+        matcher.snapshot(session),
+        features,
+        NEIGHBOURS,
+        algorithms=algorithms,
+        exclude=exclude or (),
+    )
+    rows = queries.cases_by_id(session, [m.case_id for m in found if m.distance <= radius])
+    return [(rows[m.case_id], m.distance) for m in found if m.case_id in rows]
+
+
 class Asked(Protocol):
     """What a job's or a recommendation's body asks of the choice."""
 
@@ -118,13 +138,14 @@ def select_for(
 def with_warm_start(
     session: Session,
     selection: Selection,
-    near: list[tuple[Case, float]],
+    near: list[tuple[Case, float]] | None,
     warm_start: str | WarmStartPolicy,
     owns: Callable[[str | None], bool] | None,
 ) -> Selection:
     """Policy transfer on top of the choice: the user's policy, none, or (auto) the incumbent
     policy of the nearest case within the radius that fits the chosen configuration, unless the
-    case the choice comes from has seen that configuration do better from scratch."""
+    case the choice comes from has seen that configuration do better from scratch. `near`: the
+    cases within the radius, or None when the choice did not search them (a user's algorithm)."""
     algorithm, hp = selection.algorithm, selection.hyperparameters
     if isinstance(warm_start, WarmStartPolicy):
         selection.warm_start_mode = "user"
@@ -137,6 +158,8 @@ def with_warm_start(
             f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
         )
     else:
+        if near is None:
+            near = within_radius(session, selection.features, [algorithm])
         chosen = selection.portfolio[0].case_id if selection.portfolio else None
         origin = next((c for c, _ in near if c.id == chosen), None)
         hurt = transfer.hurt_here(session, origin, algorithm, hp) if origin else None
@@ -158,19 +181,14 @@ def _select(
     spec: ScenarioSpec,
     algorithm: str,
     hyperparameters: dict[str, Any] | None,
-) -> tuple[Selection, list[tuple[Case, float]]]:
-    """(a*, lambda*) and the cases within the match radius, nearest first."""
+) -> tuple[Selection, list[tuple[Case, float]] | None]:
+    """(a*, lambda*) and the cases within the match radius, nearest first (None for a user's
+    algorithm: no case is consulted for the choice, and the warm start searches only if it needs to)."""
     features = extract(spec)
     overrides = sorted((hyperparameters or {}).keys())
     said = f"; the user set {', '.join(overrides)}" if overrides else ""
-    radius = get_settings().match_radius
-    snap = matcher.snapshot(session)
     if algorithm != "auto":
         hp = parse_choice(algorithm, hyperparameters)
-        # The neighbours do not choose here; they are searched only for a policy to start from.
-        found = matcher.nearest(snap, features, NEIGHBOURS, algorithms=[algorithm])
-        rows = queries.cases_by_id(session, [m.case_id for m in found if m.distance <= radius])
-        within = [(rows[m.case_id], m.distance) for m in found if m.case_id in rows]
         return Selection(
             algorithm=algorithm,
             hyperparameters=hp,
@@ -181,8 +199,10 @@ def _select(
             feature_version=FEATURE_VERSION,
             features=features,
             user_overrides=overrides,
-        ), within
+        ), None
     allowed = compatible_algorithms(hyperparameters)
+    radius = get_settings().match_radius
+    snap = matcher.snapshot(session)
     found = matcher.nearest(snap, features, NEIGHBOURS, algorithms=allowed)
     near = [m for m in found if m.distance <= radius]
     cases = queries.cases_by_id(session, [m.case_id for m in found])

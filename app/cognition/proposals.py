@@ -24,6 +24,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.cognition import matcher, transfer
+from app.cognition.control import within_radius
 from app.cognition.features import extract
 from app.cognition.library import config_key, history, is_warm, result_key
 from app.models import Case, CaseResult, PolicyRecord
@@ -81,6 +82,7 @@ def propose(
         out.append(p)
         return True
 
+    incumbent_start = _incumbent_warm_start(session, case, past)
     if case.restarts < RETEST_BELOW and case.algorithm in registry.ALGORITHMS:
         add(
             Proposal(
@@ -88,12 +90,12 @@ def propose(
                 case.algorithm,
                 dict(case.hyperparameters),
                 f"the incumbent rests on {case.restarts} restart(s) (< {RETEST_BELOW}): re-test it",
-                _incumbent_warm_start(session, case, past),
+                incumbent_start,
             )
         )
     streams = [
         _neighbours(session, case, fixed),
-        _transfer(session, case, past, fixed),
+        _transfer(session, case, incumbent_start, fixed),
         _tpe(case, past, fixed, seed, _narrowed(session, case.algorithm, tpe_top)),
         _algorithms(case, fixed),
     ]
@@ -147,7 +149,9 @@ def _incumbent_warm_start(session: Session, case: Case, past: list[CaseResult]) 
     )
 
 
-def _transfer(session: Session, case: Case, past: list[CaseResult], fixed: dict[str, Any]):
+def _transfer(
+    session: Session, case: Case, incumbent_start: WarmStart | None, fixed: dict[str, Any]
+):
     """The incumbent's configuration with the other start: fine-tuned from the nearest compatible
     neighbour's policy if it was trained from random weights, and the other way round."""
     if (
@@ -156,7 +160,7 @@ def _transfer(session: Session, case: Case, past: list[CaseResult], fixed: dict[
     ):
         return
     hp = with_fixed(case.algorithm, case.hyperparameters, fixed)
-    if _incumbent_warm_start(session, case, past) is not None:
+    if incumbent_start is not None:
         yield Proposal(
             "transfer",
             case.algorithm,
@@ -164,18 +168,7 @@ def _transfer(session: Session, case: Case, past: list[CaseResult], fixed: dict[
             "the incumbent was fine-tuned from a policy: train its configuration from random weights",
         )
         return
-    snap = matcher.snapshot(session)
-    found = matcher.nearest(
-        snap, extract(load(case.spec)), 5, exclude=[case.id], algorithms=[case.algorithm]
-    )
-    radius = get_settings().match_radius
-    rows = {
-        c.id: c
-        for c in session.scalars(select(Case).where(Case.id.in_([m.case_id for m in found])))
-    }
-    near = [
-        (rows[m.case_id], m.distance) for m in found if m.distance <= radius and m.case_id in rows
-    ]
+    near = within_radius(session, extract(load(case.spec)), [case.algorithm], exclude=[case.id])
     warm, _ = transfer.nearest_policy(session, near, case.algorithm, hp, "self_learning")
     if warm is not None:
         yield Proposal(

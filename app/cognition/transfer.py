@@ -16,7 +16,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.cognition.library import is_warm
+from app.cognition.library import is_warm, result_score
 from app.cognition.scoring import Score
 from app.db import by_id
 from app.errors import InvalidField
@@ -89,7 +89,7 @@ def hurt_here(
     ):
         if r.hyperparameters != hyperparameters:
             continue
-        s = Score(r.score, r.score_std, r.restarts)
+        s = result_score(r)
         warm = is_warm(r.provenance)
         pooled[warm] = pooled[warm].pooled(s) if warm in pooled else s
     if True in pooled and False in pooled and pooled[False].lower > pooled[True].lower:
