@@ -109,7 +109,12 @@ def spec_of(target: str) -> Any:
 
 
 def until_target(
-    spec: Any, hp: dict[str, Any] | None, budget: int, seed: int, init: bytes | None
+    spec: Any,
+    hp: dict[str, Any] | None,
+    budget: int,
+    seed: int,
+    init: bytes | None,
+    algorithm: str = "crl_cbam",
 ) -> dict[str, Any]:
     """Train until a curve point is confirmed at the target, or to the budget."""
     import learn.common as common
@@ -129,15 +134,10 @@ def until_target(
             if result.success_rate >= 100 * TARGET:
                 raise Reached(p.env_steps, result.success_rate)
 
-    original = common.Curve.__init__
-
-    def every_step(self: Any, spec: Any, budget: int, n_envs: int, points: int = 10) -> None:
-        original(self, spec, budget, n_envs, points=max(1, budget // STEP))
-
-    common.Curve.__init__ = every_step  # type: ignore[method-assign]
+    common.CURVE_EVERY = STEP
     t0 = time.perf_counter()
     try:
-        outcome = train(spec, "crl_cbam", hp, budget, seed, progress, init=init)
+        outcome = train(spec, algorithm, hp, budget, seed, progress, init=init)
         reached, env_steps, success = False, outcome.env_steps, None
     except Reached as hit:
         reached, env_steps, success = True, hit.env_steps, hit.success
@@ -145,7 +145,7 @@ def until_target(
         reached, env_steps, success = False, budget, None
         points.append({"diverged": str(exc)})
     finally:
-        common.Curve.__init__ = original  # type: ignore[method-assign]
+        common.CURVE_EVERY = None
     return {
         "budget": budget,
         "reached": reached,
@@ -291,16 +291,41 @@ def pick(target: str) -> dict[str, Any]:
 
 
 def run_pick(target: str, seed: int) -> dict[str, Any]:
-    """The pick trained; when it is the defaults fine-tuned from the source policy, that run."""
+    """The pick trained (its JSON, cached). When it is crl_cbam's defaults from scratch, or
+    fine-tuned from the source policy, it is that arm's run with the same seed, not a second one."""
     p = pick(target)
+    same = None
     if p["algorithm"] == "crl_cbam" and not p["differs_from_defaults"]:
-        if p["warm_start"] is not None and p["policy_is_source"]:
-            return {**run(target, "transfer", seed), "arm": "pick", "same_as": "transfer"}
         if p["warm_start"] is None:
-            return {**run(target, "scratch", seed), "arm": "pick", "same_as": "scratch"}
-    raise NotImplementedError(
-        "the pick differs from the defaults or starts from another policy: train it here"
-    )
+            same = "scratch"
+        elif p["policy_is_source"]:
+            same = "transfer"
+
+    def make() -> dict[str, Any]:
+        if same is not None:
+            return {**run(target, same, seed), "arm": "pick", "same_as": same}
+        from app.models import Artifact, PolicyRecord
+
+        init = None
+        if p["warm_start"] is not None:
+            with _session() as s:
+                policy = s.get(PolicyRecord, p["warm_start"]["policy_id"])
+                init = bytes(s.get(Artifact, policy.artifact_id).content)
+        return {
+            "target": target,
+            "arm": "pick",
+            "seed": seed,
+            **until_target(
+                spec_of(target),
+                p["hyperparameters"],
+                TARGETS[target]["budget"],
+                seed,
+                init,
+                p["algorithm"],
+            ),
+        }
+
+    return cached(f"{target}-pick-{seed}", make)
 
 
 # --- cold TPE -------------------------------------------------------------------------------
@@ -451,19 +476,6 @@ def main(argv: list[str] | None = None) -> None:
         for t in TARGETS
         if (OUT / "picks" / f"{t}.json").exists()
     }
-    for t in picks:  # the pick's runs are those of the arm it equals
-        p = picks[t]
-        same = (
-            "transfer"
-            if p["warm_start"] and p["policy_is_source"] and not p["differs_from_defaults"]
-            else "scratch"
-            if not p["warm_start"] and not p["differs_from_defaults"]
-            else None
-        )
-        if same:
-            records += [
-                {**r, "arm": "pick"} for r in records if r["target"] == t and r["arm"] == same
-            ]
     text = table(records, picks)
     print(text)
     write_section(text)

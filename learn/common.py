@@ -19,6 +19,9 @@ from sim.state import N_ACTIONS
 POLICY_FORMAT = "cogrl-policy/1"
 CHECKPOINT_FORMAT = "cogrl-checkpoint/1"
 CURVE_EPISODES = 10  # validation episodes per learning-curve point
+# Env steps between learning-curve points; None: a tenth of the budget. Benchmarks that read
+# "env steps until a target" set a finer cadence (bench/transfer.py).
+CURVE_EVERY: int | None = None
 
 ModuleT = TypeVar("ModuleT", bound=torch.nn.Module)
 
@@ -117,7 +120,7 @@ class Curve:
 
     def __init__(self, spec: ScenarioSpec, budget: int, n_envs: int, points: int = 10) -> None:
         self.spec = spec
-        self.every = max(n_envs, budget // points)
+        self.every = max(n_envs, CURVE_EVERY or budget // points)
         self.next_at = self.every
         self.points: list[dict[str, float]] = []
 
