@@ -548,7 +548,7 @@ def report(results: list[dict[str, Any]]) -> str:
     lines += [
         "",
         "First request of the case page in a fresh process (it loads the matcher's feature matrix; later "
-        "views use it for up to a minute, docs/decisions.md): "
+        "views bring it forward by the rows a library change touched): "
         + ", ".join(f"{r['label']} {r['cold_case_ms']:.0f} ms" for r in results)
         + ".",
         f"Worst p95 over all pages: {worst:.0f} ms ({'within' if worst < BUDGET_MS else 'OVER'} the {BUDGET_MS:.0f} ms budget).",
