@@ -1,11 +1,12 @@
-"""Which hyperparameters matter, read from the library's whole history (issue 13).
+"""Which hyperparameters matter, read from the library's history (issue 13).
 
-Every result the library holds of an algorithm is a trial: its hyperparameters and its score. A
-score mostly says how hard the case is, so each is taken relative to the mean score of its case's
-results of that algorithm: what is left is what the configuration changed. Optuna's PED-ANOVA
-evaluator (`optuna.importance.get_param_importances`; fANOVA would need scikit-learn) then says
-how much each hyperparameter sets the best quarter of those results apart. Hyperparameters that never varied in the history are not ranked (nothing
-is known of them). Computed once per library version and algorithm in each process.
+Every result the library holds of an algorithm (the newest MAX_RESULTS) is a trial: its
+hyperparameters and its score. A score mostly says how hard the case is, so each is taken relative
+to the mean score of its case's results of that algorithm: what is left is what the configuration
+changed. Optuna's PED-ANOVA evaluator (`optuna.importance.get_param_importances`; fANOVA would
+need scikit-learn) then says how much each hyperparameter sets the best quarter of those results
+apart. Hyperparameters that never varied in the history are not ranked (nothing is known of
+them). Computed once per library version and algorithm in each process.
 """
 
 from __future__ import annotations
@@ -25,6 +26,10 @@ from app.models import Case, CaseResult
 # Below this many results (or two cases) the ranking would describe noise.
 MIN_RESULTS = 8
 MIN_CASES = 2
+# The newest results only: the ranking is paid once per library version and algorithm, and the
+# Algorithms page asks for every algorithm. 500 results with all 18 hyperparameters varied take
+# 0.5 s on this machine (study built with one add_trials; a trial at a time, 2,000 took 2.5 s).
+MAX_RESULTS = 500
 
 _cache: dict[tuple[str, str, str], dict[str, Any]] = {}
 _lock = threading.Lock()
@@ -50,6 +55,8 @@ def _compute(session: Session, algorithm: str) -> dict[str, Any]:
         select(CaseResult.case_id, CaseResult.hyperparameters, CaseResult.score)
         .join(Case, Case.id == CaseResult.case_id)
         .where(CaseResult.algorithm == algorithm, Case.status == "active")
+        .order_by(CaseResult.created_at.desc(), CaseResult.id)
+        .limit(MAX_RESULTS)
     ).all()
     by_case: dict[str, list[tuple[dict[str, Any], float]]] = defaultdict(list)
     for case_id, hp, score in rows:
@@ -78,19 +85,21 @@ def _compute(session: Session, algorithm: str) -> dict[str, Any]:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # optuna's experimental-feature warnings
-        study = optuna.create_study(direction="maximize")
+        trials = []
         for hp, value in pairs:
             params = {k: hp[k] for k in varied if k in hp}
             if len(params) < len(varied):
                 continue
             try:
-                study.add_trial(
+                trials.append(
                     optuna.trial.create_trial(
                         params=params, distributions={k: dists[k] for k in params}, value=value
                     )
                 )
             except ValueError:  # a value outside today's registry space: not evidence here
                 continue
+        study = optuna.create_study(direction="maximize")
+        study.add_trials(trials)  # one call: far cheaper than a trial at a time
         if len(study.trials) < MIN_RESULTS:
             return {**base, "why": "too few results inside today's search space"}
         ranked = optuna.importance.get_param_importances(
