@@ -10,7 +10,7 @@ from the registry, and the worker loads the weights (`learn.training.train(init=
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Collection, Iterable
 from typing import Any
 
 from sqlalchemy import select
@@ -44,24 +44,36 @@ def incompatibility(
     return None
 
 
-def case_policy(session: Session, case: Case) -> PolicyRecord | None:
-    """The policy behind a case's incumbent: the best restart of the job that filed its best result."""
-    result = session.get(CaseResult, case.best_result_id) if case.best_result_id else None
-    job = session.get(Job, result.job_id) if result is not None and result.job_id else None
-    policy_id = (job.result or {}).get("policy_id") if job is not None else None
-    return session.get(PolicyRecord, policy_id) if policy_id else None
+def case_policies(session: Session, case_ids: Collection[str]) -> dict[str, PolicyRecord]:
+    """The policy behind each case's incumbent (the best restart of the job that filed its best
+    result), for the cases that have one: two queries whatever the number of cases."""
+    if not case_ids:
+        return {}
+    rows = session.execute(
+        select(Case.id, Job.result)
+        .join(CaseResult, Case.best_result_id == CaseResult.id)
+        .join(Job, CaseResult.job_id == Job.id)
+        .where(Case.id.in_(list(case_ids)))
+    ).all()
+    wanted = {cid: (res or {}).get("policy_id") for cid, res in rows}
+    found = {
+        p.id: p
+        for p in session.scalars(
+            select(PolicyRecord).where(PolicyRecord.id.in_([p for p in wanted.values() if p]))
+        )
+    }
+    return {cid: found[pid] for cid, pid in wanted.items() if pid in found}
 
 
 def case_of_policy(session: Session, policy: PolicyRecord) -> Case | None:
     """The case whose incumbent this policy is, if any (a library policy anyone may start from)."""
-    for case in session.scalars(
+    cases = session.scalars(
         select(Case)
         .join(CaseResult, Case.best_result_id == CaseResult.id)
         .where(CaseResult.job_id == policy.job_id, Case.status == "active")
-    ):
-        if (p := case_policy(session, case)) is not None and p.id == policy.id:
-            return case
-    return None
+    ).all()
+    theirs = case_policies(session, [c.id for c in cases])
+    return next((c for c in cases if c.id in theirs and theirs[c.id].id == policy.id), None)
 
 
 def warm_start_of(
@@ -110,8 +122,10 @@ def nearest_policy(
     """The incumbent policy of the nearest case that fits (cases in order of distance), or None
     and why not."""
     skipped: list[str] = []
+    cases = list(cases)
+    policies = case_policies(session, [c.id for c, _ in cases])
     for case, distance in cases:
-        policy = case_policy(session, case)
+        policy = policies.get(case.id)
         if policy is None:
             continue
         why_not = incompatibility(policy, algorithm, hyperparameters)
