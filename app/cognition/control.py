@@ -160,17 +160,14 @@ def with_warm_start(
     else:
         if near is None:
             near = within_radius(session, selection.features, [algorithm])
+        fits = [(c, d) for c, d in near if c.algorithm == algorithm]
+        warm, note = transfer.nearest_policy(session, fits, algorithm, hp, "case")
         chosen = selection.portfolio[0].case_id if selection.portfolio else None
         origin = next((c for c, _ in near if c.id == chosen), None)
-        hurt = transfer.hurt_here(session, origin, algorithm, hp) if origin else None
-        if hurt:
-            selection.warm_start_note = hurt
-        else:
-            fits = [(c, d) for c, d in near if c.algorithm == algorithm]
-            selection.warm_start, note = transfer.nearest_policy(
-                session, fits, algorithm, hp, "case"
-            )
-            selection.warm_start_note = note or None
+        # Asked only once there is a policy to start from: no query when there is none.
+        hurt = transfer.hurt_here(session, origin, algorithm, hp) if warm and origin else None
+        selection.warm_start = None if hurt else warm
+        selection.warm_start_note = hurt or note or None
     if selection.warm_start is not None:
         selection.reason += f"; starts from {selection.warm_start.why}"
     return selection

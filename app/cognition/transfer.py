@@ -56,6 +56,8 @@ def case_policies(session: Session, case_ids: Collection[str]) -> dict[str, Poli
         .where(Case.id.in_(list(case_ids)))
     ).all()
     wanted = {cid: (res or {}).get("policy_id") for cid, res in rows}
+    if not any(wanted.values()):
+        return {}
     found = {
         p.id: p
         for p in session.scalars(
