@@ -139,6 +139,7 @@ def seed(
         else:
             send_runs(session, run_ids)
             deadline = time.monotonic() + timeout
+            said: tuple[int, float] = (-1, 0.0)
             while time.monotonic() < deadline:
                 session.expire_all()
                 left = session.scalars(
@@ -146,7 +147,10 @@ def seed(
                 ).all()
                 if not left:
                     break
-                console.print(f"waiting for {len(left)} job(s) on the workers...")
+                # Said when the count moves, else every five minutes: seeding takes hours.
+                if len(left) != said[0] or time.monotonic() - said[1] > 300:
+                    console.print(f"waiting for {len(left)} job(s) on the workers...")
+                    said = (len(left), time.monotonic())
                 time.sleep(10)
         session.expire_all()
         _print_seeded(session.scalars(select(Job).where(Job.id.in_(job_ids))).all())
