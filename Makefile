@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: install run lint format test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-transfer bench-api bench-web bench-serve clean
+.PHONY: install run lint format test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-transfer bench-self-learning bench-api bench-web bench-serve clean
 
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -44,7 +44,8 @@ chaos: $(STAMP)
 fuzz: $(STAMP)
 	$(BIN)/pytest -m fuzz
 
-bench: bench-sim bench-loop bench-learn bench-cognition bench-transfer bench-api bench-web bench-serve
+# bench-cognition runs bench-transfer and bench-self-learning, then the selection latency.
+bench: bench-sim bench-loop bench-learn bench-cognition bench-api bench-web bench-serve
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim
@@ -65,6 +66,9 @@ bench-cognition: $(STAMP)
 
 bench-transfer: $(STAMP)
 	$(BIN)/python -m bench.transfer
+
+bench-self-learning: $(STAMP)
+	$(BIN)/python -m bench.self_learning
 
 bench-api: $(STAMP)
 	$(BIN)/python -m bench.api

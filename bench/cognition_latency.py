@@ -7,8 +7,9 @@ matcher updates incrementally) and times the requests that follow each change, w
 is rebuilt behind them. With `load=True` (`python -m bench.cognition_latency --load`) it repeats
 the steady requests and the changes with two busy processes on the two cores.
 
-`python -m bench.cognition_latency [--load] [--sizes 1000,100000]` runs this part alone and prints
-its rows; `make bench-cognition` runs it inside the whole bench.
+`python -m bench.cognition_latency [--load] [--sizes 1000,100000] [--write]` runs this part alone
+and prints its rows (`--write`: into docs/benchmarks.md); `make bench-cognition` runs it after the
+transfer and self-learning benches.
 """
 
 from __future__ import annotations
@@ -426,9 +427,12 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=1))
     say(f"load average after: {os.getloadavg()}; rows in {out}")
-    from bench.cognition_report import latency_lines
+    from bench.cognition_report import latency_lines, write_report
 
-    print("\n".join(latency_lines(rows)))
+    if "--write" in sys.argv:  # the bench-cognition section of docs/benchmarks.md
+        write_report(rows)
+    else:
+        print("\n".join(latency_lines(rows)))
 
 
 def say(msg: str) -> None:

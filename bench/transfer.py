@@ -31,6 +31,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.sections import write_section
+
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "transfer"
 PG_SERVER = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
@@ -42,6 +44,9 @@ os.environ.update(
     COGRL_DATA_DIR=str(OUT / "data"),
 )
 DOC = ROOT / "docs" / "benchmarks.md"
+# Every finished run's record, checked in, so the table can be written again without rerunning
+# what an earlier session measured (bench/out/ does not outlive a checkout).
+RECORDS = ROOT / "docs" / "results" / "transfer.json"
 START, END = "<!-- bench-transfer:start -->", "<!-- bench-transfer:end -->"
 
 TARGET = 0.8  # validation success
@@ -51,6 +56,7 @@ SEEDS = (0, 1, 2)
 # Sources: the presets' policies at the defaults, trained once (seed 100, not a bench seed).
 SOURCES: dict[str, dict[str, Any]] = {
     "formation-5": {"preset": "formation-5", "overrides": {}, "budget": 40_000},
+    "formation-10": {"preset": "formation-10", "overrides": {}, "budget": 60_000},
     "containment-8": {"preset": "containment-8", "overrides": {}, "budget": 120_000},
 }
 TARGETS: dict[str, dict[str, Any]] = {
@@ -60,10 +66,13 @@ TARGETS: dict[str, dict[str, Any]] = {
         "source": "formation-5",
         "budget": 60_000,
     },
+    # Each target's source is its nearest preset in the bench library's own metric (formation-7:
+    # formation-5 at 0.13, formation-10 at 0.16; formation-9: formation-10 at 0.05), which is
+    # also the policy cognitive control picks (checked: `policy_is_source` in each pick's JSON).
     "formation-9": {
         "preset": "formation-5",
         "overrides": {"n_agents": 9},
-        "source": "formation-5",
+        "source": "formation-10",
         "budget": 60_000,
     },
     "containment-10-4m": {
@@ -436,19 +445,6 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
     return "\n".join(lines)
 
 
-def write_section(text: str) -> None:
-    section = f"{START}\n{text}\n{END}"
-    doc = DOC.read_text()
-    if START in doc:
-        head, rest = doc.split(START, 1)
-        doc = head + section + rest.split(END, 1)[1]
-    else:
-        doc = (
-            doc.rstrip("\n") + "\n\n## Policy transfer (`make bench-transfer`)\n\n" + section + "\n"
-        )
-    DOC.write_text(doc)
-
-
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--targets", nargs="*", default=list(TARGETS), choices=list(TARGETS))
@@ -469,16 +465,21 @@ def main(argv: list[str] | None = None) -> None:
                         run_pick(target, seed)
                     elif arm == "tpe" and target in TPE_TARGETS:
                         tpe(target, seed)
-    records = [json.loads(p.read_text()) for p in sorted((OUT / "runs").glob("*.json"))]
-    records = [r for r in records if "reached" in r]
-    picks = {
-        t: json.loads((OUT / "picks" / f"{t}.json").read_text())
-        for t in TARGETS
-        if (OUT / "picks" / f"{t}.json").exists()
-    }
+    saved = json.loads(RECORDS.read_text()) if RECORDS.exists() else {"runs": [], "picks": {}}
+    runs = {f"{r['target']}-{r['arm']}-{r['seed']}": r for r in saved["runs"]}
+    for p in sorted((OUT / "runs").glob("*.json")):
+        r = json.loads(p.read_text())
+        if "reached" in r:  # a TPE search still under way has none
+            runs[p.stem] = r
+    picks = dict(saved["picks"])
+    for p in sorted((OUT / "picks").glob("*.json")):
+        picks[p.stem] = json.loads(p.read_text())
+    records = [runs[k] for k in sorted(runs)]
+    RECORDS.parent.mkdir(parents=True, exist_ok=True)
+    RECORDS.write_text(json.dumps({"runs": records, "picks": picks}, indent=1))
     text = table(records, picks)
     print(text)
-    write_section(text)
+    write_section(DOC, START, END, text, "Policy transfer (`make bench-transfer`)")
 
 
 if __name__ == "__main__":

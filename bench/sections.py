@@ -1,0 +1,21 @@
+"""Each benchmark owns one section of docs/benchmarks.md, between its start and end markers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def write_section(doc: Path, start: str, end: str, text: str, heading: str) -> None:
+    """Replace the text between the markers, or append the section under `heading`."""
+    section = f"{start}\n{text}\n{end}"
+    body = (
+        doc.read_text()
+        if doc.exists()
+        else "# Benchmarks\n\nEach benchmark writes its own section.\n"
+    )
+    if start in body and end in body:
+        head, rest = body.split(start, 1)
+        body = head + section + rest.split(end, 1)[1]
+    else:
+        body = body.rstrip("\n") + f"\n\n## {heading}\n\n" + section + "\n"
+    doc.write_text(body)

@@ -1,0 +1,322 @@
+"""`make bench-self-learning`: does self-learning find something, now that policies succeed?
+
+A library of the presets' cases is seeded with real training runs by `cogrl library seed`, on a
+real Celery worker (Redis broker, PostgreSQL bench database); then self-learning cycles run
+through the same worker (their candidates are jobs; the worker closes each cycle), until the
+stated budget is spent. The bench reads the library before and after: which cases changed their
+choice (a challenger whose lower bound cleared the incumbent's mean, the library's own rule),
+and each case's success rate on validation episodes (the jobs' own evaluation; test seeds are
+never used).
+
+Every finished step is kept under bench/out/self_learning/ (git-ignored), and the bench database
+is kept until the report is written, so an interrupted run resumes: run the same command again.
+`--fresh` starts over. Writes its section of docs/benchmarks.md. Env steps, not wall time, are the
+measure: a busy machine changes how long the bench takes, not its figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "bench" / "out" / "self_learning"
+PG_SERVER = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
+LIBRARY_DB = "cogrl_bench_self_learning"
+# A Redis database of its own, so that a test suite on the same server never sees these tasks.
+BROKER = os.environ.get("COGRL_BENCH_BROKER", "redis://127.0.0.1:6379/9")
+ENV = {
+    "DATABASE_URL": f"{PG_SERVER}/{LIBRARY_DB}",
+    "BROKER_URL": BROKER,
+    "COGRL_TORCH_THREADS": "1",  # two single-thread children beat one two-thread one (bench-loop)
+    "COGRL_PROFILE": "development",
+    "COGRL_DATA_DIR": str(OUT / "data"),
+}
+os.environ.update(ENV)
+DOC = ROOT / "docs" / "benchmarks.md"
+START, END = "<!-- bench-self-learning:start -->", "<!-- bench-self-learning:end -->"
+
+# Six presets, both tasks, both map sizes: each has a neighbour within the match radius, so each
+# can be offered a transfer (formation-5 <-> formation-10 <-> ... at 0.25 to 0.35).
+PRESETS = (
+    "formation-5",
+    "formation-10",
+    "formation-5-6m",
+    "containment-8",
+    "containment-10",
+    "containment-8-6m",
+)
+# A first job's budget, not a converged one: what a user's first submission would spend.
+ENV_STEPS = 30_000
+SEED_RESTARTS = 4  # the incumbents rest on 4 restarts, so a cycle need not re-test them first
+CYCLE_RESTARTS = 2  # the rule's minimum for a challenger (scoring.MIN_RESTARTS)
+CANDIDATES_PER_CASE = 1
+EVAL_EPISODES = 30
+WORKER_CONCURRENCY = 2
+
+
+def load(name: str) -> Any:
+    path = OUT / f"{name}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def save(name: str, value: Any) -> None:
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / f"{name}.json").write_text(json.dumps(value, indent=1, default=str))
+
+
+def say(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def cogrl(*args: str) -> list[str]:
+    return [sys.executable, "-m", "worker.cli", *args]
+
+
+def session() -> Any:
+    from app.db import session_factory
+
+    return session_factory()()
+
+
+def start_worker() -> subprocess.Popen[bytes]:
+    OUT.mkdir(parents=True, exist_ok=True)
+    log = (OUT / "worker.log").open("ab")
+    return subprocess.Popen(
+        cogrl("worker", "-c", str(WORKER_CONCURRENCY)),
+        cwd=ROOT,
+        env={**os.environ, **ENV},
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+
+
+def resend_open_runs() -> None:
+    """After an interruption: runs cut off mid-way start again, queued ones are sent again."""
+    from sqlalchemy import select, update
+
+    from app.cognition.self_learning import send_runs
+    from app.models import Run
+
+    with session() as s:
+        s.execute(update(Run).where(Run.status == "running").values(status="queued"))
+        s.commit()
+        queued = list(s.scalars(select(Run.id).where(Run.status == "queued")).all())
+        if queued:
+            send_runs(s, queued)
+            say(f"sent {len(queued)} open run(s) again")
+
+
+def wait_jobs(purpose: str) -> None:
+    from sqlalchemy import func, select
+
+    from app.models import TERMINAL, Job
+
+    while True:
+        with session() as s:
+            left = s.scalar(
+                select(func.count())
+                .select_from(Job)
+                .where(Job.purpose == purpose, Job.status.not_in(TERMINAL))
+            )
+        if not left:
+            return
+        say(f"  waiting for {left} {purpose} job(s) on the worker")
+        time.sleep(30)
+
+
+def seed_library() -> None:
+    from sqlalchemy import func, select
+
+    from app.models import Job
+
+    with session() as s:
+        seeded = s.scalar(select(func.count()).select_from(Job).where(Job.purpose == "seed"))
+    if seeded:
+        resend_open_runs()
+        wait_jobs("seed")
+        return
+    argv = ["library", "seed", "--algorithm", "crl_cbam"]
+    for name in PRESETS:
+        argv += ["--preset", name]
+    argv += [
+        "--env-steps",
+        str(ENV_STEPS),
+        "--restarts",
+        str(SEED_RESTARTS),
+        "--eval-episodes",
+        str(EVAL_EPISODES),
+    ]
+    say("seeding: cogrl " + " ".join(argv))
+    subprocess.run(cogrl(*argv), cwd=ROOT, env={**os.environ, **ENV}, check=True)
+
+
+def name_of(body: dict[str, Any]) -> str:
+    size = "" if float(body["map_size"]) == 3.0 else f"-{float(body['map_size']):g}m"
+    return f"{body['kind']}-{body['n_agents']}{size}"
+
+
+def library_state() -> list[dict[str, Any]]:
+    from sqlalchemy import select
+
+    from app.models import Case, CaseResult
+    from learn import registry
+
+    out = []
+    with session() as s:
+        for c in s.scalars(select(Case).where(Case.status == "active").order_by(Case.id)):
+            best = s.get(CaseResult, c.best_result_id) if c.best_result_id else None
+            defaults = registry.get(c.algorithm).defaults()
+            changed = {k: v for k, v in c.hyperparameters.items() if defaults.get(k) != v}
+            warm = (best.provenance or {}).get("warm_start") if best else None
+            out.append(
+                {
+                    "case": c.id,
+                    "scenario": name_of(c.spec.body),
+                    "algorithm": c.algorithm,
+                    "differs_from_defaults": changed,
+                    "warm_start": warm,
+                    "best_result": c.best_result_id,
+                    "score": c.score,
+                    "lower": c.score_lower,
+                    "restarts": c.restarts,
+                    "success": (c.metrics.get("success_rate") or {}).get("mean"),
+                    "steps": (c.metrics.get("mean_steps") or {}).get("mean"),
+                }
+            )
+    return out
+
+
+def run_cycle(index: int) -> dict[str, Any]:
+    from sqlalchemy import select
+
+    from app.cognition import self_learning
+    from app.models import Cycle, CycleStatus
+    from app.schemas import BudgetIn, CycleIn
+
+    plan = CycleIn(
+        budget=BudgetIn(env_steps=len(PRESETS) * CANDIDATES_PER_CASE * CYCLE_RESTARTS * ENV_STEPS),
+        restarts=CYCLE_RESTARTS,
+        cases=len(PRESETS),
+        candidates_per_case=CANDIDATES_PER_CASE,
+        eval_episodes=EVAL_EPISODES,
+    )
+    with session() as s:
+        running = s.scalar(select(Cycle).where(Cycle.status == CycleStatus.RUNNING))
+        if running is None:
+            before = library_state()
+            save(f"cycle{index}_before", before)
+            cycle, run_ids = self_learning.start_cycle(
+                s, plan=self_learning.make_plan(plan), trigger="api", actor="bench"
+            )
+            s.commit()
+            self_learning.send_runs(s, run_ids)
+            cycle_id = cycle.id
+            say(f"cycle {index}: {len(cycle.candidates)} candidate(s), {len(run_ids)} run(s)")
+            for c in cycle.candidates:
+                say(f"  {c.source}: {c.why}")
+        else:
+            before, cycle_id = load(f"cycle{index}_before"), running.id
+            resend_open_runs()
+    while True:
+        with session() as s:
+            cycle = s.get(Cycle, cycle_id)
+            assert cycle is not None
+            if cycle.status != CycleStatus.RUNNING:
+                view = self_learning.cycle_view(s, cycle).model_dump(mode="json")
+                for cand in view["tried"]:
+                    cand["success"] = job_success(s, cand["job_id"])
+                break
+        say(f"  cycle {index} running")
+        time.sleep(30)
+    return {"id": cycle_id, "before": before, "after": library_state(), "cycle": view}
+
+
+def job_success(s: Any, job_id: str | None) -> dict[str, float] | None:
+    """A candidate job's success rate over its restarts (its own validation evaluation)."""
+    from app.models import Job
+
+    job = s.get(Job, job_id) if job_id else None
+    agg = ((job.result or {}).get("aggregate") or {}) if job else {}
+    return agg.get("success_rate")
+
+
+def spent(purpose: str) -> int:
+    from sqlalchemy import func, select
+
+    from app.models import Job, Run
+
+    with session() as s:
+        return int(
+            s.scalar(
+                select(func.coalesce(func.sum(Run.env_steps), 0))
+                .join(Job)
+                .where(Job.purpose == purpose)
+            )
+            or 0
+        )
+
+
+def main() -> None:
+    from bench.cognition_latency import create_database, drop_database
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=1, help="cycles to run after seeding")
+    ap.add_argument("--fresh", action="store_true", help="start over")
+    ap.add_argument("--report", action="store_true", help="only write the report from the JSONs")
+    args = ap.parse_args()
+    if args.fresh:
+        drop_database(PG_SERVER, LIBRARY_DB)
+        for f in OUT.glob("*.json"):
+            f.unlink()
+    started = time.perf_counter()
+    if load("library_db") is None:
+        create_database(PG_SERVER, LIBRARY_DB)
+        subprocess.run(cogrl("migrate"), cwd=ROOT, env={**os.environ, **ENV}, check=True)
+        save("library_db", {"name": LIBRARY_DB, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ")})
+    cycles = load("cycles") or []
+    if not args.report:
+        worker = start_worker()
+        try:
+            seed_library()
+            if load("seeded") is None:
+                save("seeded", {"library": library_state(), "env_steps": spent("seed")})
+            while len(cycles) < args.cycles:
+                cycles.append(run_cycle(len(cycles) + 1))
+                save("cycles", cycles)
+        finally:
+            worker.terminate()
+            worker.wait(timeout=60)
+    with session() as s:  # cycles recorded before the success column existed
+        for cand in (c for cyc in cycles for c in cyc["cycle"]["tried"] if "success" not in c):
+            cand["success"] = job_success(s, cand["job_id"])
+    result = {
+        "seeded": load("seeded"),
+        "cycles": cycles,
+        "cycle_env_steps": spent("self_learning"),
+        "wall_s": time.perf_counter() - started,
+        "config": {
+            "presets": PRESETS,
+            "env_steps": ENV_STEPS,
+            "seed_restarts": SEED_RESTARTS,
+            "cycle_restarts": CYCLE_RESTARTS,
+            "candidates_per_case": CANDIDATES_PER_CASE,
+            "eval_episodes": EVAL_EPISODES,
+            "worker_concurrency": WORKER_CONCURRENCY,
+            "cores": os.cpu_count(),
+        },
+    }
+    save("result", result)
+    from bench.self_learning_report import write_report
+
+    write_report(result, DOC, START, END)
+
+
+if __name__ == "__main__":
+    main()
