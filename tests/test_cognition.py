@@ -172,6 +172,54 @@ def test_a_lucky_incumbent_is_caught_by_a_retest_and_the_history_is_recalled(lib
     assert case.hyperparameters["lr"] == 2e-3 and case.best_result_id == steady.id
 
 
+def test_a_promising_challenger_is_run_again_until_its_evidence_decides(lib) -> None:
+    from app.cognition import proposals
+
+    incumbent = file(lib, FORMATION, mean=0.5, std=0.02, restarts=4)
+    near = file(lib, FORMATION, mean=0.6, std=0.1, restarts=2, hp={"lr": 1e-3})
+    file(lib, FORMATION, mean=0.55, std=0.1, restarts=2, hp={"lr": 2e-3})  # above, not the best
+    file(lib, FORMATION, mean=0.4, std=0.1, restarts=2, hp={"lr": 3e-3})  # below: forgotten
+    assert near.outcome == "kept_incumbent" and "not enough evidence" in near.reason
+    case = case_of(lib, incumbent)
+
+    def proposed() -> list[proposals.Proposal]:
+        return proposals.propose(lib, case, count=3, budget_env_steps=1000, fixed={}, seed=0)
+
+    first = proposed()[0]
+    assert first.source == "intensify" and first.hyperparameters["lr"] == 1e-3
+    assert f"result {near.id}'s configuration again" in first.why
+    # At another budget the same configuration is another one: nothing to intensify there.
+    other = proposals.propose(lib, case, count=3, budget_env_steps=2000, fixed={}, seed=0)
+    assert "intensify" not in [p.source for p in other]
+
+    # Its new restarts pool with the old ones, and the pooled evidence clears the incumbent.
+    again = file(lib, FORMATION, mean=0.62, std=0.05, restarts=2, hp={"lr": 1e-3})
+    case = case_of(lib, incumbent)
+    assert again.outcome == "replaced" and "pooled with 2 earlier restart(s)" in again.reason
+    assert case.best_result_id == again.id and case.restarts == 4
+    # Now the incumbent itself: the runner-up (2e-3 at 0.55) is below its mean, so no intensify.
+    assert "intensify" not in [p.source for p in proposed()]
+
+
+def test_intensification_stops_at_its_cap(lib) -> None:
+    from app.cognition import proposals
+
+    incumbent = file(lib, FORMATION, mean=0.5, std=0.3, restarts=proposals.INTENSIFY_UP_TO)
+
+    def sources() -> list[str]:
+        case = case_of(lib, incumbent)
+        got = proposals.propose(lib, case, count=3, budget_env_steps=1000, fixed={}, seed=0)
+        return [p.source for p in got]
+
+    for _ in range(proposals.INTENSIFY_UP_TO // 2 - 1):
+        file(lib, FORMATION, mean=0.52, std=0.3, restarts=2, hp={"lr": 1e-3})
+    assert sources()[0] == "intensify"
+    file(lib, FORMATION, mean=0.52, std=0.3, restarts=2, hp={"lr": 1e-3})
+    # A hair above with a wide spread, over INTENSIFY_UP_TO restarts: it never clears, and stops.
+    assert case_of(lib, incumbent).best_result_id == incumbent.id
+    assert "intensify" not in sources()
+
+
 def test_a_quarantined_case_is_never_selected_and_the_trail_is_kept(lib, client) -> None:
     bad = case_of(lib, file(lib, FORMATION, mean=0.9))
     body = {"preset": "formation-5"}

@@ -1,7 +1,11 @@
 """Proposals for a case a self-learning cycle revisits: other (a, lambda) worth training.
 
-Five sources, interleaved so that a small budget still tries each kind:
+Six sources; the first two come first, the rest are interleaved so that a small budget still tries
+each kind:
 - retest: the incumbent itself while it rests on few restarts (a lucky incumbent gets caught);
+- intensify: the challenger whose pooled mean beats the incumbent's but whose lower bound has not
+  cleared it yet, again, so that its new restarts pool with its old ones and decide (SMAC's and
+  irace's intensification: a promising challenger earns more runs instead of being forgotten);
 - neighbour: the incumbents of the nearest other cases (what worked on similar problems);
 - transfer: the incumbent configuration fine-tuned from the nearest compatible case's policy, or,
   when the incumbent was itself fine-tuned, trained from random weights (each is judged on its
@@ -10,7 +14,7 @@ Five sources, interleaved so that a small budget still tries each kind:
 - tpe: Optuna's TPE sampler over the incumbent algorithm's space, seeded with every result the
   case has ever had (ask-and-tell: past results are added as finished trials, then asked).
 Configurations the case has already been trained with at this budget are not proposed again,
-except the re-test.
+except by the re-test and intensification.
 """
 
 from __future__ import annotations
@@ -26,7 +30,8 @@ from sqlalchemy.orm import Session
 from app.cognition import matcher, transfer
 from app.cognition.control import within_radius
 from app.cognition.features import extract
-from app.cognition.library import config_key, history, is_warm, result_key
+from app.cognition.library import config_key, evidence, history, incumbent_key, is_warm, result_key
+from app.cognition.scoring import Score, beats
 from app.models import Case, CaseResult, PolicyRecord
 from app.schemas import WarmStart
 from app.settings import get_settings
@@ -37,11 +42,14 @@ from learn import registry
 RETEST_BELOW = 4
 # TPE samples from its prior until a case has this many past results of the algorithm.
 TPE_STARTUP = 2
+# A promising challenger is run again until its pooled evidence has this many restarts; past that,
+# a mean above the incumbent's that still cannot clear it is a difference too small to matter.
+INTENSIFY_UP_TO = 8
 
 
 @dataclass(frozen=True)
 class Proposal:
-    source: str  # retest|neighbour|transfer|algorithm|tpe
+    source: str  # retest|intensify|neighbour|transfer|algorithm|tpe
     algorithm: str
     hyperparameters: dict[str, Any]
     why: str
@@ -76,7 +84,7 @@ def propose(
 
     def add(p: Proposal) -> bool:
         key = config_key(p.algorithm, p.hyperparameters, budget_env_steps, p.warm_start is not None)
-        if len(out) >= count or (key in seen and p.source != "retest"):
+        if len(out) >= count or (key in seen and p.source not in ("retest", "intensify")):
             return False
         seen.add(key)
         out.append(p)
@@ -93,6 +101,9 @@ def propose(
                 incumbent_start,
             )
         )
+    promising = _promising(session, case, past, budget_env_steps)
+    if promising is not None:
+        add(promising)
     streams = [
         _neighbours(session, case, fixed),
         _transfer(session, case, incumbent_start, fixed),
@@ -135,17 +146,54 @@ def _neighbours(session: Session, case: Case, fixed: dict[str, Any]):
         )
 
 
-def _incumbent_warm_start(session: Session, case: Case, past: list[CaseResult]) -> WarmStart | None:
-    """A re-test starts where the incumbent did: from the same policy, if it started from one."""
-    best = next((r for r in past if r.id == case.best_result_id), None)
-    if best is None or not is_warm(best.provenance):
+def _same_start(session: Session, result: CaseResult, why: str) -> WarmStart | None:
+    """The policy a result's runs started from, if any and if it still exists."""
+    if not is_warm(result.provenance):
         return None
-    was = best.provenance["warm_start"]
+    was = result.provenance["warm_start"]
     policy = session.get(PolicyRecord, was["policy_id"])
     if policy is None:
         return None
-    return transfer.warm_start_of(
-        policy, "self_learning", f"the incumbent's own start: {was['why']}"
+    return transfer.warm_start_of(policy, "self_learning", f"{why}: {was['why']}")
+
+
+def _incumbent_warm_start(session: Session, case: Case, past: list[CaseResult]) -> WarmStart | None:
+    """A re-test starts where the incumbent did: from the same policy, if it started from one."""
+    best = next((r for r in past if r.id == case.best_result_id), None)
+    return None if best is None else _same_start(session, best, "the incumbent's own start")
+
+
+def _promising(
+    session: Session, case: Case, past: list[CaseResult], budget_env_steps: int
+) -> Proposal | None:
+    """The challenger with the highest pooled mean above the incumbent's that has not cleared it
+    (fewer than INTENSIFY_UP_TO restarts), at this budget, started as it was before."""
+    inc = incumbent_key(session, case)
+    found = [
+        e
+        for key, e in evidence(past).items()
+        if key != inc
+        and e.latest.budget_env_steps == budget_env_steps
+        and e.latest.algorithm in registry.ALGORITHMS
+        and case.score < e.score.mean
+        and e.score.restarts < INTENSIFY_UP_TO
+        and not beats(e.score, Score(case.score, case.score_std, case.restarts))[0]
+    ]
+    if not found:
+        return None
+    e = max(found, key=lambda e: e.score.mean)
+    r = e.latest
+    start = _same_start(session, r, f"as result {r.id} started")
+    if is_warm(r.provenance) and start is None:
+        return None  # its policy is gone: the same configuration cannot be run again
+    return Proposal(
+        "intensify",
+        r.algorithm,
+        dict(r.hyperparameters),
+        f"result {r.id}'s configuration again: its mean {e.score.mean:.4f} over "
+        f"{e.score.restarts} restart(s) is above the incumbent's {case.score:.4f} but its lower "
+        f"bound {e.score.lower:.4f} is not; more restarts pool with these and decide",
+        start,
     )
 
 
