@@ -40,7 +40,9 @@ def pick(url: str) -> dict[str, str]:
     changed = [
         k["case_id"] for c in cycles.get("items", []) for k in c.get("kept", []) if k.get("changed")
     ]
-    case = changed[0] if changed else max(cases, key=lambda c: c["score"])["id"]
+    # The strongest case whose choice a cycle changed (else the strongest): its lineage shows.
+    pool = [c for c in cases if c["id"] in changed] or cases
+    case = max(pool, key=lambda c: c["score"])["id"]
 
     def success(j: dict[str, Any]) -> float:
         agg = ((j.get("result") or {}).get("aggregate") or {}).get("success_rate") or {}

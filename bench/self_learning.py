@@ -301,6 +301,7 @@ def main() -> None:
         "cycles": cycles,
         "cycle_env_steps": spent("self_learning"),
         "wall_s": time.perf_counter() - started,
+        "started": (load("library_db") or {}).get("created"),
         "config": {
             "presets": PRESETS,
             "env_steps": ENV_STEPS,

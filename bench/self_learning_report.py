@@ -96,10 +96,13 @@ def render(result: dict[str, Any]) -> str:
                 f"- cycle {i}, {first.get(c['case_id'], {}).get('scenario', c['case_id'])} "
                 f"({c['source']}): {c['why']}. {c.get('reason') or ''}".rstrip()
             )
+    end = cycles[-1]["cycle"].get("finished_at") if cycles else None
     lines += [
         "",
-        f"Wall time of this invocation {result['wall_s'] / 60:.0f} min (a resumed run counts only "
-        "its own part).",
+        f"Wall time: from {result.get('started') or '?'} (the bench database created) to "
+        f"{end or '?'} (the last cycle closed), seeding and cycles on the worker's "
+        f"{cfg['worker_concurrency']} processes; other benches shared the two cores for part of "
+        "it, which changes the wall time, not the figures.",
     ]
     return "\n".join(lines)
 
