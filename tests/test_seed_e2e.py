@@ -1,26 +1,18 @@
 """`cogrl library seed` end to end: the command submits one job per preset to a real worker
-(Redis, PostgreSQL), waits for them, and the cases they file are the starting library."""
+(Redis, PostgreSQL), waits for them, and the cases they file are the starting library. The
+module's stack (tests/conftest.py) has a database of its own, so the library starts empty."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
-from collections.abc import Iterator
 
 import httpx
 import pytest
 
-from tests.conftest import Stack, new_stack
+from tests.conftest import Stack
 
 pytestmark = pytest.mark.e2e
-
-
-@pytest.fixture(scope="module")
-def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    with new_stack(tmp_path_factory.mktemp("seed")) as s:
-        s.start_api()
-        s.start_worker()
-        yield s
 
 
 def test_library_seed_trains_on_the_workers_and_files_the_presets(stack: Stack) -> None:
