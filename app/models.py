@@ -339,9 +339,8 @@ class CycleCandidate(Base):
     job_id: Mapped[str | None] = mapped_column(
         ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True, unique=True
     )
-    source: Mapped[str] = mapped_column(
-        String(16)
-    )  # retest|intensify|neighbour|transfer|algorithm|tpe
+    # retest|intensify|neighbour|transfer|algorithm|tpe (app.cognition.proposals)
+    source: Mapped[str] = mapped_column(String(16))
     algorithm: Mapped[str] = mapped_column(String(32))
     hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSONType)
     why: Mapped[str] = mapped_column(Text)

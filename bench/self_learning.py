@@ -1,7 +1,7 @@
 """`make bench-self-learning`: does self-learning find something, now that policies succeed?
 
 A library of the presets' cases is seeded with real training runs by `cogrl library seed`, on a
-real Celery worker (Redis broker, PostgreSQL bench database); then self-learning cycles run
+real Celery worker and beat (Redis broker, PostgreSQL bench database); then self-learning cycles run
 through the same worker (their candidates are jobs; the worker closes each cycle), until the
 stated budget is spent. The bench reads the library before and after: which cases changed their
 choice (a challenger whose lower bound cleared the incumbent's mean, the library's own rule),
@@ -85,32 +85,19 @@ def session() -> Any:
     return session_factory()()
 
 
-def start_worker() -> subprocess.Popen[bytes]:
+def start_service() -> list[subprocess.Popen[bytes]]:
+    """The worker and beat, as `cogrl up` runs them. Beat's reaper is what resumes an interrupted
+    bench: it requeues runs whose worker stopped reporting and sends queued runs the broker lost.
+    It starts no cycle of its own (COGRL_SELF_LEARNING_INTERVAL_S=0): the bench starts them."""
     OUT.mkdir(parents=True, exist_ok=True)
-    log = (OUT / "worker.log").open("ab")
-    return subprocess.Popen(
-        cogrl("worker", "-c", str(WORKER_CONCURRENCY)),
-        cwd=ROOT,
-        env={**os.environ, **ENV},
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-
-
-def resend_open_runs() -> None:
-    """After an interruption: runs cut off mid-way start again, queued ones are sent again."""
-    from sqlalchemy import select, update
-
-    from app.cognition.self_learning import send_runs
-    from app.models import Run
-
-    with session() as s:
-        s.execute(update(Run).where(Run.status == "running").values(status="queued"))
-        s.commit()
-        queued = list(s.scalars(select(Run.id).where(Run.status == "queued")).all())
-        if queued:
-            send_runs(s, queued)
-            say(f"sent {len(queued)} open run(s) again")
+    env = {**os.environ, **ENV, "COGRL_SELF_LEARNING_INTERVAL_S": "0"}
+    procs = []
+    for name, argv in (("worker", ("worker", "-c", str(WORKER_CONCURRENCY))), ("beat", ("beat",))):
+        log = (OUT / f"{name}.log").open("ab")
+        procs.append(
+            subprocess.Popen(cogrl(*argv), cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+        )
+    return procs
 
 
 def wait_jobs(purpose: str) -> None:
@@ -138,8 +125,7 @@ def seed_library() -> None:
 
     with session() as s:
         seeded = s.scalar(select(func.count()).select_from(Job).where(Job.purpose == "seed"))
-    if seeded:
-        resend_open_runs()
+    if seeded:  # resumed: beat's reaper sends again what the interruption cut off
         wait_jobs("seed")
         return
     argv = ["library", "seed", "--algorithm", "crl_cbam"]
@@ -221,9 +207,8 @@ def run_cycle(index: int) -> dict[str, Any]:
             say(f"cycle {index}: {len(cycle.candidates)} candidate(s), {len(run_ids)} run(s)")
             for c in cycle.candidates:
                 say(f"  {c.source}: {c.why}")
-        else:
+        else:  # resumed: beat's reaper sends again what the interruption cut off
             before, cycle_id = load(f"cycle{index}_before"), running.id
-            resend_open_runs()
     while True:
         with session() as s:
             cycle = s.get(Cycle, cycle_id)
@@ -279,10 +264,13 @@ def main() -> None:
     if load("library_db") is None:
         create_database(PG_SERVER, LIBRARY_DB)
         subprocess.run(cogrl("migrate"), cwd=ROOT, env={**os.environ, **ENV}, check=True)
-        save("library_db", {"name": LIBRARY_DB, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ")})
+        save(
+            "library_db",
+            {"name": LIBRARY_DB, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+        )
     cycles = load("cycles") or []
     if not args.report:
-        worker = start_worker()
+        procs = start_service()
         try:
             seed_library()
             if load("seeded") is None:
@@ -291,8 +279,10 @@ def main() -> None:
                 cycles.append(run_cycle(len(cycles) + 1))
                 save("cycles", cycles)
         finally:
-            worker.terminate()
-            worker.wait(timeout=60)
+            for p in procs:
+                p.terminate()
+            for p in procs:
+                p.wait(timeout=60)
     with session() as s:  # cycles recorded before the success column existed
         for cand in (c for cyc in cycles for c in cyc["cycle"]["tried"] if "success" not in c):
             cand["success"] = job_success(s, cand["job_id"])

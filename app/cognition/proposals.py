@@ -24,17 +24,15 @@ import warnings
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.cognition import matcher, transfer
+from app.cognition import transfer
 from app.cognition.control import within_radius
 from app.cognition.features import extract
 from app.cognition.library import config_key, evidence, history, incumbent_key, is_warm, result_key
 from app.cognition.scoring import Score, beats
 from app.models import Case, CaseResult, PolicyRecord
 from app.schemas import WarmStart
-from app.settings import get_settings
 from app.specs import load
 from learn import registry
 
@@ -126,22 +124,15 @@ def propose(
 
 
 def _neighbours(session: Session, case: Case, fixed: dict[str, Any]):
-    snap = matcher.snapshot(session)
-    found = matcher.nearest(
-        snap, extract(load(case.spec)), 5, exclude=[case.id], algorithms=list(registry.ALGORITHMS)
+    near = within_radius(
+        session, extract(load(case.spec)), list(registry.ALGORITHMS), exclude=[case.id]
     )
-    found = [m for m in found if m.distance <= get_settings().match_radius]
-    rows = {
-        c.id: c
-        for c in session.scalars(select(Case).where(Case.id.in_([m.case_id for m in found])))
-    }
-    for m in found:
-        other = rows[m.case_id]
+    for other, distance in near:
         yield Proposal(
             "neighbour",
             other.algorithm,
             with_fixed(other.algorithm, other.hyperparameters, fixed),
-            f"incumbent of neighbour case {other.id} at distance {m.distance:.3f} "
+            f"incumbent of neighbour case {other.id} at distance {distance:.3f} "
             f"(lower bound {other.score_lower:.3f})",
         )
 
