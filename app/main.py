@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -28,6 +29,18 @@ from app.settings import Settings, get_settings
 from app.web import pages
 
 log = logging.getLogger("cogrl")
+_frozen = False
+
+
+def freeze_imports() -> None:
+    """Move what the process holds at start (modules, functions, classes: about 210,000 objects)
+    out of the cyclic collector's sight, once per process. Otherwise each full collection walks
+    them all: 88 ms, one request's stall, seen at 100,000 cases (docs/benchmarks.md)."""
+    global _frozen
+    if not _frozen:
+        gc.collect()
+        gc.freeze()
+        _frozen = True
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -43,6 +56,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             log.warning(
                 "cogrl runs OPEN: no API key is needed, and only clients on 127.0.0.1 are served"
             )
+        freeze_imports()
         yield
 
     app = FastAPI(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from dataclasses import fields
@@ -40,7 +41,9 @@ def build(body: ScenarioIn) -> ScenarioSpec:
     """The scenario a request describes; a broken rule becomes a 422 naming the field."""
     try:
         spec = ScenarioSpec.from_dict(body.spec_fields())
-        layout.check_feasible(spec)
+        fault = _infeasible(spec)
+        if fault is not None:
+            raise SpecError(*fault)
     except SpecError as exc:
         part = (
             "task"
@@ -50,6 +53,18 @@ def build(body: ScenarioIn) -> ScenarioSpec:
         loc = ("body", exc.field) if part == "body" else ("body", part, exc.field)
         raise InvalidField(loc, exc.message) from exc
     return spec
+
+
+@functools.lru_cache(maxsize=4096)
+def _infeasible(spec: ScenarioSpec) -> tuple[str, str] | None:
+    """check_feasible's verdict (field and message), kept per scenario: a function of the spec
+    alone that places its obstacles, up to 6 ms of a request (formation-15), and users ask for
+    the same scenarios again and again."""
+    try:
+        layout.check_feasible(spec)
+    except SpecError as exc:
+        return exc.field, exc.message
+    return None
 
 
 def store(session: Session, spec: ScenarioSpec) -> Spec:

@@ -33,16 +33,28 @@ def obstacles(spec: ScenarioSpec) -> np.ndarray:
         raise SpecError("n_obstacles", "the map is too small for obstacles")
     probe_rng = np.random.default_rng([spec.seed, 0x9B0BE])
     probes = _landmark_candidates(spec, probe_rng, 1, 256)[0]  # (P, m, 2)
+    # Up to 200 candidate layouts, the first that keeps half the probes clear, else the best.
+    # Drawn and scored in blocks of 1, 2, 4, ...: the same stream of draws and the same choice as
+    # one candidate per round (a (B, L, 2) draw is B consecutive (L, 2) draws), at array speed
+    # for the scenarios that search long (formation-15: 21 ms one at a time, 5 ms in blocks).
     best, best_ok = None, -1.0
-    for _ in range(200):
-        cand = rng.uniform(-half, half, size=(count, 2))
-        apart = np.linalg.norm(cand[:, None] - cand[None], axis=-1) + np.eye(count) * 1e9
-        if (apart < 2 * spec.obstacle_radius + gap).any():
+    drawn, block = 0, 1
+    while drawn < 200:
+        size = min(block, 200 - drawn)
+        drawn, block = drawn + size, 2 * block
+        cand = rng.uniform(-half, half, size=(size, count, 2))
+        apart = np.linalg.norm(cand[:, :, None] - cand[:, None], axis=-1) + np.eye(count) * 1e9
+        valid = ~(apart < 2 * spec.obstacle_radius + gap).any(axis=(-1, -2))
+        if not valid.any():
             continue
-        ok = _landmarks_clear(spec, probes, cand[None]).mean()
-        if ok > best_ok:
-            best, best_ok = cand, ok
-        if ok >= 0.5:
+        ok = np.full(len(cand), -1.0)
+        ok[valid] = _landmarks_clear(spec, probes[None], cand[valid][:, None]).mean(axis=-1)
+        top = int(ok.argmax())  # the first of equal scores, as a strict > over rounds keeps
+        if ok[top] > best_ok:
+            best, best_ok = cand[top], float(ok[top])
+        enough = np.flatnonzero(ok >= 0.5)
+        if len(enough):
+            best, best_ok = cand[enough[0]], float(ok[enough[0]])
             break
     if best is None or best_ok <= 0.05:
         raise SpecError(
@@ -66,7 +78,7 @@ def _landmark_candidates(
 def _landmarks_clear(spec: ScenarioSpec, cand: np.ndarray, obs: np.ndarray) -> np.ndarray:
     """Whether each candidate (..., m, 2) keeps its rings clear of obstacles and of each other."""
     r_ring, r_a, r_o = spec.ring_radius, spec.agent_radius, spec.obstacle_radius
-    ok = np.ones(cand.shape[:-2], dtype=bool)
+    ok = np.ones(np.broadcast_shapes(cand.shape[:-2], obs.shape[:-2]), dtype=bool)
     if obs.shape[-2]:
         d = np.linalg.norm(cand[..., :, None, :] - obs[..., None, :, :], axis=-1)  # (..., m, L)
         on_ring = np.abs(d - r_ring) < r_o + r_a + 0.05

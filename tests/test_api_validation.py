@@ -75,6 +75,27 @@ def test_crowded_map_refused(client) -> None:
     assert "task.n_agents" in resp.json()["message"] and "cover" in resp.json()["message"]
 
 
+def test_layout_refusal_holds_when_asked_again(client) -> None:
+    # Feasibility is kept per scenario (app.specs): a second ask gets the same refusal, and a
+    # feasible scenario beside it is not refused.
+    body = with_("task", {"kind": "containment", "n_agents": 10, "n_landmarks": 5})
+    body["environment"] = {"map_size": 3.0, "n_obstacles": 0}
+    for _ in range(2):
+        resp = client.post("/v1/recommendations", json=body)
+        assert resp.status_code == 422, resp.text
+        assert "task.n_landmarks" in resp.json()["message"]
+        assert "do not fit" in resp.json()["message"]
+    assert client.post("/v1/recommendations", json=GOOD).status_code == 200
+
+
+def test_the_api_process_freezes_what_it_imported(client) -> None:
+    # A full collection then walks only what requests create (docs/benchmarks.md: an 88 ms
+    # stall at 100,000 cases before).
+    import gc
+
+    assert gc.get_freeze_count() > 10_000
+
+
 @pytest.mark.parametrize("token", ["NaN", "Infinity", "-Infinity"])
 def test_nan_and_infinity_refused(client, token) -> None:
     raw = json.dumps(GOOD).replace('"map_size": 3.0', f'"map_size": {token}')
