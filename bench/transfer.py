@@ -340,8 +340,9 @@ def run_pick(target: str, seed: int) -> dict[str, Any]:
 # --- cold TPE -------------------------------------------------------------------------------
 
 
-def tpe(target: str, seed: int) -> dict[str, Any]:
-    """Cold TPE (Optuna) over crl_cbam's registry space, trial after trial until the target."""
+def tpe(target: str, seed: int, max_trials: int = TPE_MAX_TRIALS) -> dict[str, Any]:
+    """Cold TPE (Optuna) over crl_cbam's registry space, trial after trial until the target or
+    `max_trials` (a later call with more resumes the same study: the trials are replayed)."""
     import optuna
 
     from app.cognition.proposals import distributions
@@ -361,9 +362,7 @@ def tpe(target: str, seed: int) -> dict[str, Any]:
             optuna.trial.create_trial(params=t["params"], distributions=dists, value=t["value"])
         )
     spec = spec_of(target)
-    while len(record["trials"]) < TPE_MAX_TRIALS and not any(
-        t["reached"] for t in record["trials"]
-    ):
+    while len(record["trials"]) < max_trials and not any(t["reached"] for t in record["trials"]):
         asked = study.ask(dists)
         got = until_target(
             spec, asked.params, TPE_TRIAL_ENV_STEPS, seed * 1000 + len(record["trials"]), None
@@ -394,8 +393,9 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
         f"seeds {', '.join(map(str, SEEDS))}. Sources: "
         + ", ".join(f"{k} at {v['budget']:,} env steps (seed 100)" for k, v in SOURCES.items())
         + f". tpe: cold TPE over the whole space, trials of up to {TPE_TRIAL_ENV_STEPS:,} env "
-        f"steps, at most {TPE_MAX_TRIALS}, cost = every trial's env steps. ≥: not reached within "
-        "the budget, counted as the budget (a lower bound).",
+        f"steps, at most {TPE_MAX_TRIALS} (fewer where a search was stopped early, `--tpe-trials`), "
+        "cost = every trial's env steps. ≥: not reached within the budget or the trials run, "
+        "counted as the env steps spent (a lower bound).",
         "",
         "| scenario | "
         + " | ".join(f"{a} (per seed)" for a in arms)
@@ -451,6 +451,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seeds", nargs="*", type=int, default=list(SEEDS))
     ap.add_argument("--arms", nargs="*", default=["transfer", "scratch", "pick", "tpe"])
     ap.add_argument("--report", action="store_true", help="only write the table from the JSONs")
+    ap.add_argument(
+        "--tpe-trials",
+        type=int,
+        default=TPE_MAX_TRIALS,
+        help="stop each TPE search after this many trials (a lower bound on its cost; resumable)",
+    )
     args = ap.parse_args(argv)
     import torch
 
@@ -464,7 +470,7 @@ def main(argv: list[str] | None = None) -> None:
                     elif arm == "pick":
                         run_pick(target, seed)
                     elif arm == "tpe" and target in TPE_TARGETS:
-                        tpe(target, seed)
+                        tpe(target, seed, args.tpe_trials)
     saved = json.loads(RECORDS.read_text()) if RECORDS.exists() else {"runs": [], "picks": {}}
     runs = {f"{r['target']}-{r['arm']}-{r['seed']}": r for r in saved["runs"]}
     for p in sorted((OUT / "runs").glob("*.json")):
