@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any, TypeVar
 
-from sqlalchemy import Select, func, select
+from sqlalchemy import Select, bindparam, func, select
 from sqlalchemy.orm import Session, lazyload
 
 from app.models import Artifact, Case, Cycle, CycleStatus, Job, PolicyRecord, Run, Spec
@@ -176,12 +176,15 @@ def algorithm_in_library(session: Session, algorithm: str) -> bool:
     return session.scalar(select(Case.id).where(Case.algorithm == algorithm).limit(1)) is not None
 
 
+# Built once (every selection runs it): composing a statement costs about as much as running it.
+_CASES_BY_ID = (
+    select(Case).options(lazyload(Case.spec)).where(Case.id.in_(bindparam("ids", expanding=True)))
+)
+
+
 def cases_by_id(session: Session, ids: list[str]) -> dict[str, Case]:
     """The cases of these ids that exist, without their specs."""
-    return {
-        c.id: c
-        for c in session.scalars(select(Case).options(lazyload(Case.spec)).where(Case.id.in_(ids)))
-    }
+    return {c.id: c for c in session.scalars(_CASES_BY_ID, {"ids": ids})}
 
 
 def spec_bodies(session: Session, case_ids: list[str]) -> dict[str, dict[str, Any]]:

@@ -8,7 +8,7 @@ import json
 from dataclasses import fields
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 
 from app.errors import InvalidField
@@ -55,6 +55,9 @@ def build(body: ScenarioIn) -> ScenarioSpec:
     return spec
 
 
+_BY_HASH = select(Spec).where(Spec.hash == bindparam("hash"))  # built once: every request runs it
+
+
 @functools.lru_cache(maxsize=4096)
 def _infeasible(spec: ScenarioSpec) -> tuple[str, str] | None:
     """check_feasible's verdict (field and message), kept per scenario: a function of the spec
@@ -70,7 +73,7 @@ def _infeasible(spec: ScenarioSpec) -> tuple[str, str] | None:
 def store(session: Session, spec: ScenarioSpec) -> Spec:
     """The spec's row, created on first sight (deduplicated by its canonical hash)."""
     digest = spec_hash(spec)
-    row = session.scalar(select(Spec).where(Spec.hash == digest))
+    row = session.scalar(_BY_HASH, {"hash": digest})
     if row is None:
         row = Spec(hash=digest, kind=spec.kind, body=canonical(spec))
         session.add(row)

@@ -190,7 +190,7 @@ def assert_same(snap: matcher.Snapshot, session: Session, rng: np.random.Generat
     assert np.array_equal(snap.scale, fresh.scale)
     assert np.array_equal(snap.at_lo, fresh.at_lo) and np.array_equal(snap.at_hi, fresh.at_hi)
     for q in queries(fresh, rng):
-        exclude = {str(fresh.ids[int(rng.integers(0, len(fresh)))])}
+        exclude = {fresh.case_id(int(rng.integers(0, len(fresh))))}
         (rows, dist), (want_rows, want_dist) = answers(snap, q, exclude), answers(fresh, q, exclude)
         assert rows == want_rows
         assert dist == pytest.approx(want_dist, rel=1e-12, abs=1e-15)
@@ -250,12 +250,12 @@ def test_the_patched_tree_serves_until_the_new_one_is_built(lib: Any) -> None:
     inner = np.flatnonzero(~alone.any(axis=1))
     assert len(inner) >= 2
     ids = add_cases(lib, rng, 3)
-    for cid in [*ids, str(old.ids[inner[0]])]:
+    for cid in [*ids, old.case_id(inner[0])]:
         middle = old.lo + (old.hi - old.lo) * rng.uniform(0.3, 0.7, size=len(FEATURES))
         lib.execute(update(Case).where(Case.id == cid).values(features=dict(zip(FEATURES, middle))))
-    gone = str(old.ids[inner[1]])
+    gone = old.case_id(inner[1])
     lib.execute(update(Case).where(Case.id == gone).values(status="quarantined"))
-    bump(lib, [*ids, str(old.ids[inner[0]]), gone])
+    bump(lib, [*ids, old.case_id(inner[0]), gone])
     new = matcher.advance(lib, old)  # not through snapshot(): no tree is rebuilt behind it
     assert new is not None and new.version == old.version + 1 and len(new) == len(old) + 2
     assert new.tree is old.tree and new.tree_ids is not None
@@ -384,7 +384,9 @@ def test_concurrent_changes_commit_their_versions_in_order() -> None:
             before = matcher.counts["incremental"]
             snap = matcher.snapshot(s)
             assert matcher.counts["incremental"] == before + 1
-            assert snap.version == base.version + 2 and set(one + two) <= set(snap.ids)
+            assert snap.version == base.version + 2 and set(one + two) <= {
+                snap.case_id(i) for i in range(len(snap))
+            }
             assert_same(snap, s, rng)
         first.close()
         second.close()
@@ -419,7 +421,7 @@ def test_a_change_that_moves_no_row_copies_nothing(lib: Any) -> None:
     add_cases(lib, rng, 120)
     bump(lib)
     old = matcher.snapshot(lib)
-    cid = str(old.ids[7])
+    cid = old.case_id(7)
     lib.execute(update(Case).where(Case.id == cid).values(score=0.9))  # a new incumbent's score
     bump(lib, [cid])
     new = matcher.advance(lib, old)

@@ -66,11 +66,13 @@ def bump(session: Session, case_ids: Iterable[str] | None = None) -> None:
         )
 
 
+_STATE = select(LibraryState.version, LibraryState.token).where(LibraryState.id == 1)
+
+
 def state(session: Session) -> tuple[int, str]:
-    """The library's (version, token): one primary-key read."""
-    row = session.execute(
-        select(LibraryState.version, LibraryState.token).where(LibraryState.id == 1)
-    ).first()
+    """The library's (version, token): one primary-key read (its statement built once, as
+    every request runs it)."""
+    row = session.execute(_STATE).first()
     return (row[0], row[1]) if row is not None else (0, "none")
 
 

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 
 from app.cognition.features import FEATURE_VERSION, FEATURES, extract, vector
@@ -46,6 +46,7 @@ from app.cognition.matrix import (
     Snapshot,
     extremes,
     extremes_of,
+    id_array,
     in_tree,
     scale_of,
     shrink,
@@ -103,6 +104,13 @@ def _columns() -> list[Any]:
     ]
 
 
+# Built once: composing the 14 feature expressions and their cache key took 2 of the 3 ms of
+# reading a few changed rows, on the first request after every change.
+_CHANGED_ROWS = select(*_columns()).where(
+    Case.id.in_(bindparam("ids", expanding=True)), Case.status == "active"
+)
+
+
 def _rows(session: Session, rows: Sequence[Any]) -> tuple[list[str], list[str], np.ndarray]:
     """Ids, algorithms and feature matrix of case rows (of `_columns`), in case-id order."""
     rows = sorted(rows, key=lambda r: r.id)  # Python's string order, whatever the collation
@@ -142,7 +150,7 @@ def build(
     scale = scale_of(hi - lo)
     return Snapshot(
         token=token,
-        ids=np.array(ids, dtype=object),
+        ids=id_array(ids),
         algorithms=names,
         codes=np.array([code[a] for a in algorithms], dtype=np.int64),
         matrix=matrix,
@@ -175,11 +183,7 @@ def advance(session: Session, snap: Snapshot) -> Snapshot | None:
     wanted = sorted(changed)
     rows: list[Any] = []
     for i in range(0, len(wanted), ID_CHUNK):
-        rows += session.execute(
-            select(*_columns()).where(
-                Case.id.in_(wanted[i : i + ID_CHUNK]), Case.status == "active"
-            )
-        ).all()
+        rows += session.execute(_CHANGED_ROWS, {"ids": wanted[i : i + ID_CHUNK]}).all()
     ids, algorithms, matrix = _rows(session, rows)
     return apply(
         snap, wanted, ids, algorithms, matrix, token=log[-1].token, version=log[-1].version
@@ -200,11 +204,11 @@ def apply(
     that are active now, in id order): the arrays a full load would read, in one copy of each and
     O(changed) work besides (the range is kept up to date from how many rows hold each extreme)."""
     n, width = len(snap), len(FEATURES)
-    gone = np.array(sorted(changed), dtype=object)
+    gone = id_array(sorted(changed))
     at = np.searchsorted(snap.ids, gone) if n else np.zeros(len(gone), dtype=np.int64)
     hit = at < n
     removed = at[hit][snap.ids[at[hit]] == gone[hit]].astype(np.int64)  # sorted old rows
-    new_ids = np.array(ids, dtype=object)
+    new_ids = id_array(ids)
     # Each new row goes before old row `place` (a replaced case's new row before its old one).
     place = np.searchsorted(snap.ids, new_ids).astype(np.int64) if n else np.zeros(len(ids), int)
     matrix = matrix.reshape(len(ids), width)
@@ -240,7 +244,7 @@ def apply(
             tree, tree_ids = snap.tree, snap.tree_ids if snap.tree_ids is not None else snap.ids
             tree_scale = None if np.array_equal(scale, built) else built
             stale = grown
-            wanted = np.array(sorted(stale), dtype=object)
+            wanted = id_array(sorted(stale))
             at = np.searchsorted(out_ids, wanted)
             ok = at < len(out_ids)
             extra = at[ok][out_ids[at[ok]] == wanted[ok]].astype(np.int64)
@@ -334,7 +338,7 @@ def nearest(
             allowed = [i for i, n in enumerate(snap.algorithms) if n in algorithms]  # type: ignore[operator]
             dist[~np.isin(snap.codes, allowed)] = np.inf
         if exclude:
-            dist[np.isin(snap.ids, list(exclude))] = np.inf
+            dist[np.isin(snap.ids, id_array(list(exclude)))] = np.inf
         idx = np.arange(len(snap))
         if len(dist) > k:
             # Every row tied with the k-th joins, so that the tie-break by case id below is over
@@ -348,7 +352,7 @@ def nearest(
     return [
         Match(
             int(idx[j]),
-            str(snap.ids[idx[j]]),
+            snap.case_id(idx[j]),
             float(dist[j]),
             {n: float(v) for n, v in zip(FEATURES, np.abs(snap.matrix[idx[j]] - q) * scale)},
         )

@@ -35,7 +35,7 @@ NO_ROWS = np.zeros(0, dtype=np.int64)
 @dataclass(frozen=True, eq=False)
 class Snapshot:
     token: str
-    ids: np.ndarray  # (N,) case ids, in increasing order
+    ids: np.ndarray  # (N,) case ids as UTF-8 bytes (`id_array`), in increasing order
     algorithms: tuple[str, ...]  # the distinct algorithm names, indexed by `codes`
     codes: np.ndarray  # (N,) each case's algorithm as an index into `algorithms`
     matrix: np.ndarray  # (N, F) features in FEATURES order
@@ -60,6 +60,16 @@ class Snapshot:
     def __len__(self) -> int:
         return len(self.ids)
 
+    def case_id(self, row: int) -> str:
+        return str(self.ids[row].decode())
+
+
+def id_array(ids: Collection[str]) -> np.ndarray:
+    """Case ids as a fixed-width bytes array: copied as one block of memory, where an array of
+    Python strings costs a reference-count update per id (100,000 ids: 0.3 against 3 ms per copy,
+    and an incremental update copies them once). UTF-8 keeps the order of the strings."""
+    return np.array([i.encode() for i in ids], dtype=bytes) if len(ids) else np.zeros(0, "S1")
+
 
 @dataclass(frozen=True)
 class Match:
@@ -72,7 +82,8 @@ class Match:
 def splice(old: np.ndarray, removed: np.ndarray, place: np.ndarray, new: np.ndarray) -> np.ndarray:
     """`old` without the rows `removed` and with new[j] before old[place[j]] (both sorted), by
     slices: one copy of the array, O(changed) steps."""
-    out = np.empty((len(old) - len(removed) + len(new), *old.shape[1:]), dtype=old.dtype)
+    dtype = np.result_type(old.dtype, new.dtype)  # bytes ids: as wide as the widest
+    out = np.empty((len(old) - len(removed) + len(new), *old.shape[1:]), dtype=dtype)
     src = dst = i = j = 0
     while i < len(removed) or j < len(place):
         insert = j < len(place) and (i == len(removed) or place[j] <= removed[i])
@@ -172,6 +183,7 @@ def tree_rows(snap: Snapshot, points: np.ndarray, exclude: Collection[str]) -> n
     """The rows of these tree points that are still rows, the changed rows beside, less `exclude`."""
     idx = points.astype(np.int64)
     if snap.tree_ids is not None:  # cases changed since the tree was built
-        live = np.array([c for c in snap.tree_ids[idx] if c not in snap.stale], dtype=object)
+        tree_ids = snap.tree_ids[idx]
+        live = tree_ids[[c.decode() not in snap.stale for c in tree_ids]]
         idx = np.concatenate([np.searchsorted(snap.ids, live), snap.extra]).astype(np.int64)
-    return np.array([i for i in idx if snap.ids[i] not in exclude], dtype=np.int64)
+    return np.array([i for i in idx if snap.case_id(i) not in exclude], dtype=np.int64)

@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable, Collection, Iterable
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 
 from app.cognition.library import is_warm, result_score
@@ -44,17 +44,21 @@ def incompatibility(
     return None
 
 
+# Built once: every "auto" selection runs it.
+_INCUMBENT_RESULTS = (
+    select(Case.id, Job.result)
+    .join(CaseResult, Case.best_result_id == CaseResult.id)
+    .join(Job, CaseResult.job_id == Job.id)
+    .where(Case.id.in_(bindparam("ids", expanding=True)))
+)
+
+
 def case_policies(session: Session, case_ids: Collection[str]) -> dict[str, PolicyRecord]:
     """The policy behind each case's incumbent (the best restart of the job that filed its best
     result), for the cases that have one: two queries whatever the number of cases."""
     if not case_ids:
         return {}
-    rows = session.execute(
-        select(Case.id, Job.result)
-        .join(CaseResult, Case.best_result_id == CaseResult.id)
-        .join(Job, CaseResult.job_id == Job.id)
-        .where(Case.id.in_(list(case_ids)))
-    ).all()
+    rows = session.execute(_INCUMBENT_RESULTS, {"ids": list(case_ids)}).all()
     wanted = {cid: (res or {}).get("policy_id") for cid, res in rows}
     if not any(wanted.values()):
         return {}
