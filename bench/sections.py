@@ -2,7 +2,23 @@
 
 from __future__ import annotations
 
+import os
+import platform
 from pathlib import Path
+
+
+def machine() -> str:
+    """Cores and CPU model, e.g. "2 cores, AMD EPYC (x86_64)": the hosts differ from session to
+    session (AVX2 on one, AVX-512 and AMX on another), so timings are only compared on one."""
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip() + " "
+                break
+    except OSError:
+        pass
+    return f"{os.cpu_count()} cores, {model}({platform.machine()})"
 
 
 def write_section(doc: Path, start: str, end: str, text: str, heading: str) -> None:
