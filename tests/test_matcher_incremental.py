@@ -110,10 +110,28 @@ def change(session: Session, rng: np.random.Generator) -> None:
         str(x) for x in rng.choice(ids, size=min(len(ids), int(rng.integers(1, 4))), replace=False)
     ]
     kind = rng.choice(
-        ["append", "replace", "quarantine", "restore", "stale", "delete", "wide", "algo", "retest"]
+        [
+            "append",
+            "replace",
+            "quarantine",
+            "restore",
+            "stale",
+            "delete",
+            "wide",
+            "algo",
+            "retest",
+            "odd_id",
+        ]
     )
     if kind == "append":
         bump(session, add_cases(session, rng, int(rng.integers(1, 6))))
+    elif kind == "odd_id":  # ids of another width, and beyond ASCII: the bytes array widens
+        new = add_cases(session, rng, 1)[0]
+        cut = int(rng.integers(1, 8))
+        # 32 characters and 33 bytes (wider than every uuid), or a short one.
+        odd = new[:cut] + "é" + (new[cut + 1 :] if rng.random() < 0.5 else str(cut))
+        session.execute(update(Case).where(Case.id == new).values(id=odd))
+        bump(session, [odd])
     elif kind == "wide":  # a case outside the range: the scaling changes, the old tree cannot serve
         bump(session, add_cases(session, rng, 1, wide=True))
     elif kind == "replace":  # new features (as when a case is re-extracted from another spec)
