@@ -14,12 +14,30 @@ _TRIES = 64  # candidates drawn per environment and round
 _ROUNDS = 50
 
 
+_OBSTACLE_TRIES = 200
+
+
 def obstacles(spec: ScenarioSpec) -> np.ndarray:
     """The fixed obstacles of a scenario, (L, 2), a function of the layout seed alone.
 
     For formation control they are placed so that most landmark positions keep the ring clear
     of them (SCENARIOS.md: "never on the ring"); the landmark sampler enforces it per episode.
+    Candidates are scored in blocks of 1, 2, 4, ... (formation-15: 21 ms one at a time, 5 ms in
+    blocks); the blocks do not change the layout chosen (`place_obstacles`).
     """
+    sizes: list[int] = []
+    left = _OBSTACLE_TRIES
+    while left:
+        sizes.append(min(2 ** len(sizes), left))
+        left -= sizes[-1]
+    return place_obstacles(spec, sizes)
+
+
+def place_obstacles(spec: ScenarioSpec, blocks: list[int]) -> np.ndarray:
+    """Up to sum(blocks) candidate layouts, the first that keeps half the probes clear, else the
+    first best, drawn and scored a block at a time. Whatever the blocks, the same layout: a (B, L, 2)
+    draw is B consecutive (L, 2) draws, and the choice is the one a loop over single candidates
+    makes."""
     count = spec.n_obstacles
     assert count is not None  # ScenarioSpec.__post_init__ resolves None to the task's default
     if count == 0:
@@ -33,15 +51,8 @@ def obstacles(spec: ScenarioSpec) -> np.ndarray:
         raise SpecError("n_obstacles", "the map is too small for obstacles")
     probe_rng = np.random.default_rng([spec.seed, 0x9B0BE])
     probes = _landmark_candidates(spec, probe_rng, 1, 256)[0]  # (P, m, 2)
-    # Up to 200 candidate layouts, the first that keeps half the probes clear, else the best.
-    # Drawn and scored in blocks of 1, 2, 4, ...: the same stream of draws and the same choice as
-    # one candidate per round (a (B, L, 2) draw is B consecutive (L, 2) draws), at array speed
-    # for the scenarios that search long (formation-15: 21 ms one at a time, 5 ms in blocks).
     best, best_ok = None, -1.0
-    drawn, block = 0, 1
-    while drawn < 200:
-        size = min(block, 200 - drawn)
-        drawn, block = drawn + size, 2 * block
+    for size in blocks:
         cand = rng.uniform(-half, half, size=(size, count, 2))
         apart = np.linalg.norm(cand[:, :, None] - cand[:, None], axis=-1) + np.eye(count) * 1e9
         valid = ~(apart < 2 * spec.obstacle_radius + gap).any(axis=(-1, -2))

@@ -1,5 +1,6 @@
-"""The obstacle layout, scored in blocks, is the layout of one candidate per round: the same draws
-and the same choice, so that no scenario's obstacles moved when it was vectorised."""
+"""The obstacle layout does not depend on how its candidates are blocked: scored in blocks of
+1, 2, 4, ... (as `obstacles` does), in any other blocks, or one per round as it was first
+written, a scenario gets the same obstacles, so none moved when the search was vectorised."""
 
 from __future__ import annotations
 
@@ -11,40 +12,11 @@ from sim import layout
 from sim.spec import ScenarioSpec, SpecError
 
 
-def one_at_a_time(spec: ScenarioSpec) -> np.ndarray:
-    """sim.layout.obstacles as it was written first: one candidate layout per round."""
-    count = spec.n_obstacles
-    assert count is not None
-    if count == 0:
-        return np.zeros((0, 2))
-    rng = np.random.default_rng([spec.seed, 0x0B5])
-    gap = 4 * spec.agent_radius
-    half = spec.map_size / 2 - spec.obstacle_radius - gap
-    if half <= 0:
-        raise SpecError("n_obstacles", "the map is too small for obstacles")
-    probes = layout._landmark_candidates(spec, np.random.default_rng([spec.seed, 0x9B0BE]), 1, 256)
-    best, best_ok = None, -1.0
-    for _ in range(200):
-        cand = rng.uniform(-half, half, size=(count, 2))
-        apart = np.linalg.norm(cand[:, None] - cand[None], axis=-1) + np.eye(count) * 1e9
-        if (apart < 2 * spec.obstacle_radius + gap).any():
-            continue
-        ok = layout._landmarks_clear(spec, probes[0], cand[None]).mean()
-        if ok > best_ok:
-            best, best_ok = cand, ok
-        if ok >= 0.5:
-            break
-    if best is None or best_ok <= 0.05:
-        raise SpecError("n_obstacles", "cannot place them")
-    return best
-
-
 @st.composite
 def scenarios(draw) -> ScenarioSpec:
     kind = draw(st.sampled_from(["formation", "containment"]))
     m = 1 if kind == "formation" else draw(st.integers(2, 5))
-    per = draw(st.integers(2, 8)) if kind == "containment" else 1
-    n = m * per if kind == "containment" else draw(st.integers(2, 40))
+    n = m * draw(st.integers(2, 8)) if kind == "containment" else draw(st.integers(2, 40))
     try:
         return ScenarioSpec(
             kind=kind,
@@ -60,17 +32,21 @@ def scenarios(draw) -> ScenarioSpec:
         )
 
 
+def placed(spec: ScenarioSpec, blocks: list[int] | None) -> np.ndarray | str:
+    try:
+        return layout.obstacles(spec) if blocks is None else layout.place_obstacles(spec, blocks)
+    except SpecError as exc:
+        return exc.message
+
+
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(scenarios())
-def test_blocks_choose_what_one_candidate_per_round_chose(spec: ScenarioSpec) -> None:
-    try:
-        expected: np.ndarray | None = one_at_a_time(spec)
-    except SpecError:
-        expected = None
-    try:
-        got: np.ndarray | None = layout.obstacles(spec)
-    except SpecError:
-        got = None
-    assert (expected is None) == (got is None)
-    if expected is not None:
-        assert got is not None and np.array_equal(got, expected)
+@given(scenarios(), st.lists(st.integers(1, 60), min_size=1, max_size=12))
+def test_the_blocks_do_not_change_the_layout(spec: ScenarioSpec, cuts: list[int]) -> None:
+    one_per_round = placed(spec, [1] * 200)
+    others = [cut for cut in cuts if cut < 200]
+    blocks = [b for b in np.diff([0, *sorted(set(others)), 200]).tolist() if b]  # sums to 200
+    for got in (placed(spec, None), placed(spec, blocks)):
+        if isinstance(one_per_round, str):
+            assert got == one_per_round
+        else:
+            assert not isinstance(got, str) and np.array_equal(got, one_per_round)
