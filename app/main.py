@@ -29,18 +29,15 @@ from app.settings import Settings, get_settings
 from app.web import pages
 
 log = logging.getLogger("cogrl")
-_frozen = False
 
 
 def freeze_imports() -> None:
     """Move what the process holds at start (modules, functions, classes: about 210,000 objects)
     out of the cyclic collector's sight, once per process. Otherwise each full collection walks
     them all: 88 ms, one request's stall, seen at 100,000 cases (docs/benchmarks.md)."""
-    global _frozen
-    if not _frozen:
+    if not gc.get_freeze_count():
         gc.collect()
         gc.freeze()
-        _frozen = True
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

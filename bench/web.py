@@ -23,6 +23,8 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
+from bench.sections import machine
+
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "benchmarks.md"
 PG_SERVER = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
@@ -515,7 +517,6 @@ def _row(name: str, path: str, times: list[float], resp: Any) -> dict[str, Any]:
 
 
 def report(results: list[dict[str, Any]]) -> str:
-    import platform
 
     lines = [
         START,
@@ -523,7 +524,7 @@ def report(results: list[dict[str, Any]]) -> str:
         "",
         f"Server-side render time of every page at {CASES:,} cases and {JOBS:,} jobs (synthetic rows, `bench/web.py`), "
         f"in process through the app (routing, auth, queries, template; no network), {REPEAT} requests per page after "
-        f"one warm-up, on {os.cpu_count()} shared CPU cores ({platform.processor() or platform.machine()}; load average "
+        f"one warm-up, on {machine()}, shared (load average "
         f"{os.getloadavg()[0]:.1f} at the end, other work included). "
         f"Budget: {BUDGET_MS:.0f} ms.",
         "",
