@@ -4,6 +4,7 @@ embedded default, same code path); and every writer of the library itemises what
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 from collections.abc import Iterator
@@ -15,7 +16,7 @@ from sqlalchemy import delete, insert, select, update
 from sqlalchemy.orm import Session
 
 from app import specs
-from app.cognition import curation, matcher
+from app.cognition import curation, matcher, matrix
 from app.cognition.features import FEATURE_VERSION, FEATURES, extract
 from app.cognition.library import KEEP_CHANGES, bump, state
 from app.db import engine_for, migrate_database, utcnow
@@ -491,3 +492,28 @@ def test_ties_at_the_kth_distance_go_to_the_smallest_case_id(lib: Any) -> None:
         found = matcher.nearest(snap, query, k)
         assert [m.case_id for m in found] == sorted(ids)[:k]
         assert all(m.distance == 0.0 for m in found)
+
+
+def test_equal_rows_are_equally_far_wherever_they_sit(lib: Any) -> None:
+    """Equal rows at a distance other than 0 tie exactly, in the tree's path and the full pass
+    alike, whatever their row: a BLAS matrix-vector product once rounded the rows of its unrolled
+    tail an ulp apart from the rest, so the tie-break by case id depended on the row's place."""
+    rng = np.random.default_rng(12)
+    for _ in range(10):  # the tail's rounding shows for some values and not others
+        row, q, scale = rng.random((3, len(FEATURES)))
+        for n in range(1, 260):
+            assert len(set(matrix.l1(np.tile(row, (n, 1)), q, scale).tolist())) == 1
+    add_cases(lib, rng, 150)
+    snap0 = matcher.snapshot(lib)
+    inside = snap0.lo + (snap0.hi - snap0.lo) / 2
+    ids = add_cases(lib, rng, 4)
+    for cid in ids:
+        lib.execute(update(Case).where(Case.id == cid).values(features=dict(zip(FEATURES, inside))))
+    bump(lib)
+    snap = matcher.snapshot(lib)
+    off = dict(zip(FEATURES, inside + (snap.hi - snap.lo) * 0.013))  # near the four, not on them
+    no_tree = dataclasses.replace(snap, tree=None)
+    for s in (snap, no_tree):
+        found = matcher.nearest(s, off, 4)
+        assert [m.case_id for m in found] == sorted(ids)
+        assert len({m.distance for m in found}) == 1

@@ -48,6 +48,7 @@ from app.cognition.matrix import (
     extremes_of,
     id_array,
     in_tree,
+    l1,
     scale_of,
     shrink,
     splice,
@@ -330,10 +331,10 @@ def nearest(
         found = in_tree(snap, q, k, exclude)
     if found is not None:
         idx, scale = found, snap.scale
-        dist = np.abs(snap.matrix[idx] - q) @ scale
+        dist = l1(snap.matrix[idx], q, scale)
     else:
         scale = scale_of(np.maximum(snap.hi, q) - np.minimum(snap.lo, q))
-        dist = np.abs(snap.matrix - q) @ scale
+        dist = l1(snap.matrix, q, scale)
         if restricted:
             allowed = [i for i, n in enumerate(snap.algorithms) if n in algorithms]  # type: ignore[operator]
             dist[~np.isin(snap.codes, allowed)] = np.inf

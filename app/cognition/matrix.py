@@ -144,6 +144,13 @@ def shrink(scale: np.ndarray, built: np.ndarray) -> float:
     return float(np.min(scale[on] / built[on]))
 
 
+def l1(rows: np.ndarray, q: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """The scaled L1 distance of each row to q. Summed per row, not as a matrix-vector product: BLAS
+    rounds rows in its unrolled tail differently from the rest, so equal rows would get distances
+    an ulp apart and the tie-break by case id would depend on where a row sits (seen on CI)."""
+    return (np.abs(rows - q) * scale).sum(axis=1)
+
+
 def scale_of(span: np.ndarray) -> np.ndarray:
     return np.divide(_W, span, out=np.zeros_like(span), where=span > 0)
 
@@ -161,7 +168,7 @@ def in_tree(snap: Snapshot, q: np.ndarray, k: int, exclude: Collection[str]) -> 
     if snap.tree_scale is None:
         if len(idx) < k:
             return idx
-        dist = np.abs(snap.matrix[idx] - q) @ snap.scale
+        dist = l1(snap.matrix[idx], q, snap.scale)
         kth = float(np.partition(dist, k - 1)[k - 1])
         if dist.max() > kth:
             return idx  # a candidate beyond the k-th: no row tied with it was left out
@@ -171,7 +178,7 @@ def in_tree(snap: Snapshot, q: np.ndarray, k: int, exclude: Collection[str]) -> 
         return tree_rows(snap, np.asarray(ball, dtype=np.int64), exclude)
     # Built under an older scaling: every row within the k-th best distance now lies within that
     # distance / shrink under the old one, so one ball query finds them all.
-    dist = np.abs(snap.matrix[idx] - q) @ snap.scale
+    dist = l1(snap.matrix[idx], q, snap.scale)
     if len(dist) < k:
         return None
     bound = float(np.partition(dist, k - 1)[k - 1]) / shrink(snap.scale, built)
