@@ -517,7 +517,6 @@ def _row(name: str, path: str, times: list[float], resp: Any) -> dict[str, Any]:
 
 
 def report(results: list[dict[str, Any]]) -> str:
-
     lines = [
         START,
         "## Dashboard pages (`make bench-web`)",
