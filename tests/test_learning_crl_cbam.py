@@ -201,3 +201,15 @@ def test_learning_regression_crl_cbam_solves_formation_5() -> None:
     out = train(spec, "crl_cbam", {}, REGRESSION_BUDGET, seed=0)
     result, _ = evaluate(load_policy(out.policy_blob), spec, 30, validation_seeds(30))
     assert result.success_rate >= 50, result.summary()
+
+
+def test_advantage_learning_lowers_only_the_non_greedy_targets() -> None:
+    """By hand on one agent: target values (1.0, 0.6, 0.9, 0.2, 0.0) under the target network, so
+    the greedy action is 0; taking action 2 (gap 0.1) at alpha 0.5 lowers its target by 0.05, and
+    taking the greedy action leaves it as it was."""
+    from learn.crl_cbam.trainer import advantage_learning
+
+    q = torch.tensor([[[1.0, 0.6, 0.9, 0.2, 0.0], [1.0, 0.6, 0.9, 0.2, 0.0]]])  # (b=1, n=2, 5)
+    y = torch.tensor([[-0.5, -0.5]])
+    out = advantage_learning(y, q, torch.tensor([[2, 0]]), 0.5)
+    assert torch.allclose(out, torch.tensor([[-0.55, -0.5]]))

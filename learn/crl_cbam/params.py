@@ -62,3 +62,11 @@ class CrlCbamParams(DQNCommon, EncoderCommon):
         description="dueling Q head: a state value plus mean-centred action advantages "
         "(Wang et al. 2016)",
     )
+    action_gap: float = Field(
+        0.0,
+        ge=0.0,
+        lt=1.0,
+        description="advantage learning's alpha (Bellemare et al. 2016): the target subtracts alpha "
+        "times the taken action's gap to the greedy one, widening the gaps between actions' values "
+        "(0: the plain Bellman target)",
+    )

@@ -210,7 +210,8 @@ def _update(
             batch = replay.sample(hp.batch_size)
         now, actions, reward, terminated, nxt = batch
         discount = hp.gamma * (~terminated).astype(np.float32)
-    q = net(*obs_tensors(observe(spec, now)))  # (b, n, 5)
+    now_obs = obs_tensors(observe(spec, now))
+    q = net(*now_obs)  # (b, n, 5)
     q_taken = q.gather(-1, torch.from_numpy(actions)[..., None])[..., 0]
     with torch.no_grad():
         next_obs = obs_tensors(observe(spec, nxt))
@@ -221,6 +222,8 @@ def _update(
             best = q_next_target.argmax(dim=-1, keepdim=True)
         q_next = q_next_target.gather(-1, best)[..., 0]
         y = torch.from_numpy(reward) + torch.from_numpy(discount)[:, None] * q_next
+        if hp.action_gap > 0:
+            y = advantage_learning(y, target(*now_obs), torch.from_numpy(actions), hp.action_gap)
     loss = huber(q_taken, y, None if weights is None else torch.from_numpy(weights)[:, None])
     if rows is not None:
         replay.update_priorities(
@@ -229,3 +232,14 @@ def _update(
     value = optimise(opt, loss, net.parameters(), hp.grad_clip, "td_loss")
     soft_update(net, target, hp.tau)
     return value
+
+
+def advantage_learning(
+    y: torch.Tensor, q_now_target: torch.Tensor, actions: torch.Tensor, alpha: float
+) -> torch.Tensor:
+    """Bellemare et al. (2016): the target of a non-greedy action drops by alpha times its gap to
+    the greedy action under the target network. The greedy action's target is unchanged, and the
+    gaps between actions' values grow by about 1 / (1 - alpha). The diagnosed near misses stood
+    still where the five actions' values lay within 0.02 of each other (docs/decisions.md)."""
+    gap = q_now_target.amax(dim=-1) - q_now_target.gather(-1, actions[..., None])[..., 0]
+    return y - alpha * gap
