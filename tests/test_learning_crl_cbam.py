@@ -213,3 +213,22 @@ def test_advantage_learning_lowers_only_the_non_greedy_targets() -> None:
     y = torch.tensor([[-0.5, -0.5]])
     out = advantage_learning(y, q, torch.tensor([[2, 0]]), 0.5)
     assert torch.allclose(out, torch.tensor([[-0.55, -0.5]]))
+
+
+def test_policy_from_the_target_network() -> None:
+    """`policy_weights: target` keeps the target network's weights and trains the same run: at
+    tau 1 the target is the online network after every update, so the policies are the same bit
+    for bit; at a small tau they are not, and the updates match."""
+    spec = preset("formation-5")
+    base = TINY_HP | {"keep_best": False}
+
+    def weights(hp: dict) -> tuple[list[torch.Tensor], int]:
+        out = train(spec, "crl_cbam", base | hp, 400, seed=5)
+        return _params(out.policy_blob), out.updates
+
+    online, n = weights({"tau": 1.0})
+    target, m = weights({"tau": 1.0, "policy_weights": "target"})
+    assert n == m > 0 and all(torch.equal(x, y) for x, y in zip(online, target))
+    online, n = weights({"tau": 0.01})
+    target, m = weights({"tau": 0.01, "policy_weights": "target"})
+    assert n == m and not all(torch.equal(x, y) for x, y in zip(online, target))

@@ -62,11 +62,16 @@ class CrlCbamParams(DQNCommon, EncoderCommon):
         description="dueling Q head: a state value plus mean-centred action advantages "
         "(Wang et al. 2016)",
     )
-    action_gap: float = Field(
+    action_gap: float = tunable(
         0.0,
-        ge=0.0,
-        lt=1.0,
-        description="advantage learning's alpha (Bellemare et al. 2016): the target subtracts alpha "
+        0.0,
+        0.99,
+        doc="advantage learning's alpha (Bellemare et al. 2016): the target subtracts alpha "
         "times the taken action's gap to the greedy one, widening the gaps between actions' values "
         "(0: the plain Bellman target)",
+    )
+    policy_weights: Literal["online", "target"] = Field(
+        "online",
+        description="which network the curve points and the trained policy use: the online one, or "
+        "the soft-updated target network, an average of the online weights over about 1/tau updates",
     )

@@ -146,6 +146,9 @@ def train(
         np.random.default_rng([seed, 0x5A]),
     )
     explore = np.random.default_rng([seed, 0xE5])
+    # The target network is an exponential average of the online weights: its greedy policy swings
+    # less between updates than the online one's (docs/decisions.md, "The policy's weights").
+    acting = target if hp.policy_weights == "target" else net
     loop = TrainingLoop(
         NAME,
         spec,
@@ -161,7 +164,7 @@ def train(
         },
         progress,
         checkpoint,
-        weights=net.state_dict,
+        weights=acting.state_dict,
         keep_best=hp.keep_best,
     )
 
@@ -183,9 +186,9 @@ def train(
             anneal_lr(hp.lr_final, loop.env_steps / budget, opt)
             loss_value = _update(spec, hp, net, target, opt, replay, loop.env_steps / budget)
             loop.updates += 1
-        loop.tick(lambda: QPolicy(net), {"epsilon": eps, "loss": loss_value})
+        loop.tick(lambda: QPolicy(acting), {"epsilon": eps, "loss": loss_value})
         net.train()
-    return loop.outcome(hp, spec, net.state_dict())
+    return loop.outcome(hp, spec, acting.state_dict())
 
 
 def _update(
