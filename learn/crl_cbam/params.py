@@ -70,8 +70,11 @@ class CrlCbamParams(DQNCommon, EncoderCommon):
         "times the taken action's gap to the greedy one, widening the gaps between actions' values "
         "(0: the plain Bellman target)",
     )
+    # The target network's greedy policy beat the online one's in the same runs: 84 against 66 % on
+    # containment-8 over three seeds, validation episodes (docs/decisions.md, "The policy's weights").
     policy_weights: Literal["online", "target"] = Field(
-        "online",
-        description="which network the curve points and the trained policy use: the online one, or "
-        "the soft-updated target network, an average of the online weights over about 1/tau updates",
+        "target",
+        description="which network the curve points and the trained policy use: the soft-updated "
+        "target network, an average of the online weights over about 1/tau updates, or the online one "
+        "(collection always acts with the online one)",
     )

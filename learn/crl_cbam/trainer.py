@@ -3,8 +3,9 @@
 One Q-network shared by all agents: a CNN with CBAM on each agent's egocentric grid, DGN-style
 graph attention over the neighbours within the communication radius, and a Q head over the five
 actions reading the embedding and every relation layer. Trained by DQN with experience replay, a
-soft-updated target network, double-Q targets and a linear epsilon schedule. `use_cbam=False` and
-`use_comm=False` give the ablations.
+soft-updated target network, double-Q targets and a linear epsilon schedule; the trained policy
+has the target network's weights, an average of the online ones (`policy_weights`).
+`use_cbam=False` and `use_comm=False` give the ablations.
 """
 
 from __future__ import annotations
