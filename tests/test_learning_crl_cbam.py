@@ -226,9 +226,9 @@ def test_policy_from_the_target_network() -> None:
         out = train(spec, "crl_cbam", base | hp, 400, seed=5)
         return _params(out.policy_blob), out.updates
 
-    online, n = weights({"tau": 1.0})
+    online, n = weights({"tau": 1.0, "policy_weights": "online"})
     target, m = weights({"tau": 1.0, "policy_weights": "target"})
     assert n == m > 0 and all(torch.equal(x, y) for x, y in zip(online, target))
-    online, n = weights({"tau": 0.01})
-    target, m = weights({"tau": 0.01, "policy_weights": "target"})
+    online, n = weights({"tau": 0.01, "policy_weights": "online"})
+    target, m = weights({"tau": 0.01})  # the default
     assert n == m and not all(torch.equal(x, y) for x, y in zip(online, target))
