@@ -17,14 +17,14 @@ import torch
 
 from app import specs
 from learn import registry
-from learn.common import obs_tensors
+from learn.common import dumps, loads, obs_tensors
 from learn.training import load_policy, train
 from sim import preset
 from sim.observation import CHANNELS, VECTOR, Obs
 from sim.spec import ScenarioSpec
 from sim.world import World
 from tests.conftest import TINY_HP
-from worker.export import ACTIONS, export_policy
+from worker.export import ACTIONS, VERIFY_ATOL, VERIFY_RTOL, export_policy
 
 ALGORITHMS = sorted(registry.ALGORITHMS)
 EXTRA: dict[str, dict[str, Any]] = {"r_maddpg": {"seq_len": 4}, "transfer": {"rollout_steps": 25}}
@@ -151,3 +151,22 @@ def test_fixed_team_size_is_in_the_file() -> None:
     obs = recorded(load_policy(trained("crl_cbam")), preset("containment-8"), steps=1)[0]
     with pytest.raises(Exception, match="(?i)dimension"):  # onnxruntime's InvalidArgument
         session.run(None, {"grid": obs.grid, "vec": obs.vec, "adj": obs.adj})
+
+
+def test_policy_with_trained_magnitudes_exports() -> None:
+    """A trained policy's Q-values reach tens (-43 in a quickstart job's policy), where float32's
+    spacing is 4e-6: the export check is relative as well as absolute, or every such export fails.
+    The tiny run's head is scaled to those magnitudes; the files must still match torch."""
+    saved = loads(trained("crl_cbam"))
+    state = saved["state_dict"]
+    state["head.weight"], state["head.bias"] = state["head.weight"] * 3000, state["head.bias"] - 40
+    blob = dumps(saved)
+    files = export_policy(blob)  # raised "does not reproduce the policy" with an absolute 1e-5
+    session = ort.InferenceSession(files.onnx, providers=["CPUExecutionProvider"])
+    policy = load_policy(blob)
+    obs = recorded(policy, preset("containment-8"), steps=3)[-1]
+    want = torch_outputs("crl_cbam", policy, obs)[0]
+    assert np.abs(want).max() > 20
+    got = session.run(None, {"grid": obs.grid, "vec": obs.vec, "adj": obs.adj})[0]
+    np.testing.assert_allclose(got, want, rtol=VERIFY_RTOL, atol=VERIFY_ATOL)
+    assert (got.argmax(-1) == want.argmax(-1)).all()

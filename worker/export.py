@@ -51,6 +51,8 @@ KINDS = {
     "torchscript": ("torchscript", "application/octet-stream", "torchscript.pt"),
 }
 ERROR_KIND = "export_error"
+# How close the files must come to the network (numpy.allclose) before an export is stored.
+VERIFY_RTOL, VERIFY_ATOL = 1e-5, 1e-5
 
 
 class NotExportable(ValueError):
@@ -213,7 +215,9 @@ def _verify(
         raise RuntimeError(f"the ONNX file fails on batch {b} x {n} agents: {exc}") from exc
     for name, files in (("ONNX", got), ("TorchScript", scripted)):
         for g, w in zip(files, want):
-            if g.shape != w.shape or not np.allclose(g, w, rtol=0, atol=1e-5):
+            # Relative as well as absolute: a trained policy's Q-values reach tens, where float32's
+            # spacing alone is 4e-6 and onnxruntime's other summation order gave 1.9e-5 at |q| 43.
+            if g.shape != w.shape or not np.allclose(g, w, rtol=VERIFY_RTOL, atol=VERIFY_ATOL):
                 raise RuntimeError(
                     f"the {name} file does not reproduce the policy on batch {b} x {n} agents"
                 )
