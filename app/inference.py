@@ -10,6 +10,7 @@ used first out, within COGRL_INFERENCE_CACHE_BYTES of ONNX files.
 from __future__ import annotations
 
 import dataclasses
+import json
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
@@ -35,6 +36,24 @@ Point = Annotated[
     Field(min_length=2, max_length=2),
 ]
 MAX_AGENTS = int(LIMITS["n_agents"][1])
+
+# The worker stores an export that failed as an `export_error` artifact with the reason and the
+# exporter's revision. A failure from this revision is final; one from an older revision is retried,
+# since a fixed exporter may succeed (revision 2 made the check relative as well as absolute, and
+# revision 1 had refused every trained policy whose Q-values were large: docs/decisions.md).
+EXPORT_ERROR = "export_error"
+EXPORTER_REVISION = 2
+
+
+def export_error_reason(content: bytes) -> str | None:
+    """The reason of a stored export failure, or None where an older exporter recorded it."""
+    try:
+        error = json.loads(content)
+    except ValueError:
+        return "unknown"
+    if int(error.get("exporter", 1)) < EXPORTER_REVISION:
+        return None
+    return str(error.get("reason", "unknown"))
 
 
 class AgentObsIn(Strict):

@@ -283,6 +283,49 @@ def test_an_older_policy_is_converted_on_request_or_refused(
     assert asked == [p.id, p.id]
 
 
+def test_a_failure_an_older_exporter_recorded_is_tried_again(
+    keyed: TestClient, db: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Exporter 1 refused every trained policy with large Q-values; its stored refusals must not
+    outlive the fix. One recorded by the current exporter stays final."""
+    from app import inference
+    from worker.export import convert_policy, has_exports
+
+    asked: list[str] = []
+    monkeypatch.setattr("app.queue.request_export", lambda pid: asked.append(pid) or True)
+    me, auth = key(db, "submit")
+    p = policy_of(db, "crl_cbam", me, exports=False)
+    old = {"reason": "the ONNX file does not reproduce the policy on batch 5 x 4 agents"}
+    jobs.save_artifact(
+        db,
+        kind=inference.EXPORT_ERROR,
+        content=json.dumps(old).encode(),  # exporter 1 wrote no revision
+        filename=f"export-error-{p.run_id}.json",
+        media_type="application/json",
+        job_id=p.job_id,
+        run_id=p.run_id,
+    )
+    db.flush()
+    assert not has_exports(db, p)
+    resp = keyed.get(f"/v1/policies/{p.id}/export", headers=auth)
+    assert resp.status_code == 202 and asked == [p.id], resp.text
+    assert convert_policy(db, p) == "exported" and convert_policy(db, p) == "present"
+    assert (
+        keyed.post(f"/v1/policies/{p.id}/act", json=pz_body(1)[0], headers=auth).status_code == 200
+    )
+    # The current exporter's own refusal is kept: no retry, a 422 that says why.
+    q = policy_of(db, "crl_cbam", me, exports=False)
+    db.get(Artifact, q.artifact_id).content = b"not a policy"
+    db.flush()
+    assert convert_policy(db, q) == "refused" and has_exports(db, q)
+    stored = jobs.newest_run_artifact(db, q.run_id, inference.EXPORT_ERROR)
+    assert stored is not None
+    assert json.loads(stored.content)["exporter"] == inference.EXPORTER_REVISION
+    assert convert_policy(db, q) == "present"
+    assert keyed.get(f"/v1/policies/{q.id}/export", headers=auth).status_code == 422
+    assert asked == [p.id]
+
+
 def test_the_api_process_never_imports_torch() -> None:
     code = (
         "import sys; from app.main import create_app; import app.inference, app.routes.policies; create_app(); "

@@ -32,7 +32,7 @@ import torch
 from sqlalchemy.orm import Session
 from torch import nn
 
-from app import jobs, specs
+from app import inference, jobs, specs
 from app.models import Artifact, PolicyRecord
 from learn.common import POLICY_FORMAT, loads
 from learn.maddpg.trainer import Actors
@@ -50,7 +50,7 @@ KINDS = {
     "onnx": ("onnx", "application/octet-stream", "onnx"),
     "torchscript": ("torchscript", "application/octet-stream", "torchscript.pt"),
 }
-ERROR_KIND = "export_error"
+ERROR_KIND = inference.EXPORT_ERROR
 # How close the files must come to the network (numpy.allclose) before an export is stored.
 VERIFY_RTOL, VERIFY_ATOL = 1e-5, 1e-5
 
@@ -351,7 +351,7 @@ def store_exports(
         jobs.save_artifact(
             session,
             kind=ERROR_KIND,
-            content=json.dumps({"reason": files}).encode(),
+            content=json.dumps({"reason": files, "exporter": inference.EXPORTER_REVISION}).encode(),
             filename=f"export-error-{run_id}.json",
             media_type="application/json",
             job_id=job_id,
@@ -372,10 +372,11 @@ def store_exports(
 
 
 def has_exports(session: Session, policy: PolicyRecord) -> bool:
-    return any(
-        jobs.newest_run_artifact(session, policy.run_id, k) is not None
-        for k in ("onnx", ERROR_KIND)
-    )
+    """Files, or a failure this exporter recorded (an older exporter's failure is tried again)."""
+    if jobs.newest_run_artifact(session, policy.run_id, "onnx") is not None:
+        return True
+    error = jobs.newest_run_artifact(session, policy.run_id, ERROR_KIND)
+    return error is not None and inference.export_error_reason(error.content) is not None
 
 
 def convert_policy(session: Session, policy: PolicyRecord) -> str:

@@ -173,18 +173,18 @@ def attention(policy_id: str, session: SessionDep, principal: Reader) -> Respons
 
 EXPORT_EXT = {"onnx": "onnx", "torchscript": "torchscript.pt"}
 RETRY_AFTER_S = 2
-EXPORT_ERROR = "export_error"  # worker.export.ERROR_KIND (the API does not import the worker)
 _EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
     422: {"model": ErrorOut, "description": "this policy cannot be exported; `detail` says why"},
 }
 
 
 def _refusal(session: SessionDep, policy: PolicyRecord) -> HTTPException | None:
-    """The 422 of a policy the worker could not export, if it tried."""
-    art = newest_run_artifact(session, policy.run_id, EXPORT_ERROR)
-    if art is None:
+    """The 422 of a policy this exporter could not export, if it tried (an older one's failure
+    is retried: the route answers as for a policy not yet exported)."""
+    art = newest_run_artifact(session, policy.run_id, inference.EXPORT_ERROR)
+    reason = None if art is None else inference.export_error_reason(art.content)
+    if reason is None:
         return None
-    reason = json.loads(art.content).get("reason", "unknown")
     return HTTPException(
         status.HTTP_422_UNPROCESSABLE_CONTENT, f"policy {policy.id} cannot be exported: {reason}"
     )
