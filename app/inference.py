@@ -45,6 +45,11 @@ EXPORT_ERROR = "export_error"
 EXPORTER_REVISION = 2
 
 
+def export_error_content(reason: str) -> bytes:
+    """What the worker stores for an export that failed: the reason and this exporter's revision."""
+    return json.dumps({"reason": reason, "exporter": EXPORTER_REVISION}).encode()
+
+
 def export_error_reason(content: bytes) -> str | None:
     """The reason of a stored export failure, or None where an older exporter recorded it."""
     try:

@@ -50,7 +50,6 @@ KINDS = {
     "onnx": ("onnx", "application/octet-stream", "onnx"),
     "torchscript": ("torchscript", "application/octet-stream", "torchscript.pt"),
 }
-ERROR_KIND = inference.EXPORT_ERROR
 # How close the files must come to the network (numpy.allclose) before an export is stored.
 VERIFY_RTOL, VERIFY_ATOL = 1e-5, 1e-5
 
@@ -350,8 +349,8 @@ def store_exports(
     if isinstance(files, str):
         jobs.save_artifact(
             session,
-            kind=ERROR_KIND,
-            content=json.dumps({"reason": files, "exporter": inference.EXPORTER_REVISION}).encode(),
+            kind=inference.EXPORT_ERROR,
+            content=inference.export_error_content(files),
             filename=f"export-error-{run_id}.json",
             media_type="application/json",
             job_id=job_id,
@@ -375,7 +374,7 @@ def has_exports(session: Session, policy: PolicyRecord) -> bool:
     """Files, or a failure this exporter recorded (an older exporter's failure is tried again)."""
     if jobs.newest_run_artifact(session, policy.run_id, "onnx") is not None:
         return True
-    error = jobs.newest_run_artifact(session, policy.run_id, ERROR_KIND)
+    error = jobs.newest_run_artifact(session, policy.run_id, inference.EXPORT_ERROR)
     return error is not None and inference.export_error_reason(error.content) is not None
 
 
