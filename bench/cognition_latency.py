@@ -243,8 +243,9 @@ def after_changes(
     """Time the `after` requests that follow each of `changes` library changes."""
     first: list[float] = []
     rest: list[float] = []
+    kinds: list[str] = []
     for i in range(changes):
-        change_library(url, i, rng)
+        kinds.append(change_library(url, i, rng))
         for j in range(after):
             t = time.perf_counter()
             r = client.post("/v1/recommendations", json=QUERIES[(i + j) % len(QUERIES)])
@@ -257,6 +258,11 @@ def after_changes(
         "after": after,
         "first_p50_ms": statistics.median(first),
         "first_max_ms": max(first),
+        # the slowest first request per kind of change: which change the tail comes from
+        "first_max_by_kind_ms": {
+            k: round(max(f for f, kk in zip(first, kinds, strict=True) if kk == k), 1)
+            for k in dict.fromkeys(kinds)
+        },
         "p99_ms": every[int(0.99 * (len(every) - 1))],
         "max_ms": every[-1],
         "load_1min": os.getloadavg()[0],
