@@ -22,6 +22,7 @@ from sqlalchemy import (
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 
+from app import timing
 from app.settings import get_settings
 
 # Stable constraint names across SQLite and PostgreSQL, so migrations can name what they drop.
@@ -95,11 +96,14 @@ def make_engine(url: str) -> Engine:
             cur.execute("PRAGMA busy_timeout=30000")
             cur.close()
 
+        timing.time_statements(engine)
         return engine
     # As many connections as the threads that serve sync routes (anyio's 40), so a request holding
     # a thread never waits for a connection held by a request waiting for a thread; a wait past
     # pool_timeout is overload, answered 503 (app.errors), not a 500 after 30 s.
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=30, pool_timeout=10)
+    engine = create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=30, pool_timeout=10)
+    timing.time_statements(engine)
+    return engine
 
 
 @lru_cache
@@ -120,7 +124,8 @@ def get_session() -> Iterator[Session]:
     with session_factory()() as session:
         try:
             yield session
-            session.commit()
+            with timing.phase("commit"):
+                session.commit()
         except Exception:
             session.rollback()
             raise

@@ -26,6 +26,7 @@ from app.errors import (
 from app.middleware import BodyLimit, InFlightLimit
 from app.routes import health, jobs, library, policies, self_learning, session
 from app.settings import Settings, get_settings
+from app.timing import ServerTiming
 from app.web import pages
 
 log = logging.getLogger("cogrl")
@@ -101,6 +102,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(InFlightLimit, limit=settings.max_in_flight)
+    if settings.server_timing:  # outermost, so that `total` covers the other middleware too
+        app.add_middleware(ServerTiming)
     for module in (health, session, jobs, library, policies, self_learning):
         app.include_router(module.router)
     # The dashboard (app/web): pages at /, their CSS and JavaScript at /static, none in the schema.

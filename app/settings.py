@@ -66,6 +66,9 @@ class Settings(BaseSettings):
     # A queued run whose message is older than this and that the broker no longer holds is sent again.
     redispatch_after_s: float = Field(60.0, gt=0)
 
+    # A Server-Timing header on every response (app/timing.py). Unset: on, except in production.
+    server_timing: bool | None = None
+
     # Cognitive control: beyond this scaled distance a case is not a neighbour.
     match_radius: float = Field(0.35, gt=0, le=1)
 
@@ -97,6 +100,8 @@ class Settings(BaseSettings):
             self.broker_url = "filesystem://"
         if self.self_learning_interval_s is None:
             self.self_learning_interval_s = 0.0 if self.profile == "test" else 3600.0
+        if self.server_timing is None:
+            self.server_timing = self.profile != "production"
         if self.auth is None:
             self.auth = "keys" if self.profile == "production" else "open"
         if self.auth == "open" and not is_loopback(self.host):

@@ -241,16 +241,26 @@ def after_changes(
     url: str, client: Any, rng: np.random.Generator, changes: int, after: int
 ) -> dict[str, Any]:
     """Time the `after` requests that follow each of `changes` library changes."""
+    from app.timing import parse
+
     first: list[float] = []
     rest: list[float] = []
     kinds: list[str] = []
+    phases: list[dict[str, float]] = []  # the server's own account of each first request
+    slowest: tuple[float, dict[str, Any]] = (0.0, {})  # and of the slowest request of all
     for i in range(changes):
         kinds.append(change_library(url, i, rng))
         for j in range(after):
             t = time.perf_counter()
             r = client.post("/v1/recommendations", json=QUERIES[(i + j) % len(QUERIES)])
-            (first if j == 0 else rest).append(1000 * (time.perf_counter() - t))
+            took = 1000 * (time.perf_counter() - t)
+            (first if j == 0 else rest).append(took)
             assert r.status_code == 200, r.text
+            timed = parse(r.headers.get("server-timing", ""))
+            if j == 0:
+                phases.append(timed)
+            if took > slowest[0]:
+                slowest = (took, {"kind": kinds[-1], "request": j, "phases_ms": timed})
         time.sleep(0.2)  # changes some time apart, as a cycle files them; the tree catches up
     every = sorted(first + rest)
     return {
@@ -263,6 +273,17 @@ def after_changes(
             k: round(max(f for f, kk in zip(first, kinds, strict=True) if kk == k), 1)
             for k in dict.fromkeys(kinds)
         },
+        # Server-Timing of the slowest first request per kind (`total`: the server's share of it)
+        "first_slowest_phases_ms": {
+            k: max(
+                ((f, p) for f, kk, p in zip(first, kinds, phases, strict=True) if kk == k),
+                key=lambda fp: fp[0],
+            )[1]
+            for k in dict.fromkeys(kinds)
+        },
+        "first_server_p50_ms": statistics.median(p.get("total", 0.0) for p in phases),
+        # which change and which of the requests after it (0: the first), and its Server-Timing
+        "slowest": {"ms": round(slowest[0], 1), **slowest[1]},
         "p99_ms": every[int(0.99 * (len(every) - 1))],
         "max_ms": every[-1],
         "load_1min": os.getloadavg()[0],

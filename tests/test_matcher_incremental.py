@@ -517,3 +517,45 @@ def test_equal_rows_are_equally_far_wherever_they_sit(lib: Any) -> None:
         found = matcher.nearest(s, off, 4)
         assert [m.case_id for m in found] == sorted(ids)
         assert len({m.distance for m in found}) == 1
+
+
+def test_a_change_is_spliced_into_buffers_written_in_the_background(lib: Any) -> None:
+    # A fresh array pays its page faults on first write, inside the request that copies into it;
+    # the builder writes the next change's buffers beforehand (docs/benchmarks.md).
+    rng = np.random.default_rng(12)
+    add_cases(lib, rng, 200)
+    bump(lib)
+    key = str(lib.get_bind().engine.url)
+    old = matcher.snapshot(lib)
+    matcher.settle()
+    spare = matcher._spares[key]
+    assert len(spare["matrix"]) == len(old) + matcher.SPARE_ROWS
+    bump(lib, add_cases(lib, rng, 2))
+    new = matcher.snapshot(lib)
+    assert np.shares_memory(new.matrix, spare["matrix"]) and np.shares_memory(new.ids, spare["ids"])
+    assert np.shares_memory(new.codes, spare["codes"])
+    assert key not in matcher._spares or matcher._spares[key] is not spare  # taken, not shared
+    assert_same(new, lib, rng)
+    matcher.settle()
+    again = matcher._spares[key]
+    assert not np.shares_memory(again["matrix"], new.matrix)
+    # A change that moves no row copies nothing, and leaves the buffers for the next one.
+    cid = new.case_id(3)
+    lib.execute(update(Case).where(Case.id == cid).values(score=0.5))
+    bump(lib, [cid])
+    same = matcher.snapshot(lib)
+    assert same.matrix is new.matrix and matcher._spares[key] is again
+    assert_same(same, lib, rng)
+
+
+def test_a_buffer_that_does_not_fit_is_not_written() -> None:
+    old = np.arange(12.0).reshape(6, 2)
+    removed, place, new = np.array([1]), np.array([4]), np.array([[9.0, 9.0]])
+    want = matrix.splice(old, removed, place, new)
+    assert want.tolist() == [[0, 1], [4, 5], [6, 7], [9, 9], [8, 9], [10, 11]]
+    roomy = np.zeros((8, 2))
+    got = matrix.splice(old, removed, place, new, roomy)
+    assert np.array_equal(got, want) and np.shares_memory(got, roomy)
+    for wrong in (np.zeros((5, 2)), np.zeros((8, 3)), np.zeros((8, 2), np.float32)):
+        got = matrix.splice(old, removed, place, new, wrong)
+        assert np.array_equal(got, want) and not np.shares_memory(got, wrong)

@@ -37,6 +37,7 @@ from scipy.spatial import cKDTree
 from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 
+from app import timing
 from app.cognition.features import FEATURE_VERSION, FEATURES, extract, vector
 from app.cognition.library import state
 from app.cognition.matrix import (
@@ -51,6 +52,7 @@ from app.cognition.matrix import (
     l1,
     scale_of,
     shrink,
+    spare_for,
     splice,
 )
 from app.models import Case, LibraryChange, Spec
@@ -62,34 +64,45 @@ TREE_FROM = 5000
 ID_CHUNK = 5000
 # Beyond this many changes since the tree was built, queries take the full pass until it is rebuilt.
 STALE_MAX = 2000
+# Rows of headroom in the pre-faulted buffers a library change is spliced into.
+SPARE_ROWS = 256
 
 
 _cache: dict[str, Snapshot] = {}
 _lock = threading.Lock()
 _builders: dict[str, threading.Thread] = {}
+# Per key: buffers for the next change's splice, written once in the background (`spare_for`).
+_spares: dict[str, dict[str, np.ndarray]] = {}
 # How each snapshot came about, per process: "full" reloads and "incremental" updates.
 counts: dict[str, int] = {"full": 0, "incremental": 0, "trees": 0}
 
 
 def snapshot(session: Session) -> Snapshot:
     """The matrix of the library this session sees, brought forward only when its token changed."""
-    version, token = state(session)
+    with timing.phase("library"):
+        version, token = state(session)
     key = str(session.get_bind().engine.url)
     snap = _cache.get(key)
     if snap is not None and snap.token == token:
         return snap
-    with _lock:
+    with _lock, timing.phase("refresh"):
         snap = _cache.get(key)
         if snap is None or snap.token != token:
-            moved = advance(session, snap) if snap is not None else None
+            spare = _spares.pop(key, None)
+            moved = advance(session, snap, spare) if snap is not None else None
             if moved is None:
                 snap = load(session, token, version)
                 counts["full"] += 1
             else:
+                if spare is not None and snap is not None and moved.ids is snap.ids:
+                    _spares[key] = (
+                        spare  # nothing was spliced: the buffers wait for the next change
+                    )
                 snap = moved
                 counts["incremental"] += 1
             _cache[key] = snap
-            _build_later(key, snap)
+            with timing.phase("spawn"):
+                _build_later(key, snap)
     return snap
 
 
@@ -165,10 +178,12 @@ def build(
     )
 
 
-def advance(session: Session, snap: Snapshot) -> Snapshot | None:
+def advance(
+    session: Session, snap: Snapshot, spare: dict[str, np.ndarray] | None = None
+) -> Snapshot | None:
     """The snapshot brought forward by the changes logged since its version; None when the log
     cannot vouch for it (its version is not a committed one, or is pruned, or a change after it is
-    not itemised), and the caller reloads in full."""
+    not itemised), and the caller reloads in full. `spare`: buffers to splice into (`apply`)."""
     log = session.execute(
         select(LibraryChange.version, LibraryChange.token, LibraryChange.case_ids)
         .where(LibraryChange.version >= snap.version)
@@ -186,9 +201,17 @@ def advance(session: Session, snap: Snapshot) -> Snapshot | None:
     for i in range(0, len(wanted), ID_CHUNK):
         rows += session.execute(_CHANGED_ROWS, {"ids": wanted[i : i + ID_CHUNK]}).all()
     ids, algorithms, matrix = _rows(session, rows)
-    return apply(
-        snap, wanted, ids, algorithms, matrix, token=log[-1].token, version=log[-1].version
-    )
+    with timing.phase("apply"):
+        return apply(
+            snap,
+            wanted,
+            ids,
+            algorithms,
+            matrix,
+            token=log[-1].token,
+            version=log[-1].version,
+            spare=spare,
+        )
 
 
 def apply(
@@ -200,10 +223,13 @@ def apply(
     *,
     token: str,
     version: int,
+    spare: dict[str, np.ndarray] | None = None,
 ) -> Snapshot:
     """Remove every `changed` case from the snapshot and insert the rows given (the changed cases
     that are active now, in id order): the arrays a full load would read, in one copy of each and
-    O(changed) work besides (the range is kept up to date from how many rows hold each extreme)."""
+    O(changed) work besides (the range is kept up to date from how many rows hold each extreme).
+    The copies go into `spare`'s buffers where they fit (`spare_for`); the result owns them."""
+    spare = spare or {}
     n, width = len(snap), len(FEATURES)
     gone = id_array(sorted(changed))
     at = np.searchsorted(snap.ids, gone) if n else np.zeros(len(gone), dtype=np.int64)
@@ -217,21 +243,35 @@ def apply(
     # of self-learning) leaves the ids, the matrix, its range and the tree as they are.
     in_place = np.array_equal(removed, place) and len(removed) == len(changed)
     in_place = in_place and np.array_equal(snap.matrix[removed], matrix)
-    out_ids = snap.ids if in_place else splice(snap.ids, removed, place, new_ids)
-    out_matrix = snap.matrix if in_place else splice(snap.matrix, removed, place, matrix)
+    out_ids = snap.ids if in_place else splice(snap.ids, removed, place, new_ids, spare.get("ids"))
+    out_matrix = (
+        snap.matrix
+        if in_place
+        else splice(snap.matrix, removed, place, matrix, spare.get("matrix"))
+    )
     # Algorithm codes over the union of names, then over the names still in use (sorted, as build).
     union = sorted(set(snap.algorithms) | set(algorithms))
     remap = np.array([union.index(a) for a in snap.algorithms], dtype=np.int64)
     new_codes = np.array([union.index(a) for a in algorithms], dtype=np.int64)
     same = list(snap.algorithms) == union
-    codes = splice(snap.codes if same else remap[snap.codes], removed, place, new_codes)
+    codes = splice(
+        snap.codes if same else remap[snap.codes],
+        removed,
+        place,
+        new_codes,
+        None if in_place else spare.get("codes"),  # an unused spare goes back (`snapshot`)
+    )
     used = np.bincount(codes, minlength=len(union)) > 0
     names = tuple(name for name, u in zip(union, used) if u)
     if not used.all():
         codes = (np.cumsum(used) - 1)[codes]
     if in_place:
         return dataclasses.replace(
-            snap, token=token, version=version, algorithms=names, codes=codes.astype(np.int64)
+            snap,
+            token=token,
+            version=version,
+            algorithms=names,
+            codes=codes.astype(np.int64, copy=False),
         )
     lo, hi, at_lo, at_hi = extremes(snap, snap.matrix[removed], out_matrix, matrix)
     scale = scale_of(hi - lo)
@@ -253,7 +293,7 @@ def apply(
         token=token,
         ids=out_ids,
         algorithms=names,
-        codes=codes.astype(np.int64),
+        codes=codes.astype(np.int64, copy=False),
         matrix=out_matrix,
         lo=lo,
         hi=hi,
@@ -273,10 +313,14 @@ def _wants_tree(snap: Snapshot) -> bool:
     return len(snap) >= TREE_FROM and (snap.tree is None or snap.tree_ids is not None)
 
 
+def _needs_work(key: str, snap: Snapshot) -> bool:
+    return _wants_tree(snap) or (len(snap) >= TREE_FROM and key not in _spares)
+
+
 def _build_later(key: str, snap: Snapshot) -> None:
-    """Rebuild the tree of the key's latest snapshot in a background thread (one per key). Called
-    with _lock held."""
-    if not _wants_tree(snap) or (key in _builders and _builders[key].is_alive()):
+    """Rebuild the tree of the key's latest snapshot, and the buffers for its next change, in a
+    background thread (one per key). Called with _lock held."""
+    if not _needs_work(key, snap) or (key in _builders and _builders[key].is_alive()):
         return
     thread = threading.Thread(target=_build_trees, args=(key,), name="matcher-tree", daemon=True)
     _builders[key] = thread
@@ -290,9 +334,14 @@ def _build_trees(key: str) -> None:
     while True:
         with _lock:
             snap = _cache.get(key)
-            if snap is None or not _wants_tree(snap):
+            if snap is None or not _needs_work(key, snap):
                 _builders.pop(key, None)
                 return
+        if not _wants_tree(snap):
+            spare = spare_for(snap, SPARE_ROWS)  # numpy releases the GIL while it writes
+            with _lock:
+                _spares[key] = spare
+            continue
         tree = cKDTree(snap.matrix * snap.scale)  # the GIL is released while it builds
         with _lock:
             if _cache.get(key) is snap:  # otherwise a newer change came in: build for that one
@@ -322,6 +371,17 @@ def nearest(
     exclude: Collection[str] = (),
 ) -> list[Match]:
     """The k nearest cases to the query, nearest first (ties by case id)."""
+    with timing.phase("match"):
+        return _nearest(snap, query, k, algorithms, exclude)
+
+
+def _nearest(
+    snap: Snapshot,
+    query: dict[str, float],
+    k: int,
+    algorithms: Collection[str] | None,
+    exclude: Collection[str],
+) -> list[Match]:
     if not len(snap):
         return []
     q = np.array(vector(query))

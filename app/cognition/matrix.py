@@ -79,11 +79,23 @@ class Match:
     parts: dict[str, float]  # each feature's share of the distance
 
 
-def splice(old: np.ndarray, removed: np.ndarray, place: np.ndarray, new: np.ndarray) -> np.ndarray:
+def splice(
+    old: np.ndarray,
+    removed: np.ndarray,
+    place: np.ndarray,
+    new: np.ndarray,
+    spare: np.ndarray | None = None,
+) -> np.ndarray:
     """`old` without the rows `removed` and with new[j] before old[place[j]] (both sorted), by
-    slices: one copy of the array, O(changed) steps."""
+    slices: one copy of the array, O(changed) steps. Written into the first rows of `spare` when
+    it fits (dtype, row shape, length), else into a new array."""
     dtype = np.result_type(old.dtype, new.dtype)  # bytes ids: as wide as the widest
-    out = np.empty((len(old) - len(removed) + len(new), *old.shape[1:]), dtype=dtype)
+    shape = (len(old) - len(removed) + len(new), *old.shape[1:])
+    fits = spare is not None and spare.dtype == dtype and spare.shape[1:] == shape[1:]
+    if spare is not None and fits and len(spare) >= shape[0]:
+        out = spare[: shape[0]]
+    else:
+        out = np.empty(shape, dtype=dtype)
     src = dst = i = j = 0
     while i < len(removed) or j < len(place):
         insert = j < len(place) and (i == len(removed) or place[j] <= removed[i])
@@ -96,6 +108,20 @@ def splice(old: np.ndarray, removed: np.ndarray, place: np.ndarray, new: np.ndar
         else:
             src, i = stop + 1, i + 1
     out[dst:] = old[src:]
+    return out
+
+
+def spare_for(snap: Snapshot, rows: int) -> dict[str, np.ndarray]:
+    """Buffers for the next splice of this snapshot's arrays, `rows` longer, every page written
+    once. A fresh 15 MB array (100,000 cases) costs its page faults on the first write, 10 to 30
+    ms on a virtual machine against 2 ms for the copy itself (docs/benchmarks.md): paid here, in
+    the background, instead of in the first request after a change."""
+    out = {}
+    for name in ("ids", "matrix", "codes"):
+        like: np.ndarray = getattr(snap, name)
+        buf = np.empty((len(like) + rows, *like.shape[1:]), dtype=like.dtype)
+        buf.view(np.uint8).fill(0)
+        out[name] = buf
     return out
 
 

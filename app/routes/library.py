@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
 
-from app import jobs, queries, specs
+from app import jobs, queries, specs, timing
 from app.auth import Admin, Reader, Submitter
 from app.cognition import curation, importance
 from app.cognition.control import select_for
@@ -137,7 +137,8 @@ def recommend(body: RecommendationIn, session: SessionDep, principal: Submitter)
     # Checked as a job's would be, so a body refused by POST /v1/jobs is refused here too.
     jobs.check_caps(body.budget.env_steps if body.budget else None, body.restarts)
     spec = specs.build(body)
-    specs.store(session, spec)
+    with timing.phase("spec"):
+        specs.store(session, spec)
     selection = select_for(session, spec, body, principal.owns)
     return Recommendation(**selection.model_dump(), ignored=body.ignored())
 
