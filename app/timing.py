@@ -3,7 +3,8 @@
 Every response gets `Server-Timing: db;dur=3.1;desc="4 queries", library;dur=..., total;dur=...`.
 `db` is the SQL time the request spent in the driver (every statement, from the engine's cursor
 events); the named phases are the steps worth telling apart (reading the library's state,
-bringing the matcher forward, the nearest-case query); `total` runs from the request's arrival
+bringing the matcher forward, the nearest-case query); `gc0` to `gc2` are pauses of the cyclic
+garbage collector that fell inside the request; `total` runs from the request's arrival
 to the response's first byte. Browsers' developer tools show the header; the latency bench reads
 it to say which step a slow request spent its time in (docs/benchmarks.md).
 
@@ -15,6 +16,7 @@ so what they add is what the middleware sends. Off in production unless asked fo
 
 from __future__ import annotations
 
+import gc
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -71,11 +73,30 @@ def parse(value: str) -> dict[str, float]:
     return out
 
 
+_gc_started: list[float] = []
+
+
+def _on_gc(event: str, info: dict[str, Any]) -> None:
+    # Runs in the thread whose allocation triggered the collection: a request thread carries its
+    # context, so a pause of the cyclic collector is charged to the request it stalled.
+    if event == "start":
+        _gc_started.append(time.perf_counter())
+    elif _gc_started:
+        add(f"gc{info.get('generation', '')}", 1000 * (time.perf_counter() - _gc_started.pop()))
+
+
+def time_collections() -> None:
+    """Charge the cyclic garbage collector's pauses to the request they fall in (`gc0` to `gc2`)."""
+    if _on_gc not in gc.callbacks:
+        gc.callbacks.append(_on_gc)
+
+
 class ServerTiming:
     """ASGI middleware: collects a request's phases and sends them with the response's headers."""
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
+        time_collections()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":

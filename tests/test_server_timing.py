@@ -39,6 +39,23 @@ def test_every_route_has_it_and_production_leaves_it_out(client: Any) -> None:
     assert Settings(profile="production", server_timing=True, **prod).server_timing is True
 
 
+def test_a_collection_inside_a_request_is_charged_to_it() -> None:
+    import gc
+
+    from app import timing
+
+    timing.time_collections()
+    phases: timing.Phases = {}
+    token = timing._current.set(phases)
+    try:
+        gc.collect()
+    finally:
+        timing._current.reset(token)
+    assert phases["gc2"][1] == 1 and phases["gc2"][0] >= 0
+    gc.collect()  # outside a request: charged to none
+    assert phases["gc2"][1] == 1
+
+
 def test_the_header_round_trips() -> None:
     value = header({"db": [3.25, 4], "match": [0.5, 1]}, 12.0)
     assert value == 'db;dur=3.25;desc="4 queries", match;dur=0.50, total;dur=12.00'
