@@ -1,0 +1,74 @@
+"""Experiment driver (issue 11, 2026-12-17 night; not part of the package): containment-8 at the
+registry defaults but for one change, trained through `learn.training.train` as the bench trains,
+the kept policy played on validation seeds 1e9 + 0 to 139 and judged on 1e9 + 40 to 139, the same
+judge as keep-best-replay.json, whose defaults runs used the same training seeds (100, 10).
+The change is a hyperparameter (JSON) or a success bonus: BONUS added to every agent's learning
+reward on the step its team succeeds (the replay learners' `explore_step`, patched here; not a
+registry option). Records in validation-issue11.jsonl (`bonus1_c8_*`, `epsfrac02_c8_*`, `b64te2_c8_*`).
+
+    PYTHONPATH=. .venv/bin/python docs/results/c8-variants.py containment-8 100 120000 1.0 OUT
+    PYTHONPATH=. .venv/bin/python docs/results/c8-variants.py containment-8 100 120000 0 OUT '{"eps_fraction": 0.2}'
+"""
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import learn.crl_cbam.trainer as trainer
+from learn.common import credited, loads
+from learn.crl_cbam.trainer import load_policy
+from learn.training import evaluate, train
+from sim import preset
+from sim.evaluation import validation_seeds
+from sim.state import N_ACTIONS
+
+
+def with_bonus(bonus: float) -> Any:
+    def explore_step(world, replay, explore, chosen, eps, credit):  # type: ignore[no-untyped-def]
+        random = explore.integers(0, N_ACTIONS, size=chosen.shape)
+        actions = np.where(explore.random(chosen.shape) < eps, random, chosen)
+        before = world.state
+        out = world.step(actions)
+        reward = credited(out.reward, credit) + bonus * out.terminated[:, None]
+        replay.add(before, actions, reward.astype(np.float32), out.terminated, out.final_state)
+        return out.obs
+
+    return explore_step
+
+
+if __name__ == "__main__":
+    name, seed, budget, bonus = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
+    out = Path(sys.argv[5])
+    hp = json.loads(sys.argv[6]) if len(sys.argv) > 6 else None
+    torch.set_num_threads(1)
+    if bonus:
+        trainer.explore_step = with_bonus(bonus)
+    t0 = time.time()
+    outcome = train(preset(name), "crl_cbam", hp, budget, seed)
+    wall = time.time() - t0
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "policy.pt").write_bytes(outcome.policy_blob)
+    result, _ = evaluate(
+        load_policy(loads(outcome.policy_blob)), preset(name), 140, validation_seeds(140)
+    )
+    success = np.array(result.success, bool)
+    record = {
+        "preset": name,
+        "seed": seed,
+        "budget": budget,
+        "bonus": bonus,
+        "hp": hp,
+        "wall_s": wall,
+        "kept_at": outcome.kept_at,
+        "judge_40_139": 100 * success[40:140].mean(),
+        "v0_29": 100 * success[:30].mean(),
+        "steps_judge": float(np.mean(np.array(result.steps)[40:140])),
+        "curve": outcome.curve,
+    }
+    (out / "result.json").write_text(json.dumps(record, default=str))
+    print(json.dumps(record, default=str))
