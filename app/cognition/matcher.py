@@ -94,10 +94,9 @@ def snapshot(session: Session) -> Snapshot:
                 snap = load(session, token, version)
                 counts["full"] += 1
             else:
+                # Nothing was spliced: the buffers wait for the next change.
                 if spare is not None and snap is not None and moved.ids is snap.ids:
-                    _spares[key] = (
-                        spare  # nothing was spliced: the buffers wait for the next change
-                    )
+                    _spares[key] = spare
                 snap = moved
                 counts["incremental"] += 1
             _cache[key] = snap
