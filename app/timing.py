@@ -42,7 +42,8 @@ def add(name: str, ms: float) -> None:
 
 @contextmanager
 def phase(name: str) -> Iterator[None]:
-    """Time the block as `name` in this request's Server-Timing (nothing outside a request)."""
+    """Time the block (or, as a decorator, each call) as `name` in this request's Server-Timing;
+    nothing outside a request."""
     if _current.get() is None:
         yield
         return

@@ -263,24 +263,19 @@ def after_changes(
                 slowest = (took, {"kind": kinds[-1], "request": j, "phases_ms": timed})
         time.sleep(0.2)  # changes some time apart, as a cycle files them; the tree catches up
     every = sorted(first + rest)
+    # The slowest first request per kind of change (which change the tail comes from), and its
+    # Server-Timing (`total`: the server's share of it).
+    worst: dict[str, tuple[float, dict[str, float]]] = {}
+    for f, kind, p in zip(first, kinds, phases, strict=True):
+        if kind not in worst or f > worst[kind][0]:
+            worst[kind] = (f, p)
     return {
         "changes": changes,
         "after": after,
         "first_p50_ms": statistics.median(first),
         "first_max_ms": max(first),
-        # the slowest first request per kind of change: which change the tail comes from
-        "first_max_by_kind_ms": {
-            k: round(max(f for f, kk in zip(first, kinds, strict=True) if kk == k), 1)
-            for k in dict.fromkeys(kinds)
-        },
-        # Server-Timing of the slowest first request per kind (`total`: the server's share of it)
-        "first_slowest_phases_ms": {
-            k: max(
-                ((f, p) for f, kk, p in zip(first, kinds, phases, strict=True) if kk == k),
-                key=lambda fp: fp[0],
-            )[1]
-            for k in dict.fromkeys(kinds)
-        },
+        "first_max_by_kind_ms": {k: round(f, 1) for k, (f, _) in worst.items()},
+        "first_slowest_phases_ms": {k: p for k, (_, p) in worst.items()},
         "first_server_p50_ms": statistics.median(p.get("total", 0.0) for p in phases),
         # which change and which of the requests after it (0: the first), and its Server-Timing
         "slowest": {"ms": round(slowest[0], 1), **slowest[1]},

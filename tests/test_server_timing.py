@@ -37,6 +37,12 @@ def test_every_route_has_it_and_production_leaves_it_out(client: Any) -> None:
     }
     assert Settings(profile="production", **prod).server_timing is False
     assert Settings(profile="production", server_timing=True, **prod).server_timing is True
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    with TestClient(create_app(Settings(server_timing=False)), client=("127.0.0.1", 50000)) as c:
+        assert "server-timing" not in c.get("/healthz").headers
 
 
 def test_a_collection_inside_a_request_is_charged_to_it() -> None:

@@ -361,6 +361,7 @@ def settle(timeout: float = 60.0) -> None:
         thread.join(timeout)
 
 
+@timing.phase("match")
 def nearest(
     snap: Snapshot,
     query: dict[str, float],
@@ -370,17 +371,6 @@ def nearest(
     exclude: Collection[str] = (),
 ) -> list[Match]:
     """The k nearest cases to the query, nearest first (ties by case id)."""
-    with timing.phase("match"):
-        return _nearest(snap, query, k, algorithms, exclude)
-
-
-def _nearest(
-    snap: Snapshot,
-    query: dict[str, float],
-    k: int,
-    algorithms: Collection[str] | None,
-    exclude: Collection[str],
-) -> list[Match]:
     if not len(snap):
         return []
     q = np.array(vector(query))

@@ -3,8 +3,8 @@ registry defaults but for one change, trained through `learn.training.train` as 
 the kept policy played on validation seeds 1e9 + 0 to 139 and judged on 1e9 + 40 to 139, the same
 judge as keep-best-replay.json, whose defaults runs used the same training seeds (100, 10).
 The change is a hyperparameter (JSON) or a success bonus: BONUS added to every agent's learning
-reward on the step its team succeeds (the replay learners' `explore_step`, patched here; not a
-registry option). Records in validation-issue11.jsonl (`bonus1_c8_*`, `epsfrac02_c8_*`, `b64te2_c8_*`).
+reward on the step its team succeeds (the replay buffer's `add`, wrapped here; not a registry
+option). Records in validation-issue11.jsonl (`bonus1_c8_*`, `epsfrac02_c8_*`, `b64te2_c8_*`).
 
     PYTHONPATH=. .venv/bin/python docs/results/c8-variants.py containment-8 100 120000 1.0 OUT
     PYTHONPATH=. .venv/bin/python docs/results/c8-variants.py containment-8 100 120000 0 OUT '{"eps_fraction": 0.2}'
@@ -14,31 +14,28 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
-import learn.crl_cbam.trainer as trainer
-from learn.common import credited, loads
+from learn.common import loads
 from learn.crl_cbam.trainer import load_policy
+from learn.replay import Replay
 from learn.training import evaluate, train
 from sim import preset
 from sim.evaluation import validation_seeds
-from sim.state import N_ACTIONS
 
 
-def with_bonus(bonus: float) -> Any:
-    def explore_step(world, replay, explore, chosen, eps, credit):  # type: ignore[no-untyped-def]
-        random = explore.integers(0, N_ACTIONS, size=chosen.shape)
-        actions = np.where(explore.random(chosen.shape) < eps, random, chosen)
-        before = world.state
-        out = world.step(actions)
-        reward = credited(out.reward, credit) + bonus * out.terminated[:, None]
-        replay.add(before, actions, reward.astype(np.float32), out.terminated, out.final_state)
-        return out.obs
+def with_bonus(bonus: float) -> None:
+    """Every stored transition's reward gains `bonus` on its team's success step: one wrap of
+    `Replay.add`, where `explore_step` stores the credited reward."""
+    add = Replay.add
 
-    return explore_step
+    def add_with_bonus(self, state, actions, reward, terminated, next_state):  # type: ignore[no-untyped-def]
+        reward = (reward + bonus * terminated[:, None]).astype(np.float32)
+        return add(self, state, actions, reward, terminated, next_state)
+
+    Replay.add = add_with_bonus  # type: ignore[method-assign]
 
 
 if __name__ == "__main__":
@@ -47,7 +44,7 @@ if __name__ == "__main__":
     hp = json.loads(sys.argv[6]) if len(sys.argv) > 6 else None
     torch.set_num_threads(1)
     if bonus:
-        trainer.explore_step = with_bonus(bonus)
+        with_bonus(bonus)
     t0 = time.time()
     outcome = train(preset(name), "crl_cbam", hp, budget, seed)
     wall = time.time() - t0
