@@ -5,6 +5,9 @@ from __future__ import annotations
 
 from typing import Any
 
+from fastapi.testclient import TestClient
+
+from app.main import create_app
 from app.settings import Settings
 from app.timing import header, parse
 
@@ -37,10 +40,6 @@ def test_every_route_has_it_and_production_leaves_it_out(client: Any) -> None:
     }
     assert Settings(profile="production", **prod).server_timing is False
     assert Settings(profile="production", server_timing=True, **prod).server_timing is True
-    from fastapi.testclient import TestClient
-
-    from app.main import create_app
-
     with TestClient(create_app(Settings(server_timing=False)), client=("127.0.0.1", 50000)) as c:
         assert "server-timing" not in c.get("/healthz").headers
 

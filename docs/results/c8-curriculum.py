@@ -7,18 +7,23 @@ trained through `learn.training.train`; the kept policy is judged as c8-variants
 
     PYTHONPATH=. .venv/bin/python docs/results/c8-curriculum.py containment-8 100 120000 OUT
 """
-import json, sys, time
+
+import importlib.util
+import json
+import sys
+import time
 from pathlib import Path
-import numpy as np, torch
+
+import numpy as np
+import torch
+
 import sim.world as W
-from sim import layout
-from sim.assignment import slots
-from sim.state import State
 from learn.common import loads
 from learn.crl_cbam.trainer import load_policy
-from learn.training import evaluate, train
-from sim import preset
-from sim.evaluation import validation_seeds
+from learn.training import train
+from sim import layout, preset
+from sim.assignment import slots
+from sim.state import State
 
 name, seed, budget, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4])
 torch.set_num_threads(1)
@@ -27,10 +32,12 @@ count = {"v": 0, "near": 0, "resets": 0}
 crng = np.random.default_rng([seed, 77])
 orig_step, orig_reset_rows = W.World.step, W.World._reset_rows
 
+
 def step(self, actions):
     if self.auto_reset:
         count["v"] += 1
     return orig_step(self, actions)
+
 
 def reset_rows(self, rows):
     orig_reset_rows(self, rows)
@@ -40,7 +47,11 @@ def reset_rows(self, rows):
     spec = self.spec
     pos = self.state.pos.copy()
     half = spec.map_size / 2 - spec.agent_radius
-    solid = np.concatenate([self.state.obstacles, self.state.landmarks], axis=1) if spec.embodied_landmarks else self.state.obstacles
+    solid = (
+        np.concatenate([self.state.obstacles, self.state.landmarks], axis=1)
+        if spec.embodied_landmarks
+        else self.state.obstacles
+    )
     changed = False
     for b in rows:
         count["resets"] += 1
@@ -48,15 +59,19 @@ def reset_rows(self, rows):
             continue
         sl = self._slots[b][crng.permutation(spec.n_agents)]
         for _ in range(50):
-            r = 0.4 * np.sqrt(crng.random(spec.n_agents)); a = crng.uniform(0, 2 * np.pi, spec.n_agents)
+            r = 0.4 * np.sqrt(crng.random(spec.n_agents))
+            a = crng.uniform(0, 2 * np.pi, spec.n_agents)
             cand = np.clip(sl + np.stack([r * np.cos(a), r * np.sin(a)], -1), -half, half)
-            if not layout._overlapping(spec, cand[None], solid[b:b + 1]).any():
-                pos[b] = cand; changed = True; count["near"] += 1
+            if not layout._overlapping(spec, cand[None], solid[b : b + 1]).any():
+                pos[b] = cand
+                changed = True
+                count["near"] += 1
                 break
     if changed:
         st = self.state
         self.state = State(pos, st.landmarks, st.obstacles, st.t, st.last_action)
         self._slots = slots(spec, pos, st.landmarks)
+
 
 W.World.step, W.World._reset_rows = step, reset_rows
 t0 = time.time()
@@ -64,10 +79,23 @@ outcome = train(preset(name), "crl_cbam", None, budget, seed)
 wall = time.time() - t0
 out.mkdir(parents=True, exist_ok=True)
 (out / "policy.pt").write_bytes(outcome.policy_blob)
-res, _ = evaluate(load_policy(loads(outcome.policy_blob)), preset(name), 140, validation_seeds(140))
-succ = np.array(res.success, bool)
-rec = {"preset": name, "seed": seed, "budget": budget, "curriculum": "p 0.5 -> 0 at half the budget, within 0.4 m of a distinct slot", "counts": count,
-       "wall_s": wall, "kept_at": outcome.kept_at, "judge_40_139": 100 * succ[40:140].mean(), "v0_29": 100 * succ[:30].mean(),
-       "steps_judge": float(np.mean(np.array(res.steps)[40:140])), "curve": outcome.curve}
+spec_v = importlib.util.spec_from_file_location(
+    "c8_variants", Path(__file__).with_name("c8-variants.py")
+)
+variants = importlib.util.module_from_spec(spec_v)
+spec_v.loader.exec_module(variants)
+judged = variants.judge(load_policy(loads(outcome.policy_blob)), name)
+del judged["success"]
+rec = {
+    "preset": name,
+    "seed": seed,
+    "budget": budget,
+    "curriculum": "p 0.5 -> 0 at half the budget, within 0.4 m of a distinct slot",
+    "counts": count,
+    "wall_s": wall,
+    "kept_at": outcome.kept_at,
+    **judged,
+    "curve": outcome.curve,
+}
 (out / "result.json").write_text(json.dumps(rec, default=str))
 print(json.dumps(rec, default=str))

@@ -10,20 +10,24 @@ keep-best-replay.json. Run from the checkout root:
     PYTHONPATH=. .venv/bin/python docs/results/c8-ensemble.py OUT   # OUT of keep-best-replay.py train
 """
 
+import importlib.util
 import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from learn.common import loads
 from learn.crl_cbam.trainer import QPolicy, load_policy
-from learn.training import evaluate
-from sim import preset
-from sim.evaluation import validation_seeds
 
-JUDGE = slice(40, 140)
+
+def _variants():  # type: ignore[no-untyped-def]
+    """c8-variants.py beside this file (its name is no module name), for its `judge`."""
+    path = Path(__file__).with_name("c8-variants.py")
+    spec = importlib.util.spec_from_file_location("c8_variants", path)
+    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    spec.loader.exec_module(module)  # type: ignore[union-attr]
+    return module
 
 
 class QEnsemble:
@@ -40,18 +44,9 @@ class QEnsemble:
         return q.argmax(dim=-1).numpy()
 
 
-def judged(policy) -> dict:  # type: ignore[no-untyped-def]
-    result, _ = evaluate(policy, preset("containment-8"), 140, validation_seeds(140))
-    success = np.array(result.success, bool)
-    return {
-        "judge_40_139": 100 * float(success[JUDGE].mean()),
-        "steps_judge": float(np.mean(np.array(result.steps)[JUDGE])),
-        "success": [bool(x) for x in success],
-    }
-
-
 def main(out: Path) -> None:
     torch.set_num_threads(1)
+    judged = _variants().judge
     saved = loads((out / "policy.pt").read_bytes())
     run = torch.load(out / "snaps.pt", weights_only=False)
     snaps = run["snaps"]

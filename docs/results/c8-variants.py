@@ -14,6 +14,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -38,6 +39,22 @@ def with_bonus(bonus: float) -> None:
     Replay.add = add_with_bonus  # type: ignore[method-assign]
 
 
+JUDGE = slice(40, 140)  # validation seeds 1e9 + 40 to 139; 0 to 39 stay the curve's and the rules'
+
+
+def judge(policy: Any, name: str = "containment-8") -> dict[str, Any]:
+    """Play `policy` on validation seeds 1e9 + 0 to 139 and judge it on 1e9 + 40 to 139, as
+    keep-best-replay.json does; c8-curriculum.py and c8-ensemble.py judge with this too."""
+    result, _ = evaluate(policy, preset(name), 140, validation_seeds(140))
+    success = np.array(result.success, bool)
+    return {
+        "judge_40_139": 100 * float(success[JUDGE].mean()),
+        "v0_29": 100 * float(success[:30].mean()),
+        "steps_judge": float(np.mean(np.array(result.steps)[JUDGE])),
+        "success": [bool(x) for x in success],
+    }
+
+
 if __name__ == "__main__":
     name, seed, budget, bonus = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
     out = Path(sys.argv[5])
@@ -50,10 +67,8 @@ if __name__ == "__main__":
     wall = time.time() - t0
     out.mkdir(parents=True, exist_ok=True)
     (out / "policy.pt").write_bytes(outcome.policy_blob)
-    result, _ = evaluate(
-        load_policy(loads(outcome.policy_blob)), preset(name), 140, validation_seeds(140)
-    )
-    success = np.array(result.success, bool)
+    judged = judge(load_policy(loads(outcome.policy_blob)), name)
+    del judged["success"]
     record = {
         "preset": name,
         "seed": seed,
@@ -62,9 +77,7 @@ if __name__ == "__main__":
         "hp": hp,
         "wall_s": wall,
         "kept_at": outcome.kept_at,
-        "judge_40_139": 100 * success[40:140].mean(),
-        "v0_29": 100 * success[:30].mean(),
-        "steps_judge": float(np.mean(np.array(result.steps)[40:140])),
+        **judged,
         "curve": outcome.curve,
     }
     (out / "result.json").write_text(json.dumps(record, default=str))
