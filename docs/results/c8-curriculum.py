@@ -9,19 +9,14 @@ trained through `learn.training.train`; the kept policy is judged as c8-variants
 """
 
 import importlib.util
-import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 import sim.world as W
-from learn.common import loads
-from learn.crl_cbam.trainer import load_policy
-from learn.training import train
-from sim import layout, preset
+from sim import layout
 from sim.assignment import slots
 from sim.state import State
 
@@ -74,28 +69,17 @@ def reset_rows(self, rows):
 
 
 W.World.step, W.World._reset_rows = step, reset_rows
-t0 = time.time()
-outcome = train(preset(name), "crl_cbam", None, budget, seed)
-wall = time.time() - t0
-out.mkdir(parents=True, exist_ok=True)
-(out / "policy.pt").write_bytes(outcome.policy_blob)
 spec_v = importlib.util.spec_from_file_location(
     "c8_variants", Path(__file__).with_name("c8-variants.py")
 )
 variants = importlib.util.module_from_spec(spec_v)
 spec_v.loader.exec_module(variants)
-judged = variants.judge(load_policy(loads(outcome.policy_blob)), name)
-del judged["success"]
-rec = {
-    "preset": name,
-    "seed": seed,
-    "budget": budget,
-    "curriculum": "p 0.5 -> 0 at half the budget, within 0.4 m of a distinct slot",
-    "counts": count,
-    "wall_s": wall,
-    "kept_at": outcome.kept_at,
-    **judged,
-    "curve": outcome.curve,
-}
-(out / "result.json").write_text(json.dumps(rec, default=str))
-print(json.dumps(rec, default=str))
+variants.train_and_judge(
+    name,
+    seed,
+    budget,
+    None,
+    out,
+    curriculum="p 0.5 -> 0 at half the budget, within 0.4 m of a distinct slot",
+    counts=count,
+)

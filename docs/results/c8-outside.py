@@ -9,16 +9,13 @@ learner stores (explore_step's credited reward, wrapped here). Judged as c8-vari
 import importlib.util
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
 import learn.crl_cbam.trainer as trainer
-from learn.common import credited, loads
-from learn.training import train
-from sim import preset
+from learn.common import credited
 
 _spec = importlib.util.spec_from_file_location(
     "c8_variants", Path(__file__).with_name("c8-variants.py")
@@ -49,27 +46,7 @@ if __name__ == "__main__":
         int(sys.argv[3]),
         float(sys.argv[4]),
     )
-    out = Path(sys.argv[5])
     hp = json.loads(sys.argv[6]) if len(sys.argv) > 6 else None
     torch.set_num_threads(1)
     with_outside_penalty(penalty)
-    t0 = time.time()
-    outcome = train(preset(name), "crl_cbam", hp, budget, seed)
-    wall = time.time() - t0
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "policy.pt").write_bytes(outcome.policy_blob)
-    judged = c8_variants.judge(trainer.load_policy(loads(outcome.policy_blob)), name)
-    del judged["success"]
-    record = {
-        "preset": name,
-        "seed": seed,
-        "budget": budget,
-        "outside_penalty": penalty,
-        "hp": hp,
-        "wall_s": wall,
-        "kept_at": outcome.kept_at,
-        **judged,
-        "curve": outcome.curve,
-    }
-    (out / "result.json").write_text(json.dumps(record, default=str))
-    print(json.dumps(record, default=str))
+    c8_variants.train_and_judge(name, seed, budget, hp, Path(sys.argv[5]), outside_penalty=penalty)

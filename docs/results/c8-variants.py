@@ -44,7 +44,8 @@ JUDGE = slice(40, 140)  # validation seeds 1e9 + 40 to 139; 0 to 39 stay the cur
 
 def judge(policy: Any, name: str = "containment-8") -> dict[str, Any]:
     """Play `policy` on validation seeds 1e9 + 0 to 139 and judge it on 1e9 + 40 to 139, as
-    keep-best-replay.json does; c8-curriculum.py and c8-ensemble.py judge with this too."""
+    keep-best-replay.json does; c8-curriculum.py, c8-ensemble.py and c8-outside.py judge with
+    this too."""
     result, _ = evaluate(policy, preset(name), 140, validation_seeds(140))
     success = np.array(result.success, bool)
     return {
@@ -55,13 +56,12 @@ def judge(policy: Any, name: str = "containment-8") -> dict[str, Any]:
     }
 
 
-if __name__ == "__main__":
-    name, seed, budget, bonus = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
-    out = Path(sys.argv[5])
-    hp = json.loads(sys.argv[6]) if len(sys.argv) > 6 else None
-    torch.set_num_threads(1)
-    if bonus:
-        with_bonus(bonus)
+def train_and_judge(
+    name: str, seed: int, budget: int, hp: dict[str, Any] | None, out: Path, **extra: Any
+) -> dict[str, Any]:
+    """Train crl_cbam as the bench does, judge the kept policy and write OUT/policy.pt and
+    OUT/result.json; `extra` (what the driver changed) goes into the record after the budget,
+    read when the record is written, so a dict filled during training is recorded filled."""
     t0 = time.time()
     outcome = train(preset(name), "crl_cbam", hp, budget, seed)
     wall = time.time() - t0
@@ -73,7 +73,7 @@ if __name__ == "__main__":
         "preset": name,
         "seed": seed,
         "budget": budget,
-        "bonus": bonus,
+        **extra,
         "hp": hp,
         "wall_s": wall,
         "kept_at": outcome.kept_at,
@@ -82,3 +82,13 @@ if __name__ == "__main__":
     }
     (out / "result.json").write_text(json.dumps(record, default=str))
     print(json.dumps(record, default=str))
+    return record
+
+
+if __name__ == "__main__":
+    name, seed, budget, bonus = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
+    hp = json.loads(sys.argv[6]) if len(sys.argv) > 6 else None
+    torch.set_num_threads(1)
+    if bonus:
+        with_bonus(bonus)
+    train_and_judge(name, seed, budget, hp, Path(sys.argv[5]), bonus=bonus)
