@@ -1,11 +1,12 @@
 """Experiment driver (issue 11, 2026-12-18; not part of the package): containment-8 at the
 registry defaults, but every agent's learning reward loses PENALTY on each step it ends outside
 the success threshold of its matched slot. SCENARIOS.md's reward is unchanged: only what the
-learner stores (explore_step's credited reward, wrapped here). Judged as c8-variants.py judges.
+learner stores (the training worlds' step, wrapped here). Judged as c8-variants.py judges.
 
     PYTHONPATH=. .venv/bin/python docs/results/c8-outside.py containment-8 100 120000 0.5 OUT
 """
 
+import dataclasses
 import importlib.util
 import json
 import sys
@@ -14,8 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import learn.crl_cbam.trainer as trainer
-from learn.common import credited
+from sim.world import Step, World
 
 _spec = importlib.util.spec_from_file_location(
     "c8_variants", Path(__file__).with_name("c8-variants.py")
@@ -26,17 +26,18 @@ _spec.loader.exec_module(c8_variants)
 
 
 def with_outside_penalty(penalty: float) -> None:
-    def explore_step(world, replay, explore, chosen, eps, credit):  # type: ignore[no-untyped-def]
-        random = explore.integers(0, 5, size=chosen.shape)
-        actions = np.where(explore.random(chosen.shape) < eps, random, chosen)
-        before = world.state
-        out = world.step(actions)
-        outside = out.distance >= world.spec.success_threshold
-        reward = (credited(out.reward, credit) - penalty * outside).astype(np.float32)
-        replay.add(before, actions, reward, out.terminated, out.final_state)
-        return out.obs
+    """Training worlds (auto-reset on) return the penalised reward to the trainer's own
+    `explore_step`; evaluation worlds (auto-reset off) keep SCENARIOS.md's."""
+    step = World.step
 
-    trainer.explore_step = explore_step  # type: ignore[assignment]
+    def penalised(self: World, actions: np.ndarray) -> Step:
+        out = step(self, actions)
+        if not self.auto_reset:
+            return out
+        outside = out.distance >= self.spec.success_threshold
+        return dataclasses.replace(out, reward=(out.reward - penalty * outside).astype(np.float32))
+
+    World.step = penalised  # type: ignore[method-assign]
 
 
 if __name__ == "__main__":
