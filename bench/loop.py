@@ -53,9 +53,15 @@ def loop_speed(algorithm: str, preset_name: str, budget: int) -> dict[str, Any]:
 
 
 def time_to_success(
-    budget: int, every: int, seed: int, threads: int, target: float = 90.0
+    budget: int,
+    every: int,
+    seed: int,
+    threads: int,
+    target: float = 90.0,
+    hp: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Training wall time until 30 validation episodes first reach `target` % success."""
+    """Training wall time until 30 validation episodes first reach `target` % success, at the
+    registry defaults or with `hp` over them."""
     import torch
 
     from sim import preset
@@ -93,7 +99,7 @@ def time_to_success(
             raise Cancelled()
 
     try:
-        train(spec, "crl_cbam", {}, budget, seed, progress=progress)
+        train(spec, "crl_cbam", hp or {}, budget, seed, progress=progress)
     except Cancelled:
         pass
     hit = next((p for p in points if p["success_rate"] >= target), None)
@@ -103,6 +109,7 @@ def time_to_success(
         "every": every,
         "threads": threads,
         "budget": budget,
+        "hp": hp or {},
         "points": points,
         "wall_s": hit["wall_s"] if hit else None,
         "env_steps": hit["env_steps"] if hit else None,
@@ -136,7 +143,7 @@ def report(out: Path) -> str:
     ]
     tts = [
         f"- `{n}`: crl_cbam on formation-5 (seed {t['seed']}, budget {t.get('budget', 0):,}, {t.get('threads', 1)} "
-        f"threads) first reached {t['target']:.0f} % on 30 validation episodes after {t['wall_s']} s of training "
+        f"threads, {json.dumps(t['hp']) + ' over the registry defaults' if t.get('hp') else 'registry defaults'}) first reached {t['target']:.0f} % on 30 validation episodes after {t['wall_s']} s of training "
         f"({t['env_steps']:,} env steps); points: "
         + ", ".join(f"{p['env_steps']:,}: {p['success_rate']:.0f} %" for p in t["points"])
         for n in names
@@ -156,6 +163,12 @@ def main(argv: list[str] | None = None) -> None:
         "--time-to-success", action="store_true", help="also time crl_cbam to 90 % on formation-5"
     )
     ap.add_argument("--tts-seeds", type=int, default=1)
+    ap.add_argument(
+        "--tts-hp",
+        type=json.loads,
+        default={},
+        help="hyperparameters over the registry defaults for the time to success (JSON)",
+    )
     ap.add_argument("--tts-every", type=int, default=4000)
     ap.add_argument("--tts-budget", type=int, default=40000)
     ap.add_argument(
@@ -195,7 +208,9 @@ def main(argv: list[str] | None = None) -> None:
                 ] + [row]
         if args.time_to_success:
             record["time_to_success"] = [
-                time_to_success(args.tts_budget, args.tts_every, s, args.tts_threads)
+                time_to_success(
+                    args.tts_budget, args.tts_every, s, args.tts_threads, hp=args.tts_hp
+                )
                 for s in range(args.tts_seeds)
             ]
         record["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())

@@ -84,7 +84,7 @@ TARGETS: dict[str, dict[str, Any]] = {
 }
 
 
-TPE_TARGETS = ("formation-7",)
+TPE_TARGETS = ("formation-7", "formation-9")
 TPE_TRIAL_ENV_STEPS = 40_000
 TPE_MAX_TRIALS = 10  # Optuna's TPE samples at random for its first 10 (n_startup_trials)
 
