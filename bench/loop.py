@@ -64,6 +64,8 @@ def time_to_success(
     registry defaults or with `hp` over them."""
     import torch
 
+    hp = hp or {}
+
     from sim import preset
 
     torch.set_num_threads(threads)
@@ -99,7 +101,7 @@ def time_to_success(
             raise Cancelled()
 
     try:
-        train(spec, "crl_cbam", hp or {}, budget, seed, progress=progress)
+        train(spec, "crl_cbam", hp, budget, seed, progress=progress)
     except Cancelled:
         pass
     hit = next((p for p in points if p["success_rate"] >= target), None)
@@ -109,7 +111,7 @@ def time_to_success(
         "every": every,
         "threads": threads,
         "budget": budget,
-        "hp": hp or {},
+        "hp": hp,
         "points": points,
         "wall_s": hit["wall_s"] if hit else None,
         "env_steps": hit["env_steps"] if hit else None,
@@ -141,9 +143,17 @@ def report(out: Path) -> str:
         f"per run, load before {labels[n]['load_before']}, finished {labels[n]['finished_at']}"
         for n in names
     ]
+
+    def settings(t: dict[str, Any]) -> str:
+        return (
+            f"{json.dumps(t['hp'])} over the registry defaults"
+            if t.get("hp")
+            else "registry defaults"
+        )
+
     tts = [
         f"- `{n}`: crl_cbam on formation-5 (seed {t['seed']}, budget {t.get('budget', 0):,}, {t.get('threads', 1)} "
-        f"threads, {json.dumps(t['hp']) + ' over the registry defaults' if t.get('hp') else 'registry defaults'}) first reached {t['target']:.0f} % on 30 validation episodes after {t['wall_s']} s of training "
+        f"threads, {settings(t)}) first reached {t['target']:.0f} % on 30 validation episodes after {t['wall_s']} s of training "
         f"({t['env_steps']:,} env steps); points: "
         + ", ".join(f"{p['env_steps']:,}: {p['success_rate']:.0f} %" for p in t["points"])
         for n in names
