@@ -32,6 +32,7 @@ from sqlalchemy import (
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from app.db import Base, JSONType, UTCDateTime, utcnow
+from sim.observation import VERSION as OBSERVATION_VERSION
 
 
 class JobStatus(enum.StrEnum):
@@ -240,6 +241,11 @@ class PolicyRecord(Base):
     hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSONType)
     metrics: Mapped[dict[str, Any]] = mapped_column(JSONType)
     artifact_id: Mapped[str] = mapped_column(ForeignKey("artifacts.id"))
+    # sim.observation.VERSION when it was trained (a new row is today's): another version's
+    # policy cannot act or start a run. Rows from before the column saw version 1.
+    observation: Mapped[int] = mapped_column(
+        Integer, default=OBSERVATION_VERSION, server_default=text("1")
+    )
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 

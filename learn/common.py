@@ -12,7 +12,8 @@ import numpy as np
 import torch
 
 from sim.evaluation import evaluate, validation_seeds
-from sim.observation import Obs
+from sim.observation import VERSION as OBSERVATION_VERSION
+from sim.observation import Obs, version_mismatch
 from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS
 
@@ -169,12 +170,19 @@ def policy_blob(
     return dumps(
         {
             "format": POLICY_FORMAT,
+            "observation": OBSERVATION_VERSION,
             "algorithm": algorithm,
             "hyperparameters": hyperparameters,
             "trained_on": spec.to_dict(),
             "state_dict": state_dict,
         }
     )
+
+
+def observation_mismatch(saved: dict[str, Any]) -> str | None:
+    """Why a saved policy cannot act on today's observation; None when it can. Policies from
+    before the version was recorded saw version 1 (14 vector fields)."""
+    return version_mismatch(saved.get("observation", 1))
 
 
 class RngState:

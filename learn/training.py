@@ -6,7 +6,14 @@ from types import ModuleType
 from typing import Any
 
 from learn import registry
-from learn.common import POLICY_FORMAT, Checkpoint, ProgressFn, TrainOutcome, loads
+from learn.common import (
+    POLICY_FORMAT,
+    Checkpoint,
+    ProgressFn,
+    TrainOutcome,
+    loads,
+    observation_mismatch,
+)
 from learn.crl_cbam import trainer as crl_cbam
 from learn.maddpg import trainer as maddpg
 from learn.r_maddpg import trainer as r_maddpg
@@ -62,6 +69,9 @@ def _read_policy(blob: bytes) -> dict[str, Any]:
     saved = loads(blob)
     if saved.get("format") != POLICY_FORMAT:
         raise ValueError("not a cogrl policy file")
+    reason = observation_mismatch(saved)
+    if reason is not None:
+        raise ValueError(reason)
     return saved
 
 

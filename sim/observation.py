@@ -13,6 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from sim import kernels
+from sim.assignment import match
 from sim.assignment import slots as ring_slots
 from sim.spec import ScenarioSpec
 from sim.state import ACTION_VECTORS, State, solids
@@ -43,7 +44,24 @@ VECTOR = (
     "wall_south",  # clearance / detection radius, <= 1
     "time",  # t / episode cap
     "neighbours",  # agents within communication radius / 10
+    "assigned_dx",
+    "assigned_dy",  # the slot the team's optimal matching gives this agent (the reward's), metres
 )
+# Bumped whenever the layout above changes; every policy records the version it was trained on,
+# and one trained on another version is refused with that reason (learn.training.load_policy).
+VERSION = 2
+
+
+def version_mismatch(version: int) -> str | None:
+    """Why a policy trained on observation `version` cannot act on this one; None when it can."""
+    if version == VERSION:
+        return None
+    return (
+        f"this policy was trained on observation version {version}; this version of cogrl "
+        f"observes version {VERSION} (docs/observation.md), so it must be trained again"
+    )
+
+
 N_CHANNELS, N_VECTOR = len(CHANNELS), len(VECTOR)
 _C = (GRID - 1) / 2
 _OFFS = np.arange(GRID) - _C  # cell centre offsets in cells
@@ -98,6 +116,11 @@ def observe(
         vec,
         adj,
     )
+    # The matching the reward pays for (SCENARIOS.md), written after the kernel, which fills the
+    # 14 fields before these. Without it an agent at a ring with more agents than slots cannot tell
+    # whether it is the one the other ring needs (docs/decisions.md, "The observation carries").
+    _, assigned = match(pos, slot_pos)
+    vec[..., 14:16] = np.take_along_axis(slot_pos, assigned[..., None], axis=1) - pos
     return Obs(grid=grid, vec=vec, adj=adj) if out is None else out
 
 

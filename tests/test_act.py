@@ -283,6 +283,30 @@ def test_an_older_policy_is_converted_on_request_or_refused(
     assert asked == [p.id, p.id]
 
 
+def test_a_policy_of_an_older_observation_is_refused_with_the_reason(
+    keyed: TestClient, db: Any
+) -> None:
+    """Its ONNX file reads 14 vector fields, today's observation has 16: a 409 that says so, not
+    onnxruntime's shape error; the worker's loader and exporter refuse its file the same way."""
+    from learn.common import dumps, loads
+    from worker.export import NotExportable, export_policy
+
+    me, auth = key(db, "submit")
+    p = policy_of(db, "crl_cbam", me)
+    assert p.observation == 2
+    p.observation = 1
+    db.flush()
+    resp = keyed.post(f"/v1/policies/{p.id}/act", json=pz_body(1)[0], headers=auth)
+    assert resp.status_code == 409, resp.text
+    assert "observation version 1" in resp.json()["detail"]
+    saved = loads(trained("crl_cbam"))
+    del saved["observation"]  # as written before the version was recorded
+    with pytest.raises(ValueError, match="observation version 1; .* version 2"):
+        load_policy(dumps(saved))
+    with pytest.raises(NotExportable, match="trained again"):
+        export_policy(dumps(saved))
+
+
 def test_a_failure_an_older_exporter_recorded_is_tried_again(
     keyed: TestClient, db: Any, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -24,7 +24,7 @@ from sim.observation import CHANNELS, VECTOR, Obs
 from sim.spec import ScenarioSpec
 from sim.world import World
 from tests.conftest import TINY_HP
-from worker.export import ACTIONS, VERIFY_ATOL, VERIFY_RTOL, export_policy
+from worker.export import ACTIONS, close, export_policy
 
 ALGORITHMS = sorted(registry.ALGORITHMS)
 EXTRA: dict[str, dict[str, Any]] = {"r_maddpg": {"seq_len": 4}, "transfer": {"rollout_steps": 25}}
@@ -168,5 +168,5 @@ def test_policy_with_trained_magnitudes_exports() -> None:
     want = torch_outputs("crl_cbam", policy, obs)[0]
     assert np.abs(want).max() > 20
     got = session.run(None, {"grid": obs.grid, "vec": obs.vec, "adj": obs.adj})[0]
-    np.testing.assert_allclose(got, want, rtol=VERIFY_RTOL, atol=VERIFY_ATOL)
+    assert close(got, want), np.abs(got - want).max()
     assert (got.argmax(-1) == want.argmax(-1)).all()

@@ -107,6 +107,9 @@ def ref_observe(spec: ScenarioSpec, state: State, slot_pos: np.ndarray | None = 
     vec[..., 12] = (state.t / spec.max_steps)[:, None]
     adj = d2_a <= spec.communication_radius**2
     vec[..., 13] = (adj.sum(axis=2) - 1) / 10.0
+    # The slot scipy's assignment gives each agent (ties aside, the kernel's Hungarian agrees).
+    _, col = ref_match(pos, slot_pos)
+    vec[..., 14:16] = np.take_along_axis(rel_s, col[:, :, None, None], axis=2)[:, :, 0]
     return Obs(grid=grid, vec=vec, adj=adj)
 
 

@@ -183,6 +183,26 @@ def test_an_incompatible_policy_is_skipped_by_control_and_refused_by_name(lib, b
         )
 
 
+def test_a_policy_of_an_older_observation_is_skipped_and_refused_by_name(lib, blob) -> None:
+    """A policy trained before the observation changed (version 1: 14 vector fields) fits no
+    network of today's: control does not propose it, and naming it is a 422 that says why."""
+    _, policy = solved(lib, FIVE, blob)
+    policy.observation = 1
+    lib.flush()
+    sel = select_configuration(lib, SEVEN, algorithm="crl_cbam", hyperparameters=TINY)
+    assert sel.warm_start is None
+    assert "observation version 1" in (sel.warm_start_note or "")
+    with pytest.raises(InvalidField, match="trained again") as err:
+        select_configuration(
+            lib,
+            SEVEN,
+            algorithm="crl_cbam",
+            hyperparameters=TINY,
+            warm_start=WarmStartPolicy(policy=policy.id),
+        )
+    assert err.value.errors()[0]["loc"] == ("body", "warm_start", "policy")
+
+
 def test_a_named_policy_must_be_the_askers_or_the_librarys(lib, blob) -> None:
     mine, alice, bob = Key("a" * 32), Key("alice"), Key("bob")
     _, incumbent = solved(lib, FIVE, blob, owner="alice")

@@ -28,13 +28,14 @@ import warnings
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from sqlalchemy.orm import Session
 from torch import nn
 
 from app import inference, jobs, specs
 from app.models import Artifact, PolicyRecord
-from learn.common import POLICY_FORMAT, loads
+from learn.common import POLICY_FORMAT, loads, observation_mismatch
 from learn.maddpg.trainer import Actors
 from learn.training import load_policy
 from sim.observation import CHANNELS, COARSE, GRID, N_CHANNELS, N_VECTOR, VECTOR, fine_cell
@@ -192,7 +193,6 @@ def _verify(
     state_dim: int | None,
 ) -> None:
     """Both files against the module on a batch (and team size) other than the example's."""
-    import numpy as np
     import onnxruntime as ort
 
     gen = torch.Generator().manual_seed(0)
@@ -214,12 +214,19 @@ def _verify(
         raise RuntimeError(f"the ONNX file fails on batch {b} x {n} agents: {exc}") from exc
     for name, files in (("ONNX", got), ("TorchScript", scripted)):
         for g, w in zip(files, want):
-            # Relative as well as absolute: a trained policy's Q-values reach tens, where float32's
-            # spacing alone is 4e-6 and onnxruntime's other summation order gave 1.9e-5 at |q| 43.
-            if g.shape != w.shape or not np.allclose(g, w, rtol=VERIFY_RTOL, atol=VERIFY_ATOL):
+            # Relative to the output's largest magnitude as well as absolute: a trained policy's
+            # Q-values reach tens, where float32's spacing alone is 4e-6, and a summation order's
+            # error scales with the sums, not with each element (6.1e-5 on a 2.7 beside 174).
+            if g.shape != w.shape or not close(g, w):
                 raise RuntimeError(
                     f"the {name} file does not reproduce the policy on batch {b} x {n} agents"
                 )
+
+
+def close(got: np.ndarray, want: np.ndarray) -> bool:
+    """The exported file reproduces `want` to float32's precision at the output's scale."""
+    scale = float(np.abs(want).max(initial=0.0))
+    return bool(np.abs(got - want).max(initial=0.0) <= VERIFY_ATOL + VERIFY_RTOL * scale)
 
 
 def _as_tuple(out: Any) -> tuple[torch.Tensor, ...]:
@@ -268,6 +275,9 @@ def export_policy(policy_blob: bytes) -> ExportFiles:
     saved = loads(policy_blob)
     if saved.get("format") != POLICY_FORMAT:
         raise NotExportable("not a cogrl policy file")
+    reason = observation_mismatch(saved)
+    if reason is not None:
+        raise NotExportable(reason)
     algorithm = saved["algorithm"]
     module, inputs, outputs, fixed_n, state_dim = _wrap(algorithm, load_policy(policy_blob))
     module = _traceable(module.eval())

@@ -23,6 +23,7 @@ from app.errors import InvalidField
 from app.models import Case, CaseResult, Job, PolicyRecord
 from app.schemas import WarmStart
 from learn import registry
+from sim.observation import version_mismatch
 
 
 def incompatibility(
@@ -34,6 +35,9 @@ def incompatibility(
         return f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
     if policy.algorithm != algorithm:
         return f"policy {policy.id} is a {policy.algorithm} policy; the job trains {algorithm}"
+    stale = version_mismatch(policy.observation)
+    if stale is not None:
+        return f"policy {policy.id}: {stale}"
     differ = [
         f"{k} ({policy.hyperparameters.get(k)!r} there, {hyperparameters.get(k)!r} here)"
         for k in entry.architecture

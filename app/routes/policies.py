@@ -14,9 +14,10 @@ from sqlalchemy import select
 from app import inference, queue
 from app.auth import Principal, Reader
 from app.deps import SessionDep
-from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, ErrorOut, NotFound
+from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, Conflict, ErrorOut, NotFound
 from app.jobs import find_policy_for, newest_run_artifact
 from app.models import Artifact, PolicyRecord
+from sim.observation import version_mismatch
 
 router = APIRouter(
     prefix="/v1/policies", tags=["policies"], responses={**AUTH_RESPONSES, **NOT_FOUND}
@@ -267,6 +268,9 @@ def act(
     the policy's ONNX file; `return_values` adds the model's per-action values. r_maddpg returns
     its GRU state as `hidden`, to pass back with the next step."""
     p = _policy(session, policy_id, principal)
+    stale = version_mismatch(p.observation)
+    if stale is not None:
+        raise Conflict(f"policy {p.id}: {stale}")
     onnx_id = session.scalar(
         select(Artifact.id)
         .where(Artifact.run_id == p.run_id, Artifact.kind == "onnx")
