@@ -159,12 +159,12 @@ def test_never_trains_from_random_weights_even_with_a_compatible_case(lib, blob)
     assert warm_start_weights(lib, job) is None
 
 
-def test_an_incompatible_policy_is_skipped_by_control_and_refused_by_name(lib, blob) -> None:
-    _, policy = solved(lib, FIVE, blob, hp={"hidden": 48})
+def skipped_and_refused(lib: Any, policy: PolicyRecord, note: str, refusal: str) -> None:
+    """Control does not propose the policy and says why; naming it is a 422 on its field."""
     sel = select_configuration(lib, SEVEN, algorithm="crl_cbam", hyperparameters=TINY)
     assert sel.warm_start is None
-    assert "hidden (48 there, 32 here)" in (sel.warm_start_note or "")
-    with pytest.raises(InvalidField) as err:
+    assert note in (sel.warm_start_note or "")
+    with pytest.raises(InvalidField, match=refusal) as err:
         select_configuration(
             lib,
             SEVEN,
@@ -173,7 +173,11 @@ def test_an_incompatible_policy_is_skipped_by_control_and_refused_by_name(lib, b
             warm_start=WarmStartPolicy(policy=policy.id),
         )
     assert err.value.errors()[0]["loc"] == ("body", "warm_start", "policy")
-    assert "hidden" in str(err.value)
+
+
+def test_an_incompatible_policy_is_skipped_by_control_and_refused_by_name(lib, blob) -> None:
+    _, policy = solved(lib, FIVE, blob, hp={"hidden": 48})
+    skipped_and_refused(lib, policy, "hidden (48 there, 32 here)", "hidden")
     # Team-sized learners: neither proposed nor accepted.
     sel = select_configuration(lib, SEVEN, algorithm="maddpg")
     assert sel.warm_start is None and "sized for one team" in (sel.warm_start_note or "")
@@ -189,18 +193,7 @@ def test_a_policy_of_an_older_observation_is_skipped_and_refused_by_name(lib, bl
     _, policy = solved(lib, FIVE, blob)
     policy.observation = 1
     lib.flush()
-    sel = select_configuration(lib, SEVEN, algorithm="crl_cbam", hyperparameters=TINY)
-    assert sel.warm_start is None
-    assert "observation version 1" in (sel.warm_start_note or "")
-    with pytest.raises(InvalidField, match="trained again") as err:
-        select_configuration(
-            lib,
-            SEVEN,
-            algorithm="crl_cbam",
-            hyperparameters=TINY,
-            warm_start=WarmStartPolicy(policy=policy.id),
-        )
-    assert err.value.errors()[0]["loc"] == ("body", "warm_start", "policy")
+    skipped_and_refused(lib, policy, "observation version 1", "trained again")
 
 
 def test_a_named_policy_must_be_the_askers_or_the_librarys(lib, blob) -> None:
