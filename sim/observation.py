@@ -79,10 +79,15 @@ def fine_cell(spec: ScenarioSpec) -> float:
 
 
 def observe(
-    spec: ScenarioSpec, state: State, slot_pos: np.ndarray | None = None, out: Obs | None = None
+    spec: ScenarioSpec,
+    state: State,
+    slot_pos: np.ndarray | None = None,
+    out: Obs | None = None,
+    assigned: np.ndarray | None = None,
 ) -> Obs:
-    """Every agent's observation; `slot_pos` saves recomputing the slots when the caller has them,
-    `out` gives arrays of the right shapes to fill instead of new ones."""
+    """Every agent's observation; `slot_pos` and `assigned` (the matching's slot index, (B, n))
+    save recomputing them when the caller has them, `out` gives arrays of the right shapes to fill
+    instead of new ones."""
     pos = np.ascontiguousarray(state.pos, dtype=np.float64)
     if slot_pos is None:
         slot_pos = ring_slots(spec, pos, state.landmarks)
@@ -119,7 +124,8 @@ def observe(
     # The matching the reward pays for (SCENARIOS.md), written after the kernel, which fills the
     # 14 fields before these. Without it an agent at a ring with more agents than slots cannot tell
     # whether it is the one the other ring needs (docs/decisions.md, "The observation carries").
-    _, assigned = match(pos, slot_pos)
+    if assigned is None:
+        _, assigned = match(pos, slot_pos)
     vec[..., 14:16] = np.take_along_axis(slot_pos, assigned[..., None], axis=1) - pos
     return Obs(grid=grid, vec=vec, adj=adj) if out is None else out
 

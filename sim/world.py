@@ -76,12 +76,17 @@ def agent_contacts(spec: ScenarioSpec, pos: np.ndarray) -> np.ndarray:
 
 
 def outcome(
-    spec: ScenarioSpec, pos: np.ndarray, slot_pos: np.ndarray, collided: np.ndarray
+    spec: ScenarioSpec,
+    pos: np.ndarray,
+    slot_pos: np.ndarray,
+    collided: np.ndarray,
+    matching: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each agent's own reward (B, n), success (B,) and matched distance (B, n) of positions
     (SCENARIOS.md, revised 2026-12-16): agent i is paid -min(d_i, clip) - penalty * collided_i,
-    with d_i from the team's optimal matching; the team reward is their mean over agents."""
-    dist, _ = match(pos, slot_pos)
+    with d_i from the team's optimal matching (`matching`, when the caller has it); the team
+    reward is their mean over agents."""
+    dist, _ = match(pos, slot_pos) if matching is None else matching
     reward = (-np.minimum(dist, spec.distance_clip) - spec.collision_penalty * collided).astype(
         np.float32
     )
@@ -105,6 +110,9 @@ class World:
         self._observations: list[Obs] = []
         self.state = new_episodes(spec, self.rng, self.obstacles, batch_size)
         self._slots = slots(spec, self.state.pos, self.state.landmarks)
+        # The matching's slot index for the current state, when step has it (None: observe
+        # matches); the reward and the observation share one matching per step.
+        self._assigned: np.ndarray | None = None
 
     def reset(self, seeds: Sequence[int] | None = None) -> Obs:
         """Start new episodes; with `seeds`, episode b is drawn from its own seed alone."""
@@ -120,11 +128,12 @@ class World:
             ]
             self.state = State.concat(parts)
         self._slots = slots(self.spec, self.state.pos, self.state.landmarks)
+        self._assigned = None
         return self.observe()
 
     def observe(self) -> Obs:
         spare = self._spare_observation()
-        obs = observe(self.spec, self.state, self._slots, spare)
+        obs = observe(self.spec, self.state, self._slots, spare, self._assigned)
         if spare is None:
             self._observations = (self._observations + [obs])[-2:]
         return obs
@@ -151,6 +160,7 @@ class World:
         self.state = State(*snap["state"])
         self.rng.bit_generator.state = snap["rng"]
         self._slots = slots(self.spec, self.state.pos, self.state.landmarks)
+        self._assigned = None
 
     def step(self, actions: np.ndarray) -> Step:
         spec, state = self.spec, self.state
@@ -164,11 +174,12 @@ class World:
         pos, touching = move(spec, state, actions)
         collided = touching | agent_contacts(spec, pos)
         slot_pos = slots(spec, pos, state.landmarks)
-        reward, success, dist = outcome(spec, pos, slot_pos, collided)
+        matching = match(pos, slot_pos)
+        reward, success, dist = outcome(spec, pos, slot_pos, collided, matching)
         t = state.t + 1
         truncated = ~success & (t >= spec.max_steps)
         final = State(pos, state.landmarks, state.obstacles, t, actions.astype(np.int8))
-        self.state, self._slots = final, slot_pos
+        self.state, self._slots, self._assigned = final, slot_pos, matching[1]
         done = success | truncated
         if self.auto_reset and done.any():
             self._reset_rows(np.flatnonzero(done))
@@ -190,3 +201,7 @@ class World:
         self.state = State(*merged)
         self._slots = self._slots.copy()
         self._slots[rows] = slots(self.spec, fresh.pos, fresh.landmarks)
+        if self._assigned is not None:
+            # Only the fresh episodes need matching; the other rows keep the reward's.
+            self._assigned = self._assigned.copy()
+            self._assigned[rows] = match(fresh.pos, self._slots[rows])[1]

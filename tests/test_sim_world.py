@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sim import PRESETS, World, preset
-from sim.observation import GRID, N_CHANNELS, N_VECTOR
+from sim.observation import GRID, N_CHANNELS, N_VECTOR, observe
 from sim.spec import ScenarioSpec, SpecError
 from sim.state import State
 from sim.world import move
@@ -39,6 +39,21 @@ def test_same_seed_same_trajectory_bit_for_bit() -> None:
         runs.append(trace)
     for (p1, r1, d1), (p2, r2, d2) in zip(*runs):
         assert np.array_equal(p1, p2) and np.array_equal(r1, r2) and np.array_equal(d1, d2)
+
+
+def test_the_observation_after_a_step_equals_one_computed_from_the_state_alone() -> None:
+    # step hands the reward's matching to observe and re-matches only the rows that auto-reset;
+    # the observation must be the one observe computes from scratch, auto-resets included.
+    spec = preset("containment-8")
+    world = World(spec, 6, seed=5)
+    rng = np.random.default_rng(1)
+    resets = 0
+    for _ in range(120):
+        out = world.step(rng.integers(0, 5, (6, spec.n_agents)))
+        resets += int(out.done.sum())
+        fresh = observe(spec, world.state)
+        assert all(np.array_equal(a, b) for a, b in zip(out.obs, fresh))
+    assert resets > 0
 
 
 def test_moves_are_first_order_and_walls_clip() -> None:
