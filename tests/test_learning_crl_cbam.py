@@ -230,5 +230,5 @@ def test_policy_from_the_target_network() -> None:
     target, m = weights({"tau": 1.0, "policy_weights": "target"})
     assert n == m > 0 and all(torch.equal(x, y) for x, y in zip(online, target))
     online, n = weights({"tau": 0.01, "policy_weights": "online"})
-    target, m = weights({"tau": 0.01})  # the default
+    target, m = weights({"tau": 0.01, "policy_weights": "target"})
     assert n == m and not all(torch.equal(x, y) for x, y in zip(online, target))

@@ -62,13 +62,24 @@ class CrlCbamParams(DQNCommon, EncoderCommon):
         description="dueling Q head: a state value plus mean-centred action advantages "
         "(Wang et al. 2016)",
     )
+    # Advantage learning and a slower target (tau below) widen the gaps between actions' values
+    # and steady the policy network: at observation 2 they keep formation-5 and containment-8 at 98
+    # to 100 % and carry containment-10 zero-shot from 28 to 85-93 % (docs/decisions.md,
+    # "Advantage learning becomes the default").
     action_gap: float = tunable(
-        0.0,
+        0.9,
         0.0,
         0.99,
         doc="advantage learning's alpha (Bellemare et al. 2016): the target subtracts alpha "
         "times the taken action's gap to the greedy one, widening the gaps between actions' values "
         "(0: the plain Bellman target)",
+    )
+    tau: float = tunable(
+        0.005,
+        0.001,
+        1.0,
+        log=True,
+        doc="soft target-network update rate (DGN: 0.01; half of it steadies the target policy)",
     )
     # The target network's greedy policy beat the online one's in the same runs: 84 against 66 % on
     # containment-8 over three seeds, validation episodes (docs/decisions.md, "The policy's weights").
