@@ -109,10 +109,13 @@ class World:
         self.obstacles = layout.obstacles(spec)
         self._observations: list[Obs] = []
         self.state = new_episodes(spec, self.rng, self.obstacles, batch_size)
-        self._slots = slots(spec, self.state.pos, self.state.landmarks)
-        # The matching's slot index for the current state, when step has it (None: observe
-        # matches); the reward and the observation share one matching per step.
-        self._assigned: np.ndarray | None = None
+        self._match_state()
+
+    def _match_state(self) -> None:
+        """The current state's slots and the matching's slot index, which the next observation
+        reads; step keeps the reward's matching instead, so each step matches once."""
+        self._slots = slots(self.spec, self.state.pos, self.state.landmarks)
+        self._assigned = match(self.state.pos, self._slots)[1]
 
     def reset(self, seeds: Sequence[int] | None = None) -> Obs:
         """Start new episodes; with `seeds`, episode b is drawn from its own seed alone."""
@@ -127,8 +130,7 @@ class World:
                 for s in seeds
             ]
             self.state = State.concat(parts)
-        self._slots = slots(self.spec, self.state.pos, self.state.landmarks)
-        self._assigned = None
+        self._match_state()
         return self.observe()
 
     def observe(self) -> Obs:
@@ -159,8 +161,7 @@ class World:
     def restore(self, snap: dict) -> None:
         self.state = State(*snap["state"])
         self.rng.bit_generator.state = snap["rng"]
-        self._slots = slots(self.spec, self.state.pos, self.state.landmarks)
-        self._assigned = None
+        self._match_state()
 
     def step(self, actions: np.ndarray) -> Step:
         spec, state = self.spec, self.state
@@ -199,9 +200,7 @@ class World:
         for a, f in zip(merged, fresh):
             a[rows] = f
         self.state = State(*merged)
-        self._slots = self._slots.copy()
+        # Both arrays are this step's own (nothing outside the world holds them), so they are
+        # updated in place; only the fresh episodes need matching, the rest keep the reward's.
         self._slots[rows] = slots(self.spec, fresh.pos, fresh.landmarks)
-        if self._assigned is not None:
-            # Only the fresh episodes need matching; the other rows keep the reward's.
-            self._assigned = self._assigned.copy()
-            self._assigned[rows] = match(fresh.pos, self._slots[rows])[1]
+        self._assigned[rows] = match(fresh.pos, self._slots[rows])[1]
