@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.sections import write_section
+from sim.observation import VERSION as OBSERVATION_VERSION
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "transfer"
@@ -169,7 +170,7 @@ def cached(key: str, make: Any) -> dict[str, Any]:
     path = OUT / "runs" / f"{key}.json"
     if path.exists():
         return json.loads(path.read_text())
-    record = make()
+    record = {**make(), "observation": OBSERVATION_VERSION}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=1))
     print(
@@ -352,7 +353,13 @@ def tpe(target: str, seed: int, max_trials: int = TPE_MAX_TRIALS) -> dict[str, A
     record: dict[str, Any] = (
         json.loads(path.read_text())
         if path.exists()
-        else {"target": target, "arm": "tpe", "seed": seed, "trials": []}
+        else {
+            "target": target,
+            "arm": "tpe",
+            "seed": seed,
+            "trials": [],
+            "observation": OBSERVATION_VERSION,
+        }
     )
     dists = distributions("crl_cbam", {})
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -385,6 +392,15 @@ def tpe(target: str, seed: int, max_trials: int = TPE_MAX_TRIALS) -> dict[str, A
     return record
 
 
+def observed(record: dict[str, Any]) -> int:
+    """The observation version a run's policies saw; records from before the field are 1's."""
+    return int(record.get("observation", 1))
+
+
+def stale(record: dict[str, Any]) -> bool:
+    return observed(record) != OBSERVATION_VERSION
+
+
 def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> str:
     arms = ("scratch", "transfer", "pick", "tpe")
     lines = [
@@ -395,7 +411,9 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
         + f". tpe: cold TPE over the whole space, trials of up to {TPE_TRIAL_ENV_STEPS:,} env "
         f"steps, at most {TPE_MAX_TRIALS} (fewer where a search was stopped early, `--tpe-trials`), "
         "cost = every trial's env steps. ≥: not reached within the budget or the trials run, "
-        "counted as the env steps spent (a lower bound).",
+        "counted as the env steps spent (a lower bound). A cell marked with an observation "
+        f"version was measured with an earlier observation than today's ({OBSERVATION_VERSION}) "
+        "and is kept until it is rerun; compare it with the others as an older measurement.",
         "",
         "| scenario | "
         + " | ".join(f"{a} (per seed)" for a in arms)
@@ -403,7 +421,7 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
         "|---|" + "---|" * (len(arms) + 2),
     ]
     for target in TARGETS:
-        cells, means, exact = [], {}, {}
+        cells, means, exact, versions = [], {}, {}, {}
         for arm in arms:
             rs = sorted(
                 (r for r in records if r["target"] == target and r["arm"] == arm),
@@ -414,18 +432,27 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
                 continue
             means[arm] = statistics.mean(r["env_steps"] for r in rs)
             exact[arm] = all(r["reached"] for r in rs)
+            versions[arm] = {observed(r) for r in rs}
             cells.append(
                 ", ".join(f"{'' if r['reached'] else '≥'}{r['env_steps']:,}" for r in rs)
                 + f" (mean {means[arm]:,.0f})"
+                + "".join(sorted({f" (observation {observed(r)})" for r in rs if stale(r)}))
             )
         if not means:
             continue
 
         def ratio(
-            a: str, b: str, means: dict[str, float] = means, exact: dict[str, bool] = exact
+            a: str,
+            b: str,
+            means: dict[str, float] = means,
+            exact: dict[str, bool] = exact,
+            versions: dict[str, set[int]] = versions,
         ) -> str:
-            # Only against a cost that was reached: a bound over a bound says nothing.
+            # Only against a cost that was reached (a bound over a bound says nothing), and only
+            # between runs of one observation version (another observation is another learner).
             if a not in means or b not in means or not exact[b]:
+                return "—"
+            if len(versions[a] | versions[b]) > 1:
                 return "—"
             return f"{'' if exact[a] else '≥'}{means[a] / means[b]:.1f}x"
 
