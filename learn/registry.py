@@ -80,6 +80,8 @@ def search_space(params: type[Hyperparameters]) -> list[dict[str, Any]]:
                 low=low,
                 high=high,
                 log=bool(extra.get("log")),
+                # Bounded so that bad input gets its 4xx, yet left out of what TPE searches.
+                tunable=extra.get("tune", True),
             )
         out.append(item)
     return out

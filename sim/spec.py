@@ -112,6 +112,16 @@ class ScenarioSpec:
         return cls(**data)
 
 
+def other_team(spec: ScenarioSpec, n_agents: int, field: str) -> ScenarioSpec:
+    """The scenario with a team of `n_agents` instead; SpecError naming `field` if it breaks a rule."""
+    try:
+        other = replace(spec, n_agents=n_agents)
+        validate(other)
+    except SpecError as exc:
+        raise SpecError(field, f"a team of {n_agents} does not fit this scenario: {exc}") from exc
+    return other
+
+
 def validate(spec: ScenarioSpec) -> None:
     """Raise SpecError naming the field and the limit it breaks."""
     if spec.kind not in ("formation", "containment"):

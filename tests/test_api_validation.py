@@ -44,6 +44,8 @@ CASES = [
     (("algorithm", "nope"), 422, ["algorithm", "unknown algorithm"]),
     (("hyperparameters", {"lr": 5.0}), 422, ["hyperparameters.lr", "less than or equal to 0.01"]),
     (("hyperparameters", {"nope": 1}), 422, ["hyperparameters.nope"]),
+    (("hyperparameters", {"extra_team": 201}), 422, ["hyperparameters.extra_team", "200"]),
+    (("hyperparameters", {"extra_team": 400}), 422, ["hyperparameters.extra_team"]),
     (("task.n_landmarks", 2), 422, ["n_landmarks", "formation control has exactly 1 landmark"]),
     (("preset", "formation-99"), 422, ["preset"]),
 ]
@@ -65,6 +67,18 @@ def test_containment_needs_two_landmarks(client) -> None:
     resp = client.post("/v1/jobs", json=body)
     assert resp.status_code == 422
     assert "task.n_landmarks" in resp.json()["message"] and "at least 2" in resp.json()["message"]
+
+
+def test_an_extra_team_that_does_not_fit_the_scenario_is_refused_by_name(client) -> None:
+    body = with_("task", {"kind": "containment", "n_agents": 8, "n_landmarks": 2})
+    body["environment"]["n_obstacles"] = 0
+    body["hyperparameters"] = {"extra_team": 9}
+    resp = client.post("/v1/jobs", json=body)
+    assert resp.status_code == 422, resp.text
+    message = resp.json()["message"]
+    assert "hyperparameters.extra_team" in message and "9/2" in message, message
+    body["hyperparameters"] = {"extra_team": 12}
+    assert client.post("/v1/jobs", json=body).status_code in (200, 201, 202)
 
 
 def test_crowded_map_refused(client) -> None:

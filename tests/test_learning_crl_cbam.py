@@ -39,7 +39,9 @@ def test_same_seed_same_weights() -> None:
 
 
 @pytest.mark.parametrize(
-    "options", [{}, {"prioritised": 0.6, "dueling": True}], ids=["uniform", "prioritised_dueling"]
+    "options",
+    [{}, {"prioritised": 0.6, "dueling": True}, {"extra_team": 10}],
+    ids=["uniform", "prioritised_dueling", "extra_team"],
 )
 def test_resume_from_checkpoint_matches_uninterrupted_run(options: dict) -> None:
     """Exact resume, with the priorities of prioritised replay part of the checkpoint."""
@@ -68,6 +70,30 @@ def test_resume_from_checkpoint_matches_uninterrupted_run(options: dict) -> None
         torch.equal(x, y) for x, y in zip(_params(full.policy_blob), _params(resumed.policy_blob))
     )
     assert resumed.updates == full.updates
+
+
+def test_an_extra_team_trains_beside_the_scenarios_own() -> None:
+    """Its env steps count towards the budget, each team gets one update per vector step, the curve
+    plays the scenario's own team, and the policy differs from a single-team run's."""
+    spec = preset("formation-5")
+    hp = TINY_HP | {"learning_starts": 0}
+    one = train(spec, "crl_cbam", hp, 800, seed=5)
+    two = train(spec, "crl_cbam", hp | {"extra_team": 8}, 800, seed=5)
+    assert one.env_steps == two.env_steps == 800
+    # Updates wait for a batch in the buffer: one vector step of 4 environments is not 8 rows.
+    assert one.updates == 800 // 4 - 1 and two.updates == 2 * (800 // 8 - 1)
+    assert [p["env_steps"] for p in two.curve] and all(p["episodes"] for p in two.curve)
+    assert not all(
+        torch.equal(x, y) for x, y in zip(_params(one.policy_blob), _params(two.policy_blob))
+    )
+
+
+def test_an_extra_team_that_breaks_a_scenario_rule_is_refused_by_name() -> None:
+    from sim.spec import SpecError
+
+    with pytest.raises(SpecError) as err:
+        train(preset("containment-8"), "crl_cbam", TINY_HP | {"extra_team": 9}, 200, seed=0)
+    assert err.value.field == "extra_team" and "9/2" in str(err.value)
 
 
 def test_prioritised_replay_draws_in_proportion_and_weights_the_rare() -> None:

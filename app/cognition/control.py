@@ -24,7 +24,7 @@ from app.models import Case
 from app.schemas import Neighbour, PortfolioEntry, Selection, WarmStartPolicy
 from app.settings import get_settings
 from learn import registry
-from sim.spec import ScenarioSpec
+from sim.spec import ScenarioSpec, SpecError, other_team
 
 # The paper's method leads the default portfolio.
 DEFAULT_ALGORITHM = "crl_cbam"
@@ -89,7 +89,23 @@ def select_configuration(
     policy its runs start from (`warm_start`: auto, never, or the user's policy, which `owns`
     says whether the asker may use; None: the service itself, which may use any)."""
     selection, near = _select(session, spec, algorithm, hyperparameters)
+    _fit_extra_team(spec, selection, hyperparameters)
     return with_warm_start(session, selection, near, warm_start, owns)
+
+
+def _fit_extra_team(spec: ScenarioSpec, selection: Selection, asked: dict[str, Any] | None) -> None:
+    """An extra training team (crl_cbam's `extra_team`) must fit this scenario: the user's is a 422
+    naming it; one that came with a case's choice for another scenario is dropped, and said so."""
+    n = selection.hyperparameters.get("extra_team") or 0
+    if not n:
+        return
+    try:
+        other_team(spec, n, "extra_team")
+    except SpecError as exc:
+        if asked and "extra_team" in asked:
+            raise InvalidField(("body", "hyperparameters", "extra_team"), str(exc)) from exc
+        selection.hyperparameters["extra_team"] = 0
+        selection.reason += f"; its extra team of {n} does not fit this scenario, so none"
 
 
 def within_radius(

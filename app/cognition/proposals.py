@@ -240,7 +240,7 @@ def distributions(algorithm: str, fixed: dict[str, Any]) -> dict[str, Any]:
             continue
         if p["type"] in ("bool", "categorical"):
             out[p["name"]] = CategoricalDistribution(p["choices"])
-        elif p["low"] is not None and p["high"] is not None:
+        elif p["low"] is not None and p["high"] is not None and p["tunable"]:
             cls = IntDistribution if p["type"] == "int" else FloatDistribution
             out[p["name"]] = cls(p["low"], p["high"], log=p["log"])
     return out

@@ -81,6 +81,18 @@ class CrlCbamParams(DQNCommon, EncoderCommon):
         log=True,
         doc="soft target-network update rate (DGN: 0.01; half of it steadies the target policy)",
     )
+    # A formation-5 policy meets ten agents' crowded ring only at evaluation; one trained beside a
+    # team of 8 solves formation-10 zero-shot (docs/decisions.md, "Training beside a larger team").
+    # Bounded for the API's 4xx, but not searched: it is the user's choice of what to generalise to.
+    extra_team: int = Field(
+        0,
+        ge=0,
+        le=200,
+        description="agents in one more team trained beside the scenario's own (0: none), on the "
+        "same map in its own environments and replay buffer, one update from each per vector step; "
+        "the budget counts both teams' env steps, and curve points play the scenario's own team",
+        json_schema_extra={"tune": False},
+    )
     # The target network's greedy policy beat the online one's in the same runs: 84 against 66 % on
     # containment-8 over three seeds, validation episodes (docs/decisions.md, "The policy's weights").
     policy_weights: Literal["online", "target"] = Field(

@@ -37,7 +37,7 @@ from learn.crl_cbam.params import CrlCbamParams
 from learn.nets import GraphAttention, GridEncoder, huber
 from learn.replay import Replay
 from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, observe
-from sim.spec import ScenarioSpec
+from sim.spec import ScenarioSpec, other_team
 from sim.state import N_ACTIONS, State
 from sim.world import World
 
@@ -133,7 +133,11 @@ def train(
     init: dict[str, Any] | None = None,
 ) -> TrainOutcome:
     rng = seed_everything(seed)
-    world = World(spec, hp.n_envs, seed=int(rng.integers(2**31)))
+    # The scenario's own team first, then the extra team (hp.extra_team), each in its own world and
+    # replay buffer: a policy that has met a fuller ring transfers to larger teams (docs/decisions.md,
+    # "Training beside a larger team"). Without one, this is the single-team loop exactly.
+    specs = [spec, *([other_team(spec, hp.extra_team, "extra_team")] if hp.extra_team else [])]
+    worlds = [World(s, hp.n_envs, seed=int(rng.integers(2**31))) for s in specs]
     net = QNetwork(hp)
     start_from(net, init, NAME)  # before the target copy and the optimiser
     target = frozen_copy(net)
@@ -141,28 +145,32 @@ def train(
     lr, eps_start = (hp.lr, hp.eps_start) if init is None else (hp.warm_lr, hp.warm_eps_start)
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     # Whole vector steps per block, so that an environment's next steps are a stride (n-step returns).
-    replay = Replay(
-        spec,
-        max(hp.buffer_size // hp.n_envs, hp.n_step + 1) * hp.n_envs,
-        np.random.default_rng([seed, 0x5A]),
-    )
+    capacity = max(hp.buffer_size // hp.n_envs, hp.n_step + 1) * hp.n_envs
+    replays = [
+        Replay(s, capacity, np.random.default_rng([seed, 0x5A, *([i] if i else [])]))
+        for i, s in enumerate(specs)
+    ]
     explore = np.random.default_rng([seed, 0xE5])
     # The target network is an exponential average of the online weights: its greedy policy swings
     # less between updates than the online one's (docs/decisions.md, "The policy's weights").
     acting = target if hp.policy_weights == "target" else net
+    objects: dict[str, Any] = {
+        "net": net,
+        "target": target,
+        "opt": opt,
+        "replay": replays[0],
+        "world": WorldState(worlds[0]),
+        "explore": RngState(explore),
+    }
+    for s, w, r in zip(specs[1:], worlds[1:], replays[1:]):
+        objects.update({f"replay_n{s.n_agents}": r, f"world_n{s.n_agents}": WorldState(w)})
+    step = hp.n_envs * len(specs)  # env steps per vector step, counted over every team
     loop = TrainingLoop(
         NAME,
         spec,
         budget,
-        hp.n_envs,
-        {
-            "net": net,
-            "target": target,
-            "opt": opt,
-            "replay": replay,
-            "world": WorldState(world),
-            "explore": RngState(explore),
-        },
+        step,
+        objects,
         progress,
         checkpoint,
         weights=acting.state_dict,
@@ -170,23 +178,25 @@ def train(
     )
 
     loss_value = float("nan")
-    obs = world.observe()
+    obs = [w.observe() for w in worlds]
     while not loop.done:
         eps = linear_schedule(eps_start, hp.eps_end, hp.eps_fraction, loop.env_steps / budget)
-        with torch.no_grad():
-            greedy = net(*obs_tensors(obs)).argmax(dim=-1).numpy()
-        obs = explore_step(world, replay, explore, greedy, eps, hp.credit)
-        loop.env_steps += hp.n_envs
+        for i, (world, replay) in enumerate(zip(worlds, replays)):
+            with torch.no_grad():
+                greedy = net(*obs_tensors(obs[i])).argmax(dim=-1).numpy()
+            obs[i] = explore_step(world, replay, explore, greedy, eps, hp.credit)
+        loop.env_steps += step
 
-        vstep = loop.env_steps // hp.n_envs
+        vstep = loop.env_steps // step
         if (
             loop.env_steps >= hp.learning_starts
-            and replay.size >= max(hp.batch_size, hp.n_step * hp.n_envs)
+            and replays[0].size >= max(hp.batch_size, hp.n_step * hp.n_envs)
             and vstep % hp.train_every == 0
         ):
             anneal_lr(hp.lr_final, loop.env_steps / budget, opt)
-            loss_value = _update(spec, hp, net, target, opt, replay, loop.env_steps / budget)
-            loop.updates += 1
+            for s, replay in zip(specs, replays):  # one update per team: the defaults' ratio
+                loss_value = _update(s, hp, net, target, opt, replay, loop.env_steps / budget)
+                loop.updates += 1
         loop.tick(lambda: QPolicy(acting), {"epsilon": eps, "loss": loss_value})
         net.train()
     return loop.outcome(hp, spec, acting.state_dict())
