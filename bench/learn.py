@@ -47,6 +47,12 @@ ROBUST = {
     "formation-5": ("formation-10", "formation-10-6m"),
     "containment-8": ("containment-10", "containment-10-6m"),
 }
+# Robustness also from policies trained beside a larger team (crl_cbam's `extra_team`, off by
+# default): still smaller than the evaluated one, so those stay zero-shot (docs/decisions.md,
+# "Training beside a larger team"). The budget is the preset's, counted over both teams.
+ROBUST_VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
+    "formation-5": {"extra_team_8": {"extra_team": 8}},
+}
 ABLATIONS: dict[str, dict[str, Any]] = {
     "no_cbam": {"use_cbam": False},
     "no_comm": {"use_comm": False},
@@ -71,7 +77,8 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
         budget = args.budget or BUDGETS[preset]
         key = f"{algorithm}{'-' + variant if variant else ''}_{preset}_s{seed}_b{budget}"
         evals = [preset]
-        if "robustness" in args.experiments and preset in ROBUST and not variant:
+        robust = not variant or variant in ROBUST_VARIANTS.get(preset, {})
+        if "robustness" in args.experiments and preset in ROBUST and robust:
             evals += list(ROBUST[preset])
         if key in runs:
             runs[key]["evals"] = list(dict.fromkeys(runs[key]["evals"] + evals))
@@ -108,6 +115,11 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
             for preset in CURVES if "curves" in exps else ("formation-5",):
                 for seed in range(args.curve_seeds):
                     add(algorithm, preset, seed)
+    if "robustness" in exps:
+        for preset, variants in ROBUST_VARIANTS.items():
+            for variant, hp in variants.items():
+                for seed in range(args.curve_seeds):
+                    add("crl_cbam", preset, seed, variant, hp)
     if "ablation" in exps:
         for seed in range(args.curve_seeds):
             add("crl_cbam", "formation-15", seed)

@@ -12,6 +12,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from bench.learn import ROBUST_VARIANTS
+
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
 ALGORITHMS = ("crl_cbam", "maddpg", "r_maddpg", "transfer")
@@ -192,6 +194,15 @@ def robustness_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> li
                     f"| {src} | {t} | {TITLES[a]} | {len(rs)} | {metric(rs, t, 'success_rate', 0)} | "
                     f"{metric(rs, t, 'mean_reward')} | {metric(rs, t, 'mean_steps', 1)} |"
                 )
+            for variant, hp in ROBUST_VARIANTS.get(src, {}).items():
+                rs = [r for r in pick(runs, "crl_cbam", src, variant) if t in r["eval"]]
+                if rs:
+                    said = ", ".join(f"{k} {v}" for k, v in hp.items())
+                    lines.append(
+                        f"| {src} ({said}; there: {metric(rs, src, 'success_rate', 0)} %) | {t} | "
+                        f"{TITLES['crl_cbam']} | {len(rs)} | {metric(rs, t, 'success_rate', 0)} | "
+                        f"{metric(rs, t, 'mean_reward')} | {metric(rs, t, 'mean_steps', 1)} |"
+                    )
             for label, s in (
                 (TITLES["scripted"], scripted.get(t)),
                 ("random policy", scripted["random"].get(t)),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import bench.learn as bench_learn
 import bench.learn_report as report
@@ -47,9 +48,13 @@ def test_plan_covers_every_experiment_once() -> None:
         presets="",
     )
     keys = [r["key"] for r in bench_learn.plan(args)]
-    assert len(keys) == len(set(keys)) == 4 * 2 * 3 + 4 * 2 + 3
+    # Table 2, curves, the ablation's three variants, and the robustness variant's one run.
+    assert len(keys) == len(set(keys)) == 4 * 2 * 3 + 4 * 2 + 3 + 1
     c8 = next(r for r in bench_learn.plan(args) if r["key"] == "crl_cbam_containment-8_s0_b100")
     assert c8["evals"] == ["containment-8", "containment-10", "containment-10-6m"]
+    extra = next(r for r in bench_learn.plan(args) if r["variant"] == "extra_team_8")
+    assert extra["hp"] == {"extra_team": 8} and extra["preset"] == "formation-5"
+    assert extra["evals"] == ["formation-5", "formation-10", "formation-10-6m"]
 
 
 def test_presets_keep_only_the_runs_on_them() -> None:
@@ -87,3 +92,25 @@ def test_section_is_replaced_in_place(tmp_path: Path) -> None:
     assert (
         "sim" in text and "second" in text and "first" not in text and text.count(report.START) == 1
     )
+
+
+def test_the_robustness_table_shows_the_extra_team_variant_beside_the_defaults() -> None:
+    def summary(success: float) -> dict[str, float]:
+        return {"success_rate": success, "mean_reward": -0.3, "mean_steps": 20.0}
+
+    def run(variant: str, seed: int, zero_shot: float) -> dict[str, Any]:
+        return {
+            "algorithm": "crl_cbam",
+            "preset": "formation-5",
+            "variant": variant,
+            "seed": seed,
+            "n_agents": 5,
+            "eval": {"formation-5": summary(100.0), "formation-10": summary(zero_shot)},
+        }
+
+    runs = [run("", 0, 40.0), run("extra_team_8", 0, 90.0), run("extra_team_8", 1, 96.0)]
+    scripted = {"random": {}, "stay": {}}
+    rows = [r for r in report.robustness_table(runs, scripted) if "formation-10 |" in r]
+    assert rows[0].startswith("| formation-5 | formation-10 | CRL-CBAM | 1 | 40")
+    assert rows[1].startswith("| formation-5 (extra_team 8; there: 100")
+    assert "| 2 | 93" in rows[1]
