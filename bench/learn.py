@@ -49,10 +49,12 @@ ROBUST = {
 }
 # Robustness also from policies trained beside a larger team (crl_cbam's `extra_team`, off by
 # default): still smaller than the evaluated one, so those stay zero-shot (docs/decisions.md,
-# "Training beside a larger team"). The budget is the preset's, counted over both teams.
+# "Training beside a larger team"). The budget counts both teams' env steps: twice the preset's
+# gives each team the preset's own (at the preset's, 20,000 each, zero-shot stayed at 30 %).
 ROBUST_VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
     "formation-5": {"extra_team_8": {"extra_team": 8}},
 }
+ROBUST_VARIANT_BUDGET = 2  # times the preset's budget
 ABLATIONS: dict[str, dict[str, Any]] = {
     "no_cbam": {"use_cbam": False},
     "no_comm": {"use_comm": False},
@@ -75,6 +77,8 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
         algorithm: str, preset: str, seed: int, variant: str = "", hp: dict[str, Any] | None = None
     ) -> None:
         budget = args.budget or BUDGETS[preset]
+        if variant in ROBUST_VARIANTS.get(preset, {}):
+            budget *= ROBUST_VARIANT_BUDGET
         key = f"{algorithm}{'-' + variant if variant else ''}_{preset}_s{seed}_b{budget}"
         evals = [preset]
         robust = not variant or variant in ROBUST_VARIANTS.get(preset, {})

@@ -54,6 +54,7 @@ def test_plan_covers_every_experiment_once() -> None:
     assert c8["evals"] == ["containment-8", "containment-10", "containment-10-6m"]
     extra = next(r for r in bench_learn.plan(args) if r["variant"] == "extra_team_8")
     assert extra["hp"] == {"extra_team": 8} and extra["preset"] == "formation-5"
+    assert extra["budget"] == 200  # both teams' env steps: the preset's budget for each
     assert extra["evals"] == ["formation-5", "formation-10", "formation-10-6m"]
 
 
