@@ -465,3 +465,29 @@ def test_importance_ranks_what_changed_the_score_within_cases(lib, client) -> No
         for p in wide
         if p.source == "tpe"
     )
+
+
+def test_a_cases_extra_team_that_does_not_fit_a_new_scenario_is_dropped_and_said() -> None:
+    """A user's unfit extra team is a 422 (tests/test_api_validation.py); one that came with a
+    case's choice is set to none, and the reason says so."""
+    from app.cognition.control import _fit_extra_team
+    from app.schemas import Selection
+    from sim import preset
+
+    def chosen(n: int) -> Selection:
+        return Selection(
+            algorithm="crl_cbam",
+            hyperparameters={"extra_team": n},
+            source="case",
+            reason="best lower bound",
+            confidence=1.0,
+            feature_version=1,
+            features={},
+        )
+
+    spec = preset("containment-8")  # 2 landmarks
+    unfit, fit = chosen(9), chosen(12)
+    _fit_extra_team(spec, unfit, None)
+    _fit_extra_team(spec, fit, None)
+    assert unfit.hyperparameters["extra_team"] == 0 and "extra team of 9" in unfit.reason
+    assert fit.hyperparameters["extra_team"] == 12 and fit.reason == "best lower bound"

@@ -73,8 +73,8 @@ def test_resume_from_checkpoint_matches_uninterrupted_run(options: dict) -> None
 
 
 def test_an_extra_team_trains_beside_the_scenarios_own() -> None:
-    """Its env steps count towards the budget, each team gets one update per vector step, the curve
-    plays the scenario's own team, and the policy differs from a single-team run's."""
+    """Its env steps count towards the budget, each team gets one update per vector step, the
+    curve keeps the single-team run's cadence, and the policy differs from a single-team run's."""
     spec = preset("formation-5")
     hp = TINY_HP | {"learning_starts": 0}
     one = train(spec, "crl_cbam", hp, 800, seed=5)
@@ -82,7 +82,8 @@ def test_an_extra_team_trains_beside_the_scenarios_own() -> None:
     assert one.env_steps == two.env_steps == 800
     # Updates wait for a batch in the buffer: one vector step of 4 environments is not 8 rows.
     assert one.updates == 800 // 4 - 1 and two.updates == 2 * (800 // 8 - 1)
-    assert [p["env_steps"] for p in two.curve] and all(p["episodes"] for p in two.curve)
+    assert [p["env_steps"] for p in two.curve] == [p["env_steps"] for p in one.curve]
+    assert all(p["episodes"] for p in two.curve)
     assert not all(
         torch.equal(x, y) for x, y in zip(_params(one.policy_blob), _params(two.policy_blob))
     )
