@@ -281,6 +281,7 @@ class Selection(BaseModel):
     user_overrides: list[str] = []
     portfolio: list[PortfolioEntry] = []
     match_radius: float | None = None
+    warm_start_radius: float | None = None  # how far a case may be to lend its policy
     library_size: int | None = None  # active cases the matcher searched
     proposal: dict[str, Any] | None = None  # a self-learning candidate: cycle, case, source, why
     warm_start: WarmStart | None = None

@@ -71,6 +71,10 @@ class Settings(BaseSettings):
 
     # Cognitive control: beyond this scaled distance a case is not a neighbour.
     match_radius: float = Field(0.35, gt=0, le=1)
+    # Policy transfer looks further: the nearest case of the same task within this distance lends
+    # its policy (docs/decisions.md, "The warm start looks further than the choice"). At least
+    # match_radius, so a case that lends its configuration can also lend its weights.
+    warm_start_radius: float = Field(0.5, gt=0, le=1)
 
     # Offline self-learning (docs/cognition.md). Interval between cycles started by beat; 0 is
     # off. Unset, it is 3600 s, and 0 under the test profile (a test that wants it sets it).
@@ -94,6 +98,11 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _defaults(self) -> Settings:
+        if self.warm_start_radius < self.match_radius:
+            raise ValueError(
+                f"warm_start_radius ({self.warm_start_radius}) must be at least match_radius "
+                f"({self.match_radius}): a case that lends its configuration lends its policy too"
+            )
         if not self.database_url:
             self.database_url = f"sqlite:///{self.data_dir.resolve() / 'cogrl.sqlite3'}"
         if not self.broker_url:

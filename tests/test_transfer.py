@@ -295,3 +295,66 @@ def test_a_run_whose_policy_is_gone_fails_with_the_reason(lib, blob) -> None:
 
     with pytest.raises(LookupError, match=f"warm-start policy {policy.id} no longer exists"):
         warm_start_weights(lib, job)
+
+
+@pytest.fixture
+def radius(monkeypatch: pytest.MonkeyPatch) -> Any:
+    """Set COGRL_WARM_START_RADIUS for one test (the settings are cached per process)."""
+    from app.settings import get_settings
+
+    def set_to(value: float) -> None:
+        monkeypatch.setenv("COGRL_WARM_START_RADIUS", str(value))
+        get_settings.cache_clear()
+
+    yield set_to
+    monkeypatch.delenv("COGRL_WARM_START_RADIUS", raising=False)
+    get_settings.cache_clear()
+
+
+def test_the_warm_start_looks_past_the_match_radius(lib, blob, radius) -> None:
+    """Bench-transfer's containment-10-4m target in its library (formation-5, formation-10 and
+    containment-8): containment-8 is 0.37 away, past the match radius, so the configuration is
+    the defaults, yet its policy starts the run (28x fewer env steps to 80 %, docs/benchmarks.md)."""
+    from sim import preset
+
+    solved(lib, preset("formation-5"), blob)
+    solved(lib, preset("formation-10"), blob)
+    c8, policy = solved(lib, preset("containment-8"), blob)
+    target = preset("containment-10", map_size=4.0)
+    sel = select_configuration(lib, target, hyperparameters=TINY)
+    assert sel.source == "default" and sel.match_radius == 0.35 and sel.warm_start_radius == 0.5
+    assert sel.neighbours[0].case_id == c8.id
+    assert sel.match_radius < sel.neighbours[0].distance <= sel.warm_start_radius
+    assert sel.warm_start is not None
+    assert (sel.warm_start.policy_id, sel.warm_start.case_id) == (policy.id, c8.id)
+    assert f"case {c8.id} at distance 0.368" in sel.warm_start.why
+    # The same library with the warm start held to the match radius: no policy to start from.
+    radius(0.35)
+    sel = select_configuration(lib, target, hyperparameters=TINY)
+    assert sel.warm_start is None and "within the match radius" in (sel.warm_start_note or "")
+
+
+def test_a_policy_of_the_other_task_starts_nothing(lib, blob, radius) -> None:
+    """However wide the radius, a containment case does not lend its policy to a formation run
+    (nor the reverse); one of the same task does."""
+    from sim import preset
+
+    radius(1.0)
+    solved(lib, preset("containment-8"), blob)
+    sel = select_configuration(lib, SEVEN, hyperparameters=TINY)
+    assert sel.neighbours and sel.warm_start is None
+    c10 = select_configuration(lib, preset("containment-10"), hyperparameters=TINY)
+    assert c10.warm_start is not None
+    _, policy = solved(lib, FIVE, blob)
+    sel = select_configuration(lib, SEVEN, hyperparameters=TINY)
+    assert sel.warm_start is not None and sel.warm_start.policy_id == policy.id
+
+
+def test_the_warm_start_radius_is_at_least_the_match_radius() -> None:
+    from pydantic import ValidationError
+
+    from app.settings import Settings
+
+    with pytest.raises(ValidationError, match="warm_start_radius .* must be at least match_radius"):
+        Settings(match_radius=0.4, warm_start_radius=0.3)
+    assert Settings(match_radius=0.4, warm_start_radius=0.4).warm_start_radius == 0.4

@@ -113,10 +113,11 @@ def within_radius(
     features: dict[str, float],
     algorithms: list[str],
     exclude: list[str] | None = None,
+    radius: float | None = None,
 ) -> list[tuple[Case, float]]:
-    """The nearest cases (of these algorithms) within the match radius, nearest first, with their
-    distance: where a policy to start from is looked for."""
-    radius = get_settings().match_radius
+    """The nearest cases (of these algorithms) within `radius` (the match radius unless given),
+    nearest first, with their distance."""
+    radius = get_settings().match_radius if radius is None else radius
     found = matcher.nearest(
         matcher.snapshot(session),
         features,
@@ -126,6 +127,29 @@ def within_radius(
     )
     rows = queries.cases_by_id(session, [m.case_id for m in found if m.distance <= radius])
     return [(rows[m.case_id], m.distance) for m in found if m.case_id in rows]
+
+
+def same_task(
+    near: list[tuple[Case, float]], features: dict[str, float]
+) -> list[tuple[Case, float]]:
+    """The cases of the query's task: a formation policy does not start a containment run, nor
+    the reverse (the rewards and the success rule differ; no such transfer was measured)."""
+    kind = "containment" if features["containment"] else "formation"
+    return [(c, d) for c, d in near if c.spec.kind == kind]
+
+
+def lenders(
+    session: Session,
+    features: dict[str, float],
+    algorithms: list[str],
+    exclude: list[str] | None = None,
+) -> list[tuple[Case, float]]:
+    """Where a policy to start from is looked for: the nearest cases of the same task within the
+    warm-start radius, which reaches further than the match radius (docs/decisions.md)."""
+    near = within_radius(
+        session, features, algorithms, exclude, radius=get_settings().warm_start_radius
+    )
+    return same_task(near, features)
 
 
 class Asked(Protocol):
@@ -159,9 +183,10 @@ def with_warm_start(
     owns: Callable[[str | None], bool] | None,
 ) -> Selection:
     """Policy transfer on top of the choice: the user's policy, none, or (auto) the incumbent
-    policy of the nearest case within the radius that fits the chosen configuration, unless the
-    case the choice comes from has seen that configuration do better from scratch. `near`: the
-    cases within the radius, or None when the choice did not search them (a user's algorithm)."""
+    policy of the nearest case of the same task within the warm-start radius that fits the chosen
+    configuration, unless the case the choice comes from has seen that configuration do better
+    from scratch. `near`: those cases (`lenders`), or None when the choice did not search them (a
+    user's algorithm)."""
     algorithm, hp = selection.algorithm, selection.hyperparameters
     if isinstance(warm_start, WarmStartPolicy):
         selection.warm_start_mode = "user"
@@ -175,7 +200,7 @@ def with_warm_start(
         )
     else:
         if near is None:
-            near = within_radius(session, selection.features, [algorithm])
+            near = lenders(session, selection.features, [algorithm])
         fits = [(c, d) for c, d in near if c.algorithm == algorithm]
         warm, note = transfer.nearest_policy(session, fits, algorithm, hp, "case")
         chosen = selection.portfolio[0].case_id if selection.portfolio else None
@@ -195,8 +220,9 @@ def _select(
     algorithm: str,
     hyperparameters: dict[str, Any] | None,
 ) -> tuple[Selection, list[tuple[Case, float]] | None]:
-    """(a*, lambda*) and the cases within the match radius, nearest first (None for a user's
-    algorithm: no case is consulted for the choice, and the warm start searches only if it needs to)."""
+    """(a*, lambda*) and the cases that may lend a policy (`lenders`: the same task, within the
+    warm-start radius), nearest first; None for a user's algorithm: no case is consulted for the
+    choice, and the warm start searches only if it needs to."""
     features = extract(spec)
     overrides = sorted((hyperparameters or {}).keys())
     said = f"; the user set {', '.join(overrides)}" if overrides else ""
@@ -259,7 +285,10 @@ def _select(
             entry.hyperparameters = parse_choice(
                 entry.algorithm, {**entry.hyperparameters, **hyperparameters}
             )
-    by_distance = [(cases[m.case_id], m.distance) for m in near if m.case_id in cases]
+    warm_radius = get_settings().warm_start_radius
+    by_distance = same_task(
+        [(cases[m.case_id], m.distance) for m in found if m.distance <= warm_radius], features
+    )
     return Selection(
         algorithm=portfolio[0].algorithm,
         hyperparameters=portfolio[0].hyperparameters,
@@ -272,6 +301,7 @@ def _select(
         user_overrides=overrides,
         portfolio=portfolio,
         match_radius=radius,
+        warm_start_radius=warm_radius,
         library_size=len(snap),
         neighbours=[_neighbour(m, cases[m.case_id]) for m in shown],
     ), by_distance

@@ -27,7 +27,7 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from app.cognition import transfer
-from app.cognition.control import within_radius
+from app.cognition.control import lenders, within_radius
 from app.cognition.features import extract
 from app.cognition.library import config_key, evidence, history, incumbent_key, is_warm, result_key
 from app.cognition.scoring import Score, beats
@@ -207,7 +207,7 @@ def _transfer(
             "the incumbent was fine-tuned from a policy: train its configuration from random weights",
         )
         return
-    near = within_radius(session, extract(load(case.spec)), [case.algorithm], exclude=[case.id])
+    near = lenders(session, extract(load(case.spec)), [case.algorithm], exclude=[case.id])
     warm, _ = transfer.nearest_policy(session, near, case.algorithm, hp, "self_learning")
     if warm is not None:
         yield Proposal(
