@@ -47,12 +47,16 @@ ROBUST = {
     "formation-5": ("formation-10", "formation-10-6m"),
     "containment-8": ("containment-10", "containment-10-6m"),
 }
-# Robustness also from policies trained beside a larger team (crl_cbam's `extra_team`, off by
-# default): still smaller than the evaluated one, so those stay zero-shot (docs/decisions.md,
-# "Training beside a larger team"). The budget counts both teams' env steps: twice the preset's
-# gives each team the preset's own (at the preset's, 20,000 each, zero-shot stayed at 30 %).
+# Robustness also from policies trained beside another team (crl_cbam's `extra_team`, off by
+# default). The evaluated team size is never trained on, so those stay zero-shot: formation-5's
+# extra team of 8 is smaller than 10; containment's teams are whole multiples of its 2 landmarks,
+# and no even size lies between 8 and 10, so containment-8's is 12, which brackets 10 from above
+# (docs/decisions.md, "Training beside a larger team"). The budget counts both teams' env steps:
+# twice the preset's gives each team the preset's own (at the preset's, 20,000 each, formation's
+# zero-shot stayed at 30 %).
 ROBUST_VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
     "formation-5": {"extra_team_8": {"extra_team": 8}},
+    "containment-8": {"extra_team_12": {"extra_team": 12}},
 }
 ROBUST_VARIANT_BUDGET = 2  # times the preset's budget
 ABLATIONS: dict[str, dict[str, Any]] = {

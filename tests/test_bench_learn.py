@@ -48,14 +48,21 @@ def test_plan_covers_every_experiment_once() -> None:
         presets="",
     )
     keys = [r["key"] for r in bench_learn.plan(args)]
-    # Table 2, curves, the ablation's three variants, and the robustness variant's one run.
-    assert len(keys) == len(set(keys)) == 4 * 2 * 3 + 4 * 2 + 3 + 1
+    # Table 2, curves, the ablation's three variants, and the robustness variants' one run each.
+    assert len(keys) == len(set(keys)) == 4 * 2 * 3 + 4 * 2 + 3 + 2
     c8 = next(r for r in bench_learn.plan(args) if r["key"] == "crl_cbam_containment-8_s0_b100")
     assert c8["evals"] == ["containment-8", "containment-10", "containment-10-6m"]
     extra = next(r for r in bench_learn.plan(args) if r["variant"] == "extra_team_8")
     assert extra["hp"] == {"extra_team": 8} and extra["preset"] == "formation-5"
     assert extra["budget"] == 200  # both teams' env steps: the preset's budget for each
     assert extra["evals"] == ["formation-5", "formation-10", "formation-10-6m"]
+    twelve = next(r for r in bench_learn.plan(args) if r["variant"] == "extra_team_12")
+    assert (twelve["hp"], twelve["preset"], twelve["budget"]) == (
+        {"extra_team": 12},
+        "containment-8",
+        200,
+    )
+    assert twelve["evals"] == ["containment-8", "containment-10", "containment-10-6m"]
 
 
 def test_presets_keep_only_the_runs_on_them() -> None:
