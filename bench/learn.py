@@ -52,13 +52,14 @@ ROBUST = {
 # extra team of 8 is smaller than 10; containment's teams are whole multiples of its 2 landmarks,
 # and no even size lies between 8 and 10, so containment-8's is 12, which brackets 10 from above
 # (docs/decisions.md, "Training beside a larger team"). The budget counts both teams' env steps:
-# twice the preset's gives each team the preset's own (at the preset's, 20,000 each, formation's
-# zero-shot stayed at 30 %).
+# formation's is twice the preset's, so each team gets the preset's own (at the preset's, 20,000
+# each, its zero-shot stayed at 30 %); containment's is the preset's (on validation seeds 120,000
+# over both teams gave 100 % on containment-10, 240,000 gave 93 %).
 ROBUST_VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
     "formation-5": {"extra_team_8": {"extra_team": 8}},
     "containment-8": {"extra_team_12": {"extra_team": 12}},
 }
-ROBUST_VARIANT_BUDGET = 2  # times the preset's budget
+ROBUST_VARIANT_BUDGET = {"extra_team_8": 2, "extra_team_12": 1}  # times the preset's budget
 ABLATIONS: dict[str, dict[str, Any]] = {
     "no_cbam": {"use_cbam": False},
     "no_comm": {"use_comm": False},
@@ -82,7 +83,7 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
     ) -> None:
         budget = args.budget or BUDGETS[preset]
         if variant in ROBUST_VARIANTS.get(preset, {}):
-            budget *= ROBUST_VARIANT_BUDGET
+            budget *= ROBUST_VARIANT_BUDGET[variant]
         key = f"{algorithm}{'-' + variant if variant else ''}_{preset}_s{seed}_b{budget}"
         evals = [preset]
         robust = not variant or variant in ROBUST_VARIANTS.get(preset, {})

@@ -60,7 +60,7 @@ def test_plan_covers_every_experiment_once() -> None:
     assert (twelve["hp"], twelve["preset"], twelve["budget"]) == (
         {"extra_team": 12},
         "containment-8",
-        200,
+        100,  # both teams' env steps: the preset's budget over the two (docs/decisions.md)
     )
     assert twelve["evals"] == ["containment-8", "containment-10", "containment-10-6m"]
 
