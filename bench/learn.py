@@ -55,11 +55,11 @@ ROBUST = {
 # formation's is twice the preset's, so each team gets the preset's own (at the preset's, 20,000
 # each, its zero-shot stayed at 30 %); containment's is the preset's (on validation seeds 120,000
 # over both teams gave 100 % on containment-10, 240,000 gave 93 %).
+# preset -> variant -> its hyperparameters and its budget in times the preset's.
 ROBUST_VARIANTS: dict[str, dict[str, dict[str, Any]]] = {
-    "formation-5": {"extra_team_8": {"extra_team": 8}},
-    "containment-8": {"extra_team_12": {"extra_team": 12}},
+    "formation-5": {"extra_team_8": {"hp": {"extra_team": 8}, "budget_factor": 2}},
+    "containment-8": {"extra_team_12": {"hp": {"extra_team": 12}, "budget_factor": 1}},
 }
-ROBUST_VARIANT_BUDGET = {"extra_team_8": 2, "extra_team_12": 1}  # times the preset's budget
 ABLATIONS: dict[str, dict[str, Any]] = {
     "no_cbam": {"use_cbam": False},
     "no_comm": {"use_comm": False},
@@ -83,7 +83,7 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
     ) -> None:
         budget = args.budget or BUDGETS[preset]
         if variant in ROBUST_VARIANTS.get(preset, {}):
-            budget *= ROBUST_VARIANT_BUDGET[variant]
+            budget *= ROBUST_VARIANTS[preset][variant]["budget_factor"]
         key = f"{algorithm}{'-' + variant if variant else ''}_{preset}_s{seed}_b{budget}"
         evals = [preset]
         robust = not variant or variant in ROBUST_VARIANTS.get(preset, {})
@@ -126,9 +126,9 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
                     add(algorithm, preset, seed)
     if "robustness" in exps:
         for preset, variants in ROBUST_VARIANTS.items():
-            for variant, hp in variants.items():
+            for variant, v in variants.items():
                 for seed in range(args.curve_seeds):
-                    add("crl_cbam", preset, seed, variant, hp)
+                    add("crl_cbam", preset, seed, variant, v["hp"])
     if "ablation" in exps:
         for seed in range(args.curve_seeds):
             add("crl_cbam", "formation-15", seed)

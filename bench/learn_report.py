@@ -194,10 +194,10 @@ def robustness_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> li
                     f"| {src} | {t} | {TITLES[a]} | {len(rs)} | {metric(rs, t, 'success_rate', 0)} | "
                     f"{metric(rs, t, 'mean_reward')} | {metric(rs, t, 'mean_steps', 1)} |"
                 )
-            for variant, hp in ROBUST_VARIANTS.get(src, {}).items():
+            for variant, v in ROBUST_VARIANTS.get(src, {}).items():
                 rs = [r for r in pick(runs, "crl_cbam", src, variant) if t in r["eval"]]
                 if rs:
-                    said = ", ".join(f"{k} {v}" for k, v in hp.items())
+                    said = ", ".join(f"{k} {x}" for k, x in v["hp"].items())
                     lines.append(
                         f"| {src} ({said}; there: {metric(rs, src, 'success_rate', 0)} %) | {t} | "
                         f"{TITLES['crl_cbam']} | {len(rs)} | {metric(rs, t, 'success_rate', 0)} | "

@@ -331,7 +331,7 @@ def test_the_warm_start_looks_past_the_match_radius(lib, blob, radius) -> None:
     # The same library with the warm start held to the match radius: no policy to start from.
     radius(0.35)
     sel = select_configuration(lib, target, hyperparameters=TINY)
-    assert sel.warm_start is None and "within the match radius" in (sel.warm_start_note or "")
+    assert sel.warm_start is None and "within the warm-start radius" in (sel.warm_start_note or "")
 
 
 def test_a_policy_of_the_other_task_starts_nothing(lib, blob, radius) -> None:

@@ -2,7 +2,8 @@
 
 crl_cbam's and TRANSFER's networks do not depend on the team size or the map, so the weights that
 solved one case can start the training of a similar one (issue 13). This module says which policy
-(the incumbent policy of the nearest compatible case within the match radius), whether a policy
+(the incumbent policy of the nearest compatible case of the same task within the warm-start
+radius, `control.lenders`), whether a policy
 fits a configuration (same algorithm, same network: `registry.architecture`), and keeps the rule
 that a transfer which hurt a case is not proposed from it again. Torch-free: compatibility is read
 from the registry, and the worker loads the weights (`learn.training.train(init=...)`).
@@ -155,7 +156,7 @@ def nearest_policy(
         )
     if skipped:
         return None, "no compatible policy among the neighbours (" + "; ".join(skipped[:3]) + ")"
-    return None, "no neighbour within the match radius has a stored policy"
+    return None, "no case of the same task within the warm-start radius has a stored policy"
 
 
 def user_policy(
