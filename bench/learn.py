@@ -9,9 +9,13 @@ are the same code with other flags.
 
     python -m bench.learn [--budget N] [--seeds 3] [--episodes 100] [--jobs 2]
                           [--experiments table2,curves,robustness,ablation] [--presets a,b] [--report-only] [--quick]
+                          [--algorithms a,b] [--runs KEY,...] [--list]
 
 Without `--budget` every preset trains for its own budget (BUDGETS: what CRL-CBAM needs there
 at its defaults, within issue 11's 30 minutes per seed on this 2-core machine).
+`--list` prints the planned run keys (and which are done); `--runs KEY,...` or `--algorithms a,b`
+trains only those, so a table's missing seeds are one command, e.g.
+`python -m bench.learn --experiments table2 --runs maddpg_containment-8_s1_b120000 --no-write`.
 `--quick`: CRL-CBAM alone on formation-5 and containment-8, one seed (`--curve-seeds K`: K), with the robustness
 evaluations of both (under 30 minutes).
 
@@ -134,8 +138,40 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
             add("crl_cbam", "formation-15", seed)
             for variant, hp in ABLATIONS.items():
                 add("crl_cbam", "formation-15", seed, variant, hp)
+    # Filters, so that any one run (or a table's missing seeds) is one command:
+    # `--list` prints the keys, `--runs KEY,...` trains exactly those.
     only = [p for p in args.presets.split(",") if p]
-    return [r for r in runs.values() if not only or r["preset"] in only]
+    algorithms = [a for a in getattr(args, "algorithms", "").split(",") if a]
+    keys = [k for k in getattr(args, "runs", "").split(",") if k]
+    unknown = sorted(set(algorithms) - set(ALGORITHMS)) + sorted(set(keys) - set(runs))
+    if unknown:
+        raise SystemExit(f"not in the plan of these experiments: {', '.join(unknown)}")
+    return [
+        r
+        for r in runs.values()
+        if (not only or r["preset"] in only)
+        and (not algorithms or r["algorithm"] in algorithms)
+        and (not keys or r["key"] in keys)
+    ]
+
+
+def host() -> str:
+    """The CPU a run trained on: training is deterministic per host (its float kernels), and what
+    shared the cores bears on every wall time, so each record says both."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+            elif line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    isa = [f for f in ("avx2", "avx512f", "amx_tile") if f in flags]
+    return (
+        f"{model} ({', '.join(isa) or 'no AVX2'}), {os.cpu_count()} cores, "
+        f"load average {os.getloadavg()[0]:.2f} at the start"
+    )
 
 
 def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
@@ -152,6 +188,7 @@ def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
     if path.exists():
         return json.loads(path.read_text())
     spec = preset(run["preset"])
+    machine = host()
     t0 = time.perf_counter()
     outcome = train(spec, run["algorithm"], run["hp"], run["budget"], run["seed"])
     wall = time.perf_counter() - t0
@@ -182,6 +219,7 @@ def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
         "episodes": episodes,
         "hyperparameters": registry.parse(run["algorithm"], run["hp"]).model_dump(),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "host": machine,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=1))
@@ -259,6 +297,13 @@ def main(argv: list[str] | None = None) -> None:
         help="comma-separated: train only the planned runs on these presets "
         "(e.g. containment-8 for Table 2's first half)",
     )
+    ap.add_argument(
+        "--algorithms", default="", help="comma-separated: train only these algorithms' runs"
+    )
+    ap.add_argument(
+        "--runs", default="", help="comma-separated run keys (see --list): train only these"
+    )
+    ap.add_argument("--list", action="store_true", help="print the planned run keys and stop")
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument(
         "--report-only", action="store_true", help="rebuild the report from the JSONs there"
@@ -274,6 +319,11 @@ def main(argv: list[str] | None = None) -> None:
     args.experiments = {"quick"} if args.quick else set(args.experiments.split(","))
     args.out.mkdir(parents=True, exist_ok=True)
     runs = plan(args)
+    if args.list:
+        done = {p.stem for p in (args.out / "runs").glob("*.json")}
+        for r in runs:
+            print(r["key"], "(done)" if r["key"] in done else "")
+        return
     load = os.getloadavg()[0]  # what else shares the cores bears on every wall time
     t0 = time.time()
     if not args.report_only:

@@ -8,6 +8,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 import bench.learn as bench_learn
 import bench.learn_report as report
 from tests.test_learning_algorithms import tiny
@@ -28,6 +30,7 @@ def test_runs_write_json_once_and_the_report_reads_them(tmp_path: Path) -> None:
         for a in ("crl_cbam", "maddpg")
     ]
     first = [bench_learn.execute(r, 2, tmp_path) for r in runs]
+    assert "cores, load average" in first[0]["host"]  # where it trained, in the record itself
     assert first[0]["eval"]["formation-10"]["episodes"] == 2
     assert first[1]["eval"]["formation-10"] is None  # MADDPG's critics are sized for n = 5
     assert bench_learn.execute(runs[0], 2, tmp_path) == json.loads(
@@ -72,6 +75,39 @@ def test_presets_keep_only_the_runs_on_them() -> None:
     runs = bench_learn.plan(args)
     assert sorted(r["algorithm"] for r in runs) == sorted(bench_learn.ALGORITHMS)
     assert {r["preset"] for r in runs} == {"containment-8"}
+
+
+def test_algorithms_and_run_keys_keep_only_those_runs() -> None:
+    def plan(**filters: str) -> list[dict[str, Any]]:
+        return bench_learn.plan(
+            argparse.Namespace(
+                budget=None, seeds=3, curve_seeds=1, experiments={"table2"}, presets="", **filters
+            )
+        )
+
+    assert {r["algorithm"] for r in plan(algorithms="maddpg,transfer")} == {"maddpg", "transfer"}
+    assert len(plan(algorithms="maddpg")) == 2 * 3  # two presets, three seeds
+    keys = ["maddpg_containment-8_s1_b120000", "transfer_containment-14_s2_b150000"]
+    assert [r["key"] for r in plan(runs=",".join(keys))] == keys
+    assert plan(algorithms="transfer", runs=keys[0]) == []  # the filters intersect
+    for bad in ({"algorithms": "dqn"}, {"runs": "maddpg_containment-8_s9_b120000"}):
+        with pytest.raises(SystemExit, match="not in the plan"):
+            plan(**bad)
+
+
+def test_list_prints_the_plan_and_trains_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "maddpg_containment-8_s0_b120000.json").write_text("{}")
+    bench_learn.main(
+        ["--experiments", "table2", "--seeds", "1", "--algorithms", "maddpg", "--list"]
+        + ["--out", str(tmp_path)]
+    )
+    lines = capsys.readouterr().out.split("\n")
+    assert "maddpg_containment-8_s0_b120000 (done)" in lines
+    assert "maddpg_containment-14_s0_b150000 " in lines
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"]  # no meta, no report
 
 
 def test_quick_plan_is_crl_cbam_on_two_presets_with_robustness() -> None:
