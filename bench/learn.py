@@ -42,6 +42,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from sim.observation import VERSION as OBSERVATION_VERSION
+
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "learn"
 ALGORITHMS = ("crl_cbam", "maddpg", "r_maddpg", "transfer")
@@ -155,6 +157,11 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
     ]
 
 
+def observed(record: dict[str, Any]) -> int:
+    """The observation version a run's policy saw; records from before the field are 1's."""
+    return int(record.get("observation", 1))
+
+
 def host() -> str:
     """The CPU a run trained on: training is deterministic per host (its float kernels), and what
     shared the cores bears on every wall time, so each record says both."""
@@ -186,7 +193,10 @@ def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
 
     path = out / "runs" / f"{run['key']}.json"
     if path.exists():
-        return json.loads(path.read_text())
+        done = json.loads(path.read_text())
+        # A run of an earlier observation measured another agent: rerun it, never mix the two.
+        if observed(done) == OBSERVATION_VERSION:
+            return done
     spec = preset(run["preset"])
     machine = host()
     t0 = time.perf_counter()
@@ -220,6 +230,7 @@ def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
         "hyperparameters": registry.parse(run["algorithm"], run["hp"]).model_dump(),
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "host": machine,
+        "observation": OBSERVATION_VERSION,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(record, indent=1))
@@ -320,9 +331,14 @@ def main(argv: list[str] | None = None) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     runs = plan(args)
     if args.list:
-        done = {p.stem for p in (args.out / "runs").glob("*.json")}
+        status = {
+            p.stem: "(done)"
+            if observed(json.loads(p.read_text())) == OBSERVATION_VERSION
+            else "(earlier observation: reruns)"
+            for p in (args.out / "runs").glob("*.json")
+        }
         for r in runs:
-            print(r["key"], "(done)" if r["key"] in done else "")
+            print(r["key"], status.get(r["key"], ""))
         return
     load = os.getloadavg()[0]  # what else shares the cores bears on every wall time
     t0 = time.time()

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from bench.learn import ROBUST_VARIANTS
+from bench.learn import OBSERVATION_VERSION, ROBUST_VARIANTS, observed
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
@@ -49,7 +49,14 @@ def load(
             if any(f"_{k}_" in p.name and p.stem.endswith(f"_b{v}") for k, v in BUDGETS.items())
         ]
     )
-    runs = [json.loads(p.read_text()) for p in paths]
+    # Only today's observation: a policy of another one saw other inputs (bench.learn reruns it).
+    every = [json.loads(p.read_text()) for p in paths]
+    runs = [r for r in every if observed(r) == OBSERVATION_VERSION]
+    if len(runs) < len(every):
+        print(
+            f"left out {len(every) - len(runs)} run(s) of an earlier observation than "
+            f"{OBSERVATION_VERSION} under {out}; `python -m bench.learn` reruns them"
+        )
     scripted: dict[str, Any] = {"random": {}, "stay": {}}
     for p in sorted(out.glob("scripted_e*.json")):
         scripted.update(json.loads(p.read_text()))
@@ -379,7 +386,7 @@ def describe(
             + "; every algorithm at its registry defaults)"
         )
     return (
-        f"Budget: {what}; "
+        f"Observation version {OBSERVATION_VERSION} (docs/observation.md). Budget: {what}; "
         f"{len(runs)} training runs, seeds {seeds}; evaluation: {episodes} episodes on test seeds "
         f"2,000,000,000 + i, greedy actions; learning curves on 10 validation episodes (1e9 + i). "
         f"Sum of the runs' wall times {wall / 60:.1f} min"

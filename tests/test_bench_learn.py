@@ -36,10 +36,18 @@ def test_runs_write_json_once_and_the_report_reads_them(tmp_path: Path) -> None:
     assert bench_learn.execute(runs[0], 2, tmp_path) == json.loads(
         json.dumps(first[0])
     )  # skipped, not rerun
+    assert first[0]["observation"] == bench_learn.OBSERVATION_VERSION
+    # A record of an earlier observation is neither reused nor reported: it is rerun.
+    path = tmp_path / "runs" / f"{runs[1]['key']}.json"
+    path.write_text(json.dumps({**first[1], "observation": 1, "finished_at": "then"}))
+    assert report.load(tmp_path, 64)[0] == [json.loads(json.dumps(first[0]))]
+    again = bench_learn.execute(runs[1], 2, tmp_path)
+    assert again["finished_at"] != "then" and again["eval"] == first[1]["eval"]  # same seed
     bench_learn.references(["formation-5"], 2, tmp_path)
     text = report.write_report(tmp_path, 64, 2, write_docs=False)
     assert "| formation-5 | CRL-CBAM | 1 |" in text and "scripted reference" in text
     assert "random policy" in text and "stand-still policy" in text
+    assert f"Observation version {bench_learn.OBSERVATION_VERSION} " in text
 
 
 def test_plan_covers_every_experiment_once() -> None:
@@ -99,14 +107,16 @@ def test_list_prints_the_plan_and_trains_nothing(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     (tmp_path / "runs").mkdir()
-    (tmp_path / "runs" / "maddpg_containment-8_s0_b120000.json").write_text("{}")
+    done = {"observation": bench_learn.OBSERVATION_VERSION}
+    (tmp_path / "runs" / "maddpg_containment-8_s0_b120000.json").write_text(json.dumps(done))
+    (tmp_path / "runs" / "maddpg_containment-14_s0_b150000.json").write_text("{}")  # version 1
     bench_learn.main(
         ["--experiments", "table2", "--seeds", "1", "--algorithms", "maddpg", "--list"]
         + ["--out", str(tmp_path)]
     )
     lines = capsys.readouterr().out.split("\n")
     assert "maddpg_containment-8_s0_b120000 (done)" in lines
-    assert "maddpg_containment-14_s0_b150000 " in lines
+    assert "maddpg_containment-14_s0_b150000 (earlier observation: reruns)" in lines
     assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"]  # no meta, no report
 
 
