@@ -80,6 +80,12 @@ BUDGETS = {
 }
 
 
+def planned_budget(preset: str, variant: str, budget: int | None) -> int:
+    """A run's env steps: `--budget` or the preset's, times a robustness variant's factor."""
+    factor = ROBUST_VARIANTS.get(preset, {}).get(variant, {}).get("budget_factor", 1)
+    return int((budget or BUDGETS[preset]) * factor)
+
+
 def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
     """Every training run the chosen experiments need, each once (robustness reuses policies)."""
     runs: dict[str, dict[str, Any]] = {}
@@ -87,9 +93,7 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
     def add(
         algorithm: str, preset: str, seed: int, variant: str = "", hp: dict[str, Any] | None = None
     ) -> None:
-        budget = args.budget or BUDGETS[preset]
-        if variant in ROBUST_VARIANTS.get(preset, {}):
-            budget *= ROBUST_VARIANTS[preset][variant]["budget_factor"]
+        budget = planned_budget(preset, variant, args.budget)
         key = f"{algorithm}{'-' + variant if variant else ''}_{preset}_s{seed}_b{budget}"
         evals = [preset]
         robust = not variant or variant in ROBUST_VARIANTS.get(preset, {})

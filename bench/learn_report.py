@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from bench.learn import OBSERVATION_VERSION, ROBUST_VARIANTS, observed
+from bench.learn import OBSERVATION_VERSION, ROBUST_VARIANTS, observed, planned_budget
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
@@ -37,20 +37,14 @@ START, END = "<!-- bench-learn:start -->", "<!-- bench-learn:end -->"
 def load(
     out: Path, budget: int | None
 ) -> tuple[list[dict[str, Any]], dict[str, Any], dict[str, Any]]:
-    """The runs of one budget, or with `budget=None` those of the per-preset budgets (BUDGETS)."""
-    from bench.learn import BUDGETS
-
-    paths = (
-        sorted((out / "runs").glob(f"*_b{budget}.json"))
-        if budget
-        else [
-            p
-            for p in sorted((out / "runs").glob("*.json"))
-            if any(f"_{k}_" in p.name and p.stem.endswith(f"_b{v}") for k, v in BUDGETS.items())
-        ]
-    )
+    """The runs of one budget, or with `budget=None` those of the per-preset budgets (BUDGETS);
+    a robustness variant's runs at that budget times its factor, as bench.learn plans them."""
+    every = [
+        r
+        for r in (json.loads(p.read_text()) for p in sorted((out / "runs").glob("*.json")))
+        if r.get("budget") == planned_budget(r["preset"], r["variant"], budget)
+    ]
     # Only today's observation: a policy of another one saw other inputs (bench.learn reruns it).
-    every = [json.loads(p.read_text()) for p in paths]
     runs = [r for r in every if observed(r) == OBSERVATION_VERSION]
     if len(runs) < len(every):
         print(

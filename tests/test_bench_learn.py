@@ -50,6 +50,24 @@ def test_runs_write_json_once_and_the_report_reads_them(tmp_path: Path) -> None:
     assert f"Observation version {bench_learn.OBSERVATION_VERSION} " in text
 
 
+def test_the_report_loads_each_run_at_its_planned_budget(tmp_path: Path) -> None:
+    # formation-5's extra-team variant trains twice the preset's budget (both teams' env steps).
+    (tmp_path / "runs").mkdir()
+    for key, variant, budget in (
+        ("crl_cbam_formation-5_s0_b40000", "", 40000),
+        ("crl_cbam-extra_team_8_formation-5_s0_b80000", "extra_team_8", 80000),
+        ("crl_cbam_formation-5_s0_b64", "", 64),  # another budget's run
+    ):
+        record = {"key": key, "preset": "formation-5", "variant": variant, "budget": budget}
+        record["observation"] = bench_learn.OBSERVATION_VERSION
+        (tmp_path / "runs" / f"{key}.json").write_text(json.dumps(record))
+    assert [r["key"] for r in report.load(tmp_path, None)[0]] == [
+        "crl_cbam-extra_team_8_formation-5_s0_b80000",
+        "crl_cbam_formation-5_s0_b40000",
+    ]
+    assert [r["key"] for r in report.load(tmp_path, 64)[0]] == ["crl_cbam_formation-5_s0_b64"]
+
+
 def test_plan_covers_every_experiment_once() -> None:
     args = argparse.Namespace(
         budget=100,
