@@ -142,10 +142,22 @@ def convergence(curve: list[dict[str, Any]], tol: float = 0.05) -> int | None:
     return None
 
 
+def updates_to_success(curve: list[dict[str, Any]], level: float = 80.0) -> int | None:
+    """Updates at the first curve point from which validation success stays at `level` % or above.
+
+    Episodes end on success, so a policy that succeeds sooner has fewer of the calm last steps and
+    its mean per-step reward can fall while success rises (formation-15 at observation 2): the
+    reward rule above then reads "not converged" for a run that has learned the task."""
+    for i, p in enumerate(curve):
+        if all(q["success_rate"] >= level for q in curve[i:]):
+            return int(p["updates"])
+    return None
+
+
 def curves_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
     lines = [
-        "| preset | method | seeds | success % | reward | steps | collisions / episode | updates in the run | updates to converge |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| preset | method | seeds | success % | reward | steps | collisions / episode | updates in the run | updates to converge | updates to 80 % success |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for p in ("formation-5", "formation-15"):
         for a in ALGORITHMS:
@@ -153,10 +165,12 @@ def curves_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[s
             if not rs:
                 continue
             conv = [c for c in (convergence(r["curve"]) for r in rs) if c is not None]
+            reach = [c for c in (updates_to_success(r["curve"]) for r in rs) if c is not None]
             lines.append(
                 f"| {p} | {TITLES[a]} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
                 f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | "
-                f"{spread([r['updates'] for r in rs], 0)} | {spread(conv, 0) if conv else 'not converged'} |"
+                f"{spread([r['updates'] for r in rs], 0)} | {spread(conv, 0) if conv else 'not converged'} | "
+                f"{spread(reach, 0) + (f' ({len(reach)} of {len(rs)} runs)' if len(reach) < len(rs) else '') if reach else 'not reached'} |"
             )
         for label, s in (
             (TITLES["scripted"], scripted.get(p)),
@@ -166,7 +180,7 @@ def curves_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[s
             if s:
                 lines.append(
                     f"| {p} | {label} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
-                    f"{s['mean_steps']:.1f} | {s['collisions']:.1f} | – | – |"
+                    f"{s['mean_steps']:.1f} | {s['collisions']:.1f} | – | – | – |"
                 )
     return lines
 
@@ -456,7 +470,9 @@ def write_report(
         "Updates to converge: the first curve point after which the validation reward stays within 0.05 of its "
         "final level, and improved on the first point by more than that (paper: 6,200 for CRL-CBAM, 7,500 for the "
         "others at N = 15). An update is one gradient step for the replay learners and one PPO rollout (of "
-        "epochs x minibatches steps) for TRANSFER.",
+        "epochs x minibatches steps) for TRANSFER. Updates to 80 % success: the first curve point from which "
+        "the validation success (10 episodes) stays at 80 % or above. Episodes end on success, so the per-step "
+        "reward can fall while success rises, and the reward rule alone can miss a run that has learned the task.",
         "",
         *curves_table(runs, scripted),
         "",

@@ -186,3 +186,39 @@ def test_the_robustness_table_shows_the_extra_team_variant_beside_the_defaults()
     assert rows[0].startswith("| formation-5 | formation-10 | CRL-CBAM | 1 | 40")
     assert rows[1].startswith("| formation-5 (extra_team 8; there: 100")
     assert "| 2 | 93" in rows[1]
+
+
+def test_updates_to_success_needs_the_level_held_to_the_end() -> None:
+    def curve(success: list[float], reward: list[float]) -> list[dict[str, Any]]:
+        return [
+            {"updates": 100 * (i + 1), "success_rate": s, "mean_reward": r}
+            for i, (s, r) in enumerate(zip(success, reward, strict=True))
+        ]
+
+    # Formation-15's shape: success climbs while the per-step reward falls (episodes end sooner).
+    learned = curve([0, 0, 40, 90, 70, 90, 90], [-0.22, -0.16, -0.17, -0.21, -0.23, -0.22, -0.22])
+    assert report.updates_to_success(learned) == 600  # the 90 at 400 fell back to 70
+    assert report.convergence(learned) is None
+    assert report.updates_to_success(curve([0, 80, 100], [0, 0, 0])) == 200
+    assert report.updates_to_success(curve([0, 90, 70], [0, 0, 0])) is None
+    lines = report.curves_table(
+        [
+            {
+                "algorithm": "crl_cbam",
+                "preset": "formation-15",
+                "variant": "",
+                "updates": 700,
+                "curve": learned,
+                "eval": {
+                    "formation-15": {
+                        "success_rate": 96.0,
+                        "mean_reward": -0.25,
+                        "mean_steps": 21.7,
+                        "collisions": 10.5,
+                    }
+                },
+            }
+        ],
+        {"random": {}, "stay": {}},
+    )
+    assert lines[-1].endswith("| not converged | 600 ± 0 |")
