@@ -40,9 +40,13 @@ import os
 import platform
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sim.observation import VERSION as OBSERVATION_VERSION
+
+if TYPE_CHECKING:
+    from sim.evaluation import Policy
+    from sim.spec import ScenarioSpec
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "learn"
@@ -185,41 +189,59 @@ def host() -> str:
     )
 
 
+def evaluate_on(
+    policy: Policy, spec: ScenarioSpec, algorithm: str, names: list[str], episodes: int
+) -> dict[str, Any]:
+    """The policy's summary on each named preset's test seeds; None where it cannot act there."""
+    from learn import registry
+    from learn.training import evaluate
+    from sim import preset
+    from sim.evaluation import test_seeds
+
+    evals: dict[str, Any] = {}
+    for name in names:
+        target = preset(name)
+        if target.n_agents != spec.n_agents and not registry.get(algorithm).transfers_across_n:
+            evals[name] = None  # its critics and per-agent heads are sized for the training team
+            continue
+        result, _ = evaluate(policy, target, episodes, test_seeds(episodes))
+        evals[name] = result.summary()
+    return evals
+
+
 def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
     """Train, evaluate on test seeds, write the run's JSON (and its policy) and return it."""
     import torch
 
     torch.set_num_threads(1)
     from learn import registry
-    from learn.training import evaluate, load_policy, train
+    from learn.training import load_policy, train
     from sim import preset
-    from sim.evaluation import test_seeds
 
     path = out / "runs" / f"{run['key']}.json"
+    blob_path = out / "policies" / f"{run['key']}.pt"
+    spec = preset(run["preset"])
     if path.exists():
         done = json.loads(path.read_text())
         # A run of an earlier observation measured another agent: rerun it, never mix the two.
         if observed(done) == OBSERVATION_VERSION:
+            # A run trained for Table 2 alone lacks the robustness maps: evaluate its kept policy
+            # on them instead of training it again.
+            missing = [n for n in run["evals"] if n not in done["eval"]]
+            if missing and blob_path.exists():
+                policy = load_policy(blob_path.read_bytes())
+                done["eval"].update(evaluate_on(policy, spec, run["algorithm"], missing, episodes))
+                path.write_text(json.dumps(done, indent=1))
             return done
-    spec = preset(run["preset"])
     machine = host()
     t0 = time.perf_counter()
     outcome = train(spec, run["algorithm"], run["hp"], run["budget"], run["seed"])
     wall = time.perf_counter() - t0
-    (out / "policies").mkdir(parents=True, exist_ok=True)
-    (out / "policies" / f"{run['key']}.pt").write_bytes(outcome.policy_blob)
-    policy = load_policy(outcome.policy_blob)
-    evals: dict[str, Any] = {}
-    for name in run["evals"]:
-        target = preset(name)
-        if (
-            target.n_agents != spec.n_agents
-            and not registry.get(run["algorithm"]).transfers_across_n
-        ):
-            evals[name] = None  # its critics and per-agent heads are sized for the training team
-            continue
-        result, _ = evaluate(policy, target, episodes, test_seeds(episodes))
-        evals[name] = result.summary()
+    blob_path.parent.mkdir(parents=True, exist_ok=True)
+    blob_path.write_bytes(outcome.policy_blob)
+    evals = evaluate_on(
+        load_policy(outcome.policy_blob), spec, run["algorithm"], run["evals"], episodes
+    )
     record = {
         **run,
         "env_steps": outcome.env_steps,

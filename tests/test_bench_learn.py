@@ -50,6 +50,35 @@ def test_runs_write_json_once_and_the_report_reads_them(tmp_path: Path) -> None:
     assert f"Observation version {bench_learn.OBSERVATION_VERSION} " in text
 
 
+def test_a_resumed_run_is_evaluated_on_the_maps_it_lacks_from_its_kept_policy(
+    tmp_path: Path,
+) -> None:
+    run = {
+        "key": "crl_cbam_formation-5_s0_b64",
+        "algorithm": "crl_cbam",
+        "variant": "",
+        "preset": "formation-5",
+        "seed": 0,
+        "hp": tiny("crl_cbam"),
+        "budget": 64,
+        "evals": ["formation-5"],  # Table 2 alone
+    }
+    first = bench_learn.execute(run, 2, tmp_path)
+    assert list(first["eval"]) == ["formation-5"]
+    # The robustness experiment asks for the same run with one map more: no retraining.
+    later = bench_learn.execute({**run, "evals": ["formation-5", "formation-10"]}, 2, tmp_path)
+    assert later["finished_at"] == first["finished_at"] and later["curve"] == first["curve"]
+    assert later["eval"]["formation-5"] == first["eval"]["formation-5"]
+    assert later["eval"]["formation-10"]["episodes"] == 2
+    saved = json.loads((tmp_path / "runs" / f"{run['key']}.json").read_text())
+    assert saved["eval"] == later["eval"]
+    # The same evaluation as a run that asked for both maps from the start.
+    both = bench_learn.execute(
+        {**run, "evals": ["formation-5", "formation-10"]}, 2, tmp_path / "both"
+    )
+    assert both["eval"] == later["eval"]
+
+
 def test_the_report_loads_each_run_at_its_planned_budget(tmp_path: Path) -> None:
     # formation-5's extra-team variant trains twice the preset's budget (both teams' env steps).
     (tmp_path / "runs").mkdir()
