@@ -42,6 +42,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from bench.sections import cpu
 from sim.observation import VERSION as OBSERVATION_VERSION
 
 if TYPE_CHECKING:
@@ -151,8 +152,8 @@ def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
     # Filters, so that any one run (or a table's missing seeds) is one command:
     # `--list` prints the keys, `--runs KEY,...` trains exactly those.
     only = [p for p in args.presets.split(",") if p]
-    algorithms = [a for a in getattr(args, "algorithms", "").split(",") if a]
-    keys = [k for k in getattr(args, "runs", "").split(",") if k]
+    algorithms = [a for a in args.algorithms.split(",") if a]
+    keys = [k for k in args.runs.split(",") if k]
     unknown = sorted(set(algorithms) - set(ALGORITHMS)) + sorted(set(keys) - set(runs))
     if unknown:
         raise SystemExit(f"not in the plan of these experiments: {', '.join(unknown)}")
@@ -173,16 +174,7 @@ def observed(record: dict[str, Any]) -> int:
 def host() -> str:
     """The CPU a run trained on: training is deterministic per host (its float kernels), and what
     shared the cores bears on every wall time, so each record says both."""
-    model, flags = platform.processor() or platform.machine(), set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-            elif line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    isa = [f for f in ("avx2", "avx512f", "amx_tile") if f in flags]
+    model, isa = cpu()
     return (
         f"{model} ({', '.join(isa) or 'no AVX2'}), {os.cpu_count()} cores, "
         f"load average {os.getloadavg()[0]:.2f} at the start"

@@ -166,11 +166,14 @@ def curves_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[s
                 continue
             conv = [c for c in (convergence(r["curve"]) for r in rs) if c is not None]
             reach = [c for c in (updates_to_success(r["curve"]) for r in rs) if c is not None]
+            reached = spread(reach, 0) if reach else "not reached"
+            if reach and len(reach) < len(rs):
+                reached += f" ({len(reach)} of {len(rs)} runs)"
             lines.append(
                 f"| {p} | {TITLES[a]} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
                 f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | "
                 f"{spread([r['updates'] for r in rs], 0)} | {spread(conv, 0) if conv else 'not converged'} | "
-                f"{spread(reach, 0) + (f' ({len(reach)} of {len(rs)} runs)' if len(reach) < len(rs) else '') if reach else 'not reached'} |"
+                f"{reached} |"
             )
         for label, s in (
             (TITLES["scripted"], scripted.get(p)),
@@ -488,7 +491,9 @@ def write_report(
         "",
         "Agent-steps per second of the whole loop (collection, inference, updates and the learning-curve "
         "evaluations), from each run's own wall time, one torch thread per run, two runs at a time on the "
-        "2-core machine (the load at the start is in the budget line above).",
+        "2-core machine. Each record names its host and the load average at its start "
+        "(`docs/results/learn-bpresets.json`): runs that shared the cores with other work read below the loop's "
+        "own speed, which `make bench-loop` measures on an idle machine (docs/benchmarks.md).",
         "",
         *speed,
         "",

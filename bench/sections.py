@@ -7,18 +7,26 @@ import platform
 from pathlib import Path
 
 
-def machine() -> str:
-    """Cores and CPU model, e.g. "2 cores, AMD EPYC (x86_64)": the hosts differ from session to
-    session (AVX2 on one, AVX-512 and AMX on another), so timings are only compared on one."""
-    model = ""
+def cpu() -> tuple[str, list[str]]:
+    """The CPU model and which of AVX2, AVX-512 and AMX it has: training is deterministic per
+    host, and the float kernels it runs differ between these."""
+    model, flags = platform.processor() or platform.machine(), set()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip() + " "
-                break
+                model = line.split(":", 1)[1].strip()
+            elif line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break  # model name comes first in each processor's block
     except OSError:
         pass
-    return f"{os.cpu_count()} cores, {model}({platform.machine()})"
+    return model, [f for f in ("avx2", "avx512f", "amx_tile") if f in flags]
+
+
+def machine() -> str:
+    """Cores and CPU model, e.g. "2 cores, AMD EPYC (x86_64)": the hosts differ from session to
+    session (AVX2 on one, AVX-512 and AMX on another), so timings are only compared on one."""
+    return f"{os.cpu_count()} cores, {cpu()[0]} ({platform.machine()})"
 
 
 def write_section(doc: Path, start: str, end: str, text: str, heading: str) -> None:

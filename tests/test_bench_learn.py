@@ -15,6 +15,22 @@ import bench.learn_report as report
 from tests.test_learning_algorithms import tiny
 
 
+def plan_args(**over: Any) -> argparse.Namespace:
+    """bench.learn's parsed arguments as plan() reads them: Table 2, no filter, unless told."""
+    return argparse.Namespace(
+        **{
+            "budget": None,
+            "seeds": 3,
+            "curve_seeds": 1,
+            "experiments": {"table2"},
+            "presets": "",
+            "algorithms": "",
+            "runs": "",
+            **over,
+        }
+    )
+
+
 def test_runs_write_json_once_and_the_report_reads_them(tmp_path: Path) -> None:
     runs = [
         {
@@ -98,13 +114,7 @@ def test_the_report_loads_each_run_at_its_planned_budget(tmp_path: Path) -> None
 
 
 def test_plan_covers_every_experiment_once() -> None:
-    args = argparse.Namespace(
-        budget=100,
-        seeds=3,
-        curve_seeds=1,
-        experiments={"table2", "curves", "robustness", "ablation"},
-        presets="",
-    )
+    args = plan_args(budget=100, experiments={"table2", "curves", "robustness", "ablation"})
     keys = [r["key"] for r in bench_learn.plan(args)]
     # Table 2, curves, the ablation's three variants, and the robustness variants' one run each.
     assert len(keys) == len(set(keys)) == 4 * 2 * 3 + 4 * 2 + 3 + 2
@@ -124,9 +134,7 @@ def test_plan_covers_every_experiment_once() -> None:
 
 
 def test_presets_keep_only_the_runs_on_them() -> None:
-    args = argparse.Namespace(
-        budget=None, seeds=1, curve_seeds=1, experiments={"table2"}, presets="containment-8"
-    )
+    args = plan_args(seeds=1, presets="containment-8")
     runs = bench_learn.plan(args)
     assert sorted(r["algorithm"] for r in runs) == sorted(bench_learn.ALGORITHMS)
     assert {r["preset"] for r in runs} == {"containment-8"}
@@ -134,11 +142,7 @@ def test_presets_keep_only_the_runs_on_them() -> None:
 
 def test_algorithms_and_run_keys_keep_only_those_runs() -> None:
     def plan(**filters: str) -> list[dict[str, Any]]:
-        return bench_learn.plan(
-            argparse.Namespace(
-                budget=None, seeds=3, curve_seeds=1, experiments={"table2"}, presets="", **filters
-            )
-        )
+        return bench_learn.plan(plan_args(**filters))
 
     assert {r["algorithm"] for r in plan(algorithms="maddpg,transfer")} == {"maddpg", "transfer"}
     assert len(plan(algorithms="maddpg")) == 2 * 3  # two presets, three seeds
@@ -168,17 +172,13 @@ def test_list_prints_the_plan_and_trains_nothing(
 
 
 def test_quick_plan_is_crl_cbam_on_two_presets_with_robustness() -> None:
-    args = argparse.Namespace(
-        budget=None, seeds=3, curve_seeds=1, experiments={"quick"}, presets=""
-    )
+    args = plan_args(experiments={"quick"})
     runs = bench_learn.plan(args)
     assert [(r["algorithm"], r["preset"], r["seed"], r["budget"]) for r in runs] == [
         ("crl_cbam", p, 0, bench_learn.BUDGETS[p]) for p in ("formation-5", "containment-8")
     ]
     assert runs[1]["evals"] == ["containment-8", "containment-10", "containment-10-6m"]
-    three = bench_learn.plan(
-        argparse.Namespace(budget=None, seeds=3, curve_seeds=3, experiments={"quick"}, presets="")
-    )
+    three = bench_learn.plan(plan_args(curve_seeds=3, experiments={"quick"}))
     assert sorted((r["preset"], r["seed"]) for r in three) == sorted(
         (p, s) for p in ("formation-5", "containment-8") for s in range(3)
     )
