@@ -154,6 +154,15 @@ def updates_to_success(curve: list[dict[str, Any]], level: float = 80.0) -> int 
     return None
 
 
+def of_runs(values: list[int], runs: int, none: str) -> str:
+    """Mean and spread of the runs that reached a point, saying how many did when not all did:
+    a mean over 1 of 3 runs must not read as a mean over 3."""
+    if not values:
+        return none
+    cell = spread(values, 0)
+    return cell if len(values) == runs else f"{cell} ({len(values)} of {runs} runs)"
+
+
 def curves_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
     lines = [
         "| preset | method | seeds | success % | reward | steps | collisions / episode | updates in the run | updates to converge | updates to 80 % success |",
@@ -166,13 +175,12 @@ def curves_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[s
                 continue
             conv = [c for c in (convergence(r["curve"]) for r in rs) if c is not None]
             reach = [c for c in (updates_to_success(r["curve"]) for r in rs) if c is not None]
-            reached = spread(reach, 0) if reach else "not reached"
-            if reach and len(reach) < len(rs):
-                reached += f" ({len(reach)} of {len(rs)} runs)"
+            converged = of_runs(conv, len(rs), "not converged")
+            reached = of_runs(reach, len(rs), "not reached")
             lines.append(
                 f"| {p} | {TITLES[a]} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
                 f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | "
-                f"{spread([r['updates'] for r in rs], 0)} | {spread(conv, 0) if conv else 'not converged'} | "
+                f"{spread([r['updates'] for r in rs], 0)} | {converged} | "
                 f"{reached} |"
             )
         for label, s in (

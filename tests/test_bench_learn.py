@@ -251,3 +251,9 @@ def test_updates_to_success_needs_the_level_held_to_the_end() -> None:
         {"random": {}, "stay": {}},
     )
     assert lines[-1].endswith("| not converged | 600 ± 0 |")
+
+
+def test_a_mean_over_some_runs_says_how_many() -> None:
+    assert report.of_runs([6126], 3, "not converged") == "6126 ± 0 (1 of 3 runs)"
+    assert report.of_runs([100, 300], 2, "not reached") == "200 ± 141"
+    assert report.of_runs([], 3, "not reached") == "not reached"
