@@ -410,7 +410,8 @@ def describe(
         f"2,000,000,000 + i, greedy actions; learning curves on 10 validation episodes (1e9 + i). "
         f"Sum of the runs' wall times {wall / 60:.1f} min"
         + (
-            f", {meta['jobs']} runs in parallel, the last invocation of the bench {meta['wall_s'] / 60:.1f} min on {meta['machine']}, "
+            f", the last invocation of the bench {meta['wall_s'] / 60:.1f} min with "
+            f"{meta['jobs']} run{'' if meta['jobs'] == 1 else 's'} in parallel on {meta['machine']}, "
             f"finished {meta['finished_at']}"
             if meta
             else ""
