@@ -42,7 +42,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from bench.sections import cpu
+from bench import sections
 from sim.observation import VERSION as OBSERVATION_VERSION
 
 if TYPE_CHECKING:
@@ -174,11 +174,7 @@ def observed(record: dict[str, Any]) -> int:
 def host() -> str:
     """The CPU a run trained on: training is deterministic per host (its float kernels), and what
     shared the cores bears on every wall time, so each record says both."""
-    model, isa = cpu()
-    return (
-        f"{model} ({', '.join(isa) or 'no AVX2'}), {os.cpu_count()} cores, "
-        f"load average {os.getloadavg()[0]:.2f} at the start"
-    )
+    return f"{sections.host()}, load average {os.getloadavg()[0]:.2f} at the start"
 
 
 def evaluate_on(

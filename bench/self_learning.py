@@ -250,6 +250,8 @@ def spent(purpose: str) -> int:
 
 def main() -> None:
     from bench.cognition_latency import create_database, drop_database
+    from bench.sections import host
+    from sim.observation import VERSION as OBSERVATION_VERSION
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=1, help="cycles to run after seeding")
@@ -266,7 +268,11 @@ def main() -> None:
         subprocess.run(cogrl("migrate"), cwd=ROOT, env={**os.environ, **ENV}, check=True)
         save(
             "library_db",
-            {"name": LIBRARY_DB, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+            {
+                "name": LIBRARY_DB,
+                "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "load": os.getloadavg()[0],
+            },
         )
     cycles = load("cycles") or []
     if not args.report:
@@ -292,6 +298,7 @@ def main() -> None:
         "cycle_env_steps": spent("self_learning"),
         "wall_s": time.perf_counter() - started,
         "started": (load("library_db") or {}).get("created"),
+        "load": (load("library_db") or {}).get("load"),
         "config": {
             "presets": PRESETS,
             "env_steps": ENV_STEPS,
@@ -301,6 +308,8 @@ def main() -> None:
             "eval_episodes": EVAL_EPISODES,
             "worker_concurrency": WORKER_CONCURRENCY,
             "cores": os.cpu_count(),
+            "host": host(),
+            "observation": OBSERVATION_VERSION,
         },
     }
     save("result", result)

@@ -34,8 +34,11 @@ def render(result: dict[str, Any]) -> str:
     seeded = result["seeded"]
     cycles = result["cycles"]
     per_cycle = len(cfg["presets"]) * cfg["candidates_per_case"] * cfg["cycle_restarts"]
+    # Results from before these fields were kept (observation 1, 2026-12-16) name neither.
+    where = f"Observation version {cfg['observation']}, on {cfg['host']}. " if "host" in cfg else ""
     lines = [
-        f"A library of {len(cfg['presets'])} preset cases ({', '.join(cfg['presets'])}), seeded "
+        where
+        + f"A library of {len(cfg['presets'])} preset cases ({', '.join(cfg['presets'])}), seeded "
         f"by `cogrl library seed` on a real Celery worker ({cfg['worker_concurrency']} processes, "
         f"one torch thread each, {cfg['cores']} cores): crl_cbam at its registry defaults, "
         f"{cfg['seed_restarts']} restarts of {cfg['env_steps']:,} env steps per case "
@@ -101,8 +104,10 @@ def render(result: dict[str, Any]) -> str:
         "",
         f"Wall time: from {result.get('started') or '?'} (the bench database created) to "
         f"{end or '?'} (the last cycle closed), seeding and cycles on the worker's "
-        f"{cfg['worker_concurrency']} processes; other benches shared the two cores for part of "
-        "it, which changes the wall time, not the figures.",
+        f"{cfg['worker_concurrency']} processes"
+        + (f", load average {load:.2f} when it began" if (load := result.get("load")) else "")
+        + ". Env steps, not wall time, are the measure: what else shares the cores changes the "
+        "wall time, not the figures.",
     ]
     return "\n".join(lines)
 

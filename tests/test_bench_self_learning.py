@@ -87,3 +87,14 @@ def test_the_report_counts_changed_choices_and_their_gain(tmp_path: Path) -> Non
     write_report(_result(), doc, "<!-- s -->", "<!-- e -->")
     body = doc.read_text()
     assert "old" not in body and "Choices changed" in body and body.endswith("after\n")
+
+
+def test_the_report_names_the_host_and_load_it_was_measured_on() -> None:
+    result = _result()
+    assert "Observation version" not in render(result)  # older results kept neither field
+    assert "load average" not in render(result)
+    result["config"] |= {"host": "AMD EPYC (avx2), 2 cores", "observation": 2}
+    result["load"] = 0.31
+    text = render(result)
+    assert text.startswith("Observation version 2, on AMD EPYC (avx2), 2 cores. A library of 2")
+    assert "processes, load average 0.31 when it began." in text
