@@ -272,6 +272,7 @@ def main() -> None:
                 "name": LIBRARY_DB,
                 "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                 "load": os.getloadavg()[0],
+                "host": host(),
             },
         )
     cycles = load("cycles") or []
@@ -308,7 +309,8 @@ def main() -> None:
             "eval_episodes": EVAL_EPISODES,
             "worker_concurrency": WORKER_CONCURRENCY,
             "cores": os.cpu_count(),
-            "host": host(),
+            # The host that ran it: `--report` may be run on another one.
+            "host": (load("library_db") or {}).get("host") or host(),
             "observation": OBSERVATION_VERSION,
         },
     }
