@@ -263,18 +263,19 @@ def main() -> None:
         for f in OUT.glob("*.json"):
             f.unlink()
     started = time.perf_counter()
-    if load("library_db") is None:
+    db = load("library_db")
+    if db is None:
         create_database(PG_SERVER, LIBRARY_DB)
         subprocess.run(cogrl("migrate"), cwd=ROOT, env={**os.environ, **ENV}, check=True)
-        save(
-            "library_db",
-            {
-                "name": LIBRARY_DB,
-                "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                "load": os.getloadavg()[0],
-                "host": host(),
-            },
-        )
+        # What the run is measured on is kept from its start: `--report` may run elsewhere, later.
+        db = {
+            "name": LIBRARY_DB,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "load": os.getloadavg()[0],
+            "host": host(),
+            "observation": OBSERVATION_VERSION,
+        }
+        save("library_db", db)
     cycles = load("cycles") or []
     if not args.report:
         procs = start_service()
@@ -298,8 +299,8 @@ def main() -> None:
         "cycles": cycles,
         "cycle_env_steps": spent("self_learning"),
         "wall_s": time.perf_counter() - started,
-        "started": (load("library_db") or {}).get("created"),
-        "load": (load("library_db") or {}).get("load"),
+        "started": db.get("created"),
+        "load": db.get("load"),
         "config": {
             "presets": PRESETS,
             "env_steps": ENV_STEPS,
@@ -309,9 +310,9 @@ def main() -> None:
             "eval_episodes": EVAL_EPISODES,
             "worker_concurrency": WORKER_CONCURRENCY,
             "cores": os.cpu_count(),
-            # The host that ran it: `--report` may be run on another one.
-            "host": (load("library_db") or {}).get("host") or host(),
-            "observation": OBSERVATION_VERSION,
+            # A database created before these were kept (this run's, 2026-12-23) lacks them.
+            "host": db.get("host") or host(),
+            "observation": db.get("observation", OBSERVATION_VERSION),
         },
     }
     save("result", result)

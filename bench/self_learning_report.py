@@ -100,13 +100,13 @@ def render(result: dict[str, Any]) -> str:
                 f"({c['source']}): {c['why']}. {c.get('reason') or ''}".rstrip()
             )
     end = cycles[-1]["cycle"].get("finished_at") if cycles else None
+    load = result.get("load")
+    began = "" if load is None else f", load average {load:.2f} when it began"
     lines += [
         "",
         f"Wall time: from {result.get('started') or '?'} (the bench database created) to "
         f"{end or '?'} (the last cycle closed), seeding and cycles on the worker's "
-        f"{cfg['worker_concurrency']} processes"
-        + (f", load average {load:.2f} when it began" if (load := result.get("load")) else "")
-        + ". Env steps, not wall time, are the measure: what else shares the cores changes the "
+        f"{cfg['worker_concurrency']} processes{began}. Env steps, not wall time, are the measure: what else shares the cores changes the "
         "wall time, not the figures.",
     ]
     return "\n".join(lines)
