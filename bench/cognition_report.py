@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench.sections import machine, write_section
+from bench.sections import host, write_section
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "benchmarks.md"
@@ -79,7 +79,7 @@ def latency_lines(latency: list[dict[str, Any]]) -> list[str]:
 def write_report(latency: list[dict[str, Any]], note: str = "") -> None:
     load1, load5, load15 = os.getloadavg()
     lines = [
-        f"Machine: {machine()}, load "
+        f"Machine: {host()}, load "
         f"average {load1:.2f} / {load5:.2f} / {load15:.2f} at the end of the run; measured "
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}. The warm start and the library's "
         "pick on success are the Policy transfer section (`make bench-transfer`); self-learning on "

@@ -171,10 +171,11 @@ def observed(record: dict[str, Any]) -> int:
     return int(record.get("observation", 1))
 
 
-def host() -> str:
+def host(load: float | None = None) -> str:
     """The CPU a run trained on: training is deterministic per host (its float kernels), and what
-    shared the cores bears on every wall time, so each record says both."""
-    return f"{sections.host()}, load average {os.getloadavg()[0]:.2f} at the start"
+    shared the cores bears on every wall time, so each record says both (`load`: read now if None)."""
+    load = os.getloadavg()[0] if load is None else load
+    return f"{sections.host()}, load average {load:.2f} at the start"
 
 
 def evaluate_on(
@@ -374,7 +375,7 @@ def main(argv: list[str] | None = None) -> None:
             "jobs": args.jobs,
             "experiments": sorted(args.experiments),
             "wall_s": round(time.time() - t0, 1),
-            "machine": f"{platform.machine()}, {os.cpu_count()} cores, load average {load:.2f} at the start",
+            "machine": host(load),
             "python": platform.python_version(),
             "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }

@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 from typing import Any
+
+from bench.sections import host
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "loop"
@@ -202,7 +202,7 @@ def main(argv: list[str] | None = None) -> None:
             json.loads(path.read_text())
             if path.exists()
             else {
-                "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+                "machine": host(),
                 "threads": args.threads,
                 "budget": args.budget,
                 "load_before": open("/proc/loadavg").read().split()[0],

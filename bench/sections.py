@@ -25,15 +25,11 @@ def cpu() -> tuple[str, list[str]]:
 
 def host() -> str:
     """The CPU with its vector extensions and the core count, e.g. "AMD EPYC (avx2), 2 cores":
-    what a training figure's record names, since training is deterministic per host."""
+    what every bench names its figures by. Training is deterministic per host, and the hosts differ
+    from session to session (AVX2 on one, AVX-512 and AMX on another), so timings are only
+    compared on one."""
     model, isa = cpu()
     return f"{model} ({', '.join(isa) or 'no AVX2'}), {os.cpu_count()} cores"
-
-
-def machine() -> str:
-    """Cores and CPU model, e.g. "2 cores, AMD EPYC (x86_64)": the hosts differ from session to
-    session (AVX2 on one, AVX-512 and AMX on another), so timings are only compared on one."""
-    return f"{os.cpu_count()} cores, {cpu()[0]} ({platform.machine()})"
 
 
 def write_section(doc: Path, start: str, end: str, text: str, heading: str) -> None:

@@ -106,8 +106,8 @@ def render(result: dict[str, Any]) -> str:
         "",
         f"Wall time: from {result.get('started') or '?'} (the bench database created) to "
         f"{end or '?'} (the last cycle closed), seeding and cycles on the worker's "
-        f"{cfg['worker_concurrency']} processes{began}. Env steps, not wall time, are the measure: what else shares the cores changes the "
-        "wall time, not the figures.",
+        f"{cfg['worker_concurrency']} processes{began}. Env steps, not wall time, are the "
+        "measure: what else shares the cores changes the wall time, not the figures.",
     ]
     return "\n".join(lines)
 

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.sections import host
 from sim import World, preset
 from sim.assignment import match, slots
 from sim.observation import observe
@@ -220,7 +221,7 @@ def main(argv: list[str] | None = None) -> None:
 
     lines = [
         f"Measured {dt.date.today().isoformat()} by `make bench-sim` ({time.perf_counter() - started:.0f} s) on "
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"{host()}, Python {platform.python_version()}, "
         f"NumPy {np.__version__}. The machine is shared with other developers' tests and training: load average "
         f"{load_before[0]:.1f} / {load_before[1]:.1f} / {load_before[2]:.1f} (1 / 5 / 15 min) before, "
         f"{load_after[0]:.1f} / {load_after[1]:.1f} / {load_after[2]:.1f} after; figures move with it, ratios "

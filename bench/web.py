@@ -23,7 +23,7 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
-from bench.sections import machine
+from bench.sections import host
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "benchmarks.md"
@@ -523,7 +523,7 @@ def report(results: list[dict[str, Any]]) -> str:
         "",
         f"Server-side render time of every page at {CASES:,} cases and {JOBS:,} jobs (synthetic rows, `bench/web.py`), "
         f"in process through the app (routing, auth, queries, template; no network), {REPEAT} requests per page after "
-        f"one warm-up, on {machine()}, shared (load average "
+        f"one warm-up, on {host()}, shared (load average "
         f"{os.getloadavg()[0]:.1f} at the end, other work included). "
         f"Budget: {BUDGET_MS:.0f} ms.",
         "",
