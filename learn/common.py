@@ -11,7 +11,7 @@ from typing import Any, Protocol, TypeVar, cast
 import numpy as np
 import torch
 
-from sim.evaluation import evaluate, validation_seeds
+from sim.evaluation import confirmation_seeds, evaluate, validation_seeds
 from sim.observation import VERSION as OBSERVATION_VERSION
 from sim.observation import Obs, version_mismatch
 from sim.spec import ScenarioSpec
@@ -26,6 +26,44 @@ CURVE_EVERY: int | None = None
 
 ModuleT = TypeVar("ModuleT", bound=torch.nn.Module)
 
+# Why a restart stopped training (docs/cognition.md, "The stop rule").
+TARGET_MET, PLATEAU, BUDGET_SPENT, RECALLED = "target_met", "plateau", "budget_spent", "recalled"
+
+
+@dataclass(frozen=True)
+class StopRule:
+    """When a run may stop before its cap (docs/cognition.md, "The stop rule").
+
+    `success_rate` (percent, as every metric): a curve point at or above it is confirmed on
+    `confirm_episodes` fresh validation episodes (`sim.evaluation.confirmation_seeds`, never the
+    curve's nor test seeds); confirmed, the run stops with "target_met". A plateau stops it too:
+    no gain in the best curve success over `patience` points, and the mean gain per env step so
+    far, over what is left of the cap, falls short of the gap to the target. `cap`: the most env
+    steps the run may take; None: the schedules' budget. Past the budget the schedules (epsilon,
+    learning-rate decay) stay at their final values and curve points keep their cadence.
+    """
+
+    success_rate: float | None = None
+    confirm_episodes: int = 30
+    patience: int = 4
+    cap: int | None = None
+
+
+def plateaued(points: list[dict[str, float]], target: float, patience: int, left: int) -> bool:
+    """The plateau half of the stop rule over the curve so far (success in percent): the best
+    success has not grown over the last `patience` points, and even the run's mean rate of gain
+    (best minus first, per env step since the first point) over the `left` env steps could not
+    close the gap to `target`."""
+    if len(points) <= patience:
+        return False
+    rates = [p["success_rate"] for p in points]
+    best = max(rates)
+    if rates.index(best) > len(rates) - 1 - patience:  # a new best among the last `patience`
+        return False
+    span = points[-1]["env_steps"] - points[0]["env_steps"]
+    rate = (best - rates[0]) / span if span > 0 else 0.0
+    return best + rate * max(left, 0) < target
+
 
 class Cancelled(Exception):
     """Raised by a progress callback to stop training cleanly."""
@@ -34,12 +72,14 @@ class Cancelled(Exception):
 @dataclass
 class Progress:
     env_steps: int
-    budget: int
+    budget: int  # the most env steps the run may take (its cap)
     updates: int
     metrics: dict[str, float] = field(default_factory=dict)
     evaluation: dict[str, float] | None = None  # the latest learning-curve point, when new
     # The greedy policy of the weights right now (it shares them: use it before returning).
     policy: Callable[[], Any] | None = None
+    wall_s: float = 0.0  # training time so far, resumes included
+    stop: dict[str, Any] | None = None  # set once the stop rule has stopped the run
 
 
 ProgressFn = Callable[[Progress], None]
@@ -79,6 +119,9 @@ class TrainOutcome:
     kept_at: int | None = (
         None  # env steps of the curve point whose weights the policy has (keep_best)
     )
+    # Why training stopped (TARGET_MET, PLATEAU, BUDGET_SPENT, RECALLED), at how many env steps,
+    # and the confirmations the stop rule ran (docs/cognition.md, "The stop rule").
+    stop: dict[str, Any] = field(default_factory=dict)
 
 
 def curve_score(point: dict[str, float]) -> tuple[float, float, float]:
@@ -248,13 +291,20 @@ class TrainingLoop:
         *,
         weights: Callable[[], dict[str, Any]] | None = None,
         keep_best: bool = False,
+        stop: StopRule | None = None,
     ) -> None:
         self.name, self.budget, self.objects = name, budget, objects
+        self.rule = stop or StopRule()
+        self.cap = self.rule.cap or budget
+        # Set when the stop rule ends the run; `checks` are its confirmations (and the recall).
+        self.stopped: dict[str, Any] | None = None
+        self.checks: list[dict[str, Any]] = []
         self.progress, self.checkpoint = progress, checkpoint
         # keep_best: the policy's weights are those of the best learning-curve point (validation
         # seeds), not the last: DQN's greedy policy swings between points (docs/decisions.md).
         self.weights, self.keep_best = weights, keep_best and weights is not None
         self.best: dict[str, Any] | None = None
+        self.spec = spec
         self.curve = Curve(spec, budget, n_envs)
         self.env_steps = self.updates = self.resumed_from = 0
         self.clock = Clock()
@@ -269,6 +319,7 @@ class TrainingLoop:
             self.curve.load_state_dict(saved["curve"])
             self.env_steps, self.updates = saved["env_steps"], saved["updates"]
             self.best = saved.get("best")
+            self.checks = list(saved.get("checks", []))
             self.clock = Clock(saved["wall_s"])
             self.resumed_from = self.env_steps
         self.every = checkpoint_interval(budget, n_envs)
@@ -276,7 +327,26 @@ class TrainingLoop:
 
     @property
     def done(self) -> bool:
-        return self.env_steps >= self.budget
+        return self.stopped is not None or self.env_steps >= self.cap
+
+    def confirm(self, policy: Any, at: str) -> bool:
+        """The stop rule's confirmation: the target on fresh validation episodes."""
+        target = self.rule.success_rate
+        assert target is not None
+        episodes = self.rule.confirm_episodes
+        result, _ = evaluate(policy, self.spec, episodes, confirmation_seeds(episodes))
+        met = result.success_rate >= target
+        self.checks.append({"at": at, "env_steps": self.env_steps, "met": met, **result.summary()})
+        return met
+
+    def recall(self, make_policy: Callable[[], Any]) -> None:
+        """Before training a run that starts from a policy: when that policy already meets the
+        target on the confirmation episodes, the run stops at 0 env steps (the case library's
+        memory answering directly) and keeps the policy as it is."""
+        if self.rule.success_rate is None or self.env_steps or self.resumed_from:
+            return
+        if self.confirm(make_policy(), "start"):
+            self.stopped = {"reason": RECALLED, "env_steps": 0, "target": self.rule.success_rate}
 
     def tick(
         self, make_policy: Callable[[], Any], metrics: dict[str, float], can_checkpoint: bool = True
@@ -299,14 +369,36 @@ class TrainingLoop:
                 "env_steps": self.env_steps,
                 "state_dict": {k: v.detach().clone() for k, v in self.weights().items()},
             }
+        target = self.rule.success_rate
+        if point is not None and target is not None:
+            if point["success_rate"] >= target and self.confirm(make_policy(), "curve"):
+                self.stopped = {
+                    "reason": TARGET_MET,
+                    "env_steps": self.env_steps,
+                    "target": target,
+                }
+            elif plateaued(
+                self.curve.points, target, self.rule.patience, self.cap - self.env_steps
+            ):
+                self.stopped = {"reason": PLATEAU, "env_steps": self.env_steps}
         if self.progress is not None:
             self.progress(
-                Progress(self.env_steps, self.budget, self.updates, metrics, point, make_policy)
+                Progress(
+                    self.env_steps,
+                    self.cap,
+                    self.updates,
+                    metrics,
+                    point,
+                    make_policy,
+                    wall_s=self.clock(),
+                    stop=self.stopped,
+                )
             )
         if (
             can_checkpoint
+            and self.stopped is None
             and self.checkpoint is not None
-            and self.next_checkpoint <= self.env_steps < self.budget
+            and self.next_checkpoint <= self.env_steps < self.cap
         ):
             self.checkpoint.save(
                 dumps(
@@ -317,6 +409,7 @@ class TrainingLoop:
                         "torch_rng": torch.get_rng_state(),
                         "curve": self.curve.state_dict(),
                         "best": self.best,
+                        "checks": self.checks,
                         "env_steps": self.env_steps,
                         "updates": self.updates,
                         "wall_s": self.clock(),
@@ -328,9 +421,17 @@ class TrainingLoop:
 
     def outcome(self, hp: Any, spec: ScenarioSpec, state_dict: dict[str, Any]) -> TrainOutcome:
         """The trained policy: the last weights, or with keep_best those of the best curve point
-        when it beats the last one (the last point is the final weights, so a tie keeps them)."""
+        when it beats the last one (the last point is the final weights, so a tie keeps them).
+        A run stopped on its target (or recalled) keeps the weights that were confirmed."""
         kept = None
-        if self.keep_best and self.best is not None and self.best["env_steps"] != self.env_steps:
+        stop = self.stopped or {"reason": BUDGET_SPENT, "env_steps": self.env_steps}
+        confirmed = stop["reason"] in (TARGET_MET, RECALLED)
+        if (
+            self.keep_best
+            and not confirmed
+            and self.best is not None
+            and self.best["env_steps"] != self.env_steps
+        ):
             state_dict, kept = self.best["state_dict"], self.best["env_steps"]
         blob = policy_blob(self.name, hp.model_dump(), spec, state_dict)
         return TrainOutcome(
@@ -341,6 +442,7 @@ class TrainingLoop:
             self.curve.points,
             self.resumed_from,
             kept_at=kept if kept is not None else (self.env_steps if self.keep_best else None),
+            stop={**stop, "checks": self.checks},
         )
 
 

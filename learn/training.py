@@ -10,6 +10,7 @@ from learn.common import (
     POLICY_FORMAT,
     Checkpoint,
     ProgressFn,
+    StopRule,
     TrainOutcome,
     loads,
     observation_mismatch,
@@ -46,22 +47,26 @@ def train(
     progress: ProgressFn | None = None,
     checkpoint: Checkpoint | None = None,
     init: bytes | None = None,
+    stop: StopRule | None = None,
 ) -> TrainOutcome:
-    """Train `algorithm` on `spec` for `budget` environment steps; resumes from `checkpoint`.
+    """Train `algorithm` on `spec` with schedules over `budget` environment steps; resumes from
+    `checkpoint`. `stop` may end the run earlier (its target met, a plateau) or let it run on to
+    its cap (learn.common.StopRule); without one the run takes exactly `budget` env steps.
 
     `init`, a policy file of the same algorithm and architecture, starts the network from its
     weights instead of at random: fine-tuning a neighbouring case's policy (any team size and map,
     for the algorithms whose networks do not depend on n). A checkpoint, when there is one, wins.
+    With a target, a starting policy that already meets it is kept without training (recall).
     """
     hp = registry.parse(algorithm, hyperparameters)
     if init is None:
-        return _module(algorithm).train(spec, hp, budget, seed, progress, checkpoint)
+        return _module(algorithm).train(spec, hp, budget, seed, progress, checkpoint, stop=stop)
     if not registry.get(algorithm).transfers_across_n:
         raise ValueError(
             f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
         )
     return _module(algorithm).train(
-        spec, hp, budget, seed, progress, checkpoint, init=_read_policy(init)
+        spec, hp, budget, seed, progress, checkpoint, init=_read_policy(init), stop=stop
     )
 
 

@@ -29,6 +29,16 @@ def validation_seeds(episodes: int) -> list[int]:
     return list(range(VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + episodes))
 
 
+# The stop rule confirms a target on validation seeds that neither the curve points nor a job's
+# evaluation use (both start at the base), so one lucky curve point cannot stop a run.
+CONFIRMATION_SEED_OFFSET = 100_000_000
+
+
+def confirmation_seeds(episodes: int) -> list[int]:
+    start = VALIDATION_SEED_BASE + CONFIRMATION_SEED_OFFSET
+    return list(range(start, start + episodes))
+
+
 def test_seeds(episodes: int) -> list[int]:
     return list(range(TEST_SEED_BASE, TEST_SEED_BASE + episodes))
 

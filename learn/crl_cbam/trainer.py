@@ -20,6 +20,7 @@ from learn.common import (
     Checkpoint,
     ProgressFn,
     RngState,
+    StopRule,
     TrainingLoop,
     TrainOutcome,
     WorldState,
@@ -131,6 +132,7 @@ def train(
     progress: ProgressFn | None = None,
     checkpoint: Checkpoint | None = None,
     init: dict[str, Any] | None = None,
+    stop: StopRule | None = None,
 ) -> TrainOutcome:
     rng = seed_everything(seed)
     # The scenario's own team first, then the extra team (hp.extra_team), each in its own world and
@@ -175,7 +177,10 @@ def train(
         checkpoint,
         weights=acting.state_dict,
         keep_best=hp.keep_best,
+        stop=stop,
     )
+    if init is not None:
+        loop.recall(lambda: QPolicy(acting))
 
     loss_value = float("nan")
     obs = [w.observe() for w in worlds]

@@ -23,6 +23,7 @@ from learn.common import (
     ProgressFn,
     RngState,
     TensorState,
+    StopRule,
     TrainingLoop,
     TrainOutcome,
     WorldState,
@@ -130,6 +131,7 @@ def train(
     name: str = NAME,
     recurrent: bool = False,
     seq_len: int = 1,
+    stop: StopRule | None = None,
 ) -> TrainOutcome:
     rng = seed_everything(seed)
     n = spec.n_agents
@@ -167,6 +169,7 @@ def train(
         checkpoint,
         weights=actors.state_dict,
         keep_best=hp.keep_best,
+        stop=stop,
     )
 
     losses = {"critic_loss": float("nan"), "actor_loss": float("nan")}

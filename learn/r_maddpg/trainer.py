@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from learn.common import Checkpoint, ProgressFn, TrainOutcome
+from learn.common import Checkpoint, ProgressFn, StopRule, TrainOutcome
 from learn.maddpg import trainer as maddpg
 from learn.r_maddpg.params import RMaddpgParams
 from sim.spec import ScenarioSpec
@@ -31,7 +31,17 @@ def train(
     seed: int,
     progress: ProgressFn | None = None,
     checkpoint: Checkpoint | None = None,
+    stop: StopRule | None = None,
 ) -> TrainOutcome:
     return maddpg.train(
-        spec, hp, budget, seed, progress, checkpoint, name=NAME, recurrent=True, seq_len=hp.seq_len
+        spec,
+        hp,
+        budget,
+        seed,
+        progress,
+        checkpoint,
+        name=NAME,
+        recurrent=True,
+        seq_len=hp.seq_len,
+        stop=stop,
     )

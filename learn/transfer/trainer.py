@@ -22,6 +22,7 @@ from torch.distributions import Categorical
 from learn.common import (
     Checkpoint,
     ProgressFn,
+    StopRule,
     TrainingLoop,
     TrainOutcome,
     WorldState,
@@ -125,6 +126,7 @@ def train(
     progress: ProgressFn | None = None,
     checkpoint: Checkpoint | None = None,
     init: dict[str, Any] | None = None,
+    stop: StopRule | None = None,
 ) -> TrainOutcome:
     rng = seed_everything(seed)
     world = World(spec, hp.n_envs, seed=int(rng.integers(2**31)))
@@ -141,7 +143,10 @@ def train(
         checkpoint,
         weights=net.state_dict,
         keep_best=hp.keep_best,
+        stop=stop,
     )
+    if init is not None:
+        loop.recall(lambda: SharedPolicy(net))
     rollout = Rollout(spec, hp.rollout_steps, hp.n_envs)
     losses = {"policy_loss": float("nan"), "value_loss": float("nan"), "entropy": float("nan")}
     obs = world.observe()
