@@ -71,15 +71,16 @@ def create_job(
     """Steps 1 to 3 of the online process (perceive, extract, select), then the job's rows.
     `viewer`: who asks, for the policies they may name as a warm start (None: the service)."""
     settings = get_settings()
-    check_caps(body.budget.env_steps, body.restarts)
+    check_caps(body.budget.env_steps if body.budget is not None else None, body.restarts)
     spec = specs.build(body)
     row = specs.store(session, spec)
     selection = select_for(session, spec, body, viewer.owns if viewer is not None else None)
+    assert selection.budget is not None  # select_for always proposes one
     return insert_job(
         session,
         spec_row=row,
         selection=selection,
-        budget_env_steps=body.budget.env_steps,
+        budget_env_steps=selection.budget.cap,
         restarts=body.restarts,
         seed=body.seed,
         eval_episodes=body.eval_episodes or settings.eval_episodes,
@@ -100,7 +101,10 @@ def insert_job(
     purpose: str,
     owner: str | None = None,
 ) -> Job:
-    """The job's row and one queued run per restart (also used by self-learning cycles and seeding)."""
+    """The job's row and one queued run per restart (also used by self-learning cycles and seeding).
+    `budget_env_steps` is the cap; the selection's budget and target, when it has them, give
+    the schedules' env steps and the stop rule."""
+    proposal, target = selection.budget, selection.target
     job = Job(
         spec_id=spec_row.id,
         spec=spec_row,
@@ -110,6 +114,8 @@ def insert_job(
         hyperparameters=selection.hyperparameters,
         selection=selection.model_dump(mode="json"),
         budget_env_steps=budget_env_steps,
+        schedule_env_steps=min(proposal.env_steps, budget_env_steps) if proposal else None,
+        target=target.model_dump(exclude={"source"}) if target is not None else None,
         restarts=restarts,
         seed=seed,
         eval_episodes=eval_episodes,
@@ -478,6 +484,7 @@ def finalize_job(session: Session, job_id: str) -> None:
             "env_steps": r.env_steps,
             "wall_s": r.wall_s,
             "policy_id": policies.get(r.id),
+            "stop": stop_of(r),
             **(r.metrics or {}),  # never empty: `ok` holds only runs with metrics
         }
         for r in ok
@@ -487,6 +494,9 @@ def finalize_job(session: Session, job_id: str) -> None:
     best = max(per_restart, key=lambda m: (m["success_rate"], -m["mean_steps"], m["mean_reward"]))
     metrics = aggregate(per_restart)
     filed = file_result(session, job, s, metrics)
+    recall = recalled(job, per_restart)
+    if recall and "recall" not in filed.provenance:  # the library's memory answered: say so
+        filed.provenance = {**filed.provenance, "recall": recall}
     job.result = {
         "restarts": per_restart,
         "failed_restarts": [{"restart": r.restart, "error": r.error} for r in runs if r not in ok],
@@ -495,8 +505,30 @@ def finalize_job(session: Session, job_id: str) -> None:
         "policy_id": best["policy_id"],
         "evaluation": {"episodes": job.eval_episodes, "seeds": "validation"},
         "case": {"id": filed.case_id, "outcome": filed.outcome, "reason": filed.reason},
+        **({"recall": recall} if recall else {}),
     }
     job.status, job.finished_at = JobStatus.SUCCEEDED, now
+
+
+def stop_of(run: Run) -> dict[str, Any]:
+    """Why a finished run stopped training and at how many env steps (its confirmations are in
+    the run's progress)."""
+    stop = (run.progress or {}).get("stop") or {}
+    return {k: stop[k] for k in ("reason", "env_steps", "target") if k in stop}
+
+
+def recalled(job: Job, per_restart: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """When every restart kept its starting policy untrained (it met the target already): the
+    case library's memory answered the job directly, and its result says so."""
+    if not per_restart or any(r["stop"].get("reason") != "recalled" for r in per_restart):
+        return None
+    warm = (job.selection or {}).get("warm_start") or {}
+    return {
+        "policy_id": warm.get("policy_id"),
+        "case_id": warm.get("case_id"),
+        "why": f"the starting policy met the target of {(job.target or {}).get('success_rate')} % "
+        "on fresh validation episodes, so no restart trained",
+    }
 
 
 def stale_runs(session: Session, now: datetime | None = None) -> list[Run]:

@@ -154,7 +154,12 @@ class Job(Base):
     algorithm: Mapped[str] = mapped_column(String(32))
     hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSONType)
     selection: Mapped[dict[str, Any]] = mapped_column(JSONType)
+    # The most env steps a restart may train (the stop rule may end it sooner), and the steps
+    # its schedules run over (NULL: the same; app/cognition/budgets.py).
     budget_env_steps: Mapped[int] = mapped_column(Integer)
+    schedule_env_steps: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    # The stop rule (schemas.TargetOut without its source); NULL: train to the cap.
+    target: Mapped[dict[str, Any] | None] = mapped_column(JSONType, nullable=True)
     restarts: Mapped[int] = mapped_column(Integer)
     seed: Mapped[int] = mapped_column(Integer)
     eval_episodes: Mapped[int] = mapped_column(Integer)

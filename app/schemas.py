@@ -77,6 +77,57 @@ class BudgetIn(Strict):
     )
 
 
+class TargetIn(Strict):
+    """The stop rule of a job's runs (docs/cognition.md, "The stop rule")."""
+
+    success_rate: float = Field(
+        gt=0,
+        le=100,
+        description="validation success (percent, as every success_rate) at which a restart stops, "
+        "once confirmed on fresh validation episodes",
+    )
+    confirm_episodes: int = Field(
+        30, ge=30, le=1000, description="fresh validation episodes that confirm the target"
+    )
+    patience: int = Field(
+        4,
+        ge=1,
+        le=50,
+        description="curve points without a gain in the best success before a plateau may stop the run",
+    )
+
+
+class TargetOut(TargetIn):
+    source: Literal["user", "default"] = "user"
+
+
+class BudgetProposal(BaseModel):
+    """The env steps a job's runs are given, and why (app/cognition/budgets.py)."""
+
+    env_steps: int = Field(
+        description="the schedules' budget: epsilon, learning-rate decay, curve cadence"
+    )
+    cap: int = Field(
+        description="the most env steps a restart may train (the stop rule may end it sooner)"
+    )
+    source: Literal["user", "case", "size"]
+    expected_env_steps: int = Field(description="env steps the records say the target takes")
+    margin: float
+    capped_by: str | None = None
+    records: list[dict[str, Any]] = []
+    why: str
+
+
+TargetField = Annotated[
+    TargetIn | Literal["none"] | None,
+    Field(
+        description="when a restart may stop: a success rate to reach (confirmed on fresh "
+        "validation episodes) or 'none' to train to the cap; unset: 95 % for 'auto' jobs, none "
+        "for a named algorithm"
+    ),
+]
+
+
 # The runtime checks (learn.registry.parse, app.cognition.control) name the field at fault; these
 # schemas tell clients up front what the registry accepts.
 AlgorithmName = Annotated[
@@ -186,7 +237,12 @@ class JobIn(ScenarioIn):
     algorithm: AlgorithmName = "auto"
     hyperparameters: HyperparameterOverrides = None
     warm_start: WarmStartIn = "auto"
-    budget: BudgetIn
+    budget: BudgetIn | None = Field(
+        None,
+        description="the most env steps per restart; unset: cognitive control proposes one "
+        "from the library (selection.budget)",
+    )
+    target: TargetField = None
     restarts: int = Field(
         1,
         ge=1,
@@ -210,8 +266,9 @@ class RecommendationIn(ScenarioIn):
     hyperparameters: HyperparameterOverrides = None
     warm_start: WarmStartIn = "auto"
     budget: BudgetIn | None = Field(
-        None, description="accepted as in a job body; does not bear on the choice"
+        None, description="a cap, as in a job body: the proposed budget never exceeds it"
     )
+    target: TargetField = None
     restarts: int | None = Field(
         None, ge=1, description="accepted as in a job body; does not bear on the choice"
     )
@@ -225,7 +282,7 @@ class RecommendationIn(ScenarioIn):
         None, ge=1, le=1000, description="accepted as in a job body; does not bear on the choice"
     )
 
-    IGNORED: ClassVar[tuple[str, ...]] = ("budget", "restarts", "seed", "eval_episodes")
+    IGNORED: ClassVar[tuple[str, ...]] = ("restarts", "seed", "eval_episodes")
 
     def ignored(self) -> list[str]:
         """The job-body fields given that the recommendation does not use."""
@@ -288,6 +345,11 @@ class Selection(BaseModel):
     # What was asked of policy transfer (auto, never, user) and, without a warm start, why not.
     warm_start_mode: Literal["auto", "never", "user"] = "auto"
     warm_start_note: str | None = None
+    # The stop rule and the budget (app/cognition/budgets.py), and the reasons of every part of
+    # the choice in one place: algorithm, hyperparameters, warm start, target, budget.
+    target: TargetOut | None = None
+    budget: BudgetProposal | None = None
+    why: dict[str, str] = {}
 
 
 class Recommendation(Selection):
@@ -318,11 +380,22 @@ class RunOut(BaseModel):
     latest_evaluation: dict[str, Any] | None = None
     metrics: dict[str, Any] | None = None
     error: str | None = None
+    stop: dict[str, Any] | None = Field(
+        None,
+        description="why the run stopped training (target_met, plateau, budget_spent, recalled) and when",
+    )
+    eta_s: float | None = Field(None, description="estimated seconds of training left")
 
     @classmethod
-    def of(cls, run: Run) -> RunOut:
+    def of(cls, run: Run, eta_s: float | None = None) -> RunOut:
+        progress = run.progress or {}
+        stop = progress.get("stop")
         return cls.model_validate(run).model_copy(
-            update={"latest_evaluation": (run.progress or {}).get("evaluation")}
+            update={
+                "latest_evaluation": progress.get("evaluation"),
+                "stop": {k: v for k, v in stop.items() if k != "checks"} if stop else None,
+                "eta_s": eta_s,
+            }
         )
 
 
@@ -331,6 +404,18 @@ class ProgressOut(BaseModel):
     total_env_steps: int
     fraction: float
     latest_evaluation: dict[str, Any] | None = None
+    target_success_rate: float | None = Field(
+        None, description="the stop rule's target (percent); null: the runs train to the cap"
+    )
+    best_success_rate: float | None = Field(
+        None, description="the best validation success of any restart's curve so far (percent)"
+    )
+    eta_s: float | None = Field(
+        None,
+        description="estimated seconds of training left at the measured speed, one restart after "
+        "another: each to its schedules' budget, or its cap once past it; null until a restart has "
+        "reported its speed",
+    )
     runs: list[RunOut]
 
 
@@ -346,6 +431,7 @@ class JobOut(BaseModel):
     hyperparameters: dict[str, Any]
     selection: dict[str, Any]
     budget: dict[str, int]
+    target: dict[str, Any] | None = None
     restarts: int
     seed: int
     progress: ProgressOut
@@ -360,18 +446,27 @@ class JobOut(BaseModel):
         done = sum(min(r.env_steps, job.budget_env_steps) for r in runs)
         total = job.budget_env_steps * job.restarts
         latest = None
+        best = None
         for r in runs:
             point = (r.progress or {}).get("evaluation")
             if point and (
                 latest is None or point.get("env_steps", 0) >= latest.get("env_steps", 0)
             ):
                 latest = point
+            for p in r.curve or ([point] if point else []):
+                best = max(best or 0.0, p.get("success_rate", 0.0))
+        etas = run_etas(job, runs)
         progress = ProgressOut(
             env_steps=done,
             total_env_steps=total,
             fraction=round(done / total, 4) if total else 0.0,
             latest_evaluation=latest,
-            runs=[RunOut.of(r) for r in runs],
+            target_success_rate=(job.target or {}).get("success_rate"),
+            best_success_rate=best,
+            eta_s=round(sum(e for e in etas if e is not None), 1)
+            if etas and all(e is not None for e in etas)
+            else None,
+            runs=[RunOut.of(r, e) for r, e in zip(runs, etas)],
         )
         columns = {
             f: getattr(job, f) for f in cls.model_fields if f not in ("spec", "budget", "progress")
@@ -379,9 +474,37 @@ class JobOut(BaseModel):
         return cls(
             **columns,
             spec=SpecOut.model_validate(job.spec),
-            budget={"env_steps": job.budget_env_steps},
+            budget={
+                "env_steps": job.budget_env_steps,
+                "schedule_env_steps": job.schedule_env_steps or job.budget_env_steps,
+            },
             progress=progress,
         )
+
+
+def run_etas(job: Job, runs: list[Run]) -> list[float | None]:
+    """Seconds of training left per run: 0 once over; else the env steps to its schedules' budget
+    (or to the cap once past it) at the speed measured so far, by itself or, before it has
+    reported, by the job's other runs; None while no run has reported a speed."""
+    from app.models import TERMINAL
+
+    schedule = job.schedule_env_steps or job.budget_env_steps
+    speeds = [
+        r.env_steps / wall
+        for r in runs
+        if r.env_steps and (wall := (r.progress or {}).get("wall_s"))
+    ]
+    fallback = sum(speeds) / len(speeds) if speeds else None
+    out: list[float | None] = []
+    for r in runs:
+        if r.status in TERMINAL:
+            out.append(0.0)
+            continue
+        wall = (r.progress or {}).get("wall_s")
+        speed = r.env_steps / wall if r.env_steps and wall else fallback
+        end = schedule if r.env_steps < schedule else job.budget_env_steps
+        out.append(round(max(end - r.env_steps, 0) / speed, 1) if speed else None)
+    return out
 
 
 class Page(BaseModel, Generic[T]):

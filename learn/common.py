@@ -47,6 +47,10 @@ class StopRule:
     confirm_episodes: int = 30
     patience: int = 4
     cap: int | None = None
+    # Asked at every curve point with the curve so far: a reason to stop now (a pruner's
+    # "pruned", from the service's side), or None to go on. It must be deterministic in the
+    # curve for a resumed run to replay the uninterrupted one.
+    judge: Callable[[list[dict[str, float]]], str | None] | None = None
 
 
 def plateaued(points: list[dict[str, float]], target: float, patience: int, left: int) -> bool:
@@ -370,7 +374,10 @@ class TrainingLoop:
                 "state_dict": {k: v.detach().clone() for k, v in self.weights().items()},
             }
         target = self.rule.success_rate
-        if point is not None and target is not None:
+        verdict = self.rule.judge(self.curve.points) if point and self.rule.judge else None
+        if verdict is not None:
+            self.stopped = {"reason": verdict, "env_steps": self.env_steps}
+        elif point is not None and target is not None:
             if point["success_rate"] >= target and self.confirm(make_policy(), "curve"):
                 self.stopped = {
                     "reason": TARGET_MET,

@@ -21,7 +21,7 @@ from app.db import session_factory
 from app.errors import TRANSIENT_DB_ERRORS
 from app.models import Artifact, Job, PolicyRecord, Run, RunStatus
 from app.settings import get_settings
-from learn.common import Cancelled, Progress
+from learn.common import Cancelled, Progress, StopRule
 from learn.training import evaluate, load_policy, train
 from sim.evaluation import validation_seeds
 from worker.attention_maps import attention_maps, store_attention
@@ -149,6 +149,9 @@ class Reporter:
             "fraction": round(p.env_steps / p.budget, 4),
             "metrics": _finite(p.metrics),
             "evaluation": self.latest_eval,
+            "wall_s": round(p.wall_s, 2),
+            "cap": p.budget,
+            **({"stop": p.stop} if p.stop else {}),
         }
         try:
             with session_factory()() as session, session.begin():
@@ -229,19 +232,23 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             algorithm, hp, budget, seed = (
                 job.algorithm,
                 dict(job.hyperparameters),
-                job.budget_env_steps,
+                job.schedule_env_steps or job.budget_env_steps,
                 run.seed,
             )
+            stop = StopRule(**(job.target or {}), cap=job.budget_env_steps)
             episodes, job_id, restart = job.eval_episodes, job.id, run.restart
             init = warm_start_weights(session, job)
         log.info(
-            "run %s (job %s, restart %s, attempt %s): %s for %d env steps",
+            "run %s (job %s, restart %s, attempt %s): %s, schedules over %d env steps, cap %d, "
+            "target %s",
             run_id,
             job_id,
             restart,
             run.attempts,
             algorithm,
             budget,
+            stop.cap,
+            stop.success_rate,
         )
         outcome = train(
             spec,
@@ -252,6 +259,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             Reporter(run_id, me, heart),
             RunCheckpoint(run_id, job_id, me),
             init=init,
+            stop=stop,
         )
         result, _ = evaluate(
             load_policy(outcome.policy_blob), spec, episodes, validation_seeds(episodes)
@@ -307,6 +315,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             **(run.progress or {}),
             "resumed_from": outcome.resumed_from,
             "kept_at": outcome.kept_at,
+            "stop": outcome.stop,
         }
         jobs.finish_run(
             session,

@@ -17,11 +17,19 @@ from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
 from app import queries
-from app.cognition import matcher, transfer
+from app.cognition import budgets, matcher, transfer
 from app.cognition.features import FEATURE_VERSION, extract
 from app.errors import InvalidField, from_pydantic
 from app.models import Case
-from app.schemas import Neighbour, PortfolioEntry, Selection, WarmStartPolicy
+from app.schemas import (
+    BudgetIn,
+    Neighbour,
+    PortfolioEntry,
+    Selection,
+    TargetField,
+    TargetOut,
+    WarmStartPolicy,
+)
 from app.settings import get_settings
 from learn import registry
 from sim.spec import ScenarioSpec, SpecError, other_team
@@ -161,6 +169,10 @@ class Asked(Protocol):
     def hyperparameters(self) -> dict[str, Any] | None: ...
     @property
     def warm_start(self) -> str | WarmStartPolicy: ...
+    @property
+    def target(self) -> TargetField: ...
+    @property
+    def budget(self) -> BudgetIn | None: ...
 
 
 def select_for(
@@ -169,10 +181,67 @@ def select_for(
     body: Asked,
     owns: Callable[[str | None], bool] | None = None,
 ) -> Selection:
-    """select_configuration with what a body asks (POST /v1/jobs and /v1/recommendations alike)."""
-    return select_configuration(
+    """select_configuration with what a body asks (POST /v1/jobs and /v1/recommendations alike),
+    then the stop rule and the budget its runs get (app.cognition.budgets)."""
+    selection = select_configuration(
         session, spec, body.algorithm, body.hyperparameters, body.warm_start, owns
     )
+    return with_budget(
+        session,
+        spec,
+        selection,
+        budgets.target_for(body.algorithm, body.target),
+        body.budget.env_steps if body.budget is not None else None,
+    )
+
+
+def with_budget(
+    session: Session,
+    spec: ScenarioSpec,
+    selection: Selection,
+    target: TargetOut | None,
+    cap: int | None,
+) -> Selection:
+    """The target and the budget of the selection's runs, proposed from the records of the
+    nearest cases of the same task (the warm-start radius) or the scenario's size, and every
+    reason of the choice gathered in `why`."""
+    cases = lenders(session, selection.features, [selection.algorithm])
+    selection.target = target
+    selection.budget = budgets.propose(
+        session,
+        spec,
+        selection.algorithm,
+        selection.warm_start is not None,
+        target,
+        cases,
+        cap,
+    )
+    selection.why = {
+        "algorithm": selection.reason,
+        "hyperparameters": (
+            f"the user set {', '.join(selection.user_overrides)}; the rest "
+            if selection.user_overrides
+            else ""
+        )
+        + (
+            "as the chosen case's incumbent"
+            if selection.source == "case"
+            else f"the registry defaults of {selection.algorithm}"
+            if selection.source == "default"
+            else "the registry defaults"
+        ),
+        "warm_start": selection.warm_start.why
+        if selection.warm_start is not None
+        else (selection.warm_start_note or "none"),
+        "target": (
+            f"{target.success_rate:g} % on {target.confirm_episodes} fresh validation episodes"
+            + (" (the default of 'auto' jobs)" if target.source == "default" else "")
+            if target is not None
+            else "none: the runs train to the cap"
+        ),
+        "budget": selection.budget.why,
+    }
+    return selection
 
 
 def with_warm_start(

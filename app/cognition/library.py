@@ -183,6 +183,8 @@ def job_provenance(job: Job) -> dict[str, Any]:
             ],
         },
         **({"proposal": sel["proposal"]} if sel.get("proposal") else {}),
+        **({"target": sel["target"]} if sel.get("target") else {}),
+        **({"budget": sel["budget"]} if sel.get("budget") else {}),
         **({"warm_start": sel["warm_start"]} if sel.get("warm_start") else {}),
     }
 
