@@ -99,3 +99,55 @@ def test_a_new_team_size_starts_from_the_neighbours_policy(stack: Stack) -> None
     )
     assert all(torch.equal(start[k], after[k]) for k in start)
     assert not all(torch.equal(start[k], scratch[k]) for k in start)
+
+
+def test_a_policy_that_already_solves_the_scenario_is_recalled_without_training(
+    stack: Stack,
+) -> None:
+    """The stop rule through the real worker: a job on a scenario that a few hundred env steps
+    solve stops on its target, confirmed; a second job on the same scenario starts from its
+    policy, which meets the target on the same confirmation episodes, so no restart trains and
+    the result is filed as a case result that says it was recalled."""
+    easy = {
+        "task": {"kind": "formation", "n_agents": 2, "success_threshold": 1.0},
+        "environment": {"map_size": 1.5, "n_obstacles": 0},
+        "algorithm": "crl_cbam",
+        "hyperparameters": TINY_HP,
+        "target": {"success_rate": 80},
+        "eval_episodes": 3,
+    }
+    first = httpx.post(
+        f"{stack.url}/v1/jobs",
+        json={**easy, "budget": {"env_steps": 2000}, "warm_start": "never"},
+        timeout=30,
+    )
+    assert first.status_code == 202, first.text
+    assert first.json()["selection"]["budget"]["cap"] == 2000
+    trained = finished(stack, first.json()["id"])
+    stop = trained["result"]["restarts"][0]["stop"]
+    assert stop["reason"] == "target_met" and stop["env_steps"] < 2000, stop
+    assert trained["progress"]["runs"][0]["stop"]["reason"] == "target_met"
+    assert trained["progress"]["target_success_rate"] == 80.0
+
+    resp = httpx.post(f"{stack.url}/v1/jobs", json=easy, timeout=30)  # no budget: proposed
+    assert resp.status_code == 202, resp.text
+    sel = resp.json()["selection"]
+    assert sel["warm_start"]["policy_id"] == trained["result"]["policy_id"]
+    assert sel["budget"]["source"] in ("case", "size") and sel["budget"]["why"]
+    recalled = finished(stack, resp.json()["id"])
+    assert recalled["result"]["restarts"][0]["stop"] == {
+        "reason": "recalled",
+        "env_steps": 0,
+        "target": 80.0,
+    }
+    assert recalled["progress"]["runs"][0]["env_steps"] == 0
+    assert recalled["progress"]["runs"][0]["updates"] == 0
+    assert recalled["result"]["recall"]["policy_id"] == trained["result"]["policy_id"]
+    case_id = recalled["result"]["case"]["id"]
+    assert case_id == trained["result"]["case"]["id"]
+    results = httpx.get(f"{stack.url}/v1/cases/{case_id}/results", timeout=10).json()
+    filed = next(r for r in results["items"] if r["job_id"] == recalled["id"])
+    assert filed["provenance"]["recall"]["policy_id"] == trained["result"]["policy_id"]
+    start = weights(stack, trained["result"]["policy_id"])
+    kept = weights(stack, recalled["result"]["policy_id"])
+    assert all(torch.equal(start[k], kept[k]) for k in start)
