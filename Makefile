@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: install run lint format test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-transfer bench-self-learning bench-api bench-web bench-serve clean
+.PHONY: install run lint format test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-transfer bench-self-learning bench-recall bench-api bench-web bench-serve clean
 
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -45,7 +45,7 @@ fuzz: $(STAMP)
 	$(BIN)/pytest -m fuzz
 
 # bench-cognition runs bench-transfer and bench-self-learning, then the selection latency.
-bench: bench-sim bench-loop bench-learn bench-cognition bench-api bench-web bench-serve
+bench: bench-sim bench-loop bench-learn bench-cognition bench-recall bench-api bench-web bench-serve
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim
@@ -69,6 +69,10 @@ bench-transfer: $(STAMP)
 
 bench-self-learning: $(STAMP)
 	$(BIN)/python -m bench.self_learning
+
+# Jobs with no budget through the API and a worker: cold, neighbours of the library, recall.
+bench-recall: $(STAMP)
+	$(BIN)/python -m bench.recall
 
 bench-api: $(STAMP)
 	$(BIN)/python -m bench.api

@@ -53,16 +53,26 @@ class StopRule:
     judge: Callable[[list[dict[str, float]]], str | None] | None = None
 
 
-def plateaued(points: list[dict[str, float]], target: float, patience: int, left: int) -> bool:
+def plateaued(
+    points: list[dict[str, float]],
+    target: float,
+    patience: int,
+    left: int,
+    schedules_done: bool = False,
+) -> bool:
     """The plateau half of the stop rule over the curve so far (success in percent): the best
-    success has not grown over the last `patience` points, and even the run's mean rate of gain
-    (best minus first, per env step since the first point) over the `left` env steps could not
-    close the gap to `target`."""
+    success has not grown over the last `patience` points; the curve has risen since its first
+    point, or the schedules are spent (a flat start is how runs learn while epsilon is high:
+    formation-15's validation success stays at 0 for half its budget, then reaches 96 %); and even
+    the run's mean rate of gain (best minus first, per env step since the first point) over the
+    `left` env steps could not close the gap to `target`."""
     if len(points) <= patience:
         return False
     rates = [p["success_rate"] for p in points]
     best = max(rates)
     if rates.index(best) > len(rates) - 1 - patience:  # a new best among the last `patience`
+        return False
+    if best <= rates[0] and not schedules_done:
         return False
     span = points[-1]["env_steps"] - points[0]["env_steps"]
     rate = (best - rates[0]) / span if span > 0 else 0.0
@@ -385,7 +395,11 @@ class TrainingLoop:
                     "target": target,
                 }
             elif plateaued(
-                self.curve.points, target, self.rule.patience, self.cap - self.env_steps
+                self.curve.points,
+                target,
+                self.rule.patience,
+                self.cap - self.env_steps,
+                schedules_done=self.env_steps >= self.budget,
             ):
                 self.stopped = {"reason": PLATEAU, "env_steps": self.env_steps}
         if self.progress is not None:

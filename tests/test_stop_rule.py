@@ -71,10 +71,12 @@ def test_a_target_met_stops_the_run_early_and_resumes_exactly() -> None:
 
 
 def test_an_unreachable_target_stops_on_the_plateau_and_resumes_exactly() -> None:
-    rule = StopRule(success_rate=90.0, patience=3)
+    """Flat at 0 %: within the schedules' budget that is how runs start, so the run goes on; past
+    it, with nothing gained, the plateau stops it before its cap."""
+    rule = StopRule(success_rate=90.0, patience=3, cap=2 * BUDGET)
     full = train(HARD, "crl_cbam", SLOW, BUDGET, seed=1, stop=rule)
     assert full.stop["reason"] == PLATEAU
-    assert full.env_steps < BUDGET
+    assert BUDGET <= full.env_steps < 2 * BUDGET
     assert all(p["success_rate"] < 90.0 for p in full.curve)
     resumed = _resumed(HARD, SLOW, rule)
     assert resumed.resumed_from > 0
@@ -126,8 +128,12 @@ def _points(*rates: float, every: int = 100) -> list[dict[str, float]]:
 
 
 def test_the_plateau_rule() -> None:
-    # no gain over the last 3 points and nothing gained at all: stop
-    assert plateaued(_points(0, 0, 0, 0), 90, 3, left=10_000)
+    # no gain over the last 3 points and nothing gained at all: a flat start while the schedules
+    # run, a plateau once they are spent
+    assert not plateaued(_points(0, 0, 0, 0), 90, 3, left=10_000)
+    assert plateaued(_points(0, 0, 0, 0), 90, 3, left=10_000, schedules_done=True)
+    # risen, then flat with the mean rate too slow for what is left: stop while schedules run
+    assert plateaued(_points(0, 10, 10, 10, 10), 90, 3, left=1000)
     # a new best within the last 3 points: go on
     assert not plateaued(_points(0, 10, 20, 30), 90, 3, left=10_000)
     # flat for 3 points, but the run's mean rate over what is left could close the gap
