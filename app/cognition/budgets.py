@@ -36,8 +36,9 @@ from sim.spec import ScenarioSpec
 
 # An `auto` job's target without one of its own (percent of validation episodes).
 DEFAULT_TARGET = 95.0
-# The cap over the expected steps: the slowest preset seed needed 1.25x the fastest's steps to
-# 95 % (formation-5: 24,000 against 32,000 env steps), so 1.5x leaves room for an unlucky seed.
+# The cap over the expected steps. The expected steps are already the slowest of three seeds; the
+# presets' slowest seed took 1.25x (containment-8) to 1.6x (formation-5) the fastest's steps to
+# 95 %, so 1.5x on top leaves room for a seed slower than any measured.
 MARGIN = 1.5
 # A run that starts from a policy is proposed this share of the cold size fit (see above).
 WARM_SHARE = 0.25
