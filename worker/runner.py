@@ -17,6 +17,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from app import jobs, specs
+from app.cognition import pruning
 from app.db import session_factory
 from app.errors import TRANSIENT_DB_ERRORS
 from app.models import Artifact, Job, PolicyRecord, Run, RunStatus
@@ -235,7 +236,10 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
                 job.schedule_env_steps or job.budget_env_steps,
                 run.seed,
             )
-            stop = StopRule(**(job.target or {}), cap=job.budget_env_steps)
+            # A self-learning TPE candidate's runs are also judged by a pruner at each curve point.
+            stop = StopRule(
+                **(job.target or {}), cap=job.budget_env_steps, judge=pruning.judge_for(job)
+            )
             episodes, job_id, restart = job.eval_episodes, job.id, run.restart
             init = warm_start_weights(session, job)
         log.info(

@@ -6,7 +6,9 @@ A cycle is two short steps around ordinary jobs, so no worker process ever waits
    'self_learning' per candidate, commit, then send their runs. Workers train them like any job,
    so candidates scale out like any restart. Each job's finalise files its result into its case
    by the library's rule (app.cognition.library: recall the case's history, keep the better by
-   the score and its uncertainty, bump the library so that every matcher refreshes).
+   the score and its uncertainty, bump the library so that every matcher refreshes). Candidates
+   train under the stop rule towards what they must beat (`candidate_target`), and TPE
+   candidates are pruned on their curves (app.cognition.pruning).
 2. close (on the worker that finished a candidate's last run, and on beat as a safety net): once
    every candidate job is over, record what was tried and kept and why, and free the slot.
 
@@ -29,6 +31,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app import jobs
+from app.cognition.budgets import DEFAULT_TARGET
 from app.cognition.control import known_hyperparameters
 from app.cognition.library import result_score
 from app.cognition.proposals import Proposal, propose, seed_for
@@ -45,7 +48,7 @@ from app.models import (
     Run,
     new_id,
 )
-from app.schemas import CandidateOut, CycleIn, CycleOut, Selection
+from app.schemas import BudgetProposal, CandidateOut, CycleIn, CycleOut, Selection, TargetOut
 from app.settings import get_settings
 from learn import registry
 
@@ -208,6 +211,18 @@ def _candidate_job(
         "why": p.why,
         "position": position,
     }
+    # The stop rule: a challenger stops early only once it matches what it must beat; its cap and
+    # its schedules are the env steps it is given, as the incumbent's runs had them, so that the
+    # candidates stay comparable with the case's past results.
+    target = candidate_target(case)
+    given = (
+        "the cycle's candidate_env_steps" if plan.candidate_env_steps else "the incumbent's budget"
+    )
+    why = {
+        "target": f"{target:g} %: the larger of the default {DEFAULT_TARGET:g} % and the "
+        "incumbent's mean validation success",
+        "budget": f"{env_steps:,} env steps ({given}): the cap and the schedules' budget",
+    }
     selection = Selection(
         algorithm=p.algorithm,
         hyperparameters=p.hyperparameters,
@@ -220,6 +235,16 @@ def _candidate_job(
         warm_start=p.warm_start,
         warm_start_mode="auto",
         warm_start_note=None if p.warm_start else "trained from random weights",
+        target=TargetOut(success_rate=target, source="default"),
+        budget=BudgetProposal(
+            env_steps=env_steps,
+            cap=env_steps,
+            source="user" if plan.candidate_env_steps else "case",
+            expected_env_steps=env_steps,
+            margin=1.0,
+            why=why["budget"],
+        ),
+        why=why,
     )
     job = jobs.insert_job(
         session,
@@ -244,6 +269,13 @@ def _candidate_job(
     )
     session.flush()
     return job
+
+
+def candidate_target(case: Case) -> float:
+    """A candidate's target (percent): the default target, or the incumbent's mean validation
+    success when it is higher (at most 100)."""
+    mean = ((case.metrics or {}).get("success_rate") or {}).get("mean")
+    return min(100.0, max(DEFAULT_TARGET, float(mean or 0.0)))
 
 
 def _before(session: Session, case: Case) -> dict[str, Any]:
@@ -346,6 +378,8 @@ def close_cycle(
         r.job_id: r for r in session.scalars(select(CaseResult).where(CaseResult.job_id.in_(ids)))
     }
     statuses = dict(session.execute(select(Job.id, Job.status).where(Job.id.in_(ids))).all())
+    # What the runs trained: a finished run's env_steps are its outcome's (a run the stop rule
+    # ended early counts the steps it took, not its cap), an unfinished one's its last progress.
     spent = (
         session.scalar(select(func.coalesce(func.sum(Run.env_steps), 0)).where(Run.job_id.in_(ids)))
         or 0
