@@ -57,6 +57,15 @@ TINY_HP: dict[str, Any] = {
 }
 
 
+@pytest.fixture(scope="session")
+def blob() -> bytes:
+    """A real (tiny) crl_cbam policy file: the library stores weights, not a stand-in."""
+    from learn.training import train
+    from sim import preset
+
+    return train(preset("formation-5"), "crl_cbam", dict(TINY_HP), 200, seed=1).policy_blob
+
+
 def create_database(name: str) -> str:
     import psycopg
 

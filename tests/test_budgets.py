@@ -15,7 +15,7 @@ from app.models import Run, RunStatus
 from app.schemas import JobIn
 from app.settings import get_settings
 from sim.spec import ScenarioSpec
-from tests.test_transfer import FIVE, SEVEN, blob, solved  # noqa: F401 (blob: a fixture)
+from tests.test_transfer import FIVE, SEVEN, solved
 
 CONTAINMENT = ScenarioSpec(kind="containment", n_agents=8, n_landmarks=2, map_size=3.0)
 

@@ -27,15 +27,6 @@ SEVEN = FIVE.replace(n_agents=7)
 TINY = dict(TINY_HP)
 
 
-@pytest.fixture(scope="module")
-def blob() -> bytes:
-    """A real (tiny) crl_cbam policy file: the library stores weights, not a stand-in."""
-    from learn.training import train
-    from sim import preset
-
-    return train(preset("formation-5"), "crl_cbam", TINY, 200, seed=1).policy_blob
-
-
 class Key:
     """A viewer that owns the jobs of one key (app.auth.Principal's rule for a non-admin key)."""
 
