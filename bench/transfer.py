@@ -14,7 +14,9 @@ until validation success first reaches the target for:
 
 How the target is read: a learning-curve point every STEP env steps (10 validation episodes)
 that reaches the target is confirmed on CONFIRM validation episodes; the run stops at the first
-confirmed point. A run that never reaches it within its budget counts as its budget (a lower
+confirmed point. That is the service's stop rule (learn.common.StopRule) without its plateau, so
+that a run is either confirmed or spends its budget; since 2026-12-23 it confirms on the
+confirmation seeds (1.1e9 + i), earlier records on the curve's own seeds (1e9 + i). A run that never reaches it within its budget counts as its budget (a lower
 bound on its cost, marked "≥"). Test seeds are never used. Every finished run is a JSON under
 bench/out/transfer/, so the bench resumes where it stopped. Writes its section of
 docs/benchmarks.md. Env steps, not wall time, are the measure, so a busy machine changes only
@@ -90,11 +92,6 @@ TPE_TRIAL_ENV_STEPS = 40_000
 TPE_MAX_TRIALS = 10  # Optuna's TPE samples at random for its first 10 (n_startup_trials)
 
 
-class Reached(Exception):
-    def __init__(self, env_steps: int, success: float) -> None:
-        self.env_steps, self.success = env_steps, success
-
-
 def source_policy(name: str) -> bytes:
     from learn.training import train
     from sim import preset
@@ -128,29 +125,29 @@ def until_target(
 ) -> dict[str, Any]:
     """Train until a curve point is confirmed at the target, or to the budget."""
     import learn.common as common
-    from learn.common import Progress
-    from learn.training import evaluate, train
-    from sim.evaluation import validation_seeds
+    from learn.common import RECALLED, TARGET_MET, StopRule
+    from learn.training import train
 
+    # No plateau: a run that does not reach the target counts its whole budget (a lower bound).
+    rule = StopRule(success_rate=100 * TARGET, confirm_episodes=CONFIRM, patience=10**9)
     points: list[dict[str, Any]] = []
-
-    def progress(p: Progress) -> None:
-        if p.evaluation is None or p.policy is None:
-            return
-        points.append({"env_steps": p.env_steps, "success_rate": p.evaluation["success_rate"]})
-        if p.evaluation["success_rate"] >= 100 * TARGET:
-            result, _ = evaluate(p.policy(), spec, CONFIRM, validation_seeds(CONFIRM))
-            points[-1]["confirmed"] = result.success_rate
-            if result.success_rate >= 100 * TARGET:
-                raise Reached(p.env_steps, result.success_rate)
-
     common.CURVE_EVERY = STEP
     t0 = time.perf_counter()
     try:
-        outcome = train(spec, algorithm, hp, budget, seed, progress, init=init)
-        reached, env_steps, success = False, outcome.env_steps, None
-    except Reached as hit:
-        reached, env_steps, success = True, hit.env_steps, hit.success
+        outcome = train(spec, algorithm, hp, budget, seed, init=init, stop=rule)
+        # A starting policy that already meets the target is recalled at 0 env steps.
+        confirmed = {c["env_steps"]: c["success_rate"] for c in outcome.stop["checks"]}
+        points = [
+            {
+                "env_steps": p["env_steps"],
+                "success_rate": p["success_rate"],
+                **({"confirmed": confirmed[p["env_steps"]]} if p["env_steps"] in confirmed else {}),
+            }
+            for p in outcome.curve
+        ]
+        reached = outcome.stop["reason"] in (TARGET_MET, RECALLED)
+        env_steps = outcome.env_steps
+        success = confirmed[env_steps] if reached else None
     except FloatingPointError as exc:  # a diverged trial (TPE's) costs what it spent
         reached, env_steps, success = False, budget, None
         points.append({"diverged": str(exc)})
@@ -454,6 +451,8 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
                 return "—"
             if len(versions[a] | versions[b]) > 1:
                 return "—"
+            if not means[b]:
+                return "recalled"  # the starting policy met the target before any training
             return f"{'' if exact[a] else '≥'}{means[a] / means[b]:.1f}x"
 
         lines.append(
