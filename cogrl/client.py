@@ -3,7 +3,7 @@
     from cogrl.client import Client
 
     with Client("http://127.0.0.1:8000", api_key="cgrl_...") as api:
-        job = api.submit(preset="formation-5", env_steps=20_000)
+        job = api.submit(preset="formation-5", target=95)  # the library proposes the budget
         job = api.wait(job["id"], progress=lambda j: print(j["status"], j["progress"]["fraction"]))
         onnx = api.export(job["result"]["policy_id"], format="onnx")
 
@@ -76,6 +76,12 @@ class Selection(TypedDict, total=False):
     warm_start: dict[str, Any] | None
     warm_start_mode: str
     warm_start_note: str | None
+    # The stop rule ({success_rate, confirm_episodes, patience, source: user | default} or None:
+    # train to the cap), the budget proposed ({env_steps, cap, source: user | case | size, why,
+    # ...}) and every reason of the choice (algorithm, hyperparameters, warm_start, target, budget).
+    target: dict[str, Any] | None
+    budget: dict[str, Any]
+    why: dict[str, str]
 
 
 class Progress(TypedDict, total=False):
@@ -83,7 +89,10 @@ class Progress(TypedDict, total=False):
     total_env_steps: int
     fraction: float
     latest_evaluation: dict[str, Any] | None
-    runs: list[dict[str, Any]]
+    target_success_rate: float | None  # percent; None: the runs train to the cap
+    best_success_rate: float | None  # the best validation success of any restart so far
+    eta_s: float | None  # seconds of training left; None until a restart reported its speed
+    runs: list[dict[str, Any]]  # each with its `stop` ({reason, env_steps, target}) and `eta_s`
 
 
 class Job(TypedDict, total=False):
@@ -93,11 +102,12 @@ class Job(TypedDict, total=False):
     algorithm: str
     hyperparameters: dict[str, Any]
     selection: Selection
-    budget: dict[str, int]
+    budget: dict[str, int]  # env_steps: the cap per restart; schedule_env_steps
+    target: dict[str, Any] | None  # the stop rule; None: train to the cap
     restarts: int
     seed: int
     progress: Progress
-    result: dict[str, Any] | None  # restarts, aggregate, policy_id, case
+    result: dict[str, Any] | None  # restarts (each with its stop), aggregate, case, recall, ...
     error: str | None
     cancel_requested: bool
 
@@ -287,6 +297,11 @@ def _body(body: Mapping[str, Any] | None, **fields: Any) -> dict[str, Any]:
     env_steps = fields.pop("env_steps", None)
     if env_steps is not None:
         out["budget"] = {**out.get("budget", {}), "env_steps": env_steps}
+    target = fields.pop("target", None)
+    if target is not None:  # a percent, "none", or the whole {success_rate, ...} object
+        out["target"] = (
+            {"success_rate": target} if isinstance(target, int | float) else _jsonable(target)
+        )
     out.update({k: v for k, v in fields.items() if v is not None})
     return out
 
@@ -407,6 +422,7 @@ class Client:
         algorithm: str | None = None,
         hyperparameters: Mapping[str, Any] | None = None,
         env_steps: int | None = None,
+        target: float | str | Mapping[str, Any] | None = None,
         restarts: int | None = None,
         seed: int | None = None,
         eval_episodes: int | None = None,
@@ -414,9 +430,11 @@ class Client:
         idempotency_key: str | None = None,
     ) -> Job:
         """Submit a job (202): the body of POST /v1/jobs, or its fields as arguments (they
-        override the body's; `env_steps` is `budget.env_steps`; `warm_start` is "auto", "never"
-        or the id of a policy to fine-tune). Sends an Idempotency-Key (a new uuid4 unless
-        given), the same on every retry of this call: it makes at most one job."""
+        override the body's; `env_steps` is `budget.env_steps`, the cap per restart, and left
+        out the library proposes a budget; `target` a success rate in percent, "none" to train
+        to the cap, or the whole target object; `warm_start` is "auto", "never" or the id of a
+        policy to fine-tune). Sends an Idempotency-Key (a new uuid4 unless given), the same on
+        every retry of this call: it makes at most one job."""
         payload = _body(
             body,
             preset=preset,
@@ -425,6 +443,7 @@ class Client:
             algorithm=algorithm,
             hyperparameters=hyperparameters,
             env_steps=env_steps,
+            target=target,
             restarts=restarts,
             seed=seed,
             eval_episodes=eval_episodes,
@@ -543,10 +562,13 @@ class Client:
         algorithm: str | None = None,
         hyperparameters: Mapping[str, Any] | None = None,
         warm_start: str | None = None,
+        env_steps: int | None = None,
+        target: float | str | Mapping[str, Any] | None = None,
     ) -> Selection:
         """What cognitive control would choose, without running anything, the policy to start
-        from included. A job's whole body is accepted; the fields that do not bear on the choice
-        come back in `ignored`."""
+        from, the target and the budget included (`env_steps` a cap, `target` as in `submit`).
+        A job's whole body is accepted; the fields that do not bear on the choice come back in
+        `ignored`."""
         payload = _body(
             body,
             preset=preset,
@@ -555,6 +577,8 @@ class Client:
             algorithm=algorithm,
             hyperparameters=hyperparameters,
             warm_start=warm_start,
+            env_steps=env_steps,
+            target=target,
         )
         return self._json("POST", "/v1/recommendations", json=payload, retry_transport=True)
 

@@ -11,6 +11,7 @@ urllib's 413.
 from __future__ import annotations
 
 import json
+import re
 import threading
 import urllib.error
 import urllib.request
@@ -21,6 +22,7 @@ from typing import Any
 import httpx
 import pytest
 from fastapi.testclient import TestClient
+from rich.console import Console
 from sqlalchemy import func, select, update
 from typer.testing import CliRunner
 
@@ -192,7 +194,9 @@ def test_recommendations_accept_a_job_body_and_say_what_they_ignored(client: Tes
     resp = client.post("/v1/recommendations", json=body)
     assert resp.status_code == 200, resp.text
     out = resp.json()
-    assert out["ignored"] == ["budget", "restarts", "seed"] and out["user_overrides"] == ["lr"]
+    assert out["ignored"] == ["restarts", "seed"] and out["user_overrides"] == ["lr"]
+    # The budget bears on the answer now: a cap on the budget it proposes, with its reasons.
+    assert out["budget"]["cap"] == 1000 and out["budget"]["why"] and out["why"]["budget"]
     assert (
         client.post("/v1/recommendations", json={"preset": "formation-5"}).json()["ignored"] == []
     )
@@ -216,6 +220,148 @@ def test_the_client_sends_warm_start_as_the_api_reads_it(api: Client) -> None:
     assert "warm_start" in str(bad.value.detail) and "no policy" in str(bad.value.detail)
 
 
+# --- targets and budgets: the client, `cogrl submit` and its bar ---------------------------------
+
+
+def test_the_client_sends_a_target_as_the_api_reads_it(api: Client) -> None:
+    """A percent as {"success_rate": ...}, "none" as it is; no env_steps: no budget sent, and the
+    library proposes one."""
+    rec = api.recommend(preset="formation-5", target=80)
+    assert rec["target"]["success_rate"] == 80 and rec["target"]["source"] == "user"
+    assert api.recommend(preset="formation-5", target="none")["target"] is None
+    job = api.submit(preset="formation-5", target={"success_rate": 90, "patience": 6})
+    assert job["target"]["patience"] == 6 and job["progress"]["target_success_rate"] == 90
+    proposal = job["selection"]["budget"]
+    assert proposal["source"] in ("case", "size") and job["budget"]["env_steps"] == proposal["cap"]
+    with pytest.raises(ValidationError) as bad:
+        api.submit(preset="formation-5", target=150)
+    assert "target" in str(bad.value.detail)
+
+
+@pytest.fixture
+def cli_on(api: Client, monkeypatch: pytest.MonkeyPatch) -> CliRunner:
+    """`cogrl` with its client on the in-process app, printing wide enough for its tables."""
+    monkeypatch.setattr(
+        "worker.cli._client",
+        lambda url, key: Client(url, transport=api._http._transport, max_retries=1),
+    )
+    monkeypatch.setattr("worker.cli.console", Console(width=200, highlight=False))
+    return CliRunner()
+
+
+def submitted(db: Any, output: str) -> Job:
+    job_id = re.search(r"job ([0-9a-f]{32}) queued", output)
+    assert job_id, output
+    job = db.get(Job, job_id.group(1))
+    assert job is not None
+    return job
+
+
+def test_the_cli_submits_without_a_budget_and_with_a_target(cli_on: CliRunner, db: Any) -> None:
+    from worker.cli import cli
+
+    base = ["submit", "--preset", "formation-5", "--no-wait", "--api", "http://testserver"]
+    out = cli_on.invoke(cli, base)
+    assert out.exit_code == 0, out.output
+    job = submitted(db, out.output)
+    proposal = job.selection["budget"]
+    assert proposal["source"] in ("case", "size") and job.budget_env_steps == proposal["cap"]
+    assert job.target == {"success_rate": 95.0, "confirm_episodes": 30, "patience": 4}
+    assert "target 95 % (the default)" in out.output
+    assert f"cap {proposal['cap']:,} ({proposal['source']}: {proposal['why']})" in out.output
+
+    out = cli_on.invoke(cli, [*base, "--target", "80"])
+    assert out.exit_code == 0, out.output
+    assert submitted(db, out.output).target["success_rate"] == 80.0
+    out = cli_on.invoke(cli, [*base, "--target", "none", "--env-steps", "3000"])
+    job = submitted(db, out.output)
+    assert job.target is None and job.budget_env_steps == 3000
+    assert "no target: trains to the cap; budget 3,000 env steps per restart" in out.output
+
+    out = cli_on.invoke(cli, [*base, "--target", "most"])
+    assert out.exit_code == 2 and "--target" in out.output
+    out = cli_on.invoke(cli, [*base, "--target", "150"])
+    assert out.exit_code == 1 and "422" in out.output and "success_rate" in out.output
+
+
+def test_the_cli_bar_shows_success_against_the_target_and_the_time_left(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import worker.cli as cli_module
+
+    def state(status: str, **progress: Any) -> dict[str, Any]:
+        return {
+            "id": "a" * 32,
+            "status": status,
+            "error": None,
+            "selection": {"algorithm": "crl_cbam", "source": "default", "reason": "defaults"},
+            "budget": {"env_steps": 48000, "schedule_env_steps": 32000},
+            "target": {"success_rate": 95.0},
+            "progress": {"fraction": 0.0, "target_success_rate": 95.0, **progress},
+            "result": None,
+        }
+
+    restart = {"mean_steps": 50.0, "mean_reward": -0.2, "collisions": 0.0, "policy_id": "p" * 32}
+    done = state("succeeded", fraction=0.56, best_success_rate=96.7, eta_s=0.0)
+    done["result"] = {
+        "restarts": [
+            {
+                **restart,
+                "restart": 0,
+                "success_rate": 96.7,
+                "stop": {"reason": "target_met", "env_steps": 24000, "target": 95.0},
+            },
+            {
+                **restart,
+                "restart": 1,
+                "success_rate": 90.0,
+                "stop": {"reason": "plateau", "env_steps": 30000},
+            },
+        ],
+        "case": {"id": "c" * 32, "outcome": "first", "reason": "first result"},
+    }
+    transport, seen = scripted(
+        httpx.Response(202, json=state("queued")),
+        httpx.Response(200, json=state("queued")),
+        httpx.Response(
+            200, json=state("running", fraction=0.25, best_success_rate=78.0, eta_s=200.4)
+        ),
+        httpx.Response(200, json=done),
+    )
+    monkeypatch.setattr(
+        cli_module, "_client", lambda url, key: Client(url, transport=transport, max_retries=0)
+    )
+    monkeypatch.setattr(cli_module, "console", Console(width=200, highlight=False))
+    lines: list[str] = []  # the bar's description at every poll
+    real = cli_module.progress_line
+
+    def recorded(job: Any) -> str:
+        lines.append(real(job))
+        return lines[-1]
+
+    monkeypatch.setattr(cli_module, "progress_line", recorded)
+
+    out = CliRunner().invoke(
+        cli_module.cli, ["submit", "--preset", "formation-5", "--poll", "0", "--api", "http://x"]
+    )
+    assert out.exit_code == 0, out.output
+    assert json.loads(seen[0].content) == {
+        "preset": "formation-5",
+        "algorithm": "auto",
+        "restarts": 1,
+    }
+    assert lines == [
+        "queued  target 95 %",
+        "running  best 78 % of 95 % target  3 min 20 s left",
+        "succeeded  best 96.7 % of 95 % target",
+    ]
+    assert "target met at 24,000" in out.output and "plateau at 30,000" in out.output
+    assert "stop (env steps)" in out.output
+    # Without a target the bar shows the latest success, as it did before targets.
+    plain = state("running", target_success_rate=None, latest_evaluation={"success_rate": 61.0})
+    assert real(plain) == "running  success 61%"
+
+
 # --- the client's errors and retries -------------------------------------------------------------
 
 
@@ -235,7 +381,7 @@ def test_client_errors_are_typed_with_the_apis_detail(api: Client) -> None:
 
 def test_client_on_the_in_process_api(api: Client, db: Any, sent: list[str]) -> None:
     job = api.submit(preset="formation-5", env_steps=500, hyperparameters=TINY_HP)
-    assert job["status"] == "queued" and job["budget"] == {"env_steps": 500}
+    assert job["status"] == "queued" and job["budget"]["env_steps"] == 500
     assert api.get_job(job["id"])["id"] == job["id"]
     assert job["id"] in [j["id"] for j in api.list_jobs(limit=5)["items"]]
     assert job["id"] in [j["id"] for j in api.iter_jobs(status="queued", page_size=1)]
@@ -247,7 +393,7 @@ def test_client_on_the_in_process_api(api: Client, db: Any, sent: list[str]) -> 
     assert api.cancel(job["id"])["status"] == "cancelled"
     assert api.wait(job)["status"] == "cancelled"
     rec = api.recommend(BODY)
-    assert rec["algorithm"] and rec["ignored"] == ["budget"]
+    assert rec["algorithm"] and rec["ignored"] == [] and rec["budget"]["cap"] == 1000
     assert {a["name"] for a in api.algorithms()} >= {"crl_cbam", "maddpg"}
     assert "formation-5" in {p["name"] for p in api.presets()}
     assert api.list_cases()["total"] >= 0 and api.list_cycles()["total"] >= 0

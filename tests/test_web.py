@@ -11,6 +11,7 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from markupsafe import escape
 from sqlalchemy import delete
 
 from app import jobs, keys
@@ -18,6 +19,7 @@ from app.cognition.library import bump
 from app.models import Case, CaseEvent, CaseResult, Cycle, Job
 from app.schemas import JobIn
 from app.settings import get_settings
+from app.web import job_view
 from worker.attention_maps import store_attention
 
 METRICS = {
@@ -253,6 +255,134 @@ def test_jobs_pages_show_progress_results_selection_and_downloads(
     assert web.get(f"/jobs/{'f' * 32}").status_code == 404
 
 
+def job_with_a_target(db: Any) -> Job:
+    """An `auto` job without a budget, so the library proposes one and the default target:
+    restart 0 has trained 8,000 env steps in 40 s and reached 78 % on its curve, restart 1 waits."""
+    job = jobs.create_job(db, JobIn(preset="formation-5", restarts=2))
+    first = min(job.runs, key=lambda r: r.restart)
+    assert jobs.claim_run(db, first.id, "w") is not None
+    point = {"env_steps": 8000, "success_rate": 78.0, "mean_reward": -0.3}
+    first.env_steps, first.curve = 8000, [{**point, "success_rate": 40.0}, point]
+    first.progress = {"env_steps": 8000, "wall_s": 40.0, "evaluation": point}
+    db.flush()
+    db.refresh(job)
+    return job
+
+
+def finish_with_stops(db: Any, job: Job, stops: list[dict[str, Any]]) -> Job:
+    """Every restart finished as the worker leaves it: the stop rule's outcome in its progress."""
+    for run, stop in zip(sorted(job.runs, key=lambda r: r.restart), stops, strict=True):
+        if run.status == "queued":
+            assert jobs.claim_run(db, run.id, "w") is not None
+        run.progress = {**(run.progress or {}), "stop": {**stop, "checks": [{"met": True}]}}
+        jobs.finish_run(
+            db,
+            run,
+            "succeeded",
+            metrics={**METRICS, "success_rate": 96.0},
+            curve=curve(1),
+            policy_blob=b"weights",
+            wall_s=3.0,
+            env_steps=stop["env_steps"],
+            worker="w",
+        )
+    db.flush()
+    db.refresh(job)
+    assert job.status == "succeeded", job.error
+    return job
+
+
+def test_the_job_page_shows_the_target_the_time_left_the_budget_and_each_stop(
+    web: TestClient, lib: Any
+) -> None:
+    job = job_with_a_target(lib)
+    budget = job.selection["budget"]
+    assert job.target and job.selection["target"]["source"] == "default"
+    schedule, cap = job.schedule_env_steps, job.budget_env_steps
+    assert budget["source"] == "size" and schedule is not None and cap > schedule
+    page = web.get(f"/jobs/{job.id}").text
+    assert 'id="target-progress"' in page and "78 % of a 95 % target" in page
+    # 200 env steps a second: restart 0 has schedule - 8,000 steps left, restart 1 all of them.
+    eta = job_view.duration((schedule - 8000) / 200 + schedule / 200)
+    assert f"About {eta} of training left" in page and re.search(r"\d+ min \d+ s", eta)
+    plan = page[page.index('id="plan"') :]
+    assert "Target: <strong>95 %</strong>" in plan and "the default of &#39;auto&#39; jobs" in plan
+    assert (
+        f"schedules over <strong>{schedule:,}</strong>" in plan and f"cap <strong>{cap:,}" in plan
+    )
+    assert "from the scenario&#39;s size" in plan and str(escape(budget["why"])) in plan
+    why = plan[plan.index('id="why"') :]
+    for label in ("algorithm", "hyperparameters", "warm start", "target", "budget"):
+        assert f"<dt>{label}</dt>" in why, label
+    assert str(escape(job.selection["why"]["target"])) in why
+    restart_1 = web.get(f"/jobs/{job.id}/live").text.split("<tr><td>1</td>")[1]
+    assert f"{job_view.duration(schedule / 200)} left" in restart_1.split("</tr>")[0]
+    listing = web.get("/jobs").text
+    assert f'<small class="muted target">target 95 % · {eta} left</small>' in listing
+
+    done = finish_with_stops(
+        lib,
+        job,
+        [
+            {"reason": "target_met", "env_steps": 24000, "target": 95.0},
+            {"reason": "plateau", "env_steps": 30000},
+        ],
+    )
+    assert [r["stop"]["reason"] for r in done.result["restarts"]] == ["target_met", "plateau"]
+    page = web.get(f"/jobs/{done.id}").text
+    for label in ("target met at 24,000 env steps", "plateau at 30,000 env steps"):
+        assert f'title="{label}"' in page, label
+    assert 'id="eta"' not in page and 'id="recall"' not in page  # over, and it trained
+    assert '<small class="muted target">target 95 %</small>' in web.get("/jobs").text  # no ETA
+
+
+def test_a_recalled_job_says_the_library_answered_it(web: TestClient, lib: Any) -> None:
+    job = jobs.create_job(lib, JobIn(preset="formation-5", target={"success_rate": 80}))
+    assert job.selection["target"]["source"] == "user"
+    done = finish_with_stops(lib, job, [{"reason": "recalled", "env_steps": 0, "target": 80.0}])
+    assert done.result["recall"]["why"]
+    page = web.get(f"/jobs/{done.id}").text
+    assert 'id="recall"' in page and str(escape(done.result["recall"]["why"])) in page
+    assert 'title="recalled, not trained at 0 env steps"' in page and "set by the user" in page
+
+
+def test_a_job_from_before_the_stop_rule_still_renders(web: TestClient, lib: Any) -> None:
+    """No target, budget or why in its selection, no schedule, no stop on its runs."""
+    old = finished_job(lib, "formation-5", restarts=1)
+    old.selection = {k: v for k, v in old.selection.items() if k not in ("target", "budget", "why")}
+    old.target, old.schedule_env_steps = None, None
+    for run in old.runs:
+        run.progress = None
+    old.result = {
+        **old.result,
+        "restarts": [{k: v for k, v in r.items() if k != "stop"} for r in old.result["restarts"]],
+    }
+    lib.flush()
+    resp = web.get(f"/jobs/{old.id}")
+    assert resp.status_code == 200, resp.text[-2000:]
+    page = resp.text
+    assert "No target: every restart trains to its cap." in page
+    assert "schedules over <strong>1,000</strong>" in page and "from the user&#39;s budget" in page
+    assert 'id="why"' not in page and 'id="target-progress"' not in page
+    assert 'id="restarts"' in page and "/checkpoint" in page
+    assert web.get("/jobs").status_code == 200 and "target" not in web.get("/jobs/live").text
+
+
+def test_job_view_formats_durations_and_stops() -> None:
+    assert [job_view.duration(s) for s in (None, 0, 44.6, 200, 3600 + 5 * 60 + 9)] == [
+        "—",
+        "0 s",
+        "45 s",
+        "3 min 20 s",
+        "1 h 05 min",
+    ]
+    assert job_view.percent(99.5) == "99.5 %" and job_view.percent(95.0) == "95 %"
+    assert job_view.stop_label({"reason": "budget_spent", "env_steps": 48000}) == (
+        "budget spent at 48,000 env steps"
+    )
+    assert job_view.stop_label(None) == "" and job_view.stop_label({"reason": "new"}) == "new"
+
+
 def test_new_job_algorithms_and_self_learning_pages(web: TestClient, lib: Any) -> None:
     from learn import registry
 
@@ -267,11 +397,18 @@ def test_new_job_algorithms_and_self_learning_pages(web: TestClient, lib: Any) -
         "environment.map_size",
         "environment.communication_radius",
         "budget.env_steps",
+        "target.success_rate",
         "restarts",
         "eval_episodes",
         "hyperparameters.lr",
     ):
         assert f'data-error-for="{name}"' in form, name
+    # The budget is optional (blank: the library proposes one) and so is the target.
+    budget = re.search(r'<input id="budget\.env_steps"[^>]*>', form)
+    assert budget and "value=" not in budget.group(0) and "proposed by the library" in form
+    target = re.search(r'<input id="target\.success_rate"[^>]*>', form)
+    assert target and 'data-path="target.success_rate"' in target.group(0)
+    assert "value=" not in target.group(0) and '"none": train to the cap' in form
     algos = web.get("/algorithms").text
     for entry in (
         registry.ALGORITHMS.values()

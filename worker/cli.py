@@ -11,7 +11,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -20,7 +20,8 @@ from rich.table import Table
 
 from app.db import migrate_database
 from app.settings import get_settings
-from cogrl.client import ApiError, Client, Job
+from app.web.job_view import STOP_LABELS, duration, percent
+from cogrl.client import TERMINAL, ApiError, Client, Job
 
 cli = typer.Typer(help="cogrl: learns how to learn multi-agent cooperation.", no_args_is_help=True)
 console = Console()
@@ -258,12 +259,36 @@ def up() -> None:
         console.print("stopped.")
 
 
+def _target(value: str | None) -> float | str | None:
+    """--target: a success rate in percent, or "none" (train to the cap); the API checks bounds."""
+    if value is None:
+        return None
+    if value.strip().lower() == "none":
+        return "none"
+    try:
+        return float(value.strip().rstrip("%"))
+    except ValueError:
+        raise typer.BadParameter(
+            f"a success rate in percent or 'none', got {value!r}", param_hint="--target"
+        ) from None
+
+
 @cli.command()
 def submit(
     preset: Annotated[str | None, typer.Option(help="a preset such as formation-5")] = None,
     spec_file: Annotated[Path | None, typer.Option("--file", help="a JSON job body")] = None,
     algorithm: Annotated[str, typer.Option()] = "auto",
-    env_steps: Annotated[int, typer.Option(help="budget per restart")] = 20000,
+    env_steps: Annotated[
+        int | None,
+        typer.Option(help="the most env steps per restart; unset: the library proposes a budget"),
+    ] = None,
+    target: Annotated[
+        str | None,
+        typer.Option(
+            help="success rate (percent) at which a restart stops, or 'none' to train to the cap; "
+            "unset: 95 for auto, none for a named algorithm"
+        ),
+    ] = None,
     restarts: Annotated[int, typer.Option()] = 1,
     wait: Annotated[bool, typer.Option(help="wait with a progress bar")] = True,
     poll_s: Annotated[float, typer.Option("--poll", help="seconds between progress polls")] = 1.0,
@@ -274,21 +299,19 @@ def submit(
     if spec_file:
         body = json.loads(spec_file.read_text())
     elif preset:
-        body = {
-            "preset": preset,
-            "algorithm": algorithm,
-            "budget": {"env_steps": env_steps},
-            "restarts": restarts,
-        }
+        body = {"preset": preset, "algorithm": algorithm, "restarts": restarts}
     else:
         console.print("give --preset or --file")
         raise typer.Exit(2)
+    goal = _target(target)
     with _api(api, key) as client:
-        job = client.submit(body)
+        # Given options override the file's body; unset, the body (or the library) decides.
+        job = client.submit(body, env_steps=env_steps, target=goal)
         sel = job["selection"]
         console.print(
             f"job {job['id']} queued: {sel['algorithm']} ({sel['source']}: {sel['reason']})"
         )
+        console.print(_plan_line(job), markup=False, highlight=False)
         if not wait:
             return
         with Progress(
@@ -301,18 +324,60 @@ def submit(
             task = bar.add_task(job["status"], total=1.0)
 
             def show(state: Job) -> None:
-                ev = state["progress"].get("latest_evaluation") or {}
-                desc = (
-                    f"{state['status']}  success {ev.get('success_rate', 0):.0f}%"
-                    if ev
-                    else state["status"]
+                bar.update(
+                    task, completed=state["progress"]["fraction"], description=progress_line(state)
                 )
-                bar.update(task, completed=state["progress"]["fraction"], description=desc)
 
             job = client.wait(job["id"], poll_s=poll_s, progress=show)
         _print_result(job)
         if job["status"] != "succeeded":
             raise typer.Exit(1)
+
+
+def _plan_line(job: Job) -> str:
+    """The target and the budget the job's runs got, and where the budget came from."""
+    sel, budget = job.get("selection") or {}, job.get("budget") or {}
+    goal = sel.get("target") or job.get("target")
+    proposal = sel.get("budget") or {}
+    aim = (
+        f"target {percent(goal['success_rate'])}"
+        + (" (the default)" if goal.get("source") == "default" else "")
+        if goal
+        else "no target: trains to the cap"
+    )
+    cap = budget.get("env_steps", 0)
+    steps = budget.get("schedule_env_steps") or cap
+    why = f" ({proposal['source']}: {proposal['why']})" if proposal.get("why") else ""
+    return f"{aim}; budget {steps:,} env steps per restart, cap {cap:,}{why}"
+
+
+def progress_line(state: Job) -> str:
+    """The bar's words: status, best success against the target (or the latest success without
+    one), and the time left once the service can tell."""
+    progress = state.get("progress") or {}
+    words = [state["status"]]
+    aim, best = progress.get("target_success_rate"), progress.get("best_success_rate")
+    latest = progress.get("latest_evaluation") or {}
+    if aim:
+        words.append(
+            f"best {percent(best)} of {percent(aim)} target"
+            if best is not None
+            else f"target {percent(aim)}"
+        )
+    elif latest:
+        words.append(f"success {latest.get('success_rate', 0):.0f}%")
+    eta = progress.get("eta_s")
+    if eta is not None and state["status"] not in TERMINAL:
+        words.append(f"{duration(eta)} left")
+    return "  ".join(words)
+
+
+def _stop_cell(stop: dict[str, Any] | None) -> str:
+    if not stop or not stop.get("reason"):
+        return ""
+    label = STOP_LABELS.get(stop["reason"], stop["reason"])
+    steps = stop.get("env_steps")
+    return f"{label} at {steps:,}" if isinstance(steps, int) else label
 
 
 def _print_result(job: Job) -> None:
@@ -323,7 +388,9 @@ def _print_result(job: Job) -> None:
     result = job.get("result")
     if not result:
         return
-    t = Table("restart", "success %", "steps", "reward/step", "collisions", "policy")
+    t = Table(
+        "restart", "success %", "steps", "reward/step", "collisions", "stop (env steps)", "policy"
+    )
     for r in result["restarts"]:
         t.add_row(
             str(r["restart"]),
@@ -331,9 +398,18 @@ def _print_result(job: Job) -> None:
             f"{r['mean_steps']:.1f}",
             f"{r['mean_reward']:.3f}",
             f"{r['collisions']:.1f}",
+            _stop_cell(r.get("stop")),
             r.get("policy_id") or "",
         )
     console.print(t)
+    recall = result.get("recall")
+    if recall:
+        console.print(
+            f"recalled policy {recall.get('policy_id')} of case {recall.get('case_id')}: "
+            f"{recall.get('why')}",
+            markup=False,
+            highlight=False,
+        )
     case = result.get("case") or {}
     console.print(f"case {case.get('id')}: {case.get('outcome')} ({case.get('reason')})")
 

@@ -29,6 +29,7 @@ from app import jobs as job_service
 from app import queries
 from app.auth import Principal, bearer, current_principal
 from app.cognition import importance, matcher
+from app.cognition.budgets import DEFAULT_TARGET
 from app.cognition.library import history, state_token
 from app.cognition.self_learning import cycle_view
 from app.db import by_id
@@ -37,13 +38,19 @@ from app.errors import CogrlError, Invalid, as_validation_error, http_status
 from app.models import JOB_STATUSES, TERMINAL, Case, CycleStatus, Job, JobStatusName, PolicyRecord
 from app.schemas import JobOut, PresetName
 from app.settings import get_settings
-from app.web import charts
+from app.web import charts, job_view
 from learn import registry
 from sim.spec import LIMITS, PRESETS, ScenarioSpec
 
 HERE = Path(__file__).parent
 templates = Jinja2Templates(directory=HERE / "templates")
 templates.env.globals.update(bar=charts.progress_bar, terminal=TERMINAL)
+templates.env.filters.update(
+    duration=job_view.duration,
+    pct=job_view.percent,
+    stop=job_view.stop_label,
+    stop_reason=job_view.stop_reason,
+)
 router = APIRouter(include_in_schema=False)
 static = StaticFiles(directory=HERE / "static")
 
@@ -537,6 +544,7 @@ def new_job_page(
         algorithms=list(registry.ALGORITHMS.values()),
         max_env_steps=settings.max_env_steps,
         max_restarts=settings.max_restarts,
+        default_target=DEFAULT_TARGET,
         eval_episodes=settings.eval_episodes,
     )
 
@@ -546,6 +554,7 @@ def _job_live_context(session: SessionDep, job: Job, principal: Principal) -> di
     result = job.result or {}
     return {
         "job": view,
+        "plan": job_view.summary(view),
         "curves": curve_charts(curves_of(session, job.id)),
         "policy": policy_assets(session, result.get("policy_id"), principal),
         "policies": {r["restart"]: r.get("policy_id") for r in result.get("restarts", [])},

@@ -138,7 +138,8 @@ function setupJobForm(form) {
   }
 
   function body() {
-    const out = {budget: {}};
+    // A blank budget is left out: cognitive control proposes one (selection.budget).
+    const out = {};
     if (preset.value) out.preset = preset.value;
     form.querySelectorAll("[data-path]").forEach((input) => {
       if (input.closest("fieldset") && input.closest("fieldset").disabled) return;
@@ -151,6 +152,8 @@ function setupJobForm(form) {
       for (const p of path.slice(0, -1)) node = node[p] = node[p] || {};
       node[path[path.length - 1]] = v;
     });
+    // "none" in the target field is the API's `"target": "none"`: train to the cap.
+    if (out.target && String(out.target.success_rate).toLowerCase() === "none") out.target = "none";
     return out;
   }
 
@@ -160,11 +163,22 @@ function setupJobForm(form) {
     document.getElementById("form-error").textContent = "";
   }
 
+  // A union's errors name each member it tried (target.TargetIn.success_rate beside
+  // target.literal['none']): the field is the path without those names, and the refusal of a
+  // member the value was not meant for is noise when another error names the same field.
+  const MEMBER = /^(literal\[.*\]|[A-Z]\w*)$/;
+  const fieldPath = (loc) => (loc || []).filter((p) => p !== "body" && !MEMBER.test(String(p))).join(".");
+  function relevant(items) {
+    return items.filter((e) => !(
+      e.type === "literal_error" && (e.loc || []).some((p) => String(p).startsWith("literal["))
+      && items.some((o) => o !== e && fieldPath(o.loc).startsWith(fieldPath(e.loc)))));
+  }
+
   function showErrors(data) {
     const general = [];
-    const items = Array.isArray(data && data.detail) ? data.detail : [];
+    const items = relevant(Array.isArray(data && data.detail) ? data.detail : []);
     for (const e of items) {
-      const path = (e.loc || []).filter((p) => p !== "body").join(".");
+      const path = fieldPath(e.loc);
       // A field's own error, or the nearest field above it (task.kind → task.kind; hyperparameters.lr).
       let el = null;
       const parts = path.split(".");
