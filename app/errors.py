@@ -109,13 +109,27 @@ def _where(loc: Sequence[Any]) -> str:
     return ".".join(parts) or "body"
 
 
+# The tags of the body's tagged unions (schemas.WarmStartIn, schemas.TargetField): pydantic puts
+# the tag in an error's loc, but a client names the field as it sent it (target.success_rate).
+UNION_TAGS = {"warm_start": ("mode", "policy"), "target": ("rule", "off")}
+
+
+def _untagged(loc: Sequence[Any]) -> list[Any]:
+    """The loc without the tag that follows a body's union field (only there: one level down)."""
+    parts = list(loc)
+    if len(parts) > 2 and parts[0] == "body" and parts[2] in UNION_TAGS.get(str(parts[1]), ()):
+        del parts[2]
+    return parts
+
+
 async def validation_handler(_: Request, exc: RequestValidationError) -> JSONResponse:
     errors = []
     for e in exc.errors():
-        where = _where(e.get("loc", ()))
+        loc = _untagged(e.get("loc", ()))
+        where = _where(loc)
         errors.append(
             {
-                "loc": list(e.get("loc", ())),
+                "loc": loc,
                 "field": where,
                 "msg": e.get("msg", ""),
                 "type": e.get("type", ""),

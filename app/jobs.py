@@ -526,7 +526,7 @@ def recalled(job: Job, per_restart: list[dict[str, Any]]) -> dict[str, Any] | No
     return {
         "policy_id": warm.get("policy_id"),
         "case_id": warm.get("case_id"),
-        "why": f"the starting policy met the target of {(job.target or {}).get('success_rate')} % "
+        "why": f"the starting policy met the target of {(job.target or {}).get('success_rate'):g} % "
         "on fresh validation episodes, so no restart trained",
     }
 

@@ -118,8 +118,17 @@ class BudgetProposal(BaseModel):
     why: str
 
 
+def _target_kind(value: Any) -> str:
+    # As warm_start: an error names what is wrong with the shape given, not with both.
+    return "rule" if isinstance(value, dict | TargetIn) else "off"
+
+
 TargetField = Annotated[
-    TargetIn | Literal["none"] | None,
+    Annotated[
+        Annotated[TargetIn, Tag("rule")] | Annotated[Literal["none"], Tag("off")],
+        Discriminator(_target_kind),
+    ]
+    | None,
     Field(
         description="when a restart may stop: a success rate to reach (confirmed on fresh "
         "validation episodes) or 'none' to train to the cap; unset: 95 % for 'auto' jobs, none "
@@ -390,10 +399,17 @@ class RunOut(BaseModel):
     def of(cls, run: Run, eta_s: float | None = None) -> RunOut:
         progress = run.progress or {}
         stop = progress.get("stop")
+        if stop:
+            # The confirmation that stopped it (fresh validation episodes), not the curve's 10.
+            met = [c for c in stop.get("checks", []) if c.get("met") and "success_rate" in c]
+            stop = {k: v for k, v in stop.items() if k != "checks"}
+            if met:
+                stop["confirmed_success_rate"] = met[-1]["success_rate"]
+                stop["confirm_episodes"] = met[-1].get("episodes")
         return cls.model_validate(run).model_copy(
             update={
                 "latest_evaluation": progress.get("evaluation"),
-                "stop": {k: v for k, v in stop.items() if k != "checks"} if stop else None,
+                "stop": stop or None,
                 "eta_s": eta_s,
             }
         )
@@ -408,7 +424,9 @@ class ProgressOut(BaseModel):
         None, description="the stop rule's target (percent); null: the runs train to the cap"
     )
     best_success_rate: float | None = Field(
-        None, description="the best validation success of any restart's curve so far (percent)"
+        None,
+        description="the best learning-curve point of any restart so far (percent, 10 validation "
+        "episodes); the success that stopped a restart is its stop.confirmed_success_rate",
     )
     eta_s: float | None = Field(
         None,
@@ -442,9 +460,17 @@ class JobOut(BaseModel):
     @classmethod
     def of(cls, job: Job) -> JobOut:
         """The API's view of a job, with live progress summed over its runs."""
+        from app.models import TERMINAL
+
         runs = sorted(job.runs, key=lambda r: r.restart)
         done = sum(min(r.env_steps, job.budget_env_steps) for r in runs)
         total = job.budget_env_steps * job.restarts
+        # A restart that stopped (its target met, a plateau, recalled) is complete, whatever share
+        # of its cap it trained.
+        share = sum(
+            1.0 if r.status in TERMINAL else min(r.env_steps / job.budget_env_steps, 1.0)
+            for r in runs
+        )
         latest = None
         best = None
         for r in runs:
@@ -459,7 +485,7 @@ class JobOut(BaseModel):
         progress = ProgressOut(
             env_steps=done,
             total_env_steps=total,
-            fraction=round(done / total, 4) if total else 0.0,
+            fraction=round(share / len(runs), 4) if runs and total else 0.0,
             latest_evaluation=latest,
             target_success_rate=(job.target or {}).get("success_rate"),
             best_success_rate=best,
