@@ -115,10 +115,13 @@ UNION_TAGS = {"warm_start": ("mode", "policy"), "target": ("rule", "off")}
 
 
 def _untagged(loc: Sequence[Any]) -> list[Any]:
-    """The loc without the tag that follows a body's union field (only there: one level down)."""
+    """The loc without the tag that follows a body's union field (only there: one level down).
+    warm_start's "policy" tag is also its field's name: body.warm_start.policy is the field (as
+    control names it), body.warm_start.policy.policy the tag, then the field."""
     parts = list(loc)
     if len(parts) > 2 and parts[0] == "body" and parts[2] in UNION_TAGS.get(str(parts[1]), ()):
-        del parts[2]
+        if parts[2] != "policy" or len(parts) > 3:
+            del parts[2]
     return parts
 
 
