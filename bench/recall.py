@@ -9,7 +9,10 @@ cores otherwise idle. Phases, in order:
 - neighbour: scenarios that no bench tunes on (other team sizes, maps, obstacle counts and one
   landmark count the library does not hold), each first from the library (warm start), then the
   same scenario cold (`warm_start: never`, on a library without it), for the ratio;
-- recall: formation-5 again, whose own case's policy already meets the target.
+- recall: formation-5 again, whose own case's policy already meets the target;
+- documented: formation-5 and containment-8 as a job had to be sent before, crl_cbam named (so no
+  target) at the budgets docs/results.md documents (40,000 and 120,000 env steps), in a library
+  of their own: the time the cold jobs are compared with.
 
 The policy of each job is then evaluated on 100 test seeds here (reporting only: nothing is tuned
 on them). Every finished job is kept under bench/out/recall/ (git-ignored), so an interrupted run
@@ -60,13 +63,18 @@ NEIGHBOURS: dict[str, dict[str, Any]] = {
         "task": {"kind": "formation", "n_agents": 6},
         "environment": {"n_obstacles": 1},
     },
-    "containment-9-3lm": {"task": {"kind": "containment", "n_agents": 9, "n_landmarks": 3}},
+    # three rings of 0.5 m need a 4 m map
+    "containment-9-3lm-4m": {
+        "task": {"kind": "containment", "n_agents": 9, "n_landmarks": 3},
+        "environment": {"map_size": 4.0},
+    },
     "containment-10-3.5m-3obs": {
         "task": {"kind": "containment", "n_agents": 10, "n_landmarks": 2},
         "environment": {"map_size": 3.5, "n_obstacles": 3},
     },
 }
 RECALL = "formation-5"
+DOCUMENTED = {"formation-5": 40_000, "containment-8": 120_000}
 
 
 def say(msg: str) -> None:
@@ -203,6 +211,14 @@ def run(only: str | None) -> None:
                 svc.job(f"neighbour-{name}", body)
         if only in (None, "recall"):
             svc.job(f"recall-{RECALL}", {"preset": RECALL})
+    if only in (None, "documented"):
+        for name, steps in DOCUMENTED.items():
+            if load(f"documented-{name}") is None:
+                with Service(fresh_database(f"{DB}_scratch")) as svc:
+                    svc.job(
+                        f"documented-{name}",
+                        {"preset": name, "algorithm": "crl_cbam", "budget": {"env_steps": steps}},
+                    )
     if only in (None, "neighbour"):
         # Each neighbour cold, in a library of its own that is empty: the ratio's denominator.
         for name, body in NEIGHBOURS.items():
@@ -238,13 +254,18 @@ def report() -> str:
         "evaluation, episode recording and ONNX export included. Bodies: the scenario only, "
         "`auto`, no budget, no hyperparameters. Validation: the job's 30 episodes; test: "
         f"{TEST_EPISODES} test-seed episodes of the job's policy, evaluated after. Budget: the "
-        "schedules' env steps / the cap (where the proposal came from).",
+        "schedules' env steps / the cap (where the proposal came from). Baseline / this: a cold "
+        "job against the same preset at its documented budget with no target (how jobs ran "
+        "before), a neighbour against the same scenario cold in an empty library.",
         "",
-        "| job | started from | budget / cap | stopped | validation % | test % | wall s | cold / this |",
+        "| job | started from | budget / cap | stopped | validation % | test % | wall s | baseline / this |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for name in COLD:
-        lines.append(row(load(f"cold-{name}"), f"cold {name}"))
+        documented = load(f"documented-{name}")
+        before = documented["bench"]["wall_s"] if documented else None
+        lines.append(row(load(f"cold-{name}"), f"cold {name}", before))
+        lines.append(row(documented, f"  {name} at its documented budget, before"))
     for name in NEIGHBOURS:
         scratch = load(f"scratch-{name}")
         cold_s = scratch["bench"]["wall_s"] if scratch else None
@@ -258,7 +279,7 @@ def report() -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=["cold", "neighbour", "recall"])
+    ap.add_argument("--only", choices=["cold", "neighbour", "recall", "documented"])
     ap.add_argument("--fresh", action="store_true", help="forget kept jobs and start over")
     ap.add_argument("--report", action="store_true", help="only rewrite the report")
     args = ap.parse_args()
