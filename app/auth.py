@@ -91,7 +91,9 @@ def session_token(settings: Settings, row: ApiKey) -> tuple[str, int]:
 
 def _from_session(session: SessionDep, settings: Settings, token: str) -> ApiKey | None:
     parts = token.split(".")
-    if len(token) > 200 or len(parts) != 3 or not parts[1].isdigit() or int(parts[1]) < time.time():
+    # isascii: "²".isdigit() is True, and int() refuses it (a 500 without a key, before).
+    stamp = parts[1] if len(parts) == 3 else ""
+    if len(token) > 200 or not (stamp.isascii() and stamp.isdigit()) or int(stamp) < time.time():
         return None
     row = keys.find_live_key(session, parts[0])
     if row is None or not hmac.compare_digest(

@@ -262,7 +262,9 @@ def from_observations(batch: list[dict[str, AgentObsIn]]) -> Obs:
 
 def _agent_order(name: str) -> tuple[int, str]:
     head, _, tail = name.rpartition("_")
-    return (int(tail), head) if head == "agent" and tail.isdigit() else (1 << 30, name)
+    # isascii: "agent_²" is a name like any other, not agent 2 (int() refuses "²").
+    numbered = head == "agent" and tail.isascii() and tail.isdigit()
+    return (int(tail), head) if numbered else (1 << 30, name)
 
 
 def _stack(rows: list[list[Any]], loc: tuple[str, ...], what: str, dims: int) -> np.ndarray:

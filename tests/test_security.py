@@ -323,3 +323,36 @@ def test_keys_cli_creates_lists_and_revokes(database: str) -> None:
     assert runner.invoke(cli, ["keys", "revoke", key_id]).exit_code == 0
     assert runner.invoke(cli, ["keys", "revoke", key_id]).exit_code == 1
     assert runner.invoke(cli, ["keys", "create", "--scope", "root"]).exit_code == 2
+
+
+def test_a_session_cookie_with_a_non_ascii_digit_is_a_401(keyed: TestClient, db: Any) -> None:
+    """'²'.isdigit() is True and int('²') raises: that was a 500 without a key."""
+    for stamp in ("²", "¹²³", "9" * 20 + "²"):
+        # Headers travel as latin-1: these are the bytes a client sends for "²" and its kin.
+        cookie = f"cogrl_session={'a' * 16}.{stamp}.{'0' * 64}".encode("latin-1")
+        assert keyed.get("/v1/session", headers={"cookie": cookie}).status_code == 401, stamp
+        assert keyed.get("/v1/jobs", headers={"cookie": cookie}).status_code == 401, stamp
+
+
+def test_act_agent_names_with_non_ascii_digits_are_names_not_numbers() -> None:
+    from app.inference import _agent_order
+
+    assert _agent_order("agent_2") == (2, "agent")
+    assert _agent_order("agent_²") == (1 << 30, "agent_²")
+
+
+def test_logins_are_limited_per_client_not_for_everyone(
+    keyed: TestClient, db: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """One client's failed logins use up its own budget; another client still logs in."""
+    monkeypatch.setenv("COGRL_RATE_LIMIT_PER_MINUTE", "3")
+    monkeypatch.setenv("COGRL_RATE_LIMIT_URL", "memory://")
+    get_settings.cache_clear()
+    bad = {"key": "cgrl_" + "1" * 16 + "_bad"}
+    codes = [keyed.post("/v1/session", json=bad).status_code for _ in range(6)]
+    # (an earlier test in this minute may have spent part of this client's budget)
+    assert set(codes) <= {401, 429} and codes[-1] == 429, codes
+    with TestClient(
+        keyed.app, base_url="https://testserver", client=("198.51.100.9", 40001)
+    ) as other:
+        assert other.post("/v1/session", json={"key": key(db, "read")}).status_code == 200

@@ -471,7 +471,14 @@ def test_with_auth_on_pages_go_to_login_and_the_session_cookie_opens_them(
         and 'id="login-form"' in login.text
         and 'data-next="/jobs"' in login.text
     )
-    for elsewhere in ("https://evil.example", "//evil.example", "/\\evil.example"):
+    for elsewhere in (
+        "https://evil.example",
+        "//evil.example",
+        "/\\evil.example",
+        "/\t/evil.example",  # browsers drop the tab: //evil.example
+        "/\n/evil.example",
+        "/ /evil.example",
+    ):
         assert 'data-next="/cases"' in keyed.get("/login", params={"next": elsewhere}).text, (
             elsewhere
         )

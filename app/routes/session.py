@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 
-from fastapi import APIRouter, HTTPException, Response
+from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi import status as http
 from pydantic import BaseModel, Field
 
@@ -37,10 +37,17 @@ class SessionOut(BaseModel):
     responses={**AUTH_RESPONSES, **BODY_RESPONSES},
 )
 def create_session(
-    body: LoginIn, session: SessionDep, settings: SettingsDep, response: Response
+    body: LoginIn,
+    session: SessionDep,
+    settings: SettingsDep,
+    response: Response,
+    request: Request,
 ) -> SessionOut:
     """Log in: check the key and set the session cookie (HttpOnly, Secure, SameSite=Strict)."""
-    retry_after = check_rate("login", settings)  # one shared budget for guesses, whoever sends them
+    # A budget per client address: one shared by everyone let any client block every login. A
+    # key is 256 random bits, so spreading guesses over many addresses gains an attacker nothing.
+    client = request.client.host if request.client else "unknown"
+    retry_after = check_rate(f"login:{client}", settings)
     if retry_after is not None:
         raise HTTPException(
             http.HTTP_429_TOO_MANY_REQUESTS,

@@ -287,9 +287,15 @@ def home(_: Viewer) -> Response:
 def login(
     request: Request, next: Annotated[str, Query(max_length=2000)] = "/cases"
 ) -> HTMLResponse:
-    # Only paths of this site: never a redirect elsewhere ("//host" and "/\host" are other sites).
-    target = next if next.startswith("/") and not next.startswith(("//", "/\\")) else "/cases"
-    return render(request, "login.html", None, next=target)
+    return render(request, "login.html", None, next=same_site(next))
+
+
+def same_site(path: str) -> str:
+    """Where a login may send the browser: a path of this site, else /cases. "//host" and
+    "/\\host" are other sites, and browsers drop tabs and newlines from a URL, so "/", a tab, then
+    "/host" is one too: no control character, space or backslash is let through."""
+    bad = any(c == "\\" or c.isspace() or ord(c) < 0x20 or ord(c) == 0x7F for c in path)
+    return path if path.startswith("/") and not path.startswith("//") and not bad else "/cases"
 
 
 CaseSort = Literal[
