@@ -24,13 +24,14 @@ resumes. Writes its section of docs/benchmarks.md.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from bench.sections import Kept, say
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "recall"
@@ -77,18 +78,8 @@ RECALL = "formation-5"
 DOCUMENTED = {"formation-5": 40_000, "containment-8": 120_000}
 
 
-def say(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
-
-
-def load(name: str) -> Any:
-    path = OUT / f"{name}.json"
-    return json.loads(path.read_text()) if path.exists() else None
-
-
-def save(name: str, value: Any) -> None:
-    OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / f"{name}.json").write_text(json.dumps(value, indent=1, default=str))
+KEPT = Kept(OUT)
+load, save = KEPT.load, KEPT.save
 
 
 def fresh_database(name: str) -> str:

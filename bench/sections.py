@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
+import time
 from pathlib import Path
+from typing import Any
 
 
 def cpu() -> tuple[str, list[str]]:
@@ -46,3 +49,23 @@ def write_section(doc: Path, start: str, end: str, text: str, heading: str) -> N
     else:
         body = body.rstrip("\n") + f"\n\n## {heading}\n\n" + section + "\n"
     doc.write_text(body)
+
+
+def say(msg: str) -> None:
+    """A bench's progress line, stamped with the time of day."""
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+class Kept:
+    """The finished steps of a resumable bench, one JSON each under its git-ignored folder."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+
+    def load(self, name: str) -> Any:
+        path = self.out / f"{name}.json"
+        return json.loads(path.read_text()) if path.exists() else None
+
+    def save(self, name: str, value: Any) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / f"{name}.json").write_text(json.dumps(value, indent=1, default=str))

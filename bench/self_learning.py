@@ -17,13 +17,14 @@ measure: a busy machine changes how long the bench takes, not its figures.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from bench.sections import Kept, say
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "self_learning"
@@ -61,18 +62,8 @@ EVAL_EPISODES = 30
 WORKER_CONCURRENCY = 2
 
 
-def load(name: str) -> Any:
-    path = OUT / f"{name}.json"
-    return json.loads(path.read_text()) if path.exists() else None
-
-
-def save(name: str, value: Any) -> None:
-    OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / f"{name}.json").write_text(json.dumps(value, indent=1, default=str))
-
-
-def say(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+KEPT = Kept(OUT)
+load, save = KEPT.load, KEPT.save
 
 
 def cogrl(*args: str) -> list[str]:

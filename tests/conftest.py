@@ -57,6 +57,25 @@ TINY_HP: dict[str, Any] = {
 }
 
 
+def user_selection(
+    spec: Any, hyperparameters: dict[str, Any], algorithm: str = "crl_cbam", **more: Any
+) -> Any:
+    """The selection of a job whose user named its algorithm: what tests insert jobs with."""
+    from app.cognition.features import extract
+    from app.schemas import Selection
+
+    return Selection(
+        algorithm=algorithm,
+        hyperparameters=hyperparameters,
+        source="user",
+        reason="test",
+        confidence=1.0,
+        feature_version=2,
+        features=extract(spec),
+        **more,
+    )
+
+
 @pytest.fixture(scope="session")
 def blob() -> bytes:
     """A real (tiny) crl_cbam policy file: the library stores weights, not a stand-in."""

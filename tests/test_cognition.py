@@ -25,7 +25,7 @@ from app.models import Case, CaseResult, Cycle, Job
 from app.schemas import CycleIn, Selection
 from learn import registry
 from sim.spec import ScenarioSpec
-from tests.conftest import create_database, drop_database
+from tests.conftest import create_database, drop_database, user_selection
 from worker.cli import cli
 
 FORMATION = ScenarioSpec(kind="formation", n_agents=5, n_landmarks=1, map_size=3.0)
@@ -45,15 +45,7 @@ def file(
 ) -> CaseResult:
     """A result filed through the library's own path: a job row, then file_result."""
     hp = registry.parse(algorithm, hp).model_dump()
-    selection = Selection(
-        algorithm=algorithm,
-        hyperparameters=hp,
-        source="user",
-        reason="test",
-        confidence=1.0,
-        feature_version=2,
-        features=extract(spec),
-    )
+    selection = user_selection(spec, hp, algorithm)
     job = jobs.insert_job(
         db,
         spec_row=specs.store(db, spec),

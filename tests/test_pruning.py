@@ -15,17 +15,16 @@ from sqlalchemy.exc import OperationalError
 from app import jobs, specs
 from app.cognition import pruning, self_learning
 from app.cognition.budgets import DEFAULT_TARGET
-from app.cognition.features import extract
 from app.cognition.library import file_result
 from app.cognition.proposals import Proposal
 from app.cognition.scoring import Score
 from app.models import Case, CaseResult, Cycle, Job, Run, RunStatus
-from app.schemas import CycleIn, Selection
+from app.schemas import CycleIn
 from learn import registry
 from learn.common import StopRule
 from learn.training import train
 from sim.spec import ScenarioSpec
-from tests.conftest import TINY_HP
+from tests.conftest import TINY_HP, user_selection
 
 SMALL = ScenarioSpec(kind="formation", n_agents=3, n_landmarks=1, map_size=2.0, n_obstacles=0)
 OTHER = ScenarioSpec(kind="formation", n_agents=4, n_landmarks=1, map_size=2.5, n_obstacles=0)
@@ -38,15 +37,7 @@ def case_with(db: Any, spec: ScenarioSpec, success: float, budget: int = 1000) -
     job = jobs.insert_job(
         db,
         spec_row=specs.store(db, spec),
-        selection=Selection(
-            algorithm="crl_cbam",
-            hyperparameters=hp,
-            source="user",
-            reason="test",
-            confidence=1.0,
-            feature_version=2,
-            features=extract(spec),
-        ),
+        selection=user_selection(spec, hp),
         budget_env_steps=budget,
         restarts=1,
         seed=0,

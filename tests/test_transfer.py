@@ -12,15 +12,14 @@ import pytest
 from app import jobs, specs
 from app.cognition import proposals, transfer
 from app.cognition.control import select_configuration
-from app.cognition.features import extract
 from app.cognition.library import evidence, file_result, history
 from app.cognition.scoring import Score
 from app.errors import InvalidField
 from app.models import Case, Job, PolicyRecord
-from app.schemas import JobIn, Selection, WarmStart, WarmStartPolicy
+from app.schemas import JobIn, WarmStart, WarmStartPolicy
 from learn import registry
 from sim.spec import ScenarioSpec
-from tests.conftest import TINY_HP
+from tests.conftest import TINY_HP, user_selection
 
 FIVE = ScenarioSpec(kind="formation", n_agents=5, n_landmarks=1, map_size=3.0)
 SEVEN = FIVE.replace(n_agents=7)
@@ -52,16 +51,7 @@ def solved(
     hp = registry.parse(
         algorithm, {**TINY, **(hp or {})} if algorithm == "crl_cbam" else hp
     ).model_dump()
-    selection = Selection(
-        algorithm=algorithm,
-        hyperparameters=hp,
-        source="user",
-        reason="test",
-        confidence=1.0,
-        feature_version=2,
-        features=extract(spec),
-        warm_start=warm_start,
-    )
+    selection = user_selection(spec, hp, algorithm, warm_start=warm_start)
     job = jobs.insert_job(
         db,
         spec_row=specs.store(db, spec),
