@@ -2,7 +2,7 @@
 
 Every run trains one algorithm on one preset for one seed with the same budget of environment
 steps (registry defaults, nothing tuned on test seeds), then evaluates the final policy with the
-SCENARIOS.md protocol on test seeds (2e9 + i, never used for anything else). Each run writes one
+docs/scenarios.md protocol on test seeds (2e9 + i, never used for anything else). Each run writes one
 JSON under the output folder and is skipped when that JSON exists, so an interrupted run resumes
 and the report can be rebuilt from the files alone (`--report-only`). A full run and a quick run
 are the same code with other flags.

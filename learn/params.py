@@ -25,7 +25,7 @@ def tunable(
 
 
 class LearnerCommon(Hyperparameters):
-    """What every learner shares: which reward each agent learns from (SCENARIOS.md), and which
+    """What every learner shares: which reward each agent learns from (docs/scenarios.md), and which
     weights the trained policy keeps."""
 
     credit: Literal["own", "team"] = Field(

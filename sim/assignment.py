@@ -1,4 +1,4 @@
-"""Slots on the landmark rings and the optimal matching of agents to them (SCENARIOS.md)."""
+"""Slots on the landmark rings and the optimal matching of agents to them (docs/scenarios.md)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """Properties of the world over generated scenarios: walls and solids hold, starts follow the
-rules of SCENARIOS.md, an episode depends on its own seed alone, snapshots resume exactly."""
+rules of docs/scenarios.md, an episode depends on its own seed alone, snapshots resume exactly."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The compiled simulator against a plain NumPy/scipy reference kept here, on random states.
 
 The reference is the simulator as first written (before sim/kernels.py): obvious array code that
-is easy to check against SCENARIOS.md by eye. Observations must agree to 1e-6 (the grid sums
+is easy to check against docs/scenarios.md by eye. Observations must agree to 1e-6 (the grid sums
 bilinear weights in another order), everything discrete and every position exactly.
 """
 
@@ -158,11 +158,11 @@ def ref_move(
 
 
 def ref_step(spec: ScenarioSpec, state: State, actions: np.ndarray) -> dict[str, np.ndarray]:
-    """One step by SCENARIOS.md, without auto-reset."""
+    """One step by docs/scenarios.md, without auto-reset."""
     pos, touching = ref_move(spec, state, actions)
     collided = touching | ref_contacts(spec, pos)
     dist, _ = ref_match(pos, slots(spec, pos, state.landmarks))
-    # Each agent's own matched distance and own collision (SCENARIOS.md, revised 2026-12-16).
+    # Each agent's own matched distance and own collision (docs/scenarios.md, revised 2026-12-16).
     reward = (-np.minimum(dist, spec.distance_clip) - spec.collision_penalty * collided).astype(
         np.float32
     )

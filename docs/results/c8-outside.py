@@ -1,6 +1,6 @@
 """Experiment driver (issue 11, 2026-12-18; not part of the package): containment-8 at the
 registry defaults, but every agent's learning reward loses PENALTY on each step it ends outside
-the success threshold of its matched slot. SCENARIOS.md's reward is unchanged: only what the
+the success threshold of its matched slot. docs/scenarios.md's reward is unchanged: only what the
 learner stores (the training worlds' step, wrapped here). Judged as c8-variants.py judges.
 
     PYTHONPATH=. .venv/bin/python docs/results/c8-outside.py containment-8 100 120000 0.5 OUT
@@ -27,7 +27,7 @@ _spec.loader.exec_module(c8_variants)
 
 def with_outside_penalty(penalty: float) -> None:
     """Training worlds (auto-reset on) return the penalised reward to the trainer's own
-    `explore_step`; evaluation worlds (auto-reset off) keep SCENARIOS.md's."""
+    `explore_step`; evaluation worlds (auto-reset off) keep docs/scenarios.md's."""
     step = World.step
 
     def penalised(self: World, actions: np.ndarray) -> Step:
