@@ -14,10 +14,7 @@ from app.cognition import budgets
 from app.models import Run, RunStatus
 from app.schemas import JobIn
 from app.settings import get_settings
-from sim.spec import ScenarioSpec
-from tests.test_transfer import FIVE, SEVEN, solved
-
-CONTAINMENT = ScenarioSpec(kind="containment", n_agents=8, n_landmarks=2, map_size=3.0)
+from tests.test_transfer import FIVE, solved
 
 
 def _job(**body: Any) -> JobIn:
@@ -148,4 +145,4 @@ def test_containment_scenarios_use_their_own_fit(lib) -> None:
     body = JobIn.model_validate({"task": {"kind": "containment", "n_agents": 8, "n_landmarks": 2}})
     proposal = jobs.create_job(lib, body).selection["budget"]
     assert proposal["expected_env_steps"] == 60_000
-    assert SEVEN.n_agents == 7 and CONTAINMENT.n_agents == 8
+    assert proposal["cap"] == 90_000 and proposal["source"] == "size"
