@@ -100,8 +100,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_methods=["GET", "POST", "DELETE"],
             allow_headers=["Authorization", "Content-Type", "X-Cogrl-Csrf"],
         )
-    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    # The last added is the outermost: bodies are read (or refused, or timed out) before a request
+    # waits for an in-flight slot, so a slow upload never holds one (app.middleware).
     app.add_middleware(InFlightLimit, limit=settings.max_in_flight)
+    app.add_middleware(
+        BodyLimit, max_bytes=settings.max_body_bytes, timeout_s=settings.body_timeout_s
+    )
     if settings.server_timing:  # outermost, so that `total` covers the other middleware too
         app.add_middleware(ServerTiming)
     for module in (health, session, jobs, library, policies, self_learning):

@@ -1,9 +1,14 @@
-"""Request body cap (413) and a bound on requests in flight (below the database pool).
+"""Request body cap (413), a deadline on reading it (408), and a bound on requests in flight
+(below the database pool).
 
 Starlette does not limit bodies, so we do (413 past the limit).
 
 The body is read up front, up to the cap, whether or not it declares a length (chunked uploads
-too); bodies are small by design, so buffering them costs nothing.
+too); bodies are small by design, so buffering them costs nothing. It is read *outside* the
+in-flight bound (BodyLimit is the outer middleware, app.main): a client that trickles its body
+holds a connection, never one of the slots that requests with their body in hand wait for, and
+a body not all there within `timeout_s` is answered 408 and its connection closed. So clients
+without a key, sending a byte every 20 s, cannot lock out those that have one (docs/reliability.md).
 
 A refused body is drained (read and dropped, up to `drain_bytes`, 1 MiB or 16 caps) before the 413
 is sent with `Connection: close`. Closing a socket with unread data makes the kernel send a reset,
@@ -21,8 +26,14 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 
 class BodyLimit:
-    def __init__(self, app: ASGIApp, max_bytes: int, drain_bytes: int | None = None) -> None:
-        self.app, self.max_bytes = app, max_bytes
+    def __init__(
+        self,
+        app: ASGIApp,
+        max_bytes: int,
+        drain_bytes: int | None = None,
+        timeout_s: float = 30.0,
+    ) -> None:
+        self.app, self.max_bytes, self.timeout_s = app, max_bytes, timeout_s
         self.drain_bytes = drain_bytes if drain_bytes is not None else max(1 << 20, 16 * max_bytes)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -35,8 +46,20 @@ class BodyLimit:
             return
         messages: list[Message] = []
         size = 0
+        deadline = asyncio.get_running_loop().time() + self.timeout_s
         while True:
-            message = await receive()
+            left = deadline - asyncio.get_running_loop().time()
+            try:
+                message = await asyncio.wait_for(receive(), max(left, 0.0))
+            except TimeoutError:
+                await _answer(
+                    send,
+                    408,
+                    f"the request body did not arrive within {self.timeout_s:g} s "
+                    "(COGRL_BODY_TIMEOUT_S)",
+                    close=True,
+                )
+                return
             messages.append(message)
             if message["type"] != "http.request":
                 break
@@ -63,21 +86,26 @@ class BodyLimit:
                 break
             drained += len(message.get("body", b""))
             drain = message.get("more_body", False)
-        body = json.dumps(
-            {"detail": f"request body larger than {self.max_bytes} bytes (COGRL_MAX_BODY_BYTES)"}
-        ).encode()
-        await send(
-            {
-                "type": "http.response.start",
-                "status": 413,
-                "headers": [
-                    (b"content-type", b"application/json"),
-                    (b"content-length", str(len(body)).encode()),
-                    (b"connection", b"close"),
-                ],
-            }
+        await _answer(
+            send,
+            413,
+            f"request body larger than {self.max_bytes} bytes (COGRL_MAX_BODY_BYTES)",
+            close=True,
         )
-        await send({"type": "http.response.body", "body": body})
+
+
+async def _answer(
+    send: Send, status: int, detail: str, *, close: bool = False, retry_after: int | None = None
+) -> None:
+    """A JSON error answered by the middleware itself, in the shape the app's errors have."""
+    body = json.dumps({"detail": detail}).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    if close:
+        headers.append((b"connection", b"close"))
+    if retry_after is not None:
+        headers.append((b"retry-after", str(retry_after).encode()))
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
 
 
 class InFlightLimit:
@@ -109,19 +137,7 @@ class InFlightLimit:
         try:
             await asyncio.wait_for(self.slots.acquire(), self.wait_s)
         except TimeoutError:
-            body = json.dumps({"detail": "the server is busy; try again shortly"}).encode()
-            await send(
-                {
-                    "type": "http.response.start",
-                    "status": 503,
-                    "headers": [
-                        (b"content-type", b"application/json"),
-                        (b"retry-after", b"2"),
-                        (b"content-length", str(len(body)).encode()),
-                    ],
-                }
-            )
-            await send({"type": "http.response.body", "body": body})
+            await _answer(send, 503, "the server is busy; try again shortly", retry_after=2)
             return
         try:
             await self.app(scope, receive, send)

@@ -40,6 +40,8 @@ class Settings(BaseSettings):
 
     # Limits on what a request may ask for.
     max_body_bytes: int = 64 * 1024
+    # A request body not all there within this is answered 408 (app.middleware.BodyLimit).
+    body_timeout_s: float = Field(30.0, gt=0, le=600)
     # Requests inside the app at once per API process; keep it below the pool (40, app.db).
     max_in_flight: int = Field(32, ge=1, le=40)
     max_env_steps: int = 5_000_000
