@@ -8,7 +8,9 @@ defaults filled in), so `{"restarts": 1}` spelled out or left to its default is 
 
 Two concurrent requests with one key both find no row and both build a job; the primary key
 (principal, key) lets one insert, and the other's transaction, its job included, rolls back before
-anything is enqueued. It then reads the winner's row. Expired rows are deleted lazily (at most
+anything is enqueued. It then reads the winner's row. A scenario never seen before is raced for
+first, in app.specs.store: the loser waits for the winner's spec row and then uses it
+(tests/test_idempotency_race.py forces that interleaving). Expired rows are deleted lazily (at most
 once a minute per API process, and a stale row for the key at hand at once).
 """
 

@@ -9,6 +9,7 @@ from dataclasses import fields
 from typing import Any
 
 from sqlalchemy import bindparam, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.errors import InvalidField
@@ -74,10 +75,19 @@ def store(session: Session, spec: ScenarioSpec) -> Spec:
     """The spec's row, created on first sight (deduplicated by its canonical hash)."""
     digest = spec_hash(spec)
     row = session.scalar(_BY_HASH, {"hash": digest})
-    if row is None:
-        row = Spec(hash=digest, kind=spec.kind, body=canonical(spec))
-        session.add(row)
-        session.flush()
+    if row is not None:
+        return row
+    # Two requests for one new scenario race here (two retries with one Idempotency-Key, or two
+    # users). On PostgreSQL the second insert waits for the first to commit, then violates the
+    # unique hash: its savepoint rolls back, and the row the winner committed is the one to use.
+    try:
+        with session.begin_nested():
+            row = Spec(hash=digest, kind=spec.kind, body=canonical(spec))
+            session.add(row)
+    except IntegrityError:
+        row = session.scalar(_BY_HASH, {"hash": digest})
+        if row is None:  # the winner rolled back after all: nothing to race with now
+            return store(session, spec)
     return row
 
 
