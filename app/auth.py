@@ -18,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Annotated
+from urllib.parse import urlsplit
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -116,6 +117,48 @@ def _client_is_local(request: Request) -> bool:
         return False
 
 
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
+
+
+def host_of(netloc: str) -> str | None:
+    """The host name of a `Host` header or an origin's authority, without port or brackets."""
+    try:
+        return urlsplit(f"//{netloc}").hostname
+    except ValueError:
+        return None
+
+
+def _check_open_request(request: Request, settings: Settings) -> None:
+    """Open mode serves whoever is on this machine, browsers included: a page elsewhere must not
+    use the user's browser against it. A `Host` that is not one of ours is DNS rebinding (a
+    hostile name resolved to 127.0.0.1), refused for every request; a write whose `Origin` (or
+    Fetch metadata) says it came from another site is a cross-site request, refused. A terminal's
+    curl sends neither header, and goes on working as before."""
+    allowed = {*LOOPBACK_NAMES, *(h.lower() for h in settings.allowed_hosts)}
+    host_header = request.headers.get("host", "")
+    if host_of(host_header) not in allowed:
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            f"Host {host_header[:100]!r} is not a name this open server answers to "
+            "(127.0.0.1, localhost, ::1 or COGRL_ALLOWED_HOSTS)",
+        )
+    if request.method in _SAFE_METHODS:
+        return
+    origin = request.headers.get("origin")
+    if origin is not None and not _same_origin(request):
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            f"a write from another origin ({origin[:100]!r}) is refused: this server runs open, "
+            "for its own pages and local clients only",
+        )
+    if request.headers.get("sec-fetch-site") == "cross-site":
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            "a cross-site write is refused: this server runs open, for its own pages and local "
+            "clients only",
+        )
+
+
 def current_principal(
     request: Request,
     session: SessionDep,
@@ -144,6 +187,7 @@ def current_principal(
             raise unauthorized("an API key is required (Authorization: Bearer cgrl_...)")
         if not _client_is_local(request):
             raise unauthorized("this server runs open for 127.0.0.1 only; send an API key")
+        _check_open_request(request, settings)
         # The loopback-only open principal is the one local user: not rate limited.
         return OPEN
     if row.last_used_at is None or utcnow() - row.last_used_at > timedelta(minutes=1):

@@ -32,6 +32,9 @@ class Settings(BaseSettings):
     # Who may call: "keys" (Bearer API keys or the session cookie) or "open" (no keys, loopback
     # only). Unset: open in development and test, keys in production (which refuses open).
     auth: Literal["keys", "open"] | None = None
+    # Open mode answers only Hosts that are loopback names, and these (a name in /etc/hosts for
+    # 127.0.0.1, say): any other is DNS rebinding (app.auth).
+    allowed_hosts: list[str] = []
     session_max_age_s: int = Field(12 * 3600, ge=60, le=30 * 24 * 3600)
     # Requests per key (or per client address when open) per minute; 0 turns the limit off.
     # Counted in Redis (COGRL_RATE_LIMIT_URL, else the broker when it is Redis), in process otherwise.
@@ -67,6 +70,11 @@ class Settings(BaseSettings):
     reaper_interval_s: float = Field(30.0, gt=0)
     # A queued run whose message is older than this and that the broker no longer holds is sent again.
     redispatch_after_s: float = Field(60.0, gt=0)
+    # How long a worker waits for the database to come back before it gives up a claim, a result
+    # or a requeue (progress, beats and checkpoints are skipped meanwhile and training goes on).
+    # An hour outlasts a restart, a failover or a maintenance window; a result given up is not
+    # lost work but a resume from the last checkpoint (docs/decisions.md, "One clock for liveness").
+    db_patience_s: float = Field(3600.0, gt=0)
 
     # A Server-Timing header on every response (app/timing.py). Unset: on, except in production.
     server_timing: bool | None = None

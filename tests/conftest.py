@@ -35,6 +35,8 @@ os.environ.update(
     COGRL_QUEUE=f"cogrl-test-{SESSION_ID}",
     COGRL_DATA_DIR=str(DATA_DIR),
     COGRL_TORCH_THREADS="1",
+    # Starlette's TestClient sends `Host: testserver`; open mode answers only names it knows.
+    COGRL_ALLOWED_HOSTS='["testserver"]',
 )
 
 # Tests that train in this process (test_jobs_service, test_learning_*) get one torch thread, as

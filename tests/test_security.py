@@ -10,11 +10,11 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import select
+from sqlalchemy import func, select
 from typer.testing import CliRunner
 
 from app import keys
-from app.models import ApiKey, Artifact, Job, PolicyRecord, Run
+from app.models import ApiKey, Artifact, Cycle, Job, PolicyRecord, Run
 from app.settings import DEFAULT_SECRET, Settings, get_settings
 from tests.conftest import REDIS_URL
 
@@ -356,3 +356,39 @@ def test_logins_are_limited_per_client_not_for_everyone(
         keyed.app, base_url="https://testserver", client=("198.51.100.9", 40001)
     ) as other:
         assert other.post("/v1/session", json={"key": key(db, "read")}).status_code == 200
+
+
+def test_open_mode_refuses_other_sites_and_rebound_names(client: TestClient, db: Any) -> None:
+    """Open mode (the `make run` default): a page elsewhere cannot use the local user's browser.
+    A bodiless cross-site POST would start a self-learning cycle; a hostile name resolved to
+    127.0.0.1 (DNS rebinding) would read and write everything. Both are 403; curl, which sends
+    neither header, and the dashboard's own pages go on working."""
+    cycles = db.scalar(select(func.count()).select_from(Cycle))
+    for headers in (
+        {"Origin": "http://evil.example"},
+        {"Origin": "null"},
+        {"Sec-Fetch-Site": "cross-site"},
+    ):
+        resp = client.post("/v1/self-learning/runs", headers=headers)
+        assert resp.status_code == 403, (headers, resp.text)
+        assert "refused" in resp.json()["detail"]
+    assert db.scalar(select(func.count()).select_from(Cycle)) == cycles  # none started
+    for host in ("evil.example", "evil.example:8000", "127.0.0.1.evil.example"):
+        resp = client.get("/v1/jobs", headers={"Host": host})
+        assert resp.status_code == 403, (host, resp.text)
+        assert "COGRL_ALLOWED_HOSTS" in resp.json()["detail"]
+        page = client.get("/", headers={"Host": host})
+        assert page.status_code == 403, host
+    for host in ("127.0.0.1:8000", "localhost:8000", "[::1]:8000", "LOCALHOST"):
+        assert client.get("/v1/jobs", headers={"Host": host}).status_code == 200, host
+    # Our own pages' writes carry our own origin; curl carries none.
+    own = client.post(
+        "/v1/jobs/nope/cancel",
+        headers={"Host": "127.0.0.1:8000", "Origin": "http://127.0.0.1:8000"},
+    )
+    assert own.status_code == 404
+    assert client.post("/v1/jobs/nope/cancel").status_code == 404
+    assert (
+        client.post("/v1/jobs/nope/cancel", headers={"Sec-Fetch-Site": "same-origin"}).status_code
+        == 404
+    )
