@@ -1,5 +1,5 @@
 # Multi-host style deployment: PostgreSQL, Redis, the API, N workers, beat, Flower.
-#   COGRL_SECRET_KEY=... docker compose up --scale worker=4
+#   COGRL_SECRET_KEY=... FLOWER_BASIC_AUTH=user:password docker compose up --scale worker=4
 #   docker compose run --rm api cogrl keys create --scope submit   # the API needs keys in production
 # Artifacts (checkpoints, policies, episodes) live in PostgreSQL, so workers need no shared volume.
 x-cogrl: &cogrl
@@ -62,9 +62,13 @@ services:
     depends_on:
       migrate: {condition: service_completed_successfully}
 
+  # Flower shows the workers' task events (on in app/queue.py). It can revoke tasks and read their
+  # arguments, so it answers only with basic auth, and the file holds no default credentials.
   flower:
     image: mher/flower:2.0
     command: ["celery", "--broker=redis://redis:6379/0", "flower", "--port=5555"]
+    environment:
+      FLOWER_BASIC_AUTH: ${FLOWER_BASIC_AUTH:?set FLOWER_BASIC_AUTH=user:password for Flower}
     ports: ["5555:5555"]
     depends_on:
       redis: {condition: service_healthy}

@@ -78,7 +78,10 @@ def make_celery(settings: Settings) -> Celery:
             "interval_step": 0.5,
             "interval_max": 1.0,
         },
-        worker_send_task_events=False,
+        # Task events feed Flower (docker-compose.yml). Not on the filesystem broker: one host
+        # has no Flower, and its fanout writes a file per event for any consumer that ever bound.
+        worker_send_task_events=not settings.broker_url.startswith("filesystem"),
+        task_send_sent_event=not settings.broker_url.startswith("filesystem"),
         worker_hijack_root_logger=False,
         timezone="UTC",
         beat_schedule={
