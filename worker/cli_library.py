@@ -70,8 +70,9 @@ def import_(
     try:
         with _session(database_url) as session, path.open() as f:
             counts = curation.import_lines(session, f, actor="cli", source=source or path.name)
-    except curation.LibraryFileError as exc:
-        console.print(f"[red]{path}: {exc}[/red]; nothing was imported")
+    except (curation.LibraryFileError, UnicodeDecodeError) as exc:
+        # Printed as text, not markup: the message quotes the file, whose brackets are not rich's.
+        console.print(f"{path}: {exc}; nothing was imported", style="red", markup=False)
         raise typer.Exit(1) from exc
     console.print(
         f"imported {counts['imported']} case(s) with {counts['results']} result(s); "

@@ -27,6 +27,9 @@ CONFIDENCE_Z = 1.0
 # A challenger with fewer restarts never replaces an incumbent, however high it scored: one lucky
 # seed never wins.
 MIN_RESTARTS = 2
+# restart_score's best: every term at its best (all episodes succeed in no steps at no cost). A
+# score, a mean of these, lies in [0, SCORE_MAX]; an imported one is checked against it.
+SCORE_MAX = 1.0 + 1e-3 + 1e-5
 
 
 def restart_score(metrics: dict[str, Any], max_steps: int) -> float:
