@@ -46,6 +46,14 @@ class Conflict(CogrlError):
     """The request is valid but clashes with the state (a reused key, a case already in that state)."""
 
 
+class QuotaExceeded(CogrlError):
+    """The caller's key holds its share of the service's compute already (app.quotas)."""
+
+    def __init__(self, quota: str, message: str, retry_after: int | None = None) -> None:
+        super().__init__(message)
+        self.quota, self.retry_after = quota, retry_after
+
+
 class Invalid(CogrlError):
     """Fields the request got wrong, each with the `loc`, `msg` and `type` that a 422 lists."""
 
@@ -82,6 +90,7 @@ HTTP_STATUS: dict[type[CogrlError], int] = {
     NotFound: status.HTTP_404_NOT_FOUND,
     Conflict: status.HTTP_409_CONFLICT,
     Invalid: status.HTTP_422_UNPROCESSABLE_CONTENT,
+    QuotaExceeded: status.HTTP_429_TOO_MANY_REQUESTS,
 }
 
 
@@ -101,7 +110,15 @@ async def domain_error_handler(request: Request, exc: CogrlError) -> JSONRespons
     """The API's answer to a domain error: the JSON that HTTPException or a validation error gave."""
     if isinstance(exc, Invalid):
         return await validation_handler(request, as_validation_error(exc))
-    return JSONResponse(status_code=http_status(exc), content={"detail": exc.message})
+    headers: dict[str, str] = {}
+    if isinstance(exc, QuotaExceeded):
+        # Named, so that clients tell it from the per-minute rate limit and do not retry it.
+        headers["X-Cogrl-Quota"] = exc.quota
+        if exc.retry_after is not None:
+            headers["Retry-After"] = str(exc.retry_after)
+    return JSONResponse(
+        status_code=http_status(exc), content={"detail": exc.message}, headers=headers or None
+    )
 
 
 def _where(loc: Sequence[Any]) -> str:

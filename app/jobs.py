@@ -11,23 +11,26 @@ import hashlib
 import os
 import secrets
 import socket
-from datetime import datetime, timedelta
+from datetime import timedelta
 from typing import Any, Protocol
 
 from sqlalchemy import func, select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
-from app import queue, specs
+from app import queue, quotas, specs
+from app.cognition import budgets
 from app.cognition.control import select_for
 from app.cognition.library import file_result
 from app.cognition.scoring import aggregate, score
-from app.db import by_id, rows_changed, utcnow
+from app.cognition.transfer import born_published
+from app.db import by_id, db_ago, db_now, rows_changed, utcnow
 from app.errors import InvalidField, NotFound
 from app.models import TERMINAL, Artifact, Job, JobStatus, PolicyRecord, Run, RunStatus, Spec
 from app.schemas import JobIn, Selection
 from app.settings import get_settings
 from sim.evaluation import TRAIN_SEED_LIMIT
+from sim.spec import ScenarioSpec
 
 
 def run_seed(job_seed: int, restart: int) -> int:
@@ -76,6 +79,15 @@ def create_job(
     row = specs.store(session, spec)
     selection = select_for(session, spec, body, viewer.owns if viewer is not None else None)
     assert selection.budget is not None  # select_for always proposes one
+    eval_episodes = body.eval_episodes or settings.eval_episodes
+    check_wall_time(selection, spec, eval_episodes, user_budget=body.budget is not None)
+    quotas.check(
+        session,
+        owner,
+        restarts=body.restarts,
+        cap=selection.budget.cap,
+        n_agents=spec.n_agents,
+    )
     return insert_job(
         session,
         spec_row=row,
@@ -83,10 +95,40 @@ def create_job(
         budget_env_steps=selection.budget.cap,
         restarts=body.restarts,
         seed=body.seed,
-        eval_episodes=body.eval_episodes or settings.eval_episodes,
+        eval_episodes=eval_episodes,
         purpose=purpose,
         owner=owner,
     )
+
+
+def check_wall_time(
+    selection: Selection, spec: ScenarioSpec, eval_episodes: int, *, user_budget: bool
+) -> None:
+    """A restart that cannot finish within the worker's time limit is refused at submit (422)
+    instead of failing hours later: its cap's agent-steps at the measured loop speed
+    (app.cognition.budgets.wall_s, the figures the budget proposal uses)."""
+    assert selection.budget is not None
+    limit = get_settings().job_time_limit_s
+    evals = eval_episodes * spec.max_steps
+    cap = selection.budget.cap
+    expected = budgets.wall_s(selection.algorithm, spec.n_agents, cap, evals)
+    if expected <= limit:
+        return
+    fits = budgets.steps_within(selection.algorithm, spec.n_agents, limit, evals)
+    loc = ("body", "budget", "env_steps") if user_budget else ("body", "task", "n_agents")
+    raise InvalidField(
+        loc,
+        f"a restart of {cap:,} env steps of {selection.algorithm} at {spec.n_agents} agents takes "
+        f"about {_duration(expected)} at the measured loop speed (docs/benchmarks.md, "
+        f"COGRL_WORKER_SPEED), past the time limit of {limit:,} s (COGRL_JOB_TIME_LIMIT_S); "
+        + (f"at most {fits:,} env steps fit" if fits > 0 else "no budget fits"),
+    )
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.0f} min" if seconds < 7200 else f"{seconds / 3600:.1f} h"
 
 
 def insert_job(
@@ -132,7 +174,8 @@ def insert_job(
 
 
 def mark_dispatched(session: Session, run_ids: list[str]) -> None:
-    session.execute(update(Run).where(Run.id.in_(run_ids)).values(dispatched_at=utcnow()))
+    # The database's clock, as lost_runs judges it by.
+    session.execute(update(Run).where(Run.id.in_(run_ids)).values(dispatched_at=db_now()))
 
 
 def send_runs(session: Session, run_ids: list[str]) -> int:
@@ -166,13 +209,12 @@ def get_job_for(session: Session, viewer: Viewer, job_id: str) -> Job:
 
 
 def find_policy_for(session: Session, viewer: Viewer, policy_id: str) -> PolicyRecord | None:
-    """A policy is its job's: visible to whoever may see the job, as absent as it to anyone else."""
+    """A policy is its job's: visible to whoever may see the job, or to every key once published
+    (transfer.may_start_from), and as absent as a missing one to anyone else."""
     policy = by_id(session, PolicyRecord, policy_id)
-    return (
-        policy
-        if policy is not None and find_job_for(session, viewer, policy.job_id) is not None
-        else None
-    )
+    if policy is None or policy.published_at is not None:
+        return policy
+    return policy if find_job_for(session, viewer, policy.job_id) is not None else None
 
 
 def cancel_job(session: Session, job: Job) -> Job:
@@ -203,14 +245,18 @@ def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{_NONCE}"
 
 
-def holder_is_gone(run: Run, now: datetime | None = None) -> bool:
-    """True when the worker that holds a running run is known to be dead: its heartbeat is stale,
-    or it ran on this host and its process no longer exists (a killed pool child's redelivered
-    message then resumes at once instead of waiting out the heartbeat timeout)."""
-    now = now or utcnow()
-    if run.heartbeat_at is None or now - run.heartbeat_at > timedelta(
-        seconds=get_settings().heartbeat_timeout_s
-    ):
+def holder_is_gone(session: Session, run: Run) -> bool:
+    """True when the worker that holds a running run is known to be dead: its heartbeat is stale
+    by the database's clock (judged in SQL, so no host's clock enters), or it ran on this host and
+    its process no longer exists (a killed pool child's redelivered message then resumes at once
+    instead of waiting out the heartbeat timeout)."""
+    timeout = get_settings().heartbeat_timeout_s
+    stale = session.scalar(
+        select(Run.heartbeat_at.is_(None) | (Run.heartbeat_at < db_ago(timeout))).where(
+            Run.id == run.id
+        )
+    )
+    if stale:
         return True
     host, _, rest = (run.worker or "").partition(":")
     pid = rest.partition(":")[0]
@@ -233,13 +279,20 @@ def claim_run(session: Session, run_id: str, worker: str) -> Run | None:
     instead of started again: a job that kills its worker every time cannot loop forever.
     """
     settings = get_settings()
-    now = utcnow()
+    now = db_now()
     run = session.get(Run, run_id, populate_existing=True)
     if run is None or run.status in TERMINAL:
         return None
-    if run.status == RunStatus.RUNNING and not holder_is_gone(run, now):
+    if run.status == RunStatus.RUNNING and not holder_is_gone(session, run):
         return None  # a live worker has it (a duplicate delivery)
-    seen = (Run.id == run_id) & (Run.status == run.status) & (Run.attempts == run.attempts)
+    # On the state just read, its heartbeat included: a holder that beat since it was judged gone
+    # (a stopped worker that resumed) keeps its run.
+    seen = (
+        (Run.id == run_id)
+        & (Run.status == run.status)
+        & (Run.attempts == run.attempts)
+        & Run.heartbeat_at.is_not_distinct_from(run.heartbeat_at)
+    )
     if run.attempts >= settings.max_attempts:
         reason = (
             f"gave up after {run.attempts} attempt(s); last: {run.error or 'the worker was lost'}"
@@ -287,7 +340,7 @@ def heartbeat(session: Session, run_id: str, worker: str) -> bool:
             session.execute(
                 update(Run)
                 .where(Run.id == run_id, Run.status == RunStatus.RUNNING, Run.worker == worker)
-                .values(heartbeat_at=utcnow())
+                .values(heartbeat_at=db_now())
                 .execution_options(synchronize_session=False)
             )
         )
@@ -306,7 +359,7 @@ def record_progress(
     session.execute(
         update(Run)
         .where(Run.id == run_id, Run.status == RunStatus.RUNNING, Run.worker == worker)
-        .values(env_steps=env_steps, updates=updates, progress=progress, heartbeat_at=utcnow())
+        .values(env_steps=env_steps, updates=updates, progress=progress, heartbeat_at=db_now())
     )
     job_id = select(Run.job_id).where(Run.id == run_id).scalar_subquery()
     return bool(session.scalar(select(Job.cancel_requested).where(Job.id == job_id)))
@@ -393,11 +446,13 @@ def finish_run(
     if policy_blob is not None:
         job = session.get(Job, run.job_id)
         assert job is not None
+        # The service's own work is the shared library, unless it started from private weights.
+        published = utcnow() if born_published(session, job) else None
         art = save_artifact(
             session,
             kind="policy",
             content=policy_blob,
-            filename=f"policy-{run.id}.pt",
+            filename=f"policy-{run.id}.safetensors",
             media_type="application/octet-stream",
             job_id=job.id,
             run_id=run.id,
@@ -411,6 +466,8 @@ def finish_run(
                 hyperparameters=job.hyperparameters,
                 metrics=metrics or {},
                 artifact_id=art.id,
+                published_at=published,
+                published_by="service" if published is not None else None,
             )
         )
     if status in (RunStatus.SUCCEEDED, RunStatus.CANCELLED) and run.checkpoint_id:
@@ -531,14 +588,18 @@ def recalled(job: Job, per_restart: list[dict[str, Any]]) -> dict[str, Any] | No
     }
 
 
-def stale_runs(session: Session, now: datetime | None = None) -> list[Run]:
-    now = now or utcnow()
-    stale = now - timedelta(seconds=get_settings().heartbeat_timeout_s)
-    return list(
-        session.scalars(
-            select(Run).where(Run.status == RunStatus.RUNNING, Run.heartbeat_at < stale)
-        )
+def stale_runs(session: Session) -> list[Run]:
+    """Running runs silent for COGRL_HEARTBEAT_TIMEOUT_S by the database's clock, locked for the
+    caller's transaction. A run whose worker is beating right now is skipped (SKIP LOCKED), and a
+    beat that committed after this statement's snapshot is re-read under the lock, where the row
+    is no longer stale: so the reaper never requeues a run over a heartbeat it did not see."""
+    timeout = get_settings().heartbeat_timeout_s
+    q = (
+        select(Run)
+        .where(Run.status == RunStatus.RUNNING, Run.heartbeat_at < db_ago(timeout))
+        .with_for_update(skip_locked=True)
     )
+    return list(session.scalars(q))
 
 
 def undispatched_runs(session: Session, older_than_s: float = 5.0) -> list[Run]:
@@ -552,17 +613,23 @@ def undispatched_runs(session: Session, older_than_s: float = 5.0) -> list[Run]:
     return list(session.scalars(q))
 
 
-def lost_runs(session: Session, held: queue.Held, now: datetime | None = None) -> list[Run]:
+def lost_runs(session: Session, held: queue.Held) -> list[Run]:
     """Queued runs sent more than COGRL_REDISPATCH_AFTER_S ago whose message the broker no longer
     has ready, nor delivered within that time: it was lost (a restarted broker, a worker killed
     before its claim). Each is sent once more; its new message is then held, so it is not sent
-    a third time while it waits, and a late copy of the old one is absorbed by claim_run."""
-    now = now or utcnow()
+    a third time while it waits, and a late copy of the old one is absorbed by claim_run.
+
+    `dispatched_at` is stamped and judged by the database's clock. Redis's unacked times are the
+    consuming worker's clock; they are compared with the database's, so a skewed worker can at
+    worst have a run sent once more, which claim_run absorbs."""
     after = get_settings().redispatch_after_s
-    cutoff = now - timedelta(seconds=after)
     q = select(Run).where(
-        Run.status == RunStatus.QUEUED, Run.dispatched_at.is_not(None), Run.dispatched_at < cutoff
+        Run.status == RunStatus.QUEUED,
+        Run.dispatched_at.is_not(None),
+        Run.dispatched_at < db_ago(after),
     )
+    now = session.scalar(select(db_now()))
+    assert now is not None  # a SELECT of one expression returns one row
     fresh_delivery = now.timestamp() - after
     return [
         r

@@ -50,6 +50,16 @@ class Settings(BaseSettings):
     max_env_steps: int = 5_000_000
     max_restarts: int = 16
     eval_episodes: int = Field(30, ge=1, le=1000)
+    # Per API key (app.quotas; 0: off): runs queued or running, agent-steps they have left to
+    # their caps (env steps x team size; 100 M is a day of one worker at the reference loop
+    # speed), and jobs created in the last 24 h. Past one, a submit is 429.
+    quota_runs_in_flight: int = Field(32, ge=0)
+    quota_agent_steps: int = Field(100_000_000, ge=0)
+    quota_jobs_per_day: int = Field(500, ge=0)
+    # The workers' training-loop speed relative to the reference of docs/benchmarks.md
+    # (bench-loop, one torch thread): 2 for workers twice as fast. Submit-time wall-time
+    # estimates (app.cognition.budgets.wall_s) divide by it.
+    worker_speed: float = Field(1.0, gt=0, le=1000)
 
     # Serving policies in the API process (POST /v1/policies/{id}/act, app/inference.py).
     inference_threads: int = Field(1, ge=1, le=64, description="onnxruntime threads per call")

@@ -44,6 +44,7 @@ __all__ = [
     "Forbidden",
     "NotFound",
     "PayloadTooLarge",
+    "QuotaExceeded",
     "RateLimited",
     "ServerError",
     "Unauthorized",
@@ -114,9 +115,11 @@ class Job(TypedDict, total=False):
 
 class Page(TypedDict):
     items: list[Any]
-    total: int
+    total: int  # counted up to 10,000; total_exact is False when there are more
+    total_exact: bool
     limit: int
-    offset: int
+    offset: int  # at most 10,000: go further with `next`
+    next: str | None  # pass as `cursor` for the following page; None on the last
 
 
 # --- errors ---------------------------------------------------------------------------------------
@@ -200,6 +203,11 @@ class RateLimited(ApiError):
     status = 429
 
 
+class QuotaExceeded(RateLimited):
+    """429 for a key's compute quota (runs or agent-steps in flight, jobs a day; header
+    `X-Cogrl-Quota`): waiting seconds does not free it, so it is raised at once, never retried."""
+
+
 class Unavailable(ApiError):
     """503 after the retries: the server is busy or its database is away; see `retry_after`."""
 
@@ -222,6 +230,8 @@ class WaitTimeout(ApiError, TimeoutError):
         super().__init__(message)
         self.last = last
 
+
+QUOTA_HEADER = "X-Cogrl-Quota"  # names the quota a 429 is for (app.quotas)
 
 _BY_STATUS: dict[int, type[ApiError]] = {
     c.status: c
@@ -261,6 +271,8 @@ def error_from(response: httpx.Response) -> ApiError:
             message = str(detail or response.reason_phrase)
     status = response.status_code
     cls = _BY_STATUS.get(status) or (ServerError if status >= 500 else ApiError)
+    if status == 429 and response.headers.get(QUOTA_HEADER):
+        cls = QuotaExceeded
     return cls(message, status=status, detail=detail, response=response)
 
 
@@ -384,7 +396,11 @@ class Client:
                 if resp.status_code < 400:
                     return resp
                 error = error_from(resp)
-                if resp.status_code not in (429, 503) or attempt >= self.max_retries:
+                if (
+                    resp.status_code not in (429, 503)
+                    or isinstance(error, QuotaExceeded)
+                    or attempt >= self.max_retries
+                ):
                     raise error
                 wait = error.retry_after
                 delay = (
@@ -462,23 +478,33 @@ class Client:
         """Status, live progress and, at the end, the result."""
         return self._json("GET", f"/v1/jobs/{job_id}", retry_transport=True)
 
-    def list_jobs(self, limit: int = 20, offset: int = 0, status: str | None = None) -> Page:
-        """One page of jobs, newest first (a key's own; an admin's: all)."""
+    def list_jobs(
+        self,
+        limit: int = 20,
+        offset: int = 0,
+        status: str | None = None,
+        cursor: str | None = None,
+    ) -> Page:
+        """One page of jobs, newest first (a key's own; an admin's: all); `cursor` is a page's `next`."""
         return self._json(
             "GET",
             "/v1/jobs",
-            params={"limit": limit, "offset": offset, "status": status},
+            params={"limit": limit, "offset": offset, "status": status, "cursor": cursor},
             retry_transport=True,
         )
 
     def iter_jobs(self, status: str | None = None, page_size: int = 100) -> Iterator[Job]:
-        """Every job, newest first, page by page."""
-        offset = 0
+        """Every job, newest first, page by page (by cursor, so past any offset bound)."""
+        return self._pages(lambda cursor: self.list_jobs(page_size, status=status, cursor=cursor))
+
+    def _pages(self, fetch: Callable[[str | None], Page]) -> Iterator[Any]:
+        """Every item of a listing, following each page's `next`."""
+        cursor: str | None = None
         while True:
-            page = self.list_jobs(limit=page_size, offset=offset, status=status)
+            page = fetch(cursor)
             yield from page["items"]
-            offset += len(page["items"])
-            if not page["items"] or offset >= page["total"]:
+            cursor = page.get("next")
+            if not cursor or not page["items"]:
                 return
 
     def cancel(self, job_id: str) -> Job:
@@ -521,11 +547,12 @@ class Client:
         limit: int = 50,
         offset: int = 0,
         status: Literal["active", "quarantined"] | None = None,
+        cursor: str | None = None,
     ) -> Page:
         return self._json(
             "GET",
             "/v1/cases",
-            params={"limit": limit, "offset": offset, "status": status},
+            params={"limit": limit, "offset": offset, "status": status, "cursor": cursor},
             retry_transport=True,
         )
 
@@ -533,8 +560,15 @@ class Client:
         return self._json("GET", f"/v1/cases/{case_id}", retry_transport=True)
 
     def case_results(self, case_id: str) -> list[dict[str, Any]]:
-        """Every result that competed for the case, oldest first, with outcome, reason and provenance."""
-        return self._json("GET", f"/v1/cases/{case_id}/results", retry_transport=True)["items"]
+        """Every result that competed for the case, oldest first, with outcome, reason and provenance
+        (the API answers a page at a time; this follows the pages)."""
+
+        def page(cursor: str | None) -> Page:
+            params = {"limit": 200, "cursor": cursor}
+            path = f"/v1/cases/{case_id}/results"
+            return self._json("GET", path, params=params, retry_transport=True)
+
+        return list(self._pages(page))
 
     def case_events(self, case_id: str) -> list[dict[str, Any]]:
         """The case's audit trail (quarantine, restore, import)."""
@@ -594,6 +628,14 @@ class Client:
     def get_policy(self, policy_id: str) -> dict[str, Any]:
         """A trained policy: its job, algorithm, hyperparameters and validation metrics."""
         return self._json("GET", f"/v1/policies/{policy_id}", retry_transport=True)
+
+    def publish_policy(self, policy_id: str) -> dict[str, Any]:
+        """Share a policy with every key: any may read it and start from it (admin)."""
+        return self._json("POST", f"/v1/policies/{policy_id}/publish", retry_transport=True)
+
+    def unpublish_policy(self, policy_id: str) -> dict[str, Any]:
+        """Make a policy its owner's again; copies made meanwhile stay (admin)."""
+        return self._json("POST", f"/v1/policies/{policy_id}/unpublish", retry_transport=True)
 
     def download_checkpoint(
         self,
@@ -704,11 +746,11 @@ class Client:
         )
         return self._json("POST", "/v1/self-learning/runs", json=payload or None)
 
-    def list_cycles(self, limit: int = 20, offset: int = 0) -> Page:
+    def list_cycles(self, limit: int = 20, offset: int = 0, cursor: str | None = None) -> Page:
         return self._json(
             "GET",
             "/v1/self-learning/runs",
-            params={"limit": limit, "offset": offset},
+            params={"limit": limit, "offset": offset, "cursor": cursor},
             retry_transport=True,
         )
 

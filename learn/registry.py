@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from pydantic import ValidationError
+
 from learn.crl_cbam.params import CrlCbamParams
 from learn.maddpg.params import MaddpgParams
 from learn.params import Hyperparameters
@@ -165,6 +167,19 @@ def get(name: str) -> AlgorithmEntry:
     return ALGORITHMS[name]
 
 
+class InvalidRun(ValueError):
+    """A run that fails the same way however often it is tried: hyperparameters that do not
+    parse, a starting policy that does not fit. Workers fail it at once instead of retrying."""
+
+
 def parse(name: str, hyperparameters: dict[str, Any] | None) -> Hyperparameters:
     """Validate a user's (possibly partial) hyperparameters; pydantic names the field at fault."""
     return get(name).params(**(hyperparameters or {}))
+
+
+def parse_for_run(name: str, hyperparameters: dict[str, Any] | None) -> Hyperparameters:
+    """`parse` for a run about to train: a field at fault is an InvalidRun."""
+    try:
+        return parse(name, hyperparameters)
+    except ValidationError as exc:
+        raise InvalidRun(f"the hyperparameters of {name} do not parse: {exc}") from exc

@@ -12,10 +12,10 @@ from learn.common import (
     ProgressFn,
     StopRule,
     TrainOutcome,
-    loads,
     observation_mismatch,
 )
 from learn.crl_cbam import trainer as crl_cbam
+from learn.files import read_policy
 from learn.maddpg import trainer as maddpg
 from learn.r_maddpg import trainer as r_maddpg
 from learn.transfer import trainer as transfer
@@ -23,8 +23,9 @@ from sim.evaluation import EvaluationResult, Policy, Recording
 from sim.evaluation import evaluate as run_protocol
 from sim.spec import ScenarioSpec
 
-# Each registry name's trainer module: `train(spec, hp, budget, seed, progress, checkpoint)` and
-# `load_policy(saved)`. The registry itself stays torch-free, so the objects live here.
+# Each registry name's trainer module: `train(spec, hp, budget, seed, progress, checkpoint)`,
+# `load_policy(saved)` and `checkpoint_bound(spec, hp)`. The registry itself stays torch-free, so
+# the objects live here.
 TRAINERS: dict[str, ModuleType] = {
     "crl_cbam": crl_cbam,
     "maddpg": maddpg,
@@ -58,20 +59,33 @@ def train(
     for the algorithms whose networks do not depend on n). A checkpoint, when there is one, wins.
     With a target, a starting policy that already meets it is kept without training (recall).
     """
-    hp = registry.parse(algorithm, hyperparameters)
+    hp = registry.parse_for_run(algorithm, hyperparameters)
     if init is None:
         return _module(algorithm).train(spec, hp, budget, seed, progress, checkpoint, stop=stop)
     if not registry.get(algorithm).transfers_across_n:
-        raise ValueError(
+        raise registry.InvalidRun(
             f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
         )
+    try:
+        saved = _read_policy(init)
+    except ValueError as exc:  # a refused or foreign file: it will not fit on a retry either
+        raise registry.InvalidRun(f"the warm-start policy cannot be used: {exc}") from exc
     return _module(algorithm).train(
-        spec, hp, budget, seed, progress, checkpoint, init=_read_policy(init), stop=stop
+        spec, hp, budget, seed, progress, checkpoint, init=saved, stop=stop
     )
 
 
+def checkpoint_bound(
+    spec: ScenarioSpec, algorithm: str, hyperparameters: dict[str, Any] | None
+) -> int:
+    """The most bytes a checkpoint of this run can take, full replay buffers included (under
+    learn.common.CHECKPOINT_LIMIT at every scenario size: tests/test_files.py)."""
+    hp = registry.parse(algorithm, hyperparameters)
+    return int(_module(algorithm).checkpoint_bound(spec, hp))
+
+
 def _read_policy(blob: bytes) -> dict[str, Any]:
-    saved = loads(blob)
+    saved = read_policy(blob)  # FileRefused (a ValueError) names a pickle or a foreign file
     if saved.get("format") != POLICY_FORMAT:
         raise ValueError("not a cogrl policy file")
     reason = observation_mismatch(saved)

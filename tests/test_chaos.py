@@ -346,7 +346,7 @@ def test_the_same_message_delivered_twice_has_one_effect(chaos: Stack) -> None:
 
 def test_a_job_that_always_crashes_is_capped_and_the_queue_flows(chaos: Stack) -> None:
     chaos.stop("worker")  # so the jobs below wait in the queue until they are set up
-    # A job whose training raises every time (its stored hyperparameters no longer parse),
+    # A job whose training cannot start (its stored hyperparameters no longer parse),
     bad = submit(chaos, budget=10**6)
     with Session(chaos.db) as session, session.begin():  # type: ignore[attr-defined]
         session.execute(
@@ -371,10 +371,15 @@ def test_a_job_that_always_crashes_is_capped_and_the_queue_flows(chaos: Stack) -
             kills += 1
         assert time.monotonic() - t0 < 400, "the poison job never ran three times"
         time.sleep(0.05)
-    for job_id, words in ((bad, "no_such_parameter"), (poison, "gave up after 3 attempt")):
+    # Hyperparameters that do not parse fail the same way every time: failed at once, not
+    # retried (issue 44); a worker that dies is retried up to COGRL_MAX_ATTEMPTS.
+    for job_id, words, attempts in (
+        (bad, "no_such_parameter", 1),
+        (poison, "gave up after 3 attempt", 3),
+    ):
         job = finished(chaos, job_id)
         run = run_of(chaos, job_id)
-        assert job.status == "failed" and run.status == "failed" and run.attempts == 3, (
+        assert job.status == "failed" and run.status == "failed" and run.attempts == attempts, (
             run.error,
             job.error,
         )
@@ -382,8 +387,8 @@ def test_a_job_that_always_crashes_is_capped_and_the_queue_flows(chaos: Stack) -
     finished(chaos, good)
     one_effect(chaos, good)
     record(
-        "a job that always crashes (exception / killed worker)",
-        attempts=3,
+        "a job that always crashes (bad input, not retried / killed worker)",
+        attempts=[1, 3],
         status="failed",
         queue_after="next job succeeded",
     )

@@ -4,6 +4,10 @@ While a run trains, a heartbeat thread stamps its row every COGRL_HEARTBEAT_INTE
 training is doing, so a silent row means a dead worker, not a slow step. The row names its
 worker (host:pid:nonce); every write is conditional on that name, so a worker whose run was
 taken over (it was presumed dead) stops instead of writing over the new holder.
+
+Training never waits for the database: while it is away, beats, progress and checkpoints are
+skipped (the next one carries the newest state) and the steps that file work (claim, result,
+requeue) wait for it up to COGRL_DB_PATIENCE_S.
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ import traceback
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+from celery.exceptions import SoftTimeLimitExceeded
+
 from app import jobs, specs
 from app.cognition import pruning
 from app.db import session_factory
@@ -23,6 +29,7 @@ from app.errors import TRANSIENT_DB_ERRORS
 from app.models import Artifact, Job, PolicyRecord, Run, RunStatus
 from app.settings import get_settings
 from learn.common import Cancelled, Progress, StopRule
+from learn.registry import InvalidRun
 from learn.training import evaluate, load_policy, train
 from sim.evaluation import validation_seeds
 from worker.attention_maps import attention_maps, store_attention
@@ -46,23 +53,36 @@ class Superseded(Exception):
     """Another worker holds this run now (we were presumed dead): stop without writing."""
 
 
-def with_db_retry(fn: Callable[[], T], what: str, patience_s: float = 60.0) -> T:
-    """Run a database step, retrying while the database is briefly away (a restart, a killed
-    connection); the pool's pre-ping reconnects. Past `patience_s` the error propagates."""
-    deadline = time.monotonic() + patience_s
-    delay = 0.2
+def with_db_retry(fn: Callable[[], T], what: str, patience_s: float | None = None) -> T:
+    """Run a database step, retrying while the database is away (a restart, a failover, a killed
+    connection); the pool's pre-ping reconnects. Past `patience_s` (COGRL_DB_PATIENCE_S) the error
+    propagates. Retries come at most 5 s apart, so a step lands within 5 s of the database's return."""
+    patience = get_settings().db_patience_s if patience_s is None else patience_s
+    started = time.monotonic()
+    delay, failures = 0.2, 0
     while True:
         try:
-            return fn()
+            result = fn()
         except TRANSIENT_DB_ERRORS as exc:
-            if time.monotonic() > deadline:
+            if time.monotonic() - started > patience:
                 raise
-            log.warning("%s: database unavailable (%s); retrying", what, type(exc).__name__)
+            if failures == 0 or delay == 5.0:  # the first failure, then every 5 s at most
+                log.warning("%s: database unavailable (%s); retrying", what, type(exc).__name__)
+            failures += 1
             time.sleep(delay)
             delay = min(delay * 2, 5.0)
+            continue
+        if failures:
+            log.info("%s: database back after %.1f s", what, time.monotonic() - started)
+        return result
 
 
 class Heartbeat(threading.Thread):
+    """Beats a claimed run's row, stamped by the database's clock (app.db.db_now). A beat that
+    fails (the database is away) is simply tried again next interval: the reaper gives every run
+    one heartbeat timeout after its own return to the database (worker.tasks.reap), and a beat
+    comes within an interval of that return."""
+
     def __init__(self, run_id: str, worker: str, interval_s: float) -> None:
         super().__init__(name=f"heartbeat-{run_id}", daemon=True)
         self.run_id, self.worker, self.interval_s = run_id, worker, interval_s
@@ -70,14 +90,27 @@ class Heartbeat(threading.Thread):
         self.lost = False
 
     def run(self) -> None:
+        failing_since: float | None = None
         while not self.stopping.wait(self.interval_s):
             try:
                 with session_factory()() as session, session.begin():
-                    if not jobs.heartbeat(session, self.run_id, self.worker):
-                        self.lost = True
-                        return
+                    ours = jobs.heartbeat(session, self.run_id, self.worker)
             except Exception as exc:  # the database is away: beat again next time
-                log.warning("heartbeat of run %s failed: %s", self.run_id, type(exc).__name__)
+                if failing_since is None:
+                    failing_since = time.monotonic()
+                    log.warning("heartbeat of run %s failed: %s", self.run_id, type(exc).__name__)
+                continue
+            if failing_since is not None:
+                log.info(
+                    "heartbeat of run %s: database back after %.1f s, run still ours: %s",
+                    self.run_id,
+                    time.monotonic() - failing_since,
+                    ours,
+                )
+                failing_since = None
+            if not ours:
+                self.lost = True
+                return
 
     def stop(self) -> None:
         self.stopping.set()
@@ -103,14 +136,17 @@ class RunCheckpoint:
     def save(self, blob: bytes) -> None:
         try:
             with session_factory()() as session, session.begin():
-                run = session.get(Run, self.run_id)
-                if run is None or run.status != RunStatus.RUNNING or run.worker != self.worker:
+                # The beat locks the row till commit, and only while the run is ours: a worker
+                # superseded between a check and its write would overwrite the new holder's file.
+                if not jobs.heartbeat(session, self.run_id, self.worker):
                     return
+                run = session.get(Run, self.run_id)
+                assert run is not None  # the beat above matched it
                 art = jobs.save_artifact(
                     session,
                     kind="checkpoint",
                     content=blob,
-                    filename=f"checkpoint-{run.id}.pt",
+                    filename=f"checkpoint-{run.id}.safetensors",
                     media_type="application/octet-stream",
                     job_id=self.job_id,
                     run_id=run.id,
@@ -134,6 +170,7 @@ class Reporter:
         self.run_id, self.worker, self.heart = run_id, worker, heart
         self.last = 0.0
         self.latest_eval: dict[str, Any] | None = None
+        self.skipped = 0  # reports not recorded since the database went away
 
     def __call__(self, p: Progress) -> None:
         if self.heart.lost:
@@ -159,9 +196,16 @@ class Reporter:
                 stop = jobs.record_progress(
                     session, self.run_id, self.worker, p.env_steps, p.updates, body
                 )
-        except TRANSIENT_DB_ERRORS as exc:  # progress is best effort; the heartbeat keeps the claim
-            log.warning("progress of run %s not recorded: %s", self.run_id, type(exc).__name__)
+        except TRANSIENT_DB_ERRORS as exc:
+            # Best effort: training goes on, and the next report that lands carries the newest
+            # state (progress is cumulative), so nothing is buffered.
+            if not self.skipped:
+                log.warning("progress of run %s not recorded: %s", self.run_id, type(exc).__name__)
+            self.skipped += 1
             return
+        if self.skipped:
+            log.info("progress of run %s recorded again (%d skipped)", self.run_id, self.skipped)
+            self.skipped = 0
         if stop:
             raise Cancelled()
 
@@ -190,7 +234,7 @@ def warm_start_weights(session: Any, job: Job) -> bytes | None:
     )
     artifact = session.get(Artifact, policy.artifact_id) if policy is not None else None
     if artifact is None:  # its job was deleted since (the key is SET NULL)
-        raise LookupError(f"the warm-start policy {wanted['policy_id']} no longer exists")
+        raise InvalidRun(f"the warm-start policy {wanted['policy_id']} no longer exists")
     return bytes(artifact.content)
 
 
@@ -292,6 +336,34 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             preempted=True,
         )
         return "preempted"
+    except (InvalidRun, SoftTimeLimitExceeded) as exc:
+        # Failures that a retry repeats: bad input, or a run too long for the time limit (it
+        # would hit it again). They fail now, with their reason, keeping the other attempts.
+        limit, timed, why = (
+            get_settings().job_time_limit_s,
+            isinstance(exc, SoftTimeLimitExceeded),
+            str(exc),
+        )
+        log.warning("run %s failed, not retried: %s", run_id, "time limit" if timed else why)
+
+        def fail(s: Any, r: Run) -> None:
+            if timed:
+                reason = (
+                    f"hit the time limit of {limit:,} s (COGRL_JOB_TIME_LIMIT_S) "
+                    f"at env step {r.env_steps:,}"
+                )
+            else:
+                reason = why
+            jobs.finish_run(
+                s,
+                r,
+                RunStatus.FAILED,
+                worker=me,
+                error=f"{reason} (not retried: it would fail again)",
+            )
+
+        _close(run_id, "failure", fail)
+        return RunStatus.FAILED
     except Exception as exc:  # a crash in training: retry while attempts remain, then fail
         log.exception("run %s failed", run_id)
         error = f"{type(exc).__name__}: {exc}"
@@ -310,7 +382,8 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
         return RunStatus.FAILED
 
     def succeed(session: Any, run: Run) -> None:
-        if run.status != RunStatus.RUNNING or run.worker != me:
+        # The beat locks the row while it is ours, so the files below are ours too or not written.
+        if not jobs.heartbeat(session, run_id, me):
             return  # taken over meanwhile: the new holder files the result
         store_episode(session, files, job_id, run_id)
         store_attention(session, attention, job_id, run_id)

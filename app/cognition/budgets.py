@@ -56,6 +56,31 @@ SIZE_FIT: dict[str, tuple[float, float]] = {
 }
 
 
+# Agent-steps per second of the whole training loop (updates and learning-curve points
+# included) on one worker with one torch thread: bench-loop's `after-1t` column, the slower of
+# N = 8 and 15 (docs/benchmarks.md, 2 cores, 2026-12-16). COGRL_WORKER_SPEED scales them.
+LOOP_SPEED: dict[str, float] = {
+    "crl_cbam": 1020.0,
+    "maddpg": 1860.0,
+    "r_maddpg": 1336.0,
+    "transfer": 2197.0,
+}
+
+
+def wall_s(algorithm: str, n_agents: int, env_steps: int, eval_env_steps: int = 0) -> float:
+    """Seconds one run of `env_steps` (and its final evaluation) is expected to take on a
+    worker: agent-steps over the measured loop speed. Evaluation steps are counted at the same
+    speed, which overstates them (no updates): the estimate errs long, as a limit should."""
+    speed = LOOP_SPEED.get(algorithm, min(LOOP_SPEED.values())) * get_settings().worker_speed
+    return (env_steps + eval_env_steps) * n_agents / speed
+
+
+def steps_within(algorithm: str, n_agents: int, seconds: float, eval_env_steps: int = 0) -> int:
+    """The most env steps a run can train and still be evaluated within `seconds`."""
+    speed = LOOP_SPEED.get(algorithm, min(LOOP_SPEED.values())) * get_settings().worker_speed
+    return max(0, int(seconds * speed / n_agents) - eval_env_steps)
+
+
 def size_fit(kind: str, n_agents: int) -> float:
     """Env steps a cold CRL-CBAM run at the defaults is expected to need to 95 % on this task and
     team size (the line through the presets' measured budgets; at least MIN_ENV_STEPS)."""
@@ -171,6 +196,17 @@ def propose(
     env_steps = _round_up(expected)
     capped_by = None
     limit = settings.max_env_steps if cap is None else min(cap, settings.max_env_steps)
+    # Without the user's budget, the cap is also what the time limit holds (with a user's budget
+    # past it the submit is refused instead, app.jobs.check_wall_time).
+    in_time = steps_within(
+        algorithm,
+        spec.n_agents,
+        settings.job_time_limit_s,
+        eval_env_steps=settings.eval_episodes * spec.max_steps,
+    )
+    timed = cap is None and in_time < limit
+    if timed:
+        limit = max(in_time // ROUND_TO * ROUND_TO, MIN_ENV_STEPS)
     proposed_cap = _round_up(expected * MARGIN) if target is not None else env_steps
     if cap is not None and target is None:
         env_steps = proposed_cap = cap  # no stop rule: the run takes the budget it was given
@@ -181,7 +217,11 @@ def propose(
     elif target is not None:
         reasons.append(f"cap: {MARGIN:g}x the expected steps")
     if proposed_cap > limit:
-        capped_by = "COGRL_MAX_ENV_STEPS" if limit == settings.max_env_steps else "budget"
+        capped_by = (
+            "COGRL_JOB_TIME_LIMIT_S"
+            if timed
+            else ("COGRL_MAX_ENV_STEPS" if limit == settings.max_env_steps else "budget")
+        )
         reasons.append(f"capped at {limit:,} env steps ({capped_by})")
         proposed_cap = limit
     env_steps = min(env_steps, proposed_cap)

@@ -1,0 +1,79 @@
+"""Compute is a resource (issue 44, OWASP API4 and API6): what one key may hold of the workers.
+
+Per API key, each a setting (0 turns it off): runs in flight (queued or running), agent-steps in
+flight (env steps left to each such run's cap, times its team size: a step of 200 agents costs
+forty of 5) and jobs a day. Past one, the submit is a 429 naming the quota and its value. The
+open local user and the service's own jobs (self-learning, seeding) have no key and no quota:
+the one has the machine to itself, the other is budgeted by its cycle (docs/decisions.md).
+
+Checks hold a lock on the key's row (PostgreSQL), so two submits of one key racing past a quota
+are serialised instead of both getting in.
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import timedelta
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.db import utcnow
+from app.errors import QuotaExceeded
+from app.models import ApiKey, Job, Run, RunStatus, Spec
+from app.settings import get_settings
+
+DAY = timedelta(hours=24)
+IN_FLIGHT = (RunStatus.QUEUED, RunStatus.RUNNING)
+
+
+def in_flight(session: Session, owner: str) -> tuple[int, int]:
+    """(runs, agent-steps) the key has in flight: each queued or running run counts the env steps
+    left to its cap, times its team size."""
+    rows = session.execute(
+        select(Job.budget_env_steps, Run.env_steps, Spec.body)
+        .join(Run, Run.job_id == Job.id)
+        .join(Spec, Spec.id == Job.spec_id)
+        .where(Job.owner == owner, Run.status.in_(IN_FLIGHT))
+    ).all()
+    agent_steps = sum(max(cap - (done or 0), 0) * int(body["n_agents"]) for cap, done, body in rows)
+    return len(rows), agent_steps
+
+
+def check(session: Session, owner: str | None, *, restarts: int, cap: int, n_agents: int) -> None:
+    """Refuse (QuotaExceeded, a 429) a job of `restarts` runs to `cap` env steps at `n_agents`
+    that would take this key past one of its quotas."""
+    settings = get_settings()
+    if owner is None:
+        return
+    # One submit of a key at a time past this point (no-op on SQLite, which has one writer).
+    session.execute(select(ApiKey.id).where(ApiKey.id == owner).with_for_update())
+    runs, agent_steps = in_flight(session, owner)
+    if settings.quota_runs_in_flight and runs + restarts > settings.quota_runs_in_flight:
+        raise QuotaExceeded(
+            "runs_in_flight",
+            f"runs in flight: this key has {runs} queued or running and the job adds {restarts}, "
+            f"over the quota of {settings.quota_runs_in_flight} (COGRL_QUOTA_RUNS_IN_FLIGHT); "
+            "wait for some to finish, or cancel some",
+        )
+    asked = restarts * cap * n_agents
+    if settings.quota_agent_steps and agent_steps + asked > settings.quota_agent_steps:
+        raise QuotaExceeded(
+            "agent_steps",
+            f"agent-steps in flight: this key has {agent_steps:,} queued or running and the job "
+            f"adds {asked:,} ({restarts} restart(s) x {cap:,} env steps x {n_agents} agents), over "
+            f"the quota of {settings.quota_agent_steps:,} (COGRL_QUOTA_AGENT_STEPS)",
+        )
+    if settings.quota_jobs_per_day:
+        since = utcnow() - DAY
+        today = select(Job.created_at).where(Job.owner == owner, Job.created_at > since)
+        count = session.scalar(select(func.count()).select_from(today.subquery())) or 0
+        if count + 1 > settings.quota_jobs_per_day:
+            oldest = session.scalar(select(func.min(today.subquery().c.created_at)))
+            wait = (oldest + DAY - utcnow()).total_seconds() if oldest is not None else 3600
+            raise QuotaExceeded(
+                "jobs_per_day",
+                f"jobs a day: this key made {count} in the last 24 h, the quota is "
+                f"{settings.quota_jobs_per_day} (COGRL_QUOTA_JOBS_PER_DAY)",
+                retry_after=max(1, math.ceil(wait)),
+            )
