@@ -251,6 +251,11 @@ class PolicyRecord(Base):
     observation: Mapped[int] = mapped_column(
         Integer, default=OBSERVATION_VERSION, server_default=text("1")
     )
+    # Set: every key may read these weights and start from them; NULL: its job's owner's (and
+    # the admins') alone. Set by an admin, or at birth by the service (transfer.born_published).
+    published_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    # Who published it: an admin's key id, "local" (the open principal) or "service".
+    published_by: Mapped[str | None] = mapped_column(String(64), nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 

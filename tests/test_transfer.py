@@ -177,7 +177,7 @@ def test_a_policy_of_an_older_observation_is_skipped_and_refused_by_name(lib, bl
     skipped_and_refused(lib, policy, "observation version 1", "trained again")
 
 
-def test_a_named_policy_must_be_the_askers_or_the_librarys(lib, blob) -> None:
+def test_a_named_policy_must_be_the_askers_or_published(lib, blob) -> None:
     mine, alice, bob = Key("a" * 32), Key("alice"), Key("bob")
     _, incumbent = solved(lib, FIVE, blob, owner="alice")
     # alice's second, worse job on the same case: its policy is not the case's incumbent.
@@ -185,7 +185,7 @@ def test_a_named_policy_must_be_the_askers_or_the_librarys(lib, blob) -> None:
     for viewer, policy, ok in [
         (alice, private, True),
         (bob, private, False),
-        (bob, incumbent, True),  # the library's: control would propose it to bob anyway
+        (bob, incumbent, False),  # the case's incumbent, yet alice's and unpublished (issue 44)
         (mine, "0" * 32, False),
     ]:
         pid = policy if isinstance(policy, str) else policy.id

@@ -500,6 +500,22 @@ def export_policy(
     console.print(f"wrote {path} ({len(content):,} bytes, {format})")
 
 
+@cli.command("publish")
+def publish_policy(
+    policy_id: Annotated[str, typer.Argument(help="the policy to share with every key")],
+    withdraw: Annotated[
+        bool, typer.Option("--withdraw", help="make it its owner's again instead")
+    ] = False,
+    api: ApiOpt = "http://127.0.0.1:8000",
+    key: KeyOpt = None,
+) -> None:
+    """Publish a policy (admin): every key may then read it and start jobs from it."""
+    with _api(api, key) as client:
+        p = client.unpublish_policy(policy_id) if withdraw else client.publish_policy(policy_id)
+    state = f"published {p['published_at']}" if p["published"] else "private to its owner"
+    console.print(f"policy {p['id']}: {state}", highlight=False)
+
+
 def _export_all(database_url: str | None) -> None:
     import torch
     from sqlalchemy import select

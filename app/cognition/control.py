@@ -94,8 +94,9 @@ def select_configuration(
     owns: Callable[[str | None], bool] | None = None,
 ) -> Selection:
     """Steps 2 and 3 of the online process: extract features, select (a*, lambda*), and the
-    policy its runs start from (`warm_start`: auto, never, or the user's policy, which `owns`
-    says whether the asker may use; None: the service itself, which may use any)."""
+    policy its runs start from (`warm_start`: auto, never, or the user's policy). `owns` says
+    whose jobs the asker owns: a key starts from its own policies and published ones; None is
+    the service itself, which may start from any (transfer.may_start_from)."""
     selection, near = _select(session, spec, algorithm, hyperparameters)
     _fit_extra_team(spec, selection, hyperparameters)
     return with_warm_start(session, selection, near, warm_start, owns)
@@ -253,7 +254,7 @@ def with_warm_start(
 ) -> Selection:
     """Policy transfer on top of the choice: the user's policy, none, or (auto) the incumbent
     policy of the nearest case of the same task within the warm-start radius that fits the chosen
-    configuration, unless the case the choice comes from has seen that configuration do better
+    configuration and that `owns` may start from (transfer.may_start_from), unless the case the choice comes from has seen that configuration do better
     from scratch. `near`: those cases (`lenders`), or None when the choice did not search them (a
     user's algorithm)."""
     algorithm, hp = selection.algorithm, selection.hyperparameters
@@ -271,7 +272,7 @@ def with_warm_start(
         if near is None:
             near = lenders(session, selection.features, [algorithm])
         fits = [(c, d) for c, d in near if c.algorithm == algorithm]
-        warm, note = transfer.nearest_policy(session, fits, algorithm, hp, "case")
+        warm, note = transfer.nearest_policy(session, fits, algorithm, hp, "case", owns)
         chosen = selection.portfolio[0].case_id if selection.portfolio else None
         origin = next((c for c, _ in near if c.id == chosen), None)
         # Asked only once there is a policy to start from: no query when there is none.

@@ -4,7 +4,8 @@ crl_cbam's and TRANSFER's networks do not depend on the team size or the map, so
 solved one case can start the training of a similar one (issue 13). This module says which policy
 (the incumbent policy of the nearest compatible case of the same task within the warm-start
 radius, `control.lenders`), whether a policy
-fits a configuration (same algorithm, same network: `registry.architecture`), and keeps the rule
+fits a configuration (same algorithm, same network: `registry.architecture`), whose policies a
+key may start from (its own and published ones: `may_start_from`, issue 44), and keeps the rule
 that a transfer which hurt a case is not proposed from it again. Torch-free: compatibility is read
 from the registry, and the worker loads the weights (`learn.training.train(init=...)`).
 """
@@ -19,12 +20,17 @@ from sqlalchemy.orm import Session
 
 from app.cognition.library import is_warm, result_score
 from app.cognition.scoring import Score
-from app.db import by_id
+from app.db import by_id, utcnow
 from app.errors import InvalidField
 from app.models import Case, CaseResult, Job, PolicyRecord
 from app.schemas import WarmStart
 from learn import registry
 from sim.observation import version_mismatch
+
+# Whether the asker owns a job of this owner (app.auth.Principal.owns: an admin owns every one).
+Owns = Callable[[str | None], bool]
+# The service's own jobs: their policies are the shared library when their start was (born_published).
+SERVICE_PURPOSES = ("seed", "self_learning")
 
 
 def incompatibility(
@@ -77,7 +83,7 @@ def case_policies(session: Session, case_ids: Collection[str]) -> dict[str, Poli
 
 
 def case_of_policy(session: Session, policy: PolicyRecord) -> Case | None:
-    """The case whose incumbent this policy is, if any (a library policy anyone may start from)."""
+    """The case whose incumbent this policy is, if any (the warm start's provenance)."""
     cases = session.scalars(
         select(Case)
         .join(CaseResult, Case.best_result_id == CaseResult.id)
@@ -123,21 +129,47 @@ def hurt_here(
     return None
 
 
+def may_start_from(policy: PolicyRecord, owner: str | None, owns: Owns | None) -> bool:
+    """Issue 44's rule: a key starts only from its own jobs' policies and published ones. `owner`:
+    the policy's job's; `owns` None is the service, which reads every policy and whose own
+    policies are published only when their start was (born_published), so none of them carries
+    private weights to other keys."""
+    return owns is None or policy.published_at is not None or owns(owner)
+
+
+def owners_of(session: Session, policies: Iterable[PolicyRecord]) -> dict[str, str | None]:
+    """The owner of each policy's job, by job id: one query."""
+    ids = {p.job_id for p in policies}
+    if not ids:
+        return {}
+    rows = session.execute(select(Job.id, Job.owner).where(Job.id.in_(ids)))
+    return {job_id: owner for job_id, owner in rows}
+
+
 def nearest_policy(
     session: Session,
     cases: Iterable[tuple[Case, float]],
     algorithm: str,
     hyperparameters: dict[str, Any],
     source: str,
+    owns: Owns | None = None,
 ) -> tuple[WarmStart | None, str]:
-    """The incumbent policy of the nearest case that fits (cases in order of distance), or None
-    and why not."""
+    """The incumbent policy of the nearest case that fits and that the asker may start from
+    (cases in order of distance), or None and why not. A case whose policy is another key's and
+    unpublished is passed over for the next, and the answer says so."""
     skipped: list[str] = []
+    private: list[str] = []
     cases = list(cases)
     policies = case_policies(session, [c.id for c, _ in cases])
+    # Whose they are matters only for the unpublished ones, and only when a key asks.
+    unpublished = [p for p in policies.values() if p.published_at is None]
+    owner = owners_of(session, unpublished) if owns is not None else {}
     for case, distance in cases:
         policy = policies.get(case.id)
         if policy is None:
+            continue
+        if not may_start_from(policy, owner.get(policy.job_id), owns):
+            private.append(case.id)
             continue
         why_not = incompatibility(policy, algorithm, hyperparameters)
         if why_not is not None:
@@ -145,18 +177,33 @@ def nearest_policy(
             continue
         score = (case.metrics.get("success_rate") or {}).get("mean")
         rate = f", {score:.0f} % success" if isinstance(score, int | float) else ""
+        passed = f"; {_passed_over(private)}" if private else ""
         return (
             warm_start_of(
                 policy,
                 source,
-                f"the incumbent policy of case {case.id} at distance {distance:.3f}{rate}",
+                f"the incumbent policy of case {case.id} at distance {distance:.3f}{rate}{passed}",
                 case,
             ),
             "",
         )
     if skipped:
-        return None, "no compatible policy among the neighbours (" + "; ".join(skipped[:3]) + ")"
+        return None, "no compatible policy among the neighbours (" + "; ".join(
+            skipped[:3] + ([_passed_over(private)] if private else [])
+        ) + ")"
+    if private:
+        return None, (
+            "no case of the same task within the warm-start radius has a policy this key may "
+            f"start from ({_passed_over(private)}), so from random weights"
+        )
     return None, "no case of the same task within the warm-start radius has a stored policy"
+
+
+def _passed_over(case_ids: list[str]) -> str:
+    shown = ", ".join(case_ids[:3]) + (
+        f" and {len(case_ids) - 3} more" if len(case_ids) > 3 else ""
+    )
+    return f"passed over case(s) {shown}: their policies are other keys' and not published"
 
 
 def user_policy(
@@ -164,19 +211,46 @@ def user_policy(
     policy_id: str,
     algorithm: str,
     hyperparameters: dict[str, Any],
-    owns: Callable[[str | None], bool] | None,
+    owns: Owns | None,
 ) -> WarmStart:
-    """The policy a user named, if they may start from it and it fits; InvalidField naming
-    `warm_start.policy` if not. Anyone may start from a case's incumbent policy (the library is
-    shared knowledge: control proposes these to everyone); other policies only their job's owner."""
+    """The policy a user named, if they may start from it (may_start_from) and it fits;
+    InvalidField naming `warm_start.policy` if not. Another key's unpublished policy is refused
+    in the words of one that does not exist, as its downloads are 404s: no key can tell the two
+    apart."""
     field = ("body", "warm_start", "policy")
     policy = by_id(session, PolicyRecord, policy_id)
     job = session.get(Job, policy.job_id) if policy is not None else None
-    visible = job is not None and (owns is None or owns(job.owner))
-    case = case_of_policy(session, policy) if policy is not None else None
-    if policy is None or (not visible and case is None):
+    if policy is None or job is None or not may_start_from(policy, job.owner, owns):
         raise InvalidField(field, f"no policy {policy_id[:64]!r} that this key may start from")
     why_not = incompatibility(policy, algorithm, hyperparameters)
     if why_not is not None:
         raise InvalidField(field, why_not)
+    case = case_of_policy(session, policy)
     return warm_start_of(policy, "user", f"the user asked to start from policy {policy.id}", case)
+
+
+def born_published(session: Session, job: Job) -> bool:
+    """Whether a policy this job makes is published at birth: the service's own work (seeding,
+    self-learning; no owner) is the shared library, unless it started from weights that are not
+    (a self-learning re-test from a private incumbent's start), or from a policy deleted since,
+    whose lineage can no longer be told."""
+    if job.owner is not None or job.purpose not in SERVICE_PURPOSES:
+        return False
+    if job.warm_start_policy_id is None:
+        return not (job.selection or {}).get("warm_start")
+    start = session.get(PolicyRecord, job.warm_start_policy_id)
+    return start is not None and start.published_at is not None
+
+
+def publish(policy: PolicyRecord, actor: str) -> PolicyRecord:
+    """Share a policy with every key (an admin's act; publishing again keeps the first stamp)."""
+    if policy.published_at is None:
+        policy.published_at, policy.published_by = utcnow(), actor
+    return policy
+
+
+def withdraw(policy: PolicyRecord) -> PolicyRecord:
+    """Make a policy its owner's again. New starts from it stop; copies made while it was
+    published (downloads, policies derived from it) are not called back."""
+    policy.published_at = policy.published_by = None
+    return policy

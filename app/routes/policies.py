@@ -12,7 +12,8 @@ from pydantic import BaseModel
 from sqlalchemy import select
 
 from app import inference, queue
-from app.auth import Principal, Reader
+from app.auth import Admin, Principal, Reader
+from app.cognition import transfer
 from app.deps import SessionDep
 from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, Conflict, ErrorOut, NotFound
 from app.jobs import find_policy_for, newest_run_artifact
@@ -33,6 +34,9 @@ class PolicyOut(BaseModel):
     hyperparameters: dict[str, Any]
     metrics: dict[str, Any]
     created_at: datetime
+    # Published: every key may read these weights and start from them (docs/decisions.md, issue 44).
+    published: bool
+    published_at: datetime | None
     checkpoint_url: str
     episode_url: str
     trajectory_urls: dict[str, str]
@@ -42,7 +46,8 @@ class PolicyOut(BaseModel):
 
 
 def _policy(session: SessionDep, policy_id: str, principal: Principal) -> PolicyRecord:
-    """The policy, if this caller may see its job; another key's is as absent as a missing one."""
+    """The policy, if this caller may see its job or it is published; another key's unpublished
+    one is as absent as a missing one."""
     policy = find_policy_for(session, principal, policy_id)
     if policy is None:
         raise NotFound("policy", policy_id[:64])
@@ -52,7 +57,28 @@ def _policy(session: SessionDep, policy_id: str, principal: Principal) -> Policy
 @router.get("/{policy_id}", response_model=PolicyOut, operation_id="get_policy")
 def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
     """A trained policy: its job, algorithm, hyperparameters and validation metrics."""
-    p = _policy(session, policy_id, principal)
+    return _out(_policy(session, policy_id, principal))
+
+
+@router.post("/{policy_id}/publish", response_model=PolicyOut, operation_id="publish_policy")
+def publish_policy(policy_id: str, session: SessionDep, principal: Admin) -> dict:
+    """Share a policy with every key (admin): any may then read, download, export and act with
+    it, and start jobs from it, `auto` included. Publishing again changes nothing."""
+    p = transfer.publish(_policy(session, policy_id, principal), principal.key_id or "local")
+    session.commit()
+    return _out(p)
+
+
+@router.post("/{policy_id}/unpublish", response_model=PolicyOut, operation_id="unpublish_policy")
+def unpublish_policy(policy_id: str, session: SessionDep, principal: Admin) -> dict:
+    """Make a policy its owner's again (admin): no new job of another key starts from it; copies
+    made while it was published (downloads, jobs started from it) are not called back."""
+    p = transfer.withdraw(_policy(session, policy_id, principal))
+    session.commit()
+    return _out(p)
+
+
+def _out(p: PolicyRecord) -> dict[str, Any]:
     return {
         "id": p.id,
         "job_id": p.job_id,
@@ -62,6 +88,8 @@ def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
         "hyperparameters": p.hyperparameters,
         "metrics": p.metrics,
         "created_at": p.created_at,
+        "published": p.published_at is not None,
+        "published_at": p.published_at,
         "checkpoint_url": f"/v1/policies/{p.id}/checkpoint",
         "episode_url": f"/v1/policies/{p.id}/episode",
         "trajectory_urls": {fmt: f"/v1/policies/{p.id}/trajectory.{fmt}" for fmt in ("png", "svg")},

@@ -231,7 +231,7 @@ def policy_assets(
     policy = session.get(PolicyRecord, policy_id)
     if policy is None:
         return None
-    if job_service.find_job_for(session, principal, policy.job_id) is None:  # shown, but not opened
+    if job_service.find_policy_for(session, principal, policy.id) is None:  # shown, not opened
         return {"id": policy.id, "hidden": True}
     kinds = queries.artifact_kinds(session, policy.run_id)
     attention = None
@@ -259,6 +259,7 @@ def policy_assets(
     return {
         "id": policy.id,
         "hidden": False,
+        "published": policy.published_at is not None,
         "algorithm": policy.algorithm,
         "picture": "picture" in kinds,
         "episode": "episode" in kinds,
