@@ -28,7 +28,7 @@ from sqlalchemy.orm import Session
 from app import jobs as service
 from app.auth import Principal
 from app.db import rows_changed, utcnow
-from app.errors import Conflict, InvalidField
+from app.errors import Conflict, InvalidField, QuotaExceeded
 from app.models import IdempotencyKey, Job
 from app.schemas import JobIn
 
@@ -110,7 +110,16 @@ def submit(session: Session, body: JobIn, principal: Principal, key: str) -> tup
             IdempotencyKey.expires_at <= utcnow(),
         )
     )
-    job = service.create_job(session, body, owner=principal.key_id, viewer=principal)
+    try:
+        job = service.create_job(session, body, owner=principal.key_id, viewer=principal)
+    except QuotaExceeded:
+        # A racing request with this key may have committed its job meanwhile (the quota check
+        # waited for it): then this is its retry, answered with that job, not a refusal.
+        session.rollback()
+        row = _live(session, owner, key)
+        if row is None:
+            raise
+        return _replay(session, row, digest, key), False
     session.add(
         IdempotencyKey(
             principal=owner, key=key, body_hash=digest, job_id=job.id, expires_at=utcnow() + TTL

@@ -160,3 +160,25 @@ def test_plain_submits_racing_on_one_new_scenario_get_two_jobs(url: str) -> None
     assert counts(url, body) == (1, 2)
     with Session(engine_for(url)) as s, s.begin():
         s.execute(delete(Job).where(Job.owner == "carol"))
+
+
+def test_a_retry_that_waited_on_its_key_s_quota_answers_the_first_job(
+    url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With a real key, the second request waits on the key's quota lock instead; once the
+    first commits, its job fills the key's one place in flight. The retry must still answer
+    that job (202), not a 429 for the quota its own first try used."""
+    from app import keys
+    from app.settings import get_settings
+
+    monkeypatch.setenv("COGRL_QUOTA_RUNS_IN_FLIGHT", "1")
+    get_settings.cache_clear()
+    try:
+        with Session(engine_for(url)) as s, s.begin():
+            key_id = keys.create_key(s, scope="submit", name="dave").id
+        dave, body = Principal(key_id, "submit"), new_scenario()
+        first, second = race(url, with_key(dave, "retry-q", body), with_key(dave, "retry-q", body))
+        assert isinstance(first, str) and first == second, (first, second)
+        assert counts(url, body) == (1, 1)
+    finally:
+        get_settings.cache_clear()
