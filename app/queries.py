@@ -6,49 +6,163 @@ Writes and state transitions stay in app.jobs and app.cognition; nothing here ch
 
 from __future__ import annotations
 
-from typing import Any, TypeVar
+import base64
+import json
+import re
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any, Generic, TypeVar
 
-from sqlalchemy import Select, bindparam, func, select
-from sqlalchemy.orm import Session, lazyload
+from sqlalchemy import Select, and_, bindparam, func, or_, select
+from sqlalchemy.orm import InstrumentedAttribute, Session, lazyload
 
-from app.models import Artifact, Case, Cycle, CycleStatus, Job, PolicyRecord, Run, Spec
+from app.errors import InvalidField
+from app.models import (
+    Artifact,
+    Case,
+    CaseResult,
+    Cycle,
+    CycleStatus,
+    Job,
+    PolicyRecord,
+    Run,
+    Spec,
+)
 
 T = TypeVar("T")
 
 
 # --- pagination --------------------------------------------------------------------------------
 
+# OFFSET reads and drops every row it skips, so a deep offset costs a scan of the table; a listing
+# skips at most this many rows by offset, and further pages go by cursor, which seeks instead.
+MAX_OFFSET = 10_000
+# A listing's `total` is counted up to this many rows, so the count never reads a whole table.
+MAX_TOTAL = 10_000
+_ID = re.compile(r"[0-9a-f]{1,64}")
 
-def paginate(session: Session, query: Select[T], limit: int, offset: int) -> tuple[list[T], int]:
-    """One page of an ordered query and the number of rows over all pages: the API's limit and
-    offset, and the dashboard's page numbers through `page_offset`."""
-    total = session.scalar(select(func.count()).select_from(query.order_by(None).subquery())) or 0
-    return list(session.scalars(query.limit(limit).offset(offset)).all()), total
+
+@dataclass(frozen=True)
+class Keyset:
+    """A listing's order, a timestamp then the id (each ascending or descending): the page after a
+    row starts where that row's key is, found through the index instead of by skipping rows."""
+
+    time: InstrumentedAttribute[datetime]
+    id: InstrumentedAttribute[str]
+    time_desc: bool = True
+    id_desc: bool = False
+
+    def order(self) -> list[Any]:
+        return [
+            self.time.desc() if self.time_desc else self.time.asc(),
+            self.id.desc() if self.id_desc else self.id.asc(),
+        ]
+
+    def cursor_of(self, row: Any) -> str:
+        key = [getattr(row, self.time.key).isoformat(), getattr(row, self.id.key)]
+        return base64.urlsafe_b64encode(json.dumps(key).encode()).decode().rstrip("=")
+
+    def after(self, cursor: str) -> Any:
+        """Rows after the cursor's row in this order; Invalid naming `cursor` for one we never gave."""
+        try:
+            raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4))
+            stamp, key = json.loads(raw)
+            when = datetime.fromisoformat(stamp)
+            # Ids are hex (models.new_id); anything else (a NUL byte, say) never reaches SQL.
+            if not isinstance(key, str) or not _ID.fullmatch(key) or when.tzinfo is None:
+                raise ValueError(key)
+        except (ValueError, TypeError, UnicodeDecodeError) as exc:
+            raise InvalidField(
+                ("query", "cursor"), "not a cursor: pass a page's `next` as it came"
+            ) from exc
+        time_beyond = self.time < when if self.time_desc else self.time > when
+        id_beyond = self.id < key if self.id_desc else self.id > key
+        # The first term is a plain range, so the index on the timestamp serves the seek.
+        edge = self.time <= when if self.time_desc else self.time >= when
+        return and_(edge, or_(time_beyond, and_(self.time == when, id_beyond)))
 
 
-def page_offset(page: int, per_page: int) -> int:
-    """The offset of a dashboard page (numbered from 1)."""
-    return (page - 1) * per_page
+@dataclass(frozen=True)
+class Listing(Generic[T]):
+    """One page of a listing: its rows, the rows over all pages (counted up to MAX_TOTAL) and the
+    cursor of the next page (None on the last)."""
+
+    items: list[T]
+    total: int
+    total_exact: bool
+    next: str | None
+
+
+def count_upto(session: Session, query: Select[Any], cap: int = MAX_TOTAL) -> tuple[int, bool]:
+    """The rows of a query up to `cap`, and whether that is all of them: the count stops reading
+    at cap + 1 rows."""
+    capped = query.order_by(None).limit(cap + 1).subquery()
+    n = session.scalar(select(func.count()).select_from(capped)) or 0
+    return min(n, cap), n <= cap
+
+
+def paginate(
+    session: Session,
+    query: Select[Any],
+    keyset: Keyset,
+    limit: int,
+    offset: int = 0,
+    cursor: str | None = None,
+) -> Listing[Any]:
+    """One page of a query in `keyset`'s order: after `cursor` when given, then `offset` rows
+    skipped; the API's limit, offset and cursor, and the dashboard's page numbers (page_offset)."""
+    if offset > MAX_OFFSET:
+        raise InvalidField(("query", "offset"), f"at most {MAX_OFFSET}: page further with `cursor`")
+    total, exact = count_upto(session, query)
+    if cursor is not None:
+        query = query.where(keyset.after(cursor))
+    rows = list(
+        session.scalars(query.order_by(*keyset.order()).limit(limit + 1).offset(offset)).all()
+    )
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return Listing(rows, total, exact, keyset.cursor_of(rows[-1]) if more else None)
+
+
+def page_offset(page: int, per_page: int, name: str = "page") -> int:
+    """The offset of a dashboard page (numbered from 1); Invalid naming the page's query
+    parameter (`name`) past MAX_OFFSET."""
+    offset = (page - 1) * per_page
+    if offset > MAX_OFFSET:
+        raise InvalidField(
+            ("query", name),
+            f"page {page} at {per_page} per page skips {offset:,} rows; at most {MAX_OFFSET:,} "
+            "(filter the list, or page through the API's cursor)",
+        )
+    return offset
 
 
 def page_count(total: int, per_page: int) -> int:
-    """Pages a listing fills; an empty one still shows one page."""
-    return max(1, -(-total // per_page))
+    """Pages a listing fills that page numbers reach; an empty one still shows one page."""
+    return max(1, min(-(-total // per_page), MAX_OFFSET // per_page + 1))
 
 
 # --- jobs and runs -----------------------------------------------------------------------------
 
 
+JOBS = Keyset(Job.created_at, Job.id, time_desc=True, id_desc=True)
+
+
 def list_jobs(
-    session: Session, limit: int, offset: int, owner: str | None = None, status: str | None = None
-) -> tuple[list[Job], int]:
+    session: Session,
+    limit: int,
+    offset: int,
+    owner: str | None = None,
+    status: str | None = None,
+    cursor: str | None = None,
+) -> Listing[Job]:
     """Jobs newest first; `owner` None lists everyone's (an admin)."""
     q = select(Job)
     if owner is not None:
         q = q.where(Job.owner == owner)
     if status is not None:
         q = q.where(Job.status == status)
-    return paginate(session, q.order_by(Job.created_at.desc(), Job.id.desc()), limit, offset)
+    return paginate(session, q, JOBS, limit, offset, cursor)
 
 
 def restart_curves(session: Session, job_id: str) -> list[tuple[int, list[dict[str, Any]]]]:
@@ -111,14 +225,38 @@ def case_filters(
     return where
 
 
+CASES = Keyset(Case.updated_at, Case.id, time_desc=True, id_desc=False)
+# A case's results, oldest first (as the API has always listed them) or newest first (its page).
+RESULTS_OLDEST = Keyset(CaseResult.created_at, CaseResult.id, time_desc=False, id_desc=False)
+RESULTS_NEWEST = Keyset(CaseResult.created_at, CaseResult.id, time_desc=True, id_desc=True)
+
+
 def list_cases(
-    session: Session, limit: int, offset: int, status: str | None = None
-) -> tuple[list[Case], int]:
+    session: Session,
+    limit: int,
+    offset: int,
+    status: str | None = None,
+    cursor: str | None = None,
+) -> Listing[Case]:
     """The API's listing: most recently updated first."""
     q = select(Case)
     if status is not None:
         q = q.where(Case.status == status)
-    return paginate(session, q.order_by(Case.updated_at.desc(), Case.id), limit, offset)
+    return paginate(session, q, CASES, limit, offset, cursor)
+
+
+def case_history(
+    session: Session,
+    case_id: str,
+    limit: int,
+    offset: int = 0,
+    cursor: str | None = None,
+    newest_first: bool = False,
+) -> Listing[CaseResult]:
+    """A page of the results that competed for a case (app.cognition.library.history reads all)."""
+    q = select(CaseResult).where(CaseResult.case_id == case_id)
+    keyset = RESULTS_NEWEST if newest_first else RESULTS_OLDEST
+    return paginate(session, q, keyset, limit, offset, cursor)
 
 
 def case_rows(
@@ -207,11 +345,14 @@ def count_active_cases(session: Session) -> int:
 # --- self-learning -----------------------------------------------------------------------------
 
 
-def list_cycles(session: Session, limit: int, offset: int) -> tuple[list[Cycle], int]:
+CYCLES = Keyset(Cycle.created_at, Cycle.id, time_desc=True, id_desc=False)
+
+
+def list_cycles(
+    session: Session, limit: int, offset: int, cursor: str | None = None
+) -> Listing[Cycle]:
     """Self-learning cycles, newest first."""
-    return paginate(
-        session, select(Cycle).order_by(Cycle.created_at.desc(), Cycle.id), limit, offset
-    )
+    return paginate(session, select(Cycle), CYCLES, limit, offset, cursor)
 
 
 def any_cycle_running(session: Session) -> bool:

@@ -534,12 +534,30 @@ def run_etas(job: Job, runs: list[Run]) -> list[float | None]:
 
 
 class Page(BaseModel, Generic[T]):
-    """One page of a listing (app.queries.paginate): `total` counts the rows over all pages."""
+    """One page of a listing (app.queries.paginate)."""
 
     items: list[T]
-    total: int
+    total: int = Field(
+        description="rows over all pages, counted up to 10,000 (total_exact says if there are more)"
+    )
+    total_exact: bool = Field(True, description="false when more rows exist than `total`")
     limit: int
     offset: int
+    next: str | None = Field(
+        None, description="pass as `cursor` for the page after this one; null on the last page"
+    )
+
+    @classmethod
+    def of(cls, listing: Any, items: list[T], limit: int, offset: int) -> Page[T]:
+        """The answer for a page of app.queries (a Listing) whose rows became `items`."""
+        return cls(
+            items=items,
+            total=listing.total,
+            total_exact=listing.total_exact,
+            limit=limit,
+            offset=offset,
+            next=listing.next,
+        )
 
 
 class Items(BaseModel, Generic[T]):

@@ -437,7 +437,8 @@ def list_jobs(
             f"{agg['mean']:.1f}" if agg else "",
         )
     console.print(t)
-    console.print(f"{page['total']} job(s)")
+    more = "" if page.get("total_exact", True) else "+"  # counted up to 10,000
+    console.print(f"{page['total']}{more} job(s)")
 
 
 @cli.command("cases")

@@ -10,7 +10,7 @@ from fastapi import status as http
 from app import idempotency, queries
 from app import jobs as service
 from app.auth import Reader, Submitter
-from app.deps import Limit, Offset, SessionDep
+from app.deps import Cursor, Limit, Offset, SessionDep
 from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, ErrorOut
 from app.models import JobStatusName
 from app.schemas import CurvesOut, JobIn, JobOut, Page
@@ -74,11 +74,12 @@ def list_jobs(
     principal: Reader,
     limit: Limit = 20,
     offset: Offset = 0,
+    cursor: Cursor = None,
     status: Annotated[JobStatusName | None, Query()] = None,
 ) -> Page[JobOut]:
     """Jobs, newest first (a key's own; an admin's: all)."""
-    rows, total = queries.list_jobs(session, limit, offset, owner=principal.owner, status=status)
-    return Page[JobOut](items=[JobOut.of(j) for j in rows], total=total, limit=limit, offset=offset)
+    page = queries.list_jobs(session, limit, offset, principal.owner, status, cursor)
+    return Page[JobOut].of(page, [JobOut.of(j) for j in page.items], limit, offset)
 
 
 @router.get("/{job_id}", response_model=JobOut, operation_id="get_job", responses=NOT_FOUND)

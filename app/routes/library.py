@@ -10,9 +10,8 @@ from app import jobs, queries, specs, timing
 from app.auth import Admin, Reader, Submitter
 from app.cognition import curation, importance
 from app.cognition.control import select_for
-from app.cognition.library import history
 from app.db import by_id
-from app.deps import Limit, Offset, SessionDep
+from app.deps import Cursor, Limit, Offset, SessionDep
 from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, NotFound
 from app.models import Case
 from app.schemas import (
@@ -44,13 +43,12 @@ def list_cases(
     _: Reader,
     limit: Limit = 50,
     offset: Offset = 0,
+    cursor: Cursor = None,
     status: Annotated[Literal["active", "quarantined"] | None, Query()] = None,
 ) -> Page[CaseOut]:
     """The case library: features, chosen algorithm and hyperparameters, outcome, last update."""
-    rows, total = queries.list_cases(session, limit, offset, status=status)
-    return Page[CaseOut](
-        items=[CaseOut.model_validate(c) for c in rows], total=total, limit=limit, offset=offset
-    )
+    page = queries.list_cases(session, limit, offset, status, cursor)
+    return Page[CaseOut].of(page, [CaseOut.model_validate(c) for c in page.items], limit, offset)
 
 
 def _case(session: SessionDep, case_id: str) -> Case:
@@ -70,14 +68,27 @@ def get_case(case_id: str, session: SessionDep, _: Reader) -> CaseOut:
 
 @router.get(
     "/cases/{case_id}/results",
-    response_model=Items[CaseResultOut],
+    response_model=Page[CaseResultOut],
     operation_id="list_case_results",
-    responses=NOT_FOUND,
+    responses={**NOT_FOUND, **QUERY_RESPONSES},
 )
-def list_case_results(case_id: str, session: SessionDep, _: Reader) -> Items[CaseResultOut]:
-    """Every result that competed for the case, oldest first, with its outcome, the reason and its provenance."""
-    rows = history(session, _case(session, case_id).id)
-    return Items[CaseResultOut](items=[CaseResultOut.model_validate(r) for r in rows])
+def list_case_results(
+    case_id: str,
+    session: SessionDep,
+    _: Reader,
+    limit: Limit = 100,
+    offset: Offset = 0,
+    cursor: Cursor = None,
+    order: Annotated[
+        Literal["oldest", "newest"], Query(description="oldest first or newest first")
+    ] = "oldest",
+) -> Page[CaseResultOut]:
+    """The results that competed for the case, a page at a time, with each one's outcome, the
+    reason and its provenance."""
+    case = _case(session, case_id)
+    page = queries.case_history(session, case.id, limit, offset, cursor, order == "newest")
+    items = [CaseResultOut.model_validate(r) for r in page.items]
+    return Page[CaseResultOut].of(page, items, limit, offset)
 
 
 @router.get(

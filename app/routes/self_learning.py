@@ -12,8 +12,16 @@ from app.auth import Admin, Reader
 from app.cognition import self_learning as service
 from app.cognition.self_learning import cycle_view
 from app.db import by_id
-from app.deps import Limit, Offset, SessionDep
-from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, Conflict, ErrorOut, NotFound
+from app.deps import Cursor, Limit, Offset, SessionDep
+from app.errors import (
+    AUTH_RESPONSES,
+    BODY_RESPONSES,
+    NOT_FOUND,
+    QUERY_RESPONSES,
+    Conflict,
+    ErrorOut,
+    NotFound,
+)
 from app.models import Cycle, CycleStatus
 from app.schemas import CycleIn, CycleOut, Page
 
@@ -61,15 +69,18 @@ def start_cycle(
     return cycle_view(session, cycle)
 
 
-@router.get("", response_model=Page[CycleOut], operation_id="list_self_learning_cycles")
+@router.get(
+    "",
+    response_model=Page[CycleOut],
+    operation_id="list_self_learning_cycles",
+    responses=QUERY_RESPONSES,
+)
 def list_cycles(
-    session: SessionDep, _: Reader, limit: Limit = 20, offset: Offset = 0
+    session: SessionDep, _: Reader, limit: Limit = 20, offset: Offset = 0, cursor: Cursor = None
 ) -> Page[CycleOut]:
     """Self-learning cycles, newest first."""
-    rows, total = queries.list_cycles(session, limit, offset)
-    return Page[CycleOut](
-        items=[cycle_view(session, c) for c in rows], total=total, limit=limit, offset=offset
-    )
+    page = queries.list_cycles(session, limit, offset, cursor)
+    return Page[CycleOut].of(page, [cycle_view(session, c) for c in page.items], limit, offset)
 
 
 @router.get(

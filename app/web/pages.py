@@ -30,12 +30,21 @@ from app import queries
 from app.auth import Principal, bearer, current_principal
 from app.cognition import importance, matcher
 from app.cognition.budgets import DEFAULT_TARGET
-from app.cognition.library import history, state_token
+from app.cognition.library import state_token
 from app.cognition.self_learning import cycle_view
 from app.db import by_id
 from app.deps import SessionDep
 from app.errors import CogrlError, Invalid, as_validation_error, http_status
-from app.models import JOB_STATUSES, TERMINAL, Case, CycleStatus, Job, JobStatusName, PolicyRecord
+from app.models import (
+    JOB_STATUSES,
+    TERMINAL,
+    Case,
+    CaseResult,
+    CycleStatus,
+    Job,
+    JobStatusName,
+    PolicyRecord,
+)
 from app.schemas import JobOut, PresetName
 from app.settings import get_settings
 from app.web import charts, job_view
@@ -400,15 +409,29 @@ def cases_page(
     )
 
 
+# A case's history on its page: the newest results first, this many a page.
+HISTORY_PER_PAGE = 50
+
+
 @router.get("/cases/{case_id}", response_class=HTMLResponse)
 def case_page(
-    case_id: str, request: Request, session: SessionDep, principal: Viewer
+    case_id: str,
+    request: Request,
+    session: SessionDep,
+    principal: Viewer,
+    results_page: Annotated[int, Query(ge=1, le=100_000)] = 1,
 ) -> HTMLResponse:
     case = by_id(session, Case, case_id)
     if case is None:
         raise PageError(404, f"case {case_id[:64]} not found")
-    results = history(session, case.id)
-    best = next((r for r in results if r.id == case.best_result_id), None)
+    results = queries.case_history(
+        session,
+        case.id,
+        HISTORY_PER_PAGE,
+        queries.page_offset(results_page, HISTORY_PER_PAGE, "results_page"),
+        newest_first=True,
+    )
+    best = session.get(CaseResult, case.best_result_id) if case.best_result_id else None
     # Neighbours as cognitive control sees them: the active library, scaled kND distance. The
     # matcher follows a change by its changed rows (app.cognition.matcher), so this is current.
     snap = matcher.snapshot(session)
@@ -431,7 +454,12 @@ def case_page(
         "case.html",
         principal,
         case=case,
-        results=results,
+        results=results.items,
+        results_total=results.total,
+        results_exact=results.total_exact,
+        results_page=results_page,
+        results_pages=queries.page_count(results.total, HISTORY_PER_PAGE),
+        url=lambda **kw: page_url(request, **kw),
         best=best,
         best_job=best_job,
         neighbours=neighbours,
@@ -445,14 +473,15 @@ def case_page(
 def _jobs_context(
     session: SessionDep, principal: Principal, status: str | None, page: int, per_page: int
 ) -> dict[str, Any]:
-    rows, total = queries.list_jobs(
+    listing = queries.list_jobs(
         session, per_page, queries.page_offset(page, per_page), owner=principal.owner, status=status
     )
     return {
-        "jobs": [JobOut.of(j).model_dump() for j in rows],
-        "total": total,
+        "jobs": [JobOut.of(j).model_dump() for j in listing.items],
+        "total": listing.total,
+        "total_exact": listing.total_exact,
         "page": page,
-        "pages": queries.page_count(total, per_page),
+        "pages": queries.page_count(listing.total, per_page),
         "status": status,
         "per_page": per_page,
     }
@@ -612,7 +641,8 @@ def self_learning_page(
     per_page: Annotated[int, Query(ge=1, le=100)] = 10,
 ) -> HTMLResponse:
     settings = get_settings()
-    rows, total = queries.list_cycles(session, per_page, queries.page_offset(page, per_page))
+    listing = queries.list_cycles(session, per_page, queries.page_offset(page, per_page))
+    rows, total = listing.items, listing.total
     interval = settings.self_learning_interval_s or 0
     next_tick = None
     if interval > 0:
@@ -627,6 +657,7 @@ def self_learning_page(
         principal,
         cycles=[cycle_view(session, c).model_dump() for c in rows],
         total=total,
+        total_exact=listing.total_exact,
         page=page,
         pages=queries.page_count(total, per_page),
         interval=interval,
