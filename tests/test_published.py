@@ -233,3 +233,74 @@ def test_the_client_publishes_with_an_admin_key(keyed: TestClient, db: Any) -> N
     assert admin.publish_policy(p.id)["published"] is True
     assert submitter.get_policy(p.id)["published"] is True
     assert admin.unpublish_policy(p.id)["published"] is False
+
+
+def test_migration_0010_publishes_the_services_chains_from_their_cold_roots(blob: bytes) -> None:
+    """Rows made at head, the columns dropped (0009) and added again (0010): the service's seed
+    and self-learning policies are published link by link along their warm starts; one that
+    started from a key's policy, the key's own and an online job's stay private."""
+    import uuid
+
+    from alembic import command
+    from alembic.config import Config
+    from sqlalchemy import create_engine
+    from sqlalchemy.orm import Session
+
+    from tests.conftest import ROOT, create_database, drop_database
+
+    name = f"cogrl_pub_{uuid.uuid4().hex[:8]}"
+    url = create_database(name)
+    cfg = Config(str(ROOT / "alembic.ini"))
+    cfg.attributes["url"] = url
+    engine = create_engine(url)
+    try:
+        command.upgrade(cfg, "head")
+        with Session(engine) as s, s.begin():
+
+            def made(purpose: str, start: PolicyRecord | None, owner: str | None = None) -> str:
+                job = service_job(s, purpose, start, owner)
+                art = jobs.save_artifact(
+                    s,
+                    kind="policy",
+                    content=blob,
+                    filename="p.pt",
+                    media_type="application/octet-stream",
+                    job_id=job.id,
+                    run_id=job.runs[0].id,
+                )
+                p = PolicyRecord(
+                    run_id=job.runs[0].id,
+                    job_id=job.id,
+                    spec_id=job.spec_id,
+                    algorithm="crl_cbam",
+                    hyperparameters=TINY,
+                    metrics={},
+                    artifact_id=art.id,
+                )
+                s.add(p)
+                s.flush()
+                made_by[p.id] = p
+                return p.id
+
+            made_by: dict[str, PolicyRecord] = {}
+            root = made("seed", None)
+            second = made("self_learning", made_by[root])
+            third = made("self_learning", made_by[second])
+            users = made("online", None, "alice")
+            from_users = made("self_learning", made_by[users])
+            admins = made("online", None)
+        command.downgrade(cfg, "0009")
+        command.upgrade(cfg, "head")
+        with Session(engine) as s:
+            got = {pid: s.get(PolicyRecord, pid).published_by for pid in made_by}
+        assert got == {
+            root: "service",
+            second: "service",
+            third: "service",
+            users: None,
+            from_users: None,
+            admins: None,
+        }
+    finally:
+        engine.dispose()
+        drop_database(name)
