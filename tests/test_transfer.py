@@ -265,16 +265,19 @@ def test_self_learning_proposes_the_other_start(lib, blob) -> None:
 
 def test_a_run_whose_policy_is_gone_fails_with_the_reason(lib, blob) -> None:
     """The key is SET NULL if the policy's job is ever deleted; the selection still names it, so
-    the run fails saying so instead of training from random weights unannounced."""
+    the run fails saying so instead of training from random weights unannounced, and is not
+    retried."""
     _, policy = solved(lib, FIVE, blob)
     job = jobs.create_job(
         lib, JobIn(preset="formation-10", budget={"env_steps": 1000}, hyperparameters=TINY)
     )
     assert job.warm_start_policy_id == policy.id
     job.warm_start_policy_id = None  # what ON DELETE SET NULL leaves
+    from learn.registry import InvalidRun
     from worker.runner import warm_start_weights
 
-    with pytest.raises(LookupError, match=f"warm-start policy {policy.id} no longer exists"):
+    # InvalidRun: the same run fails the same way on a retry, so the worker fails it at once.
+    with pytest.raises(InvalidRun, match=f"warm-start policy {policy.id} no longer exists"):
         warm_start_weights(lib, job)
 
 
