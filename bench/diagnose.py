@@ -4,7 +4,7 @@ Runs the evaluation protocol on validation seeds (never the test seeds the bench
 records every episode and reads each failure with `sim.diagnosis`: near misses, agents stuck
 against a wall or a body, and lost agents, with the farthest agent's behaviour over the last
 steps and whether one move of it would have succeeded. POLICY_FILE is a policy as the service
-stores it (`GET /v1/policies/{id}/checkpoint`, or bench/out/learn/policies/*.pt).
+stores it (`GET /v1/policies/{id}/checkpoint`, or bench/out/learn/policies/*.safetensors).
 """
 
 from __future__ import annotations

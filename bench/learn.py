@@ -208,7 +208,7 @@ def execute(run: dict[str, Any], episodes: int, out: Path) -> dict[str, Any]:
     from sim import preset
 
     path = out / "runs" / f"{run['key']}.json"
-    blob_path = out / "policies" / f"{run['key']}.pt"
+    blob_path = out / "policies" / f"{run['key']}.safetensors"
     spec = preset(run["preset"])
     if path.exists():
         done = json.loads(path.read_text())

@@ -96,7 +96,7 @@ def source_policy(name: str) -> bytes:
     from learn.training import train
     from sim import preset
 
-    path = OUT / "sources" / f"{name}.pt"
+    path = OUT / "sources" / f"{name}.safetensors"
     if path.exists():
         return path.read_bytes()
     src = SOURCES[name]

@@ -644,7 +644,7 @@ class Client:
         *,
         timeout: float | httpx.Timeout | None | object = _DEFAULT,
     ) -> bytes:
-        """The trained weights (torch.save format; learn.training.load_policy reads them).
+        """The trained weights, a safetensors file (learn.training.load_policy reads it).
         Written to `to` as well when given."""
         return self._bytes(f"/v1/policies/{policy_id}/checkpoint", None, to, timeout)
 

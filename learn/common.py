@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import io
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -11,14 +11,25 @@ from typing import Any, Protocol, TypeVar, cast
 import numpy as np
 import torch
 
+from learn.files import (
+    CHECKPOINT_FORMAT,
+    POLICY_FORMAT,
+    FileRefused,
+    is_pickle,
+    read_checkpoint,
+    write_checkpoint,
+    write_policy,
+)
 from sim.evaluation import confirmation_seeds, evaluate, validation_seeds
 from sim.observation import VERSION as OBSERVATION_VERSION
 from sim.observation import Obs, version_mismatch
 from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS
 
-POLICY_FORMAT = "cogrl-policy/1"
-CHECKPOINT_FORMAT = "cogrl-checkpoint/1"
+log = logging.getLogger("cogrl.learn")
+# The most bytes a checkpoint may take: PostgreSQL stores none over 1 GB, and the worker holds
+# the file and the driver its copy. Trainers' `checkpoint_bound` stays under it at every size.
+CHECKPOINT_LIMIT = 512 * 2**20
 CURVE_EPISODES = 10  # validation episodes per learning-curve point
 # Env steps between learning-curve points; None: a tenth of the budget. Benchmarks that read
 # "env steps until a target" set a finer cadence (bench/transfer.py).
@@ -143,17 +154,6 @@ def curve_score(point: dict[str, float]) -> tuple[float, float, float]:
     return (point["success_rate"], -point["mean_steps"], point["mean_reward"])
 
 
-def dumps(obj: Any) -> bytes:
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    return buf.getvalue()
-
-
-def loads(blob: bytes) -> Any:
-    # Our own files only (written by our workers into our database); never user uploads.
-    return torch.load(io.BytesIO(blob), map_location="cpu", weights_only=False)
-
-
 def seed_everything(seed: int) -> np.random.Generator:
     """One explicit seeding block: torch for weights and sampling, a NumPy generator for the rest."""
     torch.manual_seed(seed)
@@ -224,7 +224,7 @@ def check_finite(loss: torch.Tensor, what: str) -> None:
 def policy_blob(
     algorithm: str, hyperparameters: dict[str, Any], spec: ScenarioSpec, state_dict: dict[str, Any]
 ) -> bytes:
-    return dumps(
+    return write_policy(
         {
             "format": POLICY_FORMAT,
             "observation": OBSERVATION_VERSION,
@@ -267,6 +267,28 @@ class WorldState:
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
         self.world.restore(d)
+
+
+# Checkpoint bytes besides the arrays: the JSON tree (curve, checks, RNG states, optimiser
+# settings) and safetensors' header entry per tensor, measured at tens of kB; 1 MiB is room.
+CHECKPOINT_OVERHEAD = 2**20
+
+
+def tensor_bytes(module: torch.nn.Module) -> int:
+    """Bytes of a module's state_dict (one copy of its weights)."""
+    return sum(t.numel() * t.element_size() for t in module.state_dict().values())
+
+
+def adam_bytes(module: torch.nn.Module) -> int:
+    """Bytes of Adam's state over a module's parameters: two moments each and a float32 step."""
+    return sum(2 * p.numel() * p.element_size() + 4 for p in module.parameters())
+
+
+def world_bytes(spec: ScenarioSpec, n_envs: int) -> int:
+    """Bytes of a World's snapshot (sim.world.World.snapshot): float64 positions, int32 steps,
+    int8 last actions, per environment."""
+    n, m, o = spec.n_agents, spec.n_landmarks, spec.n_obstacles or 0
+    return n_envs * (16 * (n + m + o) + 4 + n)
 
 
 class TensorState:
@@ -323,10 +345,15 @@ class TrainingLoop:
         self.env_steps = self.updates = self.resumed_from = 0
         self.clock = Clock()
         blob = checkpoint.load() if checkpoint is not None else None
+        if blob and is_pickle(blob):
+            # A checkpoint of before (torch.save) is not unpickled. Resume is exact, so training
+            # again from the start gives the run the same result; it costs only the time.
+            log.warning("checkpoint is a pickle (cogrl-checkpoint/1); not read: training from 0")
+            blob = None
         if blob:
-            saved = loads(blob)
-            if saved.get("format") != CHECKPOINT_FORMAT or saved.get("algorithm") != name:
-                raise ValueError(f"checkpoint is not a {name} checkpoint")
+            saved = read_checkpoint(blob)
+            if saved.get("algorithm") != name:
+                raise FileRefused(f"the checkpoint is not a {name} checkpoint")
             for key, obj in objects.items():
                 obj.load_state_dict(saved["objects"][key])
             torch.set_rng_state(saved["torch_rng"])
@@ -421,22 +448,26 @@ class TrainingLoop:
             and self.checkpoint is not None
             and self.next_checkpoint <= self.env_steps < self.cap
         ):
-            self.checkpoint.save(
-                dumps(
-                    {
-                        "format": CHECKPOINT_FORMAT,
-                        "algorithm": self.name,
-                        "objects": {k: o.state_dict() for k, o in self.objects.items()},
-                        "torch_rng": torch.get_rng_state(),
-                        "curve": self.curve.state_dict(),
-                        "best": self.best,
-                        "checks": self.checks,
-                        "env_steps": self.env_steps,
-                        "updates": self.updates,
-                        "wall_s": self.clock(),
-                    }
-                )
+            blob = write_checkpoint(
+                {
+                    "format": CHECKPOINT_FORMAT,
+                    "algorithm": self.name,
+                    "objects": {k: o.state_dict() for k, o in self.objects.items()},
+                    "torch_rng": torch.get_rng_state(),
+                    "curve": self.curve.state_dict(),
+                    "best": self.best,
+                    "checks": self.checks,
+                    "env_steps": self.env_steps,
+                    "updates": self.updates,
+                    "wall_s": self.clock(),
+                }
             )
+            if len(blob) > CHECKPOINT_LIMIT:  # the trainers' bounds keep under it; never stored
+                raise ValueError(
+                    f"a checkpoint of {len(blob) / 2**20:.0f} MiB passes the limit of "
+                    f"{CHECKPOINT_LIMIT / 2**20:.0f} MiB"
+                )
+            self.checkpoint.save(blob)
             while self.next_checkpoint <= self.env_steps:
                 self.next_checkpoint += self.every
 

@@ -3,6 +3,12 @@
 An observation of 15 agents is ~8.5k floats; the state that produces it is ~40. Storing states
 and rebuilding observations with `sim.observe` when a minibatch is drawn keeps a 200k buffer in a
 few tens of MB and makes the buffer part of a small, exact checkpoint.
+
+Rows are stored small (positions float32, times int16, actions int8, priorities float32) and drawn
+as the simulator's types (float64, int32, int64), so a checkpoint of the buffer is the buffer and
+a resumed run replays the uninterrupted one bit for bit. `row_bytes` is what one row costs;
+`replay_capacity` caps a run's buffers at REPLAY_LIMIT bytes, which keeps every checkpoint under
+learn.common.CHECKPOINT_LIMIT whatever the team size (docs/decisions.md, "Files that run code").
 """
 
 from __future__ import annotations
@@ -11,34 +17,86 @@ from typing import Any
 
 import numpy as np
 
-from sim.spec import ScenarioSpec
-from sim.state import State
+from sim.spec import LIMITS, ScenarioSpec
+from sim.state import N_ACTIONS, State
+
+# The bytes that a run's replay buffers may take together (in memory and in its checkpoint). At
+# 200 agents a row is ~5 kB, so 256 MiB holds ~51,000 rows; every preset fits 200,000 in it.
+REPLAY_LIMIT = 256 * 2**20
+# How a state is kept in a row, and the type it is drawn as (that of sim.world's states).
+STATE_STORED: dict[str, type] = dict(
+    pos=np.float32, landmarks=np.float32, obstacles=np.float32, t=np.int16, last_action=np.int8
+)
+STATE_DRAWN: dict[str, type] = dict(
+    pos=np.float64, landmarks=np.float64, obstacles=np.float64, t=np.int32, last_action=np.int8
+)
+assert LIMITS["max_steps"][1] < 2**15 and N_ACTIONS < 2**7  # int16 steps and int8 actions hold
+
+
+def _layout(spec: ScenarioSpec) -> dict[str, tuple[tuple[int, ...], type]]:
+    """Each array of a row (besides the two states): its shape and stored type."""
+    n = spec.n_agents
+    return {
+        "actions": ((n,), np.int8),
+        "reward": ((n,), np.float32),
+        "terminated": ((), np.bool_),
+        "priority": ((), np.float32),
+    }
+
+
+def _state_layout(spec: ScenarioSpec) -> dict[str, tuple[tuple[int, ...], type]]:
+    n, m, o = spec.n_agents, spec.n_landmarks, spec.n_obstacles
+    assert o is not None  # ScenarioSpec.__post_init__ resolves None
+    shapes = {"pos": (n, 2), "landmarks": (m, 2), "obstacles": (o, 2), "t": (), "last_action": (n,)}
+    return {k: (shape, STATE_STORED[k]) for k, shape in shapes.items()}
+
+
+def row_bytes(spec: ScenarioSpec) -> int:
+    """Bytes of one stored transition: the state before, the state after, actions, rewards, the
+    success flag and the priority (23 n + 16 m + 16 L + 9 for n agents, m landmarks, L obstacles)."""
+
+    def size(layout: dict[str, tuple[tuple[int, ...], type]]) -> int:
+        return sum(int(np.prod(shape)) * np.dtype(t).itemsize for shape, t in layout.values())
+
+    return 2 * size(_state_layout(spec)) + size(_layout(spec))
+
+
+def replay_capacity(
+    specs: list[ScenarioSpec], buffer_size: int, n_envs: int, least_blocks: int
+) -> int:
+    """Rows of each of a run's buffers (one per spec): `buffer_size` in whole vector steps of
+    `n_envs` rows, at least `least_blocks` of them, and no more than REPLAY_LIMIT holds for all
+    the buffers together. The cap applies only to large teams with large buffers."""
+    fits = REPLAY_LIMIT // sum(row_bytes(s) for s in specs) // n_envs
+    return max(min(buffer_size // n_envs, fits), least_blocks) * n_envs
 
 
 class Replay:
     def __init__(self, spec: ScenarioSpec, capacity: int, rng: np.random.Generator) -> None:
-        n, m, o = spec.n_agents, spec.n_landmarks, spec.n_obstacles
-        assert o is not None  # ScenarioSpec.__post_init__ resolves None
         self.capacity, self.rng = capacity, rng
         self.size = self.cursor = 0
 
-        def states() -> dict[str, np.ndarray]:
-            return {
-                "pos": np.zeros((capacity, n, 2)),
-                "landmarks": np.zeros((capacity, m, 2)),
-                "obstacles": np.zeros((capacity, o, 2)),
-                "t": np.zeros(capacity, dtype=np.int32),
-                "last_action": np.zeros((capacity, n), dtype=np.int8),
-            }
+        def arrays(layout: dict[str, tuple[tuple[int, ...], type]]) -> dict[str, np.ndarray]:
+            return {k: np.zeros((capacity, *shape), dtype=t) for k, (shape, t) in layout.items()}
 
-        self.now, self.next = states(), states()
-        self.actions = np.zeros((capacity, n), dtype=np.int64)
-        self.reward = np.zeros((capacity, n), dtype=np.float32)
-        self.terminated = np.zeros(capacity, dtype=bool)
+        self.now, self.next = arrays(_state_layout(spec)), arrays(_state_layout(spec))
+        rest = arrays(_layout(spec))
+        self.actions, self.reward, self.terminated = (
+            rest["actions"],
+            rest["reward"],
+            rest["terminated"],
+        )
         # Prioritised replay (Schaul et al. 2016, proportional): each row's priority^alpha; new rows
-        # get the largest seen so far, so every transition is replayed at least once soon.
-        self.priority = np.zeros(capacity)
+        # get the largest seen so far, so every transition is replayed at least once soon. Sums
+        # over them are taken in float64 (float32 cumulative sums of 200k rows lose the small ones).
+        self.priority = rest["priority"]
         self.max_priority = 1.0
+
+    def nbytes(self) -> int:
+        """Bytes the buffer holds (capacity rows of `row_bytes`)."""
+        arrays = [*self.now.values(), *self.next.values()]
+        arrays += [self.actions, self.reward, self.terminated, self.priority]
+        return sum(a.nbytes for a in arrays)
 
     def add(
         self,
@@ -63,16 +121,15 @@ class Replay:
     def _transitions(
         self, idx: np.ndarray
     ) -> tuple[State, np.ndarray, np.ndarray, np.ndarray, State]:
-        now = State(**{k: v[idx] for k, v in self.now.items()})
-        nxt = State(**{k: v[idx] for k, v in self.next.items()})
-        return now, self.actions[idx], self.reward[idx], self.terminated[idx], nxt
+        now, nxt = _drawn(self.now, idx), _drawn(self.next, idx)
+        return now, self.actions[idx].astype(np.int64), self.reward[idx], self.terminated[idx], nxt
 
     def sample_prioritised(
         self, batch: int, beta: float
     ) -> tuple[np.ndarray, np.ndarray, tuple[State, np.ndarray, np.ndarray, np.ndarray, State]]:
         """Like `sample`, drawn in proportion to the stored priorities. Returns the rows (for
         `update_priorities`), importance weights (N P(i))^-beta over their maximum, and the batch."""
-        p = self.priority[: self.size]
+        p = self.priority[: self.size].astype(np.float64)
         total = p.sum()
         idx = np.minimum(
             np.searchsorted(np.cumsum(p), self.rng.random(batch) * total, side="right"),
@@ -104,12 +161,11 @@ class Replay:
         env = self.rng.integers(0, n_envs, size=batch)
         steps = ((newest - age)[None, :] + np.arange(length)[:, None]) % blocks
         idx = (steps * n_envs + env[None, :]).reshape(-1)
-        now = State(**{k: v[idx] for k, v in self.now.items()})
-        nxt = State(**{k: v[idx] for k, v in self.next.items()})
+        now, nxt = _drawn(self.now, idx), _drawn(self.next, idx)
         lead = (length, batch)
         return (
             now,
-            self.actions[idx].reshape(*lead, -1),
+            self.actions[idx].astype(np.int64).reshape(*lead, -1),
             self.reward[idx].reshape(*lead, -1),
             self.terminated[idx].reshape(lead),
             nxt,
@@ -144,9 +200,8 @@ class Replay:
         last = live.sum(axis=0) - 1  # index of the run's last counted step
         last_row = rows[last, np.arange(batch)]
         discount = (gamma ** (last + 1.0)) * ~success[last, np.arange(batch)]
-        now = State(**{k: v[rows[0]] for k, v in self.now.items()})
-        boot = State(**{k: v[last_row] for k, v in self.next.items()})
-        return now, self.actions[rows[0]], ret, discount.astype(np.float32), boot
+        now, boot = _drawn(self.now, rows[0]), _drawn(self.next, last_row)
+        return now, self.actions[rows[0]].astype(np.int64), ret, discount.astype(np.float32), boot
 
     def state_dict(self) -> dict[str, Any]:
         keep = slice(0, self.size)
@@ -179,3 +234,8 @@ class Replay:
             self.priority[keep], self.max_priority = d["priority"], d["max_priority"]
         else:
             self.priority[keep] = 1.0
+
+
+def _drawn(store: dict[str, np.ndarray], idx: np.ndarray) -> State:
+    """Rows of a state as the simulator's types (sim.observe and the kernels take float64)."""
+    return State(**{k: v[idx].astype(STATE_DRAWN[k]) for k, v in store.items()})

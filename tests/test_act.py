@@ -288,7 +288,7 @@ def test_a_policy_of_an_older_observation_is_refused_with_the_reason(
 ) -> None:
     """Its ONNX file reads 14 vector fields, today's observation has 16: a 409 that says so, not
     onnxruntime's shape error; the worker's loader and exporter refuse its file the same way."""
-    from learn.common import dumps, loads
+    from learn.files import read_policy, write_policy
     from worker.export import NotExportable, export_policy
 
     me, auth = key(db, "submit")
@@ -299,12 +299,12 @@ def test_a_policy_of_an_older_observation_is_refused_with_the_reason(
     resp = keyed.post(f"/v1/policies/{p.id}/act", json=pz_body(1)[0], headers=auth)
     assert resp.status_code == 409, resp.text
     assert "observation version 1" in resp.json()["detail"]
-    saved = loads(trained("crl_cbam"))
+    saved = read_policy(trained("crl_cbam"))
     del saved["observation"]  # as written before the version was recorded
     with pytest.raises(ValueError, match="observation version 1; .* version 2"):
-        load_policy(dumps(saved))
+        load_policy(write_policy(saved))
     with pytest.raises(NotExportable, match="trained again"):
-        export_policy(dumps(saved))
+        export_policy(write_policy(saved))
 
 
 def test_a_failure_an_older_exporter_recorded_is_tried_again(

@@ -17,7 +17,8 @@ import torch
 
 from app import specs
 from learn import registry
-from learn.common import dumps, loads, obs_tensors
+from learn.common import obs_tensors
+from learn.files import read_policy, write_policy
 from learn.training import load_policy, train
 from sim import preset
 from sim.observation import CHANNELS, VECTOR, Obs
@@ -157,10 +158,10 @@ def test_policy_with_trained_magnitudes_exports() -> None:
     """A trained policy's Q-values reach tens (-43 in a quickstart job's policy), where float32's
     spacing is 4e-6: the export check is relative as well as absolute, or every such export fails.
     The tiny run's head is scaled to those magnitudes; the files must still match torch."""
-    saved = loads(trained("crl_cbam"))
+    saved = read_policy(trained("crl_cbam"))
     state = saved["state_dict"]
     state["head.weight"], state["head.bias"] = state["head.weight"] * 3000, state["head.bias"] - 40
-    blob = dumps(saved)
+    blob = write_policy(saved)
     files = export_policy(blob)  # raised "does not reproduce the policy" with an absolute 1e-5
     session = ort.InferenceSession(files.onnx, providers=["CPUExecutionProvider"])
     policy = load_policy(blob)

@@ -13,7 +13,8 @@ import torch
 from sqlalchemy import select
 
 from learn import registry
-from learn.common import Cancelled, MemoryCheckpoint, loads
+from learn.common import Cancelled, MemoryCheckpoint
+from learn.files import read_policy
 from learn.training import TRAINERS, load_policy, train
 from sim import preset
 from sim.evaluation import RandomPolicy, evaluate
@@ -30,7 +31,7 @@ def tiny(algorithm: str) -> dict[str, Any]:
 
 
 def params(blob: bytes) -> list[torch.Tensor]:
-    return list(loads(blob)["state_dict"].values())
+    return list(read_policy(blob)["state_dict"].values())
 
 
 def test_every_entry_is_complete() -> None:

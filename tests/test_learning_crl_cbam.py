@@ -26,9 +26,9 @@ def test_cbam_shapes_and_attention_ranges() -> None:
 
 
 def _params(blob: bytes) -> list[torch.Tensor]:
-    from learn.common import loads
+    from learn.files import read_policy
 
-    return list(loads(blob)["state_dict"].values())
+    return list(read_policy(blob)["state_dict"].values())
 
 
 def test_same_seed_same_weights() -> None:

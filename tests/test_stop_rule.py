@@ -17,9 +17,9 @@ from learn.common import (
     Cancelled,
     MemoryCheckpoint,
     StopRule,
-    loads,
     plateaued,
 )
+from learn.files import read_policy
 from learn.training import train
 from sim import preset
 from tests.conftest import TINY_HP
@@ -36,7 +36,7 @@ BUDGET = 2000
 
 
 def _weights(blob: bytes) -> list[torch.Tensor]:
-    return list(loads(blob)["state_dict"].values())
+    return list(read_policy(blob)["state_dict"].values())
 
 
 def _resumed(spec, hp, rule: StopRule):  # type: ignore[no-untyped-def]

@@ -35,11 +35,11 @@ def finished(stack: Stack, job_id: str) -> dict:
 
 
 def weights(stack: Stack, policy_id: str) -> dict[str, torch.Tensor]:
-    from learn.common import loads
+    from learn.files import read_policy
 
     blob = httpx.get(f"{stack.url}/v1/policies/{policy_id}/checkpoint", timeout=30)
     assert blob.status_code == 200
-    return loads(blob.content)["state_dict"]
+    return read_policy(blob.content)["state_dict"]
 
 
 def test_a_new_team_size_starts_from_the_neighbours_policy(stack: Stack) -> None:

@@ -547,8 +547,10 @@ def _export_all(database_url: str | None) -> None:
 
 
 from worker.cli_library import library as _library  # noqa: E402  (the `cogrl library` sub-commands)
+from worker.cli_policies import convert_policies as _convert_policies  # noqa: E402
 
 cli.add_typer(_library, name="library")
+cli.command("convert-policies")(_convert_policies)
 
 
 def main() -> None:

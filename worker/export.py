@@ -35,7 +35,8 @@ from torch import nn
 
 from app import inference, jobs, specs
 from app.models import Artifact, PolicyRecord
-from learn.common import POLICY_FORMAT, loads, observation_mismatch
+from learn.common import POLICY_FORMAT, observation_mismatch
+from learn.files import FileRefused, read_policy
 from learn.maddpg.trainer import Actors
 from learn.training import load_policy
 from sim.observation import CHANNELS, COARSE, GRID, N_CHANNELS, N_VECTOR, VECTOR, fine_cell
@@ -272,7 +273,10 @@ def describe(
 
 def export_policy(policy_blob: bytes) -> ExportFiles:
     """Both files of a policy (a few seconds on a CPU); NotExportable says why one cannot be."""
-    saved = loads(policy_blob)
+    try:
+        saved = read_policy(policy_blob)
+    except FileRefused as exc:  # a pickle of before: the reason names the converter
+        raise NotExportable(str(exc)) from exc
     if saved.get("format") != POLICY_FORMAT:
         raise NotExportable("not a cogrl policy file")
     reason = observation_mismatch(saved)

@@ -106,7 +106,7 @@ def _out(p: PolicyRecord) -> dict[str, Any]:
     responses={200: {"content": {"application/octet-stream": {}}}},
 )
 def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) -> Response:
-    """The trained weights (torch.save format; load with learn.training.load_policy).
+    """The trained weights: safetensors, with what the network is in its metadata (README).
 
     Artifacts are rows, never paths: an id names a row or nothing, so no download can reach
     outside the store."""

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import torch
 
-from learn.common import loads
 from learn.crl_cbam.trainer import QPolicy, load_policy
+from learn.files import read_checkpoint, read_policy
 
 
 def _variants():  # type: ignore[no-untyped-def]
@@ -47,8 +47,8 @@ class QEnsemble:
 def main(out: Path) -> None:
     torch.set_num_threads(1)
     judged = _variants().judge
-    saved = loads((out / "policy.pt").read_bytes())
-    run = torch.load(out / "snaps.pt", weights_only=False)
+    saved = read_policy((out / "policy.safetensors").read_bytes())
+    run = read_checkpoint((out / "snaps.safetensors").read_bytes())
     snaps = run["snaps"]
     policies = [load_policy({**saved, "state_dict": s["state_dict"]}) for s in snaps]
     rows = {}

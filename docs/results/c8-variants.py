@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from learn.common import loads
 from learn.crl_cbam.trainer import load_policy
+from learn.files import read_policy
 from learn.replay import Replay
 from learn.training import evaluate, train
 from sim import preset
@@ -59,15 +59,15 @@ def judge(policy: Any, name: str = "containment-8") -> dict[str, Any]:
 def train_and_judge(
     name: str, seed: int, budget: int, hp: dict[str, Any] | None, out: Path, **extra: Any
 ) -> dict[str, Any]:
-    """Train crl_cbam as the bench does, judge the kept policy and write OUT/policy.pt and
+    """Train crl_cbam as the bench does, judge the kept policy and write OUT/policy.safetensors and
     OUT/result.json; `extra` (what the driver changed) goes into the record after the budget,
     read when the record is written, so a dict filled during training is recorded filled."""
     t0 = time.time()
     outcome = train(preset(name), "crl_cbam", hp, budget, seed)
     wall = time.time() - t0
     out.mkdir(parents=True, exist_ok=True)
-    (out / "policy.pt").write_bytes(outcome.policy_blob)
-    judged = judge(load_policy(loads(outcome.policy_blob)), name)
+    (out / "policy.safetensors").write_bytes(outcome.policy_blob)
+    judged = judge(load_policy(read_policy(outcome.policy_blob)), name)
     del judged["success"]
     record = {
         "preset": name,

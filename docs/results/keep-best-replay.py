@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learn.common import Progress, curve_score, loads
+from learn.common import Progress, curve_score
 from learn.crl_cbam.trainer import load_policy
+from learn.files import read_checkpoint, read_policy, write_checkpoint
 from learn.training import evaluate, train
 from sim import preset
 from sim.evaluation import validation_seeds
@@ -45,13 +46,14 @@ def train_run(name: str, seed: int, budget: int, out: Path) -> None:
 
     outcome = train(preset(name), "crl_cbam", None, budget, seed, progress)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "policy.pt").write_bytes(outcome.policy_blob)
-    torch.save({"snaps": snaps, "kept_at": outcome.kept_at}, out / "snaps.pt")
+    (out / "policy.safetensors").write_bytes(outcome.policy_blob)
+    snapshot = write_checkpoint({"snaps": snaps, "kept_at": outcome.kept_at})
+    (out / "snaps.safetensors").write_bytes(snapshot)
 
 
 def evaluate_run(name: str, out: Path) -> dict:
-    saved = loads((out / "policy.pt").read_bytes())
-    run = torch.load(out / "snaps.pt", weights_only=False)
+    saved = read_policy((out / "policy.safetensors").read_bytes())
+    run = read_checkpoint((out / "snaps.safetensors").read_bytes())
     points = []
     for snap in run["snaps"]:
         policy = load_policy({**saved, "state_dict": snap["state_dict"]})

@@ -23,12 +23,12 @@ from learn.common import (
     explore_step,
     frozen_copy,
     linear_schedule,
-    loads,
     obs_tensors,
     seed_everything,
 )
 from learn.crl_cbam.params import CrlCbamParams
 from learn.crl_cbam.trainer import NAME, QNetwork, QPolicy, _update, load_policy
+from learn.files import read_policy
 from learn.replay import Replay
 from sim.evaluation import evaluate, validation_seeds
 from sim.spec import ScenarioSpec, preset
@@ -77,7 +77,7 @@ if __name__ == "__main__":
     sizes = [int(s) for s in sizes_arg.split(",") if s]
     t0 = time.time()
     out = train_mixed(preset(name), sizes, CrlCbamParams(), int(budget), int(seed))
-    policy = load_policy(loads(out.policy_blob))
+    policy = load_policy(read_policy(out.policy_blob))
     rec = {
         "tag": tag,
         "preset": name,

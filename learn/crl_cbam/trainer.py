@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from learn.common import (
+    CHECKPOINT_OVERHEAD,
     Checkpoint,
     ProgressFn,
     RngState,
@@ -24,6 +25,7 @@ from learn.common import (
     TrainingLoop,
     TrainOutcome,
     WorldState,
+    adam_bytes,
     anneal_lr,
     explore_step,
     frozen_copy,
@@ -33,10 +35,12 @@ from learn.common import (
     seed_everything,
     soft_update,
     start_from,
+    tensor_bytes,
+    world_bytes,
 )
 from learn.crl_cbam.params import CrlCbamParams
 from learn.nets import GraphAttention, GridEncoder, huber
-from learn.replay import Replay
+from learn.replay import Replay, replay_capacity, row_bytes
 from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, observe
 from sim.spec import ScenarioSpec, other_team
 from sim.state import N_ACTIONS, State
@@ -124,6 +128,20 @@ def load_policy(saved: dict[str, Any]) -> QPolicy:
     return QPolicy(net)
 
 
+def _teams(spec: ScenarioSpec, hp: CrlCbamParams) -> list[ScenarioSpec]:
+    return [spec, *([other_team(spec, hp.extra_team, "extra_team")] if hp.extra_team else [])]
+
+
+def checkpoint_bound(spec: ScenarioSpec, hp: CrlCbamParams) -> int:
+    """The most bytes a checkpoint of this run takes: the network, its target and the best curve
+    point's weights, Adam's moments, each team's full replay buffer and world, and the tree."""
+    specs = _teams(spec, hp)
+    rows = replay_capacity(specs, hp.buffer_size, hp.n_envs, hp.n_step + 1)
+    net = QNetwork(hp)
+    data = sum(rows * row_bytes(s) + world_bytes(s, hp.n_envs) for s in specs)
+    return 3 * tensor_bytes(net) + adam_bytes(net) + data + CHECKPOINT_OVERHEAD
+
+
 def train(
     spec: ScenarioSpec,
     hp: CrlCbamParams,
@@ -138,7 +156,7 @@ def train(
     # The scenario's own team first, then the extra team (hp.extra_team), each in its own world and
     # replay buffer: a policy that has met a fuller ring transfers to larger teams (docs/decisions.md,
     # "Training beside a larger team"). Without one, this is the single-team loop exactly.
-    specs = [spec, *([other_team(spec, hp.extra_team, "extra_team")] if hp.extra_team else [])]
+    specs = _teams(spec, hp)
     worlds = [World(s, hp.n_envs, seed=int(rng.integers(2**31))) for s in specs]
     net = QNetwork(hp)
     start_from(net, init, NAME)  # before the target copy and the optimiser
@@ -146,8 +164,9 @@ def train(
     # A run that starts from a policy fine-tunes it: less exploration, smaller steps.
     lr, eps_start = (hp.lr, hp.eps_start) if init is None else (hp.warm_lr, hp.warm_eps_start)
     opt = torch.optim.Adam(net.parameters(), lr=lr)
-    # Whole vector steps per block, so that an environment's next steps are a stride (n-step returns).
-    capacity = max(hp.buffer_size // hp.n_envs, hp.n_step + 1) * hp.n_envs
+    # Whole vector steps per block, so that an environment's next steps are a stride (n-step
+    # returns); capped in bytes for large teams (learn.replay.REPLAY_LIMIT).
+    capacity = replay_capacity(specs, hp.buffer_size, hp.n_envs, hp.n_step + 1)
     replays = [
         Replay(s, capacity, np.random.default_rng([seed, 0x5A, *([i] if i else [])]))
         for i, s in enumerate(specs)

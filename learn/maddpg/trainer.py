@@ -19,6 +19,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from learn.common import (
+    CHECKPOINT_OVERHEAD,
     Checkpoint,
     ProgressFn,
     RngState,
@@ -27,6 +28,7 @@ from learn.common import (
     TrainingLoop,
     TrainOutcome,
     WorldState,
+    adam_bytes,
     anneal_lr,
     explore_step,
     frozen_copy,
@@ -35,10 +37,12 @@ from learn.common import (
     optimise,
     seed_everything,
     soft_update,
+    tensor_bytes,
+    world_bytes,
 )
 from learn.maddpg.params import MaddpgParams
 from learn.nets import AgentHeads, GridEncoder, Memory
-from learn.replay import Replay
+from learn.replay import Replay, replay_capacity, row_bytes
 from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, global_state, observe
 from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS, State
@@ -121,6 +125,20 @@ def load_policy(
     return ActorPolicy(actors, n)
 
 
+def checkpoint_bound(
+    spec: ScenarioSpec, hp: MaddpgParams, recurrent: bool = False, seq_len: int = 1
+) -> int:
+    """The most bytes a checkpoint of this run takes: actors (with their targets and the best curve
+    point's), critics (with their targets), Adam's moments of both, the full replay buffer, the
+    world, the actors' hidden state and the tree."""
+    actors, critics = Actors(hp, spec.n_agents, recurrent), Critics(hp, spec, recurrent)
+    rows = replay_capacity([spec], hp.buffer_size, hp.n_envs, seq_len + 1)
+    hidden = hp.n_envs * spec.n_agents * hp.hidden * 4
+    weights = 3 * tensor_bytes(actors) + 2 * tensor_bytes(critics)
+    data = rows * row_bytes(spec) + world_bytes(spec, hp.n_envs) + hidden
+    return weights + adam_bytes(actors) + adam_bytes(critics) + data + CHECKPOINT_OVERHEAD
+
+
 def train(
     spec: ScenarioSpec,
     hp: MaddpgParams,
@@ -140,10 +158,11 @@ def train(
     target_actors, target_critics = frozen_copy(actors), frozen_copy(critics)
     actor_opt = torch.optim.Adam(actors.parameters(), lr=hp.actor_lr)
     critic_opt = torch.optim.Adam(critics.parameters(), lr=hp.lr)
-    # Whole vector steps per block, so that a replayed sequence of one environment is a stride.
+    # Whole vector steps per block, so that a replayed sequence of one environment is a stride;
+    # capped in bytes for large teams (learn.replay.REPLAY_LIMIT).
     replay = Replay(
         spec,
-        max(hp.buffer_size // hp.n_envs, seq_len + 1) * hp.n_envs,
+        replay_capacity([spec], hp.buffer_size, hp.n_envs, seq_len + 1),
         np.random.default_rng([seed, 0x5A]),
     )
     explore = np.random.default_rng([seed, 0xE5])

@@ -24,6 +24,10 @@ def load_policy(saved: dict[str, Any]) -> maddpg.ActorPolicy:
     return maddpg.load_policy(saved, RMaddpgParams, recurrent=True)
 
 
+def checkpoint_bound(spec: ScenarioSpec, hp: RMaddpgParams) -> int:
+    return maddpg.checkpoint_bound(spec, hp, recurrent=True, seq_len=hp.seq_len)
+
+
 def train(
     spec: ScenarioSpec,
     hp: RMaddpgParams,

@@ -20,17 +20,21 @@ from torch import nn
 from torch.distributions import Categorical
 
 from learn.common import (
+    CHECKPOINT_OVERHEAD,
     Checkpoint,
     ProgressFn,
     StopRule,
     TrainingLoop,
     TrainOutcome,
     WorldState,
+    adam_bytes,
     credited,
     obs_tensors,
     optimise,
     seed_everything,
     start_from,
+    tensor_bytes,
+    world_bytes,
 )
 from learn.nets import GraphAttention, GridEncoder
 from learn.transfer.params import TransferParams
@@ -116,6 +120,15 @@ def gae(
         running = delta + gamma * lam * alive * running
         adv[t] = running
     return adv, adv + rollout.values
+
+
+def checkpoint_bound(spec: ScenarioSpec, hp: TransferParams) -> int:
+    """The most bytes a checkpoint of this run takes: the network and the best curve point's
+    weights, Adam's moments, the world and the tree (no replay: checkpoints fall between rollouts)."""
+    net = ActorCritic(hp)
+    return (
+        2 * tensor_bytes(net) + adam_bytes(net) + world_bytes(spec, hp.n_envs) + CHECKPOINT_OVERHEAD
+    )
 
 
 def train(
