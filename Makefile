@@ -40,7 +40,8 @@ test-fast: $(STAMP)
 chaos: $(STAMP)
 	$(BIN)/pytest -m chaos
 
-# schemathesis against the live API: all checks, stateful phase, with and without a key.
+# schemathesis against the live API with trained policies: all checks, stateful phase, two submit
+# keys and an admin, and no key; a new seed each run, printed (COGRL_FUZZ_SEED=N replays it).
 fuzz: $(STAMP)
 	$(BIN)/pytest -m fuzz
 

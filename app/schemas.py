@@ -635,8 +635,12 @@ class CycleIn(Strict):
 
 
 class QuarantineIn(Strict):
+    # PostgreSQL's text cannot hold a NUL character: refused here (422), not at the INSERT (500).
     reason: str = Field(
-        min_length=1, max_length=2000, description="why, kept in the case's audit trail"
+        min_length=1,
+        max_length=2000,
+        pattern=r"^[^\x00]*$",
+        description="why, kept in the case's audit trail (any text but the NUL character)",
     )
 
 

@@ -219,6 +219,9 @@ def test_a_quarantined_case_is_never_selected_and_the_trail_is_kept(lib, client)
         client.post("/v1/recommendations", json=body).json()["neighbours"][0]["case_id"] == bad.id
     )
     assert client.post(f"/v1/cases/{bad.id}/quarantine", json={}).status_code == 422
+    # Found by make fuzz as the admin: PostgreSQL's text cannot hold NUL, which was a 500.
+    nul = client.post(f"/v1/cases/{bad.id}/quarantine", json={"reason": "a\u0000b"})
+    assert nul.status_code == 422 and nul.json()["message"].startswith("reason:"), nul.text
     resp = client.post(
         f"/v1/cases/{bad.id}/quarantine", json={"reason": "trained on a broken simulator"}
     )

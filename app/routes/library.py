@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query
 
@@ -12,7 +12,14 @@ from app.cognition import curation, importance
 from app.cognition.control import select_for
 from app.db import by_id
 from app.deps import Cursor, Limit, Offset, SessionDep
-from app.errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, NotFound
+from app.errors import (
+    AUTH_RESPONSES,
+    BODY_RESPONSES,
+    NOT_FOUND,
+    QUERY_RESPONSES,
+    ErrorOut,
+    NotFound,
+)
 from app.models import Case
 from app.schemas import (
     AlgorithmOut,
@@ -33,6 +40,9 @@ from sim.spec import PRESETS
 router = APIRouter(prefix="/v1", tags=["library"], responses=AUTH_RESPONSES)
 
 SortKey = Literal["updated", "score", "n_agents", "created"]
+ALREADY: dict[int | str, dict[str, Any]] = {
+    409: {"model": ErrorOut, "description": "the case already has that status"}
+}
 
 
 @router.get(
@@ -114,7 +124,7 @@ def _curate(session: SessionDep, case_id: str, status: str, actor: str, reason: 
     "/cases/{case_id}/quarantine",
     response_model=CaseOut,
     operation_id="quarantine_case",
-    responses={**NOT_FOUND, **BODY_RESPONSES},
+    responses={**NOT_FOUND, **BODY_RESPONSES, **ALREADY},
 )
 def quarantine_case(
     case_id: str, body: QuarantineIn, session: SessionDep, principal: Admin
@@ -127,7 +137,7 @@ def quarantine_case(
     "/cases/{case_id}/restore",
     response_model=CaseOut,
     operation_id="restore_case",
-    responses={**NOT_FOUND, **BODY_RESPONSES},
+    responses={**NOT_FOUND, **BODY_RESPONSES, **ALREADY},
 )
 def restore_case(
     case_id: str, body: QuarantineIn, session: SessionDep, principal: Admin
