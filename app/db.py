@@ -13,14 +13,19 @@ from sqlalchemy import (
     CursorResult,
     DateTime,
     Engine,
+    Float,
     MetaData,
     Result,
     TypeDecorator,
+    bindparam,
     create_engine,
     event,
 )
 from sqlalchemy.dialects.postgresql import JSONB
+from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
+from sqlalchemy.sql.compiler import SQLCompiler
+from sqlalchemy.sql.functions import FunctionElement
 
 from app import timing
 from app.settings import get_settings
@@ -81,6 +86,53 @@ def rows_changed(result: Result[Any]) -> int:
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
+
+
+class db_now(FunctionElement[datetime]):
+    """The database's clock, in SQL: liveness (heartbeats, and the reaper's judgement of them)
+    is stamped and judged by one clock, whatever the hosts' clocks say (docs/decisions.md, "One
+    clock for liveness"). PostgreSQL's `statement_timestamp()`, not `now()`: `now()` is the
+    transaction's start, which a long transaction would stamp as older than it is. SQLite has
+    no server: its clock is the calling process's host, the one host of the embedded mode."""
+
+    type = UTCDateTime()
+    inherit_cache = True
+
+
+class db_ago(FunctionElement[datetime]):
+    """The database's clock `seconds` ago, to compare a stamp with in SQL (`heartbeat_at <
+    db_ago(timeout)`). The seconds are a bound parameter, so cached statements stay right."""
+
+    type = UTCDateTime()
+    inherit_cache = True
+
+    def __init__(self, seconds: float) -> None:
+        super().__init__(bindparam(None, float(seconds), type_=Float()))
+
+
+# SQLite keeps UTCDateTime as naive UTC text with six decimals ("2026-12-17 10:00:00.123456"):
+# strftime's %f has three, so three zeros follow, and the text still sorts as the time does.
+_SQLITE_NOW = "strftime('%Y-%m-%d %H:%M:%f000', 'now'"
+
+
+@compiles(db_now)
+def _db_now(element: db_now, compiler: SQLCompiler, **kw: Any) -> str:
+    return "statement_timestamp()"
+
+
+@compiles(db_now, "sqlite")
+def _db_now_sqlite(element: db_now, compiler: SQLCompiler, **kw: Any) -> str:
+    return _SQLITE_NOW + ")"
+
+
+@compiles(db_ago)
+def _db_ago(element: db_ago, compiler: SQLCompiler, **kw: Any) -> str:
+    return f"(statement_timestamp() - make_interval(secs => {compiler.process(element.clauses, **kw)}))"
+
+
+@compiles(db_ago, "sqlite")
+def _db_ago_sqlite(element: db_ago, compiler: SQLCompiler, **kw: Any) -> str:
+    return f"{_SQLITE_NOW}, printf('-%.6f seconds', {compiler.process(element.clauses, **kw)}))"
 
 
 def make_engine(url: str) -> Engine:

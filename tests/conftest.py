@@ -203,12 +203,15 @@ class Stack:
         self.url = f"http://127.0.0.1:{self.port}"
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
 
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
+    def start(
+        self, name: str, argv: list[str], env: dict[str, str] | None = None
+    ) -> subprocess.Popen[bytes]:
+        """`env`: variables for this process only, over the stack's."""
         log = open(self.logdir / f"{name}.log", "ab")
         proc = subprocess.Popen(
             argv,
             cwd=ROOT,
-            env=self.env,
+            env={**self.env, **(env or {})},
             stdout=log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
@@ -238,7 +241,9 @@ class Stack:
             what="the API",
         )
 
-    def start_worker(self, name: str = "worker", concurrency: int = 1) -> subprocess.Popen[bytes]:
+    def start_worker(
+        self, name: str = "worker", concurrency: int = 1, env: dict[str, str] | None = None
+    ) -> subprocess.Popen[bytes]:
         argv = [
             sys.executable,
             "-m",
@@ -257,7 +262,7 @@ class Stack:
             "-n",
             f"{name}@%h",
         ]
-        proc = self.start(name, argv)
+        proc = self.start(name, argv, env)
         wait_for(
             lambda: b"ready." in (self.logdir / f"{name}.log").read_bytes(),
             90,

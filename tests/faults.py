@@ -154,5 +154,21 @@ class PrivatePostgres:
         shutil.rmtree(self.root, ignore_errors=True)
 
 
+def shifted_clock(shift_s: int, build_dir: Path) -> dict[str, str]:
+    """The environment that runs a process with its wall clock `shift_s` seconds off and its
+    monotonic clocks true: tests/clockshift.c, preloaded (built here with the system's cc)."""
+    lib = build_dir / "clockshift.so"
+    if not lib.exists():
+        cc = shutil.which("cc") or shutil.which("gcc")
+        assert cc, "a C compiler (cc) is needed to build tests/clockshift.c"
+        src = Path(__file__).with_name("clockshift.c")
+        subprocess.run(
+            [cc, "-shared", "-fPIC", "-O2", "-o", str(lib), str(src), "-ldl"],
+            check=True,
+            capture_output=True,
+        )
+    return {"LD_PRELOAD": str(lib), "COGRL_CLOCK_SHIFT_S": str(shift_s)}
+
+
 def measure(since: float) -> float:
     return round(time.monotonic() - since, 2)

@@ -109,6 +109,13 @@ def one_effect(s: Stack, job_id: str) -> None:
         assert job.result["case"]["id"]
 
 
+def requeued(s: Stack) -> int:
+    """Ticks in which the reaper requeued for silence, from its own log lines."""
+    return sum(
+        "reaper ticks" in line and "'requeued': 1" in line for line in s.log("beat").splitlines()
+    )
+
+
 def checkpointed(s: Stack, job_id: str, past: int = 2) -> Run:
     """Wait until the run is training past its `past`-th checkpoint (a tenth of the budget each)."""
     return wait_for(

@@ -24,6 +24,7 @@ from tests.test_chaos import (
     job_body,
     one_effect,
     record,
+    requeued,
     run_of,
     submit,
 )
@@ -136,4 +137,50 @@ def test_connections_killed_then_server_restarted(pg_stack: tuple[Stack, Private
         submits=submitted,
         job=job.status,
         attempts=run.attempts,
+    )
+
+
+OUTAGE_S = (
+    90.0  # past the old 60 s patience of the worker's database steps, and 15 of the 6 s timeouts
+)
+
+
+def test_postgres_down_for_90_s_mid_training_fails_no_run(
+    pg_stack: tuple[Stack, PrivatePostgres],
+) -> None:
+    """Training goes on without the database; its result waits for it; the reaper, back, gives
+    the run a heartbeat timeout to beat before it judges it (worker.tasks.Watch)."""
+    s, pg = pg_stack
+    job_id = submit(s)
+    checkpointed(s, job_id, past=1)
+    requeued_before = requeued(s)
+    t0 = time.monotonic()
+    pg.stop()
+    # Down until training has finished and the result is waiting for the database, and at least
+    # OUTAGE_S: so both the beats and the result write outlast the old patience.
+    wait_for(
+        lambda: "result: database unavailable" in s.log("worker"), 240, 0.5, "the result to wait"
+    )
+    trained_during_outage_s = measure(t0)
+    time.sleep(max(0.0, OUTAGE_S - (time.monotonic() - t0)))
+    pg.start()
+    outage = measure(t0)
+    job = finished(s, job_id, 300)
+    filed_after_back = round(measure(t0) - outage, 2)
+    one_effect(s, job_id)
+    run = run_of(s, job_id)
+    assert (run.status, run.attempts, run.error) == ("succeeded", 1, None)
+    assert run.progress["resumed_from"] == 0  # trained once, start to end
+    assert requeued(s) == requeued_before  # the reaper requeued nothing
+    assert "reaper: database unavailable" in s.log("beat")
+    assert "result: database back after" in s.log("worker")
+    assert_whole(s.db)  # type: ignore[attr-defined]
+    record(
+        "PostgreSQL down for 90 s mid-training",
+        outage_s=outage,
+        trained_and_evaluated_during_outage_s=trained_during_outage_s,
+        job_succeeded_after_back_s=filed_after_back,
+        attempts=run.attempts,
+        requeued=0,
+        job=job.status,
     )

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import logging
+from datetime import datetime, timedelta
 
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app import jobs, queue
 from app.cognition import self_learning
-from app.db import session_factory
+from app.db import db_now, session_factory
+from app.errors import TRANSIENT_DB_ERRORS
 from app.models import PolicyRecord, RunStatus
 from app.queue import (
     EXPORT_POLICY,
@@ -100,25 +103,74 @@ def self_learning_advance() -> list[str]:
         return self_learning.advance(session)
 
 
+class Watch:
+    """What this reaper process has seen of the database, by the database's clock.
+
+    A silent run is judged only over time the reaper itself watched: a run is requeued when its
+    heartbeat is older than the timeout *and* the reaper has reached the database without a
+    break for at least as long. When it could not reach the database (an outage: the workers
+    most likely could not either), when its last contact is older than a heartbeat timeout (the
+    reaper, or the whole host, was stopped or asleep) and when the process is new, it starts
+    watching again from its next contact; every worker then has one whole heartbeat timeout after
+    the database's return to beat, and beats come an interval apart. Dead workers are found one
+    timeout later after an outage; live ones are never reaped for it."""
+
+    since: datetime | None = None  # start of the unbroken contact
+    last: datetime | None = None  # latest contact
+
+    def contact(self, now: datetime, timeout_s: float, every_s: float) -> float:
+        """Note a contact at `now`; the seconds watched without a break, up to now."""
+        if (
+            self.since is None
+            or self.last is None
+            or now - self.last > timedelta(seconds=max(timeout_s, 2 * every_s))
+        ):
+            self.since = now
+        self.last = now
+        return (now - self.since).total_seconds()
+
+    def lost(self) -> None:
+        self.since = self.last = None
+
+
+WATCH = Watch()
+
+
 @app.task(name=REAP, ignore_result=True)
 def reap() -> dict[str, int]:
     """Housekeeping on beat, once per tick however many beats send it (app.schedule)."""
     settings = get_settings()
-    with session_factory()() as session:
-        ticks = claim_ticks(
-            session, "reap", settings.reaper_interval_s, claimed_by=jobs.worker_name()
-        )
-        if not ticks:
-            return {}
-        counts = reap_once(session)
+    try:
+        with session_factory()() as session:
+            ticks = claim_ticks(
+                session, "reap", settings.reaper_interval_s, claimed_by=jobs.worker_name()
+            )
+            now = session.scalar(select(db_now()))
+            assert now is not None  # a SELECT of one expression returns one row
+            watched = WATCH.contact(now, settings.heartbeat_timeout_s, settings.reaper_interval_s)
+            if not ticks:
+                return {}
+            counts = reap_once(session, judge_silence=watched >= settings.heartbeat_timeout_s)
+    except TRANSIENT_DB_ERRORS as exc:
+        if WATCH.since is not None:
+            log.warning(
+                "reaper: database unavailable (%s); no run is judged silent until %.0f s after "
+                "it is back",
+                type(exc).__name__,
+                settings.heartbeat_timeout_s,
+            )
+        WATCH.lost()
+        return {}
     log.info("reaper ticks %s: %s", ticks, counts)
     return counts
 
 
-def reap_once(session: Session) -> dict[str, int]:
-    """Requeue runs whose worker died, send runs that never reached the broker or that it lost."""
+def reap_once(session: Session, judge_silence: bool = True) -> dict[str, int]:
+    """Requeue runs whose worker died, send runs that never reached the broker or that it lost.
+    `judge_silence` False: the reaper has not watched a whole heartbeat timeout (Watch), so no
+    run is requeued for silence this tick; the rest of the housekeeping goes on."""
     counts = {"requeued": 0, "failed": 0, "sent": 0, "resent": 0}
-    for run in jobs.stale_runs(session):
+    for run in jobs.stale_runs(session) if judge_silence else []:
         if jobs.requeue_run(session, run, error="worker stopped reporting"):
             counts["requeued"] += 1
         else:
