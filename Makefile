@@ -36,7 +36,7 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(BIN)/pytest -m "not e2e and not slow and not chaos and not fuzz"
 
-# Faults injected into real processes (workers killed, Redis restarted, PostgreSQL cut off, two beats).
+# Faults injected into real processes (workers killed, stopped and skewed, Redis restarted, PostgreSQL cut off, two beats).
 chaos: $(STAMP)
 	$(BIN)/pytest -m chaos
 

@@ -160,6 +160,7 @@ def test_a_stopped_worker_resumed_after_a_takeover_writes_nothing(live: Stack) -
         assert writes_by(s, taker) > 0
         final = run_of(s, job_id)
         assert final.attempts == 2 and f":{children[taker]}:" in (final.worker or "")
+        assert final.progress["resumed_from"] > 0  # from the stopped worker's checkpoint
     finally:
         s.stop("a", sig=signal.SIGKILL)
         s.stop("b", sig=signal.SIGKILL)
@@ -169,6 +170,7 @@ def test_a_stopped_worker_resumed_after_a_takeover_writes_nothing(live: Stack) -
         stood_down_after_resume_s=stood_down,
         writes_after_superseded=0,
         attempts=final.attempts,
+        resumed_from=final.progress["resumed_from"],
         status=job.status,
     )
 
