@@ -19,7 +19,6 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from app import queue, quotas, specs
-from app.cognition import budgets
 from app.cognition.control import select_for
 from app.cognition.library import file_result
 from app.cognition.scoring import aggregate, score
@@ -30,7 +29,6 @@ from app.models import TERMINAL, Artifact, Job, JobStatus, PolicyRecord, Run, Ru
 from app.schemas import JobIn, Selection
 from app.settings import get_settings
 from sim.evaluation import TRAIN_SEED_LIMIT
-from sim.spec import ScenarioSpec
 
 
 def run_seed(job_seed: int, restart: int) -> int:
@@ -80,7 +78,7 @@ def create_job(
     selection = select_for(session, spec, body, viewer.owns if viewer is not None else None)
     assert selection.budget is not None  # select_for always proposes one
     eval_episodes = body.eval_episodes or settings.eval_episodes
-    check_wall_time(selection, spec, eval_episodes, user_budget=body.budget is not None)
+    quotas.check_wall_time(selection, spec, eval_episodes, user_budget=body.budget is not None)
     quotas.check(
         session,
         owner,
@@ -99,36 +97,6 @@ def create_job(
         purpose=purpose,
         owner=owner,
     )
-
-
-def check_wall_time(
-    selection: Selection, spec: ScenarioSpec, eval_episodes: int, *, user_budget: bool
-) -> None:
-    """A restart that cannot finish within the worker's time limit is refused at submit (422)
-    instead of failing hours later: its cap's agent-steps at the measured loop speed
-    (app.cognition.budgets.wall_s, the figures the budget proposal uses)."""
-    assert selection.budget is not None
-    limit = get_settings().job_time_limit_s
-    evals = eval_episodes * spec.max_steps
-    cap = selection.budget.cap
-    expected = budgets.wall_s(selection.algorithm, spec.n_agents, cap, evals)
-    if expected <= limit:
-        return
-    fits = budgets.steps_within(selection.algorithm, spec.n_agents, limit, evals)
-    loc = ("body", "budget", "env_steps") if user_budget else ("body", "task", "n_agents")
-    raise InvalidField(
-        loc,
-        f"a restart of {cap:,} env steps of {selection.algorithm} at {spec.n_agents} agents takes "
-        f"about {_duration(expected)} at the measured loop speed (docs/benchmarks.md, "
-        f"COGRL_WORKER_SPEED), past the time limit of {limit:,} s (COGRL_JOB_TIME_LIMIT_S); "
-        + (f"at most {fits:,} env steps fit" if fits > 0 else "no budget fits"),
-    )
-
-
-def _duration(seconds: float) -> str:
-    if seconds < 120:
-        return f"{seconds:.0f} s"
-    return f"{seconds / 60:.0f} min" if seconds < 7200 else f"{seconds / 3600:.1f} h"
 
 
 def insert_job(

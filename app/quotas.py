@@ -1,4 +1,5 @@
-"""Compute is a resource (issue 44, OWASP API4 and API6): what one key may hold of the workers.
+"""Compute is a resource (issue 44, OWASP API4 and API6): what one key may hold of the workers,
+and what one run may ask of a worker's time limit.
 
 Per API key, each a setting (0 turns it off): runs in flight (queued or running), agent-steps in
 flight (env steps left to each such run's cap, times its team size: a step of 200 agents costs
@@ -18,10 +19,13 @@ from datetime import timedelta
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from app.cognition import budgets
 from app.db import utcnow
-from app.errors import QuotaExceeded
+from app.errors import InvalidField, QuotaExceeded
 from app.models import ApiKey, Job, Run, RunStatus, Spec
+from app.schemas import Selection
 from app.settings import get_settings
+from sim.spec import ScenarioSpec
 
 DAY = timedelta(hours=24)
 IN_FLIGHT = (RunStatus.QUEUED, RunStatus.RUNNING)
@@ -77,3 +81,33 @@ def check(session: Session, owner: str | None, *, restarts: int, cap: int, n_age
                 f"{settings.quota_jobs_per_day} (COGRL_QUOTA_JOBS_PER_DAY)",
                 retry_after=max(1, math.ceil(wait)),
             )
+
+
+def check_wall_time(
+    selection: Selection, spec: ScenarioSpec, eval_episodes: int, *, user_budget: bool
+) -> None:
+    """A restart that cannot finish within the worker's time limit is refused at submit (422)
+    instead of failing hours later: its cap's agent-steps at the measured loop speed
+    (app.cognition.budgets.wall_s, the figures the budget proposal uses)."""
+    assert selection.budget is not None
+    limit = get_settings().job_time_limit_s
+    evals = eval_episodes * spec.max_steps
+    cap = selection.budget.cap
+    expected = budgets.wall_s(selection.algorithm, spec.n_agents, cap, evals)
+    if expected <= limit:
+        return
+    fits = budgets.steps_within(selection.algorithm, spec.n_agents, limit, evals)
+    loc = ("body", "budget", "env_steps") if user_budget else ("body", "task", "n_agents")
+    raise InvalidField(
+        loc,
+        f"a restart of {cap:,} env steps of {selection.algorithm} at {spec.n_agents} agents takes "
+        f"about {_duration(expected)} at the measured loop speed (docs/benchmarks.md, "
+        f"COGRL_WORKER_SPEED), past the time limit of {limit:,} s (COGRL_JOB_TIME_LIMIT_S); "
+        + (f"at most {fits:,} env steps fit" if fits > 0 else "no budget fits"),
+    )
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.0f} min" if seconds < 7200 else f"{seconds / 3600:.1f} h"
