@@ -197,7 +197,7 @@ def propose(
     capped_by = None
     limit = settings.max_env_steps if cap is None else min(cap, settings.max_env_steps)
     # Without the user's budget, the cap is also what the time limit holds (with a user's budget
-    # past it the submit is refused instead, app.jobs.check_wall_time).
+    # past it the submit is refused instead, app.quotas.check_wall_time).
     in_time = steps_within(
         algorithm,
         spec.n_agents,
