@@ -169,8 +169,11 @@ def key(db: Any, scope: str, name: str) -> tuple[str, dict[str, str]]:
 
 
 def test_only_an_admin_publishes_and_published_weights_are_every_keys(
-    keyed: TestClient, db: Any
+    keyed: TestClient, lib: Any
 ) -> None:
+    # An empty library (lib): the case page must show this policy's case, not a better
+    # incumbent another test left for the same scenario.
+    db = lib
     alice, a_auth = key(db, "submit", "alice")
     _, b_auth = key(db, "submit", "bob")
     _, admin = key(db, "admin", "admin")

@@ -64,6 +64,15 @@ def trickle(port: int, answers: list[bytes], stop: threading.Event) -> None:
             except OSError:
                 answers.append(b"reset")
                 return
+            # The status line may come before the rest: read on until the server closes.
+            while data and not stop.is_set():
+                try:
+                    more = sock.recv(4096)
+                except OSError:
+                    break
+                if not more:
+                    break
+                data += more
             answers.append(data)
             return
 
