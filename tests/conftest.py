@@ -154,6 +154,41 @@ def lib(db: Any) -> Any:
     return db
 
 
+@contextmanager
+def keyed_app(
+    monkeypatch: pytest.MonkeyPatch, session: Any, *, hold_runs: bool = True, **env: str
+) -> Iterator[Any]:
+    """The app as production runs it (COGRL_AUTH=keys, and `env`), in process, its requests on
+    `session`'s rolled-back transaction, seen from a remote client over https. `hold_runs`: the
+    broker is never called, so runs wait in the database (for the reaper, in production)."""
+    from fastapi.testclient import TestClient
+
+    from app.db import get_session
+    from app.main import create_app
+    from app.settings import get_settings
+
+    monkeypatch.setenv("COGRL_AUTH", "keys")
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    if hold_runs:
+        monkeypatch.setattr("app.queue.dispatch", lambda run_id: False)
+    get_settings.cache_clear()
+    app = create_app()
+    app.dependency_overrides[get_session] = lambda: (yield session)
+    try:
+        with TestClient(app, base_url="https://testserver", client=("203.0.113.7", 40000)) as c:
+            yield c
+    finally:
+        get_settings.cache_clear()
+
+
+@pytest.fixture
+def keyed(monkeypatch: pytest.MonkeyPatch, db: Any) -> Iterator[Any]:
+    """keyed_app on the test's transaction."""
+    with keyed_app(monkeypatch, db) as c:
+        yield c
+
+
 @pytest.fixture
 def client(db: Any) -> Iterator[Any]:
     """The ASGI app in process, its requests on the test's rolled-back transaction."""

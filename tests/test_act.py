@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -19,7 +18,6 @@ from fastapi.testclient import TestClient
 from app import jobs, keys
 from app.models import Artifact, PolicyRecord
 from app.schemas import JobIn
-from app.settings import get_settings
 from learn.training import load_policy
 from sim import preset
 from sim.observation import observe
@@ -36,21 +34,6 @@ METRICS = {
     "collisions": 0.0,
     "final_distance": 0.5,
 }
-
-
-@pytest.fixture
-def keyed(monkeypatch: pytest.MonkeyPatch, db: Any) -> Iterator[TestClient]:
-    from app.db import get_session
-    from app.main import create_app
-
-    monkeypatch.setenv("COGRL_AUTH", "keys")
-    monkeypatch.setattr("app.queue.dispatch", lambda run_id: False)
-    get_settings.cache_clear()
-    app = create_app()
-    app.dependency_overrides[get_session] = lambda: (yield db)
-    with TestClient(app, base_url="https://testserver", client=("203.0.113.7", 40000)) as c:
-        yield c
-    get_settings.cache_clear()
 
 
 def key(db: Any, scope: str) -> tuple[str, dict[str, str]]:

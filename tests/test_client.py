@@ -42,7 +42,7 @@ from cogrl.client import (
     ValidationError,
     WaitTimeout,
 )
-from tests.conftest import TINY_HP, Stack
+from tests.conftest import TINY_HP, Stack, keyed_app
 
 BODY: dict[str, Any] = {"preset": "formation-5", "budget": {"env_steps": 1000}}
 
@@ -69,21 +69,9 @@ def api(client: TestClient, sent: list[str]) -> Iterator[Client]:
 
 @pytest.fixture
 def keyed(monkeypatch: pytest.MonkeyPatch, db: Any, sent: list[str]) -> Iterator[TestClient]:
-    """The app with COGRL_AUTH=keys, in process, on the test's transaction."""
-    from app.db import get_session
-    from app.main import create_app
-
-    monkeypatch.setenv("COGRL_AUTH", "keys")
-    get_settings.cache_clear()
-    app = create_app()
-
-    def session_override() -> Iterator[Any]:
-        yield db
-
-    app.dependency_overrides[get_session] = session_override
-    with TestClient(app, base_url="https://testserver", client=("203.0.113.7", 40000)) as c:
+    """keyed_app, its runs caught by `sent`."""
+    with keyed_app(monkeypatch, db, hold_runs=False) as c:
         yield c
-    get_settings.cache_clear()
 
 
 # --- Idempotency-Key --------------------------------------------------------------------------

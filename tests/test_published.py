@@ -6,7 +6,6 @@ tries the same through real API and worker processes."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -18,7 +17,6 @@ from app.cognition.control import select_configuration
 from app.errors import InvalidField
 from app.models import Job, PolicyRecord, RunStatus
 from app.schemas import WarmStartPolicy
-from app.settings import get_settings
 from tests.conftest import user_selection
 from tests.test_act import METRICS, policy_of, pz_body
 from tests.test_transfer import FIVE, SEVEN, TINY, Key, solved
@@ -145,22 +143,6 @@ def test_the_services_policies_are_published_only_when_their_start_was(
     job = service_job(lib, "self_learning", public)
     job.warm_start_policy_id = None
     assert not transfer.born_published(lib, job)
-
-
-@pytest.fixture
-def keyed(monkeypatch: pytest.MonkeyPatch, db: Any) -> Iterator[TestClient]:
-    """The app with COGRL_AUTH=keys, in process, on the test's transaction."""
-    from app.db import get_session
-    from app.main import create_app
-
-    monkeypatch.setenv("COGRL_AUTH", "keys")
-    monkeypatch.setattr("app.queue.dispatch", lambda run_id: False)
-    get_settings.cache_clear()
-    app = create_app()
-    app.dependency_overrides[get_session] = lambda: (yield db)
-    with TestClient(app, base_url="https://testserver", client=("203.0.113.7", 40000)) as c:
-        yield c
-    get_settings.cache_clear()
 
 
 def key(db: Any, scope: str, name: str) -> tuple[str, dict[str, str]]:

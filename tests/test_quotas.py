@@ -21,24 +21,15 @@ from app.db import utcnow
 from app.models import Job, Run
 from app.settings import get_settings
 from sim.spec import preset
+from tests.conftest import keyed_app
 
 BODY: dict[str, Any] = {"preset": "formation-5", "budget": {"env_steps": 1000}}
 
 
 @pytest.fixture
 def api(monkeypatch: pytest.MonkeyPatch, db: Any) -> Iterator[TestClient]:
-    from app.db import get_session
-    from app.main import create_app
-
-    monkeypatch.setenv("COGRL_AUTH", "keys")
-    monkeypatch.setenv("COGRL_RATE_LIMIT_PER_MINUTE", "0")
-    monkeypatch.setattr("app.queue.dispatch", lambda run_id: False)  # the reaper's, later
-    get_settings.cache_clear()
-    app = create_app()
-    app.dependency_overrides[get_session] = lambda: db
-    with TestClient(app, base_url="https://testserver", client=("203.0.113.7", 40000)) as c:
+    with keyed_app(monkeypatch, db, COGRL_RATE_LIMIT_PER_MINUTE="0") as c:
         yield c
-    get_settings.cache_clear()
 
 
 def quota(monkeypatch: pytest.MonkeyPatch, **values: int) -> None:

@@ -5,7 +5,6 @@ In process against the real PostgreSQL test database (and the real Redis for the
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -19,28 +18,6 @@ from app.settings import DEFAULT_SECRET, Settings, get_settings
 from tests.conftest import REDIS_URL
 
 BODY: dict[str, Any] = {"preset": "formation-5", "budget": {"env_steps": 1000}}
-
-
-@pytest.fixture
-def keyed(monkeypatch: pytest.MonkeyPatch, db: Any) -> Iterator[TestClient]:
-    """The app as production runs it (COGRL_AUTH=keys), in process, on the test's transaction."""
-    from app.db import get_session
-    from app.main import create_app
-
-    monkeypatch.setenv("COGRL_AUTH", "keys")
-    monkeypatch.setattr(
-        "app.queue.dispatch", lambda run_id: False
-    )  # no broker needed: runs wait for the reaper
-    get_settings.cache_clear()
-    app = create_app()
-
-    def session_override() -> Iterator[Any]:
-        yield db
-
-    app.dependency_overrides[get_session] = session_override
-    with TestClient(app, base_url="https://testserver", client=("203.0.113.7", 40000)) as c:
-        yield c
-    get_settings.cache_clear()
 
 
 def key(db: Any, scope: str) -> str:

@@ -18,8 +18,8 @@ from app import jobs, keys
 from app.cognition.library import bump
 from app.models import Case, CaseEvent, CaseResult, Cycle, Job
 from app.schemas import JobIn
-from app.settings import get_settings
 from app.web import job_view
+from tests.conftest import keyed_app
 from worker.attention_maps import store_attention
 
 METRICS = {
@@ -429,17 +429,9 @@ def test_new_job_algorithms_and_self_learning_pages(web: TestClient, lib: Any) -
 
 @pytest.fixture
 def keyed(monkeypatch: pytest.MonkeyPatch, lib: Any) -> Iterator[TestClient]:
-    from app.db import get_session
-    from app.main import create_app
-
-    monkeypatch.setenv("COGRL_AUTH", "keys")
-    monkeypatch.setattr("app.queue.dispatch", lambda run_id: False)
-    get_settings.cache_clear()
-    app = create_app()
-    app.dependency_overrides[get_session] = lambda: (yield lib)
-    with TestClient(app, base_url="https://testserver", client=("203.0.113.7", 40000)) as c:
+    """keyed_app on an empty library."""
+    with keyed_app(monkeypatch, lib) as c:
         yield c
-    get_settings.cache_clear()
 
 
 def test_with_auth_on_pages_go_to_login_and_the_session_cookie_opens_them(
