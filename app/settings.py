@@ -1,4 +1,4 @@
-"""One Settings object, read from the environment (documented in README.md)."""
+"""One Settings object, read from the environment (documented in docs/guide.md, "Settings")."""
 
 from __future__ import annotations
 

@@ -5,7 +5,7 @@ header. Reading one never unpickles, so a file runs none of its own code (docs/d
 A safetensors file is an 8-byte little-endian header length, a JSON header (each tensor's dtype,
 shape and byte range, and a `__metadata__` map of strings) and the raw arrays. A policy file is
 the network's `state_dict` under its own names, so `safetensors.torch.load_file` gives it as it
-is, and its metadata says what the network is (README, "A downloaded policy"). A checkpoint is any
+is, and its metadata says what the network is (docs/guide.md, "A downloaded policy"). A checkpoint is any
 tree of dicts, lists, tuples, scalars, tensors and NumPy arrays: the arrays go in as numbered
 tensors and the tree, with references to them, as JSON.
 

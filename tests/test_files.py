@@ -151,7 +151,7 @@ def test_each_algorithms_policy_round_trips_with_identical_actions(
 ) -> None:
     """The trained network in memory, its safetensors file, and the same weights pickled as before
     then converted: the same actions step by step, the same tensors bit for bit; and the file reads
-    with safetensors alone, metadata included (README, "A downloaded policy")."""
+    with safetensors alone, metadata included (docs/guide.md, "A downloaded policy")."""
     seen: list[np.ndarray] = []
     budget = 200
 

@@ -106,7 +106,7 @@ def _out(p: PolicyRecord) -> dict[str, Any]:
     responses={200: {"content": {"application/octet-stream": {}}}},
 )
 def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) -> Response:
-    """The trained weights: safetensors, with what the network is in its metadata (README).
+    """The trained weights: safetensors, with what the network is in its metadata (docs/guide.md).
 
     Artifacts are rows, never paths: an id names a row or nothing, so no download can reach
     outside the store."""
