@@ -69,11 +69,13 @@ def check(session: Session, owner: str | None, *, restarts: int, cap: int, n_age
             f"the quota of {settings.quota_agent_steps:,} (COGRL_QUOTA_AGENT_STEPS)",
         )
     if settings.quota_jobs_per_day:
-        since = utcnow() - DAY
-        today = select(Job.created_at).where(Job.owner == owner, Job.created_at > since)
-        count = session.scalar(select(func.count()).select_from(today.subquery())) or 0
+        count, oldest = session.execute(
+            select(func.count(), func.min(Job.created_at)).where(
+                Job.owner == owner, Job.created_at > utcnow() - DAY
+            )
+        ).one()
         if count + 1 > settings.quota_jobs_per_day:
-            oldest = session.scalar(select(func.min(today.subquery().c.created_at)))
+            # The place frees when the oldest of the day's jobs turns a day old.
             wait = (oldest + DAY - utcnow()).total_seconds() if oldest is not None else 3600
             raise QuotaExceeded(
                 "jobs_per_day",

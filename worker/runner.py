@@ -339,21 +339,15 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
     except (InvalidRun, SoftTimeLimitExceeded) as exc:
         # Failures that a retry repeats: bad input, or a run too long for the time limit (it
         # would hit it again). They fail now, with their reason, keeping the other attempts.
-        limit, timed, why = (
-            get_settings().job_time_limit_s,
-            isinstance(exc, SoftTimeLimitExceeded),
-            str(exc),
-        )
-        log.warning("run %s failed, not retried: %s", run_id, "time limit" if timed else why)
+        limit = get_settings().job_time_limit_s
+        why = str(exc) if isinstance(exc, InvalidRun) else None  # None: the time limit
+        log.warning("run %s failed, not retried: %s", run_id, why or "time limit")
 
         def fail(s: Any, r: Run) -> None:
-            if timed:
-                reason = (
-                    f"hit the time limit of {limit:,} s (COGRL_JOB_TIME_LIMIT_S) "
-                    f"at env step {r.env_steps:,}"
-                )
-            else:
-                reason = why
+            reason = why or (
+                f"hit the time limit of {limit:,} s (COGRL_JOB_TIME_LIMIT_S) "
+                f"at env step {r.env_steps:,}"
+            )
             jobs.finish_run(
                 s,
                 r,

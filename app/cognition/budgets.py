@@ -67,18 +67,21 @@ LOOP_SPEED: dict[str, float] = {
 }
 
 
+def _speed(algorithm: str) -> float:
+    """Agent-steps per second of this algorithm's loop on the deployment's workers."""
+    return LOOP_SPEED.get(algorithm, min(LOOP_SPEED.values())) * get_settings().worker_speed
+
+
 def wall_s(algorithm: str, n_agents: int, env_steps: int, eval_env_steps: int = 0) -> float:
     """Seconds one run of `env_steps` (and its final evaluation) is expected to take on a
     worker: agent-steps over the measured loop speed. Evaluation steps are counted at the same
     speed, which overstates them (no updates): the estimate errs long, as a limit should."""
-    speed = LOOP_SPEED.get(algorithm, min(LOOP_SPEED.values())) * get_settings().worker_speed
-    return (env_steps + eval_env_steps) * n_agents / speed
+    return (env_steps + eval_env_steps) * n_agents / _speed(algorithm)
 
 
 def steps_within(algorithm: str, n_agents: int, seconds: float, eval_env_steps: int = 0) -> int:
     """The most env steps a run can train and still be evaluated within `seconds`."""
-    speed = LOOP_SPEED.get(algorithm, min(LOOP_SPEED.values())) * get_settings().worker_speed
-    return max(0, int(seconds * speed / n_agents) - eval_env_steps)
+    return max(0, int(seconds * _speed(algorithm) / n_agents) - eval_env_steps)
 
 
 def size_fit(kind: str, n_agents: int) -> float:
