@@ -28,7 +28,7 @@ from app.db import utcnow
 from app.deps import SessionDep
 from app.models import ApiKey
 from app.ratelimit import check_rate
-from app.settings import Settings, get_settings
+from app.settings import Settings, get_settings, is_loopback
 
 SCOPES = keys.SCOPES
 # A scope implies the ones before it.
@@ -117,9 +117,6 @@ def _client_is_local(request: Request) -> bool:
         return False
 
 
-LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
-
-
 def host_of(netloc: str) -> str | None:
     """The host name of a `Host` header or an origin's authority, without port or brackets."""
     try:
@@ -134,9 +131,11 @@ def _check_open_request(request: Request, settings: Settings) -> None:
     hostile name resolved to 127.0.0.1), refused for every request; a write whose `Origin` (or
     Fetch metadata) says it came from another site is a cross-site request, refused. A terminal's
     curl sends neither header, and goes on working as before."""
-    allowed = {*LOOPBACK_NAMES, *(h.lower() for h in settings.allowed_hosts)}
     host_header = request.headers.get("host", "")
-    if host_of(host_header) not in allowed:
+    host = host_of(host_header)
+    if host is None or not (
+        is_loopback(host) or host in {h.lower() for h in settings.allowed_hosts}
+    ):
         raise HTTPException(
             status.HTTP_403_FORBIDDEN,
             f"Host {host_header[:100]!r} is not a name this open server answers to "

@@ -105,8 +105,8 @@ def test_the_issue_s_ten_day_job_is_refused(api: TestClient, db: Any) -> None:
         },
         headers=alice,
     )
-    assert resp.status_code in (422, 429), resp.text
-    assert "COGRL_JOB_TIME_LIMIT_S" in resp.text or "COGRL_QUOTA" in resp.text
+    assert resp.status_code == 422, resp.text  # the time limit is judged before the quotas
+    assert "COGRL_JOB_TIME_LIMIT_S" in resp.text
     assert jobs_of(db, alice) == 0
 
 
