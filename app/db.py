@@ -110,9 +110,11 @@ class db_ago(FunctionElement[datetime]):
         super().__init__(bindparam(None, float(seconds), type_=Float()))
 
 
-# SQLite keeps UTCDateTime as naive UTC text with six decimals ("2026-12-17 10:00:00.123456"):
-# strftime's %f has three, so three zeros follow, and the text still sorts as the time does.
-_SQLITE_NOW = "strftime('%Y-%m-%d %H:%M:%f000', 'now'"
+def _sqlite_now(*modifiers: str) -> str:
+    """SQLite's 'now' (shifted by `modifiers`) as it keeps UTCDateTime: naive UTC text with six
+    decimals ("2026-12-17 10:00:00.123456"). strftime's %f has three, so three zeros follow, and
+    the text still sorts as the time does."""
+    return "strftime('%Y-%m-%d %H:%M:%f000', 'now'" + "".join(f", {m}" for m in modifiers) + ")"
 
 
 @compiles(db_now)
@@ -122,7 +124,7 @@ def _db_now(element: db_now, compiler: SQLCompiler, **kw: Any) -> str:
 
 @compiles(db_now, "sqlite")
 def _db_now_sqlite(element: db_now, compiler: SQLCompiler, **kw: Any) -> str:
-    return _SQLITE_NOW + ")"
+    return _sqlite_now()
 
 
 @compiles(db_ago)
@@ -132,7 +134,7 @@ def _db_ago(element: db_ago, compiler: SQLCompiler, **kw: Any) -> str:
 
 @compiles(db_ago, "sqlite")
 def _db_ago_sqlite(element: db_ago, compiler: SQLCompiler, **kw: Any) -> str:
-    return f"{_SQLITE_NOW}, printf('-%.6f seconds', {compiler.process(element.clauses, **kw)}))"
+    return _sqlite_now(f"printf('-%.6f seconds', {compiler.process(element.clauses, **kw)})")
 
 
 def make_engine(url: str) -> Engine:

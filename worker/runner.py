@@ -53,11 +53,11 @@ class Superseded(Exception):
     """Another worker holds this run now (we were presumed dead): stop without writing."""
 
 
-def with_db_retry(fn: Callable[[], T], what: str, patience_s: float | None = None) -> T:
+def with_db_retry(fn: Callable[[], T], what: str) -> T:
     """Run a database step, retrying while the database is away (a restart, a failover, a killed
-    connection); the pool's pre-ping reconnects. Past `patience_s` (COGRL_DB_PATIENCE_S) the error
-    propagates. Retries come at most 5 s apart, so a step lands within 5 s of the database's return."""
-    patience = get_settings().db_patience_s if patience_s is None else patience_s
+    connection); the pool's pre-ping reconnects. Past COGRL_DB_PATIENCE_S the error propagates.
+    Retries come at most 5 s apart, so a step lands within 5 s of the database's return."""
+    patience = get_settings().db_patience_s
     started = time.monotonic()
     delay, failures = 0.2, 0
     while True:

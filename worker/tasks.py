@@ -109,11 +109,13 @@ class Watch:
     A silent run is judged only over time the reaper itself watched: a run is requeued when its
     heartbeat is older than the timeout *and* the reaper has reached the database without a
     break for at least as long. When it could not reach the database (an outage: the workers
-    most likely could not either), when its last contact is older than a heartbeat timeout (the
-    reaper, or the whole host, was stopped or asleep) and when the process is new, it starts
-    watching again from its next contact; every worker then has one whole heartbeat timeout after
-    the database's return to beat, and beats come an interval apart. Dead workers are found one
-    timeout later after an outage; live ones are never reaped for it."""
+    most likely could not either), when its last contact is older than a heartbeat timeout, or
+    than two of its ticks where those are longer (the reaper, or the whole host, was stopped or
+    asleep; the ticks' bound keeps a reaper that ticks slower than the timeout judging at all),
+    and when the process is new, it starts watching again from its next contact; every worker
+    then has one whole heartbeat timeout after the database's return to beat, and beats come an
+    interval apart. Dead workers are found one timeout later after an outage; live ones are
+    never reaped for it."""
 
     since: datetime | None = None  # start of the unbroken contact
     last: datetime | None = None  # latest contact
