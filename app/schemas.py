@@ -21,6 +21,7 @@ from sim.spec import LIMITS, PRESETS
 
 if TYPE_CHECKING:
     from app.models import Job, Run
+    from app.queries import Listing
 
 T = TypeVar("T")
 
@@ -548,7 +549,7 @@ class Page(BaseModel, Generic[T]):
     )
 
     @classmethod
-    def of(cls, listing: Any, items: list[T], limit: int, offset: int) -> Page[T]:
+    def of(cls, listing: Listing[Any], items: list[T], limit: int, offset: int) -> Page[T]:
         """The answer for a page of app.queries (a Listing) whose rows became `items`."""
         return cls(
             items=items,

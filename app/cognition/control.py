@@ -10,7 +10,6 @@ explicit algorithm or hyperparameters override the choice and are recorded as su
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any, Protocol
 
 from pydantic import ValidationError
@@ -91,7 +90,7 @@ def select_configuration(
     algorithm: str = "auto",
     hyperparameters: dict[str, Any] | None = None,
     warm_start: str | WarmStartPolicy = "auto",
-    owns: Callable[[str | None], bool] | None = None,
+    owns: transfer.Owns | None = None,
 ) -> Selection:
     """Steps 2 and 3 of the online process: extract features, select (a*, lambda*), and the
     policy its runs start from (`warm_start`: auto, never, or the user's policy). `owns` says
@@ -180,7 +179,7 @@ def select_for(
     session: Session,
     spec: ScenarioSpec,
     body: Asked,
-    owns: Callable[[str | None], bool] | None = None,
+    owns: transfer.Owns | None = None,
 ) -> Selection:
     """select_configuration with what a body asks (POST /v1/jobs and /v1/recommendations alike),
     then the stop rule and the budget its runs get (app.cognition.budgets)."""
@@ -250,13 +249,13 @@ def with_warm_start(
     selection: Selection,
     near: list[tuple[Case, float]] | None,
     warm_start: str | WarmStartPolicy,
-    owns: Callable[[str | None], bool] | None,
+    owns: transfer.Owns | None,
 ) -> Selection:
     """Policy transfer on top of the choice: the user's policy, none, or (auto) the incumbent
     policy of the nearest case of the same task within the warm-start radius that fits the chosen
-    configuration and that `owns` may start from (transfer.may_start_from), unless the case the choice comes from has seen that configuration do better
-    from scratch. `near`: those cases (`lenders`), or None when the choice did not search them (a
-    user's algorithm)."""
+    configuration and that `owns` may start from (transfer.may_start_from), unless the case the
+    choice comes from has seen that configuration do better from scratch. `near`: those cases
+    (`lenders`), or None when the choice did not search them (a user's algorithm)."""
     algorithm, hp = selection.algorithm, selection.hyperparameters
     if isinstance(warm_start, WarmStartPolicy):
         selection.warm_start_mode = "user"

@@ -151,7 +151,10 @@ class _SpecRecord(_Record):
     body: dict[str, Any]
 
 
-class _CaseRecord(_Record):
+class _Configuration(_Record):
+    """What a case and each of its results have alike: a configuration and how it scored (the
+    part _checked validates as a job's body is validated)."""
+
     id: str | None = None
     algorithm: AlgorithmName
     hyperparameters: dict[str, Any]
@@ -159,27 +162,22 @@ class _CaseRecord(_Record):
     score_std: ScoreValue
     restarts: Count
     metrics: dict[str, Any]
+    created_at: datetime | None = None
+
+
+class _CaseRecord(_Configuration):
     origin: str | None = None
     status: Literal["active", "quarantined"] = "active"
     best_result_id: str | None = None
-    created_at: datetime | None = None
     improved_at: datetime | None = None
 
 
-class _ResultRecord(_Record):
-    id: str | None = None
+class _ResultRecord(_Configuration):
     job_id: str | None = None
-    algorithm: AlgorithmName
-    hyperparameters: dict[str, Any]
-    score: ScoreValue
-    score_std: ScoreValue
-    restarts: Count
     budget_env_steps: Count
-    metrics: dict[str, Any]
     outcome: Literal["first", "replaced", "kept_incumbent", "retested", "imported"]
     reason: str
     provenance: dict[str, Any] | None = None
-    created_at: datetime | None = None
 
 
 class _EventRecord(_Record):
@@ -223,7 +221,8 @@ def _checked(line: str) -> tuple[ScenarioSpec, _CaseLine]:
         spec = ScenarioSpec.from_dict(rec.spec.body)
     except SpecError as exc:
         raise LibraryFileError(f"spec.body.{exc.field}: {exc.message}") from exc
-    configurations = [("case", rec.case)] + [(f"results.{i}", r) for i, r in enumerate(rec.results)]
+    configurations: list[tuple[str, _Configuration]] = [("case", rec.case)]
+    configurations += [(f"results.{i}", r) for i, r in enumerate(rec.results)]
     for where, c in configurations:
         try:
             # The check a job's body gets (POST /v1/jobs): a known algorithm, and hyperparameters
