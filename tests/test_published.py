@@ -223,7 +223,8 @@ def test_the_client_publishes_with_an_admin_key(keyed: TestClient, db: Any) -> N
 def test_migration_0010_publishes_the_services_chains_from_their_cold_roots(blob: bytes) -> None:
     """Rows made at head, the columns dropped (0009) and added again (0010): the service's seed
     and self-learning policies are published link by link along their warm starts; one that
-    started from a key's policy, the key's own and an online job's stay private."""
+    started from a key's policy, one whose start was deleted, the key's own and an online job's
+    stay private."""
     import uuid
 
     from alembic import command
@@ -274,6 +275,9 @@ def test_migration_0010_publishes_the_services_chains_from_their_cold_roots(blob
             users = made("online", None, "alice")
             from_users = made("self_learning", made_by[users])
             admins = made("online", None)
+            gone = made("self_learning", made_by[root])
+            # Its start deleted since: ON DELETE SET NULL leaves the selection naming it.
+            s.get(Job, made_by[gone].job_id).warm_start_policy_id = None
         command.downgrade(cfg, "0009")
         command.upgrade(cfg, "head")
         with Session(engine) as s:
@@ -285,6 +289,7 @@ def test_migration_0010_publishes_the_services_chains_from_their_cold_roots(blob
             users: None,
             from_users: None,
             admins: None,
+            gone: None,
         }
     finally:
         engine.dispose()

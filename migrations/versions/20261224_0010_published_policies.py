@@ -24,20 +24,24 @@ branch_labels = None
 depends_on = None
 
 # The rule of app.cognition.transfer.born_published, in SQL: a policy of the service's own job
-# (no owner; seeding or self-learning) that started from random weights or a published policy.
-_PUBLISH_SERVICE_POLICIES = sa.text(
-    """
+# (no owner; seeding or self-learning) that started from random weights (no warm start in its
+# selection) or from a published policy. A start deleted since (the key SET NULL, the selection
+# still naming it) has a lineage no one can tell: private.
+_NO_WARM_START = {
+    "postgresql": "jsonb_typeof(j.selection::jsonb -> 'warm_start') IS DISTINCT FROM 'object'",
+    "sqlite": "json_extract(j.selection, '$.warm_start') IS NULL",
+}
+_PUBLISH_SERVICE_POLICIES = """
     UPDATE policies SET published_at = CURRENT_TIMESTAMP, published_by = 'service'
     WHERE published_at IS NULL AND job_id IN (
         SELECT j.id FROM jobs j
         WHERE j.owner IS NULL AND j.purpose IN ('seed', 'self_learning') AND (
-            j.warm_start_policy_id IS NULL OR j.warm_start_policy_id IN (
+            (j.warm_start_policy_id IS NULL AND {no_warm_start}) OR j.warm_start_policy_id IN (
                 SELECT s.id FROM policies s WHERE s.published_at IS NOT NULL
             )
         )
     )
-    """
-)
+"""
 
 
 def upgrade() -> None:
@@ -45,7 +49,10 @@ def upgrade() -> None:
         batch_op.add_column(sa.Column("published_at", sa.DateTime(timezone=True), nullable=True))
         batch_op.add_column(sa.Column("published_by", sa.String(length=64), nullable=True))
     bind = op.get_bind()
-    while bind.execute(_PUBLISH_SERVICE_POLICIES).rowcount:
+    publish = sa.text(
+        _PUBLISH_SERVICE_POLICIES.format(no_warm_start=_NO_WARM_START[bind.dialect.name])
+    )
+    while bind.execute(publish).rowcount:
         pass  # each pass publishes the next link of the service's warm-start chains
 
 
