@@ -22,7 +22,7 @@ from app import queue, quotas, specs
 from app.cognition.control import select_for
 from app.cognition.library import file_result
 from app.cognition.scoring import aggregate, score
-from app.cognition.transfer import born_published
+from app.cognition.transfer import born_published, may_start_from
 from app.db import by_id, db_ago, db_now, rows_changed, utcnow
 from app.errors import InvalidField, NotFound
 from app.models import TERMINAL, Artifact, Job, JobStatus, PolicyRecord, Run, RunStatus, Spec
@@ -180,9 +180,11 @@ def find_policy_for(session: Session, viewer: Viewer, policy_id: str) -> PolicyR
     """A policy is its job's: visible to whoever may see the job, or to every key once published
     (transfer.may_start_from), and as absent as a missing one to anyone else."""
     policy = by_id(session, PolicyRecord, policy_id)
-    if policy is None or policy.published_at is not None:
-        return policy
-    return policy if find_job_for(session, viewer, policy.job_id) is not None else None
+    if policy is None:
+        return None
+    job = session.get(Job, policy.job_id)
+    owner = job.owner if job is not None else None
+    return policy if may_start_from(policy, owner, viewer.owns) else None
 
 
 def cancel_job(session: Session, job: Job) -> Job:

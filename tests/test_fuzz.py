@@ -73,6 +73,7 @@ ADMIN_ONLY = {
     "POST /v1/cases/{case_id}/restore",
     "POST /v1/self-learning/runs",
     "POST /v1/policies/{policy_id}/publish",
+    "POST /v1/policies/{policy_id}/unpublish",
 }
 
 
