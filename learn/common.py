@@ -12,7 +12,6 @@ import numpy as np
 import torch
 
 from learn.files import (
-    CHECKPOINT_FORMAT,
     POLICY_FORMAT,
     FileRefused,
     is_pickle,
@@ -450,7 +449,6 @@ class TrainingLoop:
         ):
             blob = write_checkpoint(
                 {
-                    "format": CHECKPOINT_FORMAT,
                     "algorithm": self.name,
                     "objects": {k: o.state_dict() for k, o in self.objects.items()},
                     "torch_rng": torch.get_rng_state(),

@@ -238,4 +238,4 @@ class Replay:
 
 def _drawn(store: dict[str, np.ndarray], idx: np.ndarray) -> State:
     """Rows of a state as the simulator's types (sim.observe and the kernels take float64)."""
-    return State(**{k: v[idx].astype(STATE_DRAWN[k]) for k, v in store.items()})
+    return State(**{k: v[idx].astype(STATE_DRAWN[k], copy=False) for k, v in store.items()})

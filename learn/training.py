@@ -7,7 +7,6 @@ from typing import Any
 
 from learn import registry
 from learn.common import (
-    POLICY_FORMAT,
     Checkpoint,
     ProgressFn,
     StopRule,
@@ -86,8 +85,6 @@ def checkpoint_bound(
 
 def _read_policy(blob: bytes) -> dict[str, Any]:
     saved = read_policy(blob)  # FileRefused (a ValueError) names a pickle or a foreign file
-    if saved.get("format") != POLICY_FORMAT:
-        raise ValueError("not a cogrl policy file")
     reason = observation_mismatch(saved)
     if reason is not None:
         raise ValueError(reason)

@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session
 
 from app import inference
 from app.models import Artifact
+from worker.cli_library import UrlOpt  # the --database-url of every database command
 
 # learn.files (torch) is imported where a conversion runs: every `cogrl` command imports this
 # module, and `cogrl serve` must not load torch into the API process.
@@ -95,9 +96,7 @@ def convert_policies(
         list[Path] | None,
         typer.Argument(help="downloaded policy files to convert (default: the database's)"),
     ] = None,
-    database_url: Annotated[
-        str | None, typer.Option("--database-url", help="database instead of DATABASE_URL")
-    ] = None,
+    database_url: UrlOpt = None,
 ) -> None:
     """Rewrite policies saved before safetensors (pickles) once: every stored one, or FILES."""
     from learn.files import FileRefused

@@ -35,7 +35,7 @@ from torch import nn
 
 from app import inference, jobs, specs
 from app.models import Artifact, PolicyRecord
-from learn.common import POLICY_FORMAT, observation_mismatch
+from learn.common import observation_mismatch
 from learn.files import FileRefused, read_policy
 from learn.maddpg.trainer import Actors
 from learn.training import load_policy
@@ -275,10 +275,8 @@ def export_policy(policy_blob: bytes) -> ExportFiles:
     """Both files of a policy (a few seconds on a CPU); NotExportable says why one cannot be."""
     try:
         saved = read_policy(policy_blob)
-    except FileRefused as exc:  # a pickle of before: the reason names the converter
+    except FileRefused as exc:  # a pickle of before (the reason names the converter) or no policy
         raise NotExportable(str(exc)) from exc
-    if saved.get("format") != POLICY_FORMAT:
-        raise NotExportable("not a cogrl policy file")
     reason = observation_mismatch(saved)
     if reason is not None:
         raise NotExportable(reason)
