@@ -258,9 +258,12 @@ def cases_generated(stdout: str) -> int:
     return int(found.group(1))
 
 
-def answered(s: Stack, path: str) -> list[int]:
-    """Statuses the API's access log shows for requests to `path` (no query string)."""
-    pattern = re.compile(rf'"[A-Z]+ {re.escape(path)}(?:\?\S*)? HTTP/1\.1" (\d{{3}})')
+def answered(s: Stack, path: str, method: str = "[A-Z]+") -> list[int]:
+    """Statuses the API's access log shows for requests to `path` (no query string); a `{name}`
+    in the path stands for any one segment, as in the schema's path templates."""
+    segments = re.split(r"\{[^}/]+\}", path)
+    route = "[^/?\\s]+".join(re.escape(part) for part in segments)
+    pattern = re.compile(rf'"{method} {route}(?:\?\S*)? HTTP/1\.1" (\d{{3}})')
     return [int(code) for code in pattern.findall(s.log("api"))]
 
 
@@ -288,7 +291,7 @@ def test_schemathesis_with_keys_finds_nothing(
     assert out.returncode == 0, outcome(out)
     assert "object_level_authorization" in out.stdout or "passed" in out.stdout
     # The real objects were reached: alice's policy answered its owner, and the admin-only
-    # operations were admitted (no "only 401/403" warning lists them).
+    # operations were admitted.
     pid = made.policies["alice"]
     for path in (f"/v1/policies/{pid}", f"/v1/policies/{pid}/checkpoint"):
         assert 200 in answered(s, path), (path, outcome(out))
@@ -297,9 +300,13 @@ def test_schemathesis_with_keys_finds_nothing(
     )
     assert {200, 422} & set(answered(s, f"/v1/policies/{pid}/act")), outcome(out)
     assert 200 in answered(s, f"/v1/jobs/{made.jobs['alice']}"), outcome(out)
-    warning = re.search(r"Authentication failed.*?(?=💡)", out.stdout, re.S)
-    listed = {line.strip(" -") for line in (warning.group(0) if warning else "").splitlines()}
-    assert not listed & ADMIN_ONLY, (listed, outcome(out))
+    # schemathesis's own "only 401/403" warning is a sample of one phase and varies with the
+    # seed, so the access log is asked instead: each admin-only operation got past the auth
+    # check (an answer other than 401/403) at least once.
+    for operation in sorted(ADMIN_ONLY):
+        method, path = operation.split(" ", 1)
+        statuses = set(answered(s, path, method))
+        assert statuses - {401, 403}, (operation, statuses, outcome(out))
 
 
 def test_schemathesis_without_a_key_finds_nothing(
