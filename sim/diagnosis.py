@@ -6,7 +6,7 @@
 - `lost`: farther, and it stood still or wandered.
 
 Used by `python -m bench.diagnose` on a trained policy; the decisions it informed are in
-docs/decisions.md ("Why CRL-CBAM fails on containment-8").
+docs/lab/learners.md ("Why CRL-CBAM fails on containment-8").
 """
 
 from __future__ import annotations

@@ -212,7 +212,7 @@ def test_nstep_returns_match_a_walk_through_each_environment() -> None:
         assert np.array_equal(boot.pos[b], replay.next["pos"][row])
 
 
-# The budget of the validation run that chose the defaults (docs/decisions.md): 100 % there.
+# The budget of the validation run that chose the defaults (docs/lab/learners.md): 100 % there.
 REGRESSION_BUDGET = 40000
 
 

@@ -3,7 +3,7 @@ run keep? Trains crl_cbam at its registry defaults through `learn.training.train
 callback that only copies the weights at each learning-curve point, then plays every point's policy
 on validation seeds 1e9 + 0 to 139 episode by episode, then replays selection rules on those
 episodes and judges each rule's pick on seeds 1e9 + 40 to 139, which no rule reads
-(docs/decisions.md, "`keep_best` keeps its rule"). The evaluated points of the three runs there
+(docs/lab/learners.md, "`keep_best` keeps its rule"). The evaluated points of the three runs there
 are in keep-best-replay.json beside this file. Run from the checkout root:
 
     PYTHONPATH=. .venv/bin/python docs/results/keep-best-replay.py train containment-8 100 120000 OUT

@@ -1,7 +1,7 @@
 """Experiment driver (issue 11, 2026-12-17; not part of the package): CRL-CBAM trained across
 team sizes, one World and one Replay per size, the same network updated from each in turn, to
 test whether that makes a formation-5 policy transfer zero-shot to formation-10. Not adopted
-(docs/decisions.md, "Training across team sizes"), so it stays a driver beside the trainer
+(docs/lab/larger-teams.md, "Training across team sizes"), so it stays a driver beside the trainer
 (`learn.crl_cbam.trainer.train`, whose loop it follows with a list of worlds) rather than an
 option of it. Run from the checkout root:
 
