@@ -190,7 +190,10 @@ def evaluate_on(
     evals: dict[str, Any] = {}
     for name in names:
         target = preset(name)
-        if target.n_agents != spec.n_agents and not registry.get(algorithm).transfers_across_n:
+        if (
+            target.n_agents != spec.n_agents
+            and not registry.get(algorithm).capabilities.team_size_free
+        ):
             evals[name] = None  # its critics and per-agent heads are sized for the training team
             continue
         result, _ = evaluate(policy, target, episodes, test_seeds(episodes))

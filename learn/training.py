@@ -13,29 +13,16 @@ from learn.common import (
     TrainOutcome,
     observation_mismatch,
 )
-from learn.crl_cbam import trainer as crl_cbam
 from learn.files import read_policy
-from learn.maddpg import trainer as maddpg
-from learn.r_maddpg import trainer as r_maddpg
-from learn.transfer import trainer as transfer
 from sim.evaluation import EvaluationResult, Policy, Recording
 from sim.evaluation import evaluate as run_protocol
 from sim.spec import ScenarioSpec
 
-# Each registry name's trainer module: `train(spec, hp, budget, seed, progress, checkpoint)`,
-# `load_policy(saved)` and `checkpoint_bound(spec, hp)`. The registry itself stays torch-free, so
-# the objects live here.
-TRAINERS: dict[str, ModuleType] = {
-    "crl_cbam": crl_cbam,
-    "maddpg": maddpg,
-    "r_maddpg": r_maddpg,
-    "transfer": transfer,
-}
-
 
 def _module(algorithm: str) -> ModuleType:
-    registry.get(algorithm)  # a KeyError names an unknown algorithm
-    return TRAINERS[algorithm]
+    """The algorithm's trainer: `train(spec, hp, budget, seed, progress, checkpoint)`,
+    `load_policy(saved)` and `checkpoint_bound(spec, hp)` (a KeyError names an unknown one)."""
+    return registry.get(algorithm).trainer()
 
 
 def train(
@@ -61,7 +48,7 @@ def train(
     hp = registry.parse_for_run(algorithm, hyperparameters)
     if init is None:
         return _module(algorithm).train(spec, hp, budget, seed, progress, checkpoint, stop=stop)
-    if not registry.get(algorithm).transfers_across_n:
+    if not registry.get(algorithm).capabilities.warm_start:
         raise registry.InvalidRun(
             f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
         )

@@ -82,7 +82,7 @@ def test_exported_outputs_match_torch(algorithm: str) -> None:
     recurrent = algorithm == "r_maddpg"
     assert inputs == (["grid", "vec", "adj", "h"] if recurrent else ["grid", "vec", "adj"])
 
-    transfers = registry.get(algorithm).transfers_across_n
+    transfers = registry.get(algorithm).capabilities.team_size_free
     for spec in [preset("formation-5")] + ([preset("containment-8")] if transfers else []):
         policy = load_policy(blob)
         steps = recorded(load_policy(blob), spec, steps=6)
@@ -138,7 +138,7 @@ def test_metadata_describes_the_policy(algorithm: str) -> None:
     obs = json.loads(meta["observation"])
     assert obs["grid"]["channels"] == list(CHANNELS) and obs["vec"]["fields"] == list(VECTOR)
     assert json.loads(meta["actions"]) == list(ACTIONS)
-    assert meta["agents"] == ("any" if registry.get(algorithm).transfers_across_n else "5")
+    assert meta["agents"] == ("any" if registry.get(algorithm).capabilities.team_size_free else "5")
     assert (meta["recurrent_state_dim"] != "") == (algorithm == "r_maddpg")
     script_meta: dict[str, Any] = {"cogrl.json": ""}
     load_script(files.torchscript, script_meta)

@@ -15,7 +15,7 @@ from sqlalchemy import select
 from learn import registry
 from learn.common import Cancelled, MemoryCheckpoint
 from learn.files import read_policy
-from learn.training import TRAINERS, load_policy, train
+from learn.training import load_policy, train
 from sim import preset
 from sim.evaluation import RandomPolicy, evaluate
 from tests.conftest import TINY_HP
@@ -35,10 +35,10 @@ def params(blob: bytes) -> list[torch.Tensor]:
 
 
 def test_every_entry_is_complete() -> None:
-    assert set(TRAINERS) == set(registry.ALGORITHMS)
     for name, entry in registry.ALGORITHMS.items():
-        module = TRAINERS[name]  # every name has its trainer, by the module object
+        module = entry.trainer()  # every algorithm has its trainer and its exporter
         assert callable(module.train) and callable(module.load_policy) and module.NAME == name
+        assert callable(entry.exporter().graph), name
         for p in entry.space():
             assert p["description"], (name, p["name"])
             if p["type"] in ("int", "float"):
@@ -71,7 +71,9 @@ def test_credit_reaches_the_learner(algorithm: str, monkeypatch: pytest.MonkeyPa
 
     monkeypatch.setattr(common, "credited", spy)
     # The trainer's own module too, where it imported the name (transfer's rollouts).
-    monkeypatch.setattr(TRAINERS[algorithm].__name__ + ".credited", spy, raising=False)
+    monkeypatch.setattr(
+        registry.get(algorithm).trainer().__name__ + ".credited", spy, raising=False
+    )
     spec = preset("containment-8")
     runs = {
         c: train(spec, algorithm, tiny(algorithm) | {"credit": c, "keep_best": False}, 300, seed=5)
@@ -131,7 +133,7 @@ def test_lr_final_decays_the_learners_rates(
         rates.append(opt.param_groups[0]["lr"])
         return real(opt, *args)
 
-    module = TRAINERS[algorithm]
+    module = registry.get(algorithm).trainer()
     # R-MADDPG trains through MADDPG's update.
     monkeypatch.setattr(
         module if hasattr(module, "optimise") else importlib.import_module("learn.maddpg.trainer"),
@@ -217,7 +219,7 @@ def test_evaluates_loads_and_keeps_the_team_size_rule(algorithm: str) -> None:
     res, _ = evaluate(policy, preset("formation-5"), 3)
     assert res.episodes == 3 and res.mean_reward < 0
     assert out.curve and {"env_steps", "success_rate", "mean_reward"} <= set(out.curve[-1])
-    if registry.get(algorithm).transfers_across_n:
+    if registry.get(algorithm).capabilities.team_size_free:
         for name in ("formation-10", "containment-10-6m"):
             assert evaluate(policy, preset(name), 2)[0].episodes == 2
     else:
@@ -272,7 +274,10 @@ def test_post_jobs_accepts_the_algorithm(client, algorithm: str) -> None:
     sel = resp.json()["selection"]
     assert sel["algorithm"] == algorithm and sel["source"] == "user"
     listed = {a["name"]: a for a in client.get("/v1/algorithms").json()["items"]}
-    assert listed[algorithm]["transfers_across_n"] == registry.get(algorithm).transfers_across_n
+    assert (
+        listed[algorithm]["transfers_across_n"]
+        == registry.get(algorithm).capabilities.team_size_free
+    )
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
@@ -307,7 +312,9 @@ def test_the_job_path_trains_evaluates_and_stores_each_algorithm(database, algor
     assert evaluate(load_policy(blob), preset("formation-5"), 2)[0].episodes == 2
 
 
-@pytest.mark.parametrize("algorithm", [a for a in ALGORITHMS if registry.get(a).transfers_across_n])
+@pytest.mark.parametrize(
+    "algorithm", [a for a in ALGORITHMS if registry.get(a).capabilities.warm_start]
+)
 def test_a_run_can_start_from_another_teams_policy(algorithm: str) -> None:
     """`init` loads a policy's weights before training: the run on formation-10 starts where the
     formation-5 policy ended (DQN with no update in its budget keeps it to the bit; PPO updates once
@@ -339,14 +346,16 @@ def test_a_run_can_start_from_another_teams_policy(algorithm: str) -> None:
             seed=3,
             init=source.policy_blob,
         )
-    other = next(a for a in ALGORITHMS if a != algorithm and registry.get(a).transfers_across_n)
+    other = next(
+        a for a in ALGORITHMS if a != algorithm and registry.get(a).capabilities.warm_start
+    )
     with pytest.raises(ValueError, match="cannot start"):
         train(preset("formation-10"), other, tiny(other), 40, seed=3, init=source.policy_blob)
 
 
 def test_team_sized_learners_refuse_a_starting_policy() -> None:
     source = train(preset("formation-5"), "crl_cbam", tiny("crl_cbam"), 200, seed=2)
-    for algorithm in [a for a in ALGORITHMS if not registry.get(a).transfers_across_n]:
+    for algorithm in [a for a in ALGORITHMS if not registry.get(a).capabilities.warm_start]:
         with pytest.raises(ValueError, match="sized for one team"):
             train(
                 preset("formation-5"),
@@ -373,7 +382,9 @@ def _other_value(item: dict[str, Any]) -> Any:
     return int(value) if item["type"] == "int" else float(value)
 
 
-@pytest.mark.parametrize("algorithm", [a for a in ALGORITHMS if registry.get(a).transfers_across_n])
+@pytest.mark.parametrize(
+    "algorithm", [a for a in ALGORITHMS if registry.get(a).capabilities.warm_start]
+)
 def test_architecture_names_exactly_what_shapes_the_network(algorithm: str) -> None:
     """Policy transfer checks compatibility from the registry, without torch: a hyperparameter
     outside `architecture` never changes the network's tensors, and each one inside it does."""

@@ -1,15 +1,9 @@
 """A trained policy as a file that runs without this project: ONNX, and TorchScript beside it.
 
-Every exported model maps one step of observations to per-agent action scores:
-
-    grid (B, n, C, G, G) float32, vec (B, n, V) float32, adj (B, n, n) bool
-        -> q_values or logits (B, n, 5)            [crl_cbam: q_values; the others: logits]
-           values (B, n)                            [transfer only: the critic's state value]
-    r_maddpg also takes h (B, n, D) float32, its GRU state (zeros at an episode's start), and
-    returns h_out (B, n, D), the state to feed to the next step.
-
-The batch axis is dynamic everywhere; the agent axis too for the policies that run on any team
-size (crl_cbam, transfer); maddpg and r_maddpg fix n (one actor head per agent). The ONNX
+Every exported model maps one step of observations to per-agent action scores, on the names of
+learn/contract.py; each algorithm's exporter (learn/<name>/export.py) says which outputs it has,
+whether it fixes the team size (one actor head per agent) and whether it carries a recurrent state.
+The batch axis is dynamic everywhere; the agent axis too where the team size is free. The ONNX
 metadata (`metadata_props`) and the TorchScript file's `cogrl.json` carry the same description:
 the observation spec (channels, grid, vector layout, action meanings), the algorithm, its
 hyperparameters, the spec it was trained on and that spec's hash.
@@ -35,18 +29,28 @@ from torch import nn
 
 from app import inference, jobs, specs
 from app.models import Artifact, PolicyRecord
+from learn import registry
 from learn.common import observation_mismatch
+from learn.contract import (
+    ACTIONS,
+    ADJ,
+    FORMAT,
+    LOGITS,
+    Q_VALUES,
+    STATE_IN,
+    STATE_OUT,
+    VALUES,
+    VEC,
+)
+from learn.contract import GRID as GRID_INPUT
 from learn.files import FileRefused, read_policy
-from learn.maddpg.trainer import Actors
 from learn.training import load_policy
 from sim.observation import CHANNELS, COARSE, GRID, N_CHANNELS, N_VECTOR, VECTOR, fine_cell
 from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS
 
 log = logging.getLogger("cogrl.worker")
-FORMAT = "cogrl-onnx/1"
 OPSET = 17
-ACTIONS = ("stay", "+x", "-x", "+y", "-y")  # sim/state.py ACTION_VECTORS, one speed step
 # Artifact kinds and media types (the API serves them; app.inference reads the ONNX one).
 KINDS = {
     "onnx": ("onnx", "application/octet-stream", "onnx"),
@@ -65,83 +69,6 @@ class ExportFiles:
     onnx: bytes
     torchscript: bytes
     metadata: dict[str, str]
-
-
-class _Net(nn.Module):
-    """A policy's own network, exported as it is called."""
-
-    def __init__(self, net: nn.Module) -> None:
-        super().__init__()
-        self.net = net
-
-
-class _QValues(_Net):
-    def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
-        return self.net(grid, vec, adj)
-
-
-class _ActorCritic(_Net):
-    def forward(
-        self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.net(grid, vec, adj)
-
-
-class _HoldsActors(nn.Module):
-    """The MADDPG wrappers' base: the Actors they call. Their inputs differ (R-MADDPG's also take
-    the GRU state), so neither overrides the other's forward."""
-
-    def __init__(self, actors: Actors) -> None:
-        super().__init__()
-        self.actors = actors
-
-
-class _Actors(_HoldsActors):
-    """MADDPG's decentralised actors: each agent's head over its own observation. adj is taken
-    (and ignored) so every exported model has the same inputs."""
-
-    def forward(self, grid: torch.Tensor, vec: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
-        return self.actors.heads(self.actors.features(grid, vec)) + 0.0 * adj[..., :1].to(
-            grid.dtype
-        )
-
-
-class _RecurrentActors(_HoldsActors):
-    """R-MADDPG's actors, one step: the GRU state is an explicit input and output."""
-
-    def forward(
-        self,
-        grid: torch.Tensor,
-        vec: torch.Tensor,
-        adj: torch.Tensor,
-        h: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        h_out = self.actors.memory.step(self.actors.features(grid, vec), h)
-        return self.actors.heads(h_out) + 0.0 * adj[..., :1].to(grid.dtype), h_out
-
-
-def _wrap(
-    algorithm: str, policy: Any
-) -> tuple[nn.Module, list[str], list[str], int | None, int | None]:
-    """(module, input names, output names, fixed n or None, recurrent state size or None)."""
-    if algorithm == "crl_cbam":
-        return _QValues(policy.net), ["grid", "vec", "adj"], ["q_values"], None, None
-    if algorithm == "transfer":
-        return _ActorCritic(policy.net), ["grid", "vec", "adj"], ["logits", "values"], None, None
-    if algorithm in ("maddpg", "r_maddpg"):
-        actors, n = policy.actors, policy.n_agents
-        if actors.memory.cell is None:
-            return _Actors(actors), ["grid", "vec", "adj"], ["logits"], n, None
-        return (
-            _RecurrentActors(actors),
-            ["grid", "vec", "adj", "h"],
-            ["logits", "h_out"],
-            n,
-            actors.memory.dim,
-        )
-    raise NotExportable(
-        f"algorithm {algorithm!r} has no exporter: its policy is not a per-agent network"
-    )
 
 
 def observation_spec(spec: ScenarioSpec) -> dict[str, Any]:
@@ -240,18 +167,20 @@ def describe(
     """The metadata, every value a string (ONNX metadata_props are string pairs)."""
     spec = ScenarioSpec.from_dict(saved["trained_on"])
     inputs = {
-        "grid": f"(batch, agents, {N_CHANNELS}, {GRID}, {GRID}) float32",
-        "vec": f"(batch, agents, {N_VECTOR}) float32",
-        "adj": "(batch, agents, agents) bool",
+        GRID_INPUT: f"(batch, agents, {N_CHANNELS}, {GRID}, {GRID}) float32",
+        VEC: f"(batch, agents, {N_VECTOR}) float32",
+        ADJ: "(batch, agents, agents) bool",
     }
     out_doc = {
-        "q_values": "(batch, agents, 5) Q-value of each action; greedy action = argmax",
-        "logits": "(batch, agents, 5) action logits; greedy action = argmax",
-        "values": "(batch, agents) the critic's value of the state",
+        Q_VALUES: "(batch, agents, 5) Q-value of each action; greedy action = argmax",
+        LOGITS: "(batch, agents, 5) action logits; greedy action = argmax",
+        VALUES: "(batch, agents) the critic's value of the state",
     }
     if state_dim is not None:
-        inputs["h"] = f"(batch, agents, {state_dim}) float32 GRU state; zeros at an episode's start"
-        out_doc["h_out"] = (
+        inputs[STATE_IN] = (
+            f"(batch, agents, {state_dim}) float32 GRU state; zeros at an episode's start"
+        )
+        out_doc[STATE_OUT] = (
             f"(batch, agents, {state_dim}) the GRU state to pass as h at the next step"
         )
     meta = {
@@ -280,8 +209,9 @@ def export_policy(policy_blob: bytes) -> ExportFiles:
     reason = observation_mismatch(saved)
     if reason is not None:
         raise NotExportable(reason)
-    algorithm = saved["algorithm"]
-    module, inputs, outputs, fixed_n, state_dim = _wrap(algorithm, load_policy(policy_blob))
+    graph = registry.get(saved["algorithm"]).exporter().graph(load_policy(policy_blob))
+    module, fixed_n, state_dim = graph.module, graph.fixed_n, graph.state_dim
+    inputs, outputs = list(graph.inputs), list(graph.outputs)
     module = _traceable(module.eval())
     n = fixed_n or 3
     example: list[torch.Tensor] = [
@@ -296,7 +226,7 @@ def export_policy(policy_blob: bytes) -> ExportFiles:
     for name in inputs + outputs:
         dynamic[name] = {i: a for a, i in axes.items()}
     if fixed_n is None:
-        dynamic["adj"][2] = "agents"
+        dynamic[ADJ][2] = "agents"
     meta = describe(saved, outputs, fixed_n, state_dim)
     buf = io.BytesIO()
     with warnings.catch_warnings():

@@ -32,6 +32,7 @@ from app.cognition.library import is_warm
 from app.models import Case, CaseResult, Run, RunStatus
 from app.schemas import BudgetProposal, TargetIn, TargetOut
 from app.settings import get_settings
+from learn import registry
 from sim.spec import ScenarioSpec
 
 # An `auto` job's target without one of its own (percent of validation episodes).
@@ -56,20 +57,12 @@ SIZE_FIT: dict[str, tuple[float, float]] = {
 }
 
 
-# Agent-steps per second of the whole training loop (updates and learning-curve points
-# included) on one worker with one torch thread: bench-loop's `after-1t` column, the slower of
-# N = 8 and 15 (docs/benchmarks.md, 2 cores, 2026-12-16). COGRL_WORKER_SPEED scales them.
-LOOP_SPEED: dict[str, float] = {
-    "crl_cbam": 1020.0,
-    "maddpg": 1860.0,
-    "r_maddpg": 1336.0,
-    "transfer": 2197.0,
-}
-
-
 def _speed(algorithm: str) -> float:
-    """Agent-steps per second of this algorithm's loop on the deployment's workers."""
-    return LOOP_SPEED.get(algorithm, min(LOOP_SPEED.values())) * get_settings().worker_speed
+    """Agent-steps per second of this algorithm's loop on the deployment's workers (the
+    algorithm's `loop_speed`, scaled by COGRL_WORKER_SPEED); an unknown name gets the slowest."""
+    known = registry.ALGORITHMS.get(algorithm)
+    speed = known.loop_speed if known else min(a.loop_speed for a in registry.ALGORITHMS.values())
+    return speed * get_settings().worker_speed
 
 
 def wall_s(algorithm: str, n_agents: int, env_steps: int, eval_env_steps: int = 0) -> float:

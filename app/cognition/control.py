@@ -263,7 +263,7 @@ def with_warm_start(
     elif warm_start == "never":
         selection.warm_start_mode = "never"
         selection.warm_start_note = "the user asked to train from random weights"
-    elif not registry.get(algorithm).transfers_across_n:
+    elif not registry.get(algorithm).capabilities.warm_start:
         selection.warm_start_note = (
             f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
         )

@@ -195,7 +195,7 @@ def _transfer(
     neighbour's policy if it was trained from random weights, and the other way round."""
     if (
         case.algorithm not in registry.ALGORITHMS
-        or not registry.get(case.algorithm).transfers_across_n
+        or not registry.get(case.algorithm).capabilities.warm_start
     ):
         return
     hp = with_fixed(case.algorithm, case.hyperparameters, fixed)

@@ -38,7 +38,7 @@ def incompatibility(
 ) -> str | None:
     """Why the policy cannot start a run of (algorithm, hyperparameters); None when it can."""
     entry = registry.ALGORITHMS.get(algorithm)
-    if entry is None or not entry.transfers_across_n:
+    if entry is None or not entry.capabilities.warm_start:
         return f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
     if policy.algorithm != algorithm:
         return f"policy {policy.id} is a {policy.algorithm} policy; the job trains {algorithm}"

@@ -174,7 +174,7 @@ def list_algorithms(_: Reader) -> dict:
                 "title": e.title,
                 "version": e.version,
                 "description": e.description,
-                "transfers_across_n": e.transfers_across_n,
+                "transfers_across_n": e.capabilities.team_size_free,
                 "defaults": e.defaults(),
                 "space": e.space(),
             }
