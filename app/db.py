@@ -186,18 +186,3 @@ def get_session() -> Iterator[Session]:
 
 
 _ROOT = Path(__file__).resolve().parent.parent
-
-
-def migrate_database(url: str | None = None) -> None:
-    """alembic upgrade head, then mirror the algorithm registry into its table."""
-    from alembic import command
-    from alembic.config import Config
-
-    cfg = Config(str(_ROOT / "alembic.ini"))
-    cfg.set_main_option("script_location", str(_ROOT / "migrations"))
-    if url:
-        cfg.attributes["url"] = url
-    command.upgrade(cfg, "head")
-    from app.registry_sync import sync_algorithms
-
-    sync_algorithms(engine_for(url or get_settings().database_url))

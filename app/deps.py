@@ -8,7 +8,7 @@ from fastapi import Depends, Query
 from sqlalchemy.orm import Session
 
 from app.db import get_session
-from app.queries import MAX_OFFSET
+from app.pagination import MAX_OFFSET
 from app.settings import Settings, get_settings
 
 SessionDep = Annotated[Session, Depends(get_session)]

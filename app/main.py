@@ -14,17 +14,21 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.requests import Request
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 
-from app.auth import Reader
-from app.errors import (
-    TRANSIENT_DB_ERRORS,
-    CogrlError,
+from app import health
+from app.auth import routes as session
+from app.auth.service import Reader
+from app.errors import TRANSIENT_DB_ERRORS, CogrlError
+from app.http_errors import (
     database_unavailable_handler,
     domain_error_handler,
     method_not_allowed_handler,
     validation_handler,
 )
+from app.jobs import routes as jobs
+from app.library import routes as library
 from app.middleware import BodyLimit, InFlightLimit
-from app.routes import health, jobs, library, policies, self_learning, session
+from app.policies import routes as policies
+from app.self_learning import routes as self_learning
 from app.settings import Settings, get_settings
 from app.timing import ServerTiming
 from app.web import pages

@@ -155,7 +155,7 @@ class Job(Base):
     hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSONType)
     selection: Mapped[dict[str, Any]] = mapped_column(JSONType)
     # The most env steps a restart may train (the stop rule may end it sooner), and the steps
-    # its schedules run over (NULL: the same; app/cognition/budgets.py).
+    # its schedules run over (NULL: the same; app/library/budgets.py).
     budget_env_steps: Mapped[int] = mapped_column(Integer)
     schedule_env_steps: Mapped[int | None] = mapped_column(Integer, nullable=True)
     # The stop rule (schemas.TargetOut without its source); NULL: train to the cap.
@@ -289,7 +289,7 @@ class LibraryState(Base):
 
 class LibraryChange(Base):
     """One row per library change (`LibraryState.version`): which cases it touched, so a matcher
-    can update its matrix from those rows alone (app.cognition.matcher).
+    can update its matrix from those rows alone (app.library.matcher).
 
     The version is taken under library_state's row lock and committed with the change, so versions
     commit in order and without gaps; `token` ties a row to the state a matcher saw, so a matrix
@@ -310,7 +310,7 @@ class Cycle(Base):
 
     __tablename__ = "cycles"
     # At most one running cycle, whatever the number of beat and worker processes: the database
-    # refuses a second one (on SQLite as on PostgreSQL); app.cognition.self_learning also takes an
+    # refuses a second one (on SQLite as on PostgreSQL); app.self_learning.service also takes an
     # advisory lock on PostgreSQL so two starters do not both do the sampling work.
     __table_args__ = (
         Index(
@@ -355,7 +355,7 @@ class CycleCandidate(Base):
     job_id: Mapped[str | None] = mapped_column(
         ForeignKey("jobs.id", ondelete="SET NULL"), nullable=True, unique=True
     )
-    # retest|intensify|neighbour|transfer|algorithm|tpe (app.cognition.proposals)
+    # retest|intensify|neighbour|transfer|algorithm|tpe (app.library.proposals)
     source: Mapped[str] = mapped_column(String(16))
     algorithm: Mapped[str] = mapped_column(String(32))
     hyperparameters: Mapped[dict[str, Any]] = mapped_column(JSONType)

@@ -33,7 +33,7 @@ class Settings(BaseSettings):
     # only). Unset: open in development and test, keys in production (which refuses open).
     auth: Literal["keys", "open"] | None = None
     # Open mode answers only Hosts that are loopback names, and these (a name in /etc/hosts for
-    # 127.0.0.1, say): any other is DNS rebinding (app.auth).
+    # 127.0.0.1, say): any other is DNS rebinding (app.auth.service).
     allowed_hosts: list[str] = []
     session_max_age_s: int = Field(12 * 3600, ge=60, le=30 * 24 * 3600)
     # Requests per key (or per client address when open) per minute; 0 turns the limit off.
@@ -50,7 +50,7 @@ class Settings(BaseSettings):
     max_env_steps: int = 5_000_000
     max_restarts: int = 16
     eval_episodes: int = Field(30, ge=1, le=1000)
-    # Per API key (app.quotas; 0: off): runs queued or running, agent-steps they have left to
+    # Per API key (app.jobs.quotas; 0: off): runs queued or running, agent-steps they have left to
     # their caps (env steps x team size; 100 M is a day of one worker at the reference loop
     # speed), and jobs created in the last 24 h. Past one, a submit is 429.
     quota_runs_in_flight: int = Field(32, ge=0)
@@ -58,10 +58,10 @@ class Settings(BaseSettings):
     quota_jobs_per_day: int = Field(500, ge=0)
     # The workers' training-loop speed relative to the reference of docs/benchmarks.md
     # (bench-loop, one torch thread): 2 for workers twice as fast. Submit-time wall-time
-    # estimates (app.cognition.budgets.wall_s) divide by it.
+    # estimates (app.library.budgets.wall_s) divide by it.
     worker_speed: float = Field(1.0, gt=0, le=1000)
 
-    # Serving policies in the API process (POST /v1/policies/{id}/act, app/inference.py).
+    # Serving policies in the API process (POST /v1/policies/{id}/act, app/policies/inference.py).
     inference_threads: int = Field(1, ge=1, le=64, description="onnxruntime threads per call")
     inference_cache_bytes: int = Field(
         256 * 1024 * 1024, ge=0, description="ONNX files kept loaded per API process"

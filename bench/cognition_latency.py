@@ -124,11 +124,11 @@ def rows_of(
     batch: list[Any], rng: np.random.Generator, quarantined: float = 0.02
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Spec rows and case rows for these scenarios (a random score, crl_cbam, a few quarantined)."""
-    from app.cognition.features import FEATURE_VERSION, extract
-    from app.cognition.scoring import Score
     from app.db import utcnow
+    from app.library.features import FEATURE_VERSION, extract
+    from app.library.scoring import Score
     from app.models import new_id
-    from app.specs import canonical, spec_hash
+    from app.scenarios.service import canonical, spec_hash
 
     now = utcnow()
     specs, cases = [], []
@@ -172,8 +172,8 @@ def insert_cases(url: str, count: int, start: int, rng: np.random.Generator) -> 
     (not itemised: every matcher reloads in full)."""
     from sqlalchemy import Table, insert
 
-    from app.cognition.library import bump
     from app.db import engine_for
+    from app.library.service import bump
     from app.models import Case, Spec
 
     engine = engine_for(url)
@@ -198,9 +198,9 @@ def change_library(url: str, i: int, rng: np.random.Generator) -> str:
     from sqlalchemy import Table, func, insert, select, update
     from sqlalchemy.orm import Session
 
-    from app.cognition import curation
-    from app.cognition.library import bump
     from app.db import engine_for, utcnow
+    from app.library import curation
+    from app.library.service import bump
     from app.models import Case, Spec
 
     kind = ("append", "replace", "quarantine", "restore")[i % 4]
@@ -306,11 +306,11 @@ def matcher_times(url: str, count: int) -> list[float]:
     """The matcher's own share of a request (nearest cases in the in-process matrix), in this process."""
     from sqlalchemy.orm import Session
 
-    from app import specs
-    from app.cognition import matcher
-    from app.cognition.features import extract
     from app.db import engine_for
-    from app.schemas import RecommendationIn
+    from app.library import matcher
+    from app.library.features import extract
+    from app.library.schemas import RecommendationIn
+    from app.scenarios import service as specs
 
     queries = [extract(specs.build(RecommendationIn(**q))) for q in QUERIES]
     with Session(engine_for(url)) as session:
@@ -339,7 +339,7 @@ def latency(
 ) -> list[dict[str, Any]]:
     import httpx
 
-    from app.db import migrate_database
+    from app.migrate import migrate_database
 
     name = f"cogrl_bench_latency_{uuid.uuid4().hex[:8]}"
     url = create_database(pg_server, name)

@@ -86,7 +86,7 @@ def fresh_database(name: str) -> str:
     """A bench database of its own, migrated (a second library for the cold neighbours)."""
     from sqlalchemy import create_engine, text
 
-    from app.db import migrate_database
+    from app.migrate import migrate_database
 
     admin = create_engine(f"{PG_SERVER}/postgres", isolation_level="AUTOCOMMIT")
     with admin.connect() as c:

@@ -173,9 +173,10 @@ def library_state() -> list[dict[str, Any]]:
 def run_cycle(index: int) -> dict[str, Any]:
     from sqlalchemy import select
 
-    from app.cognition import self_learning
+    from app.library.schemas import BudgetIn
     from app.models import Cycle, CycleStatus
-    from app.schemas import BudgetIn, CycleIn
+    from app.self_learning import service as self_learning
+    from app.self_learning.schemas import CycleIn
 
     plan = CycleIn(
         budget=BudgetIn(env_steps=len(PRESETS) * CANDIDATES_PER_CASE * CYCLE_RESTARTS * ENV_STEPS),

@@ -49,7 +49,7 @@ def render(result: dict[str, Any]) -> str:
         f"{result['cycle_env_steps']:,}). Success: % of {cfg['eval_episodes']} validation episodes "
         "(the jobs' own evaluation, mean over restarts; test seeds unused). A choice changes only "
         "when a challenger with at least 2 restarts clears the incumbent's mean with its lower "
-        "bound (the library's rule, app/cognition/scoring.py).",
+        "bound (the library's rule, app/library/scoring.py).",
         "",
     ]
     first = {r["case"]: r for r in (cycles[0]["before"] if cycles else seeded["library"])}

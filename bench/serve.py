@@ -26,6 +26,9 @@ from typing import Any, cast
 
 import numpy as np
 
+from app.jobs import runs as job_runs
+from app.jobs import service as jobs
+
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "benchmarks.md"
 N = 15
@@ -114,10 +117,10 @@ def model_rows(blob: bytes, onnx: bytes, seconds: float) -> list[dict[str, Any]]
 def store_policy(url: str, blob: bytes, files: Any) -> str:
     from sqlalchemy.orm import Session
 
-    from app import jobs
     from app.db import engine_for
+    from app.jobs.schemas import JobIn
+    from app.library.schemas import BudgetIn
     from app.models import PolicyRecord, RunStatus
-    from app.schemas import BudgetIn, JobIn
     from worker.export import store_exports
 
     with Session(engine_for(url), expire_on_commit=False) as session, session.begin():
@@ -131,7 +134,7 @@ def store_policy(url: str, blob: bytes, files: Any) -> str:
             ),
         )
         run = job.runs[0]
-        jobs.claim_run(session, run.id, "bench")
+        job_runs.claim_run(session, run.id, "bench")
         store_exports(session, files, job.id, run.id)
         metrics = {
             "episodes": 1,
@@ -141,7 +144,7 @@ def store_policy(url: str, blob: bytes, files: Any) -> str:
             "collisions": 0.0,
             "final_distance": 1.0,
         }
-        jobs.finish_run(
+        job_runs.finish_run(
             session,
             run,
             RunStatus.SUCCEEDED,

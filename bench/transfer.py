@@ -33,6 +33,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from app.jobs import runs as job_runs
+from app.jobs import service as jobs
 from bench.sections import write_section
 from sim.observation import VERSION as OBSERVATION_VERSION
 
@@ -208,10 +210,10 @@ def library() -> None:
     path (a seed job whose one run finishes with the source policy and its validation metrics)."""
     import sqlalchemy as sa
 
-    from app import jobs, specs
-    from app.cognition.control import select_configuration
-    from app.db import migrate_database
+    from app.library.control import select_configuration
+    from app.migrate import migrate_database
     from app.models import Job, Run, RunStatus
+    from app.scenarios import service as specs
     from learn.training import evaluate, load_policy
     from sim import preset
     from sim.evaluation import validation_seeds
@@ -244,7 +246,7 @@ def library() -> None:
             run_row = s.get(Run, job.runs[0].id)
             run_row.status, run_row.worker = RunStatus.RUNNING, "bench"
             s.flush()
-            jobs.finish_run(
+            job_runs.finish_run(
                 s,
                 run_row,
                 RunStatus.SUCCEEDED,
@@ -261,9 +263,9 @@ def pick(target: str) -> dict[str, Any]:
     path = OUT / "picks" / f"{target}.json"
     if path.exists():
         return json.loads(path.read_text())
-    from app import specs
-    from app.cognition.control import select_configuration
+    from app.library.control import select_configuration
     from app.models import Artifact, PolicyRecord
+    from app.scenarios import service as specs
     from learn import registry
 
     library()
@@ -343,7 +345,7 @@ def tpe(target: str, seed: int, max_trials: int = TPE_MAX_TRIALS) -> dict[str, A
     `max_trials` (a later call with more resumes the same study: the trials are replayed)."""
     import optuna
 
-    from app.cognition.proposals import distributions
+    from app.library.importance import distributions
 
     key = f"{target}-tpe-{seed}"
     path = OUT / "runs" / f"{key}.json"

@@ -83,9 +83,9 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
     a policy, a picture and attention maps), `cycles` self-learning cycles. Returns ids to look at."""
     from sqlalchemy import insert
 
-    from app.cognition.features import FEATURE_VERSION, extract
-    from app.cognition.library import bump
     from app.db import utcnow
+    from app.library.features import FEATURE_VERSION, extract
+    from app.library.service import bump
     from app.models import (
         Artifact,
         Case,
@@ -98,7 +98,7 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
         Spec,
         new_id,
     )
-    from app.specs import canonical, spec_hash
+    from app.scenarios.service import canonical, spec_hash
     from learn import registry
     from sim.spec import ScenarioSpec, TaskKind
 
@@ -447,8 +447,9 @@ def measure(url: str, label: str) -> dict[str, Any]:
     from fastapi.testclient import TestClient
     from sqlalchemy.orm import Session
 
-    from app.db import engine_for, get_session, migrate_database
+    from app.db import engine_for, get_session
     from app.main import create_app
+    from app.migrate import migrate_database
 
     migrate_database(url)
     engine = engine_for(url)
@@ -485,7 +486,7 @@ def measure(url: str, label: str) -> dict[str, Any]:
             rows.append(_row(name, path, times, resp))
         # After every change to the library its count and chart are recomputed once per filter
         # (a pass over every case), and the case page's neighbour matrix may reload.
-        from app.cognition.library import bump
+        from app.library.service import bump
 
         changed: dict[str, list[float]] = {}
         for _ in range(max(3, REPEAT // 4)):

@@ -231,7 +231,7 @@ class WaitTimeout(ApiError, TimeoutError):
         self.last = last
 
 
-QUOTA_HEADER = "X-Cogrl-Quota"  # names the quota a 429 is for (app.quotas)
+QUOTA_HEADER = "X-Cogrl-Quota"  # names the quota a 429 is for (app.jobs.quotas)
 
 _BY_STATUS: dict[int, type[ApiError]] = {
     c.status: c

@@ -63,8 +63,8 @@ def user_selection(
     spec: Any, hyperparameters: dict[str, Any], algorithm: str = "crl_cbam", **more: Any
 ) -> Any:
     """The selection of a job whose user named its algorithm: what tests insert jobs with."""
-    from app.cognition.features import extract
-    from app.schemas import Selection
+    from app.library.features import extract
+    from app.library.schemas import Selection
 
     return Selection(
         algorithm=algorithm,
@@ -113,7 +113,7 @@ def delete_queue(queue: str) -> None:
 @pytest.fixture(scope="session")
 def database() -> Iterator[str]:
     url = create_database(TEST_DB)
-    from app.db import migrate_database
+    from app.migrate import migrate_database
 
     migrate_database(url)
     yield url
@@ -145,7 +145,7 @@ def lib(db: Any) -> Any:
     """The test's transaction with every case (and what hangs off cases) deleted: an empty library."""
     from sqlalchemy import delete
 
-    from app.cognition.library import bump
+    from app.library.service import bump
     from app.models import Case, CaseEvent, CaseResult, Cycle
 
     for table in (CaseEvent, CaseResult, Cycle, Case):
@@ -378,7 +378,7 @@ def new_stack(
     ident = uuid.uuid4().hex[:10]
     name = f"cogrl_e2e_{ident}"
     url = database_url or create_database(name)
-    from app.db import migrate_database
+    from app.migrate import migrate_database
 
     migrate_database(url)
     env = dict(

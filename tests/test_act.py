@@ -15,9 +15,12 @@ import pytest
 import torch
 from fastapi.testclient import TestClient
 
-from app import jobs, keys
+from app.artifacts import service as artifact_store
+from app.auth import keys
+from app.jobs import runs as job_runs
+from app.jobs import service as jobs
+from app.jobs.schemas import JobIn
 from app.models import Artifact, PolicyRecord
-from app.schemas import JobIn
 from learn.training import load_policy
 from sim import preset
 from sim.observation import observe
@@ -56,10 +59,10 @@ def policy_of(db: Any, algorithm: str, owner: str, exports: bool = True) -> Poli
         owner=owner,
     )
     run = job.runs[0]
-    assert jobs.claim_run(db, run.id, "w") is not None
+    assert job_runs.claim_run(db, run.id, "w") is not None
     if exports:
         store_exports(db, exported(algorithm), job.id, run.id)
-    jobs.finish_run(
+    job_runs.finish_run(
         db,
         run,
         "succeeded",
@@ -295,7 +298,7 @@ def test_a_failure_an_older_exporter_recorded_is_tried_again(
 ) -> None:
     """Exporter 1 refused every trained policy with large Q-values; its stored refusals must not
     outlive the fix. One recorded by the current exporter stays final."""
-    from app import inference
+    from app.policies import inference
     from worker.export import convert_policy, has_exports
 
     asked: list[str] = []
@@ -303,7 +306,7 @@ def test_a_failure_an_older_exporter_recorded_is_tried_again(
     me, auth = key(db, "submit")
     p = policy_of(db, "crl_cbam", me, exports=False)
     old = {"reason": "the ONNX file does not reproduce the policy on batch 5 x 4 agents"}
-    jobs.save_artifact(
+    artifact_store.save_artifact(
         db,
         kind=inference.EXPORT_ERROR,
         content=json.dumps(old).encode(),  # exporter 1 wrote no revision
@@ -325,7 +328,7 @@ def test_a_failure_an_older_exporter_recorded_is_tried_again(
     db.get(Artifact, q.artifact_id).content = b"not a policy"
     db.flush()
     assert convert_policy(db, q) == "refused" and has_exports(db, q)
-    stored = jobs.newest_run_artifact(db, q.run_id, inference.EXPORT_ERROR)
+    stored = artifact_store.newest_run_artifact(db, q.run_id, inference.EXPORT_ERROR)
     assert stored is not None
     assert json.loads(stored.content)["exporter"] == inference.EXPORTER_REVISION
     assert convert_policy(db, q) == "present"
@@ -335,14 +338,14 @@ def test_a_failure_an_older_exporter_recorded_is_tried_again(
 
 def test_the_api_process_never_imports_torch() -> None:
     code = (
-        "import sys; from app.main import create_app; import app.inference, app.routes.policies; create_app(); "
+        "import sys; from app.main import create_app; import app.policies.inference, app.policies.routes; create_app(); "
         "import onnxruntime; assert 'torch' not in sys.modules, 'torch imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
 def test_model_cache_keeps_within_its_cap() -> None:
-    from app.inference import ModelCache
+    from app.policies.inference import ModelCache
 
     onnx = exported("crl_cbam").onnx
     cache = ModelCache(max_bytes=int(len(onnx) * 1.5))

@@ -90,7 +90,7 @@ def test_crowded_map_refused(client) -> None:
 
 
 def test_layout_refusal_holds_when_asked_again(client) -> None:
-    # Feasibility is kept per scenario (app.specs): a second ask gets the same refusal, and a
+    # Feasibility is kept per scenario (app.scenarios.service): a second ask gets the same refusal, and a
     # feasible scenario beside it is not refused.
     body = with_("task", {"kind": "containment", "n_agents": 10, "n_landmarks": 5})
     body["environment"] = {"map_size": 3.0, "n_obstacles": 0}

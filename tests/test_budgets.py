@@ -1,4 +1,4 @@
-"""The budget cognitive control proposes (app/cognition/budgets.py) on real PostgreSQL, each test
+"""The budget cognitive control proposes (app/library/budgets.py) on real PostgreSQL, each test
 in a rolled-back transaction from an empty library: the scenario's size with no neighbour, a
 neighbour's record of reaching the target, the cap the service and the user set, and the target
 an `auto` job gets."""
@@ -9,10 +9,10 @@ from typing import Any
 
 import pytest
 
-from app import jobs
-from app.cognition import budgets
+from app.jobs import service as jobs
+from app.jobs.schemas import JobIn
+from app.library import budgets
 from app.models import Run, RunStatus
-from app.schemas import JobIn
 from app.settings import get_settings
 from tests.test_transfer import FIVE, solved
 

@@ -26,8 +26,9 @@ from rich.console import Console
 from sqlalchemy import func, select, update
 from typer.testing import CliRunner
 
-from app import idempotency, keys
+from app.auth import keys
 from app.db import utcnow
+from app.jobs import idempotency
 from app.models import IdempotencyKey, Job
 from app.settings import get_settings
 from cogrl.client import (

@@ -14,15 +14,18 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from typer.testing import CliRunner
 
-from app import jobs, specs
-from app.cognition import curation, self_learning
-from app.cognition.control import select_configuration
-from app.cognition.features import FEATURES, extract
-from app.cognition.library import file_result
-from app.cognition.scoring import MIN_RESTARTS, Score, beats
 from app.db import session_factory
+from app.jobs import service as jobs
+from app.library import curation
+from app.library.control import select_configuration
+from app.library.features import FEATURES, extract
+from app.library.schemas import Selection
+from app.library.scoring import MIN_RESTARTS, Score, beats
+from app.library.service import file_result
 from app.models import Case, CaseResult, Cycle, Job
-from app.schemas import CycleIn, Selection
+from app.scenarios import service as specs
+from app.self_learning import service as self_learning
+from app.self_learning.schemas import CycleIn
 from learn import registry
 from sim.spec import ScenarioSpec
 from tests.conftest import create_database, drop_database, user_selection
@@ -165,7 +168,7 @@ def test_a_lucky_incumbent_is_caught_by_a_retest_and_the_history_is_recalled(lib
 
 
 def test_a_promising_challenger_is_run_again_until_its_evidence_decides(lib) -> None:
-    from app.cognition import proposals
+    from app.library import proposals
 
     incumbent = file(lib, FORMATION, mean=0.5, std=0.02, restarts=4)
     near = file(lib, FORMATION, mean=0.6, std=0.1, restarts=2, hp={"lr": 1e-3})
@@ -194,7 +197,7 @@ def test_a_promising_challenger_is_run_again_until_its_evidence_decides(lib) -> 
 
 
 def test_intensification_stops_at_its_cap(lib) -> None:
-    from app.cognition import proposals
+    from app.library import proposals
 
     incumbent = file(lib, FORMATION, mean=0.5, std=0.3, restarts=proposals.INTENSIFY_UP_TO)
 
@@ -258,7 +261,7 @@ def test_export_then_import_round_trips(lib, tmp_path) -> None:
     name = f"cogrl_import_{uuid.uuid4().hex[:8]}"
     url = create_database(name)
     try:
-        from app.db import migrate_database
+        from app.migrate import migrate_database
 
         migrate_database(url)
         runner = CliRunner()
@@ -396,7 +399,7 @@ def test_the_tree_and_the_full_pass_find_the_same_neighbours() -> None:
 
     import numpy as np
 
-    from app.cognition import matcher
+    from app.library import matcher
 
     rng = np.random.default_rng(3)
     n = matcher.TREE_FROM + 1000
@@ -421,7 +424,7 @@ def test_the_tree_and_the_full_pass_find_the_same_neighbours() -> None:
 def test_importance_ranks_what_changed_the_score_within_cases(lib, client) -> None:
     """Two cases of different difficulty, where lr moves the score and batch_size does not: PED-ANOVA
     over scores relative to each case's mean puts lr first; the API and the Algorithms page show it."""
-    from app.cognition import importance
+    from app.library import importance
 
     assert importance.importances(lib, "crl_cbam")["importances"] is None  # empty library
     for spec, base in ((FORMATION, 0.6), (CONTAINMENT, 0.2)):
@@ -445,7 +448,7 @@ def test_importance_ranks_what_changed_the_score_within_cases(lib, client) -> No
     assert 'id="importance-crl_cbam"' in html and "What mattered" in html
 
     # tpe_top narrows TPE to what mattered: its proposals move lr only; the rest is the incumbent's.
-    from app.cognition import proposals
+    from app.library import proposals
 
     case = lib.scalar(select(Case).where(Case.spec_id == specs.store(lib, FORMATION).id))
     got = proposals.propose(lib, case, count=12, budget_env_steps=1000, fixed={}, seed=3, tpe_top=1)
@@ -465,8 +468,8 @@ def test_importance_ranks_what_changed_the_score_within_cases(lib, client) -> No
 def test_a_cases_extra_team_that_does_not_fit_a_new_scenario_is_dropped_and_said() -> None:
     """A user's unfit extra team is a 422 (tests/test_api_validation.py); one that came with a
     case's choice is set to none, and the reason says so."""
-    from app.cognition.control import _fit_extra_team
-    from app.schemas import Selection
+    from app.library.control import _fit_extra_team
+    from app.library.schemas import Selection
     from sim import preset
 
     def chosen(n: int) -> Selection:

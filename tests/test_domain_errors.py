@@ -9,18 +9,20 @@ from typing import Any
 
 import pytest
 
-from app.errors import Conflict, InvalidField, NotFound, from_pydantic, http_status
+from app.errors import Conflict, InvalidField, NotFound, from_pydantic
+from app.http_errors import http_status
 from tests.test_architecture import imports
 
 ROOT = Path(__file__).resolve().parent.parent
-SERVICES = [
-    "app/jobs.py",
-    "app/specs.py",
-    "app/queries.py",
-    "app/inference.py",
-    "app/idempotency.py",
-    *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "app/cognition").glob("*.py")),
-]
+# Every module of the domain packages but their routes: the services, schemas, queries and the
+# ONNX runner, which a Celery task may call. (app/auth holds the FastAPI dependencies themselves.)
+DOMAINS = ("scenarios", "jobs", "artifacts", "library", "policies", "self_learning")
+SERVICES = sorted(
+    str(p.relative_to(ROOT))
+    for domain in DOMAINS
+    for p in (ROOT / "app" / domain).glob("*.py")
+    if p.name != "routes.py"
+)
 
 
 @pytest.mark.parametrize("module", SERVICES)

@@ -15,7 +15,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from app import specs
+from app.scenarios import service as specs
 from learn import registry
 from learn.common import obs_tensors
 from learn.files import read_policy, write_policy

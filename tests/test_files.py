@@ -18,6 +18,7 @@ import torch
 from sqlalchemy.orm import Session
 from typer.testing import CliRunner
 
+from app.artifacts import service as artifact_store
 from learn import registry
 from learn.common import CHECKPOINT_LIMIT, CHECKPOINT_OVERHEAD, MemoryCheckpoint, Progress
 from learn.files import (
@@ -277,9 +278,9 @@ def test_convert_policies_rewrites_stored_pickles_once(database: str, tmp_path: 
     """`cogrl convert-policies` on a real database: a policy of before becomes safetensors that
     loads, its stale export failure goes; a crafted one is refused by name and left as it was,
     its payload never run; a second pass converts nothing. Downloaded files convert beside."""
-    from app import inference, jobs
     from app.db import engine_for
     from app.models import Artifact
+    from app.policies import inference
     from worker.cli import cli
 
     marker = tmp_path / "ran"
@@ -287,7 +288,7 @@ def test_convert_policies_rewrites_stored_pickles_once(database: str, tmp_path: 
     engine = engine_for(database)
     with Session(engine) as s, s.begin():
         old, bad = (
-            jobs.save_artifact(
+            artifact_store.save_artifact(
                 s,
                 kind="policy",
                 content=c,
@@ -298,7 +299,7 @@ def test_convert_policies_rewrites_stored_pickles_once(database: str, tmp_path: 
             )
             for c, r in ((pickled(blob), "oldrun"), (crafted(marker), "badrun"))
         )
-        jobs.save_artifact(
+        artifact_store.save_artifact(
             s,
             kind=inference.EXPORT_ERROR,
             content=inference.export_error_content("is a pickle"),
@@ -321,7 +322,7 @@ def test_convert_policies_rewrites_stored_pickles_once(database: str, tmp_path: 
                 new.size == len(new.content) and read_policy(new.content)["algorithm"] == "crl_cbam"
             )
             assert np.array_equal(_actions(load_policy(new.content)), _actions(load_policy(blob)))
-            assert jobs.newest_run_artifact(s, "oldrun", inference.EXPORT_ERROR) is None
+            assert artifact_store.newest_run_artifact(s, "oldrun", inference.EXPORT_ERROR) is None
             left = s.get(Artifact, ids[1])
             assert left is not None and left.content == crafted(marker)
         res = runner.invoke(cli, ["convert-policies", "--database-url", database])

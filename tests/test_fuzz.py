@@ -35,7 +35,7 @@ import pytest
 from sqlalchemy import create_engine
 from sqlalchemy.orm import Session
 
-from app import keys
+from app.auth import keys
 from learn import registry
 from tests.conftest import TINY_HP, Stack, new_stack, wait_for
 

@@ -18,12 +18,12 @@ import pytest
 from sqlalchemy import delete, func, select, text
 from sqlalchemy.orm import Session
 
-from app import idempotency
-from app import jobs as service
-from app.auth import Principal
-from app.db import engine_for, migrate_database
+from app.auth.service import Principal
+from app.db import engine_for
+from app.jobs import idempotency, service
+from app.jobs.schemas import JobIn
+from app.migrate import migrate_database
 from app.models import IdempotencyKey, Job, Spec
-from app.schemas import JobIn
 from tests.conftest import create_database, drop_database, wait_for
 
 Submit = Callable[[Session], Job]
@@ -117,7 +117,7 @@ def without_key(principal: Principal, body: JobIn) -> Submit:
 
 def counts(url: str, body: JobIn) -> tuple[int, int]:
     """Specs of this scenario, and jobs on them."""
-    from app import specs
+    from app.scenarios import service as specs
 
     digest = specs.spec_hash(specs.build(body))
     with Session(engine_for(url)) as s:
@@ -168,7 +168,7 @@ def test_a_retry_that_waited_on_its_key_s_quota_answers_the_first_job(
     """With a real key, the second request waits on the key's quota lock instead; once the
     first commits, its job fills the key's one place in flight. The retry must still answer
     that job (202), not a 429 for the quota its own first try used."""
-    from app import keys
+    from app.auth import keys
     from app.settings import get_settings
 
     monkeypatch.setenv("COGRL_QUOTA_RUNS_IN_FLIGHT", "1")

@@ -16,10 +16,11 @@ from typing import Any
 from sqlalchemy import update
 from sqlalchemy.orm import Session
 
-from app import jobs
-from app.db import engine_for, migrate_database
+from app.db import engine_for
+from app.jobs import service as jobs
+from app.jobs.schemas import JobIn
+from app.migrate import migrate_database
 from app.models import Job, Run
-from app.schemas import JobIn
 from tests.conftest import create_database, drop_database
 
 

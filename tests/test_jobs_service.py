@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from sqlalchemy import func, select
 
-from app import jobs
 from app.db import session_factory
+from app.jobs import runs as job_runs
+from app.jobs import service as jobs
+from app.jobs.schemas import JobIn
 from app.models import CaseResult, Job, PolicyRecord, Run
-from app.schemas import JobIn
 from tests.conftest import TINY_HP
 from worker.runner import run_training
 
@@ -64,7 +65,7 @@ def test_finalize_waits_for_every_restart_and_runs_once(database) -> None:
         job = s.get(Job, job_id)
         assert job.status == "succeeded" and len(job.result["restarts"]) == 2
         before = dict(job.result)
-        jobs.finalize_job(s, job_id)  # again: no change
+        job_runs.finalize_job(s, job_id)  # again: no change
         assert s.get(Job, job_id).result == before
 
 
@@ -75,7 +76,7 @@ def test_cancel_of_a_queued_job_is_immediate(db) -> None:
     db.refresh(job)
     assert job.status == "cancelled"
     assert {r.status for r in job.runs} == {"cancelled"}
-    assert jobs.claim_run(db, job.runs[0].id, "w") is None
+    assert job_runs.claim_run(db, job.runs[0].id, "w") is None
 
 
 def test_spec_is_stored_once(db) -> None:

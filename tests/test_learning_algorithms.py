@@ -12,6 +12,7 @@ import pytest
 import torch
 from sqlalchemy import select
 
+from app.jobs import service as jobs
 from learn import registry
 from learn.common import Cancelled, MemoryCheckpoint
 from learn.files import read_policy
@@ -283,10 +284,9 @@ def test_post_jobs_accepts_the_algorithm(client, algorithm: str) -> None:
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_the_job_path_trains_evaluates_and_stores_each_algorithm(database, algorithm: str) -> None:
     """The worker's own code path (worker.runner) on PostgreSQL: train, evaluate, store, reload."""
-    from app import jobs
     from app.db import session_factory
+    from app.jobs.schemas import JobIn
     from app.models import Artifact, Job, PolicyRecord, Run
-    from app.schemas import JobIn
     from worker.runner import run_training
 
     body = JobIn(

@@ -15,8 +15,9 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 from typer.testing import CliRunner
 
-from app.cognition import curation
-from app.db import engine_for, migrate_database
+from app.db import engine_for
+from app.library import curation
+from app.migrate import migrate_database
 from app.models import Case, CaseEvent, CaseResult, Spec
 from tests.conftest import create_database, drop_database
 from tests.test_cognition import CONTAINMENT, FORMATION, file

@@ -13,10 +13,12 @@ import pytest
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from app import jobs
-from app.db import db_ago, db_now, engine_for, migrate_database, session_factory
+from app.db import db_ago, db_now, engine_for, session_factory
+from app.jobs import runs as job_runs
+from app.jobs import service as jobs
+from app.jobs.schemas import JobIn
+from app.migrate import migrate_database
 from app.models import Artifact, Run, RunStatus
-from app.schemas import JobIn
 from app.settings import get_settings
 from worker.runner import RunCheckpoint
 from worker.tasks import Watch, reap_once
@@ -39,7 +41,7 @@ def session(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Session]
 
 def claimed_run(session: Session, worker: str = ELSEWHERE) -> Run:
     job = jobs.create_job(session, JobIn(preset="formation-5", budget={"env_steps": 1000}))
-    run = jobs.claim_run(session, job.runs[0].id, worker)
+    run = job_runs.claim_run(session, job.runs[0].id, worker)
     assert run is not None
     return run
 
@@ -47,7 +49,7 @@ def claimed_run(session: Session, worker: str = ELSEWHERE) -> Run:
 def skew_host_clock(monkeypatch: pytest.MonkeyPatch, by_s: float) -> None:
     """The application host's clock, off by `by_s`: what a skewed worker or reaper would read."""
     off = timedelta(seconds=by_s)
-    monkeypatch.setattr(jobs, "utcnow", lambda: datetime.now(UTC) + off)
+    monkeypatch.setattr(job_runs, "utcnow", lambda: datetime.now(UTC) + off)
 
 
 def database_now(session: Session) -> datetime:
@@ -66,21 +68,21 @@ def test_beats_are_stamped_and_judged_by_the_database_clock(
 ) -> None:
     skew_host_clock(monkeypatch, skew_s)
     run = claimed_run(session)
-    assert jobs.heartbeat(session, run.id, ELSEWHERE)
+    assert job_runs.heartbeat(session, run.id, ELSEWHERE)
     session.refresh(run)
     assert run.heartbeat_at is not None
     assert abs((database_now(session) - run.heartbeat_at).total_seconds()) < 5
-    assert run.id not in {r.id for r in jobs.stale_runs(session)}
-    assert not jobs.holder_is_gone(session, run)
-    assert jobs.claim_run(session, run.id, "me:2:beef") is None  # a live holder keeps it
+    assert run.id not in {r.id for r in job_runs.stale_runs(session)}
+    assert not job_runs.holder_is_gone(session, run)
+    assert job_runs.claim_run(session, run.id, "me:2:beef") is None  # a live holder keeps it
 
     timeout = get_settings().heartbeat_timeout_s
     beat_at(session, run, timeout - 5)
-    assert run.id not in {r.id for r in jobs.stale_runs(session)}
+    assert run.id not in {r.id for r in job_runs.stale_runs(session)}
     beat_at(session, run, timeout + 1)
-    assert run.id in {r.id for r in jobs.stale_runs(session)}
-    assert jobs.holder_is_gone(session, run)
-    taken = jobs.claim_run(session, run.id, "me:2:beef")
+    assert run.id in {r.id for r in job_runs.stale_runs(session)}
+    assert job_runs.holder_is_gone(session, run)
+    taken = job_runs.claim_run(session, run.id, "me:2:beef")
     assert taken is not None and taken.worker == "me:2:beef" and taken.attempts == 2
 
 
@@ -90,8 +92,8 @@ def test_progress_beats_too_by_the_database_clock(
     skew_host_clock(monkeypatch, -70.0)
     run = claimed_run(session)
     beat_at(session, run, get_settings().heartbeat_timeout_s + 1)
-    jobs.record_progress(session, run.id, ELSEWHERE, 10, 1, {"fraction": 0.01})
-    assert run.id not in {r.id for r in jobs.stale_runs(session)}
+    job_runs.record_progress(session, run.id, ELSEWHERE, 10, 1, {"fraction": 0.01})
+    assert run.id not in {r.id for r in job_runs.stale_runs(session)}
 
 
 def test_a_holder_that_beats_after_it_was_judged_gone_keeps_its_run(
@@ -100,15 +102,15 @@ def test_a_holder_that_beats_after_it_was_judged_gone_keeps_its_run(
     """A stopped worker resumes between the claim's judgement and its UPDATE: the claim loses."""
     run = claimed_run(session)
     beat_at(session, run, get_settings().heartbeat_timeout_s + 1)
-    judge = jobs.holder_is_gone
+    judge = job_runs.holder_is_gone
 
     def judged_then_beats(s: Session, r: Run) -> bool:
         gone = judge(s, r)
-        assert gone and jobs.heartbeat(s, r.id, ELSEWHERE)
+        assert gone and job_runs.heartbeat(s, r.id, ELSEWHERE)
         return gone
 
-    monkeypatch.setattr(jobs, "holder_is_gone", judged_then_beats)
-    assert jobs.claim_run(session, run.id, "me:2:beef") is None
+    monkeypatch.setattr(job_runs, "holder_is_gone", judged_then_beats)
+    assert job_runs.claim_run(session, run.id, "me:2:beef") is None
     session.refresh(run)
     assert run.worker == ELSEWHERE and run.attempts == 1
 
@@ -149,16 +151,16 @@ def test_a_superseded_worker_writes_no_checkpoint_and_no_progress(database: str)
     with session_factory()() as s, s.begin():
         beat_at(s, s.get(Run, run_id), get_settings().heartbeat_timeout_s + 1)
     with session_factory()() as s, s.begin():
-        assert jobs.claim_run(s, run_id, "host-b:2:bbbb") is not None
+        assert job_runs.claim_run(s, run_id, "host-b:2:bbbb") is not None
     b = RunCheckpoint(run_id, job_id, "host-b:2:bbbb")
     b.save(b"b's checkpoint")
     RunCheckpoint(run_id, job_id, "host-a:1:aaaa").save(b"a's late checkpoint")
     assert b.load() == b"b's checkpoint"
     with session_factory()() as s, s.begin():
-        jobs.record_progress(s, run_id, "host-a:1:aaaa", 999, 9, {"fraction": 0.9})
-        assert not jobs.heartbeat(s, run_id, "host-a:1:aaaa")
+        job_runs.record_progress(s, run_id, "host-a:1:aaaa", 999, 9, {"fraction": 0.9})
+        assert not job_runs.heartbeat(s, run_id, "host-a:1:aaaa")
         run = s.get(Run, run_id)
-        jobs.finish_run(s, run, RunStatus.SUCCEEDED, metrics={"x": 1}, worker="host-a:1:aaaa")
+        job_runs.finish_run(s, run, RunStatus.SUCCEEDED, metrics={"x": 1}, worker="host-a:1:aaaa")
     with session_factory()() as s:
         run = s.get(Run, run_id)
         assert (run.status, run.worker, run.env_steps) == ("running", "host-b:2:bbbb", 0)

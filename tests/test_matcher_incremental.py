@@ -15,12 +15,13 @@ import pytest
 from sqlalchemy import delete, insert, select, update
 from sqlalchemy.orm import Session
 
-from app import specs
-from app.cognition import curation, matcher, matrix
-from app.cognition.features import FEATURE_VERSION, FEATURES, extract
-from app.cognition.library import KEEP_CHANGES, bump, state
-from app.db import engine_for, migrate_database, utcnow
+from app.db import engine_for, utcnow
+from app.library import curation, matcher, matrix
+from app.library.features import FEATURE_VERSION, FEATURES, extract
+from app.library.service import KEEP_CHANGES, bump, state
+from app.migrate import migrate_database
 from app.models import Case, CaseEvent, CaseResult, LibraryChange, LibraryState, Spec, new_id
+from app.scenarios import service as specs
 from sim.spec import ScenarioSpec, SpecError
 from tests.test_cognition import FORMATION, file
 

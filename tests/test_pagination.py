@@ -14,10 +14,11 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import insert, update
 
-from app import jobs, specs
 from app.db import utcnow
+from app.jobs import service as jobs
 from app.models import Case, CaseResult, Job, new_id
-from app.queries import MAX_OFFSET, MAX_TOTAL
+from app.pagination import MAX_OFFSET, MAX_TOTAL
+from app.scenarios import service as specs
 from cogrl.client import Client
 from learn import registry
 from tests.conftest import user_selection

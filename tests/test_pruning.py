@@ -12,14 +12,17 @@ from optuna.trial import TrialState
 from sqlalchemy import select
 from sqlalchemy.exc import OperationalError
 
-from app import jobs, specs
-from app.cognition import pruning, self_learning
-from app.cognition.budgets import DEFAULT_TARGET
-from app.cognition.library import file_result
-from app.cognition.proposals import Proposal
-from app.cognition.scoring import Score
+from app.jobs import runs as job_runs
+from app.jobs import service as jobs
+from app.library.budgets import DEFAULT_TARGET
+from app.library.proposals import Proposal
+from app.library.scoring import Score
+from app.library.service import file_result
 from app.models import Case, CaseResult, Cycle, Job, Run, RunStatus
-from app.schemas import CycleIn
+from app.scenarios import service as specs
+from app.self_learning import pruning
+from app.self_learning import service as self_learning
+from app.self_learning.schemas import CycleIn
 from learn import registry
 from learn.common import StopRule
 from learn.training import train
@@ -94,7 +97,7 @@ def finish(db: Any, run: Run, points: list[dict[str, float]], reason: str) -> No
     run.progress = {"stop": {"reason": reason, "env_steps": int(points[-1]["env_steps"])}}
     db.flush()
     metrics = {k: v for k, v in points[-1].items() if k not in ("env_steps", "updates", "wall_s")}
-    jobs.finish_run(
+    job_runs.finish_run(
         db,
         run,
         RunStatus.SUCCEEDED,

@@ -11,19 +11,24 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from app import jobs, keys, specs
-from app.cognition import transfer
-from app.cognition.control import select_configuration
+from app.artifacts import service as artifact_store
+from app.auth import keys
 from app.errors import InvalidField
+from app.jobs import runs as job_runs
+from app.jobs import service as jobs
+from app.library import warm_start as transfer
+from app.library.control import select_configuration
+from app.library.schemas import WarmStartPolicy
 from app.models import Job, PolicyRecord, RunStatus
-from app.schemas import WarmStartPolicy
+from app.policies import service as policy_access
+from app.scenarios import service as specs
 from tests.conftest import user_selection
 from tests.test_act import METRICS, policy_of, pz_body
 from tests.test_transfer import FIVE, SEVEN, TINY, Key, solved
 
 
 def published(policy: PolicyRecord) -> PolicyRecord:
-    return transfer.publish(policy, "admin-key")
+    return policy_access.publish(policy, "admin-key")
 
 
 def test_auto_passes_over_another_keys_unpublished_policy(lib: Any, blob: bytes) -> None:
@@ -42,7 +47,7 @@ def test_auto_passes_over_another_keys_unpublished_policy(lib: Any, blob: bytes)
     published(policy)
     sel = select_configuration(lib, SEVEN, hyperparameters=TINY, owns=bob.owns)
     assert sel.warm_start is not None and sel.warm_start.policy_id == policy.id
-    transfer.withdraw(policy)
+    policy_access.withdraw(policy)
     assert select_configuration(lib, SEVEN, hyperparameters=TINY, owns=bob.owns).warm_start is None
 
 
@@ -83,7 +88,7 @@ def test_naming_another_keys_unpublished_policy_reads_as_naming_none(lib: Any, b
     published(incumbent)
     sel = ask(incumbent.id, bob.owns)
     assert sel.warm_start.policy_id == incumbent.id and sel.warm_start.source == "user"
-    transfer.withdraw(incumbent)
+    policy_access.withdraw(incumbent)
     assert refusal(incumbent.id) == refusal("f" * 32)
 
 
@@ -91,8 +96,8 @@ def finished_policy(db: Any, job: Any, blob: bytes) -> PolicyRecord:
     """One of the job's two runs claimed and finished with a policy, as a worker does (the job
     stays open: only its policy's birth is looked at)."""
     run = job.runs[0]
-    assert jobs.claim_run(db, run.id, "w") is not None
-    jobs.finish_run(
+    assert job_runs.claim_run(db, run.id, "w") is not None
+    job_runs.finish_run(
         db, run, RunStatus.SUCCEEDED, metrics=METRICS, policy_blob=blob, env_steps=200, worker="w"
     )
     db.flush()
@@ -142,7 +147,7 @@ def test_the_services_policies_are_published_only_when_their_start_was(
     # A start whose policy is gone since (ON DELETE SET NULL): the lineage cannot be told.
     job = service_job(lib, "self_learning", public)
     job.warm_start_policy_id = None
-    assert not transfer.born_published(lib, job)
+    assert not policy_access.born_published(lib, job)
 
 
 def key(db: Any, scope: str, name: str) -> tuple[str, dict[str, str]]:
@@ -245,7 +250,7 @@ def test_migration_0010_publishes_the_services_chains_from_their_cold_roots(blob
 
             def made(purpose: str, start: PolicyRecord | None, owner: str | None = None) -> str:
                 job = service_job(s, purpose, start, owner)
-                art = jobs.save_artifact(
+                art = artifact_store.save_artifact(
                     s,
                     kind="policy",
                     content=blob,

@@ -17,7 +17,7 @@ from sqlalchemy import create_engine
 from sqlalchemy.orm import Session
 from typer.testing import CliRunner
 
-from app import keys
+from app.auth import keys
 from tests.conftest import TINY_HP, Stack, new_stack, wait_for
 from tests.test_act import pz_body
 from worker.cli import cli

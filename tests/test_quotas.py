@@ -15,9 +15,9 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select, update
 
-from app import keys
-from app.cognition import budgets
+from app.auth import keys
 from app.db import utcnow
+from app.library import budgets
 from app.models import Job, Run
 from app.settings import get_settings
 from sim.spec import preset

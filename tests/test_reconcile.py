@@ -10,11 +10,13 @@ from typing import Any
 import pytest
 from sqlalchemy import update
 
-from app import jobs, queue
+from app import queue
 from app.db import utcnow
+from app.jobs import runs as job_runs
+from app.jobs import service as jobs
+from app.jobs.schemas import JobIn
 from app.models import Run, ScheduleTick
-from app.schedule import claim_ticks
-from app.schemas import JobIn
+from app.self_learning.schedule import claim_ticks
 from app.settings import get_settings
 from tests.conftest import REDIS_URL, delete_queue
 
@@ -68,7 +70,7 @@ def test_lost_runs_are_the_old_queued_ones_the_broker_lacks(db: Any) -> None:
         ready={runs[0].id},
         unacked_since={runs[1].id: utcnow().timestamp(), runs[2].id: long_ago.timestamp()},
     )
-    lost = {r.id for r in jobs.lost_runs(db, held)}
+    lost = {r.id for r in job_runs.lost_runs(db, held)}
     # ready: held; freshly delivered: a worker is on it; delivered long ago and still queued: lost.
     assert lost == {runs[2].id}
 

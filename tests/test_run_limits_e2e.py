@@ -25,7 +25,7 @@ TIME_LIMIT_S = 5
 @pytest.fixture(scope="module")
 def limited(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     # A tiny time limit, and workers taken to be fast enough that the API's wall-time check
-    # (app.quotas.check_wall_time) lets a long budget in: the worker's limit is what is tried.
+    # (app.jobs.quotas.check_wall_time) lets a long budget in: the worker's limit is what is tried.
     with new_stack(
         tmp_path_factory.mktemp("limits"),
         COGRL_JOB_TIME_LIMIT_S=str(TIME_LIMIT_S),

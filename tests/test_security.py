@@ -12,7 +12,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 from typer.testing import CliRunner
 
-from app import keys
+from app.auth import keys
 from app.models import ApiKey, Artifact, Cycle, Job, PolicyRecord, Run
 from app.settings import DEFAULT_SECRET, Settings, get_settings
 from tests.conftest import REDIS_URL
@@ -312,7 +312,7 @@ def test_a_session_cookie_with_a_non_ascii_digit_is_a_401(keyed: TestClient, db:
 
 
 def test_act_agent_names_with_non_ascii_digits_are_names_not_numbers() -> None:
-    from app.inference import _agent_order
+    from app.policies.inference import _agent_order
 
     assert _agent_order("agent_2") == (2, "agent")
     assert _agent_order("agent_²") == (1 << 30, "agent_²")

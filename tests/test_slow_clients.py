@@ -18,7 +18,7 @@ import pytest
 from sqlalchemy import create_engine
 from sqlalchemy.orm import Session
 
-from app import keys
+from app.auth import keys
 from tests.conftest import Stack, new_stack
 
 pytestmark = pytest.mark.e2e

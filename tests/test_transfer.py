@@ -9,14 +9,18 @@ from typing import Any
 
 import pytest
 
-from app import jobs, specs
-from app.cognition import proposals, transfer
-from app.cognition.control import select_configuration
-from app.cognition.library import evidence, file_result, history
-from app.cognition.scoring import Score
+from app.artifacts import service as artifact_store
 from app.errors import InvalidField
+from app.jobs import service as jobs
+from app.jobs.schemas import JobIn
+from app.library import proposals
+from app.library import warm_start as transfer
+from app.library.control import select_configuration
+from app.library.schemas import WarmStart, WarmStartPolicy
+from app.library.scoring import Score
+from app.library.service import evidence, file_result, history
 from app.models import Case, Job, PolicyRecord
-from app.schemas import JobIn, WarmStart, WarmStartPolicy
+from app.scenarios import service as specs
 from learn import registry
 from sim.spec import ScenarioSpec
 from tests.conftest import TINY_HP, user_selection
@@ -27,7 +31,7 @@ TINY = dict(TINY_HP)
 
 
 class Key:
-    """A viewer that owns the jobs of one key (app.auth.Principal's rule for a non-admin key)."""
+    """A viewer that owns the jobs of one key (app.auth.service.Principal's rule for a non-admin key)."""
 
     def __init__(self, key_id: str) -> None:
         self.key_id = key_id
@@ -63,7 +67,7 @@ def solved(
         purpose="online",
         owner=owner,
     )
-    art = jobs.save_artifact(
+    art = artifact_store.save_artifact(
         db,
         kind="policy",
         content=blob,
@@ -247,7 +251,7 @@ def test_self_learning_proposes_the_other_start(lib, blob) -> None:
     assert moved[0].warm_start.policy_id == policy.id and moved[0].warm_start.case_id == five.id
     assert moved[0].hyperparameters == seven.hyperparameters
     # The cycle's job for it starts from the policy.
-    from app.cognition import self_learning
+    from app.self_learning import service as self_learning
 
     cycle, _ = self_learning.start_cycle(
         lib,

@@ -14,10 +14,13 @@ from fastapi.testclient import TestClient
 from markupsafe import escape
 from sqlalchemy import delete
 
-from app import jobs, keys
-from app.cognition.library import bump
+from app.artifacts import service as artifact_store
+from app.auth import keys
+from app.jobs import runs as job_runs
+from app.jobs import service as jobs
+from app.jobs.schemas import JobIn
+from app.library.service import bump
 from app.models import Case, CaseEvent, CaseResult, Cycle, Job
-from app.schemas import JobIn
 from app.web import job_view
 from tests.conftest import keyed_app
 from worker.attention_maps import store_attention
@@ -93,8 +96,8 @@ def finished_job(
         owner=owner,
     )
     for i, run in enumerate(list(job.runs)):
-        assert jobs.claim_run(db, run.id, "w") is not None
-        jobs.save_artifact(
+        assert job_runs.claim_run(db, run.id, "w") is not None
+        artifact_store.save_artifact(
             db,
             kind="picture",
             content=b"<svg xmlns='http://www.w3.org/2000/svg'></svg>",
@@ -105,7 +108,7 @@ def finished_job(
         )
         if attention:
             store_attention(db, attention_doc(), job.id, run.id)
-        jobs.finish_run(
+        job_runs.finish_run(
             db,
             run,
             "succeeded",
@@ -260,7 +263,7 @@ def job_with_a_target(db: Any) -> Job:
     restart 0 has trained 8,000 env steps in 40 s and reached 78 % on its curve, restart 1 waits."""
     job = jobs.create_job(db, JobIn(preset="formation-5", restarts=2))
     first = min(job.runs, key=lambda r: r.restart)
-    assert jobs.claim_run(db, first.id, "w") is not None
+    assert job_runs.claim_run(db, first.id, "w") is not None
     point = {"env_steps": 8000, "success_rate": 78.0, "mean_reward": -0.3}
     first.env_steps, first.curve = 8000, [{**point, "success_rate": 40.0}, point]
     first.progress = {"env_steps": 8000, "wall_s": 40.0, "evaluation": point}
@@ -273,9 +276,9 @@ def finish_with_stops(db: Any, job: Job, stops: list[dict[str, Any]]) -> Job:
     """Every restart finished as the worker leaves it: the stop rule's outcome in its progress."""
     for run, stop in zip(sorted(job.runs, key=lambda r: r.restart), stops, strict=True):
         if run.status == "queued":
-            assert jobs.claim_run(db, run.id, "w") is not None
+            assert job_runs.claim_run(db, run.id, "w") is not None
         run.progress = {**(run.progress or {}), "stop": {**stop, "checks": [{"met": True}]}}
-        jobs.finish_run(
+        job_runs.finish_run(
             db,
             run,
             "succeeded",
@@ -417,7 +420,7 @@ def test_new_job_algorithms_and_self_learning_pages(web: TestClient, lib: Any) -
         for p in entry.space():
             assert f">{p['name']}<" in algos
     finished_job(lib, "formation-5")
-    from app.cognition import self_learning
+    from app.self_learning import service as self_learning
 
     cycle, _ = self_learning.start_cycle(
         lib, plan=self_learning.make_plan(None), trigger="api", actor="local"

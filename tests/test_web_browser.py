@@ -256,7 +256,7 @@ def test_with_keys_on_a_key_logs_in_and_out(browser: Any, stack: Stack) -> None:
     writes from the pages carry the CSRF header, and logging out ends it."""
     from sqlalchemy.orm import Session
 
-    from app import keys
+    from app.auth import keys
     from app.db import engine_for
 
     with Session(engine_for(stack.env["DATABASE_URL"])) as s:

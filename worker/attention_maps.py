@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from app import jobs
+from app.artifacts import service as artifact_store
 from learn.training import evaluate, load_policy
 from sim.evaluation import test_seeds
 from sim.observation import CHANNELS, Obs
@@ -97,7 +97,7 @@ def store_attention(session: Session, content: bytes | None, job_id: str, run_id
     """Artifact "attention" of the run (found again by run_id and kind)."""
     if content is None:
         return
-    jobs.save_artifact(
+    artifact_store.save_artifact(
         session,
         kind="attention",
         content=content,

@@ -18,7 +18,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from app.db import migrate_database
+from app.migrate import migrate_database
 from app.settings import get_settings
 from app.web.job_view import STOP_LABELS, duration, percent
 from cogrl.client import TERMINAL, ApiError, Client, Job
@@ -100,7 +100,7 @@ def worker_argv(concurrency: int | None = None) -> list[str]:
 
 def beat_argv() -> list[str]:
     """Beat, embedded in a one-process worker that runs the housekeeping queue: the reaper never
-    waits behind training. Two of them are safe (app.schedule claims each tick once)."""
+    waits behind training. Two of them are safe (app.self_learning.schedule claims each tick once)."""
     settings = get_settings()
     schedule = settings.data_dir.resolve() / "celerybeat-schedule"
     return _celery(
@@ -145,7 +145,7 @@ def keys_create(
     name: Annotated[str, typer.Option(help="a label, e.g. who holds it")] = "",
 ) -> None:
     """Create a key and print it once (it cannot be shown again)."""
-    from app import keys
+    from app.auth import keys
     from app.db import session_factory
 
     if scope not in keys.SCOPES:
@@ -163,7 +163,7 @@ def keys_create(
 @keys_cli.command("list")
 def keys_list() -> None:
     """List keys (ids, scopes, names, last use); never the keys themselves."""
-    from app import keys
+    from app.auth import keys
     from app.db import session_factory
 
     with session_factory()() as session:
@@ -186,7 +186,7 @@ def keys_revoke(
     key_id: Annotated[str, typer.Argument(help="the id `cogrl keys list` shows")],
 ) -> None:
     """Revoke a key: its requests and sessions are refused from now on."""
-    from app import keys
+    from app.auth import keys
     from app.db import session_factory
 
     with session_factory()() as session, session.begin():

@@ -15,7 +15,7 @@ from rich.table import Table
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.cognition import curation
+from app.library import curation
 from app.models import TERMINAL, Job
 from learn import registry
 
@@ -101,8 +101,8 @@ def seed(
     timeout: Annotated[float, typer.Option(help="seconds to wait for the workers")] = 7 * 86400,
 ) -> None:
     """Build a starting library by training on the presets: real jobs (purpose 'seed'), nothing shipped."""
-    from app.cognition.self_learning import send_runs
     from app.db import session_factory
+    from app.self_learning.service import send_runs
     from sim.spec import PRESETS
 
     names = preset or list(curation.PAPER_PRESETS)

@@ -17,8 +17,8 @@ from rich.console import Console
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
-from app import inference
 from app.models import Artifact
+from app.policies import inference
 from worker.cli_library import UrlOpt  # the --database-url of every database command
 
 # learn.files (torch) is imported where a conversion runs: every `cogrl` command imports this

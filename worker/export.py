@@ -27,8 +27,10 @@ import torch
 from sqlalchemy.orm import Session
 from torch import nn
 
-from app import inference, jobs, specs
+from app.artifacts import service as artifact_store
 from app.models import Artifact, PolicyRecord
+from app.policies import inference
+from app.scenarios import service as specs
 from learn import registry
 from learn.common import observation_mismatch
 from learn.contract import (
@@ -51,7 +53,7 @@ from sim.state import N_ACTIONS
 
 log = logging.getLogger("cogrl.worker")
 OPSET = 17
-# Artifact kinds and media types (the API serves them; app.inference reads the ONNX one).
+# Artifact kinds and media types (the API serves them; app.policies.inference reads the ONNX one).
 KINDS = {
     "onnx": ("onnx", "application/octet-stream", "onnx"),
     "torchscript": ("torchscript", "application/octet-stream", "torchscript.pt"),
@@ -289,7 +291,7 @@ def store_exports(
     if files is None:
         return
     if isinstance(files, str):
-        jobs.save_artifact(
+        artifact_store.save_artifact(
             session,
             kind=inference.EXPORT_ERROR,
             content=inference.export_error_content(files),
@@ -301,7 +303,7 @@ def store_exports(
         return
     for fmt, content in (("onnx", files.onnx), ("torchscript", files.torchscript)):
         kind, media, ext = KINDS[fmt]
-        jobs.save_artifact(
+        artifact_store.save_artifact(
             session,
             kind=kind,
             content=content,
@@ -314,9 +316,9 @@ def store_exports(
 
 def has_exports(session: Session, policy: PolicyRecord) -> bool:
     """Files, or a failure this exporter recorded (an older exporter's failure is tried again)."""
-    if jobs.newest_run_artifact(session, policy.run_id, "onnx") is not None:
+    if artifact_store.newest_run_artifact(session, policy.run_id, "onnx") is not None:
         return True
-    error = jobs.newest_run_artifact(session, policy.run_id, inference.EXPORT_ERROR)
+    error = artifact_store.newest_run_artifact(session, policy.run_id, inference.EXPORT_ERROR)
     return error is not None and inference.export_error_reason(error.content) is not None
 
 

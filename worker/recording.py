@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from sqlalchemy.orm import Session
 
-from app import jobs
+from app.artifacts import service as artifact_store
 from learn.training import evaluate, load_policy
 from sim.episode import MEDIA_TYPE, save_episode
 from sim.evaluation import validation_seeds
@@ -43,7 +43,7 @@ def store_episode(session: Session, files: EpisodeFiles | None, job_id: str, run
     """Artifacts "episode" and "picture" of the run (found again by run_id, kind and media type)."""
     if files is None:
         return
-    jobs.save_artifact(
+    artifact_store.save_artifact(
         session,
         kind="episode",
         content=files.episode,
@@ -53,7 +53,7 @@ def store_episode(session: Session, files: EpisodeFiles | None, job_id: str, run
         run_id=run_id,
     )
     for fmt, content in files.pictures.items():
-        jobs.save_artifact(
+        artifact_store.save_artifact(
             session,
             kind="picture",
             content=content,

@@ -22,11 +22,14 @@ from typing import Any, TypeVar
 
 from celery.exceptions import SoftTimeLimitExceeded
 
-from app import jobs, specs
-from app.cognition import pruning
+from app.artifacts import service as artifact_store
 from app.db import session_factory
 from app.errors import TRANSIENT_DB_ERRORS
+from app.jobs import runs as job_runs
+from app.jobs import service as jobs
 from app.models import Artifact, Job, PolicyRecord, Run, RunStatus
+from app.scenarios import service as specs
+from app.self_learning import pruning
 from app.settings import get_settings
 from learn.common import Cancelled, Progress, StopRule
 from learn.registry import InvalidRun
@@ -94,7 +97,7 @@ class Heartbeat(threading.Thread):
         while not self.stopping.wait(self.interval_s):
             try:
                 with session_factory()() as session, session.begin():
-                    ours = jobs.heartbeat(session, self.run_id, self.worker)
+                    ours = job_runs.heartbeat(session, self.run_id, self.worker)
             except Exception as exc:  # the database is away: beat again next time
                 if failing_since is None:
                     failing_since = time.monotonic()
@@ -138,11 +141,11 @@ class RunCheckpoint:
             with session_factory()() as session, session.begin():
                 # The beat locks the row till commit, and only while the run is ours: a worker
                 # superseded between a check and its write would overwrite the new holder's file.
-                if not jobs.heartbeat(session, self.run_id, self.worker):
+                if not job_runs.heartbeat(session, self.run_id, self.worker):
                     return
                 run = session.get(Run, self.run_id)
                 assert run is not None  # the beat above matched it
-                art = jobs.save_artifact(
+                art = artifact_store.save_artifact(
                     session,
                     kind="checkpoint",
                     content=blob,
@@ -193,7 +196,7 @@ class Reporter:
         }
         try:
             with session_factory()() as session, session.begin():
-                stop = jobs.record_progress(
+                stop = job_runs.record_progress(
                     session, self.run_id, self.worker, p.env_steps, p.updates, body
                 )
         except TRANSIENT_DB_ERRORS as exc:
@@ -240,11 +243,11 @@ def warm_start_weights(session: Any, job: Job) -> bytes | None:
 
 def run_training(run_id: str) -> str:
     settings = get_settings()
-    me = jobs.worker_name()
+    me = job_runs.worker_name()
 
     def claim() -> Run | None:
         with session_factory()() as session, session.begin():
-            return jobs.claim_run(session, run_id, me)
+            return job_runs.claim_run(session, run_id, me)
 
     run = with_db_retry(claim, f"claim of run {run_id}")
     if run is None:
@@ -268,7 +271,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
                 _close(
                     run_id,
                     "cancel",
-                    lambda s, r: jobs.finish_run(
+                    lambda s, r: job_runs.finish_run(
                         s, r, RunStatus.CANCELLED, worker=me, error="cancelled before it started"
                     ),
                 )
@@ -322,7 +325,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
         _close(
             run_id,
             "cancel",
-            lambda s, r: jobs.finish_run(
+            lambda s, r: job_runs.finish_run(
                 s, r, RunStatus.CANCELLED, worker=me, error="cancelled by request"
             ),
         )
@@ -348,7 +351,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
                 f"hit the time limit of {limit:,} s (COGRL_JOB_TIME_LIMIT_S) "
                 f"at env step {r.env_steps:,}"
             )
-            jobs.finish_run(
+            job_runs.finish_run(
                 s,
                 r,
                 RunStatus.FAILED,
@@ -365,7 +368,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             _close(
                 run_id,
                 "failure",
-                lambda s, r: jobs.finish_run(
+                lambda s, r: job_runs.finish_run(
                     s,
                     r,
                     RunStatus.FAILED,
@@ -377,7 +380,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
 
     def succeed(session: Any, run: Run) -> None:
         # The beat locks the row while it is ours, so the files below are ours too or not written.
-        if not jobs.heartbeat(session, run_id, me):
+        if not job_runs.heartbeat(session, run_id, me):
             return  # taken over meanwhile: the new holder files the result
         store_episode(session, files, job_id, run_id)
         store_attention(session, attention, job_id, run_id)
@@ -388,7 +391,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             "kept_at": outcome.kept_at,
             "stop": outcome.stop,
         }
-        jobs.finish_run(
+        job_runs.finish_run(
             session,
             run,
             RunStatus.SUCCEEDED,
@@ -418,7 +421,7 @@ def _requeue(run_id: str, me: str, error: str, preempted: bool = False) -> bool:
             with session.begin():
                 run = session.get(Run, run_id)
                 assert run is not None  # claimed by this worker; nothing deletes a run
-                ok = jobs.requeue_run(session, run, error, worker=me, preempted=preempted)
+                ok = job_runs.requeue_run(session, run, error, worker=me, preempted=preempted)
             if ok:
                 jobs.send_runs(session, [run_id])
             return ok

@@ -8,10 +8,11 @@ from datetime import datetime, timedelta
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app import jobs, queue
-from app.cognition import self_learning
+from app import queue
 from app.db import db_now, session_factory
 from app.errors import TRANSIENT_DB_ERRORS
+from app.jobs import runs as job_runs
+from app.jobs import service as jobs
 from app.models import PolicyRecord, RunStatus
 from app.queue import (
     EXPORT_POLICY,
@@ -21,7 +22,8 @@ from app.queue import (
     TRAIN_RUN,
     celery_app,
 )
-from app.schedule import claim_ticks
+from app.self_learning import service as self_learning
+from app.self_learning.schedule import claim_ticks
 from app.settings import get_settings
 from worker.runner import run_training
 
@@ -67,13 +69,13 @@ def export_policy(policy_id: str) -> str:
 def self_learning_start() -> str | None:
     """Beat: start a self-learning cycle with the settings' plan, unless one is under way.
 
-    Once per interval whatever beat does (two beats, a restarted one): app.schedule claims the tick."""
+    Once per interval whatever beat does (two beats, a restarted one): app.self_learning.schedule claims the tick."""
     with session_factory()() as session:
         if not claim_ticks(
             session,
             "self_learning",
             get_settings().self_learning_interval_s or 3600.0,
-            claimed_by=jobs.worker_name(),
+            claimed_by=job_runs.worker_name(),
             catch_up=1,
         ):
             return None
@@ -140,12 +142,12 @@ WATCH = Watch()
 
 @app.task(name=REAP, ignore_result=True)
 def reap() -> dict[str, int]:
-    """Housekeeping on beat, once per tick however many beats send it (app.schedule)."""
+    """Housekeeping on beat, once per tick however many beats send it (app.self_learning.schedule)."""
     settings = get_settings()
     try:
         with session_factory()() as session:
             ticks = claim_ticks(
-                session, "reap", settings.reaper_interval_s, claimed_by=jobs.worker_name()
+                session, "reap", settings.reaper_interval_s, claimed_by=job_runs.worker_name()
             )
             now = session.scalar(select(db_now()))
             assert now is not None  # a SELECT of one expression returns one row
@@ -172,11 +174,11 @@ def reap_once(session: Session, judge_silence: bool = True) -> dict[str, int]:
     `judge_silence` False: the reaper has not watched a whole heartbeat timeout (Watch), so no
     run is requeued for silence this tick; the rest of the housekeeping goes on."""
     counts = {"requeued": 0, "failed": 0, "sent": 0, "resent": 0}
-    for run in jobs.stale_runs(session) if judge_silence else []:
-        if jobs.requeue_run(session, run, error="worker stopped reporting"):
+    for run in job_runs.stale_runs(session) if judge_silence else []:
+        if job_runs.requeue_run(session, run, error="worker stopped reporting"):
             counts["requeued"] += 1
         else:
-            jobs.finish_run(
+            job_runs.finish_run(
                 session,
                 run,
                 RunStatus.FAILED,
@@ -184,10 +186,10 @@ def reap_once(session: Session, judge_silence: bool = True) -> dict[str, int]:
             )
             counts["failed"] += 1
     session.commit()
-    counts["sent"] = jobs.send_runs(session, [r.id for r in jobs.undispatched_runs(session)])
+    counts["sent"] = jobs.send_runs(session, [r.id for r in job_runs.undispatched_runs(session)])
     held = queue.held_runs()
     if held is not None:
-        lost = jobs.lost_runs(session, held)
+        lost = job_runs.lost_runs(session, held)
         if lost:
             log.warning("the broker lost %d queued run(s); sending them again", len(lost))
             counts["resent"] = jobs.send_runs(session, [r.id for r in lost])

@@ -18,7 +18,7 @@ STOP_LABELS: dict[str, str] = {
     "recalled": "recalled, not trained",
     "pruned": "pruned",
 }
-# The order and the names of the selection's reasons (app.cognition.control.with_budget).
+# The order and the names of the selection's reasons (app.library.control.with_budget).
 WHY_LABELS: dict[str, str] = {
     "algorithm": "algorithm",
     "hyperparameters": "hyperparameters",

@@ -25,16 +25,20 @@ from fastapi.security import HTTPAuthorizationCredentials
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
-from app import jobs as job_service
-from app import queries
-from app.auth import Principal, bearer, current_principal
-from app.cognition import importance, matcher
-from app.cognition.budgets import DEFAULT_TARGET
-from app.cognition.library import state_token
-from app.cognition.self_learning import cycle_view
+from app import pagination as queries
+from app.artifacts import service as artifact_store
+from app.auth.service import Principal, bearer, current_principal
 from app.db import by_id
 from app.deps import SessionDep
-from app.errors import CogrlError, Invalid, as_validation_error, http_status
+from app.errors import CogrlError, Invalid
+from app.http_errors import as_validation_error, http_status
+from app.jobs import queries as job_queries
+from app.jobs import service as job_service
+from app.jobs.schemas import JobOut
+from app.library import importance, matcher
+from app.library import queries as library_queries
+from app.library.budgets import DEFAULT_TARGET
+from app.library.service import state_token
 from app.models import (
     JOB_STATUSES,
     TERMINAL,
@@ -45,7 +49,10 @@ from app.models import (
     JobStatusName,
     PolicyRecord,
 )
-from app.schemas import JobOut, PresetName
+from app.policies import service as policy_access
+from app.scenarios.schemas import PresetName
+from app.self_learning import queries as cycle_queries
+from app.self_learning.service import cycle_view
 from app.settings import get_settings
 from app.web import charts, job_view
 from learn import registry
@@ -212,7 +219,7 @@ templates.env.filters.update(when=_fmt_time, num=_num)
 
 
 def curves_of(session: SessionDep, job_id: str) -> list[list[dict[str, Any]]]:
-    return [curve for _, curve in queries.restart_curves(session, job_id)]
+    return [curve for _, curve in job_queries.restart_curves(session, job_id)]
 
 
 def curve_charts(curves: list[list[dict[str, Any]]]) -> list[Any]:
@@ -240,12 +247,12 @@ def policy_assets(
     policy = session.get(PolicyRecord, policy_id)
     if policy is None:
         return None
-    if job_service.find_policy_for(session, principal, policy.id) is None:  # shown, not opened
+    if policy_access.find_policy_for(session, principal, policy.id) is None:  # shown, not opened
         return {"id": policy.id, "hidden": True}
-    kinds = queries.artifact_kinds(session, policy.run_id)
+    kinds = artifact_store.artifact_kinds(session, policy.run_id)
     attention = None
     if "attention" in kinds:
-        art = job_service.newest_run_artifact(session, policy.run_id, "attention")
+        art = artifact_store.newest_run_artifact(session, policy.run_id, "attention")
         doc = json.loads(art.content) if art is not None else None
         if doc:
             attention = {
@@ -314,7 +321,7 @@ CaseSort = Literal[
 
 
 # The library's count and chart change only when the library does, and every write to a case
-# changes library_state's token (app.cognition.library.bump): they are kept per token and filter,
+# changes library_state's token (app.library.service.bump): they are kept per token and filter,
 # so a page view costs one primary-key read for them instead of a pass over every case.
 _summaries: dict[
     tuple[Any, ...], tuple[int, dict[str, list[tuple[int, float, int]]], list[str]]
@@ -329,13 +336,13 @@ def _library_summary(
     if key in _summaries:
         return _summaries[key]
     # One pass: the chart's groups also count the cases (their sum is the total).
-    grouped = queries.outcome_groups(session, where)
+    grouped = library_queries.outcome_groups(session, where)
     series: dict[str, list[tuple[int, float, int]]] = {}
     total = sum(int(row[3]) for row in grouped)
     for alg, n, mean, count in grouped:
         if n is not None and mean is not None:
             series.setdefault(alg, []).append((int(n), float(mean), int(count)))
-    algorithms = sorted(set(registry.ALGORITHMS) | queries.case_algorithms(session))
+    algorithms = sorted(set(registry.ALGORITHMS) | library_queries.case_algorithms(session))
     if len(_summaries) >= _SUMMARIES_KEPT:
         _summaries.clear()
     _summaries[key] = (total, series, algorithms)
@@ -365,7 +372,7 @@ def cases_page(
     if (
         algorithm
         and algorithm not in registry.ALGORITHMS
-        and not queries.algorithm_in_library(session, algorithm)
+        and not library_queries.algorithm_in_library(session, algorithm)
     ):
         raise RequestValidationError(
             [
@@ -376,11 +383,11 @@ def cases_page(
                 }
             ]
         )
-    where = queries.case_filters(kind, algorithm, origin, status, n_min, n_max)
+    where = library_queries.case_filters(kind, algorithm, origin, status, n_min, n_max)
     total, series, algorithms = _library_summary(
         session, (kind, algorithm, origin, status, n_min, n_max), where
     )
-    rows = queries.case_rows(
+    rows = library_queries.case_rows(
         session, where, sort, order, per_page, queries.page_offset(page, per_page)
     )
     pages = queries.page_count(total, per_page)
@@ -424,7 +431,7 @@ def case_page(
     case = by_id(session, Case, case_id)
     if case is None:
         raise PageError(404, f"case {case_id[:64]} not found")
-    results = queries.case_history(
+    results = library_queries.case_history(
         session,
         case.id,
         HISTORY_PER_PAGE,
@@ -433,11 +440,11 @@ def case_page(
     )
     best = session.get(CaseResult, case.best_result_id) if case.best_result_id else None
     # Neighbours as cognitive control sees them: the active library, scaled kND distance. The
-    # matcher follows a change by its changed rows (app.cognition.matcher), so this is current.
+    # matcher follows a change by its changed rows (app.library.matcher), so this is current.
     snap = matcher.snapshot(session)
     found = matcher.nearest(snap, case.features, 6, exclude=[case.id])[:5]
-    near = queries.cases_by_id(session, [m.case_id for m in found])
-    specs = queries.spec_bodies(session, list(near))
+    near = library_queries.cases_by_id(session, [m.case_id for m in found])
+    specs = library_queries.spec_bodies(session, list(near))
     neighbours = [
         {"match": m, "case": near[m.case_id], "body": specs.get(m.case_id, {})}
         for m in found
@@ -466,14 +473,14 @@ def case_page(
         curves=curve_charts(curves),
         policy=policy_assets(session, policy_id, principal),
         library_size=len(snap),
-        lineage=queries.lineage(session, best_job),
+        lineage=library_queries.lineage(session, best_job),
     )
 
 
 def _jobs_context(
     session: SessionDep, principal: Principal, status: str | None, page: int, per_page: int
 ) -> dict[str, Any]:
-    listing = queries.list_jobs(
+    listing = job_queries.list_jobs(
         session, per_page, queries.page_offset(page, per_page), owner=principal.owner, status=status
     )
     return {
@@ -641,14 +648,14 @@ def self_learning_page(
     per_page: Annotated[int, Query(ge=1, le=100)] = 10,
 ) -> HTMLResponse:
     settings = get_settings()
-    listing = queries.list_cycles(session, per_page, queries.page_offset(page, per_page))
+    listing = cycle_queries.list_cycles(session, per_page, queries.page_offset(page, per_page))
     rows, total = listing.items, listing.total
     interval = settings.self_learning_interval_s or 0
     next_tick = None
     if interval > 0:
         now = datetime.now(UTC).timestamp()
         next_tick = datetime.fromtimestamp((now // interval + 1) * interval, UTC)
-    running = any(c.status == CycleStatus.RUNNING for c in rows) or queries.any_cycle_running(
+    running = any(c.status == CycleStatus.RUNNING for c in rows) or cycle_queries.any_cycle_running(
         session
     )
     return render(
@@ -665,5 +672,5 @@ def self_learning_page(
         running=running,
         settings=settings,
         url=lambda **kw: page_url(request, **kw),
-        active_cases=queries.count_active_cases(session),
+        active_cases=library_queries.count_active_cases(session),
     )

@@ -10,8 +10,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from app.cognition import matcher
-from app.cognition.features import FEATURES
+from app.library import matcher
+from app.library.features import FEATURES
 
 
 def timed(f: Callable[[], object], reps: int = 20) -> tuple[float, float]:

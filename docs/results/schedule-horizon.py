@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from app.cognition.budgets import MARGIN, _round_up, size_fit
+from app.library.budgets import MARGIN, _round_up, size_fit
 from learn.common import StopRule
 from learn.training import train
 from sim import preset

@@ -5,7 +5,7 @@ Revises: 0005
 Create Date: 2026-12-16 13:30:00
 
 One row per `library_state.version`, so that a matcher updates its matrix from the changed rows
-instead of reloading every case (app.cognition.matcher). The current version gets a row without
+instead of reloading every case (app.library.matcher). The current version gets a row without
 case ids: a matcher that loaded it can go on from there incrementally.
 """
 

@@ -4,7 +4,7 @@ Revision ID: 0009
 Revises: 0008
 Create Date: 2026-12-23 21:10:00
 
-A job's budget became a cap that the library may propose (app/cognition/budgets.py): its runs
+A job's budget became a cap that the library may propose (app/library/budgets.py): its runs
 stop once the target is confirmed or on a plateau. `budget_env_steps` stays the cap;
 `schedule_env_steps` is what epsilon and learning-rate decay run over (NULL: the cap, as every
 job before this revision); `target` is the stop rule (NULL: train to the cap).

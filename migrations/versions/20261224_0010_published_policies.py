@@ -23,7 +23,7 @@ down_revision = "0009"
 branch_labels = None
 depends_on = None
 
-# The rule of app.cognition.transfer.born_published, in SQL: a policy of the service's own job
+# The rule of app.policies.service.born_published, in SQL: a policy of the service's own job
 # (no owner; seeding or self-learning) that started from random weights (no warm start in its
 # selection) or from a published policy. A start deleted since (the key SET NULL, the selection
 # still naming it) has a lineage no one can tell: private.

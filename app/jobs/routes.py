@@ -1,0 +1,118 @@
+"""The online process over REST: submit, watch, list and cancel jobs. A key sees only its own."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Response
+from fastapi import status as http
+
+from app.auth.service import Reader, Submitter
+from app.deps import Cursor, Limit, Offset, SessionDep
+from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, ErrorOut
+from app.jobs import idempotency, service
+from app.jobs import queries as job_queries
+from app.jobs.schemas import CurvesOut, JobIn, JobOut
+from app.models import JobStatusName
+from app.pagination import Page
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=AUTH_RESPONSES)
+
+
+IdempotencyHeader = Annotated[
+    str | None,
+    Header(
+        alias=idempotency.HEADER,
+        max_length=idempotency.MAX_KEY_LENGTH,
+        description="any unique string (a UUID): the same key and body within 24 h answer the same job, "
+        "once; the same key with another body is a 409",
+    ),
+]
+
+
+@router.post(
+    "",
+    status_code=http.HTTP_202_ACCEPTED,
+    response_model=JobOut,
+    operation_id="submit_job",
+    responses={
+        **BODY_RESPONSES,
+        409: {"model": ErrorOut, "description": "Idempotency-Key reused with another body"},
+    },
+)
+def submit_job(
+    body: JobIn,
+    session: SessionDep,
+    principal: Submitter,
+    response: Response,
+    idempotency_key: IdempotencyHeader = None,
+) -> JobOut:
+    """Perceive, extract features, select (a*, lambda*), and queue the job's restarts.
+
+    202 means the job's rows are committed: it will run. If the broker is down the restarts wait
+    in the database and the reaper sends them once it is back. With an `Idempotency-Key` a
+    repeated request answers the first one's job (header `Idempotent-Replayed: true`)."""
+    if idempotency_key is None:
+        job = service.create_job(session, body, owner=principal.key_id, viewer=principal)
+        session.commit()  # enqueue only after the rows exist
+        created = True
+    else:
+        job, created = idempotency.submit(session, body, principal, idempotency_key)
+    if created:
+        service.send_runs(session, [r.id for r in job.runs])
+    else:
+        session.refresh(job)
+        for run in job.runs:
+            session.refresh(run)
+        response.headers["Idempotent-Replayed"] = "true"
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
+    return JobOut.of(job)
+
+
+@router.get("", response_model=Page[JobOut], operation_id="list_jobs", responses=QUERY_RESPONSES)
+def list_jobs(
+    session: SessionDep,
+    principal: Reader,
+    limit: Limit = 20,
+    offset: Offset = 0,
+    cursor: Cursor = None,
+    status: Annotated[JobStatusName | None, Query()] = None,
+) -> Page[JobOut]:
+    """Jobs, newest first (a key's own; an admin's: all)."""
+    page = job_queries.list_jobs(session, limit, offset, principal.owner, status, cursor)
+    return Page[JobOut].of(page, [JobOut.of(j) for j in page.items], limit, offset)
+
+
+@router.get("/{job_id}", response_model=JobOut, operation_id="get_job", responses=NOT_FOUND)
+def get_job(job_id: str, session: SessionDep, principal: Reader) -> JobOut:
+    """Status, live progress and, at the end, the result."""
+    job = service.get_job_for(session, principal, job_id)
+    session.refresh(job)
+    for run in job.runs:
+        session.refresh(run)
+    return JobOut.of(job)
+
+
+@router.get(
+    "/{job_id}/curves", response_model=CurvesOut, operation_id="get_job_curves", responses=NOT_FOUND
+)
+def get_job_curves(job_id: str, session: SessionDep, principal: Reader) -> dict:
+    """Learning curves of every restart (validation success and reward against env steps)."""
+    job = service.get_job_for(session, principal, job_id)
+    return {
+        "job_id": job.id,
+        "restarts": [
+            {"restart": r, "curve": c} for r, c in job_queries.restart_curves(session, job.id)
+        ],
+    }
+
+
+@router.post(
+    "/{job_id}/cancel", response_model=JobOut, operation_id="cancel_job", responses=NOT_FOUND
+)
+def cancel_job(job_id: str, session: SessionDep, principal: Submitter) -> JobOut:
+    """Cancel: queued restarts stop now, running ones at their next progress report."""
+    job = service.cancel_job(session, service.get_job_for(session, principal, job_id))
+    session.commit()
+    session.refresh(job)
+    return JobOut.of(job)

@@ -1,0 +1,209 @@
+"""A job as the API takes it and answers it, with its runs, progress and curves."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+)
+
+from app.library.schemas import (
+    AlgorithmName,
+    BudgetIn,
+    HyperparameterOverrides,
+    TargetField,
+    WarmStartIn,
+)
+from app.models import TERMINAL, Job, Run
+from app.scenarios.schemas import ScenarioIn, SpecOut
+from app.settings import get_settings
+
+
+class JobIn(ScenarioIn):
+    algorithm: AlgorithmName = "auto"
+    hyperparameters: HyperparameterOverrides = None
+    warm_start: WarmStartIn = "auto"
+    budget: BudgetIn | None = Field(
+        None,
+        description="the most env steps per restart; unset: cognitive control proposes one "
+        "from the library (selection.budget)",
+    )
+    target: TargetField = None
+    restarts: int = Field(
+        1,
+        ge=1,
+        description="independent restarts with their own seeds; capped by COGRL_MAX_RESTARTS",
+        json_schema_extra={"maximum": get_settings().max_restarts},
+    )
+    seed: int = Field(
+        0, ge=0, le=2**31 - 1, description="base seed; restart r trains with a seed derived from it"
+    )
+    eval_episodes: int | None = Field(
+        None, ge=1, le=1000, description="validation episodes per restart (default 30)"
+    )
+
+
+class RunOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    restart: int
+    seed: int
+    status: str
+    env_steps: int
+    updates: int
+    attempts: int
+    latest_evaluation: dict[str, Any] | None = None
+    metrics: dict[str, Any] | None = None
+    error: str | None = None
+    stop: dict[str, Any] | None = Field(
+        None,
+        description="why the run stopped training (target_met, plateau, budget_spent, recalled) and when",
+    )
+    eta_s: float | None = Field(None, description="estimated seconds of training left")
+
+    @classmethod
+    def of(cls, run: Run, eta_s: float | None = None) -> RunOut:
+        progress = run.progress or {}
+        stop = progress.get("stop")
+        if stop:
+            # The confirmation that stopped it (fresh validation episodes), not the curve's 10.
+            met = [c for c in stop.get("checks", []) if c.get("met") and "success_rate" in c]
+            stop = {k: v for k, v in stop.items() if k != "checks"}
+            if met:
+                stop["confirmed_success_rate"] = met[-1]["success_rate"]
+                stop["confirm_episodes"] = met[-1].get("episodes")
+        return cls.model_validate(run).model_copy(
+            update={
+                "latest_evaluation": progress.get("evaluation"),
+                "stop": stop or None,
+                "eta_s": eta_s,
+            }
+        )
+
+
+class ProgressOut(BaseModel):
+    env_steps: int
+    total_env_steps: int
+    fraction: float
+    latest_evaluation: dict[str, Any] | None = None
+    target_success_rate: float | None = Field(
+        None, description="the stop rule's target (percent); null: the runs train to the cap"
+    )
+    best_success_rate: float | None = Field(
+        None,
+        description="the best learning-curve point of any restart so far (percent, 10 validation "
+        "episodes); the success that stopped a restart is its stop.confirmed_success_rate",
+    )
+    eta_s: float | None = Field(
+        None,
+        description="estimated seconds of training left at the measured speed, one restart after "
+        "another: each to its schedules' budget, or its cap once past it; null until a restart has "
+        "reported its speed",
+    )
+    runs: list[RunOut]
+
+
+class JobOut(BaseModel):
+    id: str
+    status: str
+    purpose: str
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    spec: SpecOut
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    selection: dict[str, Any]
+    budget: dict[str, int]
+    target: dict[str, Any] | None = None
+    restarts: int
+    seed: int
+    progress: ProgressOut
+    result: dict[str, Any] | None
+    error: str | None
+    cancel_requested: bool
+
+    @classmethod
+    def of(cls, job: Job) -> JobOut:
+        """The API's view of a job, with live progress summed over its runs."""
+        runs = sorted(job.runs, key=lambda r: r.restart)
+        done = sum(min(r.env_steps, job.budget_env_steps) for r in runs)
+        total = job.budget_env_steps * job.restarts
+        # A restart that stopped (its target met, a plateau, recalled) is complete, whatever share
+        # of its cap it trained.
+        share = sum(
+            1.0 if r.status in TERMINAL else min(r.env_steps / job.budget_env_steps, 1.0)
+            for r in runs
+        )
+        latest = None
+        best = None
+        for r in runs:
+            point = (r.progress or {}).get("evaluation")
+            if point and (
+                latest is None or point.get("env_steps", 0) >= latest.get("env_steps", 0)
+            ):
+                latest = point
+            for p in r.curve or ([point] if point else []):
+                best = max(best or 0.0, p.get("success_rate", 0.0))
+        etas = run_etas(job, runs)
+        progress = ProgressOut(
+            env_steps=done,
+            total_env_steps=total,
+            fraction=round(share / len(runs), 4) if runs and total else 0.0,
+            latest_evaluation=latest,
+            target_success_rate=(job.target or {}).get("success_rate"),
+            best_success_rate=best,
+            eta_s=round(sum(e for e in etas if e is not None), 1)
+            if etas and all(e is not None for e in etas)
+            else None,
+            runs=[RunOut.of(r, e) for r, e in zip(runs, etas)],
+        )
+        columns = {
+            f: getattr(job, f) for f in cls.model_fields if f not in ("spec", "budget", "progress")
+        }
+        return cls(
+            **columns,
+            spec=SpecOut.model_validate(job.spec),
+            budget={
+                "env_steps": job.budget_env_steps,
+                "schedule_env_steps": job.schedule_env_steps or job.budget_env_steps,
+            },
+            progress=progress,
+        )
+
+
+def run_etas(job: Job, runs: list[Run]) -> list[float | None]:
+    """Seconds of training left per run: 0 once over; else the env steps to its schedules' budget
+    (or to the cap once past it) at the speed measured so far, by itself or, before it has
+    reported, by the job's other runs; None while no run has reported a speed."""
+    schedule = job.schedule_env_steps or job.budget_env_steps
+    speeds = [
+        r.env_steps / wall
+        for r in runs
+        if r.env_steps and (wall := (r.progress or {}).get("wall_s"))
+    ]
+    fallback = sum(speeds) / len(speeds) if speeds else None
+    out: list[float | None] = []
+    for r in runs:
+        if r.status in TERMINAL:
+            out.append(0.0)
+            continue
+        wall = (r.progress or {}).get("wall_s")
+        speed = r.env_steps / wall if r.env_steps and wall else fallback
+        end = schedule if r.env_steps < schedule else job.budget_env_steps
+        out.append(round(max(end - r.env_steps, 0) / speed, 1) if speed else None)
+    return out
+
+
+class CurvePoints(BaseModel):
+    restart: int
+    curve: list[dict[str, Any]]
+
+
+class CurvesOut(BaseModel):
+    job_id: str
+    restarts: list[CurvePoints]

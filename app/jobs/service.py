@@ -1,0 +1,222 @@
+"""Jobs and their runs: the state machine the database owns.
+
+Every transition is a conditional UPDATE (`... WHERE status = 'queued'`), so a message delivered
+twice, or two workers racing for one run, has one effect. The API creates and cancels; workers
+claim runs, report progress and finish them; the last run to finish finalises the job.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterable
+
+from sqlalchemy import update
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session
+
+from app import queue
+from app.db import by_id, db_now, utcnow
+from app.errors import NotFound
+from app.jobs import quotas
+from app.jobs import service as jobs
+from app.jobs.runs import finalize_job
+from app.jobs.schemas import JobIn
+from app.library.budgets import check_caps
+from app.library.control import default_portfolio, select_for
+from app.library.features import FEATURE_VERSION, extract
+from app.library.schemas import Selection
+from app.models import (
+    TERMINAL,
+    Job,
+    JobStatus,
+    Run,
+    RunStatus,
+    Spec,
+)
+from app.policies.service import Viewer
+from app.scenarios import service as specs
+from app.settings import get_settings
+from learn import registry
+from sim.evaluation import TRAIN_SEED_LIMIT
+from sim.spec import preset
+
+
+def run_seed(job_seed: int, restart: int) -> int:
+    """Training seed of a restart: spread out, reproducible, always below the validation range."""
+    digest = hashlib.sha256(f"cogrl:{job_seed}:{restart}".encode()).digest()
+    return int.from_bytes(digest[:8], "big") % TRAIN_SEED_LIMIT
+
+
+def create_job(
+    session: Session,
+    body: JobIn,
+    owner: str | None = None,
+    purpose: str = "online",
+    viewer: Viewer | None = None,
+) -> Job:
+    """Steps 1 to 3 of the online process (perceive, extract, select), then the job's rows.
+    `viewer`: who asks, for the policies they may name as a warm start (None: the service)."""
+    settings = get_settings()
+    check_caps(body.budget.env_steps if body.budget is not None else None, body.restarts)
+    spec = specs.build(body)
+    row = specs.store(session, spec)
+    selection = select_for(session, spec, body, viewer.owns if viewer is not None else None)
+    assert selection.budget is not None  # select_for always proposes one
+    eval_episodes = body.eval_episodes or settings.eval_episodes
+    quotas.check_wall_time(selection, spec, eval_episodes, user_budget=body.budget is not None)
+    quotas.check(
+        session,
+        owner,
+        restarts=body.restarts,
+        cap=selection.budget.cap,
+        n_agents=spec.n_agents,
+    )
+    return insert_job(
+        session,
+        spec_row=row,
+        selection=selection,
+        budget_env_steps=selection.budget.cap,
+        restarts=body.restarts,
+        seed=body.seed,
+        eval_episodes=eval_episodes,
+        purpose=purpose,
+        owner=owner,
+    )
+
+
+def insert_job(
+    session: Session,
+    *,
+    spec_row: Spec,
+    selection: Selection,
+    budget_env_steps: int,
+    restarts: int,
+    seed: int,
+    eval_episodes: int,
+    purpose: str,
+    owner: str | None = None,
+) -> Job:
+    """The job's row and one queued run per restart (also used by self-learning cycles and seeding).
+    `budget_env_steps` is the cap; the selection's budget and target, when it has them, give
+    the schedules' env steps and the stop rule."""
+    proposal, target = selection.budget, selection.target
+    job = Job(
+        spec_id=spec_row.id,
+        spec=spec_row,
+        status=JobStatus.QUEUED,
+        purpose=purpose,
+        algorithm=selection.algorithm,
+        hyperparameters=selection.hyperparameters,
+        selection=selection.model_dump(mode="json"),
+        budget_env_steps=budget_env_steps,
+        schedule_env_steps=min(proposal.env_steps, budget_env_steps) if proposal else None,
+        target=target.model_dump(exclude={"source"}) if target is not None else None,
+        restarts=restarts,
+        seed=seed,
+        eval_episodes=eval_episodes,
+        owner=owner,
+        warm_start_policy_id=selection.warm_start.policy_id if selection.warm_start else None,
+    )
+    session.add(job)
+    session.flush()
+    for r in range(restarts):
+        session.add(Run(job_id=job.id, restart=r, seed=run_seed(seed, r)))
+    session.flush()
+    session.refresh(job)
+    return job
+
+
+def mark_dispatched(session: Session, run_ids: list[str]) -> None:
+    # The database's clock, as lost_runs judges it by.
+    session.execute(update(Run).where(Run.id.in_(run_ids)).values(dispatched_at=db_now()))
+
+
+def send_runs(session: Session, run_ids: list[str]) -> int:
+    """Send committed runs to the broker and note when. A run the broker refuses keeps
+    `dispatched_at` NULL: it stays queued in the database and the reaper sends it later."""
+    sent = [run_id for run_id in run_ids if queue.dispatch(run_id)]
+    if sent:
+        try:
+            mark_dispatched(session, sent)
+            session.commit()
+        except SQLAlchemyError:
+            # The job is committed and its messages went out: the answer stays 202. The reaper may
+            # send a run once more (dispatched_at is still NULL); claim_run absorbs the repeat.
+            session.rollback()
+    return len(sent)
+
+
+def find_job_for(session: Session, viewer: Viewer, job_id: str) -> Job | None:
+    """The job if this viewer may see it; None both when it does not exist and when it is another
+    user's, so that no caller can tell the two apart."""
+    job = by_id(session, Job, job_id)
+    return job if job is not None and viewer.owns(job.owner) else None
+
+
+def get_job_for(session: Session, viewer: Viewer, job_id: str) -> Job:
+    """As find_job_for, for the API and the job pages: a missing (or hidden) job is NotFound."""
+    job = find_job_for(session, viewer, job_id)
+    if job is None:
+        raise NotFound("job", job_id[:64])
+    return job
+
+
+def cancel_job(session: Session, job: Job) -> Job:
+    """Queued jobs stop at once; running ones at their next progress report."""
+    if job.status in TERMINAL:
+        return job
+    # The runs first, then the job: the order claim_run and finish_run lock them in, so a cancel
+    # racing a worker's claim waits for it instead of deadlocking (tests/test_jobs_cancel_race.py).
+    session.execute(
+        update(Run)
+        .where(Run.job_id == job.id, Run.status == RunStatus.QUEUED)
+        .values(status=RunStatus.CANCELLED, finished_at=utcnow())
+    )
+    job.cancel_requested = True
+    session.flush()
+    finalize_job(session, job.id)
+    session.flush()
+    return job
+
+
+# --- the worker's side ---------------------------------------------------------------------
+
+
+def seed_jobs(
+    session: Session,
+    *,
+    presets: Iterable[str],
+    algorithms: Iterable[str],
+    env_steps: int,
+    restarts: int,
+    eval_episodes: int,
+    seed: int = 0,
+) -> list[Job]:
+    """One job (purpose 'seed') per preset and algorithm, with the registry's defaults."""
+    out = []
+    for name in presets:
+        spec = preset(name)
+        row = specs.store(session, spec)
+        for entry in default_portfolio([a for a in algorithms if a in registry.ALGORITHMS]):
+            selection = Selection(
+                algorithm=entry.algorithm,
+                hyperparameters=entry.hyperparameters,
+                source="default",
+                reason=f"seeding the library: {entry.why} on preset {name}",
+                confidence=0.0,
+                feature_version=FEATURE_VERSION,
+                features=extract(spec),
+            )
+            out.append(
+                jobs.insert_job(
+                    session,
+                    spec_row=row,
+                    selection=selection,
+                    budget_env_steps=env_steps,
+                    restarts=restarts,
+                    seed=seed,
+                    eval_episodes=eval_episodes,
+                    purpose="seed",
+                )
+            )
+    return out

@@ -1,0 +1,26 @@
+"""Bringing a database to the code's schema: alembic upgrade head, then the algorithm registry
+mirrored into its table. Beside app.db rather than in it: the mirror needs the models, which need
+app.db."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from alembic import command
+from alembic.config import Config
+
+from app.db import engine_for
+from app.library.registry_sync import sync_algorithms
+from app.settings import get_settings
+
+_ROOT = Path(__file__).resolve().parent.parent
+
+
+def migrate_database(url: str | None = None) -> None:
+    """alembic upgrade head, then mirror the algorithm registry into its table."""
+    cfg = Config(str(_ROOT / "alembic.ini"))
+    cfg.set_main_option("script_location", str(_ROOT / "migrations"))
+    if url:
+        cfg.attributes["url"] = url
+    command.upgrade(cfg, "head")
+    sync_algorithms(engine_for(url or get_settings().database_url))

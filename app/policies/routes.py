@@ -1,0 +1,327 @@
+"""Trained policies and their weights."""
+
+from __future__ import annotations
+
+import json
+from datetime import datetime
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel
+from sqlalchemy import select
+
+from app import queue
+from app.artifacts.service import newest_run_artifact
+from app.auth.service import Admin, Principal, Reader
+from app.deps import SessionDep
+from app.errors import Conflict, NotFound
+from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, ErrorOut
+from app.models import Artifact, PolicyRecord
+from app.policies import inference
+from app.policies import service as policy_access
+from app.policies.service import find_policy_for
+from sim.observation import version_mismatch
+
+router = APIRouter(
+    prefix="/v1/policies", tags=["policies"], responses={**AUTH_RESPONSES, **NOT_FOUND}
+)
+
+
+class PolicyOut(BaseModel):
+    id: str
+    job_id: str
+    run_id: str
+    spec_id: str
+    algorithm: str
+    hyperparameters: dict[str, Any]
+    metrics: dict[str, Any]
+    created_at: datetime
+    # Published: every key may read these weights and start from them (docs/decisions.md, issue 44).
+    published: bool
+    published_at: datetime | None
+    checkpoint_url: str
+    episode_url: str
+    trajectory_urls: dict[str, str]
+    attention_url: str
+    export_urls: dict[str, str]
+    act_url: str
+
+
+def _policy(session: SessionDep, policy_id: str, principal: Principal) -> PolicyRecord:
+    """The policy, if this caller may see its job or it is published; another key's unpublished
+    one is as absent as a missing one."""
+    policy = find_policy_for(session, principal, policy_id)
+    if policy is None:
+        raise NotFound("policy", policy_id[:64])
+    return policy
+
+
+@router.get("/{policy_id}", response_model=PolicyOut, operation_id="get_policy")
+def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
+    """A trained policy: its job, algorithm, hyperparameters and validation metrics."""
+    return _out(_policy(session, policy_id, principal))
+
+
+@router.post("/{policy_id}/publish", response_model=PolicyOut, operation_id="publish_policy")
+def publish_policy(policy_id: str, session: SessionDep, principal: Admin) -> dict:
+    """Share a policy with every key (admin): any may then read, download, export and act with
+    it, and start jobs from it, `auto` included. Publishing again changes nothing."""
+    p = policy_access.publish(_policy(session, policy_id, principal), principal.key_id or "local")
+    session.commit()
+    return _out(p)
+
+
+@router.post("/{policy_id}/unpublish", response_model=PolicyOut, operation_id="unpublish_policy")
+def unpublish_policy(policy_id: str, session: SessionDep, principal: Admin) -> dict:
+    """Make a policy its owner's again (admin): no new job of another key starts from it; copies
+    made while it was published (downloads, jobs started from it) are not called back."""
+    p = policy_access.withdraw(_policy(session, policy_id, principal))
+    session.commit()
+    return _out(p)
+
+
+def _out(p: PolicyRecord) -> dict[str, Any]:
+    return {
+        "id": p.id,
+        "job_id": p.job_id,
+        "run_id": p.run_id,
+        "spec_id": p.spec_id,
+        "algorithm": p.algorithm,
+        "hyperparameters": p.hyperparameters,
+        "metrics": p.metrics,
+        "created_at": p.created_at,
+        "published": p.published_at is not None,
+        "published_at": p.published_at,
+        "checkpoint_url": f"/v1/policies/{p.id}/checkpoint",
+        "episode_url": f"/v1/policies/{p.id}/episode",
+        "trajectory_urls": {fmt: f"/v1/policies/{p.id}/trajectory.{fmt}" for fmt in ("png", "svg")},
+        "attention_url": f"/v1/policies/{p.id}/attention",
+        "export_urls": {fmt: f"/v1/policies/{p.id}/export?format={fmt}" for fmt in EXPORT_EXT},
+        "act_url": f"/v1/policies/{p.id}/act",
+    }
+
+
+@router.get(
+    "/{policy_id}/checkpoint",
+    operation_id="download_policy_checkpoint",
+    response_class=Response,
+    responses={200: {"content": {"application/octet-stream": {}}}},
+)
+def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) -> Response:
+    """The trained weights: safetensors, with what the network is in its metadata (docs/guide.md).
+
+    Artifacts are rows, never paths: an id names a row or nothing, so no download can reach
+    outside the store."""
+    art = session.get(Artifact, _policy(session, policy_id, principal).artifact_id)
+    if art is None:
+        raise NotFound("checkpoint of policy", policy_id[:64])
+    return Response(
+        art.content,
+        media_type=art.media_type,
+        headers={
+            "Content-Disposition": f'attachment; filename="{art.filename}"',
+            "ETag": art.sha256,
+        },
+    )
+
+
+def _run_artifact(
+    session: SessionDep,
+    policy_id: str,
+    principal: Principal,
+    kind: str,
+    media_type: str | None,
+    what: str,
+) -> Response:
+    """The newest artifact of this kind that the policy's run stored."""
+    art = newest_run_artifact(
+        session, _policy(session, policy_id, principal).run_id, kind, media_type
+    )
+    if art is None:
+        raise NotFound(what, policy_id[:64])
+    return Response(
+        art.content,
+        media_type=art.media_type,
+        headers={"Content-Disposition": f'inline; filename="{art.filename}"', "ETag": art.sha256},
+    )
+
+
+@router.get(
+    "/{policy_id}/episode",
+    operation_id="download_policy_episode",
+    response_class=Response,
+    responses={200: {"content": {"application/x-npz": {}}}},
+)
+def download_episode(policy_id: str, session: SessionDep, principal: Reader) -> Response:
+    """One recorded validation episode (cogrl-episode/1 .npz; load with sim.episode.load_episode)."""
+    return _run_artifact(
+        session, policy_id, principal, "episode", None, "recorded episode of policy"
+    )
+
+
+@router.get(
+    "/{policy_id}/trajectory.png",
+    operation_id="get_policy_trajectory_png",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}}},
+)
+def trajectory_png(policy_id: str, session: SessionDep, principal: Reader) -> Response:
+    """The recorded episode's trajectory picture (paths, rings, slots, landmarks, obstacles)."""
+    return _run_artifact(
+        session, policy_id, principal, "picture", "image/png", "trajectory picture of policy"
+    )
+
+
+@router.get(
+    "/{policy_id}/trajectory.svg",
+    operation_id="get_policy_trajectory_svg",
+    response_class=Response,
+    responses={200: {"content": {"image/svg+xml": {}}}},
+)
+def trajectory_svg(policy_id: str, session: SessionDep, principal: Reader) -> Response:
+    """The same picture as SVG."""
+    return _run_artifact(
+        session, policy_id, principal, "picture", "image/svg+xml", "trajectory picture of policy"
+    )
+
+
+@router.get(
+    "/{policy_id}/attention",
+    operation_id="get_policy_attention",
+    response_class=Response,
+    responses={200: {"content": {"application/json": {}}}},
+)
+def attention(policy_id: str, session: SessionDep, principal: Reader) -> Response:
+    """CBAM's spatial attention over agent 0's egocentric grid at a few steps of a test episode
+    (`cogrl-attention/1`: per step the (G, G) map in [0, 1] and the grid's channels); 404 when the
+    policy has none (use_cbam off, or an algorithm without CBAM)."""
+    return _run_artifact(
+        session, policy_id, principal, "attention", None, "attention maps of policy"
+    )
+
+
+# --- export and act ----------------------------------------------------------------------------
+
+EXPORT_EXT = {"onnx": "onnx", "torchscript": "torchscript.pt"}
+RETRY_AFTER_S = 2
+_EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
+    422: {"model": ErrorOut, "description": "this policy cannot be exported; `detail` says why"},
+}
+
+
+def _refusal(session: SessionDep, policy: PolicyRecord) -> HTTPException | None:
+    """The 422 of a policy this exporter could not export, if it tried (an older one's failure
+    is retried: the route answers as for a policy not yet exported)."""
+    art = newest_run_artifact(session, policy.run_id, inference.EXPORT_ERROR)
+    reason = None if art is None else inference.export_error_reason(art.content)
+    if reason is None:
+        return None
+    return HTTPException(
+        status.HTTP_422_UNPROCESSABLE_CONTENT, f"policy {policy.id} cannot be exported: {reason}"
+    )
+
+
+def _pending(policy: PolicyRecord, what: str) -> str:
+    queue.request_export(policy.id)
+    return (
+        f"policy {policy.id} was made before exports existed; a worker is writing its {what} now. "
+        f"Retry in {RETRY_AFTER_S} s"
+    )
+
+
+@router.get(
+    "/{policy_id}/export",
+    operation_id="export_policy",
+    response_class=Response,
+    responses={
+        200: {"content": {"application/octet-stream": {}}, "description": "the model file"},
+        202: {
+            "model": ErrorOut,
+            "description": "the file is being made (older policy); see Retry-After",
+        },
+        **_EXPORT_RESPONSES,
+        **BODY_RESPONSES,
+    },
+)
+def export(
+    policy_id: str,
+    session: SessionDep,
+    principal: Reader,
+    format: inference.Format = Query(
+        "onnx", description="onnx (onnxruntime, any language) or torchscript (torch.jit.load)"
+    ),
+) -> Response:
+    """The policy as a model file: (grid, vec, adj) -> per-agent Q-values or logits, batch (and, where
+    the policy allows, agent) axes dynamic; the metadata carries the observation spec, algorithm,
+    hyperparameters and spec hash (worker/export.py). A policy made before exports existed answers
+    202 with Retry-After while a worker converts it; one that cannot be exported, 422 saying why."""
+    p = _policy(session, policy_id, principal)
+    art = newest_run_artifact(session, p.run_id, format)
+    if art is not None:
+        return Response(
+            art.content,
+            media_type=art.media_type,
+            headers={
+                "Content-Disposition": f'attachment; filename="policy-{p.id}.{EXPORT_EXT[format]}"',
+                "ETag": art.sha256,
+            },
+        )
+    refusal = _refusal(session, p)
+    if refusal is not None:
+        raise refusal
+    return JSONResponse(
+        {"detail": _pending(p, f"{format} file")},
+        status_code=status.HTTP_202_ACCEPTED,
+        headers={"Retry-After": str(RETRY_AFTER_S)},
+    )
+
+
+@router.post(
+    "/{policy_id}/act",
+    response_model=inference.ActOut,
+    response_model_exclude_unset=True,
+    operation_id="act_policy",
+    responses={
+        409: {
+            "model": ErrorOut,
+            "description": "the ONNX file is being made (older policy); see Retry-After",
+        },
+        **_EXPORT_RESPONSES,
+        **BODY_RESPONSES,
+    },
+)
+def act(
+    policy_id: str, body: inference.ActIn, session: SessionDep, principal: Reader
+) -> dict[str, Any]:
+    """Greedy actions of the policy for a batch of observations (the PettingZoo adapter's layout)
+    or world states (the server observes them with the policy's scenario), run by onnxruntime on
+    the policy's ONNX file; `return_values` adds the model's per-action values. r_maddpg returns
+    its GRU state as `hidden`, to pass back with the next step."""
+    p = _policy(session, policy_id, principal)
+    stale = version_mismatch(p.observation)
+    if stale is not None:
+        raise Conflict(f"policy {p.id}: {stale}")
+    onnx_id = session.scalar(
+        select(Artifact.id)
+        .where(Artifact.run_id == p.run_id, Artifact.kind == "onnx")
+        .order_by(Artifact.created_at.desc())
+        .limit(1)
+    )
+    if onnx_id is None:
+        refusal = _refusal(session, p)
+        if refusal is not None:
+            raise refusal
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            _pending(p, "ONNX file"),
+            headers={"Retry-After": str(RETRY_AFTER_S)},
+        )
+
+    def content() -> bytes:
+        artifact = session.get(Artifact, onnx_id)
+        assert artifact is not None  # its id was selected just above
+        return artifact.content
+
+    model = inference.cache().get(onnx_id, content)
+    return {"policy_id": p.id, **inference.act(model, body, json.loads(model.meta["trained_on"]))}

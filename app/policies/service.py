@@ -1,0 +1,83 @@
+"""Who may read a policy or start a run from it: its owner, and anyone for a published one;
+publishing and withdrawing (see docs/decisions.md, "Weights stay with their owner")."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from typing import Protocol
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.db import by_id, utcnow
+from app.models import (
+    Job,
+    PolicyRecord,
+)
+
+
+class Viewer(Protocol):
+    """Who asks (app.auth.service.Principal): all the service needs to know is whether they own a job."""
+
+    def owns(self, owner: str | None) -> bool: ...
+
+
+def find_policy_for(session: Session, viewer: Viewer, policy_id: str) -> PolicyRecord | None:
+    """A policy is its job's: visible to whoever may see the job, or to every key once published
+    (transfer.may_start_from), and as absent as a missing one to anyone else."""
+    policy = by_id(session, PolicyRecord, policy_id)
+    if policy is None:
+        return None
+    job = session.get(Job, policy.job_id)
+    owner = job.owner if job is not None else None
+    return policy if may_start_from(policy, owner, viewer.owns) else None
+
+
+# Whether the asker owns a job of this owner (app.auth.service.Principal.owns: an admin owns every one).
+Owns = Callable[[str | None], bool]
+# The service's own jobs: their policies are the shared library when their start was (born_published).
+SERVICE_PURPOSES = ("seed", "self_learning")
+
+
+def may_start_from(policy: PolicyRecord, owner: str | None, owns: Owns | None) -> bool:
+    """Issue 44's rule: a key starts only from its own jobs' policies and published ones. `owner`:
+    the policy's job's; `owns` None is the service, which reads every policy and whose own
+    policies are published only when their start was (born_published), so none of them carries
+    private weights to other keys."""
+    return owns is None or policy.published_at is not None or owns(owner)
+
+
+def owners_of(session: Session, policies: Iterable[PolicyRecord]) -> dict[str, str | None]:
+    """The owner of each policy's job, by job id: one query."""
+    ids = {p.job_id for p in policies}
+    if not ids:
+        return {}
+    rows = session.execute(select(Job.id, Job.owner).where(Job.id.in_(ids)))
+    return {job_id: owner for job_id, owner in rows}
+
+
+def born_published(session: Session, job: Job) -> bool:
+    """Whether a policy this job makes is published at birth: the service's own work (seeding,
+    self-learning; no owner) is the shared library, unless it started from weights that are not
+    (a self-learning re-test from a private incumbent's start), or from a policy deleted since,
+    whose lineage can no longer be told."""
+    if job.owner is not None or job.purpose not in SERVICE_PURPOSES:
+        return False
+    if job.warm_start_policy_id is None:
+        return not (job.selection or {}).get("warm_start")
+    start = session.get(PolicyRecord, job.warm_start_policy_id)
+    return start is not None and start.published_at is not None
+
+
+def publish(policy: PolicyRecord, actor: str) -> PolicyRecord:
+    """Share a policy with every key (an admin's act; publishing again keeps the first stamp)."""
+    if policy.published_at is None:
+        policy.published_at, policy.published_by = utcnow(), actor
+    return policy
+
+
+def withdraw(policy: PolicyRecord) -> PolicyRecord:
+    """Make a policy its owner's again. New starts from it stop; copies made while it was
+    published (downloads, policies derived from it) are not called back."""
+    policy.published_at = policy.published_by = None
+    return policy

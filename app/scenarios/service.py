@@ -1,0 +1,95 @@
+"""Perceive: turn a request into a validated ScenarioSpec and store it once in the data base D."""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+from dataclasses import fields
+from typing import Any
+
+from sqlalchemy import bindparam, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from app.errors import InvalidField
+from app.models import Spec
+from app.scenarios.schemas import ScenarioIn, TaskIn
+from sim import layout
+from sim.spec import ScenarioSpec, SpecError
+
+_TASK_FIELDS = set(TaskIn.model_fields)
+
+
+def canonical(spec: ScenarioSpec) -> dict[str, Any]:
+    """Field values with their declared types, so 3 and 3.0 hash alike."""
+    out: dict[str, Any] = {}
+    for f in fields(spec):
+        v = getattr(spec, f.name)
+        if isinstance(v, float) or f.type in ("float", float):
+            v = round(float(v), 9)
+        out[f.name] = v
+    return out
+
+
+def spec_hash(spec: ScenarioSpec) -> str:
+    return hashlib.sha256(
+        json.dumps(canonical(spec), sort_keys=True, separators=(",", ":")).encode()
+    ).hexdigest()
+
+
+def build(body: ScenarioIn) -> ScenarioSpec:
+    """The scenario a request describes; a broken rule becomes a 422 naming the field."""
+    try:
+        spec = ScenarioSpec.from_dict(body.spec_fields())
+        fault = _infeasible(spec)
+        if fault is not None:
+            raise SpecError(*fault)
+    except SpecError as exc:
+        part = (
+            "task"
+            if exc.field in _TASK_FIELDS
+            else ("body" if exc.field == "preset" else "environment")
+        )
+        loc = ("body", exc.field) if part == "body" else ("body", part, exc.field)
+        raise InvalidField(loc, exc.message) from exc
+    return spec
+
+
+_BY_HASH = select(Spec).where(Spec.hash == bindparam("hash"))  # built once: every request runs it
+
+
+@functools.lru_cache(maxsize=4096)
+def _infeasible(spec: ScenarioSpec) -> tuple[str, str] | None:
+    """check_feasible's verdict (field and message), kept per scenario: a function of the spec
+    alone that places its obstacles, up to 6 ms of a request (formation-15), and users ask for
+    the same scenarios again and again."""
+    try:
+        layout.check_feasible(spec)
+    except SpecError as exc:
+        return exc.field, exc.message
+    return None
+
+
+def store(session: Session, spec: ScenarioSpec) -> Spec:
+    """The spec's row, created on first sight (deduplicated by its canonical hash)."""
+    digest = spec_hash(spec)
+    row = session.scalar(_BY_HASH, {"hash": digest})
+    if row is not None:
+        return row
+    # Two requests for one new scenario race here (two retries with one Idempotency-Key, or two
+    # users). On PostgreSQL the second insert waits for the first to commit, then violates the
+    # unique hash: its savepoint rolls back, and the row the winner committed is the one to use.
+    try:
+        with session.begin_nested():
+            row = Spec(hash=digest, kind=spec.kind, body=canonical(spec))
+            session.add(row)
+    except IntegrityError:
+        row = session.scalar(_BY_HASH, {"hash": digest})
+        if row is None:  # the winner rolled back after all: nothing to race with now
+            return store(session, spec)
+    return row
+
+
+def load(row: Spec) -> ScenarioSpec:
+    return ScenarioSpec.from_dict(row.body)
