@@ -167,7 +167,7 @@ class Job(Base):
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     owner: Mapped[str | None] = mapped_column(String(32), nullable=True, index=True)
-    # Policy transfer: the runs start from this policy's weights (selection.warm_start says why).
+    # Warm start: the runs start from this policy's weights (selection.warm_start says why).
     # use_alter: policies refer to jobs too, so this key is added after both tables exist.
     warm_start_policy_id: Mapped[str | None] = mapped_column(
         ForeignKey("policies.id", ondelete="SET NULL", use_alter=True), nullable=True, index=True
@@ -252,7 +252,7 @@ class PolicyRecord(Base):
         Integer, default=OBSERVATION_VERSION, server_default=text("1")
     )
     # Set: every key may read these weights and start from them; NULL: its job's owner's (and
-    # the admins') alone. Set by an admin, or at birth by the service (transfer.born_published).
+    # the admins') alone. Set by an admin, or at birth by the service (app.policies.service.born_published).
     published_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     # Who published it: an admin's key id, "local" (the open principal) or "service".
     published_by: Mapped[str | None] = mapped_column(String(64), nullable=True)

@@ -55,9 +55,6 @@ class Items(BaseModel, Generic[T]):
     items: list[T]
 
 
-T = TypeVar("T")
-
-
 # --- pagination --------------------------------------------------------------------------------
 
 # OFFSET reads and drops every row it skips, so a deep offset costs a scan of the table; a listing

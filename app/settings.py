@@ -91,7 +91,7 @@ class Settings(BaseSettings):
 
     # Cognitive control: beyond this scaled distance a case is not a neighbour.
     match_radius: float = Field(0.35, gt=0, le=1)
-    # Policy transfer looks further: the nearest case of the same task within this distance lends
+    # A warm start looks further: the nearest case of the same task within this distance lends
     # its policy (docs/decisions.md, "The warm start looks further than the choice"). At least
     # match_radius, so a case that lends its configuration can also lend its weights.
     warm_start_radius: float = Field(0.5, gt=0, le=1)

@@ -72,7 +72,7 @@ class Selection(TypedDict, total=False):
     portfolio: list[dict[str, Any]]
     user_overrides: list[str]
     ignored: list[str]  # recommendations only: job-body fields that do not bear on the choice
-    # Policy transfer: the policy the runs start from (policy_id, case_id, job_id, why), or None
+    # Warm start: the policy the runs start from (policy_id, case_id, job_id, why), or None
     # and warm_start_note says why not; warm_start_mode is auto | never | user.
     warm_start: dict[str, Any] | None
     warm_start_mode: str

@@ -117,21 +117,6 @@ class Checkpoint(Protocol):
     def save(self, blob: bytes) -> None: ...
 
 
-class MemoryCheckpoint:
-    """A checkpoint kept in memory: for tests and benchmarks."""
-
-    def __init__(self, blob: bytes | None = None) -> None:
-        self.blob = blob
-        self.saves = 0
-
-    def load(self) -> bytes | None:
-        return self.blob
-
-    def save(self, blob: bytes) -> None:
-        self.blob = blob
-        self.saves += 1
-
-
 @dataclass
 class TrainOutcome:
     policy_blob: bytes
@@ -553,15 +538,17 @@ def soft_update(net: torch.nn.Module, target: torch.nn.Module, tau: float) -> No
             tb.copy_(b)
 
 
-def start_from(net: torch.nn.Module, init: dict[str, Any] | None, algorithm: str) -> None:
-    """Load a trained policy's weights into a fresh network before training (fine-tuning on a
-    neighbouring task). The network must be the same shape: same algorithm, same architecture."""
-    if init is None:
+def load_warm_start(
+    net: torch.nn.Module, warm_start: dict[str, Any] | None, algorithm: str
+) -> None:
+    """Load a trained policy's weights into a fresh network before training (a warm start:
+    fine-tuning on a neighbouring task). The network must be the same shape: same algorithm, same architecture."""
+    if warm_start is None:
         return
-    if init.get("algorithm") != algorithm:
-        raise ValueError(f"a {init.get('algorithm')} policy cannot start a {algorithm} run")
+    if warm_start.get("algorithm") != algorithm:
+        raise ValueError(f"a {warm_start.get('algorithm')} policy cannot start a {algorithm} run")
     try:
-        net.load_state_dict(init["state_dict"])
+        net.load_state_dict(warm_start["state_dict"])
     except RuntimeError as exc:  # missing keys or other sizes: name the first mismatch
         detail = str(exc).strip().splitlines()
         raise ValueError(

@@ -33,31 +33,31 @@ def train(
     seed: int,
     progress: ProgressFn | None = None,
     checkpoint: Checkpoint | None = None,
-    init: bytes | None = None,
+    warm_start: bytes | None = None,
     stop: StopRule | None = None,
 ) -> TrainOutcome:
     """Train `algorithm` on `spec` with schedules over `budget` environment steps; resumes from
     `checkpoint`. `stop` may end the run earlier (its target met, a plateau) or let it run on to
     its cap (learn.common.StopRule); without one the run takes exactly `budget` env steps.
 
-    `init`, a policy file of the same algorithm and architecture, starts the network from its
+    `warm_start`, a policy file of the same algorithm and architecture, starts the network from its
     weights instead of at random: fine-tuning a neighbouring case's policy (any team size and map,
     for the algorithms whose networks do not depend on n). A checkpoint, when there is one, wins.
     With a target, a starting policy that already meets it is kept without training (recall).
     """
     hp = registry.parse_for_run(algorithm, hyperparameters)
-    if init is None:
+    if warm_start is None:
         return _module(algorithm).train(spec, hp, budget, seed, progress, checkpoint, stop=stop)
     if not registry.get(algorithm).capabilities.warm_start:
         raise registry.InvalidRun(
             f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
         )
     try:
-        saved = _read_policy(init)
+        saved = _read_policy(warm_start)
     except ValueError as exc:  # a refused or foreign file: it will not fit on a retry either
         raise registry.InvalidRun(f"the warm-start policy cannot be used: {exc}") from exc
     return _module(algorithm).train(
-        spec, hp, budget, seed, progress, checkpoint, init=saved, stop=stop
+        spec, hp, budget, seed, progress, checkpoint, warm_start=saved, stop=stop
     )
 
 

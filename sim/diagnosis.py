@@ -1,4 +1,4 @@
-"""Why episodes fail: each failed episode of a recording, read the way issue 11 asked for
+"""Why episodes fail: each failed episode of a recording, read the way a failure is diagnosed
 (per-agent matched distances, slots, anchors and actions over time), put in one of three kinds.
 
 - `near_miss`: at the end the farthest agent is within `NEAR` of its slot;

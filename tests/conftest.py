@@ -413,3 +413,18 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         s.start_api()
         s.start_worker()
         yield s
+
+
+class MemoryCheckpoint:
+    """A checkpoint kept in memory (learn.common.Checkpoint), for training runs in a test."""
+
+    def __init__(self, blob: bytes | None = None) -> None:
+        self.blob = blob
+        self.saves = 0
+
+    def load(self) -> bytes | None:
+        return self.blob
+
+    def save(self, blob: bytes) -> None:
+        self.blob = blob
+        self.saves += 1

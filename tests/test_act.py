@@ -16,6 +16,7 @@ import torch
 from fastapi.testclient import TestClient
 
 from app.artifacts import service as artifact_store
+from app.artifacts.service import ArtifactKind
 from app.auth import keys
 from app.jobs import runs as job_runs
 from app.jobs import service as jobs
@@ -308,7 +309,7 @@ def test_a_failure_an_older_exporter_recorded_is_tried_again(
     old = {"reason": "the ONNX file does not reproduce the policy on batch 5 x 4 agents"}
     artifact_store.save_artifact(
         db,
-        kind=inference.EXPORT_ERROR,
+        kind=ArtifactKind.EXPORT_ERROR,
         content=json.dumps(old).encode(),  # exporter 1 wrote no revision
         filename=f"export-error-{p.run_id}.json",
         media_type="application/json",
@@ -328,7 +329,7 @@ def test_a_failure_an_older_exporter_recorded_is_tried_again(
     db.get(Artifact, q.artifact_id).content = b"not a policy"
     db.flush()
     assert convert_policy(db, q) == "refused" and has_exports(db, q)
-    stored = artifact_store.newest_run_artifact(db, q.run_id, inference.EXPORT_ERROR)
+    stored = artifact_store.newest_run_artifact(db, q.run_id, ArtifactKind.EXPORT_ERROR)
     assert stored is not None
     assert json.loads(stored.content)["exporter"] == inference.EXPORTER_REVISION
     assert convert_policy(db, q) == "present"

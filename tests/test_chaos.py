@@ -379,7 +379,7 @@ def test_a_job_that_always_crashes_is_capped_and_the_queue_flows(chaos: Stack) -
         assert time.monotonic() - t0 < 400, "the poison job never ran three times"
         time.sleep(0.05)
     # Hyperparameters that do not parse fail the same way every time: failed at once, not
-    # retried (issue 44); a worker that dies is retried up to COGRL_MAX_ATTEMPTS.
+    # retried; a worker that dies is retried up to COGRL_MAX_ATTEMPTS.
     for job_id, words, attempts in (
         (bad, "no_such_parameter", 1),
         (poison, "gave up after 3 attempt", 3),

@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 
 from app.artifacts import service as artifact_store
 from learn import registry
-from learn.common import CHECKPOINT_LIMIT, CHECKPOINT_OVERHEAD, MemoryCheckpoint, Progress
+from learn.common import CHECKPOINT_LIMIT, CHECKPOINT_OVERHEAD, Progress
 from learn.files import (
     PICKLED_POLICY_FORMAT,
     POLICY_FORMAT,
@@ -35,6 +35,7 @@ from learn.replay import REPLAY_LIMIT, Replay, replay_capacity, row_bytes
 from learn.training import checkpoint_bound, load_policy, train
 from sim import preset
 from sim.world import World
+from tests.conftest import MemoryCheckpoint
 from tests.test_export import tiny, trained
 
 ALGORITHMS = sorted(registry.ALGORITHMS)
@@ -86,7 +87,7 @@ def _export(blob: bytes) -> Any:
 READERS = {
     "load_policy": load_policy,
     "warm_start": lambda b: train(
-        preset("formation-5"), "crl_cbam", tiny("crl_cbam"), 40, 0, init=b
+        preset("formation-5"), "crl_cbam", tiny("crl_cbam"), 40, 0, warm_start=b
     ),
     "export": _export,
     "convert": lambda b: convert_pickled_policy(b, "policy artifact abc (run def)"),

@@ -1,4 +1,4 @@
-"""Two submits racing on a scenario never seen before (issue 44): no 500, and one job per key.
+"""Two submits racing on a scenario never seen before: no 500, and one job per key.
 
 The interleaving is forced, not hoped for: the first request runs up to its commit and is held
 there, holding its new spec row uncommitted; the second then runs until PostgreSQL makes its spec

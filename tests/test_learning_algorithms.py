@@ -14,12 +14,12 @@ from sqlalchemy import select
 
 from app.jobs import service as jobs
 from learn import registry
-from learn.common import Cancelled, MemoryCheckpoint
+from learn.common import Cancelled
 from learn.files import read_policy
 from learn.training import load_policy, train
 from sim import preset
 from sim.evaluation import RandomPolicy, evaluate
-from tests.conftest import TINY_HP
+from tests.conftest import TINY_HP, MemoryCheckpoint
 
 ALGORITHMS = sorted(registry.ALGORITHMS)
 # What keeps each algorithm's tiny run short beyond TINY_HP's shared fields.
@@ -326,7 +326,9 @@ def test_a_run_can_start_from_another_teams_policy(algorithm: str) -> None:
         frozen["learning_starts"] = 10_000
     else:  # PPO updates after its one (cut) rollout: at the smallest rate
         frozen["lr"] = 1e-5
-    out = train(preset("formation-10"), algorithm, frozen, 40, seed=3, init=source.policy_blob)
+    out = train(
+        preset("formation-10"), algorithm, frozen, 40, seed=3, warm_start=source.policy_blob
+    )
     fresh = train(preset("formation-10"), algorithm, frozen, 40, seed=3)
     start, tuned, scratch = (
         params(source.policy_blob),
@@ -344,13 +346,13 @@ def test_a_run_can_start_from_another_teams_policy(algorithm: str) -> None:
             tiny(algorithm) | {"hidden": 48},
             40,
             seed=3,
-            init=source.policy_blob,
+            warm_start=source.policy_blob,
         )
     other = next(
         a for a in ALGORITHMS if a != algorithm and registry.get(a).capabilities.warm_start
     )
     with pytest.raises(ValueError, match="cannot start"):
-        train(preset("formation-10"), other, tiny(other), 40, seed=3, init=source.policy_blob)
+        train(preset("formation-10"), other, tiny(other), 40, seed=3, warm_start=source.policy_blob)
 
 
 def test_team_sized_learners_refuse_a_starting_policy() -> None:
@@ -363,7 +365,7 @@ def test_team_sized_learners_refuse_a_starting_policy() -> None:
                 tiny(algorithm),
                 40,
                 seed=3,
-                init=source.policy_blob,
+                warm_start=source.policy_blob,
             )
 
 
@@ -404,7 +406,9 @@ def test_a_warm_run_fine_tunes_with_its_own_rate_and_exploration() -> None:
 
     def weights(hp: dict[str, Any], init: bytes | None) -> list[torch.Tensor]:
         return params(
-            train(preset("formation-10"), "crl_cbam", base | hp, 240, 3, init=init).policy_blob
+            train(
+                preset("formation-10"), "crl_cbam", base | hp, 240, 3, warm_start=init
+            ).policy_blob
         )
 
     def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:

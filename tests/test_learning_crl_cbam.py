@@ -5,13 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from learn.common import Cancelled, MemoryCheckpoint
+from learn.common import Cancelled
 from learn.nets import CBAM
 from learn.training import load_policy, train
 from sim import preset
 from sim.evaluation import evaluate
 from sim.observation import GRID
-from tests.conftest import TINY_HP
+from tests.conftest import TINY_HP, MemoryCheckpoint
 
 
 def test_cbam_shapes_and_attention_ranges() -> None:

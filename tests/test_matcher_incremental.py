@@ -29,11 +29,17 @@ TREE_FROM = 60  # small enough that a test library of a few hundred cases has a 
 _seeds = itertools.count(10_000)
 
 
+def settle(timeout: float = 60.0) -> None:
+    """Wait for the matcher's background tree builds."""
+    for thread in list(matcher._builders.values()):
+        thread.join(timeout)
+
+
 @pytest.fixture(autouse=True)
 def small_tree(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     monkeypatch.setattr(matcher, "TREE_FROM", TREE_FROM)
     yield
-    matcher.settle()
+    settle()
 
 
 def random_spec(rng: np.random.Generator, wide: bool = False) -> ScenarioSpec:
@@ -230,7 +236,7 @@ def rounds(session: Session, rng: np.random.Generator, n: int, commit: bool = Fa
         assert matcher.counts["incremental"] == before["incremental"] + 1
         assert matcher.counts["full"] == before["full"]
         assert_same(snap, session, rng)
-        matcher.settle()
+        settle()
         settled = matcher.snapshot(session)
         assert settled.tree is not None and settled.tree_ids is None
         assert_same(settled, session, rng)
@@ -528,7 +534,7 @@ def test_a_change_is_spliced_into_buffers_written_in_the_background(lib: Any) ->
     bump(lib)
     key = str(lib.get_bind().engine.url)
     old = matcher.snapshot(lib)
-    matcher.settle()
+    settle()
     spare = matcher._spares[key]
     assert len(spare["matrix"]) == len(old) + matcher.SPARE_ROWS
     bump(lib, add_cases(lib, rng, 2))
@@ -537,7 +543,7 @@ def test_a_change_is_spliced_into_buffers_written_in_the_background(lib: Any) ->
     assert np.shares_memory(new.codes, spare["codes"])
     assert key not in matcher._spares or matcher._spares[key] is not spare  # taken, not shared
     assert_same(new, lib, rng)
-    matcher.settle()
+    settle()
     again = matcher._spares[key]
     assert not np.shares_memory(again["matrix"], new.matrix)
     # A change that moves no row copies nothing, and leaves the buffers for the next one.

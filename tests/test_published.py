@@ -1,4 +1,4 @@
-"""Weights stay with their owner (issue 44): a key starts only from its own policies and published
+"""Weights stay with their owner: a key starts only from its own policies and published
 ones, `auto` passes another key's unpublished incumbent over for the next case or for random
 weights, the service's own policies are published at birth only when their start was, and only
 an admin publishes. In process on the real PostgreSQL test database; tests/test_published_e2e.py
@@ -16,7 +16,7 @@ from app.auth import keys
 from app.errors import InvalidField
 from app.jobs import runs as job_runs
 from app.jobs import service as jobs
-from app.library import warm_start as transfer
+from app.library import warm_start as warm_starts
 from app.library.control import select_configuration
 from app.library.schemas import WarmStartPolicy
 from app.models import Job, PolicyRecord, RunStatus
@@ -105,7 +105,7 @@ def finished_policy(db: Any, job: Any, blob: bytes) -> PolicyRecord:
 
 
 def service_job(db: Any, purpose: str, start: PolicyRecord | None, owner: str | None = None) -> Any:
-    warm = transfer.warm_start_of(start, "self_learning", "test") if start is not None else None
+    warm = warm_starts.warm_start_of(start, "self_learning", "test") if start is not None else None
     return jobs.insert_job(
         db,
         spec_row=specs.store(db, FIVE),

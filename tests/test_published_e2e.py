@@ -1,5 +1,5 @@
 """Weights stay with their owner, through real API and worker processes on PostgreSQL and Redis
-with keys on (issue 44). A run that makes no update (learning_starts above its budget) ends with
+with keys on. A run that makes no update (learning_starts above its budget) ends with
 its starting policy's weights, so whatever a job starts from, its owner can download: bob's jobs
 must never start from alice's unpublished policy, by name or by `auto`, and may once an admin
 publishes it. The weights are compared through /act's values on fixed observations, which hold

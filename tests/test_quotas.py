@@ -1,4 +1,4 @@
-"""Compute is a resource (issue 44): per-key quotas (429) and the wall-time check at submit (422).
+"""Compute is a resource: per-key quotas (429) and the wall-time check at submit (422).
 
 The API in process with COGRL_AUTH=keys on the test's PostgreSQL transaction; the broker is not
 needed (runs stay queued, which is what the quotas count). The job path itself, a time limit

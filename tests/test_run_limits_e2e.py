@@ -1,4 +1,4 @@
-"""Runs that a retry would repeat fail at once, with their reason (issue 44): a real worker
+"""Runs that a retry would repeat fail at once, with their reason: a real worker
 process on PostgreSQL and Redis, Celery's soft time limit as deployed.
 
 Before, a soft time limit was a crash to retry (each retry another full time limit of a worker,

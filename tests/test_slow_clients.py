@@ -1,4 +1,4 @@
-"""Slow clients cannot lock the API out (issue 44, OWASP API4): on a real uvicorn, PostgreSQL.
+"""Slow clients cannot lock the API out (OWASP API4): on a real uvicorn, PostgreSQL.
 
 Forty connections declare a 64 KiB body and send it a byte at a time, without a key. Before the
 fix the in-flight bound (32 places) wrapped body reading, so they held every place and every

@@ -15,14 +15,13 @@ from learn.common import (
     RECALLED,
     TARGET_MET,
     Cancelled,
-    MemoryCheckpoint,
     StopRule,
     plateaued,
 )
 from learn.files import read_policy
 from learn.training import train
 from sim import preset
-from tests.conftest import TINY_HP
+from tests.conftest import TINY_HP, MemoryCheckpoint
 
 # Two agents around one landmark on a small, empty map, a metre of tolerance: solvable in a few
 # hundred env steps.
@@ -101,7 +100,7 @@ def test_a_policy_that_meets_the_target_is_recalled_without_training() -> None:
         TINY_HP,
         BUDGET,
         seed=2,
-        init=solved.policy_blob,
+        warm_start=solved.policy_blob,
         stop=StopRule(success_rate=85.0),
     )
     assert again.stop["reason"] == RECALLED and again.env_steps == 0 and again.updates == 0
@@ -116,7 +115,7 @@ def test_a_policy_that_meets_the_target_is_recalled_without_training() -> None:
         SLOW,
         400,
         seed=2,
-        init=solved.policy_blob,
+        warm_start=solved.policy_blob,
         stop=StopRule(success_rate=90.0),
     )
     assert trained.stop["checks"][0]["at"] == "start" and not trained.stop["checks"][0]["met"]

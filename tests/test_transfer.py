@@ -14,7 +14,7 @@ from app.errors import InvalidField
 from app.jobs import service as jobs
 from app.jobs.schemas import JobIn
 from app.library import proposals
-from app.library import warm_start as transfer
+from app.library import warm_start as warm_starts
 from app.library.control import select_configuration
 from app.library.schemas import WarmStart, WarmStartPolicy
 from app.library.scoring import Score
@@ -189,7 +189,7 @@ def test_a_named_policy_must_be_the_askers_or_published(lib, blob) -> None:
     for viewer, policy, ok in [
         (alice, private, True),
         (bob, private, False),
-        (bob, incumbent, False),  # the case's incumbent, yet alice's and unpublished (issue 44)
+        (bob, incumbent, False),  # the case's incumbent, yet alice's and unpublished
         (mine, "0" * 32, False),
     ]:
         pid = policy if isinstance(policy, str) else policy.id
@@ -230,7 +230,7 @@ def test_the_api_names_the_field_of_a_bad_warm_start(client, lib, blob) -> None:
 
 def test_a_transfer_that_hurt_the_case_is_not_proposed_from_it(lib, blob) -> None:
     case, policy = solved(lib, FIVE, blob, mean=0.9)
-    warm = transfer.warm_start_of(policy, "case", "test", case)
+    warm = warm_starts.warm_start_of(policy, "case", "test", case)
     # The same configuration fine-tuned scored worse on this very case.
     solved(lib, FIVE, blob, mean=0.3, warm_start=warm)
     results = history(lib, case.id)

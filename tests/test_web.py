@@ -413,9 +413,9 @@ def test_new_job_algorithms_and_self_learning_pages(web: TestClient, lib: Any) -
     assert target and 'data-path="target.success_rate"' in target.group(0)
     assert "value=" not in target.group(0) and '"none": train to the cap' in form
     algos = web.get("/algorithms").text
-    for entry in (
-        registry.ALGORITHMS.values()
-    ):  # read from the registry: issue 4's algorithms appear by themselves
+    for (
+        entry
+    ) in registry.ALGORITHMS.values():  # read from the registry: every algorithm appears by itself
         assert f'id="algorithm-{entry.name}"' in algos
         for p in entry.space():
             assert f">{p['name']}<" in algos

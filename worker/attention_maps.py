@@ -19,6 +19,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from app.artifacts import service as artifact_store
+from app.artifacts.service import ArtifactKind
 from learn.training import evaluate, load_policy
 from sim.evaluation import test_seeds
 from sim.observation import CHANNELS, Obs
@@ -99,7 +100,7 @@ def store_attention(session: Session, content: bytes | None, job_id: str, run_id
         return
     artifact_store.save_artifact(
         session,
-        kind="attention",
+        kind=ArtifactKind.ATTENTION,
         content=content,
         filename=f"attention-{run_id}.json",
         media_type=MEDIA_TYPE,

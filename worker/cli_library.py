@@ -102,7 +102,7 @@ def seed(
 ) -> None:
     """Build a starting library by training on the presets: real jobs (purpose 'seed'), nothing shipped."""
     from app.db import session_factory
-    from app.self_learning.service import send_runs
+    from app.jobs.service import seed_jobs, send_runs
     from sim.spec import PRESETS
 
     names = preset or list(curation.PAPER_PRESETS)
@@ -113,7 +113,7 @@ def seed(
         console.print(f"[red]unknown preset or algorithm {bad!r}[/red]")
         raise typer.Exit(2)
     with session_factory()() as session:
-        created = curation.seed_jobs(
+        created = seed_jobs(
             session,
             presets=names,
             algorithms=algos,

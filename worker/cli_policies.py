@@ -17,8 +17,8 @@ from rich.console import Console
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
+from app.artifacts.service import ArtifactKind
 from app.models import Artifact
-from app.policies import inference
 from worker.cli_library import UrlOpt  # the --database-url of every database command
 
 # learn.files (torch) is imported where a conversion runs: every `cogrl` command imports this
@@ -41,7 +41,7 @@ def convert_artifact(session: Session, art: Artifact) -> str:
     # removed, the next export request or `cogrl export --all` tries the new file.
     session.execute(
         delete(Artifact).where(
-            Artifact.run_id == art.run_id, Artifact.kind == inference.EXPORT_ERROR
+            Artifact.run_id == art.run_id, Artifact.kind == ArtifactKind.EXPORT_ERROR
         )
     )
     return CONVERTED
@@ -58,7 +58,9 @@ def convert_database(database_url: str | None) -> dict[str, int]:
     with Session(engine) as session:
         ids = list(
             session.scalars(
-                select(Artifact.id).where(Artifact.kind == "policy").order_by(Artifact.created_at)
+                select(Artifact.id)
+                .where(Artifact.kind == ArtifactKind.POLICY)
+                .order_by(Artifact.created_at)
             )
         )
     counts = {CONVERTED: 0, CURRENT: 0, REFUSED: 0}

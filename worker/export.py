@@ -28,6 +28,7 @@ from sqlalchemy.orm import Session
 from torch import nn
 
 from app.artifacts import service as artifact_store
+from app.artifacts.service import ArtifactKind
 from app.models import Artifact, PolicyRecord
 from app.policies import inference
 from app.scenarios import service as specs
@@ -55,8 +56,8 @@ log = logging.getLogger("cogrl.worker")
 OPSET = 17
 # Artifact kinds and media types (the API serves them; app.policies.inference reads the ONNX one).
 KINDS = {
-    "onnx": ("onnx", "application/octet-stream", "onnx"),
-    "torchscript": ("torchscript", "application/octet-stream", "torchscript.pt"),
+    "onnx": (ArtifactKind.ONNX, "application/octet-stream", "onnx"),
+    "torchscript": (ArtifactKind.TORCHSCRIPT, "application/octet-stream", "torchscript.pt"),
 }
 # How close the files must come to the network (numpy.allclose) before an export is stored.
 VERIFY_RTOL, VERIFY_ATOL = 1e-5, 1e-5
@@ -293,7 +294,7 @@ def store_exports(
     if isinstance(files, str):
         artifact_store.save_artifact(
             session,
-            kind=inference.EXPORT_ERROR,
+            kind=ArtifactKind.EXPORT_ERROR,
             content=inference.export_error_content(files),
             filename=f"export-error-{run_id}.json",
             media_type="application/json",
@@ -316,9 +317,9 @@ def store_exports(
 
 def has_exports(session: Session, policy: PolicyRecord) -> bool:
     """Files, or a failure this exporter recorded (an older exporter's failure is tried again)."""
-    if artifact_store.newest_run_artifact(session, policy.run_id, "onnx") is not None:
+    if artifact_store.newest_run_artifact(session, policy.run_id, ArtifactKind.ONNX) is not None:
         return True
-    error = artifact_store.newest_run_artifact(session, policy.run_id, inference.EXPORT_ERROR)
+    error = artifact_store.newest_run_artifact(session, policy.run_id, ArtifactKind.EXPORT_ERROR)
     return error is not None and inference.export_error_reason(error.content) is not None
 
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from sqlalchemy.orm import Session
 
 from app.artifacts import service as artifact_store
+from app.artifacts.service import ArtifactKind
 from learn.training import evaluate, load_policy
 from sim.episode import MEDIA_TYPE, save_episode
 from sim.evaluation import validation_seeds
@@ -45,7 +46,7 @@ def store_episode(session: Session, files: EpisodeFiles | None, job_id: str, run
         return
     artifact_store.save_artifact(
         session,
-        kind="episode",
+        kind=ArtifactKind.EPISODE,
         content=files.episode,
         filename=f"episode-{run_id}.npz",
         media_type=MEDIA_TYPE,
@@ -55,7 +56,7 @@ def store_episode(session: Session, files: EpisodeFiles | None, job_id: str, run
     for fmt, content in files.pictures.items():
         artifact_store.save_artifact(
             session,
-            kind="picture",
+            kind=ArtifactKind.PICTURE,
             content=content,
             filename=f"trajectory-{run_id}.{fmt}",
             media_type=FORMATS[fmt],

@@ -23,6 +23,7 @@ from typing import Any, TypeVar
 from celery.exceptions import SoftTimeLimitExceeded
 
 from app.artifacts import service as artifact_store
+from app.artifacts.service import ArtifactKind
 from app.db import session_factory
 from app.errors import TRANSIENT_DB_ERRORS
 from app.jobs import runs as job_runs
@@ -147,7 +148,7 @@ class RunCheckpoint:
                 assert run is not None  # the beat above matched it
                 art = artifact_store.save_artifact(
                     session,
-                    kind="checkpoint",
+                    kind=ArtifactKind.CHECKPOINT,
                     content=blob,
                     filename=f"checkpoint-{run.id}.safetensors",
                     media_type="application/octet-stream",
@@ -228,7 +229,7 @@ def _close(run_id: str, what: str, fn: Callable[[Any, Run], None]) -> None:
 
 
 def warm_start_weights(session: Any, job: Job) -> bytes | None:
-    """The policy file a job's runs start from (policy transfer), or None to start at random."""
+    """The policy file a job's runs start from (its warm start), or None to start at random."""
     wanted = (job.selection or {}).get("warm_start")
     if not wanted:
         return None
@@ -288,7 +289,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
                 **(job.target or {}), cap=job.budget_env_steps, judge=pruning.judge_for(job)
             )
             episodes, job_id, restart = job.eval_episodes, job.id, run.restart
-            init = warm_start_weights(session, job)
+            warm_start = warm_start_weights(session, job)
         log.info(
             "run %s (job %s, restart %s, attempt %s): %s, schedules over %d env steps, cap %d, "
             "target %s",
@@ -309,7 +310,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             seed,
             Reporter(run_id, me, heart),
             RunCheckpoint(run_id, job_id, me),
-            init=init,
+            warm_start=warm_start,
             stop=stop,
         )
         result, _ = evaluate(

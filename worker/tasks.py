@@ -91,7 +91,7 @@ def self_learning_start() -> str | None:
             log.info("self-learning: not starting a cycle: %s", exc)
             return None
         session.commit()
-        self_learning.send_runs(session, run_ids)
+        jobs.send_runs(session, run_ids)
         log.info(
             "self-learning cycle %s started with %d candidate(s)", cycle.id, len(cycle.candidates)
         )

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import hashlib
+from enum import StrEnum
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -14,6 +15,19 @@ from app.models import (
 )
 
 
+class ArtifactKind(StrEnum):
+    """What an artifact row holds; the value is what `artifacts.kind` stores."""
+
+    POLICY = "policy"  # the trained weights (safetensors, learn.files)
+    CHECKPOINT = "checkpoint"  # a run's rolling, resumable state
+    EPISODE = "episode"  # one recorded validation episode (cogrl-episode/1 .npz)
+    PICTURE = "picture"  # its trajectory drawn, PNG and SVG
+    ATTENTION = "attention"  # CBAM's spatial attention over that episode (cogrl-attention/1)
+    ONNX = "onnx"  # the exported policy (learn/contract.py)
+    TORCHSCRIPT = "torchscript"  # the same, as TorchScript
+    EXPORT_ERROR = "export_error"  # why the export failed, instead of the files
+
+
 def artifact_kinds(session: Session, run_id: str) -> set[str]:
     """The kinds of artifact a run stored (policy, picture, episode, attention, ...)."""
     return set(session.scalars(select(Artifact.kind).where(Artifact.run_id == run_id).distinct()))
@@ -22,7 +36,7 @@ def artifact_kinds(session: Session, run_id: str) -> set[str]:
 def save_artifact(
     session: Session,
     *,
-    kind: str,
+    kind: ArtifactKind,
     content: bytes,
     filename: str,
     media_type: str,
@@ -52,7 +66,7 @@ def save_artifact(
 
 
 def newest_run_artifact(
-    session: Session, run_id: str, kind: str, media_type: str | None = None
+    session: Session, run_id: str, kind: ArtifactKind, media_type: str | None = None
 ) -> Artifact | None:
     """The newest artifact of this kind that a run stored (a retried run may store twice)."""
     query = select(Artifact).where(Artifact.run_id == run_id, Artifact.kind == kind)

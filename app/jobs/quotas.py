@@ -1,4 +1,4 @@
-"""Compute is a resource (issue 44, OWASP API4 and API6): what one key may hold of the workers,
+"""Compute is a resource (OWASP API4 and API6): what one key may hold of the workers,
 and what one run may ask of a worker's time limit.
 
 Per API key, each a setting (0 turns it off): runs in flight (queued or running), agent-steps in

@@ -18,7 +18,7 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from app import queue
-from app.artifacts.service import save_artifact
+from app.artifacts.service import ArtifactKind, save_artifact
 from app.db import db_ago, db_now, rows_changed, utcnow
 from app.library.scoring import aggregate, score
 from app.library.service import file_result
@@ -197,7 +197,7 @@ def finish_run(
         published = utcnow() if born_published(session, job) else None
         art = save_artifact(
             session,
-            kind="policy",
+            kind=ArtifactKind.POLICY,
             content=policy_blob,
             filename=f"policy-{run.id}.safetensors",
             media_type="application/octet-stream",

@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session
 from app.errors import InvalidField, from_pydantic
 from app.library import budgets, matcher
 from app.library import queries as library_queries
-from app.library import warm_start as transfer
+from app.library import warm_start as warm_starts
 from app.library.features import FEATURE_VERSION, extract
 from app.library.schemas import (
     BudgetIn,
@@ -143,7 +143,7 @@ def same_task(
     near: list[tuple[Case, float]], features: dict[str, float]
 ) -> list[tuple[Case, float]]:
     """The cases of the query's task: a formation policy does not start a containment run, nor
-    the reverse (the rewards and the success rule differ; no such transfer was measured)."""
+    the reverse (the rewards and the success rule differ; no such warm start was measured)."""
     kind = "containment" if features["containment"] else "formation"
     return [(c, d) for c, d in near if c.spec.kind == kind]
 
@@ -253,7 +253,7 @@ def with_warm_start(
     warm_start: str | WarmStartPolicy,
     owns: policy_access.Owns | None,
 ) -> Selection:
-    """Policy transfer on top of the choice: the user's policy, none, or (auto) the incumbent
+    """The warm start on top of the choice: the user's policy, none, or (auto) the incumbent
     policy of the nearest case of the same task within the warm-start radius that fits the chosen
     configuration and that `owns` may start from (policy_access.may_start_from), unless the case the
     choice comes from has seen that configuration do better from scratch. `near`: those cases
@@ -261,7 +261,9 @@ def with_warm_start(
     algorithm, hp = selection.algorithm, selection.hyperparameters
     if isinstance(warm_start, WarmStartPolicy):
         selection.warm_start_mode = "user"
-        selection.warm_start = transfer.user_policy(session, warm_start.policy, algorithm, hp, owns)
+        selection.warm_start = warm_starts.user_policy(
+            session, warm_start.policy, algorithm, hp, owns
+        )
     elif warm_start == "never":
         selection.warm_start_mode = "never"
         selection.warm_start_note = "the user asked to train from random weights"
@@ -273,11 +275,11 @@ def with_warm_start(
         if near is None:
             near = lenders(session, selection.features, [algorithm])
         fits = [(c, d) for c, d in near if c.algorithm == algorithm]
-        warm, note = transfer.nearest_policy(session, fits, algorithm, hp, "case", owns)
+        warm, note = warm_starts.nearest_policy(session, fits, algorithm, hp, "case", owns)
         chosen = selection.portfolio[0].case_id if selection.portfolio else None
         origin = next((c for c, _ in near if c.id == chosen), None)
         # Asked only once there is a policy to start from: no query when there is none.
-        hurt = transfer.hurt_here(session, origin, algorithm, hp) if warm and origin else None
+        hurt = warm_starts.hurt_here(session, origin, algorithm, hp) if warm and origin else None
         selection.warm_start = None if hurt else warm
         selection.warm_start_note = hurt or note or None
     if selection.warm_start is not None:

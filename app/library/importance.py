@@ -1,4 +1,4 @@
-"""Which hyperparameters matter, read from the library's history (issue 13).
+"""Which hyperparameters matter, read from the library's history.
 
 Every result the library holds of an algorithm (the newest MAX_RESULTS) is a trial: its
 hyperparameters and its score. A score mostly says how hard the case is, so each is taken relative

@@ -355,12 +355,6 @@ def _build_trees(key: str) -> None:
                 counts["trees"] += 1
 
 
-def settle(timeout: float = 60.0) -> None:
-    """Wait for the background tree builds (tests and benchmarks)."""
-    for thread in list(_builders.values()):
-        thread.join(timeout)
-
-
 @timing.phase("match")
 def nearest(
     snap: Snapshot,

@@ -7,9 +7,9 @@ each kind:
   cleared it yet, again, so that its new restarts pool with its old ones and decide (SMAC's and
   irace's intensification: a promising challenger earns more runs instead of being forgotten);
 - neighbour: the incumbents of the nearest other cases (what worked on similar problems);
-- transfer: the incumbent configuration fine-tuned from the nearest compatible case's policy, or,
+- transfer (the other warm start; the value predates the name): the incumbent configuration fine-tuned from the nearest compatible case's policy, or,
   when the incumbent was itself fine-tuned, trained from random weights (each is judged on its
-  own evidence, so a transfer that hurts loses);
+  own evidence, so a warm start that hurts loses);
 - algorithm: the registry's defaults of every other algorithm type;
 - tpe: Optuna's TPE sampler over the incumbent algorithm's space, seeded with every result the
   case has ever had (ask-and-tell: past results are added as finished trials, then asked).
@@ -26,7 +26,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from app.library import warm_start as transfer
+from app.library import warm_start as warm_starts
 from app.library.control import lenders, within_radius
 from app.library.features import extract
 from app.library.importance import distributions, importances
@@ -105,7 +105,7 @@ def propose(
         add(promising)
     streams = [
         _neighbours(session, case, fixed),
-        _transfer(session, case, incumbent_start, fixed),
+        _other_start(session, case, incumbent_start, fixed),
         _tpe(case, past, fixed, seed, _narrowed(session, case.algorithm, tpe_top)),
         _algorithms(case, fixed),
     ]
@@ -146,7 +146,7 @@ def _same_start(session: Session, result: CaseResult, why: str) -> WarmStart | N
     policy = session.get(PolicyRecord, was["policy_id"])
     if policy is None:
         return None
-    return transfer.warm_start_of(policy, "self_learning", f"{why}: {was['why']}")
+    return warm_starts.warm_start_of(policy, "self_learning", f"{why}: {was['why']}")
 
 
 def _incumbent_warm_start(session: Session, case: Case, past: list[CaseResult]) -> WarmStart | None:
@@ -189,7 +189,7 @@ def _promising(
     )
 
 
-def _transfer(
+def _other_start(
     session: Session, case: Case, incumbent_start: WarmStart | None, fixed: dict[str, Any]
 ):
     """The incumbent's configuration with the other start: fine-tuned from the nearest compatible
@@ -209,7 +209,7 @@ def _transfer(
         )
         return
     near = lenders(session, extract(load(case.spec)), [case.algorithm], exclude=[case.id])
-    warm, _ = transfer.nearest_policy(session, near, case.algorithm, hp, "self_learning")
+    warm, _ = warm_starts.nearest_policy(session, near, case.algorithm, hp, "self_learning")
     if warm is not None:
         yield Proposal(
             "transfer",

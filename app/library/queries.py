@@ -182,7 +182,7 @@ def count_active_cases(session: Session) -> int:
 
 
 def lineage(session: Session, job: Job | None, depth: int = 8) -> list[dict[str, Any]]:
-    """The chain of policies a job's weights descend from (policy transfer), nearest first: each
+    """The chain of policies a job's weights descend from (warm starts), nearest first: each
     link the policy, the job that trained it, its scenario and the case of that scenario. Ends at
     a job trained from random weights, at a policy since deleted, or after `depth` links."""
     out: list[dict[str, Any]] = []

@@ -34,7 +34,6 @@ from sim.spec import PRESETS
 
 router = APIRouter(prefix="/v1", tags=["library"], responses=AUTH_RESPONSES)
 
-SortKey = Literal["updated", "score", "n_agents", "created"]
 ALREADY: dict[int | str, dict[str, Any]] = {
     409: {"model": ErrorOut, "description": "the case already has that status"}
 }

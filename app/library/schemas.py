@@ -199,7 +199,7 @@ class PortfolioEntry(BaseModel):
 
 
 class WarmStart(BaseModel):
-    """The policy a job's runs start from, and why (policy transfer between cases)."""
+    """The policy a job's runs start from, and why (a warm start from another case)."""
 
     policy_id: str
     source: Literal["user", "case", "self_learning"]
@@ -229,7 +229,7 @@ class Selection(BaseModel):
     library_size: int | None = None  # active cases the matcher searched
     proposal: dict[str, Any] | None = None  # a self-learning candidate: cycle, case, source, why
     warm_start: WarmStart | None = None
-    # What was asked of policy transfer (auto, never, user) and, without a warm start, why not.
+    # What was asked of the warm start (auto, never, user) and, without a warm start, why not.
     warm_start_mode: Literal["auto", "never", "user"] = "auto"
     warm_start_note: str | None = None
     # The stop rule and the budget (app/library/budgets.py), and the reasons of every part of

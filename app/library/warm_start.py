@@ -1,12 +1,12 @@
-"""Policy transfer between cases: a case's best policy as the starting point of its neighbours.
+"""Warm starts between cases: a case's best policy as the starting point of its neighbours.
 
 crl_cbam's and TRANSFER's networks do not depend on the team size or the map, so the weights that
-solved one case can start the training of a similar one (issue 13). This module says which policy
+solved one case can start the training of a similar one. This module says which policy
 (the incumbent policy of the nearest compatible case of the same task within the warm-start
 radius, `control.lenders`), whether a policy
 fits a configuration (same algorithm, same network: `registry.architecture`), whose policies a
-key may start from (its own and published ones: `may_start_from`, issue 44), and keeps the rule
-that a transfer which hurt a case is not proposed from it again. Torch-free: compatibility is read
+key may start from (its own and published ones: `may_start_from`), and keeps the rule
+that a warm start which hurt a case is not proposed from it again. Torch-free: compatibility is read
 from the registry, and the worker loads the weights (`learn.training.train(init=...)`).
 """
 
@@ -106,7 +106,7 @@ def warm_start_of(
 def hurt_here(
     session: Session, case: Case, algorithm: str, hyperparameters: dict[str, Any]
 ) -> str | None:
-    """Why transfer is not proposed on the strength of this case: its history holds both warm and
+    """Why a warm start is not proposed on the strength of this case: its history holds both warm and
     cold results of the configuration, and the cold ones' lower bound is the higher."""
     pooled: dict[bool, Score] = {}
     for r in session.scalars(

@@ -37,11 +37,10 @@ Point = Annotated[
 ]
 MAX_AGENTS = int(LIMITS["n_agents"][1])
 
-# The worker stores an export that failed as an `export_error` artifact with the reason and the
+# The worker stores an export that failed as an ArtifactKind.EXPORT_ERROR artifact with the reason and the
 # exporter's revision. A failure from this revision is final; one from an older revision is retried,
 # since a fixed exporter may succeed (revision 2 made the check relative as well as absolute, and
 # revision 1 had refused every trained policy whose Q-values were large: docs/decisions.md).
-EXPORT_ERROR = "export_error"
 EXPORTER_REVISION = 2
 
 

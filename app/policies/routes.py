@@ -12,7 +12,7 @@ from pydantic import BaseModel
 from sqlalchemy import select
 
 from app import queue
-from app.artifacts.service import newest_run_artifact
+from app.artifacts.service import ArtifactKind, newest_run_artifact
 from app.auth.service import Admin, Principal, Reader
 from app.deps import SessionDep
 from app.errors import Conflict, NotFound
@@ -37,7 +37,7 @@ class PolicyOut(BaseModel):
     hyperparameters: dict[str, Any]
     metrics: dict[str, Any]
     created_at: datetime
-    # Published: every key may read these weights and start from them (docs/decisions.md, issue 44).
+    # Published: every key may read these weights and start from them (docs/decisions.md, "Weights stay with their owner").
     published: bool
     published_at: datetime | None
     checkpoint_url: str
@@ -130,7 +130,7 @@ def _run_artifact(
     session: SessionDep,
     policy_id: str,
     principal: Principal,
-    kind: str,
+    kind: ArtifactKind,
     media_type: str | None,
     what: str,
 ) -> Response:
@@ -156,7 +156,7 @@ def _run_artifact(
 def download_episode(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """One recorded validation episode (cogrl-episode/1 .npz; load with sim.episode.load_episode)."""
     return _run_artifact(
-        session, policy_id, principal, "episode", None, "recorded episode of policy"
+        session, policy_id, principal, ArtifactKind.EPISODE, None, "recorded episode of policy"
     )
 
 
@@ -169,7 +169,12 @@ def download_episode(policy_id: str, session: SessionDep, principal: Reader) -> 
 def trajectory_png(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """The recorded episode's trajectory picture (paths, rings, slots, landmarks, obstacles)."""
     return _run_artifact(
-        session, policy_id, principal, "picture", "image/png", "trajectory picture of policy"
+        session,
+        policy_id,
+        principal,
+        ArtifactKind.PICTURE,
+        "image/png",
+        "trajectory picture of policy",
     )
 
 
@@ -182,7 +187,12 @@ def trajectory_png(policy_id: str, session: SessionDep, principal: Reader) -> Re
 def trajectory_svg(policy_id: str, session: SessionDep, principal: Reader) -> Response:
     """The same picture as SVG."""
     return _run_artifact(
-        session, policy_id, principal, "picture", "image/svg+xml", "trajectory picture of policy"
+        session,
+        policy_id,
+        principal,
+        ArtifactKind.PICTURE,
+        "image/svg+xml",
+        "trajectory picture of policy",
     )
 
 
@@ -197,7 +207,7 @@ def attention(policy_id: str, session: SessionDep, principal: Reader) -> Respons
     (`cogrl-attention/1`: per step the (G, G) map in [0, 1] and the grid's channels); 404 when the
     policy has none (use_cbam off, or an algorithm without CBAM)."""
     return _run_artifact(
-        session, policy_id, principal, "attention", None, "attention maps of policy"
+        session, policy_id, principal, ArtifactKind.ATTENTION, None, "attention maps of policy"
     )
 
 
@@ -213,7 +223,7 @@ _EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
 def _refusal(session: SessionDep, policy: PolicyRecord) -> HTTPException | None:
     """The 422 of a policy this exporter could not export, if it tried (an older one's failure
     is retried: the route answers as for a policy not yet exported)."""
-    art = newest_run_artifact(session, policy.run_id, inference.EXPORT_ERROR)
+    art = newest_run_artifact(session, policy.run_id, ArtifactKind.EXPORT_ERROR)
     reason = None if art is None else inference.export_error_reason(art.content)
     if reason is None:
         return None
@@ -257,7 +267,7 @@ def export(
     hyperparameters and spec hash (worker/export.py). A policy made before exports existed answers
     202 with Retry-After while a worker converts it; one that cannot be exported, 422 saying why."""
     p = _policy(session, policy_id, principal)
-    art = newest_run_artifact(session, p.run_id, format)
+    art = newest_run_artifact(session, p.run_id, ArtifactKind(format))
     if art is not None:
         return Response(
             art.content,
@@ -304,7 +314,7 @@ def act(
         raise Conflict(f"policy {p.id}: {stale}")
     onnx_id = session.scalar(
         select(Artifact.id)
-        .where(Artifact.run_id == p.run_id, Artifact.kind == "onnx")
+        .where(Artifact.run_id == p.run_id, Artifact.kind == ArtifactKind.ONNX)
         .order_by(Artifact.created_at.desc())
         .limit(1)
     )

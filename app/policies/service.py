@@ -24,7 +24,7 @@ class Viewer(Protocol):
 
 def find_policy_for(session: Session, viewer: Viewer, policy_id: str) -> PolicyRecord | None:
     """A policy is its job's: visible to whoever may see the job, or to every key once published
-    (transfer.may_start_from), and as absent as a missing one to anyone else."""
+    (may_start_from), and as absent as a missing one to anyone else."""
     policy = by_id(session, PolicyRecord, policy_id)
     if policy is None:
         return None
@@ -40,7 +40,7 @@ SERVICE_PURPOSES = ("seed", "self_learning")
 
 
 def may_start_from(policy: PolicyRecord, owner: str | None, owns: Owns | None) -> bool:
-    """Issue 44's rule: a key starts only from its own jobs' policies and published ones. `owner`:
+    """The rule of "Weights stay with their owner": a key starts only from its own jobs' policies and published ones. `owner`:
     the policy's job's; `owns` None is the service, which reads every policy and whose own
     policies are published only when their start was (born_published), so none of them carries
     private weights to other keys."""

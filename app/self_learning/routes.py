@@ -12,6 +12,7 @@ from app.db import by_id
 from app.deps import Cursor, Limit, Offset, SessionDep
 from app.errors import Conflict, NotFound
 from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, ErrorOut
+from app.jobs import service as jobs
 from app.models import Cycle, CycleStatus
 from app.pagination import Page
 from app.self_learning import queries as cycle_queries
@@ -58,7 +59,7 @@ def start_cycle(
     except service.CycleBusy as exc:
         raise Conflict(f"a self-learning cycle is already under way: {exc}") from exc
     session.commit()  # send only after the rows exist
-    service.send_runs(session, run_ids)
+    jobs.send_runs(session, run_ids)
     response.headers["Location"] = f"/v1/self-learning/runs/{cycle.id}"
     return cycle_view(session, cycle)
 

@@ -518,10 +518,5 @@ def after_run(session: Session, run_id: str) -> list[str]:
     return advance(session, cycle_id) if cycle_id else []
 
 
-def send_runs(session: Session, run_ids: list[str]) -> int:
-    """Dispatch committed runs; any the broker refuses stay queued and the reaper sends them later."""
-    return jobs.send_runs(session, run_ids)
-
-
 def _mean(values: list[float]) -> float | None:
     return sum(values) / len(values) if values else None

@@ -27,6 +27,7 @@ from fastapi.templating import Jinja2Templates
 
 from app import pagination as queries
 from app.artifacts import service as artifact_store
+from app.artifacts.service import ArtifactKind
 from app.auth.service import Principal, bearer, current_principal
 from app.db import by_id
 from app.deps import SessionDep
@@ -251,8 +252,8 @@ def policy_assets(
         return {"id": policy.id, "hidden": True}
     kinds = artifact_store.artifact_kinds(session, policy.run_id)
     attention = None
-    if "attention" in kinds:
-        art = artifact_store.newest_run_artifact(session, policy.run_id, "attention")
+    if ArtifactKind.ATTENTION in kinds:
+        art = artifact_store.newest_run_artifact(session, policy.run_id, ArtifactKind.ATTENTION)
         doc = json.loads(art.content) if art is not None else None
         if doc:
             attention = {
@@ -278,7 +279,7 @@ def policy_assets(
         "published": policy.published_at is not None,
         "algorithm": policy.algorithm,
         "picture": "picture" in kinds,
-        "episode": "episode" in kinds,
+        "episode": ArtifactKind.EPISODE in kinds,
         "attention": attention,
         "why_no_attention": (
             None

@@ -1,4 +1,4 @@
-"""Experiment driver (issue 11, 2026-12-17 night; not part of the package): a start curriculum on
+"""Experiment driver (2026-12-17 night; not part of the package): a start curriculum on
 containment-8. A training episode starts, with probability p (0.5, falling linearly to 0 at half
 the budget), with every agent within 0.4 m of a distinct slot of its ring; otherwise, and in every
 evaluation world (auto_reset off), as the simulator draws it. Registry defaults otherwise,

@@ -1,4 +1,4 @@
-"""Experiment driver (issue 11, 2026-12-17 night; not part of the package): does averaging a
+"""Experiment driver (2026-12-17 night; not part of the package): does averaging a
 run's last policies make containment-8's greedy action steadier? The diagnosis found the near
 misses' action values within 0.02 of each other, and the target network's weights (an average
 over about 100 updates) gained 18 points. This goes further on one saved run

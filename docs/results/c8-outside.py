@@ -1,4 +1,4 @@
-"""Experiment driver (issue 11, 2026-12-18; not part of the package): containment-8 at the
+"""Experiment driver (2026-12-18; not part of the package): containment-8 at the
 registry defaults, but every agent's learning reward loses PENALTY on each step it ends outside
 the success threshold of its matched slot. docs/scenarios.md's reward is unchanged: only what the
 learner stores (the training worlds' step, wrapped here). Judged as c8-variants.py judges.

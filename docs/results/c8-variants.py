@@ -1,4 +1,4 @@
-"""Experiment driver (issue 11, 2026-12-17 night; not part of the package): containment-8 at the
+"""Experiment driver (2026-12-17 night; not part of the package): containment-8 at the
 registry defaults but for one change, trained through `learn.training.train` as the bench trains,
 the kept policy played on validation seeds 1e9 + 0 to 139 and judged on 1e9 + 40 to 139, the same
 judge as keep-best-replay.json, whose defaults runs used the same training seeds (100, 10).

@@ -1,4 +1,4 @@
-"""Experiment driver (issue 11, 2026-12-17; not part of the package): which curve point should a
+"""Experiment driver (2026-12-17; not part of the package): which curve point should a
 run keep? Trains crl_cbam at its registry defaults through `learn.training.train`, with a progress
 callback that only copies the weights at each learning-curve point, then plays every point's policy
 on validation seeds 1e9 + 0 to 139 episode by episode, then replays selection rules on those

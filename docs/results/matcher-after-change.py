@@ -1,4 +1,4 @@
-"""One-off timing (issue 13, 2026-12-17; not part of the package): the matcher's own work after one
+"""One-off timing (2026-12-17; not part of the package): the matcher's own work after one
 library change at 100,000 random rows, `matcher.apply` and `matcher.nearest` called directly,
 median and max of 20 calls in ms (docs/benchmarks.md, "The matcher's own work is not that tail").
 Run from the checkout root: PYTHONPATH=. .venv/bin/python docs/results/matcher-after-change.py

@@ -1,4 +1,4 @@
-"""Experiment driver (issue 11, 2026-12-17; not part of the package): CRL-CBAM trained across
+"""Experiment driver (2026-12-17; not part of the package): CRL-CBAM trained across
 team sizes, one World and one Replay per size, the same network updated from each in turn, to
 test whether that makes a formation-5 policy transfer zero-shot to formation-10. Not adopted
 (docs/lab/larger-teams.md, "Training across team sizes"), so it stays a driver beside the trainer

@@ -39,7 +39,7 @@ class CrlCbamParams(DQNCommon, EncoderCommon):
     relation_layers: int = tunable(2, 1, 3, doc="graph-attention rounds (DGN: 2)")
     heads: int = tunable(4, 1, 8, doc="attention heads per round (DGN: 8)")
     head_dim: int = tunable(16, 4, 64, log=True, doc="width of one head (DGN: 16)")
-    # Fine-tuning (policy transfer, issue 13): a run that starts from a policy explores and steps
+    # Fine-tuning (a warm start): a run that starts from a policy explores and steps
     # less. At the scratch settings (eps 1.0, lr 5e-4) formation-7 from a formation-5 policy fell
     # from 13 % to 0 % in the first 2,000 env steps and took longer than from scratch
     # (docs/decisions.md, "Fine-tuning explores and steps less").

@@ -30,11 +30,11 @@ from learn.common import (
     explore_step,
     frozen_copy,
     linear_schedule,
+    load_warm_start,
     obs_tensors,
     optimise,
     seed_everything,
     soft_update,
-    start_from,
     tensor_bytes,
     world_bytes,
 )
@@ -149,7 +149,7 @@ def train(
     seed: int,
     progress: ProgressFn | None = None,
     checkpoint: Checkpoint | None = None,
-    init: dict[str, Any] | None = None,
+    warm_start: dict[str, Any] | None = None,
     stop: StopRule | None = None,
 ) -> TrainOutcome:
     rng = seed_everything(seed)
@@ -159,10 +159,10 @@ def train(
     specs = _teams(spec, hp)
     worlds = [World(s, hp.n_envs, seed=int(rng.integers(2**31))) for s in specs]
     net = QNetwork(hp)
-    start_from(net, init, NAME)  # before the target copy and the optimiser
+    load_warm_start(net, warm_start, NAME)  # before the target copy and the optimiser
     target = frozen_copy(net)
     # A run that starts from a policy fine-tunes it: less exploration, smaller steps.
-    lr, eps_start = (hp.lr, hp.eps_start) if init is None else (hp.warm_lr, hp.warm_eps_start)
+    lr, eps_start = (hp.lr, hp.eps_start) if warm_start is None else (hp.warm_lr, hp.warm_eps_start)
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     # Whole vector steps per block, so that an environment's next steps are a stride (n-step
     # returns); capped in bytes for large teams (learn.replay.REPLAY_LIMIT).
@@ -198,7 +198,7 @@ def train(
         keep_best=hp.keep_best,
         stop=stop,
     )
-    if init is not None:
+    if warm_start is not None:
         loop.recall(lambda: QPolicy(acting))
 
     loss_value = float("nan")

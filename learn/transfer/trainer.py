@@ -29,10 +29,10 @@ from learn.common import (
     WorldState,
     adam_bytes,
     credited,
+    load_warm_start,
     obs_tensors,
     optimise,
     seed_everything,
-    start_from,
     tensor_bytes,
     world_bytes,
 )
@@ -138,13 +138,13 @@ def train(
     seed: int,
     progress: ProgressFn | None = None,
     checkpoint: Checkpoint | None = None,
-    init: dict[str, Any] | None = None,
+    warm_start: dict[str, Any] | None = None,
     stop: StopRule | None = None,
 ) -> TrainOutcome:
     rng = seed_everything(seed)
     world = World(spec, hp.n_envs, seed=int(rng.integers(2**31)))
     net = ActorCritic(hp)
-    start_from(net, init, NAME)  # before the optimiser
+    load_warm_start(net, warm_start, NAME)  # before the optimiser
     opt = torch.optim.Adam(net.parameters(), lr=hp.lr, eps=1e-5)
     loop = TrainingLoop(
         NAME,
@@ -158,7 +158,7 @@ def train(
         keep_best=hp.keep_best,
         stop=stop,
     )
-    if init is not None:
+    if warm_start is not None:
         loop.recall(lambda: SharedPolicy(net))
     rollout = Rollout(spec, hp.rollout_steps, hp.n_envs)
     losses = {"policy_loss": float("nan"), "value_loss": float("nan"), "entropy": float("nan")}

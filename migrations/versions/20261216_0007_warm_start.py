@@ -4,7 +4,7 @@ Revision ID: 0007
 Revises: 0006
 Create Date: 2026-12-16 16:00:00
 
-Policy transfer between cases (issue 13): a job may fine-tune a neighbouring case's best policy
+Warm starts between cases: a job may fine-tune a neighbouring case's best policy
 instead of training from random weights. The column is the lineage the dashboard draws; it is
 set to NULL if that policy's job is ever deleted, and the job's `selection.warm_start` keeps the
 ids as text.

@@ -6,7 +6,7 @@ Create Date: 2026-12-24 10:00:00
 
 A warm start (named or chosen by `auto`) could start from any case's incumbent policy, another
 key's included, and a run with no update, or a recalled one, handed that policy's bytes back as
-the caller's own (issue 44). A policy is now its owner's unless it is published: by an admin, or
+the caller's own. A policy is now its owner's unless it is published: by an admin, or
 at birth when the service's own job (seeding, self-learning) made it from published weights or
 none. NULL `published_at`: private. The service's policies made before this revision are
 published by the same rule, applied until nothing changes (a chain of warm starts is published
