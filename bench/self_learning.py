@@ -173,6 +173,7 @@ def library_state() -> list[dict[str, Any]]:
 def run_cycle(index: int) -> dict[str, Any]:
     from sqlalchemy import select
 
+    from app.jobs import service as jobs
     from app.library.schemas import BudgetIn
     from app.models import Cycle, CycleStatus
     from app.self_learning import service as self_learning
@@ -194,7 +195,7 @@ def run_cycle(index: int) -> dict[str, Any]:
                 s, plan=self_learning.make_plan(plan), trigger="api", actor="bench"
             )
             s.commit()
-            self_learning.send_runs(s, run_ids)
+            jobs.send_runs(s, run_ids)
             cycle_id = cycle.id
             say(f"cycle {index}: {len(cycle.candidates)} candidate(s), {len(run_ids)} run(s)")
             for c in cycle.candidates:

@@ -136,7 +136,7 @@ def until_target(
     common.CURVE_EVERY = STEP
     t0 = time.perf_counter()
     try:
-        outcome = train(spec, algorithm, hp, budget, seed, init=init, stop=rule)
+        outcome = train(spec, algorithm, hp, budget, seed, warm_start=init, stop=rule)
         # A starting policy that already meets the target is recalled at 0 env steps.
         confirmed = {c["env_steps"]: c["success_rate"] for c in outcome.stop["checks"]}
         points = [
