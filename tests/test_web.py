@@ -419,6 +419,9 @@ def test_new_job_algorithms_and_self_learning_pages(web: TestClient, lib: Any) -
         assert f'id="algorithm-{entry.name}"' in algos
         for p in entry.space():
             assert f">{p['name']}<" in algos
+        # The card says so of exactly the algorithms whose networks are sized for one team.
+        card = algos.split(f'id="algorithm-{entry.name}"', 1)[1].split("</h2>", 1)[0]
+        assert ("tied to the team size" in card) != entry.capabilities.team_size_free, entry.name
     finished_job(lib, "formation-5")
     from app.self_learning import service as self_learning
 
