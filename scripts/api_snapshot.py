@@ -33,10 +33,14 @@ from tests.conftest import TINY_HP, new_stack, wait_for
 ROOT = Path.cwd()
 HEX = re.compile(r"\b[0-9a-f]{32}\b")
 KEY = re.compile(r"cgrl_[0-9a-f]{16}_[A-Za-z0-9_-]+")
+KEY_ID = re.compile(r"\b[0-9a-f]{16}\b")  # a key's public id
+SHORT = re.compile(r"\b[0-9a-f]{8}\b")  # the pages' short ids
 STAMP = re.compile(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d(\.\d+)?(Z|[+-]\d\d:\d\d)?")
 CLOCK = re.compile(r"\d{4}-\d\d-\d\d \d\d:\d\d(:\d\d)?( UTC)?")
 # Fields whose values are wall-clock measurements, never the same twice.
-TIMED = re.compile(r"(_s|_ms|seconds|elapsed|_at|heartbeat|wall|duration|speed|eta|per_s)$")
+TIMED = re.compile(
+    r"(_s|_ms|seconds|elapsed|_at|heartbeat|wall|duration|speed|eta|per_s|spent_env_steps)$"
+)
 
 
 class Ids:
@@ -52,7 +56,8 @@ class Ids:
         text = KEY.sub("<key>", text)
         text = STAMP.sub("<time>", text)
         text = CLOCK.sub("<time>", text)
-        return HEX.sub(one, text)
+        text = HEX.sub(one, text)
+        return SHORT.sub("<short>", KEY_ID.sub("<key_id>", text))
 
 
 def scrub(value: Any, ids: Ids, key: str = "") -> Any:
@@ -63,7 +68,7 @@ def scrub(value: Any, ids: Ids, key: str = "") -> Any:
     if isinstance(value, (int, float)) and not isinstance(value, bool) and TIMED.search(key):
         return "<timed>"
     if isinstance(value, str):
-        return ids(value)
+        return "<cursor>" if key == "next" and value else ids(value)
     return value
 
 
@@ -113,7 +118,7 @@ def main(out_path: str) -> None:
                     "sha256": hashlib.sha256(resp.content).hexdigest(),
                     "bytes": len(resp.content),
                 }
-            record[name] = {"status": resp.status_code, "type": kind, "body": body}
+            record[ids(name)] = {"status": resp.status_code, "type": kind, "body": body}
             return resp
 
         call("openapi", "GET", "/openapi.json")

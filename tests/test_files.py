@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session
 from typer.testing import CliRunner
 
 from app.artifacts import service as artifact_store
+from app.artifacts.service import ArtifactKind
 from learn import registry
 from learn.common import CHECKPOINT_LIMIT, CHECKPOINT_OVERHEAD, Progress
 from learn.files import (
@@ -302,7 +303,7 @@ def test_convert_policies_rewrites_stored_pickles_once(database: str, tmp_path: 
         )
         artifact_store.save_artifact(
             s,
-            kind=inference.EXPORT_ERROR,
+            kind=ArtifactKind.EXPORT_ERROR,
             content=inference.export_error_content("is a pickle"),
             filename="e.json",
             media_type="application/json",
@@ -323,7 +324,9 @@ def test_convert_policies_rewrites_stored_pickles_once(database: str, tmp_path: 
                 new.size == len(new.content) and read_policy(new.content)["algorithm"] == "crl_cbam"
             )
             assert np.array_equal(_actions(load_policy(new.content)), _actions(load_policy(blob)))
-            assert artifact_store.newest_run_artifact(s, "oldrun", inference.EXPORT_ERROR) is None
+            assert (
+                artifact_store.newest_run_artifact(s, "oldrun", ArtifactKind.EXPORT_ERROR) is None
+            )
             left = s.get(Artifact, ids[1])
             assert left is not None and left.content == crafted(marker)
         res = runner.invoke(cli, ["convert-policies", "--database-url", database])
