@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session
 from app import queue
 from app.artifacts.service import ArtifactKind, save_artifact
 from app.db import db_ago, db_now, rows_changed, utcnow
+from app.library.configuration import Configuration
 from app.library.scoring import aggregate, score
 from app.library.service import file_result
 from app.models import TERMINAL, Artifact, Job, JobStatus, PolicyRecord, Run, RunStatus
@@ -209,8 +210,7 @@ def finish_run(
                 run_id=run.id,
                 job_id=job.id,
                 spec_id=job.spec_id,
-                algorithm=job.algorithm,
-                hyperparameters=job.hyperparameters,
+                **Configuration.of(job).columns(),
                 metrics=metrics or {},
                 artifact_id=art.id,
                 published_at=published,

@@ -22,6 +22,7 @@ from app.jobs import service as jobs
 from app.jobs.runs import finalize_job
 from app.jobs.schemas import JobIn
 from app.library.budgets import check_caps
+from app.library.configuration import Configuration
 from app.library.control import default_portfolio, select_for
 from app.library.features import FEATURE_VERSION, extract
 from app.library.schemas import Selection
@@ -105,8 +106,7 @@ def insert_job(
         spec=spec_row,
         status=JobStatus.QUEUED,
         purpose=purpose,
-        algorithm=selection.algorithm,
-        hyperparameters=selection.hyperparameters,
+        **Configuration.of(selection).columns(),
         selection=selection.model_dump(mode="json"),
         budget_env_steps=budget_env_steps,
         schedule_env_steps=min(proposal.env_steps, budget_env_steps) if proposal else None,

@@ -29,8 +29,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.errors import InvalidField
+from app.library.configuration import is_warm
 from app.library.schemas import BudgetProposal, TargetIn, TargetOut
-from app.library.service import is_warm
 from app.models import Case, CaseResult, Run, RunStatus
 from app.settings import get_settings
 from learn import registry

@@ -27,12 +27,13 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from app.library import warm_start as warm_starts
+from app.library.configuration import Configuration, is_warm
 from app.library.control import lenders, within_radius
 from app.library.features import extract
 from app.library.importance import distributions, importances
 from app.library.schemas import WarmStart
 from app.library.scoring import Score, beats
-from app.library.service import config_key, evidence, history, incumbent_key, is_warm, result_key
+from app.library.service import evidence, history, incumbent_key, result_key
 from app.models import Case, CaseResult, PolicyRecord
 from app.scenarios.service import load
 from learn import registry
@@ -82,7 +83,7 @@ def propose(
     out: list[Proposal] = []
 
     def add(p: Proposal) -> bool:
-        key = config_key(p.algorithm, p.hyperparameters, budget_env_steps, p.warm_start is not None)
+        key = Configuration.of(p, budget_env_steps, p.warm_start is not None).key()
         if len(out) >= count or (key in seen and p.source not in ("retest", "intensify")):
             return False
         seen.add(key)

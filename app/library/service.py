@@ -12,7 +12,6 @@ Every write to a case goes through this module or app.library.curation, and each
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -21,6 +20,7 @@ from sqlalchemy import delete, insert, select, update
 from sqlalchemy.orm import Session
 
 from app.db import utcnow
+from app.library.configuration import Configuration, is_warm
 from app.library.features import FEATURE_VERSION, extract
 from app.library.scoring import Score, beats, pool_metrics
 from app.models import Case, CaseResult, Job, LibraryChange, LibraryState, new_id
@@ -80,24 +80,12 @@ def state_token(session: Session) -> str:
     return state(session)[1]
 
 
-def config_key(
-    algorithm: str, hyperparameters: dict[str, Any], budget_env_steps: int, warm: bool = False
-) -> str:
-    """A configuration's identity. Fine-tuned from a neighbour's policy (warm) and trained from
-    random weights are two configurations, so that each is judged on its own evidence."""
-    return json.dumps(
-        [algorithm, hyperparameters, budget_env_steps, *(["warm"] if warm else [])],
-        sort_keys=True,
-    )
-
-
-def is_warm(provenance: dict[str, Any] | None) -> bool:
-    """Whether a result (its provenance) came from runs that started from a policy."""
-    return bool((provenance or {}).get("warm_start"))
+def result_configuration(r: CaseResult) -> Configuration:
+    return Configuration.of(r, r.budget_env_steps, is_warm(r.provenance))
 
 
 def result_key(r: CaseResult) -> str:
-    return config_key(r.algorithm, r.hyperparameters, r.budget_env_steps, is_warm(r.provenance))
+    return result_configuration(r).key()
 
 
 def result_score(r: CaseResult) -> Score:
@@ -147,7 +135,7 @@ def evidence(results: list[CaseResult]) -> dict[str, Evidence]:
 def incumbent_key(session: Session, case: Case) -> str:
     best = session.get(CaseResult, case.best_result_id) if case.best_result_id else None
     if best is None:
-        return config_key(case.algorithm, case.hyperparameters, 0)
+        return Configuration.of(case).key()
     return result_key(best)
 
 
@@ -162,7 +150,7 @@ def set_score(case: Case, score: Score) -> None:
 
 def set_choice(case: Case, result: CaseResult, score: Score, metrics: dict[str, Any]) -> None:
     """The case's (a*, lambda*) becomes the result's configuration, with its pooled score."""
-    case.algorithm, case.hyperparameters = result.algorithm, result.hyperparameters
+    Configuration.of(result).onto(case)
     set_score(case, score)
     case.metrics, case.best_result_id, case.improved_at = metrics, result.id, utcnow()
 
@@ -196,11 +184,11 @@ def file_result(session: Session, job: Job, score: Score, metrics: dict[str, Any
         return existing
     origin = ORIGIN_OF_PURPOSE.get(job.purpose, "online")
     case = session.scalar(select(Case).where(Case.spec_id == job.spec_id).with_for_update(of=Case))
+    configuration = Configuration.of(job)
     result = CaseResult(
         id=new_id(),
         job_id=job.id,
-        algorithm=job.algorithm,
-        hyperparameters=job.hyperparameters,
+        **configuration.columns(),
         score=score.mean,
         score_std=score.std,
         restarts=score.restarts,
@@ -216,8 +204,7 @@ def file_result(session: Session, job: Job, score: Score, metrics: dict[str, Any
             feature_version=FEATURE_VERSION,
             features=extract(load(job.spec)),
             origin=origin,
-            algorithm=job.algorithm,
-            hyperparameters=job.hyperparameters,
+            **configuration.columns(),
             score=0.0,
             score_std=0.0,
             restarts=0,

@@ -20,9 +20,10 @@ from sqlalchemy.orm import Session
 
 from app.db import by_id
 from app.errors import InvalidField
+from app.library.configuration import is_warm
 from app.library.schemas import WarmStart
 from app.library.scoring import Score
-from app.library.service import is_warm, result_score
+from app.library.service import result_score
 from app.models import Case, CaseResult, Job, PolicyRecord
 from app.policies.service import Owns, may_start_from, owners_of
 from learn import registry

@@ -35,6 +35,7 @@ from app.errors import Conflict, InvalidField, from_pydantic
 from app.jobs import service as jobs
 from app.library import budgets
 from app.library.budgets import DEFAULT_TARGET
+from app.library.configuration import Configuration
 from app.library.control import known_hyperparameters
 from app.library.proposals import Proposal, propose, seed_for
 from app.library.schemas import BudgetProposal, Selection, TargetOut
@@ -264,8 +265,7 @@ def _candidate_job(
             case_id=case.id,
             job_id=job.id,
             source=p.source,
-            algorithm=p.algorithm,
-            hyperparameters=p.hyperparameters,
+            **Configuration.of(p).columns(),
             why=p.why,
         )
     )
