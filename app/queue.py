@@ -1,7 +1,7 @@
 """The Celery application both sides share: the API sends run ids, workers execute them.
 
 Celery only carries ids; the database owns every state. Settings follow Celery's reliability
-advice (docs/references.md): late acks, requeue on a lost worker, prefetch 1, and a visibility
+advice (docs/references.md, "Celery reliability"): late acks, requeue on a lost worker, prefetch 1, and a visibility
 timeout longer than the longest job. A message the broker loses (a Redis restarted without
 persistence, the filesystem broker's read-time delete, a worker killed before it claimed its
 run) is found by the reaper, which compares the queued runs in the database with what the

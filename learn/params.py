@@ -25,7 +25,7 @@ def tunable(
 
 
 class LearnerCommon(Hyperparameters):
-    """What every learner shares: which reward each agent learns from (docs/scenarios.md), and which
+    """What every learner shares: which reward each agent learns from (docs/scenarios.md, "Reward and credit"), and which
     weights the trained policy keeps."""
 
     credit: Literal["own", "team"] = Field(

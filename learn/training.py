@@ -90,5 +90,5 @@ def evaluate(
     seeds: list[int] | None = None,
     record: int = 0,
 ) -> tuple[EvaluationResult, list[Recording]]:
-    """The protocol of docs/scenarios.md (sim.evaluation), the same for every algorithm."""
+    """The protocol of docs/scenarios.md, "Evaluation protocol" (sim.evaluation), the same for every algorithm."""
     return run_protocol(policy, spec, episodes, seeds, record)

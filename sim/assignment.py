@@ -1,4 +1,5 @@
-"""Slots on the landmark rings and the optimal matching of agents to them (docs/scenarios.md)."""
+"""Slots on the landmark rings and the optimal matching of agents to them (docs/scenarios.md,
+"Slots and assignment")."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The evaluation protocol of docs/scenarios.md, one function for every algorithm and the service.
+"""The evaluation protocol (docs/scenarios.md, "Evaluation protocol"), one function for every algorithm and the service.
 
 E episodes with greedy actions on evaluation seeds disjoint from training seeds, run as one batch
 of E environments. Success rate in percent; steps with failures counted at the cap; reward is the

@@ -21,7 +21,7 @@ def obstacles(spec: ScenarioSpec) -> np.ndarray:
     """The fixed obstacles of a scenario, (L, 2), a function of the layout seed alone.
 
     For formation control they are placed so that most landmark positions keep the ring clear
-    of them (docs/scenarios.md: "never on the ring"); the landmark sampler enforces it per episode.
+    of them (docs/scenarios.md, "Formation control (paper 5.1)": never on the ring); the landmark sampler enforces it per episode.
     Candidates are scored in blocks of 1, 2, 4, ... (formation-15: 21 ms one at a time, 5 ms in
     blocks); the blocks do not change the layout chosen (`place_obstacles`).
     """

@@ -121,7 +121,7 @@ def observe(
         vec,
         adj,
     )
-    # The matching the reward pays for (docs/scenarios.md), written after the kernel, which fills the
+    # The matching the reward pays for (docs/scenarios.md, "Slots and assignment"), written after the kernel, which fills the
     # 14 fields before these. Without it an agent at a ring with more agents than slots cannot tell
     # whether it is the one the other ring needs (docs/decisions.md, "The observation carries").
     if assigned is None:

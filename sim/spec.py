@@ -1,4 +1,5 @@
-"""The scenario spec: every number of docs/scenarios.md as a validated parameter.
+"""The scenario spec: every number of docs/scenarios.md as a validated parameter, within the
+bounds of its "Limits".
 
 A spec fixes one scenario (task + environment). Episodes of a scenario differ by their episode
 seed; `seed` here is the *layout* seed that places the fixed obstacles.
@@ -50,7 +51,7 @@ class SpecError(ValueError):
 
 @dataclass(frozen=True)
 class ScenarioSpec:
-    """One scenario. Defaults are those of docs/scenarios.md (paper, section 5)."""
+    """One scenario. Defaults are those of docs/scenarios.md, "World (paper, section 5)"."""
 
     kind: TaskKind = "formation"
     n_agents: int = 5
@@ -85,7 +86,7 @@ class ScenarioSpec:
 
     @property
     def ring_radius(self) -> float:
-        """R_k = max(0.5, r_body + 2 r_agent, 3 k r_agent / (2 pi)) (docs/scenarios.md)."""
+        """R_k = max(0.5, r_body + 2 r_agent, 3 k r_agent / (2 pi)) (docs/scenarios.md, "Slots and assignment")."""
         body = self.obstacle_radius if self.embodied_landmarks else 0.0
         return max(
             self.min_ring_radius,

@@ -9,7 +9,7 @@ import numpy as np
 from sim.spec import ScenarioSpec
 
 N_ACTIONS = 5
-# 0 stay, 1 +x, 2 -x, 3 +y, 4 -y (docs/scenarios.md)
+# 0 stay, 1 +x, 2 -x, 3 +y, 4 -y (docs/scenarios.md, "World (paper, section 5)")
 ACTION_VECTORS = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.float64)
 
 

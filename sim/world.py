@@ -83,7 +83,7 @@ def outcome(
     matching: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each agent's own reward (B, n), success (B,) and matched distance (B, n) of positions
-    (docs/scenarios.md, revised 2026-12-16): agent i is paid -min(d_i, clip) - penalty * collided_i,
+    (docs/scenarios.md, "Reward and credit"): agent i is paid -min(d_i, clip) - penalty * collided_i,
     with d_i from the team's optimal matching (`matching`, when the caller has it); the team
     reward is their mean over agents."""
     dist, _ = match(pos, slot_pos) if matching is None else matching

@@ -10,12 +10,17 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from app.models import Case
+
 
 class Configured(Protocol):
-    """A row that records an algorithm and its hyperparameters."""
+    """What records an algorithm and its hyperparameters: a row, a selection, a proposal."""
 
-    algorithm: str
-    hyperparameters: dict[str, Any]
+    @property
+    def algorithm(self) -> str: ...
+
+    @property
+    def hyperparameters(self) -> dict[str, Any]: ...
 
 
 @dataclass(frozen=True)
@@ -34,9 +39,9 @@ class Configuration:
         """The algorithm and hyperparameters as a row's columns."""
         return {"algorithm": self.algorithm, "hyperparameters": self.hyperparameters}
 
-    def onto(self, row: Configured) -> None:
-        """Make the row record this configuration (a case's choice)."""
-        row.algorithm, row.hyperparameters = self.algorithm, self.hyperparameters
+    def onto(self, case: Case) -> None:
+        """Make this configuration the case's choice."""
+        case.algorithm, case.hyperparameters = self.algorithm, self.hyperparameters
 
     def key(self) -> str:
         """The configuration's identity. Fine-tuned and trained from random weights are two
