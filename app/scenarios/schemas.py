@@ -97,14 +97,6 @@ class ScenarioIn(Strict):
                 raise ValueError(f"task.{missing[0]} is required without a preset")
         return self
 
-    def spec_fields(self) -> dict[str, Any]:
-        """The ScenarioSpec arguments: preset first, then the given fields."""
-        fields: dict[str, Any] = dict(PRESETS[self.preset]) if self.preset else {}
-        for part in (self.task, self.environment):
-            if part is not None:
-                fields.update({k: v for k, v in part.model_dump().items() if v is not None})
-        return fields
-
 
 class SpecOut(BaseModel):
     model_config = ConfigDict(from_attributes=True)

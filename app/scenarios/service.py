@@ -16,7 +16,7 @@ from app.errors import InvalidField
 from app.models import Spec
 from app.scenarios.schemas import ScenarioIn, TaskIn
 from sim import layout
-from sim.spec import ScenarioSpec, SpecError
+from sim.spec import PRESETS, ScenarioSpec, SpecError
 
 _TASK_FIELDS = set(TaskIn.model_fields)
 
@@ -38,10 +38,19 @@ def spec_hash(spec: ScenarioSpec) -> str:
     ).hexdigest()
 
 
+def merged(body: ScenarioIn) -> dict[str, Any]:
+    """The ScenarioSpec arguments a request describes: its preset's first, then the fields given."""
+    args: dict[str, Any] = dict(PRESETS[body.preset]) if body.preset else {}
+    for part in (body.task, body.environment):
+        if part is not None:
+            args.update({k: v for k, v in part.model_dump().items() if v is not None})
+    return args
+
+
 def build(body: ScenarioIn) -> ScenarioSpec:
-    """The scenario a request describes; a broken rule becomes a 422 naming the field."""
+    """The scenario a request describes (perceive); a broken rule becomes a 422 naming the field."""
     try:
-        spec = ScenarioSpec.from_dict(body.spec_fields())
+        spec = ScenarioSpec.from_dict(merged(body))
         fault = _infeasible(spec)
         if fault is not None:
             raise SpecError(*fault)
