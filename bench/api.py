@@ -6,17 +6,15 @@ same way as the ceiling, and an asyncio load generator sharing the same cores. N
 so every submitted restart stays a message in the queue: afterwards the rows in the database and
 the messages in Redis are counted against the 202s, so nothing lost and nothing duplicated is
 checked, not assumed. Writes its section of docs/benchmarks.md.
+
+    python -m bench.api [--no-write]    (COGRL_BENCH_SECONDS=8: seconds per row)
 """
 
 from __future__ import annotations
 
 import asyncio
 import os
-import re
 import secrets
-import socket
-import subprocess
-import sys
 import time
 import uuid
 from collections.abc import Awaitable, Callable
@@ -25,9 +23,10 @@ from pathlib import Path
 
 import httpx
 
+from bench import report, services
+from bench.runner import Host, Stopwatch, percentile
+
 ROOT = Path(__file__).resolve().parent.parent
-DOC = ROOT / "docs" / "benchmarks.md"
-PG_SERVER = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
 REDIS_URL = os.environ.get("COGRL_BENCH_REDIS", "redis://127.0.0.1:6379/0")
 SECONDS = float(os.environ.get("COGRL_BENCH_SECONDS", "8"))
 CLIENTS = (50, 200)
@@ -49,55 +48,7 @@ class Result:
         return self.ok / self.seconds
 
     def pct(self, q: float) -> float:
-        xs = sorted(self.latencies_ms)
-        return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else float("nan")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def serve(app: str, env: dict[str, str], log: Path) -> tuple[subprocess.Popen[bytes], str]:
-    port = free_port()
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "uvicorn",
-            app,
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--log-level",
-            "warning",
-            "--backlog",
-            "4096",
-            # longer than a starved client loop can stall, so keep-alive reuse never races a close
-            "--timeout-keep-alive",
-            "60",
-        ],
-        cwd=ROOT,
-        env=env,
-        stdout=log.open("wb"),
-        stderr=subprocess.STDOUT,
-    )
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(300):
-        try:
-            if (
-                httpx.get(
-                    url + "/healthz" if "main" in app else url + "/ping", timeout=1
-                ).status_code
-                == 200
-            ):
-                return proc, url
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise RuntimeError(f"{app} did not start; see {log}")
+        return percentile(self.latencies_ms, 100 * q)
 
 
 async def load(
@@ -115,34 +66,31 @@ async def load(
 
         async def one() -> None:
             while time.monotonic() < stop:
-                t0 = time.perf_counter()
+                clock = Stopwatch()
                 code: int | str
                 try:
                     code = await call(client)
                 except httpx.HTTPError as exc:
                     code = type(exc).__name__
                 if isinstance(code, int) and 200 <= code < 300:
-                    latencies.append((time.perf_counter() - t0) * 1000)
+                    latencies.append(clock.wall_s * 1000)
                 else:
                     errors[code] = errors.get(code, 0) + 1
 
-        t0 = time.monotonic()
+        clock = Stopwatch()
         await asyncio.gather(*(one() for _ in range(clients)))
-        took = time.monotonic() - t0
-    return Result(name, clients, len(latencies), errors, took, latencies)
+    return Result(name, clients, len(latencies), errors, clock.wall_s, latencies)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    args = report.parser(__doc__).parse_args(argv)
     import psycopg
     import redis
 
-    cores, load_before = os.cpu_count(), os.getloadavg()
+    before = Host.now()
     db = f"cogrl_bench_{uuid.uuid4().hex[:8]}"
     queue = f"cogrl-bench-{uuid.uuid4().hex[:8]}"
-    admin_url = PG_SERVER.replace("+psycopg", "") + "/postgres"
-    with psycopg.connect(admin_url, autocommit=True) as conn:
-        conn.execute(f'CREATE DATABASE "{db}"')
-    url = f"{PG_SERVER}/{db}"
+    url = services.create_database(db)
     logdir = ROOT / "bench" / "out"
     logdir.mkdir(parents=True, exist_ok=True)
     env = dict(
@@ -157,36 +105,16 @@ def main() -> None:
     )
     procs = []
     try:
-        subprocess.run(
-            [sys.executable, "-m", "worker.cli", "migrate"],
-            cwd=ROOT,
-            env=env,
-            check=True,
-            capture_output=True,
-        )
-        out = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "worker.cli",
-                "keys",
-                "create",
-                "--scope",
-                "submit",
-                "--name",
-                "bench",
-            ],
-            cwd=ROOT,
-            env=env,
-            check=True,
-            capture_output=True,
-            text=True,
-        ).stdout
-        key = out.strip().splitlines()[-1]
+        services.cogrl("migrate", env=env)
+        key = services.cogrl("keys", "create", "--scope", "submit", "--name", "bench", env=env)
+        key = key.strip().splitlines()[-1]
         headers = {"Authorization": f"Bearer {key}"}
-        api, api_url = serve("app.main:app", env, logdir / "bench-api.log")
-        ceiling, ceiling_url = serve("bench.ceiling:app", env, logdir / "bench-ceiling.log")
-        procs = [api, ceiling]
+        api, api_url = services.serve("app.main:app", env, logdir / "bench-api.log")
+        procs = [api]
+        ceiling, ceiling_url = services.serve(
+            "bench.ceiling:app", env, logdir / "bench-ceiling.log", health="/ping"
+        )
+        procs.append(ceiling)
         accepted: list[str] = []
 
         async def submit(client: httpx.AsyncClient) -> int:
@@ -212,7 +140,7 @@ def main() -> None:
 
         results = asyncio.run(run_all())
         time.sleep(1)
-        with psycopg.connect(PG_SERVER.replace("+psycopg", "") + f"/{db}") as conn:
+        with psycopg.connect(url.replace("+psycopg", "")) as conn:
             jobs = conn.execute("SELECT count(*), count(DISTINCT id) FROM jobs").fetchone()
             stored = {row[0] for row in conn.execute("SELECT id FROM jobs")}
             runs = conn.execute(
@@ -222,17 +150,10 @@ def main() -> None:
             jobs is not None and runs is not None
         )  # an aggregate without GROUP BY returns one row
         messages = redis.Redis.from_url(REDIS_URL).llen(queue)
-        load_after = os.getloadavg()
+        after = Host.now()
     finally:
-        for p in procs:
-            p.terminate()
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:  # still draining keep-alive connections
-                p.kill()
-                p.wait(15)
-        with psycopg.connect(admin_url, autocommit=True) as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{db}" WITH (FORCE)')
+        services.stop(procs, 15)
+        services.drop_database(db)
         broker = redis.Redis.from_url(REDIS_URL)
         for k in broker.scan_iter(match=f"*{queue}*"):
             broker.delete(k)
@@ -250,9 +171,8 @@ def main() -> None:
     lines = [
         "## API under load (`make bench-api`)",
         "",
-        f"One uvicorn process per app on loopback, {cores} cores shared with the load generator (and, on the "
-        f"development machine, with other developers' work: load average {load_before[0]:.2f} before, "
-        f"{load_after[0]:.2f} after). Production profile: every request carries an API key and passes the "
+        "One uvicorn process per app on loopback, the cores shared with the load generator. Host: "
+        f"{before.describe(after)}. Production profile: every request carries an API key and passes the "
         f"Redis rate limiter; PostgreSQL and Redis on the same machine; {SECONDS:.0f} s per row. The API admits "
         f"{MAX_IN_FLIGHT} requests at a time (COGRL_MAX_IN_FLIGHT, below its 40 pooled connections): at 200 clients "
         "the others wait their turn, so latency grows while throughput holds and nothing fails.",
@@ -266,22 +186,7 @@ def main() -> None:
             f"| {r.name} | {r.clients} | {r.rate:.0f} | {r.pct(0.5):.1f} | {r.pct(0.99):.1f} | {errs} |"
         )
     lines += ["", f"Counted afterwards: {check}.", ""]
-    section = "\n".join(lines)
-    print(section)
-    text = (
-        DOC.read_text()
-        if DOC.exists()
-        else "# Benchmarks\n\nEach benchmark writes its own section.\n"
-    )
-    block = f"<!-- bench-api:start -->\n{section}\n<!-- bench-api:end -->"
-    if "<!-- bench-api:start -->" in text:
-        text = re.sub(
-            r"<!-- bench-api:start -->.*?<!-- bench-api:end -->", lambda _: block, text, flags=re.S
-        )
-    else:
-        text = text.rstrip() + "\n\n" + block + "\n"
-    DOC.parent.mkdir(exist_ok=True)
-    DOC.write_text(text)
+    report.publish("api", "\n".join(lines), write_docs=not args.no_write)
     if lost or duplicated:
         raise SystemExit(f"FAILED: {check}")
 

@@ -1,11 +1,11 @@
 """`make bench-loop`: the speed of the whole training loop (collection, updates and curve points)
 per algorithm at N = 8 (containment-8) and N = 15 (formation-15), and crl_cbam's time to success.
 
-Loop speed keeps issue 11's settings: registry defaults, so n_envs 8, batch 32 and one update per
-vector step for the replay learners, at one torch thread (what each of the bench's two parallel
-runs gets). Time to success trains crl_cbam at its defaults on formation-5 and evaluates 30
-validation episodes every `--every` env steps, outside the clock: the figure is the training wall
-time at the first point at or above 90 %.
+Loop speed keeps the learning goals' settings: registry defaults, so n_envs 8, batch 32 and one
+update per vector step for the replay learners, at one torch thread (what each of the bench's two
+parallel runs gets). Time to success trains crl_cbam at its defaults on formation-5 and evaluates
+30 validation episodes every `--every` env steps, outside the clock: the figure is the training
+wall time at the first point at or above 90 %.
 
     python -m bench.loop [--budget 3000] [--threads 1] [--label after] [--time-to-success] [--algorithms a,b]
 
@@ -16,31 +16,30 @@ docs/benchmarks.md from every label there.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
 from typing import Any
 
-from bench.sections import host
+from bench import report
+from bench.runner import Host, Stopwatch
+from learn import registry
+from sim import preset
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "loop"
-ALGORITHMS = ("crl_cbam", "maddpg", "r_maddpg", "transfer")
 PRESETS = ("containment-8", "formation-15")
-START, END = "<!-- bench-loop:start -->", "<!-- bench-loop:end -->"
 
 
 def loop_speed(algorithm: str, preset_name: str, budget: int) -> dict[str, Any]:
     from learn.training import train
-    from sim import preset
 
     spec = preset(preset_name)
     # Updates from the first vector step that has a minibatch, so the figure is the steady loop.
-    hp = {"learning_starts": 256} if algorithm != "transfer" else {}
-    t0 = time.perf_counter()
-    out = train(spec, algorithm, hp, budget, seed=0)
-    wall = time.perf_counter() - t0
+    replay = "learning_starts" in registry.get(algorithm).params.model_fields
+    clock = Stopwatch()
+    out = train(spec, algorithm, {"learning_starts": 256} if replay else {}, budget, seed=0)
+    wall = clock.wall_s
     return {
         "algorithm": algorithm,
         "preset": preset_name,
@@ -64,10 +63,6 @@ def time_to_success(
     registry defaults or with `hp` over them."""
     import torch
 
-    hp = hp or {}
-
-    from sim import preset
-
     torch.set_num_threads(threads)
     from learn.common import Cancelled, Progress
     from learn.training import train
@@ -75,21 +70,19 @@ def time_to_success(
 
     spec = preset("formation-5")
     points: list[dict[str, float]] = []
-    spent = {"eval": 0.0}
-    t0 = time.perf_counter()
+    clock = Stopwatch()
     state: dict[str, Any] = {"next": every}
 
     def progress(p: Progress) -> None:
         if p.env_steps < state["next"] or p.policy is None:
             return
         state["next"] += every
-        e0 = time.perf_counter()
-        result, _ = evaluate(p.policy(), spec, 30, validation_seeds(30))
-        spent["eval"] += time.perf_counter() - e0
+        with clock.paused():
+            result, _ = evaluate(p.policy(), spec, 30, validation_seeds(30))
         points.append(
             {
                 "env_steps": p.env_steps,
-                "wall_s": round(time.perf_counter() - t0 - spent["eval"], 1),
+                "wall_s": round(clock.wall_s, 1),
                 "success_rate": result.success_rate,
             }
         )
@@ -101,7 +94,7 @@ def time_to_success(
             raise Cancelled()
 
     try:
-        train(spec, "crl_cbam", hp, budget, seed, progress=progress)
+        train(spec, "crl_cbam", hp or {}, budget, seed, progress=progress)
     except Cancelled:
         pass
     hit = next((p for p in points if p["success_rate"] >= target), None)
@@ -111,24 +104,31 @@ def time_to_success(
         "every": every,
         "threads": threads,
         "budget": budget,
-        "hp": hp,
+        "hp": hp or {},
         "points": points,
         "wall_s": hit["wall_s"] if hit else None,
         "env_steps": hit["env_steps"] if hit else None,
     }
 
 
-def report(out: Path) -> str:
+def label_host(label: dict[str, Any]) -> str:
+    """Where a label ran; labels from before `host` was kept name the machine and load apart."""
+    if "host" in label:
+        return label["host"]
+    return (
+        f"{label['machine']}, {label['threads']} torch thread(s), load before "
+        f"{label['load_before']}"
+    )
+
+
+def table(out: Path) -> str:
     labels = {p.stem: json.loads(p.read_text()) for p in sorted(out.glob("*.json"))}
     if not labels:
         return ""
     # By thread count, the older code ("before...") first within each.
     names = sorted(labels, key=lambda n: (labels[n]["threads"], not n.startswith("before"), n))
-    lines = [
-        "| algorithm | N | " + " | ".join(f"{n} (agent-steps/s)" for n in names) + " |",
-        "|---|---|" + "---|" * len(names),
-    ]
-    for a in ALGORITHMS:
+    rows = []
+    for a in registry.ALGORITHMS:
         for p in PRESETS:
             cells = []
             for n in names:
@@ -136,11 +136,11 @@ def report(out: Path) -> str:
                     (r for r in labels[n]["loop"] if r["algorithm"] == a and r["preset"] == p), None
                 )
                 cells.append(f"{row['agent_steps_per_s']:,.0f}" if row else "–")
-            n_agents = 8 if p == "containment-8" else 15
-            lines.append(f"| {a} | {n_agents} | " + " | ".join(cells) + " |")
+            rows.append((a, preset(p).n_agents, *cells))
+    head = ("algorithm", "N", *(f"{n} (agent-steps/s)" for n in names))
     notes = [
-        f"- `{n}`: {labels[n]['machine']}, {labels[n]['threads']} torch thread(s), {labels[n]['budget']:,} env steps "
-        f"per run, load before {labels[n]['load_before']}, finished {labels[n]['finished_at']}"
+        f"- `{n}`: {label_host(labels[n])}, {labels[n]['budget']:,} env steps per run, finished "
+        f"{labels[n]['finished_at']}"
         for n in names
     ]
 
@@ -160,17 +160,17 @@ def report(out: Path) -> str:
         for t in labels[n].get("time_to_success", [])
         if t.get("wall_s") is not None
     ]
-    return "\n".join(lines + [""] + notes + ([""] + tts if tts else []))
+    return "\n".join(report.table(head, rows) + [""] + notes + ([""] + tts if tts else []))
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = report.parser(__doc__)
     ap.add_argument("--budget", type=int, default=3000, help="env steps per loop-speed run")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--label", default="after")
-    ap.add_argument("--algorithms", default=",".join(ALGORITHMS))
+    ap.add_argument("--algorithms", default=",".join(registry.ALGORITHMS))
     ap.add_argument(
-        "--time-to-success", action="store_true", help="also time crl_cbam to 90 % on formation-5"
+        "--time-to-success", action="store_true", help="also time crl_cbam to 90 %% on formation-5"
     )
     ap.add_argument("--tts-seeds", type=int, default=1)
     ap.add_argument(
@@ -202,10 +202,9 @@ def main(argv: list[str] | None = None) -> None:
             json.loads(path.read_text())
             if path.exists()
             else {
-                "machine": host(),
+                "host": Host.now().describe(),
                 "threads": args.threads,
                 "budget": args.budget,
-                "load_before": open("/proc/loadavg").read().split()[0],
                 "loop": [],
             }
         )
@@ -225,16 +224,8 @@ def main(argv: list[str] | None = None) -> None:
             ]
         record["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         path.write_text(json.dumps(record, indent=1))
-    table = report(OUT)
-    print(table)
-    path = ROOT / "docs" / "benchmarks.md"
-    text = path.read_text()
-    block = f"{START}\n{table}\n{END}"
-    if START in text:
-        text = text[: text.index(START)] + block + text[text.index(END) + len(END) :]
-    else:
-        text += "\n## Training loop (`make bench-loop`)\n\n" + block + "\n"
-    path.write_text(text)
+    heading = "Training loop (`make bench-loop`)"
+    report.publish("loop", table(OUT), heading, write_docs=not args.no_write)
 
 
 if __name__ == "__main__":

@@ -18,24 +18,23 @@ The policy of each job is then evaluated on 100 test seeds here (reporting only:
 on them). Every finished job is kept under bench/out/recall/ (git-ignored), so an interrupted run
 resumes. Writes its section of docs/benchmarks.md.
 
-    .venv/bin/python -m bench.recall [--only cold|neighbour|recall] [--fresh] [--report]
+    .venv/bin/python -m bench.recall [--only cold|neighbour|recall|documented] [--fresh] [--report]
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from bench.sections import Kept, say
+from bench import report, services
+from bench.runner import Host, Kept, Stopwatch, say
+from bench.services import PG_SERVER
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "recall"
-PG_SERVER = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
 DB = "cogrl_bench_recall"
 BROKER = os.environ.get("COGRL_BENCH_BROKER", "redis://127.0.0.1:6379/10")
 PORT = int(os.environ.get("COGRL_BENCH_PORT", "8765"))
@@ -48,8 +47,6 @@ ENV = {
     "COGRL_SELF_LEARNING_INTERVAL_S": "0",
     "PORT": str(PORT),
 }
-DOC = ROOT / "docs" / "benchmarks.md"
-START, END = "<!-- bench-recall:start -->", "<!-- bench-recall:end -->"
 TEST_EPISODES = 100
 
 COLD = ("formation-5", "containment-8")
@@ -84,18 +81,7 @@ load, save = KEPT.load, KEPT.save
 
 def fresh_database(name: str) -> str:
     """A bench database of its own, migrated (a second library for the cold neighbours)."""
-    from sqlalchemy import create_engine, text
-
-    from app.migrate import migrate_database
-
-    admin = create_engine(f"{PG_SERVER}/postgres", isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    admin.dispose()
-    url = f"{PG_SERVER}/{name}"
-    migrate_database(url)
-    return url
+    return services.create_database(name, migrate=True)
 
 
 class Service:
@@ -107,34 +93,15 @@ class Service:
         self.url = f"http://127.0.0.1:{PORT}"
 
     def __enter__(self) -> Service:
-        import httpx
-
         OUT.mkdir(parents=True, exist_ok=True)
-        log = (OUT / "service.log").open("ab")
-        api = [sys.executable, "-m", "uvicorn", "app.main:app", "--port", str(PORT)]
-        worker = [sys.executable, "-m", "worker.cli", "worker", "-c", "1"]
-        for argv in (api, worker):
-            self.procs.append(
-                subprocess.Popen(argv, cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT)
-            )
-        for _ in range(300):
-            try:
-                if httpx.get(f"{self.url}/healthz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
+        log = OUT / "service.log"
+        self.procs.append(services.start("worker", "-c", "1", env=self.env, log=log))
+        self.procs.append(services.serve("app.main:app", self.env, log, port=PORT)[0])
         time.sleep(5)  # the worker's pool, ready to take the first message
         return self
 
     def __exit__(self, *_: object) -> None:
-        for p in self.procs:
-            p.terminate()
-        for p in self.procs:
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        services.stop(self.procs)
 
     def job(self, name: str, body: dict[str, Any]) -> dict[str, Any]:
         """Submit and wait; the job's JSON with the measured seconds from request to success."""
@@ -144,7 +111,7 @@ class Service:
         if kept is not None:
             say(f"{name}: kept from an earlier run ({kept['bench']['wall_s']} s)")
             return kept
-        t0 = time.perf_counter()
+        clock = Stopwatch()
         resp = httpx.post(f"{self.url}/v1/jobs", json=body, timeout=60)
         resp.raise_for_status()
         job_id = resp.json()["id"]
@@ -157,14 +124,14 @@ class Service:
             if job["status"] in ("succeeded", "failed", "cancelled"):
                 break
             time.sleep(0.25)
-        wall = time.perf_counter() - t0
+        wall = clock.wall_s
         if job["status"] != "succeeded":
             raise SystemExit(f"{name}: job {job_id} {job['status']}: {job['error']}")
         job["bench"] = {
             "name": name,
             "wall_s": round(wall, 1),
             "test": test_success(self.url, job["result"]["policy_id"], job["spec"]["body"]),
-            "load_before": os.getloadavg()[0],
+            "load_before": Host.now().load[0],
         }
         stop = job["result"]["restarts"][0]["stop"]
         say(
@@ -236,11 +203,9 @@ def row(job: dict[str, Any] | None, label: str, cold_s: float | None = None) -> 
     )
 
 
-def report() -> str:
-    from bench.sections import host, write_section
-
+def section() -> str:
     lines = [
-        f"Host: {host()}. One worker (`-c 1`, torch on every core), PostgreSQL and Redis; each job "
+        f"Host: {Host.now().machine}. One worker (`-c 1`, torch on every core), PostgreSQL and Redis; each job "
         "alone on the machine. Wall time: from `POST /v1/jobs` to `succeeded`, the worker's final "
         "evaluation, episode recording and ONNX export included. Bodies: the scenario only, "
         "`auto`, no budget, no hyperparameters. Validation: the job's 30 episodes; test: "
@@ -263,24 +228,23 @@ def report() -> str:
         lines.append(row(load(f"neighbour-{name}"), f"neighbour {name}", cold_s))
         lines.append(row(scratch, "  the same, cold"))
     lines.append(row(load(f"recall-{RECALL}"), f"recall {RECALL}"))
-    text = "\n".join(lines)
-    write_section(DOC, START, END, text, "From the library to the user's clock (bench-recall)")
-    return text
+    return "\n".join(lines)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: list[str] | None = None) -> None:
+    ap = report.parser(__doc__)
     ap.add_argument("--only", choices=["cold", "neighbour", "recall", "documented"])
     ap.add_argument("--fresh", action="store_true", help="forget kept jobs and start over")
     ap.add_argument("--report", action="store_true", help="only rewrite the report")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     os.environ.update(ENV)
     if args.fresh and OUT.exists():
         for f in OUT.glob("*.json"):
             f.unlink()
     if not args.report:
         run(args.only)
-    print(report())
+    heading = "From the library to the user's clock (bench-recall)"
+    report.publish("recall", section(), heading, write_docs=not args.no_write)
 
 
 if __name__ == "__main__":

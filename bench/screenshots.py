@@ -8,25 +8,16 @@ photographs each main page with Debian's chromium through Playwright, into docs/
 
 from __future__ import annotations
 
-import argparse
 import os
-import socket
-import subprocess
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import httpx
 
+from bench import report, services
+
 ROOT = Path(__file__).resolve().parent.parent
 CHROMIUM = "/usr/bin/chromium"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def pick(url: str) -> dict[str, str]:
@@ -61,17 +52,16 @@ def pick(url: str) -> dict[str, str]:
     return out
 
 
-def main() -> None:
-    from playwright.sync_api import sync_playwright
-
+def main(argv: list[str] | None = None) -> None:
     from bench.self_learning import ENV
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = report.parser(__doc__, no_write=False)
     ap.add_argument("--database", default=ENV["DATABASE_URL"])
     ap.add_argument("--data-dir", default=ENV["COGRL_DATA_DIR"])
     ap.add_argument("--out", default=str(ROOT / "docs" / "screenshots"))
-    args = ap.parse_args()
-    port = free_port()
+    args = ap.parse_args(argv)
+    from playwright.sync_api import sync_playwright
+
     env = {
         **os.environ,
         "DATABASE_URL": args.database,
@@ -79,18 +69,8 @@ def main() -> None:
         "COGRL_PROFILE": "development",
         "BROKER_URL": ENV["BROKER_URL"],
     }
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "app.main:app", "--port", str(port)], cwd=ROOT, env=env
-    )
-    url = f"http://127.0.0.1:{port}"
+    proc, url = services.serve("app.main:app", env)
     try:
-        for _ in range(120):
-            try:
-                if httpx.get(f"{url}/healthz", timeout=2).status_code < 500:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.5)
         pages = pick(url)
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -109,8 +89,7 @@ def main() -> None:
                 print(f"{name}: {path}")
             browser.close()
     finally:
-        proc.terminate()
-        proc.wait(30)
+        services.stop([proc])
 
 
 if __name__ == "__main__":

@@ -7,51 +7,31 @@ forward pass does not depend on their values), exported by the worker's own code
 part runs a real API process (uvicorn, the embedded default: SQLite) with the policy stored as the
 worker stores it, and a client on the same machine. Writes its section of docs/benchmarks.md.
 
-    python -m bench.serve [--seconds 2.0]
+    python -m bench.serve [--seconds 2.0] [--no-write]
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import re
-import subprocess
-import sys
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 
-from app.jobs import runs as job_runs
-from app.jobs import service as jobs
+from bench import report, services
+from bench.runner import Host, Timing, time_case
 
 ROOT = Path(__file__).resolve().parent.parent
-DOC = ROOT / "docs" / "benchmarks.md"
 N = 15
 BATCH = 128  # environments per batched call: 1,920 agent-observations
 
 
-def pct(samples: list[float], q: float) -> float:
-    return float(np.percentile(np.array(samples) * 1e3, q))
-
-
-def timed(fn: Callable[[], Any], seconds: float, max_calls: int = 20_000) -> list[float]:
-    warm = time.perf_counter() + 0.3
-    for _ in range(20):  # warm up (allocations, caches, the JIT of the first call)
-        fn()
-        if time.perf_counter() > warm:
-            break
-    out: list[float] = []
-    end = time.perf_counter() + seconds
-    while time.perf_counter() < end and len(out) < max_calls:
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return out
+def timed(fn: Callable[[], object], seconds: float, max_calls: int = 20_000) -> Timing:
+    """As many calls as fit in `seconds`, after up to 20 (or 0.3 s) untimed."""
+    return time_case(fn, seconds=seconds, max_calls=max_calls, warmup=20, warmup_s=0.3)
 
 
 def observations(batch: int, seed: int) -> Any:
@@ -104,10 +84,10 @@ def model_rows(blob: bytes, onnx: bytes, seconds: float) -> list[dict[str, Any]]
                     "case": label,
                     "threads": threads,
                     "engine": engine,
-                    "calls": len(s),
-                    "p50": pct(s, 50),
-                    "p99": pct(s, 99),
-                    "rate": batch * N * len(s) / sum(s),
+                    "calls": s.calls,
+                    "p50": s.ms(50),
+                    "p99": s.ms(99),
+                    "rate": s.rate(batch * N),
                 }
             )
             print(rows[-1], flush=True)
@@ -118,6 +98,8 @@ def store_policy(url: str, blob: bytes, files: Any) -> str:
     from sqlalchemy.orm import Session
 
     from app.db import engine_for
+    from app.jobs import runs as job_runs
+    from app.jobs import service as jobs
     from app.jobs.schemas import JobIn
     from app.library.schemas import BudgetIn
     from app.models import PolicyRecord, RunStatus
@@ -162,8 +144,6 @@ def store_policy(url: str, blob: bytes, files: Any) -> str:
 def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
     import httpx
 
-    from bench.api import serve
-
     data = Path(tempfile.mkdtemp(prefix="cogrl-bench-serve-"))
     url = f"sqlite:///{data / 'cogrl.sqlite3'}"
     env = dict(
@@ -175,16 +155,10 @@ def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
         COGRL_DATA_DIR=str(data),
         COGRL_RATE_LIMIT_PER_MINUTE="0",
     )
-    subprocess.run(
-        [sys.executable, "-m", "worker.cli", "migrate"],
-        cwd=ROOT,
-        env=env,
-        check=True,
-        capture_output=True,
-    )
+    services.cogrl("migrate", env=env)
     os.environ.update({k: env[k] for k in ("DATABASE_URL", "BROKER_URL", "COGRL_DATA_DIR")})
     policy_id = store_policy(url, blob, files)
-    proc, base = serve("app.main:app", env, data / "api.log")
+    proc, base = services.serve("app.main:app", env, data / "api.log")
     rows = []
     try:
         obs1, state1 = observations(1, seed=1)
@@ -233,10 +207,10 @@ def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
                     {
                         "case": label,
                         "bytes": len(content),
-                        "calls": len(s),
-                        "p50": pct(s, 50),
-                        "p99": pct(s, 99),
-                        "rate": batch * N * len(s) / sum(s),
+                        "calls": s.calls,
+                        "p50": s.ms(50),
+                        "p99": s.ms(99),
+                        "rate": s.rate(batch * N),
                     }
                 )
                 print(rows[-1], flush=True)
@@ -250,23 +224,22 @@ def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
                 {
                     "case": "beside it: GET /v1/policies/{id} (no model)",
                     "bytes": 0,
-                    "calls": len(s),
-                    "p50": pct(s, 50),
-                    "p99": pct(s, 99),
+                    "calls": s.calls,
+                    "p50": s.ms(50),
+                    "p99": s.ms(99),
                     "rate": float("nan"),
                 }
             )
     finally:
-        proc.terminate()
-        proc.wait(10)
+        services.stop([proc], 10)
     return rows
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--seconds", type=float, default=2.0, help="timing per row")
-    args = parser.parse_args()
-    load_before = open("/proc/loadavg").read().split()[:3]
+def main(argv: list[str] | None = None) -> None:
+    ap = report.parser(__doc__)
+    ap.add_argument("--seconds", type=float, default=2.0, help="timing per row")
+    args = ap.parse_args(argv)
+    before = Host.now()
     import torch
 
     from learn import registry
@@ -284,7 +257,6 @@ def main() -> None:
     files = export_policy(blob)
     models = model_rows(blob, files.onnx, args.seconds)
     http = http_rows(blob, files, args.seconds)
-    load_after = open("/proc/loadavg").read().split()[:3]
 
     lines = [
         "## Serving a policy (`make bench-serve`)",
@@ -292,8 +264,7 @@ def main() -> None:
         f"CRL-CBAM with the registry defaults ({hp.channels} channels, hidden {hp.hidden}), exported by the worker's "
         "code; formation-15 observations from the simulator. onnxruntime is what `POST /v1/policies/{id}/act` runs; "
         "torch eager is the policy's own network on the same inputs (outputs agree to 1e-5). "
-        f"{os.cpu_count()} cores; load average {' '.join(load_before)} before, {' '.join(load_after)} after "
-        f"(/proc/loadavg); {time.strftime('%Y-%m-%d', time.gmtime())}.",
+        f"Host: {before.describe(Host.now())}.",
         "",
         "| the model alone | threads | engine | p50 ms | p99 ms | agent-actions/s |",
         "|---|---|---|---|---|---|",
@@ -321,27 +292,14 @@ def main() -> None:
     verdict = lambda ok: "met" if ok else "not met"  # noqa: E731
     lines += [
         "",
-        "Goals (issue 12), on this machine as loaded above: p99 under 10 ms for one step of 15 agents: "
+        "Goals of serving, on this machine as loaded above: p99 under 10 ms for one step of 15 agents: "
         f"{verdict(one['p99'] < 10)} by the model ({one['p99']:.1f} ms), {verdict(route['p99'] < 10)} through the "
         f"route ({route['p99']:.1f} ms, whose floor without a model is the last row); at least 50,000 "
         f"agent-actions/s batched: {verdict(best >= 50_000)} ({best:,.0f} by the model, {best_http:,.0f} through "
         "the route).",
         "",
     ]
-    section = "\n".join(lines)
-    print(section)
-    text = DOC.read_text() if DOC.exists() else "# Benchmarks\n"
-    block = f"<!-- bench-serve:start -->\n{section}\n<!-- bench-serve:end -->"
-    if "<!-- bench-serve:start -->" in text:
-        text = re.sub(
-            r"<!-- bench-serve:start -->.*?<!-- bench-serve:end -->",
-            lambda _: block,
-            text,
-            flags=re.S,
-        )
-    else:
-        text = text.rstrip() + "\n\n" + block + "\n"
-    DOC.write_text(text)
+    report.publish("serve", "\n".join(lines), write_docs=not args.no_write)
 
 
 if __name__ == "__main__":

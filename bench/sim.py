@@ -3,31 +3,28 @@
 A step here is everything a learner gets: move, collisions, slots, the optimal assignment, reward,
 success, auto-reset of finished environments and the full observation (grid, vector, adjacency).
 The peers are timed by their own scripts in ../shared/peers (imported, not copied), with random
-actions and reset excluded, as their README describes. Writes docs/benchmarks.md between the
-`bench-sim` markers.
+actions and reset excluded, as their README describes. Writes its section of docs/benchmarks.md.
 
     python -m bench.sim [--seconds 2] [--repeats 3] [--no-peers] [--no-write]
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import datetime as dt
 import importlib
-import os
+import itertools
 import platform
 import statistics
 import sys
-import time
 import tracemalloc
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bench.sections import host
+from bench import report
+from bench.runner import Host, Stopwatch, time_case
 from sim import World, preset
 from sim.assignment import match, slots
 from sim.observation import observe
@@ -36,8 +33,6 @@ from sim.world import agent_contacts, move
 
 ROOT = Path(__file__).resolve().parent.parent
 PEERS = ROOT.parent / "shared" / "peers"
-DOC = ROOT / "docs" / "benchmarks.md"
-START, END = "<!-- bench-sim:start -->", "<!-- bench-sim:end -->"
 TEAMS = (5, 15, 50)
 BATCHES = (1, 64, 1024)
 
@@ -53,15 +48,11 @@ def time_ours(spec: ScenarioSpec, batch: int, seconds: float) -> float:
     """Agent-steps per second of World.step over about `seconds`."""
     world = World(spec, batch, seed=0)
     bank = np.random.default_rng(1).integers(0, 5, (32, batch, spec.n_agents))
-    for i in range(3):
-        world.step(bank[i])
-    steps, start = 0, time.perf_counter()
-    while True:
-        world.step(bank[steps % 32])
-        steps += 1
-        elapsed = time.perf_counter() - start
-        if elapsed >= seconds and steps >= 3:
-            return steps * batch * spec.n_agents / elapsed
+    calls = itertools.count()
+    timing = time_case(
+        lambda: world.step(bank[next(calls) % 32]), seconds=seconds, min_calls=3, warmup=3
+    )
+    return timing.rate(batch * spec.n_agents)
 
 
 def step_memory(spec: ScenarioSpec, batch: int) -> tuple[float, float]:
@@ -77,15 +68,6 @@ def step_memory(spec: ScenarioSpec, batch: int) -> tuple[float, float]:
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     return held / 2**20, peak / 2**20
-
-
-def best_of(fn: Callable[[], Any], repeats: int = 5) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def step_parts(spec: ScenarioSpec, batch: int) -> dict[str, float]:
@@ -105,7 +87,7 @@ def step_parts(spec: ScenarioSpec, batch: int) -> dict[str, float]:
         "observation (grid, vector, adjacency)": lambda: observe(spec, state._replace(pos=pos), s),
         "whole step": lambda: world.step(actions),
     }
-    return {name: 1000 * best_of(fn) for name, fn in parts.items()}
+    return {name: time_case(fn, repeats=5).median_ms for name, fn in parts.items()}
 
 
 def assignment_methods(n: int, batch: int) -> dict[str, float]:
@@ -126,8 +108,8 @@ def assignment_methods(n: int, batch: int) -> dict[str, float]:
             linear_sum_assignment(cost[b])
 
     return {
-        "scipy per env": 1000 * best_of(scipy_loop, 3),
-        "batched": 1000 * best_of(lambda: match(pos, s), 3),
+        "scipy per env": time_case(scipy_loop, repeats=3).median_ms,
+        "batched": time_case(lambda: match(pos, s), repeats=3).median_ms,
     }
 
 
@@ -191,16 +173,14 @@ def fmt(x: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = report.parser(__doc__)
     ap.add_argument(
         "--seconds", type=float, default=2.0, help="timing per configuration and repeat"
     )
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-peers", action="store_true", help="skip mpe2 and VMAS (no ratios then)")
-    ap.add_argument("--no-write", action="store_true", help="print only, leave docs/benchmarks.md")
     args = ap.parse_args(argv)
-    load_before = os.getloadavg()
-    started = time.perf_counter()
+    before, clock = Host.now(), Stopwatch()
 
     World(scenario(5), 2, seed=0).step(np.zeros((2, 5), dtype=int))  # compile (or load) the kernels
     ours: dict[tuple[int, int], list[float]] = {}
@@ -217,32 +197,25 @@ def main(argv: list[str] | None = None) -> None:
     held, peak = step_memory(scenario(15), 1024)
     parts = step_parts(scenario(15), 1024)
     assign = {n: assignment_methods(n, 1024) for n in TEAMS}
-    load_after = os.getloadavg()
 
     lines = [
-        f"Measured {dt.date.today().isoformat()} by `make bench-sim` ({time.perf_counter() - started:.0f} s) on "
-        f"{host()}, Python {platform.python_version()}, "
-        f"NumPy {np.__version__}. The machine is shared with other developers' tests and training: load average "
-        f"{load_before[0]:.1f} / {load_before[1]:.1f} / {load_before[2]:.1f} (1 / 5 / 15 min) before, "
-        f"{load_after[0]:.1f} / {load_after[1]:.1f} / {load_after[2]:.1f} after; figures move with it, ratios "
-        f"less so, since every column ran in this one run. Medians of {args.repeats} repeats of "
-        f"~{args.seconds:g} s each.",
+        f"Measured by `make bench-sim` ({clock.wall_s:.0f} s) on {before.describe(Host.now())}, "
+        f"Python {platform.python_version()}, NumPy {np.__version__}. What else shares the cores "
+        "(the load average over 1 / 5 / 15 min) moves the figures, the ratios less so, since every "
+        f"column ran in this one run. Medians of {args.repeats} repeats of ~{args.seconds:g} s each.",
         "",
         "Agent-steps per second (environment steps x N over all environments of a batch). Ours: a full step "
         "(move, collisions, assignment, reward, auto-reset, full observation) of formation control, N = 5 and "
         "15 on the 3 m presets, N = 50 on a 6 m map (its ring does not fit in 3 m). Peers: random actions, "
         "reset excluded; VMAS's actions are Discrete(9), ours and mpe2's Discrete(5).",
         "",
-        "| simulator | N | B = 1 | B = 64 | B = 1024 |",
-        "|---|---|---|---|---|",
     ]
-    for n in TEAMS:
-        lines.append(f"| cogrl sim | {n} | " + " | ".join(fmt(med[(n, b)]) for b in BATCHES) + " |")
-    for key in sorted({k.rsplit("|", 2)[0] + "|" + k.rsplit("|", 2)[1] for k in peer_med}):
+    sims = [("cogrl sim", n, *(fmt(med[(n, b)]) for b in BATCHES)) for n in TEAMS]
+    for key in sorted({k.rsplit("|", 1)[0] for k in peer_med}):
         name, team = key.split("|")
         cells = [fmt(peer_med[f"{key}|{b}"]) if f"{key}|{b}" in peer_med else "" for b in BATCHES]
-        lines.append(f"| {name} | {team} | " + " | ".join(cells) + " |")
-    lines.append("")
+        sims.append((name, team, *cells))
+    lines += [*report.table(("simulator", "N", *(f"B = {b}" for b in BATCHES)), sims), ""]
     growth = (1 / med[(50, 1024)]) / (1 / med[(5, 1024)])
     rows = [
         (
@@ -289,47 +262,28 @@ def main(argv: list[str] | None = None) -> None:
                         ">= 1x",
                     ),
                 )
-    lines += ["| ratio | measured | target |", "|---|---|---|"] + [
-        f"| {a} | {b} | {c} |" for a, b, c in rows
-    ]
+    lines += report.table(("ratio", "measured", "target"), rows)
     lines += [
         "",
         "Where a step's time goes at B = 1024, N = 15 (median ms of 5 calls):",
         "",
-        "| part | ms |",
-        "|---|---|",
-    ] + [f"| {k} | {v:.1f} |" for k, v in parts.items()]
+        *report.table(("part", "ms"), ((k, f"{v:.1f}") for k, v in parts.items())),
+    ]
     lines += [
         "",
         "The assignment, ms per batch of 1024 environments (states after 10 random steps): scipy's "
         "`linear_sum_assignment` called once per environment against our compiled batch running the "
         "same algorithm:",
         "",
-        "| N | scipy per environment | batched |",
-        "|---|---|---|",
+        *report.table(
+            ("N", "scipy per environment", "batched"),
+            ((n, f"{a['scipy per env']:.1f}", f"{a['batched']:.1f}") for n, a in assign.items()),
+        ),
     ]
-    lines += [f"| {n} | {a['scipy per env']:.1f} | {a['batched']:.1f} |" for n, a in assign.items()]
-    table = "\n".join(lines)
-    print("\n" + table)
-    if not args.no_write:
-        write_section(table)
-        print(f"\nwrote {DOC.relative_to(ROOT)}")
-
-
-def write_section(table: str) -> None:
-    """Replace our marker section of docs/benchmarks.md; other benchmarks own other sections."""
-    section = f"{START}\n{table}\n{END}"
-    if DOC.exists():
-        text = DOC.read_text()
-    else:
-        text = "# Benchmarks\n\nEach section is written by its `make bench-*` target; edit around the markers.\n"
-    if START in text and END in text:
-        head, rest = text.split(START, 1)
-        text = head + section + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n## Simulator (`make bench-sim`)\n\n" + section + "\n"
-    DOC.parent.mkdir(exist_ok=True)
-    DOC.write_text(text)
+    print()
+    report.publish(
+        "sim", "\n".join(lines), "Simulator (`make bench-sim`)", write_docs=not args.no_write
+    )
 
 
 if __name__ == "__main__":

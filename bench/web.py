@@ -7,6 +7,8 @@ includes routing, auth, the queries and the template, not a network) and reports
 95th percentile and the worst of N requests per page, and the first request of the case page
 (which loads the matcher's matrix once per library change). Writes its section of
 docs/benchmarks.md. Tests never assert wall-clock times; this is where they are measured.
+
+    python -m bench.web [--no-write]    (COGRL_BENCH_CASES, COGRL_BENCH_JOBS, COGRL_BENCH_REPEAT)
 """
 
 from __future__ import annotations
@@ -14,28 +16,19 @@ from __future__ import annotations
 import json
 import os
 import random
-import re
-import statistics
 import tempfile
-import time
 import uuid
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
-from bench.sections import host
+from bench import report, services
+from bench.runner import Host, Stopwatch, Timing, time_case
 
-ROOT = Path(__file__).resolve().parent.parent
-DOC = ROOT / "docs" / "benchmarks.md"
-PG_SERVER = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
 CASES = int(os.environ.get("COGRL_BENCH_CASES", "10000"))
 JOBS = int(os.environ.get("COGRL_BENCH_JOBS", "1000"))
 REPEAT = int(os.environ.get("COGRL_BENCH_REPEAT", "20"))
 BUDGET_MS = 300.0
-START, END = "<!-- bench-web:start -->", "<!-- bench-web:end -->"
-
-os.environ.setdefault("COGRL_PROFILE", "test")
-os.environ.setdefault("COGRL_DATA_DIR", tempfile.mkdtemp(prefix="cogrl-bench-web-"))
 
 
 def _attention_doc(rng: random.Random) -> bytes:
@@ -238,34 +231,24 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
             pid = None
             if done:
                 pid, art = new_id(), new_id()
-                artifacts.append(
-                    {
-                        "id": art,
-                        "kind": "policy",
-                        "media_type": "application/octet-stream",
-                        "filename": "p.pt",
-                        "size": 1,
-                        "sha256": "0" * 64,
-                        "content": b"x",
-                        "job_id": jid,
-                        "run_id": rid,
-                        "created_at": now,
-                    }
-                )
-                artifacts.append(
-                    {
-                        "id": new_id(),
-                        "kind": "attention",
-                        "media_type": "application/json",
-                        "filename": "a.json",
-                        "size": len(attention),
-                        "sha256": "0" * 64,
-                        "content": attention,
-                        "job_id": jid,
-                        "run_id": rid,
-                        "created_at": now,
-                    }
-                )
+                for stored, media, filename, content in (
+                    ("policy", "application/octet-stream", "p.pt", b"x"),
+                    ("attention", "application/json", "a.json", attention),
+                ):
+                    artifacts.append(
+                        {
+                            "id": art if stored == "policy" else new_id(),
+                            "kind": stored,
+                            "media_type": media,
+                            "filename": filename,
+                            "size": len(content),
+                            "sha256": "0" * 64,
+                            "content": content,
+                            "job_id": jid,
+                            "run_id": rid,
+                            "created_at": now,
+                        }
+                    )
                 policies.append(
                     {
                         "id": pid,
@@ -453,10 +436,10 @@ def measure(url: str, label: str) -> dict[str, Any]:
 
     migrate_database(url)
     engine = engine_for(url)
-    t0 = time.perf_counter()
+    clock = Stopwatch()
     with Session(engine) as s:
         ids = populate(s, CASES, JOBS)
-    fill_s = time.perf_counter() - t0
+    fill_s = clock.wall_s
     if (
         engine.dialect.name == "postgresql"
     ):  # statistics, as autovacuum would gather after a bulk load
@@ -471,32 +454,32 @@ def measure(url: str, label: str) -> dict[str, Any]:
     app.dependency_overrides[get_session] = session_override
     rows = []
     with TestClient(app, client=("127.0.0.1", 50000)) as c:
-        t = time.perf_counter()
+        clock = Stopwatch()
         first = c.get(f"/cases/{ids['case']}")
-        cold_ms = (time.perf_counter() - t) * 1000
+        cold_ms = clock.wall_s * 1000
         assert first.status_code == 200, first.text[:500]
+        last: dict[str, Any] = {}
         for name, path in pages(ids):
-            c.get(path)  # warm: templates compiled, connections pooled
-            times = []
-            for _ in range(REPEAT):
-                t = time.perf_counter()
-                resp = c.get(path)
-                times.append((time.perf_counter() - t) * 1000)
+
+            def get(path: str = path) -> None:
+                resp = last["resp"] = c.get(path)
                 assert resp.status_code == 200, (path, resp.status_code, resp.text[:300])
-            rows.append(_row(name, path, times, resp))
+
+            # after one warm-up: templates compiled, connections pooled
+            rows.append(_row(name, path, time_case(get, repeats=REPEAT, warmup=1), last["resp"]))
         # After every change to the library its count and chart are recomputed once per filter
         # (a pass over every case), and the case page's neighbour matrix may reload.
         from app.library.service import bump
 
-        changed: dict[str, list[float]] = {}
+        changed: dict[str, Timing] = {name: Timing() for name, _ in pages(ids)[:2]}
         for _ in range(max(3, REPEAT // 4)):
             with Session(engine) as s:
                 bump(s)
                 s.commit()
             for name, path in pages(ids)[:2]:
-                t = time.perf_counter()
+                clock = Stopwatch()
                 resp = c.get(path)
-                changed.setdefault(name, []).append((time.perf_counter() - t) * 1000)
+                changed[name].add(clock.wall_s)
         for name, path in pages(ids)[:2]:
             rows.append(
                 _row(f"{name}, first view after a library change", path, changed[name], resp)
@@ -505,27 +488,24 @@ def measure(url: str, label: str) -> dict[str, Any]:
     return {"label": label, "rows": rows, "cold_case_ms": cold_ms, "fill_s": fill_s}
 
 
-def _row(name: str, path: str, times: list[float], resp: Any) -> dict[str, Any]:
-    times = sorted(times)
+def _row(name: str, path: str, timing: Timing, resp: Any) -> dict[str, Any]:
     return {
         "page": name,
         "path": path,
-        "median": statistics.median(times),
-        "p95": times[min(len(times) - 1, int(0.95 * len(times)))],
-        "max": times[-1],
+        "median": timing.median_ms,
+        "p95": timing.ms(95),
+        "max": timing.max_ms,
         "kb": len(resp.content) / 1024,
     }
 
 
-def report(results: list[dict[str, Any]]) -> str:
+def section(results: list[dict[str, Any]], before: Host) -> str:
     lines = [
-        START,
         "## Dashboard pages (`make bench-web`)",
         "",
         f"Server-side render time of every page at {CASES:,} cases and {JOBS:,} jobs (synthetic rows, `bench/web.py`), "
         f"in process through the app (routing, auth, queries, template; no network), {REPEAT} requests per page after "
-        f"one warm-up, on {host()}, shared (load average "
-        f"{os.getloadavg()[0]:.1f} at the end, other work included). "
+        f"one warm-up. Host: {before.describe(Host.now())} (other work included). "
         f"Budget: {BUDGET_MS:.0f} ms.",
         "",
     ]
@@ -553,42 +533,34 @@ def report(results: list[dict[str, Any]]) -> str:
         + ", ".join(f"{r['label']} {r['cold_case_ms']:.0f} ms" for r in results)
         + ".",
         f"Worst p95 over all pages: {worst:.0f} ms ({'within' if worst < BUDGET_MS else 'OVER'} the {BUDGET_MS:.0f} ms budget).",
-        END,
     ]
     return "\n".join(lines)
 
 
-def main() -> None:
-    from tests.conftest import create_database, drop_database
-
-    results = []
+def main(argv: list[str] | None = None) -> None:
+    args = report.parser(__doc__).parse_args(argv)
+    # The suite's settings (read once per process, so before the app is imported): the test
+    # profile, TestClient's `Host: testserver` allowed, a data folder of the bench's own.
+    os.environ.update(
+        COGRL_PROFILE="test",
+        COGRL_DATA_DIR=tempfile.mkdtemp(prefix="cogrl-bench-web-"),
+        COGRL_ALLOWED_HOSTS='["testserver"]',
+    )
+    before, results = Host.now(), []
     name = f"cogrl_bench_web_{uuid.uuid4().hex[:8]}"
     url = None
     try:
-        url = create_database(name)
+        url = services.create_database(name)
         results.append(measure(url, "PostgreSQL"))
     finally:
         from app.db import engine_for
 
         if url:
             engine_for(url).dispose()
-        drop_database(name)
+        services.drop_database(name)
     sqlite = Path(tempfile.mkdtemp(prefix="cogrl-bench-web-")) / "bench.sqlite3"
     results.append(measure(f"sqlite:///{sqlite}", "SQLite"))
-    section = report(results)
-    print(section)
-    text = (
-        DOC.read_text()
-        if DOC.exists()
-        else "# Benchmarks\n\nEach benchmark writes its own section.\n"
-    )
-    if START in text:
-        text = re.sub(
-            re.escape(START) + ".*?" + re.escape(END), lambda _: section, text, flags=re.S
-        )
-    else:
-        text = text.rstrip("\n") + "\n\n" + section + "\n"
-    DOC.write_text(text)
+    report.publish("web", section(results, before), write_docs=not args.no_write)
 
 
 if __name__ == "__main__":
