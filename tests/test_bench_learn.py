@@ -1,5 +1,5 @@
-"""make bench-learn: a run writes its JSON once, the report reads only the JSONs, and the speed
-table goes into its own marker section of docs/benchmarks.md."""
+"""make bench-learn: a run writes its JSON once, the report reads only the JSONs, and the tables
+list every algorithm of the registry under its title."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 import bench.learn as bench_learn
-import bench.learn_report as report
+from learn import registry
 from tests.test_learning_algorithms import tiny
 
 
@@ -56,11 +56,11 @@ def test_runs_write_json_once_and_the_report_reads_them(tmp_path: Path) -> None:
     # A record of an earlier observation is neither reused nor reported: it is rerun.
     path = tmp_path / "runs" / f"{runs[1]['key']}.json"
     path.write_text(json.dumps({**first[1], "observation": 1, "finished_at": "then"}))
-    assert report.load(tmp_path, 64)[0] == [json.loads(json.dumps(first[0]))]
+    assert bench_learn.load(tmp_path, 64)[0] == [json.loads(json.dumps(first[0]))]
     again = bench_learn.execute(runs[1], 2, tmp_path)
     assert again["finished_at"] != "then" and again["eval"] == first[1]["eval"]  # same seed
     bench_learn.references(["formation-5"], 2, tmp_path)
-    text = report.write_report(tmp_path, 64, 2, write_docs=False)
+    text = bench_learn.write_report(tmp_path, 64, 2, write_docs=False)
     assert "| formation-5 | CRL-CBAM | 1 |" in text and "scripted reference" in text
     assert "random policy" in text and "stand-still policy" in text
     assert f"Observation version {bench_learn.OBSERVATION_VERSION} " in text
@@ -106,11 +106,11 @@ def test_the_report_loads_each_run_at_its_planned_budget(tmp_path: Path) -> None
         record = {"key": key, "preset": "formation-5", "variant": variant, "budget": budget}
         record["observation"] = bench_learn.OBSERVATION_VERSION
         (tmp_path / "runs" / f"{key}.json").write_text(json.dumps(record))
-    assert [r["key"] for r in report.load(tmp_path, None)[0]] == [
+    assert [r["key"] for r in bench_learn.load(tmp_path, None)[0]] == [
         "crl_cbam-extra_team_8_formation-5_s0_b80000",
         "crl_cbam_formation-5_s0_b40000",
     ]
-    assert [r["key"] for r in report.load(tmp_path, 64)[0]] == ["crl_cbam_formation-5_s0_b64"]
+    assert [r["key"] for r in bench_learn.load(tmp_path, 64)[0]] == ["crl_cbam_formation-5_s0_b64"]
 
 
 def test_plan_covers_every_experiment_once() -> None:
@@ -184,15 +184,29 @@ def test_quick_plan_is_crl_cbam_on_two_presets_with_robustness() -> None:
     )
 
 
-def test_section_is_replaced_in_place(tmp_path: Path) -> None:
-    doc = tmp_path / "benchmarks.md"
-    doc.write_text("# Benchmarks\n\n<!-- bench-sim:start -->\nsim\n<!-- bench-sim:end -->\n")
-    report.write_section(doc, "first")
-    report.write_section(doc, "second")
-    text = doc.read_text()
-    assert (
-        "sim" in text and "second" in text and "first" not in text and text.count(report.START) == 1
+def test_the_algorithms_and_their_titles_are_the_registrys() -> None:
+    assert bench_learn.ALGORITHMS == tuple(registry.ALGORITHMS)
+    assert [bench_learn.TITLES[a] for a in bench_learn.ALGORITHMS] == [
+        a.title for a in registry.ALGORITHMS.values()
+    ]
+    lines = bench_learn.speed_table(
+        [
+            {
+                "algorithm": a,
+                "preset": "containment-8",
+                "variant": "",
+                "n_agents": 8,
+                "env_steps": 100,
+                "agent_steps_per_s": 10.0,
+                "updates": 5,
+                "train_wall_s": 1.0,
+            }
+            for a in registry.ALGORITHMS
+        ]
     )
+    assert [line.split(" | ")[0] for line in lines[2:]] == [
+        f"| {a.title}" for a in registry.ALGORITHMS.values()
+    ]
 
 
 def test_the_robustness_table_shows_the_extra_team_variant_beside_the_defaults() -> None:
@@ -211,7 +225,7 @@ def test_the_robustness_table_shows_the_extra_team_variant_beside_the_defaults()
 
     runs = [run("", 0, 40.0), run("extra_team_8", 0, 90.0), run("extra_team_8", 1, 96.0)]
     scripted = {"random": {}, "stay": {}}
-    rows = [r for r in report.robustness_table(runs, scripted) if "formation-10 |" in r]
+    rows = [r for r in bench_learn.robustness_table(runs, scripted) if "formation-10 |" in r]
     assert rows[0].startswith("| formation-5 | formation-10 | CRL-CBAM | 1 | 40")
     assert rows[1].startswith("| formation-5 (extra_team 8; there: 100")
     assert "| 2 | 93" in rows[1]
@@ -226,11 +240,11 @@ def test_updates_to_success_needs_the_level_held_to_the_end() -> None:
 
     # Formation-15's shape: success climbs while the per-step reward falls (episodes end sooner).
     learned = curve([0, 0, 40, 90, 70, 90, 90], [-0.22, -0.16, -0.17, -0.21, -0.23, -0.22, -0.22])
-    assert report.updates_to_success(learned) == 600  # the 90 at 400 fell back to 70
-    assert report.convergence(learned) is None
-    assert report.updates_to_success(curve([0, 80, 100], [0, 0, 0])) == 200
-    assert report.updates_to_success(curve([0, 90, 70], [0, 0, 0])) is None
-    lines = report.curves_table(
+    assert bench_learn.updates_to_success(learned) == 600  # the 90 at 400 fell back to 70
+    assert bench_learn.convergence(learned) is None
+    assert bench_learn.updates_to_success(curve([0, 80, 100], [0, 0, 0])) == 200
+    assert bench_learn.updates_to_success(curve([0, 90, 70], [0, 0, 0])) is None
+    lines = bench_learn.curves_table(
         [
             {
                 "algorithm": "crl_cbam",
@@ -254,6 +268,6 @@ def test_updates_to_success_needs_the_level_held_to_the_end() -> None:
 
 
 def test_a_mean_over_some_runs_says_how_many() -> None:
-    assert report.of_runs([6126], 3, "not converged") == "6126 ± 0 (1 of 3 runs)"
-    assert report.of_runs([100, 300], 2, "not reached") == "200 ± 141"
-    assert report.of_runs([], 3, "not reached") == "not reached"
+    assert bench_learn.of_runs([6126], 3, "not converged") == "6126 ± 0 (1 of 3 runs)"
+    assert bench_learn.of_runs([100, 300], 2, "not reached") == "200 ± 141"
+    assert bench_learn.of_runs([], 3, "not reached") == "not reached"
