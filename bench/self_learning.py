@@ -12,23 +12,25 @@ Every finished step is kept under bench/out/self_learning/ (git-ignored), and th
 is kept until the report is written, so an interrupted run resumes: run the same command again.
 `--fresh` starts over. Writes its section of docs/benchmarks.md. Env steps, not wall time, are the
 measure: a busy machine changes how long the bench takes, not its figures.
+
+    python -m bench.self_learning [--cycles 1] [--fresh] [--report] [--no-write]
 """
 
 from __future__ import annotations
 
-import argparse
 import os
+import statistics
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from bench.sections import Kept, say
+from bench import report, services
+from bench.runner import Host, Kept, Stopwatch, say
+from bench.services import PG_SERVER
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "self_learning"
-PG_SERVER = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
 LIBRARY_DB = "cogrl_bench_self_learning"
 # A Redis database of its own, so that a test suite on the same server never sees these tasks.
 BROKER = os.environ.get("COGRL_BENCH_BROKER", "redis://127.0.0.1:6379/9")
@@ -39,9 +41,6 @@ ENV = {
     "COGRL_PROFILE": "development",
     "COGRL_DATA_DIR": str(OUT / "data"),
 }
-os.environ.update(ENV)
-DOC = ROOT / "docs" / "benchmarks.md"
-START, END = "<!-- bench-self-learning:start -->", "<!-- bench-self-learning:end -->"
 
 # Six presets, both tasks, both map sizes: each has a neighbour within the match radius, so each
 # can be offered a transfer (formation-5 <-> formation-10 <-> ... at 0.25 to 0.35).
@@ -66,10 +65,6 @@ KEPT = Kept(OUT)
 load, save = KEPT.load, KEPT.save
 
 
-def cogrl(*args: str) -> list[str]:
-    return [sys.executable, "-m", "worker.cli", *args]
-
-
 def session() -> Any:
     from app.db import session_factory
 
@@ -82,13 +77,10 @@ def start_service() -> list[subprocess.Popen[bytes]]:
     It starts no cycle of its own (COGRL_SELF_LEARNING_INTERVAL_S=0): the bench starts them."""
     OUT.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, **ENV, "COGRL_SELF_LEARNING_INTERVAL_S": "0"}
-    procs = []
-    for name, argv in (("worker", ("worker", "-c", str(WORKER_CONCURRENCY))), ("beat", ("beat",))):
-        log = (OUT / f"{name}.log").open("ab")
-        procs.append(
-            subprocess.Popen(cogrl(*argv), cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-        )
-    return procs
+    return [
+        services.start("worker", "-c", str(WORKER_CONCURRENCY), env=env, log=OUT / "worker.log"),
+        services.start("beat", env=env, log=OUT / "beat.log"),
+    ]
 
 
 def wait_jobs(purpose: str) -> None:
@@ -131,7 +123,7 @@ def seed_library() -> None:
         str(EVAL_EPISODES),
     ]
     say("seeding: cogrl " + " ".join(argv))
-    subprocess.run(cogrl(*argv), cwd=ROOT, env={**os.environ, **ENV}, check=True)
+    services.cogrl(*argv, env={**os.environ, **ENV}, quiet=False)
 
 
 def name_of(body: dict[str, Any]) -> str:
@@ -240,31 +232,135 @@ def spent(purpose: str) -> int:
         )
 
 
-def main() -> None:
-    from bench.cognition_latency import create_database, drop_database
-    from bench.sections import host
-    from sim.observation import VERSION as OBSERVATION_VERSION
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{x:.0f} %"
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+
+def _choice(row: dict[str, Any]) -> str:
+    start = "fine-tuned" if row.get("warm_start") else "scratch"
+    differs = ", ".join(f"{k}={v}" for k, v in sorted(row["differs_from_defaults"].items()))
+    return f"{row['algorithm']} {'defaults' if not differs else differs}, {start}"
+
+
+def _candidate(c: dict[str, Any]) -> str:
+    sr = c.get("success") or {}
+    got = (
+        f"{sr['mean']:.0f} % ({sr.get('min', sr['mean']):.0f} to {sr.get('max', sr['mean']):.0f})"
+        if sr
+        else "–"
+    )
+    return f"{c['source']}: {got}, {c.get('outcome') or c.get('job_status')}"
+
+
+def render(result: dict[str, Any]) -> str:
+    """The section, from the bench's saved result alone."""
+    cfg = result["config"]
+    seeded = result["seeded"]
+    cycles = result["cycles"]
+    per_cycle = len(cfg["presets"]) * cfg["candidates_per_case"] * cfg["cycle_restarts"]
+    # Results from before these fields were kept (observation 1, 2026-12-16) name neither.
+    where = f"Observation version {cfg['observation']}, on {cfg['host']}. " if "host" in cfg else ""
+    lines = [
+        where
+        + f"A library of {len(cfg['presets'])} preset cases ({', '.join(cfg['presets'])}), seeded "
+        f"by `cogrl library seed` on a real Celery worker ({cfg['worker_concurrency']} processes, "
+        f"one torch thread each, {cfg['cores']} cores): crl_cbam at its registry defaults, "
+        f"{cfg['seed_restarts']} restarts of {cfg['env_steps']:,} env steps per case "
+        f"({seeded['env_steps']:,} env steps in all). Then {len(cycles)} self-learning "
+        f"cycle(s) through the same worker, each with {cfg['candidates_per_case']} candidate per "
+        f"case and {cfg['cycle_restarts']} restarts of {cfg['env_steps']:,} env steps per "
+        f"candidate (budget {per_cycle * cfg['env_steps']:,} env steps per cycle; spent "
+        f"{result['cycle_env_steps']:,}). Success: % of {cfg['eval_episodes']} validation episodes "
+        "(the jobs' own evaluation, mean over restarts; test seeds unused). A choice changes only "
+        "when a challenger with at least 2 restarts clears the incumbent's mean with its lower "
+        "bound (the library's rule, app/library/scoring.py).",
+        "",
+    ]
+    first = {r["case"]: r for r in (cycles[0]["before"] if cycles else seeded["library"])}
+    last = {r["case"]: r for r in (cycles[-1]["after"] if cycles else seeded["library"])}
+    head = "| case | seeded choice | success seeded | " + " | ".join(
+        f"cycle {i + 1} candidate (success, outcome)" for i in range(len(cycles))
+    )
+    lines += [
+        head + " | choice after | success after | gain |",
+        "|---|---|---|" + "---|" * len(cycles) + "---|---|---|",
+    ]
+    changed = 0
+    gains = []
+    for case_id, before in sorted(first.items(), key=lambda kv: kv[1]["scenario"]):
+        after = last.get(case_id, before)
+        moved = after["best_result"] != before["best_result"]
+        changed += moved
+        gain = (after["success"] or 0) - (before["success"] or 0)
+        gains.append(gain)
+        cells = []
+        for cyc in cycles:
+            mine = [c for c in cyc["cycle"]["tried"] if c["case_id"] == case_id]
+            cells.append("; ".join(_candidate(c) for c in mine) or "–")
+        lines.append(
+            f"| {before['scenario']} | {_choice(before)} | {_pct(before['success'])} | "
+            + " | ".join(cells)
+            + f" | {_choice(after) if moved else 'unchanged'} | {_pct(after['success'])} | "
+            f"{gain:+.0f} points |"
+        )
+    n = max(1, len(first))
+    mean_before = statistics.mean((r["success"] or 0) for r in first.values()) if first else 0
+    mean_after = statistics.mean((r["success"] or 0) for r in last.values()) if last else 0
+    lines += [
+        "",
+        f"Choices changed: **{changed} of {len(first)}** (goal: at least a third, "
+        f"{-(-len(first) // 3)}); mean success over the cases {mean_before:.0f} % -> "
+        f"{mean_after:.0f} % ({sum(gains) / n:+.1f} points per case). A case's success after "
+        "includes the pooled re-evaluation of an incumbent that was re-tested, so an unchanged "
+        "case can move too.",
+        "",
+        "Why each candidate was proposed, and what the rule said:",
+        "",
+    ]
+    for i, cyc in enumerate(cycles, 1):
+        for c in cyc["cycle"]["tried"]:
+            lines.append(
+                f"- cycle {i}, {first.get(c['case_id'], {}).get('scenario', c['case_id'])} "
+                f"({c['source']}): {c['why']}. {c.get('reason') or ''}".rstrip()
+            )
+    end = cycles[-1]["cycle"].get("finished_at") if cycles else None
+    load = result.get("load")
+    began = "" if load is None else f", load average {load:.2f} when it began"
+    lines += [
+        "",
+        f"Wall time: from {result.get('started') or '?'} (the bench database created) to "
+        f"{end or '?'} (the last cycle closed), seeding and cycles on the worker's "
+        f"{cfg['worker_concurrency']} processes{began}. Env steps, not wall time, are the "
+        "measure: what else shares the cores changes the wall time, not the figures.",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = report.parser(__doc__)
     ap.add_argument("--cycles", type=int, default=1, help="cycles to run after seeding")
     ap.add_argument("--fresh", action="store_true", help="start over")
     ap.add_argument("--report", action="store_true", help="only write the report from the JSONs")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    os.environ.update(ENV)  # before the app's settings are first read
+    from sim.observation import VERSION as OBSERVATION_VERSION
+
     if args.fresh:
-        drop_database(PG_SERVER, LIBRARY_DB)
+        services.drop_database(LIBRARY_DB)
         for f in OUT.glob("*.json"):
             f.unlink()
-    started = time.perf_counter()
+    clock = Stopwatch()
     db = load("library_db")
     if db is None:
-        create_database(PG_SERVER, LIBRARY_DB)
-        subprocess.run(cogrl("migrate"), cwd=ROOT, env={**os.environ, **ENV}, check=True)
+        services.create_database(LIBRARY_DB)
+        services.cogrl("migrate", env={**os.environ, **ENV}, quiet=False)
         # What the run is measured on is kept from its start: `--report` may run elsewhere, later.
+        host = Host.now()
         db = {
             "name": LIBRARY_DB,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "load": os.getloadavg()[0],
-            "host": host(),
+            "created": host.date("%Y-%m-%dT%H:%M:%SZ"),
+            "load": host.load[0],
+            "host": host.machine,
             "observation": OBSERVATION_VERSION,
         }
         save("library_db", db)
@@ -279,10 +375,7 @@ def main() -> None:
                 cycles.append(run_cycle(len(cycles) + 1))
                 save("cycles", cycles)
         finally:
-            for p in procs:
-                p.terminate()
-            for p in procs:
-                p.wait(timeout=60)
+            services.stop(procs, 60)
     with session() as s:  # cycles recorded before the success column existed
         for cand in (c for cyc in cycles for c in cyc["cycle"]["tried"] if "success" not in c):
             cand["success"] = job_success(s, cand["job_id"])
@@ -290,7 +383,7 @@ def main() -> None:
         "seeded": load("seeded"),
         "cycles": cycles,
         "cycle_env_steps": spent("self_learning"),
-        "wall_s": time.perf_counter() - started,
+        "wall_s": clock.wall_s,
         "started": db.get("created"),
         "load": db.get("load"),
         "config": {
@@ -301,16 +394,15 @@ def main() -> None:
             "candidates_per_case": CANDIDATES_PER_CASE,
             "eval_episodes": EVAL_EPISODES,
             "worker_concurrency": WORKER_CONCURRENCY,
-            "cores": os.cpu_count(),
+            "cores": Host.now().cores,
             # A database created before these were kept (this run's, 2026-12-23) lacks them.
-            "host": db.get("host") or host(),
+            "host": db.get("host") or Host.now().machine,
             "observation": db.get("observation", OBSERVATION_VERSION),
         },
     }
     save("result", result)
-    from bench.self_learning_report import write_report
-
-    write_report(result, DOC, START, END)
+    heading = "Self-learning on success (`make bench-self-learning`)"
+    report.publish("self-learning", render(result), heading, write_docs=not args.no_write)
 
 
 if __name__ == "__main__":

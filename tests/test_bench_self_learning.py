@@ -1,12 +1,12 @@
 """make bench-self-learning's report: a changed choice is counted and shown with its gain, an
-unchanged one is not, and the section goes between its markers in the benchmarks file."""
+unchanged one is not, and the section names the host and load it was measured on."""
 
 from __future__ import annotations
 
-from pathlib import Path
+import os
 from typing import Any
 
-from bench.self_learning_report import render, write_report
+from bench.self_learning import render
 
 
 def _case(case: str, scenario: str, best: str, success: float, warm: bool) -> dict[str, Any]:
@@ -71,7 +71,7 @@ def _result() -> dict[str, Any]:
     }
 
 
-def test_the_report_counts_changed_choices_and_their_gain(tmp_path: Path) -> None:
+def test_the_report_counts_changed_choices_and_their_gain() -> None:
     text = render(_result())
     assert "Choices changed: **1 of 2**" in text
     row = next(line for line in text.splitlines() if line.startswith("| formation-10 |"))
@@ -82,11 +82,11 @@ def test_the_report_counts_changed_choices_and_their_gain(tmp_path: Path) -> Non
     assert "transfer: –, kept_incumbent" in kept  # no success figure recorded: a dash, not 0
     assert "mean success over the cases 55 % -> 82 %" in text
 
-    doc = tmp_path / "benchmarks.md"
-    doc.write_text("# Benchmarks\n\n<!-- s -->\nold\n<!-- e -->\n\nafter\n")
-    write_report(_result(), doc, "<!-- s -->", "<!-- e -->")
-    body = doc.read_text()
-    assert "old" not in body and "Choices changed" in body and body.endswith("after\n")
+
+def test_importing_the_bench_leaves_the_settings_alone() -> None:
+    # The bench points the process at its own database only when it runs (main), so the suite's
+    # settings hold beside it.
+    assert "cogrl_bench_self_learning" not in os.environ.get("DATABASE_URL", "")
 
 
 def test_the_report_names_the_host_and_load_it_was_measured_on() -> None:
