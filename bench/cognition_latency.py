@@ -8,24 +8,27 @@ is rebuilt behind them. With `load=True` (`python -m bench.cognition_latency --l
 the steady requests and the changes with two busy processes on the two cores.
 
 `python -m bench.cognition_latency [--load] [--sizes 1000,100000] [--write]` runs this part alone
-and prints its rows (`--write`: into docs/benchmarks.md); `make bench-cognition` runs it after the
-transfer and self-learning benches.
+and prints its rows (`--write`: into the bench-cognition section of docs/benchmarks.md, which this
+module writes); `make bench-cognition` runs it after the transfer and self-learning benches,
+which write their own sections.
 """
 
 from __future__ import annotations
 
+import itertools
+import json
 import os
-import socket
-import statistics
 import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
+
+from bench import report, services
+from bench.runner import Host, Stopwatch, Timing, percentile, say, time_case
 
 ROOT = Path(__file__).resolve().parent.parent
 CHUNK = 5000
@@ -64,26 +67,6 @@ QUERIES: list[dict[str, Any]] = (
         for n, m, side in ((6, 2, 3.0), (9, 3, 4.5), (12, 4, 6.0), (16, 4, 8.0), (20, 5, 10.0))
     ]
 )
-
-
-def server_url(pg_server: str) -> str:
-    return pg_server.replace("+psycopg", "") + "/postgres"
-
-
-def create_database(pg_server: str, name: str) -> str:
-    import psycopg
-
-    with psycopg.connect(server_url(pg_server), autocommit=True) as conn:
-        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-        conn.execute(f'CREATE DATABASE "{name}"')
-    return f"{pg_server}/{name}"
-
-
-def drop_database(pg_server: str, name: str) -> None:
-    import psycopg
-
-    with psycopg.connect(server_url(pg_server), autocommit=True) as conn:
-        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
 def synthetic_specs(count: int, start: int, rng: np.random.Generator) -> list[Any]:
@@ -251,9 +234,9 @@ def after_changes(
     for i in range(changes):
         kinds.append(change_library(url, i, rng))
         for j in range(after):
-            t = time.perf_counter()
+            clock = Stopwatch()
             r = client.post("/v1/recommendations", json=QUERIES[(i + j) % len(QUERIES)])
-            took = 1000 * (time.perf_counter() - t)
+            took = 1000 * clock.wall_s
             (first if j == 0 else rest).append(took)
             assert r.status_code == 200, r.text
             timed = parse(r.headers.get("server-timing", ""))
@@ -262,7 +245,7 @@ def after_changes(
             if took > slowest[0]:
                 slowest = (took, {"kind": kinds[-1], "request": j, "phases_ms": timed})
         time.sleep(0.2)  # changes some time apart, as a cycle files them; the tree catches up
-    every = sorted(first + rest)
+    every = first + rest
     # The slowest first request per kind of change (which change the tail comes from), and its
     # Server-Timing (`total`: the server's share of it).
     worst: dict[str, tuple[float, dict[str, float]]] = {}
@@ -272,37 +255,37 @@ def after_changes(
     return {
         "changes": changes,
         "after": after,
-        "first_p50_ms": statistics.median(first),
+        "first_p50_ms": percentile(first, 50),
         "first_max_ms": max(first),
         "first_max_by_kind_ms": {k: round(f, 1) for k, (f, _) in worst.items()},
         "first_slowest_phases_ms": {k: p for k, (_, p) in worst.items()},
-        "first_server_p50_ms": statistics.median(p.get("total", 0.0) for p in phases),
+        "first_server_p50_ms": percentile([p.get("total", 0.0) for p in phases], 50),
         # which change and which of the requests after it (0: the first), and its Server-Timing
         "slowest": {"ms": round(slowest[0], 1), **slowest[1]},
-        "p99_ms": every[int(0.99 * (len(every) - 1))],
-        "max_ms": every[-1],
-        "load_1min": os.getloadavg()[0],
+        "p99_ms": percentile(every, 99),
+        "max_ms": max(every),
+        "load_1min": Host.now().load[0],
     }
 
 
 def steady(client: Any, requests: int, size: int) -> dict[str, Any]:
-    times = []
-    for i in range(requests):
-        t = time.perf_counter()
-        r = client.post("/v1/recommendations", json=QUERIES[i % len(QUERIES)])
-        times.append(1000 * (time.perf_counter() - t))
+    turn = itertools.count()
+
+    def ask() -> None:
+        r = client.post("/v1/recommendations", json=QUERIES[next(turn) % len(QUERIES)])
         assert r.status_code == 200 and r.json()["library_size"] > 0.9 * size, r.text
-    times.sort()
+
+    timing = time_case(ask, repeats=requests)
     return {
         "requests": requests,
-        "p50_ms": statistics.median(times),
-        "p99_ms": times[int(0.99 * (len(times) - 1))],
-        "max_ms": times[-1],
-        "load_1min": os.getloadavg()[0],
+        "p50_ms": timing.median_ms,
+        "p99_ms": timing.ms(99),
+        "max_ms": timing.max_ms,
+        "load_1min": Host.now().load[0],
     }
 
 
-def matcher_times(url: str, count: int) -> list[float]:
+def matcher_times(url: str, count: int) -> Timing:
     """The matcher's own share of a request (nearest cases in the in-process matrix), in this process."""
     from sqlalchemy.orm import Session
 
@@ -315,81 +298,40 @@ def matcher_times(url: str, count: int) -> list[float]:
     queries = [extract(specs.build(RecommendationIn(**q))) for q in QUERIES]
     with Session(engine_for(url)) as session:
         snap = matcher.snapshot(session)
-    out = []
-    for i in range(count):
-        t = time.perf_counter()
-        matcher.nearest(snap, queries[i % len(queries)], 5, algorithms=["crl_cbam"])
-        out.append(1000 * (time.perf_counter() - t))
-    return sorted(out)
+    turn = itertools.count()
+    return time_case(
+        lambda: matcher.nearest(
+            snap, queries[next(turn) % len(queries)], 5, algorithms=["crl_cbam"]
+        ),
+        repeats=count,
+    )
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def latency(
-    pg_server: str,
-    sizes: tuple[int, ...],
-    requests: int,
-    say: Callable[[str], None],
-    *,
-    load: bool = False,
-) -> list[dict[str, Any]]:
+def latency(sizes: tuple[int, ...], requests: int, *, load: bool = False) -> list[dict[str, Any]]:
     import httpx
 
-    from app.migrate import migrate_database
-
     name = f"cogrl_bench_latency_{uuid.uuid4().hex[:8]}"
-    url = create_database(pg_server, name)
+    url = services.create_database(name, migrate=True)
     proc = None
     try:
-        migrate_database(url)
-        port = free_port()
         env = dict(
-            os.environ,
-            DATABASE_URL=url,
-            PORT=str(port),
-            COGRL_PROFILE="development",
-            BROKER_URL="memory://",
+            os.environ, DATABASE_URL=url, COGRL_PROFILE="development", BROKER_URL="memory://"
         )
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "uvicorn",
-                "app.main:app",
-                "--port",
-                str(port),
-                "--log-level",
-                "warning",
-            ],
-            cwd=ROOT,
-            env=env,
-        )
-        base = f"http://127.0.0.1:{port}"
+        proc, base = services.serve("app.main:app", env)
         client = httpx.Client(base_url=base, timeout=60)
-        for _ in range(300):
-            try:
-                if client.get("/healthz").status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
-        for q in (
-            QUERIES
-        ):  # the process's own first requests (imports, connections) are not the matcher's
+        # the process's own first requests (imports, connections) are not the matcher's
+        for q in QUERIES:
             client.post("/v1/recommendations", json=q)
         rng = np.random.default_rng(7)
         rows, inserted = [], 0
         for size in sizes:
-            t0 = time.perf_counter()
+            clock = Stopwatch()
             insert_cases(url, size - inserted, inserted * 10, rng)
-            say(f"  {size} cases inserted in {time.perf_counter() - t0:.1f} s")
+            say(f"  {size} cases inserted in {clock.wall_s:.1f} s")
             inserted = size
-            t0 = time.perf_counter()
+            clock = Stopwatch()
             first = client.post("/v1/recommendations", json=QUERIES[0])
-            refresh_ms = 1000 * (time.perf_counter() - t0)
+            refresh_ms = 1000 * clock.wall_s
             assert first.status_code == 200, first.text
             row = steady(client, requests, size)
             match = matcher_times(url, requests)
@@ -398,8 +340,8 @@ def latency(
                     "cases": size,
                     **row,
                     "first_after_change_ms": refresh_ms,
-                    "match_p50_ms": statistics.median(match),
-                    "match_p99_ms": match[int(0.99 * (len(match) - 1))],
+                    "match_p50_ms": match.median_ms,
+                    "match_p99_ms": match.ms(99),
                 }
             )
             say(
@@ -428,37 +370,105 @@ def latency(
         return rows
     finally:
         if proc is not None:
-            proc.terminate()
-            proc.wait(30)
+            services.stop([proc])
         from app.db import engine_for
 
         engine_for(url).dispose()
-        drop_database(pg_server, name)
+        services.drop_database(name)
 
 
-def main() -> None:
-    import json
+def latency_lines(latency: list[dict[str, Any]]) -> list[str]:
+    """The selection-latency part of the bench-cognition section."""
+    nan = float("nan")
+    lines = [
+        "### Selection latency",
+        "",
+        "`POST /v1/recommendations` against a uvicorn process on PostgreSQL, synthetic cases bulk-inserted "
+        "(2 % of them quarantined), 20 distinct queries in rotation after each has been perceived once.",
+        "",
+        "| cases | requests | p50 ms | p99 ms | max ms | matcher alone p50 / p99 ms | first request after a bulk insert (full reload) ms | load (1 min) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for lat in latency:
+        lines.append(
+            f"| {lat['cases']:,} | {lat['requests']} | {lat['p50_ms']:.1f} | {lat['p99_ms']:.1f} | {lat['max_ms']:.1f} | "
+            f"{lat.get('match_p50_ms', nan):.2f} / {lat.get('match_p99_ms', nan):.2f} | "
+            f"{lat['first_after_change_ms']:.0f} | {lat.get('load_1min', nan):.1f} |"
+        )
+    if not latency:
+        return lines
+    big = latency[-1]
+    verdict = "meets" if big["p99_ms"] < 20 else "misses"
+    lines += [
+        "",
+        f"At {big['cases']:,} cases the p99 {verdict} the 20 ms goal ({big['p99_ms']:.1f} ms). The matcher's "
+        f"own share stays at {big.get('match_p99_ms', nan):.2f} ms p99 (a k-d tree; 1,000 cases "
+        "use the full pass). The rest of a request is HTTP, validation, the perceive step "
+        "(spec lookup) and four short PostgreSQL round trips, on two cores shared with other "
+        "work at the load shown: the p99 hardly moves from 1k to 100k cases, so its tail is the "
+        "machine's, not the library size's. A bulk insert (not itemised) costs each process one "
+        "full reload, on its next request (the reload column).",
+    ]
+    inc = big.get("incremental")
+    if inc:
+        lines += [
+            "",
+            f"After {inc['changes']} itemised changes at {big['cases']:,} cases (a new case, a "
+            "replaced choice, a quarantine, a restore, in turn, each committed through the "
+            f"library's writers; {inc['after']} requests timed after each, while the k-d tree "
+            "is rebuilt in the background): the first request after a change "
+            f"p50 {inc['first_p50_ms']:.1f} ms, max {inc['first_max_ms']:.1f} ms; every request "
+            f"after a change p99 {inc['p99_ms']:.1f} ms, max {inc['max_ms']:.1f} ms "
+            f"(load {inc['load_1min']:.2f}).",
+        ]
+    loaded = big.get("loaded")
+    if loaded:
+        li = loaded["incremental"]
+        lines += [
+            "",
+            f"The same beside {loaded['busy_processes']} busy processes on the two cores: "
+            f"p50 / p99 / max {loaded['p50_ms']:.1f} / {loaded['p99_ms']:.1f} / "
+            f"{loaded['max_ms']:.1f} ms over {loaded['requests']} requests; after each change "
+            f"the first request p50 {li['first_p50_ms']:.1f} ms, max {li['first_max_ms']:.1f} ms, "
+            f"every request p99 {li['p99_ms']:.1f} ms, max {li['max_ms']:.1f} ms "
+            f"(load {li['load_1min']:.2f}).",
+        ]
+    return lines
 
-    sizes: tuple[int, ...] = (1_000, 10_000, 100_000)
-    if "--sizes" in sys.argv:
-        sizes = tuple(int(x) for x in sys.argv[sys.argv.index("--sizes") + 1].split(","))
-    pg = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
-    say(f"load average before: {os.getloadavg()}")
-    rows = latency(pg, sizes, 400, say, load="--load" in sys.argv)
+
+def section(latency: list[dict[str, Any]], before: Host) -> str:
+    """The bench-cognition section: the host, where its other two parts are, the latency."""
+    return "\n".join(
+        [
+            f"Host: {before.describe(Host.now())}. The warm start and the library's pick on "
+            "success are the Policy transfer section (`make bench-transfer`); self-learning "
+            "on success is its own section (`make bench-self-learning`); `make bench-cognition` "
+            "runs all three.",
+            "",
+            *latency_lines(latency),
+        ]
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = report.parser(__doc__, no_write=False)
+    ap.add_argument("--sizes", default="1000,10000,100000", help="library sizes, comma-separated")
+    ap.add_argument("--load", action="store_true", help="also beside two busy processes")
+    ap.add_argument(
+        "--write", action="store_true", help="write the bench-cognition section of docs/"
+    )
+    args = ap.parse_args(argv)
+    before = Host.now()
+    say(f"host before: {before.describe()}")
+    rows = latency(tuple(int(x) for x in args.sizes.split(",")), 400, load=args.load)
     out = ROOT / "bench" / "out" / "cognition_latency.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=1))
-    say(f"load average after: {os.getloadavg()}; rows in {out}")
-    from bench.cognition_report import latency_lines, write_report
-
-    if "--write" in sys.argv:  # the bench-cognition section of docs/benchmarks.md
-        write_report(rows)
+    say(f"rows in {out}")
+    if args.write:
+        report.publish("cognition", section(rows, before), "Cognition (`make bench-cognition`)")
     else:
         print("\n".join(latency_lines(rows)))
-
-
-def say(msg: str) -> None:
-    print(time.strftime("%H:%M:%S"), msg, flush=True)
 
 
 if __name__ == "__main__":
