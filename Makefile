@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: install run lint format test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-transfer bench-self-learning bench-recall bench-api bench-web bench-serve clean
+.PHONY: install run lint format test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-warm-start bench-self-learning bench-recall bench-api bench-web bench-serve clean
 
 $(STAMP): requirements.lock pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -45,7 +45,7 @@ chaos: $(STAMP)
 fuzz: $(STAMP)
 	$(BIN)/pytest -m fuzz
 
-# bench-cognition runs bench-transfer and bench-self-learning, then the selection latency.
+# bench-cognition runs bench-warm-start and bench-self-learning, then the selection latency.
 bench: bench-sim bench-loop bench-learn bench-cognition bench-recall bench-api bench-web bench-serve
 
 bench-sim: $(STAMP)
@@ -65,8 +65,8 @@ bench-learn-quick: $(STAMP)
 bench-cognition: $(STAMP)
 	$(BIN)/python -m bench.cognition
 
-bench-transfer: $(STAMP)
-	$(BIN)/python -m bench.transfer
+bench-warm-start: $(STAMP)
+	$(BIN)/python -m bench.warm_start
 
 bench-self-learning: $(STAMP)
 	$(BIN)/python -m bench.self_learning

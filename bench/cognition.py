@@ -1,6 +1,6 @@
 """`make bench-cognition`: the case library measured on success, in three parts, each its own
 process (each uses its own PostgreSQL bench database) and its own section of docs/benchmarks.md:
-- `python -m bench.transfer`: env steps until 80 % validation success on scenarios not in the
+- `python -m bench.warm_start`: env steps until 80 % validation success on scenarios not in the
   library, for the library's pick (with its warm start), the same configuration from scratch
   (the pick without a warm start, here also the registry defaults) and cold Optuna TPE;
 - `python -m bench.self_learning`: a library seeded from six presets by `cogrl library seed`, then
@@ -27,8 +27,8 @@ ROOT = Path(__file__).resolve().parent.parent
 def main(argv: list[str] | None = None) -> None:
     args = report.parser(__doc__).parse_args(argv)
     dry = ["--no-write"] if args.no_write else []
-    for module, flags in (("bench.transfer", []), ("bench.self_learning", dry)):
-        subprocess.run([sys.executable, "-m", module, *flags], cwd=ROOT, check=True)
+    for module in ("bench.warm_start", "bench.self_learning"):
+        subprocess.run([sys.executable, "-m", module, *dry], cwd=ROOT, check=True)
     cognition_latency.main(["--load"] + ([] if args.no_write else ["--write"]))
 
 

@@ -9,7 +9,7 @@ the steady requests and the changes with two busy processes on the two cores.
 
 `python -m bench.cognition_latency [--load] [--sizes 1000,100000] [--write]` runs this part alone
 and prints its rows (`--write`: into the bench-cognition section of docs/benchmarks.md, which this
-module writes); `make bench-cognition` runs it after the transfer and self-learning benches,
+module writes); `make bench-cognition` runs it after the warm-start and self-learning benches,
 which write their own sections.
 """
 
@@ -441,7 +441,7 @@ def section(latency: list[dict[str, Any]], before: Host) -> str:
     return "\n".join(
         [
             f"Host: {before.describe(Host.now())}. The warm start and the library's pick on "
-            "success are the Policy transfer section (`make bench-transfer`); self-learning "
+            "success are the Policy warm start section (`make bench-warm-start`); self-learning "
             "on success is its own section (`make bench-self-learning`); `make bench-cognition` "
             "runs all three.",
             "",

@@ -1,14 +1,15 @@
-"""`make bench-transfer`: policy transfer and the library's pick, measured on success.
+"""`make bench-warm-start`: a policy's warm start and the library's pick, measured on success.
 
-A case's best policy is a starting point for its neighbours (issue 13): crl_cbam's network does
-not depend on the team size or the map. On scenarios that are not presets (formation with 7 and 9
-agents, containment with 10 agents on a 4 m map), over 3 seeds, this bench counts the env steps
-until validation success first reaches the target for:
+A case's best policy is a starting point for its neighbours (policy transfer between cases):
+crl_cbam's network does not depend on the team size or the map. On scenarios that are not presets
+(formation with 7 and 9 agents, containment with 10 agents on a 4 m map), over 3 seeds, this bench
+counts the env steps until validation success first reaches the target for:
 - scratch: crl_cbam at its registry defaults from random weights;
-- transfer: the same, fine-tuned from the policy of the nearest preset (formation-5, containment-8);
+- warm_start: the same, fine-tuned from the policy of the nearest preset (formation-5,
+  containment-8);
 - pick: what cognitive control chooses (`select_configuration`, its warm start included) from a
   PostgreSQL library that holds the presets' cases with those policies, filed through the job
-  path; when the pick is the defaults with that policy it is the transfer run itself;
+  path; when the pick is the defaults with that policy it is the warm_start run itself;
 - tpe: Optuna TPE cold over crl_cbam's whole registry space, trial after trial (each up to
   TPE_TRIAL_ENV_STEPS) until one reaches the target; its cost is every trial's env steps.
 
@@ -21,38 +22,44 @@ bound on its cost, marked "≥"). Test seeds are never used. Every finished run 
 bench/out/transfer/, so the bench resumes where it stopped. Writes its section of
 docs/benchmarks.md. Env steps, not wall time, are the measure, so a busy machine changes only
 how long the bench takes.
+
+The storage keeps the names it had when this bench was bench/transfer.py (bench/out/transfer/,
+the cogrl_bench_transfer database, docs/results/transfer.json), so the sources and runs measured
+then are found again; their records call the warm_start arm "transfer" and are read as warm_start.
+
+    python -m bench.warm_start [--targets ...] [--seeds ...] [--arms warm_start scratch pick tpe]
+                               [--tpe-trials 10] [--report] [--no-write]
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
-import time
 from pathlib import Path
 from typing import Any
 
-from app.jobs import runs as job_runs
-from app.jobs import service as jobs
-from bench.sections import write_section
+from bench import report
+from bench.runner import Kept, Stopwatch, observed, say
+from bench.services import PG_SERVER, create_database
 from sim.observation import VERSION as OBSERVATION_VERSION
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "bench" / "out" / "transfer"
-PG_SERVER = os.environ.get("COGRL_BENCH_PG", "postgresql+psycopg://postgres@127.0.0.1:5432")
 LIBRARY_DB = "cogrl_bench_transfer"
-os.environ.update(
-    DATABASE_URL=f"{PG_SERVER}/{LIBRARY_DB}",
-    COGRL_TORCH_THREADS="1",
-    COGRL_PROFILE="development",
-    COGRL_DATA_DIR=str(OUT / "data"),
-)
-DOC = ROOT / "docs" / "benchmarks.md"
+# The app's settings are read once per process, so they are set before anything imports the app.
+ENV = {
+    "DATABASE_URL": f"{PG_SERVER}/{LIBRARY_DB}",
+    "COGRL_TORCH_THREADS": "1",
+    "COGRL_PROFILE": "development",
+    "COGRL_DATA_DIR": str(OUT / "data"),
+}
 # Every finished run's record, checked in, so the table can be written again without rerunning
 # what an earlier session measured (bench/out/ does not outlive a checkout).
 RECORDS = ROOT / "docs" / "results" / "transfer.json"
-START, END = "<!-- bench-transfer:start -->", "<!-- bench-transfer:end -->"
+ARMS = ("scratch", "warm_start", "pick", "tpe")
+LABELS = {"warm_start": "warm start"}  # how the table names an arm, where not by its name
+LEGACY_ARMS = {"transfer": "warm_start"}  # the arms' names in records from before the rename
 
 TARGET = 0.8  # validation success
 STEP = 2000  # env steps between learning-curve points
@@ -102,11 +109,11 @@ def source_policy(name: str) -> bytes:
     if path.exists():
         return path.read_bytes()
     src = SOURCES[name]
-    t0 = time.perf_counter()
+    clock = Stopwatch()
     outcome = train(preset(src["preset"], **src["overrides"]), "crl_cbam", None, src["budget"], 100)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(outcome.policy_blob)
-    print(f"source {name}: {src['budget']} env steps, {time.perf_counter() - t0:.0f} s", flush=True)
+    say(f"source {name}: {src['budget']} env steps, {clock.wall_s:.0f} s")
     return outcome.policy_blob
 
 
@@ -122,10 +129,11 @@ def until_target(
     hp: dict[str, Any] | None,
     budget: int,
     seed: int,
-    init: bytes | None,
+    warm_start: bytes | None,
     algorithm: str = "crl_cbam",
 ) -> dict[str, Any]:
-    """Train until a curve point is confirmed at the target, or to the budget."""
+    """Train until a curve point is confirmed at the target, or to the budget; `warm_start`: the
+    policy file the run starts from (None: random weights)."""
     import learn.common as common
     from learn.common import RECALLED, TARGET_MET, StopRule
     from learn.training import train
@@ -134,9 +142,9 @@ def until_target(
     rule = StopRule(success_rate=100 * TARGET, confirm_episodes=CONFIRM, patience=10**9)
     points: list[dict[str, Any]] = []
     common.CURVE_EVERY = STEP
-    t0 = time.perf_counter()
+    clock = Stopwatch()
     try:
-        outcome = train(spec, algorithm, hp, budget, seed, init=init, stop=rule)
+        outcome = train(spec, algorithm, hp, budget, seed, init=warm_start, stop=rule)
         # A starting policy that already meets the target is recalled at 0 env steps.
         confirmed = {c["env_steps"]: c["success_rate"] for c in outcome.stop["checks"]}
         points = [
@@ -160,38 +168,58 @@ def until_target(
         "reached": reached,
         "env_steps": env_steps,
         "success": success,
-        "wall_s": round(time.perf_counter() - t0, 1),
+        "wall_s": round(clock.wall_s, 1),
         "points": points,
     }
 
 
+def current(record: dict[str, Any]) -> dict[str, Any]:
+    """A record with today's arm names (`transfer` was the warm_start arm's name before)."""
+    out = dict(record)
+    for key in ("arm", "same_as"):
+        if out.get(key) in LEGACY_ARMS:
+            out[key] = LEGACY_ARMS[out[key]]
+    return out
+
+
+RUNS = Kept(OUT / "runs")
+
+
+def kept(key: str) -> dict[str, Any] | None:
+    """A finished run, also under the name its arm had before the rename."""
+    target, arm, seed = key.rsplit("-", 2)
+    old = [f"{target}-{o}-{seed}" for o, a in LEGACY_ARMS.items() if a == arm]
+    found = next((r for r in map(RUNS.load, [key, *old]) if r is not None), None)
+    return None if found is None else current(found)
+
+
 def cached(key: str, make: Any) -> dict[str, Any]:
-    path = OUT / "runs" / f"{key}.json"
-    if path.exists():
-        return json.loads(path.read_text())
+    done = kept(key)
+    if done is not None:
+        return done
     record = {**make(), "observation": OBSERVATION_VERSION}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(record, indent=1))
-    print(
-        f"{time.strftime('%H:%M:%S')} {key}: {'reached' if record['reached'] else 'missed'} at "
-        f"{record['env_steps']} env steps ({record['wall_s']} s)",
-        flush=True,
+    RUNS.save(key, record)
+    say(
+        f"{key}: {'reached' if record['reached'] else 'missed'} at {record['env_steps']} env "
+        f"steps ({record['wall_s']} s)"
     )
     return record
 
 
 def run(target: str, arm: str, seed: int) -> dict[str, Any]:
-    """The scratch or transfer run of crl_cbam's defaults; its JSON, cached."""
+    """The scratch or warm_start run of crl_cbam's defaults; its JSON, cached."""
     t = TARGETS[target]
-    init = source_policy(t["source"]) if arm == "transfer" else None
+    source = t["source"] if arm == "warm_start" else None
     return cached(
         f"{target}-{arm}-{seed}",
         lambda: {
             "target": target,
             "arm": arm,
             "seed": seed,
-            "source": t["source"] if arm == "transfer" else None,
-            **until_target(spec_of(target), None, t["budget"], seed, init),
+            "source": source,
+            **until_target(
+                spec_of(target), None, t["budget"], seed, source_policy(source) if source else None
+            ),
         },
     )
 
@@ -210,20 +238,16 @@ def library() -> None:
     path (a seed job whose one run finishes with the source policy and its validation metrics)."""
     import sqlalchemy as sa
 
+    from app.jobs import runs as job_runs
+    from app.jobs import service as jobs
     from app.library.control import select_configuration
-    from app.migrate import migrate_database
     from app.models import Job, Run, RunStatus
     from app.scenarios import service as specs
     from learn.training import evaluate, load_policy
     from sim import preset
     from sim.evaluation import validation_seeds
 
-    admin = sa.create_engine(f"{PG_SERVER}/postgres", isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        if not c.scalar(sa.text("SELECT 1 FROM pg_database WHERE datname = :n"), {"n": LIBRARY_DB}):
-            c.execute(sa.text(f'CREATE DATABASE "{LIBRARY_DB}"'))
-    admin.dispose()
-    migrate_database(os.environ["DATABASE_URL"])
+    create_database(LIBRARY_DB, keep=True, migrate=True)
     for name, src in SOURCES.items():
         with _session() as s, s.begin():
             spec = preset(src["preset"], **src["overrides"])
@@ -255,14 +279,17 @@ def library() -> None:
                 env_steps=src["budget"],
                 worker="bench",
             )
-            print(f"library: {name} filed, {result.success_rate:.0f} % on validation", flush=True)
+            say(f"library: {name} filed, {result.success_rate:.0f} % on validation")
+
+
+PICKS = Kept(OUT / "picks")
 
 
 def pick(target: str) -> dict[str, Any]:
     """What cognitive control chooses for the target on that library (cached)."""
-    path = OUT / "picks" / f"{target}.json"
-    if path.exists():
-        return json.loads(path.read_text())
+    done = PICKS.load(target)
+    if done is not None:
+        return dict(done)
     from app.library.control import select_configuration
     from app.models import Artifact, PolicyRecord
     from app.scenarios import service as specs
@@ -294,8 +321,7 @@ def pick(target: str) -> dict[str, Any]:
             "policy_is_source": blob is not None
             and blob == source_policy(TARGETS[target]["source"]),
         }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(record, indent=1))
+    PICKS.save(target, record)
     return record
 
 
@@ -308,18 +334,18 @@ def run_pick(target: str, seed: int) -> dict[str, Any]:
         if p["warm_start"] is None:
             same = "scratch"
         elif p["policy_is_source"]:
-            same = "transfer"
+            same = "warm_start"
 
     def make() -> dict[str, Any]:
         if same is not None:
             return {**run(target, same, seed), "arm": "pick", "same_as": same}
         from app.models import Artifact, PolicyRecord
 
-        init = None
+        start = None
         if p["warm_start"] is not None:
             with _session() as s:
                 policy = s.get(PolicyRecord, p["warm_start"]["policy_id"])
-                init = bytes(s.get(Artifact, policy.artifact_id).content)
+                start = bytes(s.get(Artifact, policy.artifact_id).content)
         return {
             "target": target,
             "arm": "pick",
@@ -329,7 +355,7 @@ def run_pick(target: str, seed: int) -> dict[str, Any]:
                 p["hyperparameters"],
                 TARGETS[target]["budget"],
                 seed,
-                init,
+                start,
                 p["algorithm"],
             ),
         }
@@ -348,18 +374,13 @@ def tpe(target: str, seed: int, max_trials: int = TPE_MAX_TRIALS) -> dict[str, A
     from app.library.importance import distributions
 
     key = f"{target}-tpe-{seed}"
-    path = OUT / "runs" / f"{key}.json"
-    record: dict[str, Any] = (
-        json.loads(path.read_text())
-        if path.exists()
-        else {
-            "target": target,
-            "arm": "tpe",
-            "seed": seed,
-            "trials": [],
-            "observation": OBSERVATION_VERSION,
-        }
-    )
+    record: dict[str, Any] = RUNS.load(key) or {
+        "target": target,
+        "arm": "tpe",
+        "seed": seed,
+        "trials": [],
+        "observation": OBSERVATION_VERSION,
+    }
     dists = distributions("crl_cbam", {})
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(direction="maximize", sampler=optuna.samplers.TPESampler(seed=seed))
@@ -377,23 +398,16 @@ def tpe(target: str, seed: int, max_trials: int = TPE_MAX_TRIALS) -> dict[str, A
         value = best + (100.0 if got["reached"] else 0.0)
         study.tell(asked, value)
         record["trials"].append({"params": asked.params, "value": value, "best": best, **got})
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(record, indent=1))
-        print(
-            f"{time.strftime('%H:%M:%S')} {key} trial {len(record['trials'])}: "
-            f"{'reached' if got['reached'] else 'missed'} at {got['env_steps']} (best {best:.0f} %)",
-            flush=True,
+        RUNS.save(key, record)
+        say(
+            f"{key} trial {len(record['trials'])}: {'reached' if got['reached'] else 'missed'} "
+            f"at {got['env_steps']} (best {best:.0f} %)"
         )
     record["reached"] = any(t["reached"] for t in record["trials"])
     record["env_steps"] = sum(t["env_steps"] for t in record["trials"])
     record["wall_s"] = round(sum(t["wall_s"] for t in record["trials"]), 1)
-    path.write_text(json.dumps(record, indent=1))
+    RUNS.save(key, record)
     return record
-
-
-def observed(record: dict[str, Any]) -> int:
-    """The observation version a run's policies saw; records from before the field are 1's."""
-    return int(record.get("observation", 1))
 
 
 def stale(record: dict[str, Any]) -> bool:
@@ -401,7 +415,7 @@ def stale(record: dict[str, Any]) -> bool:
 
 
 def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> str:
-    arms = ("scratch", "transfer", "pick", "tpe")
+    records = [current(r) for r in records]
     lines = [
         f"crl_cbam; env steps until validation success first reaches {TARGET:.0%} (a curve point "
         f"every {STEP} env steps, confirmed on {CONFIRM} validation episodes; test seeds unused); "
@@ -415,13 +429,13 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
         "and is kept until it is rerun; compare it with the others as an older measurement.",
         "",
         "| scenario | "
-        + " | ".join(f"{a} (per seed)" for a in arms)
-        + " | scratch / transfer | tpe / pick |",
-        "|---|" + "---|" * (len(arms) + 2),
+        + " | ".join(f"{LABELS.get(a, a)} (per seed)" for a in ARMS)
+        + " | scratch / warm start | tpe / pick |",
+        "|---|" + "---|" * (len(ARMS) + 2),
     ]
     for target in TARGETS:
         cells, means, exact, versions = [], {}, {}, {}
-        for arm in arms:
+        for arm in ARMS:
             rs = sorted(
                 (r for r in records if r["target"] == target and r["arm"] == arm),
                 key=lambda r: r["seed"],
@@ -460,7 +474,7 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
         lines.append(
             f"| {target} | "
             + " | ".join(cells)
-            + f" | {ratio('scratch', 'transfer')} | {ratio('tpe', 'pick')} |"
+            + f" | {ratio('scratch', 'warm_start')} | {ratio('tpe', 'pick')} |"
         )
     lines += ["", "The library's pick per scenario:", ""]
     for target, p in picks.items():
@@ -474,10 +488,12 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = report.parser(__doc__)
     ap.add_argument("--targets", nargs="*", default=list(TARGETS), choices=list(TARGETS))
     ap.add_argument("--seeds", nargs="*", type=int, default=list(SEEDS))
-    ap.add_argument("--arms", nargs="*", default=["transfer", "scratch", "pick", "tpe"])
+    ap.add_argument(
+        "--arms", nargs="*", default=["warm_start", "scratch", "pick", "tpe"], choices=ARMS
+    )
     ap.add_argument("--report", action="store_true", help="only write the table from the JSONs")
     ap.add_argument(
         "--tpe-trials",
@@ -486,6 +502,7 @@ def main(argv: list[str] | None = None) -> None:
         help="stop each TPE search after this many trials (a lower bound on its cost; resumable)",
     )
     args = ap.parse_args(argv)
+    os.environ.update(ENV)
     import torch
 
     torch.set_num_threads(1)
@@ -493,27 +510,26 @@ def main(argv: list[str] | None = None) -> None:
         for target in args.targets:
             for seed in args.seeds:
                 for arm in args.arms:
-                    if arm in ("transfer", "scratch"):
+                    if arm in ("warm_start", "scratch"):
                         run(target, arm, seed)
                     elif arm == "pick":
                         run_pick(target, seed)
                     elif arm == "tpe" and target in TPE_TARGETS:
                         tpe(target, seed, args.tpe_trials)
     saved = json.loads(RECORDS.read_text()) if RECORDS.exists() else {"runs": [], "picks": {}}
-    runs = {f"{r['target']}-{r['arm']}-{r['seed']}": r for r in saved["runs"]}
-    for p in sorted((OUT / "runs").glob("*.json")):
-        r = json.loads(p.read_text())
-        if "reached" in r:  # a TPE search still under way has none
-            runs[p.stem] = r
+    found = [*saved["runs"], *(json.loads(p.read_text()) for p in sorted(RUNS.out.glob("*.json")))]
+    # a TPE search still under way has no outcome yet
+    runs = {
+        f"{r['target']}-{r['arm']}-{r['seed']}": r for r in map(current, found) if "reached" in r
+    }
     picks = dict(saved["picks"])
-    for p in sorted((OUT / "picks").glob("*.json")):
+    for p in sorted(PICKS.out.glob("*.json")):
         picks[p.stem] = json.loads(p.read_text())
     records = [runs[k] for k in sorted(runs)]
-    RECORDS.parent.mkdir(parents=True, exist_ok=True)
-    RECORDS.write_text(json.dumps({"runs": records, "picks": picks}, indent=1))
-    text = table(records, picks)
-    print(text)
-    write_section(DOC, START, END, text, "Policy transfer (`make bench-transfer`)")
+    if not args.no_write:
+        RECORDS.write_text(json.dumps({"runs": records, "picks": picks}, indent=1))
+    heading = "Policy warm start (`make bench-warm-start`)"
+    report.publish("warm-start", table(records, picks), heading, write_docs=not args.no_write)
 
 
 if __name__ == "__main__":
