@@ -102,6 +102,12 @@ def main(argv: list[str] | None = None) -> None:
         COGRL_QUEUE=queue,
         COGRL_DATA_DIR=str(logdir),
         COGRL_RATE_LIMIT_PER_MINUTE="1000000000",
+        # No worker takes the submitted runs, so the per-key quotas (runs in flight, agent-steps,
+        # jobs a day) would answer 429 after the first 32: off, as the rate limit is, for the
+        # throughput of a submit.
+        COGRL_QUOTA_RUNS_IN_FLIGHT="0",
+        COGRL_QUOTA_AGENT_STEPS="0",
+        COGRL_QUOTA_JOBS_PER_DAY="0",
     )
     procs = []
     try:
