@@ -31,7 +31,7 @@ log = logging.getLogger("cogrl.learn")
 CHECKPOINT_LIMIT = 512 * 2**20
 CURVE_EPISODES = 10  # validation episodes per learning-curve point
 # Env steps between learning-curve points; None: a tenth of the budget. Benchmarks that read
-# "env steps until a target" set a finer cadence (bench/transfer.py).
+# "env steps until a target" set a finer cadence (bench/warm_start.py).
 CURVE_EVERY: int | None = None
 
 ModuleT = TypeVar("ModuleT", bound=torch.nn.Module)

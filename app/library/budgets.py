@@ -12,7 +12,7 @@ rule (learn.common.StopRule), and the library says how long that took before:
 - **From the scenario's size**, when no neighbour has such a record: a line per task through the
   env steps CRL-CBAM's validation curve first reached 95 % on the presets at the registry defaults
   (docs/results.md, the slowest of seeds 0 to 2). A run that starts from a policy is proposed a
-  quarter of it: bench-transfer measured 16.7x to 28x fewer env steps to 80 % for fine-tuning.
+  quarter of it: bench-warm-start measured 16.7x to 28x fewer env steps to 80 % for fine-tuning.
 
 The expected steps are the schedules' budget (epsilon and learning-rate decay, curve cadence);
 the cap is MARGIN times that, never above COGRL_MAX_ENV_STEPS nor the user's budget, which is a
