@@ -19,7 +19,9 @@ from tests.conftest import TINY_HP, Stack, new_stack, wait_for
 
 pytestmark = pytest.mark.e2e
 
-TIME_LIMIT_S = 5
+# Long enough for the small job to finish well inside it on a slow, loaded host (600 env steps
+# took over 5 s on one), far too short for the long one.
+TIME_LIMIT_S = 20
 
 
 @pytest.fixture(scope="module")
