@@ -20,7 +20,7 @@ run: $(STAMP)
 	$(BIN)/cogrl up
 
 # ruff (lint and format check) and mypy, configured in pyproject.toml; `make format` applies ruff's fixes.
-LINTED := app sim learn worker bench cogrl tests
+LINTED := app sim learn worker bench cogrl tests scripts
 lint: $(STAMP)
 	$(BIN)/ruff check $(LINTED)
 	$(BIN)/ruff format --check $(LINTED)
