@@ -24,6 +24,8 @@ from pydantic import BaseModel, Field, StrictBool
 from app.errors import InvalidField
 from app.settings import get_settings
 from app.validation import Strict
+from learn.contract import ADJ, STATE_IN, STATE_OUT, VALUES, VEC
+from learn.contract import GRID as GRID_INPUT
 from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, observe
 from sim.spec import LIMITS, ScenarioSpec, SpecError
 from sim.state import N_ACTIONS, State
@@ -356,9 +358,9 @@ def act(model: Model, body: ActIn, trained_on: dict[str, Any]) -> dict[str, Any]
             f"this policy ({model.algorithm}) has one actor per agent and acts for exactly "
             f"n = {model.fixed_n} agents, got n = {n}",
         )
-    feed: dict[str, np.ndarray] = {"grid": obs.grid, "vec": obs.vec, "adj": obs.adj}
+    feed: dict[str, np.ndarray] = {GRID_INPUT: obs.grid, VEC: obs.vec, ADJ: obs.adj}
     if model.state_dim is not None:
-        feed["h"] = _hidden(body.hidden, b, n, model.state_dim)
+        feed[STATE_IN] = _hidden(body.hidden, b, n, model.state_dim)
     elif body.hidden is not None:
         raise InvalidField(
             ("body", "hidden"), f"this policy ({model.algorithm}) has no recurrent state"
@@ -374,10 +376,10 @@ def act(model: Model, body: ActIn, trained_on: dict[str, Any]) -> dict[str, Any]
     if body.return_values:
         out["values_kind"] = model.outputs[0]
         out["values"] = scores.tolist()
-        if "values" in outs:
-            out["state_values"] = outs["values"].tolist()
-    if "h_out" in outs:
-        out["hidden"] = outs["h_out"].tolist()
+        if VALUES in outs:
+            out["state_values"] = outs[VALUES].tolist()
+    if STATE_OUT in outs:
+        out["hidden"] = outs[STATE_OUT].tolist()
     return out
 
 
