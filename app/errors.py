@@ -23,6 +23,7 @@ log = logging.getLogger("cogrl")
 
 
 def _where(loc: Sequence[Any]) -> str:
+    """A field's path as a message names it: budget.env_steps (without a request's part)."""
     parts = [str(p) for p in loc if p not in ("body", "query", "path")]
     return ".".join(parts) or "body"
 
@@ -55,9 +56,13 @@ class QuotaExceeded(CogrlError):
 
 
 class Invalid(CogrlError):
-    """Fields the request got wrong, each with the `loc`, `msg` and `type` that a 422 lists."""
+    """Fields the input got wrong, each with its `loc` (the field's path in the service's input:
+    ("budget", "env_steps")), `msg` and `type`, as pydantic names them. `part` says where a
+    request carries those fields ("body", "query", "header"); only the HTTP edge puts it in front
+    of the path (app.http_errors), so that the services do not know they serve HTTP."""
 
-    def __init__(self, problems: Sequence[dict[str, Any]]) -> None:
+    def __init__(self, problems: Sequence[dict[str, Any]], part: str = "body") -> None:
+        self.part = part
         self._errors = [
             {"type": p["type"], "loc": tuple(p["loc"]), "msg": p["msg"], "input": None}
             for p in problems
@@ -65,18 +70,24 @@ class Invalid(CogrlError):
         super().__init__("; ".join(f"{_where(p['loc'])}: {p['msg']}" for p in self._errors))
 
     def errors(self) -> list[dict[str, Any]]:
-        """As pydantic's and FastAPI's validation errors name it, so code reading either reads this."""
+        """As pydantic's validation errors name it, so code reading either reads this."""
         return list(self._errors)
 
 
 class InvalidField(Invalid):
-    """One field out of bounds, located as a request names it: ("body", "budget", "env_steps")."""
+    """One field out of bounds, located by its path in the input: ("budget", "env_steps")."""
 
-    def __init__(self, loc: Sequence[str | int], message: str, kind: str = "value_error") -> None:
-        super().__init__([{"type": kind, "loc": loc, "msg": message}])
+    def __init__(
+        self,
+        loc: Sequence[str | int],
+        message: str,
+        kind: str = "value_error",
+        part: str = "body",
+    ) -> None:
+        super().__init__([{"type": kind, "loc": loc, "msg": message}], part)
 
 
-def from_pydantic(exc: Any, prefix: Sequence[str]) -> Invalid:
+def from_pydantic(exc: Any, prefix: Sequence[str] = ()) -> Invalid:
     """A pydantic ValidationError raised below the request layer, located under `prefix`."""
     return Invalid(
         [{"type": e["type"], "loc": (*prefix, *e["loc"]), "msg": e["msg"]} for e in exc.errors()]

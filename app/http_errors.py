@@ -38,7 +38,8 @@ def http_status(exc: CogrlError) -> int:
 
 
 def as_validation_error(exc: Invalid) -> RequestValidationError:
-    return RequestValidationError(exc.errors())
+    """The domain error located as a request names its fields: ("body", "budget", "env_steps")."""
+    return RequestValidationError([{**e, "loc": (exc.part, *e["loc"])} for e in exc.errors()])
 
 
 async def domain_error_handler(request: Request, exc: CogrlError) -> JSONResponse:

@@ -96,7 +96,7 @@ class Keyset:
                 raise ValueError(key)
         except (ValueError, TypeError, UnicodeDecodeError) as exc:
             raise InvalidField(
-                ("query", "cursor"), "not a cursor: pass a page's `next` as it came"
+                ("cursor",), "not a cursor: pass a page's `next` as it came", part="query"
             ) from exc
         time_beyond = self.time < when if self.time_desc else self.time > when
         id_beyond = self.id < key if self.id_desc else self.id > key
@@ -135,7 +135,9 @@ def paginate(
     """One page of a query in `keyset`'s order: after `cursor` when given, then `offset` rows
     skipped; the API's limit, offset and cursor, and the dashboard's page numbers (page_offset)."""
     if offset > MAX_OFFSET:
-        raise InvalidField(("query", "offset"), f"at most {MAX_OFFSET}: page further with `cursor`")
+        raise InvalidField(
+            ("offset",), f"at most {MAX_OFFSET}: page further with `cursor`", part="query"
+        )
     total, exact = count_upto(session, query)
     if cursor is not None:
         query = query.where(keyset.after(cursor))
@@ -153,9 +155,10 @@ def page_offset(page: int, per_page: int, name: str = "page") -> int:
     offset = (page - 1) * per_page
     if offset > MAX_OFFSET:
         raise InvalidField(
-            ("query", name),
+            (name,),
             f"page {page} at {per_page} per page skips {offset:,} rows; at most {MAX_OFFSET:,} "
             "(filter the list, or page through the API's cursor)",
+            part="query",
         )
     return offset
 

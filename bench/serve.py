@@ -113,7 +113,7 @@ def store_policy(url: str, blob: bytes, files: Any) -> str:
                 algorithm="crl_cbam",
                 budget=BudgetIn(env_steps=1000),
                 restarts=1,
-            ),
+            ).submission(),
         )
         run = job.runs[0]
         job_runs.claim_run(session, run.id, "bench")

@@ -56,7 +56,7 @@ def policy_of(db: Any, algorithm: str, owner: str, exports: bool = True) -> Poli
             hyperparameters=tiny(algorithm),
             budget={"env_steps": 200},
             restarts=1,
-        ),
+        ).submission(),
         owner=owner,
     )
     run = job.runs[0]

@@ -36,7 +36,7 @@ def _record(db: Any, case_job_id: str, steps: list[int | None], target: float = 
 
 
 def test_an_empty_library_proposes_from_the_scenarios_size(lib) -> None:
-    job = jobs.create_job(lib, _job())
+    job = jobs.create_job(lib, _job().submission())
     sel = job.selection
     assert sel["target"]["success_rate"] == budgets.DEFAULT_TARGET
     assert sel["target"]["source"] == "default"
@@ -59,7 +59,7 @@ def test_an_empty_library_proposes_from_the_scenarios_size(lib) -> None:
 def test_one_neighbour_with_a_record_sets_the_budget(lib, blob) -> None:
     case, policy = solved(lib, FIVE, blob, mean=1.0)
     _record(lib, policy.job_id, [8000, 12000, 12000])
-    job = jobs.create_job(lib, _job(warm_start="never"))
+    job = jobs.create_job(lib, _job(warm_start="never").submission())
     proposal = job.selection["budget"]
     assert proposal["source"] == "case", proposal["why"]
     scale = budgets.size_fit("formation", 7) / budgets.size_fit("formation", 5)
@@ -68,7 +68,7 @@ def test_one_neighbour_with_a_record_sets_the_budget(lib, blob) -> None:
     assert case.id in proposal["why"] and "slowest of 3 restart(s)" in proposal["why"]
     assert proposal["records"][0]["case_id"] == case.id
     # a fine-tuned job with only this cold record: the cold record bounds it
-    warm = jobs.create_job(lib, _job())
+    warm = jobs.create_job(lib, _job().submission())
     assert warm.selection["warm_start"] is not None
     assert warm.selection["budget"]["source"] == "case"
     assert "the cold one bounds it" in warm.selection["budget"]["why"]
@@ -77,33 +77,35 @@ def test_one_neighbour_with_a_record_sets_the_budget(lib, blob) -> None:
 def test_a_neighbour_whose_restarts_did_not_all_reach_the_target_is_no_record(lib, blob) -> None:
     _, policy = solved(lib, FIVE, blob, mean=0.6)
     _record(lib, policy.job_id, [8000, None, 12000])
-    proposal = jobs.create_job(lib, _job(warm_start="never")).selection["budget"]
+    proposal = jobs.create_job(lib, _job(warm_start="never").submission()).selection["budget"]
     assert proposal["source"] == "size"
 
 
 def test_a_proposal_over_the_service_cap_is_capped_and_says_so(lib, monkeypatch) -> None:
     monkeypatch.setattr(get_settings(), "max_env_steps", 20_000)
-    proposal = jobs.create_job(lib, _job()).selection["budget"]
+    proposal = jobs.create_job(lib, _job().submission()).selection["budget"]
     assert proposal["cap"] == 20_000 and proposal["env_steps"] <= 20_000
     assert proposal["capped_by"] == "COGRL_MAX_ENV_STEPS"
     assert "capped at 20,000 env steps (COGRL_MAX_ENV_STEPS)" in proposal["why"]
 
 
 def test_the_users_budget_is_a_cap_and_without_a_target_the_whole_budget(lib) -> None:
-    capped = jobs.create_job(lib, _job(budget={"env_steps": 5000}))
+    capped = jobs.create_job(lib, _job(budget={"env_steps": 5000}).submission())
     assert capped.budget_env_steps == 5000
     assert capped.schedule_env_steps == 5000  # below the expected steps: the schedules fit it
     assert "the user's budget of 5,000 env steps is the cap" in capped.selection["budget"]["why"]
-    roomy = jobs.create_job(lib, _job(budget={"env_steps": 500_000}))
+    roomy = jobs.create_job(lib, _job(budget={"env_steps": 500_000}).submission())
     assert roomy.budget_env_steps == 500_000
     assert roomy.schedule_env_steps == roomy.selection["budget"]["env_steps"] < 500_000
-    named = jobs.create_job(lib, _job(algorithm="crl_cbam", budget={"env_steps": 3000}))
+    named = jobs.create_job(
+        lib, _job(algorithm="crl_cbam", budget={"env_steps": 3000}).submission()
+    )
     assert named.target is None and named.selection["target"] is None
     assert named.budget_env_steps == named.schedule_env_steps == 3000
     assert named.selection["budget"]["source"] == "user"
-    off = jobs.create_job(lib, _job(target="none", budget={"env_steps": 3000}))
+    off = jobs.create_job(lib, _job(target="none", budget={"env_steps": 3000}).submission())
     assert off.target is None and off.schedule_env_steps == 3000
-    mine = jobs.create_job(lib, _job(target={"success_rate": 80, "patience": 6}))
+    mine = jobs.create_job(lib, _job(target={"success_rate": 80, "patience": 6}).submission())
     assert mine.target == {"success_rate": 80.0, "confirm_episodes": 30, "patience": 6}
     assert mine.selection["target"]["source"] == "user"
 
@@ -143,6 +145,6 @@ def test_steps_to_target_prefers_the_confirmed_stop() -> None:
 
 def test_containment_scenarios_use_their_own_fit(lib) -> None:
     body = JobIn.model_validate({"task": {"kind": "containment", "n_agents": 8, "n_landmarks": 2}})
-    proposal = jobs.create_job(lib, body).selection["budget"]
+    proposal = jobs.create_job(lib, body.submission()).selection["budget"]
     assert proposal["expected_env_steps"] == 60_000
     assert proposal["cap"] == 90_000 and proposal["source"] == "size"

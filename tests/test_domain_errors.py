@@ -33,7 +33,7 @@ def test_services_import_no_http_layer(module: str) -> None:
 def test_each_domain_error_has_its_status() -> None:
     assert http_status(NotFound("job", "x")) == 404
     assert http_status(Conflict("taken")) == 409
-    assert http_status(InvalidField(("body", "restarts"), "too many")) == 422
+    assert http_status(InvalidField(("restarts",), "too many")) == 422
 
 
 def test_pydantic_errors_keep_their_type_under_the_prefix() -> None:
@@ -44,11 +44,11 @@ def test_pydantic_errors_keep_their_type_under_the_prefix() -> None:
 
     with pytest.raises(ValidationError) as caught:
         M(lr="x")  # type: ignore[arg-type]
-    err = from_pydantic(caught.value, ("body", "hyperparameters")).errors()
+    err = from_pydantic(caught.value, ("hyperparameters",)).errors()
     assert err == [
         {
             "type": "float_parsing",
-            "loc": ("body", "hyperparameters", "lr"),
+            "loc": ("hyperparameters", "lr"),
             "msg": "Input should be a valid number, unable to parse string as a number",
             "input": None,
         }
@@ -72,3 +72,16 @@ def test_a_missing_job_is_the_dashboard_404_page(client: Any) -> None:
     resp = client.get("/jobs/" + "0" * 32)
     assert resp.status_code == 404 and "text/html" in resp.headers["content-type"]
     assert f"job {'0' * 32} not found" in resp.text
+
+
+def test_services_locate_fields_in_their_input_and_the_edge_names_the_part() -> None:
+    """A service names the field by its path in what it was given; the HTTP answer puts the
+    request's part in front, so the services do not know they serve HTTP."""
+    from app.http_errors import as_validation_error
+
+    in_body = InvalidField(("budget", "env_steps"), "must be at most 10")
+    assert in_body.errors()[0]["loc"] == ("budget", "env_steps")
+    assert in_body.message == "budget.env_steps: must be at most 10"
+    assert as_validation_error(in_body).errors()[0]["loc"] == ("body", "budget", "env_steps")
+    in_query = InvalidField(("offset",), "at most 10", part="query")
+    assert as_validation_error(in_query).errors()[0]["loc"] == ("query", "offset")

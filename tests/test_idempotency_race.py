@@ -103,12 +103,16 @@ def race(url: str, first: Submit, second: Submit) -> tuple[Any, Any]:
 
 
 def with_key(principal: Principal, key: str, body: JobIn) -> Submit:
-    return lambda session: idempotency.submit(session, body, principal, key)[0]
+    return lambda session: idempotency.submit(
+        session, body.submission(), idempotency.body_hash(body), principal, key
+    )[0]
 
 
 def without_key(principal: Principal, body: JobIn) -> Submit:
     def submit(session: Session) -> Job:
-        job = service.create_job(session, body, owner=principal.key_id, viewer=principal)
+        job = service.create_job(
+            session, body.submission(), owner=principal.key_id, viewer=principal
+        )
         session.commit()
         return job
 

@@ -31,7 +31,9 @@ def test_a_cancel_racing_a_claim_does_not_deadlock() -> None:
         migrate_database(url)
         engine = engine_for(url)
         with Session(engine) as s:
-            job = jobs.create_job(s, JobIn(preset="formation-5", budget={"env_steps": 1000}))
+            job = jobs.create_job(
+                s, JobIn(preset="formation-5", budget={"env_steps": 1000}).submission()
+            )
             s.commit()
             job_id, run_id = job.id, job.runs[0].id
         worker = Session(engine)

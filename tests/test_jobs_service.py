@@ -23,7 +23,7 @@ def _job(restarts: int = 1) -> str:
         seed=42,
     )
     with session_factory()() as s, s.begin():
-        job = jobs.create_job(s, body)
+        job = jobs.create_job(s, body.submission())
         return job.id
 
 
@@ -71,7 +71,7 @@ def test_finalize_waits_for_every_restart_and_runs_once(database) -> None:
 
 def test_cancel_of_a_queued_job_is_immediate(db) -> None:
     body = JobIn(preset="containment-8", budget={"env_steps": 1000}, restarts=3)
-    job = jobs.create_job(db, body)
+    job = jobs.create_job(db, body.submission())
     jobs.cancel_job(db, job)
     db.refresh(job)
     assert job.status == "cancelled"
@@ -80,13 +80,13 @@ def test_cancel_of_a_queued_job_is_immediate(db) -> None:
 
 
 def test_spec_is_stored_once(db) -> None:
-    a = jobs.create_job(db, JobIn(preset="formation-15", budget={"env_steps": 1000}))
+    a = jobs.create_job(db, JobIn(preset="formation-15", budget={"env_steps": 1000}).submission())
     b = jobs.create_job(
         db,
         JobIn(
             task={"kind": "formation", "n_agents": 15},
             environment={"map_size": 3},
             budget={"env_steps": 1000},
-        ),
+        ).submission(),
     )
     assert a.spec_id == b.spec_id

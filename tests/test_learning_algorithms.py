@@ -299,7 +299,7 @@ def test_the_job_path_trains_evaluates_and_stores_each_algorithm(database, algor
         seed=7,
     )
     with session_factory()() as s, s.begin():
-        job_id = jobs.create_job(s, body).id
+        job_id = jobs.create_job(s, body.submission()).id
     with session_factory()() as s:
         run_id = s.scalar(select(Run.id).where(Run.job_id == job_id))
     assert run_training(run_id) == "succeeded"

@@ -40,7 +40,9 @@ def session(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Session]
 
 
 def claimed_run(session: Session, worker: str = ELSEWHERE) -> Run:
-    job = jobs.create_job(session, JobIn(preset="formation-5", budget={"env_steps": 1000}))
+    job = jobs.create_job(
+        session, JobIn(preset="formation-5", budget={"env_steps": 1000}).submission()
+    )
     run = job_runs.claim_run(session, job.runs[0].id, worker)
     assert run is not None
     return run

@@ -79,7 +79,7 @@ def test_naming_another_keys_unpublished_policy_reads_as_naming_none(lib: Any, b
         with pytest.raises(InvalidField) as err:
             ask(policy_id, bob.owns)
         (problem,) = err.value.errors()
-        assert problem["loc"] == ("body", "warm_start", "policy")
+        assert problem["loc"] == ("warm_start", "policy")
         return problem["msg"].replace(policy_id, "ID")
 
     # Not even as the case's incumbent: the library shares configurations, not weights.

@@ -61,7 +61,9 @@ def test_held_runs_sees_the_messages_the_broker_holds(broker: str) -> None:
 
 
 def test_lost_runs_are_the_old_queued_ones_the_broker_lacks(db: Any) -> None:
-    job = jobs.create_job(db, JobIn(preset="formation-5", budget={"env_steps": 1000}, restarts=4))
+    job = jobs.create_job(
+        db, JobIn(preset="formation-5", budget={"env_steps": 1000}, restarts=4).submission()
+    )
     runs = sorted(job.runs, key=lambda r: r.restart)
     long_ago = utcnow() - timedelta(seconds=get_settings().redispatch_after_s + 30)
     db.execute(update(Run).where(Run.job_id == job.id).values(dispatched_at=long_ago))

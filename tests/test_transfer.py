@@ -113,7 +113,7 @@ def test_control_starts_from_the_nearest_compatible_cases_policy(lib, blob) -> N
             task={"kind": "formation", "n_agents": 7, "n_landmarks": 1},
             budget={"env_steps": 1000},
             hyperparameters=TINY,
-        ),
+        ).submission(),
     )
     assert job.warm_start_policy_id == policy.id
     assert job.selection["warm_start"]["policy_id"] == policy.id
@@ -136,7 +136,7 @@ def test_never_trains_from_random_weights_even_with_a_compatible_case(lib, blob)
             budget={"env_steps": 1000},
             hyperparameters=TINY,
             warm_start="never",
-        ),
+        ).submission(),
     )
     assert job.warm_start_policy_id is None
     from worker.runner import warm_start_weights
@@ -157,7 +157,7 @@ def skipped_and_refused(lib: Any, policy: PolicyRecord, note: str, refusal: str)
             hyperparameters=TINY,
             warm_start=WarmStartPolicy(policy=policy.id),
         )
-    assert err.value.errors()[0]["loc"] == ("body", "warm_start", "policy")
+    assert err.value.errors()[0]["loc"] == ("warm_start", "policy")
 
 
 def test_an_incompatible_policy_is_skipped_by_control_and_refused_by_name(lib, blob) -> None:
@@ -273,7 +273,8 @@ def test_a_run_whose_policy_is_gone_fails_with_the_reason(lib, blob) -> None:
     retried."""
     _, policy = solved(lib, FIVE, blob)
     job = jobs.create_job(
-        lib, JobIn(preset="formation-10", budget={"env_steps": 1000}, hyperparameters=TINY)
+        lib,
+        JobIn(preset="formation-10", budget={"env_steps": 1000}, hyperparameters=TINY).submission(),
     )
     assert job.warm_start_policy_id == policy.id
     job.warm_start_policy_id = None  # what ON DELETE SET NULL leaves

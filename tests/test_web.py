@@ -92,7 +92,9 @@ def finished_job(
     a policy, a picture and attention, then finalised into its case by the library's own rule."""
     job = jobs.create_job(
         db,
-        JobIn(preset=preset, hyperparameters=hp, budget={"env_steps": 1000}, restarts=restarts),
+        JobIn(
+            preset=preset, hyperparameters=hp, budget={"env_steps": 1000}, restarts=restarts
+        ).submission(),
         owner=owner,
     )
     for i, run in enumerate(list(job.runs)):
@@ -232,7 +234,9 @@ def test_jobs_pages_show_progress_results_selection_and_downloads(
     web: TestClient, lib: Any
 ) -> None:
     done = finished_job(lib, "formation-5")
-    queued = jobs.create_job(lib, JobIn(preset="formation-5", budget={"env_steps": 5000}))
+    queued = jobs.create_job(
+        lib, JobIn(preset="formation-5", budget={"env_steps": 5000}).submission()
+    )
     listing = web.get("/jobs").text
     assert f"/jobs/{done.id}" in listing and f"/jobs/{queued.id}" in listing
     assert 'role="progressbar"' in listing and f'data-cancel-job="{queued.id}"' in listing
@@ -251,7 +255,9 @@ def test_jobs_pages_show_progress_results_selection_and_downloads(
     )
     assert 'data-live="0"' in page  # finished: no polling
     # The second job of the same scenario recalls the case: the provenance table names it.
-    again = jobs.create_job(lib, JobIn(preset="formation-5", budget={"env_steps": 1000}))
+    again = jobs.create_job(
+        lib, JobIn(preset="formation-5", budget={"env_steps": 1000}).submission()
+    )
     page = web.get(f"/jobs/{again.id}").text
     assert 'id="selection-neighbours"' in page and f"/cases/{done.result['case']['id']}" in page
     assert 'data-live="1"' in web.get(f"/jobs/{again.id}/live").text
@@ -261,7 +267,7 @@ def test_jobs_pages_show_progress_results_selection_and_downloads(
 def job_with_a_target(db: Any) -> Job:
     """An `auto` job without a budget, so the library proposes one and the default target:
     restart 0 has trained 8,000 env steps in 40 s and reached 78 % on its curve, restart 1 waits."""
-    job = jobs.create_job(db, JobIn(preset="formation-5", restarts=2))
+    job = jobs.create_job(db, JobIn(preset="formation-5", restarts=2).submission())
     first = min(job.runs, key=lambda r: r.restart)
     assert job_runs.claim_run(db, first.id, "w") is not None
     point = {"env_steps": 8000, "success_rate": 78.0, "mean_reward": -0.3}
@@ -340,7 +346,9 @@ def test_the_job_page_shows_the_target_the_time_left_the_budget_and_each_stop(
 
 
 def test_a_recalled_job_says_the_library_answered_it(web: TestClient, lib: Any) -> None:
-    job = jobs.create_job(lib, JobIn(preset="formation-5", target={"success_rate": 80}))
+    job = jobs.create_job(
+        lib, JobIn(preset="formation-5", target={"success_rate": 80}).submission()
+    )
     assert job.selection["target"]["source"] == "user"
     done = finish_with_stops(lib, job, [{"reason": "recalled", "env_steps": 0, "target": 80.0}])
     assert done.result["recall"]["why"]

@@ -21,6 +21,7 @@ import json
 import time
 from datetime import timedelta
 
+from pydantic import BaseModel
 from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -29,7 +30,6 @@ from app.auth.service import Principal
 from app.db import rows_changed, utcnow
 from app.errors import Conflict, InvalidField, QuotaExceeded
 from app.jobs import service
-from app.jobs.schemas import JobIn
 from app.models import IdempotencyKey, Job
 
 HEADER = "Idempotency-Key"
@@ -43,7 +43,8 @@ def principal_name(principal: Principal) -> str:
     return principal.key_id or "local"
 
 
-def body_hash(body: JobIn) -> str:
+def body_hash(body: BaseModel) -> str:
+    """The fingerprint of a request's body: a replay must repeat it."""
     canonical = json.dumps(body.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
 
@@ -51,8 +52,9 @@ def body_hash(body: JobIn) -> str:
 def check_key(key: str) -> str:
     if not 1 <= len(key) <= MAX_KEY_LENGTH or not all(33 <= ord(c) <= 126 for c in key):
         raise InvalidField(
-            ("header", HEADER),
+            (HEADER,),
             f"must be 1 to {MAX_KEY_LENGTH} printable ASCII characters without spaces (a UUID, say)",
+            part="header",
         )
     return key
 
@@ -94,10 +96,12 @@ def _replay(session: Session, row: IdempotencyKey, digest: str, key: str) -> Job
     return job
 
 
-def submit(session: Session, body: JobIn, principal: Principal, key: str) -> tuple[Job, bool]:
+def submit(
+    session: Session, submission: service.Submission, digest: str, principal: Principal, key: str
+) -> tuple[Job, bool]:
     """The job for this key: (job, True) when this request made and committed it, (job, False)
-    when an earlier request with the same key and body did. Commits."""
-    key, owner, digest = check_key(key), principal_name(principal), body_hash(body)
+    when an earlier request with the same key and body (`digest`, body_hash) did. Commits."""
+    key, owner = check_key(key), principal_name(principal)
     sweep(session)
     row = _live(session, owner, key)
     if row is not None:
@@ -111,7 +115,7 @@ def submit(session: Session, body: JobIn, principal: Principal, key: str) -> tup
         )
     )
     try:
-        job = service.create_job(session, body, owner=principal.key_id, viewer=principal)
+        job = service.create_job(session, submission, owner=principal.key_id, viewer=principal)
     except QuotaExceeded:
         # A racing request with this key may have committed its job meanwhile (the quota check
         # waited for it): then this is its retry, answered with that job, not a refusal.

@@ -99,7 +99,7 @@ def check_wall_time(
     if expected <= limit:
         return
     fits = budgets.steps_within(selection.algorithm, spec.n_agents, limit, evals)
-    loc = ("body", "budget", "env_steps") if user_budget else ("body", "task", "n_agents")
+    loc = ("budget", "env_steps") if user_budget else ("task", "n_agents")
     raise InvalidField(
         loc,
         f"a restart of {cap:,} env steps of {selection.algorithm} at {spec.n_agents} agents takes "

@@ -53,11 +53,16 @@ def submit_job(
     in the database and the reaper sends them once it is back. With an `Idempotency-Key` a
     repeated request answers the first one's job (header `Idempotent-Replayed: true`)."""
     if idempotency_key is None:
-        job = service.create_job(session, body, owner=principal.key_id, viewer=principal)
+        job = service.create_job(
+            session, body.submission(), owner=principal.key_id, viewer=principal
+        )
         session.commit()  # enqueue only after the rows exist
         created = True
     else:
-        job, created = idempotency.submit(session, body, principal, idempotency_key)
+        digest = idempotency.body_hash(body)
+        job, created = idempotency.submit(
+            session, body.submission(), digest, principal, idempotency_key
+        )
     if created:
         service.send_runs(session, [r.id for r in job.runs])
     else:

@@ -11,14 +11,17 @@ from pydantic import (
     Field,
 )
 
+from app.jobs.service import Submission
 from app.library.schemas import (
     AlgorithmName,
     BudgetIn,
     HyperparameterOverrides,
     TargetField,
     WarmStartIn,
+    ask_of,
 )
 from app.models import TERMINAL, Job, Run
+from app.scenarios import service as specs
 from app.scenarios.schemas import ScenarioIn, SpecOut
 from app.settings import get_settings
 
@@ -45,6 +48,17 @@ class JobIn(ScenarioIn):
     eval_episodes: int | None = Field(
         None, ge=1, le=1000, description="validation episodes per restart (default 30)"
     )
+
+    def submission(self) -> Submission:
+        """The job as the service takes it: the scenario perceived (a broken rule is refused,
+        naming its field), what is asked of the choice, and how the restarts run."""
+        return Submission(
+            spec=specs.build(self),
+            ask=ask_of(self),
+            restarts=self.restarts,
+            seed=self.seed,
+            eval_episodes=self.eval_episodes,
+        )
 
 
 class RunOut(BaseModel):

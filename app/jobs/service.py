@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Iterable
+from dataclasses import dataclass, field
 
 from sqlalchemy import update
 from sqlalchemy.exc import SQLAlchemyError
@@ -20,9 +21,8 @@ from app.errors import NotFound
 from app.jobs import quotas
 from app.jobs import service as jobs
 from app.jobs.runs import finalize_job
-from app.jobs.schemas import JobIn
 from app.library.budgets import check_caps
-from app.library.configuration import Configuration
+from app.library.configuration import Ask, Configuration
 from app.library.control import default_portfolio, select_for
 from app.library.features import FEATURE_VERSION, extract
 from app.library.schemas import Selection
@@ -39,7 +39,7 @@ from app.scenarios import service as specs
 from app.settings import get_settings
 from learn import registry
 from sim.evaluation import TRAIN_SEED_LIMIT
-from sim.spec import preset
+from sim.spec import ScenarioSpec, preset
 
 
 def run_seed(job_seed: int, restart: int) -> int:
@@ -48,9 +48,21 @@ def run_seed(job_seed: int, restart: int) -> int:
     return int.from_bytes(digest[:8], "big") % TRAIN_SEED_LIMIT
 
 
+@dataclass(frozen=True)
+class Submission:
+    """A job as the service takes it: the scenario (perceived), what its user asks of the choice,
+    and how its restarts run. `eval_episodes` None: the service's setting."""
+
+    spec: ScenarioSpec
+    ask: Ask = field(default_factory=Ask)
+    restarts: int = 1
+    seed: int = 0
+    eval_episodes: int | None = None
+
+
 def create_job(
     session: Session,
-    body: JobIn,
+    submission: Submission,
     owner: str | None = None,
     purpose: str = "online",
     viewer: Viewer | None = None,
@@ -58,17 +70,19 @@ def create_job(
     """Steps 1 to 3 of the online process (perceive, extract, select), then the job's rows.
     `viewer`: who asks, for the policies they may name as a warm start (None: the service)."""
     settings = get_settings()
-    check_caps(body.budget.env_steps if body.budget is not None else None, body.restarts)
-    spec = specs.build(body)
+    spec, ask = submission.spec, submission.ask
+    check_caps(ask.cap_env_steps, submission.restarts)
     row = specs.store(session, spec)
-    selection = select_for(session, spec, body, viewer.owns if viewer is not None else None)
+    selection = select_for(session, spec, ask, viewer.owns if viewer is not None else None)
     assert selection.budget is not None  # select_for always proposes one
-    eval_episodes = body.eval_episodes or settings.eval_episodes
-    quotas.check_wall_time(selection, spec, eval_episodes, user_budget=body.budget is not None)
+    eval_episodes = submission.eval_episodes or settings.eval_episodes
+    quotas.check_wall_time(
+        selection, spec, eval_episodes, user_budget=ask.cap_env_steps is not None
+    )
     quotas.check(
         session,
         owner,
-        restarts=body.restarts,
+        restarts=submission.restarts,
         cap=selection.budget.cap,
         n_agents=spec.n_agents,
     )
@@ -77,8 +91,8 @@ def create_job(
         spec_row=row,
         selection=selection,
         budget_env_steps=selection.budget.cap,
-        restarts=body.restarts,
-        seed=body.seed,
+        restarts=submission.restarts,
+        seed=submission.seed,
         eval_episodes=eval_episodes,
         purpose=purpose,
         owner=owner,

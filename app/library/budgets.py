@@ -237,7 +237,7 @@ def propose(
 def check_caps(
     env_steps: int | None,
     restarts: int | None,
-    env_steps_loc: tuple[str, ...] = ("body", "budget", "env_steps"),
+    env_steps_loc: tuple[str, ...] = ("budget", "env_steps"),
 ) -> None:
     """The service's caps on env steps per restart and on restarts (settings, so not in the
     schema's bounds), for jobs, recommendations and self-learning cycles alike. `env_steps_loc`
@@ -249,5 +249,5 @@ def check_caps(
         )
     if restarts is not None and restarts > settings.max_restarts:
         raise InvalidField(
-            ("body", "restarts"), f"must be at most {settings.max_restarts} (COGRL_MAX_RESTARTS)"
+            ("restarts",), f"must be at most {settings.max_restarts} (COGRL_MAX_RESTARTS)"
         )

@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from app.models import Case
+
+if TYPE_CHECKING:
+    from app.library.schemas import TargetIn, WarmStartPolicy
 
 
 class Configured(Protocol):
@@ -60,3 +63,19 @@ class Configuration:
 def is_warm(provenance: dict[str, Any] | None) -> bool:
     """Whether a result (its provenance) came from runs that started from a policy."""
     return bool((provenance or {}).get("warm_start"))
+
+
+@dataclass(frozen=True)
+class Ask:
+    """What a user asks of the choice, as cognitive control takes it (a job's or a
+    recommendation's request becomes one at the edge). "auto" and None leave a part to the
+    library: the algorithm, its hyperparameters, the warm start, the stop rule and the cap."""
+
+    algorithm: str = "auto"
+    hyperparameters: dict[str, Any] | None = None
+    # "auto", "never", or the policy to fine-tune.
+    warm_start: str | WarmStartPolicy = "auto"
+    # The stop rule asked for; "none": train to the cap; None: the default of an auto job.
+    target: TargetIn | str | None = None
+    # The most env steps per restart; None: the library proposes them.
+    cap_env_steps: int | None = None

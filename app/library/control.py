@@ -10,7 +10,7 @@ explicit algorithm or hyperparameters override the choice and are recorded as su
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any
 
 from pydantic import ValidationError
 from sqlalchemy.orm import Session
@@ -19,13 +19,12 @@ from app.errors import InvalidField, from_pydantic
 from app.library import budgets, matcher
 from app.library import queries as library_queries
 from app.library import warm_start as warm_starts
+from app.library.configuration import Ask
 from app.library.features import FEATURE_VERSION, extract
 from app.library.schemas import (
-    BudgetIn,
     Neighbour,
     PortfolioEntry,
     Selection,
-    TargetField,
     TargetOut,
     WarmStartPolicy,
 )
@@ -46,13 +45,11 @@ def parse_choice(algorithm: str, hyperparameters: dict[str, Any] | None) -> dict
     """The full hyperparameters of `algorithm`, defaults filled in; InvalidField naming the field if not valid."""
     if algorithm not in registry.ALGORITHMS:
         names = ", ".join(["auto", *registry.ALGORITHMS])
-        raise InvalidField(
-            ("body", "algorithm"), f"unknown algorithm {algorithm!r}; one of {names}"
-        )
+        raise InvalidField(("algorithm",), f"unknown algorithm {algorithm!r}; one of {names}")
     try:
         return registry.parse(algorithm, hyperparameters).model_dump()
     except ValidationError as exc:
-        raise from_pydantic(exc, ("body", "hyperparameters")) from exc
+        raise from_pydantic(exc, ("hyperparameters",)) from exc
 
 
 def known_hyperparameters() -> set[str]:
@@ -67,7 +64,7 @@ def compatible_algorithms(hyperparameters: dict[str, Any] | None) -> list[str]:
     if not names:
         unknown = sorted(keys - known_hyperparameters()) or sorted(keys)
         raise InvalidField(
-            ("body", "hyperparameters", unknown[0]),
+            ("hyperparameters", unknown[0]),
             "no registered algorithm has all of the hyperparameters given: "
             + ", ".join(sorted(keys)),
         )
@@ -113,7 +110,7 @@ def _fit_extra_team(spec: ScenarioSpec, selection: Selection, asked: dict[str, A
         other_team(spec, n, "extra_team")
     except SpecError as exc:
         if asked and "extra_team" in asked:
-            raise InvalidField(("body", "hyperparameters", "extra_team"), str(exc)) from exc
+            raise InvalidField(("hyperparameters", "extra_team"), str(exc)) from exc
         selection.hyperparameters["extra_team"] = 0
         selection.reason += f"; its extra team of {n} does not fit this scenario, so none"
 
@@ -162,38 +159,19 @@ def lenders(
     return same_task(near, features)
 
 
-class Asked(Protocol):
-    """What a job's or a recommendation's body asks of the choice."""
-
-    @property
-    def algorithm(self) -> str: ...
-    @property
-    def hyperparameters(self) -> dict[str, Any] | None: ...
-    @property
-    def warm_start(self) -> str | WarmStartPolicy: ...
-    @property
-    def target(self) -> TargetField: ...
-    @property
-    def budget(self) -> BudgetIn | None: ...
-
-
 def select_for(
     session: Session,
     spec: ScenarioSpec,
-    body: Asked,
+    ask: Ask,
     owns: policy_access.Owns | None = None,
 ) -> Selection:
-    """select_configuration with what a body asks (POST /v1/jobs and /v1/recommendations alike),
-    then the stop rule and the budget its runs get (app.library.budgets)."""
+    """select_configuration with what a user asks (a job and a recommendation alike), then the
+    stop rule and the budget its runs get (app.library.budgets)."""
     selection = select_configuration(
-        session, spec, body.algorithm, body.hyperparameters, body.warm_start, owns
+        session, spec, ask.algorithm, ask.hyperparameters, ask.warm_start, owns
     )
     return with_budget(
-        session,
-        spec,
-        selection,
-        budgets.target_for(body.algorithm, body.target),
-        body.budget.env_steps if body.budget is not None else None,
+        session, spec, selection, budgets.target_for(ask.algorithm, ask.target), ask.cap_env_steps
     )
 
 

@@ -228,7 +228,7 @@ def _checked(line: str) -> tuple[ScenarioSpec, _CaseLine]:
             c.hyperparameters = parse_choice(c.algorithm, c.hyperparameters)
         except Invalid as exc:
             first = exc.errors()[0]
-            field = ".".join(str(p) for p in first["loc"] if p != "body")
+            field = ".".join(str(p) for p in first["loc"])
             raise LibraryFileError(f"{where}.{field}: {first['msg']}") from exc
         if bad := _nonfinite(c.metrics, f"{where}.metrics"):
             raise LibraryFileError(f"{bad}: not a finite number")

@@ -24,6 +24,7 @@ from app.library.schemas import (
     QuarantineIn,
     Recommendation,
     RecommendationIn,
+    ask_of,
 )
 from app.models import Case
 from app.pagination import Items, Page
@@ -150,11 +151,12 @@ def recommend(body: RecommendationIn, session: SessionDep, principal: Submitter)
     """Steps 1 to 3 of the online process without running anything. Takes a job's body as it is:
     what does not bear on the choice (budget, restarts, seed, eval_episodes) is listed in `ignored`."""
     # Checked as a job's would be, so a body refused by POST /v1/jobs is refused here too.
-    budgets.check_caps(body.budget.env_steps if body.budget else None, body.restarts)
+    ask = ask_of(body)
+    budgets.check_caps(ask.cap_env_steps, body.restarts)
     spec = specs.build(body)
     with timing.phase("spec"):
         specs.store(session, spec)
-    selection = select_for(session, spec, body, principal.owns)
+    selection = select_for(session, spec, ask, principal.owns)
     return Recommendation(**selection.model_dump(), ignored=body.ignored())
 
 

@@ -5,7 +5,7 @@ cases, results and algorithms the library answers."""
 from __future__ import annotations
 
 from datetime import datetime
-from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal, Protocol
 
 from pydantic import (
     BaseModel,
@@ -16,13 +16,11 @@ from pydantic import (
     WithJsonSchema,
 )
 
+from app.library.configuration import Ask
 from app.scenarios.schemas import ScenarioIn, SpecOut
 from app.settings import get_settings
 from app.validation import Strict
 from learn import registry
-
-if TYPE_CHECKING:
-    pass
 
 
 class BudgetIn(Strict):
@@ -142,6 +140,32 @@ WarmStartIn = Annotated[
         '{"policy": id} fine-tunes that policy (same algorithm and network shape)'
     ),
 ]
+
+
+class Asking(Protocol):
+    """The fields of a request that ask of the choice: a job's and a recommendation's."""
+
+    @property
+    def algorithm(self) -> str: ...
+    @property
+    def hyperparameters(self) -> dict[str, Any] | None: ...
+    @property
+    def warm_start(self) -> str | WarmStartPolicy: ...
+    @property
+    def target(self) -> TargetIn | str | None: ...
+    @property
+    def budget(self) -> BudgetIn | None: ...
+
+
+def ask_of(body: Asking) -> Ask:
+    """What a request asks of cognitive control, as the service takes it."""
+    return Ask(
+        algorithm=body.algorithm,
+        hyperparameters=body.hyperparameters,
+        warm_start=body.warm_start,
+        target=body.target,
+        cap_env_steps=body.budget.env_steps if body.budget is not None else None,
+    )
 
 
 class RecommendationIn(ScenarioIn):

@@ -197,7 +197,7 @@ def user_policy(
     InvalidField naming `warm_start.policy` if not. Another key's unpublished policy is refused
     in the words of one that does not exist, as its downloads are 404s: no key can tell the two
     apart."""
-    field = ("body", "warm_start", "policy")
+    field = ("warm_start", "policy")
     policy = by_id(session, PolicyRecord, policy_id)
     job = session.get(Job, policy.job_id) if policy is not None else None
     if policy is None or job is None or not may_start_from(policy, job.owner, owns):

@@ -245,14 +245,14 @@ def from_observations(batch: list[dict[str, AgentObsIn]]) -> Obs:
     for b, env in enumerate(batch):
         if sorted(env, key=_agent_order) != names:
             raise InvalidField(
-                ("body", "observations", b),
+                ("observations", b),
                 f"expected the agents {names[0]} .. {names[-1]} "
                 f"(n = {n}, as in environment 0), got {sorted(env, key=_agent_order)[:6]}",
             )
         for name in names:
             if len(env[name].adj) != n:
                 raise InvalidField(
-                    ("body", "observations", b, name, "adj"),
+                    ("observations", b, name, "adj"),
                     f"adj has {len(env[name].adj)} entries; it needs one per agent, n = {n}",
                 )
     grid = np.array([[env[a].grid for a in names] for env in batch], dtype=np.float32)
@@ -278,7 +278,7 @@ def _stack(rows: list[list[Any]], loc: tuple[str, ...], what: str, dims: int) ->
 
 
 def from_state(state: WorldStateIn, trained_on: dict[str, Any]) -> tuple[ScenarioSpec, Obs]:
-    loc = ("body", "state")
+    loc = ("state",)
     b = len(state.positions)
     pos = _stack(state.positions, (*loc, "positions"), "agents", 2)
     marks = _stack(state.landmarks, (*loc, "landmarks"), "landmarks", 2)
@@ -337,13 +337,13 @@ def act(model: Model, body: ActIn, trained_on: dict[str, Any]) -> dict[str, Any]
     # Checked here, after the policy was found, not in the model: an unknown policy is a 404
     # whatever the body, and JSON Schema cannot say "exactly one of".
     if (body.observations is None) == (body.state is None):
-        raise InvalidField(("body",), "give exactly one of observations and state")
+        raise InvalidField((), "give exactly one of observations and state")
     if body.observations is not None:
         obs = from_observations(body.observations)
-        where: tuple[str, ...] = ("body", "observations")
+        where: tuple[str, ...] = ("observations",)
     else:
         _, obs = from_state(body.state, trained_on)  # type: ignore[arg-type]
-        where = ("body", "state", "positions")
+        where = ("state", "positions")
     b, n = obs.vec.shape[:2]
     settings = get_settings()
     if b * n > settings.max_act_agents:
@@ -362,9 +362,7 @@ def act(model: Model, body: ActIn, trained_on: dict[str, Any]) -> dict[str, Any]
     if model.state_dim is not None:
         feed[STATE_IN] = _hidden(body.hidden, b, n, model.state_dim)
     elif body.hidden is not None:
-        raise InvalidField(
-            ("body", "hidden"), f"this policy ({model.algorithm}) has no recurrent state"
-        )
+        raise InvalidField(("hidden",), f"this policy ({model.algorithm}) has no recurrent state")
     outs = dict(zip(model.outputs, model.session.run(None, {k: feed[k] for k in model.inputs})))
     scores = outs[model.outputs[0]]
     out: dict[str, Any] = {
@@ -392,7 +390,7 @@ def _hidden(hidden: list[Any] | None, b: int, n: int, dim: int) -> np.ndarray:
         h = np.zeros(0, dtype=np.float32)
     if h.shape != (b, n, dim):
         raise InvalidField(
-            ("body", "hidden"),
+            ("hidden",),
             f"must be (B, n, {dim}) = ({b}, {n}, {dim}), the `hidden` the previous "
             f"call returned, got {'a ragged array' if h.ndim == 1 and h.size == 0 else tuple(h.shape)}",
         )

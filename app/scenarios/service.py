@@ -56,12 +56,11 @@ def build(body: ScenarioIn) -> ScenarioSpec:
             raise SpecError(*fault)
     except SpecError as exc:
         part = (
-            "task"
+            ("task",)
             if exc.field in _TASK_FIELDS
-            else ("body" if exc.field == "preset" else "environment")
+            else (() if exc.field == "preset" else ("environment",))
         )
-        loc = ("body", exc.field) if part == "body" else ("body", part, exc.field)
-        raise InvalidField(loc, exc.message) from exc
+        raise InvalidField((*part, exc.field), exc.message) from exc
     return spec
 
 

@@ -82,20 +82,18 @@ class Plan:
 def make_plan(body: CycleIn | None = None) -> Plan:
     """The settings' plan with the request's overrides; InvalidField naming the field when one is out of bounds."""
     s, b = get_settings(), body or CycleIn()
-    budgets.check_caps(
-        b.candidate_env_steps, b.restarts, env_steps_loc=("body", "candidate_env_steps")
-    )
+    budgets.check_caps(b.candidate_env_steps, b.restarts, env_steps_loc=("candidate_env_steps",))
     fixed = dict(b.fixed_hyperparameters or {})
     for key in sorted(set(fixed) - known_hyperparameters()):
         raise InvalidField(
-            ("body", "fixed_hyperparameters", key),
+            ("fixed_hyperparameters", key),
             "no registered algorithm has this hyperparameter",
         )
     for entry in registry.ALGORITHMS.values():
         try:
             entry.params(**{k: v for k, v in fixed.items() if k in entry.params.model_fields})
         except ValidationError as exc:
-            raise from_pydantic(exc, ("body", "fixed_hyperparameters")) from exc
+            raise from_pydantic(exc, ("fixed_hyperparameters",)) from exc
     return Plan(
         budget_env_steps=b.budget.env_steps if b.budget else s.self_learning_budget_env_steps,
         candidate_env_steps=b.candidate_env_steps,
@@ -299,11 +297,9 @@ def sample_cases(session: Session, plan: Plan) -> list[tuple[Case, dict[str, Any
         rows = {c.id: c for c in session.scalars(select(Case).where(Case.id.in_(plan.case_ids)))}
         for i, cid in enumerate(plan.case_ids):
             if cid not in rows:
-                raise InvalidField(("body", "case_ids", i), f"case {cid} not found")
+                raise InvalidField(("case_ids", i), f"case {cid} not found")
             if rows[cid].status != "active":
-                raise InvalidField(
-                    ("body", "case_ids", i), f"case {cid} is quarantined; restore it first"
-                )
+                raise InvalidField(("case_ids", i), f"case {cid} is quarantined; restore it first")
         chosen = [(rows[cid], 0.0, "named in the request") for cid in dict.fromkeys(plan.case_ids)]
     else:
         active = select(Case).where(Case.status == "active")
