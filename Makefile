@@ -30,11 +30,17 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix $(LINTED)
 	$(BIN)/ruff format $(LINTED)
 
+# Two pytest processes (pytest-xdist), a file each at a time: every process has its own database,
+# queue and data directory (tests/conftest.py), and most of an e2e test is waiting on processes
+# it started. TEST_WORKERS=0 runs in one process. Chaos and fuzz stay serial: they time faults.
+TEST_WORKERS ?= 2
+XDIST = $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
+
 test: $(STAMP)
-	$(BIN)/pytest
+	$(BIN)/pytest $(XDIST)
 
 test-fast: $(STAMP)
-	$(BIN)/pytest -m "not e2e and not slow and not chaos and not fuzz"
+	$(BIN)/pytest $(XDIST) -m "not e2e and not slow and not chaos and not fuzz"
 
 # Faults injected into real processes (workers killed, stopped and skewed, Redis restarted, PostgreSQL cut off, two beats).
 chaos: $(STAMP)

@@ -82,20 +82,23 @@ def race(url: str, first: Submit, second: Submit) -> tuple[Any, Any]:
     assert held.wait(30), "the first request never reached its commit"
     b = threading.Thread(target=run, args=("second", second, False))
     b.start()
-    with engine.connect() as conn:
-        wait_for(
-            lambda: (
+
+    def lock_waits() -> int:
+        # A transaction of its own per look: PostgreSQL keeps one snapshot of pg_stat_activity per
+        # transaction, so a look taken before the second request blocked would be seen forever.
+        with engine.connect() as conn:
+            return int(
                 conn.execute(
                     text(
                         "SELECT count(*) FROM pg_stat_activity WHERE datname = current_database() "
                         "AND wait_event_type = 'Lock'"
                     )
-                ).scalar()
-                == 1
-            ),
-            30,
-            what="the second request to wait on the first's new spec row",
-        )
+                ).scalar_one()
+            )
+
+    wait_for(
+        lambda: lock_waits() == 1, 30, what="the second request to wait on the first's new spec row"
+    )
     release.set()
     a.join(60)
     b.join(60)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from learn.common import Cancelled
+from learn.common import Cancelled, StopRule
 from learn.nets import CBAM
 from learn.training import load_policy, train
 from sim import preset
@@ -217,17 +217,20 @@ REGRESSION_BUDGET = 40000
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1800)  # about 6 minutes on an idle core, far more on a loaded one
+@pytest.mark.timeout(1800)  # about a minute on an idle core, far more on a loaded one
 def test_learning_regression_crl_cbam_solves_formation_5() -> None:
     """A regression check, not a statistic: CRL-CBAM at its registry defaults, one fixed seed, a
-    small budget, must solve at least half of 30 validation episodes of formation-5 (the same run
-    reached 100 % when this was written; docs/results.md has the benchmark over seeds)."""
+    small budget, must solve at least half of 30 validation episodes of formation-5. It trains as
+    a job does, under the stop rule: the run stops once 90 % is confirmed on fresh episodes (at
+    24,000 env steps when this was written, 93 % on validation), instead of taking the whole
+    budget to show the same thing. docs/results.md has the benchmark over seeds."""
     from sim.evaluation import validation_seeds
 
     spec = preset("formation-5")
-    out = train(spec, "crl_cbam", {}, REGRESSION_BUDGET, seed=0)
+    rule = StopRule(success_rate=90, cap=REGRESSION_BUDGET)
+    out = train(spec, "crl_cbam", {}, REGRESSION_BUDGET, seed=0, stop=rule)
     result, _ = evaluate(load_policy(out.policy_blob), spec, 30, validation_seeds(30))
-    assert result.success_rate >= 50, result.summary()
+    assert result.success_rate >= 50, (result.summary(), out.stop)
 
 
 def test_advantage_learning_lowers_only_the_non_greedy_targets() -> None:
