@@ -6,6 +6,7 @@ import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
@@ -13,6 +14,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.requests import Request
 from fastapi.responses import HTMLResponse, JSONResponse, Response
+from starlette.exceptions import HTTPException
 
 from app import health
 from app.auth import routes as session
@@ -21,7 +23,10 @@ from app.errors import TRANSIENT_DB_ERRORS, CogrlError
 from app.http_errors import (
     database_unavailable_handler,
     domain_error_handler,
+    http_error_handler,
+    internal_error_handler,
     method_not_allowed_handler,
+    problem_openapi,
     validation_handler,
 )
 from app.jobs import routes as jobs
@@ -94,6 +99,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(pages.LoginRequired, pages.login_redirect)
     app.add_exception_handler(pages.PageError, pages.page_error)
     app.add_exception_handler(405, method_not_allowed_handler)
+    app.add_exception_handler(HTTPException, http_error_handler)  # type: ignore[arg-type]
+    # Starlette gives a handler of Exception to its outermost middleware: a bug answers 500 as a
+    # problem too (and the middleware still re-raises it, so the server logs it as well).
+    app.add_exception_handler(Exception, internal_error_handler)
     for exc in TRANSIENT_DB_ERRORS:
         app.add_exception_handler(exc, database_unavailable_handler)
     if settings.cors_origins:
@@ -117,6 +126,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # The dashboard (app/web): pages at /, their CSS and JavaScript at /static, none in the schema.
     app.include_router(pages.router)
     app.mount("/static", pages.static, name="static")
+
+    fastapi_openapi = app.openapi
+
+    declared: list[bool] = []
+
+    def schema() -> dict[str, Any]:
+        # FastAPI caches its schema on the app; the problem media type is declared on it once.
+        if not declared:
+            problem_openapi(fastapi_openapi())
+            declared.append(True)
+        return fastapi_openapi()
+
+    app.openapi = schema  # type: ignore[method-assign]
 
     @app.get("/openapi.json", include_in_schema=False)
     def openapi(_: Reader) -> JSONResponse:

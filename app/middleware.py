@@ -24,6 +24,8 @@ import json
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.http_errors import PROBLEM_MEDIA_TYPE, problem_body
+
 
 class BodyLimit:
     def __init__(
@@ -42,7 +44,7 @@ class BodyLimit:
             return
         declared = dict(scope.get("headers") or []).get(b"content-length")
         if declared is not None and declared.isdigit() and int(declared) > self.max_bytes:
-            await self._refuse(receive, send, drain=int(declared) <= self.drain_bytes)
+            await self._refuse(scope, receive, send, drain=int(declared) <= self.drain_bytes)
             return
         messages: list[Message] = []
         size = 0
@@ -53,6 +55,7 @@ class BodyLimit:
                 message = await asyncio.wait_for(receive(), max(left, 0.0))
             except TimeoutError:
                 await _answer(
+                    scope,
                     send,
                     408,
                     f"the request body did not arrive within {self.timeout_s:g} s "
@@ -66,7 +69,7 @@ class BodyLimit:
             size += len(message.get("body", b""))
             if size > self.max_bytes:
                 await self._refuse(
-                    receive, send, drain=message.get("more_body", False), drained=size
+                    scope, receive, send, drain=message.get("more_body", False), drained=size
                 )
                 return
             if not message.get("more_body", False):
@@ -77,7 +80,9 @@ class BodyLimit:
 
         await self.app(scope, replay, send)
 
-    async def _refuse(self, receive: Receive, send: Send, drain: bool, drained: int = 0) -> None:
+    async def _refuse(
+        self, scope: Scope, receive: Receive, send: Send, drain: bool, drained: int = 0
+    ) -> None:
         """413, after reading what is left of the body (bounded), so the client is done writing
         and reads the answer instead of a reset."""
         while drain and drained <= self.drain_bytes:
@@ -87,6 +92,7 @@ class BodyLimit:
             drained += len(message.get("body", b""))
             drain = message.get("more_body", False)
         await _answer(
+            scope,
             send,
             413,
             f"request body larger than {self.max_bytes} bytes (COGRL_MAX_BODY_BYTES)",
@@ -95,11 +101,20 @@ class BodyLimit:
 
 
 async def _answer(
-    send: Send, status: int, detail: str, *, close: bool = False, retry_after: int | None = None
+    scope: Scope,
+    send: Send,
+    status: int,
+    detail: str,
+    *,
+    close: bool = False,
+    retry_after: int | None = None,
 ) -> None:
-    """A JSON error answered by the middleware itself, in the shape the app's errors have."""
-    body = json.dumps({"detail": detail}).encode()
-    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    """An error answered by the middleware itself, a problem as the app's errors are."""
+    body = json.dumps(problem_body(status, detail, scope.get("path", ""))).encode()
+    headers = [
+        (b"content-type", PROBLEM_MEDIA_TYPE.encode()),
+        (b"content-length", str(len(body)).encode()),
+    ]
     if close:
         headers.append((b"connection", b"close"))
     if retry_after is not None:
@@ -137,7 +152,7 @@ class InFlightLimit:
         try:
             await asyncio.wait_for(self.slots.acquire(), self.wait_s)
         except TimeoutError:
-            await _answer(send, 503, "the server is busy; try again shortly", retry_after=2)
+            await _answer(scope, send, 503, "the server is busy; try again shortly", retry_after=2)
             return
         try:
             await self.app(scope, receive, send)

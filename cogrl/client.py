@@ -128,8 +128,10 @@ class Page(TypedDict):
 class ApiError(Exception):
     """A request the API refused (status >= 400), or one that never got an answer (status None).
 
-    `detail` is the API's `detail` as sent (a string, or the list of field errors of a 422);
-    `message` the readable summary (the API's `message` where it sends one)."""
+    The API answers errors as RFC 9457 problem details (`application/problem+json`): `problem`
+    is that body (type, title, status, detail, instance, and `errors` for a 422), `detail` its
+    `detail` as sent, and `message` the readable summary (the API's `message` where it sends
+    one). From a server older than problem details, a 422's `detail` is the list of field errors."""
 
     status: int | None = None
 
@@ -140,6 +142,7 @@ class ApiError(Exception):
         status: int | None = None,
         detail: Any = None,
         response: httpx.Response | None = None,
+        problem: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__(message)
         self.message = message
@@ -147,6 +150,12 @@ class ApiError(Exception):
             self.status = status
         self.detail = detail
         self.response = response
+        self.problem = dict(problem) if problem is not None else None
+
+    @property
+    def type(self) -> str | None:
+        """The problem's type: urn:cogrl:problem:<kind>, or about:blank (None: not a problem)."""
+        return self.problem.get("type") if self.problem else None
 
     @property
     def retry_after(self) -> float | None:
@@ -190,6 +199,8 @@ class ValidationError(ApiError):
 
     @property
     def errors(self) -> list[dict[str, Any]]:
+        if self.problem and isinstance(self.problem.get("errors"), list):
+            return list(self.problem["errors"])
         return list(self.detail) if isinstance(self.detail, list) else []
 
     @property
@@ -261,11 +272,14 @@ def error_from(response: httpx.Response) -> ApiError:
         else (body if body is not None else response.text)
     )
     message = body.get("message") if isinstance(body, dict) else None
+    fields = body.get("errors") if isinstance(body, dict) else None
+    if not isinstance(fields, list):
+        fields = detail if isinstance(detail, list) else None
     if not message:
-        if isinstance(detail, list):
+        if fields is not None:
             message = "; ".join(
                 f"{e.get('field', e.get('loc'))}: {e.get('msg')}" if isinstance(e, dict) else str(e)
-                for e in detail
+                for e in fields
             )
         else:
             message = str(detail or response.reason_phrase)
@@ -273,7 +287,8 @@ def error_from(response: httpx.Response) -> ApiError:
     cls = _BY_STATUS.get(status) or (ServerError if status >= 500 else ApiError)
     if status == 429 and response.headers.get(QUOTA_HEADER):
         cls = QuotaExceeded
-    return cls(message, status=status, detail=detail, response=response)
+    problem = body if isinstance(body, dict) and "status" in body and "title" in body else None
+    return cls(message, status=status, detail=detail, response=response, problem=problem)
 
 
 def _retry_after(response: httpx.Response) -> float | None:

@@ -55,17 +55,24 @@ def test_pydantic_errors_keep_their_type_under_the_prefix() -> None:
     ]
 
 
-def test_a_service_refusal_answers_as_fastapi_would(client: Any) -> None:
+def test_a_service_refusal_answers_as_a_validation_error_does(client: Any) -> None:
     resp = client.post("/v1/jobs", json={"preset": "formation-5", "budget": {"env_steps": 10**12}})
     assert resp.status_code == 422
     body = resp.json()
     assert (
-        body["detail"][0]["loc"] == ["body", "budget", "env_steps"]
-        and body["detail"][0]["type"] == "value_error"
+        body["errors"][0]["loc"] == ["body", "budget", "env_steps"]
+        and body["errors"][0]["type"] == "value_error"
     )
     assert body["message"].startswith("budget.env_steps: must be at most")
     missing = client.get("/v1/jobs/" + "0" * 32)
-    assert missing.status_code == 404 and missing.json() == {"detail": f"job {'0' * 32} not found"}
+    assert missing.status_code == 404 and missing.json() == {
+        "type": "urn:cogrl:problem:not-found",
+        "title": "No such object",
+        "status": 404,
+        "detail": f"job {'0' * 32} not found",
+        "instance": f"/v1/jobs/{'0' * 32}",
+        "message": f"job {'0' * 32} not found",
+    }
 
 
 def test_a_missing_job_is_the_dashboard_404_page(client: Any) -> None:

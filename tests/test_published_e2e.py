@@ -117,8 +117,8 @@ def test_no_key_starts_from_or_reads_another_keys_unpublished_weights(
     named = submit(s, bob, {**SEVEN, "warm_start": {"policy": source}})
     missing = submit(s, bob, {**SEVEN, "warm_start": {"policy": "f" * 32}})
     assert named.status_code == missing.status_code == 422, named.text
-    assert named.json()["detail"][0]["loc"] == ["body", "warm_start", "policy"]
-    assert named.json()["detail"][0]["msg"].replace(source, "ID") == missing.json()["detail"][0][
+    assert named.json()["errors"][0]["loc"] == ["body", "warm_start", "policy"]
+    assert named.json()["errors"][0]["msg"].replace(source, "ID") == missing.json()["errors"][0][
         "msg"
     ].replace("f" * 32, "ID")
     # Not chosen by auto, though alice's case is the only neighbour: bob's frozen job trains from

@@ -147,7 +147,7 @@ def test_a_budget_the_time_limit_cannot_hold_is_422(
     assert ok.status_code == 202, ok.text
     resp = api.post("/v1/jobs", json={**BODY, "budget": {"env_steps": fits + 1000}}, headers=alice)
     assert resp.status_code == 422, resp.text
-    err = resp.json()["detail"][0]
+    err = resp.json()["errors"][0]
     assert err["loc"] == ["body", "budget", "env_steps"]
     assert "COGRL_JOB_TIME_LIMIT_S" in err["msg"] and f"{fits:,}" in err["msg"]
     # Without a budget the proposal's cap is cut to what the limit holds, and says so.

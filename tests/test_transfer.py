@@ -214,7 +214,7 @@ def test_the_api_names_the_field_of_a_bad_warm_start(client, lib, blob) -> None:
     ]:
         resp = client.post("/v1/jobs", json={**body, "warm_start": warm})
         assert resp.status_code == 422, resp.text
-        (problem,) = resp.json()["detail"]
+        (problem,) = resp.json()["errors"]
         assert ".".join(map(str, problem["loc"])).startswith(f"body.{field}"), problem
         assert says in problem["msg"], problem
     resp = client.post(

@@ -9,7 +9,7 @@ from fastapi import status as http
 
 from app.auth.service import Reader, Submitter
 from app.deps import Cursor, Limit, Offset, SessionDep
-from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, ErrorOut
+from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, Problem
 from app.jobs import idempotency, service
 from app.jobs import queries as job_queries
 from app.jobs.schemas import CurvesOut, JobIn, JobOut
@@ -37,7 +37,7 @@ IdempotencyHeader = Annotated[
     operation_id="submit_job",
     responses={
         **BODY_RESPONSES,
-        409: {"model": ErrorOut, "description": "Idempotency-Key reused with another body"},
+        409: {"model": Problem, "description": "Idempotency-Key reused with another body"},
     },
 )
 def submit_job(

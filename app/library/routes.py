@@ -11,7 +11,7 @@ from app.auth.service import Admin, Reader, Submitter
 from app.db import by_id
 from app.deps import Cursor, Limit, Offset, SessionDep
 from app.errors import NotFound
-from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, ErrorOut
+from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, Problem
 from app.library import budgets, curation, importance
 from app.library import queries as library_queries
 from app.library.control import select_for
@@ -36,7 +36,7 @@ from sim.spec import PRESETS
 router = APIRouter(prefix="/v1", tags=["library"], responses=AUTH_RESPONSES)
 
 ALREADY: dict[int | str, dict[str, Any]] = {
-    409: {"model": ErrorOut, "description": "the case already has that status"}
+    409: {"model": Problem, "description": "the case already has that status"}
 }
 
 

@@ -16,7 +16,7 @@ from app.artifacts.service import ArtifactKind, newest_run_artifact
 from app.auth.service import Admin, Principal, Reader
 from app.deps import SessionDep
 from app.errors import Conflict, NotFound
-from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, ErrorOut
+from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, Pending, Problem
 from app.models import Artifact, PolicyRecord
 from app.policies import inference
 from app.policies import service as policy_access
@@ -216,7 +216,7 @@ def attention(policy_id: str, session: SessionDep, principal: Reader) -> Respons
 EXPORT_EXT = {"onnx": "onnx", "torchscript": "torchscript.pt"}
 RETRY_AFTER_S = 2
 _EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
-    422: {"model": ErrorOut, "description": "this policy cannot be exported; `detail` says why"},
+    422: {"model": Problem, "description": "this policy cannot be exported; `detail` says why"},
 }
 
 
@@ -247,7 +247,7 @@ def _pending(policy: PolicyRecord, what: str) -> str:
     responses={
         200: {"content": {"application/octet-stream": {}}, "description": "the model file"},
         202: {
-            "model": ErrorOut,
+            "model": Pending,
             "description": "the file is being made (older policy); see Retry-After",
         },
         **_EXPORT_RESPONSES,
@@ -294,7 +294,7 @@ def export(
     operation_id="act_policy",
     responses={
         409: {
-            "model": ErrorOut,
+            "model": Problem,
             "description": "the ONNX file is being made (older policy); see Retry-After",
         },
         **_EXPORT_RESPONSES,

@@ -11,7 +11,7 @@ from app.auth.service import Admin, Reader
 from app.db import by_id
 from app.deps import Cursor, Limit, Offset, SessionDep
 from app.errors import Conflict, NotFound
-from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, ErrorOut
+from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, Problem
 from app.jobs import service as jobs
 from app.models import Cycle, CycleStatus
 from app.pagination import Page
@@ -44,7 +44,7 @@ def _cycle(session: SessionDep, cycle_id: str) -> Cycle:
     operation_id="start_self_learning_cycle",
     responses={
         **BODY_RESPONSES,
-        409: {"model": ErrorOut, "description": "a cycle is already under way"},
+        409: {"model": Problem, "description": "a cycle is already under way"},
     },
 )
 def start_cycle(

@@ -176,7 +176,7 @@ function setupJobForm(form) {
 
   function showErrors(data) {
     const general = [];
-    const items = relevant(Array.isArray(data && data.detail) ? data.detail : []);
+    const items = relevant(Array.isArray(data && data.errors) ? data.errors : []);
     for (const e of items) {
       const path = fieldPath(e.loc);
       // A field's own error, or the nearest field above it (task.kind → task.kind; hyperparameters.lr).
