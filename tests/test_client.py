@@ -231,10 +231,10 @@ def test_the_client_sends_a_target_as_the_api_reads_it(api: Client) -> None:
 def cli_on(api: Client, monkeypatch: pytest.MonkeyPatch) -> CliRunner:
     """`cogrl` with its client on the in-process app, printing wide enough for its tables."""
     monkeypatch.setattr(
-        "worker.cli._client",
+        "worker.cli_api._client",
         lambda url, key: Client(url, transport=api._http._transport, max_retries=1),
     )
-    monkeypatch.setattr("worker.cli.console", Console(width=200, highlight=False))
+    monkeypatch.setattr("worker.cli_api.console", Console(width=200, highlight=False))
     return CliRunner()
 
 
@@ -273,10 +273,42 @@ def test_the_cli_submits_without_a_budget_and_with_a_target(cli_on: CliRunner, d
     assert out.exit_code == 1 and "422" in out.output and "success_rate" in out.output
 
 
+def test_the_cli_speaks_json_and_follows_a_job(cli_on: CliRunner, db: Any) -> None:
+    """--version; --json on submit --no-wait and on the listings (the API's answer, as it came);
+    status and cancel of the job it submitted."""
+    from importlib import metadata
+
+    from worker.cli import cli
+
+    api = ["--api", "http://testserver"]
+    out = cli_on.invoke(cli, ["--version"])
+    assert out.exit_code == 0 and out.output.strip() == f"cogrl {metadata.version('cogrl')}"
+    out = cli_on.invoke(cli, ["submit", "--preset", "formation-5", "--no-wait", "--json", *api])
+    assert out.exit_code == 0, out.output
+    job = json.loads(out.output)
+    assert job["status"] == "queued" and db.get(Job, job["id"]) is not None
+    listed = json.loads(cli_on.invoke(cli, ["jobs", "--json", *api]).output)
+    assert job["id"] in [j["id"] for j in listed["items"]] and "total" in listed
+    assert "items" in json.loads(cli_on.invoke(cli, ["cases", "--json", *api]).output)
+    out = cli_on.invoke(cli, ["status", job["id"], *api])
+    assert out.exit_code == 0 and f"job {job['id']}: queued" in out.output, out.output
+    assert (
+        json.loads(cli_on.invoke(cli, ["status", job["id"], "--json", *api]).output)["id"]
+        == (job["id"])
+    )
+    out = cli_on.invoke(cli, ["cancel", job["id"], *api])
+    assert out.exit_code == 0 and f"job {job['id']}: cancelled" in out.output, out.output
+    cancelled = json.loads(cli_on.invoke(cli, ["cancel", job["id"], "--json", *api]).output)
+    assert cancelled["status"] == "cancelled"
+    missing = cli_on.invoke(cli, ["status", "0" * 32, *api])
+    assert missing.exit_code == 1 and "404" in missing.output and "not found" in missing.output
+
+
 def test_the_cli_bar_shows_success_against_the_target_and_the_time_left(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     import worker.cli as cli_module
+    import worker.cli_api as api_module
 
     def state(status: str, **progress: Any) -> dict[str, Any]:
         return {
@@ -318,17 +350,17 @@ def test_the_cli_bar_shows_success_against_the_target_and_the_time_left(
         httpx.Response(200, json=done),
     )
     monkeypatch.setattr(
-        cli_module, "_client", lambda url, key: Client(url, transport=transport, max_retries=0)
+        api_module, "_client", lambda url, key: Client(url, transport=transport, max_retries=0)
     )
-    monkeypatch.setattr(cli_module, "console", Console(width=200, highlight=False))
+    monkeypatch.setattr(api_module, "console", Console(width=200, highlight=False))
     lines: list[str] = []  # the bar's description at every poll
-    real = cli_module.progress_line
+    real = api_module.progress_line
 
     def recorded(job: Any) -> str:
         lines.append(real(job))
         return lines[-1]
 
-    monkeypatch.setattr(cli_module, "progress_line", recorded)
+    monkeypatch.setattr(api_module, "progress_line", recorded)
 
     out = CliRunner().invoke(
         cli_module.cli, ["submit", "--preset", "formation-5", "--poll", "0", "--api", "http://x"]
