@@ -371,11 +371,17 @@ def yardsticks(scripted: dict[str, Any], preset: str) -> list[tuple[str, dict[st
 
 
 def table2(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
-    head = [
-        "| method | seeds | N=8 steps | N=8 success % | N=8 reward | N=14 steps | N=14 success % | N=14 reward |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    lines = []
+    head = (
+        "method",
+        "seeds",
+        "N=8 steps",
+        "N=8 success %",
+        "N=8 reward",
+        "N=14 steps",
+        "N=14 success %",
+        "N=14 reward",
+    )
+    rows: list[list[object]] = []
     for a in ALGORITHMS:
         r8, r14 = (pick(runs, a, p) for p in TABLE2)
         if not r8 and not r14:
@@ -387,7 +393,7 @@ def table2(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
                 metric(rs, p, "success_rate", 0),
                 metric(rs, p, "mean_reward"),
             ]
-        lines.append(f"| {TITLES[a]} (ours) | " + " | ".join(cells) + " |")
+        rows.append([f"{TITLES[a]} (ours)", *cells])
     for i, label in enumerate(YARDSTICKS.values()):
         cells = []
         for p in TABLE2:
@@ -397,10 +403,9 @@ def table2(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
                 if s
                 else ["–"] * 3
             )
-        lines.append(f"| {label} | – | " + " | ".join(cells) + " |")
-    for a, row in PAPER.items():
-        lines.append(f"| {TITLES[a]} (paper) | – | " + " | ".join(str(v) for v in row) + " |")
-    return head + lines
+        rows.append([label, "–", *cells])
+    rows += ([f"{TITLES[a]} (paper)", "–", *row] for a, row in PAPER.items())
+    return report.table(head, rows)
 
 
 def convergence(curve: list[dict[str, Any]], tol: float = 0.05) -> int | None:
@@ -439,10 +444,19 @@ def of_runs(values: list[int], runs: int, none: str) -> str:
 
 
 def curves_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
-    lines = [
-        "| preset | method | seeds | success % | reward | steps | collisions / episode | updates in the run | updates to converge | updates to 80 % success |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
+    head = (
+        "preset",
+        "method",
+        "seeds",
+        "success %",
+        "reward",
+        "steps",
+        "collisions / episode",
+        "updates in the run",
+        "updates to converge",
+        "updates to 80 % success",
+    )
+    rows: list[list[object]] = []
     for p in CURVES:
         for a in ALGORITHMS:
             rs = pick(runs, a, p)
@@ -450,28 +464,40 @@ def curves_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[s
                 continue
             conv = [c for c in (convergence(r["curve"]) for r in rs) if c is not None]
             reach = [c for c in (updates_to_success(r["curve"]) for r in rs) if c is not None]
-            converged = of_runs(conv, len(rs), "not converged")
-            reached = of_runs(reach, len(rs), "not reached")
-            lines.append(
-                f"| {p} | {TITLES[a]} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
-                f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | "
-                f"{spread([r['updates'] for r in rs], 0)} | {converged} | "
-                f"{reached} |"
+            rows.append(
+                [
+                    p,
+                    TITLES[a],
+                    len(rs),
+                    metric(rs, p, "success_rate", 0),
+                    metric(rs, p, "mean_reward"),
+                    metric(rs, p, "mean_steps", 1),
+                    metric(rs, p, "collisions", 1),
+                    spread([r["updates"] for r in rs], 0),
+                    of_runs(conv, len(rs), "not converged"),
+                    of_runs(reach, len(rs), "not reached"),
+                ]
             )
         for label, s in yardsticks(scripted, p):
             if s:
-                lines.append(
-                    f"| {p} | {label} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
-                    f"{s['mean_steps']:.1f} | {s['collisions']:.1f} | – | – | – |"
+                rows.append(
+                    [
+                        p,
+                        label,
+                        "–",
+                        f"{s['success_rate']:.0f}",
+                        f"{s['mean_reward']:.2f}",
+                        f"{s['mean_steps']:.1f}",
+                        f"{s['collisions']:.1f}",
+                        *["–"] * 3,
+                    ]
                 )
-    return lines
+    return report.table(head, rows)
 
 
 def robustness_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
-    lines = [
-        "| trained on | evaluated on | method | seeds | success % | reward | steps |",
-        "|---|---|---|---|---|---|---|",
-    ]
+    head = ("trained on", "evaluated on", "method", "seeds", "success %", "reward", "steps")
+    rows: list[list[object]] = []
     for src, targets in ROBUST.items():
         for t in targets:
             for a in ALGORITHMS:
@@ -479,38 +505,64 @@ def robustness_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> li
                 if not rs:
                     continue
                 if all(r["eval"][t] is None for r in rs):
-                    lines.append(
-                        f"| {src} | {t} | {TITLES[a]} | {len(rs)} | n/a: critics and heads sized for n = "
-                        f"{rs[0]['n_agents']} | | |"
-                    )
+                    # The two empty cells ride in this one, as `| |`: table() writes `|  |`.
+                    na = f"n/a: critics and heads sized for n = {rs[0]['n_agents']} | |"
+                    rows.append([src, t, TITLES[a], len(rs), na])
                     continue
-                lines.append(
-                    f"| {src} | {t} | {TITLES[a]} | {len(rs)} | {metric(rs, t, 'success_rate', 0)} | "
-                    f"{metric(rs, t, 'mean_reward')} | {metric(rs, t, 'mean_steps', 1)} |"
+                rows.append(
+                    [
+                        src,
+                        t,
+                        TITLES[a],
+                        len(rs),
+                        metric(rs, t, "success_rate", 0),
+                        metric(rs, t, "mean_reward"),
+                        metric(rs, t, "mean_steps", 1),
+                    ]
                 )
             for variant, v in ROBUST_VARIANTS.get(src, {}).items():
                 rs = [r for r in pick(runs, OURS, src, variant) if t in r["eval"]]
                 if rs:
                     said = ", ".join(f"{k} {x}" for k, x in v["hp"].items())
-                    lines.append(
-                        f"| {src} ({said}; there: {metric(rs, src, 'success_rate', 0)} %) | {t} | "
-                        f"{TITLES[OURS]} | {len(rs)} | {metric(rs, t, 'success_rate', 0)} | "
-                        f"{metric(rs, t, 'mean_reward')} | {metric(rs, t, 'mean_steps', 1)} |"
+                    there = f"{src} ({said}; there: {metric(rs, src, 'success_rate', 0)} %)"
+                    rows.append(
+                        [
+                            there,
+                            t,
+                            TITLES[OURS],
+                            len(rs),
+                            metric(rs, t, "success_rate", 0),
+                            metric(rs, t, "mean_reward"),
+                            metric(rs, t, "mean_steps", 1),
+                        ]
                     )
             for label, s in yardsticks(scripted, t):
                 if s:
-                    lines.append(
-                        f"| – | {t} | {label} | – | {s['success_rate']:.0f} | {s['mean_reward']:.2f} | "
-                        f"{s['mean_steps']:.1f} |"
+                    rows.append(
+                        [
+                            "–",
+                            t,
+                            label,
+                            "–",
+                            f"{s['success_rate']:.0f}",
+                            f"{s['mean_reward']:.2f}",
+                            f"{s['mean_steps']:.1f}",
+                        ]
                     )
-    return lines
+    return report.table(head, rows)
 
 
 def ablation_table(runs: list[dict[str, Any]]) -> list[str]:
-    lines = [
-        "| crl_cbam at formation-15 | seeds | success % | reward | steps | collisions / episode | final distance (m) |",
-        "|---|---|---|---|---|---|---|",
-    ]
+    head = (
+        "crl_cbam at formation-15",
+        "seeds",
+        "success %",
+        "reward",
+        "steps",
+        "collisions / episode",
+        "final distance (m)",
+    )
+    rows: list[list[object]] = []
     p = "formation-15"
     for variant, label in (
         ("", "full (CBAM + communication, own credit)"),
@@ -520,28 +572,47 @@ def ablation_table(runs: list[dict[str, Any]]) -> list[str]:
     ):
         rs = pick(runs, OURS, p, variant)
         if rs:
-            lines.append(
-                f"| {label} | {len(rs)} | {metric(rs, p, 'success_rate', 0)} | {metric(rs, p, 'mean_reward')} | "
-                f"{metric(rs, p, 'mean_steps', 1)} | {metric(rs, p, 'collisions', 1)} | {metric(rs, p, 'final_distance')} |"
+            rows.append(
+                [
+                    label,
+                    len(rs),
+                    metric(rs, p, "success_rate", 0),
+                    metric(rs, p, "mean_reward"),
+                    metric(rs, p, "mean_steps", 1),
+                    metric(rs, p, "collisions", 1),
+                    metric(rs, p, "final_distance"),
+                ]
             )
-    return lines
+    return report.table(head, rows)
 
 
 def speed_table(runs: list[dict[str, Any]]) -> list[str]:
-    lines = [
-        "| algorithm | N | preset | runs | env steps per run | agent-steps/s (whole loop) | updates/s |",
-        "|---|---|---|---|---|---|---|",
-    ]
+    head = (
+        "algorithm",
+        "N",
+        "preset",
+        "runs",
+        "env steps per run",
+        "agent-steps/s (whole loop)",
+        "updates/s",
+    )
+    rows: list[list[object]] = []
     for a in ALGORITHMS:
         for p in ("containment-8", "containment-14", "formation-15"):
             rs = pick(runs, a, p)
             if rs:
-                lines.append(
-                    f"| {TITLES[a]} | {rs[0]['n_agents']} | {p} | {len(rs)} | {rs[0]['env_steps']} | "
-                    f"{spread([r['agent_steps_per_s'] for r in rs], 0)} | "
-                    f"{spread([r['updates'] / r['train_wall_s'] for r in rs], 1)} |"
+                rows.append(
+                    [
+                        TITLES[a],
+                        rs[0]["n_agents"],
+                        p,
+                        len(rs),
+                        rs[0]["env_steps"],
+                        spread([r["agent_steps_per_s"] for r in rs], 0),
+                        spread([r["updates"] / r["train_wall_s"] for r in rs], 1),
+                    ]
                 )
-    return lines
+    return report.table(head, rows)
 
 
 def plot(runs: list[dict[str, Any]], path: Path) -> None:
@@ -581,7 +652,7 @@ def plot(runs: list[dict[str, Any]], path: Path) -> None:
 
 def goals_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[str]:
     """The learning goals against what was measured, each figure from the runs."""
-    lines = ["| goal | measured (crl_cbam, mean over seeds) | short by |", "|---|---|---|"]
+    rows: list[list[object]] = []
 
     def mean(rs: list[dict[str, Any]], preset: str, key: str) -> float | None:
         vals = [r["eval"][preset][key] for r in rs if r["eval"].get(preset)]
@@ -596,18 +667,24 @@ def goals_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[st
         rs = pick(runs, OURS, p)
         m = mean(rs, p, "success_rate")
         if m is not None:
-            lines.append(
-                f"| at least {goal} % success on {p} | {m:.0f} % ({len(rs)} seed{'s' if len(rs) > 1 else ''}) | "
-                f"{'met' if m >= goal else f'{goal - m:.0f} points'} |"
+            rows.append(
+                [
+                    f"at least {goal} % success on {p}",
+                    f"{m:.0f} % ({len(rs)} seed{'s' if len(rs) > 1 else ''})",
+                    "met" if m >= goal else f"{goal - m:.0f} points",
+                ]
             )
         steps, ref = mean(rs, p, "mean_steps"), scripted.get(p)
         if steps is not None and ref:
             verdict = (
                 "met" if steps <= ref["mean_steps"] else f"{steps - ref['mean_steps']:.1f} steps"
             )
-            lines.append(
-                f"| mean steps on {p} at or below the scripted controller's {ref['mean_steps']:.1f} | "
-                f"{steps:.1f} | {verdict} |"
+            rows.append(
+                [
+                    f"mean steps on {p} at or below the scripted controller's {ref['mean_steps']:.1f}",
+                    f"{steps:.1f}",
+                    verdict,
+                ]
             )
     for src, targets in ROBUST.items():
         for t in targets:
@@ -619,7 +696,7 @@ def goals_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[st
                     if not t.endswith("6m")
                     else "–"
                 )
-                lines.append(f"| {claim} on {t}, zero-shot from {src} | {m:.0f} % | {short} |")
+                rows.append([f"{claim} on {t}, zero-shot from {src}", f"{m:.0f} %", short])
     for p in TABLE2:
         ours = mean(pick(runs, OURS, p), p, "success_rate")
         baselines = {a: mean(pick(runs, a, p), p, "success_rate") for a in ALGORITHMS if a != OURS}
@@ -631,11 +708,14 @@ def goals_table(runs: list[dict[str, Any]], scripted: dict[str, Any]) -> list[st
                 if ours > others[best]
                 else f"{TITLES[best]} leads by {others[best] - ours:.0f} points"
             )
-            lines.append(
-                f"| CRL-CBAM leads every baseline on {p} (success) | {ours:.0f} % against {TITLES[best]}'s "
-                f"{others[best]:.0f} % | {verdict} |"
+            rows.append(
+                [
+                    f"CRL-CBAM leads every baseline on {p} (success)",
+                    f"{ours:.0f} % against {TITLES[best]}'s {others[best]:.0f} %",
+                    verdict,
+                ]
             )
-    return lines
+    return report.table(("goal", "measured (crl_cbam, mean over seeds)", "short by"), rows)
 
 
 def describe(
