@@ -183,14 +183,15 @@ def main(argv: list[str] | None = None) -> None:
         f"{MAX_IN_FLIGHT} requests at a time (COGRL_MAX_IN_FLIGHT, below its 40 pooled connections): at 200 clients "
         "the others wait their turn, so latency grows while throughput holds and nothing fails.",
         "",
-        "| what | clients | requests/s | p50 ms | p99 ms | errors |",
-        "|---|---:|---:|---:|---:|---:|",
     ]
+    rows = []
     for r in results:
         errs = ", ".join(f"{n}×{c}" for c, n in sorted(r.errors.items(), key=str)) or "0"
-        lines.append(
-            f"| {r.name} | {r.clients} | {r.rate:.0f} | {r.pct(0.5):.1f} | {r.pct(0.99):.1f} | {errs} |"
+        rows.append(
+            (r.name, r.clients, f"{r.rate:.0f}", f"{r.pct(0.5):.1f}", f"{r.pct(0.99):.1f}", errs)
         )
+    head = ("what", "clients", "requests/s", "p50 ms", "p99 ms", "errors")
+    lines += report.table(head, rows, "lrrrrr")
     lines += ["", f"Counted afterwards: {check}.", ""]
     report.publish("api", "\n".join(lines), write_docs=not args.no_write)
     if lost or duplicated:

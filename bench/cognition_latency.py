@@ -386,15 +386,32 @@ def latency_lines(latency: list[dict[str, Any]]) -> list[str]:
         "`POST /v1/recommendations` against a uvicorn process on PostgreSQL, synthetic cases bulk-inserted "
         "(2 % of them quarantined), 20 distinct queries in rotation after each has been perceived once.",
         "",
-        "| cases | requests | p50 ms | p99 ms | max ms | matcher alone p50 / p99 ms | first request after a bulk insert (full reload) ms | load (1 min) |",
-        "|---|---|---|---|---|---|---|---|",
+        *report.table(
+            (
+                "cases",
+                "requests",
+                "p50 ms",
+                "p99 ms",
+                "max ms",
+                "matcher alone p50 / p99 ms",
+                "first request after a bulk insert (full reload) ms",
+                "load (1 min)",
+            ),
+            (
+                (
+                    f"{lat['cases']:,}",
+                    lat["requests"],
+                    f"{lat['p50_ms']:.1f}",
+                    f"{lat['p99_ms']:.1f}",
+                    f"{lat['max_ms']:.1f}",
+                    f"{lat.get('match_p50_ms', nan):.2f} / {lat.get('match_p99_ms', nan):.2f}",
+                    f"{lat['first_after_change_ms']:.0f}",
+                    f"{lat.get('load_1min', nan):.1f}",
+                )
+                for lat in latency
+            ),
+        ),
     ]
-    for lat in latency:
-        lines.append(
-            f"| {lat['cases']:,} | {lat['requests']} | {lat['p50_ms']:.1f} | {lat['p99_ms']:.1f} | {lat['max_ms']:.1f} | "
-            f"{lat.get('match_p50_ms', nan):.2f} / {lat.get('match_p99_ms', nan):.2f} | "
-            f"{lat['first_after_change_ms']:.0f} | {lat.get('load_1min', nan):.1f} |"
-        )
     if not latency:
         return lines
     big = latency[-1]

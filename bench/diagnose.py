@@ -13,6 +13,8 @@ import argparse
 import json
 from pathlib import Path
 
+from bench import report
+
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -55,16 +57,34 @@ def main(argv: list[str] | None = None) -> None:
         f"{args.preset}: {result.success_rate:.0f} % of {args.episodes} validation episodes, "
         f"{result.mean_steps:.1f} steps, {result.collisions:.1f} collisions per episode"
     )
-    print(
-        "| episode | kind | inside at end | most inside | farthest d (m) | still | blocked | net move (m) "
-        "| one move succeeds | anchor moves |"
+    head = (
+        "episode",
+        "kind",
+        "inside at end",
+        "most inside",
+        "farthest d (m)",
+        "still",
+        "blocked",
+        "net move (m)",
+        "one move succeeds",
+        "anchor moves",
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for f in failures:
-        print(
-            f"| {f.episode} | {f.kind} | {f.inside_at_end} | {f.most_inside} | {f.worst_distance:.2f} | {f.worst_still:.2f} "
-            f"| {f.worst_blocked:.2f} | {f.worst_net_move:.2f} | {'yes' if f.one_move_succeeds else 'no'} | {f.anchor_moves} |"
+    rows = [
+        (
+            f.episode,
+            f.kind,
+            f.inside_at_end,
+            f.most_inside,
+            f"{f.worst_distance:.2f}",
+            f"{f.worst_still:.2f}",
+            f"{f.worst_blocked:.2f}",
+            f"{f.worst_net_move:.2f}",
+            "yes" if f.one_move_succeeds else "no",
+            f.anchor_moves,
         )
+        for f in failures
+    ]
+    print("\n".join(report.table(head, rows)))
     print(json.dumps(total))
 
 

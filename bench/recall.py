@@ -186,21 +186,26 @@ def run(only: str | None) -> None:
                 svc.job(f"scratch-{name}", {**body, "warm_start": "never"})
 
 
-def row(job: dict[str, Any] | None, label: str, cold_s: float | None = None) -> str:
+def row(job: dict[str, Any] | None, label: str, cold_s: float | None = None) -> list[object]:
     if job is None:
-        return f"| {label} | not run | | | | | | |"
+        # The six empty cells ride in this one, as `| |`: table() writes `|  |`.
+        return [label, "not run | | | | | |"]
     r = job["result"]["restarts"][0]
     sel = job["selection"]
     stop = r["stop"]
     ratio = f"{cold_s / job['bench']['wall_s']:.1f}x" if cold_s else "–"
     warm = sel.get("warm_start")
     start = f"case {warm['case_id'][:8]}" if warm else "random"
-    return (
-        f"| {label} | {start} | {sel['budget']['env_steps']:,} / {sel['budget']['cap']:,} "
-        f"({sel['budget']['source']}) | {stop['reason']} at {stop['env_steps']:,} | "
-        f"{r['success_rate']:.0f} | {job['bench']['test']['success_rate']:.0f} | "
-        f"{job['bench']['wall_s']:.1f} | {ratio} |"
-    )
+    return [
+        label,
+        start,
+        f"{sel['budget']['env_steps']:,} / {sel['budget']['cap']:,} ({sel['budget']['source']})",
+        f"{stop['reason']} at {stop['env_steps']:,}",
+        f"{r['success_rate']:.0f}",
+        f"{job['bench']['test']['success_rate']:.0f}",
+        f"{job['bench']['wall_s']:.1f}",
+        ratio,
+    ]
 
 
 def section() -> str:
@@ -214,21 +219,30 @@ def section() -> str:
         "job against the same preset at its documented budget with no target (how jobs ran "
         "before), a neighbour against the same scenario cold in an empty library.",
         "",
-        "| job | started from | budget / cap | stopped | validation % | test % | wall s | baseline / this |",
-        "|---|---|---|---|---|---|---|---|",
     ]
+    rows = []
     for name in COLD:
         documented = load(f"documented-{name}")
         before = documented["bench"]["wall_s"] if documented else None
-        lines.append(row(load(f"cold-{name}"), f"cold {name}", before))
-        lines.append(row(documented, f"  {name} at its documented budget, before"))
+        rows.append(row(load(f"cold-{name}"), f"cold {name}", before))
+        rows.append(row(documented, f"  {name} at its documented budget, before"))
     for name in NEIGHBOURS:
         scratch = load(f"scratch-{name}")
         cold_s = scratch["bench"]["wall_s"] if scratch else None
-        lines.append(row(load(f"neighbour-{name}"), f"neighbour {name}", cold_s))
-        lines.append(row(scratch, "  the same, cold"))
-    lines.append(row(load(f"recall-{RECALL}"), f"recall {RECALL}"))
-    return "\n".join(lines)
+        rows.append(row(load(f"neighbour-{name}"), f"neighbour {name}", cold_s))
+        rows.append(row(scratch, "  the same, cold"))
+    rows.append(row(load(f"recall-{RECALL}"), f"recall {RECALL}"))
+    head = (
+        "job",
+        "started from",
+        "budget / cap",
+        "stopped",
+        "validation %",
+        "test %",
+        "wall s",
+        "baseline / this",
+    )
+    return "\n".join(lines + report.table(head, rows))
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -279,13 +279,16 @@ def render(result: dict[str, Any]) -> str:
     ]
     first = {r["case"]: r for r in (cycles[0]["before"] if cycles else seeded["library"])}
     last = {r["case"]: r for r in (cycles[-1]["after"] if cycles else seeded["library"])}
-    head = "| case | seeded choice | success seeded | " + " | ".join(
-        f"cycle {i + 1} candidate (success, outcome)" for i in range(len(cycles))
+    head = (
+        "case",
+        "seeded choice",
+        "success seeded",
+        *(f"cycle {i + 1} candidate (success, outcome)" for i in range(len(cycles))),
+        "choice after",
+        "success after",
+        "gain",
     )
-    lines += [
-        head + " | choice after | success after | gain |",
-        "|---|---|---|" + "---|" * len(cycles) + "---|---|---|",
-    ]
+    rows = []
     changed = 0
     gains = []
     for case_id, before in sorted(first.items(), key=lambda kv: kv[1]["scenario"]):
@@ -298,12 +301,18 @@ def render(result: dict[str, Any]) -> str:
         for cyc in cycles:
             mine = [c for c in cyc["cycle"]["tried"] if c["case_id"] == case_id]
             cells.append("; ".join(_candidate(c) for c in mine) or "–")
-        lines.append(
-            f"| {before['scenario']} | {_choice(before)} | {_pct(before['success'])} | "
-            + " | ".join(cells)
-            + f" | {_choice(after) if moved else 'unchanged'} | {_pct(after['success'])} | "
-            f"{gain:+.0f} points |"
+        rows.append(
+            (
+                before["scenario"],
+                _choice(before),
+                _pct(before["success"]),
+                *cells,
+                _choice(after) if moved else "unchanged",
+                _pct(after["success"]),
+                f"{gain:+.0f} points",
+            )
         )
+    lines += report.table(head, rows)
     n = max(1, len(first))
     mean_before = statistics.mean((r["success"] or 0) for r in first.values()) if first else 0
     mean_after = statistics.mean((r["success"] or 0) for r in last.values()) if last else 0

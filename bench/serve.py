@@ -266,23 +266,41 @@ def main(argv: list[str] | None = None) -> None:
         "torch eager is the policy's own network on the same inputs (outputs agree to 1e-5). "
         f"Host: {before.describe(Host.now())}.",
         "",
-        "| the model alone | threads | engine | p50 ms | p99 ms | agent-actions/s |",
-        "|---|---|---|---|---|---|",
-    ]
-    for r in models:
-        lines.append(
-            f"| {r['case']} | {r['threads']} | {r['engine']} | {r['p50']:.2f} | {r['p99']:.2f} | {r['rate']:,.0f} |"
-        )
-    lines += [
+        *report.table(
+            ("the model alone", "threads", "engine", "p50 ms", "p99 ms", "agent-actions/s"),
+            (
+                (
+                    r["case"],
+                    r["threads"],
+                    r["engine"],
+                    f"{r['p50']:.2f}",
+                    f"{r['p99']:.2f}",
+                    f"{r['rate']:,.0f}",
+                )
+                for r in models
+            ),
+        ),
         "",
-        "| `POST /v1/policies/{id}/act` over loopback (one client, SQLite) | body | p50 ms | p99 ms | agent-actions/s |",
-        "|---|---|---|---|---|",
+        *report.table(
+            (
+                "`POST /v1/policies/{id}/act` over loopback (one client, SQLite)",
+                "body",
+                "p50 ms",
+                "p99 ms",
+                "agent-actions/s",
+            ),
+            (
+                (
+                    r["case"],
+                    f"{r['bytes'] / 1024:.1f} KiB",
+                    f"{r['p50']:.2f}",
+                    f"{r['p99']:.2f}",
+                    "" if r["rate"] != r["rate"] else f"{r['rate']:,.0f}",
+                )
+                for r in http
+            ),
+        ),
     ]
-    for r in http:
-        rate = "" if r["rate"] != r["rate"] else f"{r['rate']:,.0f}"
-        lines.append(
-            f"| {r['case']} | {r['bytes'] / 1024:.1f} KiB | {r['p50']:.2f} | {r['p99']:.2f} | {rate} |"
-        )
     one = next(
         r for r in models if r["engine"] == "onnxruntime" and r["case"].startswith("one step")
     )

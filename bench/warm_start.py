@@ -428,11 +428,14 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
         f"version was measured with an earlier observation than today's ({OBSERVATION_VERSION}) "
         "and is kept until it is rerun; compare it with the others as an older measurement.",
         "",
-        "| scenario | "
-        + " | ".join(f"{LABELS.get(a, a)} (per seed)" for a in ARMS)
-        + " | scratch / warm start | tpe / pick |",
-        "|---|" + "---|" * (len(ARMS) + 2),
     ]
+    head = (
+        "scenario",
+        *(f"{LABELS.get(a, a)} (per seed)" for a in ARMS),
+        "scratch / warm start",
+        "tpe / pick",
+    )
+    rows = []
     for target in TARGETS:
         cells, means, exact, versions = [], {}, {}, {}
         for arm in ARMS:
@@ -471,12 +474,8 @@ def table(records: list[dict[str, Any]], picks: dict[str, dict[str, Any]]) -> st
                 return "recalled"  # the starting policy met the target before any training
             return f"{'' if exact[a] else '≥'}{means[a] / means[b]:.1f}x"
 
-        lines.append(
-            f"| {target} | "
-            + " | ".join(cells)
-            + f" | {ratio('scratch', 'warm_start')} | {ratio('tpe', 'pick')} |"
-        )
-    lines += ["", "The library's pick per scenario:", ""]
+        rows.append((target, *cells, ratio("scratch", "warm_start"), ratio("tpe", "pick")))
+    lines += [*report.table(head, rows), "", "The library's pick per scenario:", ""]
     for target, p in picks.items():
         start = f"starts from {p['warm_start']['why']}" if p["warm_start"] else p["warm_start_note"]
         differs = ", ".join(p["differs_from_defaults"]) or "none: the registry defaults"

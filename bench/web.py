@@ -509,22 +509,16 @@ def section(results: list[dict[str, Any]], before: Host) -> str:
         f"Budget: {BUDGET_MS:.0f} ms.",
         "",
     ]
-    head = (
-        "| page | "
-        + " | ".join(f"{r['label']} median / p95 / max ms" for r in results)
-        + " | size KiB |"
-    )
-    lines += [head, "|---|" + "---:|" * (len(results) + 1)]
+    head = ("page", *(f"{r['label']} median / p95 / max ms" for r in results), "size KiB")
+    rows = []
     for i, row in enumerate(results[0]["rows"]):
         cells = [
             f"{r['rows'][i]['median']:.0f} / {r['rows'][i]['p95']:.0f} / {r['rows'][i]['max']:.0f}"
             for r in results
         ]
-        lines.append(
-            f"| {row['page']} (`{row['path'].split('?')[0][:22]}`) | "
-            + " | ".join(cells)
-            + f" | {row['kb']:.0f} |"
-        )
+        page = f"{row['page']} (`{row['path'].split('?')[0][:22]}`)"
+        rows.append((page, *cells, f"{row['kb']:.0f}"))
+    lines += report.table(head, rows, "l" + "r" * (len(results) + 1))
     worst = max(row["p95"] for r in results for row in r["rows"])
     lines += [
         "",
