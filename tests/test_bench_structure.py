@@ -1,17 +1,21 @@
 """bench/'s modules import one way: none imports a module that imports it back, however
 indirectly (an import inside a function counts as much as one at the top), and none imports the
 test suite. The clock and the host are read in bench/runner.py alone, so every bench times its
-cases and describes its machine the same way."""
+cases and describes its machine the same way, and Markdown tables are written by bench/report.py
+alone (`report.table`), so every bench's tables are built the same way."""
 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "bench"
 # What only bench/runner.py calls: the clocks, the load average and the core count.
 MEASURES = {"perf_counter", "process_time", "getloadavg", "cpu_count"}
+# A piece of a Markdown table's rule line (`|---|---:|`), which only bench/report.py writes.
+RULE = re.compile(r"\|\s*:?-{3,}|-{3,}:?\s*\|")
 
 
 def modules(folder: Path) -> dict[str, Path]:
@@ -100,3 +104,45 @@ def test_only_the_runner_reads_the_clock_and_the_host() -> None:
         )
     ]
     assert found == []
+
+
+def rule_lines(path: Path) -> list[str]:
+    """Where the file writes a piece of a Markdown rule line itself: a string constant, or the
+    literal part of an f-string, that holds one."""
+    return [
+        f"{path.relative_to(path.parent.parent)}:{node.lineno}"
+        for node in ast.walk(ast.parse(path.read_text(), str(path)))
+        if isinstance(node, ast.Constant)
+        and isinstance(node.value, str)
+        and RULE.search(node.value)
+    ]
+
+
+def test_only_the_report_writer_writes_a_table_rule() -> None:
+    found = [
+        where
+        for name, path in modules(BENCH).items()
+        if name != "bench.report"
+        for where in rule_lines(path)
+    ]
+    assert found == [], "build the table with bench.report.table"
+
+
+# Ways a bench could write a rule line by hand, one a line: each must be seen.
+HAND_MADE = """\
+print("|---|---|")
+lines = ["| a | b |", "|---|---:|"]
+lines = [f"| {a} | b |\\n|---|---|"]
+rule = f"|{'---:|' * n}"
+rule = "|" + "---|" * n
+"""
+
+
+def test_the_rule_check_sees_a_hand_made_table(tmp_path: Path) -> None:
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    for i, line in enumerate(HAND_MADE.splitlines()):
+        (pkg / f"m{i}.py").write_text(line + "\n")
+        assert rule_lines(pkg / f"m{i}.py") == [f"pkg/m{i}.py:1"], line
+    (pkg / "m.py").write_text('text = "| a | b |" + " - a list, -- and a dash ---"\n')
+    assert rule_lines(pkg / "m.py") == []
