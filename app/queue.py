@@ -231,3 +231,44 @@ def held_runs() -> Held | None:
         if run_id:
             held.unacked_since[run_id] = since.get(tag.decode(), 0.0)
     return held
+
+
+# --- how much is waiting (GET /metrics) --------------------------------------------------
+
+
+@lru_cache
+def _redis_client(url: str) -> Any:
+    import redis
+
+    return redis.Redis.from_url(url, socket_connect_timeout=2, socket_timeout=2)
+
+
+def queue_depths() -> dict[str, int] | None:
+    """Messages waiting in the broker, not yet delivered to a worker, for the training queue
+    (COGRL_QUEUE) and the housekeeping one; None for a broker we cannot look into.
+
+    On Redis a kombu queue is a list per priority step (the queue's name, then the name, the
+    separator and the step), so the depth is the sum of their lengths, read in one round trip.
+    Messages a worker holds unacked are not counted: kombu keeps them in one hash for every queue.
+    On the embedded filesystem broker a message is a file `<stamp>_<uuid>.<queue>.msg` in the
+    queue folder until a worker reads it (and deletes it), so the depth is the count of files.
+    """
+    settings = get_settings()
+    names = (settings.queue, settings.housekeeping_queue)
+    url = settings.broker_url
+    if url.startswith("filesystem"):
+        folder = settings.broker_dir / "queue"
+        if not folder.is_dir():
+            return dict.fromkeys(names, 0)
+        files = [p.name for p in folder.iterdir()]
+        return {name: sum(f.endswith(f".{name}.msg") for f in files) for name in names}
+    if not url.startswith(("redis://", "rediss://")):
+        return None
+    from kombu.transport.redis import PRIORITY_STEPS, Channel
+
+    pipe = _redis_client(url).pipeline(transaction=False)
+    for name in names:
+        for pri in PRIORITY_STEPS:
+            pipe.llen(name if not pri else f"{name}{Channel.sep}{pri}")
+    lengths = iter(cast(list[int], pipe.execute()))
+    return {name: sum(next(lengths) for _ in PRIORITY_STEPS) for name in names}
