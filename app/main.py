@@ -14,7 +14,7 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.requests import Request
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 
-from app import health
+from app import health, metrics
 from app.auth import routes as session
 from app.auth.service import Reader
 from app.errors import TRANSIENT_DB_ERRORS, CogrlError
@@ -26,7 +26,7 @@ from app.http_errors import (
 )
 from app.jobs import routes as jobs
 from app.library import routes as library
-from app.middleware import BodyLimit, InFlightLimit
+from app.middleware import BodyLimit, InFlightLimit, RequestMetrics
 from app.policies import routes as policies
 from app.self_learning import routes as self_learning
 from app.settings import Settings, get_settings
@@ -110,9 +110,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(
         BodyLimit, max_bytes=settings.max_body_bytes, timeout_s=settings.body_timeout_s
     )
+    # Request counts and latencies for GET /metrics, outside the limits so that their refusals
+    # count too. Per process: each API process counts only the requests it served (app.metrics).
+    app.state.http_metrics = metrics.HttpMetrics()
+    app.add_middleware(RequestMetrics, record=app.state.http_metrics.record)
     if settings.server_timing:  # outermost, so that `total` covers the other middleware too
         app.add_middleware(ServerTiming)
-    for module in (health, session, jobs, library, policies, self_learning):
+    for module in (health, metrics, session, jobs, library, policies, self_learning):
         app.include_router(module.router)
     # The dashboard (app/web): pages at /, their CSS and JavaScript at /static, none in the schema.
     app.include_router(pages.router)

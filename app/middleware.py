@@ -1,5 +1,5 @@
-"""Request body cap (413), a deadline on reading it (408), and a bound on requests in flight
-(below the database pool).
+"""Request body cap (413), a deadline on reading it (408), a bound on requests in flight (below
+the database pool), and each request's route, status and duration for GET /metrics.
 
 Starlette does not limit bodies, so we do (413 past the limit).
 
@@ -21,7 +21,12 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
+import time
+from collections.abc import Callable
+from typing import Any
 
+from fastapi.routing import iter_route_contexts
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 
@@ -143,3 +148,69 @@ class InFlightLimit:
             await self.app(scope, receive, send)
         finally:
             self.slots.release()
+
+
+# Methods a label may name; a client may send any token as its method, and a label value it
+# chooses would be a new series each time.
+_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+UNMATCHED = "unmatched"
+# (path pattern, methods or None for any, the path template), in the router's order.
+Templates = list[tuple[re.Pattern[str], frozenset[str] | None, str]]
+
+
+def route_templates(app: Any) -> Templates:
+    """The app's routes as FastAPI lists them for its OpenAPI schema (included routers
+    flattened, with their prefixes), each with the pattern the router matches it by."""
+    table: Templates = []
+    for route in iter_route_contexts(getattr(app, "routes", [])):
+        pattern, template = getattr(route, "path_regex", None), route.path_format
+        if isinstance(pattern, re.Pattern) and template:
+            table.append((pattern, frozenset(route.methods) if route.methods else None, template))
+    return table
+
+
+def route_template(table: Templates, method: str, path: str) -> str:
+    """The path template of the route a request is for (`/v1/jobs/{job_id}`), never its raw
+    path, so the labels stay as few as the routes: the first route whose path and method match,
+    else the first whose path does (the router's 405), else `unmatched`. Matched here rather than
+    read from what the router noted, so a request answered before it reached the router (a 413,
+    408 or 503 from the middleware below) is labelled by its route too."""
+    partial = None
+    for pattern, methods, template in table:
+        if pattern.match(path):
+            if methods is None or method in methods:
+                return template
+            partial = partial or template
+    return partial or UNMATCHED
+
+
+class RequestMetrics:
+    """Calls `record(method, route, status, seconds)` once per HTTP request, when its answer is
+    sent (app.metrics counts them). Outside the body and in-flight limits, so that their refusals
+    are counted too; a request that raises is recorded as the 500 the server answers."""
+
+    def __init__(self, app: ASGIApp, record: Callable[[str, str, int, float], None]) -> None:
+        self.app, self.record = app, record
+        self.table: Templates | None = None  # on the first request: routes are added after
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        status = 500
+
+        async def watch(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            await send(message)
+
+        try:
+            await self.app(scope, receive, watch)
+        finally:
+            if self.table is None:
+                self.table = route_templates(scope.get("app"))
+            method = scope["method"] if scope["method"] in _METHODS else "other"
+            route = route_template(self.table, scope["method"], scope["path"])
+            self.record(method, route, status, time.perf_counter() - start)
