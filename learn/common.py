@@ -144,8 +144,77 @@ def seed_everything(seed: int) -> np.random.Generator:
     return np.random.default_rng([seed, 0x7EA1])
 
 
-def obs_tensors(obs: Obs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    return torch.from_numpy(obs.grid), torch.from_numpy(obs.vec), torch.from_numpy(obs.adj)
+# --- the device training runs on ------------------------------------------------------------
+
+DEVICES = "cpu, cuda or cuda:N"
+
+
+class InvalidDevice(ValueError):
+    """A device that training cannot run on here; the message names it and says why. Not an
+    InvalidRun: the worker's setting is wrong, not the run, and another worker may train it."""
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """The torch device a run trains on: the CPU, or a CUDA device that this process sees.
+    Anything else (meta, mps, a typo, a GPU index past the last) is refused here, before a
+    network is built, never mid-run. "cuda" is "cuda:0", so tensors' devices compare equal to it.
+
+    Counting the GPUs goes through NVML where it can (torch.cuda.device_count), which leaves CUDA
+    uninitialised, so a worker may check before its pool forks."""
+    try:
+        found = torch.device(device)
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise InvalidDevice(f"device {device!r} is not a torch device: use {DEVICES}") from exc
+    if found.type == "cpu":
+        return torch.device("cpu")
+    if found.type != "cuda":
+        raise InvalidDevice(f"device {str(found)!r} cannot train: use {DEVICES}")
+    count = torch.cuda.device_count()
+    if count == 0:
+        why = "" if torch.backends.cuda.is_built() else f" (torch {torch.__version__} has no CUDA)"
+        raise InvalidDevice(f"device {str(found)!r}: this process sees no CUDA device{why}")
+    index = found.index or 0
+    if index >= count:
+        raise InvalidDevice(
+            f"device {str(found)!r}: this process sees {count} CUDA device(s), cuda:0 to "
+            f"cuda:{count - 1}"
+        )
+    return torch.device("cuda", index)
+
+
+def obs_tensors(
+    obs: Obs, device: torch.device | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """An observation's arrays as tensors on `device`: one copy each to a GPU; on the CPU (and
+    with None) they share the arrays' memory, as they always did."""
+    grid, vec, adj = on_device(device, obs.grid, obs.vec, obs.adj)
+    return grid, vec, adj
+
+
+def on_device(device: torch.device | None, *arrays: np.ndarray) -> tuple[torch.Tensor, ...]:
+    """NumPy arrays (a replayed batch, rewards) as tensors on `device`, one copy each; on the
+    CPU they share the arrays' memory."""
+    tensors = tuple(torch.from_numpy(a) for a in arrays)
+    if device is None or device.type == "cpu":
+        return tensors
+    return tuple(t.to(device, non_blocking=True) for t in tensors)
+
+
+def on_cpu(module: ModuleT) -> ModuleT:
+    """The module itself when its weights are on the CPU, else a copy there: what an export
+    traces (its example inputs are CPU tensors) without moving a network that is training."""
+    import copy
+
+    if all(t.device.type == "cpu" for t in (*module.parameters(), *module.buffers())):
+        return module
+    return copy.deepcopy(module).cpu()
+
+
+def module_device(module: torch.nn.Module) -> torch.device:
+    """Where a module's weights are (the CPU for one without any)."""
+    for p in module.parameters():
+        return p.device
+    return torch.device("cpu")
 
 
 def linear_schedule(start: float, end: float, fraction: float, progress: float) -> float:
@@ -276,7 +345,8 @@ def world_bytes(spec: ScenarioSpec, n_envs: int) -> int:
 
 
 class TensorState:
-    """A tensor that a trainer mutates in place between steps (a recurrent policy's hidden state)."""
+    """A tensor that a trainer mutates in place between steps (a recurrent policy's hidden state);
+    restored on the device it was made on (a checkpoint holds CPU tensors)."""
 
     def __init__(self, value: torch.Tensor) -> None:
         self.value = value
@@ -285,7 +355,7 @@ class TensorState:
         return {"value": self.value.clone()}
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
-        self.value = d["value"].clone()
+        self.value = d["value"].clone().to(self.value.device)
 
 
 class TrainingLoop:
@@ -296,7 +366,9 @@ class TrainingLoop:
     calls `loop.tick(...)` once per vector step and returns `loop.outcome(...)`.
 
     `objects` maps names to things with `state_dict`/`load_state_dict` (modules, optimisers, the
-    replay buffer, RngState/WorldState/TensorState wrappers); torch's global generator is saved too.
+    replay buffer, RngState/WorldState/TensorState wrappers); torch's global generator is saved too,
+    and on a CUDA `device` that device's generator (sampling there draws from it). Checkpoints,
+    the best point's weights and the policy hold CPU tensors, so they load on any machine.
     """
 
     def __init__(
@@ -312,8 +384,10 @@ class TrainingLoop:
         weights: Callable[[], dict[str, Any]] | None = None,
         keep_best: bool = False,
         stop: StopRule | None = None,
+        device: torch.device | None = None,
     ) -> None:
         self.name, self.budget, self.objects = name, budget, objects
+        self.device = device or torch.device("cpu")
         self.rule = stop or StopRule()
         self.cap = self.rule.cap or budget
         # Set when the stop rule ends the run; `checks` are its confirmations (and the recall).
@@ -341,6 +415,8 @@ class TrainingLoop:
             for key, obj in objects.items():
                 obj.load_state_dict(saved["objects"][key])
             torch.set_rng_state(saved["torch_rng"])
+            if self.device.type == "cuda" and "cuda_rng" in saved:
+                torch.cuda.set_rng_state(saved["cuda_rng"], self.device)
             self.curve.load_state_dict(saved["curve"])
             self.env_steps, self.updates = saved["env_steps"], saved["updates"]
             self.best = saved.get("best")
@@ -392,7 +468,10 @@ class TrainingLoop:
             self.best = {
                 "score": list(curve_score(point)),
                 "env_steps": self.env_steps,
-                "state_dict": {k: v.detach().clone() for k, v in self.weights().items()},
+                # A CPU copy (on the CPU, a clone as before): the policy file's tensors.
+                "state_dict": {
+                    k: v.detach().to("cpu", copy=True) for k, v in self.weights().items()
+                },
             }
         target = self.rule.success_rate
         verdict = self.rule.judge(self.curve.points) if point and self.rule.judge else None
@@ -437,6 +516,11 @@ class TrainingLoop:
                     "algorithm": self.name,
                     "objects": {k: o.state_dict() for k, o in self.objects.items()},
                     "torch_rng": torch.get_rng_state(),
+                    **(
+                        {"cuda_rng": torch.cuda.get_rng_state(self.device)}
+                        if self.device.type == "cuda"
+                        else {}
+                    ),
                     "curve": self.curve.state_dict(),
                     "best": self.best,
                     "checks": self.checks,
@@ -468,6 +552,8 @@ class TrainingLoop:
             and self.best["env_steps"] != self.env_steps
         ):
             state_dict, kept = self.best["state_dict"], self.best["env_steps"]
+        # The file holds CPU tensors whatever the device (on the CPU these are the tensors).
+        state_dict = {k: v.detach().cpu() for k, v in state_dict.items()}
         blob = policy_blob(self.name, hp.model_dump(), spec, state_dict)
         return TrainOutcome(
             blob,

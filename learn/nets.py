@@ -54,35 +54,39 @@ class SpatialAttention(nn.Module):
         super().__init__()
         self.conv = nn.Conv2d(2, 1, kernel, padding=kernel // 2, bias=False)
         self.bn = nn.BatchNorm2d(1) if batchnorm else nn.Identity()
-        self._gather: dict[tuple[int, int], torch.Tensor] = {}
+        # Kept per map size and device: made once on the CPU, copied once to the weights' device.
+        self._gather: dict[tuple[int, int, torch.device], torch.Tensor] = {}
 
-    def gather(self, h: int, w: int) -> torch.Tensor:
-        """(HW, 2HW) positions in the flattened weights (plus a last zero slot) of every entry."""
-        if (h, w) not in self._gather:
+    def gather(self, h: int, w: int, device: torch.device | None = None) -> torch.Tensor:
+        """(HW, 2HW) positions in the flattened weights (plus a last zero slot) of every entry,
+        on `device` (None: the CPU)."""
+        device = torch.device("cpu") if device is None else device
+        key = (h, w, device)
+        if key not in self._gather:
             k = self.conv.kernel_size[0]
             p = k // 2
             oy, ox, c, ky, kx = torch.meshgrid(
-                torch.arange(h),
-                torch.arange(w),
-                torch.arange(2),
-                torch.arange(k),
-                torch.arange(k),
+                torch.arange(h, device="cpu"),
+                torch.arange(w, device="cpu"),
+                torch.arange(2, device="cpu"),
+                torch.arange(k, device="cpu"),
+                torch.arange(k, device="cpu"),
                 indexing="ij",
             )
             iy, ix = oy + ky - p, ox + kx - p
             inside = (iy >= 0) & (iy < h) & (ix >= 0) & (ix < w)
             rows = (oy * w + ox)[inside]
             cols = (c * h * w + iy * w + ix)[inside]
-            index = torch.full((h * w, 2 * h * w), 2 * k * k, dtype=torch.long)
+            index = torch.full((h * w, 2 * h * w), 2 * k * k, dtype=torch.long, device="cpu")
             index[rows, cols] = (c * k * k + ky * k + kx)[inside]
-            self._gather[(h, w)] = index
-        return self._gather[(h, w)]
+            self._gather[key] = index.to(device)
+        return self._gather[key]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n, _, h, w = x.shape
         pooled = torch.cat([pool_max(x, 1), x.mean(dim=1, keepdim=True)], dim=1)
         weights = torch.cat([self.conv.weight.flatten(), self.conv.weight.new_zeros(1)])
-        dense = weights[self.gather(h, w)]  # (HW, 2HW)
+        dense = weights[self.gather(h, w, weights.device)]  # (HW, 2HW)
         return torch.sigmoid(self.bn((pooled.flatten(1) @ dense.t()).view(n, 1, h, w)))
 
 

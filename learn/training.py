@@ -5,6 +5,8 @@ from __future__ import annotations
 from types import ModuleType
 from typing import Any
 
+import torch
+
 from learn import registry
 from learn.common import (
     Checkpoint,
@@ -12,6 +14,7 @@ from learn.common import (
     StopRule,
     TrainOutcome,
     observation_mismatch,
+    resolve_device,
 )
 from learn.files import read_policy
 from sim.evaluation import EvaluationResult, Policy, Recording
@@ -20,7 +23,7 @@ from sim.spec import ScenarioSpec
 
 
 def _module(algorithm: str) -> ModuleType:
-    """The algorithm's trainer: `train(spec, hp, budget, seed, progress, checkpoint)`,
+    """The algorithm's trainer: `train(spec, hp, budget, seed, progress, checkpoint, device=)`,
     `load_policy(saved)` and `checkpoint_bound(spec, hp)` (a KeyError names an unknown one)."""
     return registry.get(algorithm).trainer()
 
@@ -35,19 +38,29 @@ def train(
     checkpoint: Checkpoint | None = None,
     warm_start: bytes | None = None,
     stop: StopRule | None = None,
+    device: str | torch.device = "cpu",
 ) -> TrainOutcome:
     """Train `algorithm` on `spec` with schedules over `budget` environment steps; resumes from
     `checkpoint`. `stop` may end the run earlier (its target met, a plateau) or let it run on to
     its cap (learn.common.StopRule); without one the run takes exactly `budget` env steps.
+
+    `device` ("cpu", "cuda", "cuda:N"): where the networks, the replayed batches and the updates
+    live; the simulator stays NumPy on the CPU, and the policy file and checkpoints hold CPU
+    tensors. One that cannot train here is refused first (learn.common.InvalidDevice). On the
+    CPU a seed gives the same weights as it always did; the initial weights are drawn on the CPU
+    on every device, so a GPU run starts where the CPU run does.
 
     `warm_start`, a policy file of the same algorithm and architecture, starts the network from its
     weights instead of at random: fine-tuning a neighbouring case's policy (any team size and map,
     for the algorithms whose networks do not depend on n). A checkpoint, when there is one, wins.
     With a target, a starting policy that already meets it is kept without training (recall).
     """
+    where = resolve_device(device)
     hp = registry.parse_for_run(algorithm, hyperparameters)
     if warm_start is None:
-        return _module(algorithm).train(spec, hp, budget, seed, progress, checkpoint, stop=stop)
+        return _module(algorithm).train(
+            spec, hp, budget, seed, progress, checkpoint, stop=stop, device=where
+        )
     if not registry.get(algorithm).capabilities.warm_start:
         raise registry.InvalidRun(
             f"{algorithm}'s networks are sized for one team; it cannot start from a policy"
@@ -57,7 +70,7 @@ def train(
     except ValueError as exc:  # a refused or foreign file: it will not fit on a retry either
         raise registry.InvalidRun(f"the warm-start policy cannot be used: {exc}") from exc
     return _module(algorithm).train(
-        spec, hp, budget, seed, progress, checkpoint, warm_start=saved, stop=stop
+        spec, hp, budget, seed, progress, checkpoint, warm_start=saved, stop=stop, device=where
     )
 
 

@@ -31,7 +31,9 @@ from learn.common import (
     frozen_copy,
     linear_schedule,
     load_warm_start,
+    module_device,
     obs_tensors,
+    on_device,
     optimise,
     seed_everything,
     soft_update,
@@ -96,16 +98,17 @@ class QPolicy:
 
     def __init__(self, net: QNetwork) -> None:
         self.net = net.eval()
+        self.device = module_device(net)  # observations go there; actions come back as NumPy
 
     def reset(self, batch_size: int) -> None:
         pass
 
     @torch.no_grad()
     def q_values(self, obs: Obs) -> torch.Tensor:
-        return self.net(*obs_tensors(obs))
+        return self.net(*obs_tensors(obs, self.device))
 
     def act(self, obs: Obs, state: State | None = None) -> np.ndarray:
-        return self.q_values(obs).argmax(dim=-1).numpy()
+        return self.q_values(obs).argmax(dim=-1).cpu().numpy()
 
     @torch.no_grad()
     def spatial_attention(self, obs: Obs) -> np.ndarray | None:
@@ -119,10 +122,11 @@ class QPolicy:
         if att is None:
             return None
         b, n = obs.vec.shape[:2]
-        return att.reshape(b, n, *att.shape[-2:]).numpy()
+        return att.reshape(b, n, *att.shape[-2:]).cpu().numpy()
 
 
 def load_policy(saved: dict[str, Any]) -> QPolicy:
+    """On the CPU, wherever it was trained (the file holds CPU tensors)."""
     net = QNetwork(CrlCbamParams(**saved["hyperparameters"]))
     net.load_state_dict(saved["state_dict"])
     return QPolicy(net)
@@ -151,15 +155,21 @@ def train(
     checkpoint: Checkpoint | None = None,
     warm_start: dict[str, Any] | None = None,
     stop: StopRule | None = None,
+    device: torch.device | None = None,
 ) -> TrainOutcome:
+    device = device or torch.device("cpu")
     rng = seed_everything(seed)
     # The scenario's own team first, then the extra team (hp.extra_team), each in its own world and
     # replay buffer: a policy that has met a fuller ring transfers to larger teams (docs/decisions.md,
     # "Training beside a larger team"). Without one, this is the single-team loop exactly.
     specs = _teams(spec, hp)
     worlds = [World(s, hp.n_envs, seed=int(rng.integers(2**31))) for s in specs]
-    net = QNetwork(hp)
+    # Drawn on the CPU whatever the device (the same seed, the same initial weights), then moved:
+    # the target copy, the optimiser's state and every update live on `device`.
+    with torch.device("cpu"):
+        net = QNetwork(hp)
     load_warm_start(net, warm_start, NAME)  # before the target copy and the optimiser
+    net = net.to(device)
     target = frozen_copy(net)
     # A run that starts from a policy fine-tunes it: less exploration, smaller steps.
     lr, eps_start = (hp.lr, hp.eps_start) if warm_start is None else (hp.warm_lr, hp.warm_eps_start)
@@ -197,6 +207,7 @@ def train(
         weights=acting.state_dict,
         keep_best=hp.keep_best,
         stop=stop,
+        device=device,
     )
     if warm_start is not None:
         loop.recall(lambda: QPolicy(acting))
@@ -206,8 +217,8 @@ def train(
     while not loop.done:
         eps = linear_schedule(eps_start, hp.eps_end, hp.eps_fraction, loop.env_steps / budget)
         for i, (world, replay) in enumerate(zip(worlds, replays)):
-            with torch.no_grad():
-                greedy = net(*obs_tensors(obs[i])).argmax(dim=-1).numpy()
+            with torch.no_grad():  # the observation goes to the device once per step
+                greedy = net(*obs_tensors(obs[i], device)).argmax(dim=-1).cpu().numpy()
             obs[i] = explore_step(world, replay, explore, greedy, eps, hp.credit)
         loop.env_steps += step
 
@@ -219,7 +230,9 @@ def train(
         ):
             anneal_lr(hp.lr_final, loop.env_steps / budget, opt)
             for s, replay in zip(specs, replays):  # one update per team: the defaults' ratio
-                loss_value = _update(s, hp, net, target, opt, replay, loop.env_steps / budget)
+                loss_value = _update(
+                    s, hp, net, target, opt, replay, loop.env_steps / budget, device
+                )
                 loop.updates += 1
         loop.tick(lambda: QPolicy(acting), {"epsilon": eps, "loss": loss_value})
         net.train()
@@ -234,7 +247,10 @@ def _update(
     opt: torch.optim.Optimizer,
     replay: Replay,
     progress: float,
+    device: torch.device,
 ) -> float:
+    """One DQN step on a batch replayed from NumPy states: the batch's observations, actions,
+    returns and discounts go to `device` once, and the target is computed there."""
     rows = weights = None
     if hp.n_step > 1:
         now, actions, reward, discount, nxt = replay.sample_nstep(
@@ -248,24 +264,26 @@ def _update(
             batch = replay.sample(hp.batch_size)
         now, actions, reward, terminated, nxt = batch
         discount = hp.gamma * (~terminated).astype(np.float32)
-    now_obs = obs_tensors(observe(spec, now))
+    taken, returns, discounts = on_device(device, actions, reward, discount)
+    now_obs = obs_tensors(observe(spec, now), device)
     q = net(*now_obs)  # (b, n, 5)
-    q_taken = q.gather(-1, torch.from_numpy(actions)[..., None])[..., 0]
+    q_taken = q.gather(-1, taken[..., None])[..., 0]
     with torch.no_grad():
-        next_obs = obs_tensors(observe(spec, nxt))
+        next_obs = obs_tensors(observe(spec, nxt), device)
         q_next_target = target(*next_obs)
         if hp.double_q:
             best = net(*next_obs).argmax(dim=-1, keepdim=True)
         else:
             best = q_next_target.argmax(dim=-1, keepdim=True)
         q_next = q_next_target.gather(-1, best)[..., 0]
-        y = torch.from_numpy(reward) + torch.from_numpy(discount)[:, None] * q_next
+        y = returns + discounts[:, None] * q_next
         if hp.action_gap > 0:
-            y = advantage_learning(y, target(*now_obs), torch.from_numpy(actions), hp.action_gap)
-    loss = huber(q_taken, y, None if weights is None else torch.from_numpy(weights)[:, None])
+            y = advantage_learning(y, target(*now_obs), taken, hp.action_gap)
+    importance = None if weights is None else on_device(device, weights)[0][:, None]
+    loss = huber(q_taken, y, importance)
     if rows is not None:
         replay.update_priorities(
-            rows, (y - q_taken).detach().abs().amax(dim=-1).numpy(), hp.prioritised
+            rows, (y - q_taken).detach().abs().amax(dim=-1).cpu().numpy(), hp.prioritised
         )
     value = optimise(opt, loss, net.parameters(), hp.grad_clip, "td_loss")
     soft_update(net, target, hp.tau)

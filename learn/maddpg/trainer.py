@@ -33,7 +33,9 @@ from learn.common import (
     explore_step,
     frozen_copy,
     linear_schedule,
+    module_device,
     obs_tensors,
+    on_device,
     optimise,
     seed_everything,
     soft_update,
@@ -93,13 +95,14 @@ class ActorPolicy:
 
     def __init__(self, actors: Actors, n_agents: int) -> None:
         self.actors, self.n_agents = actors.eval(), n_agents
+        self.device = module_device(actors)  # observations and the GRU state live there
         self.h: torch.Tensor | None = None
 
     def reset(self, batch_size: int) -> None:
-        self.h = torch.zeros(batch_size, self.n_agents, self.actors.memory.dim)
+        self.h = torch.zeros(batch_size, self.n_agents, self.actors.memory.dim, device=self.device)
 
     def logits(self, obs: Obs) -> torch.Tensor:
-        grid, vec, _ = obs_tensors(obs)
+        grid, vec, _ = obs_tensors(obs, self.device)
         if grid.shape[1] != self.n_agents:
             raise ValueError(
                 f"this policy's actors and critics are sized for n = {self.n_agents}, "
@@ -113,12 +116,13 @@ class ActorPolicy:
 
     @torch.no_grad()
     def act(self, obs: Obs, state: State | None = None) -> np.ndarray:
-        return self.logits(obs).argmax(dim=-1).numpy()
+        return self.logits(obs).argmax(dim=-1).cpu().numpy()
 
 
 def load_policy(
     saved: dict[str, Any], params: type = MaddpgParams, recurrent: bool = False
 ) -> ActorPolicy:
+    """On the CPU, wherever it was trained (the file holds CPU tensors)."""
     n = saved["trained_on"]["n_agents"]
     actors = Actors(params(**saved["hyperparameters"]), n, recurrent)
     actors.load_state_dict(saved["state_dict"])
@@ -150,11 +154,16 @@ def train(
     recurrent: bool = False,
     seq_len: int = 1,
     stop: StopRule | None = None,
+    device: torch.device | None = None,
 ) -> TrainOutcome:
+    device = device or torch.device("cpu")
     rng = seed_everything(seed)
     n = spec.n_agents
     world = World(spec, hp.n_envs, seed=int(rng.integers(2**31)))
-    actors, critics = Actors(hp, n, recurrent), Critics(hp, spec, recurrent)
+    # Drawn on the CPU whatever the device (the same seed, the same initial weights), then moved.
+    with torch.device("cpu"):
+        actors, critics = Actors(hp, n, recurrent), Critics(hp, spec, recurrent)
+    actors, critics = actors.to(device), critics.to(device)
     target_actors, target_critics = frozen_copy(actors), frozen_copy(critics)
     actor_opt = torch.optim.Adam(actors.parameters(), lr=hp.actor_lr)
     critic_opt = torch.optim.Adam(critics.parameters(), lr=hp.lr)
@@ -166,7 +175,7 @@ def train(
         np.random.default_rng([seed, 0x5A]),
     )
     explore = np.random.default_rng([seed, 0xE5])
-    hidden = TensorState(torch.zeros(hp.n_envs, n, hp.hidden))
+    hidden = TensorState(torch.zeros(hp.n_envs, n, hp.hidden, device=device))
     loop = TrainingLoop(
         name,
         spec,
@@ -189,6 +198,7 @@ def train(
         weights=actors.state_dict,
         keep_best=hp.keep_best,
         stop=stop,
+        device=device,
     )
 
     losses = {"critic_loss": float("nan"), "actor_loss": float("nan")}
@@ -196,15 +206,19 @@ def train(
     while not loop.done:
         eps = linear_schedule(hp.eps_start, hp.eps_end, hp.eps_fraction, loop.env_steps / budget)
         with torch.no_grad():
-            grid, vec, _ = obs_tensors(obs)
-            start = torch.from_numpy(world.state.t == 0)[:, None, None]
+            grid, vec, _ = obs_tensors(obs, device)  # once per step
+            (start,) = on_device(device, world.state.t == 0)
+            start = start[:, None, None]
             hidden.value = actors.memory.step(
                 actors.features(grid, vec), hidden.value.masked_fill(start, 0.0)
             )
             logits = actors.heads(hidden.value)
             sampled = (
-                (logits - torch.log(-torch.log(torch.rand_like(logits)))).argmax(dim=-1).numpy()
-            )  # Gumbel-max
+                (logits - torch.log(-torch.log(torch.rand_like(logits))))
+                .argmax(dim=-1)
+                .cpu()
+                .numpy()
+            )  # Gumbel-max, drawn on the device
         obs = explore_step(world, replay, explore, sampled, eps, hp.credit)
         loop.env_steps += hp.n_envs
 
@@ -226,6 +240,7 @@ def train(
                 target_critics,
                 actor_opt,
                 critic_opt,
+                device,
             )
             loop.updates += 1
         loop.tick(lambda: ActorPolicy(actors, n), {"epsilon": eps, **losses})
@@ -247,26 +262,33 @@ def update(
     target_critics: Critics,
     actor_opt: torch.optim.Optimizer,
     critic_opt: torch.optim.Optimizer,
+    device: torch.device | None = None,
 ) -> dict[str, float]:
-    """One critic and one actor step on replayed sequences (L, b) (L = 1 for MADDPG)."""
+    """One critic and one actor step on replayed sequences (L, b) (L = 1 for MADDPG). The batch
+    goes to `device` once (observations, global states, actions, rewards, flags); the targets
+    and both steps are computed there."""
     now, actions, reward, terminated, nxt = batch
     seq, b, n = actions.shape
     lead = (seq, b)
 
     def local(states: State) -> tuple[torch.Tensor, torch.Tensor]:
-        grid, vec, _ = obs_tensors(observe(spec, states))
+        grid, vec, _ = obs_tensors(observe(spec, states), device)
         return grid.reshape(*lead, *grid.shape[1:]), vec.reshape(*lead, *vec.shape[1:])
-
-    def glob(states: State) -> torch.Tensor:
-        return torch.from_numpy(global_state(spec, states)).reshape(*lead, -1)
 
     grid, vec = local(now)
     next_grid, next_vec = local(nxt)
-    gs, next_gs = glob(now), glob(nxt)
-    starts = torch.from_numpy(now.t == 0).reshape(
-        lead
-    )  # a replayed episode start: the GRUs begin at zero
-    a_taken = _onehot(torch.from_numpy(actions))  # (L, b, n, 5)
+    gs, next_gs, first, taken, paid, alive_flags = on_device(
+        device,
+        global_state(spec, now),
+        global_state(spec, nxt),
+        now.t == 0,
+        actions,
+        reward,
+        ~terminated,
+    )
+    gs, next_gs = gs.reshape(*lead, -1), next_gs.reshape(*lead, -1)
+    starts = first.reshape(lead)  # a replayed episode start: the GRUs begin at zero
+    a_taken = _onehot(taken)  # (L, b, n, 5)
 
     with torch.no_grad():
         # Target: the target actors' greedy actions at s', their and the critic's GRU states carried
@@ -280,8 +302,8 @@ def update(
         q_next = target_critics.out(
             target_critics.memory.step(target_critics.features(next_gs, next_a), hq)
         )
-        alive = torch.from_numpy(~terminated).float().reshape(*lead, 1)
-        y = torch.from_numpy(reward).reshape(*lead, n) + hp.gamma * alive * q_next
+        alive = alive_flags.float().reshape(*lead, 1)
+        y = paid.reshape(*lead, n) + hp.gamma * alive * q_next
 
     outs, h_before = critics.memory.scan(critics.features(gs, a_taken), starts)
     critic_loss = F.mse_loss(critics.out(outs), y)
@@ -294,7 +316,7 @@ def update(
     h_pi, _ = actors.memory.scan(actors.features(grid, vec), starts)
     logits = actors.heads(h_pi)  # (L, b, n, 5)
     soft = F.gumbel_softmax(logits, tau=hp.gumbel_temperature, hard=True)
-    eye = torch.eye(n)[:, :, None]  # (variant i, agent j, 1)
+    eye = torch.eye(n, device=a_taken.device)[:, :, None]  # (variant i, agent j, 1)
     a_var = eye * soft[:, :, None] + (1 - eye) * a_taken[:, :, None]  # (L, b, i, n, 5)
     gs_var = gs[:, :, None].expand(*lead, n, gs.shape[-1])
     h_var = h_before.detach()[:, :, None].expand(*lead, n, h_before.shape[-1])

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
+
 from learn.common import Checkpoint, ProgressFn, StopRule, TrainOutcome
 from learn.maddpg import trainer as maddpg
 from learn.r_maddpg.params import RMaddpgParams
@@ -36,6 +38,7 @@ def train(
     progress: ProgressFn | None = None,
     checkpoint: Checkpoint | None = None,
     stop: StopRule | None = None,
+    device: torch.device | None = None,
 ) -> TrainOutcome:
     return maddpg.train(
         spec,
@@ -48,4 +51,5 @@ def train(
         recurrent=True,
         seq_len=hp.seq_len,
         stop=stop,
+        device=device,
     )

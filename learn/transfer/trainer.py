@@ -30,7 +30,9 @@ from learn.common import (
     adam_bytes,
     credited,
     load_warm_start,
+    module_device,
     obs_tensors,
+    on_device,
     optimise,
     seed_everything,
     tensor_bytes,
@@ -73,34 +75,40 @@ class SharedPolicy:
 
     def __init__(self, net: ActorCritic) -> None:
         self.net = net.eval()
+        self.device = module_device(net)  # observations go there; actions come back as NumPy
 
     def reset(self, batch_size: int) -> None:
         pass
 
     @torch.no_grad()
     def act(self, obs: Obs, state: State | None = None) -> np.ndarray:
-        return self.net(*obs_tensors(obs))[0].argmax(dim=-1).numpy()
+        return self.net(*obs_tensors(obs, self.device))[0].argmax(dim=-1).cpu().numpy()
 
 
 def load_policy(saved: dict[str, Any]) -> SharedPolicy:
+    """On the CPU, wherever it was trained (the file holds CPU tensors)."""
     net = ActorCritic(TransferParams(**saved["hyperparameters"]))
     net.load_state_dict(saved["state_dict"])
     return SharedPolicy(net)
 
 
 class Rollout:
-    """One rollout of T vector steps of B environments, copied out of the world's arrays."""
+    """One rollout of T vector steps of B environments, copied out of the world's arrays; kept on
+    the training device, where the update reads it."""
 
-    def __init__(self, spec: ScenarioSpec, steps: int, n_envs: int) -> None:
+    def __init__(
+        self, spec: ScenarioSpec, steps: int, n_envs: int, device: torch.device | None = None
+    ) -> None:
         t, b, n = steps, n_envs, spec.n_agents
-        self.grid = torch.zeros(t, b, n, N_CHANNELS, GRID, GRID)
-        self.vec = torch.zeros(t, b, n, N_VECTOR)
-        self.adj = torch.zeros(t, b, n, n, dtype=torch.bool)
-        self.actions = torch.zeros(t, b, n, dtype=torch.long)
-        self.logp = torch.zeros(t, b, n)
-        self.values = torch.zeros(t, b, n)
-        self.rewards = torch.zeros(t, b, n)
-        self.done = torch.zeros(t, b)
+        at = device or torch.device("cpu")
+        self.grid = torch.zeros(t, b, n, N_CHANNELS, GRID, GRID, device=at)
+        self.vec = torch.zeros(t, b, n, N_VECTOR, device=at)
+        self.adj = torch.zeros(t, b, n, n, dtype=torch.bool, device=at)
+        self.actions = torch.zeros(t, b, n, dtype=torch.long, device=at)
+        self.logp = torch.zeros(t, b, n, device=at)
+        self.values = torch.zeros(t, b, n, device=at)
+        self.rewards = torch.zeros(t, b, n, device=at)
+        self.done = torch.zeros(t, b, device=at)
 
     def flat(self, advantages: torch.Tensor, returns: torch.Tensor) -> list[torch.Tensor]:
         rows = self.grid.shape[0] * self.grid.shape[1]
@@ -140,11 +148,16 @@ def train(
     checkpoint: Checkpoint | None = None,
     warm_start: dict[str, Any] | None = None,
     stop: StopRule | None = None,
+    device: torch.device | None = None,
 ) -> TrainOutcome:
+    device = device or torch.device("cpu")
     rng = seed_everything(seed)
     world = World(spec, hp.n_envs, seed=int(rng.integers(2**31)))
-    net = ActorCritic(hp)
+    # Drawn on the CPU whatever the device (the same seed, the same initial weights), then moved.
+    with torch.device("cpu"):
+        net = ActorCritic(hp)
     load_warm_start(net, warm_start, NAME)  # before the optimiser
+    net = net.to(device)
     opt = torch.optim.Adam(net.parameters(), lr=hp.lr, eps=1e-5)
     loop = TrainingLoop(
         NAME,
@@ -157,15 +170,16 @@ def train(
         weights=net.state_dict,
         keep_best=hp.keep_best,
         stop=stop,
+        device=device,
     )
     if warm_start is not None:
         loop.recall(lambda: SharedPolicy(net))
-    rollout = Rollout(spec, hp.rollout_steps, hp.n_envs)
+    rollout = Rollout(spec, hp.rollout_steps, hp.n_envs, device)
     losses = {"policy_loss": float("nan"), "value_loss": float("nan"), "entropy": float("nan")}
-    obs = world.observe()
+    observed = obs_tensors(world.observe(), device)  # each observation goes to the device once
     step = 0
     while not loop.done:
-        grid, vec, adj = obs_tensors(obs)
+        grid, vec, adj = observed
         with torch.no_grad():
             logits, value = net(grid, vec, adj)
             dist = Categorical(logits=logits)
@@ -176,17 +190,18 @@ def train(
             dist.log_prob(actions),
             value,
         )
-        out = world.step(actions.numpy())
-        rollout.rewards[step] = torch.from_numpy(credited(out.reward, hp.credit))
-        rollout.done[step] = torch.from_numpy(out.done.astype(np.float32))
-        obs = out.obs
+        out = world.step(actions.cpu().numpy())
+        rollout.rewards[step], rollout.done[step] = on_device(
+            device, credited(out.reward, hp.credit), out.done.astype(np.float32)
+        )
+        observed = obs_tensors(out.obs, device)
         loop.env_steps += hp.n_envs
         step += 1
         # A rollout ends when full or when the budget is spent; checkpoints fall between rollouts.
         end = step == hp.rollout_steps or loop.done
         if end:
             with torch.no_grad():
-                last_value = net(*obs_tensors(obs))[1]
+                last_value = net(*observed)[1]
             losses = ppo_update(hp, net, opt, rollout, step, last_value)
             loop.updates += 1
             step = 0
@@ -221,7 +236,7 @@ def ppo_update(
     stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0}
     count = 0
     for _ in range(hp.epochs):
-        order = torch.randperm(rows)
+        order = torch.randperm(rows, device=grid.device)
         for start in range(0, rows, size):
             idx = order[start : start + size]
             logits, value = net(grid[idx], vec[idx], adj[idx])
