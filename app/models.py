@@ -163,6 +163,9 @@ class Job(Base):
     restarts: Mapped[int] = mapped_column(Integer)
     seed: Mapped[int] = mapped_column(Integer)
     eval_episodes: Mapped[int] = mapped_column(Integer)
+    # Where its runs train: "cpu" (the job queue) or "gpu" (the gpu queue). Fixed when the job is
+    # made, so every send of its runs (the API's, a requeue's, the reaper's) goes to one queue.
+    device: Mapped[str] = mapped_column(String(8), default="cpu", server_default="cpu")
     result: Mapped[dict[str, Any] | None] = mapped_column(JSONType, nullable=True)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)

@@ -6,6 +6,10 @@ timeout longer than the longest job. A message the broker loses (a Redis restart
 persistence, the filesystem broker's read-time delete, a worker killed before it claimed its
 run) is found by the reaper, which compares the queued runs in the database with what the
 broker still holds (`held_runs`) and sends the missing ones again.
+
+Runs go to one of two queues by their job's `device`: the job queue (COGRL_QUEUE) or the gpu
+queue beside it (`<COGRL_QUEUE>-gpu`, `cogrl worker --queue gpu`); every send of a run, the
+reaper's too, reads the job's, so a run never changes queue.
 """
 
 from __future__ import annotations
@@ -21,7 +25,8 @@ from typing import Any, cast
 
 from celery import Celery
 
-from app.settings import Settings, get_settings
+from app.errors import InvalidField
+from app.settings import RunDevice, Settings, get_settings
 
 log = logging.getLogger("cogrl")
 TRAIN_RUN = "cogrl.train_run"
@@ -113,13 +118,32 @@ def celery_app() -> Celery:
     return make_celery(get_settings())
 
 
-def dispatch(run_id: str) -> bool:
-    """Send one run to the workers; False when the broker cannot be reached (the run waits for the reaper)."""
+def run_device(asked: RunDevice | None) -> RunDevice:
+    """The device a new job's runs go to: the one asked, else COGRL_ROUTE_RUNS. A gpu job where
+    no gpu queue is served is refused, naming the field: queued, it would wait for a worker that
+    never comes, holding its key's quota of runs in flight (docs/decisions.md, "A gpu queue")."""
+    settings = get_settings()
+    device = asked or settings.route_runs
+    if device == "gpu" and not settings.gpu_queue:
+        raise InvalidField(
+            ("device",),
+            "no gpu queue is served here (COGRL_GPU_QUEUE is off): submit with device cpu, or "
+            "start `cogrl worker --queue gpu` and set COGRL_GPU_QUEUE=true",
+        )
+    return device
+
+
+def dispatch(run_id: str, to: str | None = None) -> bool:
+    """Send one run to the workers on queue `to` (None: the job queue; its job's queue comes from
+    app.jobs.service.send_runs); False when the broker cannot be reached (the run waits for the
+    reaper)."""
     global _send_down_until
     if time.monotonic() < _send_down_until:
         return False
     try:
-        celery_app().send_task(TRAIN_RUN, args=[run_id], queue=get_settings().queue, retry=True)
+        celery_app().send_task(
+            TRAIN_RUN, args=[run_id], queue=to or get_settings().queue, retry=True
+        )
         return True
     except Exception as exc:  # kombu raises several families for an unreachable broker
         log.warning(
@@ -137,9 +161,14 @@ def request_export(policy_id: str) -> bool:
     now = time.monotonic()
     if now < _send_down_until or now - _export_sent.get(policy_id, -1e9) < _EXPORT_RESEND_S:
         return False
+    settings = get_settings()
     try:
+        # Where the runs go by default: with COGRL_ROUTE_RUNS=gpu there may be no cpu worker.
         celery_app().send_task(
-            EXPORT_POLICY, args=[policy_id], queue=get_settings().queue, retry=True
+            EXPORT_POLICY,
+            args=[policy_id],
+            queue=settings.run_queue(settings.route_runs),
+            retry=True,
         )
     except Exception as exc:
         log.warning(
@@ -192,19 +221,20 @@ def _run_id_of(payload: dict[str, Any]) -> str | None:
 
 
 def held_runs() -> Held | None:
-    """What the broker holds for our queue; None for a broker we cannot look into."""
+    """What the broker holds for our run queues (the job queue and the gpu queue); None for a
+    broker we cannot look into."""
     settings = get_settings()
     url = settings.broker_url
     held = Held()
     if url.startswith("filesystem"):
-        suffix = f".{settings.queue}.msg"
-        for path in (settings.broker_dir / "queue").glob(f"*{suffix}"):
-            try:
-                run_id = _run_id_of(json.loads(path.read_bytes()))
-            except (OSError, ValueError):
-                continue  # read and deleted by a worker between the listing and now
-            if run_id:
-                held.ready.add(run_id)
+        for name in settings.run_queues:
+            for path in (settings.broker_dir / "queue").glob(f"*.{name}.msg"):
+                try:
+                    run_id = _run_id_of(json.loads(path.read_bytes()))
+                except (OSError, ValueError):
+                    continue  # read and deleted by a worker between the listing and now
+                if run_id:
+                    held.ready.add(run_id)
         return held
     if not url.startswith(("redis://", "rediss://")):
         return None
@@ -212,12 +242,13 @@ def held_runs() -> Held | None:
     from kombu.transport.redis import PRIORITY_STEPS, Channel
 
     client = redis.Redis.from_url(url, socket_connect_timeout=2, socket_timeout=5)
-    for pri in PRIORITY_STEPS:
-        key = settings.queue if not pri else f"{settings.queue}{Channel.sep}{pri}"
-        for raw in client.lrange(key, 0, -1):
-            run_id = _run_id_of(json.loads(raw))
-            if run_id:
-                held.ready.add(run_id)
+    for name in settings.run_queues:
+        for pri in PRIORITY_STEPS:
+            key = name if not pri else f"{name}{Channel.sep}{pri}"
+            for raw in client.lrange(key, 0, -1):
+                run_id = _run_id_of(json.loads(raw))
+                if run_id:
+                    held.ready.add(run_id)
     # redis-py's annotations cover every client; this one (no decode_responses) answers bytes.
     scored = cast(
         list[tuple[bytes, float]],

@@ -4,14 +4,20 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import AliasChoices, Field, SecretStr, model_validator
+from pydantic import AliasChoices, Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_SECRET = "dev-only-not-secret"
+# The queue a job's runs go to: the job queue (COGRL_QUEUE), or the gpu queue beside it.
+RunDevice = Literal["cpu", "gpu"]
+# A worker's torch device (COGRL_DEVICE): checked here by its form, since the API loads no
+# torch; the worker checks that it has the device before it takes a run (learn.common).
+DEVICE_FORM = re.compile(r"cpu|cuda(:[0-9]+)?")
 
 
 class Settings(BaseSettings):
@@ -70,6 +76,15 @@ class Settings(BaseSettings):
 
     # Worker behaviour.
     worker_concurrency: int = 1
+    # Where a worker trains: cpu, cuda or cuda:N (networks, replayed batches and updates; the
+    # simulator stays on the CPU). `cogrl worker --queue gpu` sets cuda unless this is set.
+    device: str = Field("cpu", description="the torch device a worker trains on")
+    # The gpu queue (`<COGRL_QUEUE>-gpu`, consumed by `cogrl worker --queue gpu`): where the runs
+    # of a job on device "gpu" go. `route_runs`: the device of jobs that do not name one (the
+    # service's own jobs included); gpu sends them all there. `gpu_queue`: whether the API takes
+    # jobs on device gpu (unset: only when route_runs is gpu); off, one is refused with a 422.
+    route_runs: RunDevice = "cpu"
+    gpu_queue: bool | None = None
     torch_threads: int = Field(0, description="0: one per core of the worker's machine")
     job_time_limit_s: int = 6 * 3600
     # A thread beats every heartbeat_interval_s whatever training does; a run silent for
@@ -116,6 +131,16 @@ class Settings(BaseSettings):
         24 * 3600, gt=0, description="a cycle still open after this is closed, its jobs cancelled"
     )
 
+    @field_validator("device")
+    @classmethod
+    def _device(cls, value: str) -> str:
+        value = value.strip().lower()
+        if not DEVICE_FORM.fullmatch(value):
+            raise ValueError(
+                f"COGRL_DEVICE must be cpu, cuda or cuda:N (N a GPU's index), got {value!r}"
+            )
+        return value
+
     @model_validator(mode="after")
     def _defaults(self) -> Settings:
         if self.warm_start_radius < self.match_radius:
@@ -131,6 +156,13 @@ class Settings(BaseSettings):
             self.self_learning_interval_s = 0.0 if self.profile == "test" else 3600.0
         if self.server_timing is None:
             self.server_timing = self.profile != "production"
+        if self.gpu_queue is None:
+            self.gpu_queue = self.route_runs == "gpu"
+        elif not self.gpu_queue and self.route_runs == "gpu":
+            raise ValueError(
+                "COGRL_ROUTE_RUNS=gpu sends every run to the gpu queue, which COGRL_GPU_QUEUE=false "
+                "turns off: unset COGRL_GPU_QUEUE or route the runs to cpu"
+            )
         if self.auth is None:
             self.auth = "keys" if self.profile == "production" else "open"
         if self.auth == "open" and not is_loopback(self.host):
@@ -170,6 +202,20 @@ class Settings(BaseSettings):
     def visibility_timeout_s(self) -> int:
         # Longer than the longest job, or Redis redelivers a running task (Celery docs).
         return self.job_time_limit_s + 3600
+
+    @property
+    def gpu_queue_name(self) -> str:
+        """Where the runs of jobs on device gpu go: consumed by `cogrl worker --queue gpu`."""
+        return f"{self.queue}-gpu"
+
+    def run_queue(self, device: str) -> str:
+        """The queue a job's runs are sent to, by the job's device (stored on the job)."""
+        return self.gpu_queue_name if device == "gpu" else self.queue
+
+    @property
+    def run_queues(self) -> tuple[str, str]:
+        """Every queue runs are sent to (the reaper looks into both)."""
+        return self.queue, self.gpu_queue_name
 
     @property
     def housekeeping_queue(self) -> str:

@@ -107,6 +107,7 @@ class Job(TypedDict, total=False):
     target: dict[str, Any] | None  # the stop rule; None: train to the cap
     restarts: int
     seed: int
+    device: str  # cpu | gpu: the queue its restarts train from
     progress: Progress
     result: dict[str, Any] | None  # restarts (each with its stop), aggregate, case, recall, ...
     error: str | None
@@ -443,14 +444,16 @@ class Client:
         seed: int | None = None,
         eval_episodes: int | None = None,
         warm_start: str | None = None,
+        device: str | None = None,
         idempotency_key: str | None = None,
     ) -> Job:
         """Submit a job (202): the body of POST /v1/jobs, or its fields as arguments (they
         override the body's; `env_steps` is `budget.env_steps`, the cap per restart, and left
         out the library proposes a budget; `target` a success rate in percent, "none" to train
         to the cap, or the whole target object; `warm_start` is "auto", "never" or the id of a
-        policy to fine-tune). Sends an Idempotency-Key (a new uuid4 unless given), the same on
-        every retry of this call: it makes at most one job."""
+        policy to fine-tune; `device` "cpu" or "gpu", the queue the restarts train from). Sends
+        an Idempotency-Key (a new uuid4 unless given), the same on every retry of this call: it
+        makes at most one job."""
         payload = _body(
             body,
             preset=preset,
@@ -464,6 +467,7 @@ class Client:
             seed=seed,
             eval_episodes=eval_episodes,
             warm_start=warm_start,
+            device=device,
         )
         key = idempotency_key or str(uuid.uuid4())
         return self._json(

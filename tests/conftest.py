@@ -171,7 +171,7 @@ def keyed_app(
     for name, value in env.items():
         monkeypatch.setenv(name, value)
     if hold_runs:
-        monkeypatch.setattr("app.queue.dispatch", lambda run_id: False)
+        monkeypatch.setattr("app.queue.dispatch", lambda run_id, to=None: False)
     get_settings.cache_clear()
     app = create_app()
     app.dependency_overrides[get_session] = lambda: (yield session)

@@ -56,7 +56,7 @@ def jobs_in(db: Any) -> int:
 def sent(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     """Runs sent to the broker (none really: they wait in the database)."""
     out: list[str] = []
-    monkeypatch.setattr("app.queue.dispatch", lambda run_id: out.append(run_id) or False)
+    monkeypatch.setattr("app.queue.dispatch", lambda run_id, to=None: out.append(run_id) or False)
     return out
 
 

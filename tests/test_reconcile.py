@@ -60,6 +60,15 @@ def test_held_runs_sees_the_messages_the_broker_holds(broker: str) -> None:
         q.close()
 
 
+@pytest.mark.parametrize("broker", [REDIS_URL, "filesystem://"], indirect=True)
+def test_held_runs_sees_the_gpu_queue_too(broker: str) -> None:
+    """A run waiting in the gpu queue is held, not lost: the reaper must not send it again."""
+    on_gpu, on_cpu = uuid.uuid4().hex, uuid.uuid4().hex
+    assert queue.dispatch(on_gpu, get_settings().gpu_queue_name) and queue.dispatch(on_cpu)
+    held = queue.held_runs()
+    assert held is not None and {on_gpu, on_cpu} <= held.ready
+
+
 def test_lost_runs_are_the_old_queued_ones_the_broker_lacks(db: Any) -> None:
     job = jobs.create_job(
         db, JobIn(preset="formation-5", budget={"env_steps": 1000}, restarts=4).submission()

@@ -139,7 +139,7 @@ def lib(db: Any) -> Any:
 
 @pytest.fixture
 def web(client: TestClient, lib: Any, monkeypatch: pytest.MonkeyPatch) -> TestClient:
-    monkeypatch.setattr("app.queue.dispatch", lambda run_id: False)
+    monkeypatch.setattr("app.queue.dispatch", lambda run_id, to=None: False)
     return client
 
 

@@ -23,7 +23,7 @@ from app.library.schemas import (
 from app.models import TERMINAL, Job, Run
 from app.scenarios import service as specs
 from app.scenarios.schemas import ScenarioIn, SpecOut
-from app.settings import get_settings
+from app.settings import RunDevice, get_settings
 
 
 class JobIn(ScenarioIn):
@@ -48,6 +48,12 @@ class JobIn(ScenarioIn):
     eval_episodes: int | None = Field(
         None, ge=1, le=1000, description="validation episodes per restart (default 30)"
     )
+    device: RunDevice | None = Field(
+        None,
+        description="where the restarts train: cpu (the job queue) or gpu (the gpu queue, "
+        "served by `cogrl worker --queue gpu`; refused where COGRL_GPU_QUEUE is off); unset: "
+        "COGRL_ROUTE_RUNS (cpu unless set)",
+    )
 
     def submission(self) -> Submission:
         """The job as the service takes it: the scenario perceived (a broken rule is refused,
@@ -58,6 +64,7 @@ class JobIn(ScenarioIn):
             restarts=self.restarts,
             seed=self.seed,
             eval_episodes=self.eval_episodes,
+            device=self.device,
         )
 
 
@@ -136,6 +143,7 @@ class JobOut(BaseModel):
     target: dict[str, Any] | None = None
     restarts: int
     seed: int
+    device: str = Field(description="where its restarts train: cpu or gpu (the gpu queue)")
     progress: ProgressOut
     result: dict[str, Any] | None
     error: str | None

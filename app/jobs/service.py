@@ -11,7 +11,7 @@ import hashlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from sqlalchemy import update
+from sqlalchemy import select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
@@ -36,7 +36,7 @@ from app.models import (
 )
 from app.policies.service import Viewer
 from app.scenarios import service as specs
-from app.settings import get_settings
+from app.settings import RunDevice, get_settings
 from learn import registry
 from sim.evaluation import TRAIN_SEED_LIMIT
 from sim.spec import ScenarioSpec, preset
@@ -51,13 +51,15 @@ def run_seed(job_seed: int, restart: int) -> int:
 @dataclass(frozen=True)
 class Submission:
     """A job as the service takes it: the scenario (perceived), what its user asks of the choice,
-    and how its restarts run. `eval_episodes` None: the service's setting."""
+    and how its restarts run. `eval_episodes` None: the service's setting. `device`: the queue
+    its runs go to, "cpu" or "gpu" (None: COGRL_ROUTE_RUNS)."""
 
     spec: ScenarioSpec
     ask: Ask = field(default_factory=Ask)
     restarts: int = 1
     seed: int = 0
     eval_episodes: int | None = None
+    device: RunDevice | None = None
 
 
 def create_job(
@@ -72,6 +74,7 @@ def create_job(
     settings = get_settings()
     spec, ask = submission.spec, submission.ask
     check_caps(ask.cap_env_steps, submission.restarts)
+    device = queue.run_device(submission.device)
     row = specs.store(session, spec)
     selection = select_for(session, spec, ask, viewer.owns if viewer is not None else None)
     assert selection.budget is not None  # select_for always proposes one
@@ -96,6 +99,7 @@ def create_job(
         eval_episodes=eval_episodes,
         purpose=purpose,
         owner=owner,
+        device=device,
     )
 
 
@@ -110,10 +114,11 @@ def insert_job(
     eval_episodes: int,
     purpose: str,
     owner: str | None = None,
+    device: RunDevice | None = None,
 ) -> Job:
     """The job's row and one queued run per restart (also used by self-learning cycles and seeding).
     `budget_env_steps` is the cap; the selection's budget and target, when it has them, give
-    the schedules' env steps and the stop rule."""
+    the schedules' env steps and the stop rule. `device` None: COGRL_ROUTE_RUNS."""
     proposal, target = selection.budget, selection.target
     job = Job(
         spec_id=spec_row.id,
@@ -128,6 +133,7 @@ def insert_job(
         restarts=restarts,
         seed=seed,
         eval_episodes=eval_episodes,
+        device=device or get_settings().route_runs,
         owner=owner,
         warm_start_policy_id=selection.warm_start.policy_id if selection.warm_start else None,
     )
@@ -146,9 +152,20 @@ def mark_dispatched(session: Session, run_ids: list[str]) -> None:
 
 
 def send_runs(session: Session, run_ids: list[str]) -> int:
-    """Send committed runs to the broker and note when. A run the broker refuses keeps
+    """Send committed runs to the broker, each to its job's queue (the job queue, or the gpu
+    queue for a job on device gpu), and note when. A run the broker refuses keeps
     `dispatched_at` NULL: it stays queued in the database and the reaper sends it later."""
-    sent = [run_id for run_id in run_ids if queue.dispatch(run_id)]
+    if not run_ids:
+        return 0
+    settings = get_settings()
+    devices = dict(
+        session.execute(select(Run.id, Job.device).join(Job).where(Run.id.in_(run_ids))).all()
+    )
+    sent = [
+        run_id
+        for run_id in run_ids
+        if queue.dispatch(run_id, settings.run_queue(devices.get(run_id, "cpu")))
+    ]
     if sent:
         try:
             mark_dispatched(session, sent)

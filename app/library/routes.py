@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query
 
-from app import timing
+from app import queue, timing
 from app.auth.service import Admin, Reader, Submitter
 from app.db import by_id
 from app.deps import Cursor, Limit, Offset, SessionDep
@@ -149,10 +149,12 @@ def restore_case(
 )
 def recommend(body: RecommendationIn, session: SessionDep, principal: Submitter) -> Recommendation:
     """Steps 1 to 3 of the online process without running anything. Takes a job's body as it is:
-    what does not bear on the choice (budget, restarts, seed, eval_episodes) is listed in `ignored`."""
+    what does not bear on the choice (budget, restarts, seed, eval_episodes, device) is listed in
+    `ignored`."""
     # Checked as a job's would be, so a body refused by POST /v1/jobs is refused here too.
     ask = ask_of(body)
     budgets.check_caps(ask.cap_env_steps, body.restarts)
+    queue.run_device(body.device)
     spec = specs.build(body)
     with timing.phase("spec"):
         specs.store(session, spec)

@@ -18,7 +18,7 @@ from pydantic import (
 
 from app.library.configuration import Ask
 from app.scenarios.schemas import ScenarioIn, SpecOut
-from app.settings import get_settings
+from app.settings import RunDevice, get_settings
 from app.validation import Strict
 from learn import registry
 
@@ -170,8 +170,8 @@ def ask_of(body: Asking) -> Ask:
 
 class RecommendationIn(ScenarioIn):
     """A scenario and an optional algorithm; or the whole body of `POST /v1/jobs`, whose fields
-    that do not bear on the choice (budget, restarts, seed, eval_episodes) are accepted, checked
-    as a job's would be, and listed in the answer's `ignored`."""
+    that do not bear on the choice (budget, restarts, seed, eval_episodes, device) are accepted,
+    checked as a job's would be, and listed in the answer's `ignored`."""
 
     algorithm: AlgorithmName = "auto"
     hyperparameters: HyperparameterOverrides = None
@@ -192,8 +192,11 @@ class RecommendationIn(ScenarioIn):
     eval_episodes: int | None = Field(
         None, ge=1, le=1000, description="accepted as in a job body; does not bear on the choice"
     )
+    device: RunDevice | None = Field(
+        None, description="accepted as in a job body; does not bear on the choice"
+    )
 
-    IGNORED: ClassVar[tuple[str, ...]] = ("restarts", "seed", "eval_episodes")
+    IGNORED: ClassVar[tuple[str, ...]] = ("restarts", "seed", "eval_episodes", "device")
 
     def ignored(self) -> list[str]:
         """The job-body fields given that the recommendation does not use."""
