@@ -80,12 +80,13 @@ def _celery(*args: str) -> list[str]:
     return [sys.executable, "-m", "celery", "-A", "worker.celery_app", *args]
 
 
-def worker_argv(concurrency: int | None = None) -> list[str]:
+def worker_argv(concurrency: int | None = None, queue: str = "cpu") -> list[str]:
+    """A Celery worker on the job queue (`queue` cpu) or the gpu queue beside it (gpu)."""
     settings = get_settings()
     argv = [
         "worker",
         "-Q",
-        settings.queue,
+        settings.run_queue(queue),
         "-c",
         str(concurrency or settings.worker_concurrency),
         "--loglevel",
@@ -121,10 +122,46 @@ def beat_argv() -> list[str]:
     )
 
 
+def worker_device(queue: str, device: str | None) -> str:
+    """The torch device a worker trains on: --device, else COGRL_DEVICE, else cuda on the gpu
+    queue and cpu on the job queue."""
+    return device or os.environ.get("COGRL_DEVICE") or ("cuda" if queue == "gpu" else "cpu")
+
+
 @cli.command()
-def worker(concurrency: Annotated[int | None, typer.Option("-c")] = None) -> None:
-    """Run a Celery worker on the job queue."""
-    os.execv(sys.executable, worker_argv(concurrency))
+def worker(
+    concurrency: Annotated[int | None, typer.Option("-c")] = None,
+    queue: Annotated[
+        str,
+        typer.Option(
+            "--queue",
+            "-Q",
+            help="cpu: the job queue (COGRL_QUEUE); gpu: <COGRL_QUEUE>-gpu, the runs of jobs on "
+            "device gpu",
+        ),
+    ] = "cpu",
+    device: Annotated[
+        str | None,
+        typer.Option(
+            help="torch device to train on: cpu, cuda, cuda:N (default COGRL_DEVICE, else cuda "
+            "with --queue gpu and cpu without)"
+        ),
+    ] = None,
+) -> None:
+    """Run a Celery worker on the job queue, or with --queue gpu on the gpu queue."""
+    from app.settings import Settings
+    from learn.common import InvalidDevice, resolve_device
+
+    if queue not in ("cpu", "gpu"):
+        console.print(f"[red]--queue must be cpu or gpu, got {queue!r}[/red]")
+        raise typer.Exit(2)
+    os.environ["COGRL_DEVICE"] = worker_device(queue, device)
+    try:  # the form (COGRL_DEVICE's rule), then whether this machine has it, before Celery starts
+        resolve_device(Settings().device)
+    except (ValueError, InvalidDevice) as exc:
+        console.print(f"[red]{exc}[/red]", highlight=False)
+        raise typer.Exit(2) from None
+    os.execv(sys.executable, worker_argv(concurrency, queue))
 
 
 @cli.command()

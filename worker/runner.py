@@ -290,14 +290,16 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             )
             episodes, job_id, restart = job.eval_episodes, job.id, run.restart
             warm_start = warm_start_weights(session, job)
+        device = get_settings().device  # COGRL_DEVICE; checked when the worker started
         log.info(
-            "run %s (job %s, restart %s, attempt %s): %s, schedules over %d env steps, cap %d, "
-            "target %s",
+            "run %s (job %s, restart %s, attempt %s): %s on %s, schedules over %d env steps, "
+            "cap %d, target %s",
             run_id,
             job_id,
             restart,
             run.attempts,
             algorithm,
+            device,
             budget,
             stop.cap,
             stop.success_rate,
@@ -312,7 +314,9 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             RunCheckpoint(run_id, job_id, me),
             warm_start=warm_start,
             stop=stop,
+            device=device,
         )
+        # The policy file holds CPU tensors: evaluating, recording and exporting it run on the CPU.
         result, _ = evaluate(
             load_policy(outcome.policy_blob), spec, episodes, validation_seeds(episodes)
         )
