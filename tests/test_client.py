@@ -300,6 +300,8 @@ def test_the_cli_speaks_json_and_follows_a_job(cli_on: CliRunner, db: Any) -> No
     assert out.exit_code == 0 and f"job {job['id']}: cancelled" in out.output, out.output
     cancelled = json.loads(cli_on.invoke(cli, ["cancel", job["id"], "--json", *api]).output)
     assert cancelled["status"] == "cancelled"
+    gpu = cli_on.invoke(cli, ["submit", "--preset", "formation-5", "--device", "gpu", *api])
+    assert gpu.exit_code == 1 and "422" in gpu.output and "device" in gpu.output, gpu.output
     missing = cli_on.invoke(cli, ["status", "0" * 32, *api])
     assert missing.exit_code == 1 and "404" in missing.output and "not found" in missing.output
 

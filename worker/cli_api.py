@@ -76,6 +76,10 @@ def submit(
         ),
     ] = None,
     restarts: Annotated[int, typer.Option()] = 1,
+    device: Annotated[
+        str | None,
+        typer.Option(help="cpu or gpu: the queue its restarts train from (unset: the service's)"),
+    ] = None,
     wait: Annotated[bool, typer.Option(help="wait with a progress bar")] = True,
     poll_s: Annotated[float, typer.Option("--poll", help="seconds between progress polls")] = 1.0,
     as_json: JsonOpt = False,
@@ -94,7 +98,7 @@ def submit(
     goal = _target(target)
     with _api(api, key) as client:
         # Given options override the file's body; unset, the body (or the library) decides.
-        job = client.submit(body, env_steps=env_steps, target=goal)
+        job = client.submit(body, env_steps=env_steps, target=goal, device=device)
         if as_json:
             if wait:
                 job = client.wait(job["id"], poll_s=poll_s)
