@@ -16,6 +16,7 @@ from app.library.schemas import (
     AlgorithmName,
     BudgetIn,
     HyperparameterOverrides,
+    Selection,
     TargetField,
     WarmStartIn,
     ask_of,
@@ -24,6 +25,7 @@ from app.models import TERMINAL, Job, Run
 from app.scenarios import service as specs
 from app.scenarios.schemas import ScenarioIn, SpecOut
 from app.settings import RunDevice, get_settings
+from app.validation import Recorded
 
 
 class JobIn(ScenarioIn):
@@ -68,6 +70,82 @@ class JobIn(ScenarioIn):
         )
 
 
+class Evaluation(Recorded):
+    """Validation episodes of a policy (sim.evaluation): a curve point, a restart's result."""
+
+    success_rate: float | None = Field(None, description="percent of episodes solved")
+    mean_reward: float | None = Field(None, description="reward per agent-step")
+    mean_steps: float | None = Field(None, description="steps to success (the cap when not)")
+    collisions: float | None = Field(None, description="collisions per episode")
+    final_distance: float | None = Field(None, description="metres from the goal at the end")
+    episodes: int | None = None
+    env_steps: int | None = Field(None, description="env steps trained when evaluated")
+    updates: int | None = None
+    wall_s: float | None = None
+
+
+class Stop(Recorded):
+    """Why a run stopped training, and when (docs/cognition.md, "The stop rule")."""
+
+    reason: str | None = Field(None, description="target_met, plateau, budget_spent, recalled, ...")
+    env_steps: int | None = None
+    target: float | None = None
+    confirmed_success_rate: float | None = Field(
+        None, description="the fresh validation episodes' success that confirmed the target"
+    )
+    confirm_episodes: int | None = None
+
+
+class Spread(Recorded):
+    """One metric over a job's restarts."""
+
+    mean: float | None = None
+    std: float | None = None
+    min: float | None = None
+    max: float | None = None
+
+
+class RestartResult(Evaluation):
+    restart: int | None = None
+    seed: int | None = None
+    policy_id: str | None = None
+    stop: Stop | None = None
+
+
+class CaseOutcome(Recorded):
+    """How the result was filed into the case library (first, replaced, kept_incumbent, ...)."""
+
+    id: str | None = None
+    outcome: str | None = None
+    reason: str | None = None
+
+
+class Score(Recorded):
+    """The library's score of the result: mean and spread over restarts, and its lower bound."""
+
+    mean: float | None = None
+    std: float | None = None
+    lower: float | None = None
+    restarts: int | None = None
+
+
+class Result(Recorded):
+    """A finished job's result: per restart, aggregated, scored, filed, and any recall."""
+
+    restarts: list[RestartResult] | None = None
+    failed_restarts: list[dict[str, Any]] | None = None
+    aggregate: dict[str, Spread] | None = Field(
+        None, description="each metric's mean, std, min and max over the restarts"
+    )
+    score: Score | None = None
+    policy_id: str | None = Field(None, description="the best restart's policy")
+    evaluation: dict[str, Any] | None = None
+    case: CaseOutcome | None = None
+    recall: dict[str, Any] | None = Field(
+        None, description="the library's policy that met the target untrained, when it did"
+    )
+
+
 class RunOut(BaseModel):
     model_config = ConfigDict(from_attributes=True)
 
@@ -77,10 +155,10 @@ class RunOut(BaseModel):
     env_steps: int
     updates: int
     attempts: int
-    latest_evaluation: dict[str, Any] | None = None
-    metrics: dict[str, Any] | None = None
+    latest_evaluation: Evaluation | None = None
+    metrics: Evaluation | None = None
     error: str | None = None
-    stop: dict[str, Any] | None = Field(
+    stop: Stop | None = Field(
         None,
         description="why the run stopped training (target_met, plateau, budget_spent, recalled) and when",
     )
@@ -97,8 +175,11 @@ class RunOut(BaseModel):
             if met:
                 stop["confirmed_success_rate"] = met[-1]["success_rate"]
                 stop["confirm_episodes"] = met[-1].get("episodes")
-        return cls.model_validate(run).model_copy(
-            update={
+        columns = {f: getattr(run, f) for f in ("restart", "seed", "status", "env_steps")}
+        columns |= {f: getattr(run, f) for f in ("updates", "attempts", "metrics", "error")}
+        return cls.model_validate(
+            {
+                **columns,
                 "latest_evaluation": progress.get("evaluation"),
                 "stop": stop or None,
                 "eta_s": eta_s,
@@ -110,7 +191,7 @@ class ProgressOut(BaseModel):
     env_steps: int
     total_env_steps: int
     fraction: float
-    latest_evaluation: dict[str, Any] | None = None
+    latest_evaluation: Evaluation | None = None
     target_success_rate: float | None = Field(
         None, description="the stop rule's target (percent); null: the runs train to the cap"
     )
@@ -138,14 +219,14 @@ class JobOut(BaseModel):
     spec: SpecOut
     algorithm: str
     hyperparameters: dict[str, Any]
-    selection: dict[str, Any]
+    selection: Selection
     budget: dict[str, int]
     target: dict[str, Any] | None = None
     restarts: int
     seed: int
     device: str = Field(description="where its restarts train: cpu or gpu (the gpu queue)")
     progress: ProgressOut
-    result: dict[str, Any] | None
+    result: Result | None
     error: str | None
     cancel_requested: bool
 
