@@ -216,6 +216,22 @@ class Run(Base):
     job: Mapped[Job] = relationship(back_populates="runs")
 
 
+class RunMetric(Base):
+    """One report of a run's training metrics (loss, epsilon, learning rate, ...), kept as a
+    series instead of overwritten: a row per report at most every COGRL_METRICS_EVERY_S, so a
+    run's history is bounded by its wall time (an hour's run: a few hundred rows)."""
+
+    __tablename__ = "run_metrics"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    run_id: Mapped[str] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    env_steps: Mapped[int] = mapped_column(Integer)
+    updates: Mapped[int] = mapped_column(Integer)
+    wall_s: Mapped[float] = mapped_column(Float)
+    values: Mapped[dict[str, Any]] = mapped_column(JSONType)
+    recorded_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
 class Artifact(Base):
     """Bytes the API must serve whatever host the worker ran on: kept in the database."""
 

@@ -100,6 +100,13 @@ class Settings(BaseSettings):
     # An hour outlasts a restart, a failover or a maintenance window; a result given up is not
     # lost work but a resume from the last checkpoint (docs/decisions.md, "One clock for liveness").
     db_patience_s: float = Field(3600.0, gt=0)
+    # A run's training metrics are kept as a series: a row per report, at most this often (and
+    # at every learning-curve point), so an hour's run keeps a few hundred (GET .../metrics).
+    metrics_every_s: float = Field(10.0, gt=0, le=3600)
+    # Runs also go to MLflow when set (sqlite:///..., file:..., http://...): params, metric
+    # series and the ONNX file and trajectory picture (worker/tracking.py). Unset: off.
+    mlflow_tracking_uri: str | None = None
+    mlflow_experiment: str = Field("cogrl", min_length=1, max_length=256)
 
     # A Server-Timing header on every response (app/timing.py). Unset: on, except in production.
     server_timing: bool | None = None

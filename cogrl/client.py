@@ -530,6 +530,10 @@ class Client:
         """Cancel: queued restarts stop now, running ones at their next progress report."""
         return self._json("POST", f"/v1/jobs/{job_id}/cancel", retry_transport=True)
 
+    def metrics(self, job_id: str) -> dict[str, Any]:
+        """Every restart's training metrics as series (loss, epsilon, ... against env steps)."""
+        return self._json("GET", f"/v1/jobs/{job_id}/metrics", retry_transport=True)
+
     def curves(self, job_id: str) -> dict[str, Any]:
         """Learning curves of every restart: {"job_id", "restarts": [{"restart", "curve": [...]}]}."""
         return self._json("GET", f"/v1/jobs/{job_id}/curves", retry_transport=True)

@@ -39,6 +39,7 @@ from sim.evaluation import validation_seeds
 from worker.attention_maps import attention_maps, store_attention
 from worker.export import store_exports, try_export
 from worker.recording import record_episode, store_episode
+from worker.tracking import Tracker, start_tracking, tracked_files
 
 log = logging.getLogger("cogrl.worker")
 PROGRESS_EVERY_S = 1.0
@@ -170,9 +171,13 @@ class Reporter:
     """Progress to the run's row at most once a second (and at every curve point); stops on
     cancel, on shutdown (preempted) and when the run was taken over."""
 
-    def __init__(self, run_id: str, worker: str, heart: Heartbeat) -> None:
-        self.run_id, self.worker, self.heart = run_id, worker, heart
+    def __init__(
+        self, run_id: str, worker: str, heart: Heartbeat, tracker: Tracker | None = None
+    ) -> None:
+        self.run_id, self.worker, self.heart, self.tracker = run_id, worker, heart, tracker
         self.last = 0.0
+        self.last_kept = -float("inf")  # the last report kept in the run's metric series
+        self.every_s = get_settings().metrics_every_s
         self.latest_eval: dict[str, Any] | None = None
         self.skipped = 0  # reports not recorded since the database went away
 
@@ -187,6 +192,14 @@ class Reporter:
         if p.evaluation is None and now - self.last < PROGRESS_EVERY_S and p.env_steps < p.budget:
             return
         self.last = now
+        # A row of the metric series at most every metrics_every_s, at every curve point and at
+        # the end: bounded by the run's wall time, whatever its speed.
+        keep = (
+            p.evaluation is not None
+            or now - self.last_kept >= self.every_s
+            or p.env_steps >= p.budget
+        )
+        history = _finite(p.metrics) if keep and p.metrics else None
         body = {
             "fraction": round(p.env_steps / p.budget, 4),
             "metrics": _finite(p.metrics),
@@ -198,7 +211,7 @@ class Reporter:
         try:
             with session_factory()() as session, session.begin():
                 stop = job_runs.record_progress(
-                    session, self.run_id, self.worker, p.env_steps, p.updates, body
+                    session, self.run_id, self.worker, p.env_steps, p.updates, body, history
                 )
         except TRANSIENT_DB_ERRORS as exc:
             # Best effort: training goes on, and the next report that lands carries the newest
@@ -210,6 +223,13 @@ class Reporter:
         if self.skipped:
             log.info("progress of run %s recorded again (%d skipped)", self.run_id, self.skipped)
             self.skipped = 0
+        if keep:
+            self.last_kept = now
+            if self.tracker is not None:
+                if history:
+                    self.tracker.metrics(history, p.env_steps)
+                if p.evaluation is not None:
+                    self.tracker.evaluation(p.evaluation, p.env_steps)
         if stop:
             raise Cancelled()
 
@@ -262,6 +282,7 @@ def run_training(run_id: str) -> str:
 
 
 def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
+    tracker: Tracker | None = None
     try:
         with session_factory()() as session:
             run = session.get(Run, run_id)
@@ -290,6 +311,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             )
             episodes, job_id, restart = job.eval_episodes, job.id, run.restart
             warm_start = warm_start_weights(session, job)
+            tracker = start_tracking(job, run)
         device = get_settings().device  # COGRL_DEVICE; checked when the worker started
         log.info(
             "run %s (job %s, restart %s, attempt %s): %s on %s, schedules over %d env steps, "
@@ -310,7 +332,7 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             hp,
             budget,
             seed,
-            Reporter(run_id, me, heart),
+            Reporter(run_id, me, heart, tracker),
             RunCheckpoint(run_id, job_id, me),
             warm_start=warm_start,
             stop=stop,
@@ -334,6 +356,8 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
                 s, r, RunStatus.CANCELLED, worker=me, error="cancelled by request"
             ),
         )
+        if tracker is not None:
+            tracker.finish("KILLED")
         return RunStatus.CANCELLED
     except Preempted:
         log.info("run %s preempted by worker shutdown; back to the queue", run_id)
@@ -365,11 +389,15 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
             )
 
         _close(run_id, "failure", fail)
+        if tracker is not None:
+            tracker.finish("FAILED")
         return RunStatus.FAILED
     except Exception as exc:  # a crash in training: retry while attempts remain, then fail
         log.exception("run %s failed", run_id)
         error = f"{type(exc).__name__}: {exc}"
         if not _requeue(run_id, me, error):
+            if tracker is not None:
+                tracker.finish("FAILED")
             _close(
                 run_id,
                 "failure",
@@ -409,6 +437,8 @@ def _train_claimed(run_id: str, me: str, heart: Heartbeat) -> str:
         )
 
     _close(run_id, "result", succeed)
+    if tracker is not None:
+        tracker.finish("FINISHED", tracked_files(exports, files))
     log.info(
         "run %s succeeded (resumed from %d env steps): %s",
         run_id,

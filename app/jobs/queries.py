@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 from app.models import (
     Job,
     Run,
+    RunMetric,
 )
 from app.pagination import Keyset, Listing, paginate
 
@@ -42,3 +43,20 @@ def restart_curves(session: Session, job_id: str) -> list[tuple[int, list[dict[s
         select(Run.restart, Run.curve).where(Run.job_id == job_id).order_by(Run.restart)
     ).all()
     return [(restart, list(curve or [])) for restart, curve in rows]
+
+
+def restart_metrics(session: Session, job_id: str) -> list[tuple[int, list[RunMetric]]]:
+    """(restart, its metric series oldest first) of each of a job's runs, in restart order:
+    two queries, whatever the number of runs."""
+    runs = session.execute(
+        select(Run.id, Run.restart).where(Run.job_id == job_id).order_by(Run.restart)
+    ).all()
+    rows = session.scalars(
+        select(RunMetric)
+        .where(RunMetric.run_id.in_([run_id for run_id, _ in runs]))
+        .order_by(RunMetric.run_id, RunMetric.id)
+    ).all()
+    by_run: dict[str, list[RunMetric]] = {}
+    for row in rows:
+        by_run.setdefault(row.run_id, []).append(row)
+    return [(restart, by_run.get(run_id, [])) for run_id, restart in runs]

@@ -12,9 +12,17 @@ from app.deps import Cursor, Limit, Offset, SessionDep
 from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, Problem
 from app.jobs import idempotency, service
 from app.jobs import queries as job_queries
-from app.jobs.schemas import CurvesOut, JobIn, JobOut
+from app.jobs.schemas import (
+    CurvesOut,
+    JobIn,
+    JobOut,
+    MetricPoint,
+    MetricsOut,
+    RestartMetrics,
+)
 from app.models import JobStatusName
 from app.pagination import Page
+from app.settings import get_settings
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=AUTH_RESPONSES)
 
@@ -110,6 +118,34 @@ def get_job_curves(job_id: str, session: SessionDep, principal: Reader) -> dict:
             {"restart": r, "curve": c} for r, c in job_queries.restart_curves(session, job.id)
         ],
     }
+
+
+@router.get(
+    "/{job_id}/metrics",
+    response_model=MetricsOut,
+    operation_id="get_job_metrics",
+    responses=NOT_FOUND,
+)
+def get_job_metrics(job_id: str, session: SessionDep, principal: Reader) -> MetricsOut:
+    """Every restart's training metrics as series (loss, epsilon, ... against env steps): a
+    point per kept report, at most every COGRL_METRICS_EVERY_S and at every curve point."""
+    job = service.get_job_for(session, principal, job_id)
+    return MetricsOut(
+        job_id=job.id,
+        every_s=get_settings().metrics_every_s,
+        restarts=[
+            RestartMetrics(
+                restart=restart,
+                series=[
+                    MetricPoint(
+                        env_steps=m.env_steps, updates=m.updates, wall_s=m.wall_s, values=m.values
+                    )
+                    for m in rows
+                ],
+            )
+            for restart, rows in job_queries.restart_metrics(session, job.id)
+        ],
+    )
 
 
 @router.post(

@@ -23,7 +23,7 @@ from app.db import db_ago, db_now, rows_changed, utcnow
 from app.library.configuration import Configuration
 from app.library.scoring import aggregate, score
 from app.library.service import file_result
-from app.models import TERMINAL, Artifact, Job, JobStatus, PolicyRecord, Run, RunStatus
+from app.models import TERMINAL, Artifact, Job, JobStatus, PolicyRecord, Run, RunMetric, RunStatus
 from app.policies.service import born_published
 from app.settings import get_settings
 
@@ -144,13 +144,27 @@ def record_progress(
     env_steps: int,
     updates: int,
     progress: dict[str, Any],
+    history: dict[str, Any] | None = None,
 ) -> bool:
-    """Store progress and beat the heart; True when the job was asked to stop."""
-    session.execute(
-        update(Run)
-        .where(Run.id == run_id, Run.status == RunStatus.RUNNING, Run.worker == worker)
-        .values(env_steps=env_steps, updates=updates, progress=progress, heartbeat_at=db_now())
+    """Store progress and beat the heart, and with `history` (the report's training metrics)
+    a row of the run's metric series; True when the job was asked to stop."""
+    held = rows_changed(
+        session.execute(
+            update(Run)
+            .where(Run.id == run_id, Run.status == RunStatus.RUNNING, Run.worker == worker)
+            .values(env_steps=env_steps, updates=updates, progress=progress, heartbeat_at=db_now())
+        )
     )
+    if held and history is not None:  # a run taken over meanwhile records nothing of ours
+        session.add(
+            RunMetric(
+                run_id=run_id,
+                env_steps=env_steps,
+                updates=updates,
+                wall_s=float(progress.get("wall_s") or 0.0),
+                values=history,
+            )
+        )
     job_id = select(Run.job_id).where(Run.id == run_id).scalar_subquery()
     return bool(session.scalar(select(Job.cancel_requested).where(Job.id == job_id)))
 

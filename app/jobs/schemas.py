@@ -310,3 +310,25 @@ class CurvePoints(BaseModel):
 class CurvesOut(BaseModel):
     job_id: str
     restarts: list[CurvePoints]
+
+
+class MetricPoint(BaseModel):
+    """One kept report of a run's training metrics."""
+
+    env_steps: int
+    updates: int
+    wall_s: float = Field(description="training seconds so far, resumes included")
+    values: dict[str, float | None] = Field(
+        description="the learner's metrics at that report: loss (or its losses), epsilon, ..."
+    )
+
+
+class RestartMetrics(BaseModel):
+    restart: int
+    series: list[MetricPoint]
+
+
+class MetricsOut(BaseModel):
+    job_id: str
+    every_s: float = Field(description="the most often a report is kept (COGRL_METRICS_EVERY_S)")
+    restarts: list[RestartMetrics]
