@@ -112,10 +112,16 @@ class World:
         self._match_state()
 
     def _match_state(self) -> None:
-        """The current state's slots and the matching's slot index, which the next observation
-        reads; step keeps the reward's matching instead, so each step matches once."""
+        """The current state's slots and the matching (distance and slot index), which the next
+        observation reads; step keeps the reward's matching instead, so each step matches once."""
         self._slots = slots(self.spec, self.state.pos, self.state.landmarks)
-        self._assigned = match(self.state.pos, self._slots)[1]
+        self._distance, self._assigned = match(self.state.pos, self._slots)
+
+    @property
+    def distance(self) -> np.ndarray:
+        """(B, n) each agent's distance to the slot the team's optimal matching gives it in the
+        current state: a step's `Step.distance`, and the starting one after a reset."""
+        return self._distance
 
     def reset(self, seeds: Sequence[int] | None = None) -> Obs:
         """Start new episodes; with `seeds`, episode b is drawn from its own seed alone."""
@@ -139,6 +145,14 @@ class World:
         if spare is None:
             self._observations = (self._observations + [obs])[-2:]
         return obs
+
+    def reset_rows(self, rows: Sequence[int] | np.ndarray) -> Obs:
+        """Start new episodes in the rows given, drawn from the world's generator as an
+        auto-reset draws them, and observe every row (the others as they are)."""
+        rows = np.asarray(rows, dtype=np.intp)
+        if len(rows):
+            self._reset_rows(rows)
+        return self.observe()
 
     def _spare_observation(self) -> Obs | None:
         """An earlier observation that nobody holds any more, to be overwritten in place.
@@ -180,7 +194,8 @@ class World:
         t = state.t + 1
         truncated = ~success & (t >= spec.max_steps)
         final = State(pos, state.landmarks, state.obstacles, t, actions.astype(np.int8))
-        self.state, self._slots, self._assigned = final, slot_pos, matching[1]
+        self.state, self._slots = final, slot_pos
+        self._distance, self._assigned = matching
         done = success | truncated
         if self.auto_reset and done.any():
             self._reset_rows(np.flatnonzero(done))
@@ -200,7 +215,10 @@ class World:
         for a, f in zip(merged, fresh):
             a[rows] = f
         self.state = State(*merged)
-        # Both arrays are this step's own (nothing outside the world holds them), so they are
+        # Both arrays are the world's own (nothing outside the world holds them), so they are
         # updated in place; only the fresh episodes need matching, the rest keep the reward's.
         self._slots[rows] = slots(self.spec, fresh.pos, fresh.landmarks)
-        self._assigned[rows] = match(fresh.pos, self._slots[rows])[1]
+        fresh_distance, self._assigned[rows] = match(fresh.pos, self._slots[rows])
+        # The step's distance array is the caller's Step.distance: a new one, not written in place.
+        self._distance = self._distance.copy()
+        self._distance[rows] = fresh_distance
