@@ -9,7 +9,9 @@ Each agent observes a Dict: its grid (C x G x G), its vector and its row of the 
 adjacency (which agents it may exchange messages with, itself included). `state()` is the global
 state for centralised critics. An episode ends for every agent at once (success or the cap), as
 in the world; the cap is the spec's `max_steps`, and `max_cycles` (which PettingZoo's tests set)
-is not read.
+is not read. Every agent's infos carry the same keys at reset and at every step (libraries such
+as TorchRL build their info spec from reset's): `episode_seed`, `collided` (False at reset:
+nothing has moved) and `distance` (its matched distance, the starting one at reset).
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ class CogrlParallelEnv(ParallelEnv):
         self.state_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
         self._world = World(spec, 1, seed=0, auto_reset=False)
         self._seeds = np.random.default_rng()
+        self._episode_seed = 0
         self._obs: Obs | None = None
 
     def observation_space(self, agent: str) -> spaces.Space:
@@ -70,10 +73,11 @@ class CogrlParallelEnv(ParallelEnv):
         # its own episode seed, exactly as World.reset(seeds) draws it.
         if seed is not None:
             self._seeds = np.random.default_rng(seed)
-        episode_seed = int(self._seeds.integers(TRAIN_SEED_LIMIT))
-        self._obs = self._world.reset([episode_seed])
+        self._episode_seed = int(self._seeds.integers(TRAIN_SEED_LIMIT))
+        self._obs = self._world.reset([self._episode_seed])
         self.agents = list(self.possible_agents)
-        return self._per_agent(self._obs), {a: {"episode_seed": episode_seed} for a in self.agents}
+        collided = np.zeros(self.spec.n_agents, dtype=bool)
+        return self._per_agent(self._obs), self._infos(collided, self._world.distance[0])
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
@@ -89,13 +93,7 @@ class CogrlParallelEnv(ParallelEnv):
         rewards = {a: float(out.reward[0, self._index[a]]) for a in agents}
         terminations = {a: done_ok for a in agents}
         truncations = {a: done_cap for a in agents}
-        infos = {
-            a: {
-                "collided": bool(out.collided[0, self._index[a]]),
-                "distance": float(out.distance[0, self._index[a]]),
-            }
-            for a in agents
-        }
+        infos = self._infos(out.collided[0], out.distance[0])
         if done_ok or done_cap:
             self.agents = []
         return obs, rewards, terminations, truncations, infos
@@ -112,6 +110,16 @@ class CogrlParallelEnv(ParallelEnv):
 
     def close(self) -> None:
         pass
+
+    def _infos(self, collided: np.ndarray, distance: np.ndarray) -> dict[str, dict[str, Any]]:
+        return {
+            a: {
+                "episode_seed": self._episode_seed,
+                "collided": bool(collided[i]),
+                "distance": float(distance[i]),
+            }
+            for a, i in self._index.items()
+        }
 
     def _per_agent(self, obs: Obs) -> dict[str, dict[str, np.ndarray]]:
         return {
