@@ -1,9 +1,13 @@
-"""A PettingZoo ParallelEnv over one environment of the batched world.
+"""PettingZoo environments over one environment of the batched world: a ParallelEnv, and the
+AEC env PettingZoo's own conversion and wrappers make of it.
 
-    from sim.pettingzoo_env import parallel_env
-    env = parallel_env("containment-8", map_size=6.0)
-    obs, infos = env.reset(seed=1)
-    obs, rewards, terminations, truncations, infos = env.step({a: 0 for a in env.agents})
+    from sim.pettingzoo_env import env, make, parallel_env
+    penv = parallel_env("containment-8", map_size=6.0)
+    obs, infos = penv.reset(seed=1)
+    obs, rewards, terminations, truncations, infos = penv.step({a: 0 for a in penv.agents})
+    aec = env("formation-5")                     # agent by agent, through parallel_to_aec
+    penv = make("cogrl/formation-5-v0")          # a preset by its registered, versioned name,
+    penv = pettingzoo.make("parallel", "cogrl/formation-5-v0")  # which PettingZoo's registry has
 
 Each agent observes a Dict: its grid (C x G x G), its vector and its row of the communication
 adjacency (which agents it may exchange messages with, itself included). `state()` is the global
@@ -16,15 +20,17 @@ nothing has moved) and `distance` (its matched distance, the starting one at res
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+import pettingzoo
 from gymnasium import spaces
-from pettingzoo import ParallelEnv
+from pettingzoo import AECEnv, ParallelEnv
+from pettingzoo.utils import parallel_to_aec, wrappers
 
 from sim.evaluation import TRAIN_SEED_LIMIT
 from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, global_state
-from sim.spec import ScenarioSpec
+from sim.spec import ENV_IDS, ScenarioSpec
 from sim.spec import preset as preset_spec
 from sim.state import N_ACTIONS
 from sim.world import World
@@ -133,3 +139,35 @@ def parallel_env(
 ) -> CogrlParallelEnv:
     """The named preset (sim.spec.PRESETS) with any ScenarioSpec field overridden."""
     return CogrlParallelEnv(preset_spec(preset, **overrides), render_mode=render_mode)
+
+
+def env(preset: str = "formation-5", render_mode: str | None = None, **overrides: Any) -> AECEnv:
+    """The same environment agent by agent (AEC), made as PettingZoo makes its own parallel
+    environments' AEC form: `parallel_to_aec` (which enforces the call order) inside the standard
+    `AssertOutOfBoundsWrapper`, which refuses an action outside an agent's space."""
+    return wrappers.AssertOutOfBoundsWrapper(
+        parallel_to_aec(parallel_env(preset, render_mode=render_mode, **overrides))
+    )
+
+
+def make(
+    env_id: str,
+    api: Literal["parallel", "aec"] = "parallel",
+    render_mode: str | None = None,
+    **overrides: Any,
+) -> ParallelEnv | AECEnv:
+    """The preset registered as `env_id` (`cogrl/formation-5-v0`, ...: sim.spec.ENV_IDS),
+    parallel or AEC, with any ScenarioSpec field overridden: `pettingzoo.make(api, env_id, ...)`,
+    which finds the names once this module is imported."""
+    if api not in ("parallel", "aec"):
+        raise ValueError(f"api must be 'parallel' or 'aec', got {api!r}")
+    return pettingzoo.make(api, env_id, render_mode=render_mode, **overrides)
+
+
+# Every preset under its stable, versioned name in PettingZoo's own registry (Gymnasium's id
+# form; gymnasium.make is for single-agent environments, so Gymnasium's registry is left alone).
+for _name, _preset in ENV_IDS.items():
+    pettingzoo.register("parallel", _name, entry_point=parallel_env, kwargs={"preset": _preset})
+    pettingzoo.register("aec", _name, entry_point=env, kwargs={"preset": _preset})
+
+__all__ = ["ENV_IDS", "CogrlParallelEnv", "env", "make", "parallel_env"]

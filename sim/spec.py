@@ -8,6 +8,7 @@ seed; `seed` here is the *layout* seed that places the fixed obstacles.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
@@ -180,3 +181,43 @@ def preset(name: str, **overrides: Any) -> ScenarioSpec:
     if name not in PRESETS:
         raise SpecError("preset", f"unknown preset {name!r}; one of {', '.join(PRESETS)}")
     return ScenarioSpec.from_dict({**PRESETS[name], **overrides})
+
+
+# Stable, versioned names of the presets for code outside the service, in the id form of
+# Gymnasium's and PettingZoo's registries (namespace/name-vN): sim.pettingzoo_env registers them
+# with PettingZoo's, and sim.torchrl_env.make takes them. The version changes whenever what an
+# agent sees or is paid under a name changes (a preset's numbers, the observation's layout
+# (sim.observation.VERSION), the reward or the dynamics); a name of another version is then
+# refused, never quietly given the new behaviour. A name without a version is the current one,
+# as those registries resolve it.
+ENV_NAMESPACE = "cogrl"
+ENV_VERSION = 0
+ENV_IDS: dict[str, str] = {f"{ENV_NAMESPACE}/{name}-v{ENV_VERSION}": name for name in PRESETS}
+_ENV_ID = re.compile(r"^(?:(?P<namespace>[\w.-]+)/)?(?P<name>[\w:.-]+?)(?:-v(?P<version>\d+))?$")
+
+
+def env_id(preset_name: str) -> str:
+    """The registered name of a preset: `formation-5` -> `cogrl/formation-5-v0`."""
+    if preset_name not in PRESETS:
+        raise SpecError("preset", f"unknown preset {preset_name!r}; one of {', '.join(PRESETS)}")
+    return f"{ENV_NAMESPACE}/{preset_name}-v{ENV_VERSION}"
+
+
+def preset_of(name: str) -> str:
+    """The preset a registered name stands for; SpecError naming what is wrong with another."""
+    if name in ENV_IDS:
+        return ENV_IDS[name]
+    parsed = _ENV_ID.match(name)
+    if parsed and parsed["name"] in PRESETS:
+        current = env_id(parsed["name"])
+        if parsed["namespace"] == ENV_NAMESPACE and parsed["version"] is None:
+            return parsed["name"]
+        if parsed["namespace"] == ENV_NAMESPACE:
+            why = (
+                f"version {parsed['version']} is not this cogrl's; it registers {current} "
+                "(the version changes with what an agent sees or is paid)"
+            )
+            raise SpecError("env_id", f"{name!r}: {why}")
+        if parsed["namespace"] is None:
+            raise SpecError("env_id", f"{name!r}: a registered name has its namespace: {current}")
+    raise SpecError("env_id", f"unknown name {name!r}; one of {', '.join(ENV_IDS)}")
