@@ -53,6 +53,10 @@ def test_a_job_keeps_its_series_and_lands_in_mlflow(tmp_path: Path) -> None:
     from mlflow.tracking import MlflowClient
 
     store = f"sqlite:///{tmp_path}/mlflow.db"
+    # Artifacts of a SQLite store go under the worker's ./mlruns unless the experiment says where.
+    MlflowClient(tracking_uri=store).create_experiment(
+        "cogrl", artifact_location=(tmp_path / "artifacts").as_uri()
+    )
     with new_stack(
         tmp_path, COGRL_METRICS_EVERY_S="0.05", COGRL_MLFLOW_TRACKING_URI=store
     ) as stack:
