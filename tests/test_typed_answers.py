@@ -8,7 +8,7 @@ from typing import Any
 
 from fastapi.testclient import TestClient
 
-from app.jobs.schemas import Result, RunOut, Stop
+from app.jobs.schemas import Result, RunOut, SelectionRecord, Stop
 
 
 def schema_of(client: TestClient) -> dict[str, Any]:
@@ -24,10 +24,11 @@ def ref(prop: dict[str, Any]) -> str:
 def test_the_schema_types_what_clients_read(client: TestClient) -> None:
     schemas = schema_of(client)
     job = schemas["JobOut"]["properties"]
-    assert ref(job["selection"]) == "Selection" and ref(job["result"]) == "Result"
-    selection = schemas["Selection"]["properties"]
-    assert selection["neighbours"]["items"]["$ref"].endswith("/Neighbour")
-    assert ref(selection["budget"]) == "BudgetProposal" and ref(selection["target"]) == "TargetOut"
+    assert ref(job["selection"]) == "SelectionRecord" and ref(job["result"]) == "Result"
+    selection = schemas["SelectionRecord"]["properties"]
+    neighbours = next(p for p in selection["neighbours"]["anyOf"] if p.get("type") == "array")
+    assert neighbours["items"]["$ref"].endswith("/NeighbourRecord")
+    assert ref(selection["budget"]) == "BudgetRecord" and ref(selection["target"]) == "TargetRecord"
     result = schemas["Result"]["properties"]
     aggregate = next(p for p in result["aggregate"]["anyOf"] if p.get("type") == "object")
     assert aggregate["additionalProperties"]["$ref"].endswith("/Spread")
@@ -47,6 +48,8 @@ def test_records_answer_as_stored() -> None:
         "case": {"id": "c" * 32, "outcome": "first", "reason": "first result"},
     }
     assert Result.model_validate(result).model_dump(mode="json") == result
+    imported = {"algorithm": "crl_cbam", "source": "imported", "reason": "weights imported"}
+    assert SelectionRecord.model_validate(imported).model_dump(mode="json") == imported
     out = RunOut.model_validate(
         {
             "restart": 0,

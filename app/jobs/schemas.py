@@ -16,7 +16,6 @@ from app.library.schemas import (
     AlgorithmName,
     BudgetIn,
     HyperparameterOverrides,
-    Selection,
     TargetField,
     WarmStartIn,
     ask_of,
@@ -68,6 +67,84 @@ class JobIn(ScenarioIn):
             eval_episodes=self.eval_episodes,
             device=self.device,
         )
+
+
+class NeighbourRecord(Recorded):
+    """A case cognitive control weighed: how far, its configuration and its evidence."""
+
+    case_id: str | None = None
+    distance: float | None = None
+    algorithm: str | None = None
+    hyperparameters: dict[str, Any] | None = None
+    score: float | None = None
+    score_lower: float | None = None
+    restarts: int | None = None
+    success_rate: float | None = None
+    features: dict[str, float] | None = None
+
+
+class PortfolioRecord(Recorded):
+    algorithm: str | None = None
+    hyperparameters: dict[str, Any] | None = None
+    source: str | None = None
+    case_id: str | None = None
+    why: str | None = None
+
+
+class WarmStartRecord(Recorded):
+    policy_id: str | None = None
+    source: str | None = None
+    case_id: str | None = None
+    job_id: str | None = None
+    spec_id: str | None = None
+    algorithm: str | None = None
+    why: str | None = None
+
+
+class TargetRecord(Recorded):
+    success_rate: float | None = None
+    confirm_episodes: int | None = None
+    patience: int | None = None
+    source: str | None = None
+
+
+class BudgetRecord(Recorded):
+    env_steps: int | None = Field(None, description="the schedules' budget")
+    cap: int | None = Field(None, description="the most env steps a restart may train")
+    source: str | None = Field(None, description="user, case or size")
+    expected_env_steps: int | None = None
+    margin: float | None = None
+    capped_by: str | None = None
+    records: list[dict[str, Any]] | None = None
+    why: str | None = None
+
+
+class SelectionRecord(Recorded):
+    """The job's selection as cognitive control stored it (app.library.schemas.Selection), read
+    leniently: a selection the service wrote otherwise (an imported case's job, an older
+    version's) answers as stored instead of failing the job's answer."""
+
+    algorithm: str | None = None
+    hyperparameters: dict[str, Any] | None = None
+    source: str | None = Field(None, description="case, default, user, self_learning, imported")
+    reason: str | None = None
+    confidence: float | None = None
+    feature_version: int | None = None
+    features: dict[str, float] | None = None
+    neighbours: list[NeighbourRecord] | None = None
+    weights: dict[str, float] | None = None
+    user_overrides: list[str] | None = None
+    portfolio: list[PortfolioRecord] | None = None
+    match_radius: float | None = None
+    warm_start_radius: float | None = None
+    library_size: int | None = None
+    proposal: dict[str, Any] | None = None
+    warm_start: WarmStartRecord | None = None
+    warm_start_mode: str | None = None
+    warm_start_note: str | None = None
+    target: TargetRecord | None = None
+    budget: BudgetRecord | None = None
+    why: dict[str, str] | None = None
 
 
 class Evaluation(Recorded):
@@ -219,7 +296,7 @@ class JobOut(BaseModel):
     spec: SpecOut
     algorithm: str
     hyperparameters: dict[str, Any]
-    selection: Selection
+    selection: SelectionRecord
     budget: dict[str, int]
     target: dict[str, Any] | None = None
     restarts: int
