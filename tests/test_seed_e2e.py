@@ -32,4 +32,4 @@ def test_library_seed_trains_on_the_workers_and_files_the_presets(stack: Stack) 
         == [("seeded", "crl_cbam", 2)] * 2
     )
     # Trained by the worker process, not in the command's own.
-    assert stack.log("worker").count("crl_cbam, schedules over 300 env steps, cap 300") == 4
+    assert stack.log("worker").count("crl_cbam on cpu, schedules over 300 env steps, cap 300") == 4
