@@ -8,6 +8,7 @@ seed; `seed` here is the *layout* seed that places the fixed obstacles.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
@@ -173,6 +174,26 @@ PRESETS: dict[str, dict[str, Any]] = {}
 for _name, _team in _PRESET_TEAMS.items():
     PRESETS[_name] = dict(_team, map_size=3.0)
     PRESETS[f"{_name}-6m"] = dict(_team, map_size=6.0)
+
+
+# The presets' landmarks per task: a short name says the landmarks only when they differ.
+_PRESET_LANDMARKS = {"formation": 1, "containment": 2}
+
+
+def short_name(body: Mapping[str, Any]) -> str:
+    """A scenario's name in the presets' manner, from its fields (a spec's `to_dict()`, or a stored
+    body): its task and team ("formation-5", "containment-8"), then its landmarks where they differ
+    from the presets' ("containment-12-3lm") and its map where it is not 3 m ("formation-5-6m").
+    Fields beyond these (obstacles, radii, seed) are not in it: scenarios may share a name."""
+    kind, n = body.get("kind", "formation"), body.get("n_agents", 5)
+    name = f"{kind}-{n}"
+    landmarks = body.get("n_landmarks", _PRESET_LANDMARKS.get(kind))
+    if landmarks != _PRESET_LANDMARKS.get(kind):
+        name += f"-{landmarks}lm"
+    map_size = body.get("map_size", 3.0)
+    if map_size != 3.0:
+        name += f"-{map_size:g}m"
+    return name
 
 
 def preset(name: str, **overrides: Any) -> ScenarioSpec:
