@@ -6,7 +6,8 @@
   result that ever competed for a case with the reason it was kept or not; case_events is the
   curation audit trail; library_state is the version the in-process matchers refresh on
 - cycles, cycle_candidates: the offline self-learning process, one row per cycle and per candidate
-- jobs, runs (one per restart), policies and artifacts: the online process and what it produced
+- jobs, runs (one per restart), policies and artifacts: the online process and what it produced;
+  policy_names and policy_tags are the policy registry's (a name's versions, a policy's tags)
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from typing import Any, Literal
 from sqlalchemy import (
     BigInteger,
     Boolean,
+    Connection,
     Float,
     ForeignKey,
     Index,
@@ -27,12 +29,18 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    event,
+    inspect,
+    select,
     text,
 )
-from sqlalchemy.orm import Mapped, mapped_column, relationship
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
+from sqlalchemy.orm import Mapped, Mapper, mapped_column, relationship
 
 from app.db import Base, JSONType, UTCDateTime, utcnow
 from sim.observation import VERSION as OBSERVATION_VERSION
+from sim.spec import short_name
 
 
 class JobStatus(enum.StrEnum):
@@ -234,11 +242,18 @@ class Artifact(Base):
 
 class PolicyRecord(Base):
     """A trained, evaluated policy: the weights of one run. Named apart from the evaluation
-    protocol sim.evaluation.Policy (a callable that acts), which is another thing."""
+    protocol sim.evaluation.Policy (a callable that acts), which is another thing.
+
+    In the registry a policy has a name (by default its scenario's short name, sim.spec.short_name)
+    and a version that counts up per name in the order policies get it: given when the row is
+    inserted and again when the name changes (the events below, through policy_names)."""
 
     __tablename__ = "policies"
+    __table_args__ = (UniqueConstraint("name", "version"),)
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True, default=new_id)
+    name: Mapped[str] = mapped_column(String(64))
+    version: Mapped[int] = mapped_column(Integer)
     run_id: Mapped[str] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), unique=True)
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
     spec_id: Mapped[str] = mapped_column(ForeignKey("specs.id"))
@@ -256,7 +271,74 @@ class PolicyRecord(Base):
     published_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     # Who published it: an admin's key id, "local" (the open principal) or "service".
     published_by: Mapped[str | None] = mapped_column(String(64), nullable=True)
-    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, index=True)
+
+    tag_rows: Mapped[list[PolicyTag]] = relationship(
+        cascade="all, delete-orphan", order_by="PolicyTag.tag", passive_deletes=True
+    )
+
+    @property
+    def tags(self) -> list[str]:
+        """The policy's tags, in alphabetical order (a set: app.policies.service.set_tags)."""
+        return [t.tag for t in self.tag_rows]
+
+
+class PolicyTag(Base):
+    """One tag of one policy: rows, so that a listing filters by tag through an index on
+    SQLite and PostgreSQL alike."""
+
+    __tablename__ = "policy_tags"
+
+    policy_id: Mapped[str] = mapped_column(
+        ForeignKey("policies.id", ondelete="CASCADE"), primary_key=True
+    )
+    tag: Mapped[str] = mapped_column(String(32), primary_key=True, index=True)
+
+
+class PolicyName(Base):
+    """A policy name and the last version given under it: the counter that makes versions race-safe.
+    Taking a version is one upsert that holds this row's lock until the transaction ends, so two
+    policies named alike at once get two versions, in the order their transactions commit. A version
+    once given is never given again, not even after its policy is renamed."""
+
+    __tablename__ = "policy_names"
+
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
+    versions: Mapped[int] = mapped_column(Integer)
+
+
+def next_policy_version(connection: Connection, name: str, count: int = 1) -> int:
+    """The next version under `name` (1 for a new name), taken for the caller's transaction; with
+    `count`, the first of that many in a row (a bulk insert's)."""
+    insert = pg_insert if connection.dialect.name == "postgresql" else sqlite_insert
+    stmt = (
+        insert(PolicyName)
+        .values(name=name, versions=count)
+        .on_conflict_do_update(
+            index_elements=[PolicyName.name], set_={"versions": PolicyName.versions + count}
+        )
+        .returning(PolicyName.versions)
+    )
+    return int(connection.execute(stmt).scalar_one()) - count + 1
+
+
+@event.listens_for(PolicyRecord, "before_insert")
+def _name_and_version(_: Mapper[Any], connection: Connection, policy: PolicyRecord) -> None:
+    """Every new policy gets a name (its scenario's short name, unless one was given) and the next
+    version under it, whoever inserts it: a worker's run, an import, a test."""
+    if not policy.name:
+        body = connection.scalar(select(Spec.body).where(Spec.id == policy.spec_id))
+        policy.name = short_name(body or {})
+    if policy.version is None:
+        policy.version = next_policy_version(connection, policy.name)
+
+
+@event.listens_for(PolicyRecord, "before_update")
+def _version_of_new_name(_: Mapper[Any], connection: Connection, policy: PolicyRecord) -> None:
+    """A renamed policy takes the next version under its new name."""
+    history = inspect(policy).attrs.name.history
+    if history.has_changes() and not inspect(policy).attrs.version.history.has_changes():
+        policy.version = next_policy_version(connection, policy.name)
 
 
 class CaseEvent(Base):

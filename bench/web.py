@@ -90,10 +90,11 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
         Run,
         Spec,
         new_id,
+        next_policy_version,
     )
     from app.scenarios.service import canonical, spec_hash
     from learn import registry
-    from sim.spec import ScenarioSpec, TaskKind
+    from sim.spec import ScenarioSpec, TaskKind, short_name
 
     rng = random.Random(seed)
     now = utcnow()
@@ -335,6 +336,16 @@ def populate(session: Any, cases: int, jobs: int, seed: int = 0, cycles: int = 2
                 if res["id"] == best_result:
                     res["job_id"] = jid
                     break
+    # A bulk insert passes the ORM's events by: names and versions are given here, the versions
+    # taken from each name's counter in one block (app.models.next_policy_version).
+    body_of = {s["id"]: s["body"] for s in specs}
+    by_name: dict[str, list[dict[str, Any]]] = {}
+    for p in policies:
+        by_name.setdefault(short_name(body_of[p["spec_id"]]), []).append(p)
+    for name, named in by_name.items():
+        first = next_policy_version(session.connection(), name, len(named))
+        for version, p in enumerate(named, start=first):
+            p.update(name=name, version=version)
     chunk = 2000
     for model, rows in (
         (Spec, specs),

@@ -27,6 +27,8 @@ TABLES = {
     "schedule_ticks",
     "idempotency_keys",
     "library_changes",
+    "policy_names",
+    "policy_tags",
 }
 
 
