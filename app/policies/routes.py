@@ -1,26 +1,37 @@
-"""Trained policies and their weights."""
+"""Trained policies and their weights, and the registry: names, versions, tags and aliases."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel
+from pydantic import AfterValidator, BaseModel, Field
 from sqlalchemy import select
 
 from app import queue
 from app.artifacts.service import ArtifactKind, newest_run_artifact
-from app.auth.service import Admin, Principal, Reader
-from app.deps import SessionDep
+from app.auth.service import Admin, Principal, Reader, Submitter
+from app.deps import Cursor, Limit, Offset, SessionDep
 from app.errors import Conflict, NotFound
-from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, Pending, Problem
-from app.models import Artifact, PolicyRecord
+from app.http_errors import (
+    AUTH_RESPONSES,
+    BODY_RESPONSES,
+    NOT_FOUND,
+    QUERY_RESPONSES,
+    Pending,
+    Problem,
+)
+from app.models import Artifact, Job, PolicyRecord
+from app.pagination import Page
 from app.policies import inference
+from app.policies import queries as registry
 from app.policies import service as policy_access
 from app.policies.service import find_policy_for
+from app.validation import Strict
 from sim.observation import version_mismatch
 
 router = APIRouter(
@@ -30,12 +41,21 @@ router = APIRouter(
 
 class PolicyOut(BaseModel):
     id: str
+    name: str = Field(description="the policy's name; by default its scenario's (formation-5)")
+    version: int = Field(description="counts up per name: 1, 2, ... in the order policies got it")
+    tags: list[str] = Field(description="alphabetical; set with PATCH")
     job_id: str
     run_id: str
     spec_id: str
+    case_id: str | None = Field(description="the case its job filed a result into, if any")
+    aliases: list[str] = Field(
+        description="`champion` while it is its case's incumbent (derived, never stored)"
+    )
     algorithm: str
     hyperparameters: dict[str, Any]
-    metrics: dict[str, Any]
+    metrics: dict[str, Any] = Field(
+        description="its validation scores: success_rate, mean_steps, mean_reward, ..."
+    )
     created_at: datetime
     # Published: every key may read these weights and start from them (docs/decisions.md, "Weights stay with their owner").
     published: bool
@@ -48,6 +68,38 @@ class PolicyOut(BaseModel):
     act_url: str
 
 
+def _word(check: Callable[[str], str | None]) -> AfterValidator:
+    """A pydantic validator from a rule of app.policies.service (which says what is wrong)."""
+
+    def validate(value: str) -> str:
+        problem = check(value)
+        if problem is not None:
+            raise ValueError(problem)
+        return value
+
+    return AfterValidator(validate)
+
+
+PolicyName = Annotated[str, _word(policy_access.name_problem)]
+Tag = Annotated[str, _word(policy_access.tag_problem)]
+
+
+class PolicyPatch(Strict):
+    """What PATCH changes; a field left out stays as it is."""
+
+    name: PolicyName | None = Field(
+        None,
+        description=f"1 to {policy_access.NAME_MAX} characters: {policy_access.WORD_RULE}; "
+        "a new name gives the next version under it",
+    )
+    tags: list[Tag] | None = Field(
+        None,
+        max_length=policy_access.TAGS_MAX,
+        description=f"the policy's tags, all of them (at most {policy_access.TAGS_MAX}, each 1 "
+        f"to {policy_access.TAG_MAX} characters of the same rule); repeats fold",
+    )
+
+
 def _policy(session: SessionDep, policy_id: str, principal: Principal) -> PolicyRecord:
     """The policy, if this caller may see its job or it is published; another key's unpublished
     one is as absent as a missing one."""
@@ -57,10 +109,71 @@ def _policy(session: SessionDep, policy_id: str, principal: Principal) -> Policy
     return policy
 
 
+_ID = r"^[0-9a-f]{1,32}$"
+
+
+@router.get(
+    "", response_model=Page[PolicyOut], operation_id="list_policies", responses=QUERY_RESPONSES
+)
+def list_policies(
+    session: SessionDep,
+    principal: Reader,
+    limit: Limit = 50,
+    offset: Offset = 0,
+    cursor: Cursor = None,
+    algorithm: Annotated[str | None, Query(max_length=32, pattern=r"^[A-Za-z0-9_-]+$")] = None,
+    name: Annotated[
+        str | None, Query(max_length=policy_access.NAME_MAX, pattern=policy_access.WORD_PATTERN)
+    ] = None,
+    tag: Annotated[
+        str | None, Query(max_length=policy_access.TAG_MAX, pattern=policy_access.WORD_PATTERN)
+    ] = None,
+    case: Annotated[
+        str | None, Query(pattern=_ID, description="policies whose job filed into this case")
+    ] = None,
+    job: Annotated[str | None, Query(pattern=_ID, description="this job's policies")] = None,
+    alias: Annotated[
+        registry.Alias | None, Query(description="champion: every active case's incumbent")
+    ] = None,
+) -> Page[PolicyOut]:
+    """The policies this key may see (its own and published ones; an admin: all), newest first."""
+    filters = registry.PolicyFilter(algorithm, name, tag, case, job, alias)
+    page = registry.list_policies(session, principal, filters, limit, offset, cursor)
+    standing = registry.standings(session, page.items)
+    items = [PolicyOut.model_validate(_out(p, standing[p.id])) for p in page.items]
+    return Page[PolicyOut].of(page, items, limit, offset)
+
+
 @router.get("/{policy_id}", response_model=PolicyOut, operation_id="get_policy")
 def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
-    """A trained policy: its job, algorithm, hyperparameters and validation metrics."""
-    return _out(_policy(session, policy_id, principal))
+    """A trained policy: its name and version, job, case, algorithm, hyperparameters and
+    validation metrics."""
+    return _answer(session, _policy(session, policy_id, principal))
+
+
+@router.patch(
+    "/{policy_id}", response_model=PolicyOut, operation_id="update_policy", responses=BODY_RESPONSES
+)
+def update_policy(
+    policy_id: str, body: PolicyPatch, session: SessionDep, principal: Submitter
+) -> dict:
+    """Rename or tag a policy (its owner, or an admin). A new name gives it the next version under
+    that name; `tags` replaces all of them. Another key's unpublished policy is 404; a published
+    one it may read but not change is 403."""
+    p = _policy(session, policy_id, principal)
+    job = session.get(Job, p.job_id)
+    if not policy_access.may_change(p, job.owner if job is not None else None, principal):
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            f"policy {p.id} is another key's (published, so readable): only its owner or an "
+            "admin may rename or tag it",
+        )
+    if body.name is not None:
+        policy_access.rename(p, body.name)
+    if body.tags is not None:
+        policy_access.set_tags(p, body.tags)
+    session.commit()
+    return _answer(session, p)
 
 
 @router.post("/{policy_id}/publish", response_model=PolicyOut, operation_id="publish_policy")
@@ -69,7 +182,7 @@ def publish_policy(policy_id: str, session: SessionDep, principal: Admin) -> dic
     it, and start jobs from it, `auto` included. Publishing again changes nothing."""
     p = policy_access.publish(_policy(session, policy_id, principal), principal.key_id or "local")
     session.commit()
-    return _out(p)
+    return _answer(session, p)
 
 
 @router.post("/{policy_id}/unpublish", response_model=PolicyOut, operation_id="unpublish_policy")
@@ -78,15 +191,24 @@ def unpublish_policy(policy_id: str, session: SessionDep, principal: Admin) -> d
     made while it was published (downloads, jobs started from it) are not called back."""
     p = policy_access.withdraw(_policy(session, policy_id, principal))
     session.commit()
-    return _out(p)
+    return _answer(session, p)
 
 
-def _out(p: PolicyRecord) -> dict[str, Any]:
+def _answer(session: SessionDep, p: PolicyRecord) -> dict[str, Any]:
+    return _out(p, registry.standings(session, [p])[p.id])
+
+
+def _out(p: PolicyRecord, standing: registry.Standing) -> dict[str, Any]:
     return {
         "id": p.id,
+        "name": p.name,
+        "version": p.version,
+        "tags": p.tags,
         "job_id": p.job_id,
         "run_id": p.run_id,
         "spec_id": p.spec_id,
+        "case_id": standing.case_id,
+        "aliases": standing.aliases,
         "algorithm": p.algorithm,
         "hyperparameters": p.hyperparameters,
         "metrics": p.metrics,

@@ -1,18 +1,21 @@
 """Who may read a policy or start a run from it: its owner, and anyone for a published one;
-publishing and withdrawing (see docs/decisions.md, "Weights stay with their owner")."""
+publishing and withdrawing (see docs/decisions.md, "Weights stay with their owner"); and the
+registry's names and tags: their rules, renaming and tagging (only the owner or an admin)."""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Iterable
 from typing import Protocol
 
-from sqlalchemy import select
+from sqlalchemy import ColumnElement, or_, select, true
 from sqlalchemy.orm import Session
 
 from app.db import by_id, utcnow
 from app.models import (
     Job,
     PolicyRecord,
+    PolicyTag,
 )
 
 
@@ -20,6 +23,15 @@ class Viewer(Protocol):
     """Who asks (app.auth.service.Principal): all the service needs to know is whether they own a job."""
 
     def owns(self, owner: str | None) -> bool: ...
+
+
+class Lister(Viewer, Protocol):
+    """A viewer who lists: the listing's SQL needs whose jobs they own, not only a yes or no."""
+
+    @property
+    def owner(self) -> str | None:
+        """The owner of the jobs this viewer owns; None: every job's (an admin)."""
+        ...
 
 
 def find_policy_for(session: Session, viewer: Viewer, policy_id: str) -> PolicyRecord | None:
@@ -45,6 +57,18 @@ def may_start_from(policy: PolicyRecord, owner: str | None, owns: Owns | None) -
     policies are published only when their start was (born_published), so none of them carries
     private weights to other keys."""
     return owns is None or policy.published_at is not None or owns(owner)
+
+
+def visible(viewer: Lister) -> ColumnElement[bool]:
+    """may_start_from as a WHERE clause over the policies table, for listings: a policy is listed to
+    exactly those to whom find_policy_for answers it (tests/test_policy_registry.py holds the two
+    to each other): published ones, and those of jobs the viewer owns; everything to an admin."""
+    if viewer.owner is None:
+        return true()
+    return or_(
+        PolicyRecord.published_at.is_not(None),
+        PolicyRecord.job_id.in_(select(Job.id).where(Job.owner == viewer.owner)),
+    )
 
 
 def owners_of(session: Session, policies: Iterable[PolicyRecord]) -> dict[str, str | None]:
@@ -80,4 +104,50 @@ def withdraw(policy: PolicyRecord) -> PolicyRecord:
     """Make a policy its owner's again. New starts from it stop; copies made while it was
     published (downloads, policies derived from it) are not called back."""
     policy.published_at = policy.published_by = None
+    return policy
+
+
+# --- the registry: names and tags --------------------------------------------------------------
+
+NAME_MAX, TAG_MAX, TAGS_MAX = 64, 32, 16
+WORD_PATTERN = r"^[a-z0-9][a-z0-9._-]*$"
+_WORD = re.compile(WORD_PATTERN)
+WORD_RULE = "lowercase letters, digits, '.', '_' and '-', starting with a letter or a digit"
+
+
+def word_problem(value: str, limit: int) -> str | None:
+    """What is wrong with a name or a tag, or None: 1 to `limit` characters of WORD_RULE."""
+    if not 1 <= len(value) <= limit:
+        return f"must be 1 to {limit} characters, got {len(value)}"
+    if not _WORD.fullmatch(value):
+        return f"must be {WORD_RULE}, got {value[:80]!r}"
+    return None
+
+
+def name_problem(name: str) -> str | None:
+    return word_problem(name, NAME_MAX)
+
+
+def tag_problem(tag: str) -> str | None:
+    return word_problem(tag, TAG_MAX)
+
+
+def may_change(policy: PolicyRecord, owner: str | None, viewer: Viewer) -> bool:
+    """Whether the viewer may rename or tag the policy: its owner and admins may; a key that sees
+    it because it is published may not."""
+    return viewer.owns(owner)
+
+
+def rename(policy: PolicyRecord, name: str) -> PolicyRecord:
+    """Give the policy another name (checked by name_problem); at the flush it takes the next
+    version under that name (app.models). The same name again changes nothing."""
+    if name != policy.name:
+        policy.name = name
+    return policy
+
+
+def set_tags(policy: PolicyRecord, tags: Iterable[str]) -> PolicyRecord:
+    """Make the policy's tags these (a set: repeats fold, the order is alphabetical)."""
+    held = {row.tag: row for row in policy.tag_rows}
+    policy.tag_rows = [held.get(t) or PolicyTag(tag=t) for t in sorted(set(tags))]
     return policy
