@@ -126,7 +126,7 @@ def test_an_imported_case_stores_its_full_validated_hyperparameters(lib: Any) ->
     for table in (CaseEvent, CaseResult, Case):
         lib.query(table).delete()
     counts = curation.import_lines(lib, [header, json.dumps(rec)], actor="t", source="t")
-    assert counts == {"imported": 1, "existing": 0, "results": 1}
+    assert counts == {"imported": 1, "existing": 0, "results": 1, "policies": 0}
     case = lib.scalar(select(Case))
     full = curation.parse_choice("crl_cbam", {"lr": 2e-3})
     assert case.hyperparameters == full and len(full) > 1

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, TextIO
 
 import typer
 from rich.console import Console
@@ -40,17 +41,41 @@ def _session(url: str | None) -> Iterator[Session]:
 @library.command("export")
 def export(
     path: Annotated[str, typer.Argument(help="file to write, or - for stdout")] = "-",
+    with_weights: Annotated[
+        bool,
+        typer.Option(
+            "--with-weights",
+            help="each case's incumbent policy too: its file (base64) and the file's sha256",
+        ),
+    ] = False,
     database_url: UrlOpt = None,
 ) -> None:
     """Write every case with its spec, result history and audit trail as JSON lines."""
-    with _session(database_url) as session:
-        lines = list(curation.export_lines(session))
-    text = "\n".join(lines) + "\n"
+    try:
+        with _session(database_url) as session, _output(path) as out:
+            lines = curation.export_lines(session, with_weights=with_weights)
+            first = next(lines)
+            out.write(first + "\n")
+            for line in lines:  # written as made: with weights, one policy file at a time
+                out.write(line + "\n")
+    except curation.ExportError as exc:
+        console.print(f"{exc}", style="red", markup=False)
+        raise typer.Exit(1) from exc
+    header = json.loads(first)
+    weights = f" and {header['policies']} policy file(s)" if with_weights else ""
+    console.print(
+        f"exported {header['cases']} case(s){weights}" + ("" if path == "-" else f" to {path}")
+    )
+
+
+@contextmanager
+def _output(path: str) -> Iterator[TextIO]:
+    """stdout for "-", else the file (left partly written if the export fails)."""
     if path == "-":
-        sys.stdout.write(text)
-    else:
-        Path(path).write_text(text)
-    console.print(f"exported {len(lines) - 1} case(s)" + ("" if path == "-" else f" to {path}"))
+        yield sys.stdout
+        return
+    with Path(path).open("w") as f:
+        yield f
 
 
 @library.command("import")
@@ -74,8 +99,9 @@ def import_(
         # Printed as text, not markup: the message quotes the file, whose brackets are not rich's.
         console.print(f"{path}: {exc}; nothing was imported", style="red", markup=False)
         raise typer.Exit(1) from exc
+    weights = f" and {counts['policies']} policy file(s)" if counts["policies"] else ""
     console.print(
-        f"imported {counts['imported']} case(s) with {counts['results']} result(s); "
+        f"imported {counts['imported']} case(s) with {counts['results']} result(s){weights}; "
         f"{counts['existing']} already had a case here"
     )
 
