@@ -29,7 +29,7 @@ import email.utils
 import random
 import time
 import uuid
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal, TypedDict
 
@@ -643,6 +643,66 @@ class Client:
     def get_policy(self, policy_id: str) -> dict[str, Any]:
         """A trained policy: its job, algorithm, hyperparameters and validation metrics."""
         return self._json("GET", f"/v1/policies/{policy_id}", retry_transport=True)
+
+    def list_policies(
+        self,
+        limit: int = 50,
+        offset: int = 0,
+        cursor: str | None = None,
+        *,
+        algorithm: str | None = None,
+        name: str | None = None,
+        tag: str | None = None,
+        case: str | None = None,
+        job: str | None = None,
+        alias: str | None = None,
+    ) -> Page:
+        """One page of the policies this key may see (its own and published ones; an admin's:
+        all), newest first; filtered by algorithm, name, tag, case (whose job filed into it), job
+        or alias ("champion": every active case's incumbent)."""
+        params = {"limit": limit, "offset": offset, "cursor": cursor, "algorithm": algorithm}
+        params |= {"name": name, "tag": tag, "case": case, "job": job, "alias": alias}
+        return self._json("GET", "/v1/policies", params=params, retry_transport=True)
+
+    def iter_policies(
+        self,
+        page_size: int = 100,
+        *,
+        algorithm: str | None = None,
+        name: str | None = None,
+        tag: str | None = None,
+        case: str | None = None,
+        job: str | None = None,
+        alias: str | None = None,
+    ) -> Iterator[dict[str, Any]]:
+        """Every policy list_policies lists with these filters, page by page (by cursor)."""
+
+        def page(cursor: str | None) -> Page:
+            return self.list_policies(
+                page_size,
+                cursor=cursor,
+                algorithm=algorithm,
+                name=name,
+                tag=tag,
+                case=case,
+                job=job,
+                alias=alias,
+            )
+
+        return self._pages(page)
+
+    def update_policy(
+        self, policy_id: str, *, name: str | None = None, tags: Sequence[str] | None = None
+    ) -> dict[str, Any]:
+        """Rename or tag a policy (its owner, or an admin): a new name gives it the next version
+        under that name; `tags` replaces all of them. What is left None stays as it is."""
+        body: dict[str, Any] = {}
+        if name is not None:
+            body["name"] = name
+        if tags is not None:
+            body["tags"] = list(tags)
+        # Safe to repeat: the same name again is no new version, the same tags no change.
+        return self._json("PATCH", f"/v1/policies/{policy_id}", json=body, retry_transport=True)
 
     def publish_policy(self, policy_id: str) -> dict[str, Any]:
         """Share a policy with every key: any may read it and start from it (admin)."""

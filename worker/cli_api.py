@@ -1,5 +1,6 @@
 """The `cogrl` commands that talk to the API through the Python client (cogrl.client): submit a
-job and watch it, its status, cancel it, list jobs and cases, download and publish policies.
+job and watch it, its status, cancel it, list jobs, cases and policies, download and publish
+policies.
 `--json` prints the API's answer as it came, for scripts (jq); without it, tables for people.
 worker.cli registers them (COMMANDS) beside the commands that run the service's processes."""
 
@@ -269,6 +270,52 @@ def list_cases(
     console.print(f"{page['total']} case(s)")
 
 
+def list_policies(
+    name: Annotated[str | None, typer.Option(help="only this name's versions")] = None,
+    tag: Annotated[str | None, typer.Option(help="only policies with this tag")] = None,
+    alias: Annotated[
+        str | None, typer.Option(help="champion: every active case's incumbent policy")
+    ] = None,
+    algorithm: Annotated[str | None, typer.Option()] = None,
+    case: Annotated[
+        str | None, typer.Option(help="policies whose job filed into this case")
+    ] = None,
+    job: Annotated[str | None, typer.Option(help="this job's policies")] = None,
+    limit: int = 50,
+    as_json: JsonOpt = False,
+    api: ApiOpt = "http://127.0.0.1:8000",
+    key: KeyOpt = None,
+) -> None:
+    """List the policy registry, newest first: your own policies and published ones (an admin's:
+    all)."""
+    with _api(api, key) as client:
+        page = client.list_policies(
+            limit=limit, name=name, tag=tag, alias=alias, algorithm=algorithm, case=case, job=job
+        )
+    if as_json:
+        print_json(page)
+        return
+    t = Table(
+        "id", "name", "version", "tags", "algorithm", "success %", "case", "aliases", "shared"
+    )
+    for p in page["items"]:
+        sr = p["metrics"].get("success_rate")
+        t.add_row(
+            p["id"],
+            p["name"],
+            f"v{p['version']}",
+            ", ".join(p["tags"]),
+            p["algorithm"],
+            f"{sr:.1f}" if isinstance(sr, int | float) else "",
+            p.get("case_id") or "",
+            ", ".join(p["aliases"]),
+            "published" if p["published"] else "",
+        )
+    console.print(t)
+    more = "" if page.get("total_exact", True) else "+"
+    console.print(f"{page['total']}{more} policy(ies)")
+
+
 JobArg = Annotated[str, typer.Argument(help="the job's id (`cogrl jobs` lists them)")]
 
 
@@ -321,4 +368,5 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "cancel": cancel,
     "jobs": list_jobs,
     "cases": list_cases,
+    "policies": list_policies,
 }
