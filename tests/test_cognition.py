@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from app.db import session_factory
 from app.jobs import service as jobs
-from app.library import curation
+from app.library import curation, exchange
 from app.library.control import select_configuration
 from app.library.features import FEATURES, extract
 from app.library.schemas import Selection
@@ -256,7 +256,7 @@ def test_export_then_import_round_trips(lib, tmp_path) -> None:
     file(lib, FORMATION, mean=0.95, std=0.01, hp={"lr": 2e-3})
     quarantined = case_of(lib, file(lib, CONTAINMENT, mean=0.4))
     curation.set_status(lib, quarantined, status="quarantined", actor="alice", reason="suspect")
-    original = list(curation.export_lines(lib))
+    original = list(exchange.export_lines(lib))
     (tmp_path / "lib.jsonl").write_text("\n".join(original) + "\n")
     name = f"cogrl_import_{uuid.uuid4().hex[:8]}"
     url = create_database(name)

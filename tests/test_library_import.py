@@ -16,7 +16,8 @@ from sqlalchemy.orm import Session
 from typer.testing import CliRunner
 
 from app.db import engine_for
-from app.library import curation
+from app.library import curation, exchange
+from app.library.control import parse_choice
 from app.migrate import migrate_database
 from app.models import Case, CaseEvent, CaseResult, Spec
 from tests.conftest import create_database, drop_database
@@ -91,7 +92,7 @@ def test_an_import_with_one_bad_case_is_refused_whole(
     curation.set_status(
         lib, lib.get(Case, quarantined.case_id), status="quarantined", actor="a", reason="b"
     )
-    header, *cases = list(curation.export_lines(lib))
+    header, *cases = list(exchange.export_lines(lib))
     assert [json.loads(c)["spec"]["kind"] for c in cases] == ["formation", "containment"]
     runner = CliRunner()
     for edit, words in BAD:
@@ -119,15 +120,15 @@ def test_an_import_with_one_bad_case_is_refused_whole(
 def test_an_imported_case_stores_its_full_validated_hyperparameters(lib: Any) -> None:
     """Defaults the exporting deployment left out are filled in, as a job's are at submit."""
     file(lib, FORMATION, mean=0.7, hp={"lr": 2e-3})
-    header, line = list(curation.export_lines(lib))
+    header, line = list(exchange.export_lines(lib))
     rec = json.loads(line)
     rec["case"]["hyperparameters"] = {"lr": 2e-3}
     rec["results"][0]["hyperparameters"] = {"lr": 2e-3}
     for table in (CaseEvent, CaseResult, Case):
         lib.query(table).delete()
-    counts = curation.import_lines(lib, [header, json.dumps(rec)], actor="t", source="t")
+    counts = exchange.import_lines(lib, [header, json.dumps(rec)], actor="t", source="t")
     assert counts == {"imported": 1, "existing": 0, "results": 1, "policies": 0}
     case = lib.scalar(select(Case))
-    full = curation.parse_choice("crl_cbam", {"lr": 2e-3})
+    full = parse_choice("crl_cbam", {"lr": 2e-3})
     assert case.hyperparameters == full and len(full) > 1
     assert lib.scalar(select(CaseResult.hyperparameters)) == full

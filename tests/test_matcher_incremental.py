@@ -16,7 +16,7 @@ from sqlalchemy import delete, insert, select, update
 from sqlalchemy.orm import Session
 
 from app.db import engine_for, utcnow
-from app.library import curation, matcher, matrix
+from app.library import curation, exchange, matcher, matrix
 from app.library.features import FEATURE_VERSION, FEATURES, extract
 from app.library.service import KEEP_CHANGES, bump, state
 from app.migrate import migrate_database
@@ -353,14 +353,14 @@ def test_every_writer_itemises_the_cases_it_changed(lib: Any) -> None:
     case = lib.get(Case, first.case_id)
     curation.set_status(lib, case, status="quarantined", actor="test", reason="test")
     assert last_change(lib) == [case.id]
-    exported = list(curation.export_lines(lib))
+    exported = list(exchange.export_lines(lib))
     other = exported[1:]
     for line in other:  # the same export into an empty library: new cases, new ids
         rec = json.loads(line)
         lib.execute(delete(CaseResult).where(CaseResult.case_id == rec["case"]["id"]))
         lib.execute(delete(CaseEvent).where(CaseEvent.case_id == rec["case"]["id"]))
         lib.execute(delete(Case).where(Case.id == rec["case"]["id"]))
-    counts = curation.import_lines(lib, exported, actor="test", source="test")
+    counts = exchange.import_lines(lib, exported, actor="test", source="test")
     assert counts["imported"] == 1
     assert last_change(lib) == list(lib.scalars(select(Case.id)))
 

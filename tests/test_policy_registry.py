@@ -26,7 +26,7 @@ from typer.testing import CliRunner
 from app.auth import keys
 from app.auth.service import Principal
 from app.db import engine_for, utcnow
-from app.library import curation
+from app.library import curation, exchange
 from app.library import warm_start as warm_starts
 from app.migrate import migrate_database
 from app.models import (
@@ -300,11 +300,11 @@ def test_export_with_weights_then_import_into_a_fresh_database(
     policy_access.rename(public, "seven-pilot")
     policy_access.set_tags(public, ["prod", "v1-baseline"])
     lib.flush()
-    header, *lines = list(curation.export_lines(lib, with_weights=True))
+    header, *lines = list(exchange.export_lines(lib, with_weights=True))
     assert json.loads(header)["policies"] == len(lines) == 2
     by_id = {json.loads(line)["policy"]["id"]: line for line in lines}
     assert set(by_id) == {private.id, public.id}
-    assert "policy" not in json.loads(list(curation.export_lines(lib))[1])  # not asked: none
+    assert "policy" not in json.loads(list(exchange.export_lines(lib))[1])  # not asked: none
     runner = CliRunner()
 
     def import_(name: str, text_lines: list[str]) -> Any:

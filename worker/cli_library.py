@@ -16,7 +16,7 @@ from rich.table import Table
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.library import curation
+from app.library import exchange
 from app.models import TERMINAL, Job
 from learn import registry
 
@@ -53,12 +53,12 @@ def export(
     """Write every case with its spec, result history and audit trail as JSON lines."""
     try:
         with _session(database_url) as session, _output(path) as out:
-            lines = curation.export_lines(session, with_weights=with_weights)
+            lines = exchange.export_lines(session, with_weights=with_weights)
             first = next(lines)
             out.write(first + "\n")
             for line in lines:  # written as made: with weights, one policy file at a time
                 out.write(line + "\n")
-    except curation.ExportError as exc:
+    except exchange.ExportError as exc:
         console.print(f"{exc}", style="red", markup=False)
         raise typer.Exit(1) from exc
     header = json.loads(first)
@@ -94,8 +94,8 @@ def import_(
     """Add the file's cases (origin 'imported'); a spec that already has a case here is left alone."""
     try:
         with _session(database_url) as session, path.open() as f:
-            counts = curation.import_lines(session, f, actor="cli", source=source or path.name)
-    except (curation.LibraryFileError, UnicodeDecodeError) as exc:
+            counts = exchange.import_lines(session, f, actor="cli", source=source or path.name)
+    except (exchange.LibraryFileError, UnicodeDecodeError) as exc:
         # Printed as text, not markup: the message quotes the file, whose brackets are not rich's.
         console.print(f"{path}: {exc}; nothing was imported", style="red", markup=False)
         raise typer.Exit(1) from exc
@@ -131,7 +131,7 @@ def seed(
     from app.jobs.service import seed_jobs, send_runs
     from sim.spec import PRESETS
 
-    names = preset or list(curation.PAPER_PRESETS)
+    names = preset or list(exchange.PAPER_PRESETS)
     algos = algorithm or list(registry.ALGORITHMS)
     for bad in [n for n in names if n not in PRESETS] + [
         a for a in algos if a not in registry.ALGORITHMS
