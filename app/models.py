@@ -233,7 +233,9 @@ class RunMetric(Base):
 
 
 class Artifact(Base):
-    """Bytes the API must serve whatever host the worker ran on: kept in the database."""
+    """Bytes the API must serve whatever host the worker ran on: in the artifact store under
+    `key` (app/artifacts/store.py), described here. `content` holds the bytes of rows written
+    before the store, until `cogrl artifacts migrate` moves them (app.artifacts.service reads both)."""
 
     __tablename__ = "artifacts"
 
@@ -243,7 +245,8 @@ class Artifact(Base):
     filename: Mapped[str] = mapped_column(String(128))
     size: Mapped[int] = mapped_column(Integer)
     sha256: Mapped[str] = mapped_column(String(64))
-    content: Mapped[bytes] = mapped_column(LargeBinary)
+    key: Mapped[str | None] = mapped_column(String(255), nullable=True, unique=True, index=True)
+    content: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     job_id: Mapped[str | None] = mapped_column(
         ForeignKey("jobs.id", ondelete="CASCADE"), nullable=True, index=True
     )

@@ -18,6 +18,8 @@ RunDevice = Literal["cpu", "gpu"]
 # A worker's torch device (COGRL_DEVICE): checked here by its form, since the API loads no
 # torch; the worker checks that it has the device before it takes a run (learn.common).
 DEVICE_FORM = re.compile(r"cpu|cuda(:[0-9]+)?")
+# COGRL_ARTIFACT_STORE: "file", or s3://bucket/prefix (a bucket name as S3 allows it).
+S3_FORM = re.compile(r"s3://([a-z0-9][a-z0-9.-]{1,61}[a-z0-9])(/[A-Za-z0-9._/-]*)?")
 
 
 class Settings(BaseSettings):
@@ -108,6 +110,19 @@ class Settings(BaseSettings):
     mlflow_tracking_uri: str | None = None
     mlflow_experiment: str = Field("cogrl", min_length=1, max_length=256)
 
+    # Where artifacts' bytes live (app/artifacts/store.py): "file" (under $COGRL_DATA_DIR/artifacts)
+    # or s3://bucket/prefix on an S3-compatible service (the endpoint unset: AWS's). PostgreSQL
+    # keeps each one's key, size and sha256.
+    artifact_store: str = "file"
+    s3_endpoint_url: str | None = None
+    s3_access_key_id: str | None = None
+    s3_secret_access_key: SecretStr | None = None
+    s3_region: str | None = None
+    # Episodes, pictures and attention maps of jobs older than this that no case points to are
+    # deleted by the beat's pruning (app/artifacts/retention.py); unset: kept. Checkpoints of
+    # finished runs are deleted whatever it says, policies never.
+    retention_days: float | None = Field(None, gt=0)
+
     # A Server-Timing header on every response (app/timing.py). Unset: on, except in production.
     server_timing: bool | None = None
 
@@ -145,6 +160,16 @@ class Settings(BaseSettings):
         if not DEVICE_FORM.fullmatch(value):
             raise ValueError(
                 f"COGRL_DEVICE must be cpu, cuda or cuda:N (N a GPU's index), got {value!r}"
+            )
+        return value
+
+    @field_validator("artifact_store")
+    @classmethod
+    def _artifact_store(cls, value: str) -> str:
+        value = value.strip()
+        if value != "file" and not S3_FORM.fullmatch(value):
+            raise ValueError(
+                f"COGRL_ARTIFACT_STORE must be 'file' or s3://bucket/prefix, got {value[:200]!r}"
             )
         return value
 
@@ -193,6 +218,15 @@ class Settings(BaseSettings):
                 problems.append(
                     "BROKER_URL must name a broker server, not the filesystem transport"
                 )
+            if self.artifact_store != "file" and not (
+                self.s3_access_key_id
+                and self.s3_secret_access_key
+                and self.s3_secret_access_key.get_secret_value()
+            ):
+                problems.append(
+                    f"COGRL_ARTIFACT_STORE={self.artifact_store} needs COGRL_S3_ACCESS_KEY_ID and "
+                    "COGRL_S3_SECRET_ACCESS_KEY"
+                )
             if problems:
                 raise ValueError("production profile refuses to start: " + "; ".join(problems))
         return self
@@ -200,6 +234,23 @@ class Settings(BaseSettings):
     @property
     def broker_dir(self) -> Path:
         return self.data_dir.resolve() / "broker"
+
+    @property
+    def artifact_dir(self) -> Path:
+        """The file store's folder (COGRL_ARTIFACT_STORE=file)."""
+        return self.data_dir.resolve() / "artifacts"
+
+    @property
+    def s3_bucket(self) -> str:
+        match = S3_FORM.fullmatch(self.artifact_store)
+        if match is None:
+            raise ValueError("COGRL_ARTIFACT_STORE names no S3 bucket")
+        return match.group(1)
+
+    @property
+    def s3_prefix(self) -> str:
+        match = S3_FORM.fullmatch(self.artifact_store)
+        return (match.group(2) or "").strip("/") if match else ""
 
     @property
     def embedded(self) -> bool:

@@ -290,6 +290,7 @@ def pick(target: str) -> dict[str, Any]:
     done = PICKS.load(target)
     if done is not None:
         return dict(done)
+    from app.artifacts.service import artifact_bytes
     from app.library.control import select_configuration
     from app.models import Artifact, PolicyRecord
     from app.scenarios import service as specs
@@ -306,7 +307,7 @@ def pick(target: str) -> dict[str, Any]:
         blob = None
         if ws is not None:
             policy = s.get(PolicyRecord, ws.policy_id)
-            blob = bytes(s.get(Artifact, policy.artifact_id).content)
+            blob = artifact_bytes(s.get(Artifact, policy.artifact_id))
         record = {
             "target": target,
             "algorithm": sel.algorithm,
@@ -339,13 +340,14 @@ def run_pick(target: str, seed: int) -> dict[str, Any]:
     def make() -> dict[str, Any]:
         if same is not None:
             return {**run(target, same, seed), "arm": "pick", "same_as": same}
+        from app.artifacts.service import artifact_bytes
         from app.models import Artifact, PolicyRecord
 
         start = None
         if p["warm_start"] is not None:
             with _session() as s:
                 policy = s.get(PolicyRecord, p["warm_start"]["policy_id"])
-                start = bytes(s.get(Artifact, policy.artifact_id).content)
+                start = artifact_bytes(s.get(Artifact, policy.artifact_id))
         return {
             "target": target,
             "arm": "pick",

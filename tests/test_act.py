@@ -259,7 +259,7 @@ def test_an_older_policy_is_converted_on_request_or_refused(
     assert keyed.get(f"/v1/policies/{p.id}/export", headers=auth).status_code == 200
     # A policy whose export failed says why, and nothing is asked of the workers.
     q = policy_of(db, "crl_cbam", me, exports=False)
-    db.get(Artifact, q.artifact_id).content = b"not a policy"
+    artifact_store.rewrite_artifact(db, db.get(Artifact, q.artifact_id), b"not a policy")
     db.flush()
     assert convert_policy(db, q) == "refused"
     for resp in (
@@ -326,12 +326,14 @@ def test_a_failure_an_older_exporter_recorded_is_tried_again(
     )
     # The current exporter's own refusal is kept: no retry, a 422 that says why.
     q = policy_of(db, "crl_cbam", me, exports=False)
-    db.get(Artifact, q.artifact_id).content = b"not a policy"
+    artifact_store.rewrite_artifact(db, db.get(Artifact, q.artifact_id), b"not a policy")
     db.flush()
     assert convert_policy(db, q) == "refused" and has_exports(db, q)
     stored = artifact_store.newest_run_artifact(db, q.run_id, ArtifactKind.EXPORT_ERROR)
     assert stored is not None
-    assert json.loads(stored.content)["exporter"] == inference.EXPORTER_REVISION
+    assert (
+        json.loads(artifact_store.artifact_bytes(stored))["exporter"] == inference.EXPORTER_REVISION
+    )
     assert convert_policy(db, q) == "present"
     assert keyed.get(f"/v1/policies/{q.id}/export", headers=auth).status_code == 422
     assert asked == [p.id]

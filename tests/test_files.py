@@ -320,21 +320,19 @@ def test_convert_policies_rewrites_stored_pickles_once(database: str, tmp_path: 
         with Session(engine) as s:
             new = s.get(Artifact, ids[0])
             assert new is not None and new.filename == "policy-oldrun.safetensors"
-            assert (
-                new.size == len(new.content) and read_policy(new.content)["algorithm"] == "crl_cbam"
-            )
-            assert np.array_equal(_actions(load_policy(new.content)), _actions(load_policy(blob)))
+            content = artifact_store.artifact_bytes(new)
+            assert new.size == len(content) and read_policy(content)["algorithm"] == "crl_cbam"
+            assert np.array_equal(_actions(load_policy(content)), _actions(load_policy(blob)))
             assert (
                 artifact_store.newest_run_artifact(s, "oldrun", ArtifactKind.EXPORT_ERROR) is None
             )
             left = s.get(Artifact, ids[1])
-            assert left is not None and left.content == crafted(marker)
+            assert left is not None and artifact_store.artifact_bytes(left) == crafted(marker)
         res = runner.invoke(cli, ["convert-policies", "--database-url", database])
         assert "0 converted" in res.output and not marker.exists(), res.output
     finally:
         with Session(engine) as s, s.begin():
-            for art_id in ids:
-                s.delete(s.get(Artifact, art_id))
+            artifact_store.delete_artifacts(s, [s.get(Artifact, art_id) for art_id in ids])
     (tmp_path / "policy.pt").write_bytes(pickled(blob))
     res = runner.invoke(cli, ["convert-policies", str(tmp_path / "policy.pt")])
     assert res.exit_code == 0 and read_policy((tmp_path / "policy.safetensors").read_bytes())

@@ -284,6 +284,7 @@ def test_post_jobs_accepts_the_algorithm(client, algorithm: str) -> None:
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_the_job_path_trains_evaluates_and_stores_each_algorithm(database, algorithm: str) -> None:
     """The worker's own code path (worker.runner) on PostgreSQL: train, evaluate, store, reload."""
+    from app.artifacts.service import artifact_bytes
     from app.db import session_factory
     from app.jobs.schemas import JobIn
     from app.models import Artifact, Job, PolicyRecord, Run
@@ -308,7 +309,7 @@ def test_the_job_path_trains_evaluates_and_stores_each_algorithm(database, algor
         assert job.status == "succeeded" and job.algorithm == algorithm
         stored = s.scalar(select(PolicyRecord).where(PolicyRecord.job_id == job_id))
         assert stored.algorithm == algorithm
-        blob = s.get(Artifact, stored.artifact_id).content
+        blob = artifact_bytes(s.get(Artifact, stored.artifact_id))
     assert evaluate(load_policy(blob), preset("formation-5"), 2)[0].episodes == 2
 
 

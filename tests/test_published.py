@@ -11,7 +11,6 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from app.artifacts import service as artifact_store
 from app.auth import keys
 from app.errors import InvalidField
 from app.jobs import runs as job_runs
@@ -19,7 +18,7 @@ from app.jobs import service as jobs
 from app.library import warm_start as warm_starts
 from app.library.control import select_configuration
 from app.library.schemas import WarmStartPolicy
-from app.models import Job, PolicyRecord, RunStatus
+from app.models import Artifact, Job, PolicyRecord, RunStatus
 from app.policies import service as policy_access
 from app.scenarios import service as specs
 from tests.conftest import user_selection
@@ -230,6 +229,7 @@ def test_migration_0010_publishes_the_services_chains_from_their_cold_roots(blob
     and self-learning policies are published link by link along their warm starts; one that
     started from a key's policy, one whose start was deleted, the key's own and an online job's
     stay private."""
+    import hashlib
     import uuid
 
     from alembic import command
@@ -250,15 +250,20 @@ def test_migration_0010_publishes_the_services_chains_from_their_cold_roots(blob
 
             def made(purpose: str, start: PolicyRecord | None, owner: str | None = None) -> str:
                 job = service_job(s, purpose, start, owner)
-                art = artifact_store.save_artifact(
-                    s,
+                # Bytes in the row, as written before the store: a downgrade below 0013 needs
+                # them there (`cogrl artifacts migrate --reverse`).
+                art = Artifact(
                     kind="policy",
                     content=blob,
+                    size=len(blob),
+                    sha256=hashlib.sha256(blob).hexdigest(),
                     filename="p.pt",
                     media_type="application/octet-stream",
                     job_id=job.id,
                     run_id=job.runs[0].id,
                 )
+                s.add(art)
+                s.flush()
                 p = PolicyRecord(
                     run_id=job.runs[0].id,
                     job_id=job.id,

@@ -5,6 +5,7 @@ In process against the real PostgreSQL test database (and the real Redis for the
 
 from __future__ import annotations
 
+import hashlib
 from typing import Any
 
 import pytest
@@ -112,7 +113,7 @@ def test_scopes_and_ownership(keyed: TestClient, db: Any) -> None:
         media_type="application/octet-stream",
         filename="p.pt",
         size=3,
-        sha256="0" * 64,
+        sha256=hashlib.sha256(b"abc").hexdigest(),
         content=b"abc",
         job_id=job_id,
         run_id=run.id,
@@ -136,7 +137,7 @@ def test_scopes_and_ownership(keyed: TestClient, db: Any) -> None:
             media_type="image/png",
             filename="t.png",
             size=3,
-            sha256="1" * 64,
+            sha256=hashlib.sha256(b"png").hexdigest(),
             content=b"png",
             job_id=job_id,
             run_id=run.id,

@@ -2,22 +2,26 @@
 
 Policies trained before `cogrl-policy/2` are torch.save pickles. Nothing else reads them any more
 (learn.files); this command reads each once with torch's weights-only unpickler and rewrites it in
-place, in the database or beside a downloaded file. A file that cannot be read that way is left as
+place, in the artifact store or beside a downloaded file. A file that cannot be read that way is left as
 it is and named, and the command exits 1.
 """
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.console import Console
-from sqlalchemy import delete, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.artifacts.service import ArtifactKind
+from app.artifacts.service import (
+    ArtifactKind,
+    artifact_bytes,
+    delete_artifacts,
+    rewrite_artifact,
+)
 from app.models import Artifact
 from worker.cli_library import UrlOpt  # the --database-url of every database command
 
@@ -32,17 +36,21 @@ def convert_artifact(session: Session, art: Artifact) -> str:
     or FileRefused naming the artifact. Idempotent."""
     from learn.files import convert_pickled_policy, is_pickle
 
-    if not is_pickle(art.content):
+    old = artifact_bytes(art)
+    if not is_pickle(old):
         return CURRENT
-    blob = convert_pickled_policy(art.content, f"policy artifact {art.id} (run {art.run_id})")
-    art.content, art.size, art.sha256 = blob, len(blob), hashlib.sha256(blob).hexdigest()
-    art.filename = f"{Path(art.filename).stem}.safetensors"
+    blob = convert_pickled_policy(old, f"policy artifact {art.id} (run {art.run_id})")
+    # Into the artifact store under a new key; the old bytes go once this commits.
+    rewrite_artifact(session, art, blob, f"{Path(art.filename).stem}.safetensors")
     # An export failure recorded for the old file (it was refused as a pickle) no longer holds:
     # removed, the next export request or `cogrl export --all` tries the new file.
-    session.execute(
-        delete(Artifact).where(
-            Artifact.run_id == art.run_id, Artifact.kind == ArtifactKind.EXPORT_ERROR
-        )
+    delete_artifacts(
+        session,
+        session.scalars(
+            select(Artifact).where(
+                Artifact.run_id == art.run_id, Artifact.kind == ArtifactKind.EXPORT_ERROR
+            )
+        ).all(),
     )
     return CONVERTED
 

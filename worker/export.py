@@ -320,7 +320,10 @@ def has_exports(session: Session, policy: PolicyRecord) -> bool:
     if artifact_store.newest_run_artifact(session, policy.run_id, ArtifactKind.ONNX) is not None:
         return True
     error = artifact_store.newest_run_artifact(session, policy.run_id, ArtifactKind.EXPORT_ERROR)
-    return error is not None and inference.export_error_reason(error.content) is not None
+    return (
+        error is not None
+        and inference.export_error_reason(artifact_store.artifact_bytes(error)) is not None
+    )
 
 
 def convert_policy(session: Session, policy: PolicyRecord) -> str:
@@ -328,6 +331,10 @@ def convert_policy(session: Session, policy: PolicyRecord) -> str:
     if has_exports(session, policy):
         return "present"
     art = session.get(Artifact, policy.artifact_id)
-    files = try_export(art.content) if art is not None else "the policy's weights are missing"
+    files = (
+        try_export(artifact_store.artifact_bytes(art))
+        if art is not None
+        else "the policy's weights are missing"
+    )
     store_exports(session, files, policy.job_id, policy.run_id)
     return "refused" if isinstance(files, str) else "exported"

@@ -23,7 +23,8 @@ from typing import Any, TypeVar
 from celery.exceptions import SoftTimeLimitExceeded
 
 from app.artifacts import service as artifact_store
-from app.artifacts.service import ArtifactKind
+from app.artifacts.service import ArtifactCorrupt, ArtifactKind, artifact_bytes
+from app.artifacts.store import ObjectMissing, StoreError
 from app.db import session_factory
 from app.errors import TRANSIENT_DB_ERRORS
 from app.jobs import runs as job_runs
@@ -122,7 +123,11 @@ class Heartbeat(threading.Thread):
 
 
 class RunCheckpoint:
-    """A run's rolling checkpoint, kept in the database so any host can resume it."""
+    """A run's rolling checkpoint, in the artifact store so any host can resume it.
+
+    Each save goes under a new key, uploaded before the transaction that points the run's
+    checkpoint row at it; the previous object is deleted once that has committed. A worker that
+    dies mid-upload leaves the row on the previous, whole checkpoint."""
 
     def __init__(self, run_id: str, job_id: str, worker: str) -> None:
         self.run_id, self.job_id, self.worker = run_id, job_id, worker
@@ -134,23 +139,44 @@ class RunCheckpoint:
                 art = (
                     session.get(Artifact, run.checkpoint_id) if run and run.checkpoint_id else None
                 )
-                return art.content if art else None
+                if art is None:
+                    return None
+                try:
+                    return artifact_bytes(art)
+                except (ObjectMissing, ArtifactCorrupt) as exc:
+                    # Resume is exact, so starting again costs time, not the result.
+                    log.error(
+                        "checkpoint of run %s unreadable (%s): training from 0", self.run_id, exc
+                    )
+                    return None
 
         return with_db_retry(read, f"checkpoint of run {self.run_id}")
 
     def save(self, blob: bytes) -> None:
         try:
+            staged = artifact_store.stage(
+                ArtifactKind.CHECKPOINT, self.run_id, f"checkpoint-{self.run_id}.safetensors", blob
+            )
+        except StoreError as exc:
+            log.warning(
+                "checkpoint of run %s skipped: artifact store failed (%s)", self.run_id, exc
+            )
+            return
+        named = False  # by a row of the transaction: from then on, its end decides (service)
+        try:
             with session_factory()() as session, session.begin():
                 # The beat locks the row till commit, and only while the run is ours: a worker
                 # superseded between a check and its write would overwrite the new holder's file.
                 if not job_runs.heartbeat(session, self.run_id, self.worker):
+                    artifact_store.discard(staged)
                     return
+                named = True
                 run = session.get(Run, self.run_id)
                 assert run is not None  # the beat above matched it
                 art = artifact_store.save_artifact(
                     session,
                     kind=ArtifactKind.CHECKPOINT,
-                    content=blob,
+                    content=staged,
                     filename=f"checkpoint-{run.id}.safetensors",
                     media_type="application/octet-stream",
                     job_id=self.job_id,
@@ -160,6 +186,8 @@ class RunCheckpoint:
                 run.checkpoint_id = art.id
         except TRANSIENT_DB_ERRORS as exc:
             # A missed checkpoint costs only the progress since the previous one.
+            if not named:
+                artifact_store.discard(staged)
             log.warning(
                 "checkpoint of run %s skipped: database unavailable (%s)",
                 self.run_id,
@@ -259,7 +287,7 @@ def warm_start_weights(session: Any, job: Job) -> bytes | None:
     artifact = session.get(Artifact, policy.artifact_id) if policy is not None else None
     if artifact is None:  # its job was deleted since (the key is SET NULL)
         raise InvalidRun(f"the warm-start policy {wanted['policy_id']} no longer exists")
-    return bytes(artifact.content)
+    return artifact_bytes(artifact)
 
 
 def run_training(run_id: str) -> str:

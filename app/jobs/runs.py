@@ -18,7 +18,7 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from app import queue
-from app.artifacts.service import ArtifactKind, save_artifact
+from app.artifacts.service import ArtifactKind, delete_artifacts, save_artifact
 from app.db import db_ago, db_now, rows_changed, utcnow
 from app.library.configuration import Configuration
 from app.library.scoring import aggregate, score
@@ -235,8 +235,8 @@ def finish_run(
         ckpt = session.get(Artifact, run.checkpoint_id)
         run.checkpoint_id = None
         session.flush()
-        if ckpt is not None:
-            session.delete(ckpt)
+        if ckpt is not None:  # its object goes once this commits
+            delete_artifacts(session, [ckpt])
     session.flush()
     finalize_job(session, run.job_id)
 

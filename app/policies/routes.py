@@ -12,7 +12,7 @@ from pydantic import BaseModel
 from sqlalchemy import select
 
 from app import queue
-from app.artifacts.service import ArtifactKind, newest_run_artifact
+from app.artifacts.service import ArtifactKind, artifact_bytes, newest_run_artifact
 from app.auth.service import Admin, Principal, Reader
 from app.deps import SessionDep
 from app.errors import Conflict, NotFound
@@ -117,7 +117,7 @@ def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) 
     if art is None:
         raise NotFound("checkpoint of policy", policy_id[:64])
     return Response(
-        art.content,
+        artifact_bytes(art),
         media_type=art.media_type,
         headers={
             "Content-Disposition": f'attachment; filename="{art.filename}"',
@@ -141,7 +141,7 @@ def _run_artifact(
     if art is None:
         raise NotFound(what, policy_id[:64])
     return Response(
-        art.content,
+        artifact_bytes(art),
         media_type=art.media_type,
         headers={"Content-Disposition": f'inline; filename="{art.filename}"', "ETag": art.sha256},
     )
@@ -224,7 +224,7 @@ def _refusal(session: SessionDep, policy: PolicyRecord) -> HTTPException | None:
     """The 422 of a policy this exporter could not export, if it tried (an older one's failure
     is retried: the route answers as for a policy not yet exported)."""
     art = newest_run_artifact(session, policy.run_id, ArtifactKind.EXPORT_ERROR)
-    reason = None if art is None else inference.export_error_reason(art.content)
+    reason = None if art is None else inference.export_error_reason(artifact_bytes(art))
     if reason is None:
         return None
     return HTTPException(
@@ -270,7 +270,7 @@ def export(
     art = newest_run_artifact(session, p.run_id, ArtifactKind(format))
     if art is not None:
         return Response(
-            art.content,
+            artifact_bytes(art),
             media_type=art.media_type,
             headers={
                 "Content-Disposition": f'attachment; filename="policy-{p.id}.{EXPORT_EXT[format]}"',
@@ -331,7 +331,7 @@ def act(
     def content() -> bytes:
         artifact = session.get(Artifact, onnx_id)
         assert artifact is not None  # its id was selected just above
-        return artifact.content
+        return artifact_bytes(artifact)
 
     model = inference.cache().get(onnx_id, content)
     return {"policy_id": p.id, **inference.act(model, body, json.loads(model.meta["trained_on"]))}

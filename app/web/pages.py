@@ -254,7 +254,7 @@ def policy_assets(
     attention = None
     if ArtifactKind.ATTENTION in kinds:
         art = artifact_store.newest_run_artifact(session, policy.run_id, ArtifactKind.ATTENTION)
-        doc = json.loads(art.content) if art is not None else None
+        doc = json.loads(artifact_store.artifact_bytes(art)) if art is not None else None
         if doc:
             attention = {
                 "agent": doc["agent"],

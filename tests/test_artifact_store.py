@@ -1,0 +1,331 @@
+"""Artifacts in an object store: both backends through the same tests (the S3 one against moto's
+server over HTTP), the rows that point at them, and the writes that keep the two in step."""
+
+from __future__ import annotations
+
+import os
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from app.artifacts import service as artifacts
+from app.artifacts import store as store_module
+from app.artifacts.service import ArtifactCorrupt, ArtifactKind
+from app.artifacts.store import ArtifactStore, FileStore, ObjectMissing, S3Store, StoreError
+from app.models import Artifact
+from app.settings import Settings, get_settings
+from tests.conftest import free_port
+
+BUCKET = "cogrl-test"
+KEYS = {"access_key_id": "testing", "secret_access_key": "testing", "region": "us-east-1"}
+
+
+# --- the backends -------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def moto_url() -> Iterator[str]:
+    """moto's S3 in server mode, on a free port, speaking HTTP like a real service; one bucket."""
+    from moto.server import ThreadedMotoServer
+
+    port = free_port()
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    url = f"http://127.0.0.1:{port}"
+    S3Store(BUCKET, endpoint_url=url, **KEYS).client.create_bucket(Bucket=BUCKET)
+    yield url
+    server.stop()
+
+
+def s3_store(url: str, prefix: str | None = None, **options: Any) -> S3Store:
+    return S3Store(
+        BUCKET, prefix or f"t-{uuid.uuid4().hex[:8]}", endpoint_url=url, **KEYS, **options
+    )
+
+
+@pytest.fixture(params=["file", "s3"])
+def backend(request: pytest.FixtureRequest, tmp_path: Path) -> ArtifactStore:
+    if request.param == "file":
+        return FileStore(tmp_path / "artifacts")
+    return s3_store(request.getfixturevalue("moto_url"))
+
+
+def settings_env(kind: str, tmp_path: Path, url: str | None) -> dict[str, str]:
+    """The variables that point a process at a store of this kind."""
+    if kind == "file":
+        return {"COGRL_ARTIFACT_STORE": "file", "COGRL_DATA_DIR": str(tmp_path)}
+    assert url is not None
+    return {
+        "COGRL_ARTIFACT_STORE": f"s3://{BUCKET}/t-{uuid.uuid4().hex[:8]}",
+        "COGRL_S3_ENDPOINT_URL": url,
+        "COGRL_S3_ACCESS_KEY_ID": KEYS["access_key_id"],
+        "COGRL_S3_SECRET_ACCESS_KEY": KEYS["secret_access_key"],
+        "COGRL_S3_REGION": KEYS["region"],
+    }
+
+
+@pytest.fixture(params=["file", "s3"])
+def configured(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[ArtifactStore]:
+    """This process's settings pointed at a store of each kind; the store they name. The
+    environment is put back before the settings' cache is cleared (not monkeypatch's order)."""
+    url = request.getfixturevalue("moto_url") if request.param == "s3" else None
+    env = settings_env(request.param, tmp_path, url)
+    saved = {name: os.environ.get(name) for name in env}
+    os.environ.update(env)
+    get_settings.cache_clear()
+    try:
+        yield store_module.get_store()
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+        get_settings.cache_clear()
+
+
+def test_put_get_size_exists_delete(backend: ArtifactStore) -> None:
+    data = os.urandom(3000)
+    assert not backend.exists("episode/r1/a.npz")
+    backend.put("episode/r1/a.npz", data)
+    assert backend.exists("episode/r1/a.npz") and backend.size("episode/r1/a.npz") == 3000
+    assert backend.get("episode/r1/a.npz") == data
+    backend.put("episode/r1/a.npz", b"other")  # a put replaces the object whole
+    assert backend.get("episode/r1/a.npz") == b"other"
+    backend.delete("episode/r1/a.npz")
+    backend.delete("episode/r1/a.npz")  # deleting what is gone is no error
+    assert not backend.exists("episode/r1/a.npz")
+
+
+def test_a_missing_object_fails_before_a_byte_is_read(backend: ArtifactStore) -> None:
+    for call in (
+        lambda: backend.get("policy/x/none"),
+        lambda: backend.size("policy/x/none"),
+        lambda: backend.open_range("policy/x/none", 0, 10),  # raises here, not when iterated
+    ):
+        with pytest.raises(ObjectMissing, match="policy/x/none"):
+            call()
+
+
+@pytest.mark.parametrize("start,end", [(0, 1000), (0, 1), (10, 20), (999, 1000), (500, 500)])
+def test_open_range_reads_the_half_open_range_in_chunks(
+    backend: ArtifactStore, monkeypatch: pytest.MonkeyPatch, start: int, end: int
+) -> None:
+    monkeypatch.setattr(store_module, "CHUNK", 64)
+    data = os.urandom(1000)
+    backend.put("picture/r/p.png", data)
+    chunks = list(backend.open_range("picture/r/p.png", start, end))
+    assert b"".join(chunks) == data[start:end]
+    assert all(len(c) <= 64 for c in chunks) and len(chunks) == -(-(end - start) // 64)
+
+
+def test_keys_outside_the_store_are_refused(backend: ArtifactStore) -> None:
+    for key in ("../x", "a/../../x", "/etc/passwd", "a//b", "", "a/.hidden", "a b"):
+        with pytest.raises(ValueError, match="not an artifact key"):
+            backend.put(key, b"x")
+
+
+def test_a_file_put_that_dies_before_its_rename_leaves_the_old_object(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store = FileStore(tmp_path)
+    store.put("checkpoint/r/c", b"whole")
+
+    def crash(src: str, dst: str) -> None:
+        raise OSError("killed")
+
+    monkeypatch.setattr(store_module.os, "replace", crash)
+    with pytest.raises(StoreError, match="killed"):
+        store.put("checkpoint/r/c", b"half")
+    assert store.get("checkpoint/r/c") == b"whole"
+    assert [p.name for p in (tmp_path / "checkpoint" / "r").iterdir()] == ["c"]  # no temp left
+
+
+def test_s3_puts_large_objects_in_parts(moto_url: str) -> None:
+    store = s3_store(moto_url, multipart_threshold=5 * 1024 * 1024)
+    data = os.urandom(11 * 1024 * 1024)  # three parts
+    store.put("checkpoint/r/big", data)
+    assert store.size("checkpoint/r/big") == len(data) and store.get("checkpoint/r/big") == data
+    head = store.client.head_object(Bucket=BUCKET, Key=store.object_key("checkpoint/r/big"))
+    assert head["ETag"].strip('"').endswith("-3")  # S3's mark of a multipart upload
+
+
+def test_an_unreachable_s3_service_is_a_store_error() -> None:
+    store = S3Store(BUCKET, endpoint_url=f"http://127.0.0.1:{free_port()}", attempts=1, **KEYS)
+    for call in (
+        lambda: store.put("a/b", b"x"),
+        lambda: store.get("a/b"),
+        lambda: store.size("a/b"),
+    ):
+        with pytest.raises(StoreError):
+            call()
+
+
+# --- settings -----------------------------------------------------------------------------------
+
+PROD = dict(
+    profile="production",
+    database_url="postgresql+psycopg://db/cogrl",
+    broker_url="redis://r:6379/0",
+    secret_key="s" * 40,
+)
+
+
+def test_settings_name_the_store() -> None:
+    assert Settings().artifact_store == "file"
+    s = Settings(artifact_store="s3://my-bucket/cogrl/prod", s3_endpoint_url="http://minio:9000")
+    assert (s.s3_bucket, s.s3_prefix) == ("my-bucket", "cogrl/prod")
+    assert Settings(artifact_store="s3://my-bucket").s3_prefix == ""
+    for bad in ("s3://", "s3://UPPER/x", "gs://bucket", "files", "s3://a"):
+        with pytest.raises(ValueError, match="COGRL_ARTIFACT_STORE"):
+            Settings(artifact_store=bad)
+    store = store_module.store_from(s)
+    assert isinstance(store, S3Store) and (store.bucket, store.prefix) == (
+        "my-bucket",
+        "cogrl/prod",
+    )
+    assert isinstance(store_module.store_from(Settings()), FileStore)
+
+
+def test_production_refuses_an_s3_store_without_credentials() -> None:
+    for missing in ({}, {"s3_access_key_id": "k"}, {"s3_secret_access_key": "s"}):
+        with pytest.raises(ValueError, match="COGRL_S3_ACCESS_KEY_ID and COGRL_S3_SECRET"):
+            Settings(**PROD, artifact_store="s3://bucket/p", **missing)  # type: ignore[arg-type]
+    keyed = Settings(  # type: ignore[arg-type]
+        **PROD, artifact_store="s3://bucket/p", s3_access_key_id="k", s3_secret_access_key="s"
+    )
+    assert keyed.s3_bucket == "bucket"
+    assert Settings(**PROD).artifact_store == "file"  # type: ignore[arg-type]
+
+
+# --- rows and objects ---------------------------------------------------------------------------
+
+
+def save(session: Any, content: bytes, **more: Any) -> Artifact:
+    return artifacts.save_artifact(
+        session,
+        kind=more.pop("kind", ArtifactKind.EPISODE),
+        content=content,
+        filename="episode-r.npz",
+        media_type="application/x-npz",
+        job_id=None,
+        run_id=more.pop("run_id", "r" * 32),
+        **more,
+    )
+
+
+def test_a_saved_artifact_is_an_object_and_a_row_without_bytes(
+    configured: ArtifactStore, db: Any
+) -> None:
+    data = os.urandom(5000)
+    art = save(db, data)
+    db.commit()
+    assert art.content is None and art.key and art.key.startswith("episode/" + "r" * 32 + "/")
+    assert art.key.endswith(".npz") and art.size == 5000
+    assert configured.get(art.key) == data and artifacts.artifact_bytes(art) == data
+    blob = artifacts.Blob.of(art)
+    assert b"".join(artifacts.artifact_stream(blob)) == data
+    assert b"".join(artifacts.artifact_stream(blob, 100, 200)) == data[100:200]
+
+
+def test_reads_check_the_sha256(configured: ArtifactStore, db: Any) -> None:
+    art = save(db, b"the bytes written")
+    db.commit()
+    assert art.key is not None
+    configured.put(art.key, b"the bytes altered")  # the store changed them behind the row's back
+    with pytest.raises(ArtifactCorrupt, match="do not match the sha256"):
+        artifacts.artifact_bytes(art)
+    stream = artifacts.artifact_stream(artifacts.Blob.of(art))
+    with pytest.raises(ArtifactCorrupt):
+        list(stream)
+    # A part cannot be checked against the whole file's hash: it is served as stored.
+    assert b"".join(artifacts.artifact_stream(artifacts.Blob.of(art), 4, 9)) == b"bytes"
+    configured.delete(art.key)
+    with pytest.raises(ObjectMissing):
+        artifacts.artifact_bytes(art)
+
+
+def test_a_row_written_before_the_store_is_read_from_its_content(
+    configured: ArtifactStore, db: Any
+) -> None:
+    import hashlib
+
+    old = Artifact(
+        kind="episode",
+        media_type="application/x-npz",
+        filename="e.npz",
+        size=6,
+        sha256=hashlib.sha256(b"before").hexdigest(),
+        content=b"before",
+        run_id="old",
+    )
+    db.add(old)
+    db.flush()
+    assert old.key is None and artifacts.artifact_bytes(old) == b"before"
+    assert b"".join(artifacts.artifact_stream(artifacts.Blob.of(old), 1, 4)) == b"efo"
+
+
+def test_a_checkpoint_moves_to_a_new_key_and_the_old_goes_after_the_commit(
+    configured: ArtifactStore, db: Any
+) -> None:
+    first = save(db, b"checkpoint 1", kind=ArtifactKind.CHECKPOINT)
+    db.commit()
+    key1 = first.key
+    assert key1 is not None
+    second = save(db, b"checkpoint 2", kind=ArtifactKind.CHECKPOINT, artifact_id=first.id)
+    key2 = second.key
+    assert second.id == first.id and key2 != key1 and key2 is not None
+    # Until the row's change commits, both objects are there: a reader of the committed row
+    # still finds the first.
+    assert configured.get(key1) == b"checkpoint 1" and configured.get(key2) == b"checkpoint 2"
+    db.commit()
+    assert not configured.exists(key1) and artifacts.artifact_bytes(second) == b"checkpoint 2"
+
+
+def test_a_transaction_that_does_not_commit_leaves_no_object(
+    configured: ArtifactStore, db: Any
+) -> None:
+    kept = save(db, b"kept", kind=ArtifactKind.CHECKPOINT)
+    db.commit()
+    again = save(db, b"never committed", kind=ArtifactKind.CHECKPOINT, artifact_id=kept.id)
+    new_key = again.key
+    assert new_key is not None
+    db.rollback()
+    assert not configured.exists(new_key)
+    db.refresh(kept)
+    assert artifacts.artifact_bytes(kept) == b"kept"  # the row and its object, as committed
+
+
+def test_a_deleted_row_takes_its_object_once_the_deletion_commits(
+    configured: ArtifactStore, db: Any
+) -> None:
+    art = save(db, b"doomed")
+    db.commit()
+    key = art.key
+    assert key is not None
+    artifacts.delete_artifacts(db, [art])
+    assert configured.exists(key)
+    db.commit()
+    assert not configured.exists(key)
+
+
+def test_a_checkpoint_that_fails_to_upload_leaves_the_run_on_the_previous_one(
+    configured: ArtifactStore, db: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A worker that dies (or a store that fails) mid-write: the row still names the previous
+    checkpoint, whole; nothing half-written is ever named."""
+    art = save(db, b"previous", kind=ArtifactKind.CHECKPOINT)
+    db.commit()
+
+    def dies(key: str, data: bytes) -> None:
+        raise StoreError("connection reset mid-upload")
+
+    monkeypatch.setattr(configured, "put", dies)
+    with pytest.raises(StoreError):
+        save(db, b"next", kind=ArtifactKind.CHECKPOINT, artifact_id=art.id)
+    db.rollback()
+    db.refresh(art)
+    assert artifacts.artifact_bytes(art) == b"previous"
