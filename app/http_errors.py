@@ -31,6 +31,7 @@ PROBLEM_TYPES: dict[str, str] = {
     "quota-exceeded": "The key's compute quota is spent",
     "refused": "The request was refused",
     "database-unavailable": "The database is unavailable",
+    "store-unavailable": "The artifact store is unavailable",
     "internal": "Internal server error",
 }
 
@@ -157,6 +158,20 @@ async def database_unavailable_handler(request: Request, exc: Exception) -> JSON
         status.HTTP_503_SERVICE_UNAVAILABLE,
         "the database is unavailable; try again shortly",
         "database-unavailable",
+        headers={"Retry-After": "2"},
+    )
+
+
+async def store_unavailable_handler(request: Request, exc: Exception) -> JSONResponse:
+    """Registered for the artifact store's failures (app.artifacts.store.StoreError) other than
+    an object gone or altered, which are bugs or losses and answer 500: S3 (or the disk) is
+    away or refused, so a retry may land."""
+    log.warning("artifact store unavailable: %s", str(exc).splitlines()[0][:300])
+    return problem(
+        request,
+        status.HTTP_503_SERVICE_UNAVAILABLE,
+        "the artifact store is unavailable; try again shortly",
+        "store-unavailable",
         headers={"Retry-After": "2"},
     )
 

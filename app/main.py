@@ -17,6 +17,8 @@ from fastapi.responses import HTMLResponse, JSONResponse, Response
 from starlette.exceptions import HTTPException
 
 from app import health, metrics
+from app.artifacts.service import ArtifactCorrupt
+from app.artifacts.store import ObjectMissing, StoreError
 from app.auth import routes as session
 from app.auth.service import Reader
 from app.errors import TRANSIENT_DB_ERRORS, CogrlError
@@ -27,6 +29,7 @@ from app.http_errors import (
     internal_error_handler,
     method_not_allowed_handler,
     problem_openapi,
+    store_unavailable_handler,
     validation_handler,
 )
 from app.jobs import routes as jobs
@@ -105,6 +108,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(Exception, internal_error_handler)
     for exc in TRANSIENT_DB_ERRORS:
         app.add_exception_handler(exc, database_unavailable_handler)
+    # The artifact store away: 503, retry; an object gone or not its sha256: a loss, 500.
+    app.add_exception_handler(StoreError, store_unavailable_handler)
+    for lost in (ObjectMissing, ArtifactCorrupt):
+        app.add_exception_handler(lost, internal_error_handler)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,

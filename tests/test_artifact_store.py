@@ -329,3 +329,125 @@ def test_a_checkpoint_that_fails_to_upload_leaves_the_run_on_the_previous_one(
     db.rollback()
     db.refresh(art)
     assert artifacts.artifact_bytes(art) == b"previous"
+
+
+# --- downloads stream, and answer byte ranges ---------------------------------------------------
+
+
+@pytest.fixture
+def served(configured: ArtifactStore, keyed: Any, db: Any) -> tuple[Any, dict[str, str], Any]:
+    """The production app in process on the configured store, a policy trained for real (tiny)
+    with its exports, an episode and a picture, and a key that may read them."""
+    from tests.test_act import key, policy_of
+    from worker.recording import EpisodeFiles, store_episode
+
+    owner, auth = key(db, "submit")
+    policy = policy_of(db, "crl_cbam", owner)
+    pictures = {"png": b"\x89PNG\r\n\x1a\n" + os.urandom(3000), "svg": b"<svg>" + b" " * 900}
+    store_episode(db, EpisodeFiles(os.urandom(20_000), pictures), policy.job_id, policy.run_id)
+    db.commit()
+    return keyed, auth, policy
+
+
+def stored_bytes(db: Any, policy: Any, kind: str, media_type: str | None = None) -> bytes:
+    art = (
+        db.get(Artifact, policy.artifact_id)
+        if kind == "policy"
+        else artifacts.newest_run_artifact(db, policy.run_id, ArtifactKind(kind), media_type)
+    )
+    assert art is not None and art.key is not None and art.content is None  # in the store
+    return artifacts.artifact_bytes(art)
+
+
+ROUTES = [
+    ("checkpoint", "policy", None),
+    ("episode", "episode", None),
+    ("trajectory.png", "picture", "image/png"),
+    ("trajectory.svg", "picture", "image/svg+xml"),
+    ("export?format=onnx", "onnx", None),
+    ("export?format=torchscript", "torchscript", None),
+]
+
+
+def test_downloads_stream_whole_files_and_byte_ranges(served: Any, db: Any) -> None:
+    client, auth, policy = served
+    for path, kind, media in ROUTES:
+        url = f"/v1/policies/{policy.id}/{path}"
+        data = stored_bytes(db, policy, kind, media)
+        size = len(data)
+        whole = client.get(url, headers=auth)
+        assert whole.status_code == 200 and whole.content == data, (path, whole.text[:200])
+        assert whole.headers["accept-ranges"] == "bytes"
+        assert whole.headers["content-length"] == str(size)
+        etag = whole.headers["etag"]
+        for asked, (start, end) in {
+            "bytes=0-0": (0, 1),
+            "bytes=10-99": (10, 100),
+            f"bytes=100-{size + 500}": (100, size),  # a last byte past the end is cut to it
+            "bytes=200-": (200, size),
+            "bytes=-50": (size - 50, size),
+            f"bytes=-{size * 2}": (0, size),
+        }.items():
+            part = client.get(url, headers={**auth, "Range": asked})
+            assert part.status_code == 206, (path, asked, part.text[:200])
+            assert part.content == data[start:end], (path, asked)
+            assert part.headers["content-range"] == f"bytes {start}-{end - 1}/{size}"
+            assert part.headers["content-length"] == str(end - start)
+        # The range only while the file is the one the client has (If-Range), else all of it.
+        same = client.get(url, headers={**auth, "Range": "bytes=0-9", "If-Range": f'"{etag}"'})
+        assert same.status_code == 206 and same.content == data[:10]
+        other = client.get(url, headers={**auth, "Range": "bytes=0-9", "If-Range": '"other"'})
+        assert other.status_code == 200 and other.content == data
+
+
+def test_a_range_past_the_end_is_a_416_problem(served: Any, db: Any) -> None:
+    client, auth, policy = served
+    size = len(stored_bytes(db, policy, "episode"))
+    for asked in (f"bytes={size}-", f"bytes={size + 10}-{size + 20}", "bytes=-0"):
+        resp = client.get(f"/v1/policies/{policy.id}/episode", headers={**auth, "Range": asked})
+        assert resp.status_code == 416, (asked, resp.text)
+        assert resp.headers["content-type"] == "application/problem+json"
+        assert resp.headers["content-range"] == f"bytes */{size}"
+        body = resp.json()
+        assert body["status"] == 416 and body["title"].endswith("Range Not Satisfiable")
+        assert str(size) in body["detail"] and body["instance"].endswith("/episode")
+
+
+def test_a_range_header_that_is_not_one_byte_range_is_ignored(served: Any, db: Any) -> None:
+    client, auth, policy = served
+    data = stored_bytes(db, policy, "episode")
+    for asked in ("bytes=9-3", "bytes=0-1,5-6", "items=0-1", "bytes=x-y", "bytes=-", "bytes"):
+        resp = client.get(f"/v1/policies/{policy.id}/episode", headers={**auth, "Range": asked})
+        assert resp.status_code == 200 and resp.content == data, asked
+
+
+def test_parse_range() -> None:
+    from app.artifacts.downloads import Unsatisfiable, parse_range
+
+    assert parse_range(None, 10) is None and parse_range("", 10) is None
+    assert parse_range("bytes=2-5", 10) == (2, 6)
+    assert parse_range(" bytes = 2 - ", 10) == (2, 10)
+    assert parse_range("bytes=-3", 10) == (7, 10)
+    for bad in ("bytes=10-", "bytes=-0", "bytes=0-0"):
+        with pytest.raises(Unsatisfiable):
+            parse_range(bad, 10 if bad != "bytes=0-0" else 0)
+
+
+def test_a_store_that_is_away_answers_503_and_a_lost_object_500(
+    served: Any, db: Any, configured: ArtifactStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    client, auth, policy = served
+    url = f"/v1/policies/{policy.id}/checkpoint"
+    art = db.get(Artifact, policy.artifact_id)
+
+    def away(*args: Any) -> Any:
+        raise StoreError("connection refused")
+
+    with monkeypatch.context() as m:
+        m.setattr(configured, "open_range", away)
+        resp = client.get(url, headers=auth)
+    assert resp.status_code == 503 and resp.headers["retry-after"] == "2"
+    assert resp.json()["type"] == "urn:cogrl:problem:store-unavailable"
+    configured.delete(art.key)
+    resp = client.get(url, headers=auth)
+    assert resp.status_code == 500 and resp.json()["type"] == "urn:cogrl:problem:internal"

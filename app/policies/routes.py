@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import json
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi import APIRouter, Header, HTTPException, Query, Response, status
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from sqlalchemy import select
 
 from app import queue
+from app.artifacts.downloads import RANGE_RESPONSES, download
 from app.artifacts.service import ArtifactKind, artifact_bytes, newest_run_artifact
 from app.auth.service import Admin, Principal, Reader
 from app.deps import SessionDep
@@ -26,6 +27,15 @@ from sim.observation import version_mismatch
 router = APIRouter(
     prefix="/v1/policies", tags=["policies"], responses={**AUTH_RESPONSES, **NOT_FOUND}
 )
+# Downloads stream from the artifact store and answer byte ranges (app/artifacts/downloads.py).
+RangeHeader = Annotated[
+    str | None,
+    Header(alias="Range", description="`bytes=a-b` (or `a-`, `-n`): only those bytes, 206"),
+]
+IfRangeHeader = Annotated[
+    str | None,
+    Header(alias="If-Range", description="the ETag: the range only while the file is that one"),
+]
 
 
 class PolicyOut(BaseModel):
@@ -106,24 +116,23 @@ def _out(p: PolicyRecord) -> dict[str, Any]:
     "/{policy_id}/checkpoint",
     operation_id="download_policy_checkpoint",
     response_class=Response,
-    responses={200: {"content": {"application/octet-stream": {}}}},
+    responses={200: {"content": {"application/octet-stream": {}}}, **RANGE_RESPONSES},
 )
-def download_checkpoint(policy_id: str, session: SessionDep, principal: Reader) -> Response:
+def download_checkpoint(
+    policy_id: str,
+    session: SessionDep,
+    principal: Reader,
+    byte_range: RangeHeader = None,
+    if_range: IfRangeHeader = None,
+) -> Response:
     """The trained weights: safetensors, with what the network is in its metadata (docs/guide.md).
 
-    Artifacts are rows, never paths: an id names a row or nothing, so no download can reach
-    outside the store."""
+    Artifacts are rows that name objects in the store by keys the service made: an id names a
+    row or nothing, so no download can reach outside the store."""
     art = session.get(Artifact, _policy(session, policy_id, principal).artifact_id)
     if art is None:
         raise NotFound("checkpoint of policy", policy_id[:64])
-    return Response(
-        artifact_bytes(art),
-        media_type=art.media_type,
-        headers={
-            "Content-Disposition": f'attachment; filename="{art.filename}"',
-            "ETag": art.sha256,
-        },
-    )
+    return download(art, disposition="attachment", byte_range=byte_range, if_range=if_range)
 
 
 def _run_artifact(
@@ -133,6 +142,8 @@ def _run_artifact(
     kind: ArtifactKind,
     media_type: str | None,
     what: str,
+    byte_range: str | None,
+    if_range: str | None,
 ) -> Response:
     """The newest artifact of this kind that the policy's run stored."""
     art = newest_run_artifact(
@@ -140,23 +151,32 @@ def _run_artifact(
     )
     if art is None:
         raise NotFound(what, policy_id[:64])
-    return Response(
-        artifact_bytes(art),
-        media_type=art.media_type,
-        headers={"Content-Disposition": f'inline; filename="{art.filename}"', "ETag": art.sha256},
-    )
+    return download(art, disposition="inline", byte_range=byte_range, if_range=if_range)
 
 
 @router.get(
     "/{policy_id}/episode",
     operation_id="download_policy_episode",
     response_class=Response,
-    responses={200: {"content": {"application/x-npz": {}}}},
+    responses={200: {"content": {"application/x-npz": {}}}, **RANGE_RESPONSES},
 )
-def download_episode(policy_id: str, session: SessionDep, principal: Reader) -> Response:
+def download_episode(
+    policy_id: str,
+    session: SessionDep,
+    principal: Reader,
+    byte_range: RangeHeader = None,
+    if_range: IfRangeHeader = None,
+) -> Response:
     """One recorded validation episode (cogrl-episode/1 .npz; load with sim.episode.load_episode)."""
     return _run_artifact(
-        session, policy_id, principal, ArtifactKind.EPISODE, None, "recorded episode of policy"
+        session,
+        policy_id,
+        principal,
+        ArtifactKind.EPISODE,
+        None,
+        "recorded episode of policy",
+        byte_range,
+        if_range,
     )
 
 
@@ -164,9 +184,15 @@ def download_episode(policy_id: str, session: SessionDep, principal: Reader) -> 
     "/{policy_id}/trajectory.png",
     operation_id="get_policy_trajectory_png",
     response_class=Response,
-    responses={200: {"content": {"image/png": {}}}},
+    responses={200: {"content": {"image/png": {}}}, **RANGE_RESPONSES},
 )
-def trajectory_png(policy_id: str, session: SessionDep, principal: Reader) -> Response:
+def trajectory_png(
+    policy_id: str,
+    session: SessionDep,
+    principal: Reader,
+    byte_range: RangeHeader = None,
+    if_range: IfRangeHeader = None,
+) -> Response:
     """The recorded episode's trajectory picture (paths, rings, slots, landmarks, obstacles)."""
     return _run_artifact(
         session,
@@ -175,6 +201,8 @@ def trajectory_png(policy_id: str, session: SessionDep, principal: Reader) -> Re
         ArtifactKind.PICTURE,
         "image/png",
         "trajectory picture of policy",
+        byte_range,
+        if_range,
     )
 
 
@@ -182,9 +210,15 @@ def trajectory_png(policy_id: str, session: SessionDep, principal: Reader) -> Re
     "/{policy_id}/trajectory.svg",
     operation_id="get_policy_trajectory_svg",
     response_class=Response,
-    responses={200: {"content": {"image/svg+xml": {}}}},
+    responses={200: {"content": {"image/svg+xml": {}}}, **RANGE_RESPONSES},
 )
-def trajectory_svg(policy_id: str, session: SessionDep, principal: Reader) -> Response:
+def trajectory_svg(
+    policy_id: str,
+    session: SessionDep,
+    principal: Reader,
+    byte_range: RangeHeader = None,
+    if_range: IfRangeHeader = None,
+) -> Response:
     """The same picture as SVG."""
     return _run_artifact(
         session,
@@ -193,6 +227,8 @@ def trajectory_svg(policy_id: str, session: SessionDep, principal: Reader) -> Re
         ArtifactKind.PICTURE,
         "image/svg+xml",
         "trajectory picture of policy",
+        byte_range,
+        if_range,
     )
 
 
@@ -200,14 +236,27 @@ def trajectory_svg(policy_id: str, session: SessionDep, principal: Reader) -> Re
     "/{policy_id}/attention",
     operation_id="get_policy_attention",
     response_class=Response,
-    responses={200: {"content": {"application/json": {}}}},
+    responses={200: {"content": {"application/json": {}}}, **RANGE_RESPONSES},
 )
-def attention(policy_id: str, session: SessionDep, principal: Reader) -> Response:
+def attention(
+    policy_id: str,
+    session: SessionDep,
+    principal: Reader,
+    byte_range: RangeHeader = None,
+    if_range: IfRangeHeader = None,
+) -> Response:
     """CBAM's spatial attention over agent 0's egocentric grid at a few steps of a test episode
     (`cogrl-attention/1`: per step the (G, G) map in [0, 1] and the grid's channels); 404 when the
     policy has none (use_cbam off, or an algorithm without CBAM)."""
     return _run_artifact(
-        session, policy_id, principal, ArtifactKind.ATTENTION, None, "attention maps of policy"
+        session,
+        policy_id,
+        principal,
+        ArtifactKind.ATTENTION,
+        None,
+        "attention maps of policy",
+        byte_range,
+        if_range,
     )
 
 
@@ -252,6 +301,7 @@ def _pending(policy: PolicyRecord, what: str) -> str:
         },
         **_EXPORT_RESPONSES,
         **BODY_RESPONSES,
+        **RANGE_RESPONSES,
     },
 )
 def export(
@@ -261,6 +311,8 @@ def export(
     format: inference.Format = Query(
         "onnx", description="onnx (onnxruntime, any language) or torchscript (torch.jit.load)"
     ),
+    byte_range: RangeHeader = None,
+    if_range: IfRangeHeader = None,
 ) -> Response:
     """The policy as a model file: (grid, vec, adj) -> per-agent Q-values or logits, batch (and, where
     the policy allows, agent) axes dynamic; the metadata carries the observation spec, algorithm,
@@ -269,13 +321,12 @@ def export(
     p = _policy(session, policy_id, principal)
     art = newest_run_artifact(session, p.run_id, ArtifactKind(format))
     if art is not None:
-        return Response(
-            artifact_bytes(art),
-            media_type=art.media_type,
-            headers={
-                "Content-Disposition": f'attachment; filename="policy-{p.id}.{EXPORT_EXT[format]}"',
-                "ETag": art.sha256,
-            },
+        return download(
+            art,
+            disposition="attachment",
+            filename=f"policy-{p.id}.{EXPORT_EXT[format]}",
+            byte_range=byte_range,
+            if_range=if_range,
         )
     refusal = _refusal(session, p)
     if refusal is not None:
