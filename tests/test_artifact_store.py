@@ -451,3 +451,161 @@ def test_a_store_that_is_away_answers_503_and_a_lost_object_500(
     configured.delete(art.key)
     resp = client.get(url, headers=auth)
     assert resp.status_code == 500 and resp.json()["type"] == "urn:cogrl:problem:internal"
+
+
+# --- moving the bytes of rows written before the store ------------------------------------------
+
+
+@pytest.fixture
+def scratch() -> Iterator[str]:
+    """A database of its own at head, for commands that commit."""
+    from app.db import engine_for
+    from app.migrate import migrate_database
+    from tests.conftest import create_database, drop_database
+
+    name = f"cogrl_store_{uuid.uuid4().hex[:8]}"
+    url = create_database(name)
+    migrate_database(url)
+    yield url
+    engine_for(url).dispose()
+    drop_database(name)
+
+
+def old_rows(url: str, contents: list[bytes]) -> list[str]:
+    """Rows written the old way: bytes in `content`, no key."""
+    import hashlib
+
+    from sqlalchemy.orm import Session
+
+    from app.db import engine_for
+
+    with Session(engine_for(url)) as s, s.begin():
+        rows = [
+            Artifact(
+                kind=("policy", "checkpoint", "episode", "picture")[i % 4],
+                media_type="application/octet-stream",
+                filename=f"file-{i}.bin",
+                size=len(c),
+                sha256=hashlib.sha256(c).hexdigest(),
+                content=c,
+                run_id=f"run{i}",
+            )
+            for i, c in enumerate(contents)
+        ]
+        s.add_all(rows)
+        s.flush()
+        return [r.id for r in rows]
+
+
+def rows_of(url: str, ids: list[str]) -> dict[str, Artifact]:
+    from sqlalchemy.orm import Session
+
+    from app.db import engine_for
+
+    with Session(engine_for(url), expire_on_commit=False) as s:
+        return {i: a for i in ids if (a := s.get(Artifact, i)) is not None}
+
+
+def cogrl(*args: str) -> Any:
+    from typer.testing import CliRunner
+
+    from worker.cli import cli
+
+    return CliRunner().invoke(cli, list(args))
+
+
+def test_migrate_moves_old_rows_into_the_store_and_back(
+    configured: ArtifactStore, scratch: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from alembic import command
+    from alembic.config import Config
+    from sqlalchemy import func, select
+    from sqlalchemy.orm import Session
+
+    from app.db import engine_for
+    from tests.conftest import ROOT
+
+    contents = [os.urandom(n) for n in (10, 2000, 70_000, 1, 333)]
+    ids = old_rows(scratch, contents)
+    before = {i: artifacts.artifact_bytes(a) for i, a in rows_of(scratch, ids).items()}
+    assert list(before.values()) == contents
+
+    # The store fails in the second batch: the first is committed, every row stays readable.
+    real_put, puts = configured.put, []
+
+    def flaky(key: str, data: bytes) -> None:
+        puts.append(key)
+        if len(puts) == 3:
+            raise StoreError("connection reset")
+        real_put(key, data)
+
+    monkeypatch.setattr(configured, "put", flaky)
+    res = cogrl("artifacts", "migrate", "--batch", "2", "--database-url", scratch)
+    assert res.exit_code == 1 and "run the command again" in res.output, res.output
+    rows = rows_of(scratch, ids)
+    assert sorted(a.key is not None for a in rows.values()) == [False] * 3 + [True] * 2
+    assert all(artifacts.artifact_bytes(a) == before[i] for i, a in rows.items())
+    monkeypatch.setattr(configured, "put", real_put)
+
+    # A re-run goes on; one row whose bytes are not its sha256 is refused and left as it is.
+    (bad,) = old_rows(scratch, [b"x"])
+    with Session(engine_for(scratch)) as s, s.begin():
+        s.get(Artifact, bad).sha256 = "0" * 64
+    res = cogrl("artifacts", "migrate", "--batch", "2", "--database-url", scratch)
+    assert res.exit_code == 1 and f"artifact {bad}: its bytes do not match" in res.output
+    assert "3 artifact(s)" in res.output, res.output
+    rows = rows_of(scratch, ids)
+    for i, art in rows.items():
+        assert art.content is None and art.key is not None and art.key.endswith(f"{i}.bin")
+        assert configured.get(art.key) == before[i] and artifacts.artifact_bytes(art) == before[i]
+    with Session(engine_for(scratch)) as s, s.begin():
+        s.delete(s.get(Artifact, bad))
+    res = cogrl("artifacts", "migrate", "--database-url", scratch)
+    assert res.exit_code == 0 and "done: 0 artifact(s)" in res.output, res.output
+    with Session(engine_for(scratch)) as s:  # PostgreSQL holds no artifact bytes
+        assert s.scalar(select(func.count()).where(Artifact.content.is_not(None))) == 0
+
+    # Below 0013 the rows must hold their bytes: the downgrade refuses until --reverse.
+    cfg = Config(str(ROOT / "alembic.ini"))
+    cfg.attributes["url"] = scratch
+    with pytest.raises(RuntimeError, match="cogrl artifacts migrate --reverse"):
+        command.downgrade(cfg, "0012")
+    keys = [a.key for a in rows.values()]
+    res = cogrl("artifacts", "migrate", "--reverse", "--batch", "2", "--database-url", scratch)
+    assert res.exit_code == 0 and "5 artifact(s)" in res.output, res.output
+    rows = rows_of(scratch, ids)
+    assert all(a.key is None and bytes(a.content or b"") == before[i] for i, a in rows.items())
+    assert not any(configured.exists(k) for k in keys if k)  # the objects went after the commit
+    command.downgrade(cfg, "0012")
+    command.upgrade(cfg, "head")
+    assert {i: artifacts.artifact_bytes(a) for i, a in rows_of(scratch, ids).items()} == before
+
+
+def test_migrate_leaves_a_row_rewritten_meanwhile_as_it_is(
+    configured: ArtifactStore, scratch: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A worker saves a new checkpoint into the store while the batch uploads the old bytes: its
+    row keeps naming the new object, and the batch's upload is removed."""
+    from sqlalchemy.orm import Session
+
+    from app.artifacts.moving import migration_key, to_store
+    from app.db import engine_for
+
+    (art_id,) = old_rows(scratch, [b"old checkpoint"])
+    engine = engine_for(scratch)
+    real_put, saving = configured.put, []
+
+    def worker_saves_meanwhile(key: str, data: bytes) -> None:
+        real_put(key, data)
+        if not saving:  # the batch's upload: the worker's save lands before its UPDATE
+            saving.append(key)
+            with Session(engine) as w, w.begin():
+                save(w, b"new checkpoint", kind=ArtifactKind.CHECKPOINT, artifact_id=art_id)
+
+    monkeypatch.setattr(configured, "put", worker_saves_meanwhile)
+    with Session(engine) as s, s.begin():
+        done = to_store(s, 10)
+    assert done.moved == 0 and saving == [migration_key(art_id, "policy", "run0", "file-0.bin")]
+    art = rows_of(scratch, [art_id])[art_id]
+    assert art.content is None and art.key != saving[0] and not configured.exists(saving[0])
+    assert artifacts.artifact_bytes(art) == b"new checkpoint"

@@ -392,10 +392,12 @@ def _export_all(database_url: str | None) -> None:
     )
 
 
+from worker.cli_artifacts import artifacts as _artifacts  # noqa: E402  (`cogrl artifacts ...`)
 from worker.cli_library import library as _library  # noqa: E402  (the `cogrl library` sub-commands)
 from worker.cli_policies import convert_policies as _convert_policies  # noqa: E402
 
 cli.add_typer(_library, name="library")
+cli.add_typer(_artifacts, name="artifacts")
 cli.command("convert-policies")(_convert_policies)
 
 
