@@ -34,6 +34,9 @@ REAP = "cogrl.reap"
 SELF_LEARNING_START = "cogrl.self_learning_start"
 SELF_LEARNING_ADVANCE = "cogrl.self_learning_advance"
 EXPORT_POLICY = "cogrl.export_policy"
+PRUNE_ARTIFACTS = "cogrl.prune_artifacts"
+# How often beat prunes the artifact store (app/artifacts/retention.py).
+PRUNE_INTERVAL_S = 3600.0
 # A policy's conversion is asked for again only after this long (the message may have been lost).
 _EXPORT_RESEND_S = 30.0
 _export_sent: dict[str, float] = {}
@@ -64,7 +67,7 @@ def make_celery(settings: Settings) -> Celery:
         # training must never hold up the reaper that rescues its lost runs.
         task_routes={
             name: {"queue": settings.housekeeping_queue}
-            for name in (REAP, SELF_LEARNING_START, SELF_LEARNING_ADVANCE)
+            for name in (REAP, SELF_LEARNING_START, SELF_LEARNING_ADVANCE, PRUNE_ARTIFACTS)
         },
         task_acks_late=True,
         task_reject_on_worker_lost=True,
@@ -91,6 +94,10 @@ def make_celery(settings: Settings) -> Celery:
         timezone="UTC",
         beat_schedule={
             "reap": {"task": REAP, "schedule": timedelta(seconds=settings.reaper_interval_s)},
+            "prune-artifacts": {
+                "task": PRUNE_ARTIFACTS,
+                "schedule": timedelta(seconds=PRUNE_INTERVAL_S),
+            },
             **self_learning_schedule(settings),
         },
     )

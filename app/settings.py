@@ -118,9 +118,9 @@ class Settings(BaseSettings):
     s3_access_key_id: str | None = None
     s3_secret_access_key: SecretStr | None = None
     s3_region: str | None = None
-    # Episodes, pictures and attention maps of jobs older than this that no case points to are
-    # deleted by the beat's pruning (app/artifacts/retention.py); unset: kept. Checkpoints of
-    # finished runs are deleted whatever it says, policies never.
+    # Episodes, pictures and attention maps of runs whose job is older than this (days) and that
+    # no case points to are deleted by beat's pruning (app/artifacts/retention.py); unset: kept.
+    # Checkpoints of finished runs are deleted whatever it says, policies never.
     retention_days: float | None = Field(None, gt=0)
 
     # A Server-Timing header on every response (app/timing.py). Unset: on, except in production.

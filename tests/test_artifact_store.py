@@ -609,3 +609,172 @@ def test_migrate_leaves_a_row_rewritten_meanwhile_as_it_is(
     art = rows_of(scratch, [art_id])[art_id]
     assert art.content is None and art.key != saving[0] and not configured.exists(saving[0])
     assert artifacts.artifact_bytes(art) == b"new checkpoint"
+
+
+# --- retention ----------------------------------------------------------------------------------
+
+
+def finished_job(
+    db: Any, *, restarts: int = 2, days_ago: float = 0, cancel: bool = False, owner: str = "o"
+) -> Any:
+    """A job through the state machine, each run with its recordings and a real (tiny) policy;
+    `cancel`: its last run is cancelled, so the job is, and files no case result."""
+    from datetime import timedelta
+
+    from app.db import utcnow
+    from app.jobs import runs as job_runs
+    from app.jobs import service as jobs
+    from app.jobs.schemas import JobIn
+    from tests.test_act import METRICS
+    from tests.test_export import tiny, trained
+    from worker.recording import EpisodeFiles, store_episode
+
+    job = jobs.create_job(
+        db,
+        JobIn(
+            preset="formation-5",
+            algorithm="crl_cbam",
+            hyperparameters=tiny("crl_cbam"),
+            budget={"env_steps": 200},
+            restarts=restarts,
+        ).submission(),
+        owner=owner,
+    )
+    job.cancel_requested = cancel
+    for i, run in enumerate(job.runs):
+        assert job_runs.claim_run(db, run.id, "w") is not None
+        files = EpisodeFiles(os.urandom(500), {"png": os.urandom(100), "svg": b"<svg/>"})
+        store_episode(db, files, job.id, run.id)
+        last = i == len(job.runs) - 1
+        job_runs.finish_run(
+            db,
+            run,
+            "cancelled" if cancel and last else "succeeded",
+            metrics=METRICS,
+            curve=[],
+            policy_blob=trained("crl_cbam"),
+            wall_s=1.0,
+            env_steps=200,
+            worker="w",
+        )
+    db.flush()
+    db.refresh(job)
+    job.created_at = utcnow() - timedelta(days=days_ago)
+    db.flush()
+    return job
+
+
+def run_with_checkpoint(db: Any, status: str | None) -> tuple[Any, str]:
+    """A run holding a checkpoint in the store, then finished with `status` (None: running)."""
+    from app.jobs import runs as job_runs
+    from app.jobs import service as jobs
+    from app.jobs.schemas import JobIn
+    from tests.test_export import tiny
+
+    job = jobs.create_job(
+        db,
+        JobIn(
+            preset="formation-5",
+            algorithm="crl_cbam",
+            hyperparameters=tiny("crl_cbam"),
+            budget={"env_steps": 200},
+            restarts=1,
+        ).submission(),
+        owner="o",
+    )
+    run = job.runs[0]
+    assert job_runs.claim_run(db, run.id, "w") is not None
+    art = save(db, b"resumable state", kind=ArtifactKind.CHECKPOINT, run_id=run.id)
+    run.checkpoint_id = art.id
+    db.flush()
+    if status is not None:
+        job_runs.finish_run(db, run, status, error="boom", worker="w")
+    db.flush()
+    assert art.key is not None
+    return run, art.key
+
+
+def kinds_left(db: Any, run_id: str) -> set[str]:
+    return artifacts.artifact_kinds(db, run_id)
+
+
+def test_retention_keeps_what_cases_and_results_point_to(
+    configured: ArtifactStore, db: Any
+) -> None:
+    from app.artifacts.retention import prune
+    from app.models import PolicyRecord
+
+    old = finished_job(db, days_ago=40)  # a case's result: its best restart is shown there
+    cancelled = finished_job(db, days_ago=40, cancel=True)  # no case points to it
+    recent = finished_job(db, days_ago=1)
+    failed, failed_key = run_with_checkpoint(db, "failed")
+    running, running_key = run_with_checkpoint(db, None)
+    db.commit()
+    assert old.status == "succeeded" and cancelled.status == "cancelled"
+    objects = {
+        a.id: a.key
+        for a in db.query(Artifact).filter(
+            Artifact.job_id.in_([old.id, cancelled.id, recent.id, failed.job_id, running.job_id])
+        )
+    }
+    policies = {p.artifact_id for p in db.query(PolicyRecord)}
+
+    # No retention set: only the checkpoint of the run that is over goes.
+    counts = prune(db)
+    assert counts["checkpoint"] >= 1 and counts["episode"] == counts["picture"] == 0
+    assert not configured.exists(failed_key) and configured.exists(running_key)
+    db.refresh(failed)
+    db.refresh(running)
+    assert failed.checkpoint_id is None and running.checkpoint_id is not None
+
+    counts = prune(db, retention_days=30)
+    best = db.get(PolicyRecord, old.result["policy_id"]).run_id
+    other = next(r.id for r in old.runs if r.id != best)
+    recordings = {"episode", "picture"}
+    assert recordings <= kinds_left(db, best)  # the case points to it
+    assert not recordings & kinds_left(db, other)  # the same job's other restart: pruned
+    assert all(not recordings & kinds_left(db, r.id) for r in cancelled.runs)
+    assert all(recordings <= kinds_left(db, r.id) for r in recent.runs)  # not old enough
+    assert counts["episode"] == 1 + 2 and counts["picture"] == 2 * (1 + 2)
+    # Policies stay, every one, with their objects; so does every object a row still names.
+    left = {a.id: a.key for a in db.query(Artifact)}
+    assert policies <= set(left)
+    for art_id, key in objects.items():
+        assert configured.exists(key) == (art_id in left), art_id
+    assert all(artifacts.artifact_bytes(db.get(Artifact, p)) for p in policies)
+
+
+def test_beat_prunes_once_per_tick_and_the_command_prunes_now(
+    configured: ArtifactStore, scratch: str
+) -> None:
+    from sqlalchemy.orm import Session
+
+    from app.db import engine_for
+    from app.queue import PRUNE_ARTIFACTS, celery_app
+    from app.settings import get_settings
+    from worker import tasks
+
+    schedule = celery_app().conf.beat_schedule
+    assert any(entry["task"] == PRUNE_ARTIFACTS for entry in schedule.values())
+    routes = celery_app().conf.task_routes
+    assert routes[PRUNE_ARTIFACTS]["queue"] == get_settings().housekeeping_queue
+
+    # The task on the test database, committed (as beat's worker runs it).
+    from sqlalchemy import delete
+
+    from app.db import session_factory
+    from app.models import ScheduleTick
+
+    with session_factory()() as s, s.begin():
+        s.execute(delete(ScheduleTick).where(ScheduleTick.name == "prune_artifacts"))
+        run, key = run_with_checkpoint(s, "failed")
+    counts = tasks.prune_artifacts()
+    assert counts["checkpoint"] >= 1 and not configured.exists(key)
+    assert tasks.prune_artifacts() == {}  # this hour's tick is claimed
+
+    # The command, on a database of its own.
+    with Session(engine_for(scratch)) as s, s.begin():
+        _, key = run_with_checkpoint(s, "cancelled")
+    res = cogrl("artifacts", "prune", "--days", "30", "--database-url", scratch)
+    assert res.exit_code == 0 and "pruned" in res.output, res.output
+    assert not configured.exists(key)

@@ -84,3 +84,32 @@ def migrate(
     )
     if refused:
         raise typer.Exit(1)
+
+
+@artifacts.command("prune")
+def prune(
+    days: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0, help="recordings of jobs older than this go (default COGRL_RETENTION_DAYS)"
+        ),
+    ] = None,
+    database_url: UrlOpt = None,
+) -> None:
+    """Delete what the store no longer keeps: finished runs' checkpoints, and with a retention
+    (--days or COGRL_RETENTION_DAYS) old jobs' episodes, pictures and attention maps that no
+    case points to. Policies are kept."""
+    from app.artifacts import retention
+    from app.settings import get_settings
+
+    keep_days = days if days is not None else get_settings().retention_days
+    with Session(_engine(database_url), expire_on_commit=False) as session:
+        counts = retention.prune(session, retention_days=keep_days)
+    size = counts.pop("bytes")
+    console.print(
+        "pruned "
+        + ", ".join(f"{n} {kind}" for kind, n in counts.items())
+        + f" ({size / 2**20:.1f} MiB)"
+        + ("" if keep_days is not None else "; recordings kept (no retention set)"),
+        highlight=False,
+    )

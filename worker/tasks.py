@@ -9,6 +9,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app import queue
+from app.artifacts import retention
 from app.db import db_now, session_factory
 from app.errors import TRANSIENT_DB_ERRORS
 from app.jobs import runs as job_runs
@@ -16,6 +17,8 @@ from app.jobs import service as jobs
 from app.models import PolicyRecord, RunStatus
 from app.queue import (
     EXPORT_POLICY,
+    PRUNE_ARTIFACTS,
+    PRUNE_INTERVAL_S,
     REAP,
     SELF_LEARNING_ADVANCE,
     SELF_LEARNING_START,
@@ -63,6 +66,25 @@ def export_policy(policy_id: str) -> str:
         outcome = convert_policy(session, policy)
     log.info("export of policy %s: %s", policy_id, outcome)
     return outcome
+
+
+@app.task(name=PRUNE_ARTIFACTS, ignore_result=True)
+def prune_artifacts() -> dict[str, int]:
+    """Beat: delete the artifacts no longer kept (finished runs' checkpoints; with
+    COGRL_RETENTION_DAYS, old jobs' recordings that no case points to), once per tick."""
+    with session_factory()() as session:
+        if not claim_ticks(
+            session,
+            "prune_artifacts",
+            PRUNE_INTERVAL_S,
+            claimed_by=job_runs.worker_name(),
+            catch_up=1,
+        ):
+            return {}
+        counts = retention.prune(session, retention_days=get_settings().retention_days)
+    if any(counts.values()):
+        log.info("artifacts pruned: %s", counts)
+    return counts
 
 
 @app.task(name=SELF_LEARNING_START, ignore_result=True)
