@@ -778,3 +778,107 @@ def test_beat_prunes_once_per_tick_and_the_command_prunes_now(
     res = cogrl("artifacts", "prune", "--days", "30", "--database-url", scratch)
     assert res.exit_code == 0 and "pruned" in res.output, res.output
     assert not configured.exists(key)
+
+
+# --- a job through real processes, on each store ------------------------------------------------
+
+
+def stack_env(kind: str, url: str | None) -> dict[str, str]:
+    """A stack's store: the file store under its own data directory, or a prefix of moto's
+    bucket (the API and the worker reach it over HTTP, as they would a real service)."""
+    if kind == "file":
+        return {"COGRL_ARTIFACT_STORE": "file"}
+    return settings_env(kind, Path("."), url)
+
+
+def store_of(kind: str, env: dict[str, str]) -> ArtifactStore:
+    """The store a stack writes to, seen from the test."""
+    if kind == "file":
+        return FileStore(Path(env["COGRL_DATA_DIR"]).resolve() / "artifacts")
+    bucket, _, prefix = env["COGRL_ARTIFACT_STORE"].removeprefix("s3://").partition("/")
+    return S3Store(bucket, prefix, endpoint_url=env["COGRL_S3_ENDPOINT_URL"], **KEYS)
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("kind", ["file", "s3"])
+def test_a_job_keeps_its_files_in_the_store_and_they_download_whole_or_in_part(
+    kind: str, tmp_path: Path, request: pytest.FixtureRequest
+) -> None:
+    import hashlib
+
+    import httpx
+    from sqlalchemy import select
+    from sqlalchemy.orm import Session
+
+    from app.db import engine_for
+    from app.models import PolicyRecord, Run
+    from tests.conftest import TINY_HP, new_stack, wait_for
+
+    url = request.getfixturevalue("moto_url") if kind == "s3" else None
+    with new_stack(tmp_path, **stack_env(kind, url)) as stack:
+        stack.start_api()
+        stack.start_worker()
+        store = store_of(kind, stack.env)
+        body = {
+            "preset": "formation-5",
+            "algorithm": "crl_cbam",  # named: no target, so it trains its whole budget
+            "hyperparameters": TINY_HP,
+            "budget": {"env_steps": 4000},
+            "restarts": 1,
+            "eval_episodes": 3,
+        }
+        resp = httpx.post(f"{stack.url}/v1/jobs", json=body, timeout=30)
+        assert resp.status_code == 202, resp.text
+        job_id = resp.json()["id"]
+        engine = engine_for(stack.env["DATABASE_URL"])
+
+        # While it trains, its checkpoints land in the store, each save under a key of its own.
+        seen: dict[str, bool] = {}
+
+        def watch() -> bool:
+            with Session(engine) as s:
+                run = s.scalar(select(Run).where(Run.job_id == job_id))
+                art = s.get(Artifact, run.checkpoint_id) if run and run.checkpoint_id else None
+                if art is not None and art.key is not None and art.key not in seen:
+                    assert art.content is None and art.kind == "checkpoint"
+                    seen[art.key] = store.exists(art.key)
+                return run is not None and run.status in ("succeeded", "failed", "cancelled")
+
+        wait_for(watch, 300, 0.05, "the run to finish")
+        job = httpx.get(f"{stack.url}/v1/jobs/{job_id}", timeout=10).json()
+        assert job["status"] == "succeeded", (job["error"], stack.log("worker")[-3000:])
+        assert seen and any(seen.values()), seen  # saved into the store while it trained
+        assert not any(store.exists(k) for k in seen)  # each replaced one went, and the last too
+
+        policy_id = job["result"]["policy_id"]
+        with Session(engine) as s:
+            policy = s.get(PolicyRecord, policy_id)
+            assert policy is not None
+            rows = {
+                "checkpoint": s.get(Artifact, policy.artifact_id),
+                "episode": artifacts.newest_run_artifact(s, policy.run_id, ArtifactKind.EPISODE),
+                "trajectory.png": artifacts.newest_run_artifact(
+                    s, policy.run_id, ArtifactKind.PICTURE, "image/png"
+                ),
+                "export?format=onnx": artifacts.newest_run_artifact(
+                    s, policy.run_id, ArtifactKind.ONNX
+                ),
+            }
+            assert s.scalar(select(Artifact.id).where(Artifact.content.is_not(None))) is None
+            kinds = {a.kind for a in s.scalars(select(Artifact).where(Artifact.job_id == job_id))}
+        assert "checkpoint" not in kinds and {"policy", "episode", "picture", "onnx"} <= kinds
+        for path, art in rows.items():
+            assert art is not None and art.key is not None and art.content is None, path
+            data = store.get(art.key)
+            assert hashlib.sha256(data).hexdigest() == art.sha256 and len(data) == art.size
+            got = httpx.get(f"{stack.url}/v1/policies/{policy_id}/{path}", timeout=30)
+            assert got.status_code == 200 and got.content == data, path  # byte for byte
+            assert got.headers["accept-ranges"] == "bytes" and got.headers["etag"] == art.sha256
+            part = httpx.get(
+                f"{stack.url}/v1/policies/{policy_id}/{path}",
+                headers={"Range": "bytes=5-104"},
+                timeout=30,
+            )
+            assert part.status_code == 206 and part.content == data[5:105], path
+            assert part.headers["content-range"] == f"bytes 5-104/{len(data)}"
+        engine.dispose()
