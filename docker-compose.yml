@@ -1,7 +1,10 @@
-# Multi-host style deployment: PostgreSQL, Redis, the API, N workers, beat, Flower.
-#   COGRL_SECRET_KEY=... FLOWER_BASIC_AUTH=user:password docker compose up --scale worker=4
+# Multi-host style deployment: PostgreSQL, Redis, MinIO, the API, N workers, beat, Flower.
+#   COGRL_SECRET_KEY=... FLOWER_BASIC_AUTH=user:password MINIO_ROOT_PASSWORD=... \
+#     docker compose up --scale worker=4
 #   docker compose run --rm api cogrl keys create --scope submit   # the API needs keys in production
-# Artifacts (checkpoints, policies, episodes) live in PostgreSQL, so workers need no shared volume.
+# Artifacts (checkpoints, policies, episodes, exports) live in MinIO's bucket, their keys, sizes and
+# hashes in PostgreSQL, so workers need no shared volume. A deployment that has artifacts in
+# PostgreSQL from before moves them once: docker compose run --rm api cogrl artifacts migrate
 x-cogrl: &cogrl
   build: .
   image: cogrl:latest
@@ -11,9 +14,19 @@ x-cogrl: &cogrl
     DATABASE_URL: postgresql+psycopg://cogrl:${POSTGRES_PASSWORD:-cogrl}@postgres:5432/cogrl
     BROKER_URL: redis://redis:6379/0
     COGRL_DATA_DIR: /var/lib/cogrl
+    # The artifact store: MinIO's bucket, made by minio-bucket below. cogrl uses MinIO's root
+    # user here; give it a user of its own, limited to the bucket, where others share MinIO.
+    COGRL_ARTIFACT_STORE: s3://cogrl-artifacts/cogrl
+    COGRL_S3_ENDPOINT_URL: http://minio:9000
+    COGRL_S3_REGION: us-east-1
+    COGRL_S3_ACCESS_KEY_ID: ${MINIO_ROOT_USER:-cogrl}
+    COGRL_S3_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD (8 characters or more)}
+    # Set, old runs' episodes and pictures go after that many days (docs/guide.md, "Artifacts").
+    # COGRL_RETENTION_DAYS: 90
   depends_on:
     postgres: {condition: service_healthy}
     redis: {condition: service_healthy}
+    minio-bucket: {condition: service_completed_successfully}
   restart: unless-stopped
 
 services:
@@ -32,6 +45,36 @@ services:
     command: ["redis-server", "--appendonly", "yes"]
     volumes: [redisdata:/data]
     healthcheck: {test: ["CMD", "redis-cli", "ping"], interval: 5s, retries: 20}
+
+  # S3-compatible object store for the artifacts, on the compose network only (not published).
+  # MinIO publishes its images on quay.io; pin the release your registry serves (MINIO_IMAGE).
+  minio:
+    image: ${MINIO_IMAGE:-quay.io/minio/minio:RELEASE.2025-04-22T22-12-26Z}
+    command: ["server", "/data"]
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-cogrl}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD (8 characters or more)}
+    volumes: [miniodata:/data]
+    restart: unless-stopped
+
+  # One shot: waits for MinIO and makes the bucket (again harmlessly on every start).
+  minio-bucket:
+    image: ${MC_IMAGE:-quay.io/minio/mc:RELEASE.2025-04-16T18-13-26Z}
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-cogrl}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD (8 characters or more)}
+    entrypoint: ["/bin/sh", "-c"]
+    command:
+      - |
+        set -e
+        for i in $$(seq 60); do
+          mc alias set local http://minio:9000 "$$MINIO_ROOT_USER" "$$MINIO_ROOT_PASSWORD" >/dev/null 2>&1 && break
+          sleep 1
+        done
+        mc mb --ignore-existing local/cogrl-artifacts
+    depends_on:
+      minio: {condition: service_started}
+    restart: "no"
 
   migrate:
     <<: *cogrl
@@ -76,3 +119,4 @@ services:
 volumes:
   pgdata:
   redisdata:
+  miniodata:
