@@ -4,6 +4,9 @@ worker on first request, and `cogrl export` (one policy, or --all) does the same
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -21,6 +24,25 @@ from tests.conftest import Stack, wait_for
 from tests.test_export import tiny
 
 pytestmark = pytest.mark.e2e
+
+
+@contextmanager
+def settings_of(**env: str) -> Iterator[None]:
+    """This process's settings read with `env` set; put back (environment, then cache) after."""
+    from app.settings import get_settings
+
+    saved = {name: os.environ.get(name) for name in env}
+    os.environ.update(env)
+    get_settings.cache_clear()
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+        get_settings.cache_clear()
 
 
 def drop_exports(stack: Stack, run_id: str) -> None:
@@ -116,7 +138,10 @@ def test_export_act_and_conversion_live(stack: Stack, tmp_path: Path) -> None:
 
     drop_exports(stack, policy["run_id"])
     runner = CliRunner()
-    res = runner.invoke(cli, ["export", "--all", "--database-url", stack.env["DATABASE_URL"]])
+    # --database-url names the stack's database; its artifact store is the one under the
+    # stack's data directory, which this process's settings must name too.
+    with settings_of(COGRL_DATA_DIR=stack.env["COGRL_DATA_DIR"]):
+        res = runner.invoke(cli, ["export", "--all", "--database-url", stack.env["DATABASE_URL"]])
     assert res.exit_code == 0 and f"policy {pid}: exported" in res.output, res.output
     target = tmp_path / "p.onnx"
     res = runner.invoke(
