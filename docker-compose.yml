@@ -21,7 +21,7 @@ x-cogrl: &cogrl
     COGRL_S3_REGION: us-east-1
     COGRL_S3_ACCESS_KEY_ID: ${MINIO_ROOT_USER:-cogrl}
     COGRL_S3_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD (8 characters or more)}
-    # Set, old runs' episodes and pictures go after that many days (docs/guide.md, "Artifacts").
+    # Set, old runs' episodes and pictures go after that many days (docs/guide.md, "Artifacts: ...").
     # COGRL_RETENTION_DAYS: 90
   depends_on:
     postgres: {condition: service_healthy}

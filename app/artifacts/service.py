@@ -1,7 +1,7 @@
 """What a run stores: policies, checkpoints, episodes, pictures and exports. Their bytes are
 objects in the artifact store (app/artifacts/store.py), each under a key used once; the
 `artifacts` row keeps the key, kind, size and sha256 (docs/decisions.md, "Artifacts live in an
-object store").
+object store; their rows in PostgreSQL").
 
 Writing: `save_artifact` puts the bytes under a new key, then points a row at it. The row's
 change and the objects agree at every commit: an object written in a transaction that does not
