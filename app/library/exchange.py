@@ -17,7 +17,6 @@ case's incumbent is that policy here too (for warm starts and the champion alias
 from __future__ import annotations
 
 import base64
-import hashlib
 import json
 from collections.abc import Iterable, Iterator
 from datetime import datetime
@@ -26,7 +25,8 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.artifacts.service import ArtifactKind, save_artifact
+from app.artifacts.service import ArtifactCorrupt, ArtifactKind, artifact_bytes, save_artifact
+from app.artifacts.store import ObjectMissing
 from app.db import utcnow
 from app.library import warm_start as warm_starts
 from app.library.curation import events
@@ -82,15 +82,18 @@ class ExportError(ValueError):
 def _policy_member(session: Session, policy: PolicyRecord) -> dict[str, Any]:
     """A case line's `policy`: the policy and its file, read alone (not kept in the session, so an
     export holds one file at a time)."""
-    content, stored = session.execute(
-        select(Artifact.content, Artifact.sha256).where(Artifact.id == policy.artifact_id)
-    ).one()
-    digest = hashlib.sha256(content).hexdigest()
-    if digest != stored:
+    art = session.get(Artifact, policy.artifact_id)
+    if art is None:  # its artifact_id is a foreign key: only a concurrent delete gets here
+        raise ExportError(f"policy {policy.id} ({policy.name} v{policy.version}): no file")
+    try:
+        content = artifact_bytes(art)  # checked against the sha256 it was written with
+    except (ArtifactCorrupt, ObjectMissing) as exc:
         raise ExportError(
-            f"policy {policy.id} ({policy.name} v{policy.version}): its stored file hashes to "
-            f"{digest}, its row says {stored}; not exported"
-        )
+            f"policy {policy.id} ({policy.name} v{policy.version}): {exc}; not exported"
+        ) from exc
+    finally:
+        session.expunge(art)  # one file at a time in memory, whatever the library's size
+    digest = art.sha256
     return {
         "id": policy.id,
         "name": policy.name,
