@@ -565,18 +565,18 @@ def test_migrate_moves_old_rows_into_the_store_and_back(
     with Session(engine_for(scratch)) as s:  # PostgreSQL holds no artifact bytes
         assert s.scalar(select(func.count()).where(Artifact.content.is_not(None))) == 0
 
-    # Below 0013 the rows must hold their bytes: the downgrade refuses until --reverse.
+    # Below 0014 the rows must hold their bytes: the downgrade refuses until --reverse.
     cfg = Config(str(ROOT / "alembic.ini"))
     cfg.attributes["url"] = scratch
     with pytest.raises(RuntimeError, match="cogrl artifacts migrate --reverse"):
-        command.downgrade(cfg, "0012")
+        command.downgrade(cfg, "0013")
     keys = [a.key for a in rows.values()]
     res = cogrl("artifacts", "migrate", "--reverse", "--batch", "2", "--database-url", scratch)
     assert res.exit_code == 0 and "5 artifact(s)" in res.output, res.output
     rows = rows_of(scratch, ids)
     assert all(a.key is None and bytes(a.content or b"") == before[i] for i, a in rows.items())
     assert not any(configured.exists(k) for k in keys if k)  # the objects went after the commit
-    command.downgrade(cfg, "0012")
+    command.downgrade(cfg, "0013")
     command.upgrade(cfg, "head")
     assert {i: artifacts.artifact_bytes(a) for i, a in rows_of(scratch, ids).items()} == before
 

@@ -23,6 +23,8 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from typer.testing import CliRunner
 
+from app.artifacts.moving import to_rows
+from app.artifacts.service import artifact_bytes
 from app.auth import keys
 from app.auth.service import Principal
 from app.db import engine_for, utcnow
@@ -330,7 +332,7 @@ def test_export_with_weights_then_import_into_a_fresh_database(
         here = {p.name: p for p in s.scalars(select(PolicyRecord))}
         assert set(here) == {"formation-5", "seven-pilot"}
         for p in here.values():
-            assert s.get(Artifact, p.artifact_id).content == blob  # byte for byte
+            assert artifact_bytes(s.get(Artifact, p.artifact_id)) == blob  # byte for byte
             assert s.get(Job, p.job_id).purpose == "imported"
         moved = here["seven-pilot"]
         assert (moved.version, moved.tags, moved.published_by) == (
@@ -388,6 +390,9 @@ def test_migration_0013_names_and_numbers_the_policies_it_finds(blob: bytes) -> 
             policy_access.set_tags(made[0], ["gone"])
             s.flush()
             made_ids = [p.id for p in made]
+        with Session(engine) as s, s.begin():  # below 0014 the rows hold their bytes
+            moved, _ = to_rows(s, 100)
+            assert moved.moved == len(made_ids) and not moved.refused
         command.downgrade(cfg, "0012")
         command.upgrade(cfg, "head")
         with Session(engine) as s, s.begin():

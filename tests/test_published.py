@@ -250,7 +250,7 @@ def test_migration_0010_publishes_the_services_chains_from_their_cold_roots(blob
 
             def made(purpose: str, start: PolicyRecord | None, owner: str | None = None) -> str:
                 job = service_job(s, purpose, start, owner)
-                # Bytes in the row, as written before the store: a downgrade below 0013 needs
+                # Bytes in the row, as written before the store: a downgrade below 0014 needs
                 # them there (`cogrl artifacts migrate --reverse`).
                 art = Artifact(
                     kind="policy",
