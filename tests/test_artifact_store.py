@@ -422,7 +422,7 @@ def test_a_range_header_that_is_not_one_byte_range_is_ignored(served: Any, db: A
 
 
 def test_parse_range() -> None:
-    from app.artifacts.downloads import Unsatisfiable, parse_range
+    from app.downloads import Unsatisfiable, parse_range
 
     assert parse_range(None, 10) is None and parse_range("", 10) is None
     assert parse_range("bytes=2-5", 10) == (2, 6)

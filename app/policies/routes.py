@@ -13,10 +13,10 @@ from pydantic import AfterValidator, BaseModel, Field
 from sqlalchemy import select
 
 from app import queue
-from app.artifacts.downloads import RANGE_RESPONSES, download
 from app.artifacts.service import ArtifactKind, artifact_bytes, newest_run_artifact
 from app.auth.service import Admin, Principal, Reader, Submitter
 from app.deps import Cursor, Limit, Offset, SessionDep
+from app.downloads import RANGE_RESPONSES, download
 from app.errors import Conflict, NotFound
 from app.http_errors import (
     AUTH_RESPONSES,
@@ -38,7 +38,7 @@ from sim.observation import version_mismatch
 router = APIRouter(
     prefix="/v1/policies", tags=["policies"], responses={**AUTH_RESPONSES, **NOT_FOUND}
 )
-# Downloads stream from the artifact store and answer byte ranges (app/artifacts/downloads.py).
+# Downloads stream from the artifact store and answer byte ranges (app/downloads.py).
 RangeHeader = Annotated[
     str | None,
     Header(alias="Range", description="`bytes=a-b` (or `a-`, `-n`): only those bytes, 206"),
