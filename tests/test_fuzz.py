@@ -63,7 +63,7 @@ expected-statuses = ["2xx", "3xx", "401", "403", "404", "409", "413", "429", "5x
 expected-statuses = ["400", "401", "403", "404", "405", "406", "409", "413", "415", "422", "428", "429", "5xx"]
 
 [[operations]]
-include-operation-id-regex = "^(submit_job|recommend|act_policy|start_self_learning_cycle|list_jobs|list_cases|list_case_results|list_self_learning_cycles)$"
+include-operation-id-regex = "^(submit_job|recommend|act_policy|start_self_learning_cycle|list_jobs|list_cases|list_case_results|list_self_learning_cycles|list_policies)$"
 checks.positive_data_acceptance.expected-statuses = ["2xx", "3xx", "401", "403", "404", "409", "413", "422", "429", "5xx"]
 """
 

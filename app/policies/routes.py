@@ -9,7 +9,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Header, HTTPException, Query, Response, status
 from fastapi.responses import JSONResponse
-from pydantic import AfterValidator, BaseModel, Field
+from pydantic import AfterValidator, BaseModel, Field, WithJsonSchema
 from sqlalchemy import select
 
 from app import queue
@@ -90,8 +90,16 @@ def _word(check: Callable[[str], str | None]) -> AfterValidator:
     return AfterValidator(validate)
 
 
-PolicyName = Annotated[str, _word(policy_access.name_problem)]
-Tag = Annotated[str, _word(policy_access.tag_problem)]
+def _word_schema(most: int) -> WithJsonSchema:
+    # The rule as JSON Schema states it, for clients and schemathesis; the check itself is the
+    # service's, whose message says what is wrong.
+    return WithJsonSchema(
+        {"type": "string", "minLength": 1, "maxLength": most, "pattern": policy_access.WORD_PATTERN}
+    )
+
+
+PolicyName = Annotated[str, _word(policy_access.name_problem), _word_schema(policy_access.NAME_MAX)]
+Tag = Annotated[str, _word(policy_access.tag_problem), _word_schema(policy_access.TAG_MAX)]
 
 
 class PolicyPatch(Strict):
