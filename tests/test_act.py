@@ -194,6 +194,7 @@ def test_bad_input_is_refused_naming_what_is_wrong(keyed: TestClient, db: Any) -
     body8, _ = pz_body(1, "containment-8")
     refused(body8, "exactly n = 5", "got n = 8")  # maddpg's actors are per agent
     refused({}, "exactly one of observations and state")
+    refused({"observations": [{}]}, "observations.0", "at least 1")  # no agent: was a 500
     refused(
         {"state": {"positions": [[[0.0, 0.0]] * 5], "landmarks": [[[0.0, 0.0]]], "t": [1, 2]}},
         "state.t",

@@ -114,7 +114,7 @@ class WorldStateIn(Strict):
 
 
 class ActIn(Strict):
-    observations: list[dict[str, AgentObsIn]] | None = Field(
+    observations: list[Annotated[dict[str, AgentObsIn], Field(min_length=1)]] | None = Field(
         None,
         min_length=1,
         description="one PettingZoo observation dict per environment: agent_0 .. agent_{n-1}",
@@ -241,6 +241,8 @@ def _agents(n: int) -> list[str]:
 
 def from_observations(batch: list[dict[str, AgentObsIn]]) -> Obs:
     n = len(batch[0])
+    if n == 0:  # a team of none: nothing to act for (the model would fail on an empty axis)
+        raise InvalidField(("observations", 0), "an environment needs at least one agent, agent_0")
     names = _agents(n)
     for b, env in enumerate(batch):
         if sorted(env, key=_agent_order) != names:
