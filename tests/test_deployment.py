@@ -71,8 +71,12 @@ def test_a_real_worker_sends_the_events_flower_shows(tmp_path: Path) -> None:
                     )
                 )
         kinds = [e["type"] for e in seen if e.get("uuid") == task.id]
-        assert kinds[:1] == ["task-sent"] and "task-succeeded" in kinds, (kinds, s.log("worker"))
-        assert {"task-received", "task-started"} <= set(kinds)
+        # Every kind, in no set order: the sender's task-sent and the worker's events go out on
+        # connections of their own, and a quick worker's task-received can arrive first.
+        assert {"task-sent", "task-received", "task-started", "task-succeeded"} <= set(kinds), (
+            kinds,
+            s.log("worker"),
+        )
         received = next(
             e for e in seen if e.get("uuid") == task.id and e["type"] == "task-received"
         )
