@@ -14,7 +14,10 @@ from __future__ import annotations
 
 import asyncio
 import os
+import re
 import secrets
+import shutil
+import subprocess
 import time
 import uuid
 from collections.abc import Awaitable, Callable
@@ -82,6 +85,54 @@ async def load(
     return Result(name, clients, len(latencies), errors, clock.wall_s, latencies)
 
 
+# wrk's --latency distribution, e.g. "     50%    1.21ms", and its summary lines.
+_WRK_PCT = re.compile(r"^\s*(50|99)%\s+([\d.]+)(us|ms|s)\s*$", re.M)
+_WRK_UNIT_MS = {"us": 1e-3, "ms": 1.0, "s": 1e3}
+
+
+@dataclass
+class Compiled:
+    """One row of wrk, the compiled load generator: it shares the cores too, but spends far less
+    of them per request than the Python one, so its ceiling is nearer the server's."""
+
+    name: str
+    clients: int
+    rate: float
+    p50_ms: float
+    p99_ms: float
+    errors: int
+
+
+def wrk(name: str, url: str, clients: int, headers: dict[str, str]) -> Compiled | None:
+    """`wrk` on one URL for SECONDS (None when it is not installed: `apt-get install wrk`)."""
+    exe = shutil.which("wrk")
+    if exe is None:
+        return None
+    argv = [exe, "--latency", f"-t{min(clients, 2)}", f"-c{clients}", f"-d{SECONDS:.0f}s", url]
+    for k, v in headers.items():
+        argv += ["-H", f"{k}: {v}"]
+    return parse_wrk(
+        name, clients, subprocess.run(argv, capture_output=True, text=True, check=True).stdout
+    )
+
+
+def parse_wrk(name: str, clients: int, out: str) -> Compiled:
+    """A row from wrk's report: requests/s, the 50th and 99th latency percentiles, and every
+    answer that was not 2xx or 3xx plus every socket error, as errors."""
+    pct = {q: float(v) * _WRK_UNIT_MS[u] for q, v, u in _WRK_PCT.findall(out)}
+    rate = re.search(r"Requests/sec:\s+([\d.]+)", out)
+    bad = re.search(r"Non-2xx or 3xx responses:\s+(\d+)", out)
+    socket_errors = sum(int(n) for n in re.findall(r"(?:connect|read|write|timeout) (\d+)", out))
+    return Compiled(
+        name,
+        clients,
+        float(rate.group(1)) if rate else 0.0,
+        pct.get("50", float("nan")),
+        pct.get("99", float("nan")),
+        (int(bad.group(1)) if bad else 0) + socket_errors,
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     args = report.parser(__doc__).parse_args(argv)
     import psycopg
@@ -145,6 +196,18 @@ def main(argv: list[str] | None = None) -> None:
             return results
 
         results = asyncio.run(run_all())
+        # The same reads by the compiled generator, one client and many: a GET with one database
+        # read (and the key's check) beside the bare route, measured in the same run.
+        one_job = f"{api_url}/v1/jobs/{accepted[0]}"
+        compiled = [
+            row
+            for clients in (1, *CLIENTS)
+            for row in (
+                wrk("ceiling GET /ping", ceiling_url + "/ping", clients, {}),
+                wrk("read GET /v1/jobs/{id}", one_job, clients, headers),
+            )
+            if row is not None
+        ]
         time.sleep(1)
         with psycopg.connect(url.replace("+psycopg", "")) as conn:
             jobs = conn.execute("SELECT count(*), count(DISTINCT id) FROM jobs").fetchone()
@@ -193,6 +256,32 @@ def main(argv: list[str] | None = None) -> None:
     head = ("what", "clients", "requests/s", "p50 ms", "p99 ms", "errors")
     lines += report.table(head, rows, "lrrrrr")
     lines += ["", f"Counted afterwards: {check}.", ""]
+    if compiled:
+        bare = {c.clients: c for c in compiled if c.name.startswith("ceiling")}
+        lines += [
+            "The same reads with wrk (a compiled load generator, 2 threads, on the same cores), "
+            "beside the bare route in the same run:",
+            "",
+        ]
+        lines += report.table(
+            ("what", "clients", "requests/s", "p50 ms", "p99 ms", "errors", "of the bare route"),
+            [
+                (
+                    c.name,
+                    c.clients,
+                    f"{c.rate:.0f}",
+                    f"{c.p50_ms:.2f}",
+                    f"{c.p99_ms:.2f}",
+                    c.errors,
+                    f"{c.rate / bare[c.clients].rate:.2f}" if c.clients in bare else "",
+                )
+                for c in compiled
+            ],
+            "lrrrrrr",
+        )
+        lines.append("")
+    else:
+        lines += ["wrk is not installed (`apt-get install wrk`): no compiled-generator rows.", ""]
     report.publish("api", "\n".join(lines), write_docs=not args.no_write)
     if lost or duplicated:
         raise SystemExit(f"FAILED: {check}")
