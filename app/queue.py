@@ -246,12 +246,11 @@ def held_runs() -> Held | None:
     if not url.startswith(("redis://", "rediss://")):
         return None
     import redis
-    from kombu.transport.redis import PRIORITY_STEPS, Channel
+    from kombu.transport.redis import Channel
 
     client = redis.Redis.from_url(url, socket_connect_timeout=2, socket_timeout=5)
     for name in settings.run_queues:
-        for pri in PRIORITY_STEPS:
-            key = name if not pri else f"{name}{Channel.sep}{pri}"
+        for key in _redis_keys(name):
             for raw in client.lrange(key, 0, -1):
                 run_id = _run_id_of(json.loads(raw))
                 if run_id:
@@ -271,6 +270,14 @@ def held_runs() -> Held | None:
     return held
 
 
+def _redis_keys(queue: str) -> list[str]:
+    """kombu keeps a Redis queue as a list per priority step: the queue's name, then the name,
+    the separator and the step."""
+    from kombu.transport.redis import PRIORITY_STEPS, Channel
+
+    return [queue if not pri else f"{queue}{Channel.sep}{pri}" for pri in PRIORITY_STEPS]
+
+
 # --- how much is waiting (GET /metrics) --------------------------------------------------
 
 
@@ -282,17 +289,18 @@ def _redis_client(url: str) -> Any:
 
 
 def queue_depths() -> dict[str, int] | None:
-    """Messages waiting in the broker, not yet delivered to a worker, for the training queue
-    (COGRL_QUEUE) and the housekeeping one; None for a broker we cannot look into.
+    """Messages waiting in the broker, not yet delivered to a worker, for the queues runs are
+    sent to (COGRL_QUEUE and its gpu queue) and the housekeeping one; None for a broker we cannot
+    look into.
 
-    On Redis a kombu queue is a list per priority step (the queue's name, then the name, the
-    separator and the step), so the depth is the sum of their lengths, read in one round trip.
+    On Redis the depth is the sum of the lengths of a queue's lists (_redis_keys), read in one
+    round trip.
     Messages a worker holds unacked are not counted: kombu keeps them in one hash for every queue.
     On the embedded filesystem broker a message is a file `<stamp>_<uuid>.<queue>.msg` in the
     queue folder until a worker reads it (and deletes it), so the depth is the count of files.
     """
     settings = get_settings()
-    names = (settings.queue, settings.housekeeping_queue)
+    names = (*settings.run_queues, settings.housekeeping_queue)
     url = settings.broker_url
     if url.startswith("filesystem"):
         folder = settings.broker_dir / "queue"
@@ -302,11 +310,10 @@ def queue_depths() -> dict[str, int] | None:
         return {name: sum(f.endswith(f".{name}.msg") for f in files) for name in names}
     if not url.startswith(("redis://", "rediss://")):
         return None
-    from kombu.transport.redis import PRIORITY_STEPS, Channel
-
     pipe = _redis_client(url).pipeline(transaction=False)
+    keys = {name: _redis_keys(name) for name in names}
     for name in names:
-        for pri in PRIORITY_STEPS:
-            pipe.llen(name if not pri else f"{name}{Channel.sep}{pri}")
+        for key in keys[name]:
+            pipe.llen(key)
     lengths = iter(cast(list[int], pipe.execute()))
-    return {name: sum(next(lengths) for _ in PRIORITY_STEPS) for name in names}
+    return {name: sum(next(lengths) for _ in keys[name]) for name in names}

@@ -184,7 +184,8 @@ def test_queue_depth_is_the_redis_queue(client: TestClient, db: Any) -> None:
     assert held is not None and run_ids <= held.ready  # the messages are in Redis
     after = scrape(client)
     assert value(after, "cogrl_queue_messages", queue=name) - before == 2
-    assert ("cogrl_queue_messages", frozenset({("queue", f"{name}-housekeeping")})) in after
+    for other in (f"{name}-housekeeping", f"{name}-gpu"):  # every queue is scraped, gpu's too
+        assert ("cogrl_queue_messages", frozenset({("queue", other)})) in after
     assert value(after, "cogrl_metrics_source_up", source="broker") == 1
 
 
