@@ -200,9 +200,7 @@ class ValidationError(ApiError):
 
     @property
     def errors(self) -> list[dict[str, Any]]:
-        if self.problem and isinstance(self.problem.get("errors"), list):
-            return list(self.problem["errors"])
-        return list(self.detail) if isinstance(self.detail, list) else []
+        return _field_errors(self.problem, self.detail) or []
 
     @property
     def fields(self) -> list[str]:
@@ -261,6 +259,14 @@ _BY_STATUS: dict[int, type[ApiError]] = {
 }
 
 
+def _field_errors(problem: Mapping[str, Any] | None, detail: Any) -> list[dict[str, Any]] | None:
+    """A 422's field errors: the problem's `errors`, or (from a server older than problem
+    details) its `detail` list; None when it has neither."""
+    if problem is not None and isinstance(problem.get("errors"), list):
+        return list(problem["errors"])
+    return list(detail) if isinstance(detail, list) else None
+
+
 def error_from(response: httpx.Response) -> ApiError:
     """The typed exception for a response with status >= 400."""
     try:
@@ -273,9 +279,7 @@ def error_from(response: httpx.Response) -> ApiError:
         else (body if body is not None else response.text)
     )
     message = body.get("message") if isinstance(body, dict) else None
-    fields = body.get("errors") if isinstance(body, dict) else None
-    if not isinstance(fields, list):
-        fields = detail if isinstance(detail, list) else None
+    fields = _field_errors(body if isinstance(body, dict) else None, detail)
     if not message:
         if fields is not None:
             message = "; ".join(

@@ -200,16 +200,6 @@ def on_device(device: torch.device | None, *arrays: np.ndarray) -> tuple[torch.T
     return tuple(t.to(device, non_blocking=True) for t in tensors)
 
 
-def on_cpu(module: ModuleT) -> ModuleT:
-    """The module itself when its weights are on the CPU, else a copy there: what an export
-    traces (its example inputs are CPU tensors) without moving a network that is training."""
-    import copy
-
-    if all(t.device.type == "cpu" for t in (*module.parameters(), *module.buffers())):
-        return module
-    return copy.deepcopy(module).cpu()
-
-
 def module_device(module: torch.nn.Module) -> torch.device:
     """Where a module's weights are (the CPU for one without any)."""
     for p in module.parameters():
@@ -552,8 +542,7 @@ class TrainingLoop:
             and self.best["env_steps"] != self.env_steps
         ):
             state_dict, kept = self.best["state_dict"], self.best["env_steps"]
-        # The file holds CPU tensors whatever the device (on the CPU these are the tensors).
-        state_dict = {k: v.detach().cpu() for k, v in state_dict.items()}
+        # The file holds CPU tensors whatever the device: write_policy copies them there.
         blob = policy_blob(self.name, hp.model_dump(), spec, state_dict)
         return TrainOutcome(
             blob,

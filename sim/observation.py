@@ -130,6 +130,12 @@ def observe(
     return Obs(grid=grid, vec=vec, adj=adj) if out is None else out
 
 
+def state_dim(spec: ScenarioSpec) -> int:
+    """The width of global_state's rows: 2n + 2m + 2L + 1."""
+    assert spec.n_obstacles is not None  # ScenarioSpec.__post_init__ resolves None
+    return 2 * (spec.n_agents + spec.n_landmarks + spec.n_obstacles) + 1
+
+
 def global_state(spec: ScenarioSpec, state: State) -> np.ndarray:
     """(B, 2n + 2m + 2L + 1) positions over the half map side, and time: for centralised critics."""
     half = spec.map_size / 2

@@ -29,7 +29,7 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils import parallel_to_aec, wrappers
 
 from sim.evaluation import TRAIN_SEED_LIMIT
-from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, global_state
+from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, global_state, state_dim
 from sim.spec import ENV_IDS, ScenarioSpec
 from sim.spec import preset as preset_spec
 from sim.state import N_ACTIONS
@@ -61,7 +61,7 @@ class CogrlParallelEnv(ParallelEnv):
         }
         self._act_spaces = {a: spaces.Discrete(N_ACTIONS) for a in self.possible_agents}
         assert spec.n_obstacles is not None  # ScenarioSpec.__post_init__ resolves None
-        size = 2 * (n + spec.n_landmarks + spec.n_obstacles) + 1
+        size = state_dim(spec)
         self.state_space = spaces.Box(-np.inf, np.inf, (size,), np.float32)
         self._world = World(spec, 1, seed=0, auto_reset=False)
         self._seeds = np.random.default_rng()

@@ -40,7 +40,7 @@ except ImportError as exc:  # pragma: no cover - exercised where torchrl is abse
         "needs none of them"
     ) from exc
 
-from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, global_state
+from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, global_state, state_dim
 from sim.spec import ENV_IDS, PRESETS, ScenarioSpec, preset_of
 from sim.spec import preset as preset_spec
 from sim.state import N_ACTIONS
@@ -83,7 +83,7 @@ class CogrlEnv(EnvBase):
     def _make_specs(self) -> None:
         n, spec, dev = self.n_agents, self.spec, self.device
         assert spec.n_obstacles is not None  # ScenarioSpec.__post_init__ resolves None
-        state_size = 2 * (n + spec.n_landmarks + spec.n_obstacles) + 1
+        state_size = state_dim(spec)
         observation = Composite(
             grid=Bounded(0.0, 1.0, (n, N_CHANNELS, GRID, GRID), dtype=torch.float32, device=dev),
             vec=Unbounded((n, N_VECTOR), dtype=torch.float32, device=dev),

@@ -588,7 +588,8 @@ def test_migrate_leaves_a_row_rewritten_meanwhile_as_it_is(
     row keeps naming the new object, and the batch's upload is removed."""
     from sqlalchemy.orm import Session
 
-    from app.artifacts.moving import migration_key, to_store
+    from app.artifacts.moving import to_store
+    from app.artifacts.service import new_key
     from app.db import engine_for
 
     (art_id,) = old_rows(scratch, [b"old checkpoint"])
@@ -605,7 +606,7 @@ def test_migrate_leaves_a_row_rewritten_meanwhile_as_it_is(
     monkeypatch.setattr(configured, "put", worker_saves_meanwhile)
     with Session(engine) as s, s.begin():
         done = to_store(s, 10)
-    assert done.moved == 0 and saving == [migration_key(art_id, "policy", "run0", "file-0.bin")]
+    assert done.moved == 0 and saving == [new_key("policy", "run0", "file-0.bin", art_id)]
     art = rows_of(scratch, [art_id])[art_id]
     assert art.content is None and art.key != saving[0] and not configured.exists(saving[0])
     assert artifacts.artifact_bytes(art) == b"new checkpoint"

@@ -51,8 +51,8 @@ def weights(blob: bytes) -> dict[str, torch.Tensor]:
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_cpu_given_explicitly_trains_the_default_weights(algorithm: str) -> None:
     """device="cpu" (and torch.device("cpu")) is the default: the same seed, the same weights
-    and the same curve. Against the weights from before the setting existed: the digests in
-    docs/decisions.md, "A gpu queue"."""
+    and the same curve. (That they are the weights from before the setting existed was shown
+    once, by digests of 14 runs, when it was added.)"""
     spec = preset("formation-5")
     default = train(spec, algorithm, tiny(algorithm), 300, seed=1)
     named = train(spec, algorithm, tiny(algorithm), 300, seed=1, device="cpu")
@@ -122,7 +122,14 @@ def test_every_network_and_replayed_batch_is_on_the_device(
     assert all(t.device == CPU for t in weights(out.policy_blob).values())
 
 
-@pytest.mark.parametrize("device", ["meta", "cuda", "cuda:3", "mps", "gpu", "cpu:x", ""])
+# Unusable here whatever the machine: "cuda" only where it has no GPU, and the index one past
+# the GPUs it has.
+UNUSABLE = ["meta", "mps", "gpu", "cpu:x", "", f"cuda:{torch.cuda.device_count()}"] + (
+    [] if torch.cuda.is_available() else ["cuda"]
+)
+
+
+@pytest.mark.parametrize("device", UNUSABLE)
 def test_a_device_that_cannot_train_is_refused_before_anything_runs(
     device: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:

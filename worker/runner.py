@@ -227,10 +227,11 @@ class Reporter:
             or now - self.last_kept >= self.every_s
             or p.env_steps >= p.budget
         )
-        history = _finite(p.metrics) if keep and p.metrics else None
+        metrics = _finite(p.metrics)
+        history = metrics if keep and metrics else None
         body = {
             "fraction": round(p.env_steps / p.budget, 4),
-            "metrics": _finite(p.metrics),
+            "metrics": metrics,
             "evaluation": self.latest_eval,
             "wall_s": round(p.wall_s, 2),
             "cap": p.budget,

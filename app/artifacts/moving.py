@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from app.artifacts.service import ArtifactCorrupt
+from app.artifacts.service import ArtifactCorrupt, new_key
 from app.artifacts.store import ArtifactStore, ObjectMissing, get_store
 from app.db import rows_changed
 from app.models import Artifact
@@ -35,12 +34,6 @@ class Batch:
     bytes: int = 0
     last_id: str | None = None
     refused: list[str] = field(default_factory=list)  # "artifact <id>: why", left as they were
-
-
-def migration_key(art_id: str, kind: str, owner: str | None, filename: str) -> str:
-    """The key a row's bytes go to: its id in it, so a re-run of a batch writes the same keys."""
-    suffix = "".join(c for c in Path(filename).suffix.lower() if c.isalnum() or c == ".")[:16]
-    return f"{kind}/{(owner or 'none')[:32]}/{art_id}{suffix}"
 
 
 def to_store(session: Session, batch: int, after: str | None = None) -> Batch:
@@ -72,7 +65,7 @@ def to_store(session: Session, batch: int, after: str | None = None) -> Batch:
             if hashlib.sha256(content).hexdigest() != sha256:
                 done.refused.append(f"artifact {art_id}: its bytes do not match its sha256")
                 continue
-            key = migration_key(art_id, kind, run_id or job_id, filename)
+            key = new_key(kind, run_id or job_id, filename, art_id)  # a re-run writes the same key
             store.put(key, content)
             uploaded.append(key)
             changed = rows_changed(

@@ -21,7 +21,7 @@ from collections.abc import Collection
 from datetime import datetime, timedelta
 
 from sqlalchemy import Select, or_, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, defer
 
 from app.artifacts.service import ArtifactKind, delete_artifacts
 from app.db import utcnow
@@ -30,11 +30,15 @@ from app.models import TERMINAL, Artifact, CaseResult, Job, PolicyRecord, Run
 RECORDINGS = (ArtifactKind.EPISODE, ArtifactKind.PICTURE, ArtifactKind.ATTENTION)
 
 
+# A row not moved to the store yet holds its bytes (up to 512 MiB a checkpoint): pruning counts
+# and deletes rows, so it never loads them.
+_ROWS = select(Artifact).options(defer(Artifact.content))
+
+
 def finished_checkpoints() -> Select[Artifact]:
     """Checkpoints whose run is over, or gone."""
     return (
-        select(Artifact)
-        .outerjoin(Run, Run.id == Artifact.run_id)
+        _ROWS.outerjoin(Run, Run.id == Artifact.run_id)
         .where(Artifact.kind == ArtifactKind.CHECKPOINT)
         .where(or_(Run.id.is_(None), Run.status.in_(TERMINAL)))
     )
@@ -44,8 +48,7 @@ def old_recordings(cutoff: datetime) -> Select[Artifact]:
     """Episodes, pictures and attention maps of runs whose job is over and was created before
     `cutoff` (those a case points to among them: `runs_cases_point_to`)."""
     return (
-        select(Artifact)
-        .join(Job, Job.id == Artifact.job_id)
+        _ROWS.join(Job, Job.id == Artifact.job_id)
         .where(Artifact.kind.in_(RECORDINGS))
         .where(Job.status.in_(TERMINAL), Job.created_at < cutoff)
     )

@@ -73,11 +73,12 @@ def artifact_kinds(session: Session, run_id: str) -> set[str]:
     return set(session.scalars(select(Artifact.kind).where(Artifact.run_id == run_id).distinct()))
 
 
-def new_key(kind: str, owner: str | None, filename: str) -> str:
+def new_key(kind: str, owner: str | None, filename: str, ident: str | None = None) -> str:
     """A key used once: kind/run (or job)/uuid, with the file's extension for whoever browses
-    the bucket."""
+    the bucket. `ident` instead of the uuid: a row's own id, so that moving its bytes again
+    writes the same key (app.artifacts.moving)."""
     suffix = "".join(c for c in Path(filename).suffix.lower() if c.isalnum() or c == ".")[:16]
-    return f"{kind}/{(owner or 'none')[:32]}/{new_id()}{suffix}"
+    return f"{kind}/{(owner or 'none')[:32]}/{ident or new_id()}{suffix}"
 
 
 def stage(kind: str, owner: str | None, filename: str, content: bytes) -> Staged:

@@ -240,9 +240,7 @@ def _agents(n: int) -> list[str]:
 
 
 def from_observations(batch: list[dict[str, AgentObsIn]]) -> Obs:
-    n = len(batch[0])
-    if n == 0:  # a team of none: nothing to act for (the model would fail on an empty axis)
-        raise InvalidField(("observations", 0), "an environment needs at least one agent, agent_0")
+    n = len(batch[0])  # at least one: ActIn refuses an environment without agents
     names = _agents(n)
     for b, env in enumerate(batch):
         if sorted(env, key=_agent_order) != names:

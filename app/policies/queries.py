@@ -21,7 +21,6 @@ from app.policies.service import Lister, visible
 
 # The aliases a policy may hold. One so far: a case's incumbent is that case's champion.
 Alias = Literal["champion"]
-ALIASES: tuple[Alias, ...] = ("champion",)
 
 POLICIES = Keyset(PolicyRecord.created_at, PolicyRecord.id, time_desc=True, id_desc=True)
 

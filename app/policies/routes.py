@@ -180,7 +180,7 @@ def update_policy(
     one it may read but not change is 403."""
     p = _policy(session, policy_id, principal)
     job = session.get(Job, p.job_id)
-    if not policy_access.may_change(p, job.owner if job is not None else None, principal):
+    if not policy_access.may_change(job.owner if job is not None else None, principal):
         raise HTTPException(
             status.HTTP_403_FORBIDDEN,
             f"policy {p.id} is another key's (published, so readable): only its owner or an "

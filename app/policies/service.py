@@ -132,7 +132,7 @@ def tag_problem(tag: str) -> str | None:
     return word_problem(tag, TAG_MAX)
 
 
-def may_change(policy: PolicyRecord, owner: str | None, viewer: Viewer) -> bool:
+def may_change(owner: str | None, viewer: Viewer) -> bool:
     """Whether the viewer may rename or tag the policy: its owner and admins may; a key that sees
     it because it is published may not."""
     return viewer.owns(owner)

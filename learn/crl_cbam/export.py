@@ -5,7 +5,6 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from learn.common import on_cpu
 from learn.contract import OBSERVATION, Q_VALUES, Graph
 from learn.crl_cbam.trainer import QPolicy
 
@@ -21,4 +20,4 @@ class _QValues(nn.Module):
 
 def graph(policy: QPolicy) -> Graph:
     """On the CPU (a copy of a network that is elsewhere), as the exported file runs."""
-    return Graph(_QValues(on_cpu(policy.net)), OBSERVATION, (Q_VALUES,))
+    return Graph(_QValues(policy.net), OBSERVATION, (Q_VALUES,))

@@ -6,7 +6,6 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from learn.common import on_cpu
 from learn.contract import LOGITS, OBSERVATION, Graph
 from learn.maddpg.trainer import ActorPolicy, Actors
 
@@ -27,4 +26,4 @@ class _Actors(nn.Module):
 
 def graph(policy: ActorPolicy) -> Graph:
     """On the CPU (a copy of actors that are elsewhere), as the exported file runs."""
-    return Graph(_Actors(on_cpu(policy.actors)), OBSERVATION, (LOGITS,), fixed_n=policy.n_agents)
+    return Graph(_Actors(policy.actors), OBSERVATION, (LOGITS,), fixed_n=policy.n_agents)

@@ -45,17 +45,12 @@ from learn.common import (
 from learn.maddpg.params import MaddpgParams
 from learn.nets import AgentHeads, GridEncoder, Memory
 from learn.replay import Replay, replay_capacity, row_bytes
-from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, global_state, observe
+from sim.observation import GRID, N_CHANNELS, N_VECTOR, Obs, global_state, observe, state_dim
 from sim.spec import ScenarioSpec
 from sim.state import N_ACTIONS, State
 from sim.world import World
 
 NAME = "maddpg"
-
-
-def state_dim(spec: ScenarioSpec) -> int:
-    assert spec.n_obstacles is not None  # ScenarioSpec.__post_init__ resolves None
-    return 2 * (spec.n_agents + spec.n_landmarks + spec.n_obstacles) + 1
 
 
 class Actors(nn.Module):

@@ -6,7 +6,6 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from learn.common import on_cpu
 from learn.contract import LOGITS, OBSERVATION, STATE_IN, STATE_OUT, Graph
 from learn.maddpg.trainer import ActorPolicy, Actors
 
@@ -29,7 +28,7 @@ class _RecurrentActors(nn.Module):
 
 def graph(policy: ActorPolicy) -> Graph:
     """On the CPU (a copy of actors that are elsewhere), as the exported file runs."""
-    actors = on_cpu(policy.actors)
+    actors = policy.actors
     return Graph(
         _RecurrentActors(actors),
         (*OBSERVATION, STATE_IN),

@@ -6,7 +6,6 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from learn.common import on_cpu
 from learn.contract import LOGITS, OBSERVATION, VALUES, Graph
 from learn.transfer.trainer import SharedPolicy
 
@@ -24,4 +23,4 @@ class _ActorCritic(nn.Module):
 
 def graph(policy: SharedPolicy) -> Graph:
     """On the CPU (a copy of a network that is elsewhere), as the exported file runs."""
-    return Graph(_ActorCritic(on_cpu(policy.net)), OBSERVATION, (LOGITS, VALUES))
+    return Graph(_ActorCritic(policy.net), OBSERVATION, (LOGITS, VALUES))
