@@ -102,12 +102,10 @@ def to_rows(session: Session, batch: int, after: str | None = None) -> tuple[Bat
     )
     if after is not None:
         query = query.where(Artifact.id > after)
-    ids = [a.id for a in session.scalars(query.limit(batch)).all()]
     keys: list[str] = []
-    for art_id in ids:
-        done.last_id = art_id
-        art = session.get(Artifact, art_id)
-        if art is None or art.key is None:
+    for art in session.scalars(query.limit(batch)).all():
+        art_id = done.last_id = art.id
+        if art.key is None:
             continue
         try:
             data = store.get(art.key)

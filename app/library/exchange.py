@@ -47,11 +47,11 @@ from app.models import (
     Job,
     JobStatus,
     PolicyRecord,
-    PolicyTag,
     Run,
     RunStatus,
     new_id,
 )
+from app.policies import service as policy_access
 from app.scenarios import service as specs
 from sim.spec import ScenarioSpec
 
@@ -358,8 +358,8 @@ def _import_policy(
         published_at=now if p.published else None,
         published_by="import" if p.published else None,
         created_at=now,
-        tag_rows=[PolicyTag(tag=t) for t in sorted(set(p.tags))],
     )
+    policy_access.set_tags(policy, p.tags)
     session.add(policy)
     session.flush()
     score = Score(best.score, best.score_std, best.restarts) if best is not None else Score(0, 0, 0)

@@ -16,7 +16,7 @@ from collections.abc import Collection, Iterable
 from typing import Any
 
 from sqlalchemy import bindparam, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, selectinload
 
 from app.db import by_id
 from app.errors import InvalidField
@@ -73,7 +73,9 @@ def case_policies(session: Session, case_ids: Collection[str]) -> dict[str, Poli
     found = {
         p.id: p
         for p in session.scalars(
-            select(PolicyRecord).where(PolicyRecord.id.in_([p for p in wanted.values() if p]))
+            select(PolicyRecord)
+            .where(PolicyRecord.id.in_([p for p in wanted.values() if p]))
+            .options(selectinload(PolicyRecord.tag_rows))
         )
     }
     return {cid: found[pid] for cid, pid in wanted.items() if pid in found}

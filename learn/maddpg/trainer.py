@@ -34,7 +34,6 @@ from learn.common import (
     frozen_copy,
     linear_schedule,
     module_device,
-    obs_tensors,
     on_device,
     optimise,
     seed_everything,
@@ -97,7 +96,7 @@ class ActorPolicy:
         self.h = torch.zeros(batch_size, self.n_agents, self.actors.memory.dim, device=self.device)
 
     def logits(self, obs: Obs) -> torch.Tensor:
-        grid, vec, _ = obs_tensors(obs, self.device)
+        grid, vec = on_device(self.device, obs.grid, obs.vec)  # no adj: nothing reads it
         if grid.shape[1] != self.n_agents:
             raise ValueError(
                 f"this policy's actors and critics are sized for n = {self.n_agents}, "
@@ -201,7 +200,7 @@ def train(
     while not loop.done:
         eps = linear_schedule(hp.eps_start, hp.eps_end, hp.eps_fraction, loop.env_steps / budget)
         with torch.no_grad():
-            grid, vec, _ = obs_tensors(obs, device)  # once per step
+            grid, vec = on_device(device, obs.grid, obs.vec)  # once per step; no adj
             (start,) = on_device(device, world.state.t == 0)
             start = start[:, None, None]
             hidden.value = actors.memory.step(
@@ -267,7 +266,8 @@ def update(
     lead = (seq, b)
 
     def local(states: State) -> tuple[torch.Tensor, torch.Tensor]:
-        grid, vec, _ = obs_tensors(observe(spec, states), device)
+        o = observe(spec, states)
+        grid, vec = on_device(device, o.grid, o.vec)
         return grid.reshape(*lead, *grid.shape[1:]), vec.reshape(*lead, *vec.shape[1:])
 
     grid, vec = local(now)
