@@ -34,6 +34,7 @@ from learn.common import (
     frozen_copy,
     linear_schedule,
     module_device,
+    obs_tensors,
     on_device,
     optimise,
     seed_everything,
@@ -96,7 +97,7 @@ class ActorPolicy:
         self.h = torch.zeros(batch_size, self.n_agents, self.actors.memory.dim, device=self.device)
 
     def logits(self, obs: Obs) -> torch.Tensor:
-        grid, vec = on_device(self.device, obs.grid, obs.vec)  # no adj: nothing reads it
+        grid, vec, _ = obs_tensors(obs, self.device)
         if grid.shape[1] != self.n_agents:
             raise ValueError(
                 f"this policy's actors and critics are sized for n = {self.n_agents}, "
@@ -200,7 +201,7 @@ def train(
     while not loop.done:
         eps = linear_schedule(hp.eps_start, hp.eps_end, hp.eps_fraction, loop.env_steps / budget)
         with torch.no_grad():
-            grid, vec = on_device(device, obs.grid, obs.vec)  # once per step; no adj
+            grid, vec, _ = obs_tensors(obs, device)  # once per step
             (start,) = on_device(device, world.state.t == 0)
             start = start[:, None, None]
             hidden.value = actors.memory.step(
@@ -266,8 +267,7 @@ def update(
     lead = (seq, b)
 
     def local(states: State) -> tuple[torch.Tensor, torch.Tensor]:
-        o = observe(spec, states)
-        grid, vec = on_device(device, o.grid, o.vec)
+        grid, vec, _ = obs_tensors(observe(spec, states), device)
         return grid.reshape(*lead, *grid.shape[1:]), vec.reshape(*lead, *vec.shape[1:])
 
     grid, vec = local(now)
