@@ -74,7 +74,15 @@ def test_a_cycle_trains_candidates_as_jobs_and_records_what_it_kept(stack: Stack
         t["job_status"] == "succeeded" and t["outcome"] and t["reason"] for t in closed["tried"]
     )
     assert closed["tried"][0]["outcome"] == "retested"
-    assert closed["spent_env_steps"] == 2 * 2 * 300
+    # The spend is what the candidates' runs trained: the stop rule may end a run before its
+    # 300-step share once it matches the incumbent, so it is at most the budget, not always all.
+    trained = [
+        r["env_steps"]
+        for t in closed["tried"]
+        for r in httpx.get(f"{api}/v1/jobs/{t['job_id']}", timeout=10).json()["progress"]["runs"]
+    ]
+    assert len(trained) == 2 * 2 and all(0 < s <= 300 for s in trained)
+    assert closed["spent_env_steps"] == sum(trained) <= plan["budget"]["env_steps"]
     [kept] = closed["kept"]
     assert kept["case_id"] == case_id and kept["why"]
     # Kept: the re-test's two restarts pooled with the first one; replaced: the challenger's two.
