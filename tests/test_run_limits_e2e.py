@@ -81,7 +81,11 @@ def test_a_time_limit_and_bad_hyperparameters_fail_once_with_their_reason(
             assert words in job["error"] and "not retried" in job["error"], job["error"]
             with Session(engine) as session:
                 run = session.scalars(select(Run).where(Run.job_id == job_id)).one()
-            assert run.status == "failed" and run.attempts == 1, (run.attempts, run.error)
+            assert run.status == "failed" and run.attempts == 1, (
+                run.attempts,
+                run.error,
+                limited.log("worker")[-4000:],
+            )
         assert finished(limited, good)["status"] == "succeeded"  # the queue flowed behind them
     finally:
         engine.dispose()
