@@ -2,15 +2,16 @@
 PY ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | cksum | cut -d' ' -f1)
+LOCKS := requirements.lock requirements-dev.lock
+STAMP := $(VENV)/.installed-$(shell cat $(LOCKS) pyproject.toml client/pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: install run lint format test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-warm-start bench-self-learning bench-recall bench-api bench-web bench-serve clean
+.PHONY: install run lint format test test-fast chaos fuzz bench bench-sim bench-loop bench-learn bench-learn-quick bench-cognition bench-warm-start bench-self-learning bench-recall bench-api bench-web bench-serve bench-torchrl clean
 
-$(STAMP): requirements.lock pyproject.toml
+$(STAMP): $(LOCKS) pyproject.toml client/pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	@rm -f $(VENV)/.installed-*
-	$(BIN)/pip install --quiet --disable-pip-version-check -r requirements.lock
-	$(BIN)/pip install --quiet --disable-pip-version-check --no-deps -e .
+	$(BIN)/pip install --quiet --disable-pip-version-check -r requirements.lock -r requirements-dev.lock
+	$(BIN)/pip install --quiet --disable-pip-version-check --no-deps -e client -e .
 	@touch $@
 
 install: $(STAMP)
@@ -20,7 +21,7 @@ run: $(STAMP)
 	$(BIN)/cogrl up
 
 # ruff (lint and format check) and mypy, configured in pyproject.toml; `make format` applies ruff's fixes.
-LINTED := app sim learn worker bench cogrl tests scripts
+LINTED := app sim learn worker bench client examples tests scripts
 lint: $(STAMP)
 	$(BIN)/ruff check $(LINTED)
 	$(BIN)/ruff format --check $(LINTED)
@@ -52,7 +53,7 @@ fuzz: $(STAMP)
 	$(BIN)/pytest -m fuzz
 
 # bench-cognition runs bench-warm-start and bench-self-learning, then the selection latency.
-bench: bench-sim bench-loop bench-learn bench-cognition bench-recall bench-api bench-web bench-serve
+bench: bench-sim bench-loop bench-learn bench-cognition bench-recall bench-api bench-web bench-serve bench-torchrl
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim
@@ -87,6 +88,10 @@ bench-api: $(STAMP)
 # Server-side render time of the dashboard's pages at 10,000 cases and 1,000 jobs.
 bench-web: $(STAMP)
 	$(BIN)/python -m bench.web
+
+# TorchRL's MAPPO (examples/torchrl_mappo.py) on formation-5 at our budget and seeds: docs/results.md.
+bench-torchrl: $(STAMP)
+	$(BIN)/python -m bench.torchrl_peer
 
 # Acting with a policy: onnxruntime beside torch eager (one step of 15 agents, batches) and POST .../act.
 bench-serve: $(STAMP)

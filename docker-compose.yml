@@ -79,6 +79,7 @@ services:
   migrate:
     <<: *cogrl
     command: ["cogrl", "migrate"]
+    healthcheck: {disable: true}
     restart: "no"
 
   api:
@@ -93,6 +94,13 @@ services:
     <<: *cogrl
     command: ["cogrl", "worker"]
     stop_grace_period: 60s
+    # The image's check is the API's; a worker answers Celery's ping under its node name
+    # (`cogrl worker` execs Celery, so the pid in the name is the container's 1).
+    healthcheck:
+      test: ["CMD-SHELL", "celery -A worker.celery_app inspect ping -d cogrl-$$(hostname)-1 --timeout 10 >/dev/null"]
+      interval: 30s
+      timeout: 20s
+      start_period: 60s
     depends_on:
       migrate: {condition: service_completed_successfully}
 
@@ -102,6 +110,11 @@ services:
     <<: *cogrl
     command: ["cogrl", "beat"]
     deploy: {replicas: 1}
+    healthcheck:
+      test: ["CMD-SHELL", "celery -A worker.celery_app inspect ping -d cogrl-beat-$$(hostname)-1 --timeout 10 >/dev/null"]
+      interval: 30s
+      timeout: 20s
+      start_period: 60s
     depends_on:
       migrate: {condition: service_completed_successfully}
 

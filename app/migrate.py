@@ -13,13 +13,16 @@ from app.db import engine_for
 from app.library.registry_sync import sync_algorithms
 from app.settings import get_settings
 
-_ROOT = Path(__file__).resolve().parent.parent
+# Inside the package (its package data), not beside the checkout: an installed wheel migrates
+# too. The checkout's alembic.ini, for the alembic command line, points here as well.
+SCRIPTS = Path(__file__).resolve().parent / "migrations"
 
 
 def migrate_database(url: str | None = None) -> None:
     """alembic upgrade head, then mirror the algorithm registry into its table."""
-    cfg = Config(str(_ROOT / "alembic.ini"))
-    cfg.set_main_option("script_location", str(_ROOT / "migrations"))
+    cfg = Config()
+    cfg.set_main_option("script_location", str(SCRIPTS))
+    cfg.set_main_option("path_separator", "os")
     if url:
         cfg.attributes["url"] = url
     command.upgrade(cfg, "head")

@@ -41,11 +41,11 @@ def imports(path: Path) -> list[tuple[int, str]]:
     return found
 
 
-def violations(package: str, allowed: set[str]) -> list[str]:
-    ours = set(LAYERS) | {"cogrl", "bench", "tests"}
+def violations(package: str, allowed: set[str], folder: Path | None = None) -> list[str]:
+    ours = set(LAYERS) | {"cogrl", "bench", "tests", "examples"}
     return [
         f"{path.relative_to(ROOT)}:{line} imports {top}"
-        for path in sorted((ROOT / package).rglob("*.py"))
+        for path in sorted((folder or ROOT / package).rglob("*.py"))
         for line, top in imports(path)
         if top in ours and top not in allowed
     ]
@@ -60,7 +60,11 @@ def test_each_layer_imports_only_the_layers_below(package: str) -> None:
 
 
 def test_the_client_imports_nothing_of_the_service() -> None:
-    assert violations("cogrl", {"cogrl"}) == []
+    assert violations("cogrl", {"cogrl"}, ROOT / "client" / "cogrl") == []
+
+
+def test_the_example_builds_on_sim_alone() -> None:
+    assert violations("examples", {"sim", "examples"}) == []
 
 
 @pytest.mark.parametrize("module", TORCH_FREE)

@@ -343,7 +343,7 @@ def export_policy(
         raise typer.BadParameter(f"--format must be onnx or torchscript, got {format!r}")
     path = out or Path(f"policy-{policy_id}.{'onnx' if format == 'onnx' else 'torchscript.pt'}")
     with _api(api, key) as client:
-        content = client.export(policy_id, format=format, to=path)  # type: ignore[arg-type]
+        content = client.export(policy_id, format=format, to=path)
     console.print(f"wrote {path} ({len(content):,} bytes, {format})")
 
 
