@@ -41,6 +41,7 @@ import argparse
 import json
 import multiprocessing
 import platform
+import re
 import statistics
 import time
 from collections.abc import Sequence
@@ -615,6 +616,19 @@ def speed_table(runs: list[dict[str, Any]]) -> list[str]:
     return report.table(head, rows)
 
 
+def kept_sections(doc: Path) -> str:
+    """Other benches' sections of `doc` (bench.report's markers, such as bench-torchrl's), with
+    their headings, to carry over when this bench writes the file anew."""
+    if not doc.exists():
+        return ""
+    found = re.findall(
+        r"(?:\n## [^\n]*\n\n)?<!-- bench-[\w-]+:start -->.*?<!-- bench-[\w-]+:end -->",
+        doc.read_text(),
+        flags=re.S,
+    )
+    return "".join(f"\n{section.strip(chr(10))}\n" for section in found)
+
+
 def plot(runs: list[dict[str, Any]], path: Path) -> None:
     import matplotlib
 
@@ -840,7 +854,7 @@ def write_report(
         notes = DOCS / "results-notes.md"
         if notes.exists():
             text += "\n" + notes.read_text()
-        (DOCS / "results.md").write_text(text)
+        (DOCS / "results.md").write_text(text + kept_sections(DOCS / "results.md"))
         plot(runs, DOCS / "learning-curves.png")
         (DOCS / "results").mkdir(exist_ok=True)
         for run_budget, rs in [(budget, runs), *extra_runs.items()]:
