@@ -70,6 +70,15 @@ def test_bodies_the_middleware_refuses(client: TestClient) -> None:
         "/v1/jobs", content=b"{not json", headers={"content-type": "application/json"}
     )
     problem(broken, 422, "invalid")
+    # Bodies are parsed by orjson (app/routing.py); where it is stricter than json.loads (a NaN
+    # literal, an integer past 64 bits) the value still reaches validation, which names it.
+    for text in (
+        b'{"preset": "formation-5", "restarts": NaN}',
+        b'{"preset": "formation-5", "restarts": 123456789012345678901234567890}',
+    ):
+        bad = client.post("/v1/jobs", content=text, headers={"content-type": "application/json"})
+        errors = problem(bad, 422, "invalid")["errors"]
+        assert [e["loc"] for e in errors] == [["body", "restarts"]], errors
 
 
 def test_keys_scopes_rate_limits_and_quotas(monkeypatch: pytest.MonkeyPatch, db: Any) -> None:

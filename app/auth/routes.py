@@ -13,9 +13,10 @@ from app.auth.ratelimit import check_rate
 from app.auth.service import SESSION_COOKIE, Reader, session_token, unauthorized
 from app.deps import SessionDep, SettingsDep
 from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES
+from app.routing import JsonRoute
 from app.validation import Strict
 
-router = APIRouter(prefix="/v1/session", tags=["session"])
+router = APIRouter(prefix="/v1/session", tags=["session"], route_class=JsonRoute)
 
 
 class LoginIn(Strict):

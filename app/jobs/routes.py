@@ -22,9 +22,12 @@ from app.jobs.schemas import (
 )
 from app.models import JobStatusName
 from app.pagination import Page
+from app.routing import JsonRoute
 from app.settings import get_settings
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=AUTH_RESPONSES)
+router = APIRouter(
+    prefix="/v1/jobs", tags=["jobs"], responses=AUTH_RESPONSES, route_class=JsonRoute
+)
 
 
 IdempotencyHeader = Annotated[

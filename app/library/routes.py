@@ -28,12 +28,13 @@ from app.library.schemas import (
 )
 from app.models import Case
 from app.pagination import Items, Page
+from app.routing import JsonRoute
 from app.scenarios import service as specs
 from app.scenarios.schemas import PresetOut
 from learn import registry
 from sim.spec import PRESETS
 
-router = APIRouter(prefix="/v1", tags=["library"], responses=AUTH_RESPONSES)
+router = APIRouter(prefix="/v1", tags=["library"], responses=AUTH_RESPONSES, route_class=JsonRoute)
 
 ALREADY: dict[int | str, dict[str, Any]] = {
     409: {"model": Problem, "description": "the case already has that status"}

@@ -32,11 +32,15 @@ from app.policies import inference
 from app.policies import queries as registry
 from app.policies import service as policy_access
 from app.policies.service import find_policy_for
+from app.routing import JsonRoute
 from app.validation import Strict
 from sim.observation import version_mismatch
 
 router = APIRouter(
-    prefix="/v1/policies", tags=["policies"], responses={**AUTH_RESPONSES, **NOT_FOUND}
+    prefix="/v1/policies",
+    tags=["policies"],
+    responses={**AUTH_RESPONSES, **NOT_FOUND},
+    route_class=JsonRoute,
 )
 # Downloads stream from the artifact store and answer byte ranges (app/downloads.py).
 RangeHeader = Annotated[

@@ -15,13 +15,17 @@ from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RES
 from app.jobs import service as jobs
 from app.models import Cycle, CycleStatus
 from app.pagination import Page
+from app.routing import JsonRoute
 from app.self_learning import queries as cycle_queries
 from app.self_learning import service
 from app.self_learning.schemas import CycleIn, CycleOut
 from app.self_learning.service import cycle_view
 
 router = APIRouter(
-    prefix="/v1/self-learning/runs", tags=["self-learning"], responses=AUTH_RESPONSES
+    prefix="/v1/self-learning/runs",
+    tags=["self-learning"],
+    responses=AUTH_RESPONSES,
+    route_class=JsonRoute,
 )
 
 
