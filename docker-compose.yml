@@ -97,7 +97,7 @@ services:
     # The image's check is the API's; a worker answers Celery's ping under its node name
     # (`cogrl worker` execs Celery, so the pid in the name is the container's 1).
     healthcheck:
-      test: ["CMD-SHELL", "celery -A worker.celery_app inspect ping -d cogrl-$$(hostname)-1 --timeout 10 >/dev/null"]
+      test: ["CMD-SHELL", "celery -A worker.celery_app inspect ping -d celery@cogrl-$$(hostname)-1 --timeout 10 >/dev/null"]
       interval: 30s
       timeout: 20s
       start_period: 60s
@@ -111,7 +111,7 @@ services:
     command: ["cogrl", "beat"]
     deploy: {replicas: 1}
     healthcheck:
-      test: ["CMD-SHELL", "celery -A worker.celery_app inspect ping -d cogrl-beat-$$(hostname)-1 --timeout 10 >/dev/null"]
+      test: ["CMD-SHELL", "celery -A worker.celery_app inspect ping -d celery@cogrl-beat-$$(hostname)-1 --timeout 10 >/dev/null"]
       interval: 30s
       timeout: 20s
       start_period: 60s

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import AsyncIterator
 from datetime import UTC, datetime
 from functools import lru_cache
 from pathlib import Path
@@ -26,6 +26,7 @@ from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.sql.compiler import SQLCompiler
 from sqlalchemy.sql.functions import FunctionElement
+from starlette.concurrency import run_in_threadpool
 
 from app import timing
 from app.settings import get_settings
@@ -70,12 +71,14 @@ T = TypeVar("T", bound=Base)
 _HEX = frozenset("0123456789abcdef")
 
 
-def by_id(session: Session, model: type[T], ident: str) -> T | None:
+def by_id(session: Session, model: type[T], ident: str, fresh: bool = False) -> T | None:
     """A row by its id. Ids are 32 lowercase hex digits; anything else (too long, `../`, NUL bytes)
-    is simply not found, so it never reaches the database as a query parameter."""
+    is simply not found, so it never reaches the database as a query parameter. `fresh`: read
+    from the database even where the session holds the row, its eager-loaded relations too (one
+    query each, where a refresh of each object would cost one per object)."""
     if len(ident) != 32 or not _HEX.issuperset(ident):
         return None
-    return session.get(model, ident)
+    return session.get(model, ident, populate_existing=fresh)
 
 
 def rows_changed(result: Result[Any]) -> int:
@@ -170,19 +173,45 @@ def get_engine() -> Engine:
 
 
 def session_factory() -> sessionmaker[Session]:
-    return sessionmaker(bind=get_engine(), expire_on_commit=False)
+    return _sessionmaker(get_engine())
 
 
-def get_session() -> Iterator[Session]:
-    """A request's session: one commit on success, a rollback on failure."""
-    with session_factory()() as session:
-        try:
-            yield session
-            with timing.phase("commit"):
-                session.commit()
-        except Exception:
-            session.rollback()
-            raise
+@lru_cache
+def _sessionmaker(engine: Engine) -> sessionmaker[Session]:
+    # One per engine: a sessionmaker makes a Session subclass of its own, and a new class costs
+    # SQLAlchemy's event registry a pass over its listeners, on every request (0.3 ms of a GET's
+    # 7 on this host, docs/benchmarks.md, "API under load").
+    return sessionmaker(bind=engine, expire_on_commit=False)
+
+
+async def get_session() -> AsyncIterator[Session]:
+    """A request's session: one commit on success, a rollback on failure.
+
+    Async, so that only its end (the commit or rollback, and the connection's return to the
+    pool, which talk to the database) takes a thread-pool hop: FastAPI runs a sync generator's
+    start and end in the pool as two, and opening a session does no I/O."""
+    session = session_factory()()
+    try:
+        yield session
+    except BaseException:
+        await run_in_threadpool(_rollback_and_close, session)
+        raise
+    await run_in_threadpool(_commit_and_close, session)
+
+
+def _commit_and_close(session: Session) -> None:
+    try:
+        with timing.phase("commit"):
+            session.commit()
+    finally:
+        session.close()  # a failed commit: closing rolls the transaction back
+
+
+def _rollback_and_close(session: Session) -> None:
+    try:
+        session.rollback()
+    finally:
+        session.close()
 
 
 _ROOT = Path(__file__).resolve().parent.parent

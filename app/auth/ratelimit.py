@@ -47,7 +47,7 @@ class RedisCounter:
             return 0
         key = f"cogrl:ratelimit:{who}:{window}"
         try:
-            pipe = self.client.pipeline()
+            pipe = self.client.pipeline(transaction=False)  # one round trip, no MULTI/EXEC
             pipe.incr(key)
             pipe.expire(key, WINDOW_S + 1)
             count, _ = pipe.execute()

@@ -14,7 +14,7 @@ import hashlib
 import hmac
 import ipaddress
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Annotated
@@ -202,8 +202,10 @@ def current_principal(
     return Principal(key_id=row.id, scope=row.scope)
 
 
-def require(scope: str) -> Callable[..., Principal]:
-    def check(principal: Annotated[Principal, Depends(current_principal)]) -> Principal:
+def require(scope: str) -> Callable[..., Awaitable[Principal]]:
+    # Async: it only reads the principal, so it runs on the event loop instead of costing a
+    # thread hop (FastAPI runs every sync dependency in the thread pool) on every request.
+    async def check(principal: Annotated[Principal, Depends(current_principal)]) -> Principal:
         if not principal.can(scope):
             raise HTTPException(status.HTTP_403_FORBIDDEN, f"this key lacks the '{scope}' scope")
         return principal

@@ -102,11 +102,7 @@ def list_jobs(
 @router.get("/{job_id}", response_model=JobOut, operation_id="get_job", responses=NOT_FOUND)
 def get_job(job_id: str, session: SessionDep, principal: Reader) -> JobOut:
     """Status, live progress and, at the end, the result."""
-    job = service.get_job_for(session, principal, job_id)
-    session.refresh(job)
-    for run in job.runs:
-        session.refresh(run)
-    return JobOut.of(job)
+    return JobOut.of(service.get_job_for(session, principal, job_id, fresh=True))
 
 
 @router.get(

@@ -177,16 +177,17 @@ def send_runs(session: Session, run_ids: list[str]) -> int:
     return len(sent)
 
 
-def find_job_for(session: Session, viewer: Viewer, job_id: str) -> Job | None:
+def find_job_for(session: Session, viewer: Viewer, job_id: str, fresh: bool = False) -> Job | None:
     """The job if this viewer may see it; None both when it does not exist and when it is another
-    user's, so that no caller can tell the two apart."""
-    job = by_id(session, Job, job_id)
+    user's, so that no caller can tell the two apart. `fresh`: as the database has it now, its
+    runs too, even where the session already holds them."""
+    job = by_id(session, Job, job_id, fresh)
     return job if job is not None and viewer.owns(job.owner) else None
 
 
-def get_job_for(session: Session, viewer: Viewer, job_id: str) -> Job:
+def get_job_for(session: Session, viewer: Viewer, job_id: str, fresh: bool = False) -> Job:
     """As find_job_for, for the API and the job pages: a missing (or hidden) job is NotFound."""
-    job = find_job_for(session, viewer, job_id)
+    job = find_job_for(session, viewer, job_id, fresh)
     if job is None:
         raise NotFound("job", job_id[:64])
     return job
