@@ -154,6 +154,9 @@ def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
         BROKER_URL="filesystem://",
         COGRL_DATA_DIR=str(data),
         COGRL_RATE_LIMIT_PER_MINUTE="0",
+        # Off, as in production: the development profile's Server-Timing header (app/timing.py)
+        # adds its own cost to every request, and the route's is the one measured here.
+        COGRL_SERVER_TIMING="false",
     )
     services.cogrl("migrate", env=env)
     os.environ.update({k: env[k] for k in ("DATABASE_URL", "BROKER_URL", "COGRL_DATA_DIR")})

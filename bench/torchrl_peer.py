@@ -8,6 +8,7 @@ docs/results.md; one seed after another, so the wall times are one process's on 
 
 from __future__ import annotations
 
+import logging
 import statistics
 from dataclasses import replace
 
@@ -29,6 +30,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="*", default=list(SEEDS))
     args = ap.parse_args()
     from examples.torchrl_mappo import Config, train  # torch and torchrl load only here
+
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
 
     before = Host.now()
     rows = []

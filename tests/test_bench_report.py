@@ -47,3 +47,20 @@ def test_a_table_aligns_the_columns_it_is_told() -> None:
 def test_no_write_is_every_benchs_option() -> None:
     args = report.parser("`make bench-x`: what it measures.\n\nMore.").parse_args(["--no-write"])
     assert args.no_write
+
+
+def test_bench_learn_carries_other_benches_sections_over_when_it_rewrites_results(
+    tmp_path: Path,
+) -> None:
+    from bench.learn import kept_sections
+
+    doc = tmp_path / "results.md"
+    assert kept_sections(doc) == ""
+    report.write("torchrl", "| a | b |\n|---|---|\n| 1 | 2 |\n", "TorchRL MAPPO on our env", doc=doc)
+    doc.write_text("# Results\n\nthe learners' tables, rewritten\n" + doc.read_text()[10:])
+    kept = kept_sections(doc)
+    assert kept.startswith("\n## TorchRL MAPPO on our env\n\n<!-- bench-torchrl:start -->")
+    assert kept.rstrip().endswith("<!-- bench-torchrl:end -->") and "| 1 | 2 |" in kept
+    # Written after the new text, it is found again: rewriting twice keeps one copy.
+    doc.write_text("# Results\n\nnew tables\n" + kept)
+    assert kept_sections(doc) == kept
