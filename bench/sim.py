@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import itertools
+import os
 import platform
 import statistics
 import sys
@@ -25,7 +26,7 @@ import numpy as np
 
 from bench import report
 from bench.runner import Host, Stopwatch, time_case
-from sim import World, preset
+from sim import World, preset, set_threads
 from sim.assignment import match, slots
 from sim.observation import observe
 from sim.spec import ScenarioSpec
@@ -44,14 +45,18 @@ def scenario(n: int) -> ScenarioSpec:
     return preset("formation-5-6m", n_agents=n)
 
 
-def time_ours(spec: ScenarioSpec, batch: int, seconds: float) -> float:
-    """Agent-steps per second of World.step over about `seconds`."""
-    world = World(spec, batch, seed=0)
-    bank = np.random.default_rng(1).integers(0, 5, (32, batch, spec.n_agents))
-    calls = itertools.count()
-    timing = time_case(
-        lambda: world.step(bank[next(calls) % 32]), seconds=seconds, min_calls=3, warmup=3
-    )
+def time_ours(spec: ScenarioSpec, batch: int, seconds: float, threads: int = 1) -> float:
+    """Agent-steps per second of World.step over about `seconds`, on `threads` of numba's."""
+    set_threads(threads)
+    try:
+        world = World(spec, batch, seed=0)
+        bank = np.random.default_rng(1).integers(0, 5, (32, batch, spec.n_agents))
+        calls = itertools.count()
+        timing = time_case(
+            lambda: world.step(bank[next(calls) % 32]), seconds=seconds, min_calls=3, warmup=3
+        )
+    finally:
+        set_threads(1)
     return timing.rate(batch * spec.n_agents)
 
 
@@ -182,16 +187,23 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     before, clock = Host.now(), Stopwatch()
 
-    World(scenario(5), 2, seed=0).step(np.zeros((2, 5), dtype=int))  # compile (or load) the kernels
-    ours: dict[tuple[int, int], list[float]] = {}
+    # Ours on one thread (what a worker uses) and on every core, as VMAS is timed on 1 and 2.
+    threads = sorted({1, min(2, os.cpu_count() or 1)})
+    for t in threads:  # compile (or load) the kernels, serial and threaded
+        set_threads(t)
+        World(scenario(5), 2, seed=0).step(np.zeros((2, 5), dtype=int))
+    set_threads(1)
+    ours: dict[tuple[int, int, int], list[float]] = {}
     for rep in range(args.repeats):
-        for n in TEAMS:
-            for b in BATCHES:
-                ours.setdefault((n, b), []).append(time_ours(scenario(n), b, args.seconds))
-                print(
-                    f"ours rep {rep} N={n} B={b}: {fmt(ours[(n, b)][-1])} agent-steps/s", flush=True
-                )
-    med = {k: statistics.median(v) for k, v in ours.items()}
+        for t in threads:
+            for n in TEAMS:
+                for b in BATCHES:
+                    rate = time_ours(scenario(n), b, args.seconds, t)
+                    ours.setdefault((t, n, b), []).append(rate)
+                    print(f"ours rep {rep} threads={t} N={n} B={b}: {fmt(rate)} agent-steps/s")
+    by_threads = {k: statistics.median(v) for k, v in ours.items()}
+    med = {(n, b): by_threads[(1, n, b)] for n in TEAMS for b in BATCHES}
+    best = {(n, b): max(by_threads[(t, n, b)] for t in threads) for n in TEAMS for b in BATCHES}
     peers = {} if args.no_peers else time_peers(args.seconds, args.repeats)
     peer_med = {k: statistics.median(v) for k, v in peers.items()}
     held, peak = step_memory(scenario(15), 1024)
@@ -210,7 +222,15 @@ def main(argv: list[str] | None = None) -> None:
         "reset excluded; VMAS's actions are Discrete(9), ours and mpe2's Discrete(5).",
         "",
     ]
-    sims = [("cogrl sim", n, *(fmt(med[(n, b)]) for b in BATCHES)) for n in TEAMS]
+    sims = [
+        (
+            "cogrl sim" + ("" if t == 1 else f" ({t} numba threads, sim.set_threads)"),
+            n,
+            *(fmt(by_threads[(t, n, b)]) for b in BATCHES),
+        )
+        for t in threads
+        for n in TEAMS
+    ]
     for key in sorted({k.rsplit("|", 1)[0] for k in peer_med}):
         name, team = key.split("|")
         cells = [fmt(peer_med[f"{key}|{b}"]) if f"{key}|{b}" in peer_med else "" for b in BATCHES]
@@ -226,23 +246,28 @@ def main(argv: list[str] | None = None) -> None:
         ("cost per agent-step, N = 50 over N = 5, B = 1024", f"{growth:.1f}x", "< 3x"),
     ]
     if peer_med:
-        vmas = max(
-            (v for k, v in peer_med.items() if k.startswith("VMAS") and k.endswith("|15|1024")),
-            default=None,
+        vmas, vmas5 = (
+            max(
+                (v for k, v in peer_med.items() if k.startswith("VMAS") and k.endswith(end)),
+                default=None,
+            )
+            for end in ("|15|1024", "|5|1024")
         )
         form15, form5 = (
             peer_med.get("mpe2 simple_formation_v1|15|1"),
             peer_med.get("mpe2 simple_formation_v1|5|1"),
         )
-        if vmas:
-            rows.insert(
-                0,
-                (
-                    "B = 1024, N = 15 over VMAS at 1024 envs (its faster thread setting)",
-                    f"{med[(15, 1024)] / vmas:.1f}x",
-                    ">= 5x",
-                ),
-            )
+        for place, (n, ref, goal) in enumerate(((15, vmas, 5), (5, vmas5, 2))):
+            if ref:
+                rows.insert(
+                    place,
+                    (
+                        f"B = 1024, N = {n} over VMAS at 1024 envs (each at its faster thread "
+                        "setting)",
+                        f"{best[(n, 1024)] / ref:.1f}x",
+                        f">= {goal}x",
+                    ),
+                )
         if form15:
             rows.insert(
                 1,
@@ -255,7 +280,7 @@ def main(argv: list[str] | None = None) -> None:
         for n, ref in ((5, form5), (15, form15)):
             if ref:
                 rows.insert(
-                    2,
+                    3,
                     (
                         f"B = 1, N = {n}: step time of mpe2 simple_formation_v1 over ours",
                         f"{med[(n, 1)] / ref:.1f}x",

@@ -4,6 +4,7 @@ It imports nothing from app/ or worker/.
 """
 
 from sim.evaluation import EvaluationResult, Policy, evaluate
+from sim.kernels import set_threads
 from sim.observation import Obs, observe
 from sim.spec import PRESETS, ScenarioSpec, SpecError, preset
 from sim.state import N_ACTIONS, State
@@ -23,4 +24,5 @@ __all__ = [
     "evaluate",
     "observe",
     "preset",
+    "set_threads",
 ]

@@ -40,7 +40,8 @@ def match(pos: np.ndarray, slot_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray
     runs its algorithm, tie-breaking included, compiled over the whole batch, which beats calling
     scipy once per environment (docs/benchmarks.md has both).
     """
-    return kernels.match(
+    kernel = kernels.match_threads if kernels.threaded(len(pos)) else kernels.match
+    return kernel(
         np.ascontiguousarray(pos, dtype=np.float64),
         np.ascontiguousarray(slot_pos, dtype=np.float64),
     )

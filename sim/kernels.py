@@ -3,9 +3,10 @@
 Profiling the NumPy step at B = 1024, n = 15 (docs/benchmarks.md) put ~85 % of its time in
 rasterising the grids and most of the rest in calling scipy's solver once per environment. Both
 are loops over small, independent problems, which NumPy can only express as many tiny calls or
-as scatters into a 35 MB array; compiled, each is one pass. No fastmath and no threads: results
-are IEEE-exact and identical from run to run (the world's bit-for-bit determinism rests on it),
-and the machines this runs on are shared.
+as scatters into a 35 MB array; compiled, each is one pass. No fastmath: results are IEEE-exact
+and identical from run to run (the world's bit-for-bit determinism rests on it). Threads only
+when asked (`set_threads`): the machines this runs on are shared, and one environment's work
+never depends on another's, so threads change the speed and nothing else.
 """
 
 from __future__ import annotations
@@ -13,8 +14,9 @@ from __future__ import annotations
 import math
 from typing import Literal, TypedDict
 
+import numba
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 class _JitOptions(TypedDict):
@@ -25,6 +27,36 @@ class _JitOptions(TypedDict):
 
 
 _JIT: _JitOptions = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy"}
+
+_threads = 1
+
+
+def set_threads(count: int) -> None:
+    """Share a step's environments among `count` of numba's threads (1, the default: none), for
+    this process, as torch.set_num_threads does for torch. The observation and the assignment
+    then run their environments in parallel; every environment writes only its own rows, in the
+    serial kernel's order, so the results are bit for bit the same with any count. Workers keep
+    one: they share the machine with other runs (docs/decisions.md)."""
+    global _threads
+    if count < 1:
+        raise ValueError(f"threads must be at least 1, got {count}")
+    if count > 1:
+        numba.set_num_threads(min(count, numba.config.NUMBA_NUM_THREADS))
+    _threads = count
+
+
+# Below this many environments the threads cost more than they share (bench-sim: N = 50 at
+# B = 1 ran at 100k agent-steps/s on two threads against 155k on one), so small batches stay serial.
+THREADED_MIN_BATCH = 16
+
+
+def threads() -> int:
+    return _threads
+
+
+def threaded(batch: int) -> bool:
+    """Whether a batch of this many environments runs on the threaded kernels."""
+    return _threads > 1 and batch >= THREADED_MIN_BATCH
 
 
 @njit(**_JIT)
@@ -120,6 +152,22 @@ def _lsap_one(cost: np.ndarray, col4row: np.ndarray) -> None:
 
 
 @njit(**_JIT)
+def _match_env(
+    b: int, pos: np.ndarray, slot_pos: np.ndarray, dist: np.ndarray, col: np.ndarray
+) -> None:
+    n = pos.shape[1]
+    cost = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            dx = pos[b, i, 0] - slot_pos[b, j, 0]
+            dy = pos[b, i, 1] - slot_pos[b, j, 1]
+            cost[i, j] = math.sqrt(dx * dx + dy * dy)
+    _lsap_one(cost, col[b])
+    for i in range(n):
+        dist[b, i] = cost[i, col[b, i]]
+
+
+@njit(**_JIT)
 def match(pos: np.ndarray, slot_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Euclidean cost of every agent-slot pair, then the optimal assignment, per environment.
 
@@ -129,16 +177,19 @@ def match(pos: np.ndarray, slot_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray
     batch, n = pos.shape[0], pos.shape[1]
     dist = np.empty((batch, n))
     col = np.empty((batch, n), np.int64)
-    cost = np.empty((n, n))
     for b in range(batch):
-        for i in range(n):
-            for j in range(n):
-                dx = pos[b, i, 0] - slot_pos[b, j, 0]
-                dy = pos[b, i, 1] - slot_pos[b, j, 1]
-                cost[i, j] = math.sqrt(dx * dx + dy * dy)
-        _lsap_one(cost, col[b])
-        for i in range(n):
-            dist[b, i] = cost[i, col[b, i]]
+        _match_env(b, pos, slot_pos, dist, col)
+    return dist, col
+
+
+@njit(parallel=True, **_JIT)
+def match_threads(pos: np.ndarray, slot_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`match` with the environments shared among numba's threads (sim.set_threads)."""
+    batch, n = pos.shape[0], pos.shape[1]
+    dist = np.empty((batch, n))
+    col = np.empty((batch, n), np.int64)
+    for b in prange(batch):
+        _match_env(b, pos, slot_pos, dist, col)
     return dist, col
 
 
@@ -171,6 +222,124 @@ def _splat(
 
 
 @njit(**_JIT)
+def _observe_env(
+    b: int,
+    pos: np.ndarray,  # (B, n, 2)
+    slot_pos: np.ndarray,  # (B, n, 2)
+    landmarks: np.ndarray,  # (B, m, 2)
+    solids: np.ndarray,  # (B, S, 2)
+    last_move: np.ndarray,  # (B, n, 2) action vectors of the last actions
+    time_frac: np.ndarray,  # (B,) t / episode cap
+    offs_fine: np.ndarray,  # (G,) cell-centre offsets, metres
+    offs_coarse: np.ndarray,  # (G,)
+    fine: float,
+    coarse: float,
+    detection: float,
+    communication: float,
+    solid_radius: float,
+    half: float,
+    agent_radius: float,
+    ring_radius: float,
+    grid: np.ndarray,  # (B, n, C, G, G) float32, any contents on entry
+    vec: np.ndarray,  # (B, n, V) float32
+    adj: np.ndarray,  # (B, n, n) bool
+) -> None:
+    """Environment b's part of `observe`."""
+    n = pos.shape[1]
+    m, n_solid, g = landmarks.shape[1], solids.shape[1], offs_fine.shape[0]
+    centre = (g - 1) / 2
+    det2 = detection**2
+    comm2 = communication**2
+    rim = solid_radius + fine / 2
+    for i in range(n):
+        px, py = pos[b, i, 0], pos[b, i, 1]
+        # Every cell is written here, so the caller need not clear a reused grid.
+        for ch in (0, 1, 3, 4, 5):
+            for y in range(g):
+                for x in range(g):
+                    grid[b, i, ch, y, x] = 0.0
+        # 0: other agents within detection radius; adjacency within communication radius
+        neighbours = 0
+        for j in range(n):
+            rx = pos[b, j, 0] - px
+            ry = pos[b, j, 1] - py
+            d2 = rx * rx + ry * ry
+            near = d2 <= comm2
+            adj[b, i, j] = near
+            neighbours += near
+            if j != i and d2 <= det2:
+                _splat(grid, b, i, 0, rx, ry, fine, centre)
+        # 3: slots within detection radius (fine); 5: every slot (coarse)
+        best_s, best_d2 = 0, np.inf
+        for s in range(n):
+            rx = slot_pos[b, s, 0] - px
+            ry = slot_pos[b, s, 1] - py
+            d2 = rx * rx + ry * ry
+            if d2 < best_d2:
+                best_s, best_d2 = s, d2
+            if d2 <= det2:
+                _splat(grid, b, i, 3, rx, ry, fine, centre)
+            _splat(grid, b, i, 5, rx, ry, coarse, centre)
+        # 4: landmark centres (coarse)
+        best_l, best_d = 0, np.inf
+        for lm in range(m):
+            rx = landmarks[b, lm, 0] - px
+            ry = landmarks[b, lm, 1] - py
+            d = math.sqrt(rx * rx + ry * ry)
+            if d < best_d:
+                best_l, best_d = lm, d
+            _splat(grid, b, i, 4, rx, ry, coarse, centre)
+        for ch in (0, 3, 4, 5):
+            for y in range(g):
+                for x in range(g):
+                    if grid[b, i, ch, y, x] > 1.0:
+                        grid[b, i, ch, y, x] = 1.0
+        # 2 and 6: cells whose centre lies outside the map (a row out, or a column out)
+        for y in range(g):
+            fine_y = abs(py + offs_fine[y]) > half
+            coarse_y = abs(py + offs_coarse[y]) > half
+            for x in range(g):
+                out_x = abs(px + offs_fine[x]) > half
+                grid[b, i, 2, y, x] = 1.0 if fine_y or out_x else 0.0
+                out_x = abs(px + offs_coarse[x]) > half
+                grid[b, i, 6, y, x] = 1.0 if coarse_y or out_x else 0.0
+        # 1: solid disks, 1 inside, falling to 0 over one fine cell at the rim
+        for s in range(n_solid):
+            rx = solids[b, s, 0] - px
+            ry = solids[b, s, 1] - py
+            if math.sqrt(rx * rx + ry * ry) > detection + solid_radius:
+                continue
+            for y in range(g):
+                ddy = offs_fine[y] - ry
+                if abs(ddy) >= rim:
+                    continue
+                for x in range(g):
+                    ddx = offs_fine[x] - rx
+                    if abs(ddx) >= rim:
+                        continue
+                    cover = (rim - math.sqrt(ddy * ddy + ddx * ddx)) / fine
+                    if cover > 1.0:
+                        cover = 1.0
+                    if cover > grid[b, i, 1, y, x]:
+                        grid[b, i, 1, y, x] = cover
+        v = vec[b, i]
+        v[0] = last_move[b, i, 0]
+        v[1] = last_move[b, i, 1]
+        v[2] = landmarks[b, best_l, 0] - px
+        v[3] = landmarks[b, best_l, 1] - py
+        v[4] = best_d - ring_radius
+        v[5] = ring_radius
+        v[6] = slot_pos[b, best_s, 0] - px
+        v[7] = slot_pos[b, best_s, 1] - py
+        v[8] = min(half - px - agent_radius, detection) / detection
+        v[9] = min(half + px - agent_radius, detection) / detection
+        v[10] = min(half - py - agent_radius, detection) / detection
+        v[11] = min(half + py - agent_radius, detection) / detection
+        v[12] = time_frac[b]
+        v[13] = (neighbours - 1) / 10.0
+
+
+@njit(**_JIT)
 def observe(
     pos: np.ndarray,  # (B, n, 2)
     slot_pos: np.ndarray,  # (B, n, 2)
@@ -197,102 +366,79 @@ def observe(
     The caller allocates (np.empty, or arrays of an earlier observation): an array allocated
     inside numba is memset first, which measured ten times slower for the 35 MB grid of
     B = 1024, n = 15 than letting these writes be the first touch."""
-    batch, n = pos.shape[0], pos.shape[1]
-    m, n_solid, g = landmarks.shape[1], solids.shape[1], offs_fine.shape[0]
-    centre = (g - 1) / 2
-    det2 = detection**2
-    comm2 = communication**2
-    rim = solid_radius + fine / 2
-    fine_x = np.empty(g, np.bool_)
-    coarse_x = np.empty(g, np.bool_)
-    for b in range(batch):
-        for i in range(n):
-            px, py = pos[b, i, 0], pos[b, i, 1]
-            # Every cell is written here, so the caller need not clear a reused grid.
-            for ch in (0, 1, 3, 4, 5):
-                for y in range(g):
-                    for x in range(g):
-                        grid[b, i, ch, y, x] = 0.0
-            # 0: other agents within detection radius; adjacency within communication radius
-            neighbours = 0
-            for j in range(n):
-                rx = pos[b, j, 0] - px
-                ry = pos[b, j, 1] - py
-                d2 = rx * rx + ry * ry
-                near = d2 <= comm2
-                adj[b, i, j] = near
-                neighbours += near
-                if j != i and d2 <= det2:
-                    _splat(grid, b, i, 0, rx, ry, fine, centre)
-            # 3: slots within detection radius (fine); 5: every slot (coarse)
-            best_s, best_d2 = 0, np.inf
-            for s in range(n):
-                rx = slot_pos[b, s, 0] - px
-                ry = slot_pos[b, s, 1] - py
-                d2 = rx * rx + ry * ry
-                if d2 < best_d2:
-                    best_s, best_d2 = s, d2
-                if d2 <= det2:
-                    _splat(grid, b, i, 3, rx, ry, fine, centre)
-                _splat(grid, b, i, 5, rx, ry, coarse, centre)
-            # 4: landmark centres (coarse)
-            best_l, best_d = 0, np.inf
-            for lm in range(m):
-                rx = landmarks[b, lm, 0] - px
-                ry = landmarks[b, lm, 1] - py
-                d = math.sqrt(rx * rx + ry * ry)
-                if d < best_d:
-                    best_l, best_d = lm, d
-                _splat(grid, b, i, 4, rx, ry, coarse, centre)
-            for ch in (0, 3, 4, 5):
-                for y in range(g):
-                    for x in range(g):
-                        if grid[b, i, ch, y, x] > 1.0:
-                            grid[b, i, ch, y, x] = 1.0
-            # 2 and 6: cells whose centre lies outside the map (a row out, or a column out)
-            for x in range(g):
-                fine_x[x] = abs(px + offs_fine[x]) > half
-                coarse_x[x] = abs(px + offs_coarse[x]) > half
-            for y in range(g):
-                fine_y = abs(py + offs_fine[y]) > half
-                coarse_y = abs(py + offs_coarse[y]) > half
-                for x in range(g):
-                    grid[b, i, 2, y, x] = 1.0 if fine_y or fine_x[x] else 0.0
-                    grid[b, i, 6, y, x] = 1.0 if coarse_y or coarse_x[x] else 0.0
-            # 1: solid disks, 1 inside, falling to 0 over one fine cell at the rim
-            for s in range(n_solid):
-                rx = solids[b, s, 0] - px
-                ry = solids[b, s, 1] - py
-                if math.sqrt(rx * rx + ry * ry) > detection + solid_radius:
-                    continue
-                for y in range(g):
-                    ddy = offs_fine[y] - ry
-                    if abs(ddy) >= rim:
-                        continue
-                    for x in range(g):
-                        ddx = offs_fine[x] - rx
-                        if abs(ddx) >= rim:
-                            continue
-                        cover = (rim - math.sqrt(ddy * ddy + ddx * ddx)) / fine
-                        if cover > 1.0:
-                            cover = 1.0
-                        if cover > grid[b, i, 1, y, x]:
-                            grid[b, i, 1, y, x] = cover
-            v = vec[b, i]
-            v[0] = last_move[b, i, 0]
-            v[1] = last_move[b, i, 1]
-            v[2] = landmarks[b, best_l, 0] - px
-            v[3] = landmarks[b, best_l, 1] - py
-            v[4] = best_d - ring_radius
-            v[5] = ring_radius
-            v[6] = slot_pos[b, best_s, 0] - px
-            v[7] = slot_pos[b, best_s, 1] - py
-            v[8] = min(half - px - agent_radius, detection) / detection
-            v[9] = min(half + px - agent_radius, detection) / detection
-            v[10] = min(half - py - agent_radius, detection) / detection
-            v[11] = min(half + py - agent_radius, detection) / detection
-            v[12] = time_frac[b]
-            v[13] = (neighbours - 1) / 10.0
+    for b in range(pos.shape[0]):
+        _observe_env(
+            b,
+            pos,
+            slot_pos,
+            landmarks,
+            solids,
+            last_move,
+            time_frac,
+            offs_fine,
+            offs_coarse,
+            fine,
+            coarse,
+            detection,
+            communication,
+            solid_radius,
+            half,
+            agent_radius,
+            ring_radius,
+            grid,
+            vec,
+            adj,
+        )
+
+
+@njit(parallel=True, **_JIT)
+def observe_threads(
+    pos: np.ndarray,  # (B, n, 2)
+    slot_pos: np.ndarray,  # (B, n, 2)
+    landmarks: np.ndarray,  # (B, m, 2)
+    solids: np.ndarray,  # (B, S, 2)
+    last_move: np.ndarray,  # (B, n, 2) action vectors of the last actions
+    time_frac: np.ndarray,  # (B,) t / episode cap
+    offs_fine: np.ndarray,  # (G,) cell-centre offsets, metres
+    offs_coarse: np.ndarray,  # (G,)
+    fine: float,
+    coarse: float,
+    detection: float,
+    communication: float,
+    solid_radius: float,
+    half: float,
+    agent_radius: float,
+    ring_radius: float,
+    grid: np.ndarray,  # (B, n, C, G, G) float32, any contents on entry
+    vec: np.ndarray,  # (B, n, V) float32
+    adj: np.ndarray,  # (B, n, n) bool
+) -> None:
+    """`observe` with the environments shared among numba's threads (sim.set_threads): each
+    writes only its own rows, in the same order, so the arrays are the serial kernel's bit for
+    bit."""
+    for b in prange(pos.shape[0]):
+        _observe_env(
+            b,
+            pos,
+            slot_pos,
+            landmarks,
+            solids,
+            last_move,
+            time_frac,
+            offs_fine,
+            offs_coarse,
+            fine,
+            coarse,
+            detection,
+            communication,
+            solid_radius,
+            half,
+            agent_radius,
+            ring_radius,
+            grid,
+            vec,
+            adj,
+        )
 
 
 @njit(**_JIT)

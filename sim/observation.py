@@ -100,7 +100,8 @@ def observe(
         adj = np.empty((batch, n, n), dtype=bool)
     else:
         grid, vec, adj = out  # every element is overwritten
-    kernels.observe(
+    kernel = kernels.observe_threads if kernels.threaded(batch) else kernels.observe
+    kernel(
         pos,
         np.ascontiguousarray(slot_pos, dtype=np.float64),
         np.ascontiguousarray(state.landmarks, dtype=np.float64),
