@@ -56,7 +56,9 @@ def test_bench_learn_carries_other_benches_sections_over_when_it_rewrites_result
 
     doc = tmp_path / "results.md"
     assert kept_sections(doc) == ""
-    report.write("torchrl", "| a | b |\n|---|---|\n| 1 | 2 |\n", "TorchRL MAPPO on our env", doc=doc)
+    report.write(
+        "torchrl", "| a | b |\n|---|---|\n| 1 | 2 |\n", "TorchRL MAPPO on our env", doc=doc
+    )
     doc.write_text("# Results\n\nthe learners' tables, rewritten\n" + doc.read_text()[10:])
     kept = kept_sections(doc)
     assert kept.startswith("\n## TorchRL MAPPO on our env\n\n<!-- bench-torchrl:start -->")
