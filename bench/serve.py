@@ -141,7 +141,11 @@ def store_policy(url: str, blob: bytes, files: Any) -> str:
         return session.query(PolicyRecord).filter(PolicyRecord.run_id == run.id).one().id
 
 
-def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
+def http_rows(
+    blob: bytes, files: Any, seconds: float, inference_threads: int = 1
+) -> list[dict[str, Any]]:
+    """The route's rows, onnxruntime on `inference_threads` (COGRL_INFERENCE_THREADS); above
+    one, the batched row alone (one step gains nothing from a second thread)."""
     import httpx
 
     data = Path(tempfile.mkdtemp(prefix="cogrl-bench-serve-"))
@@ -157,6 +161,7 @@ def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
         # Off, as in production: the development profile's Server-Timing header (app/timing.py)
         # adds its own cost to every request, and the route's is the one measured here.
         COGRL_SERVER_TIMING="false",
+        COGRL_INFERENCE_THREADS=str(inference_threads),
     )
     services.cogrl("migrate", env=env)
     os.environ.update({k: env[k] for k in ("DATABASE_URL", "BROKER_URL", "COGRL_DATA_DIR")})
@@ -191,11 +196,18 @@ def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
             }
 
         with httpx.Client(base_url=base, timeout=30) as client:
-            for label, body, batch in (
+            cases = [
                 ("one step, 15 agents, PettingZoo observations", pz, 1),
                 ("one step, 15 agents, world state", world(state1), 1),
                 ("64 environments x 15 agents, world states", world(state64), 64),
-            ):
+            ]
+            if inference_threads > 1:
+                cases = [
+                    (f"{label}, {inference_threads} onnxruntime threads", body, batch)
+                    for label, body, batch in cases
+                    if batch > 1
+                ]
+            for label, body, batch in cases:
                 content = json.dumps(body, separators=(",", ":")).encode()
                 headers = {"content-type": "application/json"}
 
@@ -217,6 +229,8 @@ def http_rows(blob: bytes, files: Any, seconds: float) -> list[dict[str, Any]]:
                     }
                 )
                 print(rows[-1], flush=True)
+            if inference_threads > 1:
+                return rows
             # The floor: the same route machinery (auth, ownership, database) without a model.
             s = timed(
                 lambda: client.get(f"/v1/policies/{policy_id}").raise_for_status(),
@@ -260,6 +274,8 @@ def main(argv: list[str] | None = None) -> None:
     files = export_policy(blob)
     models = model_rows(blob, files.onnx, args.seconds)
     http = http_rows(blob, files, args.seconds)
+    if before.cores > 1:  # the batched row again, onnxruntime on two threads
+        http[-1:-1] = http_rows(blob, files, args.seconds, inference_threads=2)
 
     lines = [
         "## Serving a policy (`make bench-serve`)",

@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import importlib
 import itertools
-import os
 import platform
 import statistics
 import sys
@@ -188,7 +187,7 @@ def main(argv: list[str] | None = None) -> None:
     before, clock = Host.now(), Stopwatch()
 
     # Ours on one thread (what a worker uses) and on every core, as VMAS is timed on 1 and 2.
-    threads = sorted({1, min(2, os.cpu_count() or 1)})
+    threads = sorted({1, min(2, before.cores)})
     for t in threads:  # compile (or load) the kernels, serial and threaded
         set_threads(t)
         World(scenario(5), 2, seed=0).step(np.zeros((2, 5), dtype=int))
