@@ -165,6 +165,9 @@ def http_rows(
     )
     services.cogrl("migrate", env=env)
     os.environ.update({k: env[k] for k in ("DATABASE_URL", "BROKER_URL", "COGRL_DATA_DIR")})
+    from app.settings import get_settings
+
+    get_settings.cache_clear()  # this call's data folder, where store_policy writes the files
     policy_id = store_policy(url, blob, files)
     proc, base = services.serve("app.main:app", env, data / "api.log")
     rows = []
