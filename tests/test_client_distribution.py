@@ -5,6 +5,7 @@ real API and worker."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -49,19 +50,11 @@ print(json.dumps({"file": __import__("cogrl").__file__, "status": done["status"]
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
+    # Built from a copy: setuptools leaves build/ and egg-info beside the sources it builds.
+    source = shutil.copytree(ROOT / "client", out / "client")
     subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
-            "--quiet",
-            "--no-deps",
-            "--no-build-isolation",
-            "-w",
-            str(out),
-            str(ROOT / "client"),
-        ],
+        [sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation"]
+        + ["-w", str(out), str(source)],
         check=True,
     )
     [built] = out.glob("cogrl_client-*.whl")
