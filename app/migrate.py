@@ -18,12 +18,17 @@ from app.settings import get_settings
 SCRIPTS = Path(__file__).resolve().parent / "migrations"
 
 
-def migrate_database(url: str | None = None) -> None:
-    """alembic upgrade head, then mirror the algorithm registry into its table."""
+def alembic_config(url: str | None = None) -> Config:
+    """Alembic's configuration for the package's migrations, on `url` (else the settings')."""
     cfg = Config()
     cfg.set_main_option("script_location", str(SCRIPTS))
     cfg.set_main_option("path_separator", "os")
     if url:
         cfg.attributes["url"] = url
-    command.upgrade(cfg, "head")
+    return cfg
+
+
+def migrate_database(url: str | None = None) -> None:
+    """alembic upgrade head, then mirror the algorithm registry into its table."""
+    command.upgrade(alembic_config(url), "head")
     sync_algorithms(engine_for(url or get_settings().database_url))

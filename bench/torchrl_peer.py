@@ -9,19 +9,14 @@ docs/results.md; one seed after another, so the wall times are one process's on 
 from __future__ import annotations
 
 import logging
-import statistics
 from dataclasses import replace
 
+from bench.learn import spread
 from bench.report import DOCS, parser, table, write
 from bench.runner import Host
 
 SEEDS = (0, 1, 2)
 BUDGETS = (40_000,)
-
-
-def _mean_std(values: list[float], digits: int = 0) -> str:
-    std = statistics.pstdev(values) if len(values) > 1 else 0.0
-    return f"{statistics.fmean(values):.{digits}f} ± {std:.{digits}f}"
 
 
 def main() -> None:
@@ -46,11 +41,11 @@ def main() -> None:
                 "TorchRL MAPPO (tutorial settings)",
                 f"{frames:,}",
                 len(outcomes),
-                _mean_std([j["success_rate"] for j in judged]),
-                _mean_std([j["mean_reward"] for j in judged], 2),
-                _mean_std([j["mean_steps"] for j in judged], 1),
-                _mean_std([j["collisions"] for j in judged], 1),
-                _mean_std([o.wall_s for o in outcomes]),
+                spread([j["success_rate"] for j in judged], 0),
+                spread([j["mean_reward"] for j in judged]),
+                spread([j["mean_steps"] for j in judged], 1),
+                spread([j["collisions"] for j in judged], 1),
+                spread([o.wall_s for o in outcomes], 0),
             )
         )
     after = Host.now()
@@ -69,7 +64,7 @@ def main() -> None:
         [
             f"Seeds {list(args.seeds)}; 100 greedy episodes on test seeds 2,000,000,000 + i, "
             "scored by sim.evaluation.evaluate, the function that scores the service's policies; "
-            "mean ± standard deviation over seeds. Hyperparameters: TorchRL's multi-agent PPO "
+            "mean ± standard deviation over seeds (as the formation table's). Hyperparameters: TorchRL's multi-agent PPO "
             "tutorial's, untuned (examples/torchrl_mappo.py `Config`); wall s covers training "
             "and the validation point after each batch. "
             f"Host: {before.describe(after)}.",

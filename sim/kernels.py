@@ -294,15 +294,18 @@ def _observe_env(
                 for x in range(g):
                     if grid[b, i, ch, y, x] > 1.0:
                         grid[b, i, ch, y, x] = 1.0
-        # 2 and 6: cells whose centre lies outside the map (a row out, or a column out)
+        # 2 and 6: cells whose centre lies outside the map (a row out, or a column out); the
+        # columns out as bits, so that no scratch array is shared between threads
+        fine_x, coarse_x = 0, 0
+        for x in range(g):
+            fine_x |= (abs(px + offs_fine[x]) > half) << x
+            coarse_x |= (abs(px + offs_coarse[x]) > half) << x
         for y in range(g):
             fine_y = abs(py + offs_fine[y]) > half
             coarse_y = abs(py + offs_coarse[y]) > half
             for x in range(g):
-                out_x = abs(px + offs_fine[x]) > half
-                grid[b, i, 2, y, x] = 1.0 if fine_y or out_x else 0.0
-                out_x = abs(px + offs_coarse[x]) > half
-                grid[b, i, 6, y, x] = 1.0 if coarse_y or out_x else 0.0
+                grid[b, i, 2, y, x] = 1.0 if fine_y or (fine_x >> x) & 1 else 0.0
+                grid[b, i, 6, y, x] = 1.0 if coarse_y or (coarse_x >> x) & 1 else 0.0
         # 1: solid disks, 1 inside, falling to 0 over one fine cell at the rim
         for s in range(n_solid):
             rx = solids[b, s, 0] - px

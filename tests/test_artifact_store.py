@@ -518,12 +518,11 @@ def test_migrate_moves_old_rows_into_the_store_and_back(
     configured: ArtifactStore, scratch: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from alembic import command
-    from alembic.config import Config
     from sqlalchemy import func, select
     from sqlalchemy.orm import Session
 
     from app.db import engine_for
-    from tests.conftest import ROOT
+    from app.migrate import alembic_config
 
     contents = [os.urandom(n) for n in (10, 2000, 70_000, 1, 333)]
     ids = old_rows(scratch, contents)
@@ -566,8 +565,7 @@ def test_migrate_moves_old_rows_into_the_store_and_back(
         assert s.scalar(select(func.count()).where(Artifact.content.is_not(None))) == 0
 
     # Below 0014 the rows must hold their bytes: the downgrade refuses until --reverse.
-    cfg = Config(str(ROOT / "alembic.ini"))
-    cfg.attributes["url"] = scratch
+    cfg = alembic_config(scratch)
     with pytest.raises(RuntimeError, match="cogrl artifacts migrate --reverse"):
         command.downgrade(cfg, "0013")
     keys = [a.key for a in rows.values()]

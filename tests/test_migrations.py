@@ -5,10 +5,10 @@ from __future__ import annotations
 import uuid
 
 from alembic import command
-from alembic.config import Config
 from sqlalchemy import create_engine, inspect
 
-from tests.conftest import ROOT, create_database, drop_database
+from app.migrate import alembic_config
+from tests.conftest import create_database, drop_database
 
 TABLES = {
     "specs",
@@ -32,14 +32,8 @@ TABLES = {
 }
 
 
-def _cfg(url: str) -> Config:
-    cfg = Config(str(ROOT / "alembic.ini"))
-    cfg.attributes["url"] = url
-    return cfg
-
-
 def _roundtrip(url: str) -> None:
-    cfg = _cfg(url)
+    cfg = alembic_config(url)
     command.upgrade(cfg, "head")
     engine = create_engine(url)
     assert TABLES <= set(inspect(engine).get_table_names())

@@ -371,14 +371,12 @@ def test_migration_0013_names_and_numbers_the_policies_it_finds(blob: bytes) -> 
     """Rows made at head, the columns dropped (to 0012) and added again (0013): each policy is named
     from its scenario and numbered by creation time within its name, and new ones count on."""
     from alembic import command
-    from alembic.config import Config
 
-    from tests.conftest import ROOT
+    from app.migrate import alembic_config
 
     name = f"cogrl_reg_mig_{uuid.uuid4().hex[:8]}"
     url = create_database(name)
-    cfg = Config(str(ROOT / "alembic.ini"))
-    cfg.attributes["url"] = url
+    cfg = alembic_config(url)
     engine = engine_for(url)
     try:
         command.upgrade(cfg, "head")

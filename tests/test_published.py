@@ -233,16 +233,15 @@ def test_migration_0010_publishes_the_services_chains_from_their_cold_roots(blob
     import uuid
 
     from alembic import command
-    from alembic.config import Config
     from sqlalchemy import create_engine
     from sqlalchemy.orm import Session
 
-    from tests.conftest import ROOT, create_database, drop_database
+    from app.migrate import alembic_config
+    from tests.conftest import create_database, drop_database
 
     name = f"cogrl_pub_{uuid.uuid4().hex[:8]}"
     url = create_database(name)
-    cfg = Config(str(ROOT / "alembic.ini"))
-    cfg.attributes["url"] = url
+    cfg = alembic_config(url)
     engine = create_engine(url)
     try:
         command.upgrade(cfg, "head")

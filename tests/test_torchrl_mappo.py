@@ -12,6 +12,7 @@ pytest.importorskip("torchrl")
 
 from examples.torchrl_mappo import Config, main, train
 from sim import evaluation
+from sim.spec import SpecError
 
 # Ten environments of 80-step episodes per batch, and few updates: seconds on two cores.
 TINY = Config(
@@ -62,5 +63,5 @@ def test_the_trained_actor_acts_on_the_protocols_observations() -> None:
 
 
 def test_the_command_line_refuses_an_unknown_env() -> None:
-    with pytest.raises(Exception, match="formation-5"):
+    with pytest.raises(SpecError, match="formation-5"):
         main(["--env", "cogrl/no-such-v0", "--frames", "800"])
