@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from datetime import UTC, datetime
 from functools import lru_cache
 from pathlib import Path
@@ -68,6 +68,7 @@ class Base(DeclarativeBase):
 
 
 T = TypeVar("T", bound=Base)
+R = TypeVar("R")
 _HEX = frozenset("0123456789abcdef")
 
 
@@ -189,14 +190,35 @@ async def get_session() -> AsyncIterator[Session]:
 
     Async, so that only its end (the commit or rollback, and the connection's return to the
     pool, which talk to the database) takes a thread-pool hop: FastAPI runs a sync generator's
-    start and end in the pool as two, and opening a session does no I/O."""
+    start and end in the pool as two, and opening a session does no I/O. A session that holds
+    no transaction at the end (it never asked, or `in_thread` committed it) closes without one."""
     session = session_factory()()
     try:
         yield session
     except BaseException:
-        await run_in_threadpool(_rollback_and_close, session)
+        if session.in_transaction():
+            await run_in_threadpool(_rollback_and_close, session)
+        else:
+            session.close()
         raise
-    await run_in_threadpool(_commit_and_close, session)
+    if session.in_transaction():
+        await run_in_threadpool(_commit_and_close, session)
+    else:
+        session.close()
+
+
+async def in_thread(session: Session, work: Callable[[Session], R]) -> R:
+    """`work(session)` and the commit, in one thread-pool hop, for an async route: a sync route
+    costs FastAPI a hop for its body and another for checking its answer, and the session's end
+    a third. The connection goes back to the pool with the commit."""
+
+    def run() -> R:
+        result = work(session)
+        with timing.phase("commit"):
+            session.commit()
+        return result
+
+    return await run_in_threadpool(run)
 
 
 def _commit_and_close(session: Session) -> None:

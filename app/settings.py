@@ -48,6 +48,10 @@ class Settings(BaseSettings):
     # Counted in Redis (COGRL_RATE_LIMIT_URL, else the broker when it is Redis), in process otherwise.
     rate_limit_per_minute: int = Field(600, ge=0)
     rate_limit_url: str = ""
+    # Seconds a key verified against the database is believed without asking again, per API
+    # process (app.auth.keys); 0 asks on every request. A revocation is seen at once where the
+    # rate limiter runs in Redis, within this window otherwise.
+    key_cache_s: float = Field(2.0, ge=0, le=60)
 
     # Limits on what a request may ask for.
     max_body_bytes: int = 64 * 1024

@@ -5,6 +5,13 @@ scanners, `<id>` (16 hex) is the public handle that `cogrl keys list` shows and 
 their owner, and `<secret>` carries 256 random bits, so a plain SHA-256 is enough (no slow hash
 is needed for high-entropy secrets). The key is found by its id and verified with a constant-time
 comparison of the digests.
+
+A key verified against the database is kept in this process for COGRL_KEY_CACHE_S (2 s by
+default), by the digest of the whole key: within that window a request with it costs no query.
+A revocation is seen at once all the same where the rate limiter runs in Redis (production):
+revoking leaves a mark there that every request's rate-limit visit reads in its one round trip
+(app.auth.ratelimit). Without Redis (the embedded default), another process's revocation is seen
+within the window (docs/decisions.md, "A verified key is kept for two seconds").
 """
 
 from __future__ import annotations
@@ -12,13 +19,18 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+import threading
+import time
+from collections import OrderedDict
 from dataclasses import dataclass
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.auth import ratelimit
 from app.db import utcnow
 from app.models import ApiKey
+from app.settings import get_settings
 
 PREFIX = "cgrl_"
 SCOPES = ("read", "submit", "admin")
@@ -86,4 +98,49 @@ def revoke_key(session: Session, key_id: str) -> bool:
         return False
     row.revoked_at = utcnow()
     session.flush()
+    VERIFIED.forget(key_id)
+    ratelimit.mark_revoked(key_id, get_settings())
     return True
+
+
+@dataclass(frozen=True)
+class Verified:
+    """What a request needs of a live key, as the database said at `checked` (monotonic)."""
+
+    id: str
+    scope: str
+    checked: float
+
+
+class VerifiedKeys:
+    """Keys this process verified lately, by the sha256 of the whole key. Only keys that passed
+    the database's check get in, so unknown keys cannot fill it; at most `size`, oldest out."""
+
+    def __init__(self, size: int = 4096) -> None:
+        self.size = size
+        self.entries: OrderedDict[str, Verified] = OrderedDict()
+        self.lock = threading.Lock()
+
+    def get(self, key: str, ttl_s: float) -> Verified | None:
+        if ttl_s <= 0:
+            return None
+        with self.lock:
+            entry = self.entries.get(digest(key))
+        return entry if entry is not None and time.monotonic() - entry.checked < ttl_s else None
+
+    def put(self, key: str, row: ApiKey) -> Verified:
+        entry = Verified(row.id, row.scope, time.monotonic())
+        with self.lock:
+            self.entries[digest(key)] = entry
+            self.entries.move_to_end(digest(key))
+            while len(self.entries) > self.size:
+                self.entries.popitem(last=False)
+        return entry
+
+    def forget(self, key_id: str) -> None:
+        with self.lock:
+            for k in [k for k, v in self.entries.items() if v.id == key_id]:
+                del self.entries[k]
+
+
+VERIFIED = VerifiedKeys()

@@ -22,9 +22,11 @@ from urllib.parse import urlsplit
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from app.auth import keys
-from app.auth.ratelimit import check_rate
+from app.auth.ratelimit import visit_key
 from app.db import utcnow
 from app.deps import SessionDep
 from app.models import ApiKey
@@ -90,7 +92,7 @@ def session_token(settings: Settings, row: ApiKey) -> tuple[str, int]:
     return f"{row.id}.{expires}.{_mac(settings, row.id, expires, row.hash)}", expires
 
 
-def _from_session(session: SessionDep, settings: Settings, token: str) -> ApiKey | None:
+def _from_session(session: Session, settings: Settings, token: str) -> ApiKey | None:
     parts = token.split(".")
     # isascii: "²".isdigit() is True, and int() refuses it (a 500 without a key, before).
     stamp = parts[1] if len(parts) == 3 else ""
@@ -158,19 +160,45 @@ def _check_open_request(request: Request, settings: Settings) -> None:
         )
 
 
-def current_principal(
+def _verify_key(session: Session, key: str) -> keys.Verified | None:
+    """The key checked against the database (and remembered for COGRL_KEY_CACHE_S), or None."""
+    row = keys.authenticate(session, key)
+    if row is None:
+        return None
+    _stamp_use(row)
+    return keys.VERIFIED.put(key, row)
+
+
+def _stamp_use(row: ApiKey) -> None:
+    if row.last_used_at is None or utcnow() - row.last_used_at > timedelta(minutes=1):
+        row.last_used_at = utcnow()  # at most one write a minute per key
+
+
+def _from_cookie(session: Session, settings: Settings, token: str) -> ApiKey | None:
+    row = _from_session(session, settings, token)
+    if row is not None:
+        _stamp_use(row)
+    return row
+
+
+async def current_principal(
     request: Request,
     session: SessionDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
 ) -> Principal:
+    """Async, on the event loop: a key verified in the last COGRL_KEY_CACHE_S costs no query and
+    no thread hop, only the rate limiter's round trip; the database is read in the thread pool."""
     settings = get_settings()
-    row: ApiKey | None = None
     if credentials is not None:
-        row = keys.authenticate(session, credentials.credentials)
-        if row is None:
+        key = credentials.credentials
+        verified = keys.VERIFIED.get(key, settings.key_cache_s)
+        if verified is None:
+            verified = await run_in_threadpool(_verify_key, session, key)
+        if verified is None:
             raise unauthorized("this API key is not valid (unknown, malformed or revoked)")
-    elif (cookie := request.cookies.get(SESSION_COOKIE)) is not None:
-        row = _from_session(session, settings, cookie)
+        return await _admit(verified.id, verified.scope, settings)
+    if (cookie := request.cookies.get(SESSION_COOKIE)) is not None:
+        row = await run_in_threadpool(_from_cookie, session, settings, cookie)
         if row is None:
             raise unauthorized("the session has expired or its key was revoked; log in again")
         # A cookie rides along on cross-site requests; a write must prove it came from our own pages.
@@ -181,17 +209,22 @@ def current_principal(
                 status.HTTP_403_FORBIDDEN,
                 f"a cookie-authenticated write needs the {CSRF_HEADER} header",
             )
-    if row is None:
-        if settings.auth != "open":
-            raise unauthorized("an API key is required (Authorization: Bearer cgrl_...)")
-        if not _client_is_local(request):
-            raise unauthorized("this server runs open for 127.0.0.1 only; send an API key")
-        _check_open_request(request, settings)
-        # The loopback-only open principal is the one local user: not rate limited.
-        return OPEN
-    if row.last_used_at is None or utcnow() - row.last_used_at > timedelta(minutes=1):
-        row.last_used_at = utcnow()  # at most one write a minute per key
-    retry_after = check_rate(f"key:{row.id}", settings)
+        return await _admit(row.id, row.scope, settings)
+    if settings.auth != "open":
+        raise unauthorized("an API key is required (Authorization: Bearer cgrl_...)")
+    if not _client_is_local(request):
+        raise unauthorized("this server runs open for 127.0.0.1 only; send an API key")
+    _check_open_request(request, settings)
+    # The loopback-only open principal is the one local user: not rate limited.
+    return OPEN
+
+
+async def _admit(key_id: str, scope: str, settings: Settings) -> Principal:
+    """The key's principal, once the rate limiter let it pass and no process revoked it."""
+    retry_after, revoked = await visit_key(key_id, settings)
+    if revoked:
+        keys.VERIFIED.forget(key_id)
+        raise unauthorized("this API key is not valid (unknown, malformed or revoked)")
     if retry_after is not None:
         raise HTTPException(
             status.HTTP_429_TOO_MANY_REQUESTS,
@@ -199,7 +232,7 @@ def current_principal(
             "(COGRL_RATE_LIMIT_PER_MINUTE)",
             headers={"Retry-After": str(retry_after)},
         )
-    return Principal(key_id=row.id, scope=row.scope)
+    return Principal(key_id=key_id, scope=scope)
 
 
 def require(scope: str) -> Callable[..., Awaitable[Principal]]:

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Header, Query, Response
 from fastapi import status as http
 
 from app.auth.service import Reader, Submitter
+from app.db import in_thread
 from app.deps import Cursor, Limit, Offset, SessionDep
 from app.http_errors import AUTH_RESPONSES, BODY_RESPONSES, NOT_FOUND, QUERY_RESPONSES, Problem
 from app.jobs import idempotency, service
@@ -100,9 +101,12 @@ def list_jobs(
 
 
 @router.get("/{job_id}", response_model=JobOut, operation_id="get_job", responses=NOT_FOUND)
-def get_job(job_id: str, session: SessionDep, principal: Reader) -> JobOut:
+async def get_job(job_id: str, session: SessionDep, principal: Reader) -> JobOut:
     """Status, live progress and, at the end, the result."""
-    return JobOut.of(service.get_job_for(session, principal, job_id, fresh=True))
+    # Async, with its read in one thread hop (app.db.in_thread): the route clients poll.
+    return await in_thread(
+        session, lambda s: JobOut.of(service.get_job_for(s, principal, job_id, fresh=True))
+    )
 
 
 @router.get(

@@ -11,10 +11,12 @@ from fastapi import APIRouter, Header, HTTPException, Query, Response, status
 from fastapi.responses import JSONResponse
 from pydantic import AfterValidator, BaseModel, Field, WithJsonSchema
 from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from app import queue
 from app.artifacts.service import ArtifactKind, artifact_bytes, newest_run_artifact
 from app.auth.service import Admin, Principal, Reader, Submitter
+from app.db import in_thread
 from app.deps import Cursor, Limit, Offset, SessionDep
 from app.downloads import RANGE_RESPONSES, download
 from app.errors import Conflict, NotFound
@@ -167,10 +169,10 @@ def list_policies(
 
 
 @router.get("/{policy_id}", response_model=PolicyOut, operation_id="get_policy")
-def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
+async def get_policy(policy_id: str, session: SessionDep, principal: Reader) -> dict:
     """A trained policy: its name and version, job, case, algorithm, hyperparameters and
     validation metrics."""
-    return _answer(session, _policy(session, policy_id, principal))
+    return await in_thread(session, lambda s: _answer(s, _policy(s, policy_id, principal)))
 
 
 @router.patch(
@@ -486,37 +488,46 @@ def export(
         **BODY_RESPONSES,
     },
 )
-def act(
+async def act(
     policy_id: str, body: inference.ActIn, session: SessionDep, principal: Reader
 ) -> dict[str, Any]:
     """Greedy actions of the policy for a batch of observations (the PettingZoo adapter's layout)
     or world states (the server observes them with the policy's scenario), run by onnxruntime on
     the policy's ONNX file; `return_values` adds the model's per-action values. r_maddpg returns
     its GRU state as `hidden`, to pass back with the next step."""
-    p = _policy(session, policy_id, principal)
-    stale = version_mismatch(p.observation)
-    if stale is not None:
-        raise Conflict(f"policy {p.id}: {stale}")
-    onnx_id = session.scalar(
-        select(Artifact.id)
-        .where(Artifact.run_id == p.run_id, Artifact.kind == ArtifactKind.ONNX)
-        .order_by(Artifact.created_at.desc())
-        .limit(1)
-    )
-    if onnx_id is None:
-        refusal = _refusal(session, p)
-        if refusal is not None:
-            raise refusal
-        raise HTTPException(
-            status.HTTP_409_CONFLICT,
-            _pending(p, "ONNX file"),
-            headers={"Retry-After": str(RETRY_AFTER_S)},
+
+    # Async, its reads, the model's run and the commit in one thread hop (app.db.in_thread); the
+    # model releases the GIL while it runs, so the event loop goes on serving.
+    def work(session: Session) -> dict[str, Any]:
+        p = _policy(session, policy_id, principal)
+        stale = version_mismatch(p.observation)
+        if stale is not None:
+            raise Conflict(f"policy {p.id}: {stale}")
+        onnx_id = session.scalar(
+            select(Artifact.id)
+            .where(Artifact.run_id == p.run_id, Artifact.kind == ArtifactKind.ONNX)
+            .order_by(Artifact.created_at.desc())
+            .limit(1)
         )
+        if onnx_id is None:
+            refusal = _refusal(session, p)
+            if refusal is not None:
+                raise refusal
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                _pending(p, "ONNX file"),
+                headers={"Retry-After": str(RETRY_AFTER_S)},
+            )
 
-    def content() -> bytes:
-        artifact = session.get(Artifact, onnx_id)
-        assert artifact is not None  # its id was selected just above
-        return artifact_bytes(artifact)
+        def content() -> bytes:
+            artifact = session.get(Artifact, onnx_id)
+            assert artifact is not None  # its id was selected just above
+            return artifact_bytes(artifact)
 
-    model = inference.cache().get(onnx_id, content)
-    return {"policy_id": p.id, **inference.act(model, body, json.loads(model.meta["trained_on"]))}
+        model = inference.cache().get(onnx_id, content)
+        return {
+            "policy_id": p.id,
+            **inference.act(model, body, json.loads(model.meta["trained_on"])),
+        }
+
+    return await in_thread(session, work)

@@ -40,8 +40,8 @@ def find_policy_for(session: Session, viewer: Viewer, policy_id: str) -> PolicyR
     policy = by_id(session, PolicyRecord, policy_id)
     if policy is None:
         return None
-    job = session.get(Job, policy.job_id)
-    owner = job.owner if job is not None else None
+    # Its job's owner alone: the job's row is wide, and the routes that ask only need this.
+    owner = session.scalar(select(Job.owner).where(Job.id == policy.job_id))
     return policy if may_start_from(policy, owner, viewer.owns) else None
 
 

@@ -87,13 +87,13 @@ class PageError(Exception):
         self.status_code, self.message = status_code, message
 
 
-def page_principal(
+async def page_principal(
     request: Request,
     session: SessionDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)],
 ) -> Principal:
     try:
-        principal = current_principal(request, session, credentials)
+        principal = await current_principal(request, session, credentials)
     except HTTPException as exc:
         if exc.status_code == 401:
             url = request.url.path + (f"?{request.url.query}" if request.url.query else "")
