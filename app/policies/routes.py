@@ -10,7 +10,6 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Header, HTTPException, Query, Response, status
 from fastapi.responses import JSONResponse
 from pydantic import AfterValidator, BaseModel, Field, WithJsonSchema
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app import queue
@@ -33,7 +32,7 @@ from app.pagination import Page
 from app.policies import inference
 from app.policies import queries as registry
 from app.policies import service as policy_access
-from app.policies.service import find_policy_for
+from app.policies.service import find_policy_for, find_serving_for
 from app.routing import JsonRoute
 from app.validation import Strict
 from sim.observation import version_mismatch
@@ -499,17 +498,15 @@ async def act(
     # Async, its reads, the model's run and the commit in one thread hop (app.db.in_thread); the
     # model releases the GIL while it runs, so the event loop goes on serving.
     def work(session: Session) -> dict[str, Any]:
-        p = _policy(session, policy_id, principal)
-        stale = version_mismatch(p.observation)
+        served = find_serving_for(session, principal, policy_id)
+        if served is None:
+            raise NotFound("policy", policy_id[:64])
+        stale = version_mismatch(served.observation)
         if stale is not None:
-            raise Conflict(f"policy {p.id}: {stale}")
-        onnx_id = session.scalar(
-            select(Artifact.id)
-            .where(Artifact.run_id == p.run_id, Artifact.kind == ArtifactKind.ONNX)
-            .order_by(Artifact.created_at.desc())
-            .limit(1)
-        )
+            raise Conflict(f"policy {served.id}: {stale}")
+        onnx_id = served.onnx_id
         if onnx_id is None:
+            p = _policy(session, policy_id, principal)
             refusal = _refusal(session, p)
             if refusal is not None:
                 raise refusal
@@ -525,9 +522,7 @@ async def act(
             return artifact_bytes(artifact)
 
         model = inference.cache().get(onnx_id, content)
-        return {
-            "policy_id": p.id,
-            **inference.act(model, body, json.loads(model.meta["trained_on"])),
-        }
+        trained_on = json.loads(model.meta["trained_on"])
+        return {"policy_id": served.id, **inference.act(model, body, trained_on)}
 
     return await in_thread(session, work)

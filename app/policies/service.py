@@ -6,13 +6,17 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from datetime import datetime
 from typing import Protocol
 
 from sqlalchemy import ColumnElement, or_, select, true
 from sqlalchemy.orm import Session
 
+from app.artifacts.service import ArtifactKind
 from app.db import by_id, utcnow
 from app.models import (
+    Artifact,
     Job,
     PolicyRecord,
     PolicyTag,
@@ -45,6 +49,49 @@ def find_policy_for(session: Session, viewer: Viewer, policy_id: str) -> PolicyR
     return policy if may_start_from(policy, owner, viewer.owns) else None
 
 
+@dataclass(frozen=True)
+class Serving:
+    """What answering `act` needs of a policy the viewer may see."""
+
+    id: str
+    observation: int
+    onnx_id: str | None  # its newest ONNX file; None: not exported (yet, or it cannot be)
+
+
+def find_serving_for(session: Session, viewer: Viewer, policy_id: str) -> Serving | None:
+    """find_policy_for's answer for `act`, in one statement: the policy's columns that serving
+    reads, its job's owner and its newest ONNX file's id, without building the ORM objects (the
+    route runs once per step of a controller)."""
+    if len(policy_id) != 32 or not set(policy_id) <= set("0123456789abcdef"):
+        return None
+    newest_onnx = (
+        select(Artifact.id)
+        .where(Artifact.run_id == PolicyRecord.run_id, Artifact.kind == ArtifactKind.ONNX)
+        .order_by(Artifact.created_at.desc())
+        .limit(1)
+        .scalar_subquery()
+    )
+    row = session.execute(
+        select(
+            PolicyRecord.id,
+            PolicyRecord.observation,
+            PolicyRecord.published_at,
+            Job.owner,
+            newest_onnx,
+        )
+        .join(Job, Job.id == PolicyRecord.job_id, isouter=True)
+        .where(PolicyRecord.id == policy_id)
+    ).one_or_none()
+    if row is None or not _visible(row[2], row[3], viewer.owns):
+        return None
+    return Serving(row[0], row[1], row[4])
+
+
+def _visible(published_at: datetime | None, owner: str | None, owns: Owns | None) -> bool:
+    """may_start_from's rule on the two columns it reads."""
+    return owns is None or published_at is not None or owns(owner)
+
+
 # Whether the asker owns a job of this owner (app.auth.service.Principal.owns: an admin owns every one).
 Owns = Callable[[str | None], bool]
 # The service's own jobs: their policies are the shared library when their start was (born_published).
@@ -56,7 +103,7 @@ def may_start_from(policy: PolicyRecord, owner: str | None, owns: Owns | None) -
     the policy's job's; `owns` None is the service, which reads every policy and whose own
     policies are published only when their start was (born_published), so none of them carries
     private weights to other keys."""
-    return owns is None or policy.published_at is not None or owns(owner)
+    return _visible(policy.published_at, owner, owns)
 
 
 def visible(viewer: Lister) -> ColumnElement[bool]:
