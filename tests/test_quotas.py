@@ -92,6 +92,30 @@ def test_agent_steps_in_flight_count_team_size_and_steps_left(
     )
 
 
+def test_in_flight_sums_per_scenario_what_a_run_by_run_sum_gives(
+    api: TestClient, db: Any
+) -> None:
+    from app.jobs.quotas import in_flight
+    from app.models import Spec
+
+    alice = bearer(db, "alice")
+    for preset_name, restarts in (("formation-5", 2), ("formation-15", 1), ("formation-5", 1)):
+        body = {"preset": preset_name, "budget": {"env_steps": 1000}, "restarts": restarts}
+        assert api.post("/v1/jobs", json=body, headers=alice).status_code == 202
+    key_id = keys.key_id_of(alice["Authorization"].split()[1])
+    runs = db.scalars(select(Run).join(Job).where(Job.owner == key_id).order_by(Run.id)).all()
+    # One run partly done, one past its cap (counts 0 left), one over (not in flight).
+    runs[0].env_steps, runs[1].env_steps, runs[2].status = 400, 5000, "succeeded"
+    db.flush()
+    expected = [
+        max(r.job.budget_env_steps - (r.env_steps or 0), 0)
+        * db.get(Spec, r.job.spec_id).body["n_agents"]
+        for r in runs
+        if r.status in ("queued", "running")
+    ]
+    assert in_flight(db, key_id) == (len(expected), sum(expected)) and len(expected) == 3
+
+
 def test_the_issue_s_ten_day_job_is_refused(api: TestClient, db: Any) -> None:
     """5,000,000 env steps, 16 restarts, 200 agents: refused at the defaults, before any row."""
     alice = bearer(db, "alice")

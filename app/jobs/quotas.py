@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from datetime import timedelta
 
-from sqlalchemy import func, select
+from sqlalchemy import case, func, select
 from sqlalchemy.orm import Session
 
 from app.db import utcnow
@@ -33,26 +33,39 @@ IN_FLIGHT = (RunStatus.QUEUED, RunStatus.RUNNING)
 
 def in_flight(session: Session, owner: str) -> tuple[int, int]:
     """(runs, agent-steps) the key has in flight: each queued or running run counts the env steps
-    left to its cap, times its team size."""
+    left to its cap, times its team size. Summed in SQL per scenario, so a key with hundreds of
+    queued runs costs a row per scenario, not one per run, on every submit."""
+    left = func.coalesce(Run.env_steps, 0)
     rows = session.execute(
-        select(Job.budget_env_steps, Run.env_steps, Spec.body)
+        select(
+            Spec.body,
+            func.count(),
+            func.sum(case((Job.budget_env_steps > left, Job.budget_env_steps - left), else_=0)),
+        )
         .join(Run, Run.job_id == Job.id)
         .join(Spec, Spec.id == Job.spec_id)
         .where(Job.owner == owner, Run.status.in_(IN_FLIGHT))
+        .group_by(Spec.id)
     ).all()
-    agent_steps = sum(max(cap - (done or 0), 0) * int(body["n_agents"]) for cap, done, body in rows)
-    return len(rows), agent_steps
+    runs = sum(count for _, count, _ in rows)
+    return runs, sum(int(steps or 0) * int(body["n_agents"]) for body, _, steps in rows)
 
 
 def check(session: Session, owner: str | None, *, restarts: int, cap: int, n_agents: int) -> None:
     """Refuse (QuotaExceeded, a 429) a job of `restarts` runs to `cap` env steps at `n_agents`
     that would take this key past one of its quotas."""
     settings = get_settings()
-    if owner is None:
+    if owner is None or not (
+        settings.quota_runs_in_flight or settings.quota_agent_steps or settings.quota_jobs_per_day
+    ):
         return
     # One submit of a key at a time past this point (no-op on SQLite, which has one writer).
     session.execute(select(ApiKey.id).where(ApiKey.id == owner).with_for_update())
-    runs, agent_steps = in_flight(session, owner)
+    runs, agent_steps = (
+        in_flight(session, owner)
+        if settings.quota_runs_in_flight or settings.quota_agent_steps
+        else (0, 0)
+    )
     if settings.quota_runs_in_flight and runs + restarts > settings.quota_runs_in_flight:
         raise QuotaExceeded(
             "runs_in_flight",
