@@ -59,6 +59,10 @@ class Settings(BaseSettings):
     body_timeout_s: float = Field(30.0, gt=0, le=600)
     # Requests inside the app at once per API process; keep it below the pool (40, app.db).
     max_in_flight: int = Field(32, ge=1, le=40)
+    # API processes `cogrl serve` starts (uvicorn's workers), to use more than one core. Each has
+    # its own pool (40 connections, app.db), in-flight bound and /metrics counts; the rate limit
+    # is shared only when it is counted in Redis.
+    api_processes: int = Field(1, ge=1, le=32)
     max_env_steps: int = 5_000_000
     max_restarts: int = 16
     eval_episodes: int = Field(30, ge=1, le=1000)

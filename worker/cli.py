@@ -58,8 +58,12 @@ def migrate() -> None:
 def serve(
     host: Annotated[str | None, typer.Option()] = None,
     port: Annotated[int | None, typer.Option()] = None,
+    processes: Annotated[
+        int | None,
+        typer.Option(min=1, max=32, help="API processes (default COGRL_API_PROCESSES, 1)"),
+    ] = None,
 ) -> None:
-    """Run the API (uvicorn app.main:app)."""
+    """Run the API (uvicorn app.main:app), in one process or several sharing the port."""
     import uvicorn
 
     from app.settings import is_loopback
@@ -72,7 +76,19 @@ def serve(
             "COGRL_AUTH=keys[/red]"
         )
         raise typer.Exit(2)
-    uvicorn.run("app.main:app", host=host, port=port or settings.port, log_level="info")
+    processes = processes or settings.api_processes
+    if processes > 1 and settings.rate_limit_backend.startswith("memory://"):
+        console.print(
+            f"[yellow]{processes} API processes with the in-process rate limiter: each counts its "
+            "own requests (set COGRL_RATE_LIMIT_URL to a Redis to share the count)[/yellow]"
+        )
+    uvicorn.run(
+        "app.main:app",
+        host=host,
+        port=port or settings.port,
+        log_level="info",
+        workers=processes if processes > 1 else None,
+    )
 
 
 def _celery(*args: str) -> list[str]:
