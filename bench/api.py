@@ -13,6 +13,7 @@ checked, not assumed. Writes its section of docs/benchmarks.md.
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import re
 import secrets
@@ -101,16 +102,34 @@ class Compiled:
     p50_ms: float
     p99_ms: float
     errors: int
+    requests: int = 0  # answered, of any status
 
 
-def wrk(name: str, url: str, clients: int, headers: dict[str, str]) -> Compiled | None:
-    """`wrk` on one URL for SECONDS (None when it is not installed: `apt-get install wrk`)."""
+def wrk(
+    name: str,
+    url: str,
+    clients: int,
+    headers: dict[str, str],
+    body: str | None = None,
+    seconds: float = SECONDS,
+) -> Compiled | None:
+    """`wrk` on one URL for `seconds`, a POST of the JSON `body` when given (None when wrk is not
+    installed: `apt-get install wrk`)."""
     exe = shutil.which("wrk")
     if exe is None:
         return None
-    argv = [exe, "--latency", f"-t{min(clients, 2)}", f"-c{clients}", f"-d{SECONDS:.0f}s", url]
+    duration = f"-d{max(1, round(seconds))}s"
+    argv = [exe, "--latency", f"-t{min(clients, 2)}", f"-c{clients}", duration, url]
     for k, v in headers.items():
         argv += ["-H", f"{k}: {v}"]
+    if body is not None:
+        script = ROOT / "bench" / "out" / f"wrk-post-{uuid.uuid4().hex[:8]}.lua"
+        script.parent.mkdir(parents=True, exist_ok=True)
+        script.write_text(
+            f'wrk.method = "POST"\nwrk.body = {json.dumps(body)}\n'
+            'wrk.headers["Content-Type"] = "application/json"\n'
+        )
+        argv += ["-s", str(script)]
     return parse_wrk(
         name, clients, subprocess.run(argv, capture_output=True, text=True, check=True).stdout
     )
@@ -122,6 +141,7 @@ def parse_wrk(name: str, clients: int, out: str) -> Compiled:
     pct = {q: float(v) * _WRK_UNIT_MS[u] for q, v, u in _WRK_PCT.findall(out)}
     rate = re.search(r"Requests/sec:\s+([\d.]+)", out)
     bad = re.search(r"Non-2xx or 3xx responses:\s+(\d+)", out)
+    answered = re.search(r"(\d+) requests in", out)
     socket_errors = sum(int(n) for n in re.findall(r"(?:connect|read|write|timeout) (\d+)", out))
     return Compiled(
         name,
@@ -130,6 +150,7 @@ def parse_wrk(name: str, clients: int, out: str) -> Compiled:
         pct.get("50", float("nan")),
         pct.get("99", float("nan")),
         (int(bad.group(1)) if bad else 0) + socket_errors,
+        int(answered.group(1)) if answered else 0,
     )
 
 
@@ -198,26 +219,53 @@ def main(argv: list[str] | None = None) -> None:
         results = asyncio.run(run_all())
         # The same reads by the compiled generator, one client and many: a GET with one database
         # read (and the key's check) beside the bare route, measured in the same run.
-        one_job = f"{api_url}/v1/jobs/{accepted[0]}"
+        one_job = f"/v1/jobs/{accepted[0]}"
+        # The compiled generator's submits carry a key of their own, so that what they committed
+        # is counted apart from the Python generator's.
+        wrk_key = services.cogrl("keys", "create", "--scope", "submit", "--name", "wrk", env=env)
+        wrk_key = wrk_key.strip().splitlines()[-1]
+        wrk_headers = {"Authorization": f"Bearer {wrk_key}"}
+        body = json.dumps(BODY)
+        two, two_url = services.serve("app.main:app", env, logdir / "bench-api-2.log", processes=2)
+        procs.append(two)
+        plan: list[tuple[str, str, int, dict[str, str], str | None]] = [
+            ("ceiling GET /ping", ceiling_url + "/ping", 1, {}, None),
+            ("key check GET /v1/session", api_url + "/v1/session", 1, headers, None),
+            ("read GET /v1/jobs/{id}", api_url + one_job, 1, headers, None),
+            ("read GET /v1/jobs/{id}, 2 processes", two_url + one_job, 1, headers, None),
+            ("ceiling GET /ping", ceiling_url + "/ping", 50, {}, None),
+            ("read GET /v1/jobs/{id}", api_url + one_job, 50, headers, None),
+            ("read GET /v1/jobs/{id}, 2 processes", two_url + one_job, 50, headers, None),
+            ("submit POST /v1/jobs", api_url + "/v1/jobs", 50, wrk_headers, body),
+            ("submit POST /v1/jobs, 2 processes", two_url + "/v1/jobs", 50, wrk_headers, body),
+        ]
         compiled = [
             row
-            for clients in (1, *CLIENTS)
-            for row in (
-                wrk("ceiling GET /ping", ceiling_url + "/ping", clients, {}),
-                wrk("read GET /v1/jobs/{id}", one_job, clients, headers),
-            )
-            if row is not None
+            for name, target, clients, with_headers, post in plan
+            if (row := wrk(name, target, clients, with_headers, post)) is not None
         ]
+        wrk_accepted = sum(c.requests - c.errors for c in compiled if c.name.startswith("submit"))
         time.sleep(1)
         with psycopg.connect(url.replace("+psycopg", "")) as conn:
-            jobs = conn.execute("SELECT count(*), count(DISTINCT id) FROM jobs").fetchone()
-            stored = {row[0] for row in conn.execute("SELECT id FROM jobs")}
+            wrk_owner = wrk_key.split("_")[1] if compiled else ""
+            jobs = conn.execute(
+                "SELECT count(*), count(DISTINCT id) FROM jobs WHERE owner IS DISTINCT FROM %s",
+                (wrk_owner,),
+            ).fetchone()
+            stored = {
+                row[0]
+                for row in conn.execute(
+                    "SELECT id FROM jobs WHERE owner IS DISTINCT FROM %s", (wrk_owner,)
+                )
+            }
+            wrk_stored = conn.execute(
+                "SELECT count(*) FROM jobs WHERE owner = %s", (wrk_owner,)
+            ).fetchone()
             runs = conn.execute(
                 "SELECT count(*), count(*) FILTER (WHERE dispatched_at IS NOT NULL) FROM runs"
             ).fetchone()
-        assert (
-            jobs is not None and runs is not None
-        )  # an aggregate without GROUP BY returns one row
+        # an aggregate without GROUP BY returns one row
+        assert jobs is not None and runs is not None and wrk_stored is not None
         messages = redis.Redis.from_url(REDIS_URL).llen(queue)
         after = Host.now()
     finally:
@@ -228,6 +276,8 @@ def main(argv: list[str] | None = None) -> None:
             broker.delete(k)
 
     lost = len(set(accepted) - stored)  # answered 202 but not in the database
+    # wrk cannot name the jobs it was answered, only count them: a count above the rows is a loss.
+    lost += max(0, wrk_accepted - wrk_stored[0]) if compiled else 0
     duplicated = (
         (len(accepted) - len(set(accepted))) + (jobs[0] - jobs[1]) + max(0, messages - runs[0])
     )
@@ -237,6 +287,11 @@ def main(argv: list[str] | None = None) -> None:
         f"rows ({unanswered} committed whose answer the client did not get), {runs[0]} run rows, {runs[1]} "
         f"marked sent, {messages} messages in the queue: lost {lost}, duplicated {duplicated}"
     )
+    if compiled:
+        check += (
+            f". wrk's submits (a key of their own): {wrk_accepted} answered 2xx, "
+            f"{wrk_stored[0]} job rows"
+        )
     lines = [
         "## API under load (`make bench-api`)",
         "",
@@ -259,8 +314,10 @@ def main(argv: list[str] | None = None) -> None:
     if compiled:
         bare = {c.clients: c for c in compiled if c.name.startswith("ceiling")}
         lines += [
-            "The same reads with wrk (a compiled load generator, 2 threads, on the same cores), "
-            "beside the bare route in the same run:",
+            "The same routes with wrk (a compiled load generator, 2 threads, on the same cores), "
+            "beside the bare route in the same run. `key check` is a route that reads nothing but "
+            "the key (believed for COGRL_KEY_CACHE_S) and passes the limiter; `2 processes` is "
+            "the same app served by two uvicorn processes (`cogrl serve --processes 2`):",
             "",
         ]
         lines += report.table(

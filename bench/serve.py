@@ -141,6 +141,44 @@ def store_policy(url: str, blob: bytes, files: Any) -> str:
         return session.query(PolicyRecord).filter(PolicyRecord.run_id == run.id).one().id
 
 
+JSON = {"content-type": "application/json"}
+
+
+def route_timing(
+    client: Any, url: str, content: str | None, seconds: float, batch: int, clients: int
+) -> dict[str, Any]:
+    """p50, p99 and agent-actions/s of POSTing `content` (a GET when None) to `url`: by wrk, the
+    compiled load generator, where it is installed (the Python client's own cost per request is
+    near the route's), else by the httpx `client` (one client only)."""
+    from bench.api import wrk
+
+    row = wrk("act", url, clients, JSON if content is not None else {}, content, seconds)
+    if row is not None:
+        assert row.errors == 0, row
+        return {
+            "generator": "wrk",
+            "clients": clients,
+            "calls": row.requests,
+            "p50": row.p50_ms,
+            "p99": row.p99_ms,
+            "rate": row.rate * batch * N if batch else float("nan"),
+        }
+
+    def call() -> None:
+        r = client.post(url, content=content, headers=JSON) if content else client.get(url)
+        assert r.status_code == 200, r.text
+
+    s = timed(call, seconds, max_calls=3000)
+    return {
+        "generator": "httpx",
+        "clients": 1,
+        "calls": s.calls,
+        "p50": s.ms(50),
+        "p99": s.ms(99),
+        "rate": s.rate(batch * N) if batch else float("nan"),
+    }
+
+
 def http_rows(
     blob: bytes, files: Any, seconds: float, inference_threads: int = 1
 ) -> list[dict[str, Any]]:
@@ -200,54 +238,40 @@ def http_rows(
 
         with httpx.Client(base_url=base, timeout=30) as client:
             cases = [
-                ("one step, 15 agents, PettingZoo observations", pz, 1),
-                ("one step, 15 agents, world state", world(state1), 1),
-                ("64 environments x 15 agents, world states", world(state64), 64),
+                ("one step, 15 agents, PettingZoo observations", pz, 1, 1),
+                ("one step, 15 agents, world state", world(state1), 1, 1),
+                ("64 environments x 15 agents, world states", world(state64), 64, 1),
             ]
             if inference_threads > 1:
                 cases = [
-                    (f"{label}, {inference_threads} onnxruntime threads", body, batch)
-                    for label, body, batch in cases
+                    (f"{label}, {inference_threads} onnxruntime threads", body, batch, 1)
+                    for label, body, batch, _ in cases
                     if batch > 1
                 ]
-            for label, body, batch in cases:
-                content = json.dumps(body, separators=(",", ":")).encode()
-                headers = {"content-type": "application/json"}
-
-                def call() -> None:
-                    r = client.post(
-                        f"/v1/policies/{policy_id}/act", content=content, headers=headers
-                    )
-                    assert r.status_code == 200, r.text
-
-                s = timed(call, seconds, max_calls=3000)
+            else:  # two requests at a time: one model call on each core
+                cases.append(
+                    ("64 environments x 15 agents, world states, 2 clients", world(state64), 64, 2)
+                )
+            for label, body, batch, clients in cases:
+                content = json.dumps(body, separators=(",", ":"))
+                url = f"/v1/policies/{policy_id}/act"
+                assert client.post(url, content=content, headers=JSON).status_code == 200
                 rows.append(
                     {
                         "case": label,
                         "bytes": len(content),
-                        "calls": s.calls,
-                        "p50": s.ms(50),
-                        "p99": s.ms(99),
-                        "rate": s.rate(batch * N),
+                        **route_timing(client, base + url, content, seconds, batch, clients),
                     }
                 )
                 print(rows[-1], flush=True)
             if inference_threads > 1:
                 return rows
             # The floor: the same route machinery (auth, ownership, database) without a model.
-            s = timed(
-                lambda: client.get(f"/v1/policies/{policy_id}").raise_for_status(),
-                seconds,
-                max_calls=3000,
-            )
             rows.append(
                 {
                     "case": "beside it: GET /v1/policies/{id} (no model)",
                     "bytes": 0,
-                    "calls": s.calls,
-                    "p50": s.ms(50),
-                    "p99": s.ms(99),
-                    "rate": float("nan"),
+                    **route_timing(client, f"{base}/v1/policies/{policy_id}", None, seconds, 0, 1),
                 }
             )
     finally:
@@ -305,8 +329,10 @@ def main(argv: list[str] | None = None) -> None:
         "",
         *report.table(
             (
-                "`POST /v1/policies/{id}/act` over loopback (one client, SQLite)",
+                "`POST /v1/policies/{id}/act` over loopback (SQLite)",
                 "body",
+                "generator",
+                "clients",
                 "p50 ms",
                 "p99 ms",
                 "agent-actions/s",
@@ -315,6 +341,8 @@ def main(argv: list[str] | None = None) -> None:
                 (
                     r["case"],
                     f"{r['bytes'] / 1024:.1f} KiB",
+                    r["generator"],
+                    r["clients"],
                     f"{r['p50']:.2f}",
                     f"{r['p99']:.2f}",
                     "" if r["rate"] != r["rate"] else f"{r['rate']:,.0f}",
@@ -332,11 +360,11 @@ def main(argv: list[str] | None = None) -> None:
     verdict = lambda ok: "met" if ok else "not met"  # noqa: E731
     lines += [
         "",
-        "Goals of serving, on this machine as loaded above: p99 under 10 ms for one step of 15 agents: "
-        f"{verdict(one['p99'] < 10)} by the model ({one['p99']:.1f} ms), {verdict(route['p99'] < 10)} through the "
-        f"route ({route['p99']:.1f} ms, whose floor without a model is the last row); at least 50,000 "
-        f"agent-actions/s batched: {verdict(best >= 50_000)} ({best:,.0f} by the model, {best_http:,.0f} through "
-        "the route).",
+        'Goals of serving, on this machine as loaded above ("Operable at scale"): p99 at most 3 ms for '
+        f"one step of 15 agents at one client through the route: {verdict(route['p99'] <= 3)} "
+        f"({route['p99']:.2f} ms; the model alone {one['p99']:.2f} ms, and the route's floor without a "
+        "model is the last row); at least 45,000 agent-actions/s batched through the route: "
+        f"{verdict(best_http >= 45_000)} ({best_http:,.0f}; the model alone {best:,.0f}).",
         "",
     ]
     report.publish("serve", "\n".join(lines), write_docs=not args.no_write)

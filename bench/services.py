@@ -60,9 +60,11 @@ def serve(
     *,
     port: int | None = None,
     health: str = "/healthz",
+    processes: int = 1,
 ) -> tuple[subprocess.Popen[bytes], str]:
-    """uvicorn serving `app` on 127.0.0.1 (a free port unless given), its output into `log`;
-    returns the process and its base URL once `health` answers."""
+    """uvicorn serving `app` on 127.0.0.1 (a free port unless given) in `processes` processes
+    (what `cogrl serve --processes` starts), its output into `log`; returns the process and its
+    base URL once `health` answers."""
     import httpx
 
     port = port or free_port()
@@ -70,7 +72,8 @@ def serve(
         [sys.executable, "-m", "uvicorn", app, "--host", "127.0.0.1", "--port", str(port)]
         + ["--log-level", "warning", "--backlog", "4096"]
         # longer than a starved client loop can stall, so keep-alive reuse never races a close
-        + ["--timeout-keep-alive", "60"],
+        + ["--timeout-keep-alive", "60"]
+        + (["--workers", str(processes)] if processes > 1 else []),
         cwd=ROOT,
         env=env,
         stdout=log.open("ab") if log else None,
