@@ -52,6 +52,9 @@ class Settings(BaseSettings):
     # process (app.auth.keys); 0 asks on every request. A revocation is seen at once where the
     # rate limiter runs in Redis, within this window otherwise.
     key_cache_s: float = Field(2.0, ge=0, le=60)
+    # Seconds the act route believes what it read of a policy (its ONNX file, owner, whether it
+    # is published), per API process; 0 reads it on every step.
+    policy_cache_s: float = Field(2.0, ge=0, le=60)
 
     # Limits on what a request may ask for.
     max_body_bytes: int = 64 * 1024

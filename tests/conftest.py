@@ -124,6 +124,17 @@ def database() -> Iterator[str]:
     delete_queue(os.environ["COGRL_QUEUE"])
 
 
+@pytest.fixture(autouse=True)
+def forget_what_the_process_believes() -> None:
+    """Each test starts with empty in-process caches of the database (verified keys, served
+    policies): a row a rolled-back test made must not answer for the next."""
+    from app.auth.keys import VERIFIED
+    from app.policies.service import SERVING
+
+    VERIFIED.cache.forget(lambda _: True)
+    SERVING.forget(lambda _: True)
+
+
 @pytest.fixture
 def db(database: str) -> Iterator[Any]:
     """A session inside a transaction that is rolled back after the test (commits become savepoints)."""

@@ -357,3 +357,46 @@ def test_model_cache_keeps_within_its_cap() -> None:
     assert cache.get("a", lambda: b"never read") is a
     cache.get("b", lambda: onnx)
     assert list(cache.models) == ["b"] and cache.size <= cache.max_bytes
+
+
+def test_a_served_policy_is_believed_for_its_window_and_visibility_is_still_per_key(
+    keyed: TestClient, db: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from sqlalchemy import event, update
+
+    from app.policies.service import publish, withdraw
+    from app.settings import get_settings
+
+    alice, a_auth = key(db, "submit")
+    _, b_auth = key(db, "submit")
+    p = policy_of(db, "crl_cbam", alice)
+    body, _ = pz_body(1)
+    act = f"/v1/policies/{p.id}/act"
+    reads: list[str] = []
+
+    def watch(_c: Any, _cur: Any, statement: str, *_: Any) -> None:
+        if "FROM policies" in statement:
+            reads.append(statement)
+
+    event.listen(db.connection(), "before_cursor_execute", watch)
+    for _ in range(3):
+        assert keyed.post(act, json=body, headers=a_auth).status_code == 200
+    assert len(reads) == 1  # read once, then believed
+    # Believed, but still checked against each key: another key's unpublished policy is absent.
+    assert keyed.post(act, json=body, headers=b_auth).status_code == 404
+    # Publishing and withdrawing in this process are seen at once.
+    publish(p, "admin")
+    db.flush()
+    assert keyed.post(act, json=body, headers=b_auth).status_code == 200
+    withdraw(p)
+    db.flush()
+    assert keyed.post(act, json=body, headers=b_auth).status_code == 404
+    # Published by another process: seen when the window ends (0 here: every step reads).
+    db.execute(
+        update(PolicyRecord).where(PolicyRecord.id == p.id).values(published_at=p.created_at)
+    )
+    assert keyed.post(act, json=body, headers=b_auth).status_code == 404
+    monkeypatch.setenv("COGRL_POLICY_CACHE_S", "0")
+    get_settings.cache_clear()
+    assert keyed.post(act, json=body, headers=b_auth).status_code == 200
+    event.remove(db.connection(), "before_cursor_execute", watch)

@@ -19,9 +19,6 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
-import threading
-import time
-from collections import OrderedDict
 from dataclasses import dataclass
 
 from sqlalchemy import select
@@ -31,6 +28,7 @@ from app.auth import ratelimit
 from app.db import utcnow
 from app.models import ApiKey
 from app.settings import get_settings
+from app.ttl import TtlCache
 
 PREFIX = "cgrl_"
 SCOPES = ("read", "submit", "admin")
@@ -105,11 +103,10 @@ def revoke_key(session: Session, key_id: str) -> bool:
 
 @dataclass(frozen=True)
 class Verified:
-    """What a request needs of a live key, as the database said at `checked` (monotonic)."""
+    """What a request needs of a live key, as the database said a moment ago."""
 
     id: str
     scope: str
-    checked: float
 
 
 class VerifiedKeys:
@@ -117,30 +114,16 @@ class VerifiedKeys:
     the database's check get in, so unknown keys cannot fill it; at most `size`, oldest out."""
 
     def __init__(self, size: int = 4096) -> None:
-        self.size = size
-        self.entries: OrderedDict[str, Verified] = OrderedDict()
-        self.lock = threading.Lock()
+        self.cache: TtlCache[str, Verified] = TtlCache(size)
 
     def get(self, key: str, ttl_s: float) -> Verified | None:
-        if ttl_s <= 0:
-            return None
-        with self.lock:
-            entry = self.entries.get(digest(key))
-        return entry if entry is not None and time.monotonic() - entry.checked < ttl_s else None
+        return self.cache.get(digest(key), ttl_s)
 
     def put(self, key: str, row: ApiKey) -> Verified:
-        entry = Verified(row.id, row.scope, time.monotonic())
-        with self.lock:
-            self.entries[digest(key)] = entry
-            self.entries.move_to_end(digest(key))
-            while len(self.entries) > self.size:
-                self.entries.popitem(last=False)
-        return entry
+        return self.cache.put(digest(key), Verified(row.id, row.scope))
 
     def forget(self, key_id: str) -> None:
-        with self.lock:
-            for k in [k for k, v in self.entries.items() if v.id == key_id]:
-                del self.entries[k]
+        self.cache.forget(lambda v: v.id == key_id)
 
 
 VERIFIED = VerifiedKeys()

@@ -21,6 +21,8 @@ from app.models import (
     PolicyRecord,
     PolicyTag,
 )
+from app.settings import get_settings
+from app.ttl import TtlCache
 
 
 class Viewer(Protocol):
@@ -51,19 +53,38 @@ def find_policy_for(session: Session, viewer: Viewer, policy_id: str) -> PolicyR
 
 @dataclass(frozen=True)
 class Serving:
-    """What answering `act` needs of a policy the viewer may see."""
+    """What answering `act` needs of a policy, and who may see it."""
 
     id: str
     observation: int
     onnx_id: str | None  # its newest ONNX file; None: not exported (yet, or it cannot be)
+    owner: str | None  # its job's
+    published_at: datetime | None
+
+
+# Policies served lately, believed for COGRL_POLICY_CACHE_S: a controller's steps ask for the
+# same policy hundreds of times a second. Only exported ones are kept (a new export is seen when
+# it lands); publishing or withdrawing one in this process is seen at once, elsewhere within the
+# window (docs/decisions.md, "A verified key is kept for two seconds").
+SERVING: TtlCache[str, Serving] = TtlCache()
 
 
 def find_serving_for(session: Session, viewer: Viewer, policy_id: str) -> Serving | None:
     """find_policy_for's answer for `act`, in one statement: the policy's columns that serving
-    reads, its job's owner and its newest ONNX file's id, without building the ORM objects (the
-    route runs once per step of a controller)."""
+    reads, its job's owner and its newest ONNX file's id, without building the ORM objects."""
     if len(policy_id) != 32 or not set(policy_id) <= set("0123456789abcdef"):
         return None
+    served = SERVING.get(policy_id, get_settings().policy_cache_s)
+    if served is None:
+        served = _serving(session, policy_id)
+        if served is not None and served.onnx_id is not None:
+            SERVING.put(policy_id, served)
+    if served is None or not _visible(served.published_at, served.owner, viewer.owns):
+        return None
+    return served
+
+
+def _serving(session: Session, policy_id: str) -> Serving | None:
     newest_onnx = (
         select(Artifact.id)
         .where(Artifact.run_id == PolicyRecord.run_id, Artifact.kind == ArtifactKind.ONNX)
@@ -75,16 +96,14 @@ def find_serving_for(session: Session, viewer: Viewer, policy_id: str) -> Servin
         select(
             PolicyRecord.id,
             PolicyRecord.observation,
-            PolicyRecord.published_at,
-            Job.owner,
             newest_onnx,
+            Job.owner,
+            PolicyRecord.published_at,
         )
         .join(Job, Job.id == PolicyRecord.job_id, isouter=True)
         .where(PolicyRecord.id == policy_id)
     ).one_or_none()
-    if row is None or not _visible(row[2], row[3], viewer.owns):
-        return None
-    return Serving(row[0], row[1], row[4])
+    return None if row is None else Serving(*row)
 
 
 def _visible(published_at: datetime | None, owner: str | None, owns: Owns | None) -> bool:
@@ -144,6 +163,7 @@ def publish(policy: PolicyRecord, actor: str) -> PolicyRecord:
     """Share a policy with every key (an admin's act; publishing again keeps the first stamp)."""
     if policy.published_at is None:
         policy.published_at, policy.published_by = utcnow(), actor
+    SERVING.forget(lambda served: served.id == policy.id)
     return policy
 
 
@@ -151,6 +171,7 @@ def withdraw(policy: PolicyRecord) -> PolicyRecord:
     """Make a policy its owner's again. New starts from it stop; copies made while it was
     published (downloads, policies derived from it) are not called back."""
     policy.published_at = policy.published_by = None
+    SERVING.forget(lambda served: served.id == policy.id)
     return policy
 
 
