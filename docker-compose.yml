@@ -36,6 +36,8 @@ services:
       POSTGRES_USER: cogrl
       POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-cogrl}
       POSTGRES_DB: cogrl
+    # Each API process pools up to 40 connections (app.db), each worker and beat a few.
+    command: ["postgres", "-c", "max_connections=300"]
     volumes: [pgdata:/var/lib/postgresql/data]
     healthcheck: {test: ["CMD", "pg_isready", "-U", "cogrl"], interval: 5s, retries: 20}
 
@@ -84,7 +86,8 @@ services:
 
   api:
     <<: *cogrl
-    command: ["cogrl", "serve", "--host", "0.0.0.0", "--port", "8000"]
+    # One API process per core it may use (COGRL_API_PROCESSES), sharing the port.
+    command: ["cogrl", "serve", "--host", "0.0.0.0", "--port", "8000", "--processes", "${COGRL_API_PROCESSES:-2}"]
     ports: ["8000:8000"]
     depends_on:
       migrate: {condition: service_completed_successfully}

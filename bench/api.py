@@ -228,6 +228,9 @@ def main(argv: list[str] | None = None) -> None:
         body = json.dumps(BODY)
         two, two_url = services.serve("app.main:app", env, logdir / "bench-api-2.log", processes=2)
         procs.append(two)
+        # Untimed: each process's first requests compile its statements and fill its caches, and
+        # wrk's few connections may all land on one process; eight fresh ones warm both.
+        wrk("warm-up", two_url + one_job, 8, headers, None, 2)
         plan: list[tuple[str, str, int, dict[str, str], str | None]] = [
             ("ceiling GET /ping", ceiling_url + "/ping", 1, {}, None),
             ("key check GET /v1/session", api_url + "/v1/session", 1, headers, None),
@@ -290,7 +293,8 @@ def main(argv: list[str] | None = None) -> None:
     if compiled:
         check += (
             f". wrk's submits (a key of their own): {wrk_accepted} answered 2xx, "
-            f"{wrk_stored[0]} job rows"
+            f"{wrk_stored[0]} job rows ({wrk_stored[0] - wrk_accepted} committed whose answers "
+            "came after wrk stopped counting, at the end of a row)"
         )
     lines = [
         "## API under load (`make bench-api`)",
