@@ -252,7 +252,8 @@ def keys_list(as_json: JsonOpt = False) -> None:
 def keys_revoke(
     key_id: Annotated[str, typer.Argument(help="the id `cogrl keys list` shows")],
 ) -> None:
-    """Revoke a key: its requests and sessions are refused from now on."""
+    """Revoke a key: its requests and sessions are refused from now on (where the rate limit
+    counts in Redis; elsewhere within COGRL_KEY_CACHE_S)."""
     from app.auth import keys
     from app.db import session_factory
 
