@@ -92,9 +92,7 @@ def test_agent_steps_in_flight_count_team_size_and_steps_left(
     )
 
 
-def test_in_flight_sums_per_scenario_what_a_run_by_run_sum_gives(
-    api: TestClient, db: Any
-) -> None:
+def test_in_flight_sums_per_scenario_what_a_run_by_run_sum_gives(api: TestClient, db: Any) -> None:
     from app.jobs.quotas import in_flight
     from app.models import Spec
 
