@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Sequence
 from datetime import UTC, datetime
 from functools import lru_cache
 from pathlib import Path
@@ -24,6 +24,7 @@ from sqlalchemy import (
 from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.ext.compiler import compiles
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
+from sqlalchemy.orm.interfaces import ORMOption
 from sqlalchemy.sql.compiler import SQLCompiler
 from sqlalchemy.sql.functions import FunctionElement
 from starlette.concurrency import run_in_threadpool
@@ -72,14 +73,21 @@ R = TypeVar("R")
 _HEX = frozenset("0123456789abcdef")
 
 
-def by_id(session: Session, model: type[T], ident: str, fresh: bool = False) -> T | None:
+def by_id(
+    session: Session,
+    model: type[T],
+    ident: str,
+    fresh: bool = False,
+    options: Sequence[ORMOption] = (),
+) -> T | None:
     """A row by its id. Ids are 32 lowercase hex digits; anything else (too long, `../`, NUL bytes)
     is simply not found, so it never reaches the database as a query parameter. `fresh`: read
     from the database even where the session holds the row, its eager-loaded relations too (one
-    query each, where a refresh of each object would cost one per object)."""
+    query each, where a refresh of each object would cost one per object). `options`: loader
+    options for this read (`joinedload(...)`)."""
     if len(ident) != 32 or not _HEX.issuperset(ident):
         return None
-    return session.get(model, ident, populate_existing=fresh)
+    return session.get(model, ident, populate_existing=fresh, options=options)
 
 
 def rows_changed(result: Result[Any]) -> int:

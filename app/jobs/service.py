@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 from sqlalchemy import select, update
 from sqlalchemy.exc import SQLAlchemyError
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from app import queue
 from app.db import by_id, db_now, utcnow
@@ -181,7 +181,9 @@ def find_job_for(session: Session, viewer: Viewer, job_id: str, fresh: bool = Fa
     """The job if this viewer may see it; None both when it does not exist and when it is another
     user's, so that no caller can tell the two apart. `fresh`: as the database has it now, its
     runs too, even where the session already holds them."""
-    job = by_id(session, Job, job_id, fresh)
+    # The runs in the job's own statement: one round trip, and about half the time of the
+    # relationship's second (selectin) statement for the one job (docs/benchmarks.md).
+    job = by_id(session, Job, job_id, fresh, options=[joinedload(Job.runs)])
     return job if job is not None and viewer.owns(job.owner) else None
 
 
