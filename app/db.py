@@ -215,12 +215,21 @@ async def get_session() -> AsyncIterator[Session]:
         session.close()
 
 
-async def in_thread(session: Session, work: Callable[[Session], R]) -> R:
+async def in_thread(
+    session: Session, work: Callable[[Session], R], *, read_only: bool = False
+) -> R:
     """`work(session)` and the commit, in one thread-pool hop, for an async route: a sync route
     costs FastAPI a hop for its body and another for checking its answer, and the session's end
-    a third. The connection goes back to the pool with the commit."""
+    a third. The connection goes back to the pool with the commit.
+
+    `read_only`: `work` reads in one statement, which is its own snapshot, so it runs without a
+    transaction (autocommit) where the request has not begun one: no BEGIN and no COMMIT, two
+    round trips of a GET's few. Sessions bound to a connection (the tests' rolled-back
+    transaction) keep theirs."""
 
     def run() -> R:
+        if read_only and not session.in_transaction() and isinstance(session.bind, Engine):
+            session.connection(execution_options={"isolation_level": "AUTOCOMMIT"})
         result = work(session)
         with timing.phase("commit"):
             session.commit()

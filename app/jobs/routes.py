@@ -105,7 +105,9 @@ async def get_job(job_id: str, session: SessionDep, principal: Reader) -> JobOut
     """Status, live progress and, at the end, the result."""
     # Async, with its read in one thread hop (app.db.in_thread): the route clients poll.
     return await in_thread(
-        session, lambda s: JobOut.of(service.get_job_for(s, principal, job_id, fresh=True))
+        session,
+        lambda s: JobOut.of(service.get_job_for(s, principal, job_id, fresh=True)),
+        read_only=True,  # the job and its runs are one statement (find_job_for)
     )
 
 
