@@ -367,6 +367,8 @@ def test_a_served_policy_is_believed_for_its_window_and_visibility_is_still_per_
     from app.policies.service import publish, withdraw
     from app.settings import get_settings
 
+    monkeypatch.setenv("COGRL_POLICY_CACHE_S", "60")  # the steps below fit in it anywhere
+    get_settings.cache_clear()
     alice, a_auth = key(db, "submit")
     _, b_auth = key(db, "submit")
     p = policy_of(db, "crl_cbam", alice)

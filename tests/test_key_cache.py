@@ -60,7 +60,11 @@ def redis_limited(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     get_settings.cache_clear()
 
 
-def test_a_verified_key_costs_no_query_within_the_window(keyed: TestClient, db: Any) -> None:
+def test_a_verified_key_costs_no_query_within_the_window(
+    keyed: TestClient, db: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("COGRL_KEY_CACHE_S", "60")  # a slow machine's five requests fit in it
+    get_settings.cache_clear()
     issued = keys.create_key(db, scope="read")
     with key_queries(db) as seen:
         for _ in range(5):
@@ -88,6 +92,7 @@ def test_without_redis_a_revocation_elsewhere_is_seen_within_the_window(
     monkeypatch: pytest.MonkeyPatch, keyed: TestClient, db: Any
 ) -> None:
     monkeypatch.setenv("COGRL_RATE_LIMIT_URL", "memory://")
+    monkeypatch.setenv("COGRL_KEY_CACHE_S", "60")
     get_settings.cache_clear()
     issued = keys.create_key(db, scope="read")
     assert keyed.get("/v1/session", headers=auth(issued.key)).status_code == 200
