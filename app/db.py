@@ -85,9 +85,14 @@ def by_id(
     from the database even where the session holds the row, its eager-loaded relations too (one
     query each, where a refresh of each object would cost one per object). `options`: loader
     options for this read (`joinedload(...)`)."""
-    if len(ident) != 32 or not _HEX.issuperset(ident):
+    if not is_id(ident):
         return None
     return session.get(model, ident, populate_existing=fresh, options=options)
+
+
+def is_id(ident: str) -> bool:
+    """Whether `ident` has the shape of our row ids: 32 lowercase hex digits."""
+    return len(ident) == 32 and _HEX.issuperset(ident)
 
 
 def rows_changed(result: Result[Any]) -> int:

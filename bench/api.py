@@ -19,6 +19,7 @@ import re
 import secrets
 import shutil
 import subprocess
+import tempfile
 import time
 import uuid
 from collections.abc import Awaitable, Callable
@@ -122,17 +123,16 @@ def wrk(
     argv = [exe, "--latency", f"-t{min(clients, 2)}", f"-c{clients}", duration, url]
     for k, v in headers.items():
         argv += ["-H", f"{k}: {v}"]
-    if body is not None:
-        script = ROOT / "bench" / "out" / f"wrk-post-{uuid.uuid4().hex[:8]}.lua"
-        script.parent.mkdir(parents=True, exist_ok=True)
-        script.write_text(
-            f'wrk.method = "POST"\nwrk.body = {json.dumps(body)}\n'
-            'wrk.headers["Content-Type"] = "application/json"\n'
-        )
-        argv += ["-s", str(script)]
-    return parse_wrk(
-        name, clients, subprocess.run(argv, capture_output=True, text=True, check=True).stdout
-    )
+    with tempfile.NamedTemporaryFile("w", suffix=".lua") as script:
+        if body is not None:  # wrk sends a body only from a Lua script
+            script.write(
+                f'wrk.method = "POST"\nwrk.body = {json.dumps(body)}\n'
+                'wrk.headers["Content-Type"] = "application/json"\n'
+            )
+            script.flush()
+            argv += ["-s", script.name]
+        done = subprocess.run(argv, capture_output=True, text=True, check=True)
+    return parse_wrk(name, clients, done.stdout)
 
 
 def parse_wrk(name: str, clients: int, out: str) -> Compiled:

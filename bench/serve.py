@@ -146,10 +146,10 @@ JSON = {"content-type": "application/json"}
 
 def route_timing(
     client: Any, url: str, content: str | None, seconds: float, batch: int, clients: int
-) -> dict[str, Any]:
+) -> dict[str, Any] | None:
     """p50, p99 and agent-actions/s of POSTing `content` (a GET when None) to `url`: by wrk, the
     compiled load generator, where it is installed (the Python client's own cost per request is
-    near the route's), else by the httpx `client` (one client only)."""
+    near the route's), else by the httpx `client`, which times one client only (None for more)."""
     from bench.api import wrk
 
     row = wrk("act", url, clients, JSON if content is not None else {}, content, seconds)
@@ -163,6 +163,9 @@ def route_timing(
             "p99": row.p99_ms,
             "rate": row.rate * batch * N if batch else float("nan"),
         }
+
+    if clients > 1:
+        return None
 
     def call() -> None:
         r = client.post(url, content=content, headers=JSON) if content else client.get(url)
@@ -256,23 +259,17 @@ def http_rows(
                 content = json.dumps(body, separators=(",", ":"))
                 url = f"/v1/policies/{policy_id}/act"
                 assert client.post(url, content=content, headers=JSON).status_code == 200
-                rows.append(
-                    {
-                        "case": label,
-                        "bytes": len(content),
-                        **route_timing(client, base + url, content, seconds, batch, clients),
-                    }
-                )
-                print(rows[-1], flush=True)
+                timing = route_timing(client, base + url, content, seconds, batch, clients)
+                if timing is not None:
+                    rows.append({"case": label, "bytes": len(content), **timing})
+                    print(rows[-1], flush=True)
             if inference_threads > 1:
                 return rows
             # The floor: the same route machinery (auth, ownership, database) without a model.
+            floor = route_timing(client, f"{base}/v1/policies/{policy_id}", None, seconds, 0, 1)
+            assert floor is not None  # one client: timed by either generator
             rows.append(
-                {
-                    "case": "beside it: GET /v1/policies/{id} (no model)",
-                    "bytes": 0,
-                    **route_timing(client, f"{base}/v1/policies/{policy_id}", None, seconds, 0, 1),
-                }
+                {"case": "beside it: GET /v1/policies/{id} (no model)", "bytes": 0, **floor}
             )
     finally:
         services.stop([proc], 10)

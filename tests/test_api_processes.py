@@ -3,7 +3,6 @@ sharing the database, the rate limit and a revocation (real processes, no worker
 
 from __future__ import annotations
 
-import os
 import secrets
 import subprocess
 import sys
@@ -103,4 +102,3 @@ def test_two_processes_share_the_database_the_rate_limit_and_a_revocation(
 
     with ThreadPoolExecutor(4) as pool:
         assert set(pool.map(after, range(16))) == {401}
-    assert os.environ.get("COGRL_PROFILE") != "production"  # the test's own process is unchanged

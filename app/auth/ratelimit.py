@@ -38,19 +38,23 @@ def revoked_mark(key_id: str) -> str:
     return f"cogrl:revoked:{key_id}"
 
 
+def _window_key(who: str, window: int) -> str:
+    return f"cogrl:ratelimit:{who}:{window}"
+
+
 class MemoryCounter:
     def __init__(self) -> None:
         self.window = -1
         self.counts: dict[str, int] = {}
         self.lock = threading.Lock()
-        self.revoked: dict[str, float] = {}
 
     async def visit(self, who: str, window: int | None, key_id: str) -> tuple[int, bool]:
-        count = self.hit(who, window) if window is not None else 0
-        return count, self.revoked.get(key_id, 0.0) > time.monotonic()
+        # No mark to read: a revocation in this process already dropped the key from its cache
+        # (app.auth.keys), and another process's memory is not ours to read.
+        return (self.hit(who, window) if window is not None else 0), False
 
     def mark_revoked(self, key_id: str) -> None:
-        self.revoked[key_id] = time.monotonic() + REVOKED_MARK_S
+        pass  # as above: nobody else reads this process's memory
 
     def hit(self, who: str, window: int) -> int:
         with self.lock:
@@ -88,7 +92,7 @@ class RedisCounter:
         try:
             pipe = self._async_client().pipeline(transaction=False)
             if window is not None:
-                key = f"cogrl:ratelimit:{who}:{window}"
+                key = _window_key(who, window)
                 pipe.incr(key)
                 pipe.expire(key, WINDOW_S + 1)
             pipe.exists(revoked_mark(key_id))
@@ -113,7 +117,7 @@ class RedisCounter:
     def hit(self, who: str, window: int) -> int:
         if time.monotonic() < self.down_until:
             return 0
-        key = f"cogrl:ratelimit:{who}:{window}"
+        key = _window_key(who, window)
         try:
             pipe = self.client.pipeline(transaction=False)  # one round trip, no MULTI/EXEC
             pipe.incr(key)

@@ -55,17 +55,12 @@ def check(session: Session, owner: str | None, *, restarts: int, cap: int, n_age
     """Refuse (QuotaExceeded, a 429) a job of `restarts` runs to `cap` env steps at `n_agents`
     that would take this key past one of its quotas."""
     settings = get_settings()
-    if owner is None or not (
-        settings.quota_runs_in_flight or settings.quota_agent_steps or settings.quota_jobs_per_day
-    ):
+    counts_in_flight = bool(settings.quota_runs_in_flight or settings.quota_agent_steps)
+    if owner is None or not (counts_in_flight or settings.quota_jobs_per_day):
         return
     # One submit of a key at a time past this point (no-op on SQLite, which has one writer).
     session.execute(select(ApiKey.id).where(ApiKey.id == owner).with_for_update())
-    runs, agent_steps = (
-        in_flight(session, owner)
-        if settings.quota_runs_in_flight or settings.quota_agent_steps
-        else (0, 0)
-    )
+    runs, agent_steps = in_flight(session, owner) if counts_in_flight else (0, 0)
     if settings.quota_runs_in_flight and runs + restarts > settings.quota_runs_in_flight:
         raise QuotaExceeded(
             "runs_in_flight",

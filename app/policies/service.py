@@ -14,7 +14,7 @@ from sqlalchemy import ColumnElement, or_, select, true
 from sqlalchemy.orm import Session
 
 from app.artifacts.service import ArtifactKind
-from app.db import by_id, utcnow
+from app.db import by_id, is_id, utcnow
 from app.models import (
     Artifact,
     Job,
@@ -72,7 +72,7 @@ SERVING: TtlCache[str, Serving] = TtlCache()
 def find_serving_for(session: Session, viewer: Viewer, policy_id: str) -> Serving | None:
     """find_policy_for's answer for `act`, in one statement: the policy's columns that serving
     reads, its job's owner and its newest ONNX file's id, without building the ORM objects."""
-    if len(policy_id) != 32 or not set(policy_id) <= set("0123456789abcdef"):
+    if not is_id(policy_id):
         return None
     served = SERVING.get(policy_id, get_settings().policy_cache_s)
     if served is None:
