@@ -121,7 +121,8 @@ services:
     depends_on:
       migrate: {condition: service_completed_successfully}
 
-  # Flower shows the workers' task events (on in app/queue.py). It can revoke tasks and read their
+  # Flower shows the workers' task events (on in app/queue.py; a run from its receipt, or from its
+  # send with COGRL_TASK_SENT_EVENTS=true). It can revoke tasks and read their
   # arguments, so it answers only with basic auth, and the file holds no default credentials.
   flower:
     image: mher/flower:2.0

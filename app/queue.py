@@ -89,7 +89,8 @@ def make_celery(settings: Settings) -> Celery:
         # Task events feed Flower (docker-compose.yml). Not on the filesystem broker: one host
         # has no Flower, and its fanout writes a file per event for any consumer that ever bound.
         worker_send_task_events=not settings.broker_url.startswith("filesystem"),
-        task_send_sent_event=not settings.broker_url.startswith("filesystem"),
+        task_send_sent_event=settings.task_sent_events
+        and not settings.broker_url.startswith("filesystem"),
         worker_hijack_root_logger=False,
         timezone="UTC",
         beat_schedule={

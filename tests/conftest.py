@@ -127,12 +127,14 @@ def database() -> Iterator[str]:
 @pytest.fixture(autouse=True)
 def forget_what_the_process_believes() -> None:
     """Each test starts with empty in-process caches of the database (verified keys, served
-    policies): a row a rolled-back test made must not answer for the next."""
+    policies, spec rows): a row a rolled-back test made must not answer for the next."""
     from app.auth.keys import VERIFIED
     from app.policies.service import SERVING
+    from app.scenarios.service import KNOWN
 
     VERIFIED.cache.forget(lambda _: True)
     SERVING.forget(lambda _: True)
+    KNOWN.forget(lambda _: True)
 
 
 @pytest.fixture

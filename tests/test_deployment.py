@@ -35,19 +35,29 @@ def test_flower_needs_basic_auth_from_the_environment_and_the_file_has_no_defaul
 
 
 @pytest.mark.parametrize("broker", [REDIS_URL, "filesystem://"])
-def test_task_events_are_on_except_on_the_filesystem_broker(broker: str, tmp_path: Path) -> None:
-    conf = make_celery(Settings(broker_url=broker, data_dir=tmp_path)).conf
+@pytest.mark.parametrize("sent", [False, True])
+def test_task_events_are_on_except_on_the_filesystem_broker(
+    broker: str, sent: bool, tmp_path: Path
+) -> None:
+    """The workers' events always (on Redis); the sender's task-sent event only when asked
+    (COGRL_TASK_SENT_EVENTS): it is one more message on every send of a run."""
+    settings = Settings(broker_url=broker, data_dir=tmp_path, task_sent_events=sent)
+    conf = make_celery(settings).conf
     on = not broker.startswith("filesystem")
-    assert conf.worker_send_task_events is on and conf.task_send_sent_event is on
+    assert conf.worker_send_task_events is on
+    assert conf.task_send_sent_event is (on and sent)
 
 
 @pytest.mark.e2e
 def test_a_real_worker_sends_the_events_flower_shows(tmp_path: Path) -> None:
-    """Flower listens on the broker's event exchange: a task sent there is seen sent, received,
-    started and finished, as Flower's task list would show it."""
+    """Flower listens on the broker's event exchange: a task sent there is seen sent (with
+    COGRL_TASK_SENT_EVENTS), received, started and finished, as Flower's task list shows it."""
     with new_stack(tmp_path) as s:
         s.start_worker()
-        app = make_celery(Settings(broker_url=s.env["BROKER_URL"], queue=s.env["COGRL_QUEUE"]))
+        settings = Settings(
+            broker_url=s.env["BROKER_URL"], queue=s.env["COGRL_QUEUE"], task_sent_events=True
+        )
+        app = make_celery(settings)
         seen: list[dict[str, Any]] = []
         with app.connection_for_read() as conn:
             receiver = app.events.Receiver(conn, handlers={"*": seen.append})

@@ -99,8 +99,9 @@ def _replay(session: Session, row: IdempotencyKey, digest: str, key: str) -> Job
 def submit(
     session: Session, submission: service.Submission, digest: str, principal: Principal, key: str
 ) -> tuple[Job, bool]:
-    """The job for this key: (job, True) when this request made and committed it, (job, False)
-    when an earlier request with the same key and body (`digest`, body_hash) did. Commits."""
+    """The job for this key: (job, True) when this request made and committed it, its runs
+    stamped for the caller to send (service.send_new_runs), (job, False) when an earlier
+    request with the same key and body (`digest`, body_hash) did. Commits."""
     key, owner = check_key(key), principal_name(principal)
     sweep(session)
     row = _live(session, owner, key)
@@ -115,7 +116,9 @@ def submit(
         )
     )
     try:
-        job = service.create_job(session, submission, owner=principal.key_id, viewer=principal)
+        job = service.create_job(
+            session, submission, owner=principal.key_id, viewer=principal, stamped=True
+        )
     except QuotaExceeded:
         # A racing request with this key may have committed its job meanwhile (the quota check
         # waited for it): then this is its retry, answered with that job, not a refusal.

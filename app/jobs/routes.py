@@ -6,6 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Response
 from fastapi import status as http
+from sqlalchemy.orm import Session
 
 from app.auth.service import Reader, Submitter
 from app.db import in_thread
@@ -52,7 +53,7 @@ IdempotencyHeader = Annotated[
         409: {"model": Problem, "description": "Idempotency-Key reused with another body"},
     },
 )
-def submit_job(
+async def submit_job(
     body: JobIn,
     session: SessionDep,
     principal: Submitter,
@@ -64,26 +65,34 @@ def submit_job(
     202 means the job's rows are committed: it will run. If the broker is down the restarts wait
     in the database and the reaper sends them once it is back. With an `Idempotency-Key` a
     repeated request answers the first one's job (header `Idempotent-Replayed: true`)."""
-    if idempotency_key is None:
-        job = service.create_job(
-            session, body.submission(), owner=principal.key_id, viewer=principal
-        )
-        session.commit()  # enqueue only after the rows exist
-        created = True
-    else:
-        digest = idempotency.body_hash(body)
-        job, created = idempotency.submit(
-            session, body.submission(), digest, principal, idempotency_key
-        )
-    if created:
-        service.send_runs(session, [r.id for r in job.runs])
-    else:
-        session.refresh(job)
-        for run in job.runs:
-            session.refresh(run)
+
+    def submit(s: Session) -> tuple[JobOut, bool]:
+        if idempotency_key is None:
+            job = service.create_job(
+                s, body.submission(), owner=principal.key_id, viewer=principal, stamped=True
+            )
+            s.commit()  # enqueue only after the rows exist
+            created = True
+        else:
+            digest = idempotency.body_hash(body)
+            job, created = idempotency.submit(
+                s, body.submission(), digest, principal, idempotency_key
+            )
+        if created:
+            service.send_new_runs(s, job)
+        else:
+            s.refresh(job)
+            for run in job.runs:
+                s.refresh(run)
+        return JobOut.of(job), not created
+
+    # Async, with the whole submit in one thread hop (app.db.in_thread): its reads, its one
+    # commit and the broker's send.
+    out, replayed = await in_thread(session, submit)
+    if replayed:
         response.headers["Idempotent-Replayed"] = "true"
-    response.headers["Location"] = f"/v1/jobs/{job.id}"
-    return JobOut.of(job)
+    response.headers["Location"] = f"/v1/jobs/{out.id}"
+    return out
 
 
 @router.get("", response_model=Page[JobOut], operation_id="list_jobs", responses=QUERY_RESPONSES)

@@ -68,9 +68,11 @@ def create_job(
     owner: str | None = None,
     purpose: str = "online",
     viewer: Viewer | None = None,
+    stamped: bool = False,
 ) -> Job:
     """Steps 1 to 3 of the online process (perceive, extract, select), then the job's rows.
-    `viewer`: who asks, for the policies they may name as a warm start (None: the service)."""
+    `viewer`: who asks, for the policies they may name as a warm start (None: the service).
+    `stamped`: the caller sends the runs as soon as they are committed (send_new_runs)."""
     settings = get_settings()
     spec, ask = submission.spec, submission.ask
     check_caps(ask.cap_env_steps, submission.restarts)
@@ -100,6 +102,7 @@ def create_job(
         purpose=purpose,
         owner=owner,
         device=device,
+        stamped=stamped,
     )
 
 
@@ -115,10 +118,15 @@ def insert_job(
     purpose: str,
     owner: str | None = None,
     device: RunDevice | None = None,
+    stamped: bool = False,
 ) -> Job:
     """The job's row and one queued run per restart (also used by self-learning cycles and seeding).
     `budget_env_steps` is the cap; the selection's budget and target, when it has them, give
-    the schedules' env steps and the stop rule. `device` None: COGRL_ROUTE_RUNS."""
+    the schedules' env steps and the stop rule. `device` None: COGRL_ROUTE_RUNS.
+
+    `stamped`: the runs' `dispatched_at` is written in their INSERT, for a caller that sends them
+    right after the commit (send_new_runs), which unstamps any the broker refuses. The submit
+    route's outbox is then one commit, not two (docs/decisions.md, "A submit commits once")."""
     proposal, target = selection.budget, selection.target
     job = Job(
         spec_id=spec_row.id,
@@ -137,12 +145,14 @@ def insert_job(
         owner=owner,
         warm_start_policy_id=selection.warm_start.policy_id if selection.warm_start else None,
     )
+    # The runs through the relationship: one flush inserts both tables, and job.runs is then
+    # known without reading it back (every column's default is the client's: nothing to refresh).
+    job.runs = [
+        Run(restart=r, seed=run_seed(seed, r), dispatched_at=db_now() if stamped else None)
+        for r in range(restarts)
+    ]
     session.add(job)
     session.flush()
-    for r in range(restarts):
-        session.add(Run(job_id=job.id, restart=r, seed=run_seed(seed, r)))
-    session.flush()
-    session.refresh(job)
     return job
 
 
@@ -175,6 +185,26 @@ def send_runs(session: Session, run_ids: list[str]) -> int:
             # send a run once more (dispatched_at is still NULL); claim_run absorbs the repeat.
             session.rollback()
     return len(sent)
+
+
+def send_new_runs(session: Session, job: Job) -> int:
+    """Send the runs of a job committed with their sending stamped (insert_job's `stamped`) to
+    the job's queue. A run the broker refuses is unstamped, so the reaper sends it within
+    seconds (undispatched_runs); if even that commit fails, the stamp ages and the reaper finds
+    the run lost (lost_runs), after COGRL_REDISPATCH_AFTER_S."""
+    to = get_settings().run_queue(job.device)
+    refused = [run.id for run in job.runs if not queue.dispatch(run.id, to)]
+    if refused:
+        try:
+            session.execute(
+                update(Run)
+                .where(Run.id.in_(refused), Run.status == RunStatus.QUEUED)
+                .values(dispatched_at=None)
+            )
+            session.commit()
+        except SQLAlchemyError:
+            session.rollback()
+    return len(job.runs) - len(refused)
 
 
 def find_job_for(session: Session, viewer: Viewer, job_id: str, fresh: bool = False) -> Job | None:

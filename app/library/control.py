@@ -90,14 +90,16 @@ def select_configuration(
     hyperparameters: dict[str, Any] | None = None,
     warm_start: str | WarmStartPolicy = "auto",
     owns: policy_access.Owns | None = None,
+    snap: matcher.Snapshot | None = None,
 ) -> Selection:
     """Steps 2 and 3 of the online process: extract features, select (a*, lambda*), and the
     policy its runs start from (`warm_start`: auto, never, or the user's policy). `owns` says
     whose jobs the asker owns: a key starts from its own policies and published ones; None is
-    the service itself, which may start from any (policy_access.may_start_from)."""
-    selection, near = _select(session, spec, algorithm, hyperparameters)
+    the service itself, which may start from any (policy_access.may_start_from). `snap`: the
+    library's matrix as the caller read it (None: read now)."""
+    selection, near = _select(session, spec, algorithm, hyperparameters, snap)
     _fit_extra_team(spec, selection, hyperparameters)
-    return with_warm_start(session, selection, near, warm_start, owns)
+    return with_warm_start(session, selection, near, warm_start, owns, snap)
 
 
 def _fit_extra_team(spec: ScenarioSpec, selection: Selection, asked: dict[str, Any] | None) -> None:
@@ -121,12 +123,13 @@ def within_radius(
     algorithms: list[str],
     exclude: list[str] | None = None,
     radius: float | None = None,
+    snap: matcher.Snapshot | None = None,
 ) -> list[tuple[Case, float]]:
     """The nearest cases (of these algorithms) within `radius` (the match radius unless given),
-    nearest first, with their distance."""
+    nearest first, with their distance; in `snap` when given (else the library as it is now)."""
     radius = get_settings().match_radius if radius is None else radius
     found = matcher.nearest(
-        matcher.snapshot(session),
+        snap if snap is not None else matcher.snapshot(session),
         features,
         NEIGHBOURS,
         algorithms=algorithms,
@@ -150,11 +153,12 @@ def lenders(
     features: dict[str, float],
     algorithms: list[str],
     exclude: list[str] | None = None,
+    snap: matcher.Snapshot | None = None,
 ) -> list[tuple[Case, float]]:
     """Where a policy to start from is looked for: the nearest cases of the same task within the
     warm-start radius, which reaches further than the match radius (docs/decisions.md)."""
     near = within_radius(
-        session, features, algorithms, exclude, radius=get_settings().warm_start_radius
+        session, features, algorithms, exclude, radius=get_settings().warm_start_radius, snap=snap
     )
     return same_task(near, features)
 
@@ -166,13 +170,14 @@ def select_for(
     owns: policy_access.Owns | None = None,
 ) -> Selection:
     """select_configuration with what a user asks (a job and a recommendation alike), then the
-    stop rule and the budget its runs get (app.library.budgets)."""
+    stop rule and the budget its runs get (app.library.budgets); the library read once for all
+    three (its matrix, `snap`)."""
+    snap = matcher.snapshot(session)
     selection = select_configuration(
-        session, spec, ask.algorithm, ask.hyperparameters, ask.warm_start, owns
+        session, spec, ask.algorithm, ask.hyperparameters, ask.warm_start, owns, snap
     )
-    return with_budget(
-        session, spec, selection, budgets.target_for(ask.algorithm, ask.target), ask.cap_env_steps
-    )
+    target = budgets.target_for(ask.algorithm, ask.target)
+    return with_budget(session, spec, selection, target, ask.cap_env_steps, snap)
 
 
 def with_budget(
@@ -181,11 +186,12 @@ def with_budget(
     selection: Selection,
     target: TargetOut | None,
     cap: int | None,
+    snap: matcher.Snapshot | None = None,
 ) -> Selection:
     """The target and the budget of the selection's runs, proposed from the records of the
     nearest cases of the same task (the warm-start radius) or the scenario's size, and every
     reason of the choice gathered in `why`."""
-    cases = lenders(session, selection.features, [selection.algorithm])
+    cases = lenders(session, selection.features, [selection.algorithm], snap=snap)
     selection.target = target
     selection.budget = budgets.propose(
         session,
@@ -230,6 +236,7 @@ def with_warm_start(
     near: list[tuple[Case, float]] | None,
     warm_start: str | WarmStartPolicy,
     owns: policy_access.Owns | None,
+    snap: matcher.Snapshot | None = None,
 ) -> Selection:
     """The warm start on top of the choice: the user's policy, none, or (auto) the incumbent
     policy of the nearest case of the same task within the warm-start radius that fits the chosen
@@ -251,7 +258,7 @@ def with_warm_start(
         )
     else:
         if near is None:
-            near = lenders(session, selection.features, [algorithm])
+            near = lenders(session, selection.features, [algorithm], snap=snap)
         fits = [(c, d) for c, d in near if c.algorithm == algorithm]
         warm, note = warm_starts.nearest_policy(session, fits, algorithm, hp, "case", owns)
         chosen = selection.portfolio[0].case_id if selection.portfolio else None
@@ -270,6 +277,7 @@ def _select(
     spec: ScenarioSpec,
     algorithm: str,
     hyperparameters: dict[str, Any] | None,
+    snap: matcher.Snapshot | None = None,
 ) -> tuple[Selection, list[tuple[Case, float]] | None]:
     """(a*, lambda*) and the cases that may lend a policy (`lenders`: the same task, within the
     warm-start radius), nearest first; None for a user's algorithm: no case is consulted for the
@@ -292,7 +300,7 @@ def _select(
         ), None
     allowed = compatible_algorithms(hyperparameters)
     radius = get_settings().match_radius
-    snap = matcher.snapshot(session)
+    snap = snap if snap is not None else matcher.snapshot(session)
     found = matcher.nearest(snap, features, NEIGHBOURS, algorithms=allowed)
     near = [m for m in found if m.distance <= radius]
     cases = library_queries.cases_by_id(session, [m.case_id for m in found])

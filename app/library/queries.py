@@ -161,6 +161,8 @@ _CASES_BY_ID = (
 
 def cases_by_id(session: Session, ids: list[str]) -> dict[str, Case]:
     """The cases of these ids that exist, without their specs."""
+    if not ids:  # an empty library's every selection: no round trip
+        return {}
     return {c.id: c for c in session.scalars(_CASES_BY_ID, {"ids": ids})}
 
 

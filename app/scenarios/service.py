@@ -10,11 +10,12 @@ from typing import Any
 
 from sqlalchemy import bindparam, select
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, make_transient_to_detached
 
 from app.errors import InvalidField
 from app.models import Spec
 from app.scenarios.schemas import ScenarioIn, TaskIn
+from app.ttl import TtlCache
 from sim import layout
 from sim.spec import PRESETS, ScenarioSpec, SpecError
 
@@ -79,12 +80,29 @@ def _infeasible(spec: ScenarioSpec) -> tuple[str, str] | None:
     return None
 
 
+# Spec rows never change and are never deleted: a row this process read by its hash stays that
+# row, so its columns are kept and the next request for the scenario skips its SELECT. Only
+# rows read, never rows this session inserted (its transaction may yet roll back); believed for
+# KNOWN_S, which bounds what a database reset under a running process could cost.
+KNOWN = TtlCache[tuple[str, str], dict[str, Any]](size=4096)
+KNOWN_S = 600.0
+_INSERTED = "cogrl.specs_inserted"  # session.info: ids of the spec rows this session added
+
+
 def store(session: Session, spec: ScenarioSpec) -> Spec:
     """The spec's row, created on first sight (deduplicated by its canonical hash)."""
     digest = spec_hash(spec)
-    row = session.scalar(_BY_HASH, {"hash": digest})
-    if row is not None:
-        return row
+    key = (str(session.get_bind().engine.url), digest)
+    known = KNOWN.get(key, KNOWN_S)
+    if known is not None:
+        row = Spec(**known)
+        make_transient_to_detached(row)  # as if loaded: no INSERT, no SELECT
+        return session.merge(row, load=False)
+    found = session.scalar(_BY_HASH, {"hash": digest})
+    if found is not None:
+        if found.id not in session.info.get(_INSERTED, ()):
+            KNOWN.put(key, {c: getattr(found, c) for c in _COLUMNS})
+        return found
     # Two requests for one new scenario race here (two retries with one Idempotency-Key, or two
     # users). On PostgreSQL the second insert waits for the first to commit, then violates the
     # unique hash: its savepoint rolls back, and the row the winner committed is the one to use.
@@ -93,10 +111,14 @@ def store(session: Session, spec: ScenarioSpec) -> Spec:
             row = Spec(hash=digest, kind=spec.kind, body=canonical(spec))
             session.add(row)
     except IntegrityError:
-        row = session.scalar(_BY_HASH, {"hash": digest})
-        if row is None:  # the winner rolled back after all: nothing to race with now
-            return store(session, spec)
+        won = session.scalar(_BY_HASH, {"hash": digest})
+        # None: the winner rolled back after all, and there is nothing to race with now.
+        return won if won is not None else store(session, spec)
+    session.info.setdefault(_INSERTED, set()).add(row.id)
     return row
+
+
+_COLUMNS = ("id", "hash", "kind", "body", "created_at")
 
 
 def load(row: Spec) -> ScenarioSpec:
