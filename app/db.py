@@ -171,8 +171,10 @@ def make_engine(url: str) -> Engine:
         return engine
     # As many connections as the threads that serve sync routes (anyio's 40), so a request holding
     # a thread never waits for a connection held by a request waiting for a thread; a wait past
-    # pool_timeout is overload, answered 503 (app.errors), not a 500 after 30 s.
-    engine = create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=30, pool_timeout=10)
+    # pool_timeout is overload, answered 503 (app.errors), not a 500 after 30 s. All 40 are kept
+    # once opened (opened as needed): an overflow connection is closed at its return, and under
+    # load that meant a new PostgreSQL backend, forked and authenticated, for most requests.
+    engine = create_engine(url, pool_pre_ping=True, pool_size=40, max_overflow=0, pool_timeout=10)
     timing.time_statements(engine)
     return engine
 
