@@ -10,10 +10,11 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Any, cast
 
-from sqlalchemy import select, update
+from sqlalchemy import ColumnDefault, Table, insert, select, update
 from sqlalchemy.exc import SQLAlchemyError
-from sqlalchemy.orm import Session, joinedload
+from sqlalchemy.orm import Session, joinedload, make_transient_to_detached
 
 from app import queue
 from app.db import by_id, db_now, utcnow
@@ -128,9 +129,9 @@ def insert_job(
     right after the commit (send_new_runs), which unstamps any the broker refuses. The submit
     route's outbox is then one commit, not two (docs/decisions.md, "A submit commits once")."""
     proposal, target = selection.budget, selection.target
-    job = Job(
+    job_row = _row(
+        _JOBS,
         spec_id=spec_row.id,
-        spec=spec_row,
         status=JobStatus.QUEUED,
         purpose=purpose,
         **Configuration.of(selection).columns(),
@@ -145,15 +146,55 @@ def insert_job(
         owner=owner,
         warm_start_policy_id=selection.warm_start.policy_id if selection.warm_start else None,
     )
-    # The runs through the relationship: one flush inserts both tables, and job.runs is then
-    # known without reading it back (every column's default is the client's: nothing to refresh).
-    job.runs = [
-        Run(restart=r, seed=run_seed(seed, r), dispatched_at=db_now() if stamped else None)
+    run_rows = [
+        _row(_RUNS, job_id=job_row["id"], restart=r, seed=run_seed(seed, r))
         for r in range(restarts)
     ]
+    # Two prepared INSERTs rather than the unit of work's flush, which cost a third of a submit
+    # in process for two rows (docs/decisions.md, "A submit commits once"); the objects are then
+    # made from the same values, as if loaded, so nothing is read back.
+    session.flush()  # whatever the caller added first goes in first, as a flush would order it
+    session.execute(_INSERT_JOB, job_row)
+    if stamped:
+        session.execute(_INSERT_STAMPED_RUN, [_unstamped(r) for r in run_rows])
+    else:
+        session.execute(_INSERT_RUN, run_rows)
+    job = Job(**job_row)
+    job.spec = spec_row
+    job.runs = [Run(**r) for r in run_rows]
+    for row in (job, *job.runs):
+        make_transient_to_detached(row)
     session.add(job)
-    session.flush()
+    if stamped:
+        for run in job.runs:
+            session.expire(run, ["dispatched_at"])  # the database's clock wrote it: read on use
     return job
+
+
+_JOBS = cast(Table, Job.__table__)
+_RUNS = cast(Table, Run.__table__)
+_INSERT_JOB = insert(_JOBS)
+_INSERT_RUN = insert(_RUNS)
+_INSERT_STAMPED_RUN = insert(_RUNS).values(dispatched_at=db_now())
+
+
+def _row(table: Table, **given: Any) -> dict[str, Any]:
+    """Every column of a new row of `table`: the value given, else the column's default, else
+    None, so the object made from it has every attribute loaded."""
+    out = dict(given)
+    for column in table.columns:
+        if column.key in out:
+            continue
+        default = column.default
+        if isinstance(default, ColumnDefault):
+            out[column.key] = default.arg(None) if default.is_callable else default.arg
+        else:
+            out[column.key] = None
+    return out
+
+
+def _unstamped(row: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in row.items() if k != "dispatched_at"}
 
 
 def mark_dispatched(session: Session, run_ids: list[str]) -> None:
