@@ -10,6 +10,7 @@ branches on its name.
 
 from __future__ import annotations
 
+import functools
 import importlib
 from dataclasses import dataclass
 from types import ModuleType
@@ -52,7 +53,7 @@ class Algorithm:
     version: int = 1
 
     def defaults(self) -> dict[str, Any]:
-        return self.params().model_dump()
+        return dict(_defaults(self.params))
 
     def space(self) -> list[dict[str, Any]]:
         return search_space(self.params)
@@ -62,6 +63,13 @@ class Algorithm:
 
     def exporter(self) -> ModuleType:
         return importlib.import_module(self.exporter_module)
+
+
+@functools.lru_cache
+def _defaults(params: type[Hyperparameters]) -> dict[str, Any]:
+    # Every selection asks for each algorithm's (the default portfolio); the values are scalars,
+    # so the caller's copy of the dict is a copy of them.
+    return params().model_dump()
 
 
 def search_space(params: type[Hyperparameters]) -> list[dict[str, Any]]:
