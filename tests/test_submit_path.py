@@ -1,6 +1,7 @@
 """The submit route's path on real PostgreSQL and Redis: one transaction with its runs stamped as
-sent, the messages in the queue, a refused send unstamped for the reaper, and spec rows read
-once per process but never believed from a transaction that may roll back."""
+sent, the messages in the queue, a refused send unstamped for the reaper, a new job's objects
+equal to its rows though never read back, and spec rows read once per process but never
+believed from a transaction that may roll back."""
 
 from __future__ import annotations
 
@@ -16,8 +17,10 @@ from sqlalchemy.orm import Session
 from app import queue
 from app.db import engine_for
 from app.jobs import runs as job_runs
+from app.jobs import service as jobs
+from app.jobs.schemas import JobIn
 from app.main import create_app
-from app.models import Run
+from app.models import Job, Run
 from app.scenarios import service as specs
 from sim.spec import preset
 
@@ -123,3 +126,27 @@ def test_a_spec_row_of_a_transaction_that_rolls_back_is_never_believed(database:
         row = specs.store(s, spec).id
         s.commit()
     assert row != ghost
+
+
+@pytest.mark.parametrize("stamped", [False, True])
+def test_a_new_job_as_made_in_memory_is_the_row_the_database_holds(
+    database: str, stamped: bool
+) -> None:
+    """insert_job makes the job and its runs from the values it inserted, without reading them
+    back: every column must be what a fresh session reads (the stamp, the database's clock,
+    read when asked)."""
+    engine = engine_for(database)
+    body = JobIn(preset="formation-5", budget={"env_steps": 1000}, restarts=2)
+    with Session(engine) as s:
+        job = jobs.create_job(s, body.submission(), stamped=stamped)
+        made = columns(job), [columns(r) for r in job.runs]
+        s.commit()
+    with Session(engine) as s:
+        row = s.get(Job, made[0]["id"])
+        assert row is not None
+        assert (columns(row), [columns(r) for r in row.runs]) == made
+    assert all((r["dispatched_at"] is not None) is stamped for r in made[1])
+
+
+def columns(obj: Any) -> dict[str, Any]:
+    return {c.key: getattr(obj, c.key) for c in type(obj).__table__.columns}

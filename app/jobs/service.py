@@ -180,7 +180,8 @@ _INSERT_STAMPED_RUN = insert(_RUNS).values(dispatched_at=db_now())
 
 def _row(table: Table, **given: Any) -> dict[str, Any]:
     """Every column of a new row of `table`: the value given, else the column's default, else
-    None, so the object made from it has every attribute loaded."""
+    None, so the object made from it has every attribute loaded. A column with only a server
+    default is left out: the database fills it, and the object reads it when asked."""
     out = dict(given)
     for column in table.columns:
         if column.key in out:
@@ -188,7 +189,7 @@ def _row(table: Table, **given: Any) -> dict[str, Any]:
         default = column.default
         if isinstance(default, ColumnDefault):
             out[column.key] = default.arg(None) if default.is_callable else default.arg
-        else:
+        elif column.server_default is None:
             out[column.key] = None
     return out
 
