@@ -8,9 +8,11 @@ parallel runs gets). Time to success trains crl_cbam at its defaults on formatio
 wall time at the first point at or above 90 %.
 
     python -m bench.loop [--budget 3000] [--threads 1] [--label after] [--time-to-success] [--algorithms a,b]
+                         [--device cuda]
 
 `--label` names the column; run the same script from an older checkout (PYTHONPATH=that tree) for
-the "before" column. Results go to bench/out/loop/<label>.json; `--report` writes the table into
+the "before" column. `--device cuda` trains the same runs on a GPU (COGRL_DEVICE's values), the
+card named in the label's host line: run it beside a `--device cpu` label on the same machine. Results go to bench/out/loop/<label>.json; `--report` writes the table into
 docs/benchmarks.md from every label there.
 """
 
@@ -31,14 +33,17 @@ OUT = ROOT / "bench" / "out" / "loop"
 PRESETS = ("containment-8", "formation-15")
 
 
-def loop_speed(algorithm: str, preset_name: str, budget: int) -> dict[str, Any]:
+def loop_speed(
+    algorithm: str, preset_name: str, budget: int, device: str = "cpu"
+) -> dict[str, Any]:
     from learn.training import train
 
     spec = preset(preset_name)
     # Updates from the first vector step that has a minibatch, so the figure is the steady loop.
     replay = "learning_starts" in registry.get(algorithm).params.model_fields
     clock = Stopwatch()
-    out = train(spec, algorithm, {"learning_starts": 256} if replay else {}, budget, seed=0)
+    hp = {"learning_starts": 256} if replay else {}
+    out = train(spec, algorithm, hp, budget, seed=0, device=device)
     wall = clock.wall_s
     return {
         "algorithm": algorithm,
@@ -111,6 +116,18 @@ def time_to_success(
     }
 
 
+def card(device: str) -> str:
+    """The GPU a label's runs trained on, for its host line ("" on the CPU)."""
+    from learn.common import resolve_device
+
+    where = resolve_device(device)  # a device this machine lacks is refused by name, here
+    if where.type == "cpu":
+        return ""
+    import torch
+
+    return f", trained on {torch.cuda.get_device_name(where)} ({where})"
+
+
 def label_host(label: dict[str, Any]) -> str:
     """Where a label ran; labels from before `host` was kept name the machine and load apart."""
     if "host" in label:
@@ -168,6 +185,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--budget", type=int, default=3000, help="env steps per loop-speed run")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--label", default="after")
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (COGRL_DEVICE's values)")
     ap.add_argument("--algorithms", default=",".join(registry.ALGORITHMS))
     ap.add_argument(
         "--time-to-success", action="store_true", help="also time crl_cbam to 90 %% on formation-5"
@@ -202,7 +220,7 @@ def main(argv: list[str] | None = None) -> None:
             json.loads(path.read_text())
             if path.exists()
             else {
-                "host": Host.now().describe(),
+                "host": Host.now().describe() + card(args.device),
                 "threads": args.threads,
                 "budget": args.budget,
                 "loop": [],
@@ -210,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
         )
         for a in [a for a in args.algorithms.split(",") if a]:
             for p in PRESETS:
-                row = loop_speed(a, p, args.budget)
+                row = loop_speed(a, p, args.budget, args.device)
                 print(json.dumps(row), flush=True)
                 record["loop"] = [
                     r for r in record["loop"] if (r["algorithm"], r["preset"]) != (a, p)
