@@ -98,9 +98,9 @@ class Settings(BaseSettings):
     # jobs on device gpu (unset: only when route_runs is gpu); off, one is refused with a 422.
     route_runs: RunDevice = "cpu"
     gpu_queue: bool | None = None
-    # Celery's task-sent event (Flower's "pending" state): one more message on every send of a
-    # run, a tenth of a submit (docs/decisions.md, "A submit commits once"). Off, Flower shows a
-    # run from its worker's receipt on; the database and /metrics show the queue either way.
+    # Celery's task-sent event (Flower's "pending" state): one more Redis message on every send
+    # of a run (docs/decisions.md, "A submit commits once"). Off, Flower shows a run from its
+    # worker's receipt on; the database and /metrics show the queue either way.
     task_sent_events: bool = False
     torch_threads: int = Field(0, description="0: one per core of the worker's machine")
     job_time_limit_s: int = 6 * 3600

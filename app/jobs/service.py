@@ -129,6 +129,7 @@ def insert_job(
     right after the commit (send_new_runs), which unstamps any the broker refuses. The submit
     route's outbox is then one commit, not two (docs/decisions.md, "A submit commits once")."""
     proposal, target = selection.budget, selection.target
+    leave = ("dispatched_at",) if stamped else ()
     job_row = _row(
         _JOBS,
         spec_id=spec_row.id,
@@ -146,8 +147,10 @@ def insert_job(
         owner=owner,
         warm_start_policy_id=selection.warm_start.policy_id if selection.warm_start else None,
     )
+    # Stamped, the INSERT writes `dispatched_at` by the database's clock: it is left out of the
+    # rows, and so out of the objects, which read it when asked.
     run_rows = [
-        _row(_RUNS, job_id=job_row["id"], restart=r, seed=run_seed(seed, r))
+        _row(_RUNS, job_id=job_row["id"], restart=r, seed=run_seed(seed, r), leave=leave)
         for r in range(restarts)
     ]
     # Two prepared INSERTs rather than the unit of work's flush, which cost a third of a submit
@@ -155,19 +158,13 @@ def insert_job(
     # made from the same values, as if loaded, so nothing is read back.
     session.flush()  # whatever the caller added first goes in first, as a flush would order it
     session.execute(_INSERT_JOB, job_row)
-    if stamped:
-        session.execute(_INSERT_STAMPED_RUN, [_unstamped(r) for r in run_rows])
-    else:
-        session.execute(_INSERT_RUN, run_rows)
+    session.execute(_INSERT_STAMPED_RUN if stamped else _INSERT_RUN, run_rows)
     job = Job(**job_row)
     job.spec = spec_row
     job.runs = [Run(**r) for r in run_rows]
     for row in (job, *job.runs):
-        make_transient_to_detached(row)
+        make_transient_to_detached(row)  # a column left out is expired: read on use
     session.add(job)
-    if stamped:
-        for run in job.runs:
-            session.expire(run, ["dispatched_at"])  # the database's clock wrote it: read on use
     return job
 
 
@@ -178,24 +175,23 @@ _INSERT_RUN = insert(_RUNS)
 _INSERT_STAMPED_RUN = insert(_RUNS).values(dispatched_at=db_now())
 
 
-def _row(table: Table, **given: Any) -> dict[str, Any]:
-    """Every column of a new row of `table`: the value given, else the column's default, else
-    None, so the object made from it has every attribute loaded. A column with only a server
-    default is left out: the database fills it, and the object reads it when asked."""
+def _row(table: Table, *, leave: tuple[str, ...] = (), **given: Any) -> dict[str, Any]:
+    """Every column of a new row of `table`: the value given, else the column's Python default,
+    else None, so the object made from it has those attributes loaded. Left out, for the
+    database to fill and the object to read when asked: the columns in `leave`, and those with
+    a server default or a SQL expression as their only default."""
     out = dict(given)
     for column in table.columns:
-        if column.key in out:
-            continue
         default = column.default
-        if isinstance(default, ColumnDefault):
-            out[column.key] = default.arg(None) if default.is_callable else default.arg
-        elif column.server_default is None:
+        if column.key in out or column.key in leave:
+            continue
+        if isinstance(default, ColumnDefault) and default.is_callable:
+            out[column.key] = default.arg(None)
+        elif isinstance(default, ColumnDefault) and default.is_scalar:
+            out[column.key] = default.arg
+        elif default is None and column.server_default is None:
             out[column.key] = None
     return out
-
-
-def _unstamped(row: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in row.items() if k != "dispatched_at"}
 
 
 def mark_dispatched(session: Session, run_ids: list[str]) -> None:
